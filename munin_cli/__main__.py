@@ -1,0 +1,3 @@
+from munin_cli.cli import main
+
+main()

@@ -1,0 +1,78 @@
+"""The ``munin`` command line: one root app, thin commands that parse options and call plain
+functions. Each command group lives in ``munin_cli/commands/<name>.py`` with a
+``register(app)`` function; add it to ``_COMMAND_MODULES`` below.
+
+Errors: every :class:`munin_cli.errors.MuninError` becomes one line on stderr and its exit
+code (2 bad input, 1 safety stop / device fault); Ctrl-C exits 130.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from munin_cli.context import Context
+from munin_cli.errors import MuninError
+
+app = typer.Typer(
+    name="munin",
+    help=(
+        "Friction identification, observer design, admittance control and validation for "
+        "the Munin planar parallel haptic master. Runs on the built-in simulator unless a "
+        "hardware device (udp://HOST:PORT) is given."
+    ),
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+# command modules, each with register(app)
+_COMMAND_MODULES = [
+    "munin_cli.commands.model",
+]
+
+
+@app.callback()
+def _root(
+    ctx: typer.Context,
+    data_dir: Annotated[
+        Path, typer.Option("--data-dir", help="Folder for runs, friction tables, observers.")
+    ] = Path("data"),
+    reports_dir: Annotated[
+        Path, typer.Option("--reports-dir", help="Folder for generated reports.")
+    ] = Path("reports"),
+) -> None:
+    ctx.obj = Context(data_dir=data_dir, reports_dir=reports_dir)
+
+
+for _name in _COMMAND_MODULES:
+    importlib.import_module(_name).register(app)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Console entry point: runs the app and maps munin errors to one line and exit codes."""
+    try:
+        app(args=argv, standalone_mode=False)
+    except MuninError as exc:
+        print(f"munin: error: {exc}", file=sys.stderr)
+        sys.exit(exc.exit_code)
+    except KeyboardInterrupt:
+        print("munin: interrupted", file=sys.stderr)
+        sys.exit(130)
+    except SystemExit:
+        raise
+    except Exception as exc:  # click usage errors and friends
+        import click
+
+        if isinstance(exc, click.exceptions.Abort):
+            print("munin: aborted", file=sys.stderr)
+            sys.exit(130)
+        if isinstance(exc, click.ClickException):
+            exc.show()
+            sys.exit(2 if isinstance(exc, click.UsageError) else exc.exit_code)
+        raise
+    sys.exit(0)

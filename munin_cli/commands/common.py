@@ -1,0 +1,125 @@
+"""Options and helpers shared by the command modules (thin CLI layer only)."""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any, Optional
+
+import numpy as np
+import typer
+
+from munin_cli.context import Context
+from munin_cli.errors import InputError
+from munin_cli.model.params import Device, load_device
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+DEFAULT_DEVICE_NAME = "munin.toml"
+
+DeviceOption = Annotated[
+    str,
+    typer.Option(
+        "--device",
+        help=(
+            "Which device: 'sim' (the simulated Munin of the default device file), a device "
+            "file PATH (simulated), or udp://HOST:PORT (hardware; device file from --device-file)."
+        ),
+    ),
+]
+DeviceFileOption = Annotated[
+    Optional[Path],
+    typer.Option("--device-file", help="Device file to use with a udp:// device (default: the Munin's)."),
+]
+JsonOption = Annotated[bool, typer.Option("--json", help="End with one JSON object on the last line.")]
+
+
+@dataclass(frozen=True)
+class DeviceSpec:
+    """A resolved ``--device``: the backend and the device parameters."""
+
+    backend: str  # "sim" or "udp"
+    params: Device
+    host: str = ""
+    port: int = 0
+
+    @property
+    def is_hardware(self) -> bool:
+        return self.backend == "udp"
+
+
+def ctx_obj(ctx: typer.Context) -> Context:
+    obj = ctx.find_root().obj
+    if obj is None:
+        return Context(data_dir=Path("data"), reports_dir=Path("reports"))
+    return obj
+
+
+def default_device_file(context: Context | None = None) -> Path:
+    """``<data-dir>/devices/munin.toml`` if present, else the one in the checkout."""
+    if context is not None:
+        cand = context.data_dir / "devices" / DEFAULT_DEVICE_NAME
+        if cand.exists():
+            return cand
+    cand = Path("data/devices") / DEFAULT_DEVICE_NAME
+    if cand.exists():
+        return cand
+    return REPO_ROOT / "data" / "devices" / DEFAULT_DEVICE_NAME
+
+
+def resolve_device(device: str, device_file: Path | None = None, context: Context | None = None) -> DeviceSpec:
+    """Parse ``--device`` (sim | PATH | udp://HOST:PORT) and load the device file."""
+    if device.startswith("udp://"):
+        hostport = device[len("udp://") :]
+        host, sep, port_text = hostport.rpartition(":")
+        if not sep or not host or not port_text.isdigit() or not 0 < int(port_text) < 65536:
+            raise InputError(f"--device: expected udp://HOST:PORT with a port 1..65535, got {device!r}")
+        params = load_device(device_file or default_device_file(context))
+        return DeviceSpec(backend="udp", params=params, host=host, port=int(port_text))
+    if device_file is not None and device != "sim":
+        raise InputError("--device-file: give either --device PATH or --device-file PATH, not both")
+    path = device_file if device == "sim" and device_file else (default_device_file(context) if device == "sim" else Path(device))
+    return DeviceSpec(backend="sim", params=load_device(path))
+
+
+def parse_vector(text: str, n: int, option: str, *, names: str = "") -> np.ndarray:
+    """``"a,b,c"`` -> float array of length n, or InputError naming the option."""
+    parts = [s.strip() for s in text.split(",")]
+    what = names or f"{n} comma-separated numbers"
+    if len(parts) != n:
+        raise InputError(f"{option}: expected {what}, got {text!r}")
+    try:
+        vals = [float(s) for s in parts]
+    except ValueError:
+        raise InputError(f"{option}: expected {what}, got {text!r}") from None
+    if not all(math.isfinite(v) for v in vals):
+        raise InputError(f"{option}: expected finite numbers, got {text!r}")
+    return np.array(vals)
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, (np.floating,)):
+        return float(obj)
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, (np.bool_,)):
+        return bool(obj)
+    if isinstance(obj, Path):
+        return str(obj)
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def print_json(obj: Any) -> None:
+    """Print one JSON object on one line (the last line of a ``--json`` command)."""
+    sys.stdout.write(json.dumps(_jsonable(obj)) + "\n")
+    sys.stdout.flush()
