@@ -53,26 +53,32 @@ for _name in _COMMAND_MODULES:
     importlib.import_module(_name).register(app)
 
 
-def main(argv: list[str] | None = None) -> None:
-    """Console entry point: runs the app and maps munin errors to one line and exit codes."""
+def _click_exceptions():
+    """The click exception module: typer >= 0.2x vendors click as ``typer._click``, older
+    typer versions depend on the ``click`` package."""
     try:
-        app(args=argv, standalone_mode=False)
+        from typer._click import exceptions
+    except ImportError:  # pragma: no cover - older typer with click as a dependency
+        from click import exceptions
+    return exceptions
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Console entry point: runs the app and maps errors to one stderr line and exit codes.
+
+    Commands return None; a command that must end with a given code raises
+    ``typer.Exit(code)`` (in non-standalone mode click hands that code back here)."""
+    cx = _click_exceptions()
+    try:
+        rv = app(args=argv, prog_name="munin", standalone_mode=False)
     except MuninError as exc:
-        print(f"munin: error: {exc}", file=sys.stderr)
+        msg = "; ".join(line.strip() for line in str(exc).splitlines() if line.strip())
+        print(f"munin: error: {msg}", file=sys.stderr)
         sys.exit(exc.exit_code)
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, typer.Abort):
         print("munin: interrupted", file=sys.stderr)
         sys.exit(130)
-    except SystemExit:
-        raise
-    except Exception as exc:  # click usage errors and friends
-        import click
-
-        if isinstance(exc, click.exceptions.Abort):
-            print("munin: aborted", file=sys.stderr)
-            sys.exit(130)
-        if isinstance(exc, click.ClickException):
-            exc.show()
-            sys.exit(2 if isinstance(exc, click.UsageError) else exc.exit_code)
-        raise
-    sys.exit(0)
+    except cx.ClickException as exc:  # usage errors: unknown option, missing value, ...
+        exc.show()
+        sys.exit(exc.exit_code)
+    sys.exit(rv if isinstance(rv, int) and not isinstance(rv, bool) else 0)

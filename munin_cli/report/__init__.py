@@ -1,0 +1,1 @@
+"""Reports: tables, figures and markdown built from model evaluations and run logs."""
