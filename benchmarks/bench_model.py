@@ -1,0 +1,66 @@
+"""Benchmark: FK + inverse Jacobian + M(p) for one pose, the model's share of a 1 kHz tick.
+
+Goal (issue: foundation): median <= 50 us on the 2-core lab machine. Prints median and p99
+over N calls (default 20,000) at poses spread over the workspace; also the cost with the
+complete Coriolis term. Run: python benchmarks/bench_model.py [N]
+"""
+
+from __future__ import annotations
+
+import gc
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from munin_cli.model import kinematics as kin
+from munin_cli.model.dynamics import MuninModel
+from munin_cli.model.params import load_device
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def main(n: int = 20000) -> None:
+    device = load_device(ROOT / "data" / "devices" / "munin.toml")
+    model = MuninModel(device)
+    geom = device.geometry
+    rng = np.random.default_rng(0)
+    poses = np.column_stack([rng.uniform(-0.8, 0.8, 256), rng.uniform(-0.06, 0.06, 256), rng.uniform(-0.06, 0.06, 256)])
+    qs = [kin.ik(geom, p) for p in poses]
+    pdots = rng.normal(size=(256, 3)) * 0.1
+
+    def run(fn) -> np.ndarray:
+        out = np.empty(n)
+        gc.disable()
+        try:
+            for k in range(n):
+                j = k & 255
+                t0 = time.perf_counter_ns()
+                fn(j)
+                out[k] = time.perf_counter_ns() - t0
+        finally:
+            gc.enable()
+        return out / 1000.0
+
+    def fk_jinv_m(j):
+        p = kin.fk(geom, qs[j])
+        return model.evaluate(p)
+
+    def fk_jinv_m_c(j):
+        p = kin.fk(geom, qs[j])
+        return model.evaluate(p, pdots[j])
+
+    def core_only(j):
+        p = poses[j]
+        return model._core(p[0], p[1], p[2], pdots[j])
+
+    for name, fn in (("FK + Jinv + M (arrays out)", fk_jinv_m), ("FK + Jinv + M + complete C", fk_jinv_m_c), ("scalar core (Jinv, M, C)", core_only)):
+        run(fn)  # warm-up
+        t = run(fn)
+        print(f"{name:30s} median {np.median(t):6.1f} us   p99 {np.percentile(t, 99):6.1f} us   ({n} calls)")
+    print("goal: FK + Jinv + M median <= 50 us")
+
+
+if __name__ == "__main__":
+    main(int(sys.argv[1]) if len(sys.argv) > 1 else 20000)
