@@ -1,0 +1,55 @@
+"""Shared fixtures: the checkout's device file and a runner for the ``munin`` entry point."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+DEVICE_FILE = REPO_ROOT / "data" / "devices" / "munin.toml"
+
+
+@dataclass
+class CliResult:
+    exit_code: int
+    stdout: str
+    stderr: str
+
+
+@pytest.fixture(scope="session")
+def device_file() -> Path:
+    """The Munin's device file in the checkout."""
+    return DEVICE_FILE
+
+
+@pytest.fixture(scope="session")
+def device_text() -> str:
+    """The text of the Munin's device file (edit it to make bad device files)."""
+    return DEVICE_FILE.read_text(encoding="utf-8")
+
+
+@pytest.fixture(scope="session")
+def munin_device():
+    """The Munin's parameters, loaded once."""
+    from munin_cli.model.params import load_device
+
+    return load_device(DEVICE_FILE)
+
+
+@pytest.fixture
+def run_cli(capsys):
+    """``run_cli(*args)`` runs ``munin_cli.cli.main([...])`` in-process, as the console
+    script does, and returns a :class:`CliResult` (exit code, stdout, stderr)."""
+    from munin_cli.cli import main
+
+    def _run(*args: str) -> CliResult:
+        capsys.readouterr()
+        with pytest.raises(SystemExit) as exc_info:
+            main([str(a) for a in args])
+        out, err = capsys.readouterr()
+        code = exc_info.value.code
+        return CliResult(exit_code=0 if code is None else int(code), stdout=out, stderr=err)
+
+    return _run
