@@ -1,0 +1,329 @@
+"""The simulated Munin behind the device interface (lockstep).
+
+:class:`SimDevice` wraps a plant (normally :class:`munin_cli.sim.plant.SimulatedMunin`, built
+by :func:`open_sim_device`) and behaves like the hardware as seen through
+:class:`munin_cli.device.base.HapticDevice`:
+
+- ``command(currents_A)`` clips the currents to the device file's ``current_limit``, forces
+  them to zero when the motors are not enabled, applies the joint torques
+  ``tau = gear_ratio * torque_constant * i`` for one control period (zero-order hold) and
+  advances the simulation by exactly one ``sample_time``;
+- ``read()`` returns the state at the current simulation time without advancing: the plant's
+  encoder counts (quantized when the profile says so), the status flags and the ground truth
+  (:class:`SimTruth`), which only logs and tests may use;
+- a :class:`munin_cli.sim.plant.SimulationDiverged` inside ``command()`` latches ``fault``,
+  disables the motors and is re-raised; further commands apply zero current and do not
+  advance the (broken) simulation;
+- ``inject_estop()`` / ``inject_fault()`` let tests exercise the safety paths.
+
+The plant contract used here: ``step(joint_torque_Nm (4,))``, properties ``t_s``,
+``p_true``, ``pdot_true``, ``q_true``, ``qdot_true``, ``w_ext_true``, ``tau_fric_true`` and
+``encoder_counts()`` (int64 (4,)). In decoupled mode the plant has no pose (``p_true`` NaN or
+missing).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Sequence
+
+import numpy as np
+
+from munin_cli.device.base import (
+    CommandResult,
+    DeviceClosed,
+    DeviceFault,
+    HapticDevice,
+    Sample,
+    status_of,
+)
+from munin_cli.errors import InputError, MuninError
+from munin_cli.model.params import Device as DeviceParams
+
+#: ground-truth log columns, in the order of :attr:`SimTruth.values`
+TRUTH_COLUMNS: tuple[str, ...] = (
+    "p_true_theta_rad",
+    "p_true_x_m",
+    "p_true_y_m",
+    "pdot_true_theta_rad_s",
+    "pdot_true_x_m_s",
+    "pdot_true_y_m_s",
+    "w_ext_true_theta_Nm",
+    "w_ext_true_x_N",
+    "w_ext_true_y_N",
+    "tau_fric_true1_Nm",
+    "tau_fric_true2_Nm",
+    "tau_fric_true3_Nm",
+    "tau_fric_true4_Nm",
+    "q_true1_rad",
+    "q_true2_rad",
+    "q_true3_rad",
+    "q_true4_rad",
+    "qdot_true1_rad_s",
+    "qdot_true2_rad_s",
+    "qdot_true3_rad_s",
+    "qdot_true4_rad_s",
+)
+
+_NAN3 = (math.nan, math.nan, math.nan)
+_ZERO4 = np.zeros(4)
+_NO_SWITCHES = (False, False, False, False)
+
+
+class SimTruth:
+    """Ground truth at one instant, as one flat tuple ``values`` in :data:`TRUTH_COLUMNS`
+    order (true pose [rad, m, m], velocity [rad/s, m/s, m/s], external wrench on the handle
+    [N m, N, N], friction torque per actuated joint [N m], actuated angles [rad] and rates
+    [rad/s]). The array properties are views for tests and analysis."""
+
+    __slots__ = ("t_s", "values")
+
+    def __init__(self, t_s: float, values: tuple):
+        self.t_s = t_s
+        self.values = values
+
+    @property
+    def p(self) -> np.ndarray:
+        return np.array(self.values[0:3])
+
+    @property
+    def pdot(self) -> np.ndarray:
+        return np.array(self.values[3:6])
+
+    @property
+    def w_ext(self) -> np.ndarray:
+        return np.array(self.values[6:9])
+
+    @property
+    def tau_fric(self) -> np.ndarray:
+        return np.array(self.values[9:13])
+
+    @property
+    def q(self) -> np.ndarray:
+        return np.array(self.values[13:17])
+
+    @property
+    def qdot(self) -> np.ndarray:
+        return np.array(self.values[17:21])
+
+
+def _vec3(plant, name: str) -> tuple:
+    v = getattr(plant, name, None)
+    if v is None:
+        return _NAN3
+    return tuple(np.asarray(v, dtype=float).tolist())
+
+
+class SimDevice(HapticDevice):
+    """A plant behind the device interface, lockstep (see the module docstring)."""
+
+    lockstep = True
+    has_truth = True
+
+    def __init__(
+        self,
+        params: DeviceParams,
+        plant: Any,
+        *,
+        decoupled: bool = False,
+        environment: Any = None,
+        limit_switch_angles_rad: Sequence[float] | None = None,
+        limit_switch_sides: Sequence[int] | None = None,
+        description: dict | None = None,
+    ):
+        super().__init__(params)
+        self.plant = plant
+        self.environment = environment
+        self.decoupled = bool(decoupled)
+        #: what was simulated (profile, seed, substep, ...) for the run's provenance
+        self.description = dict(description or {})
+        self._enabled = False
+        self._estop = False
+        self._fault = False
+        self._closed = False
+        self._applied = _ZERO4
+        self._applied_list = [0.0, 0.0, 0.0, 0.0]
+        if (limit_switch_angles_rad is None) != (limit_switch_sides is None):
+            raise InputError("limit switches: give both the angles and the sides, or neither")
+        if limit_switch_angles_rad is not None:
+            ang = [float(a) for a in limit_switch_angles_rad]
+            sides = [int(s) for s in limit_switch_sides]  # type: ignore[union-attr]
+            if len(ang) != 4 or len(sides) != 4 or any(s not in (1, -1) for s in sides):
+                raise InputError("limit switches: expected 4 angles [rad] and 4 sides (+1 or -1)")
+            self._switches = tuple(zip(ang, sides))
+        else:
+            self._switches = None
+        self.diverged: BaseException | None = None
+
+    # ----------------------------------------------------------------- status
+    @property
+    def enabled(self) -> bool:
+        return self._enabled
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def _status(self):
+        return status_of(self._enabled, self._estop, self._fault, False)
+
+    def inject_estop(self) -> None:
+        """Press the (simulated) e-stop: motors disabled, currents zero, ``estop`` set."""
+        self._estop = True
+        self._zero()
+
+    def release_estop(self) -> None:
+        self._estop = False
+
+    def inject_fault(self) -> None:
+        """Latch a (simulated) drive fault: motors disabled, currents zero, ``fault`` set."""
+        self._fault = True
+        self._zero()
+
+    def _zero(self) -> None:
+        self._enabled = False
+        self._applied = _ZERO4
+        self._applied_list = [0.0, 0.0, 0.0, 0.0]
+
+    # ----------------------------------------------------------------- interface
+    def read(self) -> Sample:
+        if self._closed:
+            raise DeviceClosed("read() on a closed device")
+        plant = self.plant
+        counts = plant.encoder_counts()
+        q_rad = counts * self._rad_per_count
+        if self._switches is None:
+            switches = _NO_SWITCHES
+        else:
+            qt = plant.q_true
+            switches = tuple(bool(s * (float(qt[i]) - a) >= 0.0) for i, (a, s) in enumerate(self._switches))
+        t_s = float(plant.t_s)
+        truth = SimTruth(t_s, self._truth_values(plant))
+        return Sample(t_s, counts, q_rad, switches, self._status(), self._applied, truth)
+
+    def _truth_values(self, plant) -> tuple:
+        if self.decoupled:
+            p = pd = w = _NAN3
+        else:
+            p = _vec3(plant, "p_true")
+            pd = _vec3(plant, "pdot_true")
+            w = _vec3(plant, "w_ext_true")
+        return (
+            *p,
+            *pd,
+            *w,
+            *np.asarray(plant.tau_fric_true, dtype=float).tolist(),
+            *np.asarray(plant.q_true, dtype=float).tolist(),
+            *np.asarray(plant.qdot_true, dtype=float).tolist(),
+        )
+
+    def command(self, currents_A) -> CommandResult:
+        if self._closed:
+            raise DeviceClosed("command() on a closed device")
+        c0, c1, c2, c3 = currents_A
+        c0, c1, c2, c3 = float(c0), float(c1), float(c2), float(c3)
+        lim = self._current_limit_A
+        clipped = False
+        if not (math.isfinite(c0) and math.isfinite(c1) and math.isfinite(c2) and math.isfinite(c3)):
+            # a drive refuses a non-finite set point: zero, disable, latch the fault
+            self._fault = True
+            self._zero()
+        elif self._enabled:
+            if c0 > lim or c0 < -lim or c1 > lim or c1 < -lim or c2 > lim or c2 < -lim or c3 > lim or c3 < -lim:
+                clipped = True
+                c0 = lim if c0 > lim else (-lim if c0 < -lim else c0)
+                c1 = lim if c1 > lim else (-lim if c1 < -lim else c1)
+                c2 = lim if c2 > lim else (-lim if c2 < -lim else c2)
+                c3 = lim if c3 > lim else (-lim if c3 < -lim else c3)
+            self._applied_list = [c0, c1, c2, c3]
+            self._applied = np.array(self._applied_list)
+        else:
+            clipped = c0 > lim or c0 < -lim or c1 > lim or c1 < -lim or c2 > lim or c2 < -lim or c3 > lim or c3 < -lim
+            self._applied = _ZERO4
+            self._applied_list = [0.0, 0.0, 0.0, 0.0]
+        applied = self._applied
+        if self.diverged is None:
+            try:
+                self.plant.step(applied * self._torque_per_amp)
+            except MuninError as exc:  # SimulationDiverged and any other typed plant failure
+                self.diverged = exc
+                self._fault = True
+                self._zero()
+                raise
+        return CommandResult(applied, clipped, self._enabled)
+
+    def enable(self) -> None:
+        if self._closed:
+            raise DeviceClosed("enable() on a closed device")
+        if self._estop:
+            raise DeviceFault("enable() refused: e-stop pressed")
+        if self._fault:
+            raise DeviceFault("enable() refused: device fault latched")
+        self._enabled = True
+
+    def disable(self) -> None:
+        self._zero()
+
+    def close(self) -> None:
+        if not self._closed:
+            self._zero()
+            self._closed = True
+
+
+# ----------------------------------------------------------------------------- factory
+PROFILES = ("ideal", "realistic", "cable-replaced")
+
+
+def open_sim_device(
+    params: DeviceParams,
+    profile: str = "ideal",
+    *,
+    p0=(0.0, 0.0, 0.0),
+    pdot0=(0.0, 0.0, 0.0),
+    q0=None,
+    decoupled: bool = False,
+    environment: Any = None,
+    substep_s: float | None = None,
+    seed: int = 0,
+    limit_switch_angles_rad: Sequence[float] | None = None,
+    limit_switch_sides: Sequence[int] | None = None,
+) -> SimDevice:
+    """A :class:`SimDevice` around a new :class:`munin_cli.sim.plant.SimulatedMunin` with the
+    named truth profile (``ideal``, ``realistic``, ``cable-replaced``) of the device file."""
+    if profile not in PROFILES:
+        raise InputError(f"--profile: expected one of {', '.join(PROFILES)}, got {profile!r}")
+    from munin_cli.sim.plant import SimulatedMunin
+    from munin_cli.sim.profiles import load_profile
+
+    prof = load_profile(params, profile)
+    kwargs: dict[str, Any] = dict(
+        substep_s=substep_s,
+        environment=environment,
+        decoupled=decoupled,
+        p0=None if decoupled else np.asarray(p0, dtype=float),
+        pdot0=None if decoupled else np.asarray(pdot0, dtype=float),
+        seed=seed,
+    )
+    if q0 is not None:
+        kwargs["q0"] = np.asarray(q0, dtype=float)
+    plant = SimulatedMunin(params, prof, **kwargs)
+    description = {
+        "profile": profile,
+        "seed": int(seed),
+        "decoupled": bool(decoupled),
+        "substep_s": float(getattr(plant, "substep_s", substep_s if substep_s is not None else math.nan)),
+    }
+    if not decoupled:
+        description["p0"] = [float(v) for v in p0]
+        description["pdot0"] = [float(v) for v in pdot0]
+    if q0 is not None:
+        description["q0"] = [float(v) for v in q0]
+    return SimDevice(
+        params,
+        plant,
+        decoupled=decoupled,
+        environment=environment if environment is not None else getattr(plant, "environment", None),
+        limit_switch_angles_rad=limit_switch_angles_rad,
+        limit_switch_sides=limit_switch_sides,
+        description=description,
+    )
