@@ -33,6 +33,7 @@ app = typer.Typer(
 # command modules, each with register(app)
 _COMMAND_MODULES = [
     "munin_cli.commands.model",
+    "munin_cli.commands.observer",
 ]
 
 

@@ -182,12 +182,13 @@ class ObserverState:
     pdot_hat: list = field(default_factory=lambda: [0.0, 0.0, 0.0])
     w_ext_hat: list = field(default_factory=lambda: [0.0, 0.0, 0.0])
     pddot_hat: list = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    acc: list = field(default_factory=lambda: [0.0, 0.0, 0.0])  # bracket of eq 5-2 [1/s^2]
 
 
 class Observer:
     """Discrete observer and force estimator of one device (see module docstring).
 
-    Per tick: ``estimate(p, M)`` then ``update(W_c, Minv, C)``. ``M`` is the model's mass
+    Per tick: ``estimate(p)``, ``wrench(M)``, then ``update(W_c, Minv, C)``. ``M`` is the model's mass
     matrix at the measured pose (a (3, 3) nested sequence or array), ``Minv`` its inverse,
     ``C`` the Coriolis wrench at (p, pdot_hat) (zeros if the caller leaves it out)."""
 
@@ -216,16 +217,17 @@ class Observer:
             s.pdot_hat[i] = 0.0
             s.w_ext_hat[i] = 0.0
             s.pddot_hat[i] = 0.0
+            s.acc[i] = 0.0
             self.filters[i].reset(0.0)
 
-    def estimate(self, p, M) -> tuple[list, list]:
-        """Tick phase 1: error, velocity estimate and external wrench estimate (eq 5-2).
-        Returns ``(pdot_hat, w_ext_hat)`` (lists of 3 floats, owned by the state)."""
+    def estimate(self, p) -> list:
+        """Tick phase 1: error ``e = p - p_hat`` and velocity estimate (eq 2-51); also the
+        bracket of eq 5-2 (``L_pddot e + B[L_pdot (z - 1)/Ts e]``, kept for :meth:`wrench`).
+        Returns ``pdot_hat`` (a list of 3 floats owned by the state)."""
         s = self.state
         Ts = self.Ts
         l1, l2 = self.l1, self.l2
-        e, ep, ph, v, pdh = s.e, s.e_prev, s.p_hat, s.v, s.pdot_hat
-        acc = [0.0, 0.0, 0.0]
+        e, ep, ph, v, pdh, acc = s.e, s.e_prev, s.p_hat, s.v, s.pdot_hat, s.acc
         for i in range(3):
             ei = float(p[i]) - ph[i]
             e[i] = ei
@@ -236,12 +238,18 @@ class Observer:
             else:
                 acc[i] = l2[i] * ei + self.filters[i].step(d)
             ep[i] = ei
-        w = s.w_ext_hat
+        return pdh
+
+    def wrench(self, M) -> list:
+        """Tick phase 1b: external wrench estimate ``W_ext_hat = M(p) acc`` (eq 5-2), with
+        ``M`` the model's mass matrix at the measured pose (rows indexable)."""
+        acc = self.state.acc
+        w = self.state.w_ext_hat
         M0, M1, M2 = M[0], M[1], M[2]
         w[0] = M0[0] * acc[0] + M0[1] * acc[1] + M0[2] * acc[2]
         w[1] = M1[0] * acc[0] + M1[1] * acc[1] + M1[2] * acc[2]
         w[2] = M2[0] * acc[0] + M2[1] * acc[1] + M2[2] * acc[2]
-        return pdh, w
+        return w
 
     def update(self, W_c, Minv, C=None) -> None:
         """Tick phase 2: observer acceleration (eq 2-50) from the control wrench without

@@ -1,0 +1,143 @@
+"""``munin place-observer``: observer gains by pole placement, filter B, predicted rendered dynamics."""
+
+from __future__ import annotations
+
+from typing import Annotated, Optional
+
+import typer
+
+from munin_cli.commands.common import DeviceFileOption, JsonOption, ctx_obj, print_json, resolve_device
+
+
+def place_observer(
+    device,
+    observers_dir,
+    reports_dir,
+    *,
+    theta_hz: float,
+    xy_hz: float,
+    zeta: float,
+    filter_hz: float,
+    filter_zeta: float,
+    filter_mode: str,
+    name: str | None,
+    activate: bool,
+    plot: bool,
+) -> dict:
+    """Design, store and analyse an observer; returns everything the command prints."""
+    from munin_cli.control import observer_store
+    from munin_cli.control.observer import design_observer
+    from munin_cli.control.predict import axis_masses, mass_test_table
+    from munin_cli.model.dynamics import MuninModel
+
+    name = observer_store.check_name(name) if name else observer_store.default_name()
+    design = design_observer(
+        device.sample_time,
+        theta_hz=theta_hz,
+        xy_hz=xy_hz,
+        zeta=zeta,
+        filter_hz=filter_hz,
+        filter_zeta=filter_zeta,
+        filter_mode=filter_mode,
+        name=name,
+    )
+    path = observer_store.save(observers_dir, design, activate=activate, device=device)
+    model = MuninModel(device)
+    pose = (0.0, 0.0, 0.0)
+    masses = axis_masses(model, pose)
+    predicted = {
+        "pose": list(pose),
+        "m_model": list(masses),
+        "mass_test": mass_test_table(design, masses),
+    }
+    result = design.to_dict()
+    result.update({"file": str(path), "active": activate, "predicted": predicted})
+    if plot:
+        from munin_cli.report.observer_plots import plot_force_response, plot_pole_map
+
+        out = reports_dir / "observers" / name
+        result["plots"] = [
+            str(plot_pole_map(design, masses, out / "pole_map.png")),
+            str(plot_force_response(design, out / "force_estimate_response.png")),
+        ]
+    return result
+
+
+def _print_human(r: dict) -> None:
+    l1, l2 = r["L_pdot"], r["L_pddot"]
+    print(f"observer {r['name']}  ->  {r['file']}{'  (active)' if r['active'] else ''}")
+    print(
+        "poles: theta {:g} Hz, x {:g} Hz, y {:g} Hz; zeta {:g}, {:g}, {:g}; Ts = {:g} s".format(
+            *r["natural_frequency_hz"], *r["damping_ratio"], r["sample_time_s"]
+        )
+    )
+    print("L = [L_pdot; L_pddot]  (eq 5-1 layout; the thesis prints the two blocks in the other order)")
+    for i in range(3):
+        row = [0.0, 0.0, 0.0]
+        row[i] = l1[i]
+        print("  " + "  ".join(f"{v:12.4f}" for v in row) + ("   L_pdot [1/s]" if i == 0 else ""))
+    for i in range(3):
+        row = [0.0, 0.0, 0.0]
+        row[i] = l2[i]
+        print("  " + "  ".join(f"{v:12.4f}" for v in row) + ("   L_pddot [1/s^2]" if i == 0 else ""))
+    b, a = r["filter_b"], r["filter_a"]
+    print(
+        f"filter B ({r['filter_hz']:g} Hz, zeta {r['filter_zeta']:g}, ZOH): "
+        f"({b[1]:.6g} z + {b[2]:.6g}) / (z^2 {a[1]:+.6g} z {a[2]:+.6g})   applied to the {r['filter_mode']} term"
+    )
+    pr = r["predicted"]
+    print(
+        "predicted spring-mass test (118 N/m, KPd = KDd = 0, model at p = 0, "
+        f"m_x = {pr['m_model'][1]:.4f} kg, m_y = {pr['m_model'][2]:.4f} kg):"
+    )
+    print(f"  {'filter on':10s} {'axis':4s} {'Md kg':>6s} {'sqrt(k/Md)':>10s} {'freq rad/s':>10s} {'err %':>7s} {'zeta':>7s} {'decay 1/s':>9s}")
+    for row in pr["mass_test"]:
+        f = f"{row['frequency_rad_s']:10.3f}" if row["oscillates"] else f"{'none':>10s}"
+        print(
+            f"  {row['filter_mode']:10s} {row['axis']:4s} {row['md_kg']:6g} {row['expected_rad_s']:10.3f} {f} "
+            f"{row['frequency_error_pct']:7.2f} {row['damping_ratio']:7.4f} {row['decay_rate_1_s']:9.4f}"
+        )
+    for p in r.get("plots", []):
+        print(f"plot: {p}")
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("place-observer")
+    def place_observer_cmd(
+        ctx: typer.Context,
+        theta_hz: Annotated[float, typer.Option("--theta-hz", help="Observer natural frequency for theta [Hz].")] = 10.0,
+        xy_hz: Annotated[float, typer.Option("--xy-hz", help="Observer natural frequency for x and y [Hz].")] = 20.0,
+        zeta: Annotated[float, typer.Option("--zeta", help="Observer damping ratio.")] = 0.5,
+        filter_hz: Annotated[float, typer.Option("--filter-hz", help="Force-estimate filter B natural frequency [Hz].")] = 10.0,
+        filter_zeta: Annotated[float, typer.Option("--filter-zeta", help="Filter B damping ratio.")] = 0.8,
+        filter_mode: Annotated[
+            str, typer.Option("--filter-mode", help="What filter B filters: 'derivative' (the thesis' text) or 'whole' estimate.")
+        ] = "derivative",
+        name: Annotated[Optional[str], typer.Option("--name", help="Observer file name (default: obs-<UTC time>).")] = None,
+        no_activate: Annotated[bool, typer.Option("--no-activate", help="Write the file without making it the active one.")] = False,
+        plot: Annotated[bool, typer.Option("--plot", help="Write the pole map and the force-estimate response under the reports dir.")] = False,
+        device_file: DeviceFileOption = None,
+        json_out: JsonOption = False,
+    ) -> None:
+        """Place the observer poles (ch 5-1), design filter B (eq 5-3), store them as the active
+        observer, and print the predicted rendered dynamics of the thesis' mass test."""
+        c = ctx_obj(ctx)
+        spec = resolve_device("sim", device_file, c)
+        r = place_observer(
+            spec.params,
+            c.observers_dir,
+            c.reports_dir,
+            theta_hz=theta_hz,
+            xy_hz=xy_hz,
+            zeta=zeta,
+            filter_hz=filter_hz,
+            filter_zeta=filter_zeta,
+            filter_mode=filter_mode,
+            name=name,
+            activate=not no_activate,
+            plot=plot,
+        )
+        if json_out:
+            print_json(r)
+        else:
+            _print_human(r)

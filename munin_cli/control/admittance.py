@@ -1,0 +1,263 @@
+"""Computed-torque admittance controller with observer (thesis ch 2-2-1, ch 5-2, eq 5-4).
+
+Per tick, from the four measured actuated angles to four motor currents:
+
+1. ``p = FK(q_a)``; observer phase 1: ``e``, ``pdot_hat`` (eq 2-51);
+2. model at ``p``: ``M(p)``, inverse Jacobian, Coriolis ``C(p, pdot_hat)`` (complete by
+   default; ``coriolis="thesis"``: ``(M(p_k) - M(p_{k-1})) / Ts @ pdot_hat``, ch 4-2-1;
+   ``"none"``);
+3. ``W_ext_hat = M(p) (L_pddot e + B[L_pdot (z-1)/Ts e])`` (eq 5-2), or 0 with the force
+   estimate switched off (computed-torque position control, ch 6-1);
+4. ``pddot_d = Md^-1 (W_ext_hat + KPd (p_ref - p) + KDd (pdot_ref - pdot_hat))`` (eq 2-42);
+5. ``W_c = M(p) pddot_d + C - W_ext_hat`` (eq 5-4); mass compensation off bypasses
+   ``M(p) Md^-1`` (fig 6-1): ``W_c = Md pddot_d + C - W_ext_hat``;
+6. ``tau = J^T W_c`` (minimum-norm joint torques of the redundantly actuated mechanism,
+   ``J^T = Jinv (Jinv^T Jinv)^-1``) plus the friction compensation ``FrictionTable.torque``
+   at the estimated joint velocities ``Jinv @ pdot_hat`` (none without a table or when
+   switched off);
+7. motor saturation (ch 5-2): one common gain ``s = min(1, tau_max / max|tau_i|)`` on all
+   four torques, so the wrench keeps its direction;
+8. currents ``tau / torque_per_amp``; observer phase 2 with the applied control wrench
+   ``s W_c`` (friction compensation kept out of the observer, ch 5-1).
+
+Everything per tick is scalar float arithmetic on preallocated lists; nothing allocates a
+numpy array on the tick path except the friction table lookup.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from munin_cli.control.observer import Observer, ObserverDesign
+from munin_cli.errors import InputError
+from munin_cli.model.dynamics import MuninModel
+from munin_cli.model.kinematics import fk
+
+CORIOLIS_MODES = ("complete", "thesis", "none")
+
+
+@dataclass(frozen=True)
+class AdmittanceGains:
+    """Desired dynamics per axis (theta, x, y), SI: Md [kg m^2, kg, kg], KDd [N m s/rad,
+    N s/m, N s/m], KPd [N m/rad, N/m, N/m]."""
+
+    md: tuple[float, float, float]
+    kd: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    kp: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def __post_init__(self):
+        for name in ("md", "kd", "kp"):
+            v = getattr(self, name)
+            if len(v) != 3:
+                raise InputError(f"--{name}: expected 3 values (theta, x, y) instead of {len(v)}")
+            object.__setattr__(self, name, tuple(float(e) for e in v))
+        if any(not (m > 0 and math.isfinite(m)) for m in self.md):
+            raise InputError(f"--md: expected desired masses > 0 instead of {self.md!r}")
+
+
+@dataclass(frozen=True)
+class ControllerOptions:
+    """The thesis' ablation switches and model choices."""
+
+    force_estimate: bool = True
+    mass_compensation: bool = True
+    friction_compensation: bool = True
+    coriolis: str = "complete"
+
+    def __post_init__(self):
+        if self.coriolis not in CORIOLIS_MODES:
+            raise InputError(f"--coriolis: expected one of {', '.join(CORIOLIS_MODES)} instead of {self.coriolis!r}")
+
+
+@dataclass
+class TickOutput:
+    """What one tick computed (preallocated, overwritten every tick; copy to keep)."""
+
+    p: list = field(default_factory=lambda: [0.0] * 3)
+    pddot_d: list = field(default_factory=lambda: [0.0] * 3)
+    w_c: list = field(default_factory=lambda: [0.0] * 3)  # applied control wrench (after saturation)
+    tau: list = field(default_factory=lambda: [0.0] * 4)  # joint torques (after saturation)
+    tau_fric_comp: list = field(default_factory=lambda: [0.0] * 4)
+    currents: list = field(default_factory=lambda: [0.0] * 4)
+    saturation_gain: float = 1.0
+
+
+def saturate_common(tau, limit: float) -> float:
+    """Scale ``tau`` in place by one common gain so that ``max|tau_i| <= limit``; returns the
+    gain (1 when nothing saturates). The direction of ``tau`` (and of the wrench) is kept."""
+    peak = max(abs(t) for t in tau)
+    if peak <= limit or peak == 0.0:
+        return 1.0
+    s = limit / peak
+    for i in range(len(tau)):
+        tau[i] *= s
+    return s
+
+
+class AdmittanceController:
+    """Eq 5-4 with the observer of ch 5-1, one device. Build once; ``reset`` before a run;
+    ``step(q_a)`` (or ``step_pose(p)``) every tick."""
+
+    def __init__(
+        self,
+        model: MuninModel,
+        observer: ObserverDesign,
+        gains: AdmittanceGains,
+        options: ControllerOptions = ControllerOptions(),
+        friction=None,
+    ):
+        self.model = model
+        self.device = model.device
+        self.Ts = float(self.device.sample_time)
+        self.observer = Observer(observer, self.Ts)
+        self.gains = gains
+        self.options = options
+        self.friction = friction if options.friction_compensation else None
+        act = self.device.actuation
+        self.torque_limit = float(act.torque_limit)
+        self.torque_per_amp = float(act.torque_per_amp)
+        self.p_ref = [0.0, 0.0, 0.0]
+        self.pdot_ref = [0.0, 0.0, 0.0]
+        self.out = TickOutput()
+        self._m_prev = None
+        self.set_gains(gains)
+
+    # ------------------------------------------------------------------ setup
+    def set_gains(self, gains: AdmittanceGains) -> None:
+        self.gains = gains
+        self._md = gains.md
+        self._inv_md = tuple(1.0 / m for m in gains.md)
+        self._kd = gains.kd
+        self._kp = gains.kp
+
+    def set_reference(self, p_ref, pdot_ref=(0.0, 0.0, 0.0)) -> None:
+        for i in range(3):
+            self.p_ref[i] = float(p_ref[i])
+            self.pdot_ref[i] = float(pdot_ref[i])
+
+    def reset(self, p0, p_ref=None) -> None:
+        """Start at rest at the pose ``p0`` (the observer starts there); reference p_ref (p0
+        when not given)."""
+        self.observer.reset(p0)
+        self.set_reference(p0 if p_ref is None else p_ref)
+        self._m_prev = None
+
+    @property
+    def state(self):
+        return self.observer.state
+
+    # ------------------------------------------------------------------ tick
+    def step(self, q_a) -> list:
+        """One tick from the measured actuated angles [rad] (4,) to motor currents [A] (4,)."""
+        return self.step_pose(fk(self.device.geometry, q_a))
+
+    def step_pose(self, p) -> list:
+        """One tick from the measured pose (theta, x, y) to motor currents [A] (4,)."""
+        obs = self.observer
+        out = self.out
+        opt = self.options
+        th, x, y = float(p[0]), float(p[1]), float(p[2])
+        out.p[0], out.p[1], out.p[2] = th, x, y
+        pdh = obs.estimate(out.p)
+        if opt.coriolis == "complete":
+            _, rows, m, C = self.model._core(th, x, y, pdh)
+        else:
+            _, rows, m, _ = self.model._core(th, x, y, None)
+            if opt.coriolis == "thesis" and self._m_prev is not None:
+                mp = self._m_prev
+                k = 1.0 / self.Ts
+                d = [(m[j] - mp[j]) * k for j in range(6)]
+                C = (
+                    d[0] * pdh[0] + d[1] * pdh[1] + d[2] * pdh[2],
+                    d[1] * pdh[0] + d[3] * pdh[1] + d[4] * pdh[2],
+                    d[2] * pdh[0] + d[4] * pdh[1] + d[5] * pdh[2],
+                )
+            else:
+                C = (0.0, 0.0, 0.0)
+            self._m_prev = m
+        m00, m01, m02, m11, m12, m22 = m
+        M = ((m00, m01, m02), (m01, m11, m12), (m02, m12, m22))
+        if opt.force_estimate:
+            w = obs.wrench(M)
+        else:
+            obs.wrench(M)  # still estimated (logged), not used
+            w = (0.0, 0.0, 0.0)
+        # desired acceleration (eq 2-42)
+        pr, vr, kp, kd, imd = self.p_ref, self.pdot_ref, self._kp, self._kd, self._inv_md
+        wd0 = w[0] + kp[0] * (pr[0] - th) + kd[0] * (vr[0] - pdh[0])
+        wd1 = w[1] + kp[1] * (pr[1] - x) + kd[1] * (vr[1] - pdh[1])
+        wd2 = w[2] + kp[2] * (pr[2] - y) + kd[2] * (vr[2] - pdh[2])
+        a0, a1, a2 = imd[0] * wd0, imd[1] * wd1, imd[2] * wd2
+        out.pddot_d[0], out.pddot_d[1], out.pddot_d[2] = a0, a1, a2
+        # control wrench (eq 5-4)
+        if opt.mass_compensation:
+            c0 = m00 * a0 + m01 * a1 + m02 * a2 + C[0] - w[0]
+            c1 = m01 * a0 + m11 * a1 + m12 * a2 + C[1] - w[1]
+            c2 = m02 * a0 + m12 * a1 + m22 * a2 + C[2] - w[2]
+        else:
+            c0 = wd0 + C[0] - w[0]
+            c1 = wd1 + C[1] - w[1]
+            c2 = wd2 + C[2] - w[2]
+        # minimum-norm joint torques: tau = Jinv (Jinv^T Jinv)^-1 W_c
+        g00 = g01 = g02 = g11 = g12 = g22 = 0.0
+        for r0, r1, r2 in rows:
+            g00 += r0 * r0
+            g01 += r0 * r1
+            g02 += r0 * r2
+            g11 += r1 * r1
+            g12 += r1 * r2
+            g22 += r2 * r2
+        y0, y1, y2 = _solve_sym3(g00, g01, g02, g11, g12, g22, c0, c1, c2)
+        tau = out.tau
+        for i in range(4):
+            r0, r1, r2 = rows[i]
+            tau[i] = r0 * y0 + r1 * y1 + r2 * y2
+        # friction compensation at the estimated joint velocities (kept out of the observer)
+        tf = out.tau_fric_comp
+        if self.friction is not None:
+            qd = np.array([r0 * pdh[0] + r1 * pdh[1] + r2 * pdh[2] for r0, r1, r2 in rows])
+            f = self.friction.torque(qd)
+            for i in range(4):
+                tf[i] = float(f[i])
+                tau[i] += tf[i]
+        # one common saturation gain (ch 5-2)
+        s = saturate_common(tau, self.torque_limit)
+        out.saturation_gain = s
+        if s != 1.0:
+            for i in range(4):
+                tf[i] *= s
+        wc = out.w_c
+        wc[0], wc[1], wc[2] = s * c0, s * c1, s * c2
+        cur = out.currents
+        k = 1.0 / self.torque_per_amp
+        for i in range(4):
+            cur[i] = tau[i] * k
+        # observer phase 2 (eq 2-50..2-52), control wrench without friction compensation
+        Minv = _inv_sym3(m00, m01, m02, m11, m12, m22)
+        obs.update(wc, Minv, C if opt.coriolis != "none" else None)
+        return cur
+
+
+def _inv_sym3(a, b, c, d, e, f):
+    """Inverse of the symmetric [[a, b, c], [b, d, e], [c, e, f]] as row tuples."""
+    A = d * f - e * e
+    B = c * e - b * f
+    Cc = b * e - c * d
+    det = a * A + b * B + c * Cc
+    D = a * f - c * c
+    E = b * c - a * e
+    F = a * d - b * b
+    k = 1.0 / det
+    return ((A * k, B * k, Cc * k), (B * k, D * k, E * k), (Cc * k, E * k, F * k))
+
+
+def _solve_sym3(a, b, c, d, e, f, r0, r1, r2):
+    inv = _inv_sym3(a, b, c, d, e, f)
+    return (
+        inv[0][0] * r0 + inv[0][1] * r1 + inv[0][2] * r2,
+        inv[1][0] * r0 + inv[1][1] * r1 + inv[1][2] * r2,
+        inv[2][0] * r0 + inv[2][1] * r1 + inv[2][2] * r2,
+    )

@@ -1,0 +1,182 @@
+"""Observer files under ``<data-dir>/observers/``: one TOML file per design, one of them active.
+
+``<data-dir>/observers/<name>.toml`` holds the design inputs (frequencies, damping ratios,
+filter), the gains, the filter coefficients (descending powers of z) and the device it was
+designed for; ``<data-dir>/observers/ACTIVE`` names the active one (the one controllers use
+unless told otherwise). Without any observer file, controllers use the thesis' design
+computed on the spot (:func:`load_active` with ``default_if_missing``).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import tomllib
+from datetime import datetime, timezone
+from pathlib import Path
+
+from munin_cli.control.filters import FilterDesign
+from munin_cli.control.observer import FILTER_MODES, ObserverDesign, design_observer
+from munin_cli.errors import InputError
+
+ACTIVE_FILE = "ACTIVE"
+_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+
+
+def check_name(name: str) -> str:
+    if not _NAME_RE.match(name) or name.endswith(".toml"):
+        raise InputError(f"--name: expected letters, digits, '_', '-', '.' (at most 64, no '.toml') instead of {name!r}")
+    return name
+
+
+def default_name(now: datetime | None = None) -> str:
+    now = now or datetime.now(timezone.utc)
+    return now.strftime("obs-%Y%m%dT%H%M%SZ")
+
+
+def _fmt(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(float(v)) if isinstance(v, float) else str(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_fmt(e) for e in v) + "]"
+    raise TypeError(type(v))
+
+
+def to_toml(design: ObserverDesign, *, device_name: str = "", device_sha256: str = "", created: str = "") -> str:
+    d = design.to_dict()
+    lines = [
+        "# Observer gains and force-estimate filter (munin place-observer).",
+        "# L_pdot [1/s] corrects the velocity, L_pddot [1/s^2] the acceleration (theta, x, y);",
+        "# filter_b / filter_a: filter B in descending powers of z.",
+        f"name = {_fmt(d['name'])}",
+        f"created = {_fmt(created)}",
+        f"device = {_fmt(device_name)}",
+        f"device_sha256 = {_fmt(device_sha256)}",
+        f"sample_time_s = {_fmt(d['sample_time_s'])}",
+        f"natural_frequency_hz = {_fmt(d['natural_frequency_hz'])}",
+        f"damping_ratio = {_fmt(d['damping_ratio'])}",
+        f"L_pdot = {_fmt(d['L_pdot'])}",
+        f"L_pddot = {_fmt(d['L_pddot'])}",
+        f"filter_hz = {_fmt(d['filter_hz'])}",
+        f"filter_zeta = {_fmt(d['filter_zeta'])}",
+        f"filter_b = {_fmt(d['filter_b'])}",
+        f"filter_a = {_fmt(d['filter_a'])}",
+        f"filter_mode = {_fmt(d['filter_mode'])}",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def save(observers_dir: Path, design: ObserverDesign, *, activate: bool = True, device=None) -> Path:
+    """Write ``<observers_dir>/<name>.toml`` (and mark it active). Returns the path."""
+    name = check_name(design.name or default_name())
+    observers_dir.mkdir(parents=True, exist_ok=True)
+    path = observers_dir / f"{name}.toml"
+    text = to_toml(
+        design,
+        device_name=getattr(device, "name", "") if device is not None else "",
+        device_sha256=getattr(device, "sha256", "") if device is not None else "",
+        created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+    )
+    tmp = path.with_suffix(".toml.tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+    if activate:
+        set_active(observers_dir, name)
+    return path
+
+
+def set_active(observers_dir: Path, name: str) -> None:
+    check_name(name)
+    if not (observers_dir / f"{name}.toml").exists():
+        raise InputError(f"{observers_dir / (name + '.toml')}: observer file not found")
+    tmp = observers_dir / (ACTIVE_FILE + ".tmp")
+    tmp.write_text(name + "\n")
+    tmp.replace(observers_dir / ACTIVE_FILE)
+
+
+def active_name(observers_dir: Path) -> str | None:
+    f = observers_dir / ACTIVE_FILE
+    if not f.exists():
+        return None
+    name = f.read_text().strip()
+    return name or None
+
+
+def list_names(observers_dir: Path) -> list[str]:
+    if not observers_dir.is_dir():
+        return []
+    return sorted(p.stem for p in observers_dir.glob("*.toml"))
+
+
+def _vec(data, key, n, path):
+    v = data.get(key)
+    if not isinstance(v, list) or len(v) != n or any(isinstance(e, bool) or not isinstance(e, (int, float)) for e in v):
+        raise InputError(f"{path}: key '{key}': expected a list of {n} numbers, got {v!r}")
+    if any(not math.isfinite(float(e)) for e in v):
+        raise InputError(f"{path}: key '{key}': expected finite numbers, got {v!r}")
+    return tuple(float(e) for e in v)
+
+
+def _num(data, key, path, positive=True):
+    v = data.get(key)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)) or (positive and not v > 0):
+        raise InputError(f"{path}: key '{key}': expected a number > 0, got {v!r}")
+    return float(v)
+
+
+def load(path: Path) -> ObserverDesign:
+    """Read and validate one observer file."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise InputError(f"{path}: observer file not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"{path}: not valid TOML ({exc})") from None
+    Ts = _num(data, "sample_time_s", path)
+    l1 = _vec(data, "L_pdot", 3, path)
+    l2 = _vec(data, "L_pddot", 3, path)
+    if any(v <= 0 for v in l1 + l2):
+        raise InputError(f"{path}: keys 'L_pdot', 'L_pddot': expected gains > 0")
+    b = _vec(data, "filter_b", 3, path)
+    a = _vec(data, "filter_a", 3, path)
+    if a[0] != 1.0:
+        raise InputError(f"{path}: key 'filter_a': expected a[0] = 1, got {a[0]!r}")
+    mode = data.get("filter_mode", "derivative")
+    if mode not in FILTER_MODES:
+        raise InputError(f"{path}: key 'filter_mode': expected one of {', '.join(FILTER_MODES)}, got {mode!r}")
+    return ObserverDesign(
+        natural_frequency_hz=_vec(data, "natural_frequency_hz", 3, path),  # type: ignore[arg-type]
+        damping_ratio=_vec(data, "damping_ratio", 3, path),  # type: ignore[arg-type]
+        L_pdot=l1,  # type: ignore[arg-type]
+        L_pddot=l2,  # type: ignore[arg-type]
+        filter=FilterDesign(
+            natural_frequency_hz=_num(data, "filter_hz", path),
+            damping_ratio=_num(data, "filter_zeta", path),
+            sample_time_s=Ts,
+            b=b,  # type: ignore[arg-type]
+            a=a,  # type: ignore[arg-type]
+        ),
+        filter_mode=mode,
+        name=str(data.get("name", path.stem)),
+    )
+
+
+def load_named(observers_dir: Path, name: str) -> ObserverDesign:
+    check_name(name)
+    return load(observers_dir / f"{name}.toml")
+
+
+def load_active(observers_dir: Path, sample_time_s: float, *, default_if_missing: bool = True) -> tuple[ObserverDesign, str]:
+    """The active observer and where it came from (its file, or "thesis defaults")."""
+    name = active_name(observers_dir)
+    if name is None:
+        if not default_if_missing:
+            raise InputError(f"{observers_dir}: no active observer; run `munin place-observer`")
+        return design_observer(sample_time_s, name="thesis-default"), "thesis defaults (no observer file)"
+    path = observers_dir / f"{name}.toml"
+    return load(path), str(path)
