@@ -1,0 +1,546 @@
+"""The session loop: runs a per-tick controller against a device, supervises safety, logs.
+
+This is the only module that knows about time. One tick, at device time ``t``:
+
+1. ``sample = device.read()`` (the state at ``t``; the lockstep simulator does not advance);
+2. timed actions whose ``t_s <= t`` run (``fn(device)``: move a spring anchor, start a
+   scripted force; simulator only);
+3. the measured pose ``p = fk(q)`` of the measured angles (NaN in decoupled mode);
+4. the supervisor checks the device status, the measured angles and pose (finite, inside the
+   workspace plus margin, speed); a failed check ends the run;
+5. ``i_cmd = controller.step(sample)``; non-finite currents end the run;
+6. ``device.command(i_cmd)`` (the lockstep simulator advances one control period);
+7. one log row: the sample at ``t``, the commanded and applied currents, the ground truth at
+   ``t`` (simulator), the controller's own columns;
+8. the pacer waits for the next tick (lockstep: no wait; real time: sleeps to ``t0 + k Ts``).
+
+End reasons and exit codes: ``completed`` 0; ``interrupted`` (Ctrl-C / SIGINT) 130; safety
+stops exit 1: ``nan``, ``workspace``, ``overspeed``, ``pose_invalid``, ``simulation_diverged``,
+``estop``, ``device_fault``, ``watchdog``, ``device_disabled``; an unexpected exception is
+recorded as ``error`` and re-raised. Shutdown always runs (``finally``): the device is
+disabled (zero current) and the log is closed with the end reason; the device itself is left
+open for the caller to inspect and close.
+
+Supervisor defaults (override with the device file's ``[safety]`` section, keys below):
+``workspace_margin_m = 0`` and ``workspace_margin_rad = 0`` (added to the workspace box),
+``max_speed_m_s = 1.0`` (handle translation), ``max_angular_speed_rad_s = 30.0`` (handle
+rotation), ``max_joint_speed_rad_s = 30.0`` (actuated joints, checked in every mode),
+``speed_window = 5`` (ticks over which the speeds are finite-differenced, so that one encoder
+count does not look like a fast motion).
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping, Protocol, Sequence, runtime_checkable
+
+import numpy as np
+
+from munin_cli.errors import InputError, MuninError
+from munin_cli.model.kinematics import AssemblyError, fk as _fk
+
+# ----------------------------------------------------------------------------- columns
+BASE_COLUMNS: tuple[tuple[str, str], ...] = (
+    ("t_s", "f8"),
+    ("counts1", "i8"),
+    ("counts2", "i8"),
+    ("counts3", "i8"),
+    ("counts4", "i8"),
+    ("q1_rad", "f8"),
+    ("q2_rad", "f8"),
+    ("q3_rad", "f8"),
+    ("q4_rad", "f8"),
+    ("i1_cmd_A", "f8"),
+    ("i2_cmd_A", "f8"),
+    ("i3_cmd_A", "f8"),
+    ("i4_cmd_A", "f8"),
+    ("i1_A", "f8"),
+    ("i2_A", "f8"),
+    ("i3_A", "f8"),
+    ("i4_A", "f8"),
+    ("saturated", "bool"),
+    ("enabled", "bool"),
+    ("p_theta_rad", "f8"),
+    ("p_x_m", "f8"),
+    ("p_y_m", "f8"),
+)
+
+EXIT_OK, EXIT_SAFETY, EXIT_INTERRUPTED = 0, 1, 130
+SAFETY_REASONS = (
+    "nan",
+    "workspace",
+    "overspeed",
+    "pose_invalid",
+    "simulation_diverged",
+    "estop",
+    "device_fault",
+    "watchdog",
+    "device_disabled",
+)
+_NAN3 = (math.nan, math.nan, math.nan)
+
+
+def truth_columns(device) -> tuple[str, ...]:
+    if not getattr(device, "has_truth", False):
+        return ()
+    from munin_cli.device.sim_device import TRUTH_COLUMNS
+
+    return TRUTH_COLUMNS
+
+
+def log_columns(device, controller) -> list[tuple[str, str]]:
+    """The ``(name, kind)`` columns a session with this device and controller logs."""
+    cols = list(BASE_COLUMNS)
+    cols += [(c, "f8") for c in truth_columns(device)]
+    cols += [(c, "f8") for c in getattr(controller, "columns", ())]
+    return cols
+
+
+# ----------------------------------------------------------------------------- controller
+@runtime_checkable
+class Controller(Protocol):
+    """A per-tick controller.
+
+    - ``columns``: names (with units) of its own log columns, fixed for the run;
+    - ``step(sample) -> currents`` (4,) [A] for this tick (it may read ``sample.t_s``,
+      ``counts``, ``q_rad``, ``limit_switches``, ``status``, never ``sample.truth``);
+    - ``log_values() -> tuple`` of floats in ``columns`` order, describing the last step
+      (called once per tick right after ``step``; return a prebuilt tuple, cheap).
+    """
+
+    columns: tuple[str, ...]
+
+    def step(self, sample) -> Any: ...
+
+    def log_values(self) -> tuple: ...
+
+
+class ConstantCurrents:
+    """Open loop: the same four currents [A] every tick (``munin simulate``)."""
+
+    columns: tuple[str, ...] = ()
+
+    def __init__(self, currents_A):
+        c = np.asarray(currents_A, dtype=float)
+        if c.shape != (4,):
+            raise InputError(f"currents: expected 4 values, got {c.shape}")
+        self.currents_A = c
+
+    def step(self, sample):
+        return self.currents_A
+
+    def log_values(self) -> tuple:
+        return ()
+
+
+@dataclass(frozen=True)
+class Action:
+    """A timed callback: ``fn(device)`` runs once at the first tick with ``t >= t_s``."""
+
+    t_s: float
+    fn: Callable[[Any], None]
+    name: str = ""
+
+
+# ----------------------------------------------------------------------------- supervisor
+_SAFETY_KEYS = {
+    "workspace_margin_m": (0.0, "a length >= 0 in m"),
+    "workspace_margin_rad": (0.0, "an angle >= 0 in rad"),
+    "max_speed_m_s": (1.0, "a speed > 0 in m/s"),
+    "max_angular_speed_rad_s": (30.0, "a rate > 0 in rad/s"),
+    "max_joint_speed_rad_s": (30.0, "a rate > 0 in rad/s"),
+    "speed_window": (5, "an integer number of ticks >= 1"),
+}
+
+
+@dataclass(frozen=True)
+class SafetyLimits:
+    """Supervisor limits (defaults in the module docstring)."""
+
+    workspace_margin_m: float = 0.0
+    workspace_margin_rad: float = 0.0
+    max_speed_m_s: float = 1.0
+    max_angular_speed_rad_s: float = 30.0
+    max_joint_speed_rad_s: float = 30.0
+    speed_window: int = 5
+
+    @classmethod
+    def from_device(cls, params, **overrides) -> "SafetyLimits":
+        """Defaults, then the device file's ``[safety]`` section, then ``overrides``."""
+        tbl: Mapping = params.extra.get("safety", {}) if params is not None else {}
+        src = getattr(params, "source", "<device>")
+        values: dict[str, Any] = {}
+        for k, v in tbl.items():
+            if k not in _SAFETY_KEYS:
+                raise InputError(f"{src}: key 'safety.{k}': expected one of {', '.join(sorted(_SAFETY_KEYS))} (unknown key)")
+            values[k] = v
+        values.update({k: v for k, v in overrides.items() if v is not None})
+        for k, v in values.items():
+            _, what = _SAFETY_KEYS[k]
+            if k == "speed_window":
+                if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                    raise InputError(f"{src}: key 'safety.{k}': expected {what}, got {v!r}")
+            else:
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                    raise InputError(f"{src}: key 'safety.{k}': expected {what}, got {v!r}")
+                if (k.startswith("workspace") and v < 0) or (k.startswith("max") and v <= 0):
+                    raise InputError(f"{src}: key 'safety.{k}': expected {what}, got {v!r}")
+                values[k] = float(v)
+        return cls(**values)
+
+
+class Supervisor:
+    """Checks each tick's measurement; ``check`` returns None or ``(reason, detail)``."""
+
+    def __init__(self, params, limits: SafetyLimits | None = None, *, decoupled: bool = False, sample_time_s: float | None = None):
+        self.limits = limits if limits is not None else SafetyLimits.from_device(params)
+        self.decoupled = bool(decoupled)
+        ws = params.workspace
+        mr, mm = self.limits.workspace_margin_rad, self.limits.workspace_margin_m
+        self._lo = (ws.theta[0] - mr, ws.x[0] - mm, ws.y[0] - mm)
+        self._hi = (ws.theta[1] + mr, ws.x[1] + mm, ws.y[1] + mm)
+        ts = float(sample_time_s if sample_time_s is not None else params.sample_time)
+        w = int(self.limits.speed_window)
+        self._w = w
+        self._span_s = w * ts
+        self._vmax = self.limits.max_speed_m_s
+        self._wmax = self.limits.max_angular_speed_rad_s
+        self._qdmax = self.limits.max_joint_speed_rad_s
+        self.reset()
+
+    def reset(self) -> None:
+        w = self._w
+        self._hist_p: list = [None] * w
+        self._hist_q: list = [None] * w
+        self._k = 0
+
+    def check(self, status, q: Sequence[float], p: Sequence[float] | None, enabled_expected: bool = True):
+        """``q`` the 4 measured angles, ``p`` the measured pose (None in decoupled mode)."""
+        if status.estop:
+            return "estop", "e-stop pressed"
+        if status.fault:
+            return "device_fault", "device fault latched"
+        if status.watchdog:
+            return "watchdog", "device watchdog expired"
+        if enabled_expected and not status.enabled:
+            return "device_disabled", "motors disabled by the device"
+        q0, q1, q2, q3 = q
+        if not (math.isfinite(q0) and math.isfinite(q1) and math.isfinite(q2) and math.isfinite(q3)):
+            return "nan", f"non-finite measured angles {list(q)}"
+        i = self._k % self._w
+        old_q = self._hist_q[i]
+        self._hist_q[i] = (q0, q1, q2, q3)
+        if old_q is not None:
+            dmax = max(abs(q0 - old_q[0]), abs(q1 - old_q[1]), abs(q2 - old_q[2]), abs(q3 - old_q[3]))
+            if dmax > self._qdmax * self._span_s:
+                self._k += 1
+                return "overspeed", f"actuated joint speed {dmax / self._span_s:.3f} rad/s above {self._qdmax} rad/s"
+        if p is not None:
+            th, x, y = p
+            if not (math.isfinite(th) and math.isfinite(x) and math.isfinite(y)):
+                self._k += 1
+                return "nan", f"non-finite measured pose {list(p)}"
+            lo, hi = self._lo, self._hi
+            if not (lo[0] <= th <= hi[0] and lo[1] <= x <= hi[1] and lo[2] <= y <= hi[2]):
+                self._k += 1
+                return "workspace", (
+                    f"measured pose ({th:.4f} rad, {x:.4f} m, {y:.4f} m) outside the workspace "
+                    f"theta [{lo[0]:.4f}, {hi[0]:.4f}] rad, x [{lo[1]:.4f}, {hi[1]:.4f}] m, y [{lo[2]:.4f}, {hi[2]:.4f}] m"
+                )
+            old_p = self._hist_p[i]
+            self._hist_p[i] = (th, x, y)
+            if old_p is not None:
+                dx, dy = x - old_p[1], y - old_p[2]
+                v = math.sqrt(dx * dx + dy * dy) / self._span_s
+                if v > self._vmax:
+                    self._k += 1
+                    return "overspeed", f"handle speed {v:.3f} m/s above {self._vmax} m/s"
+                wv = abs(th - old_p[0]) / self._span_s
+                if wv > self._wmax:
+                    self._k += 1
+                    return "overspeed", f"handle rotation {wv:.3f} rad/s above {self._wmax} rad/s"
+        self._k += 1
+        return None
+
+
+# ----------------------------------------------------------------------------- timing
+class Lockstep:
+    """No waiting: the lockstep simulator runs as fast as it can."""
+
+    def start(self) -> None:
+        pass
+
+    def wait(self, k: int) -> None:
+        pass
+
+
+class RealTime:
+    """Waits until ``t0 + k * sample_time_s`` (wall clock) before tick ``k``."""
+
+    def __init__(self, sample_time_s: float):
+        self.sample_time_s = float(sample_time_s)
+        self._t0 = 0.0
+
+    def start(self) -> None:
+        self._t0 = time.perf_counter()
+
+    def wait(self, k: int) -> None:
+        target = self._t0 + k * self.sample_time_s
+        while True:
+            dt = target - time.perf_counter()
+            if dt <= 0.0:
+                return
+            if dt > 0.002:
+                time.sleep(dt - 0.001)
+
+
+# ----------------------------------------------------------------------------- session
+@dataclass
+class SessionResult:
+    end_reason: str
+    exit_code: int
+    n_ticks: int
+    detail: str = ""
+    t_end_s: float = math.nan
+    wall_s: float = math.nan
+    run_dir: Any = None
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return self.exit_code == 0
+
+
+class _SigintFlag:
+    """Turns the first SIGINT into a flag the loop checks each tick (so no part is cut in
+    half); a second SIGINT raises KeyboardInterrupt as usual."""
+
+    def __init__(self):
+        self.hit = False
+        self._old = None
+        self._installed = False
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            try:
+                self._old = signal.signal(signal.SIGINT, self._handler)
+                self._installed = True
+            except (ValueError, OSError):  # pragma: no cover
+                self._installed = False
+        return self
+
+    def _handler(self, signum, frame):
+        if self.hit:
+            raise KeyboardInterrupt
+        self.hit = True
+
+    def __exit__(self, *exc):
+        if self._installed:
+            signal.signal(signal.SIGINT, self._old if self._old is not None else signal.default_int_handler)
+        return False
+
+
+def run_session(
+    device,
+    controller,
+    *,
+    duration_s: float,
+    writer,
+    supervisor: Supervisor | None = None,
+    actions: Sequence[Action] = (),
+    progress: Callable[[int, int], None] | None = None,
+    progress_every: int = 1000,
+    pacer=None,
+    enable: bool = True,
+    close_writer: bool = True,
+) -> SessionResult:
+    """Run ``controller`` against ``device`` for ``duration_s`` (``round(duration_s / Ts)``
+    ticks), logging every tick to ``writer`` (a :class:`munin_cli.logs.RunWriter` whose
+    columns are :func:`log_columns`). See the module docstring for the tick, the end reasons
+    and the shutdown. ``supervisor`` defaults to the device file's limits; ``pacer`` to
+    :class:`Lockstep` for a lockstep device and :class:`RealTime` otherwise."""
+    ts = float(device.sample_time_s)
+    if not (isinstance(duration_s, (int, float)) and math.isfinite(duration_s) and duration_s > 0):
+        raise InputError(f"--duration: expected a duration > 0 in s, got {duration_s!r}")
+    n_total = int(round(duration_s / ts))
+    if n_total < 1:
+        raise InputError(f"--duration: expected at least one sample time ({ts} s), got {duration_s!r}")
+    expected = [c for c, _ in log_columns(device, controller)]
+    if list(writer.columns) != expected:
+        raise InputError("log columns of the writer do not match the device and controller (use session.log_columns)")
+    params = device.params
+    decoupled = bool(getattr(device, "decoupled", False))
+    if supervisor is None:
+        supervisor = Supervisor(params, decoupled=decoupled, sample_time_s=ts)
+    if pacer is None:
+        pacer = Lockstep() if getattr(device, "lockstep", False) else RealTime(ts)
+    geom = params.geometry
+    acts = sorted(actions, key=lambda a: a.t_s)
+    n_act = len(acts)
+    has_truth = bool(getattr(device, "has_truth", False))
+    ctl_step = controller.step
+    ctl_log = controller.log_values
+    append = writer.append
+    read = device.read
+    command = device.command
+    check = supervisor.check
+    fk = _fk
+    isfinite = math.isfinite
+
+    end_reason, detail, exit_code = "completed", "", EXIT_OK
+    k = 0
+    ai = 0
+    t_s = math.nan
+    wall0 = time.perf_counter()
+    pending_exc: BaseException | None = None
+    flag = _SigintFlag()
+    try:
+        with flag:
+            if enable:
+                try:
+                    device.enable()
+                except MuninError as exc:
+                    end_reason, detail, exit_code = "device_fault", str(exc), EXIT_SAFETY
+                    return SessionResult(end_reason, exit_code, 0, detail, t_s, time.perf_counter() - wall0, getattr(writer, "run_dir", None))
+            pacer.start()
+            while k < n_total:
+                if flag.hit:
+                    end_reason, detail, exit_code = "interrupted", "SIGINT", EXIT_INTERRUPTED
+                    break
+                sample = read()
+                t_s = sample.t_s
+                while ai < n_act and acts[ai].t_s <= t_s + 1e-9:
+                    acts[ai].fn(device)
+                    ai += 1
+                counts = sample.counts.tolist()
+                q = sample.q_rad.tolist()
+                if decoupled:
+                    p = _NAN3
+                    stop = check(sample.status, q, None, enable)
+                else:
+                    try:
+                        p = tuple(fk(geom, q).tolist())
+                        stop = check(sample.status, q, p, enable)
+                    except AssemblyError as exc:
+                        p = _NAN3
+                        stop = check(sample.status, q, None, enable) or ("pose_invalid", f"measured angles do not assemble: {exc}")
+                truth = sample.truth.values if has_truth else ()
+                if stop is not None:
+                    end_reason, detail = stop
+                    exit_code = EXIT_SAFETY
+                    append((t_s, *counts, *q, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, *p, *truth, *_nan_tuple(controller)))
+                    k += 1
+                    break
+                cmd = ctl_step(sample)
+                c0, c1, c2, c3 = cmd
+                if not (isfinite(c0) and isfinite(c1) and isfinite(c2) and isfinite(c3)):
+                    end_reason, exit_code = "nan", EXIT_SAFETY
+                    detail = f"non-finite commanded currents [{c0}, {c1}, {c2}, {c3}]"
+                    append((t_s, *counts, *q, c0, c1, c2, c3, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, *p, *truth, *ctl_log()))
+                    k += 1
+                    break
+                try:
+                    res = command(cmd)
+                except MuninError as exc:
+                    end_reason, detail, exit_code = "simulation_diverged", str(exc), EXIT_SAFETY
+                    if type(exc).__name__ != "SimulationDiverged":
+                        end_reason = "device_fault"
+                    append((t_s, *counts, *q, c0, c1, c2, c3, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, *p, *truth, *ctl_log()))
+                    k += 1
+                    break
+                a = res.applied_A
+                append((t_s, *counts, *q, c0, c1, c2, c3, a[0], a[1], a[2], a[3], res.clipped, res.enabled, *p, *truth, *ctl_log()))
+                k += 1
+                if progress is not None and k % progress_every == 0:
+                    progress(k, n_total)
+                pacer.wait(k)
+    except KeyboardInterrupt:
+        end_reason, detail, exit_code = "interrupted", "KeyboardInterrupt", EXIT_INTERRUPTED
+    except BaseException as exc:
+        end_reason, detail, exit_code = "error", f"{type(exc).__name__}: {exc}", EXIT_SAFETY
+        pending_exc = exc
+    finally:
+        wall = time.perf_counter() - wall0
+        try:
+            device.disable()
+        except Exception as exc:  # pragma: no cover - disable must not hide the end reason
+            detail = f"{detail}; disable() failed: {exc}"
+        if close_writer:
+            writer.close(end_reason, end_detail=detail, exit_code=exit_code, n_ticks=k, t_end_s=t_s + ts if k else 0.0, wall_s=wall)
+    if progress is not None:
+        progress(k, n_total)
+    if pending_exc is not None:
+        raise pending_exc
+    return SessionResult(end_reason, exit_code, k, detail, t_s + ts if k else 0.0, wall, getattr(writer, "run_dir", None))
+
+
+def _nan_tuple(controller) -> tuple:
+    return (math.nan,) * len(getattr(controller, "columns", ()))
+
+
+# ----------------------------------------------------------------------------- run setup
+def start_run(
+    runs_dir,
+    protocol: str,
+    device,
+    controller,
+    *,
+    tag: str | None = None,
+    command_line: Sequence[str] | None = None,
+    protocol_file=None,
+    friction_table: str | None = None,
+    observer_gains: Mapping | None = None,
+    seed: int | None = None,
+    settings: Mapping | None = None,
+    part_rows: int | None = None,
+    part_wall_s: float | None = None,
+):
+    """Create the run folder and its :class:`munin_cli.logs.RunWriter` with the provenance of
+    ``run.toml`` (see docs/logs.md)."""
+    from pathlib import Path
+
+    from munin_cli import logs
+
+    when = logs.utc_now()
+    run_id, run_dir = logs.new_run_dir(runs_dir, protocol, tag, when)
+    params = device.params
+    meta: dict[str, Any] = {
+        "run_id": run_id,
+        "protocol": protocol,
+        "tag": run_id.split("-", 2)[2] if run_id.count("-") >= 2 else "",
+        "start_utc": logs.utc_text(when),
+        "end_reason": logs.RUNNING,
+        "command_line": list(command_line) if command_line is not None else list(sys.argv),
+        "package_version": logs.package_version(),
+        "git_revision": logs.git_revision(),
+        "seed": seed,
+        "sample_time_s": float(device.sample_time_s),
+        "device": {
+            "name": params.name,
+            "file": str(params.source),
+            "sha256": params.sha256,
+            "backend": "sim" if getattr(device, "lockstep", False) else "hardware",
+        },
+        "friction_table": friction_table or "",
+    }
+    if protocol_file is not None:
+        pf = Path(protocol_file)
+        meta["protocol_file"] = {"path": str(pf), "sha256": logs.file_sha256(pf), "contents": pf.read_text(encoding="utf-8")}
+    if observer_gains:
+        meta["observer_gains"] = dict(observer_gains)
+    desc = getattr(device, "description", None)
+    if desc:
+        meta["sim"] = dict(desc)
+    if settings:
+        meta["settings"] = dict(settings)
+    kw = {}
+    if part_rows is not None:
+        kw["part_rows"] = part_rows
+    if part_wall_s is not None:
+        kw["part_wall_s"] = part_wall_s
+    return logs.RunWriter(run_dir, log_columns(device, controller), meta, **kw)

@@ -1,0 +1,154 @@
+"""Run folders (munin_cli/logs.py): run.toml provenance, Parquet parts, readers."""
+
+from __future__ import annotations
+
+import math
+import tomllib
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from munin_cli import logs
+from munin_cli.errors import InputError
+
+COLS = [("t_s", "f8"), ("counts1", "i8"), ("saturated", "bool"), ("x_m", "f8")]
+
+
+def test_toml_roundtrip():
+    data = {
+        "run_id": "20261214T021500Z-simulate-ab12",
+        "seed": 7,
+        "ratio": 1e-05,
+        "big": 1e20,
+        "neg": -0.5,
+        "flag": True,
+        "nan": math.nan,
+        "inf": -math.inf,
+        "text": 'line 1\nline "2"\t\\ \x01 \x7f é',
+        "command_line": ["munin", "simulate", "--pose", "0,0.01,-0.02"],
+        "matrix": [[1.0, 2.0], [3.0, 4.0]],
+        "skipped": None,
+        "device": {"name": "munin", "sha256": "ab" * 32, "sub table": {"k": 1}},
+        "observer_gains": {"L": [1.5, 2.5]},
+    }
+    back = tomllib.loads(logs.dumps_toml(data))
+    assert math.isnan(back.pop("nan"))
+    expected = {k: v for k, v in data.items() if k not in ("nan", "skipped")}
+    assert back == expected
+
+
+def test_run_id_and_folder(tmp_path):
+    run_id, run_dir = logs.new_run_dir(tmp_path, "simulate", "ab12")
+    assert run_dir == tmp_path / run_id and (run_dir / "samples").is_dir()
+    stamp, proto, tag = run_id.split("-")
+    assert len(stamp) == 16 and stamp.endswith("Z") and stamp[8] == "T"
+    assert (proto, tag) == ("simulate", "ab12")
+    when = logs.utc_now()
+    a = logs.new_run_dir(tmp_path, "step", "x", when)[0]
+    b = logs.new_run_dir(tmp_path, "step", "x", when)[0]
+    assert b == a + "-2"
+    assert len(logs.make_run_id("simulate", None, when).split("-")[2]) == 4
+    with pytest.raises(InputError, match="--tag"):
+        logs.make_run_id("simulate", "a/b", when)
+
+
+def _writer(tmp_path, **kw):
+    _, run_dir = logs.new_run_dir(tmp_path, "test", "t")
+    return logs.RunWriter(run_dir, COLS, {"protocol": "test", "seed": 1}, **kw)
+
+
+def test_parts_are_written_while_running_and_read_back(tmp_path):
+    w = _writer(tmp_path, part_rows=100, part_wall_s=1e9)
+    meta = logs.read_meta(w.run_dir)
+    assert meta["end_reason"] == "running" and meta["columns"] == [c for c, _ in COLS]
+    for k in range(250):
+        w.append((k * 1e-3, k - 100, k % 3 == 0, math.sin(k)))
+    # two full parts on disk, 50 rows buffered
+    assert [f.name for f in logs.part_files(w.run_dir)] == ["part-000000.parquet", "part-000001.parquet"]
+    assert len(pd.read_parquet(w.run_dir / "samples")) == 200
+    assert logs.count_samples(w.run_dir) == 200
+    w.close("completed", exit_code=0)
+    w.close("again")  # second close does nothing
+    meta, df = logs.read_run(w.run_dir)
+    assert meta["end_reason"] == "completed" and meta["n_samples"] == 250 and meta["n_parts"] == 3
+    assert meta["exit_code"] == 0 and "end_utc" in meta
+    assert list(df.columns) == [c for c, _ in COLS]
+    assert df["counts1"].dtype == np.int64 and df["saturated"].dtype == bool and df["t_s"].dtype == np.float64
+    np.testing.assert_array_equal(df["counts1"].to_numpy(), np.arange(250) - 100)
+    np.testing.assert_array_equal(df["saturated"].to_numpy(), np.arange(250) % 3 == 0)
+    np.testing.assert_array_equal(df["x_m"].to_numpy(), np.sin(np.arange(250)))
+    pd.testing.assert_frame_equal(pd.read_parquet(w.run_dir / "samples"), df)
+    # no hidden temporary file left behind
+    assert not [f for f in (w.run_dir / "samples").iterdir() if f.name.startswith(".")]
+    assert not [f for f in w.run_dir.iterdir() if f.name.startswith(".")]
+
+
+def test_wall_time_flush(tmp_path):
+    w = _writer(tmp_path, part_rows=10_000, part_wall_s=0.0)
+    for k in range(130):
+        w.append((k * 1e-3, k, False, 0.0))
+    # the wall-time check runs every 64 rows: parts of 64 rows
+    assert logs.count_samples(w.run_dir) == 128
+    w.close("completed")
+    assert logs.read_run(w.run_dir)[0]["n_samples"] == 130
+
+
+def test_hidden_temp_parts_are_ignored(tmp_path):
+    w = _writer(tmp_path, part_rows=10)
+    for k in range(10):
+        w.append((k * 1e-3, k, False, 0.0))
+    (w.run_dir / "samples" / ".part-000001.parquet.tmp").write_bytes(b"half a parquet file")
+    df = pd.read_parquet(w.run_dir / "samples")
+    assert len(df) == 10
+    assert len(logs.read_run(w.run_dir)[1]) == 10
+
+
+def test_writer_refuses_bad_columns(tmp_path):
+    _, run_dir = logs.new_run_dir(tmp_path, "test", "t")
+    with pytest.raises(InputError, match="duplicate"):
+        logs.RunWriter(run_dir, [("a", "f8"), ("a", "f8")], {})
+    with pytest.raises(InputError, match="kind"):
+        logs.RunWriter(run_dir, [("a", "f4")], {})
+
+
+def test_list_runs_and_resolve(tmp_path):
+    w1 = _writer(tmp_path, part_rows=10)
+    for k in range(25):
+        w1.append((k * 1e-3, k, False, 0.0))
+    w1.close("completed")
+    _, d2 = logs.new_run_dir(tmp_path, "spring", "zz")
+    w2 = logs.RunWriter(d2, COLS, {"protocol": "spring", "run_id": d2.name, "start_utc": "x"}, part_rows=10)
+    for k in range(15):
+        w2.append((k * 1e-3, k, False, 0.0))  # not closed: like a killed run
+    (tmp_path / "not-a-run").mkdir()
+    runs = logs.list_runs(tmp_path)
+    assert sorted(r["protocol"] for r in runs) == ["spring", "test"]
+    assert [r["id"] for r in runs] == sorted(r["id"] for r in runs)
+    by = {r["protocol"]: r for r in runs}
+    assert by["test"]["n_samples"] == 25 and by["test"]["end_reason"] == "completed"
+    assert by["spring"]["n_samples"] == 10 and by["spring"]["end_reason"] == "unfinished"
+    assert logs.list_runs(tmp_path / "missing") == []
+    meta, df = logs.read_run(d2.name, runs_dir=tmp_path)
+    assert len(df) == 10
+    meta, df = logs.read_run(d2.name.rsplit("-", 1)[0], runs_dir=tmp_path)  # unique prefix
+    assert meta["protocol"] == "spring"
+    with pytest.raises(InputError, match="RUN"):
+        logs.read_run("nope", runs_dir=tmp_path)
+
+
+def test_summarize_samples():
+    df = pd.DataFrame(
+        {
+            "t_s": np.arange(10) * 1e-3,
+            "p_x_m": np.linspace(-0.01, 0.02, 10),
+            "p_theta_rad": np.r_[np.nan, np.zeros(9)],
+            "saturated": np.arange(10) < 3,
+            "i1_A": np.linspace(-2.0, 1.0, 10),
+        }
+    )
+    s = logs.summarize_samples(df, 1e-3)
+    assert s["n_samples"] == 10 and s["duration_s"] == pytest.approx(0.01)
+    assert s["ranges"]["p_x_m"] == pytest.approx([-0.01, 0.02]) and s["ranges"]["p_theta_rad"] == [0.0, 0.0]
+    assert s["saturated_share"] == pytest.approx(0.3)
+    assert s["max_abs_current_A"] == [2.0]
