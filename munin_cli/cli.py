@@ -34,6 +34,7 @@ app = typer.Typer(
 _COMMAND_MODULES = [
     "munin_cli.commands.model",
     "munin_cli.commands.observer",
+    "munin_cli.commands.simulate", "munin_cli.commands.runs",
 ]
 
 

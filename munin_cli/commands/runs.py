@@ -1,0 +1,92 @@
+"""``munin runs list`` and ``munin runs show RUN``."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import typer
+
+from munin_cli.commands.common import JsonOption, ctx_obj, print_json
+
+
+def _table(rows: list[list[str]], header: list[str]) -> str:
+    widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(header)]
+    lines = ["  ".join(h.ljust(w) for h, w in zip(header, widths)).rstrip()]
+    lines += ["  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows]
+    return "\n".join(lines)
+
+
+def show_run(run: str, runs_dir) -> dict:
+    """Provenance (run.toml without its column list) and a summary of the samples."""
+    from munin_cli import logs
+
+    run_dir = logs._resolve_run_dir(run, runs_dir)
+    meta, df = logs.read_run(run_dir)
+    meta = dict(meta)
+    columns = meta.pop("columns", list(df.columns))
+    summary = logs.summarize_samples(df, meta.get("sample_time_s"))
+    return {"run_dir": str(run_dir), "meta": meta, "columns": columns, "summary": summary}
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    if isinstance(v, list):
+        return "[" + ", ".join(_fmt(x) for x in v) + "]"
+    return str(v)
+
+
+def register(app: typer.Typer) -> None:
+    runs_app = typer.Typer(help="List and inspect logged runs (data/runs/<run-id>/).", no_args_is_help=True)
+    app.add_typer(runs_app, name="runs")
+
+    @runs_app.command("list")
+    def list_cmd(ctx: typer.Context, json_out: JsonOption = False) -> None:
+        """Table of the runs: id, protocol, start time, samples, end reason."""
+        from munin_cli import logs
+
+        runs_dir = ctx_obj(ctx).runs_dir
+        runs = logs.list_runs(runs_dir)
+        if json_out:
+            print_json({"runs_dir": str(runs_dir), "runs": [{**r, "path": str(r["path"])} for r in runs]})
+            return
+        if not runs:
+            typer.echo(f"no runs in {runs_dir}")
+            return
+        rows = [[r["id"], r["protocol"], r["start_utc"], str(r["n_samples"]), r["end_reason"]] for r in runs]
+        typer.echo(_table(rows, ["id", "protocol", "start (UTC)", "samples", "end reason"]))
+
+    @runs_app.command("show")
+    def show_cmd(
+        ctx: typer.Context,
+        run: Annotated[str, typer.Argument(help="Run id (or a unique prefix of it) or run folder.")],
+        json_out: JsonOption = False,
+    ) -> None:
+        """Provenance of a run (run.toml) and a summary of its samples (duration, pose
+        ranges, saturation share)."""
+        out = show_run(run, ctx_obj(ctx).runs_dir)
+        if json_out:
+            print_json(out)
+            return
+        meta, s = out["meta"], out["summary"]
+        typer.echo(f"run {meta.get('run_id', '?')}  ({out['run_dir']})")
+        for key in ("protocol", "start_utc", "end_utc", "end_reason", "end_detail", "exit_code", "n_samples", "seed", "sample_time_s", "package_version", "git_revision", "friction_table"):
+            if key in meta and meta[key] != "":
+                typer.echo(f"  {key}: {_fmt(meta[key])}")
+        if "command_line" in meta:
+            typer.echo(f"  command_line: {' '.join(meta['command_line'])}")
+        for sect in ("device", "sim", "settings", "observer_gains"):
+            if sect in meta:
+                typer.echo(f"  [{sect}] " + ", ".join(f"{k}={_fmt(v)}" for k, v in meta[sect].items()))
+        if "protocol_file" in meta:
+            typer.echo(f"  protocol_file: {meta['protocol_file'].get('path')} (sha256 {meta['protocol_file'].get('sha256', '')[:12]})")
+        typer.echo("samples:")
+        typer.echo(f"  rows: {s['n_samples']}")
+        if "duration_s" in s:
+            typer.echo(f"  duration: {s['duration_s']:.4f} s (t {s['t_start_s']:.4f} .. {s['t_end_s']:.4f} s)")
+        for col, rng in s.get("ranges", {}).items():
+            typer.echo(f"  {col}: " + ("no finite values" if rng is None else f"{rng[0]:.6g} .. {rng[1]:.6g}"))
+        if "saturated_share" in s:
+            typer.echo(f"  saturated: {100.0 * s['saturated_share']:.2f} % of samples")
+        if "max_abs_current_A" in s:
+            typer.echo(f"  max |i| [A]: {_fmt(s['max_abs_current_A'])}")

@@ -1,0 +1,150 @@
+"""``munin simulate``: an open-loop run of the simulated Munin (constant currents)."""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+from typing import Annotated, Any, Optional
+
+import typer
+
+from munin_cli.commands.common import DeviceFileOption, DeviceOption, JsonOption, ctx_obj, print_json, resolve_device, parse_vector
+from munin_cli.errors import InputError, SafetyStop
+
+PROFILES = ("ideal", "realistic", "cable-replaced")
+
+
+def _progress_line(total_s: float):
+    if not sys.stderr.isatty():
+        return None
+
+    def show(k: int, n: int) -> None:
+        sys.stderr.write(f"\rsimulate: {k / n * total_s:8.2f} / {total_s:.2f} s")
+        if k >= n:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+    return show
+
+
+def simulate_run(
+    params,
+    runs_dir: Path,
+    *,
+    profile: str,
+    pose,
+    pdot,
+    currents,
+    duration_s: float,
+    seed: int = 0,
+    tag: str | None = None,
+    command_line: list[str] | None = None,
+    progress=None,
+    part_rows: int | None = None,
+) -> dict[str, Any]:
+    """Open-loop run with constant currents; returns what the command prints (run_dir,
+    n_samples, end_reason, exit_code, ...). The caller maps exit_code to the exit status."""
+    from munin_cli.device.sim_device import open_sim_device
+    from munin_cli.session import ConstantCurrents, run_session, start_run
+
+    if profile not in PROFILES:
+        raise InputError(f"--profile: expected one of {', '.join(PROFILES)}, got {profile!r}")
+    if not (math.isfinite(duration_s) and duration_s > 0):
+        raise InputError(f"--duration: expected a duration > 0 in s, got {duration_s!r}")
+    if duration_s < params.sample_time:
+        raise InputError(f"--duration: expected at least one sample time ({params.sample_time} s), got {duration_s!r}")
+    ws = params.workspace
+    if not ws.contains(pose):
+        raise InputError(
+            f"--pose: expected a pose inside the workspace theta {list(ws.theta)} rad, x {list(ws.x)} m, "
+            f"y {list(ws.y)} m of {params.source}, got {list(map(float, pose))}"
+        )
+    if seed < 0:
+        raise InputError(f"--seed: expected an integer >= 0, got {seed}")
+    device = open_sim_device(params, profile, p0=pose, pdot0=pdot, seed=seed)
+    controller = ConstantCurrents(currents)
+    try:
+        writer = start_run(
+            runs_dir,
+            "simulate",
+            device,
+            controller,
+            tag=tag,
+            command_line=command_line,
+            seed=seed,
+            settings={
+                "profile": profile,
+                "pose": [float(v) for v in pose],
+                "pdot": [float(v) for v in pdot],
+                "currents_A": [float(v) for v in currents],
+                "duration_s": float(duration_s),
+            },
+            part_rows=part_rows,
+        )
+        result = run_session(device, controller, duration_s=duration_s, writer=writer, progress=progress)
+    finally:
+        device.close()
+    return {
+        "run_id": writer.meta["run_id"],
+        "run_dir": str(writer.run_dir),
+        "n_samples": writer.n_samples,
+        "end_reason": result.end_reason,
+        "detail": result.detail,
+        "exit_code": result.exit_code,
+        "t_end_s": result.t_end_s,
+        "wall_s": result.wall_s,
+        "profile": profile,
+        "substep_s": device.description.get("substep_s"),
+    }
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("simulate")
+    def simulate(
+        ctx: typer.Context,
+        pose: Annotated[str, typer.Option("--pose", help="Start pose T,X,Y (rad, m, m).")],
+        currents: Annotated[str, typer.Option("--currents", help="Constant motor currents I1,I2,I3,I4 (A).")],
+        duration: Annotated[float, typer.Option("--duration", help="Run length (s).")],
+        profile: Annotated[str, typer.Option("--profile", help="Truth profile: ideal, realistic or cable-replaced.")] = "ideal",
+        pdot: Annotated[str, typer.Option("--pdot", help="Start velocity A,B,C (rad/s, m/s, m/s).")] = "0,0,0",
+        seed: Annotated[int, typer.Option("--seed", help="Seed of the simulator's randomness.")] = 0,
+        device: DeviceOption = "sim",
+        device_file: DeviceFileOption = None,
+        tag: Annotated[Optional[str], typer.Option("--tag", help="Short tag at the end of the run id.")] = None,
+        json_out: JsonOption = False,
+    ) -> None:
+        """Open-loop run of the simulated Munin with constant currents, logged like every run
+        (data/runs/<run-id>/). Exit 1 if the safety supervisor stops it."""
+        context = ctx_obj(ctx)
+        spec = resolve_device(device, device_file, context)
+        if spec.is_hardware:
+            raise InputError(f"--device: simulate runs the simulator only ('sim' or a device file), got {device!r}")
+        p = parse_vector(pose, 3, "--pose", names="T,X,Y (rad, m, m)")
+        pd_ = parse_vector(pdot, 3, "--pdot", names="A,B,C (rad/s, m/s, m/s)")
+        i = parse_vector(currents, 4, "--currents", names="I1,I2,I3,I4 (A)")
+        out = simulate_run(
+            spec.params,
+            context.runs_dir,
+            profile=profile,
+            pose=p,
+            pdot=pd_,
+            currents=i,
+            duration_s=duration,
+            seed=seed,
+            tag=tag,
+            command_line=["munin", *sys.argv[1:]],
+            progress=None if json_out else _progress_line(duration),
+        )
+        if json_out:
+            print_json(out)
+        else:
+            typer.echo(
+                f"run {out['run_id']}: {out['end_reason']}, {out['n_samples']} samples "
+                f"({out['t_end_s']:.3f} s simulated in {out['wall_s']:.2f} s), log in {out['run_dir']}"
+            )
+        if out["exit_code"] == 130:
+            print(f"munin: interrupted; {out['n_samples']} samples saved in {out['run_dir']}", file=sys.stderr)
+            sys.exit(130)
+        if out["exit_code"] != 0:
+            raise SafetyStop(f"run stopped: {out['end_reason']}: {out['detail']} (log in {out['run_dir']})")
