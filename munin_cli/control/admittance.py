@@ -77,6 +77,7 @@ class TickOutput:
     """What one tick computed (preallocated, overwritten every tick; copy to keep)."""
 
     p: list = field(default_factory=lambda: [0.0] * 3)
+    p_hat: list = field(default_factory=lambda: [0.0] * 3)  # observer pose used this tick
     pddot_d: list = field(default_factory=lambda: [0.0] * 3)
     w_c: list = field(default_factory=lambda: [0.0] * 3)  # applied control wrench (after saturation)
     tau: list = field(default_factory=lambda: [0.0] * 4)  # joint torques (after saturation)
@@ -123,6 +124,8 @@ class AdmittanceController:
         self.pdot_ref = [0.0, 0.0, 0.0]
         self.out = TickOutput()
         self._m_prev = None
+        self._qd = [0.0, 0.0, 0.0, 0.0]
+        self._fric_out = np.zeros(4)
         self.set_gains(gains)
 
     # ------------------------------------------------------------------ setup
@@ -161,6 +164,8 @@ class AdmittanceController:
         opt = self.options
         th, x, y = float(p[0]), float(p[1]), float(p[2])
         out.p[0], out.p[1], out.p[2] = th, x, y
+        ph = obs.state.p_hat
+        out.p_hat[0], out.p_hat[1], out.p_hat[2] = ph[0], ph[1], ph[2]
         pdh = obs.estimate(out.p)
         if opt.coriolis == "complete":
             _, rows, m, C = self.model._core(th, x, y, pdh)
@@ -218,8 +223,11 @@ class AdmittanceController:
         # friction compensation at the estimated joint velocities (kept out of the observer)
         tf = out.tau_fric_comp
         if self.friction is not None:
-            qd = np.array([r0 * pdh[0] + r1 * pdh[1] + r2 * pdh[2] for r0, r1, r2 in rows])
-            f = self.friction.torque(qd)
+            qd = self._qd
+            for i in range(4):
+                r0, r1, r2 = rows[i]
+                qd[i] = r0 * pdh[0] + r1 * pdh[1] + r2 * pdh[2]
+            f = self.friction.torque(qd, self._fric_out)
             for i in range(4):
                 tf[i] = float(f[i])
                 tau[i] += tf[i]
@@ -261,3 +269,81 @@ def _solve_sym3(a, b, c, d, e, f, r0, r1, r2):
         inv[1][0] * r0 + inv[1][1] * r1 + inv[1][2] * r2,
         inv[2][0] * r0 + inv[2][1] * r1 + inv[2][2] * r2,
     )
+
+
+# ----------------------------------------------------------------------------- session adapter
+LOG_COLUMNS: tuple[str, ...] = (
+    "p_hat_theta_rad",
+    "p_hat_x_m",
+    "p_hat_y_m",
+    "pdot_hat_theta_rad_s",
+    "pdot_hat_x_m_s",
+    "pdot_hat_y_m_s",
+    "w_ext_hat_theta_Nm",
+    "w_ext_hat_x_N",
+    "w_ext_hat_y_N",
+    "p_ref_theta_rad",
+    "p_ref_x_m",
+    "p_ref_y_m",
+    "pdot_ref_theta_rad_s",
+    "pdot_ref_x_m_s",
+    "pdot_ref_y_m_s",
+    "pddot_d_theta_rad_s2",
+    "pddot_d_x_m_s2",
+    "pddot_d_y_m_s2",
+    "w_c_theta_Nm",
+    "w_c_x_N",
+    "w_c_y_N",
+    "tau_fric_comp1_Nm",
+    "tau_fric_comp2_Nm",
+    "tau_fric_comp3_Nm",
+    "tau_fric_comp4_Nm",
+    "saturation_gain",
+)
+
+
+class SessionAdmittance:
+    """The controller as the session loop wants it (``columns``, ``step(sample)``,
+    ``log_values()``). The observer starts at the first measured pose; the reference is
+    ``p_ref`` (default: that first pose) or, if given, ``reference(t_s) -> (p_ref, pdot_ref)``."""
+
+    columns = LOG_COLUMNS
+
+    def __init__(self, controller: AdmittanceController, *, p_ref=None, reference=None):
+        self.controller = controller
+        self._p_ref = None if p_ref is None else [float(v) for v in p_ref]
+        self.reference = reference
+        self._started = False
+        self.n_saturated = 0
+        self.n_ticks = 0
+
+    def step(self, sample):
+        ctl = self.controller
+        p = fk(ctl.device.geometry, sample.q_rad)
+        if not self._started:
+            ctl.reset(p, self._p_ref)
+            self._started = True
+        if self.reference is not None:
+            pr, vr = self.reference(sample.t_s)
+            ctl.set_reference(pr, vr)
+        cur = ctl.step_pose(p)
+        self.n_ticks += 1
+        if ctl.out.saturation_gain < 1.0:
+            self.n_saturated += 1
+        return cur
+
+    def log_values(self) -> tuple:
+        ctl = self.controller
+        o = ctl.out
+        s = ctl.observer.state
+        return (
+            *o.p_hat,
+            *s.pdot_hat,
+            *s.w_ext_hat,
+            *ctl.p_ref,
+            *ctl.pdot_ref,
+            *o.pddot_d,
+            *o.w_c,
+            *o.tau_fric_comp,
+            o.saturation_gain,
+        )
