@@ -12,37 +12,47 @@ import pytest
 POSE = ("model", "show", "--pose", "0,0,0")
 
 
-def edit(text: str, line_start: str, old: str, new: str) -> str:
-    """Replace ``old`` by ``new`` in the one line starting with ``line_start``."""
+def _lines_in(text: str, section: str, line_start: str) -> tuple[list[str], list[int]]:
+    """The file's lines, and the indices of those in TOML table ``[section]`` ("" = top level)
+    that start with ``line_start``."""
     lines = text.splitlines(keepends=True)
-    hits = [i for i, ln in enumerate(lines) if ln.startswith(line_start)]
-    assert len(hits) == 1, f"device file has {len(hits)} lines starting with {line_start!r}"
-    i = hits[0]
+    current, hits = "", []
+    for i, ln in enumerate(lines):
+        if ln.startswith("["):
+            current = ln.strip().strip("[]").strip()
+        elif current == section and ln.startswith(line_start):
+            hits.append(i)
+    assert len(hits) == 1, f"device file has {len(hits)} lines in [{section}] starting with {line_start!r}"
+    return lines, hits
+
+
+def edit(text: str, section: str, line_start: str, old: str, new: str) -> str:
+    """Replace ``old`` by ``new`` in the one line of ``[section]`` starting with ``line_start``."""
+    lines, (i,) = _lines_in(text, section, line_start)
     assert lines[i].count(old) == 1, f"{old!r} not once in line {lines[i]!r}"
     lines[i] = lines[i].replace(old, new)
     return "".join(lines)
 
 
-def drop_line(text: str, line_start: str) -> str:
-    lines = text.splitlines(keepends=True)
-    kept = [ln for ln in lines if not ln.startswith(line_start)]
-    assert len(kept) == len(lines) - 1, f"no single line starting with {line_start!r}"
-    return "".join(kept)
+def drop_line(text: str, section: str, line_start: str) -> str:
+    lines, (i,) = _lines_in(text, section, line_start)
+    del lines[i]
+    return "".join(lines)
 
 
 # (id, edit of the device text, key named in the message, fragment of what was expected)
 BAD_FILES = [
-    ("missing-key", lambda t: edit(t, "leg2 =", ", L2 = 0.1291", ""), "geometry.leg2.L2", "missing"),
-    ("missing-top-key", lambda t: drop_line(t, "sample_time ="), "sample_time", "missing"),
-    ("wrong-type-mass", lambda t: edit(t, "leg1_link1 =", "mass = 0.035", 'mass = "0.035"'), "inertia.leg1_link1.mass", "a number"),
-    ("negative-mass", lambda t: edit(t, "leg2_link2 =", "mass = 0.021", "mass = -0.021"), "inertia.leg2_link2.mass", ">= 0"),
-    ("negative-length", lambda t: edit(t, "leg3 =", "L1 = 0.1301", "L1 = -0.1301"), "geometry.leg3.L1", "> 0"),
-    ("zero-length", lambda t: edit(t, "ee_half_length =", "0.01 ", "0.0 "), "geometry.ee_half_length", "> 0"),
-    ("elbow-sign-2", lambda t: edit(t, "leg4 =", "elbow_sign = -1", "elbow_sign = 2"), "geometry.leg4.elbow_sign", "+1 or -1"),
-    ("assembly-sign-1-0", lambda t: edit(t, "assembly_sign =", "[-1, 1]", "[1, 0]"), "geometry.assembly_sign", "+1 or -1"),
+    ("missing-key", lambda t: edit(t, "geometry", "leg2 =", ", L2 = 0.1291", ""), "geometry.leg2.L2", "missing"),
+    ("missing-top-key", lambda t: drop_line(t, "", "sample_time ="), "sample_time", "missing"),
+    ("wrong-type-mass", lambda t: edit(t, "inertia", "leg1_link1 =", "mass = 0.035", 'mass = "0.035"'), "inertia.leg1_link1.mass", "a number"),
+    ("negative-mass", lambda t: edit(t, "inertia", "leg2_link2 =", "mass = 0.021", "mass = -0.021"), "inertia.leg2_link2.mass", ">= 0"),
+    ("negative-length", lambda t: edit(t, "geometry", "leg3 =", "L1 = 0.1301", "L1 = -0.1301"), "geometry.leg3.L1", "> 0"),
+    ("zero-length", lambda t: edit(t, "geometry", "ee_half_length =", "0.01 ", "0.0 "), "geometry.ee_half_length", "> 0"),
+    ("elbow-sign-2", lambda t: edit(t, "geometry", "leg4 =", "elbow_sign = -1", "elbow_sign = 2"), "geometry.leg4.elbow_sign", "+1 or -1"),
+    ("assembly-sign-1-0", lambda t: edit(t, "geometry", "assembly_sign =", "[-1, 1]", "[1, 0]"), "geometry.assembly_sign", "+1 or -1"),
     (
         "unknown-key",
-        lambda t: edit(t, "torque_constant =", "torque_constant =", "torque_constnat = 0.0389\ntorque_constant ="),
+        lambda t: edit(t, "actuation", "torque_constant =", "torque_constant =", "torque_constnat = 0.0389\ntorque_constant ="),
         "actuation.torque_constnat",
         "unknown key",
     ),
@@ -50,7 +60,7 @@ BAD_FILES = [
     (
         # second link of leg 1 shortened to 5 cm (its centre of mass moved onto the shorter link)
         "cannot-assemble",
-        lambda t: edit(edit(t, "leg1 =", "L2 = 0.1348", "L2 = 0.05"), "leg1_link2 =", "com = 0.06740", "com = 0.025"),
+        lambda t: edit(edit(t, "geometry", "leg1 =", "L2 = 0.1348", "L2 = 0.05"), "inertia", "leg1_link2 =", "com = 0.06740", "com = 0.025"),
         "geometry",
         "leg 1",
     ),
@@ -91,7 +101,8 @@ def test_bad_device_file_exit_2_one_line(tmp_path, device_text, run_cli, case_id
 
 def test_invalid_toml(tmp_path, device_text, run_cli):
     bad = tmp_path / "broken.toml"
-    bad.write_text(edit(device_text, "[actuation]", "[actuation]", "[actuation"), encoding="utf-8")
+    assert device_text.count("\n[actuation]\n") == 1
+    bad.write_text(device_text.replace("\n[actuation]\n", "\n[actuation\n"), encoding="utf-8")
     _check_one_line_error(run_cli(*POSE, "--device", bad), bad, "not valid TOML", "line")
 
 
@@ -102,7 +113,7 @@ def test_missing_file(tmp_path, run_cli):
 
 def test_model_plot_uses_device_option(tmp_path, device_text, run_cli):
     bad = tmp_path / "neg.toml"
-    bad.write_text(edit(device_text, "leg3 =", "L1 = 0.1301", "L1 = -0.1301"), encoding="utf-8")
+    bad.write_text(edit(device_text, "geometry", "leg3 =", "L1 = 0.1301", "L1 = -0.1301"), encoding="utf-8")
     res = run_cli("--reports-dir", tmp_path / "reports", "model", "plot", "--device", bad)
     _check_one_line_error(res, bad, "key 'geometry.leg3.L1'")
     assert not (tmp_path / "reports").exists()
@@ -116,7 +127,8 @@ def test_bad_device_file_in_a_real_process(tmp_path, device_text, case):
         path.write_text(BAD_FILES[0][1](device_text), encoding="utf-8")
         want = "key 'geometry.leg2.L2'"
     elif case == "invalid-toml":
-        path.write_text(device_text.replace("[sensing]", "[sensing"), encoding="utf-8")
+        assert device_text.count("\n[sensing]\n") == 1
+        path.write_text(device_text.replace("\n[sensing]\n", "\n[sensing\n"), encoding="utf-8")
         want = "not valid TOML"
     else:
         want = "not found"
