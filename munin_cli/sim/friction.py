@@ -1,0 +1,309 @@
+"""Set-valued (Coulomb/static) friction in the actuated joints, solved once per substep.
+
+The simulator's velocity update over a substep h (see docs/simulator.md) is
+
+    Mt v+ = M v + h (J^T tau + W - C) + h J^T g,     Mt = M + h J^T B J   (viscous implicit)
+
+with ``J`` the (4, 3) inverse Jacobian (joint rates ``u = J v``) and ``g`` (4,) the dry
+friction torques on the joints. Writing ``v* = Mt^-1 (M v + h (J^T tau + W - C))``,
+``u* = J v*`` and ``G = h J Mt^-1 J^T`` (4 x 4, positive semi-definite, rank 3), the joint
+rates after the substep are ``u+ = u* + G g`` and every joint obeys
+
+    u+_i > 0  =>  g_i = lo_i = -F+_i          (slides positive, friction at its level)
+    u+_i < 0  =>  g_i = hi_i = +F-_i          (slides negative)
+    u+_i = 0  =>  lo_i <= g_i <= hi_i         (stuck: whatever holds it, within the levels)
+
+which is the optimality condition of the box-constrained QP ``min 1/2 g^T G g + g^T u*``,
+``lo <= g <= hi`` (equivalently: the velocity ``v+`` minimising the strongly convex
+``1/2 |v - v*|^2_Mt + h sum_i phi_i(J_i v)`` with ``phi_i`` the dissipation potentials, so
+``v+`` is unique even though ``g`` may not be: four joints, three degrees of freedom).
+
+:func:`solve_coupled` finds the exact solution by active sets: it tries the previous
+substep's set first (almost always right), then the set predicted joint by joint, then the
+'all stuck' set, then every one of the 3^4 sets, and returns the first set whose equality
+solve satisfies every condition above. A stuck set of rank 3 locks the mechanism: ``v+`` is
+then exactly zero, so a resting handle under a wrench below break-away does not move at all
+(no drift, no chatter). :func:`solve_scalar` is the closed form for one joint (decoupled mode).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+#: active-set codes per joint
+SLIDE_POS, SLIDE_NEG, STUCK, FREE = 1, -1, 0, 2
+
+_TOL_U = 1e-13  # rad/s, sign test of a sliding joint's rate
+_TOL_G_REL = 1e-9  # relative to the level, box test of a stuck joint's torque
+
+
+def levels(cpos: float, cneg: float, ratio: float, vs: float, w: float) -> tuple[float, float]:
+    """Box ``(lo, hi)`` of the dry friction torque on a joint that starts the substep at rate
+    ``w``: the Stribeck level in the direction it moves, the static level otherwise."""
+    if w > 0.0:
+        lo = -cpos * (1.0 + (ratio - 1.0) * math.exp(-(w / vs) * (w / vs)))
+        hi = cneg * ratio
+    elif w < 0.0:
+        lo = -cpos * ratio
+        hi = cneg * (1.0 + (ratio - 1.0) * math.exp(-(w / vs) * (w / vs)))
+    else:
+        lo = -cpos * ratio
+        hi = cneg * ratio
+    return lo, hi
+
+
+def solve_scalar(u_free: float, G: float, lo: float, hi: float) -> tuple[float, float]:
+    """One joint: ``u+ = u_free + G g`` with the friction law; returns ``(u+, g)``. A stuck
+    joint gets ``u+ = 0.0`` exactly."""
+    if u_free + G * lo > 0.0:
+        return u_free + G * lo, lo
+    if u_free + G * hi < 0.0:
+        return u_free + G * hi, hi
+    return 0.0, -u_free / G
+
+
+def _solve_small(A, rhs):
+    """Solve a 1x1, 2x2 or 3x3 system by Cramer's rule; None if (nearly) singular."""
+    n = len(rhs)
+    if n == 1:
+        a = A[0][0]
+        if not abs(a) > 1e-300:
+            return None
+        return [rhs[0] / a]
+    if n == 2:
+        (a, b), (c, d) = A
+        det = a * d - b * c
+        scale = abs(a * d) + abs(b * c)
+        if not abs(det) > 1e-12 * scale:
+            return None
+        return [(rhs[0] * d - b * rhs[1]) / det, (a * rhs[1] - c * rhs[0]) / det]
+    (a, b, c), (d, e, f), (g, h, i) = A
+    c0 = e * i - f * h
+    c1 = f * g - d * i
+    c2 = d * h - e * g
+    det = a * c0 + b * c1 + c * c2
+    scale = abs(a * c0) + abs(b * c1) + abs(c * c2)
+    if not abs(det) > 1e-12 * scale:
+        return None
+    r0, r1, r2 = rhs
+    return [
+        (r0 * c0 + r1 * (c * h - b * i) + r2 * (b * f - c * e)) / det,
+        (r0 * c1 + r1 * (a * i - c * g) + r2 * (c * d - a * f)) / det,
+        (r0 * c2 + r1 * (b * g - a * h) + r2 * (a * e - b * d)) / det,
+    ]
+
+
+def _det3(r0, r1, r2) -> float:
+    return (
+        r0[0] * (r1[1] * r2[2] - r1[2] * r2[1])
+        - r0[1] * (r1[0] * r2[2] - r1[2] * r2[0])
+        + r0[2] * (r1[0] * r2[1] - r1[1] * r2[0])
+    )
+
+
+def _all_stuck(rows, b, lo, hi, tol_g):
+    """Every joint stuck, v+ = 0: find g with J^T g = b inside the box (one free parameter
+    along the null vector of J^T). Returns g or None."""
+    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22), (a30, a31, a32) = rows
+    # minimum-norm particular solution g0 = J (J^T J)^-1 b
+    n00 = a00 * a00 + a10 * a10 + a20 * a20 + a30 * a30
+    n01 = a00 * a01 + a10 * a11 + a20 * a21 + a30 * a31
+    n02 = a00 * a02 + a10 * a12 + a20 * a22 + a30 * a32
+    n11 = a01 * a01 + a11 * a11 + a21 * a21 + a31 * a31
+    n12 = a01 * a02 + a11 * a12 + a21 * a22 + a31 * a32
+    n22 = a02 * a02 + a12 * a12 + a22 * a22 + a32 * a32
+    c00 = n11 * n22 - n12 * n12
+    c01 = n02 * n12 - n01 * n22
+    c02 = n01 * n12 - n02 * n11
+    c11 = n00 * n22 - n02 * n02
+    c12 = n01 * n02 - n00 * n12
+    c22 = n00 * n11 - n01 * n01
+    det = n00 * c00 + n01 * c01 + n02 * c02
+    if not det > 1e-12 * n00 * n11 * n22:
+        return None
+    b0, b1, b2 = b
+    z0 = (c00 * b0 + c01 * b1 + c02 * b2) / det
+    z1 = (c01 * b0 + c11 * b1 + c12 * b2) / det
+    z2 = (c02 * b0 + c12 * b1 + c22 * b2) / det
+    g0 = (
+        a00 * z0 + a01 * z1 + a02 * z2,
+        a10 * z0 + a11 * z1 + a12 * z2,
+        a20 * z0 + a21 * z1 + a22 * z2,
+        a30 * z0 + a31 * z1 + a32 * z2,
+    )
+    # null vector of J^T: n_i = (-1)^i det(rows without i)
+    n = (
+        _det3(rows[1], rows[2], rows[3]),
+        -_det3(rows[0], rows[2], rows[3]),
+        _det3(rows[0], rows[1], rows[3]),
+        -_det3(rows[0], rows[1], rows[2]),
+    )
+    nn = math.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2] + n[3] * n[3])
+    if not nn > 0.0:
+        return None
+    alo, ahi = -math.inf, math.inf
+    for i in range(4):
+        ni = n[i] / nn
+        if abs(ni) > 1e-12:
+            t1 = (lo[i] - tol_g[i] - g0[i]) / ni
+            t2 = (hi[i] + tol_g[i] - g0[i]) / ni
+            if t1 > t2:
+                t1, t2 = t2, t1
+            if t1 > alo:
+                alo = t1
+            if t2 < ahi:
+                ahi = t2
+        elif not (lo[i] - tol_g[i] <= g0[i] <= hi[i] + tol_g[i]):
+            return None
+    if not alo <= ahi:
+        return None
+    alpha = (0.0 if alo <= 0.0 <= ahi else (alo if alo > 0.0 else ahi)) / nn
+    return [g0[0] + alpha * n[0], g0[1] + alpha * n[1], g0[2] + alpha * n[2], g0[3] + alpha * n[3]]
+
+
+_ENUM = {k: tuple(itertools.product((STUCK, SLIDE_POS, SLIDE_NEG), repeat=k)) for k in range(5)}
+
+
+def _try(s, us, G, lo, hi, tol_g):
+    """Equality solve of one active set; returns g (4) or None if a condition fails."""
+    S = [i for i in range(4) if s[i] == STUCK]
+    g = [lo[i] if s[i] == SLIDE_POS else (hi[i] if s[i] == SLIDE_NEG else 0.0) for i in range(4)]
+    up = [us[i] + G[i][0] * g[0] + G[i][1] * g[1] + G[i][2] * g[2] + G[i][3] * g[3] for i in range(4)]
+    if S:
+        lam = _solve_small([[G[i][j] for j in S] for i in S], [-up[i] for i in S])
+        if lam is None:
+            return None
+        for k, i in enumerate(S):
+            if not (lo[i] - tol_g[i] <= lam[k] <= hi[i] + tol_g[i]):
+                return None
+            g[i] = lam[k]
+        for i in range(4):
+            if s[i] != STUCK:
+                up[i] += sum(G[i][j] * lam[k] for k, j in enumerate(S))
+    tol_u = _TOL_U + 1e-10 * max(abs(v) for v in us)
+    for i in range(4):
+        if (s[i] == SLIDE_POS and up[i] < -tol_u) or (s[i] == SLIDE_NEG and up[i] > tol_u):
+            return None
+    return g
+
+
+def solve_coupled(us, G, lo, hi, rows, b, hint=None):
+    """Dry friction torques of the four joints for one substep (see the module docstring).
+
+    ``us`` (4) joint rates without dry friction, ``G`` (4 x 4), box ``lo <= g <= hi`` per
+    joint (a joint with ``lo == hi == 0`` has no dry friction), ``rows`` the inverse Jacobian
+    rows and ``b = -(M v + h F) / h`` (3) for the all-stuck case, ``hint`` the previous
+    active set. Returns ``(g, active_set, locked)``; ``locked`` means the stuck joints hold
+    the whole mechanism (``v+ = 0`` exactly)."""
+    tol_g = [_TOL_G_REL * max(-lo[i], hi[i]) + 1e-15 for i in range(4)]
+    free = [lo[i] == 0.0 and hi[i] == 0.0 for i in range(4)]
+    fr = [i for i in range(4) if not free[i]]
+    n_fr = len(fr)
+
+    def locked_of(s):
+        return sum(1 for v in s if v == STUCK) >= 3
+
+    def attempt(s):
+        if sum(1 for v in s if v == STUCK) == 4:
+            g = _all_stuck(rows, b, lo, hi, tol_g)
+            return g
+        return _try(s, us, G, lo, hi, tol_g)
+
+    def candidates():
+        if hint is not None and all((hint[i] == FREE) == free[i] for i in range(4)):
+            yield tuple(hint)
+        pred = []
+        for i in range(4):
+            if free[i]:
+                pred.append(FREE)
+            elif us[i] + G[i][i] * lo[i] > 0.0:
+                pred.append(SLIDE_POS)
+            elif us[i] + G[i][i] * hi[i] < 0.0:
+                pred.append(SLIDE_NEG)
+            else:
+                pred.append(STUCK)
+        yield tuple(pred)
+        for combo in _ENUM[n_fr]:
+            s = [FREE] * 4
+            for k, i in enumerate(fr):
+                s[i] = combo[k]
+            yield tuple(s)
+
+    seen = set()
+    for s in candidates():
+        if s in seen:
+            continue
+        seen.add(s)
+        g = attempt(s)
+        if g is not None:
+            return g, s, locked_of(s)
+    raise ArithmeticError("no consistent friction active set (degenerate pose)")
+
+
+def solve_step(rows, minv, vstar, h, lo, hi, b, hint):
+    """The friction solve of one substep with the two common cases first, cheaply.
+
+    ``rows`` the inverse Jacobian rows (4 x 3), ``minv`` the 6 entries (00, 01, 02, 11, 12,
+    22) of ``Mt^-1``, ``vstar`` (3) the velocity without dry friction, ``b = -(M v + h F) /
+    h``, ``hint`` the previous active set. If the previous set was 'all stuck' it is checked
+    without building ``G`` (no matrix needed: v+ = 0); if it had no stuck joint the velocity is
+    updated with the torques at their levels and the signs are checked. Otherwise
+    :func:`solve_coupled`. Returns ``(g, active_set, locked, v+)``."""
+    i00, i01, i02, i11, i12, i22 = minv
+    n0, n1, n2 = vstar
+    if hint is not None:
+        n_stuck = 0
+        for v in hint:
+            if v == STUCK:
+                n_stuck += 1
+        if n_stuck == 4:
+            tol_g = (
+                _TOL_G_REL * (hi[0] - lo[0]) + 1e-15,
+                _TOL_G_REL * (hi[1] - lo[1]) + 1e-15,
+                _TOL_G_REL * (hi[2] - lo[2]) + 1e-15,
+                _TOL_G_REL * (hi[3] - lo[3]) + 1e-15,
+            )
+            g = _all_stuck(rows, b, lo, hi, tol_g)
+            if g is not None:
+                return g, hint, True, (0.0, 0.0, 0.0)
+        elif n_stuck == 0 and all((hint[i] == FREE) == (lo[i] == 0.0 and hi[i] == 0.0) for i in range(4)):
+            g = [lo[i] if hint[i] == SLIDE_POS else (hi[i] if hint[i] == SLIDE_NEG else 0.0) for i in range(4)]
+            f0 = f1 = f2 = 0.0
+            for i in range(4):
+                r = rows[i]
+                gi = h * g[i]
+                f0 += r[0] * gi
+                f1 += r[1] * gi
+                f2 += r[2] * gi
+            v0 = n0 + i00 * f0 + i01 * f1 + i02 * f2
+            v1 = n1 + i01 * f0 + i11 * f1 + i12 * f2
+            v2 = n2 + i02 * f0 + i12 * f1 + i22 * f2
+            ok = True
+            for i in range(4):
+                s = hint[i]
+                if s != FREE:
+                    r = rows[i]
+                    u = r[0] * v0 + r[1] * v1 + r[2] * v2
+                    if (s == SLIDE_POS and not u > 0.0) or (s == SLIDE_NEG and not u < 0.0):
+                        ok = False
+                        break
+            if ok:
+                return g, hint, False, (v0, v1, v2)
+    us = [r[0] * n0 + r[1] * n1 + r[2] * n2 for r in rows]
+    ys = [
+        (i00 * r[0] + i01 * r[1] + i02 * r[2], i01 * r[0] + i11 * r[1] + i12 * r[2], i02 * r[0] + i12 * r[1] + i22 * r[2])
+        for r in rows
+    ]
+    G = [[h * (ri[0] * yj[0] + ri[1] * yj[1] + ri[2] * yj[2]) for yj in ys] for ri in rows]
+    g, s, locked = solve_coupled(us, G, lo, hi, rows, b, hint)
+    if locked:
+        return g, s, True, (0.0, 0.0, 0.0)
+    for j in range(4):
+        gj = h * g[j]
+        if gj:
+            yj = ys[j]
+            n0 += yj[0] * gj
+            n1 += yj[1] * gj
+            n2 += yj[2] * gj
+    return g, s, False, (n0, n1, n2)

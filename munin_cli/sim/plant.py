@@ -1,0 +1,503 @@
+"""The simulated Munin's physics ("truth"): :class:`SimulatedMunin`.
+
+The plant integrates the complete closed-chain rigid-body dynamics of the mechanism in the
+workspace coordinates ``p = (theta, x, y)``,
+
+    M(p) pddot + C(p, pdot) = J(p)^T (tau + tau_fric) + W_ext,
+
+with ``J`` the (4, 3) inverse Jacobian of the actuated joints (``qdot = J pdot``), ``M`` and the
+complete Coriolis/centrifugal wrench ``C`` of :class:`munin_cli.model.dynamics.MuninModel`
+built from the plant's OWN parameter instance (the profile's body factors applied to the
+device file), ``tau`` the four motor torques at the actuated joints, ``tau_fric`` the
+friction torques ON the joints (they oppose the motion; see
+:mod:`munin_cli.sim.profiles`) and ``W_ext`` the environment's wrench on the handle.
+
+Time stepping (docs/simulator.md): each control period (``device.sample_time``) holds the
+four torques (zero-order hold) over an integer number of physics substeps ``h``. A substep is
+drift-kick-drift: half a position step with the old velocity, one model evaluation at that
+mid pose, a velocity update with viscous friction implicit and dry friction as a set-valued
+torque solved exactly by :func:`munin_cli.sim.friction.solve_coupled`, half a position step
+with the new velocity. Second order, one model evaluation per substep, stuck joints exactly
+stuck. ``integrator="rk4"`` (frictionless profiles only) is classic RK4 with four evaluations.
+
+Decoupled mode (``decoupled=True``): second links and handle removed, four independent joints
+``K1_i qddot_i = tau_i + tau_fric_i`` with ``K1_i = joint_inertia + Izz1 + m1 com1^2 +
+joint2_mass L1^2`` of the true instance, each limited to ``q0_i +- decoupled_range_rad``
+(:class:`SimulationDiverged` when exceeded). There ``p_true``, ``pdot_true`` and ``w_ext_true``
+are NaN (3,).
+
+Encoders: :meth:`encoder_counts` is ``round(q * counts_per_rad)`` as int64 when the profile
+quantizes, and the exact (float64) ``q * counts_per_rad`` when it does not, so ``counts /
+counts_per_rad`` is always the measured angle (:meth:`q_measured`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from munin_cli.errors import InputError, MuninError
+from munin_cli.model.dynamics import MuninModel
+from munin_cli.model.kinematics import TWO_PI, AssemblyError
+from munin_cli.model.params import Device
+from munin_cli.sim.friction import levels, solve_scalar, solve_step
+from munin_cli.sim.profiles import TruthProfile
+
+_NAN3 = np.array([math.nan, math.nan, math.nan])
+#: beyond these the state is called diverged (inverse-Jacobian entries and speeds)
+_JINV_LIMIT = 5e3
+_SPEED_LIMIT = (1e3, 1e2, 1e2)  # rad/s, m/s, m/s
+
+
+class SimulationDiverged(MuninError):
+    """The simulated state became non-finite or left the region where the mechanism
+    assembles (a leg out of reach, a singular leg, a decoupled joint out of its range)."""
+
+    exit_code = 1
+
+
+def _wrap(q: float) -> float:
+    if q > math.pi:
+        q -= TWO_PI
+    elif q <= -math.pi:
+        q += TWO_PI
+    return q
+
+
+class SimulatedMunin:
+    """The simulated Munin (see the module docstring).
+
+    ``step(joint_torque_Nm)`` advances exactly one control period. Ground truth after it:
+    ``t_s``, ``p_true`` (3,), ``pdot_true`` (3,), ``pddot_true`` (3,) (mean acceleration of the
+    last substep), ``q_true`` (4,), ``qdot_true`` (4,), ``w_ext_true`` (3,) (the environment's
+    wrench at the end of the step), ``tau_fric_true`` (4,) (friction torque on each joint
+    during the last substep), ``encoder_counts()``, ``q_measured()``, ``kinetic_energy()``,
+    ``spring_energy()``, ``energy_flows`` (work done since the start by the motors, the
+    environment and friction, accounted the way the integrator applies them)."""
+
+    def __init__(
+        self,
+        device: Device,
+        profile: TruthProfile,
+        *,
+        substep_s: float | None = None,
+        environment=None,
+        decoupled: bool = False,
+        p0=(0.0, 0.0, 0.0),
+        pdot0=(0.0, 0.0, 0.0),
+        q0=None,
+        seed: int = 0,
+        integrator: str = "semi-implicit",
+        decoupled_range_rad: float = 1.2,
+    ):
+        if not isinstance(profile, TruthProfile):
+            raise InputError(f"simulator: expected a TruthProfile, got {profile!r}")
+        self.device = device
+        self.profile = profile
+        self.seed = int(seed)  # no random draw in the physics; kept for provenance
+        self.control_period_s = float(device.sample_time)
+        T = self.control_period_s
+        if substep_s is None:
+            substep_s = T
+        try:
+            substep_s = float(substep_s)
+        except (TypeError, ValueError):
+            raise InputError(f"--substep: expected a number of seconds, got {substep_s!r}") from None
+        if not (math.isfinite(substep_s) and substep_s > 0.0):
+            raise InputError(f"--substep: expected a substep > 0 s, got {substep_s!r}")
+        n = round(T / substep_s)
+        if n < 1 or abs(n * substep_s - T) > 1e-9 * T:
+            raise InputError(
+                f"--substep: {substep_s!r} s does not divide the control period {T!r} s "
+                "into a whole number of substeps"
+            )
+        self.n_substeps = int(n)
+        self.substep_s = T / n
+        if integrator not in ("semi-implicit", "rk4"):
+            raise InputError(f"integrator: expected one of semi-implicit, rk4, got {integrator!r}")
+        if integrator == "rk4" and profile.has_friction:
+            raise InputError(f"integrator rk4: only for a profile without friction, profile {profile.name!r} has friction")
+        self.integrator = integrator
+        self.environment = environment
+        self.decoupled = bool(decoupled)
+        self.decoupled_range_rad = float(decoupled_range_rad)
+
+        # the plant's own parameter instance (never the controller's objects)
+        self.true_device = profile.true_device(device)
+        self.model = MuninModel(self.true_device)
+        self._core = self.model._core
+        self._legs = self.model._legs
+        self._r = self.model.r
+        self.K1 = tuple(L.K1 for L in self._legs)
+
+        s = device.sensing
+        self.counts_per_rad = s.encoder_cpr * s.quadrature * device.actuation.gear_ratio / TWO_PI
+        self.torque_limit_Nm = device.actuation.torque_limit
+
+        pr = profile
+        self._cpos = tuple(float(v) for v in pr.coulomb_pos_Nm)
+        self._cneg = tuple(float(v) for v in pr.coulomb_neg_Nm)
+        self._ratio = tuple(float(v) for v in pr.stribeck_ratio)
+        self._vs = tuple(float(v) for v in pr.stribeck_velocity_rad_s)
+        self._b = tuple(float(v) for v in pr.viscous_Nms_rad)
+        self._dry = any(v > 0.0 for v in self._cpos + self._cneg)
+        self._visc = any(v > 0.0 for v in self._b)
+
+        if self.decoupled:
+            if q0 is None:
+                q0 = self.model.ik((0.0, 0.0, 0.0))
+            self._q0 = tuple(float(v) for v in np.asarray(q0, dtype=float).reshape(4))
+            self._p0 = None
+            self._v0 = (0.0, 0.0, 0.0, 0.0)
+        else:
+            if p0 is None:
+                p0 = (0.0, 0.0, 0.0)
+            if pdot0 is None:
+                pdot0 = (0.0, 0.0, 0.0)
+            self._p0 = tuple(float(v) for v in np.asarray(p0, dtype=float).reshape(3))
+            self._v0 = tuple(float(v) for v in np.asarray(pdot0, dtype=float).reshape(3))
+            if q0 is not None:
+                raise InputError("simulator: q0 is for decoupled mode; give the pose p0 instead")
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+    def reset(self) -> None:
+        """Back to the initial state at t = 0 (energy counters zeroed)."""
+        self._n = 0  # substeps done
+        self._hint = None
+        self._a = [0.0, 0.0, 0.0]
+        self._fric = [0.0, 0.0, 0.0, 0.0]
+        self._work = [0.0, 0.0, 0.0]  # motor, external, friction [J]
+        self._w_cache = None
+        if self.decoupled:
+            self._q = list(self._q0)
+            self._qd = list(self._v0)
+        else:
+            self._p = list(self._p0)
+            self._v = list(self._v0)
+            self._end_kinematics()
+
+    def set_state(self, p, pdot=(0.0, 0.0, 0.0)) -> None:
+        """Put the handle at pose ``p`` with velocity ``pdot`` (time and counters kept)."""
+        if self.decoupled:
+            raise InputError("set_state: the plant is in decoupled mode; use set_joint_state")
+        self._p = [float(v) for v in p]
+        self._v = [float(v) for v in pdot]
+        self._hint = None
+        self._a = [0.0, 0.0, 0.0]
+        self._w_cache = None
+        self._end_kinematics()
+
+    def set_joint_state(self, q, qdot=(0.0, 0.0, 0.0, 0.0)) -> None:
+        """Decoupled mode: put the joints at ``q`` with rates ``qdot``."""
+        if not self.decoupled:
+            raise InputError("set_joint_state: only in decoupled mode; use set_state")
+        self._q = [float(v) for v in q]
+        self._qd = [float(v) for v in qdot]
+
+    # ------------------------------------------------------------------ stepping
+    def step(self, joint_torque_Nm) -> None:
+        """Advance one control period holding the four actuated-joint torques [N m]."""
+        t0, t1, t2, t3 = joint_torque_Nm
+        tau = (float(t0), float(t1), float(t2), float(t3))
+        if not all(math.isfinite(v) for v in tau):
+            raise SimulationDiverged(f"t = {self.t_s:.4f} s: non-finite joint torque {tau}")
+        self._w_cache = None
+        if self.decoupled:
+            for _ in range(self.n_substeps):
+                self._substep_decoupled(tau)
+            return
+        sub = self._substep_rk4 if self.integrator == "rk4" else self._substep
+        for _ in range(self.n_substeps):
+            sub(tau)
+        self._end_kinematics()
+
+    def _diverged(self, why: str) -> SimulationDiverged:
+        p = getattr(self, "_p", None)
+        where = "" if p is None else f" at p = ({p[0]:.4g}, {p[1]:.4g}, {p[2]:.4g})"
+        return SimulationDiverged(f"simulation diverged at t = {self._n * self.substep_s:.4f} s{where}: {why}")
+
+    def _substep(self, tau) -> None:
+        h = self.substep_s
+        hh = 0.5 * h
+        th, x, y = self._p
+        wt, vx, vy = self._v
+        pm0, pm1, pm2 = th + hh * wt, x + hh * vx, y + hh * vy
+        env = self.environment
+        if env is not None:
+            W0, W1, W2 = env.wrench((self._n + 0.5) * h, (pm0, pm1, pm2), (wt, vx, vy))
+        else:
+            W0 = W1 = W2 = 0.0
+        a = self._a
+        try:
+            _q, rows, m, C = self._core(pm0, pm1, pm2, (wt + hh * a[0], vx + hh * a[1], vy + hh * a[2]))
+        except AssemblyError as exc:
+            raise self._diverged(str(exc)) from None
+        m00, m01, m02, m11, m12, m22 = m
+        F0, F1, F2 = W0 - C[0], W1 - C[1], W2 - C[2]
+        for i in range(4):
+            r = rows[i]
+            if not (abs(r[0]) < _JINV_LIMIT and abs(r[1]) < _JINV_LIMIT and abs(r[2]) < _JINV_LIMIT):
+                raise self._diverged(f"leg {i + 1} at a singularity")
+            ti = tau[i]
+            F0 += r[0] * ti
+            F1 += r[1] * ti
+            F2 += r[2] * ti
+        # right-hand side M v + h F
+        R0 = m00 * wt + m01 * vx + m02 * vy + h * F0
+        R1 = m01 * wt + m11 * vx + m12 * vy + h * F1
+        R2 = m02 * wt + m12 * vx + m22 * vy + h * F2
+        b = self._b
+        if self._visc:
+            for i in range(4):
+                bi = h * b[i]
+                if bi:
+                    r0, r1, r2 = rows[i]
+                    m00 += bi * r0 * r0
+                    m01 += bi * r0 * r1
+                    m02 += bi * r0 * r2
+                    m11 += bi * r1 * r1
+                    m12 += bi * r1 * r2
+                    m22 += bi * r2 * r2
+        # inverse of the symmetric 3x3 Mt
+        c00 = m11 * m22 - m12 * m12
+        c01 = m02 * m12 - m01 * m22
+        c02 = m01 * m12 - m02 * m11
+        c11 = m00 * m22 - m02 * m02
+        c12 = m01 * m02 - m00 * m12
+        c22 = m00 * m11 - m01 * m01
+        det = m00 * c00 + m01 * c01 + m02 * c02
+        if not (det > 0.0 and math.isfinite(det)):
+            raise self._diverged("mass matrix not positive definite")
+        inv = 1.0 / det
+        i00, i01, i02, i11, i12, i22 = c00 * inv, c01 * inv, c02 * inv, c11 * inv, c12 * inv, c22 * inv
+        n0 = i00 * R0 + i01 * R1 + i02 * R2
+        n1 = i01 * R0 + i11 * R1 + i12 * R2
+        n2 = i02 * R0 + i12 * R1 + i22 * R2
+        fric = self._fric
+        if self._dry:
+            lo = [0.0] * 4
+            hi = [0.0] * 4
+            cp, cn, rt, vs = self._cpos, self._cneg, self._ratio, self._vs
+            for i in range(4):
+                r = rows[i]
+                lo[i], hi[i] = levels(cp[i], cn[i], rt[i], vs[i], r[0] * wt + r[1] * vx + r[2] * vy)
+            try:
+                g, self._hint, locked, (n0, n1, n2) = solve_step(
+                    rows, (i00, i01, i02, i11, i12, i22), (n0, n1, n2), h, lo, hi, (-R0 / h, -R1 / h, -R2 / h), self._hint
+                )
+            except ArithmeticError as exc:
+                raise self._diverged(str(exc)) from None
+            for i in range(4):
+                r = rows[i]
+                fric[i] = g[i] - b[i] * (r[0] * n0 + r[1] * n1 + r[2] * n2)
+        elif self._visc:
+            for i in range(4):
+                r = rows[i]
+                fric[i] = -b[i] * (r[0] * n0 + r[1] * n1 + r[2] * n2)
+        if not (abs(n0) < _SPEED_LIMIT[0] and abs(n1) < _SPEED_LIMIT[1] and abs(n2) < _SPEED_LIMIT[2]):
+            raise self._diverged(f"velocity ({n0:.3g}, {n1:.3g}, {n2:.3g}) not finite or beyond the speed limit")
+        p0, p1, p2 = pm0 + hh * n0, pm1 + hh * n1, pm2 + hh * n2
+        # work over the substep, as the integrator applies it: constant forces over dp
+        d0, d1, d2 = p0 - th, p1 - x, p2 - y
+        wm = wf = 0.0
+        for i in range(4):
+            r = rows[i]
+            dq = r[0] * d0 + r[1] * d1 + r[2] * d2
+            wm += tau[i] * dq
+            wf += fric[i] * dq
+        wk = self._work
+        wk[0] += wm
+        wk[1] += W0 * d0 + W1 * d1 + W2 * d2
+        wk[2] += wf
+        ih = 1.0 / h
+        self._a = [(n0 - wt) * ih, (n1 - vx) * ih, (n2 - vy) * ih]
+        self._p = [p0, p1, p2]
+        self._v = [n0, n1, n2]
+        self._n += 1
+
+    def _accel(self, t, p, v, tau):
+        env = self.environment
+        W = env.wrench(t, p, v) if env is not None else (0.0, 0.0, 0.0)
+        try:
+            _q, rows, m, C = self._core(p[0], p[1], p[2], v)
+        except AssemblyError as exc:
+            raise self._diverged(str(exc)) from None
+        F = [W[0] - C[0], W[1] - C[1], W[2] - C[2]]
+        for i in range(4):
+            r = rows[i]
+            for k in range(3):
+                F[k] += r[k] * tau[i]
+        M = np.array([[m[0], m[1], m[2]], [m[1], m[3], m[4]], [m[2], m[4], m[5]]])
+        acc = np.linalg.solve(M, np.array(F))
+        return acc, W, rows
+
+    def _substep_rk4(self, tau) -> None:
+        h = self.substep_s
+        t = self._n * h
+        p = np.array(self._p)
+        v = np.array(self._v)
+        a1, W1, r1 = self._accel(t, p, v, tau)
+        p2, v2 = p + 0.5 * h * v, v + 0.5 * h * a1
+        a2, W2, r2 = self._accel(t + 0.5 * h, p2, v2, tau)
+        p3, v3 = p + 0.5 * h * v2, v + 0.5 * h * a2
+        a3, W3, r3 = self._accel(t + 0.5 * h, p3, v3, tau)
+        p4, v4 = p + h * v3, v + h * a3
+        a4, W4, r4 = self._accel(t + h, p4, v4, tau)
+        pn = p + h / 6.0 * (v + 2 * v2 + 2 * v3 + v4)
+        vn = v + h / 6.0 * (a1 + 2 * a2 + 2 * a3 + a4)
+        if not (np.all(np.isfinite(vn)) and np.all(np.abs(vn) < np.array(_SPEED_LIMIT))):
+            raise self._diverged("velocity not finite or beyond the speed limit")
+        # work: Simpson-weighted power of the stages
+        tq = np.array(tau)
+        pw_m = [tq @ (np.array(r) @ vv) for r, vv in ((r1, v), (r2, v2), (r3, v3), (r4, v4))]
+        pw_e = [np.dot(W, vv) for W, vv in ((W1, v), (W2, v2), (W3, v3), (W4, v4))]
+        self._work[0] += h / 6.0 * (pw_m[0] + 2 * pw_m[1] + 2 * pw_m[2] + pw_m[3])
+        self._work[1] += h / 6.0 * (pw_e[0] + 2 * pw_e[1] + 2 * pw_e[2] + pw_e[3])
+        self._a = [float(a) for a in (vn - v) / h]
+        self._p = [float(a) for a in pn]
+        self._v = [float(a) for a in vn]
+        self._n += 1
+
+    def _substep_decoupled(self, tau) -> None:
+        h = self.substep_s
+        q, qd, fric, b = self._q, self._qd, self._fric, self._b
+        wm = wf = 0.0
+        for i in range(4):
+            K = self.K1[i]
+            u = qd[i]
+            den = K + h * b[i]
+            u_free = (K * u + h * tau[i]) / den
+            if self._dry:
+                lo, hi = levels(self._cpos[i], self._cneg[i], self._ratio[i], self._vs[i], u)
+                un, g = solve_scalar(u_free, h / den, lo, hi)
+            else:
+                un, g = u_free, 0.0
+            fric[i] = g - b[i] * un
+            dq = 0.5 * h * (u + un)
+            qn = q[i] + dq
+            if not (math.isfinite(qn) and abs(un) < _SPEED_LIMIT[0]):
+                raise SimulationDiverged(f"simulation diverged at t = {self._n * h:.4f} s: joint {i + 1} state not finite")
+            if abs(qn - self._q0[i]) > self.decoupled_range_rad:
+                raise SimulationDiverged(
+                    f"t = {(self._n + 1) * h:.4f} s: decoupled joint {i + 1} left its range "
+                    f"q0 +- {self.decoupled_range_rad} rad (q = {qn:.4f} rad)"
+                )
+            wm += tau[i] * dq
+            wf += fric[i] * dq
+            q[i] = qn
+            qd[i] = un
+        self._work[0] += wm
+        self._work[2] += wf
+        self._n += 1
+
+    def _end_kinematics(self) -> None:
+        """Actuated angles and rates at the current pose (legs' IK and inverse Jacobian)."""
+        th, x, y = self._p
+        wt, vx, vy = self._v
+        if not all(math.isfinite(v) for v in (th, x, y, wt, vx, vy)):
+            raise self._diverged("state not finite")
+        c, s = math.cos(th), math.sin(th)
+        ux, uy = self._r * c, self._r * s
+        qs = [0.0] * 4
+        qd = [0.0] * 4
+        for i, L in enumerate(self._legs):
+            ox, oy = L.side * ux, L.side * uy
+            Dx, Dy = x + ox, y + oy
+            dx, dy = Dx - L.bx, Dy - L.by
+            rho2 = dx * dx + dy * dy
+            rho = math.sqrt(rho2)
+            ca = (L.L1sq + rho2 - L.L2sq) / (2.0 * L.L1 * rho) if rho > 0.0 else 2.0
+            if not -1.0 < ca < 1.0:
+                raise self._diverged(f"leg {i + 1} out of reach: the mechanism does not assemble there")
+            q = _wrap(math.atan2(dy, dx) + L.elbow_sign * math.acos(ca))
+            cq, sq = math.cos(q), math.sin(q)
+            fx, fy = (Dx - L.bx - L.L1 * cq) / L.L2, (Dy - L.by - L.L1 * sq) / L.L2
+            den = dx * fy - dy * fx
+            if not abs(den) > 1.0 / _JINV_LIMIT:
+                raise self._diverged(f"leg {i + 1} at a singularity")
+            qs[i] = q
+            qd[i] = ((ox * fy - oy * fx) * wt + fx * vx + fy * vy) / den
+        self._q = qs
+        self._qd = qd
+
+    # ------------------------------------------------------------------ ground truth
+    @property
+    def t_s(self) -> float:
+        return self._n * self.substep_s
+
+    @property
+    def p_true(self) -> np.ndarray:
+        return _NAN3.copy() if self.decoupled else np.array(self._p)
+
+    @property
+    def pdot_true(self) -> np.ndarray:
+        return _NAN3.copy() if self.decoupled else np.array(self._v)
+
+    @property
+    def pddot_true(self) -> np.ndarray:
+        return _NAN3.copy() if self.decoupled else np.array(self._a)
+
+    @property
+    def q_true(self) -> np.ndarray:
+        return np.array(self._q)
+
+    @property
+    def qdot_true(self) -> np.ndarray:
+        return np.array(self._qd)
+
+    @property
+    def tau_fric_true(self) -> np.ndarray:
+        return np.array(self._fric)
+
+    @property
+    def w_ext_true(self) -> np.ndarray:
+        if self.decoupled:
+            return _NAN3.copy()
+        if self._w_cache is None:
+            env = self.environment
+            self._w_cache = (0.0, 0.0, 0.0) if env is None else tuple(env.wrench(self.t_s, tuple(self._p), tuple(self._v)))
+        return np.array(self._w_cache)
+
+    @property
+    def energy_flows(self) -> dict:
+        """Work since the start [J] by the motors, the environment (external wrench) and
+        friction (negative: dissipated), summed per substep as the integrator applies them."""
+        return {"work_motor_J": self._work[0], "work_external_J": self._work[1], "work_friction_J": self._work[2]}
+
+    def encoder_counts(self) -> np.ndarray:
+        """Encoder readings (4,): int64 whole counts when the profile quantizes, else the
+        exact float64 ``q * counts_per_rad``."""
+        k = self.counts_per_rad
+        if self.profile.encoder_quantization:
+            return np.array([math.floor(q * k + 0.5) for q in self._q], dtype=np.int64)
+        return np.array([q * k for q in self._q])
+
+    def q_measured(self) -> np.ndarray:
+        """The angles the encoders report [rad]: ``encoder_counts() / counts_per_rad``."""
+        return self.encoder_counts() / self.counts_per_rad
+
+    def kinetic_energy(self) -> float:
+        """True kinetic energy [J] (the plant's own M(p))."""
+        if self.decoupled:
+            return sum(0.5 * K * w * w for K, w in zip(self.K1, self._qd))
+        return self.model.kinetic_energy(self._p, self._v)
+
+    def spring_energy(self) -> float:
+        """Energy stored in the environment's springs [J] (0 in decoupled mode)."""
+        if self.decoupled or self.environment is None:
+            return 0.0
+        return float(self.environment.potential_energy(self._p))
+
+    def torques_from_currents(self, currents_A):
+        """Joint torques (4,) [N m] for motor currents [A], with the profile's saturation:
+        returns ``(tau, applied_currents, saturated)``."""
+        i = np.asarray(currents_A, dtype=float).reshape(4)
+        lim = self.device.actuation.current_limit
+        sat = bool(np.any(np.abs(i) > lim))
+        if self.profile.current_saturation:
+            i = np.clip(i, -lim, lim)
+        else:
+            sat = False
+        return i * self.device.actuation.torque_per_amp, i, sat
