@@ -85,8 +85,9 @@ class JointPD:
     """Per-joint PD on position and velocity references; outputs motor currents [A].
 
     ``kp`` [N m/rad], ``kd`` [N m s/rad]: scalars or 4 values. The reference is sampled once
-    at construction for ``n_samples`` ticks (after the last one it holds). ``step(k, q)``
-    takes the tick index and the measured positions (4,) and returns the currents (4,).
+    at construction for ``n_samples`` ticks (after the last one it holds). ``step_k(k, q)``
+    takes the tick index and the measured positions (4,) and returns the currents (4,);
+    ``step(sample)`` / ``columns`` / ``log_values()`` make it a session controller.
     After each step, ``q_ref``, ``qdot_ref``, ``qdot_hat``, ``tau_cmd`` and ``current`` hold
     that tick's values (arrays of shape (4,), overwritten every tick).
 
@@ -129,6 +130,7 @@ class JointPD:
         self.reset()
 
     def reset(self) -> None:
+        self._tick = 0
         self._q_prev = None
         self._offset = np.zeros(N_JOINTS)
         self.q_ref = np.zeros(N_JOINTS)
@@ -142,7 +144,27 @@ class JointPD:
         k = min(max(int(k), 0), self.n_samples - 1)
         return self._q_ref_tab[k], self._qd_ref_tab[k]
 
-    def step(self, k: int, q_rad) -> np.ndarray:
+    # -- session controller protocol (munin_cli.session.Controller) ------------------------
+    columns: tuple[str, ...] = tuple(
+        [f"q_ref{j}_rad" for j in range(1, N_JOINTS + 1)]
+        + [f"qdot_ref{j}_rad_s" for j in range(1, N_JOINTS + 1)]
+        + [f"qdot_hat{j}_rad_s" for j in range(1, N_JOINTS + 1)]
+        + [f"tau_cmd{j}_Nm" for j in range(1, N_JOINTS + 1)]
+    )
+
+    def step(self, sample) -> np.ndarray:
+        """One session tick: the tick index is the number of earlier calls since
+        :meth:`reset`; reads only ``sample.q_rad``."""
+        k = self._tick
+        self._tick = k + 1
+        return self.step_k(k, sample.q_rad)
+
+    def log_values(self) -> tuple:
+        return (*self.q_ref.tolist(), *self.qdot_ref.tolist(), *self.qdot_hat.tolist(), *self.tau_cmd.tolist())
+
+    # -- pure step ----------------------------------------------------------------------------
+    def step_k(self, k: int, q_rad) -> np.ndarray:
+        """Currents [A] (4,) at tick ``k`` for measured positions ``q_rad`` (4,)."""
         q = np.asarray(q_rad, dtype=float)
         if self._q_prev is None:
             self._q_prev = q.copy()

@@ -55,6 +55,7 @@ _KEYS = (
     "hold_s",
     "settle_s",
     "range_margin_rad",
+    "run_shift_rad",
     "gains",
     "joint_range_rad",
 )
@@ -81,6 +82,7 @@ class FrictionProtocol:
     hold_s: float
     settle_s: float
     range_margin_rad: float
+    run_shift_rad: float
     kp: tuple[float, float, float, float]
     kd: tuple[float, float, float, float]
     velocity_filter_hz: float
@@ -109,6 +111,7 @@ class FrictionProtocol:
             "hold_s": self.hold_s,
             "settle_s": self.settle_s,
             "range_margin_rad": self.range_margin_rad,
+            "run_shift_rad": self.run_shift_rad,
             "kp_Nm_per_rad": list(self.kp),
             "kd_Nm_s_per_rad": list(self.kd),
             "velocity_filter_hz": self.velocity_filter_hz,
@@ -119,11 +122,17 @@ class FrictionProtocol:
 
 def decoupled_joint_inertia(device: Device) -> np.ndarray:
     """Inertia [kg m^2] (4,) of each actuated joint with its second link removed: the motor
-    and transmission (``actuation.joint_inertia``) plus the first link about its pivot
-    (``Izz + mass * com^2``)."""
+    and transmission (``actuation.joint_inertia``), the first link about its pivot
+    (``Izz + mass * com^2``) and the elbow joint's mass at the link's end
+    (``joint2_mass * L1^2``), the model's K1 (munin_cli.model.dynamics)."""
     a = device.actuation
+    it = device.inertia
     return np.array(
-        [a.joint_inertia + b.Izz + b.mass * b.com**2 for b in device.inertia.link1], dtype=float
+        [
+            a.joint_inertia + b.Izz + b.mass * b.com**2 + it.joint2_mass * leg.L1**2
+            for b, leg in zip(it.link1, device.geometry.legs)
+        ],
+        dtype=float,
     )
 
 
@@ -200,6 +209,7 @@ def parse_protocol(data: Mapping, device: Device, source: str = "<memory>", text
     hold = r.number(data, "hold_s", "", nonneg=True) if "hold_s" in data else 0.1
     settle = r.number(data, "settle_s", "", nonneg=True) if "settle_s" in data else 0.3
     margin = r.number(data, "range_margin_rad", "", nonneg=True) if "range_margin_rad" in data else 0.05
+    shift = r.number(data, "run_shift_rad", "", nonneg=True) if "run_shift_rad" in data else 0.0
     ts = device.sample_time
     if (cv - discard) / ts < _MIN_WINDOW_SAMPLES:
         raise r.fail(
@@ -238,16 +248,20 @@ def parse_protocol(data: Mapping, device: Device, source: str = "<memory>", text
 
     for j in joints:
         lo, hi = ranges[j - 1]
-        usable = hi - lo - 2 * margin
+        usable = hi - lo - 2 * margin - shift
         if usable <= 0:
-            raise r.fail("range_margin_rad", f"a margin leaving room in joint {j}'s range {hi - lo:.3f} rad", margin)
+            raise r.fail(
+                "range_margin_rad",
+                f"a margin (and run_shift_rad) leaving room in joint {j}'s range {hi - lo:.3f} rad",
+                margin,
+            )
         for v in speeds:
             travel = v * cv
             if travel > usable:
                 raise r.fail(
                     "speeds_rad_s",
                     f"speeds joint {j} can hold for constant_velocity_s = {cv:g} s: {v:g} rad/s travels "
-                    f"{travel:.3f} rad, its range ({range_source}) leaves {usable:.3f} rad "
+                    f"{travel:.3f} rad, its range ({range_source}) minus margins and run shift leaves {usable:.3f} rad "
                     f"(max {usable / cv:.3f} rad/s)",
                     v,
                 )
@@ -267,6 +281,7 @@ def parse_protocol(data: Mapping, device: Device, source: str = "<memory>", text
         hold_s=hold,
         settle_s=settle,
         range_margin_rad=margin,
+        run_shift_rad=shift,
         kp=kp,
         kd=kd,
         velocity_filter_hz=fc,
@@ -337,6 +352,7 @@ class SessionPlan:
 class FrictionPlan:
     protocol: FrictionProtocol
     sessions: tuple[SessionPlan, ...]
+    seed: int = 0
 
     @property
     def n_segments(self) -> int:
@@ -353,17 +369,27 @@ def start_positions(protocol: FrictionProtocol) -> np.ndarray:
     return np.array([lo + protocol.range_margin_rad for lo, _ in protocol.joint_range_rad])
 
 
-def plan(protocol: FrictionProtocol) -> FrictionPlan:
+def run_shifts(protocol: FrictionProtocol, seed: int) -> np.ndarray:
+    """(runs, 4) start shifts [rad], uniform in [0, run_shift_rad) from ``seed``: repeated
+    runs start at slightly different angles, so they sample different parts of the joint and
+    of the encoder grid and their spread means something (zero shift: identical starts)."""
+    rng = np.random.default_rng(seed)
+    return rng.uniform(0.0, 1.0, size=(protocol.runs, N_JOINTS)) * protocol.run_shift_rad
+
+
+def plan(protocol: FrictionProtocol, seed: int = 0) -> FrictionPlan:
     """Sessions of constant-velocity segments (thesis fig 4-2), no I/O.
 
     Per moving joint: hold ``settle_s`` at the start, then for every speed v (slow to fast):
     +v for ``constant_velocity_s``, hold ``hold_s``, -v for ``constant_velocity_s``, hold
     ``hold_s``. Idle joints hold at their start. With ``together`` one session per run
-    moves all joints; otherwise one session per run and joint.
+    moves all joints; otherwise one session per run and joint. Run r starts at
+    :func:`start_positions` plus :func:`run_shifts` (seeded).
     """
     p = protocol
     ts = p.sample_time_s
-    q_start = start_positions(p)
+    q_base = start_positions(p)
+    shifts = run_shifts(p, seed)
     n_settle, n_cv, n_hold = p.ticks(p.settle_s), p.ticks(p.constant_velocity_s), p.ticks(p.hold_s)
     n_discard = p.ticks(p.discard_s)
     groups = [p.joints] if p.together else [(j,) for j in p.joints]
@@ -389,6 +415,7 @@ def plan(protocol: FrictionProtocol) -> FrictionPlan:
     sessions = []
     index = 0
     for run in range(1, p.runs + 1):
+        q_start = q_base + shifts[run - 1]
         for group in groups:
             times, positions, segments = [], [], []
             for j in range(1, N_JOINTS + 1):
@@ -414,7 +441,7 @@ def plan(protocol: FrictionProtocol) -> FrictionPlan:
                 )
             )
             index += 1
-    return FrictionPlan(protocol=p, sessions=tuple(sessions))
+    return FrictionPlan(protocol=p, sessions=tuple(sessions), seed=int(seed))
 
 
 # --------------------------------------------------------------------------------------------
@@ -454,6 +481,24 @@ class FrictionResult:
     joints: tuple[int, ...]
     criterion: dict[str, Any] = field(default_factory=dict)
 
+    def meta(self) -> dict[str, Any]:
+        """The TOML-friendly part of the result for the table's ``meta.toml``: ``criterion``
+        and ``fit`` (``fit.joint<j>.pos`` / ``.neg``), ``joints``, ``n_runs``, ``spread``,
+        ``max_spread_Nm`` per joint."""
+        fit = {f"joint{j}": {"pos": self.fits[j]["+"], "neg": self.fits[j]["-"]} for j in self.joints}
+        max_spread = {
+            f"joint{j}": float(np.nanmax(self.table.spread_Nm[(self.table.joint == j) & self.table.kept]))
+            for j in self.joints
+        }
+        return {
+            "joints": list(self.joints),
+            "n_runs": int(self.points.run.nunique()),
+            "spread": self.criterion.get("spread", ""),
+            "max_spread_Nm": max_spread,
+            "criterion": self.criterion,
+            "fit": fit,
+        }
+
     def dropped(self) -> dict[int, list[float]]:
         t = self.table
         return {
@@ -491,7 +536,9 @@ def window_means(session: SessionPlan, log: pd.DataFrame, protocol: FrictionProt
         tau = protocol.torque_per_amp * i
         sat = np.abs(i) >= protocol.current_limit_A * (1 - 1e-9)
         tc = _truth_column(log, j)
-        true_tau = float(np.mean(log[tc].to_numpy(dtype=float)[mask])) if tc else math.nan
+        # the log's truth is the torque friction exerts ON the joint (opposing the motion);
+        # the table holds the torque needed to overcome it, hence the minus sign
+        true_tau = -float(np.mean(log[tc].to_numpy(dtype=float)[mask])) if tc else math.nan
         out.append(
             {
                 "run": session.run,
@@ -615,10 +662,20 @@ def analyze(logs: Sequence[tuple[SessionPlan, pd.DataFrame]], protocol: Friction
         "rule": "drop (joint, v) when |v| < tau_level * Ts / J_joint, tau_level = max |tau| over the joint's tested velocities of the same sign",
         "meaning": "the friction torque alone would reverse the velocity within one sample (thesis ch 4-2-2)",
         "sample_time_s": ts,
-        "joint_inertia_kg_m2": {int(j): float(J[j - 1]) for j in joints},
-        "joint_inertia_source": "device file: actuation.joint_inertia + link1 Izz + link1 mass * com^2",
+        "joint_inertia_kg_m2": {f"joint{j}": float(J[j - 1]) for j in joints},
+        "joint_inertia_source": "device file: actuation.joint_inertia + link1 Izz + link1 mass com^2 + joint2_mass L1^2",
         "spread": "sample standard deviation across runs of the per-run window means (ddof=1)",
     }
+    for j in joints:
+        cj: dict[str, Any] = {"joint_inertia_kg_m2": float(J[j - 1])}
+        for key, sign in (("pos", 1.0), ("neg", -1.0)):
+            tj = table[(table.joint == j) & (np.sign(table.velocity_rad_s) == sign)]
+            cj[key] = {
+                "tau_level_Nm": float(tj.friction_level_Nm.iloc[0]),
+                "threshold_rad_s": float(tj.drop_threshold_rad_s.iloc[0]),
+                "dropped_rad_s": sorted(float(v) for v in tj.velocity_rad_s[~tj.kept]),
+            }
+        criterion[f"joint{j}"] = cj
     return FrictionResult(points=points, table=table, fits=fits, lookup=lookup, joints=joints, criterion=criterion)
 
 

@@ -1,0 +1,391 @@
+"""``munin identify-friction``, ``munin friction list|compare|activate``.
+
+Identification (thesis ch 4-2-2): with the second links and the end effector removed, a PD
+controller per joint tracks constant-velocity segments (fig 4-2); the mean control torque
+over each segment (after the first ``discard_s``) is the friction at that velocity. Every
+session is logged as a run (``<data-dir>/runs/<run-id>/``); the analysis gives a table under
+``<data-dir>/friction/<table-id>/`` and a report under ``<reports-dir>/friction/<table-id>/``.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Annotated, Any, Callable, Optional
+
+import typer
+
+from munin_cli.commands.common import (
+    REPO_ROOT,
+    DeviceFileOption,
+    DeviceOption,
+    DeviceSpec,
+    JsonOption,
+    ctx_obj,
+    print_json,
+    resolve_device,
+)
+from munin_cli.context import Context
+from munin_cli.errors import InputError, MuninError, SafetyStop
+
+PROFILES = ("ideal", "realistic", "cable-replaced")
+DEFAULT_PROTOCOL = Path("protocols") / "friction.toml"
+_LOG_COLUMNS = ("t_s",) + tuple(
+    f"{c}{j}{u}" for j in range(1, 5) for c, u in (("q", "_rad"), ("i", "_A"), ("tau_fric_true", "_Nm"))
+)
+HARDWARE_PROMPT = (
+    "Friction identification needs the mechanism opened up: remove the second link of every "
+    "leg and the end effector, so that each first link turns freely over its range. Done?"
+)
+
+
+def default_protocol_path() -> Path:
+    cand = DEFAULT_PROTOCOL
+    return cand if cand.exists() else REPO_ROOT / DEFAULT_PROTOCOL
+
+
+class Progress:
+    """One stderr line over runs, joints and velocities (redrawn on a terminal; on a
+    non-terminal one line per finished session)."""
+
+    def __init__(self, plan, stream=None, enabled: bool = True):
+        self.plan = plan
+        self.stream = stream or sys.stderr
+        self.enabled = enabled
+        self.tty = enabled and hasattr(self.stream, "isatty") and self.stream.isatty()
+        self.total = sum(s.n_samples for s in plan.sessions)
+        self.done_before = 0
+        self.session = None
+        self._last = ""
+        self.t0 = time.perf_counter()
+
+    def start(self, session) -> None:
+        self.session = session
+
+    def _label(self, k: int) -> str:
+        s = self.session
+        v = None
+        for seg in s.segments:
+            if seg.k_start <= k < seg.k_end:
+                v = seg.velocity_rad_s
+                break
+        joints = ",".join(str(j) for j in s.joints)
+        vtxt = f"v {v:+.3f} rad/s" if v is not None else "hold"
+        return f"run {s.run}/{self.plan.protocol.runs} joint{'s' if len(s.joints) > 1 else ''} {joints} {vtxt}"
+
+    def update(self, k: int, n: int) -> None:
+        if not self.tty:
+            return
+        frac = (self.done_before + k) / max(1, self.total)
+        width = 30
+        bar = "#" * int(frac * width)
+        line = f"\ridentify-friction [{bar:<{width}}] {frac * 100:5.1f}%  {self._label(k)}"
+        if line != self._last:
+            self.stream.write(line.ljust(100))
+            self.stream.flush()
+            self._last = line
+
+    def finish_session(self, run_dir) -> None:
+        s = self.session
+        self.done_before += s.n_samples
+        if self.enabled and not self.tty:
+            self.stream.write(
+                f"identify-friction: run {s.run}/{self.plan.protocol.runs} joints "
+                f"{','.join(map(str, s.joints))} done ({self.done_before}/{self.total} samples, "
+                f"{time.perf_counter() - self.t0:.1f} s): {run_dir}\n"
+            )
+            self.stream.flush()
+
+    def close(self) -> None:
+        if self.tty:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def _open_device(spec: DeviceSpec, profile: str, session, seed: int):
+    if spec.is_hardware:
+        try:
+            from munin_cli.device.udp import open_udp_device  # type: ignore[attr-defined]
+        except ImportError:
+            raise InputError(
+                f"--device udp://{spec.host}:{spec.port}: the UDP hardware client is not available in this build"
+            ) from None
+        return open_udp_device(spec.params, spec.host, spec.port)
+    from munin_cli.device.sim_device import open_sim_device
+
+    return open_sim_device(spec.params, profile, decoupled=True, q0=session.q0_rad, seed=seed)
+
+
+def identify_friction(
+    context: Context,
+    spec: DeviceSpec,
+    protocol_path: Path,
+    *,
+    profile: str = "realistic",
+    tag: str = "",
+    activate: bool = True,
+    seed: int = 0,
+    confirm: Callable[[str], bool] | None = None,
+    progress: bool = True,
+    command_line: list[str] | None = None,
+    write_report: bool = True,
+) -> dict[str, Any]:
+    """Run the friction protocol, analyse it, store (and activate) the table, write the
+    report. Returns ``table`` (its folder), ``table_id``, ``runs`` (run folders), ``report``,
+    ``active``, ``dropped`` (per joint), ``max_spread_Nm`` (per joint), ``wall_s``."""
+    from munin_cli import friction_store, logs
+    from munin_cli.control.joint_pd import JointPD
+    from munin_cli.protocols import friction as pf
+    from munin_cli.session import run_session, start_run
+
+    if profile not in PROFILES:
+        raise InputError(f"--profile: expected one of {', '.join(PROFILES)}, got {profile!r}")
+    if seed < 0:
+        raise InputError(f"--seed: expected an integer >= 0, got {seed}")
+    friction_store._check_tag(tag)
+    protocol = pf.load_protocol(protocol_path, spec.params)
+    fplan = pf.plan(protocol, seed=seed)
+    if spec.is_hardware:
+        if confirm is None or not confirm(HARDWARE_PROMPT):
+            raise typer.Abort()
+    wall0 = time.perf_counter()
+    prog = Progress(fplan, enabled=progress)
+    logs_in: list = []
+    run_dirs: list[str] = []
+    run_ids: list[str] = []
+    try:
+        for session in fplan.sessions:
+            prog.start(session)
+            device = _open_device(spec, profile, session, seed + session.index)
+            try:
+                controller = JointPD(
+                    session.reference,
+                    kp=protocol.kp,
+                    kd=protocol.kd,
+                    torque_per_amp=protocol.torque_per_amp,
+                    current_limit=protocol.current_limit_A,
+                    sample_time_s=protocol.sample_time_s,
+                    velocity_filter_hz=protocol.velocity_filter_hz,
+                    n_samples=session.n_samples,
+                    lead_in_s=protocol.settle_s,
+                )
+                run_tag = f"{tag}-{session.tag}" if tag else session.tag
+                writer = start_run(
+                    context.runs_dir,
+                    "friction",
+                    device,
+                    controller,
+                    tag=run_tag,
+                    command_line=command_line,
+                    protocol_file=protocol_path,
+                    seed=seed + session.index,
+                    settings={
+                        "profile": profile if not spec.is_hardware else "",
+                        "run": session.run,
+                        "joints": list(session.joints),
+                        "session_index": session.index,
+                        "q0_rad": list(session.q0_rad),
+                        "decoupled": True,
+                    },
+                    part_rows=5000,
+                )
+                res = run_session(
+                    device,
+                    controller,
+                    duration_s=session.n_samples * protocol.sample_time_s,
+                    writer=writer,
+                    progress=prog.update,
+                    progress_every=200,
+                )
+            finally:
+                device.close()
+            run_dirs.append(str(writer.run_dir))
+            run_ids.append(str(writer.meta["run_id"]))
+            prog.finish_session(writer.run_dir)
+            if res.exit_code == 130:
+                raise KeyboardInterrupt
+            if not res.ok:
+                raise SafetyStop(
+                    f"friction run {session.tag} stopped: {res.end_reason}: {res.detail} (log in {writer.run_dir})"
+                )
+            _, df = logs.read_run(writer.run_dir, columns=[c for c in _LOG_COLUMNS if c in writer.columns])
+            logs_in.append((session, df))
+    finally:
+        prog.close()
+
+    result = pf.analyze(logs_in, protocol)
+    params = spec.params
+    meta = {
+        "device": {"name": params.name, "file": str(params.source), "sha256": params.sha256},
+        "backend": "hardware" if spec.is_hardware else "sim",
+        "profile": "" if spec.is_hardware else profile,
+        "seed": seed,
+        "protocol": {
+            **protocol.to_dict(),
+            "source": str(protocol_path),
+        },
+        "source_runs": run_ids,
+        "source_run_dirs": run_dirs,
+        **result.meta(),
+    }
+    stored = friction_store.save_table(context.friction_dir, result.table, meta, points=result.points, tag=tag)
+    if activate:
+        stored = friction_store.activate(context.friction_dir, stored.path)
+    report = None
+    if write_report:
+        from munin_cli.report.friction import write_table_report
+
+        report = write_table_report(stored, context.reports_dir)
+    return {
+        "table": str(stored.path),
+        "table_id": stored.id,
+        "active": bool(activate),
+        "runs": run_dirs,
+        "report": str(report["markdown"]) if report else "",
+        "dropped_rad_s": {str(j): v for j, v in result.dropped().items()},
+        "max_spread_Nm": result.meta()["max_spread_Nm"],
+        "wall_s": time.perf_counter() - wall0,
+        "simulated_s": fplan.duration_s,
+    }
+
+
+def compare_tables(context: Context, ref_a: str, ref_b: str, *, k: float, floor_Nm: float, write_report: bool = True) -> dict[str, Any]:
+    from munin_cli import friction_store
+    from munin_cli.protocols import friction as pf
+
+    if not (math.isfinite(k) and k > 0):
+        raise InputError(f"--k: expected a number > 0, got {k}")
+    if not (math.isfinite(floor_Nm) and floor_Nm >= 0):
+        raise InputError(f"--floor: expected a torque >= 0 in N m, got {floor_Nm}")
+    a = friction_store.load(context.friction_dir, ref_a)
+    b = friction_store.load(context.friction_dir, ref_b)
+    cmp = pf.compare(a.rows, b.rows, k=k, floor_Nm=floor_Nm)
+    if not cmp["joints"]:
+        raise InputError(f"friction compare: tables {a.id} and {b.id} have no joint in common")
+    out = {"a": a.id, "b": b.id, "test": cmp["test"], "k": k, "floor_Nm": floor_Nm, "joints": cmp["joints"]}
+    if write_report:
+        from munin_cli.report.friction import write_compare_report
+
+        rep = write_compare_report(a, b, cmp, context.reports_dir)
+        out["report"] = str(rep["markdown"])
+    return out
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("identify-friction")
+    def identify_friction_cmd(
+        ctx: typer.Context,
+        device: DeviceOption = "sim",
+        device_file: DeviceFileOption = None,
+        profile: Annotated[str, typer.Option("--profile", help="Simulator truth profile: ideal, realistic or cable-replaced.")] = "realistic",
+        protocol: Annotated[
+            Optional[Path], typer.Option("--protocol", help="Protocol file (default protocols/friction.toml).")
+        ] = None,
+        tag: Annotated[str, typer.Option("--tag", help="Short tag for the table id and run ids.")] = "",
+        no_activate: Annotated[bool, typer.Option("--no-activate", help="Store the table without making it the active one.")] = False,
+        yes: Annotated[bool, typer.Option("--yes", help="Hardware: skip the confirmation that the second links are removed.")] = False,
+        seed: Annotated[int, typer.Option("--seed", help="Seed of the runs' start shifts (and of the simulator, plus the session index).")] = 0,
+        json_out: JsonOption = False,
+    ) -> None:
+        """Identify the actuated joints' friction (thesis ch 4-2-2) and store a friction table.
+
+        On the simulator the joints are simulated decoupled (second links removed); on
+        hardware (--device udp://HOST:PORT) the operator is asked to remove them first."""
+        context = ctx_obj(ctx)
+        spec = resolve_device(device, device_file, context)
+        path = protocol if protocol is not None else default_protocol_path()
+
+        def ask(text: str) -> bool:
+            return yes or typer.confirm(text, default=False, err=True)
+
+        out = identify_friction(
+            context,
+            spec,
+            path,
+            profile=profile,
+            tag=tag,
+            activate=not no_activate,
+            seed=seed,
+            confirm=ask,
+            progress=not json_out,
+            command_line=["munin", *sys.argv[1:]],
+        )
+        if json_out:
+            print_json(out)
+            return
+        typer.echo(f"friction table {out['table_id']}{' (active)' if out['active'] else ''}: {out['table']}")
+        for j, v in out["dropped_rad_s"].items():
+            spread = out["max_spread_Nm"].get(f"joint{j}", math.nan)
+            typer.echo(
+                f"  joint {j}: dropped {', '.join(f'{x:+g}' for x in v) or 'none'} rad/s; "
+                f"max spread {spread * 1e3:.3f} mN m"
+            )
+        typer.echo(f"report: {out['report']}")
+        typer.echo(f"{len(out['runs'])} runs, {out['simulated_s']:.1f} s of motion in {out['wall_s']:.1f} s")
+
+    fr = typer.Typer(help="Friction tables: list, compare, activate.", no_args_is_help=True)
+    app.add_typer(fr, name="friction")
+
+    @fr.command("list")
+    def list_cmd(ctx: typer.Context, json_out: JsonOption = False) -> None:
+        """List the friction tables under <data-dir>/friction (* = active)."""
+        from munin_cli import friction_store
+
+        context = ctx_obj(ctx)
+        rows = friction_store.list_tables(context.friction_dir)
+        if json_out:
+            print_json({"tables": rows})
+            return
+        if not rows:
+            typer.echo(f"no friction tables in {context.friction_dir}")
+            return
+        for r in rows:
+            typer.echo(
+                f"{'*' if r['active'] else ' '} {r['id']}  {r['created_utc']}  device {r['device']}"
+                f"{'  profile ' + r['profile'] if r['profile'] else ''}  joints {','.join(map(str, r['joints']))}"
+                f"  runs {r['n_runs']}"
+            )
+
+    @fr.command("compare")
+    def compare_cmd(
+        ctx: typer.Context,
+        a: Annotated[str, typer.Argument(help="Table A (id, unique id prefix or folder).")],
+        b: Annotated[str, typer.Argument(help="Table B (id, unique id prefix or folder).")],
+        k: Annotated[float, typer.Option("--k", help="Changed if |B - A| > k x combined spread (and > --floor).")] = 3.0,
+        floor: Annotated[float, typer.Option("--floor", help="Absolute floor of a change [N m].")] = 0.002,
+        json_out: JsonOption = False,
+    ) -> None:
+        """Per joint: did the friction change from A to B beyond the run-to-run spread?"""
+        context = ctx_obj(ctx)
+        out = compare_tables(context, a, b, k=k, floor_Nm=floor)
+        if json_out:
+            slim = dict(out)
+            slim["joints"] = [
+                {kk: c[kk] for kk in ("joint", "changed", "max_difference_Nm", "spread_Nm", "max_difference_at_rad_s", "n_flagged", "n_velocities")}
+                for c in out["joints"]
+            ]
+            print_json(slim)
+            return
+        typer.echo(f"A {out['a']}  vs  B {out['b']}")
+        typer.echo(f"test: {out['test']}")
+        for c in out["joints"]:
+            typer.echo(
+                f"  joint {c['joint']}: {'CHANGED' if c['changed'] else 'unchanged'}  max |B-A| "
+                f"{c['max_difference_Nm'] * 1e3:.3f} mN m at {c['max_difference_at_rad_s']:+g} rad/s, "
+                f"combined spread there {c['spread_Nm'] * 1e3:.3f} mN m ({c['n_flagged']}/{c['n_velocities']} velocities flagged)"
+            )
+        typer.echo(f"report: {out['report']}")
+
+    @fr.command("activate")
+    def activate_cmd(
+        ctx: typer.Context,
+        table: Annotated[str, typer.Argument(help="Table id, unique id prefix or folder.")],
+    ) -> None:
+        """Make a friction table the active one (the one controllers use by default)."""
+        from munin_cli import friction_store
+
+        context = ctx_obj(ctx)
+        st = friction_store.activate(context.friction_dir, table)
+        typer.echo(f"active friction table: {st.id}")

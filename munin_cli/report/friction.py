@@ -1,0 +1,248 @@
+"""Friction reports: the plot of thesis fig 4-3 per joint, the table, and table comparisons.
+
+:func:`write_table_report` writes, under ``<reports-dir>/friction/<table-id>/``:
+
+- ``friction.md``: what was identified, the spread definition, the near-zero criterion with
+  its numbers, the kept and dropped velocities, the fit with 95 % confidence intervals and the
+  table itself;
+- ``joint<j>.png``: measured per-run points (+), their mean with the run-to-run spread
+  (error bars, +-1 std), dropped points (x), the lookup line as the controller evaluates it,
+  the Coulomb + viscous + Stribeck fit, and the simulator's truth when logged;
+- ``table.csv``: the table rows.
+
+:func:`write_compare_report` writes ``compare.md`` and ``compare.png`` (both tables' lookups
+and spreads per joint, and their difference against the change threshold).
+
+Figures are drawn on matplotlib's Agg canvas (no display needed).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from munin_cli.friction_store import StoredTable
+from munin_cli.protocols.friction import FIT_PARAMS, fit_torque
+
+_DIRS = (("pos", "+", 1.0), ("neg", "-", -1.0))
+
+
+def _fit_of(meta: Mapping[str, Any], j: int, key: str) -> dict | None:
+    f = meta.get("fit", {}).get(f"joint{j}", {}).get(key)
+    return f if isinstance(f, dict) and f.get("ok") else None
+
+
+def joint_figure(st: StoredTable, j: int) -> Figure:
+    """Fig 4-3 style plot of one joint of a stored table."""
+    fig = Figure(figsize=(7.0, 4.6))
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    rows = st.rows[st.rows.joint == j].sort_values("velocity_rad_s")
+    kept = rows[rows.kept.astype(bool)]
+    dropped = rows[~rows.kept.astype(bool)]
+    if st.points is not None:
+        pj = st.points[st.points.joint == j]
+        ax.plot(pj.velocity_rad_s, pj.torque_Nm * 1e3, "+", color="tab:blue", ms=7, label="measured (per run)")
+    ax.errorbar(
+        kept.velocity_rad_s, kept.torque_Nm * 1e3, yerr=kept.spread_Nm.fillna(0) * 1e3, fmt="o", ms=3,
+        color="tab:blue", mfc="white", capsize=3, label="mean ± spread (1 std)",
+    )
+    if len(dropped):
+        ax.plot(dropped.velocity_rad_s, dropped.torque_Nm * 1e3, "x", color="0.5", ms=8, label="dropped (near zero)")
+    vmax = float(np.max(np.abs(rows.velocity_rad_s))) * 1.1
+    vv = np.linspace(-vmax, vmax, 801)
+    lut = st.table.evaluate(j - 1, vv)
+    ax.plot(vv, lut * 1e3, "-", color="tab:red", lw=1.5, label="lookup table (controller)")
+    for key, _, sign in _DIRS:
+        f = _fit_of(st.meta, j, key)
+        if f is None:
+            continue
+        side = vv[(vv * sign) > 0]
+        ax.plot(side, fit_torque(f, side) * 1e3, "--", color="tab:green", lw=1.2,
+                label="fit: Coulomb + viscous + Stribeck" if key == "pos" else None)
+    if "true_torque_Nm" in rows and np.isfinite(rows.true_torque_Nm).any():
+        ax.plot(rows.velocity_rad_s, rows.true_torque_Nm * 1e3, ".", color="k", ms=4, label="simulator truth (logged)")
+    ax.axhline(0, color="0.8", lw=0.8)
+    ax.axvline(0, color="0.8", lw=0.8)
+    ax.set_xlabel("joint velocity [rad/s]")
+    ax.set_ylabel("friction torque to overcome [mN m]")
+    ax.set_title(f"Joint {j} friction ({st.id})", fontsize=9)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    return fig
+
+
+def _fmt_ci(f: Mapping[str, Any], name: str, scale: float, digits: int) -> str:
+    lo, hi = f.get(name + "_ci95", [math.nan, math.nan])
+    return f"{f[name] * scale:.{digits}f} [{lo * scale:.{digits}f}, {hi * scale:.{digits}f}]"
+
+
+def table_markdown(st: StoredTable) -> str:
+    m = st.meta
+    crit = m.get("criterion", {})
+    lines = [
+        f"# Friction table {st.id}",
+        "",
+        f"- device: {m.get('device', {}).get('name', '?')} ({m.get('device', {}).get('file', '')}, sha256 {str(m.get('device', {}).get('sha256', ''))[:12]})",
+        f"- created: {m.get('created_utc', '')}; tag: {m.get('tag', '') or '-'}; backend: {m.get('backend', '?')}"
+        + (f"; profile: {m['profile']}" if m.get("profile") else ""),
+        f"- joints: {', '.join(str(j) for j in st.joints)}; runs: {m.get('n_runs', '?')}; active: {'yes' if st.active else 'no'}",
+        f"- protocol: {m.get('protocol', {}).get('source', '')} (sha256 {str(m.get('protocol', {}).get('sha256', ''))[:12]})",
+        f"- torque: mean control torque tau = gear_ratio x torque_constant x i (applied current) over each "
+        f"constant-velocity segment without its first {m.get('protocol', {}).get('discard_s', '?')} s (thesis ch 4-2-2)",
+        f"- spread: {m.get('spread', '')}",
+        "",
+        "## Near-zero velocities (thesis ch 4-2-2)",
+        "",
+        f"Rule: {crit.get('rule', '')}, i.e. {crit.get('meaning', '')}. Ts = {crit.get('sample_time_s', '?')} s; "
+        f"J_joint from the {crit.get('joint_inertia_source', '')}.",
+        "",
+        "| joint | J_joint [kg m²] | direction | tau_level [mN m] | threshold [rad/s] | dropped velocities [rad/s] |",
+        "|---|---|---|---|---|---|",
+    ]
+    for j in st.joints:
+        cj = crit.get(f"joint{j}", {})
+        for key, sym, _ in _DIRS:
+            d = cj.get(key, {})
+            dv = ", ".join(f"{v:+g}" for v in d.get("dropped_rad_s", [])) or "none"
+            lines.append(
+                f"| {j} | {cj.get('joint_inertia_kg_m2', math.nan):.4e} | {sym} | {d.get('tau_level_Nm', math.nan) * 1e3:.2f} | "
+                f"{d.get('threshold_rad_s', math.nan):.4f} | {dv} |"
+            )
+    lines += [
+        "",
+        "## Fit (cross-check): |tau| = Fc + (Fs - Fc) exp(-(|v|/vs)²) + b |v|, per joint and direction",
+        "",
+        "scipy.optimize.curve_fit on the kept per-run points; 95 % confidence intervals from the covariance "
+        "and Student's t.",
+        "",
+        "| joint | dir | Fc [mN m] | Fs [mN m] | vs [rad/s] | b [mN m s/rad] | rms residual [mN m] | n |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for j in st.joints:
+        for key, sym, _ in _DIRS:
+            f = m.get("fit", {}).get(f"joint{j}", {}).get(key, {})
+            if not f.get("ok"):
+                lines.append(f"| {j} | {sym} | fit failed: {f.get('message', '')} | | | | | {f.get('n_points', 0)} |")
+                continue
+            lines.append(
+                f"| {j} | {sym} | {_fmt_ci(f, FIT_PARAMS[0], 1e3, 2)} | {_fmt_ci(f, FIT_PARAMS[1], 1e3, 2)} | "
+                f"{_fmt_ci(f, FIT_PARAMS[2], 1, 3)} | {_fmt_ci(f, FIT_PARAMS[3], 1e3, 2)} | "
+                f"{f['rms_residual_Nm'] * 1e3:.3f} | {f['n_points']} |"
+            )
+    truth = "true_torque_Nm" in st.rows and np.isfinite(st.rows.true_torque_Nm).any()
+    lines += ["", "## Table", ""]
+    for j in st.joints:
+        lines.append(f"![joint {j}](joint{j}.png)")
+    lines += [
+        "",
+        "| joint | velocity [rad/s] | torque [mN m] | spread [mN m] | max-min [mN m] | runs | kept |"
+        + (" truth [mN m] | error [mN m] |" if truth else ""),
+        "|---|---|---|---|---|---|---|" + ("---|---|" if truth else ""),
+    ]
+    for _, r in st.rows.sort_values(["joint", "velocity_rad_s"]).iterrows():
+        row = (
+            f"| {int(r.joint)} | {r.velocity_rad_s:+.3f} | {r.torque_Nm * 1e3:.3f} | {r.spread_Nm * 1e3:.3f} | "
+            f"{r.range_Nm * 1e3:.3f} | {int(r.n_runs)} | {'yes' if r.kept else 'no'} |"
+        )
+        if truth:
+            row += f" {r.true_torque_Nm * 1e3:.3f} | {(r.torque_Nm - r.true_torque_Nm) * 1e3:+.3f} |"
+        lines.append(row)
+    src = m.get("source_runs", [])
+    lines += ["", f"Source runs ({len(src)}): " + ", ".join(f"`{s}`" for s in src), ""]
+    return "\n".join(lines)
+
+
+def write_table_report(st: StoredTable, reports_dir: str | Path) -> dict[str, Any]:
+    """Write the report of one table under ``<reports_dir>/friction/<table-id>/``."""
+    out = Path(reports_dir) / "friction" / st.id
+    out.mkdir(parents=True, exist_ok=True)
+    pngs = []
+    for j in st.joints:
+        fig = joint_figure(st, j)
+        p = out / f"joint{j}.png"
+        fig.savefig(p, dpi=110)
+        pngs.append(p)
+    csv = out / "table.csv"
+    st.rows.sort_values(["joint", "velocity_rad_s"]).to_csv(csv, index=False)
+    md = out / "friction.md"
+    md.write_text(table_markdown(st), encoding="utf-8")
+    return {"dir": out, "markdown": md, "figures": pngs, "csv": csv}
+
+
+def compare_figure(a: StoredTable, b: StoredTable, comparison: Mapping[str, Any]) -> Figure:
+    joints = [c["joint"] for c in comparison["joints"]]
+    n = max(1, len(joints))
+    fig = Figure(figsize=(11.0, 2.9 * n))
+    FigureCanvasAgg(fig)
+    for row, c in enumerate(comparison["joints"]):
+        j = c["joint"]
+        ax = fig.add_subplot(n, 2, 2 * row + 1)
+        for st, color, name in ((a, "tab:blue", "A"), (b, "tab:red", "B")):
+            r = st.rows[(st.rows.joint == j) & st.rows.kept.astype(bool)].sort_values("velocity_rad_s")
+            vmax = float(np.max(np.abs(r.velocity_rad_s)))
+            vv = np.linspace(-vmax, vmax, 401)
+            ax.plot(vv, st.table.evaluate(j - 1, vv) * 1e3, "-", color=color, lw=1.2, label=f"{name}: {st.id}")
+            ax.errorbar(r.velocity_rad_s, r.torque_Nm * 1e3, yerr=r.spread_Nm.fillna(0) * 1e3, fmt="o", ms=2.5, color=color, capsize=2)
+        ax.set_title(f"joint {j}: {'CHANGED' if c['changed'] else 'unchanged'}", fontsize=9)
+        ax.set_xlabel("velocity [rad/s]")
+        ax.set_ylabel("torque [mN m]")
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=6, loc="upper left")
+        ax2 = fig.add_subplot(n, 2, 2 * row + 2)
+        v = np.asarray(c["velocities_rad_s"])
+        d = np.asarray(c["difference_Nm"])
+        s = np.asarray(c["combined_spread_Nm"])
+        thr = np.maximum(comparison["k"] * s, comparison["floor_Nm"])
+        for side in (-1, 1):
+            m = np.sign(v) == side
+            ax2.plot(v[m], d[m] * 1e3, "o-", color="k", ms=3, lw=1, label="B - A" if side > 0 else None)
+            ax2.plot(v[m], thr[m] * 1e3, ":", color="tab:orange", label="threshold" if side > 0 else None)
+            ax2.plot(v[m], -thr[m] * 1e3, ":", color="tab:orange")
+        ax2.axhline(0, color="0.8", lw=0.8)
+        ax2.set_xlabel("velocity [rad/s]")
+        ax2.set_ylabel("difference [mN m]")
+        ax2.grid(True, alpha=0.3)
+        ax2.legend(fontsize=6, loc="upper left")
+    fig.tight_layout()
+    return fig
+
+
+def compare_markdown(a: StoredTable, b: StoredTable, comparison: Mapping[str, Any]) -> str:
+    lines = [
+        f"# Friction comparison",
+        "",
+        f"- A: {a.id} ({a.meta.get('created_utc', '')}, tag {a.meta.get('tag', '') or '-'})",
+        f"- B: {b.id} ({b.meta.get('created_utc', '')}, tag {b.meta.get('tag', '') or '-'})",
+        f"- test: {comparison['test']}",
+        f"- spread: per table, the standard deviation across its runs (ddof=1) at each velocity, "
+        f"interpolated; combined as sqrt(sA² + sB²)",
+        "",
+        "![overlay](compare.png)",
+        "",
+        "| joint | changed | max abs(B - A) [mN m] | at [rad/s] | combined spread there [mN m] | velocities flagged |",
+        "|---|---|---|---|---|---|",
+    ]
+    for c in comparison["joints"]:
+        lines.append(
+            f"| {c['joint']} | {'yes' if c['changed'] else 'no'} | {c['max_difference_Nm'] * 1e3:.3f} | "
+            f"{c['max_difference_at_rad_s']:+g} | {c['spread_Nm'] * 1e3:.3f} | {c['n_flagged']} of {c['n_velocities']} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def write_compare_report(a: StoredTable, b: StoredTable, comparison: Mapping[str, Any], reports_dir: str | Path) -> dict[str, Any]:
+    out = Path(reports_dir) / "friction" / f"compare-{a.id}--{b.id}"
+    out.mkdir(parents=True, exist_ok=True)
+    fig = compare_figure(a, b, comparison)
+    png = out / "compare.png"
+    fig.savefig(png, dpi=100)
+    md = out / "compare.md"
+    md.write_text(compare_markdown(a, b, comparison), encoding="utf-8")
+    return {"dir": out, "markdown": md, "figure": png}
