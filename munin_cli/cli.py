@@ -35,6 +35,7 @@ _COMMAND_MODULES = [
     "munin_cli.commands.model",
     "munin_cli.commands.observer",
     "munin_cli.commands.simulate", "munin_cli.commands.runs",
+    "munin_cli.commands.friction",
 ]
 
 
