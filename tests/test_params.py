@@ -61,7 +61,7 @@ BAD_FILES = [
         # second link of leg 1 shortened to 5 cm (its centre of mass moved onto the shorter link)
         "cannot-assemble",
         lambda t: edit(edit(t, "geometry", "leg1 =", "L2 = 0.1348", "L2 = 0.05"), "inertia", "leg1_link2 =", "com = 0.06740", "com = 0.025"),
-        "geometry",
+        "geometry.leg1",
         "leg 1",
     ),
 ]

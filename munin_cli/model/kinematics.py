@@ -32,7 +32,12 @@ TWO_PI = 2.0 * math.pi
 
 
 class AssemblyError(ValueError):
-    """The pose or the joint angles cannot belong to the assembled mechanism."""
+    """The pose or the joint angles cannot belong to the assembled mechanism. ``key`` names
+    the device-file key most likely at fault (e.g. ``geometry.leg2``), when known."""
+
+    def __init__(self, message: str, key: str = "geometry"):
+        super().__init__(message)
+        self.key = key
 
 
 def _wrap(a: float) -> float:
@@ -60,12 +65,13 @@ def leg_ik(leg, D: tuple[float, float], leg_index: int = 0) -> tuple[float, floa
     rho = math.sqrt(rho2)
     L1, L2 = leg.L1, leg.L2
     if rho <= 0.0:
-        raise AssemblyError(f"leg {leg_index + 1}: distal joint on the base joint")
+        raise AssemblyError(f"leg {leg_index + 1}: distal joint on the base joint", f"geometry.leg{leg_index + 1}")
     c = (L1 * L1 + rho2 - L2 * L2) / (2.0 * L1 * rho)
     if not -1.0 < c < 1.0:
         raise AssemblyError(
             f"leg {leg_index + 1}: distal joint {rho:.4f} m from its base, outside reach "
-            f"[{abs(L1 - L2):.4f}, {L1 + L2:.4f}] m"
+            f"[{abs(L1 - L2):.4f}, {L1 + L2:.4f}] m",
+            f"geometry.leg{leg_index + 1}",
         )
     q = _wrap(math.atan2(dy, dx) + leg.elbow_sign * math.acos(c))
     ex = bx + L1 * math.cos(q)
@@ -240,11 +246,11 @@ def check_pose_assembles(geom: Geometry, p) -> None:
         s = _cross(e2[0] - e1[0], e2[1] - e1[1], d[0] - e1[0], d[1] - e1[1])
         if s == 0.0 or (1 if s > 0 else -1) != geom.assembly_sign[k]:
             name = "A (legs 1, 2)" if k == 0 else "B (legs 3, 4)"
-            raise AssemblyError(f"five-bar {name} is in the other assembly mode than assembly_sign")
+            raise AssemblyError(f"five-bar {name} is in the other assembly mode than assembly_sign", "geometry.assembly_sign")
     for i, lk in enumerate(legs):
         # a leg whose two links are aligned is at a singularity of its inverse Jacobian row
         if abs(math.sin(lk.psi - lk.q)) < 1e-3:
-            raise AssemblyError(f"leg {i + 1}: links aligned (singular)")
+            raise AssemblyError(f"leg {i + 1}: links aligned (singular)", f"geometry.leg{i + 1}")
 
 
 # -------------------------------------------------------- literal 6-D screw version (checks)

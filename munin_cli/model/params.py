@@ -327,7 +327,7 @@ def _check_assembly(device: Device, r: _Reader) -> None:
             check_pose_assembles(device.geometry, p)
         except AssemblyError as exc:
             raise r.fail(
-                "geometry",
+                exc.key,
                 f"a layout that assembles over the workspace; at p = ({p[0]:.3f} rad, {p[1]:.3f} m, {p[2]:.3f} m) {exc}",
             ) from None
 
