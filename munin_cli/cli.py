@@ -34,8 +34,10 @@ app = typer.Typer(
 _COMMAND_MODULES = [
     "munin_cli.commands.model",
     "munin_cli.commands.observer",
+    "munin_cli.commands.admittance",
     "munin_cli.commands.simulate", "munin_cli.commands.runs",
     "munin_cli.commands.friction",
+    "munin_cli.commands.hardware",
 ]
 
 

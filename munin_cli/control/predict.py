@@ -276,3 +276,106 @@ def mass_test_table(design: ObserverDesign, masses, *, md_values=(0.2, 1.0, 6.0)
                     }
                 )
     return rows
+
+
+# ----------------------------------------------------------------------------- coupled (3 axes)
+@dataclass(frozen=True)
+class CoupledLoop:
+    """The three axes together, with the full mass matrices: ``s_{k+1} = A s_k + B F_k``
+    (F the external wrench (3,)), pose ``C s``. State: pose (3), twist (3), then per axis
+    the observer's p_hat, v, e_prev and the filter's two states."""
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    sample_time_s: float
+
+    def poles(self) -> np.ndarray:
+        return np.linalg.eigvals(self.A)
+
+
+def closed_loop_coupled(
+    design: ObserverDesign,
+    M,
+    *,
+    md,
+    kd=(0.0, 0.0, 0.0),
+    kp=(0.0, 0.0, 0.0),
+    K_spring=None,
+    M_hat=None,
+    filter_mode: str | None = None,
+    force_estimate: bool = True,
+    mass_compensation: bool = True,
+) -> CoupledLoop:
+    """Linear closed loop of all three axes about rest at a pose with mass matrix ``M``
+    (the true one; ``M_hat`` the model's, default ``M``) and an external stiffness
+    ``K_spring`` (3, 3). Coriolis terms vanish at rest; off-diagonal masses are kept."""
+    Ts = design.sample_time_s
+    M = np.asarray(M, dtype=float)
+    Mh = M if M_hat is None else np.asarray(M_hat, dtype=float)
+    Mhi = np.linalg.inv(Mh)
+    K = np.zeros((3, 3)) if K_spring is None else np.asarray(K_spring, dtype=float)
+    l1, l2 = np.array(design.L_pdot), np.array(design.L_pddot)
+    b0, b1, b2 = design.filter.b
+    _, a1, a2 = design.filter.a
+    mode = filter_mode or design.filter_mode
+    md, kd, kp = (np.asarray(v, dtype=float) for v in (md, kd, kp))
+    Minv = np.linalg.inv(M)
+    Ac = np.zeros((6, 6))
+    Ac[:3, 3:] = np.eye(3)
+    Ac[3:, :3] = -Minv @ K
+    Bc = np.zeros((6, 3))
+    Bc[3:, :] = Minv
+    big = np.zeros((9, 9))
+    big[:6, :6] = Ac
+    big[:6, 6:] = Bc
+    E = expm(big * Ts)
+    Ad, Bd = E[:6, :6], E[:6, 6:]
+    n = 6 + 15
+
+    def tick(s, F):
+        x, xd = s[0:3], s[3:6]
+        ob = s[6:].reshape(3, 5)
+        ph, v, ep, f1, f2 = ob[:, 0], ob[:, 1], ob[:, 2], ob[:, 3], ob[:, 4]
+        e = x - ph
+        pdh = v + l1 * e
+        d = l1 * (e - ep) / Ts
+        u_f = (l2 * e + d) if mode == "whole" else d
+        y = b0 * u_f + f1
+        n1 = b1 * u_f - a1 * y + f2
+        n2 = b2 * u_f - a2 * y
+        acc = y if mode == "whole" else l2 * e + y
+        w = Mh @ acc if force_estimate else np.zeros(3)
+        wd = w - kp * x - kd * pdh
+        pdd_d = wd / md
+        wc = (Mh @ pdd_d if mass_compensation else wd) - w
+        a_obs = Mhi @ wc + l2 * e
+        nxt = np.empty(n)
+        nxt[0:6] = Ad @ np.concatenate([x, xd]) + Bd @ (wc + F)
+        nob = np.column_stack([ph + Ts * pdh, v + Ts * a_obs, e, n1, n2])
+        nxt[6:] = nob.reshape(-1)
+        return nxt
+
+    A = np.column_stack([tick(col, np.zeros(3)) for col in np.eye(n)])
+    B = np.column_stack([tick(np.zeros(n), col) for col in np.eye(3)])
+    C = np.zeros((3, n))
+    C[:, :3] = np.eye(3)
+    return CoupledLoop(A=A, B=B, C=C, sample_time_s=Ts)
+
+
+def coupled_spring_mode(design: ObserverDesign, M, axis: int, *, md, k_spring: float, kd=(0.0, 0.0, 0.0), kp=(0.0, 0.0, 0.0),
+                        K_spring=None, **kw) -> Mode:
+    """The handle's mode on the spring in ``axis`` from the coupled loop: the coupled pole
+    nearest to the per-axis prediction (the coupling only shifts it)."""
+    M = np.asarray(M, dtype=float)
+    if K_spring is None:
+        K_spring = np.diag([0.0, k_spring, k_spring])
+    loop = closed_loop_coupled(design, M, md=md, kd=kd, kp=kp, K_spring=K_spring, **kw)
+    ref = dominant_mode(closed_loop(design, axis, m=float(M[axis, axis]), md=float(md[axis]), kd=float(kd[axis]),
+                                    kp=float(kp[axis]), k_spring=k_spring,
+                                    **{k: v for k, v in kw.items() if k in ("filter_mode", "force_estimate", "mass_compensation")}))
+    poles = loop.poles()
+    z = poles[np.argmin(np.abs(poles - ref.pole_z))]
+    if z.imag < 0:
+        z = z.conjugate()
+    return _mode(z, design.sample_time_s)

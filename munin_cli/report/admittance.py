@@ -1,0 +1,134 @@
+"""Short report of an admittance run: trajectory, estimated vs true wrench, phase plot, summary.
+
+Reads only the run folder (``run.toml`` and the Parquet samples), so it can be regenerated
+from any log.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+AXES = ("theta", "x", "y")
+P_COLS = ("p_theta_rad", "p_x_m", "p_y_m")
+P_HAT = ("p_hat_theta_rad", "p_hat_x_m", "p_hat_y_m")
+PDOT_HAT = ("pdot_hat_theta_rad_s", "pdot_hat_x_m_s", "pdot_hat_y_m_s")
+W_HAT = ("w_ext_hat_theta_Nm", "w_ext_hat_x_N", "w_ext_hat_y_N")
+W_TRUE = ("w_ext_true_theta_Nm", "w_ext_true_x_N", "w_ext_true_y_N")
+P_REF = ("p_ref_theta_rad", "p_ref_x_m", "p_ref_y_m")
+UNITS_P = ("rad", "m", "m")
+UNITS_W = ("N m", "N", "N")
+
+
+def _load(run_dir):
+    from munin_cli import logs
+
+    meta, df = logs.read_run(run_dir)
+    return df, meta
+
+
+def summarize(run_dir) -> dict:
+    """Numbers of a run: final pose, extremes, force-estimate error against the truth (sim)."""
+    df, meta = _load(run_dir)
+    out: dict = {"n_samples": int(len(df))}
+    lines = []
+    if len(df) == 0:
+        out["lines"] = ["no samples"]
+        return out
+    last = df.iloc[-1]
+    out["final_pose"] = [float(last[c]) for c in P_COLS]
+    out["max_abs_w_ext_hat"] = [float(np.nanmax(np.abs(df[c].to_numpy()))) for c in W_HAT]
+    lines.append(
+        "final pose ({:.4f} rad, {:.4f} m, {:.4f} m); max |W_ext_hat| ({:.4f} N m, {:.3f} N, {:.3f} N)".format(
+            *out["final_pose"], *out["max_abs_w_ext_hat"]
+        )
+    )
+    if all(c in df.columns for c in W_TRUE):
+        err = [df[h].to_numpy() - df[t].to_numpy() for h, t in zip(W_HAT, W_TRUE)]
+        out["rms_w_ext_error"] = [float(np.sqrt(np.nanmean(e * e))) for e in err]
+        lines.append("rms force-estimate error ({:.2e} N m, {:.3f} N, {:.3f} N)".format(*out["rms_w_ext_error"]))
+    if "saturation_gain" in df.columns:
+        out["saturated_fraction"] = float(np.mean(df["saturation_gain"].to_numpy() < 1.0))
+    out["lines"] = lines
+    out["end_reason"] = meta.get("end_reason", "")
+    return out
+
+
+def write_report(run_dir, reports_dir) -> Path:
+    """Figures and ``report.md`` under ``<reports_dir>/<run-id>/``; returns the folder."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    df, meta = _load(run_dir)
+    run_id = meta.get("run_id", Path(run_dir).name)
+    out = Path(reports_dir) / str(run_id)
+    out.mkdir(parents=True, exist_ok=True)
+    t = df["t_s"].to_numpy() if len(df) else np.zeros(0)
+    has_truth = all(c in df.columns for c in W_TRUE)
+
+    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+    for i, ax in enumerate(axes):
+        ax.plot(t, df[P_COLS[i]], label="measured")
+        ax.plot(t, df[P_HAT[i]], "--", lw=0.8, label="observer")
+        ax.plot(t, df[P_REF[i]], ":", label="reference")
+        if has_truth:
+            ax.plot(t, df[f"p_true_{AXES[i]}_{UNITS_P[i]}"], lw=0.6, alpha=0.6, label="true")
+        ax.set_ylabel(f"{AXES[i]} [{UNITS_P[i]}]")
+        ax.grid(True, lw=0.3)
+    axes[0].legend(fontsize=7)
+    axes[-1].set_xlabel("t [s]")
+    axes[0].set_title(f"trajectory, {run_id}")
+    fig.tight_layout()
+    fig.savefig(out / "trajectory.png", dpi=110)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+    for i, ax in enumerate(axes):
+        ax.plot(t, df[W_HAT[i]], label="estimate")
+        if has_truth:
+            ax.plot(t, df[W_TRUE[i]], "--", label="true")
+        ax.set_ylabel(f"W_ext {AXES[i]} [{UNITS_W[i]}]")
+        ax.grid(True, lw=0.3)
+    axes[0].legend(fontsize=7)
+    axes[-1].set_xlabel("t [s]")
+    axes[0].set_title("external wrench: estimate vs truth")
+    fig.tight_layout()
+    fig.savefig(out / "wrench.png", dpi=110)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(1, 3, figsize=(12, 4))
+    for i, ax in enumerate(axes):
+        ax.plot(df[P_COLS[i]], df[PDOT_HAT[i]], lw=0.7)
+        ax.set_xlabel(f"{AXES[i]} [{UNITS_P[i]}]")
+        ax.set_ylabel(f"d{AXES[i]}/dt (observer) [{UNITS_P[i]}/s]")
+        ax.grid(True, lw=0.3)
+    axes[1].set_title("phase plot")
+    fig.tight_layout()
+    fig.savefig(out / "phase.png", dpi=110)
+    plt.close(fig)
+
+    s = summarize(run_dir)
+    settings = meta.get("settings", {})
+    md_lines = [
+        f"# Admittance run {run_id}",
+        "",
+        f"- end reason: {meta.get('end_reason', '')}",
+        f"- scenario: {settings.get('scenario', '') or '(none)'} {settings.get('scenario_description', '')}",
+        f"- profile: {settings.get('profile', '')}; Md {settings.get('md')}, KDd {settings.get('kd')}, KPd {settings.get('kp')}",
+        f"- force estimate {settings.get('force_estimate')}, mass compensation {settings.get('mass_compensation')}, "
+        f"friction compensation {settings.get('friction_compensation')}, Coriolis {settings.get('coriolis')}",
+        f"- observer: {settings.get('observer_source', '')}; friction table: {meta.get('friction_table', '') or '(none)'}",
+        "",
+        *[f"- {line}" for line in s.get("lines", [])],
+        "",
+        "![trajectory](trajectory.png)",
+        "![wrench](wrench.png)",
+        "![phase](phase.png)",
+        "",
+    ]
+    (out / "report.md").write_text("\n".join(md_lines), encoding="utf-8")
+    return out
