@@ -243,7 +243,34 @@ class RunWriter:
         self.meta.setdefault("end_reason", RUNNING)
         self.meta["columns"] = list(self.columns)
         write_run_toml(self.run_dir, self.meta)
-        self._schema = None
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Write one row of this schema to memory once: pyarrow imports pandas and more on the
+        first Parquet write (~0.3 s), which must not happen inside the control loop."""
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        self._buf[0] = 0.0
+        self._k = 1
+        table = self._table()
+        self._k = 0
+        pq.write_table(table, pa.BufferOutputStream())
+
+    def _table(self):
+        import pyarrow as pa
+
+        buf = self._buf[: self._k]
+        arrays = []
+        for j, kind in enumerate(self.kinds):
+            col = buf[:, j]
+            if kind == "f8":
+                arrays.append(pa.array(col.copy()))
+            elif kind == "i8":
+                arrays.append(pa.array(col.astype(np.int64)))
+            else:
+                arrays.append(pa.array(col != 0.0))
+        return pa.Table.from_arrays(arrays, names=list(self.columns))
 
     def append(self, row) -> None:
         """Add one row (a tuple in column order)."""
@@ -260,20 +287,9 @@ class RunWriter:
         self._t_part = time.monotonic()
         if k == 0:
             return
-        import pyarrow as pa
         import pyarrow.parquet as pq
 
-        buf = self._buf[:k]
-        arrays = []
-        for j, kind in enumerate(self.kinds):
-            col = buf[:, j]
-            if kind == "f8":
-                arrays.append(pa.array(col.copy()))
-            elif kind == "i8":
-                arrays.append(pa.array(col.astype(np.int64)))
-            else:
-                arrays.append(pa.array(col != 0.0))
-        table = pa.Table.from_arrays(arrays, names=list(self.columns))
+        table = self._table()
         name = f"part-{self.n_parts:06d}.parquet"
         tmp = self.samples_dir / f".{name}.tmp"
         pq.write_table(table, tmp)

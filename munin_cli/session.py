@@ -2,9 +2,10 @@
 
 This is the only module that knows about time. One tick, at device time ``t``:
 
-1. ``sample = device.read()`` (the state at ``t``; the lockstep simulator does not advance);
-2. timed actions whose ``t_s <= t`` run (``fn(device)``: move a spring anchor, start a
-   scripted force; simulator only);
+1. timed actions whose ``t_s <= t`` run (``fn(device)``: move a spring anchor, start a
+   scripted force, press the simulated e-stop; simulator only), ``t = t0 + k Ts``;
+2. ``sample = device.read()`` (the state at ``t``, after the actions; the lockstep simulator
+   does not advance);
 3. the measured pose ``p = fk(q)`` of the measured angles (NaN in decoupled mode);
 4. the supervisor checks the device status, the measured angles and pose (finite, inside the
    workspace plus margin, speed); a failed check ends the run;
@@ -41,8 +42,9 @@ from typing import Any, Callable, Mapping, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
+from munin_cli.device.base import status_of
 from munin_cli.errors import InputError, MuninError
-from munin_cli.model.kinematics import AssemblyError, fk as _fk
+from munin_cli.model.kinematics import AssemblyError
 
 # ----------------------------------------------------------------------------- columns
 BASE_COLUMNS: tuple[tuple[str, str], ...] = (
@@ -83,6 +85,8 @@ SAFETY_REASONS = (
     "device_disabled",
 )
 _NAN3 = (math.nan, math.nan, math.nan)
+_RUNNING = status_of(True, False, False, False)
+_IDLE = status_of(False, False, False, False)
 
 
 def truth_columns(device) -> tuple[str, ...]:
@@ -96,6 +100,8 @@ def truth_columns(device) -> tuple[str, ...]:
 def log_columns(device, controller) -> list[tuple[str, str]]:
     """The ``(name, kind)`` columns a session with this device and controller logs."""
     cols = list(BASE_COLUMNS)
+    if not getattr(device, "counts_are_integers", True):
+        cols = [(n, "f8") if n.startswith("counts") else (n, k) for n, k in cols]
     cols += [(c, "f8") for c in truth_columns(device)]
     cols += [(c, "f8") for c in getattr(controller, "columns", ())]
     return cols
@@ -145,6 +151,53 @@ class Action:
     t_s: float
     fn: Callable[[Any], None]
     name: str = ""
+
+
+# ----------------------------------------------------------------------------- measured pose
+class MeasuredPose:
+    """Forward kinematics of the measured angles on the 1 kHz path: the same closed form as
+    :func:`munin_cli.model.kinematics.fk` (five-bars A and B closed by circle intersection,
+    pose = midpoint and angle of the bar) with the leg constants precomputed, on plain floats.
+    ``__call__(q) -> (theta, x, y)`` or raises :class:`AssemblyError`."""
+
+    def __init__(self, geometry, *, bar_tolerance_m: float = 2e-3):
+        legs = geometry.legs
+        self._legs = tuple((float(l.base[0]), float(l.base[1]), float(l.L1)) for l in legs)
+        self._l2 = tuple(float(l.L2) for l in legs)
+        self._sa, self._sb = (int(v) for v in geometry.assembly_sign)
+        self._bar = 2.0 * float(geometry.ee_half_length)
+        self._tol = float(bar_tolerance_m)
+
+    @staticmethod
+    def _meet(e1x, e1y, e2x, e2y, l1, l2, sign, name):
+        ux = e2x - e1x
+        uy = e2y - e1y
+        d2 = ux * ux + uy * uy
+        d = math.sqrt(d2)
+        if d <= 0.0:
+            raise AssemblyError(f"five-bar {name}: the two elbows coincide")
+        a = (l1 * l1 - l2 * l2 + d2) / (2.0 * d)
+        h2 = l1 * l1 - a * a
+        if not h2 > 0.0:
+            raise AssemblyError(f"five-bar {name}: elbows {d:.4f} m apart cannot close with second links {l1:.4f} m and {l2:.4f} m")
+        h = math.sqrt(h2)
+        ux /= d
+        uy /= d
+        return e1x + a * ux - sign * h * uy, e1y + a * uy + sign * h * ux
+
+    def __call__(self, q):
+        q1, q2, q3, q4 = q
+        cos, sin = math.cos, math.sin
+        (b1x, b1y, a1), (b2x, b2y, a2), (b3x, b3y, a3), (b4x, b4y, a4) = self._legs
+        l21, l22, l23, l24 = self._l2
+        ax, ay = self._meet(b1x + a1 * cos(q1), b1y + a1 * sin(q1), b2x + a2 * cos(q2), b2y + a2 * sin(q2), l21, l22, self._sa, "A (legs 1, 2)")
+        bx, by = self._meet(b3x + a3 * cos(q3), b3y + a3 * sin(q3), b4x + a4 * cos(q4), b4y + a4 * sin(q4), l23, l24, self._sb, "B (legs 3, 4)")
+        dx = bx - ax
+        dy = by - ay
+        bar = math.sqrt(dx * dx + dy * dy)
+        if abs(bar - self._bar) > self._tol:
+            raise AssemblyError(f"distal joints {bar:.4f} m apart, the handle is {self._bar:.4f} m")
+        return (math.atan2(dy, dx), 0.5 * (ax + bx), 0.5 * (ay + by))
 
 
 # ----------------------------------------------------------------------------- supervisor
@@ -221,13 +274,15 @@ class Supervisor:
 
     def check(self, status, q: Sequence[float], p: Sequence[float] | None, enabled_expected: bool = True):
         """``q`` the 4 measured angles, ``p`` the measured pose (None in decoupled mode)."""
-        if status.estop:
+        if status is _RUNNING if enabled_expected else status is _IDLE:
+            pass  # the usual case: one identity test instead of five flag tests
+        elif status.estop:
             return "estop", "e-stop pressed"
-        if status.fault:
+        elif status.fault:
             return "device_fault", "device fault latched"
-        if status.watchdog:
+        elif status.watchdog:
             return "watchdog", "device watchdog expired"
-        if enabled_expected and not status.enabled:
+        elif enabled_expected and not status.enabled:
             return "device_disabled", "motors disabled by the device"
         q0, q1, q2, q3 = q
         if not (math.isfinite(q0) and math.isfinite(q1) and math.isfinite(q2) and math.isfinite(q3)):
@@ -389,7 +444,7 @@ def run_session(
     read = device.read
     command = device.command
     check = supervisor.check
-    fk = _fk
+    fk = MeasuredPose(geom)
     isfinite = math.isfinite
 
     end_reason, detail, exit_code = "completed", "", EXIT_OK
@@ -407,16 +462,19 @@ def run_session(
                 except MuninError as exc:
                     end_reason, detail, exit_code = "device_fault", str(exc), EXIT_SAFETY
                     return SessionResult(end_reason, exit_code, 0, detail, t_s, time.perf_counter() - wall0, getattr(writer, "run_dir", None))
+            t_start = read().t_s if n_act else 0.0
             pacer.start()
             while k < n_total:
                 if flag.hit:
                     end_reason, detail, exit_code = "interrupted", "SIGINT", EXIT_INTERRUPTED
                     break
+                if ai < n_act:
+                    t_tick = t_start + k * ts + 1e-9
+                    while ai < n_act and acts[ai].t_s <= t_tick:
+                        acts[ai].fn(device)
+                        ai += 1
                 sample = read()
                 t_s = sample.t_s
-                while ai < n_act and acts[ai].t_s <= t_s + 1e-9:
-                    acts[ai].fn(device)
-                    ai += 1
                 counts = sample.counts.tolist()
                 q = sample.q_rad.tolist()
                 if decoupled:
@@ -424,7 +482,7 @@ def run_session(
                     stop = check(sample.status, q, None, enable)
                 else:
                     try:
-                        p = tuple(fk(geom, q).tolist())
+                        p = fk(q)
                         stop = check(sample.status, q, p, enable)
                     except AssemblyError as exc:
                         p = _NAN3

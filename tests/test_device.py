@@ -14,6 +14,7 @@ from munin_cli.device.base import DeviceClosed, DeviceFault, Status
 from munin_cli.device.sim_device import TRUTH_COLUMNS, SimDevice, open_sim_device
 from munin_cli.errors import InputError, MuninError
 from munin_cli.model.kinematics import ik
+from munin_cli.sim.environment import Environment, Spring
 
 
 class Diverged(MuninError):
@@ -222,7 +223,6 @@ def test_truth_in_decoupled_mode_has_no_pose(dev):
 
 # ----------------------------------------------------------------------------- real simulator
 def test_real_simulator_adapter(munin_device):
-    pytest.importorskip("munin_cli.sim.plant", reason="simulator physics not available")
     p0 = np.array([0.1, 0.01, -0.02])
     dev = open_sim_device(munin_device, "ideal", p0=p0, seed=3)
     s = dev.read()
@@ -244,6 +244,25 @@ def test_real_simulator_adapter(munin_device):
     dev.close()
     with pytest.raises(DeviceClosed):
         dev.read()
+
+
+def test_fast_truth_equals_public_properties(munin_device):
+    env = Environment(springs=[Spring(80.0, (0.01, -0.01))])
+    for kw in (dict(p0=(0.1, 0.01, -0.02), environment=env), dict(p0=(0.0, 0.0, 0.0)), dict(decoupled=True, q0=ik(munin_device.geometry, (0, 0, 0)))):
+        dev = open_sim_device(munin_device, "realistic", **kw)
+        assert dev._fast_truth
+        dev.enable()
+        for k in range(40):
+            dev.command([0.3, -0.2, 0.1, 0.2])
+            s = dev.read()
+            fast = s.truth.values
+            slow = dev._truth_values_public(dev.plant)
+            assert len(fast) == len(slow) == len(TRUTH_COLUMNS)
+            np.testing.assert_array_equal(np.array(fast), np.array(slow))
+        if not dev.decoupled:
+            assert np.any(np.array(fast[9:13]) != 0.0)  # friction acted
+        if "environment" in kw:
+            assert abs(fast[8]) > 0.5  # the spring's force (y) is in the truth
 
 
 def test_unknown_profile_is_input_error(munin_device):

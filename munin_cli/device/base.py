@@ -3,7 +3,8 @@
 Units and signs (every backend follows them):
 
 - time ``t_s`` [s]: the device's own clock (simulation time for the simulator);
-- encoder ``counts`` (4,) int64, one per actuated joint, increasing with the joint angle
+- encoder ``counts`` (4,) int64, one per actuated joint (exact float64 values on a simulator
+  profile without encoder quantization, see ``counts_are_integers``), increasing with the joint angle
   (counter-clockwise); angle [rad] = ``counts / counts_per_rad`` (+ a per-joint offset found
   by homing on hardware; the simulator's encoders are absolute, offset 0);
 - motor currents [A] (4,), one per actuated joint. A positive current gives a positive
@@ -82,9 +83,10 @@ def status_of(enabled: bool, estop: bool, fault: bool, watchdog: bool) -> Status
     return _STATUS[(bool(enabled), bool(estop), bool(fault), bool(watchdog))]
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Sample:
-    """One reading of the device.
+    """One reading of the device (treat it as read-only; not frozen only because a frozen
+    dataclass costs five times as much to build, and one is built every tick).
 
     - ``t_s`` [s] device time;
     - ``counts`` (4,) int64 encoder counts;
@@ -105,9 +107,9 @@ class Sample:
     truth: Any = None
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class CommandResult:
-    """What the device did with a ``command()``: ``applied_A`` (4,) the currents it applies
+    """(Read-only, like :class:`Sample`.) What the device did with a ``command()``: ``applied_A`` (4,) the currents it applies
     [A] after clipping (zero when not enabled); ``clipped`` True if any requested current was
     beyond the limit; ``enabled`` False if the currents were forced to zero because the motors
     are not enabled (or the command was refused as non-finite)."""
@@ -129,6 +131,9 @@ class HapticDevice(abc.ABC):
     decoupled: bool = False
     #: True if samples carry simulator ground truth.
     has_truth: bool = False
+    #: False when ``counts`` are exact float64 values instead of whole int64 counts (a
+    #: simulator profile without encoder quantization, e.g. ``ideal``).
+    counts_are_integers: bool = True
 
     def __init__(self, params: DeviceParams):
         self.params = params

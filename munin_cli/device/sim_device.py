@@ -66,6 +66,7 @@ TRUTH_COLUMNS: tuple[str, ...] = (
 )
 
 _NAN3 = (math.nan, math.nan, math.nan)
+_ZERO3 = (0.0, 0.0, 0.0)
 _ZERO4 = np.zeros(4)
 _NO_SWITCHES = (False, False, False, False)
 
@@ -114,6 +115,14 @@ def _vec3(plant, name: str) -> tuple:
     return tuple(np.asarray(v, dtype=float).tolist())
 
 
+def _is_simulated_munin(plant) -> bool:
+    try:
+        from munin_cli.sim.plant import SimulatedMunin
+    except ImportError:  # pragma: no cover
+        return False
+    return type(plant) is SimulatedMunin and all(hasattr(plant, a) for a in ("_fric", "_q", "_qd", "environment"))
+
+
 class SimDevice(HapticDevice):
     """A plant behind the device interface, lockstep (see the module docstring)."""
 
@@ -154,6 +163,9 @@ class SimDevice(HapticDevice):
         else:
             self._switches = None
         self.diverged: BaseException | None = None
+        self._fast_truth = _is_simulated_munin(plant)
+        prof = getattr(plant, "profile", None)
+        self.counts_are_integers = bool(getattr(prof, "encoder_quantization", True))
 
     # ----------------------------------------------------------------- status
     @property
@@ -202,6 +214,17 @@ class SimDevice(HapticDevice):
         return Sample(t_s, counts, q_rad, switches, self._status(), self._applied, truth)
 
     def _truth_values(self, plant) -> tuple:
+        if self._fast_truth:
+            # SimulatedMunin keeps its state in plain lists; reading them directly avoids six
+            # array round trips per tick (tests/test_device.py checks it equals the properties)
+            if self.decoupled:
+                return (*_NAN3, *_NAN3, *_NAN3, *plant._fric, *plant._q, *plant._qd)
+            w = _ZERO3 if plant.environment is None else plant.w_ext_true.tolist()
+            return (*plant._p, *plant._v, *w, *plant._fric, *plant._q, *plant._qd)
+        return self._truth_values_public(plant)
+
+    def _truth_values_public(self, plant) -> tuple:
+        """Ground truth through the plant's public properties only."""
         if self.decoupled:
             p = pd = w = _NAN3
         else:
@@ -223,14 +246,14 @@ class SimDevice(HapticDevice):
         c0, c1, c2, c3 = currents_A
         c0, c1, c2, c3 = float(c0), float(c1), float(c2), float(c3)
         lim = self._current_limit_A
-        clipped = False
+        clipped = c0 > lim or c0 < -lim or c1 > lim or c1 < -lim or c2 > lim or c2 < -lim or c3 > lim or c3 < -lim
         if not (math.isfinite(c0) and math.isfinite(c1) and math.isfinite(c2) and math.isfinite(c3)):
             # a drive refuses a non-finite set point: zero, disable, latch the fault
             self._fault = True
             self._zero()
+            clipped = False
         elif self._enabled:
-            if c0 > lim or c0 < -lim or c1 > lim or c1 < -lim or c2 > lim or c2 < -lim or c3 > lim or c3 < -lim:
-                clipped = True
+            if clipped:
                 c0 = lim if c0 > lim else (-lim if c0 < -lim else c0)
                 c1 = lim if c1 > lim else (-lim if c1 < -lim else c1)
                 c2 = lim if c2 > lim else (-lim if c2 < -lim else c2)
@@ -238,19 +261,19 @@ class SimDevice(HapticDevice):
             self._applied_list = [c0, c1, c2, c3]
             self._applied = np.array(self._applied_list)
         else:
-            clipped = c0 > lim or c0 < -lim or c1 > lim or c1 < -lim or c2 > lim or c2 < -lim or c3 > lim or c3 < -lim
             self._applied = _ZERO4
             self._applied_list = [0.0, 0.0, 0.0, 0.0]
-        applied = self._applied
         if self.diverged is None:
+            k = self._torque_per_amp
+            a0, a1, a2, a3 = self._applied_list
             try:
-                self.plant.step(applied * self._torque_per_amp)
+                self.plant.step((a0 * k, a1 * k, a2 * k, a3 * k))
             except MuninError as exc:  # SimulationDiverged and any other typed plant failure
                 self.diverged = exc
                 self._fault = True
                 self._zero()
                 raise
-        return CommandResult(applied, clipped, self._enabled)
+        return CommandResult(self._applied, clipped, self._enabled)
 
     def enable(self) -> None:
         if self._closed:

@@ -1,0 +1,144 @@
+"""Closed-loop simulated session: speed and memory.
+
+A 30 s run at the device file's control period (1 kHz) of the simulated Munin (``realistic``
+profile: friction, encoder quantization, body mismatch) with a cheap joint-space PD that holds
+the start pose, logged to a temporary run folder like every run. Prints the wall time, the
+real-time factor (goal >= 20x), the physics substep, the per-tick cost (median / p99), the
+simulator's own step cost (median / p99) and what is left for the adapter + loop + log, and
+the peak memory (``ru_maxrss``; goal < 300 MB).
+
+    python benchmarks/bench_sim_loop.py [--duration 30] [--profile realistic] [--substep S] [--cprofile]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import resource
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from munin_cli.device.sim_device import open_sim_device  # noqa: E402
+from munin_cli.model.params import load_device  # noqa: E402
+from munin_cli.session import run_session, start_run  # noqa: E402
+
+
+class JointHoldPD:
+    """Joint-space PD to fixed angles: i = (Kp (q_ref - q) - Kd qdot_fd) / (k_t G), with qdot
+    by finite difference of the measured angles. Records the wall time of every tick."""
+
+    columns = ("qdot_fd1_rad_s", "qdot_fd2_rad_s", "qdot_fd3_rad_s", "qdot_fd4_rad_s")
+
+    def __init__(self, q_ref, sample_time_s, torque_per_amp, n_ticks, kp=3.0, kd=0.03):
+        self.q_ref = [float(v) for v in q_ref]
+        self.inv_ts = 1.0 / sample_time_s
+        self.inv_k = 1.0 / torque_per_amp
+        self.kp, self.kd = kp, kd
+        self.prev = None
+        self._log = (0.0, 0.0, 0.0, 0.0)
+        self.t_tick = np.zeros(n_ticks + 2)
+        self.n = 0
+        self._out = np.zeros(4)
+
+    def step(self, sample):
+        self.t_tick[self.n] = time.perf_counter()
+        self.n += 1
+        q = sample.q_rad.tolist()
+        prev = self.prev if self.prev is not None else q
+        r, kp, kd, w, ik = self.q_ref, self.kp, self.kd, self.inv_ts, self.inv_k
+        d0, d1, d2, d3 = (q[0] - prev[0]) * w, (q[1] - prev[1]) * w, (q[2] - prev[2]) * w, (q[3] - prev[3]) * w
+        self.prev = q
+        self._log = (d0, d1, d2, d3)
+        out = self._out = np.array(
+            [
+                (kp * (r[0] - q[0]) - kd * d0) * ik,
+                (kp * (r[1] - q[1]) - kd * d1) * ik,
+                (kp * (r[2] - q[2]) - kd * d2) * ik,
+                (kp * (r[3] - q[3]) - kd * d3) * ik,
+            ]
+        )
+        return out
+
+    def log_values(self):
+        return self._log
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=30.0)
+    ap.add_argument("--profile", default="realistic")
+    ap.add_argument("--substep", type=float, default=None, help="physics substep [s] (default: the simulator's)")
+    ap.add_argument("--cprofile", action="store_true", help="print the 25 most expensive functions")
+    args = ap.parse_args()
+
+    params = load_device(REPO / "data" / "devices" / "munin.toml")
+    p0 = (0.05, 0.01, -0.01)
+    dev = open_sim_device(params, args.profile, p0=p0, substep_s=args.substep, seed=1)
+    q_ref = dev.read().q_rad
+    n_ticks = int(round(args.duration / dev.sample_time_s))
+    ctl = JointHoldPD(q_ref, dev.sample_time_s, dev.torque_per_amp, n_ticks)
+
+    # time the simulator's own step by wrapping it (adds two perf_counter calls per tick)
+    plant = dev.plant
+    raw_step = plant.step
+    t_step = np.zeros(n_ticks + 2)
+    cnt = [0]
+    perf = time.perf_counter
+
+    def timed_step(tau):
+        t0 = perf()
+        raw_step(tau)
+        t_step[cnt[0]] = perf() - t0
+        cnt[0] += 1
+
+    plant.step = timed_step
+
+    with tempfile.TemporaryDirectory() as td:
+        writer = start_run(td, "bench", dev, ctl, seed=1, command_line=sys.argv)
+        prof = None
+        if args.cprofile:
+            import cProfile
+
+            prof = cProfile.Profile()
+            prof.enable()
+        wall0 = time.perf_counter()
+        res = run_session(dev, ctl, duration_s=args.duration, writer=writer)
+        wall = time.perf_counter() - wall0
+        if prof is not None:
+            prof.disable()
+        from munin_cli.logs import read_run
+
+        meta, df = read_run(writer.run_dir)
+        disk = sum(f.stat().st_size for f in (writer.run_dir / "samples").iterdir())
+    dev.close()
+
+    n = res.n_ticks
+    tick = np.diff(ctl.t_tick[: ctl.n])  # start-to-start wall time of each tick
+    step = t_step[: cnt[0]]
+    rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    sim_s = n * dev.sample_time_s
+    rtf = sim_s / wall
+    q_err = np.max(np.abs(df[[f"q{i}_rad" for i in range(1, 5)]].to_numpy() - np.asarray(q_ref)))
+    print(f"run: {args.profile} profile, {n} ticks ({sim_s:.1f} s simulated), end reason {res.end_reason}, {len(df)} rows logged ({disk / 1e6:.1f} MB)")
+    print(f"control period: {dev.sample_time_s * 1e3:.3f} ms; physics substep: {plant.substep_s * 1e3:.4f} ms ({plant.n_substeps} per period)")
+    print(f"wall time: {wall:.2f} s; real-time factor: {rtf:.1f}x (goal >= 20x) -> {'met' if rtf >= 20 else 'MISSED'}")
+    print(f"per tick (start to start): median {np.median(tick) * 1e6:.1f} us, p99 {np.percentile(tick, 99) * 1e6:.1f} us, max {tick.max() * 1e3:.2f} ms")
+    print(f"simulator step: median {np.median(step) * 1e6:.1f} us, p99 {np.percentile(step, 99) * 1e6:.1f} us ({step.sum() / wall * 100:.0f} % of the wall time)")
+    print(f"adapter + supervisor + controller + log: median {(np.median(tick) - np.median(step)) * 1e6:.1f} us per tick")
+    print(f"peak memory (ru_maxrss): {rss_mb:.0f} MB (goal < 300 MB) -> {'met' if rss_mb < 300 else 'MISSED'}")
+    print(f"hold error: max |q - q_ref| = {q_err * 1e3:.3f} mrad")
+    if prof is not None:
+        import pstats
+
+        pstats.Stats(prof).sort_stats("tottime").print_stats(25)
+
+
+if __name__ == "__main__":
+    main()
