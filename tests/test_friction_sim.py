@@ -1,0 +1,197 @@
+"""Friction identification on the simulator (decoupled joints), end to end.
+
+One shortened protocol (9 speeds, 0.5 s segments, 3 runs), identified three times: realistic
+(seed 0), realistic again (seed 1, other run start shifts) and cable-replaced (seed 2).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import sys
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from munin_cli import friction_store
+from munin_cli.commands.common import resolve_device
+from munin_cli.commands.friction import identify_friction
+from munin_cli.context import Context
+from munin_cli.protocols import friction as pf
+from munin_cli.sim.profiles import load_profile
+
+from test_friction_protocol import SHORT
+
+
+@pytest.fixture(scope="module")
+def ident(tmp_path_factory):
+    root = tmp_path_factory.mktemp("friction")
+    proto_path = root / "friction-short.toml"
+    proto_path.write_text(SHORT, encoding="utf-8")
+    ctx = Context(data_dir=root / "data", reports_dir=root / "reports")
+    spec = resolve_device("sim")
+    out = {}
+    for name, profile, seed in (("real", "realistic", 0), ("real2", "realistic", 1), ("cable", "cable-replaced", 2)):
+        out[name] = identify_friction(ctx, spec, proto_path, profile=profile, tag=name, seed=seed, progress=False)
+    out["ctx"] = ctx
+    out["proto_path"] = proto_path
+    out["protocol"] = pf.load_protocol(proto_path, spec.params)
+    out["params"] = spec.params
+    return out
+
+
+def _rows(ident, name):
+    return friction_store.load(ident["ctx"].friction_dir, ident[name]["table"]).rows
+
+
+def test_realistic_table_matches_the_logged_truth(ident):
+    rows = _rows(ident, "real")
+    kept = rows[rows.kept]
+    assert set(kept.joint) == {1, 2, 3, 4}
+    tol = np.maximum(0.05 * kept.true_torque_Nm.abs(), 0.002)
+    err = (kept.torque_Nm - kept.true_torque_Nm).abs()
+    bad = kept[err > tol]
+    assert bad.empty, bad[["joint", "velocity_rad_s", "torque_Nm", "true_torque_Nm"]]
+    # the same tolerance against the profile's friction law at the commanded velocity (the
+    # truth at v, not only the truth the joint happened to see)
+    prof = load_profile(ident["params"], "realistic")
+    law = np.array([-prof.friction_torque(int(j) - 1, float(v)) for j, v in zip(kept.joint, kept.velocity_rad_s)])
+    assert np.all(np.abs(kept.torque_Nm.to_numpy() - law) <= np.maximum(0.05 * np.abs(law), 0.002))
+    # in fact far inside it: the largest error is a small fraction of a milli-newton-metre
+    assert float(err.max()) < 0.5e-3
+
+
+def test_dropped_velocities_are_the_ones_the_criterion_names(ident):
+    """Independent evaluation of |v| < tau_level Ts / J with the profile's friction law and
+    the device file's decoupled inertia."""
+    proto = ident["protocol"]
+    params = ident["params"]
+    J = (
+        params.actuation.joint_inertia
+        + np.array([b.Izz + b.mass * b.com**2 for b in params.inertia.link1])
+        + params.inertia.joint2_mass * np.array([leg.L1 for leg in params.geometry.legs]) ** 2
+    )
+    for name, profile in (("real", "realistic"), ("cable", "cable-replaced")):
+        prof = load_profile(params, profile)
+        rows = _rows(ident, name)
+        for j in range(1, 5):
+            for sign in (1.0, -1.0):
+                level = max(abs(prof.friction_torque(j - 1, sign * v)) for v in proto.speeds_rad_s)
+                thr = level * params.sample_time / J[j - 1]
+                expect = sorted(sign * v for v in proto.speeds_rad_s if v < thr)
+                r = rows[(rows.joint == j) & (np.sign(rows.velocity_rad_s) == sign)]
+                got = sorted(r.velocity_rad_s[~r.kept].tolist())
+                assert got == expect, (name, j, sign, thr)
+    # with this protocol the criterion drops exactly +-0.015 and +-0.03 rad/s on every joint
+    rows = _rows(ident, "real")
+    assert sorted(set(rows.velocity_rad_s[~rows.kept].abs())) == [0.015, 0.03]
+
+
+def test_cable_replaced_flags_exactly_joint_2(ident, run_cli):
+    ctx = ident["ctx"]
+    res = run_cli(
+        "--data-dir", ctx.data_dir, "--reports-dir", ctx.reports_dir,
+        "friction", "compare", ident["real"]["table_id"], ident["cable"]["table_id"], "--json",
+    )
+    assert res.exit_code == 0, res.stderr
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    verdict = {c["joint"]: c["changed"] for c in out["joints"]}
+    assert verdict == {1: False, 2: True, 3: False, 4: False}
+    for c in out["joints"]:
+        assert set(c) >= {"joint", "changed", "max_difference_Nm", "spread_Nm"}
+    j2 = out["joints"][1]
+    # Coulomb +50% on 12.5-13.2 mN m: several mN m, far above spread and floor
+    assert j2["max_difference_Nm"] > 0.005
+    assert j2["max_difference_Nm"] > 10 * 3 * j2["spread_Nm"]
+    for c in out["joints"]:
+        if c["joint"] != 2:
+            assert c["max_difference_Nm"] < 0.5e-3
+
+
+def test_repeat_identifications_agree_within_the_spread(ident, run_cli):
+    a, b = _rows(ident, "real"), _rows(ident, "real2")
+    m = a.merge(b, on=["joint", "velocity_rad_s"], suffixes=("_a", "_b"))
+    m = m[m.kept_a & m.kept_b]
+    d = (m.torque_Nm_a - m.torque_Nm_b).abs()
+    s = np.sqrt(m.spread_Nm_a**2 + m.spread_Nm_b**2)
+    assert (s > 0).all()  # the seeded start shifts give the runs a real spread
+    # the difference of two 3-run means has std ~ s / sqrt(3): most points lie well inside s
+    assert float(np.median(d / s)) < 1.0
+    assert float((d <= 3 * s).mean()) >= 0.9
+    assert float(d.max()) < 0.002
+    ctx = ident["ctx"]
+    res = run_cli(
+        "--data-dir", ctx.data_dir, "--reports-dir", ctx.reports_dir,
+        "friction", "compare", ident["real"]["table_id"], ident["real2"]["table_id"], "--json",
+    )
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    assert not any(c["changed"] for c in out["joints"])
+    # and within one identification, every run's mean lies within its table's max-min range
+    pts = friction_store.load(ctx.friction_dir, ident["real"]["table"]).points
+    g = pts.groupby(["joint", "velocity_rad_s"]).torque_Nm
+    assert np.allclose((g.max() - g.min()).to_numpy(), a.set_index(["joint", "velocity_rad_s"]).range_Nm.loc[g.max().index].to_numpy())
+
+
+def test_runs_tables_active_marker_and_reports(ident, run_cli):
+    ctx = ident["ctx"]
+    for name in ("real", "real2", "cable"):
+        o = ident[name]
+        assert len(o["runs"]) == 3
+        for rd in o["runs"]:
+            meta = tomllib.loads((Path(rd) / "run.toml").read_text())
+            assert meta["protocol"] == "friction" and meta["end_reason"] == "completed"
+            assert meta["sim"]["decoupled"] is True
+            df = pd.read_parquet(Path(rd) / "samples")
+            assert {"t_s", "q1_rad", "i1_A", "tau_fric_true1_Nm", "q_ref1_rad", "qdot_hat4_rad_s"} <= set(df.columns)
+        tdir = Path(o["table"])
+        assert (tdir / "table.parquet").is_file() and (tdir / "meta.toml").is_file()
+        meta = tomllib.loads((tdir / "meta.toml").read_text())
+        assert meta["source_runs"] == [Path(r).name for r in o["runs"]]
+        assert meta["device"]["name"] == "munin" and meta["profile"] in ("realistic", "cable-replaced")
+        assert "ci95" in json.dumps(meta["fit"]) and meta["criterion"]["rule"].startswith("drop")
+        rep = Path(o["report"])
+        assert rep.is_file()
+        assert all((rep.parent / f"joint{j}.png").stat().st_size > 10_000 for j in range(1, 5))
+        assert (rep.parent / "table.csv").is_file()
+    # the last identification is the active one; activate switches back
+    assert friction_store.active_id(ctx.friction_dir) == ident["cable"]["table_id"]
+    st = friction_store.activate(ctx.friction_dir, ident["real"]["table_id"])
+    assert friction_store.load_active(ctx.friction_dir).id == st.id == ident["real"]["table_id"]
+    res = run_cli("--data-dir", ctx.data_dir, "friction", "list", "--json")
+    tables = json.loads(res.stdout.strip().splitlines()[-1])["tables"]
+    assert [t["active"] for t in tables] == [t["id"] == ident["real"]["table_id"] for t in tables]
+    assert len(tables) == 3
+    # the active lookup is what a controller gets
+    lut = friction_store.load_active(ctx.friction_dir).table
+    tau = lut.torque(np.array([0.6, -0.6, 0.6, -0.6]))
+    prof = load_profile(ident["params"], "realistic")
+    for j, v in enumerate((0.6, -0.6, 0.6, -0.6)):
+        assert tau[j] == pytest.approx(-prof.friction_torque(j, v), abs=2e-4)
+
+
+def test_cli_identify_json_and_no_activate(ident, run_cli, tmp_path):
+    res = run_cli(
+        "--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r",
+        "identify-friction", "--protocol", ident["proto_path"], "--profile", "ideal",
+        "--tag", "ideal", "--no-activate", "--json",
+    )
+    assert res.exit_code == 0, res.stderr
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    assert Path(out["table"]).is_dir() and len(out["runs"]) == 3
+    assert all(Path(r, "run.toml").is_file() for r in out["runs"])
+    assert friction_store.active_id(tmp_path / "d" / "friction") is None
+    # no friction in the ideal profile: the identified torques are (nearly) zero
+    rows = friction_store.load(tmp_path / "d" / "friction", out["table"]).rows
+    assert float(rows.torque_Nm.abs().max()) < 2e-4
+
+
+def test_hardware_asks_before_moving(tmp_path, run_cli, monkeypatch):
+    monkeypatch.setattr(sys, "stdin", io.StringIO("n\n"))
+    res = run_cli("--data-dir", tmp_path, "identify-friction", "--device", "udp://127.0.0.1:9")
+    assert res.exit_code == 130
+    assert "remove the second link" in res.stderr
+    assert not (tmp_path / "runs").exists()
