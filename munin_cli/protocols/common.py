@@ -1,0 +1,448 @@
+"""Shared pieces of the validation protocols (step, spring, mass; thesis ch 6, appendix B).
+
+A protocol's ``plan(config)`` returns :class:`RunSpec` segments, plain data and no I/O: one
+segment is one logged run (start pose, desired dynamics, ablation switches, a schedule of
+references, springs and the times their anchors move). :func:`execute` is the one engine that
+runs segments: it builds the simulated device (or, later, opens the hardware), wraps the
+:class:`~munin_cli.control.admittance.AdmittanceController` in a session controller
+(:class:`AdmittanceRun`) and calls :func:`munin_cli.session.run_session`. Each segment's
+complete description goes into the run's ``run.toml`` (``[settings.segment]``), so that the
+analysis of a protocol reads the logs only (:func:`segment_of`).
+
+Log columns added by :class:`AdmittanceRun` (besides the session's own, docs/logs.md):
+``p_ref_theta_rad, p_ref_x_m, p_ref_y_m`` (the reference in force at that tick),
+``pdot_hat_theta_rad_s, pdot_hat_x_m_s, pdot_hat_y_m_s`` (observer velocity),
+``w_ext_hat_theta_Nm, w_ext_hat_x_N, w_ext_hat_y_N`` (force estimate, eq 5-2, logged also
+when it is not used by the controller), ``sat_gain`` (the common motor saturation gain of
+ch 5-2, 1 when nothing saturates).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+import pandas as pd
+
+from munin_cli.errors import InputError
+
+AXES = ("theta", "x", "y")
+POSE_COLUMNS = ("p_theta_rad", "p_x_m", "p_y_m")
+TRUE_POSE_COLUMNS = ("p_true_theta_rad", "p_true_x_m", "p_true_y_m")
+REF_COLUMNS = ("p_ref_theta_rad", "p_ref_x_m", "p_ref_y_m")
+PDOT_HAT_COLUMNS = ("pdot_hat_theta_rad_s", "pdot_hat_x_m_s", "pdot_hat_y_m_s")
+W_HAT_COLUMNS = ("w_ext_hat_theta_Nm", "w_ext_hat_x_N", "w_ext_hat_y_N")
+W_TRUE_COLUMNS = ("w_ext_true_theta_Nm", "w_ext_true_x_N", "w_ext_true_y_N")
+UNITS = ("rad", "m", "m")
+REFERENCE_DIR = Path(__file__).resolve().parents[2] / "data" / "reference"
+PROTOCOLS_DIR = Path(__file__).resolve().parents[2] / "protocols"
+
+
+# ----------------------------------------------------------------------------- segments
+@dataclass(frozen=True)
+class RunSpec:
+    """One segment of a protocol = one run.
+
+    ``p0`` start pose at rest; ``md``, ``kd``, ``kp`` desired dynamics (theta, x, y);
+    ``references``: ``(t_s, (theta, x, y))`` pairs, the reference from ``t_s`` on (the first
+    at t = 0); ``springs``: ``(stiffness_N_m, (ax, ay))`` anchors at the start;
+    ``anchor_moves``: ``(t_s, spring_index, (ax, ay))``; ``labels``: what the analysis groups
+    by (axis, variant, gains, ...)."""
+
+    name: str
+    duration_s: float
+    p0: tuple[float, float, float]
+    md: tuple[float, float, float]
+    kd: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    kp: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    force_estimate: bool = True
+    mass_compensation: bool = True
+    friction_compensation: bool = True
+    references: tuple = ()
+    springs: tuple = ()
+    anchor_moves: tuple = ()
+    dither: tuple = (0.0, 0.0, 0.0)  # amplitude per coordinate added to the reference [rad, m, m]
+    dither_hz: float = 0.0
+    labels: Mapping[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["references"] = [[float(t), [float(v) for v in p]] for t, p in self.references]
+        d["springs"] = [[float(k), [float(v) for v in a]] for k, a in self.springs]
+        d["anchor_moves"] = [[float(t), int(i), [float(v) for v in a]] for t, i, a in self.anchor_moves]
+        d["labels"] = dict(self.labels)
+        for key in ("p0", "md", "kd", "kp", "dither"):
+            d[key] = [float(v) for v in d[key]]
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Mapping) -> "RunSpec":
+        return cls(
+            name=str(d["name"]),
+            duration_s=float(d["duration_s"]),
+            p0=tuple(float(v) for v in d["p0"]),
+            md=tuple(float(v) for v in d["md"]),
+            kd=tuple(float(v) for v in d["kd"]),
+            kp=tuple(float(v) for v in d["kp"]),
+            force_estimate=bool(d["force_estimate"]),
+            mass_compensation=bool(d["mass_compensation"]),
+            friction_compensation=bool(d["friction_compensation"]),
+            references=tuple((float(t), tuple(float(v) for v in p)) for t, p in d.get("references", [])),
+            springs=tuple((float(k), tuple(float(v) for v in a)) for k, a in d.get("springs", [])),
+            anchor_moves=tuple((float(t), int(i), tuple(float(v) for v in a)) for t, i, a in d.get("anchor_moves", [])),
+            dither=tuple(float(v) for v in d.get("dither", (0.0, 0.0, 0.0))),
+            dither_hz=float(d.get("dither_hz", 0.0)),
+            labels=dict(d.get("labels", {})),
+        )
+
+
+def segment_of(meta: Mapping) -> RunSpec:
+    """The :class:`RunSpec` a run was made from (its ``run.toml`` ``[settings.segment]``)."""
+    try:
+        return RunSpec.from_dict(meta["settings"]["segment"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InputError(f"run {meta.get('run_id', '?')}: run.toml has no usable [settings.segment] ({exc})") from None
+
+
+# ----------------------------------------------------------------------------- protocol files
+class Reader:
+    """Strict reading of a protocol TOML table: every error names the file and key."""
+
+    def __init__(self, source: str):
+        self.source = source
+
+    def fail(self, key: str, expected: str, got: Any = None) -> InputError:
+        tail = "" if got is None else f", got {got!r}"
+        return InputError(f"{self.source}: key '{key}': expected {expected}{tail}")
+
+    def no_unknown(self, tbl: Mapping, allowed: Sequence[str], prefix: str = "") -> None:
+        for k in tbl:
+            if k not in allowed:
+                raise self.fail(f"{prefix}{k}", f"one of {', '.join(allowed)} (unknown key)")
+
+    def number(self, tbl: Mapping, key: str, *, default: float | None = None, positive: bool = False,
+               nonneg: bool = False, prefix: str = "") -> float:
+        if key not in tbl:
+            if default is None:
+                raise self.fail(prefix + key, "a number (missing)")
+            return float(default)
+        v = tbl[key]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
+            raise self.fail(prefix + key, "a finite number", v)
+        if positive and not v > 0:
+            raise self.fail(prefix + key, "a number > 0", v)
+        if nonneg and v < 0:
+            raise self.fail(prefix + key, "a number >= 0", v)
+        return float(v)
+
+    def vector(self, tbl: Mapping, key: str, n: int, *, default=None, positive: bool = False,
+               nonneg: bool = False, prefix: str = "") -> tuple[float, ...]:
+        if key not in tbl:
+            if default is None:
+                raise self.fail(prefix + key, f"a list of {n} numbers (missing)")
+            return tuple(float(v) for v in default)
+        v = tbl[key]
+        if not isinstance(v, list) or len(v) != n or any(isinstance(e, bool) or not isinstance(e, (int, float)) for e in v):
+            raise self.fail(prefix + key, f"a list of {n} numbers", v)
+        if any(not math.isfinite(float(e)) for e in v):
+            raise self.fail(prefix + key, "finite numbers", v)
+        if positive and any(e <= 0 for e in v):
+            raise self.fail(prefix + key, "numbers > 0", v)
+        if nonneg and any(e < 0 for e in v):
+            raise self.fail(prefix + key, "numbers >= 0", v)
+        return tuple(float(e) for e in v)
+
+    def numbers(self, tbl: Mapping, key: str, *, default=None, positive: bool = False, prefix: str = "") -> tuple[float, ...]:
+        if key not in tbl:
+            if default is None:
+                raise self.fail(prefix + key, "a non-empty list of numbers (missing)")
+            return tuple(float(v) for v in default)
+        v = tbl[key]
+        if not isinstance(v, list) or not v or any(isinstance(e, bool) or not isinstance(e, (int, float)) for e in v):
+            raise self.fail(prefix + key, "a non-empty list of numbers", v)
+        if positive and any(not (math.isfinite(e) and e > 0) for e in v):
+            raise self.fail(prefix + key, "numbers > 0", v)
+        return tuple(float(e) for e in v)
+
+    def strings(self, tbl: Mapping, key: str, allowed: Sequence[str], *, default=None, prefix: str = "") -> tuple[str, ...]:
+        if key not in tbl:
+            if default is None:
+                raise self.fail(prefix + key, f"a list of {', '.join(allowed)} (missing)")
+            return tuple(default)
+        v = tbl[key]
+        if not isinstance(v, list) or not v or any(e not in allowed for e in v) or len(set(v)) != len(v):
+            raise self.fail(prefix + key, f"a non-empty list of distinct values from {', '.join(allowed)}", v)
+        return tuple(v)
+
+    def boolean(self, tbl: Mapping, key: str, *, default: bool, prefix: str = "") -> bool:
+        v = tbl.get(key, default)
+        if not isinstance(v, bool):
+            raise self.fail(prefix + key, "true or false", v)
+        return v
+
+
+def read_protocol_file(path: str | Path, name: str) -> tuple[dict, str]:
+    """(table, text) of a protocol file whose ``name`` must be ``name``."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError(f"--protocol-file: {path}: file not found") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"{path}: not valid TOML ({exc})") from None
+    if data.get("name", name) != name:
+        raise InputError(f"{path}: key 'name': expected {name!r} for this protocol, got {data.get('name')!r}")
+    return data, text
+
+
+def default_protocol_file(name: str) -> Path:
+    """``protocols/<name>.toml`` of the working directory if present, else the checkout's."""
+    cand = Path("protocols") / f"{name}.toml"
+    if cand.exists():
+        return cand
+    return PROTOCOLS_DIR / f"{name}.toml"
+
+
+# ----------------------------------------------------------------------------- controller
+ADMITTANCE_COLUMNS = REF_COLUMNS + PDOT_HAT_COLUMNS + W_HAT_COLUMNS + ("sat_gain",)
+
+
+class AdmittanceRun:
+    """Session controller: eq 5-4 (:class:`AdmittanceController`) with a reference schedule.
+
+    ``step(sample)`` takes the measured angles, switches the reference when the schedule
+    says so, and returns the currents; ``log_values`` gives :data:`ADMITTANCE_COLUMNS`."""
+
+    columns = ADMITTANCE_COLUMNS
+
+    def __init__(self, controller, references: Sequence, p0, dither=(0.0, 0.0, 0.0), dither_hz: float = 0.0):
+        from munin_cli.model.kinematics import fk
+
+        self.ctl = controller
+        self._fk = fk
+        self._geom = controller.device.geometry
+        self._refs = sorted(((float(t), tuple(float(v) for v in p)) for t, p in references), key=lambda r: r[0])
+        self._ri = 0
+        controller.reset(p0, self._refs[0][1] if self._refs and self._refs[0][0] <= 0.0 else p0)
+        self._vals: tuple = (math.nan,) * len(self.columns)
+        self._dither = tuple(float(v) for v in dither) if dither_hz > 0 and any(dither) else None
+        self._w = 2.0 * math.pi * float(dither_hz)
+        self._base = list(self.ctl.p_ref)
+
+    def step(self, sample):
+        refs = self._refs
+        t = sample.t_s
+        while self._ri < len(refs) and refs[self._ri][0] <= t + 1e-9:
+            self._base = list(refs[self._ri][1])
+            self.ctl.set_reference(self._base)
+            self._ri += 1
+        if self._dither is not None:
+            s, c = math.sin(self._w * t), math.cos(self._w * t)
+            b, a = self._base, self._dither
+            self.ctl.set_reference((b[0] + a[0] * s, b[1] + a[1] * s, b[2] + a[2] * s),
+                                   (a[0] * self._w * c, a[1] * self._w * c, a[2] * self._w * c))
+        cur = self.ctl.step_pose(self._fk(self._geom, sample.q_rad))
+        st = self.ctl.observer.state
+        r = self.ctl.p_ref
+        pd, w = st.pdot_hat, st.w_ext_hat
+        self._vals = (r[0], r[1], r[2], pd[0], pd[1], pd[2], w[0], w[1], w[2], self.ctl.out.saturation_gain)
+        return cur
+
+    def log_values(self) -> tuple:
+        return self._vals
+
+
+# ----------------------------------------------------------------------------- engine
+@dataclass
+class Setup:
+    """What every segment of one validation shares: device parameters and backend, profile,
+    seed, observer, friction table, where runs go, and the protocol file for provenance."""
+
+    params: Any
+    runs_dir: Path
+    observer: Any
+    observer_source: str
+    friction: Any = None  # FrictionTable or None
+    friction_id: str = ""
+    backend: str = "sim"
+    profile: str = "realistic"
+    seed: int = 0
+    protocol_file: Path | None = None
+    command_line: Sequence[str] | None = None
+    prompt: Callable[[str], None] | None = None  # hardware: tell the operator what to do
+    safety: Mapping[str, Any] = field(default_factory=dict)  # overrides of the supervisor limits
+
+
+def load_setup(params, data_dir: Path, *, profile: str = "realistic", seed: int = 0, backend: str = "sim",
+               protocol_file: Path | None = None, command_line=None, friction_ref: str | None = None) -> Setup:
+    """The active observer (thesis defaults without one) and the active friction table
+    (none if there is none: the runs then have no friction compensation, which the report
+    says)."""
+    from munin_cli import friction_store
+    from munin_cli.control import observer_store
+    from munin_cli.device.sim_device import PROFILES
+
+    if backend == "sim" and profile not in PROFILES:
+        raise InputError(f"--profile: expected one of {', '.join(PROFILES)}, got {profile!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise InputError(f"--seed: expected an integer >= 0, got {seed!r}")
+    data_dir = Path(data_dir)
+    design, src = observer_store.load_active(data_dir / "observers", params.sample_time)
+    table, tid = None, ""
+    fdir = data_dir / "friction"
+    try:
+        stored = friction_store.load(fdir, friction_ref) if friction_ref else friction_store.load_active(fdir)
+        table, tid = stored.table, stored.id
+    except InputError:
+        if friction_ref:
+            raise
+    return Setup(params=params, runs_dir=data_dir / "runs", observer=design, observer_source=src, friction=table,
+                 friction_id=tid, backend=backend, profile=profile, seed=seed, protocol_file=protocol_file,
+                 command_line=command_line)
+
+
+def _open_device(setup: Setup, spec: RunSpec):
+    if setup.backend != "sim":
+        raise InputError("--device: the validation protocols run on the simulator for now (no UDP hardware client in this build)")
+    from munin_cli.device.sim_device import open_sim_device
+    from munin_cli.sim.environment import Environment, Spring
+
+    env = Environment(springs=[Spring(k, a) for k, a in spec.springs])
+    return open_sim_device(setup.params, setup.profile, p0=spec.p0, environment=env, seed=setup.seed)
+
+
+def execute(protocol: str, specs: Sequence[RunSpec], setup: Setup, *, progress: Callable[[float, float], None] | None = None,
+            model=None) -> list[Path]:
+    """Run every segment, one run each; returns the run folders in plan order.
+
+    ``progress(done_s, total_s)`` is called about every simulated second. A run stopped by
+    the supervisor raises :class:`munin_cli.errors.SafetyStop` naming the run."""
+    from munin_cli.control.admittance import AdmittanceController, AdmittanceGains, ControllerOptions
+    from munin_cli.errors import SafetyStop
+    from munin_cli.model.dynamics import MuninModel
+    from munin_cli.session import Action, SafetyLimits, Supervisor, run_session, start_run
+
+    model = model or MuninModel(setup.params)
+    limits = SafetyLimits.from_device(setup.params, **dict(setup.safety))
+    total = sum(s.duration_s for s in specs)
+    done = 0.0
+    out: list[Path] = []
+    for spec in specs:
+        device = _open_device(setup, spec)
+        try:
+            gains = AdmittanceGains(md=spec.md, kd=spec.kd, kp=spec.kp)
+            opts = ControllerOptions(force_estimate=spec.force_estimate, mass_compensation=spec.mass_compensation,
+                                     friction_compensation=spec.friction_compensation)
+            ctl = AdmittanceController(model, setup.observer, gains, opts,
+                                       friction=setup.friction if spec.friction_compensation else None)
+            run_ctl = AdmittanceRun(ctl, spec.references, spec.p0, spec.dither, spec.dither_hz)
+            actions = []
+            for t, i, a in spec.anchor_moves:
+                actions.append(Action(t_s=t, fn=_anchor_mover(i, a, setup.prompt), name=f"anchor {i} -> {a}"))
+            seg = spec.to_dict()
+            seg["friction_compensation_active"] = bool(spec.friction_compensation and setup.friction is not None)
+            writer = start_run(
+                setup.runs_dir, protocol, device, run_ctl, tag=spec.name.replace(".", "p"), command_line=setup.command_line,
+                protocol_file=setup.protocol_file, friction_table=setup.friction_id,
+                observer_gains=setup.observer.to_dict() | {"source": setup.observer_source}, seed=setup.seed,
+                settings={"profile": setup.profile, "segment": seg, "safety": dict(setup.safety)},
+            )
+            base = done
+
+            def prog(k, n, base=base, dur=spec.duration_s):
+                if progress is not None:
+                    progress(base + dur * k / max(n, 1), total)
+
+            sup = Supervisor(setup.params, limits, sample_time_s=device.sample_time_s)
+            res = run_session(device, run_ctl, duration_s=spec.duration_s, writer=writer, actions=actions, supervisor=sup,
+                              progress=prog if progress is not None else None)
+        finally:
+            device.close()
+        done += spec.duration_s
+        out.append(Path(writer.run_dir))
+        if res.exit_code == 130:
+            raise KeyboardInterrupt
+        if res.exit_code != 0:
+            raise SafetyStop(f"{protocol} segment {spec.name}: run stopped: {res.end_reason}: {res.detail} (log in {writer.run_dir})")
+    return out
+
+
+def _anchor_mover(index: int, anchor, prompt):
+    def move(device):
+        env = getattr(device, "environment", None)
+        if env is not None:
+            env.set_anchor(index, anchor)
+        elif prompt is not None:  # hardware: the operator moves the anchor
+            prompt(f"move spring {index + 1}'s anchor to x = {anchor[0]:.3f} m, y = {anchor[1]:.3f} m now")
+
+    return move
+
+
+# ----------------------------------------------------------------------------- logs
+@dataclass
+class ProtocolResult:
+    """Result tables of one protocol (plain DataFrames; ``main`` names the main one) and
+    notes for the report."""
+
+    protocol: str
+    tables: dict[str, pd.DataFrame]
+    main: str
+    notes: dict[str, Any] = field(default_factory=dict)
+
+    def rows(self) -> list[dict]:
+        return self.tables[self.main].to_dict(orient="records")
+
+
+def saturated_mask(df: pd.DataFrame) -> np.ndarray:
+    m = np.zeros(len(df), dtype=bool)
+    if "sat_gain" in df:
+        m |= df["sat_gain"].to_numpy(dtype=float) < 1.0 - 1e-9
+    if "saturated" in df:
+        m |= df["saturated"].to_numpy(dtype=bool)
+    return m
+
+
+def load_runs(run_dirs: Sequence[str | Path]) -> list[tuple[dict, Any, RunSpec]]:
+    """``(meta, samples, segment)`` of each run folder."""
+    from munin_cli.logs import read_run
+
+    out = []
+    for d in run_dirs:
+        meta, df = read_run(d)
+        out.append((meta, df, segment_of(meta)))
+    return out
+
+
+def reference_csv(name: str):
+    import pandas as pd
+
+    return pd.read_csv(REFERENCE_DIR / name)
+
+
+def reference_toml() -> dict:
+    return tomllib.loads((REFERENCE_DIR / "thesis_reference.toml").read_text(encoding="utf-8"))
+
+
+def truth_friction_rows(params, profile: str, speeds_rad_s=(0.09, 0.12, 0.16, 0.21, 0.27, 0.35, 0.45, 0.6, 0.8, 1.05, 1.4, 1.8)):
+    """A friction table (rows for :func:`munin_cli.friction_store.save_table`) read off the
+    simulator's truth profile at the given speeds: what an identification converges to with
+    many runs. For tests that need friction compensation without running the identification;
+    a real campaign identifies the table (``munin identify-friction``)."""
+    from munin_cli.sim.profiles import load_profile
+
+    prof = load_profile(params, profile)
+    rows = []
+    for j in range(4):
+        for v in speeds_rad_s:
+            for sgn in (-1.0, 1.0):
+                w = sgn * v
+                rows.append({"joint": j + 1, "velocity_rad_s": w, "torque_Nm": -prof.friction_torque(j, w),
+                             "spread_Nm": 0.0, "range_Nm": 0.0, "n_runs": 1, "true_torque_Nm": -prof.friction_torque(j, w),
+                             "kept": True})
+    return pd.DataFrame(rows)
