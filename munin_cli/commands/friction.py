@@ -104,18 +104,27 @@ class Progress:
             self.stream.flush()
 
 
-def _open_device(spec: DeviceSpec, profile: str, session, seed: int):
+def _open_device(spec: DeviceSpec, profile: str, session, seed: int, data_dir: Path):
+    """The device of one session and its session extras (pacer, controller wrapper).
+
+    Simulator: decoupled mode (second links and handle removed) starting at the session's
+    start angles. Hardware: the UDP client of munin_cli.device.factory, marked decoupled for
+    the session (the operator removed the second links, so there is no pose to check); the
+    PD's lead-in moves the joints from wherever they are to the start angles."""
     if spec.is_hardware:
         try:
-            from munin_cli.device.udp import open_udp_device  # type: ignore[attr-defined]
+            from munin_cli.device.factory import open_device, session_extras
         except ImportError:
             raise InputError(
                 f"--device udp://{spec.host}:{spec.port}: the UDP hardware client is not available in this build"
             ) from None
-        return open_udp_device(spec.params, spec.host, spec.port)
+        device = open_device(spec, data_dir=data_dir)
+        device.decoupled = True
+        return device, session_extras(device)
     from munin_cli.device.sim_device import open_sim_device
 
-    return open_sim_device(spec.params, profile, decoupled=True, q0=session.q0_rad, seed=seed)
+    device = open_sim_device(spec.params, profile, decoupled=True, q0=session.q0_rad, seed=seed)
+    return device, {"pacer": None, "wrap": lambda c: c}
 
 
 def identify_friction(
@@ -158,9 +167,9 @@ def identify_friction(
     try:
         for session in fplan.sessions:
             prog.start(session)
-            device = _open_device(spec, profile, session, seed + session.index)
+            device, extras = _open_device(spec, profile, session, seed + session.index, context.data_dir)
             try:
-                controller = JointPD(
+                pd_controller = JointPD(
                     session.reference,
                     kp=protocol.kp,
                     kd=protocol.kd,
@@ -171,6 +180,7 @@ def identify_friction(
                     n_samples=session.n_samples,
                     lead_in_s=protocol.settle_s,
                 )
+                controller = extras["wrap"](pd_controller)
                 run_tag = f"{tag}-{session.tag}" if tag else session.tag
                 writer = start_run(
                     context.runs_dir,
@@ -198,6 +208,7 @@ def identify_friction(
                     writer=writer,
                     progress=prog.update,
                     progress_every=200,
+                    pacer=extras["pacer"],
                 )
             finally:
                 device.close()
