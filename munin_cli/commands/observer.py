@@ -27,7 +27,9 @@ def place_observer(
     """Design, store and analyse an observer; returns everything the command prints."""
     from munin_cli.control import observer_store
     from munin_cli.control.observer import design_observer
-    from munin_cli.control.predict import axis_masses, mass_test_table
+    import numpy as np
+
+    from munin_cli.control.predict import axis_masses, mass_test_table, rendered_dynamics
     from munin_cli.model.dynamics import MuninModel
 
     name = observer_store.check_name(name) if name else observer_store.default_name()
@@ -45,20 +47,28 @@ def place_observer(
     model = MuninModel(device)
     pose = (0.0, 0.0, 0.0)
     masses = axis_masses(model, pose)
+    w_grid = np.logspace(-1, np.log10(300.0), 25)
+    rendered = []
+    for mode in ("derivative", "whole"):
+        for md in (0.2, 1.0, 6.0):
+            r = rendered_dynamics(design, 1, m=masses[1], md=md, w_rad_s=w_grid, filter_mode=mode)
+            rendered.append({"filter_mode": mode, "axis": "x", "md_kg": md, **r.to_dict()})
     predicted = {
         "pose": list(pose),
         "m_model": list(masses),
         "mass_test": mass_test_table(design, masses),
+        "rendered": rendered,
     }
     result = design.to_dict()
     result.update({"file": str(path), "active": activate, "predicted": predicted})
     if plot:
-        from munin_cli.report.observer_plots import plot_force_response, plot_pole_map
+        from munin_cli.report.observer_plots import plot_force_response, plot_pole_map, plot_rendered
 
         out = reports_dir / "observers" / name
         result["plots"] = [
             str(plot_pole_map(design, masses, out / "pole_map.png")),
             str(plot_force_response(design, out / "force_estimate_response.png")),
+            str(plot_rendered(design, masses, out / "rendered_dynamics.png")),
         ]
     return result
 

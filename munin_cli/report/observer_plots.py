@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from munin_cli.control.observer import AXES, FILTER_MODES, ObserverDesign, _discrete_error_matrix
-from munin_cli.control.predict import closed_loop, force_estimate_loop
+from munin_cli.control.predict import closed_loop, force_estimate_loop, rendered_dynamics
 
 
 def _plt():
@@ -76,6 +76,30 @@ def plot_force_response(design: ObserverDesign, path: Path) -> Path:
     a2.grid(True, which="both", lw=0.3)
     a1.legend(fontsize=7)
     a1.set_title("force estimate response, model-perfect case")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_rendered(design: ObserverDesign, masses, path: Path, *, md_values=(0.2, 1.0, 6.0)) -> Path:
+    """Rendered mass and damping versus frequency (x axis, KPd = KDd = 0), both filter variants."""
+    plt = _plt()
+    w = np.logspace(-1, np.log10(300.0), 200)
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    for mode, ls in zip(FILTER_MODES, ("-", "--")):
+        for md in md_values:
+            r = rendered_dynamics(design, 1, m=masses[1], md=md, w_rad_s=w, filter_mode=mode)
+            a1.loglog(w, np.abs(r.mass), ls, label=f"Md = {md:g} kg, filter on {mode}")
+            a2.semilogx(w, r.damping, ls, label=f"Md = {md:g} kg, filter on {mode}")
+    a1.set_ylabel("|rendered mass| [kg]")
+    a2.set_ylabel("rendered damping [N s/m]")
+    a2.set_xlabel("frequency [rad/s]")
+    a1.grid(True, which="both", lw=0.3)
+    a2.grid(True, which="both", lw=0.3)
+    a1.legend(fontsize=6)
+    a1.set_title(f"rendered dynamics, x axis (m = {masses[1]:.4f} kg), from X(z)/F(z)")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
