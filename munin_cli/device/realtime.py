@@ -254,3 +254,31 @@ def set_switch_interval(seconds: float = 1e-4) -> float:
     old = sys.getswitchinterval()
     sys.setswitchinterval(seconds)
     return old
+
+
+class DevicePaced:
+    """Session pacer for a device that paces the loop itself (the UDP device: ``read()``
+    blocks until the device's next state datagram), so the session must not also wait."""
+
+    def start(self) -> None:
+        pass
+
+    def wait(self, k: int) -> None:
+        pass
+
+
+class FixedRate:
+    """Session pacer on the wall clock with :class:`Scheduler` (hybrid sleep and spin): tick
+    ``k`` is released at ``t0 + k * period``."""
+
+    def __init__(self, period_s: float, spin_s: float = 2e-4):
+        self.period_s = float(period_s)
+        self.spin_s = spin_s
+        self.scheduler: Scheduler | None = None
+
+    def start(self) -> None:
+        self.scheduler = Scheduler(self.period_s, spin_s=self.spin_s)
+
+    def wait(self, k: int) -> None:
+        assert self.scheduler is not None
+        self.scheduler.wait()

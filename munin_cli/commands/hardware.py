@@ -1,0 +1,202 @@
+"""``munin emulate-device`` (the simulated Munin behind the UDP protocol) and ``munin home``
+(encoder initialisation at the limit switches)."""
+
+from __future__ import annotations
+
+import json
+import signal
+import sys
+import threading
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from munin_cli.commands.common import DeviceFileOption, JsonOption, ctx_obj, default_device_file, print_json, resolve_device
+from munin_cli.errors import InputError
+
+PROFILES = ("ideal", "realistic", "cable-replaced")
+
+
+def _say(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def emulate(
+    params,
+    *,
+    bind: str,
+    profile: str,
+    faults,
+    seed: int,
+    duration_s: float | None,
+    allow_remote: bool,
+    watchdog_s: float,
+    pose=(0.0, 0.0, 0.0),
+    realtime: bool = True,
+) -> dict:
+    """Run the emulator in the foreground until SIGINT/SIGTERM or ``duration_s``; returns its
+    report. The first stdout line is a JSON object with the address, boot id and the offsets
+    a correct homing finds (for scripts and tests)."""
+    from munin_cli.device.emulator import DeviceEmulator, parse_bind
+
+    if profile not in PROFILES:
+        raise InputError(f"--profile: expected one of {', '.join(PROFILES)}, got {profile!r}")
+    if seed < 0:
+        raise InputError(f"--seed: expected an integer >= 0, got {seed}")
+    if duration_s is not None and not duration_s > 0:
+        raise InputError(f"--duration: expected a duration > 0 in s, got {duration_s!r}")
+    host, port = parse_bind(bind)
+    emu = DeviceEmulator(
+        params,
+        profile=profile,
+        bind=(host, port),
+        seed=seed,
+        faults=faults,
+        allow_remote=allow_remote,
+        duration_s=duration_s,
+        watchdog_s=watchdog_s,
+        p0=pose,
+        spin_s=2e-4,
+        realtime=realtime,
+        trace_ticks=16,
+    )
+    sys.stdout.write(
+        json.dumps(
+            {
+                "address": f"{emu.address[0]}:{emu.address[1]}",
+                "url": emu.url,
+                "boot_id": emu.boot_id,
+                "expected_offsets_rad": [float(v) for v in emu.expected_offsets_rad],
+                "profile": profile,
+                "seed": seed,
+            }
+        )
+        + "\n"
+    )
+    sys.stdout.flush()
+    _say(f"emulate-device: serving the simulated {params.name} ({profile}) on {emu.url}; Ctrl-C to stop")
+
+    def _term(signum, frame):
+        emu._stop.set()
+
+    old_term = signal.signal(signal.SIGTERM, _term) if threading.current_thread() is threading.main_thread() else None
+    try:
+        emu.run()
+    except KeyboardInterrupt:
+        emu.stopped_reason = "interrupted"
+    finally:
+        emu._shutdown()
+        if old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
+    rep = emu.report()
+    rep["stopped"] = emu.stopped_reason or "signal"
+    rep["applied_A_at_stop"] = [float(v) for v in emu.applied_A]
+    rep["realtime"] = emu.realtime_report.as_dict() if emu.realtime_report is not None else {}
+    return rep
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("emulate-device")
+    def emulate_device(
+        ctx: typer.Context,
+        bind: Annotated[str, typer.Option("--bind", help="HOST:PORT to serve on (port 0: any free port).")] = "127.0.0.1:47000",
+        profile: Annotated[str, typer.Option("--profile", help="Truth profile: ideal, realistic or cable-replaced.")] = "realistic",
+        loss: Annotated[float, typer.Option("--loss", help="Probability that a datagram (either way) is lost.")] = 0.0,
+        delay_ms: Annotated[float, typer.Option("--delay-ms", help="Added delay of every state datagram (ms).")] = 0.0,
+        duplicate: Annotated[float, typer.Option("--duplicate", help="Probability that a state datagram is sent twice.")] = 0.0,
+        disconnect_after: Annotated[Optional[float], typer.Option("--disconnect-after", help="Link goes down after S s.")] = None,
+        glitch_at: Annotated[Optional[float], typer.Option("--glitch-at", help="Encoder 1 glitches at S s.")] = None,
+        estop_at: Annotated[Optional[float], typer.Option("--estop-at", help="E-stop pressed at S s.")] = None,
+        seed: Annotated[int, typer.Option("--seed", help="Seed: encoder origin, boot id, injected faults.")] = 0,
+        duration: Annotated[Optional[float], typer.Option("--duration", help="Stop after S s (default: run until Ctrl-C).")] = None,
+        watchdog_ms: Annotated[float, typer.Option("--watchdog-ms", help="Command watchdog timeout (ms).")] = 5.0,
+        allow_remote: Annotated[bool, typer.Option("--allow-remote", help="Allow a non-loopback --bind address.")] = False,
+        device_file: DeviceFileOption = None,
+        json_out: JsonOption = False,
+    ) -> None:
+        """Serve the simulated Munin behind the UDP wire protocol in real time (1 kHz), with
+        fault injection. Binds to loopback unless --allow-remote. Prints one JSON line with
+        the address first; ends on Ctrl-C, SIGTERM or --duration."""
+        from munin_cli.device.emulator import Faults
+
+        context = ctx_obj(ctx)
+        params = resolve_device("sim", device_file, context).params
+        faults = Faults(
+            loss=loss,
+            delay_s=delay_ms * 1e-3,
+            duplicate=duplicate,
+            disconnect_after_s=disconnect_after,
+            glitch_at_s=glitch_at,
+            estop_at_s=estop_at,
+        )
+        rep = emulate(
+            params,
+            bind=bind,
+            profile=profile,
+            faults=faults,
+            seed=seed,
+            duration_s=duration,
+            allow_remote=allow_remote,
+            watchdog_s=watchdog_ms * 1e-3,
+        )
+        t = rep["timing"]
+        _say(
+            f"emulate-device: stopped ({rep['stopped']}) after {rep['ticks']} ticks; period jitter p50/p99/max "
+            f"{t['jitter_p50_s'] * 1e6:.0f}/{t['jitter_p99_s'] * 1e6:.0f}/{t['jitter_max_s'] * 1e6:.0f} us; "
+            f"{rep['counters']['dropped']} datagrams dropped, {rep['watchdog_trips']} watchdog trips"
+        )
+        if json_out:
+            print_json(rep)
+
+    @app.command("home")
+    def home(
+        ctx: typer.Context,
+        device: Annotated[str, typer.Option("--device", help="The hardware device, udp://HOST:PORT.")] = "udp://127.0.0.1:47000",
+        device_file: DeviceFileOption = None,
+        yes: Annotated[bool, typer.Option("--yes", help="Do not ask before enabling the motors.")] = False,
+        json_out: JsonOption = False,
+    ) -> None:
+        """Initialise the encoders at the limit switches of the first links, one leg after
+        the other, with low, capped currents (docs/hardware.md). Stores the offsets under
+        <data-dir>/homing/<device>.toml; sessions on hardware refuse to enable without them."""
+        context = ctx_obj(ctx)
+        spec = resolve_device(device, device_file, context)
+        if not spec.is_hardware:
+            raise InputError(f"--device: homing needs a hardware device udp://HOST:PORT, got {device!r}")
+        out = home_device(spec, context.data_dir, yes=yes, progress=_say)
+        _say(
+            f"home: offsets [{', '.join(f'{v:+.5f}' for v in out['offsets_rad'])}] rad, handle length residual "
+            f"{out['bar_residual_m'] * 1e3:.3f} mm, {out['duration_s']:.1f} s; saved {out['path']}"
+        )
+        if json_out:
+            print_json(out)
+
+
+def home_device(spec, data_dir: Path, *, yes: bool, progress=None, cfg=None) -> dict:
+    """Connect, confirm, run the homing sequence, store and return the offsets."""
+    from munin_cli.device.factory import confirm_enable
+    from munin_cli.device.homing import HomingRecord, load_homing_config, run_homing, save_homing, utc_text_now
+    from munin_cli.device.udp_client import UdpDevice
+
+    cfg = cfg or load_homing_config(spec.params)
+    dev = UdpDevice(spec.params, spec.host, spec.port, require_homing=False, current_limit_A=cfg.current_limit_A)
+    try:
+        confirm_enable(dev, yes, what=f"home (motors on, at most {cfg.current_limit_A:g} A per motor)")
+        res = run_homing(dev, cfg, progress=progress)
+        rec = HomingRecord(
+            device=spec.params.name,
+            address=f"{spec.host}:{spec.port}",
+            boot_id=int(dev.boot_id or 0),
+            offsets_rad=tuple(float(v) for v in res.offsets_rad),  # type: ignore[arg-type]
+            counts_at_switch=tuple(int(v) for v in res.counts_at_switch),  # type: ignore[arg-type]
+            switch_angle_rad=cfg.switch_angle_rad,
+            homed_utc=utc_text_now(),
+            bar_residual_m=res.bar_residual_m,
+        )
+        path = save_homing(data_dir, rec)
+        out = rec.as_dict()
+        out.update(path=str(path), duration_s=res.duration_s, legs_s=res.legs_s, link=dev.link_stats())
+        return out
+    finally:
+        dev.close()

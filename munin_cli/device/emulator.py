@@ -1,0 +1,454 @@
+"""The device emulator: the simulated Munin served behind the wire protocol in real time.
+
+:class:`DeviceEmulator` runs a 1 kHz device loop (in a thread: ``start()`` / ``stop()``, or in
+the foreground: ``run()``). Each tick ``k`` (device-paced, docs/wire-protocol.md):
+
+1. every datagram waiting on the socket is validated (size, magic, version, CRC, values,
+   sender, session, sequence number); anything malformed is dropped and counted in
+   :attr:`counters`, never acted on. The newest valid command is kept;
+2. the state machine runs: e-stop (latched), watchdog (no valid command for ``watchdog_s``
+   while enabled: currents zero, motors disabled, ``watchdog`` status until the host sends a
+   command with ENABLE clear), release (RELEASE flag or ``release_timeout_s`` without a valid
+   command: unbound);
+3. the applied currents (the command's when enabled, else zero) drive the simulator for one
+   control period (:class:`munin_cli.device.sim_device.SimDevice`, lockstep);
+4. the new state is sent to the bound host: encoder counts with the encoder origin of this
+   "power cycle" (a random offset per seed, so homing is needed), the limit switches of the
+   device file's ``[homing]`` section, status bits, the last command applied and the applied
+   currents.
+
+Fault injection (:class:`Faults`): ``loss`` (each datagram in either direction is lost with
+this probability), ``delay_s`` (outgoing states are held this long before sending),
+``duplicate`` (each state is sent twice with this probability), ``disconnect_after_s`` (the
+link goes down: nothing is sent or received from then on), ``glitch_at_s`` (one state
+carries encoder 1 off by ``glitch_counts``), ``estop_at_s`` (the e-stop is pressed),
+``command_gap`` (``(t_s, duration_s)``: host commands are lost for that window). All random
+draws come from one ``numpy`` generator seeded by ``seed``.
+
+:attr:`trace` records per tick (up to ``trace_ticks``): device time, time since the last
+valid command, enabled, watchdog, the largest applied current magnitude: tests use it to
+prove that the watchdog zeroed the currents.
+"""
+
+from __future__ import annotations
+
+import collections
+import ipaddress
+import math
+import socket
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from munin_cli.device import wire
+from munin_cli.device.realtime import RealtimeContext, Scheduler, TickTimer
+from munin_cli.errors import InputError
+from munin_cli.model.params import Device as DeviceParams
+
+DEFAULT_PORT = 47000
+
+
+@dataclass(frozen=True)
+class Faults:
+    """Injected faults (see the module docstring); all off by default."""
+
+    loss: float = 0.0
+    delay_s: float = 0.0
+    duplicate: float = 0.0
+    disconnect_after_s: float | None = None
+    glitch_at_s: float | None = None
+    glitch_counts: int = 500
+    estop_at_s: float | None = None
+    command_gap: tuple[float, float] | None = None
+
+    def validate(self) -> None:
+        for name in ("loss", "duplicate"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0.0 <= v < 1.0):
+                raise InputError(f"--{name}: expected a probability in [0, 1), got {v!r}")
+        if not (math.isfinite(self.delay_s) and 0.0 <= self.delay_s <= 1.0):
+            raise InputError(f"--delay-ms: expected 0..1000 ms, got {self.delay_s * 1e3!r}")
+        for name, opt in (("disconnect_after_s", "--disconnect-after"), ("glitch_at_s", "--glitch-at"), ("estop_at_s", "--estop-at")):
+            v = getattr(self, name)
+            if v is not None and not (math.isfinite(v) and v >= 0.0):
+                raise InputError(f"{opt}: expected a time >= 0 in s, got {v!r}")
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def parse_bind(text: str) -> tuple[str, int]:
+    """``HOST:PORT`` -> (host, port); InputError naming --bind otherwise."""
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 <= int(port) < 65536:
+        raise InputError(f"--bind: expected HOST:PORT with a port 0..65535, got {text!r}")
+    return host, int(port)
+
+
+class DeviceEmulator:
+    """The simulated Munin behind the UDP protocol (see the module docstring).
+
+    ``sim``: a lockstep :class:`munin_cli.device.base.HapticDevice` with limit switches to
+    serve (default: :func:`munin_cli.device.sim_device.open_sim_device` with ``profile``,
+    ``p0``, ``seed`` and the device file's switches). ``bind``: (host, port), port 0 for an
+    ephemeral port; a non-loopback host needs ``allow_remote=True``."""
+
+    def __init__(
+        self,
+        params: DeviceParams,
+        *,
+        profile: str = "realistic",
+        bind: tuple[str, int] = ("127.0.0.1", 0),
+        seed: int = 0,
+        faults: Faults | None = None,
+        watchdog_s: float = 0.005,
+        release_timeout_s: float = 0.5,
+        p0=(0.0, 0.0, 0.0),
+        sim: Any = None,
+        encoder_offset_counts=None,
+        allow_remote: bool = False,
+        duration_s: float | None = None,
+        trace_ticks: int = 120_000,
+        spin_s: float = 0.0,
+        realtime: bool = False,
+    ):
+        host, port = bind
+        if not allow_remote and not is_loopback(host):
+            raise InputError(
+                f"--bind: {host} is not a loopback address; the emulator binds to loopback unless --allow-remote is given"
+            )
+        if not (math.isfinite(watchdog_s) and 0.001 <= watchdog_s <= 1.0):
+            raise InputError(f"--watchdog-ms: expected 1..1000 ms, got {watchdog_s * 1e3!r}")
+        self.params = params
+        self.faults = faults or Faults()
+        self.faults.validate()
+        self.seed = int(seed)
+        self.watchdog_s = float(watchdog_s)
+        self.release_timeout_s = float(release_timeout_s)
+        self.duration_s = duration_s
+        self.spin_s = spin_s
+        self.realtime = realtime
+        self.profile = profile
+        self._rng = np.random.default_rng(self.seed)
+        cpr = params.sensing.counts_per_joint_rev(params.actuation.gear_ratio)
+        self.counts_per_rad = cpr / (2.0 * math.pi)
+        if encoder_offset_counts is None:
+            encoder_offset_counts = self._rng.integers(-int(cpr // 4), int(cpr // 4), size=4)
+        self.encoder_offset_counts = np.asarray(encoder_offset_counts, dtype=np.int64)
+        #: offsets a correct homing finds: q = counts / counts_per_rad + offset
+        self.expected_offsets_rad = -self.encoder_offset_counts / self.counts_per_rad
+        self.boot_id = int(self._rng.integers(1, 2**32 - 1))
+        if sim is None:
+            from munin_cli.device.homing import load_homing_config
+            from munin_cli.device.sim_device import open_sim_device
+
+            cfg = load_homing_config(params)
+            sim = open_sim_device(
+                params,
+                profile,
+                p0=p0,
+                seed=self.seed,
+                limit_switch_angles_rad=cfg.switch_angle_rad,
+                limit_switch_sides=cfg.side,
+            )
+        self.sim = sim
+        self.counters = wire.WireCounters()
+        self.cmd_seq = wire.SequenceFilter()
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self._sock.bind((host, port))
+        except OSError as exc:
+            self._sock.close()
+            raise InputError(f"--bind: cannot bind {host}:{port} ({exc.strerror or exc})") from None
+        self._sock.setblocking(False)
+        self.address: tuple[str, int] = self._sock.getsockname()[:2]
+        # state machine
+        self.bound: tuple[str, int] | None = None
+        self.session_id: int | None = None
+        self.enabled = False
+        self.estop = False
+        self.fault_code = wire.FAULT_NONE
+        self.watchdog = False
+        self.watchdog_trips = 0
+        self.last_cmd_seq = 0
+        self._cmd = np.zeros(4)
+        self.applied_A = np.zeros(4)
+        self._t_last_valid = -math.inf
+        self.seq = 0
+        self.ticks = 0
+        self.sent = 0
+        self.lost_out = 0
+        self.lost_in = 0
+        self.link_down = False
+        self.releases = 0
+        self._outq: collections.deque = collections.deque()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.error: BaseException | None = None
+        self.timer = TickTimer(float(params.sample_time))
+        self.realtime_report = None
+        n = int(trace_ticks)
+        self.trace_t = np.zeros(n)
+        self.trace_since_cmd = np.zeros(n)
+        self.trace_enabled = np.zeros(n, dtype=bool)
+        self.trace_watchdog = np.zeros(n, dtype=bool)
+        self.trace_imax = np.zeros(n)
+        self.n_trace = 0
+        self.stopped_reason = ""
+
+    # ----------------------------------------------------------------- control
+    def start(self) -> "DeviceEmulator":
+        """Run the device loop in a daemon thread."""
+        self._thread = threading.Thread(target=self._run_guarded, name="munin-emulator", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self, timeout_s: float = 2.0) -> None:
+        """Stop the loop (currents zero, motors disabled) and close the socket."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+        self._shutdown()
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.stop()
+
+    @property
+    def url(self) -> str:
+        return f"udp://{self.address[0]}:{self.address[1]}"
+
+    def _run_guarded(self) -> None:
+        try:
+            self.run()
+        except BaseException as exc:  # pragma: no cover - reported through .error
+            self.error = exc
+
+    def _shutdown(self) -> None:
+        self.enabled = False
+        self.applied_A = np.zeros(4)
+        try:
+            self.sim.disable()
+        except Exception:  # pragma: no cover
+            pass
+        try:
+            self._sock.close()
+        except OSError:  # pragma: no cover
+            pass
+
+    def press_estop(self) -> None:
+        """Press the e-stop now (latched until the emulator stops)."""
+        self.estop = True
+
+    # ----------------------------------------------------------------- loop
+    def run(self) -> None:
+        """The device loop in the calling thread, until :meth:`stop` or ``duration_s``."""
+        ts = float(self.params.sample_time)
+        n_end = None if self.duration_s is None else int(round(self.duration_s / ts))
+        ctx = RealtimeContext(fifo=self.realtime, cpu=None, gc_off=self.realtime)
+        with ctx as rep:
+            self.realtime_report = rep
+            sched = Scheduler(ts, spin_s=self.spin_s)
+            try:
+                while not self._stop.is_set():
+                    if n_end is not None and self.ticks >= n_end:
+                        self.stopped_reason = "duration"
+                        break
+                    sched.wait()
+                    self.timer.start()
+                    self._tick(ts)
+                    self.timer.end()
+            finally:
+                self.enabled = False
+                self.applied_A = np.zeros(4)
+                self.sim.disable()
+        self.skipped_ticks = sched.skipped
+
+    def _tick(self, ts: float) -> None:
+        now_dev = self.ticks * ts  # device time at the start of this tick
+        f = self.faults
+        if f.disconnect_after_s is not None and now_dev >= f.disconnect_after_s and not self.link_down:
+            self.link_down = True
+        self._receive(now_dev)
+        if f.estop_at_s is not None and now_dev >= f.estop_at_s:
+            self.estop = True
+        since = now_dev - self._t_last_valid
+        if self.enabled and since > self.watchdog_s:
+            self.enabled = False
+            self.watchdog = True
+            self.watchdog_trips += 1
+        if self.bound is not None and since > self.release_timeout_s:
+            self._unbind()
+        if self.estop:
+            self.enabled = False
+        if self.enabled:
+            self.applied_A = self._cmd.copy()
+            if not self.sim.enabled:
+                self.sim.enable()
+        else:
+            self.applied_A = np.zeros(4)
+            if self.sim.enabled:
+                self.sim.disable()
+        self.sim.command(self.applied_A)
+        self.ticks += 1
+        i = self.n_trace
+        if i < self.trace_t.size:
+            self.trace_t[i] = now_dev
+            self.trace_since_cmd[i] = since
+            self.trace_enabled[i] = self.enabled
+            self.trace_watchdog[i] = self.watchdog
+            self.trace_imax[i] = float(np.max(np.abs(self.applied_A)))
+            self.n_trace = i + 1
+        self._send_state(now_dev + ts)
+
+    def _unbind(self) -> None:
+        self.bound = None
+        self.session_id = None
+        self.enabled = False
+        self.watchdog = False
+        self._cmd = np.zeros(4)
+        self.cmd_seq = wire.SequenceFilter()
+        self.releases += 1
+
+    def _receive(self, now_dev: float) -> None:
+        f = self.faults
+        sock = self._sock
+        lim = float(self.params.actuation.current_limit)
+        while True:
+            try:
+                data, addr = sock.recvfrom(256)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                return
+            if self.link_down:
+                self.lost_in += 1
+                continue
+            if f.loss > 0.0 and self._rng.random() < f.loss:
+                self.lost_in += 1
+                continue
+            if f.command_gap is not None and f.command_gap[0] <= now_dev < f.command_gap[0] + f.command_gap[1]:
+                self.lost_in += 1
+                continue
+            c = self.counters
+            c.received += 1
+            cmd, why = wire.decode_command(data, lim)
+            if cmd is None:
+                c.drop(why)  # type: ignore[arg-type]
+                continue
+            addr = addr[:2]
+            if self.bound is None:
+                # a session must begin with the motors disabled
+                if cmd.enable or cmd.release:
+                    c.drop("wrong_session")
+                    continue
+                self.bound = addr
+                self.session_id = cmd.session_id
+                self.cmd_seq = wire.SequenceFilter()
+            elif addr != self.bound:
+                c.drop("wrong_sender")
+                continue
+            elif cmd.session_id != self.session_id:
+                c.drop("wrong_session")
+                continue
+            if not self.cmd_seq.accept(cmd.seq):
+                c.drop("old_seq")
+                continue
+            c.accepted += 1
+            self._t_last_valid = now_dev
+            self.last_cmd_seq = cmd.seq
+            if cmd.release:
+                self._unbind()
+                continue
+            if cmd.flags & wire.FLAG_CLEAR_FAULT and not cmd.enable:
+                self.fault_code = wire.FAULT_NONE
+            if cmd.enable:
+                if self.estop or self.fault_code != wire.FAULT_NONE or self.watchdog:
+                    self.enabled = False  # refused: the status tells the host why
+                    self._cmd = np.zeros(4)
+                else:
+                    self.enabled = True
+                    self._cmd = np.array(cmd.current_A, dtype=float)
+            else:
+                self.enabled = False
+                self.watchdog = False  # acknowledged by a disabled command
+                self._cmd = np.zeros(4)
+
+    def _send_state(self, t_dev: float) -> None:
+        f = self.faults
+        s = self.sim.read()
+        counts = np.asarray(s.counts)
+        counts = np.rint(counts).astype(np.int64) + self.encoder_offset_counts
+        if f.glitch_at_s is not None and abs(t_dev - f.glitch_at_s) < 0.5 * self.params.sample_time:
+            counts = counts.copy()
+            counts[0] += f.glitch_counts
+        limits = 0
+        for i, pressed in enumerate(s.limit_switches):
+            if pressed:
+                limits |= 1 << i
+        status = (
+            (wire.STATUS_ENABLED if self.enabled else 0)
+            | (wire.STATUS_ESTOP if self.estop else 0)
+            | (wire.STATUS_FAULT if self.fault_code != wire.FAULT_NONE else 0)
+            | (wire.STATUS_WATCHDOG if self.watchdog else 0)
+            | (wire.STATUS_BOUND if self.bound is not None else 0)
+        )
+        self.seq += 1
+        data = wire.encode_state(
+            wire.State(
+                seq=self.seq,
+                device_time_ns=int(round(t_dev * 1e9)),
+                boot_id=self.boot_id,
+                counts=tuple(int(v) for v in counts),  # type: ignore[arg-type]
+                limits=limits,
+                status=status,
+                fault_code=self.fault_code,
+                last_cmd_seq=self.last_cmd_seq,
+                current_A=tuple(float(v) for v in self.applied_A),  # type: ignore[arg-type]
+            )
+        )
+        if self.bound is None or self.link_down:
+            self._outq.clear()
+            return
+        now = time.perf_counter()
+        copies = 2 if (f.duplicate > 0.0 and self._rng.random() < f.duplicate) else 1
+        for _ in range(copies):
+            if f.loss > 0.0 and self._rng.random() < f.loss:
+                self.lost_out += 1
+                continue
+            self._outq.append((now + f.delay_s, data, self.bound))
+        while self._outq and self._outq[0][0] <= now + 1e-6:
+            _, d, addr = self._outq.popleft()
+            try:
+                self._sock.sendto(d, addr)
+                self.sent += 1
+            except OSError:
+                pass
+
+    # ----------------------------------------------------------------- report
+    def report(self) -> dict:
+        """Counters and timing of the device loop so far."""
+        return {
+            "address": f"{self.address[0]}:{self.address[1]}",
+            "boot_id": self.boot_id,
+            "ticks": self.ticks,
+            "states_sent": self.sent,
+            "states_lost_injected": self.lost_out,
+            "commands_lost_injected": self.lost_in,
+            "commands_missing_seq": self.cmd_seq.lost,
+            "watchdog_trips": self.watchdog_trips,
+            "releases": self.releases,
+            "counters": self.counters.as_dict(),
+            "timing": self.timer.summary(),
+        }

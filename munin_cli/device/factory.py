@@ -1,0 +1,89 @@
+"""One place that turns a ``--device`` spec into a device object.
+
+``open_device(spec, ...)`` takes a :class:`munin_cli.commands.common.DeviceSpec` (or anything
+with ``backend``, ``params``, ``host``, ``port``) and returns:
+
+- ``backend == "sim"``: a lockstep :class:`munin_cli.device.sim_device.SimDevice`
+  (``open_sim_device(params, profile, p0=..., seed=..., **sim_kwargs)``);
+- ``backend == "udp"``: a connected :class:`munin_cli.device.udp_client.UdpDevice` with the
+  homing offsets of ``<data_dir>/homing/<device>.toml`` (its ``enable()`` refuses without
+  them). ``p0``, ``profile`` and ``seed`` do not apply to hardware and are ignored.
+
+``confirm_enable(device, yes)`` asks on the terminal before the motors of a hardware device
+are enabled (``--yes`` skips it; without a terminal and without ``--yes`` it refuses with
+exit 2); it does nothing for the simulator.
+
+``session_extras(device)`` gives what a session against this device should pass to
+:func:`munin_cli.session.run_session` and :func:`munin_cli.session.start_run`:
+``{"pacer": ..., "wrap": controller -> controller}``; the UDP device is paced by the device
+and its controller is wrapped in :class:`munin_cli.device.udp_client.TimedController` so the
+per-tick timing columns are logged.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Any
+
+from munin_cli.errors import InputError, SafetyStop
+
+
+def open_device(
+    spec,
+    *,
+    data_dir: str | Path | None = None,
+    profile: str = "ideal",
+    p0=(0.0, 0.0, 0.0),
+    seed: int = 0,
+    require_homing: bool = True,
+    timeout_s: float = 0.020,
+    **sim_kwargs: Any,
+):
+    """Build the device of ``spec`` (see the module docstring)."""
+    backend = getattr(spec, "backend", None)
+    if backend == "sim":
+        from munin_cli.device.sim_device import open_sim_device
+
+        return open_sim_device(spec.params, profile, p0=p0, seed=seed, **sim_kwargs)
+    if backend == "udp":
+        from munin_cli.device.udp_client import UdpDevice
+
+        return UdpDevice(
+            spec.params,
+            spec.host,
+            spec.port,
+            data_dir=data_dir if data_dir is not None else Path("data"),
+            require_homing=require_homing,
+            timeout_s=timeout_s,
+        )
+    raise InputError(f"--device: expected sim, a device file or udp://HOST:PORT, got backend {backend!r}")
+
+
+def is_hardware(device) -> bool:
+    return not getattr(device, "lockstep", False)
+
+
+def confirm_enable(device, yes: bool, *, what: str = "enable the motors", stream=None) -> None:
+    """Ask before enabling the motors of a hardware device (see the module docstring)."""
+    if yes or not is_hardware(device):
+        return
+    url = getattr(device, "url", "the device")
+    stdin = sys.stdin if stream is None else stream
+    if not stdin.isatty():
+        raise InputError(f"--yes: about to {what} on {url} and there is no terminal to confirm; give --yes to proceed")
+    sys.stderr.write(f"About to {what} on {url}. Keep clear of the handle; e-stop within reach. Proceed? [y/N] ")
+    sys.stderr.flush()
+    answer = stdin.readline().strip().lower()
+    if answer not in ("y", "yes"):
+        raise SafetyStop(f"motors not enabled on {url}: not confirmed")
+
+
+def session_extras(device) -> dict:
+    """``pacer`` and controller ``wrap`` for a session against ``device``."""
+    if getattr(device, "lockstep", False) or not hasattr(device, "timing_values"):
+        return {"pacer": None, "wrap": lambda c: c}
+    from munin_cli.device.realtime import DevicePaced
+    from munin_cli.device.udp_client import TimedController
+
+    return {"pacer": DevicePaced(), "wrap": lambda c: TimedController(c, device)}

@@ -1,0 +1,447 @@
+"""Homing: initialise the relative encoders at the limit switches of the first links.
+
+The encoders count relative to where the device was powered on, so the joint angle is
+``q_i = counts_i / counts_per_rad + offset_i`` with an unknown ``offset_i`` until homing. Each
+first link has a switch at its outer position (device file ``[homing]``, ``switch_angle`` [rad]
+and ``side``: +1 pressed while ``q >= switch_angle``, -1 while ``q <= switch_angle``). At the
+edge where the switch closes, ``q_i = switch_angle_i`` and so
+
+    offset_i = switch_angle_i - counts_i / counts_per_rad   (counts_i at the first closed sample)
+
+The sequence (:func:`run_homing`, docs/hardware.md): legs 1..4 in turn, with the mechanism
+assembled. For leg i a velocity loop drives only actuated joint i outward (towards its
+switch) at ``speed`` with its current capped at ``current_limit``; the other three joints get
+only damping (currents that oppose their own velocity, same cap), so the closed chain follows
+passively and slowly. Velocities come from count differences, which need no offset. When the
+switch closes, the link backs off by ``backoff`` past the release edge and approaches again
+at ``slow_speed``; the first closed sample of that slow approach gives the offset. A leg that
+stalls (no progress for 2 s), travels farther than its whole reachable range, or takes longer
+than ``leg_timeout`` stops the homing (motors disabled, exit 1). At the end the four homed
+angles must describe an assembled mechanism (forward kinematics closes with the handle length
+within 1 mm), or the result is refused.
+
+Offsets are stored in ``<data-dir>/homing/<device>.toml`` with the UTC time, the device address
+and the device's boot id; they stay valid while the device reports the same boot id (a power
+cycle gives a new boot id and a new encoder origin) and the limit switches agree with the
+homed angles.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from munin_cli.errors import InputError, SafetyStop
+from munin_cli.model.params import Device as DeviceParams
+
+_LEG_KEYS = ("switch_angle", "side")
+_NUM_KEYS = {
+    "current_limit": (0.35, "a current > 0 in A, at most actuation.current_limit"),
+    "speed": (0.3, "a speed > 0 in rad/s, at most 1"),
+    "slow_speed": (0.05, "a speed > 0 in rad/s, at most speed"),
+    "backoff": (0.03, "an angle > 0 in rad, at most 0.3"),
+    "leg_timeout": (20.0, "a time > 0 in s"),
+}
+
+
+@dataclass(frozen=True)
+class HomingConfig:
+    """The device file's ``[homing]`` section, validated."""
+
+    switch_angle_rad: tuple[float, float, float, float]
+    side: tuple[int, int, int, int]
+    current_limit_A: float = 0.35
+    speed_rad_s: float = 0.3
+    slow_speed_rad_s: float = 0.05
+    backoff_rad: float = 0.03
+    leg_timeout_s: float = 20.0
+
+
+def load_homing_config(params: DeviceParams) -> HomingConfig:
+    """Validate ``params.extra["homing"]`` (InputError naming file and key on a bad value)."""
+    src = params.source
+    tbl: Mapping[str, Any] | None = params.extra.get("homing")
+    if tbl is None:
+        raise InputError(f"{src}: section 'homing': expected a [homing] table with leg1..leg4 switch angles (missing)")
+
+    def fail(key, what, got):
+        return InputError(f"{src}: key 'homing.{key}': expected {what}, got {got!r}")
+
+    allowed = {f"leg{i}" for i in range(1, 5)} | set(_NUM_KEYS)
+    for k in tbl:
+        if k not in allowed:
+            raise fail(k, "one of " + ", ".join(sorted(allowed)) + " (unknown key)", tbl[k])
+    angles, sides = [], []
+    for i in range(1, 5):
+        key = f"leg{i}"
+        leg = tbl.get(key)
+        if not isinstance(leg, Mapping):
+            raise fail(key, "a table { switch_angle = <rad>, side = +1|-1 }", leg)
+        for k in leg:
+            if k not in _LEG_KEYS:
+                raise fail(f"{key}.{k}", "switch_angle or side (unknown key)", leg[k])
+        a = leg.get("switch_angle")
+        if isinstance(a, bool) or not isinstance(a, (int, float)) or not math.isfinite(a) or not -math.pi <= a <= math.pi:
+            raise fail(f"{key}.switch_angle", "an angle in rad within [-pi, pi]", a)
+        s = leg.get("side")
+        if isinstance(s, bool) or s not in (1, -1):
+            raise fail(f"{key}.side", "+1 or -1", s)
+        angles.append(float(a))
+        sides.append(int(s))
+    vals = {}
+    for k, (default, what) in _NUM_KEYS.items():
+        v = tbl.get(k, default)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+            raise fail(k, what, v)
+        vals[k] = float(v)
+    if vals["current_limit"] > params.actuation.current_limit:
+        raise fail("current_limit", _NUM_KEYS["current_limit"][1], vals["current_limit"])
+    if vals["speed"] > 1.0:
+        raise fail("speed", _NUM_KEYS["speed"][1], vals["speed"])
+    if vals["slow_speed"] > vals["speed"]:
+        raise fail("slow_speed", _NUM_KEYS["slow_speed"][1], vals["slow_speed"])
+    if vals["backoff"] > 0.3:
+        raise fail("backoff", _NUM_KEYS["backoff"][1], vals["backoff"])
+    return HomingConfig(
+        switch_angle_rad=tuple(angles),  # type: ignore[arg-type]
+        side=tuple(sides),  # type: ignore[arg-type]
+        current_limit_A=vals["current_limit"],
+        speed_rad_s=vals["speed"],
+        slow_speed_rad_s=vals["slow_speed"],
+        backoff_rad=vals["backoff"],
+        leg_timeout_s=vals["leg_timeout"],
+    )
+
+
+# ----------------------------------------------------------------------------- store
+@dataclass(frozen=True)
+class HomingRecord:
+    """Stored homing result."""
+
+    device: str
+    address: str
+    boot_id: int
+    offsets_rad: tuple[float, float, float, float]
+    counts_at_switch: tuple[int, int, int, int]
+    switch_angle_rad: tuple[float, float, float, float]
+    homed_utc: str
+    bar_residual_m: float = math.nan
+
+    def as_dict(self) -> dict:
+        return {
+            "device": self.device,
+            "address": self.address,
+            "boot_id": int(self.boot_id),
+            "homed_utc": self.homed_utc,
+            "offsets_rad": [float(v) for v in self.offsets_rad],
+            "counts_at_switch": [int(v) for v in self.counts_at_switch],
+            "switch_angle_rad": [float(v) for v in self.switch_angle_rad],
+            "bar_residual_m": float(self.bar_residual_m),
+        }
+
+
+def homing_path(data_dir: str | Path, device_name: str) -> Path:
+    return Path(data_dir) / "homing" / f"{device_name}.toml"
+
+
+def save_homing(data_dir: str | Path, rec: HomingRecord) -> Path:
+    from munin_cli.logs import dumps_toml, write_atomic
+
+    path = homing_path(data_dir, rec.device)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    head = (
+        "# Homing offsets: q_i = counts_i / counts_per_rad + offsets_rad[i]. Valid while the device\n"
+        "# reports this boot_id (a power cycle invalidates them); written by `munin home`.\n"
+    )
+    write_atomic(path, (head + dumps_toml(rec.as_dict())).encode("utf-8"))
+    return path
+
+
+def load_homing(data_dir: str | Path, device_name: str) -> HomingRecord | None:
+    """The stored record, or None if there is none; InputError if it is unreadable."""
+    path = homing_path(data_dir, device_name)
+    if not path.exists():
+        return None
+    try:
+        d = tomllib.loads(path.read_text(encoding="utf-8"))
+        rec = HomingRecord(
+            device=str(d["device"]),
+            address=str(d["address"]),
+            boot_id=int(d["boot_id"]),
+            offsets_rad=tuple(float(v) for v in d["offsets_rad"]),  # type: ignore[arg-type]
+            counts_at_switch=tuple(int(v) for v in d["counts_at_switch"]),  # type: ignore[arg-type]
+            switch_angle_rad=tuple(float(v) for v in d["switch_angle_rad"]),  # type: ignore[arg-type]
+            homed_utc=str(d["homed_utc"]),
+            bar_residual_m=float(d.get("bar_residual_m", math.nan)),
+        )
+    except (KeyError, TypeError, ValueError, tomllib.TOMLDecodeError) as exc:
+        raise InputError(f"{path}: expected a homing record written by `munin home` ({exc}); run `munin home` again") from None
+    if len(rec.offsets_rad) != 4 or not all(math.isfinite(v) for v in rec.offsets_rad):
+        raise InputError(f"{path}: key 'offsets_rad': expected 4 finite angles; run `munin home` again")
+    return rec
+
+
+def check_switches_agree(cfg: HomingConfig, q_rad, switches, margin_rad: float = 0.01) -> str | None:
+    """None if every limit switch state agrees with the homed angles (outside a band of
+    ``margin_rad`` around each switch angle), else a message naming the first leg that does
+    not (the encoder slipped or the offsets belong to another power cycle)."""
+    for i in range(4):
+        d = cfg.side[i] * (float(q_rad[i]) - cfg.switch_angle_rad[i])
+        if d > margin_rad and not switches[i]:
+            return f"leg {i + 1}: homed angle is {d:.3f} rad past its switch but the switch is open"
+        if d < -margin_rad and switches[i]:
+            return f"leg {i + 1}: switch pressed but the homed angle is {-d:.3f} rad before it"
+    return None
+
+
+def bar_residual_m(params: DeviceParams, q_rad) -> float:
+    """How far the distance between the two five-bars' distal joints computed from the four
+    angles is from the handle length [m] (inf if a five-bar cannot close)."""
+    from munin_cli.model.kinematics import AssemblyError, fk
+
+    try:
+        fk(params.geometry, q_rad, bar_tolerance_m=math.inf)
+    except AssemblyError:
+        return math.inf
+    g = params.geometry
+    legs = g.legs
+    E = [(leg.base[0] + leg.L1 * math.cos(q), leg.base[1] + leg.L1 * math.sin(q)) for leg, q in zip(legs, q_rad)]
+    from munin_cli.model.kinematics import _circle_meet
+
+    sa, sb = g.assembly_sign
+    DA = _circle_meet(E[0], E[1], legs[0].L2, legs[1].L2, sa, "A")
+    DB = _circle_meet(E[2], E[3], legs[2].L2, legs[3].L2, sb, "B")
+    return abs(math.hypot(DB[0] - DA[0], DB[1] - DA[1]) - 2.0 * g.ee_half_length)
+
+
+# ----------------------------------------------------------------------------- sequence
+@dataclass
+class HomingResult:
+    offsets_rad: np.ndarray
+    counts_at_switch: np.ndarray
+    bar_residual_m: float
+    duration_s: float
+    legs_s: list[float]
+
+
+class _Vel:
+    """Joint velocities from count differences over a window (no offset needed)."""
+
+    def __init__(self, window: int, ts: float, rad_per_count: float):
+        self.w = window
+        self.ts = ts
+        self.rpc = rad_per_count
+        self.hist: list = []
+
+    def update(self, counts) -> np.ndarray:
+        self.hist.append(np.asarray(counts, dtype=float))
+        if len(self.hist) > self.w + 1:
+            self.hist.pop(0)
+        if len(self.hist) < 2:
+            return np.zeros(4)
+        return (self.hist[-1] - self.hist[0]) * self.rpc / ((len(self.hist) - 1) * self.ts)
+
+
+def switch_poses(params: DeviceParams, cfg: HomingConfig, *, enlarge: float = 1.1, n: int = 17) -> list[tuple[np.ndarray, np.ndarray]]:
+    """For each leg, the pose of the workspace box enlarged by ``enlarge`` where its first
+    link is outermost, and the joint-space direction from the box centre to it: ``[(p_i,
+    dq_i)]``. Geometry only (no offsets), so it can steer the homing before the encoders
+    are initialised."""
+    from munin_cli.model.kinematics import AssemblyError, check_pose_assembles, ik
+
+    g = params.geometry
+    ws = params.workspace
+    c = [0.5 * (lo + hi) for lo, hi in (ws.theta, ws.x, ws.y)]
+    h = [0.5 * (hi - lo) * enlarge for lo, hi in (ws.theta, ws.x, ws.y)]
+    grid = [np.linspace(c[k] - h[k], c[k] + h[k], n) for k in range(3)]
+    P, Q = [], []
+    for th in grid[0]:
+        for x in grid[1]:
+            for y in grid[2]:
+                try:
+                    check_pose_assembles(g, (th, x, y))
+                    Q.append(ik(g, (th, x, y)))
+                    P.append((th, x, y))
+                except (AssemblyError, ValueError):
+                    continue
+    P_arr, Q_arr = np.array(P), np.array(Q)
+    q0 = ik(g, c)
+    out = []
+    for i in range(4):
+        k = int(np.argmax(cfg.side[i] * Q_arr[:, i]))
+        out.append((P_arr[k], Q_arr[k] - q0))
+    return out
+
+
+def _path(params: DeviceParams, start, target, n: int = 400) -> np.ndarray:
+    """Joint angles (n, 4) along the straight workspace line from ``start`` to ``target``."""
+    from munin_cli.model.kinematics import ik
+
+    g = params.geometry
+    start, target = np.asarray(start, dtype=float), np.asarray(target, dtype=float)
+    return np.array([ik(g, start + lam * (target - start)) for lam in np.linspace(0.0, 1.0, n)])
+
+
+def run_homing(
+    device,
+    cfg: HomingConfig,
+    *,
+    progress: Callable[[str], None] | None = None,
+    should_stop: Callable[[], bool] | None = None,
+    park_pose=None,
+    kp_A_per_rad: float = 10.0,
+    kd_A_per_rad_s: float = 0.3,
+    max_tracking_error_rad: float = 0.15,
+    max_bar_residual_m: float = 0.003,
+) -> HomingResult:
+    """Run the homing sequence on a connected device (normally a
+    :class:`munin_cli.device.udp_client.UdpDevice` opened for homing with its current limit
+    at ``cfg.current_limit_A``). The handle must start at the parking pose ``park_pose``
+    (default: the workspace centre) within a few millimetres. Enables the motors and always
+    leaves them disabled with zero current. Raises :class:`munin_cli.errors.SafetyStop` when
+    a leg fails, on e-stop, fault, watchdog or when the mechanism cannot follow the path.
+
+    Coarse offsets come from the parking pose (``ik(park) - counts / counts_per_rad``). Leg
+    i: a joint PD (gains ``kp``, ``kd``, currents capped) tracks the joint angles of the
+    straight workspace line from the parking pose to the pose where leg i's first link is
+    outermost (:func:`switch_poses`), advanced so that no joint moves faster than ``speed``;
+    at the switch it backs off by ``backoff``, approaches again at ``slow_speed`` (the first
+    closed sample gives the exact offset, used from then on) and returns along the line."""
+    ts = device.sample_time_s
+    rpc = 1.0 / device.counts_per_rad
+    ilim = min(cfg.current_limit_A, device.current_limit_A)
+    say = progress or (lambda m: None)
+    ws = device.params.workspace
+    park = np.array([0.5 * (lo + hi) for lo, hi in (ws.theta, ws.x, ws.y)]) if park_pose is None else np.asarray(park_pose, float)
+    from munin_cli.model.kinematics import ik
+
+    q_park = ik(device.params.geometry, park)
+    at_switch = np.zeros(4, dtype=np.int64)
+    exact = np.zeros(4, dtype=bool)
+    legs_s: list[float] = []
+    targets = [p for p, _ in switch_poses(device.params, cfg)]
+    t_start = time.perf_counter()
+    zero = np.zeros(4)
+    vel = _Vel(5, ts, rpc)
+
+    def check(s, leg, phase):
+        if should_stop is not None and should_stop():
+            raise KeyboardInterrupt
+        st = s.status
+        if st.estop or st.fault or st.watchdog or not st.enabled:
+            what = (
+                "e-stop pressed" if st.estop else "device fault" if st.fault else "device watchdog" if st.watchdog else "motors disabled by the device"
+            )
+            raise SafetyStop(f"homing stopped at leg {leg + 1} ({phase}): {what}")
+
+    device.enable()
+    try:
+        s = device.read()
+        counts0 = np.asarray(s.counts, dtype=float).copy()
+        offsets = q_park - counts0 * rpc  # coarse: the handle is at the parking pose
+        for leg in range(4):
+            side = cfg.side[leg]
+            t_leg = time.perf_counter()
+            path = _path(device.params, park, targets[leg])
+            n = len(path)
+            step_max = np.max(np.abs(np.diff(path, axis=0)), axis=1)  # rad per index, per segment
+            u = 0.0
+            t_err = None
+
+            def tick(direction: float, speed: float, phase: str):
+                nonlocal u, s, t_err
+                check(s, leg, phase)
+                k = min(n - 2, int(u))
+                du = speed * ts / max(step_max[k], 1e-9)
+                u_new = min(float(n - 1), max(0.0, u + direction * du))
+                k0 = min(n - 2, int(u_new))
+                frac = u_new - k0
+                q_ref = path[k0] + frac * (path[k0 + 1] - path[k0])
+                qd_ref = direction * speed * (path[k0 + 1] - path[k0]) / max(step_max[k0], 1e-9) if u_new != u else np.zeros(4)
+                u = u_new
+                q = np.asarray(s.counts, dtype=float) * rpc + offsets
+                qd = vel.update(s.counts)
+                err = q_ref - q
+                if not exact.all():
+                    bar = bar_residual_m(device.params, q)
+                    if bar > max_bar_residual_m:
+                        raise SafetyStop(
+                            f"homing: leg {leg + 1} ({phase}): the estimated joint angles stopped describing an assembled "
+                            f"mechanism (handle length off by {bar * 1e3:.1f} mm): the handle was not at the parking pose "
+                            f"({', '.join(f'{v:g}' for v in park)}) when homing started; park it and run `munin home` again"
+                        )
+                if float(np.max(np.abs(err))) > max_tracking_error_rad:
+                    now = time.perf_counter()
+                    t_err = now if t_err is None else t_err
+                    if now - t_err > 0.5:
+                        raise SafetyStop(
+                            f"homing: leg {leg + 1} ({phase}): the mechanism does not follow the homing path "
+                            f"(joint error {float(np.max(np.abs(err))):.2f} rad); is the handle free and was it at the parking pose?"
+                        )
+                else:
+                    t_err = None
+                if time.perf_counter() - t_leg > cfg.leg_timeout_s:
+                    raise SafetyStop(f"homing: leg {leg + 1} took longer than {cfg.leg_timeout_s:.0f} s")
+                device.command(np.clip(kp_A_per_rad * err + kd_A_per_rad_s * (qd_ref - qd), -ilim, ilim))
+                s = device.read()
+
+            say(f"leg {leg + 1}: approach")
+            while not s.limit_switches[leg]:
+                if u >= n - 1:
+                    raise SafetyStop(f"homing: leg {leg + 1} reached the end of its path without closing its switch; check the [homing] switch angles")
+                tick(+1, cfg.speed_rad_s, "approach")
+            say(f"leg {leg + 1}: back off")
+            c_rel = None
+            while True:
+                if not s.limit_switches[leg] and c_rel is None:
+                    c_rel = float(s.counts[leg])
+                if c_rel is not None and abs(float(s.counts[leg]) - c_rel) * rpc >= cfg.backoff_rad:
+                    break
+                if u <= 0:
+                    raise SafetyStop(f"homing: leg {leg + 1}: switch still closed at the parking pose")
+                tick(-1, cfg.speed_rad_s, "back off")
+            say(f"leg {leg + 1}: slow approach")
+            while not s.limit_switches[leg]:
+                if u >= n - 1:
+                    raise SafetyStop(f"homing: leg {leg + 1} reached the end of its path without closing its switch")
+                tick(+1, cfg.slow_speed_rad_s, "slow approach")
+            at_switch[leg] = int(s.counts[leg])
+            offsets[leg] = cfg.switch_angle_rad[leg] - float(s.counts[leg]) * rpc
+            exact[leg] = True
+            say(f"leg {leg + 1}: offset {offsets[leg]:+.5f} rad; returning")
+            while u > 0:
+                tick(-1, cfg.speed_rad_s, "return")
+            for _ in range(100):  # settle at the parking pose
+                tick(0, 0.0, "return")
+            legs_s.append(time.perf_counter() - t_leg)
+    finally:
+        try:
+            device.command(zero)
+        except Exception:
+            pass
+        device.disable()
+    q = np.asarray(s.counts, dtype=float) * rpc + offsets
+    res = bar_residual_m(device.params, q)
+    if not res < 1e-3:
+        raise SafetyStop(
+            f"homing: the homed angles do not describe an assembled mechanism (handle length off by {res * 1e3:.2f} mm); "
+            "check the switch angles in the device file"
+        )
+    return HomingResult(offsets, at_switch, res, time.perf_counter() - t_start, legs_s)
+
+
+def utc_text_now() -> str:
+    import datetime as _dt
+
+    return _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+def _stderr(msg: str) -> None:  # pragma: no cover - CLI progress
+    print(msg, file=sys.stderr, flush=True)

@@ -1,0 +1,434 @@
+"""The UDP hardware client: :class:`UdpDevice` implements
+:class:`munin_cli.device.base.HapticDevice` over the wire protocol (docs/wire-protocol.md).
+
+- ``read()`` blocks for the next valid state datagram from the device's address and returns
+  the newest one waiting (older ones still queued are skipped and counted ``stale``): the
+  device paces the loop. No valid state for ``timeout_s`` (20 ms) raises
+  :class:`DeviceTimeout` (exit 1) naming the device and the last sequence number.
+- ``command(currents)`` clips to the current limit, applies the start-up ramp (for
+  ``ramp_s`` after ``enable()`` the allowed magnitude grows linearly from 0 to the limit, so
+  there is no step at enable) and sends one command datagram.
+- ``enable()`` refuses before homing (``require_homing``; offsets from
+  ``<data-dir>/homing/<device>.toml`` whose boot id matches the device's), with the e-stop
+  pressed or a fault latched, then sends ENABLE with zero current until the device reports
+  enabled (at most 50 ms).
+- ``disable()`` sends zero current with ENABLE clear (three times: a lost datagram must not
+  leave the motors on; the device's watchdog is the last line); ``close()`` disables, sends
+  RELEASE and closes the socket.
+
+Counters (:meth:`link_stats`): states received / accepted, dropped by reason (size, magic,
+version, CRC, value, sender), ``lost`` (gaps in the device's sequence numbers), ``late``
+(states older than one already used: reordered or duplicated), ``stale`` (skipped for a newer
+one), ``commands_not_applied`` (gaps in the device's last-applied command number).
+
+Per-tick timing: ``read()`` returning starts a tick, ``command()`` ends it
+(:class:`munin_cli.device.realtime.TickTimer`); :attr:`timing_columns` and
+:meth:`timing_values` give the ``period_s``, ``compute_s`` and ``late`` log columns of the last
+tick, :meth:`run_metadata` the summary for ``run.toml``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+import time
+from pathlib import Path
+
+import numpy as np
+
+from munin_cli.device import wire
+from munin_cli.device.base import CommandResult, DeviceClosed, DeviceError, DeviceFault, HapticDevice, Sample, status_of
+from munin_cli.device.realtime import TickTimer, format_summary
+from munin_cli.errors import InputError, SafetyStop
+
+perf = time.perf_counter
+_ZERO4 = (0.0, 0.0, 0.0, 0.0)
+
+
+class DeviceTimeout(SafetyStop):
+    """No valid state datagram from the device within the timeout (exit 1)."""
+
+
+class NotHomed(SafetyStop):
+    """Motors may not be enabled before homing (exit 1)."""
+
+
+class UdpDevice(HapticDevice):
+    """The Munin over UDP (see the module docstring)."""
+
+    lockstep = False
+    has_truth = False
+    decoupled = False
+    timing_columns: tuple[tuple[str, str], ...] = (("period_s", "f8"), ("compute_s", "f8"), ("late", "bool"))
+
+    def __init__(
+        self,
+        params,
+        host: str,
+        port: int,
+        *,
+        timeout_s: float = 0.020,
+        connect_timeout_s: float = 1.0,
+        data_dir: str | Path | None = None,
+        require_homing: bool = True,
+        offsets_rad=None,
+        current_limit_A: float | None = None,
+        ramp_s: float = 0.2,
+        session_id: int | None = None,
+    ):
+        super().__init__(params)
+        self.host, self.port = host, int(port)
+        self.url = f"udp://{host}:{port}"
+        self.timeout_s = float(timeout_s)
+        self.connect_timeout_s = float(connect_timeout_s)
+        self.data_dir = Path(data_dir) if data_dir is not None else None
+        self.require_homing = bool(require_homing)
+        if current_limit_A is not None:
+            self._current_limit_A = min(float(current_limit_A), self._current_limit_A)
+        self.ramp_s = max(0.0, float(ramp_s))
+        self.session_id = int(session_id) if session_id is not None else int.from_bytes(os.urandom(4), "little") or 1
+        try:
+            infos = socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)
+        except socket.gaierror as exc:
+            raise InputError(f"--device: cannot resolve {host!r} ({exc.strerror})") from None
+        self._peer = infos[0][4][:2]
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._sock.bind(("127.0.0.1" if self._peer[0].startswith("127.") else "0.0.0.0", 0))
+        self.counters = wire.WireCounters()
+        self.seq_filter = wire.SequenceFilter()
+        self.stale = 0
+        self.commands_not_applied = 0
+        self._last_applied_seq = 0
+        self._cmd_seq = 0
+        self._t_last_send = -math.inf
+        self._closed = False
+        self._enabled = False
+        self._enable_t = 0.0
+        self._n_since_enable = 0
+        self._state: wire.State | None = None
+        self._t_state = -math.inf
+        self.boot_id: int | None = None
+        self.homing = None
+        self.timer = TickTimer(self._sample_time_s)
+        self._last_timing = (math.nan, math.nan, False)
+        self.end_detail = ""
+        self._connect()
+        if offsets_rad is not None:
+            self._offsets_rad = np.asarray(offsets_rad, dtype=float).copy()
+            self._homed = True
+        else:
+            self._homed = False
+            if self.data_dir is not None:
+                self._load_offsets()
+        self.description = {"backend": "udp", "address": f"{host}:{port}", "boot_id": self.boot_id, "homed": self._homed}
+
+    # ----------------------------------------------------------------- link
+    def _send(self, flags: int, currents=_ZERO4) -> None:
+        self._cmd_seq += 1
+        data = wire.encode_command(wire.Command(self._cmd_seq, self.session_id, flags, tuple(currents)))
+        self._t_last_send = perf()
+        try:
+            self._sock.sendto(data, self._peer)
+        except OSError as exc:
+            raise DeviceError(f"{self.url}: cannot send ({exc.strerror or exc})") from None
+
+    def _accept(self, data: bytes, addr) -> wire.State | None:
+        c = self.counters
+        c.received += 1
+        if tuple(addr[:2]) != self._peer:
+            c.drop("wrong_sender")
+            return None
+        st, why = wire.decode_state(data)
+        if st is None:
+            c.drop(why)  # type: ignore[arg-type]
+            return None
+        if self.boot_id is not None and st.boot_id != self.boot_id:
+            c.drop("wrong_session")
+            return None
+        if not self.seq_filter.accept(st.seq):
+            c.drop("old_seq")
+            return None
+        c.accepted += 1
+        return st
+
+    def _wait_state(self, deadline: float) -> wire.State | None:
+        """The newest valid state that arrives before ``deadline`` (perf_counter), or None."""
+        sock = self._sock
+        got = None
+        while got is None:
+            left = deadline - perf()
+            if left <= 0:
+                return None
+            sock.settimeout(left)
+            try:
+                data, addr = sock.recvfrom(256)
+            except socket.timeout:
+                return None
+            except OSError as exc:
+                raise DeviceError(f"{self.url}: receive failed ({exc.strerror or exc})") from None
+            got = self._accept(data, addr)
+        # drain: a newer state waiting means this one is already stale
+        sock.setblocking(False)
+        try:
+            while True:
+                try:
+                    data, addr = sock.recvfrom(256)
+                except (BlockingIOError, InterruptedError):
+                    break
+                newer = self._accept(data, addr)
+                if newer is not None:
+                    self.stale += 1
+                    got = newer
+        finally:
+            sock.setblocking(True)
+        return got
+
+    def _note_state(self, st: wire.State) -> None:
+        self._state = st
+        self._t_state = perf()
+        if st.last_cmd_seq > self._last_applied_seq + 1 and self._last_applied_seq > 0:
+            self.commands_not_applied += st.last_cmd_seq - self._last_applied_seq - 1
+        if st.last_cmd_seq > self._last_applied_seq:
+            self._last_applied_seq = st.last_cmd_seq
+
+    def _connect(self) -> None:
+        deadline = perf() + self.connect_timeout_s
+        while perf() < deadline:
+            self._send(0)
+            st = self._wait_state(min(deadline, perf() + 0.05))
+            if st is not None:
+                self.boot_id = st.boot_id
+                self._note_state(st)
+                return
+        self._sock.close()
+        self._closed = True
+        raise DeviceTimeout(f"{self.url}: no reply from the device within {self.connect_timeout_s:.1f} s (is it on and reachable?)")
+
+    # ----------------------------------------------------------------- homing
+    def _load_offsets(self) -> None:
+        from munin_cli.device.homing import load_homing
+
+        rec = load_homing(self.data_dir, self.params.name)  # type: ignore[arg-type]
+        if rec is None:
+            self.homing_problem = f"no homing record under {self.data_dir}/homing/ (run `munin home --device {self.url}`)"
+            return
+        if rec.boot_id != self.boot_id:
+            self.homing_problem = (
+                f"the homing record of {rec.homed_utc} belongs to boot id {rec.boot_id:#010x}, the device reports "
+                f"{self.boot_id:#010x} (power cycled): run `munin home --device {self.url}`"
+            )
+            return
+        self.homing = rec
+        self._offsets_rad = np.asarray(rec.offsets_rad, dtype=float)
+        self._homed = True
+
+    homing_problem = "not homed"
+
+    @property
+    def homed(self) -> bool:
+        return self._homed
+
+    def set_offsets(self, offsets_rad) -> None:
+        """Use these homing offsets [rad] (after :func:`munin_cli.device.homing.run_homing`)."""
+        self._offsets_rad = np.asarray(offsets_rad, dtype=float).copy()
+        self._homed = True
+
+    # ----------------------------------------------------------------- interface
+    @property
+    def enabled(self) -> bool:
+        return self._enabled
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def _sample(self, st: wire.State) -> Sample:
+        counts = np.array(st.counts, dtype=np.int64)
+        status = status_of(st.enabled, st.estop, st.fault, st.watchdog)
+        switches = (bool(st.limits & 1), bool(st.limits & 2), bool(st.limits & 4), bool(st.limits & 8))
+        return Sample(
+            st.device_time_ns * 1e-9,
+            counts,
+            counts * self._rad_per_count + self._offsets_rad,
+            switches,
+            status,
+            np.array(st.current_A),
+            None,
+        )
+
+    def read(self) -> Sample:
+        if self._closed:
+            raise DeviceClosed("read() on a closed device")
+        now = perf()
+        if now - self._t_last_send > 0.01:
+            # the host was idle (set-up between calls): keep the binding alive, restart the clock
+            if not self._enabled:
+                self._send(0)
+            deadline = now + self.timeout_s
+        else:
+            deadline = self._t_state + self.timeout_s
+        st = self._wait_state(deadline)
+        if st is None:
+            last = self._state.seq if self._state is not None else 0
+            self.end_detail = f"no reply from {self.url} for {self.timeout_s * 1e3:.0f} ms (last state seq {last})"
+            self._enabled = False
+            raise DeviceTimeout(self.end_detail)
+        self._note_state(st)
+        self.timer.start(self._t_state)
+        if self._enabled and (st.estop or st.fault or st.watchdog or not st.enabled):
+            self._enabled = False  # the device disabled itself; the status says why
+        return self._sample(st)
+
+    def command(self, currents_A) -> CommandResult:
+        if self._closed:
+            raise DeviceClosed("command() on a closed device")
+        c = [float(v) for v in currents_A]
+        if len(c) != 4:
+            raise InputError(f"currents: expected 4 values, got {len(c)}")
+        clipped = False
+        if not all(math.isfinite(v) for v in c):
+            self._enabled = False
+            self._send(0)
+            res = CommandResult(np.zeros(4), False, False)
+        elif not self._enabled:
+            lim = self._current_limit_A
+            clipped = any(abs(v) > lim for v in c)
+            self._send(0)
+            res = CommandResult(np.zeros(4), clipped, False)
+        else:
+            lim = self._current_limit_A
+            self._n_since_enable += 1
+            if self.ramp_s > 0:
+                lim = lim * min(1.0, self._n_since_enable * self._sample_time_s / self.ramp_s)
+            out = []
+            for v in c:
+                if v > lim:
+                    v, clipped = lim, True
+                elif v < -lim:
+                    v, clipped = -lim, True
+                out.append(v)
+            self._send(wire.FLAG_ENABLE, out)
+            res = CommandResult(np.array(out), clipped, True)
+        self._last_timing = self.timer.end()
+        return res
+
+    def enable(self) -> None:
+        if self._closed:
+            raise DeviceClosed("enable() on a closed device")
+        if self.require_homing and not self._homed:
+            raise NotHomed(f"motors not enabled: {self.url} is not homed ({self.homing_problem})")
+        st = self._state
+        if st is not None and st.estop:
+            raise DeviceFault(f"enable() refused: e-stop pressed on {self.url}")
+        if st is not None and st.fault:
+            raise DeviceFault(f"enable() refused: device fault {st.fault_code} latched on {self.url}")
+        if st is not None and st.watchdog:
+            self._send(0)  # acknowledge the watchdog with a disabled command first
+        deadline = perf() + 0.05
+        while perf() < deadline:
+            self._send(wire.FLAG_ENABLE, _ZERO4)
+            st2 = self._wait_state(min(deadline, perf() + 0.005))
+            if st2 is None:
+                continue
+            self._note_state(st2)
+            if st2.estop:
+                raise DeviceFault(f"enable() refused: e-stop pressed on {self.url}")
+            if st2.enabled:
+                self._enabled = True
+                self._n_since_enable = 0
+                self._enable_t = perf()
+                self.reset_stats()
+                return
+        self._send(0)
+        raise DeviceFault(f"enable() refused: {self.url} did not report enabled within 50 ms")
+
+    def disable(self) -> None:
+        self._enabled = False
+        if self._closed:
+            return
+        for _ in range(3):
+            try:
+                self._send(0)
+            except DeviceError:
+                break
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self.disable()
+        for _ in range(3):
+            try:
+                self._send(wire.FLAG_RELEASE)
+            except DeviceError:
+                break
+        self._sock.close()
+        self._closed = True
+
+    # ----------------------------------------------------------------- reporting
+    def reset_stats(self) -> None:
+        """Start the link counters and the tick timing afresh (done at ``enable()``, so that
+        the numbers describe the run, not the set-up before it)."""
+        self.counters = wire.WireCounters()
+        last = self.seq_filter.last
+        self.seq_filter = wire.SequenceFilter(last=last)
+        self.stale = 0
+        self.commands_not_applied = 0
+        self.timer = TickTimer(self._sample_time_s)
+        self._last_timing = (math.nan, math.nan, False)
+
+    def timing_values(self) -> tuple[float, float, bool]:
+        """``(period_s, compute_s, late)`` of the last ended tick."""
+        return self._last_timing
+
+    def link_stats(self) -> dict:
+        c = self.counters.as_dict()
+        return {
+            "states_received": c["received"],
+            "states_accepted": c["accepted"],
+            "states_dropped": c["dropped"],
+            "dropped_by_reason": {k: c[k] for k in wire.DROP_REASONS},
+            "lost": self.seq_filter.lost,
+            "late": self.seq_filter.old,
+            "duplicates": self.seq_filter.duplicates,
+            "stale": self.stale,
+            "commands_sent": self._cmd_seq,
+            "commands_not_applied": self.commands_not_applied,
+        }
+
+    def run_metadata(self) -> dict:
+        """Timing summary and link counters for ``run.toml`` (``[hardware]``)."""
+        return {
+            "address": f"{self.host}:{self.port}",
+            "boot_id": int(self.boot_id or 0),
+            "homed_utc": self.homing.homed_utc if self.homing is not None else "",
+            "timing": self.timer.summary(),
+            "link": self.link_stats(),
+        }
+
+    def summary_line(self) -> str:
+        ls = self.link_stats()
+        return f"{format_summary(self.timer.summary())}; {ls['lost']} lost, {ls['late']} late, {ls['stale']} stale packets"
+
+
+class TimedController:
+    """Wraps a session controller so that the UDP device's per-tick timing is logged: its
+    columns are the controller's plus ``period_s``, ``compute_s``, ``late``; its log values are
+    read after ``command()`` (the session logs a tick after commanding it)."""
+
+    def __init__(self, controller, device: UdpDevice):
+        self.controller = controller
+        self.device = device
+        self.columns = tuple(getattr(controller, "columns", ())) + tuple(c for c, _ in device.timing_columns)
+        self._step = controller.step
+        self._log = controller.log_values
+
+    def step(self, sample):
+        return self._step(sample)
+
+    def log_values(self) -> tuple:
+        p, c, late = self.device.timing_values()
+        return (*self._log(), p, c, 1.0 if late else 0.0)
+
+    def __getattr__(self, name):
+        return getattr(self.controller, name)
