@@ -195,3 +195,21 @@ def test_hardware_asks_before_moving(tmp_path, run_cli, monkeypatch):
     assert res.exit_code == 130
     assert "remove the second link" in res.stderr
     assert not (tmp_path / "runs").exists()
+
+
+def test_friction_cli_errors_and_activate(ident, run_cli):
+    ctx = ident["ctx"]
+    base = ("--data-dir", ctx.data_dir, "--reports-dir", ctx.reports_dir)
+    res = run_cli(*base, "friction", "compare", "nosuchtable", ident["real"]["table_id"])
+    assert res.exit_code == 2 and len(res.stderr.strip().splitlines()) == 1 and "nosuchtable" in res.stderr
+    # an ambiguous prefix is refused, naming how many tables match
+    res = run_cli(*base, "friction", "activate", ident["real"]["table_id"][:4])
+    assert res.exit_code == 2 and "matches 3 tables" in res.stderr
+    res = run_cli(*base, "friction", "activate", ident["real2"]["table_id"])
+    assert res.exit_code == 0 and ident["real2"]["table_id"] in res.stdout
+    assert friction_store.active_id(ctx.friction_dir) == ident["real2"]["table_id"]
+    res = run_cli(*base, "friction", "compare", ident["real"]["table_id"], ident["cable"]["table_id"], "--k", "0")
+    assert res.exit_code == 2 and "--k" in res.stderr
+    res = run_cli(*base, "identify-friction", "--protocol", ident["proto_path"], "--profile", "worn")
+    assert res.exit_code == 2 and "--profile" in res.stderr
+    friction_store.activate(ctx.friction_dir, ident["cable"]["table_id"])  # leave the fixture's state as it was
