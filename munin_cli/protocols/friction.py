@@ -684,6 +684,17 @@ def analyze(logs: Sequence[tuple[SessionPlan, pd.DataFrame]], protocol: Friction
 # --------------------------------------------------------------------------------------------
 COMPARE_K = 3.0
 COMPARE_FLOOR_NM = 0.002
+COMPARE_RATIONALE = (
+    "k = 3: the spread is the standard deviation of single runs, not of their mean, so for two "
+    "3-run tables of an unchanged joint |B - A| has a standard deviation of about "
+    "sqrt(sA^2/3 + sB^2/3) = s/sqrt(3), and k s is about 5 standard errors of the difference. "
+    "A standard deviation from 3 runs is itself uncertain (2 degrees of freedom), so ratios "
+    "|B - A|/s of 3 to 4 still turn up at about 1 velocity in 100 (two repeat identifications "
+    "on the simulator: median 0.44, largest 3.8 over 104 velocities); the absolute floor of "
+    "2 mN m (the identification's accuracy tolerance, about 15% of the lowest Coulomb level) "
+    "keeps those from being called changes. A replaced cable changes the Coulomb level by tens "
+    "of percent, several mN m, far above both."
+)
 
 
 def _kept(table: pd.DataFrame, j: int) -> pd.DataFrame:
@@ -707,7 +718,7 @@ def compare(
     extrapolation, not in the near-zero gap). At each such v: difference d = B - A and
     combined spread s = sqrt(s_A^2 + s_B^2) with s_A, s_B each table's run-to-run standard
     deviation interpolated at v. A joint has changed when, at some v,
-    ``|d| > k * s  and  |d| > floor_Nm``.
+    ``|d| > k * s  and  |d| > floor_Nm``. Why these defaults: :data:`COMPARE_RATIONALE`.
     """
     joints_a = set(int(j) for j in table_a.joint.unique())
     joints_b = set(int(j) for j in table_b.joint.unique())
@@ -752,6 +763,7 @@ def compare(
         "test": f"changed if |B - A| > {k:g} * sqrt(sA^2 + sB^2) and |B - A| > {floor_Nm * 1000:g} mN m at some compared velocity",
         "k": k,
         "floor_Nm": floor_Nm,
+        "rationale": COMPARE_RATIONALE,
         "joints": out,
     }
 

@@ -223,6 +223,7 @@ def compare_markdown(a: StoredTable, b: StoredTable, comparison: Mapping[str, An
         f"- test: {comparison['test']}",
         f"- spread: per table, the standard deviation across its runs (ddof=1) at each velocity, "
         f"interpolated; combined as sqrt(sA² + sB²)",
+        f"- why k = {comparison['k']:g} and the floor (defaults): {comparison.get('rationale', '')}",
         "",
         "![overlay](compare.png)",
         "",
