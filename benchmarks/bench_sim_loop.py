@@ -1,13 +1,17 @@
 """Closed-loop simulated session: speed and memory.
 
 A 30 s run at the device file's control period (1 kHz) of the simulated Munin (``realistic``
-profile: friction, encoder quantization, body mismatch) with a cheap joint-space PD that holds
-the start pose, logged to a temporary run folder like every run. Prints the wall time, the
+profile: friction, encoder quantization, body mismatch) with a cheap joint-space PD, logged to
+a temporary run folder like every run. ``--motion circle`` (default): the PD tracks joint
+angles precomputed (by IK, before the run) for a 1 cm circle of the handle at 0.5 Hz, so the
+joints keep sliding through friction; ``--motion hold``: the PD holds the start pose (every
+joint soon sticks, which is the simulator's cheapest case). Prints the wall time, the
 real-time factor (goal >= 20x), the physics substep, the per-tick cost (median / p99), the
 simulator's own step cost (median / p99) and what is left for the adapter + loop + log, and
 the peak memory (``ru_maxrss``; goal < 300 MB).
 
-    python benchmarks/bench_sim_loop.py [--duration 30] [--profile realistic] [--substep S] [--cprofile]
+    python benchmarks/bench_sim_loop.py [--duration 30] [--profile realistic] [--motion circle|hold]
+                                        [--substep S] [--cprofile]
 """
 
 from __future__ import annotations
@@ -31,13 +35,16 @@ from munin_cli.session import run_session, start_run  # noqa: E402
 
 
 class JointHoldPD:
-    """Joint-space PD to fixed angles: i = (Kp (q_ref - q) - Kd qdot_fd) / (k_t G), with qdot
-    by finite difference of the measured angles. Records the wall time of every tick."""
+    """Joint-space PD to reference angles: i = (Kp (q_ref - q) - Kd qdot_fd) / (k_t G), with
+    qdot by finite difference of the measured angles; ``q_ref`` fixed (4,) or one row per tick
+    (n, 4). Records the wall time of every tick."""
 
     columns = ("qdot_fd1_rad_s", "qdot_fd2_rad_s", "qdot_fd3_rad_s", "qdot_fd4_rad_s")
 
     def __init__(self, q_ref, sample_time_s, torque_per_amp, n_ticks, kp=3.0, kd=0.03):
-        self.q_ref = [float(v) for v in q_ref]
+        q_ref = np.asarray(q_ref, dtype=float)
+        self.q_path = q_ref.tolist() if q_ref.ndim == 2 else None
+        self.q_ref = q_ref.tolist() if q_ref.ndim == 1 else self.q_path[0]
         self.inv_ts = 1.0 / sample_time_s
         self.inv_k = 1.0 / torque_per_amp
         self.kp, self.kd = kp, kd
@@ -49,6 +56,8 @@ class JointHoldPD:
 
     def step(self, sample):
         self.t_tick[self.n] = time.perf_counter()
+        if self.q_path is not None:
+            self.q_ref = self.q_path[min(self.n, len(self.q_path) - 1)]
         self.n += 1
         q = sample.q_rad.tolist()
         prev = self.prev if self.prev is not None else q
@@ -74,6 +83,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--profile", default="realistic")
+    ap.add_argument("--motion", choices=("circle", "hold"), default="circle")
+    ap.add_argument("--kp", type=float, default=3.0, help="joint stiffness [N m/rad]")
     ap.add_argument("--substep", type=float, default=None, help="physics substep [s] (default: the simulator's)")
     ap.add_argument("--cprofile", action="store_true", help="print the 25 most expensive functions")
     args = ap.parse_args()
@@ -81,9 +92,18 @@ def main() -> None:
     params = load_device(REPO / "data" / "devices" / "munin.toml")
     p0 = (0.05, 0.01, -0.01)
     dev = open_sim_device(params, args.profile, p0=p0, substep_s=args.substep, seed=1)
-    q_ref = dev.read().q_rad
+    q_start = dev.read().q_rad
     n_ticks = int(round(args.duration / dev.sample_time_s))
-    ctl = JointHoldPD(q_ref, dev.sample_time_s, dev.torque_per_amp, n_ticks)
+    if args.motion == "hold":
+        q_ref = q_start
+    else:
+        from munin_cli.model.kinematics import ik
+
+        t = np.arange(n_ticks + 1) * dev.sample_time_s
+        r, f = 0.01, 0.5
+        path = np.stack([np.full_like(t, p0[0]), p0[1] + r * np.sin(2 * np.pi * f * t), p0[2] + r * (1 - np.cos(2 * np.pi * f * t))], axis=1)
+        q_ref = np.array([ik(params.geometry, p) for p in path])
+    ctl = JointHoldPD(q_ref, dev.sample_time_s, dev.torque_per_amp, n_ticks, kp=args.kp)
 
     # time the simulator's own step by wrapping it (adds two perf_counter calls per tick)
     plant = dev.plant
@@ -109,8 +129,10 @@ def main() -> None:
             prof = cProfile.Profile()
             prof.enable()
         wall0 = time.perf_counter()
+        cpu0 = time.process_time()
         res = run_session(dev, ctl, duration_s=args.duration, writer=writer)
         wall = time.perf_counter() - wall0
+        cpu = time.process_time() - cpu0
         if prof is not None:
             prof.disable()
         from munin_cli.logs import read_run
@@ -125,15 +147,18 @@ def main() -> None:
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     sim_s = n * dev.sample_time_s
     rtf = sim_s / wall
-    q_err = np.max(np.abs(df[[f"q{i}_rad" for i in range(1, 5)]].to_numpy() - np.asarray(q_ref)))
-    print(f"run: {args.profile} profile, {n} ticks ({sim_s:.1f} s simulated), end reason {res.end_reason}, {len(df)} rows logged ({disk / 1e6:.1f} MB)")
+    q_log = df[[f"q{i}_rad" for i in range(1, 5)]].to_numpy()
+    q_err = np.max(np.abs(q_log - (np.asarray(q_ref) if np.ndim(q_ref) == 1 else np.asarray(q_ref)[: len(q_log)])))
+    travel = float(np.sum(np.hypot(np.diff(df["p_true_x_m"]), np.diff(df["p_true_y_m"]))))
+    print(f"run: {args.profile} profile, motion {args.motion}, {n} ticks ({sim_s:.1f} s simulated), end reason {res.end_reason}, {len(df)} rows logged ({disk / 1e6:.1f} MB)")
     print(f"control period: {dev.sample_time_s * 1e3:.3f} ms; physics substep: {plant.substep_s * 1e3:.4f} ms ({plant.n_substeps} per period)")
     print(f"wall time: {wall:.2f} s; real-time factor: {rtf:.1f}x (goal >= 20x) -> {'met' if rtf >= 20 else 'MISSED'}")
+    print(f"CPU time: {cpu:.2f} s; CPU real-time factor {sim_s / cpu:.1f}x (what an unloaded core would give; the machine is shared)")
     print(f"per tick (start to start): median {np.median(tick) * 1e6:.1f} us, p99 {np.percentile(tick, 99) * 1e6:.1f} us, max {tick.max() * 1e3:.2f} ms")
     print(f"simulator step: median {np.median(step) * 1e6:.1f} us, p99 {np.percentile(step, 99) * 1e6:.1f} us ({step.sum() / wall * 100:.0f} % of the wall time)")
     print(f"adapter + supervisor + controller + log: median {(np.median(tick) - np.median(step)) * 1e6:.1f} us per tick")
     print(f"peak memory (ru_maxrss): {rss_mb:.0f} MB (goal < 300 MB) -> {'met' if rss_mb < 300 else 'MISSED'}")
-    print(f"hold error: max |q - q_ref| = {q_err * 1e3:.3f} mrad")
+    print(f"tracking: max |q - q_ref| = {q_err * 1e3:.3f} mrad; handle travel {travel:.3f} m; saturated {100 * df['saturated'].mean():.1f} % of ticks")
     if prof is not None:
         import pstats
 

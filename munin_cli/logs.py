@@ -26,6 +26,7 @@ import hashlib
 import json
 import math
 import os
+import struct
 import subprocess
 import time
 import tomllib
@@ -234,6 +235,10 @@ class RunWriter:
         self.part_rows = int(part_rows)
         self.part_wall_s = float(part_wall_s)
         self._buf = np.empty((self.part_rows, len(names)), dtype=np.float64)
+        # rows are packed straight into the buffer's bytes (half the cost of buf[k] = row)
+        self._pack = struct.Struct(f"={len(names)}d").pack_into
+        self._row_bytes = 8 * len(names)
+        self._mem = memoryview(self._buf).cast("B")
         self._k = 0
         self.n_samples = 0
         self.n_parts = 0
@@ -273,9 +278,12 @@ class RunWriter:
         return pa.Table.from_arrays(arrays, names=list(self.columns))
 
     def append(self, row) -> None:
-        """Add one row (a tuple in column order)."""
+        """Add one row (a tuple of numbers in column order; bools and ints are fine)."""
         k = self._k
-        self._buf[k] = row
+        try:
+            self._pack(self._mem, k * self._row_bytes, *row)
+        except struct.error as exc:
+            raise ValueError(f"log row: expected {len(self.columns)} numbers in column order ({exc})") from None
         k += 1
         self._k = k
         if k == self.part_rows or ((k & 63) == 0 and time.monotonic() - self._t_part >= self.part_wall_s):
@@ -292,7 +300,8 @@ class RunWriter:
         table = self._table()
         name = f"part-{self.n_parts:06d}.parquet"
         tmp = self.samples_dir / f".{name}.tmp"
-        pq.write_table(table, tmp)
+        # no dictionary encoding: float samples rarely repeat, and it triples the write time
+        pq.write_table(table, tmp, use_dictionary=False)
         os.replace(tmp, self.samples_dir / name)
         self.n_parts += 1
         self.n_samples += k

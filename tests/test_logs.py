@@ -104,6 +104,18 @@ def test_hidden_temp_parts_are_ignored(tmp_path):
     assert len(logs.read_run(w.run_dir)[1]) == 10
 
 
+def test_row_of_the_wrong_length_is_refused(tmp_path):
+    w = _writer(tmp_path)
+    with pytest.raises(ValueError, match="expected 4 numbers"):
+        w.append((0.0, 1, True))
+    with pytest.raises(ValueError, match="expected 4 numbers"):
+        w.append((0.0, 1, True, 2.0, 3.0))
+    w.append((0.0, np.int64(3), np.True_, np.float64(2.5)))
+    w.close("completed")
+    df = logs.read_run(w.run_dir)[1]
+    assert df.iloc[0].tolist() == [0.0, 3, True, 2.5]
+
+
 def test_writer_refuses_bad_columns(tmp_path):
     _, run_dir = logs.new_run_dir(tmp_path, "test", "t")
     with pytest.raises(InputError, match="duplicate"):
