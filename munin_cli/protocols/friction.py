@@ -335,12 +335,11 @@ class SessionPlan:
     reference: JointReference
     n_samples: int
     segments: tuple[Segment, ...]
+    reference_sample_time: float = 0.001
 
     @property
     def duration_s(self) -> float:
         return self.n_samples * self.reference_sample_time
-
-    reference_sample_time: float = 0.001
 
     @property
     def tag(self) -> str:
