@@ -275,6 +275,7 @@ def run_admittance(
     scenario: str | None = None,
     profile: str = "ideal",
     force: bool = False,
+    yes: bool = False,
     seed: int = 0,
     force_estimate: bool = True,
     mass_compensation: bool = True,
@@ -344,23 +345,29 @@ def run_admittance(
     start = sc.start_pose if sc else (0.0, 0.0, 0.0)
     p_ref0 = tuple(p_ref) if p_ref is not None else (0.0, 0.0, 0.0)
     actions = []
-    if spec.is_hardware:
-        raise InputError(
-            f"--device {spec.host}:{spec.port}: the UDP hardware client is not available in this version; use --device sim"
-        )
-    from munin_cli.device.sim_device import open_sim_device
+    from munin_cli.device.factory import confirm_enable, open_device, session_extras
 
-    if profile not in PROFILES:
-        raise InputError(f"--profile: expected one of {', '.join(PROFILES)}, got {profile!r}")
-    if not params.workspace.contains(start):
-        raise InputError(f"start pose {list(start)} outside the workspace of {params.source}")
     env = None
-    if sc is not None:
-        env, actions = build_environment(sc)
-    device = open_sim_device(params, profile, p0=start, environment=env, seed=seed)
+    if not spec.is_hardware:
+        if profile not in PROFILES:
+            raise InputError(f"--profile: expected one of {', '.join(PROFILES)}, got {profile!r}")
+        if not params.workspace.contains(start):
+            raise InputError(f"start pose {list(start)} outside the workspace of {params.source}")
+        if sc is not None:
+            env, actions = build_environment(sc)
+        device = open_device(spec, profile=profile, p0=start, seed=seed, environment=env)
+    else:
+        device = open_device(spec, data_dir=context.data_dir)
+    try:
+        confirm_enable(device, yes, what="run an admittance session (motors enabled)")
+    except BaseException:
+        device.close()
+        raise
+    extras = session_extras(device)
     model = MuninModel(params)
     ctl = AdmittanceController(model, design, gains, options, friction=friction_table)
     adapter = SessionAdmittance(ctl, p_ref=p_ref0, reference=reference_schedule(sc, p_ref0) if sc else None)
+    session_ctl = extras["wrap"](adapter)
     settings = {
         "scenario": sc.name if sc else "",
         "scenario_description": sc.description if sc else "",
@@ -383,7 +390,7 @@ def run_admittance(
             context.runs_dir,
             "admittance",
             device,
-            adapter,
+            session_ctl,
             tag=tag or (sc.name if sc else None),
             command_line=command_line,
             protocol_file=sc.path if sc else None,
@@ -399,7 +406,15 @@ def run_admittance(
 
             supervisor = Supervisor(params, SafetyLimits.from_device(params, **sc.safety), sample_time_s=params.sample_time)
         result = run_session(
-            device, adapter, duration_s=duration_s, writer=writer, supervisor=supervisor, actions=actions, progress=progress, progress_every=250
+            device,
+            session_ctl,
+            duration_s=duration_s,
+            writer=writer,
+            supervisor=supervisor,
+            actions=actions,
+            progress=progress,
+            progress_every=250,
+            pacer=extras["pacer"],
         )
     finally:
         device.close()
@@ -437,6 +452,7 @@ def register(app: typer.Typer) -> None:
         scenario: Annotated[Optional[str], typer.Option("--scenario", help="Simulator scenario (protocols/scenarios/NAME.toml) or file.")] = None,
         profile: Annotated[str, typer.Option("--profile", help="Simulator truth profile: ideal, realistic, cable-replaced.")] = "ideal",
         force: Annotated[bool, typer.Option("--force", help="Run on hardware even with gains outside the stable range.")] = False,
+        yes: Annotated[bool, typer.Option("--yes", help="Hardware: enable the motors without asking.")] = False,
         seed: Annotated[int, typer.Option("--seed", help="Seed of the simulator's randomness.")] = 0,
         no_force_estimate: Annotated[bool, typer.Option("--no-force-estimate", help="Force estimate off (computed-torque position control, ch 6-1).")] = False,
         no_mass_compensation: Annotated[bool, typer.Option("--no-mass-compensation", help="Bypass M(p) Md^-1 (fig 6-1 ablation).")] = False,
@@ -465,6 +481,7 @@ def register(app: typer.Typer) -> None:
             scenario=scenario,
             profile=profile,
             force=force,
+            yes=yes,
             seed=seed,
             force_estimate=not no_force_estimate,
             mass_compensation=not no_mass_compensation,
