@@ -102,9 +102,8 @@ def _det3(r0, r1, r2) -> float:
     )
 
 
-def _all_stuck(rows, b, lo, hi, tol_g):
-    """Every joint stuck, v+ = 0: find g with J^T g = b inside the box (one free parameter
-    along the null vector of J^T). Returns g or None."""
+def _pinv_null(rows):
+    """(J (J^T J)^-1 as 4 x 3 rows, unit null vector of J^T, its norm) or None if singular."""
     (a00, a01, a02), (a10, a11, a12), (a20, a21, a22), (a30, a31, a32) = rows
     # minimum-norm particular solution g0 = J (J^T J)^-1 b
     n00 = a00 * a00 + a10 * a10 + a20 * a20 + a30 * a30
@@ -122,15 +121,10 @@ def _all_stuck(rows, b, lo, hi, tol_g):
     det = n00 * c00 + n01 * c01 + n02 * c02
     if not det > 1e-12 * n00 * n11 * n22:
         return None
-    b0, b1, b2 = b
-    z0 = (c00 * b0 + c01 * b1 + c02 * b2) / det
-    z1 = (c01 * b0 + c11 * b1 + c12 * b2) / det
-    z2 = (c02 * b0 + c12 * b1 + c22 * b2) / det
-    g0 = (
-        a00 * z0 + a01 * z1 + a02 * z2,
-        a10 * z0 + a11 * z1 + a12 * z2,
-        a20 * z0 + a21 * z1 + a22 * z2,
-        a30 * z0 + a31 * z1 + a32 * z2,
+    c00, c01, c02, c11, c12, c22 = c00 / det, c01 / det, c02 / det, c11 / det, c12 / det, c22 / det
+    P = tuple(
+        (r0 * c00 + r1 * c01 + r2 * c02, r0 * c01 + r1 * c11 + r2 * c12, r0 * c02 + r1 * c12 + r2 * c22)
+        for r0, r1, r2 in rows
     )
     # null vector of J^T: n_i = (-1)^i det(rows without i)
     n = (
@@ -142,9 +136,26 @@ def _all_stuck(rows, b, lo, hi, tol_g):
     nn = math.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2] + n[3] * n[3])
     if not nn > 0.0:
         return None
+    return P, (n[0] / nn, n[1] / nn, n[2] / nn, n[3] / nn)
+
+
+def _all_stuck(rows, b, lo, hi, tol_g, cache=None):
+    """Every joint stuck, v+ = 0: find g with J^T g = b inside the box (one free parameter
+    along the null vector of J^T). Returns g or None. ``cache`` (an object with a ``_pinv``
+    attribute, reset whenever ``rows`` change) keeps the pseudo-inverse between substeps."""
+    pn = getattr(cache, "_pinv", None) if cache is not None else None
+    if pn is None:
+        pn = _pinv_null(rows)
+        if pn is None:
+            return None
+        if cache is not None:
+            cache._pinv = pn
+    P, n = pn
+    b0, b1, b2 = b
+    g0 = [r[0] * b0 + r[1] * b1 + r[2] * b2 for r in P]
     alo, ahi = -math.inf, math.inf
     for i in range(4):
-        ni = n[i] / nn
+        ni = n[i]
         if abs(ni) > 1e-12:
             t1 = (lo[i] - tol_g[i] - g0[i]) / ni
             t2 = (hi[i] + tol_g[i] - g0[i]) / ni
@@ -158,7 +169,7 @@ def _all_stuck(rows, b, lo, hi, tol_g):
             return None
     if not alo <= ahi:
         return None
-    alpha = (0.0 if alo <= 0.0 <= ahi else (alo if alo > 0.0 else ahi)) / nn
+    alpha = 0.0 if alo <= 0.0 <= ahi else (alo if alo > 0.0 else ahi)
     return [g0[0] + alpha * n[0], g0[1] + alpha * n[1], g0[2] + alpha * n[2], g0[3] + alpha * n[3]]
 
 
@@ -169,7 +180,14 @@ def _try(s, us, G, lo, hi, tol_g):
     """Equality solve of one active set; returns g (4) or None if a condition fails."""
     S = [i for i in range(4) if s[i] == STUCK]
     g = [lo[i] if s[i] == SLIDE_POS else (hi[i] if s[i] == SLIDE_NEG else 0.0) for i in range(4)]
-    up = [us[i] + G[i][0] * g[0] + G[i][1] * g[1] + G[i][2] * g[2] + G[i][3] * g[3] for i in range(4)]
+    G0, G1, G2, G3 = G
+    g0, g1, g2, g3 = g
+    up = [
+        us[0] + G0[0] * g0 + G0[1] * g1 + G0[2] * g2 + G0[3] * g3,
+        us[1] + G1[0] * g0 + G1[1] * g1 + G1[2] * g2 + G1[3] * g3,
+        us[2] + G2[0] * g0 + G2[1] * g1 + G2[2] * g2 + G2[3] * g3,
+        us[3] + G3[0] * g0 + G3[1] * g1 + G3[2] * g2 + G3[3] * g3,
+    ]
     if S:
         lam = _solve_small([[G[i][j] for j in S] for i in S], [-up[i] for i in S])
         if lam is None:
@@ -180,8 +198,10 @@ def _try(s, us, G, lo, hi, tol_g):
             g[i] = lam[k]
         for i in range(4):
             if s[i] != STUCK:
-                up[i] += sum(G[i][j] * lam[k] for k, j in enumerate(S))
-    tol_u = _TOL_U + 1e-10 * max(abs(v) for v in us)
+                Gi = G[i]
+                for k, j in enumerate(S):
+                    up[i] += Gi[j] * lam[k]
+    tol_u = _TOL_U + 1e-10 * max(abs(us[0]), abs(us[1]), abs(us[2]), abs(us[3]))
     for i in range(4):
         if (s[i] == SLIDE_POS and up[i] < -tol_u) or (s[i] == SLIDE_NEG and up[i] > tol_u):
             return None
@@ -241,7 +261,7 @@ def solve_coupled(us, G, lo, hi, rows, b, hint=None):
     raise ArithmeticError("no consistent friction active set (degenerate pose)")
 
 
-def solve_step(rows, minv, vstar, h, lo, hi, b, hint):
+def solve_step(rows, minv, vstar, h, lo, hi, b, hint, cache=None):
     """The friction solve of one substep with the two common cases first, cheaply.
 
     ``rows`` the inverse Jacobian rows (4 x 3), ``minv`` the 6 entries (00, 01, 02, 11, 12,
@@ -264,7 +284,7 @@ def solve_step(rows, minv, vstar, h, lo, hi, b, hint):
                 _TOL_G_REL * (hi[2] - lo[2]) + 1e-15,
                 _TOL_G_REL * (hi[3] - lo[3]) + 1e-15,
             )
-            g = _all_stuck(rows, b, lo, hi, tol_g)
+            g = _all_stuck(rows, b, lo, hi, tol_g, cache)
             if g is not None:
                 return g, hint, True, (0.0, 0.0, 0.0)
         elif n_stuck == 0 and all((hint[i] == FREE) == (lo[i] == 0.0 and hi[i] == 0.0) for i in range(4)):
@@ -290,13 +310,32 @@ def solve_step(rows, minv, vstar, h, lo, hi, b, hint):
                         break
             if ok:
                 return g, hint, False, (v0, v1, v2)
-    us = [r[0] * n0 + r[1] * n1 + r[2] * n2 for r in rows]
-    ys = [
-        (i00 * r[0] + i01 * r[1] + i02 * r[2], i01 * r[0] + i11 * r[1] + i12 * r[2], i02 * r[0] + i12 * r[1] + i22 * r[2])
-        for r in rows
-    ]
-    G = [[h * (ri[0] * yj[0] + ri[1] * yj[1] + ri[2] * yj[2]) for yj in ys] for ri in rows]
-    g, s, locked = solve_coupled(us, G, lo, hi, rows, b, hint)
+    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22), (a30, a31, a32) = rows
+    us = [a00 * n0 + a01 * n1 + a02 * n2, a10 * n0 + a11 * n1 + a12 * n2, a20 * n0 + a21 * n1 + a22 * n2, a30 * n0 + a31 * n1 + a32 * n2]
+    y0 = (i00 * a00 + i01 * a01 + i02 * a02, i01 * a00 + i11 * a01 + i12 * a02, i02 * a00 + i12 * a01 + i22 * a02)
+    y1 = (i00 * a10 + i01 * a11 + i02 * a12, i01 * a10 + i11 * a11 + i12 * a12, i02 * a10 + i12 * a11 + i22 * a12)
+    y2 = (i00 * a20 + i01 * a21 + i02 * a22, i01 * a20 + i11 * a21 + i12 * a22, i02 * a20 + i12 * a21 + i22 * a22)
+    y3 = (i00 * a30 + i01 * a31 + i02 * a32, i01 * a30 + i11 * a31 + i12 * a32, i02 * a30 + i12 * a31 + i22 * a32)
+    ys = (y0, y1, y2, y3)
+    g00 = h * (a00 * y0[0] + a01 * y0[1] + a02 * y0[2])
+    g01 = h * (a00 * y1[0] + a01 * y1[1] + a02 * y1[2])
+    g02 = h * (a00 * y2[0] + a01 * y2[1] + a02 * y2[2])
+    g03 = h * (a00 * y3[0] + a01 * y3[1] + a02 * y3[2])
+    g11 = h * (a10 * y1[0] + a11 * y1[1] + a12 * y1[2])
+    g12 = h * (a10 * y2[0] + a11 * y2[1] + a12 * y2[2])
+    g13 = h * (a10 * y3[0] + a11 * y3[1] + a12 * y3[2])
+    g22 = h * (a20 * y2[0] + a21 * y2[1] + a22 * y2[2])
+    g23 = h * (a20 * y3[0] + a21 * y3[1] + a22 * y3[2])
+    g33 = h * (a30 * y3[0] + a31 * y3[1] + a32 * y3[2])
+    G = ((g00, g01, g02, g03), (g01, g11, g12, g13), (g02, g12, g22, g23), (g03, g13, g23, g33))
+    g = None
+    if hint is not None and STUCK in hint and hint.count(STUCK) < 4:
+        if all((hint[i] == FREE) == (lo[i] == 0.0 and hi[i] == 0.0) for i in range(4)):
+            tol_g = [_TOL_G_REL * (hi[i] - lo[i]) + 1e-15 for i in range(4)]
+            g = _try(hint, us, G, lo, hi, tol_g)
+            s, locked = hint, hint.count(STUCK) >= 3
+    if g is None:
+        g, s, locked = solve_coupled(us, G, lo, hi, rows, b, hint)
     if locked:
         return g, s, True, (0.0, 0.0, 0.0)
     for j in range(4):

@@ -142,6 +142,8 @@ class SimulatedMunin:
         self._vs = tuple(float(v) for v in pr.stribeck_velocity_rad_s)
         self._b = tuple(float(v) for v in pr.viscous_Nms_rad)
         self._dry = any(v > 0.0 for v in self._cpos + self._cneg)
+        self._lo_static = tuple(-c * r for c, r in zip(self._cpos, self._ratio))
+        self._hi_static = tuple(c * r for c, r in zip(self._cneg, self._ratio))
         self._visc = any(v > 0.0 for v in self._b)
 
         if self.decoupled:
@@ -170,6 +172,9 @@ class SimulatedMunin:
         self._fric = [0.0, 0.0, 0.0, 0.0]
         self._work = [0.0, 0.0, 0.0]  # motor, external, friction [J]
         self._w_cache = None
+        self._core_key = None
+        self._core_val = None
+        self._pinv = None
         if self.decoupled:
             self._q = list(self._q0)
             self._qd = list(self._v0)
@@ -187,6 +192,7 @@ class SimulatedMunin:
         self._hint = None
         self._a = [0.0, 0.0, 0.0]
         self._w_cache = None
+        self._core_key = None
         self._end_kinematics()
 
     def set_joint_state(self, q, qdot=(0.0, 0.0, 0.0, 0.0)) -> None:
@@ -201,7 +207,7 @@ class SimulatedMunin:
         """Advance one control period holding the four actuated-joint torques [N m]."""
         t0, t1, t2, t3 = joint_torque_Nm
         tau = (float(t0), float(t1), float(t2), float(t3))
-        if not all(math.isfinite(v) for v in tau):
+        if not math.isfinite(tau[0] + tau[1] + tau[2] + tau[3]):
             raise SimulationDiverged(f"t = {self.t_s:.4f} s: non-finite joint torque {tau}")
         self._w_cache = None
         if self.decoupled:
@@ -209,9 +215,13 @@ class SimulatedMunin:
                 self._substep_decoupled(tau)
             return
         sub = self._substep_rk4 if self.integrator == "rk4" else self._substep
+        p_before = self._p
         for _ in range(self.n_substeps):
             sub(tau)
-        self._end_kinematics()
+        if self._p is not p_before:  # the substeps replace the list whenever the pose moves
+            self._end_kinematics()
+        else:
+            self._qd = [0.0, 0.0, 0.0, 0.0]
 
     def _diverged(self, why: str) -> SimulationDiverged:
         p = getattr(self, "_p", None)
@@ -230,36 +240,36 @@ class SimulatedMunin:
         else:
             W0 = W1 = W2 = 0.0
         a = self._a
-        try:
-            _q, rows, m, C = self._core(pm0, pm1, pm2, (wt + hh * a[0], vx + hh * a[1], vy + hh * a[2]))
-        except AssemblyError as exc:
-            raise self._diverged(str(exc)) from None
+        key = (pm0, pm1, pm2, wt + hh * a[0], vx + hh * a[1], vy + hh * a[2])
+        if key == self._core_key:  # at rest: the same pose and velocity as the last substep
+            rows, m, C = self._core_val
+        else:
+            try:
+                _q, rows, m, C = self._core(pm0, pm1, pm2, key[3:])
+            except AssemblyError as exc:
+                raise self._diverged(str(exc)) from None
+            self._core_key = key
+            self._core_val = (rows, m, C)
+            self._pinv = None
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22), (r30, r31, r32) = rows
+        t0, t1, t2, t3 = tau
+        F0 = W0 - C[0] + r00 * t0 + r10 * t1 + r20 * t2 + r30 * t3
+        F1 = W1 - C[1] + r01 * t0 + r11 * t1 + r21 * t2 + r31 * t3
+        F2 = W2 - C[2] + r02 * t0 + r12 * t1 + r22 * t2 + r32 * t3
         m00, m01, m02, m11, m12, m22 = m
-        F0, F1, F2 = W0 - C[0], W1 - C[1], W2 - C[2]
-        for i in range(4):
-            r = rows[i]
-            if not (abs(r[0]) < _JINV_LIMIT and abs(r[1]) < _JINV_LIMIT and abs(r[2]) < _JINV_LIMIT):
-                raise self._diverged(f"leg {i + 1} at a singularity")
-            ti = tau[i]
-            F0 += r[0] * ti
-            F1 += r[1] * ti
-            F2 += r[2] * ti
         # right-hand side M v + h F
         R0 = m00 * wt + m01 * vx + m02 * vy + h * F0
         R1 = m01 * wt + m11 * vx + m12 * vy + h * F1
         R2 = m02 * wt + m12 * vx + m22 * vy + h * F2
-        b = self._b
-        if self._visc:
-            for i in range(4):
-                bi = h * b[i]
-                if bi:
-                    r0, r1, r2 = rows[i]
-                    m00 += bi * r0 * r0
-                    m01 += bi * r0 * r1
-                    m02 += bi * r0 * r2
-                    m11 += bi * r1 * r1
-                    m12 += bi * r1 * r2
-                    m22 += bi * r2 * r2
+        b0, b1, b2, b3 = b = self._b
+        if self._visc:  # Mt = M + h J^T B J
+            hb0, hb1, hb2, hb3 = h * b0, h * b1, h * b2, h * b3
+            m00 += hb0 * r00 * r00 + hb1 * r10 * r10 + hb2 * r20 * r20 + hb3 * r30 * r30
+            m01 += hb0 * r00 * r01 + hb1 * r10 * r11 + hb2 * r20 * r21 + hb3 * r30 * r31
+            m02 += hb0 * r00 * r02 + hb1 * r10 * r12 + hb2 * r20 * r22 + hb3 * r30 * r32
+            m11 += hb0 * r01 * r01 + hb1 * r11 * r11 + hb2 * r21 * r21 + hb3 * r31 * r31
+            m12 += hb0 * r01 * r02 + hb1 * r11 * r12 + hb2 * r21 * r22 + hb3 * r31 * r32
+            m22 += hb0 * r02 * r02 + hb1 * r12 * r12 + hb2 * r22 * r22 + hb3 * r32 * r32
         # inverse of the symmetric 3x3 Mt
         c00 = m11 * m22 - m12 * m12
         c01 = m02 * m12 - m01 * m22
@@ -275,42 +285,57 @@ class SimulatedMunin:
         n0 = i00 * R0 + i01 * R1 + i02 * R2
         n1 = i01 * R0 + i11 * R1 + i12 * R2
         n2 = i02 * R0 + i12 * R1 + i22 * R2
-        fric = self._fric
         if self._dry:
-            lo = [0.0] * 4
-            hi = [0.0] * 4
-            cp, cn, rt, vs = self._cpos, self._cneg, self._ratio, self._vs
-            for i in range(4):
-                r = rows[i]
-                lo[i], hi[i] = levels(cp[i], cn[i], rt[i], vs[i], r[0] * wt + r[1] * vx + r[2] * vy)
+            # friction boxes from the joint rates at the start of the substep (Stribeck level
+            # in the direction of motion, static level otherwise)
+            lo = list(self._lo_static)
+            hi = list(self._hi_static)
+            if wt != 0.0 or vx != 0.0 or vy != 0.0:
+                cp, cn, rt, vs = self._cpos, self._cneg, self._ratio, self._vs
+                k = 0
+                for u in (r00 * wt + r01 * vx + r02 * vy, r10 * wt + r11 * vx + r12 * vy, r20 * wt + r21 * vx + r22 * vy, r30 * wt + r31 * vx + r32 * vy):
+                    if u > 0.0:
+                        z = u / vs[k]
+                        lo[k] = -cp[k] * (1.0 + (rt[k] - 1.0) * math.exp(-z * z))
+                    elif u < 0.0:
+                        z = u / vs[k]
+                        hi[k] = cn[k] * (1.0 + (rt[k] - 1.0) * math.exp(-z * z))
+                    k += 1
             try:
                 g, self._hint, locked, (n0, n1, n2) = solve_step(
-                    rows, (i00, i01, i02, i11, i12, i22), (n0, n1, n2), h, lo, hi, (-R0 / h, -R1 / h, -R2 / h), self._hint
+                    rows, (i00, i01, i02, i11, i12, i22), (n0, n1, n2), h, lo, hi, (-R0 / h, -R1 / h, -R2 / h), self._hint, self
                 )
             except ArithmeticError as exc:
                 raise self._diverged(str(exc)) from None
-            for i in range(4):
-                r = rows[i]
-                fric[i] = g[i] - b[i] * (r[0] * n0 + r[1] * n1 + r[2] * n2)
+            f0 = g[0] - b0 * (r00 * n0 + r01 * n1 + r02 * n2)
+            f1 = g[1] - b1 * (r10 * n0 + r11 * n1 + r12 * n2)
+            f2 = g[2] - b2 * (r20 * n0 + r21 * n1 + r22 * n2)
+            f3 = g[3] - b3 * (r30 * n0 + r31 * n1 + r32 * n2)
         elif self._visc:
-            for i in range(4):
-                r = rows[i]
-                fric[i] = -b[i] * (r[0] * n0 + r[1] * n1 + r[2] * n2)
+            f0 = -b0 * (r00 * n0 + r01 * n1 + r02 * n2)
+            f1 = -b1 * (r10 * n0 + r11 * n1 + r12 * n2)
+            f2 = -b2 * (r20 * n0 + r21 * n1 + r22 * n2)
+            f3 = -b3 * (r30 * n0 + r31 * n1 + r32 * n2)
+        else:
+            f0 = f1 = f2 = f3 = 0.0
         if not (abs(n0) < _SPEED_LIMIT[0] and abs(n1) < _SPEED_LIMIT[1] and abs(n2) < _SPEED_LIMIT[2]):
             raise self._diverged(f"velocity ({n0:.3g}, {n1:.3g}, {n2:.3g}) not finite or beyond the speed limit")
+        self._fric = [f0, f1, f2, f3]
+        if n0 == 0.0 and n1 == 0.0 and n2 == 0.0 and wt == 0.0 and vx == 0.0 and vy == 0.0:
+            self._a = [0.0, 0.0, 0.0]  # at rest and held: nothing moves, no work
+            self._n += 1
+            return
         p0, p1, p2 = pm0 + hh * n0, pm1 + hh * n1, pm2 + hh * n2
         # work over the substep, as the integrator applies it: constant forces over dp
         d0, d1, d2 = p0 - th, p1 - x, p2 - y
-        wm = wf = 0.0
-        for i in range(4):
-            r = rows[i]
-            dq = r[0] * d0 + r[1] * d1 + r[2] * d2
-            wm += tau[i] * dq
-            wf += fric[i] * dq
+        q0 = r00 * d0 + r01 * d1 + r02 * d2
+        q1 = r10 * d0 + r11 * d1 + r12 * d2
+        q2 = r20 * d0 + r21 * d1 + r22 * d2
+        q3 = r30 * d0 + r31 * d1 + r32 * d2
         wk = self._work
-        wk[0] += wm
+        wk[0] += t0 * q0 + t1 * q1 + t2 * q2 + t3 * q3
         wk[1] += W0 * d0 + W1 * d1 + W2 * d2
-        wk[2] += wf
+        wk[2] += f0 * q0 + f1 * q1 + f2 * q2 + f3 * q3
         ih = 1.0 / h
         self._a = [(n0 - wt) * ih, (n1 - vx) * ih, (n2 - vy) * ih]
         self._p = [p0, p1, p2]
