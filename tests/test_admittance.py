@@ -241,6 +241,28 @@ def test_ablations_make_the_cross_coupling_of_a_5_cm_x_step_worse(munin_device, 
         assert out[name][0] > 5 * out["full"][0], name
 
 
+def test_complete_coriolis_couples_less_than_the_thesis_approximation(munin_device, model, design, capsys):
+    """Ch 7-1: the thesis' Coriolis term (discrete dM/dt times pdot) leaves out
+    -1/2 d(pdot^T M pdot)/dp, which shows as a y response to an x step (fig 6-1). Ideal
+    profile, force estimate off, 5 cm x step: complete < thesis < none, in y and in theta."""
+
+    def reference(t):
+        return ((0.0, 0.05 if t >= 0.1 else 0.0, 0.0), (0.0, 0.0, 0.0))
+
+    out = {}
+    for mode in ("complete", "thesis", "none"):
+        t, p, *_ = run_loop(munin_device, model, design, gains=AdmittanceGains(THESIS_MD, THESIS_KD, THESIS_KP), T=0.8,
+                            options=ControllerOptions(force_estimate=False, coriolis=mode), reference=reference)
+        sel = t >= 0.1
+        out[mode] = (float(np.max(np.abs(p[sel, 2]))), float(np.max(np.abs(p[sel, 0]))))
+    with capsys.disabled():
+        print()
+        for mode, (ey, eth) in out.items():
+            print(f"  5 cm x step, Coriolis {mode:8s}: max |y| {1e3 * ey:.3f} mm, max |theta| {1e3 * eth:.3f} mrad")
+    for i in (0, 1):
+        assert out["complete"][i] < out["thesis"][i] < out["none"][i]
+
+
 # ----------------------------------------------------------------------------- saturation
 def test_common_saturation_gain_keeps_the_direction():
     tau = [0.3, -1.2, 0.6, 0.05]
