@@ -191,19 +191,22 @@ def test_realistic_spring_mass_frequencies_within_5_percent_of_prediction(munin_
     fric = identified_friction
     M0 = model.mass_matrix([0.0, 0.0, 0.0])
     rows = []
-    for md in (0.2, 1.0, 6.0):
-        mdv = (6.39e-5, md, md)
-        kd, kp = (0.0023, 0.0, 0.0), (0.085, 0.0, 0.0)
-        pred = coupled_spring_mode(design, M0, 1, md=mdv, kd=kd, kp=kp, k_spring=118.0)
-        t, p, *_ = run_loop(munin_device, model, design, gains=AdmittanceGains(mdv, kd, kp), profile="realistic",
-                            env=Environment(springs=springs(1)), p0=(0.0, 0.01, 0.0), T=4.0, friction=fric)
-        w, s = fit_oscillation(t, p[:, 1], pred.damped_frequency_rad_s)
-        rows.append((md, w, pred.damped_frequency_rad_s, s, pred.decay_rate_1_s))
+    for axis in (1, 2):
+        for md in (0.2, 1.0, 6.0):
+            mdv = (6.39e-5, md, md)
+            kd, kp = (0.0023, 0.0, 0.0), (0.085, 0.0, 0.0)
+            pred = coupled_spring_mode(design, M0, axis, md=mdv, kd=kd, kp=kp, k_spring=118.0)
+            p0 = [0.0, 0.0, 0.0]
+            p0[axis] = 0.01
+            t, p, *_ = run_loop(munin_device, model, design, gains=AdmittanceGains(mdv, kd, kp), profile="realistic",
+                                env=Environment(springs=springs(axis)), p0=p0, T=4.0, friction=fric)
+            w, s = fit_oscillation(t, p[:, axis], pred.damped_frequency_rad_s)
+            rows.append((axis, md, w, pred.damped_frequency_rad_s, s, pred.decay_rate_1_s))
     with capsys.disabled():
-        print("\n  realistic, x: Md kg | sim w, predicted w, sqrt(k/Md) [rad/s] | sim decay, predicted decay [1/s]")
-        for md, w, wp, s, sp in rows:
-            print(f"    {md:.3f} | {w:.4f} {wp:.4f} {math.sqrt(118 / md):.4f} ({100 * (w - wp) / wp:+.2f} %) | {s:.4f} {sp:.4f}")
-    for md, w, wp, s, sp in rows:
+        print("\n  realistic: axis, Md kg | sim w, predicted w, sqrt(k/Md) [rad/s] | sim decay, predicted decay [1/s]")
+        for axis, md, w, wp, s, sp in rows:
+            print(f"    {'txy'[axis]} {md:.3f} | {w:.4f} {wp:.4f} {math.sqrt(118 / md):.4f} ({100 * (w - wp) / wp:+.2f} %) | {s:.4f} {sp:.4f}")
+    for axis, md, w, wp, s, sp in rows:
         assert w == pytest.approx(wp, rel=0.05)
 
 
