@@ -86,6 +86,7 @@ def main() -> None:
     ap.add_argument("--motion", choices=("circle", "hold"), default="circle")
     ap.add_argument("--kp", type=float, default=3.0, help="joint stiffness [N m/rad]")
     ap.add_argument("--substep", type=float, default=None, help="physics substep [s] (default: the simulator's)")
+    ap.add_argument("--background", action="store_true", help="write the Parquet parts on a worker thread")
     ap.add_argument("--cprofile", action="store_true", help="print the 25 most expensive functions")
     args = ap.parse_args()
 
@@ -121,7 +122,7 @@ def main() -> None:
     plant.step = timed_step
 
     with tempfile.TemporaryDirectory() as td:
-        writer = start_run(td, "bench", dev, ctl, seed=1, command_line=sys.argv)
+        writer = start_run(td, "bench", dev, ctl, seed=1, command_line=sys.argv, background=args.background)
         prof = None
         if args.cprofile:
             import cProfile
@@ -150,7 +151,7 @@ def main() -> None:
     q_log = df[[f"q{i}_rad" for i in range(1, 5)]].to_numpy()
     q_err = np.max(np.abs(q_log - (np.asarray(q_ref) if np.ndim(q_ref) == 1 else np.asarray(q_ref)[: len(q_log)])))
     travel = float(np.sum(np.hypot(np.diff(df["p_true_x_m"]), np.diff(df["p_true_y_m"]))))
-    print(f"run: {args.profile} profile, motion {args.motion}, {n} ticks ({sim_s:.1f} s simulated), end reason {res.end_reason}, {len(df)} rows logged ({disk / 1e6:.1f} MB)")
+    print(f"run: {args.profile} profile, motion {args.motion}, parts written {'on a worker thread' if args.background else 'inline'}, {n} ticks ({sim_s:.1f} s simulated), end reason {res.end_reason}, {len(df)} rows logged ({disk / 1e6:.1f} MB)")
     print(f"control period: {dev.sample_time_s * 1e3:.3f} ms; physics substep: {plant.substep_s * 1e3:.4f} ms ({plant.n_substeps} per period)")
     print(f"wall time: {wall:.2f} s; real-time factor: {rtf:.1f}x (goal >= 20x) -> {'met' if rtf >= 20 else 'MISSED'}")
     print(f"CPU time: {cpu:.2f} s; CPU real-time factor {sim_s / cpu:.1f}x (what an unloaded core would give; the machine is shared)")

@@ -204,7 +204,15 @@ class RunWriter:
     ``append(row)`` takes one tuple of numbers in column order (bools and ints as numbers).
     ``meta`` is written to ``run.toml`` at once (``end_reason = "running"``) and again with
     the end fields by :meth:`close`.
+
+    ``background=True`` writes the parts on one worker thread (double buffering: the loop
+    fills the next buffer while the previous part is encoded; at most three buffers, after
+    which ``append`` waits for the oldest write). Use it for real-time loops, where a part's
+    encoding (about 1 ms per 1000 rows) must not delay a tick. An error of the worker is
+    raised by the next ``append``/``flush``/``close``.
     """
+
+    _MAX_BUFFERS = 3
 
     def __init__(
         self,
@@ -214,6 +222,7 @@ class RunWriter:
         *,
         part_rows: int = PART_ROWS,
         part_wall_s: float = PART_WALL_S,
+        background: bool = False,
     ):
         import pyarrow as pa  # noqa: F401  (import cost paid before the loop)
         import pyarrow.parquet as pq  # noqa: F401
@@ -234,21 +243,32 @@ class RunWriter:
         self.kinds = tuple(kind for _, kind in columns)
         self.part_rows = int(part_rows)
         self.part_wall_s = float(part_wall_s)
-        self._buf = np.empty((self.part_rows, len(names)), dtype=np.float64)
         # rows are packed straight into the buffer's bytes (half the cost of buf[k] = row)
         self._pack = struct.Struct(f"={len(names)}d").pack_into
         self._row_bytes = 8 * len(names)
-        self._mem = memoryview(self._buf).cast("B")
+        self._buf, self._mem = self._new_buffer()
         self._k = 0
         self.n_samples = 0
         self.n_parts = 0
         self._t_part = time.monotonic()
         self._closed = False
+        self.background = bool(background)
+        self._free: list = []
+        self._pending: list = []  # (future, buffer, memoryview), oldest first
+        self._executor = None
+        if self.background:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="munin-log")
         self.meta = dict(meta)
         self.meta.setdefault("end_reason", RUNNING)
         self.meta["columns"] = list(self.columns)
         write_run_toml(self.run_dir, self.meta)
         self._warm_up()
+
+    def _new_buffer(self):
+        buf = np.zeros((self.part_rows, len(self.columns)), dtype=np.float64)
+        return buf, memoryview(buf).cast("B")
 
     def _warm_up(self) -> None:
         """Write one row of this schema to memory once: pyarrow imports pandas and more on the
@@ -256,16 +276,11 @@ class RunWriter:
         import pyarrow as pa
         import pyarrow.parquet as pq
 
-        self._buf[0] = 0.0
-        self._k = 1
-        table = self._table()
-        self._k = 0
-        pq.write_table(table, pa.BufferOutputStream())
+        pq.write_table(self._table(np.zeros((1, len(self.columns)))), pa.BufferOutputStream(), use_dictionary=False)
 
-    def _table(self):
+    def _table(self, buf):
         import pyarrow as pa
 
-        buf = self._buf[: self._k]
         arrays = []
         for j, kind in enumerate(self.kinds):
             col = buf[:, j]
@@ -276,6 +291,16 @@ class RunWriter:
             else:
                 arrays.append(pa.array(col != 0.0))
         return pa.Table.from_arrays(arrays, names=list(self.columns))
+
+    def _write_part(self, buf, k: int, index: int) -> None:
+        import pyarrow.parquet as pq
+
+        table = self._table(buf[:k])
+        name = f"part-{index:06d}.parquet"
+        tmp = self.samples_dir / f".{name}.tmp"
+        # no dictionary encoding: float samples rarely repeat, and it triples the write time
+        pq.write_table(table, tmp, use_dictionary=False)
+        os.replace(tmp, self.samples_dir / name)
 
     def append(self, row) -> None:
         """Add one row (a tuple of numbers in column order; bools and ints are fine)."""
@@ -290,34 +315,59 @@ class RunWriter:
             self.flush()
 
     def flush(self) -> None:
-        """Write the buffered rows as the next part (nothing if the buffer is empty)."""
+        """Write the buffered rows as the next part (nothing if the buffer is empty); in
+        background mode, hand them to the worker."""
         k = self._k
         self._t_part = time.monotonic()
         if k == 0:
+            self._reap(wait_all=False)
             return
-        import pyarrow.parquet as pq
-
-        table = self._table()
-        name = f"part-{self.n_parts:06d}.parquet"
-        tmp = self.samples_dir / f".{name}.tmp"
-        # no dictionary encoding: float samples rarely repeat, and it triples the write time
-        pq.write_table(table, tmp, use_dictionary=False)
-        os.replace(tmp, self.samples_dir / name)
+        index = self.n_parts
         self.n_parts += 1
         self.n_samples += k
         self._k = 0
+        if self._executor is None:
+            self._write_part(self._buf, k, index)
+            return
+        fut = self._executor.submit(self._write_part, self._buf, k, index)
+        self._pending.append((fut, self._buf, self._mem))
+        self._reap(wait_all=False)
+        if self._free:
+            self._buf, self._mem = self._free.pop()
+        elif len(self._pending) < self._MAX_BUFFERS:
+            self._buf, self._mem = self._new_buffer()
+        else:
+            fut0, b0, m0 = self._pending.pop(0)
+            fut0.result()
+            self._buf, self._mem = b0, m0
+
+    def _reap(self, wait_all: bool) -> None:
+        """Recycle the buffers of finished writes (all of them, waiting, if ``wait_all``);
+        re-raise a worker's error."""
+        while self._pending and (wait_all or self._pending[0][0].done()):
+            fut, b, m = self._pending.pop(0)
+            self._free.append((b, m))
+            fut.result()
 
     @property
     def closed(self) -> bool:
         return self._closed
 
     def close(self, end_reason: str, **end_fields: Any) -> None:
-        """Write the last part and rewrite ``run.toml`` with the end reason, ``end_utc``,
-        ``n_samples``, ``n_parts`` and any ``end_fields``. A second call does nothing."""
+        """Write the last part (and wait for the worker) and rewrite ``run.toml`` with the end
+        reason, ``end_utc``, ``n_samples``, ``n_parts`` and any ``end_fields``. A second call
+        does nothing."""
         if self._closed:
             return
         try:
-            self.flush()
+            try:
+                self.flush()
+            finally:
+                if self._executor is not None:
+                    try:
+                        self._reap(wait_all=True)
+                    finally:
+                        self._executor.shutdown(wait=True)
         finally:
             self._closed = True
             self.meta.update(end_fields)

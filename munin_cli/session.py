@@ -557,9 +557,11 @@ def start_run(
     settings: Mapping | None = None,
     part_rows: int | None = None,
     part_wall_s: float | None = None,
+    background: bool | None = None,
 ):
     """Create the run folder and its :class:`munin_cli.logs.RunWriter` with the provenance of
-    ``run.toml`` (see docs/logs.md)."""
+    ``run.toml`` (see docs/logs.md). ``background`` (parts written on a worker thread)
+    defaults to True for a real-time device and False for the lockstep simulator."""
     from pathlib import Path
 
     from munin_cli import logs
@@ -601,4 +603,6 @@ def start_run(
         kw["part_rows"] = part_rows
     if part_wall_s is not None:
         kw["part_wall_s"] = part_wall_s
-    return logs.RunWriter(run_dir, log_columns(device, controller), meta, **kw)
+    if background is None:
+        background = not getattr(device, "lockstep", False)
+    return logs.RunWriter(run_dir, log_columns(device, controller), meta, background=background, **kw)

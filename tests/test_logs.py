@@ -84,6 +84,37 @@ def test_parts_are_written_while_running_and_read_back(tmp_path):
     assert not [f for f in w.run_dir.iterdir() if f.name.startswith(".")]
 
 
+def test_background_writer_gives_the_same_parts(tmp_path):
+    rng = np.random.default_rng(2)
+    rows = [(k * 1e-3, int(rng.integers(-1000, 1000)), bool(rng.integers(2)), float(rng.normal())) for k in range(2345)]
+    out = []
+    for background in (False, True):
+        _, run_dir = logs.new_run_dir(tmp_path, "test", f"bg{int(background)}")
+        w = logs.RunWriter(run_dir, COLS, {}, part_rows=100, part_wall_s=1e9, background=background)
+        for r in rows:
+            w.append(r)
+        w.close("completed")
+        meta, df = logs.read_run(run_dir)
+        assert meta["n_samples"] == 2345 and meta["n_parts"] == 24
+        assert [f.name for f in logs.part_files(run_dir)] == [f"part-{i:06d}.parquet" for i in range(24)]
+        out.append(df)
+    pd.testing.assert_frame_equal(out[0], out[1], check_exact=True)
+    assert out[1]["counts1"].tolist() == [r[1] for r in rows]
+
+
+def test_background_write_error_is_raised(tmp_path):
+    import shutil
+
+    _, run_dir = logs.new_run_dir(tmp_path, "test", "err")
+    w = logs.RunWriter(run_dir, COLS, {}, part_rows=10, background=True)
+    shutil.rmtree(run_dir / "samples")
+    for k in range(10):
+        w.append((k * 1e-3, k, False, 0.0))
+    with pytest.raises(OSError):
+        w.close("completed")
+    assert logs.read_meta(run_dir)["end_reason"] == "completed"  # run.toml is still rewritten
+
+
 def test_wall_time_flush(tmp_path):
     w = _writer(tmp_path, part_rows=10_000, part_wall_s=0.0)
     for k in range(130):
