@@ -42,7 +42,7 @@ from typing import Any, Callable, Mapping, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
-from munin_cli.device.base import status_of
+from munin_cli.device.base import DeviceError, status_of
 from munin_cli.errors import InputError, MuninError
 from munin_cli.model.kinematics import AssemblyError
 
@@ -454,69 +454,73 @@ def run_session(
     wall0 = time.perf_counter()
     pending_exc: BaseException | None = None
     flag = _SigintFlag()
+    flag.__enter__()  # SIGINT -> flag from here until the shutdown is done
     try:
-        with flag:
-            if enable:
-                try:
-                    device.enable()
-                except MuninError as exc:
-                    end_reason, detail, exit_code = "device_fault", str(exc), EXIT_SAFETY
-                    return SessionResult(end_reason, exit_code, 0, detail, t_s, time.perf_counter() - wall0, getattr(writer, "run_dir", None))
-            t_start = read().t_s if n_act else 0.0
-            pacer.start()
-            while k < n_total:
-                if flag.hit:
-                    end_reason, detail, exit_code = "interrupted", "SIGINT", EXIT_INTERRUPTED
-                    break
-                if ai < n_act:
-                    t_tick = t_start + k * ts + 1e-9
-                    while ai < n_act and acts[ai].t_s <= t_tick:
-                        acts[ai].fn(device)
-                        ai += 1
+        if enable:
+            try:
+                device.enable()
+            except MuninError as exc:
+                end_reason, detail, exit_code = "device_fault", str(exc), EXIT_SAFETY
+                return SessionResult(end_reason, exit_code, 0, detail, t_s, time.perf_counter() - wall0, getattr(writer, "run_dir", None))
+        t_start = read().t_s if n_act else 0.0
+        pacer.start()
+        while k < n_total:
+            if flag.hit:
+                end_reason, detail, exit_code = "interrupted", "SIGINT", EXIT_INTERRUPTED
+                break
+            if ai < n_act:
+                t_tick = t_start + k * ts + 1e-9
+                while ai < n_act and acts[ai].t_s <= t_tick:
+                    acts[ai].fn(device)
+                    ai += 1
+            try:
                 sample = read()
-                t_s = sample.t_s
-                counts = sample.counts.tolist()
-                q = sample.q_rad.tolist()
-                if decoupled:
-                    p = _NAN3
-                    stop = check(sample.status, q, None, enable)
-                else:
-                    try:
-                        p = fk(q)
-                        stop = check(sample.status, q, p, enable)
-                    except AssemblyError as exc:
-                        p = _NAN3
-                        stop = check(sample.status, q, None, enable) or ("pose_invalid", f"measured angles do not assemble: {exc}")
-                truth = sample.truth.values if has_truth else ()
-                if stop is not None:
-                    end_reason, detail = stop
-                    exit_code = EXIT_SAFETY
-                    append((t_s, *counts, *q, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, *p, *truth, *_nan_tuple(controller)))
-                    k += 1
-                    break
-                cmd = ctl_step(sample)
-                c0, c1, c2, c3 = cmd
-                if not (isfinite(c0) and isfinite(c1) and isfinite(c2) and isfinite(c3)):
-                    end_reason, exit_code = "nan", EXIT_SAFETY
-                    detail = f"non-finite commanded currents [{c0}, {c1}, {c2}, {c3}]"
-                    append((t_s, *counts, *q, c0, c1, c2, c3, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, *p, *truth, *ctl_log()))
-                    k += 1
-                    break
+            except DeviceError as exc:  # hardware: lost link, bad datagram, ...
+                end_reason, detail, exit_code = "device_fault", str(exc), EXIT_SAFETY
+                break
+            t_s = sample.t_s
+            counts = sample.counts.tolist()
+            q = sample.q_rad.tolist()
+            if decoupled:
+                p = _NAN3
+                stop = check(sample.status, q, None, enable)
+            else:
                 try:
-                    res = command(cmd)
-                except MuninError as exc:
-                    end_reason, detail, exit_code = "simulation_diverged", str(exc), EXIT_SAFETY
-                    if type(exc).__name__ != "SimulationDiverged":
-                        end_reason = "device_fault"
-                    append((t_s, *counts, *q, c0, c1, c2, c3, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, *p, *truth, *ctl_log()))
-                    k += 1
-                    break
-                a = res.applied_A
-                append((t_s, *counts, *q, c0, c1, c2, c3, a[0], a[1], a[2], a[3], res.clipped, res.enabled, *p, *truth, *ctl_log()))
+                    p = fk(q)
+                    stop = check(sample.status, q, p, enable)
+                except AssemblyError as exc:
+                    p = _NAN3
+                    stop = check(sample.status, q, None, enable) or ("pose_invalid", f"measured angles do not assemble: {exc}")
+            truth = sample.truth.values if has_truth else ()
+            if stop is not None:
+                end_reason, detail = stop
+                exit_code = EXIT_SAFETY
+                append((t_s, *counts, *q, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, *p, *truth, *_nan_tuple(controller)))
                 k += 1
-                if progress is not None and k % progress_every == 0:
-                    progress(k, n_total)
-                pacer.wait(k)
+                break
+            cmd = ctl_step(sample)
+            c0, c1, c2, c3 = cmd
+            if not (isfinite(c0) and isfinite(c1) and isfinite(c2) and isfinite(c3)):
+                end_reason, exit_code = "nan", EXIT_SAFETY
+                detail = f"non-finite commanded currents [{c0}, {c1}, {c2}, {c3}]"
+                append((t_s, *counts, *q, c0, c1, c2, c3, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, *p, *truth, *ctl_log()))
+                k += 1
+                break
+            try:
+                res = command(cmd)
+            except MuninError as exc:
+                end_reason, detail, exit_code = "simulation_diverged", str(exc), EXIT_SAFETY
+                if type(exc).__name__ != "SimulationDiverged":
+                    end_reason = "device_fault"
+                append((t_s, *counts, *q, c0, c1, c2, c3, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, *p, *truth, *ctl_log()))
+                k += 1
+                break
+            a = res.applied_A
+            append((t_s, *counts, *q, c0, c1, c2, c3, a[0], a[1], a[2], a[3], res.clipped, res.enabled, *p, *truth, *ctl_log()))
+            k += 1
+            if progress is not None and k % progress_every == 0:
+                progress(k, n_total)
+            pacer.wait(k)
     except KeyboardInterrupt:
         end_reason, detail, exit_code = "interrupted", "KeyboardInterrupt", EXIT_INTERRUPTED
     except BaseException as exc:
@@ -528,8 +532,11 @@ def run_session(
             device.disable()
         except Exception as exc:  # pragma: no cover - disable must not hide the end reason
             detail = f"{detail}; disable() failed: {exc}"
-        if close_writer:
-            writer.close(end_reason, end_detail=detail, exit_code=exit_code, n_ticks=k, t_end_s=t_s + ts if k else 0.0, wall_s=wall)
+        try:
+            if close_writer:
+                writer.close(end_reason, end_detail=detail, exit_code=exit_code, n_ticks=k, t_end_s=t_s + ts if k else 0.0, wall_s=wall)
+        finally:
+            flag.__exit__(None, None, None)
     if progress is not None:
         progress(k, n_total)
     if pending_exc is not None:

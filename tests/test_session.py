@@ -217,6 +217,28 @@ def test_enable_refused_is_a_device_fault(tmp_path, munin_device):
     assert logs.read_meta(w.run_dir)["end_reason"] == "device_fault"
 
 
+def test_device_error_on_read_is_a_device_fault(tmp_path, munin_device):
+    from munin_cli.device.base import DeviceError
+
+    dev = open_sim_device(munin_device, "ideal")
+    real_read, calls = dev.read, [0]
+
+    def flaky_read():
+        calls[0] += 1
+        if calls[0] > 30:
+            raise DeviceError("no state datagram for 20 ms")
+        return real_read()
+
+    dev.read = flaky_read
+    ctl = ConstantCurrents([0.1, 0, 0, 0])
+    w = start_run(tmp_path, "test", dev, ctl)
+    res = run_session(dev, ctl, duration_s=1.0, writer=w)
+    assert (res.end_reason, res.exit_code, res.n_ticks) == ("device_fault", 1, 30)
+    meta = logs.read_meta(w.run_dir)
+    assert meta["end_reason"] == "device_fault" and "20 ms" in meta["end_detail"] and meta["n_samples"] == 30
+    assert not dev.enabled
+
+
 def test_decoupled_mode(tmp_path, munin_device):
     q0 = ik(munin_device.geometry, (0.0, 0.0, 0.0))
     dev, res, meta, df = _run(tmp_path, munin_device, ConstantCurrents([0.2, 0.0, 0.0, 0.0]), 0.1, decoupled=True, q0=q0, profile="realistic")
