@@ -17,7 +17,8 @@ This is the only module that knows about time. One tick, at device time ``t``:
 
 End reasons and exit codes: ``completed`` 0; ``interrupted`` (Ctrl-C / SIGINT) 130; safety
 stops exit 1: ``nan``, ``workspace``, ``overspeed``, ``pose_invalid``, ``simulation_diverged``,
-``estop``, ``device_fault``, ``watchdog``, ``device_disabled``; an unexpected exception is
+``estop``, ``device_fault`` (also a :class:`munin_cli.device.base.DeviceError` from ``read`` or
+``command``), ``watchdog``, ``device_disabled``; an unexpected exception is
 recorded as ``error`` and re-raised. Shutdown always runs (``finally``): the device is
 disabled (zero current) and the log is closed with the end reason; the device itself is left
 open for the caller to inspect and close.
