@@ -277,6 +277,7 @@ class Setup:
     command_line: Sequence[str] | None = None
     prompt: Callable[[str], None] | None = None  # hardware: tell the operator what to do
     safety: Mapping[str, Any] = field(default_factory=dict)  # overrides of the supervisor limits
+    group: str = ""  # id shared by the runs of one validation (``settings.validation`` in run.toml)
 
 
 def load_setup(params, data_dir: Path, *, profile: str = "realistic", seed: int = 0, backend: str = "sim",
@@ -351,7 +352,7 @@ def execute(protocol: str, specs: Sequence[RunSpec], setup: Setup, *, progress: 
                 setup.runs_dir, protocol, device, run_ctl, tag=spec.name.replace(".", "p"), command_line=setup.command_line,
                 protocol_file=setup.protocol_file, friction_table=setup.friction_id,
                 observer_gains=setup.observer.to_dict() | {"source": setup.observer_source}, seed=setup.seed,
-                settings={"profile": setup.profile, "segment": seg, "safety": dict(setup.safety)},
+                settings={"profile": setup.profile, "segment": seg, "safety": dict(setup.safety), "validation": setup.group},
             )
             base = done
 
@@ -416,6 +417,21 @@ def load_runs(run_dirs: Sequence[str | Path]) -> list[tuple[dict, Any, RunSpec]]
     for d in run_dirs:
         meta, df = read_run(d)
         out.append((meta, df, segment_of(meta)))
+    return out
+
+
+def group_runs(runs_dir: str | Path, group: str) -> list[Path]:
+    """The run folders under ``runs_dir`` whose ``settings.validation`` is ``group``, in order."""
+    from munin_cli.logs import list_runs, read_meta
+
+    out = []
+    for r in list_runs(runs_dir):
+        try:
+            meta = read_meta(r["path"])
+        except InputError:
+            continue
+        if group and meta.get("settings", {}).get("validation") == group:
+            out.append(Path(r["path"]))
     return out
 
 

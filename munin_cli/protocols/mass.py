@@ -7,7 +7,7 @@ equilibrium on that axis, released at t = 0.
 
 Dominant frequency (:func:`dominant_frequency`): the measured position on the axis minus its
 mean, times a Hann window, FFT zero-padded to ``zero_pad`` x the run length (next power of 2);
-the peak bin of the magnitude (DC excluded) and its two neighbours, parabola through their log
+the peak bin of the magnitude (below one period per record excluded) and its two neighbours, parabola through their log
 magnitudes (Gaussian interpolation: exact for a Gaussian-shaped peak, a fraction of a bin off
 for a Hann-windowed sinusoid, far less after zero padding). The thesis reports the dominant
 FFT frequency without saying how it was read; its resolution with 30 s of data is 0.2 rad/s.
@@ -142,7 +142,9 @@ def dominant_frequency(x: np.ndarray, dt: float, zero_pad: int = 8) -> float:
     """Dominant angular frequency [rad/s] of ``x`` sampled at ``dt`` (see the module
     docstring: Hann window, zero padding, parabolic interpolation on the log magnitude)."""
     freqs, mag = spectrum(x, dt, zero_pad)
-    k = int(np.argmax(mag[1:])) + 1
+    # below one period per record the spectrum is the window's own leakage of the mean/drift
+    kmin = max(1, int(math.ceil((len(freqs) - 1) * 2 / max(len(x), 1))))
+    k = int(np.argmax(mag[kmin:])) + kmin
     if k <= 0 or k >= len(mag) - 1:
         return float(freqs[k])
     a, b, c = np.log(mag[k - 1] + 1e-300), np.log(mag[k] + 1e-300), np.log(mag[k + 1] + 1e-300)

@@ -1,0 +1,148 @@
+"""``munin validate --protocol step|spring|mass``: the thesis' validation experiments (ch 6)."""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Annotated, Any, Callable, Optional
+
+import typer
+
+from munin_cli.commands.common import DeviceFileOption, DeviceOption, JsonOption, ctx_obj, print_json, resolve_device
+from munin_cli.errors import InputError
+
+PROTOCOL_NAMES = ("step", "spring", "mass")
+
+
+def progress_line(label: str) -> Callable[[float, float], None] | None:
+    """A one-line stderr progress bar (only on a terminal)."""
+    if not sys.stderr.isatty():
+        return None
+    t0 = time.perf_counter()
+
+    def show(done: float, total: float) -> None:
+        frac = done / total if total > 0 else 1.0
+        n = int(30 * frac)
+        el = time.perf_counter() - t0
+        sys.stderr.write(f"\r{label} [{'#' * n}{'.' * (30 - n)}] {100 * frac:5.1f}%  {done:6.1f}/{total:.1f} s simulated, {el:5.1f} s")
+        if done >= total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+    return show
+
+
+def run_validation(
+    protocol: str,
+    params,
+    data_dir: Path,
+    reports_dir: Path,
+    *,
+    profile: str = "realistic",
+    protocol_file: Path | None = None,
+    seed: int = 0,
+    backend: str = "sim",
+    tag: str | None = None,
+    command_line=None,
+    progress: Callable[[float, float], None] | None = None,
+    keep_figures: bool = False,
+    report_info: dict | None = None,
+) -> dict[str, Any]:
+    """Plan, run and report one validation protocol; returns ``report`` (folder), ``runs``
+    (ids), ``run_dirs``, ``results`` (rows of the main table), ``tables``, ``wall_s``."""
+    from munin_cli.protocols.common import default_protocol_file, execute, load_setup
+    from munin_cli.report import validation as rv
+    from munin_cli.report.common import new_report_dir
+
+    if protocol not in PROTOCOL_NAMES:
+        raise InputError(f"--protocol: expected one of {', '.join(PROTOCOL_NAMES)}, got {protocol!r}")
+    mod = rv.PROTOCOLS[protocol]
+    pf = Path(protocol_file) if protocol_file is not None else default_protocol_file(protocol)
+    cfg = mod.load_config(pf)
+    specs = mod.plan(cfg)
+    ws = params.workspace
+    for s in specs:
+        if not ws.contains(s.p0):
+            raise InputError(f"{pf}: segment {s.name}: start pose {list(s.p0)} outside the workspace of {params.source}")
+    setup = load_setup(params, data_dir, profile=profile, seed=seed, backend=backend, protocol_file=pf, command_line=command_line)
+    setup.safety = dict(getattr(cfg, "safety", {}) or {})
+    from munin_cli import logs
+
+    setup.group = logs.make_run_id(protocol, tag, logs.utc_now())
+    if backend != "sim":
+        setup.prompt = lambda msg: print(f"munin: operator: {msg}", file=sys.stderr, flush=True)
+    t0 = time.perf_counter()
+    run_dirs = execute(protocol, specs, setup, progress=progress)
+    wall_run = time.perf_counter() - t0
+    rid, out = new_report_dir(reports_dir, protocol, tag)
+    info = {"validation": setup.group, "profile": profile, "seed": seed, "protocol_file": str(pf), "friction_table": setup.friction_id,
+            "observer": setup.observer.name, "device": params.name}
+    info.update(report_info or {})
+    built = rv.build(protocol, run_dirs, out, info=info, keep_figures=keep_figures)
+    res = built["result"]
+    fields = mod.JSON_FIELDS
+    rows = [{k: r.get(k) for k in fields} for r in res.rows()]
+    return {
+        "protocol": protocol,
+        "report": str(out),
+        "report_id": rid,
+        "runs": built["runs"],
+        "run_dirs": [str(d) for d in run_dirs],
+        "results": rows,
+        "tables": built["tables"],
+        "figures": built["figures"],
+        "friction_table": setup.friction_id,
+        "simulated_s": sum(s.duration_s for s in specs),
+        "wall_s": time.perf_counter() - t0,
+        "wall_run_s": wall_run,
+    }
+
+
+def _print_human(out: dict) -> None:
+    from munin_cli.report.common import markdown_table
+    from munin_cli.report.validation import PROTOCOLS
+
+    mod = PROTOCOLS[out["protocol"]]
+    main = out["tables"][{"step": "steps", "spring": "static_force", "mass": "desired_mass"}[out["protocol"]]]
+    cols = list(mod.JSON_FIELDS)
+    if out["protocol"] == "spring":
+        cols = ["axis", "step", "real_force_N", "estimate_N", "error_N", "error_pct", "true_force_N", "error_true_pct"]
+    if out["protocol"] == "step":
+        cols = ["axis", "group", "kpd", "zeta", "variant", "overshoot_pct", "settling_s", "steady_error", "cross_coupling_peak",
+                "saturated_pct", "rms_from_ideal"]
+    print(markdown_table(main, cols))
+    if not out["friction_table"]:
+        print("note: no active friction table; the runs had no friction compensation (munin identify-friction)")
+    print(f"{len(out['runs'])} runs, {out['simulated_s']:.1f} s simulated in {out['wall_s']:.1f} s; report in {out['report']}")
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("validate")
+    def validate_cmd(
+        ctx: typer.Context,
+        protocol: Annotated[str, typer.Option("--protocol", help="step (ch 6-1, app. B), spring (ch 6-2) or mass (ch 6-3).")],
+        device: DeviceOption = "sim",
+        device_file: DeviceFileOption = None,
+        profile: Annotated[str, typer.Option("--profile", help="Simulator truth profile: ideal, realistic or cable-replaced.")] = "realistic",
+        protocol_file: Annotated[Optional[Path], typer.Option("--protocol-file", help="Protocol file (default protocols/<protocol>.toml).")] = None,
+        seed: Annotated[int, typer.Option("--seed", help="Seed of the simulator's randomness.")] = 0,
+        tag: Annotated[Optional[str], typer.Option("--tag", help="Short tag at the end of the report id.")] = None,
+        json_out: JsonOption = False,
+    ) -> None:
+        """Run a validation protocol of the thesis and write its report (report.md, CSV tables,
+        PNG figures) under the reports dir; the runs are logged under the data dir."""
+        c = ctx_obj(ctx)
+        if protocol not in PROTOCOL_NAMES:
+            raise InputError(f"--protocol: expected one of {', '.join(PROTOCOL_NAMES)}, got {protocol!r}")
+        spec = resolve_device(device, device_file, c)
+        out = run_validation(
+            protocol, spec.params, c.data_dir, c.reports_dir, profile=profile, protocol_file=protocol_file, seed=seed,
+            backend=spec.backend, tag=tag, command_line=["munin", *sys.argv[1:]],
+            progress=None if json_out else progress_line(f"validate {protocol}"),
+        )
+        if json_out:
+            print_json({k: out[k] for k in ("protocol", "report", "report_id", "runs", "results", "friction_table", "simulated_s", "wall_s")})
+        else:
+            _print_human(out)

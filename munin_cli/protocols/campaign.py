@@ -1,0 +1,258 @@
+"""Campaign: the batch a lab reruns after a change (friction, observer, step, spring, mass).
+
+A campaign file (``protocols/campaign.toml``) names the steps in order and each step's
+settings. :func:`plan` turns it into :class:`CampaignStep` items, no I/O. :func:`run` executes
+them with step functions supplied by the caller (the CLI layer: friction identification,
+observer placement, the three validations), writing the campaign's state file
+``<data-dir>/campaigns/<id>/state.toml`` after every step (atomically), so that ``--resume``
+skips the steps already done. A step function takes ``(step, context)`` and returns a small
+mapping of outputs (ids, folders, numbers) that goes into the state file; later steps and the
+campaign report read those outputs.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+from munin_cli.errors import InputError
+from munin_cli.protocols.common import Reader, read_protocol_file
+
+NAME = "campaign"
+STEP_KINDS = ("friction", "observer", "step", "spring", "mass")
+STATE_FILE = "state.toml"
+_KEYS = ("name", "profile", "seed", "steps", "baseline", "friction", "observer", "step", "spring", "mass", "tag")
+_STEP_KEYS = {
+    "friction": ("protocol_file",),
+    "observer": ("theta_hz", "xy_hz", "zeta", "filter_hz", "filter_zeta", "filter_mode"),
+    "step": ("protocol_file",),
+    "spring": ("protocol_file",),
+    "mass": ("protocol_file",),
+}
+
+
+@dataclass(frozen=True)
+class CampaignStep:
+    index: int
+    kind: str
+    settings: Mapping[str, Any]
+
+
+@dataclass(frozen=True)
+class CampaignConfig:
+    source: str
+    text: str
+    profile: str
+    seed: int
+    steps: tuple[CampaignStep, ...]
+    baseline: str  # "previous", "none" or a campaign id
+    tag: str = ""
+
+
+def parse(data: Mapping, source: str = "<memory>", text: str = "", base_dir: Path | None = None) -> CampaignConfig:
+    r = Reader(source)
+    r.no_unknown(data, _KEYS)
+    kinds = data.get("steps", list(STEP_KINDS))
+    if not isinstance(kinds, list) or not kinds or any(k not in STEP_KINDS for k in kinds) or len(set(kinds)) != len(kinds):
+        raise r.fail("steps", f"a non-empty list of distinct steps from {', '.join(STEP_KINDS)}", kinds)
+    seed = data.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise r.fail("seed", "an integer >= 0", seed)
+    profile = data.get("profile", "realistic")
+    if not isinstance(profile, str):
+        raise r.fail("profile", "a profile name", profile)
+    baseline = data.get("baseline", "previous")
+    if not isinstance(baseline, str) or not baseline:
+        raise r.fail("baseline", "'previous', 'none' or a campaign id", baseline)
+    tag = data.get("tag", "")
+    if not isinstance(tag, str) or (tag and not all(c.isalnum() or c in "-_" for c in tag)):
+        raise r.fail("tag", "letters, digits, '-' or '_'", tag)
+    steps = []
+    for i, kind in enumerate(kinds):
+        tbl = data.get(kind, {})
+        if not isinstance(tbl, Mapping):
+            raise r.fail(kind, "a table")
+        r.no_unknown(tbl, _STEP_KEYS[kind], f"{kind}.")
+        settings = dict(tbl)
+        if "protocol_file" in settings:
+            pf = settings["protocol_file"]
+            if not isinstance(pf, str) or not pf:
+                raise r.fail(f"{kind}.protocol_file", "a path", pf)
+            p = Path(pf)
+            if not p.is_absolute() and base_dir is not None and not p.exists() and (base_dir / p).exists():
+                p = base_dir / p
+            settings["protocol_file"] = str(p)
+        if kind == "observer":
+            for k in ("theta_hz", "xy_hz", "zeta", "filter_hz", "filter_zeta"):
+                if k in settings:
+                    r.number(settings, k, positive=True, prefix="observer.")
+        steps.append(CampaignStep(i, kind, settings))
+    for k in STEP_KINDS:
+        if k in data and k not in kinds:
+            raise r.fail(k, f"a step listed in 'steps' (its settings are given but the step is not run)")
+    return CampaignConfig(source=source, text=text, profile=profile, seed=seed, steps=tuple(steps), baseline=baseline, tag=tag)
+
+
+def load_config(path: str | Path) -> CampaignConfig:
+    data, text = read_protocol_file(path, NAME)
+    path = Path(path)
+    return parse(data, str(path), text, base_dir=path.resolve().parent.parent)
+
+
+def plan(cfg: CampaignConfig) -> tuple[CampaignStep, ...]:
+    return cfg.steps
+
+
+# ----------------------------------------------------------------------------- state
+def campaigns_dir(data_dir: str | Path) -> Path:
+    return Path(data_dir) / "campaigns"
+
+
+def read_state(cdir: Path) -> dict:
+    path = Path(cdir) / STATE_FILE
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise InputError(f"{path}: campaign state file not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"{path}: not valid TOML ({exc})") from None
+
+
+def write_state(cdir: Path, state: Mapping) -> None:
+    from munin_cli.logs import dumps_toml, write_atomic
+
+    write_atomic(Path(cdir) / STATE_FILE, dumps_toml(state).encode("utf-8"))
+
+
+def list_campaigns(data_dir: str | Path) -> list[dict]:
+    """Every campaign's state (sorted by id, oldest first)."""
+    d = campaigns_dir(data_dir)
+    if not d.is_dir():
+        return []
+    out = []
+    for c in sorted(d.iterdir()):
+        if (c / STATE_FILE).is_file():
+            try:
+                out.append(read_state(c))
+            except InputError:
+                continue
+    return out
+
+
+def is_complete(state: Mapping) -> bool:
+    steps = state.get("steps", {})
+    order = state.get("order", [])
+    return bool(order) and all(steps.get(k, {}).get("status") == "done" for k in order)
+
+
+def new_campaign(data_dir: str | Path, cfg: CampaignConfig) -> tuple[Path, dict]:
+    from munin_cli import logs
+
+    when = logs.utc_now()
+    cid = logs.make_run_id("campaign", cfg.tag or None, when)
+    root = campaigns_dir(data_dir)
+    root.mkdir(parents=True, exist_ok=True)
+    base, n = cid, 1
+    while True:
+        try:
+            (root / cid).mkdir()
+            break
+        except FileExistsError:
+            n += 1
+            cid = f"{base}-{n}"
+    state = {
+        "campaign_id": cid,
+        "file": cfg.source,
+        "file_contents": cfg.text,
+        "profile": cfg.profile,
+        "seed": cfg.seed,
+        "baseline": cfg.baseline,
+        "started_utc": logs.utc_text(when),
+        "order": [s.kind for s in cfg.steps],
+        "steps": {s.kind: {"status": "pending"} for s in cfg.steps},
+    }
+    write_state(root / cid, state)
+    return root / cid, state
+
+
+def find_resumable(data_dir: str | Path, source: str | None = None) -> tuple[Path, dict] | None:
+    """The newest campaign that is not complete (from the same file if given)."""
+    for st in reversed(list_campaigns(data_dir)):
+        if is_complete(st):
+            continue
+        if source is not None and Path(st.get("file", "")).resolve() != Path(source).resolve():
+            continue
+        return campaigns_dir(data_dir) / st["campaign_id"], st
+    return None
+
+
+def find_baseline(data_dir: str | Path, cfg_baseline: str, current_id: str) -> dict | None:
+    """The baseline campaign's state: the newest complete one before ``current_id``
+    (``previous``), a given id, or None (``none``)."""
+    if cfg_baseline == "none":
+        return None
+    camps = [c for c in list_campaigns(data_dir) if c.get("campaign_id") != current_id]
+    if cfg_baseline == "previous":
+        done = [c for c in camps if is_complete(c) and c.get("campaign_id", "") < current_id]
+        return done[-1] if done else None
+    for c in camps:
+        if c.get("campaign_id", "").startswith(cfg_baseline):
+            return c
+    raise InputError(f"baseline: no campaign {cfg_baseline!r} in {campaigns_dir(data_dir)}")
+
+
+class StopCampaign(Exception):
+    """Raised by :func:`run` after ``max_steps`` steps (the campaign stays resumable)."""
+
+
+def run(
+    cdir: Path,
+    state: dict,
+    steps: Sequence[CampaignStep],
+    functions: Mapping[str, Callable[[CampaignStep, dict], Mapping[str, Any]]],
+    *,
+    max_steps: int | None = None,
+    on_step: Callable[[CampaignStep, str, Mapping], None] | None = None,
+) -> dict:
+    """Run the steps not yet done, in order, saving the state after each. ``on_step(step,
+    event, info)`` with event "skip", "start" or "done". ``max_steps``: stop (raise
+    :class:`StopCampaign`) once that many steps ran in this call."""
+    from munin_cli import logs
+
+    ran = 0
+    for step in steps:
+        rec = state["steps"].setdefault(step.kind, {"status": "pending"})
+        if rec.get("status") == "done":
+            if on_step:
+                on_step(step, "skip", rec)
+            continue
+        if max_steps is not None and ran >= max_steps:
+            state["stopped_utc"] = logs.utc_text(logs.utc_now())
+            write_state(cdir, state)
+            raise StopCampaign(f"stopped after {ran} step(s) (--max-steps); rerun with --resume")
+        if on_step:
+            on_step(step, "start", rec)
+        rec.update({"status": "running", "started_utc": logs.utc_text(logs.utc_now())})
+        write_state(cdir, state)
+        t0 = time.perf_counter()
+        try:
+            outputs = dict(functions[step.kind](step, state))
+        except BaseException as exc:
+            rec.update({"status": "failed", "error": f"{type(exc).__name__}: {exc}"[:500], "wall_s": time.perf_counter() - t0})
+            write_state(cdir, state)
+            raise
+        started = rec.get("started_utc", "")
+        rec.clear()
+        rec.update({"status": "done", "started_utc": started, "finished_utc": logs.utc_text(logs.utc_now()), "wall_s": time.perf_counter() - t0,
+                    "outputs": outputs})
+        write_state(cdir, state)
+        ran += 1
+        if on_step:
+            on_step(step, "done", rec)
+    state["finished_utc"] = logs.utc_text(logs.utc_now())
+    write_state(cdir, state)
+    return state
