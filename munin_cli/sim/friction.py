@@ -310,6 +310,10 @@ def solve_step(rows, minv, vstar, h, lo, hi, b, hint, cache=None):
                         break
             if ok:
                 return g, hint, False, (v0, v1, v2)
+        elif 0 < n_stuck < 4:
+            res = _partial(rows, minv, vstar, h, lo, hi, hint)
+            if res is not None:
+                return res[0], hint, n_stuck >= 3, res[1]
     (a00, a01, a02), (a10, a11, a12), (a20, a21, a22), (a30, a31, a32) = rows
     us = [a00 * n0 + a01 * n1 + a02 * n2, a10 * n0 + a11 * n1 + a12 * n2, a20 * n0 + a21 * n1 + a22 * n2, a30 * n0 + a31 * n1 + a32 * n2]
     y0 = (i00 * a00 + i01 * a01 + i02 * a02, i01 * a00 + i11 * a01 + i12 * a02, i02 * a00 + i12 * a01 + i22 * a02)
@@ -328,14 +332,7 @@ def solve_step(rows, minv, vstar, h, lo, hi, b, hint, cache=None):
     g23 = h * (a20 * y3[0] + a21 * y3[1] + a22 * y3[2])
     g33 = h * (a30 * y3[0] + a31 * y3[1] + a32 * y3[2])
     G = ((g00, g01, g02, g03), (g01, g11, g12, g13), (g02, g12, g22, g23), (g03, g13, g23, g33))
-    g = None
-    if hint is not None and STUCK in hint and hint.count(STUCK) < 4:
-        if all((hint[i] == FREE) == (lo[i] == 0.0 and hi[i] == 0.0) for i in range(4)):
-            tol_g = [_TOL_G_REL * (hi[i] - lo[i]) + 1e-15 for i in range(4)]
-            g = _try(hint, us, G, lo, hi, tol_g)
-            s, locked = hint, hint.count(STUCK) >= 3
-    if g is None:
-        g, s, locked = solve_coupled(us, G, lo, hi, rows, b, hint)
+    g, s, locked = solve_coupled(us, G, lo, hi, rows, b, hint)
     if locked:
         return g, s, True, (0.0, 0.0, 0.0)
     for j in range(4):
@@ -346,3 +343,76 @@ def solve_step(rows, minv, vstar, h, lo, hi, b, hint, cache=None):
             n1 += yj[1] * gj
             n2 += yj[2] * gj
     return g, s, False, (n0, n1, n2)
+
+
+def _partial(rows, minv, vstar, h, lo, hi, s):
+    """Equality solve of an active set with one to three stuck joints, using only the rows of
+    G that it needs. Returns ``(g, v+)`` if every condition holds, else None."""
+    i00, i01, i02, i11, i12, i22 = minv
+    g = [0.0, 0.0, 0.0, 0.0]
+    S = []
+    f0 = f1 = f2 = 0.0
+    for i in range(4):
+        si = s[i]
+        free = lo[i] == 0.0 and hi[i] == 0.0
+        if (si == FREE) != free:
+            return None
+        if si == STUCK:
+            S.append(i)
+            continue
+        if si == SLIDE_POS:
+            gi = lo[i]
+        elif si == SLIDE_NEG:
+            gi = hi[i]
+        else:
+            continue
+        g[i] = gi
+        r = rows[i]
+        gi *= h
+        f0 += r[0] * gi
+        f1 += r[1] * gi
+        f2 += r[2] * gi
+    v0 = vstar[0] + i00 * f0 + i01 * f1 + i02 * f2
+    v1 = vstar[1] + i01 * f0 + i11 * f1 + i12 * f2
+    v2 = vstar[2] + i02 * f0 + i12 * f1 + i22 * f2
+    ys = []
+    for i in S:
+        r0, r1, r2 = rows[i]
+        ys.append((i00 * r0 + i01 * r1 + i02 * r2, i01 * r0 + i11 * r1 + i12 * r2, i02 * r0 + i12 * r1 + i22 * r2))
+    if len(S) == 1:
+        r = rows[S[0]]
+        y = ys[0]
+        a = h * (r[0] * y[0] + r[1] * y[1] + r[2] * y[2])
+        if not a > 0.0:
+            return None
+        lam = [-(r[0] * v0 + r[1] * v1 + r[2] * v2) / a]
+    else:
+        A = [[h * (rows[i][0] * y[0] + rows[i][1] * y[1] + rows[i][2] * y[2]) for y in ys] for i in S]
+        lam = _solve_small(A, [-(rows[i][0] * v0 + rows[i][1] * v1 + rows[i][2] * v2) for i in S])
+        if lam is None:
+            return None
+    k = 0
+    for i in S:
+        lk = lam[k]
+        tol = _TOL_G_REL * (hi[i] - lo[i]) + 1e-15
+        if not (lo[i] - tol <= lk <= hi[i] + tol):
+            return None
+        g[i] = lk
+        hl = h * lk
+        y = ys[k]
+        v0 += y[0] * hl
+        v1 += y[1] * hl
+        v2 += y[2] * hl
+        k += 1
+    scale = 1e-10 * (abs(vstar[0]) + abs(vstar[1]) + abs(vstar[2]))
+    for i in range(4):
+        si = s[i]
+        if si == SLIDE_POS or si == SLIDE_NEG:
+            r = rows[i]
+            u = r[0] * v0 + r[1] * v1 + r[2] * v2
+            tol_u = _TOL_U + scale * (abs(r[0]) + abs(r[1]) + abs(r[2]))
+            if (si == SLIDE_POS and u < -tol_u) or (si == SLIDE_NEG and u > tol_u):
+                return None
+    if len(S) >= 3:
+        return g, (0.0, 0.0, 0.0)
+    return g, (v0, v1, v2)

@@ -421,13 +421,16 @@ class SimulatedMunin:
         """Actuated angles and rates at the current pose (legs' IK and inverse Jacobian)."""
         th, x, y = self._p
         wt, vx, vy = self._v
-        if not all(math.isfinite(v) for v in (th, x, y, wt, vx, vy)):
+        if not math.isfinite(th + x + y + wt + vx + vy):
             raise self._diverged("state not finite")
         c, s = math.cos(th), math.sin(th)
         ux, uy = self._r * c, self._r * s
-        qs = [0.0] * 4
-        qd = [0.0] * 4
-        for i, L in enumerate(self._legs):
+        qs = []
+        qd = []
+        i = 0
+        pi, two_pi, lim = math.pi, TWO_PI, 1.0 / _JINV_LIMIT
+        for L in self._legs:
+            i += 1
             ox, oy = L.side * ux, L.side * uy
             Dx, Dy = x + ox, y + oy
             dx, dy = Dx - L.bx, Dy - L.by
@@ -435,15 +438,19 @@ class SimulatedMunin:
             rho = math.sqrt(rho2)
             ca = (L.L1sq + rho2 - L.L2sq) / (2.0 * L.L1 * rho) if rho > 0.0 else 2.0
             if not -1.0 < ca < 1.0:
-                raise self._diverged(f"leg {i + 1} out of reach: the mechanism does not assemble there")
-            q = _wrap(math.atan2(dy, dx) + L.elbow_sign * math.acos(ca))
+                raise self._diverged(f"leg {i} out of reach: the mechanism does not assemble there")
+            q = math.atan2(dy, dx) + L.elbow_sign * math.acos(ca)
+            if q > pi:
+                q -= two_pi
+            elif q <= -pi:
+                q += two_pi
             cq, sq = math.cos(q), math.sin(q)
             fx, fy = (Dx - L.bx - L.L1 * cq) / L.L2, (Dy - L.by - L.L1 * sq) / L.L2
             den = dx * fy - dy * fx
-            if not abs(den) > 1.0 / _JINV_LIMIT:
-                raise self._diverged(f"leg {i + 1} at a singularity")
-            qs[i] = q
-            qd[i] = ((ox * fy - oy * fx) * wt + fx * vx + fy * vy) / den
+            if not (den > lim or den < -lim):
+                raise self._diverged(f"leg {i} at a singularity")
+            qs.append(q)
+            qd.append(((ox * fy - oy * fx) * wt + fx * vx + fy * vy) / den)
         self._q = qs
         self._qd = qd
 
