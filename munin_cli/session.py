@@ -447,6 +447,7 @@ def run_session(
     check = supervisor.check
     fk = MeasuredPose(geom)
     isfinite = math.isfinite
+    ndarray = np.ndarray
 
     end_reason, detail, exit_code = "completed", "", EXIT_OK
     k = 0
@@ -500,6 +501,8 @@ def run_session(
                 k += 1
                 break
             cmd = ctl_step(sample)
+            # plain floats from here on (unpacking an ndarray gives slow numpy scalars)
+            cmd = cmd.tolist() if type(cmd) is ndarray else [float(v) for v in cmd]
             c0, c1, c2, c3 = cmd
             if not (isfinite(c0) and isfinite(c1) and isfinite(c2) and isfinite(c3)):
                 end_reason, exit_code = "nan", EXIT_SAFETY
@@ -516,8 +519,7 @@ def run_session(
                 append((t_s, *counts, *q, c0, c1, c2, c3, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, *p, *truth, *ctl_log()))
                 k += 1
                 break
-            a = res.applied_A
-            append((t_s, *counts, *q, c0, c1, c2, c3, a[0], a[1], a[2], a[3], res.clipped, res.enabled, *p, *truth, *ctl_log()))
+            append((t_s, *counts, *q, c0, c1, c2, c3, *res.applied_A.tolist(), res.clipped, res.enabled, *p, *truth, *ctl_log()))
             k += 1
             if progress is not None and k % progress_every == 0:
                 progress(k, n_total)

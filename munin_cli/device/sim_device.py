@@ -243,6 +243,8 @@ class SimDevice(HapticDevice):
     def command(self, currents_A) -> CommandResult:
         if self._closed:
             raise DeviceClosed("command() on a closed device")
+        if type(currents_A) is np.ndarray:
+            currents_A = currents_A.tolist()  # plain floats (unpacking gives slow numpy scalars)
         c0, c1, c2, c3 = currents_A
         c0, c1, c2, c3 = float(c0), float(c1), float(c2), float(c3)
         lim = self._current_limit_A
