@@ -33,14 +33,16 @@ def _race(device, p0, pdot0, tau, duration_s=1.0, **plant_kw):
     ref = MujocoReferee(device, p0, pdot0)
     err = np.zeros(3)
     viol = 0.0
+    travel = 0.0
     ws = device.workspace
     for _ in range(int(round(duration_s / device.sample_time))):
         sim.step(tau)
         ref.step(tau, device.sample_time)
         err = np.maximum(err, np.abs(sim.p_true - ref.pose()))
         viol = max(viol, ref.constraint_violation_m())
+        travel = max(travel, float(np.linalg.norm(sim.p_true[1:] - np.asarray(p0)[1:])))
         assert ws.contains(sim.p_true), f"trajectory left the workspace at {sim.p_true}"
-    return err, viol, sim, ref
+    return err, viol, sim, ref, travel
 
 
 def test_model_file_has_every_body(device):
@@ -61,21 +63,23 @@ def test_model_file_has_every_body(device):
         ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.4, -0.06, 0.05)),
         # with an initial velocity (Coriolis/centrifugal terms matter), mostly translating
         ((0.05, 0.01, -0.01), (0.2, 0.03, 0.02), (0.0, -0.02, 0.01)),
+        # fast: out and back in every coordinate (1.5 rad/s, 0.13 m/s at the start)
+        ((0.0, 0.0, 0.0), (1.5, 0.1, -0.08), (-3.0, -0.2, 0.16)),
     ],
 )
 def test_trajectory_agrees_with_mujoco_over_1s(device, p0, pdot0, acc):
     tau = _tau_for(device, p0, acc)
-    err, viol, sim, ref = _race(device, np.array(p0), np.array(pdot0), tau)
+    err, viol, sim, ref, travel = _race(device, np.array(p0), np.array(pdot0), tau)
     print(
         f"\nreferee p0={p0} pdot0={pdot0} tau={np.round(tau, 6)}: max |sim - mujoco| over 1 s "
         f"theta {err[0]:.3e} rad, x {err[1]:.3e} m, y {err[2]:.3e} m; constraint violation {viol:.2e} m; "
-        f"final p {sim.p_true}"
+        f"largest excursion {travel * 1e3:.1f} mm, final p {sim.p_true}"
     )
     assert viol < 1e-8
     assert err[0] < 1e-3
     assert err[1] < 1e-4 and err[2] < 1e-4
-    # the motion is not trivial: the handle moved by more than the tolerance by far
-    assert np.linalg.norm(sim.p_true[1:] - np.array(p0)[1:]) > 5e-3
+    # the motion is not trivial: the handle moved by far more than the tolerance
+    assert travel > 5e-3
 
 
 def test_initial_acceleration_within_1_percent(device):
