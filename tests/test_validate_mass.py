@@ -1,0 +1,97 @@
+"""Mass protocol (thesis ch 6-3, table 6-2) on the simulator, and its frequency estimator."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from munin_cli.protocols import mass
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def identified_friction(data_dir: Path, params, profile: str = "realistic") -> str:
+    """Identify the friction table with a shortened friction protocol (2 runs, 8 speeds)."""
+    from munin_cli.commands.common import DeviceSpec
+    from munin_cli.commands.friction import identify_friction
+    from munin_cli.context import Context
+
+    text = (REPO / "protocols" / "friction.toml").read_text()
+    text = text.replace("runs = 3 ", "runs = 2 ").replace(
+        "speeds_rad_s = [0.02, 0.04, 0.09, 0.12, 0.16, 0.21, 0.27, 0.35, 0.45, 0.6, 0.8, 1.05, 1.4, 1.8]",
+        "speeds_rad_s = [0.02, 0.04, 0.09, 0.16, 0.27, 0.45, 0.8, 1.4]")
+    pf = data_dir / "friction_short.toml"
+    pf.write_text(text)
+    ctx = Context(data_dir=data_dir, reports_dir=data_dir / "reports")
+    r = identify_friction(ctx, DeviceSpec(backend="sim", params=params), pf, profile=profile, progress=False, write_report=False)
+    return r["table_id"]
+
+
+# ----------------------------------------------------------------------------- estimator
+@pytest.mark.parametrize("w, decay", [(4.43, 0.03), (4.02, 0.3), (10.86, 0.1), (24.29, 0.0), (23.26, 0.5)])
+def test_dominant_frequency_of_a_damped_sine(w, decay):
+    """Hann + zero padding + parabolic log interpolation on an 8 s record: within 0.3 % of
+    the true frequency (the bin is 2 pi / 8 s = 0.79 rad/s, so that is sub-bin accuracy)."""
+    dt = 0.001
+    t = np.arange(0, 8.0, dt)
+    x = 0.02 * np.exp(-decay * t) * np.cos(w * t + 0.3) + 1e-4
+    est = mass.dominant_frequency(x, dt, zero_pad=8)
+    print(f"w {w} decay {decay}: estimate {est:.5f} ({100 * (est - w) / w:+.4f} %)")
+    assert abs(est - w) / w < 0.003
+    fit = mass.fit_damped_sine(t, x, est)
+    assert abs(fit["w_rad_s"] - w) / w < 1e-3
+    assert abs(fit["decay_1_s"] - decay) < 1e-3
+
+
+def test_quantized_sine_still_sub_bin():
+    dt = 0.001
+    t = np.arange(0, 8.0, dt)
+    x = np.round(0.02 * np.exp(-0.05 * t) * np.sin(4.1 * t) / 32e-6) * 32e-6  # encoder-like steps
+    est = mass.dominant_frequency(x, dt)
+    assert abs(est - 4.1) / 4.1 < 0.003
+
+
+# ----------------------------------------------------------------------------- protocol
+@pytest.fixture(scope="module")
+def mass_result(tmp_path_factory, munin_device):
+    from munin_cli import friction_store
+    from munin_cli.protocols.common import execute, load_runs, load_setup
+
+    d = tmp_path_factory.mktemp("mass")
+    tid = identified_friction(d, munin_device)
+    assert friction_store.active_id(d / "friction") == tid
+    cfg = mass.load_config(REPO / "protocols" / "mass.toml")
+    setup = load_setup(munin_device, d, profile="realistic", protocol_file=REPO / "protocols" / "mass.toml")
+    assert setup.friction is not None
+    runs = execute("mass", mass.plan(cfg), setup)
+    return mass.analyze(load_runs(runs), cfg, params=munin_device)
+
+
+def test_default_protocol_is_the_thesis_experiment():
+    cfg = mass.load_config(REPO / "protocols" / "mass.toml")
+    assert cfg.md_kg == (0.2, 1.0, 6.0) and cfg.k_total_N_m == 118.0 and cfg.axes == ("x", "y")
+    specs = mass.plan(cfg)
+    assert len(specs) == 6
+    for s in specs:
+        assert s.kp[1:] == (0.0, 0.0) and s.kd[1:] == (0.0, 0.0) and s.force_estimate
+    # several periods of the 6 kg case
+    assert cfg.duration_s * math.sqrt(118.0 / 6.0) / (2 * math.pi) > 5
+
+
+def test_realistic_dominant_within_3pct_of_predicted(mass_result):
+    t = mass_result.tables["desired_mass"]
+    with pd.option_context("display.width", 200, "display.max_columns", 20):
+        print()
+        print(t.drop(columns=["run_id"]).round(4).to_string())
+        print(mass_result.tables["table_6_2"].round(3).to_string())
+    assert len(t) == 6
+    dev = (t.dominant_rad_s - t.predicted_rad_s).abs() / t.predicted_rad_s
+    assert (dev < 0.03).all(), dev.tolist()
+    # error against sqrt(k/Md) reported as the thesis does (it measured 4-14 % below)
+    assert np.allclose(t.error_pct, 100 * (t.dominant_rad_s - t.expected_rad_s) / t.expected_rad_s)
+    assert (t.error_pct < 0).all()
+    assert np.isfinite(t.decay_1_s).all()

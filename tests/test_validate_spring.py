@@ -1,0 +1,78 @@
+"""Spring protocol (thesis ch 6-2, table 6-1) on the simulator."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from munin_cli.protocols import spring
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def setup_dir(tmp_path_factory, munin_device):
+    from test_validate_mass import identified_friction
+
+    d = tmp_path_factory.mktemp("spring")
+    identified_friction(d, munin_device)
+    return d
+
+
+def _run(d, params, protocol_file: Path):
+    from munin_cli.protocols.common import execute, load_runs, load_setup
+
+    cfg = spring.load_config(protocol_file)
+    setup = load_setup(params, d, profile="realistic", protocol_file=protocol_file)
+    assert setup.friction is not None
+    runs = execute("spring", spring.plan(cfg), setup)
+    return spring.analyze(load_runs(runs), cfg), runs
+
+
+def _show(title, res):
+    with pd.option_context("display.width", 200, "display.max_columns", 20):
+        print(f"\n{title}")
+        print(res.tables["static_force"].drop(columns=["run_id"]).round(4).to_string())
+
+
+def test_default_protocol_is_the_thesis_experiment():
+    cfg = spring.load_config(REPO / "protocols" / "spring.toml")
+    assert cfg.spring_N_m == 59.0 and cfg.springs_per_axis == (2, 1)
+    specs = spring.plan(cfg)
+    x, y = specs
+    assert len(x.springs) == 2 and len(y.springs) == 1
+    steps = np.diff(cfg.anchor_offsets_m["x"])
+    assert np.allclose(np.abs(steps), 0.03)
+    assert len(cfg.anchor_offsets_m["x"]) - 1 == 4 and len(cfg.anchor_offsets_m["y"]) - 1 == 8  # rows of table 6-1
+    assert cfg.dither_m == 0.0  # as the thesis
+    assert all(s.force_estimate for s in specs)
+
+
+def test_thesis_protocol_realistic(setup_dir, munin_device):
+    """The thesis' experiment as printed (no dither): the real force from the spring model at
+    the measured pose matches the simulator's true force; the estimate error comes from the
+    stiction that holds part of the spring force when the handle stops (thesis: up to 28 %)."""
+    res, _ = _run(setup_dir, munin_device, REPO / "protocols" / "spring.toml")
+    _show("thesis protocol (no dither), realistic profile", res)
+    t = res.tables["static_force"]
+    assert len(t) == 12
+    assert np.allclose(t.real_force_N, t.true_force_N, rtol=0.01, atol=0.005)
+    assert (np.abs(t.real_force_N[t.axis == "p_x"]) > 3.0).all() and (np.abs(t.real_force_N[t.axis == "p_y"]) > 1.5).all()
+
+
+def test_estimates_within_10pct_of_true_force_with_dither(setup_dir, munin_device, tmp_path):
+    """With a 0.5 mm, 20 Hz reference dither on the tested axis the joints keep slipping, the
+    stiction averages out over the window and every estimate is within 10 % of the true force."""
+    text = (REPO / "protocols" / "spring.toml").read_text()
+    text = text.replace("dither_m = 0.0 ", "dither_m = 0.0005 ").replace("dither_hz = 0.0 ", "dither_hz = 20.0 ")
+    pf = tmp_path / "spring_dither.toml"
+    pf.write_text(text)
+    res, _ = _run(setup_dir, munin_device, pf)
+    _show("with 0.5 mm / 20 Hz dither, realistic profile", res)
+    t = res.tables["static_force"]
+    assert len(t) == 12
+    rel = (t.estimate_N - t.true_force_N).abs() / t.true_force_N.abs()
+    assert (rel < 0.10).all(), rel.round(4).tolist()
