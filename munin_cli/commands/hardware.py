@@ -149,6 +149,34 @@ def register(app: typer.Typer) -> None:
         if json_out:
             print_json(rep)
 
+    @app.command("hold")
+    def hold(
+        ctx: typer.Context,
+        device: Annotated[str, typer.Option("--device", help="The hardware device, udp://HOST:PORT (or sim).")] = "udp://127.0.0.1:47000",
+        duration: Annotated[float, typer.Option("--duration", help="Session length (s).")] = 10.0,
+        device_file: DeviceFileOption = None,
+        yes: Annotated[bool, typer.Option("--yes", help="Do not ask before enabling the motors.")] = False,
+        tag: Annotated[Optional[str], typer.Option("--tag", help="Short tag at the end of the run id.")] = None,
+        json_out: JsonOption = False,
+    ) -> None:
+        """Hold the handle where it is with a soft admittance spring for --duration s: a
+        complete hardware session (homing check, confirmation, ramp, supervisor, log) that
+        reports the loop timing and the link counters. Exit 1 on a safety stop, 130 on Ctrl-C."""
+        context = ctx_obj(ctx)
+        spec = resolve_device(device, device_file, context)
+        out = hold_session(spec, context, duration_s=duration, yes=yes, tag=tag, command_line=["munin", *sys.argv[1:]])
+        t = out.get("timing")
+        if t:
+            from munin_cli.device.realtime import format_summary
+
+            link = out["link"]
+            _say(f"hold: {format_summary(t)}; {link['lost']} lost, {link['late']} late, {link['stale']} stale packets")
+        _say(f"hold: {out['end_reason']} after {out['n_samples']} samples{(': ' + out['detail']) if out['detail'] else ''}; log {out['run_dir']}")
+        if json_out:
+            print_json(out)
+        if out["exit_code"]:
+            raise typer.Exit(out["exit_code"])
+
     @app.command("home")
     def home(
         ctx: typer.Context,
@@ -171,6 +199,90 @@ def register(app: typer.Typer) -> None:
         )
         if json_out:
             print_json(out)
+
+
+HOLD_GAINS = {"md": (1e-4, 0.3, 0.3), "kd": (0.005, 20.0, 20.0), "kp": (0.1, 200.0, 200.0)}
+
+
+def hold_session(
+    spec,
+    context,
+    *,
+    duration_s: float,
+    yes: bool,
+    tag: str | None = None,
+    command_line: list[str] | None = None,
+    progress=None,
+) -> dict:
+    """An admittance session that holds the handle where it is (soft spring to the first
+    measured pose, gains :data:`HOLD_GAINS`, the active observer): the smallest complete
+    hardware session, for checking the link, homing, safety and timing. Returns the summary
+    (run_dir, n_samples, end_reason, exit_code, timing, link)."""
+    from munin_cli.control.admittance import AdmittanceController, AdmittanceGains, SessionAdmittance
+    from munin_cli.control.observer_store import load_active
+    from munin_cli.device.factory import confirm_enable, open_device, session_extras
+    from munin_cli.model.dynamics import MuninModel
+    from munin_cli.session import run_session, start_run
+
+    if not (duration_s > 0 and duration_s < 1e6):
+        raise InputError(f"--duration: expected a duration > 0 in s, got {duration_s!r}")
+    params = spec.params
+    design, observer_source = load_active(context.observers_dir, float(params.sample_time))
+    gains = AdmittanceGains(**HOLD_GAINS)
+    device = open_device(spec, data_dir=context.data_dir)
+    try:
+        confirm_enable(device, yes)
+        extras = session_extras(device)
+        controller = extras["wrap"](SessionAdmittance(AdmittanceController(MuninModel(params), design, gains)))
+        writer = start_run(
+            context.runs_dir,
+            "hold",
+            device,
+            controller,
+            tag=tag,
+            command_line=command_line,
+            observer_gains={"source": observer_source, **design.to_dict()} if hasattr(design, "to_dict") else None,
+            settings={"duration_s": float(duration_s), **{k: list(v) for k, v in HOLD_GAINS.items()}},
+        )
+        result = run_session(
+            device, controller, duration_s=duration_s, writer=writer, pacer=extras["pacer"], progress=progress, close_writer=False
+        )
+    except BaseException as exc:
+        device.close()
+        w = locals().get("writer")
+        if w is not None and not w.closed:
+            from munin_cli.device.udp_client import DeviceTimeout
+
+            meta = device.run_metadata() if hasattr(device, "run_metadata") else {}
+            if isinstance(exc, DeviceTimeout):
+                reason, code = "device_timeout", 1
+            elif isinstance(exc, KeyboardInterrupt):
+                reason, code = "interrupted", 130
+            else:
+                reason, code = "error", getattr(exc, "exit_code", 1)
+            w.close(reason, end_detail=str(exc), exit_code=code, hardware=meta)
+        raise
+    hw = device.run_metadata() if hasattr(device, "run_metadata") else {}
+    device.close()
+    writer.close(
+        result.end_reason,
+        end_detail=result.detail,
+        exit_code=result.exit_code,
+        n_ticks=result.n_ticks,
+        t_end_s=result.t_end_s,
+        wall_s=result.wall_s,
+        hardware=hw,
+    )
+    return {
+        "run_id": writer.meta["run_id"],
+        "run_dir": str(writer.run_dir),
+        "n_samples": writer.n_samples,
+        "end_reason": result.end_reason,
+        "detail": result.detail,
+        "exit_code": result.exit_code,
+        "wall_s": result.wall_s,
+        **hw,
+    }
 
 
 def home_device(spec, data_dir: Path, *, yes: bool, progress=None, cfg=None) -> dict:

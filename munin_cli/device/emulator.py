@@ -22,8 +22,9 @@ this probability), ``delay_s`` (outgoing states are held this long before sendin
 ``duplicate`` (each state is sent twice with this probability), ``disconnect_after_s`` (the
 link goes down: nothing is sent or received from then on), ``glitch_at_s`` (one state
 carries encoder 1 off by ``glitch_counts``), ``estop_at_s`` (the e-stop is pressed),
-``command_gap`` (``(t_s, duration_s)``: host commands are lost for that window). All random
-draws come from one ``numpy`` generator seeded by ``seed``.
+``command_gap`` (``(t_s, duration_s)``: host commands are lost for that window). Fault
+times count from the moment the first host binds (so a client that starts late still meets
+them). All random draws come from one ``numpy`` generator seeded by ``seed``.
 
 :attr:`trace` records per tick (up to ``trace_ticks``): device time, time since the last
 valid command, enabled, watchdog, the largest applied current magnitude: tests use it to
@@ -190,6 +191,8 @@ class DeviceEmulator:
         self.lost_in = 0
         self.link_down = False
         self.releases = 0
+        self.commands_missing_total = 0
+        self.t_first_bind_s = math.inf
         self._outq: collections.deque = collections.deque()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -278,10 +281,11 @@ class DeviceEmulator:
     def _tick(self, ts: float) -> None:
         now_dev = self.ticks * ts  # device time at the start of this tick
         f = self.faults
-        if f.disconnect_after_s is not None and now_dev >= f.disconnect_after_s and not self.link_down:
+        tf = self.fault_time(now_dev)
+        if f.disconnect_after_s is not None and tf >= f.disconnect_after_s and not self.link_down:
             self.link_down = True
         self._receive(now_dev)
-        if f.estop_at_s is not None and now_dev >= f.estop_at_s:
+        if f.estop_at_s is not None and self.fault_time(now_dev) >= f.estop_at_s:
             self.estop = True
         since = now_dev - self._t_last_valid
         if self.enabled and since > self.watchdog_s:
@@ -312,7 +316,13 @@ class DeviceEmulator:
             self.n_trace = i + 1
         self._send_state(now_dev + ts)
 
+    def fault_time(self, t_dev: float) -> float:
+        """Time on the fault-injection clock: device time since the first host bound (-inf
+        before), so that a client that starts late still meets the injected faults."""
+        return t_dev - self.t_first_bind_s
+
     def _unbind(self) -> None:
+        self.commands_missing_total += self.cmd_seq.lost
         self.bound = None
         self.session_id = None
         self.enabled = False
@@ -338,7 +348,8 @@ class DeviceEmulator:
             if f.loss > 0.0 and self._rng.random() < f.loss:
                 self.lost_in += 1
                 continue
-            if f.command_gap is not None and f.command_gap[0] <= now_dev < f.command_gap[0] + f.command_gap[1]:
+            tf = self.fault_time(now_dev)
+            if f.command_gap is not None and f.command_gap[0] <= tf < f.command_gap[0] + f.command_gap[1]:
                 self.lost_in += 1
                 continue
             c = self.counters
@@ -355,6 +366,8 @@ class DeviceEmulator:
                     continue
                 self.bound = addr
                 self.session_id = cmd.session_id
+                if self.t_first_bind_s == math.inf:
+                    self.t_first_bind_s = now_dev
                 self.cmd_seq = wire.SequenceFilter()
             elif addr != self.bound:
                 c.drop("wrong_sender")
@@ -390,7 +403,7 @@ class DeviceEmulator:
         s = self.sim.read()
         counts = np.asarray(s.counts)
         counts = np.rint(counts).astype(np.int64) + self.encoder_offset_counts
-        if f.glitch_at_s is not None and abs(t_dev - f.glitch_at_s) < 0.5 * self.params.sample_time:
+        if f.glitch_at_s is not None and abs(self.fault_time(t_dev) - f.glitch_at_s) < 0.5 * self.params.sample_time:
             counts = counts.copy()
             counts[0] += f.glitch_counts
         limits = 0
@@ -446,7 +459,7 @@ class DeviceEmulator:
             "states_sent": self.sent,
             "states_lost_injected": self.lost_out,
             "commands_lost_injected": self.lost_in,
-            "commands_missing_seq": self.cmd_seq.lost,
+            "commands_missing_seq": self.commands_missing_total + self.cmd_seq.lost,
             "watchdog_trips": self.watchdog_trips,
             "releases": self.releases,
             "counters": self.counters.as_dict(),

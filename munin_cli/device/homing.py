@@ -327,6 +327,8 @@ def run_homing(
     exact = np.zeros(4, dtype=bool)
     legs_s: list[float] = []
     targets = [p for p, _ in switch_poses(device.params, cfg)]
+    paths = [_path(device.params, park, t) for t in targets]  # before enabling: no work inside the loop
+    steps = [np.max(np.abs(np.diff(pth, axis=0)), axis=1) for pth in paths]  # rad per index, per segment
     t_start = time.perf_counter()
     zero = np.zeros(4)
     vel = _Vel(5, ts, rpc)
@@ -349,9 +351,9 @@ def run_homing(
         for leg in range(4):
             side = cfg.side[leg]
             t_leg = time.perf_counter()
-            path = _path(device.params, park, targets[leg])
+            path = paths[leg]
             n = len(path)
-            step_max = np.max(np.abs(np.diff(path, axis=0)), axis=1)  # rad per index, per segment
+            step_max = steps[leg]
             u = 0.0
             t_err = None
 

@@ -76,6 +76,7 @@ class UdpDevice(HapticDevice):
         current_limit_A: float | None = None,
         ramp_s: float = 0.2,
         session_id: int | None = None,
+        realtime: bool = True,
     ):
         super().__init__(params)
         self.host, self.port = host, int(port)
@@ -113,6 +114,9 @@ class UdpDevice(HapticDevice):
         self.timer = TickTimer(self._sample_time_s)
         self._last_timing = (math.nan, math.nan, False)
         self.end_detail = ""
+        self.realtime = bool(realtime)
+        self._rt = None
+        self.realtime_report = None
         self._connect()
         if offsets_rad is not None:
             self._offsets_rad = np.asarray(offsets_rad, dtype=float).copy()
@@ -136,12 +140,12 @@ class UdpDevice(HapticDevice):
     def _accept(self, data: bytes, addr) -> wire.State | None:
         c = self.counters
         c.received += 1
-        if tuple(addr[:2]) != self._peer:
-            c.drop("wrong_sender")
-            return None
         st, why = wire.decode_state(data)
         if st is None:
             c.drop(why)  # type: ignore[arg-type]
+            return None
+        if tuple(addr[:2]) != self._peer:
+            c.drop("wrong_sender")
             return None
         if self.boot_id is not None and st.boot_id != self.boot_id:
             c.drop("wrong_session")
@@ -271,7 +275,11 @@ class UdpDevice(HapticDevice):
         st = self._wait_state(deadline)
         if st is None:
             last = self._state.seq if self._state is not None else 0
-            self.end_detail = f"no reply from {self.url} for {self.timeout_s * 1e3:.0f} ms (last state seq {last})"
+            silent = perf() - self._t_state
+            self.end_detail = (
+                f"no reply from {self.url} for {self.timeout_s * 1e3:.0f} ms: run stopped {silent * 1e3:.1f} ms after "
+                f"the last state (seq {last})"
+            )
             self._enabled = False
             raise DeviceTimeout(self.end_detail)
         self._note_state(st)
@@ -325,6 +333,8 @@ class UdpDevice(HapticDevice):
             raise DeviceFault(f"enable() refused: device fault {st.fault_code} latched on {self.url}")
         if st is not None and st.watchdog:
             self._send(0)  # acknowledge the watchdog with a disabled command first
+        self._enter_realtime()  # before the motors are on: gc.collect() takes time
+        self._send(0)
         deadline = perf() + 0.05
         while perf() < deadline:
             self._send(wire.FLAG_ENABLE, _ZERO4)
@@ -333,6 +343,7 @@ class UdpDevice(HapticDevice):
                 continue
             self._note_state(st2)
             if st2.estop:
+                self._leave_realtime()
                 raise DeviceFault(f"enable() refused: e-stop pressed on {self.url}")
             if st2.enabled:
                 self._enabled = True
@@ -341,17 +352,37 @@ class UdpDevice(HapticDevice):
                 self.reset_stats()
                 return
         self._send(0)
+        self._leave_realtime()
         raise DeviceFault(f"enable() refused: {self.url} did not report enabled within 50 ms")
 
     def disable(self) -> None:
         self._enabled = False
-        if self._closed:
+        if not self._closed:
+            for _ in range(3):
+                try:
+                    self._send(0)
+                except DeviceError:
+                    break
+        self._leave_realtime()
+
+    def _enter_realtime(self) -> None:
+        """While the motors are enabled: SCHED_FIFO and one CPU where allowed, no garbage
+        collection (:class:`munin_cli.device.realtime.RealtimeContext`)."""
+        if not self.realtime or self._rt is not None:
             return
-        for _ in range(3):
-            try:
-                self._send(0)
-            except DeviceError:
-                break
+        from munin_cli.device.realtime import RealtimeContext
+
+        self._rt = RealtimeContext()
+        self.realtime_report = self._rt.__enter__()
+        if self.realtime_report.notes:
+            import sys
+
+            print(f"munin: real-time: {'; '.join(self.realtime_report.notes)}", file=sys.stderr)
+
+    def _leave_realtime(self) -> None:
+        if self._rt is not None:
+            rt, self._rt = self._rt, None
+            rt.__exit__(None, None, None)
 
     def close(self) -> None:
         if self._closed:
@@ -404,6 +435,7 @@ class UdpDevice(HapticDevice):
             "homed_utc": self.homing.homed_utc if self.homing is not None else "",
             "timing": self.timer.summary(),
             "link": self.link_stats(),
+            "realtime": self.realtime_report.as_dict() if self.realtime_report is not None else {},
         }
 
     def summary_line(self) -> str:
