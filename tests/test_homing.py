@@ -1,0 +1,181 @@
+"""Homing: the [homing] section, the switch angles against the kinematics, the sequence on the
+lockstep simulator, and `munin home` against the emulator (offsets as the emulator expects;
+sessions refused without a valid homing record)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import tomllib
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from munin_cli.device.homing import (
+    bar_residual_m,
+    check_switches_agree,
+    load_homing,
+    load_homing_config,
+    run_homing,
+    switch_poses,
+)
+from munin_cli.device.sim_device import open_sim_device
+from munin_cli.errors import InputError, SafetyStop
+from munin_cli.model.kinematics import ik
+from munin_cli.model.params import load_device, parse_device
+
+REPO = Path(__file__).resolve().parents[1]
+DEVICE_FILE = REPO / "data" / "devices" / "munin.toml"
+
+
+@pytest.fixture(scope="module")
+def params():
+    return load_device(DEVICE_FILE)
+
+
+def _with_homing(params, **changes):
+    data = tomllib.loads(DEVICE_FILE.read_text())
+    data["homing"].update(changes)
+    return parse_device(data, source="test.toml")
+
+
+def test_config_is_validated(params):
+    cfg = load_homing_config(params)
+    assert cfg.side == (1, 1, -1, -1) and len(cfg.switch_angle_rad) == 4
+    bad = [
+        dict(current_limit=3.0),  # above actuation.current_limit
+        dict(speed=-1.0),
+        dict(slow_speed=0.5),  # faster than speed
+        dict(leg1={"switch_angle": 3.0, "side": 0}),
+        dict(leg2={"switch_angle": 9.0, "side": 1}),
+        dict(leg3={"switch_angle": 0.1}),
+        dict(nonsense=1),
+    ]
+    for change in bad:
+        with pytest.raises(InputError, match="homing"):
+            load_homing_config(_with_homing(params, **change))
+    data = tomllib.loads(DEVICE_FILE.read_text())
+    del data["homing"]
+    with pytest.raises(InputError, match="homing"):
+        load_homing_config(parse_device(data, source="test.toml"))
+
+
+def test_switch_angles_lie_between_the_box_and_the_enlarged_box(params):
+    """Each switch stays open over the whole workspace box and closes somewhere in the box
+    enlarged by 10% (all of which assembles), so it can be reached with the mechanism
+    assembled and never closes during a session."""
+    cfg = load_homing_config(params)
+    ws = params.workspace
+    grid = [np.linspace(lo, hi, 15) for lo, hi in (ws.theta, ws.x, ws.y)]
+    Q = np.array([ik(params.geometry, (a, b, c)) for a in grid[0] for b in grid[1] for c in grid[2]])
+    for i in range(4):
+        d = cfg.side[i] * (Q[:, i] - cfg.switch_angle_rad[i])
+        assert d.max() < -0.02, f"leg {i + 1}: switch closes inside the workspace"
+    for i, (p_star, _) in enumerate(switch_poses(params, cfg)):
+        q = ik(params.geometry, p_star)
+        assert cfg.side[i] * (q[i] - cfg.switch_angle_rad[i]) > 0.02, f"leg {i + 1}: switch out of reach"
+        assert np.all(np.abs(p_star) <= 1.1 * np.array([0.8, 0.06, 0.06]) + 1e-12)
+
+
+@pytest.mark.parametrize("profile,p0", [("realistic", (0.0, 0.0, 0.0)), ("cable-replaced", (0.15, 0.0005, -0.0005))])
+def test_homing_sequence_on_the_lockstep_simulator(params, profile, p0):
+    cfg = replace(load_homing_config(params), speed_rad_s=1.0, slow_speed_rad_s=0.1)
+    dev = open_sim_device(params, profile, p0=p0, limit_switch_angles_rad=cfg.switch_angle_rad, limit_switch_sides=cfg.side)
+    dev._current_limit_A = cfg.current_limit_A  # the homing current cap, as UdpDevice(current_limit_A=...)
+    res = run_homing(dev, cfg)
+    # the simulator's encoders are absolute: the true offsets are zero; the edge is found to
+    # within one count (quantized encoders)
+    err_counts = res.offsets_rad * dev.counts_per_rad
+    assert np.all(np.abs(err_counts) <= 1.0), err_counts
+    assert res.bar_residual_m < 2e-4
+    assert not dev.enabled
+    s = dev.read()
+    assert check_switches_agree(cfg, s.q_rad, s.limit_switches) is None
+    # it ends back at the parking pose
+    assert np.allclose(dev.plant.p_true[1:], 0.0, atol=2e-3)
+
+
+def test_homing_refuses_a_handle_that_was_not_parked(params):
+    cfg = replace(load_homing_config(params), speed_rad_s=1.0, slow_speed_rad_s=0.1)
+    dev = open_sim_device(params, "realistic", p0=(0.3, 0.05, -0.05), limit_switch_angles_rad=cfg.switch_angle_rad, limit_switch_sides=cfg.side)
+    dev._current_limit_A = cfg.current_limit_A
+    with pytest.raises(SafetyStop, match="parking pose"):
+        run_homing(dev, cfg)
+    assert not dev.enabled and np.all(dev.read().currents_A == 0.0)
+
+
+def test_bar_residual_and_switch_agreement(params):
+    cfg = load_homing_config(params)
+    q = ik(params.geometry, (0.1, 0.02, -0.01))
+    assert bar_residual_m(params, q) < 1e-9
+    assert bar_residual_m(params, q + np.array([0.0, 0.0, 0.05, 0.0])) > 1e-3
+    assert check_switches_agree(cfg, q, (False,) * 4) is None
+    assert "leg 2" in check_switches_agree(cfg, q, (False, True, False, False))
+
+
+def _fast_device_file(tmp_path: Path) -> Path:
+    text = DEVICE_FILE.read_text()
+    assert "\nspeed = 0.3 " in text and "\nslow_speed = 0.05 " in text
+    text = text.replace("\nspeed = 0.3 ", "\nspeed = 1.0 ").replace("\nslow_speed = 0.05 ", "\nslow_speed = 0.1 ")
+    path = tmp_path / "munin-fast-homing.toml"
+    path.write_text(text)
+    return path
+
+
+def _munin(*args, timeout=60):
+    return subprocess.run([sys.executable, "-m", "munin_cli", *args], capture_output=True, text=True, timeout=timeout, cwd=REPO)
+
+
+def _start_emulator(device_file: Path, seed: int):
+    p = subprocess.Popen(
+        [sys.executable, "-m", "munin_cli", "emulate-device", "--bind", "127.0.0.1:0", "--seed", str(seed), "--watchdog-ms", "50",
+         "--device-file", str(device_file), "--duration", "60"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=REPO,
+    )
+    info = json.loads(p.stdout.readline())
+    return p, info
+
+
+def test_munin_home_against_the_emulator_and_sessions_refused_without_it(tmp_path):
+    dfile = _fast_device_file(tmp_path)
+    data = tmp_path / "data"
+    emu, info = _start_emulator(dfile, seed=21)
+    try:
+        url = info["url"]
+        # without homing: refused (exit 1, says why)
+        r = _munin("--data-dir", str(data), "hold", "--device", url, "--device-file", str(dfile), "--duration", "0.5", "--yes")
+        assert r.returncode == 1 and "not homed" in r.stderr, r.stderr
+        # no terminal and no --yes: refused before the motors are enabled
+        r = _munin("--data-dir", str(data), "home", "--device", url, "--device-file", str(dfile))
+        assert r.returncode == 2 and "--yes" in r.stderr, r.stderr
+        r = _munin("--data-dir", str(data), "home", "--device", url, "--device-file", str(dfile), "--yes", "--json", timeout=90)
+        assert r.returncode == 0, r.stderr
+        out = json.loads(r.stdout.strip().splitlines()[-1])
+        print(f"\nhoming: {out['duration_s']:.1f} s, legs {out['legs_s']}, residual {out['bar_residual_m']:.2e} m")
+        cpr = 500 * 4 * 5.89 / (2 * np.pi)
+        err_counts = (np.array(out["offsets_rad"]) - np.array(info["expected_offsets_rad"])) * cpr
+        print(f"offset errors [counts]: {err_counts}")
+        assert np.all(np.abs(err_counts) <= 1.0)
+        rec = load_homing(data, "munin")
+        assert rec is not None and rec.boot_id == info["boot_id"] and rec.address == info["address"]
+        # with the record: a session runs
+        r = _munin("--data-dir", str(data), "hold", "--device", url, "--device-file", str(dfile), "--duration", "0.5", "--yes")
+        assert r.returncode == 0, r.stderr
+    finally:
+        emu.terminate()
+        emu.wait(10)
+    # a power cycle (another boot id, another encoder origin): the record is refused
+    emu, info2 = _start_emulator(dfile, seed=22)
+    try:
+        assert info2["boot_id"] != info["boot_id"]
+        r = _munin("--data-dir", str(data), "hold", "--device", info2["url"], "--device-file", str(dfile), "--duration", "0.5", "--yes")
+        assert r.returncode == 1 and "power cycled" in r.stderr, r.stderr
+    finally:
+        emu.terminate()
+        emu.wait(10)
