@@ -272,8 +272,8 @@ def test_substep_must_divide_the_control_period(device):
 
 def test_substeps_converge(device):
     """Second-order convergence in the substep, on a fast spring oscillation (about 0.7 m/s,
-    theta free and driven through the mass coupling): the default substep (1 ms) is within
-    1e-4 m in x, y; theta, light and strongly coupled, needs 0.25 ms for 1e-3 rad."""
+    theta free and driven through the mass coupling); the default substep (1 ms) stays within
+    the referee's tolerances (1e-4 m, 1e-3 rad) over 0.5 s."""
     prof = load_profile(device, "ideal")
     env = _thesis_springs()
     runs = {}
@@ -290,8 +290,8 @@ def test_substeps_converge(device):
     )
     for a, b in ((1e-3, 5e-4), (5e-4, 2.5e-4)):
         assert 3.0 < e[a].max() / e[b].max() < 5.5  # second order: about 4
-    assert e[1e-3][1:].max() < 1e-4
-    assert e[2.5e-4][0] < 1e-3
+        assert np.all((3.5 < e[a][1:] / e[b][1:]) & (e[a][1:] / e[b][1:] < 4.5))
+    assert e[1e-3][1:].max() < 1e-4 and e[1e-3][0] < 1e-3
 
 
 # ----------------------------------------------------------------------------- profiles

@@ -169,6 +169,7 @@ class SimulatedMunin:
         self._n = 0  # substeps done
         self._hint = None
         self._a = [0.0, 0.0, 0.0]
+        self._a_prev = [0.0, 0.0, 0.0]
         self._fric = [0.0, 0.0, 0.0, 0.0]
         self._work = [0.0, 0.0, 0.0]  # motor, external, friction [J]
         self._w_cache = None
@@ -191,6 +192,7 @@ class SimulatedMunin:
         self._v = [float(v) for v in pdot]
         self._hint = None
         self._a = [0.0, 0.0, 0.0]
+        self._a_prev = [0.0, 0.0, 0.0]
         self._w_cache = None
         self._core_key = None
         self._end_kinematics()
@@ -239,8 +241,17 @@ class SimulatedMunin:
             W0, W1, W2 = env.wrench((self._n + 0.5) * h, (pm0, pm1, pm2), (wt, vx, vy))
         else:
             W0 = W1 = W2 = 0.0
-        a = self._a
-        key = (pm0, pm1, pm2, wt + hh * a[0], vx + hh * a[1], vy + hh * a[2])
+        a, a2 = self._a, self._a_prev
+        # velocity at mid-substep for C: the acceleration extrapolated to t + h/4 from the
+        # last two substeps' mean accelerations (at t - h/2 and t - 3h/2)
+        key = (
+            pm0,
+            pm1,
+            pm2,
+            wt + hh * (1.75 * a[0] - 0.75 * a2[0]),
+            vx + hh * (1.75 * a[1] - 0.75 * a2[1]),
+            vy + hh * (1.75 * a[2] - 0.75 * a2[2]),
+        )
         if key == self._core_key:  # at rest: the same pose and velocity as the last substep
             rows, m, C = self._core_val
         else:
@@ -322,6 +333,7 @@ class SimulatedMunin:
             raise self._diverged(f"velocity ({n0:.3g}, {n1:.3g}, {n2:.3g}) not finite or beyond the speed limit")
         self._fric = [f0, f1, f2, f3]
         if n0 == 0.0 and n1 == 0.0 and n2 == 0.0 and wt == 0.0 and vx == 0.0 and vy == 0.0:
+            self._a_prev = a
             self._a = [0.0, 0.0, 0.0]  # at rest and held: nothing moves, no work
             self._n += 1
             return
@@ -337,6 +349,7 @@ class SimulatedMunin:
         wk[1] += W0 * d0 + W1 * d1 + W2 * d2
         wk[2] += f0 * q0 + f1 * q1 + f2 * q2 + f3 * q3
         ih = 1.0 / h
+        self._a_prev = a
         self._a = [(n0 - wt) * ih, (n1 - vx) * ih, (n2 - vy) * ih]
         self._p = [p0, p1, p2]
         self._v = [n0, n1, n2]
