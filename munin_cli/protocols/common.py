@@ -334,7 +334,7 @@ def execute(protocol: str, specs: Sequence[RunSpec], setup: Setup, *, progress: 
     total = sum(s.duration_s for s in specs)
     done = 0.0
     out: list[Path] = []
-    for spec in specs:
+    for index, spec in enumerate(specs):
         device = _open_device(setup, spec)
         try:
             gains = AdmittanceGains(md=spec.md, kd=spec.kd, kp=spec.kp)
@@ -352,7 +352,7 @@ def execute(protocol: str, specs: Sequence[RunSpec], setup: Setup, *, progress: 
                 setup.runs_dir, protocol, device, run_ctl, tag=spec.name.replace(".", "p"), command_line=setup.command_line,
                 protocol_file=setup.protocol_file, friction_table=setup.friction_id,
                 observer_gains=setup.observer.to_dict() | {"source": setup.observer_source}, seed=setup.seed,
-                settings={"profile": setup.profile, "segment": seg, "safety": dict(setup.safety), "validation": setup.group},
+                settings={"profile": setup.profile, "segment": seg, "safety": dict(setup.safety), "validation": setup.group, "validation_index": index},
             )
             base = done
 
@@ -430,9 +430,10 @@ def group_runs(runs_dir: str | Path, group: str) -> list[Path]:
             meta = read_meta(r["path"])
         except InputError:
             continue
-        if group and meta.get("settings", {}).get("validation") == group:
-            out.append(Path(r["path"]))
-    return out
+        st = meta.get("settings", {})
+        if group and st.get("validation") == group:
+            out.append((int(st.get("validation_index", 0)), Path(r["path"])))
+    return [p for _, p in sorted(out, key=lambda e: e[0])]
 
 
 def reference_csv(name: str):

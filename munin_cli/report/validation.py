@@ -256,7 +256,7 @@ def mass_figure(runs, result: ProtocolResult):
         ax.set_xlabel("t [s]")
         ax.set_ylabel(f"p_{axis} [m]")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        dedupe_legend(ax, fontsize=7)
     axs[2].set_title(f"spectrum (FFT, {mass_p.WINDOW} window); lines: expected sqrt(k/Md), dash-dot: predicted")
     axs[2].set_xlabel("angular frequency [rad/s]")
     axs[2].set_ylabel("|X| [m]")

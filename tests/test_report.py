@@ -1,0 +1,179 @@
+"""Validation reports: tables equal the analysis of the logs, figures have their panels,
+``munin report`` rebuilds the same tables without rerunning, ``munin validate --json``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def short_files(tmp: Path) -> dict[str, Path]:
+    s = (REPO / "protocols" / "step.toml").read_text()
+    s = s.replace("duration_s = 1.5 ", "duration_s = 0.8 ").replace('axes = ["theta", "x", "y"]', 'axes = ["theta", "x"]')
+    s = s.replace("kpd_scales = [1.0, 0.2, 0.01]", "kpd_scales = [1.0, 0.2]").replace("zetas = [1.0, 0.5, 0.2]", "zetas = [0.2]")
+    sp = (REPO / "protocols" / "spring.toml").read_text()
+    sp = sp.replace("anchor_offsets_m.y = [0.0, 0.03, 0.06, 0.03, 0.0, -0.03, -0.06, -0.03, 0.0]", "anchor_offsets_m.y = [0.0, 0.03, 0.0]")
+    sp = sp.replace("anchor_offsets_m.x = [0.0, -0.03, 0.0, 0.03, 0.0]", "anchor_offsets_m.x = [0.0, -0.03, 0.0]")
+    m = (REPO / "protocols" / "mass.toml").read_text()
+    m = m.replace("md_kg = [0.2, 1.0, 6.0]", "md_kg = [0.2, 1.0]").replace("duration_s = 8.0 ", "duration_s = 3.0 ")
+    out = {}
+    for name, text in (("step", s), ("spring", sp), ("mass", m)):
+        p = tmp / f"{name}_short.toml"
+        p.write_text(text)
+        out[name] = p
+    return out
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory, munin_device):
+    from test_validate_mass import identified_friction
+
+    from munin_cli.commands.validate import run_validation
+
+    d = tmp_path_factory.mktemp("report")
+    identified_friction(d, munin_device)
+    files = short_files(d)
+    out = {}
+    for name, pf in files.items():
+        out[name] = run_validation(name, munin_device, d, d / "reports", profile="realistic", protocol_file=pf, keep_figures=True)
+    return d, out
+
+
+@pytest.mark.parametrize("protocol", ["step", "spring", "mass"])
+def test_every_table_csv_is_the_analysis_of_the_logs(built, protocol):
+    from munin_cli.protocols.common import load_runs
+    from munin_cli.report.validation import analyze
+
+    _, out = built
+    r = out[protocol]
+    rep = Path(r["report"])
+    res = analyze(protocol, load_runs(r["run_dirs"]))
+    assert (rep / "report.md").is_file() and (rep / "report.toml").is_file()
+    for name, df in res.tables.items():
+        csv = pd.read_csv(rep / f"{name}.csv")
+        pd.testing.assert_frame_equal(csv, df.reset_index(drop=True), check_dtype=False, rtol=1e-8, atol=1e-12)
+    for name in r["tables"]:
+        assert (rep / f"{name}.csv").is_file()
+    # the thesis' numbers are beside ours
+    md = (rep / "report.md").read_text()
+    assert "thesis" in md.lower()
+    for fig in r["figures"]:
+        p = rep / f"{fig}.png"
+        assert p.is_file() and p.stat().st_size > 10_000
+
+
+def _titles(fig):
+    return [ax.get_title() for ax in fig.axes]
+
+
+def _has_red_saturated(ax):
+    return any(l.get_gid() == "saturated" and l.get_color() == "red" for l in ax.get_lines())
+
+
+def test_step_figures_have_their_panels(built):
+    _, out = built
+    r = out["step"]
+    figs = r["figures"]
+    steps = r["tables"]["steps"]
+    cmp_ = figs["step_comparison"]
+    # fig 6-1: per stepped coordinate position, phase and two cross-coupling panels
+    assert len(cmp_.axes) == 4 * 2
+    t = _titles(cmp_)
+    for axis, others in (("theta", ("x", "y")), ("x", ("theta", "y"))):
+        assert f"{axis} step: position" in t and f"{axis} step: phase" in t
+        for o in others:
+            assert f"{axis} step: cross-coupling {o}" in t
+    for ax in cmp_.axes:
+        assert ax.get_xlabel() and ax.get_ylabel()
+        if ax.get_title().endswith("phase"):
+            assert any(c.get_gid() == "desired_field" for c in ax.collections)  # the quiver
+            assert any(l.get_label() == "ideal path" for l in ax.get_lines())
+        if ax.get_title().endswith("position"):
+            assert any(l.get_label().startswith("ideal") for l in ax.get_lines())
+    # red segments exactly where the runs saturated
+    for axis in ("theta", "x"):
+        sat = steps[(steps.group == "comparison") & (steps.axis == axis)].saturated_pct.max() > 0
+        ax = cmp_.axes[[a.get_title() for a in cmp_.axes].index(f"{axis} step: position")]
+        assert _has_red_saturated(ax) == sat
+    grid = figs["step_grid_k1"]
+    assert len(grid.axes) == 1 * 2 * 2  # one zeta row, (time, phase) x 2 coordinates
+    assert steps[(steps.group == "grid") & (steps.kpd_scale == 1.0) & (steps.axis == "x")].saturated_pct.iloc[0] > 0
+    ax = grid.axes[[a.get_title() for a in grid.axes].index("x step, zeta 0.2: position")]
+    assert _has_red_saturated(ax)
+    assert "step_grid_k0p2" in figs
+
+
+def test_mass_and_spring_figures(built):
+    _, out = built
+    mfig = out["mass"]["figures"]["mass_responses"]
+    assert [a.get_title() for a in mfig.axes][:2] == ["p_x responses", "p_y responses"]
+    spec_ax = mfig.axes[2]
+    assert spec_ax.get_title().startswith("spectrum")
+    expected = out["mass"]["tables"]["desired_mass"].expected_rad_s.unique()
+    vlines = [l.get_xdata()[0] for l in spec_ax.get_lines() if len(set(np.atleast_1d(l.get_xdata()))) == 1]
+    for e in expected:
+        assert any(abs(v - e) < 1e-9 for v in vlines)
+    sfig = out["spring"]["figures"]["spring_static_force"]
+    t = _titles(sfig)
+    assert "p_x: force estimate" in t and "p_y: force estimate" in t and "estimate error per anchor step" in t
+
+
+def _csvs(folder: Path) -> dict[str, pd.DataFrame]:
+    return {p.stem: pd.read_csv(p) for p in sorted(folder.glob("*.csv"))}
+
+
+@pytest.mark.parametrize("protocol", ["step", "mass"])
+def test_munin_report_rebuilds_the_same_tables(built, protocol, run_cli, tmp_path):
+    d, out = built
+    rep = Path(out[protocol]["report"])
+    before = _csvs(rep)
+    n_runs = len(list((d / "runs").iterdir()))
+    # from the report folder, into another folder
+    r = run_cli("--data-dir", d, "--reports-dir", d / "reports", "report", rep, "--out", tmp_path / "again", "--json")
+    assert r.exit_code == 0, r.stderr
+    again = _csvs(tmp_path / "again")
+    assert again.keys() == before.keys()
+    for k in before:
+        pd.testing.assert_frame_equal(again[k], before[k])
+    # from one run id of the validation: all runs of that validation are found again
+    run_id = out[protocol]["runs"][-1]
+    r = run_cli("--data-dir", d, "--reports-dir", d / "reports", "report", run_id, "--json")
+    assert r.exit_code == 0, r.stderr
+    info = json.loads(r.stdout.strip().splitlines()[-1])
+    assert sorted(info["runs"]) == sorted(out[protocol]["runs"])
+    regen = _csvs(Path(info["report"]))
+    for k in before:
+        pd.testing.assert_frame_equal(regen[k], before[k])
+    assert len(list((d / "runs").iterdir())) == n_runs  # nothing was rerun
+
+
+def test_validate_json_cli(built, run_cli):
+    d, _ = built
+    pf = d / "mass_short.toml"
+    text = pf.read_text().replace("md_kg = [0.2, 1.0]", "md_kg = [1.0]").replace('axes = ["x", "y"]', 'axes = ["y"]')
+    (d / "mass_one.toml").write_text(text)
+    r = run_cli("--data-dir", d, "--reports-dir", d / "reports", "validate", "--protocol", "mass", "--protocol-file", d / "mass_one.toml", "--json")
+    assert r.exit_code == 0, r.stderr
+    obj = json.loads(r.stdout.strip().splitlines()[-1])
+    assert {"report", "runs", "results"} <= obj.keys()
+    assert len(obj["runs"]) == 1 and Path(obj["report"]).is_dir()
+    (row,) = obj["results"]
+    assert set(row) == {"md_kg", "axis", "expected_rad_s", "predicted_rad_s", "dominant_rad_s", "error_pct"}
+    assert row["axis"] == "y" and row["md_kg"] == 1.0
+
+
+def test_bad_protocol_is_exit_2(run_cli, tmp_path):
+    r = run_cli("--data-dir", tmp_path, "validate", "--protocol", "bogus")
+    assert r.exit_code == 2 and "--protocol" in r.stderr
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "mass"\nmd_kg = [0.2, -1.0]\n')
+    r = run_cli("--data-dir", tmp_path, "validate", "--protocol", "mass", "--protocol-file", bad)
+    assert r.exit_code == 2 and "md_kg" in r.stderr and "bad.toml" in r.stderr
+    r = run_cli("--data-dir", tmp_path, "report", tmp_path / "nothing-here")
+    assert r.exit_code == 2
