@@ -236,22 +236,27 @@ class SimulatedMunin:
         th, x, y = self._p
         wt, vx, vy = self._v
         pm0, pm1, pm2 = th + hh * wt, x + hh * vx, y + hh * vy
-        env = self.environment
-        if env is not None:
-            W0, W1, W2 = env.wrench((self._n + 0.5) * h, (pm0, pm1, pm2), (wt, vx, vy))
-        else:
-            W0 = W1 = W2 = 0.0
         a, a2 = self._a, self._a_prev
         # velocity at mid-substep for C: the acceleration extrapolated to t + h/4 from the
         # last two substeps' mean accelerations (at t - h/2 and t - 3h/2)
-        key = (
-            pm0,
-            pm1,
-            pm2,
-            wt + hh * (1.75 * a[0] - 0.75 * a2[0]),
-            vx + hh * (1.75 * a[1] - 0.75 * a2[1]),
-            vy + hh * (1.75 * a[2] - 0.75 * a2[2]),
-        )
+        # (a substep that starts at rest, e.g. just after stiction stopped the handle, takes 0:
+        # C is quadratic in the velocity and the extrapolation across the stop is meaningless)
+        if wt == 0.0 and vx == 0.0 and vy == 0.0:
+            key = (pm0, pm1, pm2, 0.0, 0.0, 0.0)
+        else:
+            key = (
+                pm0,
+                pm1,
+                pm2,
+                wt + hh * (1.75 * a[0] - 0.75 * a2[0]),
+                vx + hh * (1.75 * a[1] - 0.75 * a2[1]),
+                vy + hh * (1.75 * a[2] - 0.75 * a2[2]),
+            )
+        env = self.environment
+        if env is not None:  # at the mid pose, time and (estimated) velocity
+            W0, W1, W2 = env.wrench((self._n + 0.5) * h, (pm0, pm1, pm2), key[3:])
+        else:
+            W0 = W1 = W2 = 0.0
         if key == self._core_key:  # at rest: the same pose and velocity as the last substep
             rows, m, C = self._core_val
         else:
