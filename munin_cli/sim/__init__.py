@@ -20,4 +20,7 @@ Contract notes (decisions within the agreed API):
   ``p0``/``pdot0`` may be None; ``q0`` defaults to the angles at p = 0.
 - ``step()`` takes joint torques and does not clip them: current saturation belongs to the
   device adapter (``profile.current_saturation``, or ``SimulatedMunin.torques_from_currents``).
+- Additions beyond the contract: ``pddot_true``, ``energy_flows`` (work by motors,
+  environment and friction), ``set_joint_state`` (decoupled), ``integrator="rk4"``
+  (frictionless profiles), ``decoupled_range_rad`` (default 1.2 rad around ``q0``).
 """

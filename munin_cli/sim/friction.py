@@ -18,10 +18,11 @@ which is the optimality condition of the box-constrained QP ``min 1/2 g^T G g + 
 ``1/2 |v - v*|^2_Mt + h sum_i phi_i(J_i v)`` with ``phi_i`` the dissipation potentials, so
 ``v+`` is unique even though ``g`` may not be: four joints, three degrees of freedom).
 
-:func:`solve_coupled` finds the exact solution by active sets: it tries the previous
-substep's set first (almost always right), then the set predicted joint by joint, then the
-'all stuck' set, then every one of the 3^4 sets, and returns the first set whose equality
-solve satisfies every condition above. A stuck set of rank 3 locks the mechanism: ``v+`` is
+:func:`solve_step` (the plant's entry point) first checks the previous substep's active set
+cheaply (all stuck: no matrix needed; all sliding: one velocity update; one to three stuck:
+only the rows of G it needs); :func:`solve_coupled` is the general exact solve by active sets:
+the previous set, the set predicted joint by joint, then every one of the 3^4 sets in a fixed
+order, returning the first set whose equality solve satisfies every condition above. A stuck set of rank 3 locks the mechanism: ``v+`` is
 then exactly zero, so a resting handle under a wrench below break-away does not move at all
 (no drift, no chatter). :func:`solve_scalar` is the closed form for one joint (decoupled mode).
 """
