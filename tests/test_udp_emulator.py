@@ -387,3 +387,37 @@ def test_emulator_refuses_non_loopback_bind(params):
     with pytest.raises(SystemExit) as exc:
         main(["emulate-device", "--bind", "0.0.0.0:0", "--duration", "0.1"])
     assert exc.value.code == 2
+
+
+def test_duplicates_and_delay_are_counted_and_survived(params, tmp_path):
+    emu = _emulator(params, faults=Faults(duplicate=0.1, delay_s=0.002), seed=17)
+    try:
+        _home_record(tmp_path, emu)
+        p = _hold(tmp_path, emu.url, 1.5, "--yes", "--json")
+        out, err = p.communicate(timeout=30)
+    finally:
+        emu.stop()
+    assert p.returncode == 0, err
+    res = json.loads(out.strip().splitlines()[-1])
+    link = res["link"]
+    print(f"\nlink with 10% duplicates and 2 ms delay: {link}")
+    assert res["end_reason"] == "completed" and res["n_samples"] == 1500
+    # a duplicate is either dropped as old (seen after its original) or skipped as stale
+    assert 0.05 < (link["duplicates"] + link["stale"]) / res["n_samples"]
+    assert link["dropped_by_reason"]["old_seq"] == link["late"] >= link["duplicates"] > 0
+
+
+def test_encoder_glitch_stops_the_session(params, tmp_path):
+    emu = _emulator(params, faults=Faults(glitch_at_s=1.0), seed=18)
+    try:
+        _home_record(tmp_path, emu)
+        p = _hold(tmp_path, emu.url, 20.0, "--yes")
+        out, err = p.communicate(timeout=30)
+        time.sleep(0.05)
+        assert not emu.enabled and np.all(emu.applied_A == 0.0) and emu.watchdog_trips == 0
+    finally:
+        emu.stop()
+    assert p.returncode == 1, err
+    meta, _ = _run_meta(tmp_path)
+    # 500 counts in one tick: a joint speed far above the limit, or angles that do not assemble
+    assert meta["end_reason"] in ("overspeed", "pose_invalid"), meta["end_reason"]
