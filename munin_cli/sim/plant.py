@@ -57,14 +57,6 @@ class SimulationDiverged(MuninError):
     exit_code = 1
 
 
-def _wrap(q: float) -> float:
-    if q > math.pi:
-        q -= TWO_PI
-    elif q <= -math.pi:
-        q += TWO_PI
-    return q
-
-
 class SimulatedMunin:
     """The simulated Munin (see the module docstring).
 
