@@ -1,0 +1,133 @@
+"""``munin campaign``: the batch, its state file, --resume after an interruption, the report
+against the baseline campaign."""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def short_campaign(tmp: Path) -> Path:
+    from test_report import short_files
+
+    files = short_files(tmp)
+    fr = (REPO / "protocols" / "friction.toml").read_text()
+    fr = fr.replace("runs = 3 ", "runs = 2 ").replace(
+        "speeds_rad_s = [0.02, 0.04, 0.09, 0.12, 0.16, 0.21, 0.27, 0.35, 0.45, 0.6, 0.8, 1.05, 1.4, 1.8]",
+        "speeds_rad_s = [0.02, 0.04, 0.09, 0.16, 0.27, 0.45, 0.8, 1.4]")
+    (tmp / "friction_short.toml").write_text(fr)
+    text = (REPO / "protocols" / "campaign.toml").read_text()
+    text = text.replace('"protocols/friction.toml"', json.dumps(str(tmp / "friction_short.toml")))
+    for name, p in files.items():
+        text = text.replace(f'"protocols/{name}.toml"', json.dumps(str(p)))
+    c = tmp / "campaign_short.toml"
+    c.write_text(text)
+    return c
+
+
+def _runs_by_protocol(data: Path) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for d in (data / "runs").iterdir():
+        proto = tomllib.loads((d / "run.toml").read_text())["protocol"]
+        out[proto] = out.get(proto, 0) + 1
+    return out
+
+
+@pytest.fixture(scope="module")
+def campaigns(tmp_path_factory):
+    """First campaign interrupted after two steps and resumed; a second one after a cable
+    replacement (profile cable-replaced) compared with the first."""
+    from munin_cli.cli import main
+
+    d = tmp_path_factory.mktemp("campaign")
+    cfile = short_campaign(d)
+    data, reports = d / "data", d / "reports"
+    log: dict = {"data": data, "reports": reports, "file": cfile}
+
+    def cli(*args):
+        import contextlib
+        import io
+
+        buf, err = io.StringIO(), io.StringIO()
+        with contextlib.redirect_stdout(buf), contextlib.redirect_stderr(err):
+            with pytest.raises(SystemExit) as e:
+                main([str(a) for a in ("--data-dir", data, "--reports-dir", reports, *args)])
+        return int(e.value.code or 0), buf.getvalue(), err.getvalue()
+
+    code, out, err = cli("campaign", cfile, "--max-steps", "2", "--json")
+    assert code == 0, err
+    log["first_stop"] = json.loads(out.strip().splitlines()[-1])
+    log["runs_after_stop"] = _runs_by_protocol(data)
+    log["state_after_stop"] = tomllib.loads(Path(log["first_stop"]["state"]).read_text())
+    code, out, err = cli("campaign", cfile, "--resume", "--json")
+    assert code == 0, err
+    log["first"] = json.loads(out.strip().splitlines()[-1])
+    log["resume_stderr"] = err
+    log["runs_after_first"] = _runs_by_protocol(data)
+    log["state_first"] = tomllib.loads(Path(log["first"]["state"]).read_text())
+    code, out, err = cli("campaign", cfile, "--profile", "cable-replaced", "--json")
+    assert code == 0, err
+    log["second"] = json.loads(out.strip().splitlines()[-1])
+    log["cli"] = cli
+    return log
+
+
+def test_interrupted_after_two_steps_then_resume_runs_only_the_rest(campaigns):
+    stop = campaigns["first_stop"]
+    assert "stopped" in stop and not stop["complete"]
+    st = campaigns["state_after_stop"]["steps"]
+    assert st["friction"]["status"] == "done" and st["observer"]["status"] == "done"
+    assert all(st[k]["status"] == "pending" for k in ("step", "spring", "mass"))
+    after = campaigns["runs_after_stop"]
+    assert set(after) == {"friction"}
+    first = campaigns["first"]
+    assert first["complete"] and first["campaign_id"] == stop["campaign_id"]
+    # the resumed campaign did not redo friction or the observer
+    assert campaigns["runs_after_first"]["friction"] == after["friction"]
+    s1 = campaigns["state_first"]["steps"]
+    for k in ("friction", "observer"):
+        assert s1[k]["finished_utc"] == st[k]["finished_utc"]
+    assert {"step", "spring", "mass"} <= set(campaigns["runs_after_first"])
+    assert "friction: already done" in campaigns["resume_stderr"] and "observer: already done" in campaigns["resume_stderr"]
+    for k in ("step", "spring", "mass"):
+        assert s1[k]["status"] == "done" and s1[k]["wall_s"] > 0
+        assert Path(s1[k]["outputs"]["report"]).is_dir()
+    assert first["baseline"] == ""
+
+
+def test_resume_with_nothing_to_resume_is_exit_2(campaigns):
+    code, out, err = campaigns["cli"]("campaign", campaigns["file"], "--resume")
+    assert code == 2 and "--resume" in err
+
+
+def test_second_campaign_compares_with_the_first(campaigns):
+    second, first = campaigns["second"], campaigns["first"]
+    assert second["baseline"] == first["campaign_id"]
+    rep = Path(second["report"])
+    fr = pd.read_csv(rep / "friction_compare.csv")
+    print()
+    print(fr.to_string())
+    # cable replaced on joint 2 (Coulomb +50 %, viscous +30 %): only joint 2 changed
+    changed = dict(zip(fr.joint, fr.changed))
+    assert changed == {1: False, 2: True, 3: False, 4: False}
+    timing = pd.read_csv(rep / "steps_timing.csv")
+    assert list(timing.step) == ["friction", "observer", "step", "spring", "mass"]
+    assert (timing.status == "done").all() and (timing.wall_s > 0).all()
+    mass = pd.read_csv(rep / "mass_compare.csv")
+    assert mass.baseline_dominant_rad_s.notna().all()
+    md = (rep / "report.md").read_text()
+    assert first["campaign_id"] in md
+
+
+def test_munin_report_rebuilds_the_campaign_report(campaigns, tmp_path):
+    rep = Path(campaigns["second"]["report"])
+    code, out, err = campaigns["cli"]("report", rep, "--out", tmp_path / "again")
+    assert code == 0, err
+    for p in sorted(rep.glob("*.csv")):
+        pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "again" / p.name), pd.read_csv(p))
