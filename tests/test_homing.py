@@ -98,11 +98,27 @@ def test_homing_sequence_on_the_lockstep_simulator(params, profile, p0):
     assert np.allclose(dev.plant.p_true[1:], 0.0, atol=2e-3)
 
 
-def test_homing_refuses_a_handle_that_was_not_parked(params):
+def test_homing_locates_a_handle_that_was_not_parked(params):
     cfg = replace(load_homing_config(params), speed_rad_s=1.0, slow_speed_rad_s=0.1)
-    dev = open_sim_device(params, "realistic", p0=(0.3, 0.05, -0.05), limit_switch_angles_rad=cfg.switch_angle_rad, limit_switch_sides=cfg.side)
+    p0 = (0.3, 0.05, -0.05)
+    dev = open_sim_device(params, "realistic", p0=p0, limit_switch_angles_rad=cfg.switch_angle_rad, limit_switch_sides=cfg.side)
     dev._current_limit_A = cfg.current_limit_A
-    with pytest.raises(SafetyStop, match="parking pose"):
+    res = run_homing(dev, cfg)
+    assert np.all(np.abs(res.offsets_rad * dev.counts_per_rad) <= 1.0)
+    # the start pose found from the small loop's motion alone (before any switch)
+    assert abs(res.start_pose[0] - p0[0]) < 0.02 and np.all(np.abs(res.start_pose[1:] - p0[1:]) < 2e-3)
+
+
+def test_homing_refuses_when_the_kinematics_do_not_fit_the_motion(params):
+    """A device file whose geometry is not the mechanism's (leg 1's second link 3 mm long):
+    the motion cannot be explained, homing stops with the motors disabled."""
+    cfg = replace(load_homing_config(params), speed_rad_s=1.0, slow_speed_rad_s=0.1)
+    dev = open_sim_device(params, "realistic", limit_switch_angles_rad=cfg.switch_angle_rad, limit_switch_sides=cfg.side)
+    dev._current_limit_A = cfg.current_limit_A
+    data = tomllib.loads(DEVICE_FILE.read_text())
+    data["geometry"]["leg1"]["L2"] += 0.003
+    dev.params = parse_device(data, source="wrong.toml")
+    with pytest.raises(SafetyStop, match="homing"):
         run_homing(dev, cfg)
     assert not dev.enabled and np.all(dev.read().currents_A == 0.0)
 

@@ -8,17 +8,26 @@ edge where the switch closes, ``q_i = switch_angle_i`` and so
 
     offset_i = switch_angle_i - counts_i / counts_per_rad   (counts_i at the first closed sample)
 
-The sequence (:func:`run_homing`, docs/hardware.md): legs 1..4 in turn, with the mechanism
-assembled. For leg i a velocity loop drives only actuated joint i outward (towards its
-switch) at ``speed`` with its current capped at ``current_limit``; the other three joints get
-only damping (currents that oppose their own velocity, same cap), so the closed chain follows
-passively and slowly. Velocities come from count differences, which need no offset. When the
-switch closes, the link backs off by ``backoff`` past the release edge and approaches again
-at ``slow_speed``; the first closed sample of that slow approach gives the offset. A leg that
-stalls (no progress for 2 s), travels farther than its whole reachable range, or takes longer
-than ``leg_timeout`` stops the homing (motors disabled, exit 1). At the end the four homed
-angles must describe an assembled mechanism (forward kinematics closes with the handle length
-within 1 mm), or the result is refused.
+The sequence (:func:`run_homing`, docs/hardware.md), with the mechanism assembled and every
+motor current capped at ``current_limit``:
+
+1. *locate*: a joint PD moves the handle through a small closed loop (0.15 rad, 6 mm, 12 mm)
+   around the workspace centre, starting from wherever it rests. The encoder differences are
+   exact relative motions, and every configuration passed must assemble, so the start pose
+   follows by least squares on the handle-length mismatch (:func:`locate_start_pose`); the
+   coarse offsets are ``ik(p_start) - counts_start / counts_per_rad`` (motors off while it
+   solves);
+2. legs 1..4 in turn: the PD tracks the joint angles of the straight workspace line from the
+   located pose to the pose of the box enlarged by 10% where leg i's first link is outermost
+   (:func:`switch_poses`), no joint faster than ``speed``; at the switch it backs off by
+   ``backoff``, approaches again at ``slow_speed`` (the first closed sample gives the exact
+   offset) and returns along the line;
+3. the four homed angles must describe an assembled mechanism (handle length within 1 mm).
+
+It stops with the motors disabled (exit 1) when a joint lags its reference by more than
+0.15 rad for 0.5 s, when the estimated angles stop describing an assembled mechanism (handle
+length off by more than 3 mm), when a switch does not close before the end of its path,
+after ``leg_timeout``, and on e-stop, fault or watchdog.
 
 Offsets are stored in ``<data-dir>/homing/<device>.toml`` with the UTC time, the device address
 and the device's boot id; they stay valid while the device reports the same boot id (a power
@@ -229,6 +238,7 @@ class HomingResult:
     bar_residual_m: float
     duration_s: float
     legs_s: list[float]
+    start_pose: np.ndarray | None = None
 
 
 class _Vel:
@@ -280,6 +290,57 @@ def switch_poses(params: DeviceParams, cfg: HomingConfig, *, enlarge: float = 1.
     return out
 
 
+def signed_bar_residual_m(params: DeviceParams, q_rad) -> float:
+    """Distance between the two five-bars' distal joints minus the handle length [m], from the
+    four actuated angles (raises AssemblyError if a five-bar cannot close)."""
+    from munin_cli.model.kinematics import _circle_meet
+
+    g = params.geometry
+    legs = g.legs
+    E = [(leg.base[0] + leg.L1 * math.cos(q), leg.base[1] + leg.L1 * math.sin(q)) for leg, q in zip(legs, q_rad)]
+    sa, sb = g.assembly_sign
+    DA = _circle_meet(E[0], E[1], legs[0].L2, legs[1].L2, sa, "A (legs 1, 2)")
+    DB = _circle_meet(E[2], E[3], legs[2].L2, legs[3].L2, sb, "B (legs 3, 4)")
+    return math.hypot(DB[0] - DA[0], DB[1] - DA[1]) - 2.0 * g.ee_half_length
+
+
+def locate_start_pose(params: DeviceParams, dq_rad: np.ndarray, guess) -> tuple[np.ndarray, float]:
+    """The pose ``p_s`` the mechanism started from, given the relative joint motions
+    ``dq_rad`` (n, 4) (encoder differences from the start, exact up to quantization) of a
+    motion through varied configurations: every configuration ``ik(p_s) + dq_k`` must
+    assemble, so ``p_s`` minimises the squared handle-length mismatches (least squares,
+    starting at ``guess``). Returns ``(p_s, rms mismatch [m])``."""
+    from scipy.optimize import least_squares
+
+    from munin_cli.model.kinematics import AssemblyError, ik
+
+    ws = params.workspace
+    scale = np.array([ws.theta[1] - ws.theta[0], ws.x[1] - ws.x[0], ws.y[1] - ws.y[0]]) / 4.0
+
+    def residuals(ps):
+        try:
+            q0 = ik(params.geometry, ps)
+        except (AssemblyError, ValueError):
+            return np.full(len(dq_rad), 0.05)
+        out = np.empty(len(dq_rad))
+        for k, d in enumerate(dq_rad):
+            try:
+                out[k] = signed_bar_residual_m(params, q0 + d)
+            except AssemblyError:
+                out[k] = 0.05
+        return out
+
+    r = least_squares(residuals, np.asarray(guess, dtype=float), x_scale=scale, xtol=1e-10, ftol=1e-12, max_nfev=200)
+    return r.x, float(np.sqrt(np.mean(r.fun**2)))
+
+
+def _loop(u: float) -> np.ndarray:
+    """A closed loop through (theta, x, y) directions for 0 <= u <= 1, starting and ending at
+    0 with zero velocity: phase ``phi = 2 pi (u - sin(2 pi u) / (2 pi))``."""
+    phi = 2.0 * math.pi * u - math.sin(2.0 * math.pi * u)
+    return np.array([math.sin(phi), math.sin(2.0 * phi), 1.0 - math.cos(phi)])
+
+
 def _path(params: DeviceParams, start, target, n: int = 400) -> np.ndarray:
     """Joint angles (n, 4) along the straight workspace line from ``start`` to ``target``."""
     from munin_cli.model.kinematics import ik
@@ -300,29 +361,29 @@ def run_homing(
     kd_A_per_rad_s: float = 0.3,
     max_tracking_error_rad: float = 0.15,
     max_bar_residual_m: float = 0.003,
+    locate: bool = True,
+    explore_s: float = 2.0,
+    explore_amplitude=(0.15, 0.006, 0.006),
 ) -> HomingResult:
     """Run the homing sequence on a connected device (normally a
     :class:`munin_cli.device.udp_client.UdpDevice` opened for homing with its current limit
-    at ``cfg.current_limit_A``). The handle must start at the parking pose ``park_pose``
-    (default: the workspace centre) within a few millimetres. Enables the motors and always
-    leaves them disabled with zero current. Raises :class:`munin_cli.errors.SafetyStop` when
-    a leg fails, on e-stop, fault, watchdog or when the mechanism cannot follow the path.
-
-    Coarse offsets come from the parking pose (``ik(park) - counts / counts_per_rad``). Leg
-    i: a joint PD (gains ``kp``, ``kd``, currents capped) tracks the joint angles of the
-    straight workspace line from the parking pose to the pose where leg i's first link is
-    outermost (:func:`switch_poses`), advanced so that no joint moves faster than ``speed``;
-    at the switch it backs off by ``backoff``, approaches again at ``slow_speed`` (the first
-    closed sample gives the exact offset, used from then on) and returns along the line."""
+    at ``cfg.current_limit_A``), following the module docstring. The handle may rest
+    anywhere in the workspace: with ``locate`` (default) the start pose is found from a small
+    loop around ``park_pose`` (default: the workspace centre), without it the handle must rest
+    at ``park_pose`` within about a millimetre. Enables the motors and always leaves them
+    disabled with zero current. Raises :class:`munin_cli.errors.SafetyStop` when a leg fails,
+    on e-stop, fault, watchdog or when the mechanism cannot follow the path. The result's
+    ``start_pose`` is the located (or assumed) start pose."""
     ts = device.sample_time_s
     rpc = 1.0 / device.counts_per_rad
     ilim = min(cfg.current_limit_A, device.current_limit_A)
     say = progress or (lambda m: None)
     ws = device.params.workspace
     park = np.array([0.5 * (lo + hi) for lo, hi in (ws.theta, ws.x, ws.y)]) if park_pose is None else np.asarray(park_pose, float)
-    from munin_cli.model.kinematics import ik
+    from munin_cli.model.kinematics import AssemblyError, fk, ik
 
     q_park = ik(device.params.geometry, park)
+    start_pose = park.copy()
     at_switch = np.zeros(4, dtype=np.int64)
     exact = np.zeros(4, dtype=bool)
     legs_s: list[float] = []
@@ -341,13 +402,53 @@ def run_homing(
             what = (
                 "e-stop pressed" if st.estop else "device fault" if st.fault else "device watchdog" if st.watchdog else "motors disabled by the device"
             )
-            raise SafetyStop(f"homing stopped at leg {leg + 1} ({phase}): {what}")
+            where = f"leg {leg + 1} ({phase})" if leg >= 0 else phase
+            raise SafetyStop(f"homing stopped at {where}: {what}")
 
     device.enable()
     try:
         s = device.read()
         counts0 = np.asarray(s.counts, dtype=float).copy()
         offsets = q_park - counts0 * rpc  # coarse: the handle is at the parking pose
+        if locate:
+            # explore: a small smooth loop around the parking pose through varied configurations
+            say("locating the handle (small loop around the parking pose)")
+            n_loop = int(round(explore_s / ts))
+            amp = np.array(explore_amplitude)
+            samples = []
+            q_loop = [ik(device.params.geometry, park + amp * _loop(k / n_loop)) for k in range(n_loop + 1)]
+            for k in range(n_loop + 200):
+                check(s, -1, "locate")
+                q_ref = q_loop[min(k, n_loop)]
+                q = np.asarray(s.counts, dtype=float) * rpc + offsets
+                qd = vel.update(s.counts)
+                device.command(np.clip(kp_A_per_rad * (q_ref - q) - kd_A_per_rad_s * qd, -ilim, ilim))
+                s = device.read()
+                if k % 10 == 0:
+                    samples.append((np.asarray(s.counts, dtype=float) - counts0) * rpc)
+            counts_back = np.asarray(s.counts, dtype=float).copy()
+            device.command(zero)
+            device.disable()  # solve with the motors off (the handle rests; no gravity in the plane)
+            p_s, rms = locate_start_pose(device.params, np.array(samples), park)
+            if not (rms < 2e-4 and device.params.workspace.contains(p_s)):
+                raise SafetyStop(
+                    f"homing: could not locate the handle from its motion (handle-length mismatch {rms * 1e3:.2f} mm rms, "
+                    f"start pose estimate {np.round(p_s, 4).tolist()}); park it at {park.tolist()} and run `munin home` again"
+                )
+            say(f"handle started at ({p_s[0]:+.4f} rad, {p_s[1] * 1e3:+.2f} mm, {p_s[2] * 1e3:+.2f} mm); mismatch {rms * 1e6:.0f} um rms")
+            start_pose = p_s
+            offsets = ik(device.params.geometry, p_s) - counts0 * rpc
+            # paths from the located pose (computed with the motors off)
+            q_now = counts_back * rpc + offsets
+            try:
+                here = fk(device.params.geometry, q_now)
+            except AssemblyError:
+                here = p_s
+            park = np.asarray(here, dtype=float)
+            paths[:] = [_path(device.params, park, t) for t in targets]
+            steps[:] = [np.max(np.abs(np.diff(pth, axis=0)), axis=1) for pth in paths]
+            device.enable()
+            s = device.read()
         for leg in range(4):
             side = cfg.side[leg]
             t_leg = time.perf_counter()
@@ -376,8 +477,8 @@ def run_homing(
                     if bar > max_bar_residual_m:
                         raise SafetyStop(
                             f"homing: leg {leg + 1} ({phase}): the estimated joint angles stopped describing an assembled "
-                            f"mechanism (handle length off by {bar * 1e3:.1f} mm): the handle was not at the parking pose "
-                            f"({', '.join(f'{v:g}' for v in park)}) when homing started; park it and run `munin home` again"
+                            f"mechanism (handle length off by {bar * 1e3:.1f} mm): the start pose was not located right, or the "
+                            f"device file's geometry is not the mechanism's; check that the handle moves freely and run `munin home` again"
                         )
                 if float(np.max(np.abs(err))) > max_tracking_error_rad:
                     now = time.perf_counter()
@@ -436,7 +537,7 @@ def run_homing(
             f"homing: the homed angles do not describe an assembled mechanism (handle length off by {res * 1e3:.2f} mm); "
             "check the switch angles in the device file"
         )
-    return HomingResult(offsets, at_switch, res, time.perf_counter() - t_start, legs_s)
+    return HomingResult(offsets, at_switch, res, time.perf_counter() - t_start, legs_s, np.asarray(start_pose, dtype=float))
 
 
 def utc_text_now() -> str:
