@@ -218,9 +218,8 @@ def device_from_meta(meta: Mapping):
     try:
         return load_device(path)
     except InputError:
-        from munin_cli.commands.common import default_device_file
-
-        return load_device(default_device_file())
+        # the run's device file moved: the checkout's device file
+        return load_device(Path(__file__).resolve().parents[2] / "data" / "devices" / "munin.toml")
 
 
 def analyze(runs: Sequence[tuple[dict, pd.DataFrame, RunSpec]], cfg: MassConfig | None = None, params=None) -> ProtocolResult:
