@@ -421,3 +421,30 @@ def test_encoder_glitch_stops_the_session(params, tmp_path):
     meta, _ = _run_meta(tmp_path)
     # 500 counts in one tick: a joint speed far above the limit, or angles that do not assemble
     assert meta["end_reason"] in ("overspeed", "pose_invalid"), meta["end_reason"]
+
+
+def test_offsets_that_contradict_the_limit_switches_are_refused(params, tmp_path):
+    from munin_cli.device.udp_client import NotHomed
+
+    emu = _emulator(params, seed=19)
+    try:
+        _home_record(tmp_path, emu)
+        good = UdpDevice(params, *emu.address, data_dir=tmp_path, realtime=False)
+        assert good.homed
+        good.enable()  # the switches agree with the true offsets
+        good.close()
+        # offsets 0.9 rad off on leg 1: its homed angle lies past its switch, which is open
+        bad = list(emu.expected_offsets_rad)
+        bad[0] += 0.9
+        save_homing(
+            tmp_path,
+            HomingRecord("munin", f"{emu.address[0]}:{emu.address[1]}", emu.boot_id, tuple(bad), (0, 0, 0, 0), (0.0,) * 4, "2026-01-01T00:00:00Z"),
+        )
+        dev = UdpDevice(params, *emu.address, data_dir=tmp_path, realtime=False)
+        with pytest.raises(NotHomed, match="disagree"):
+            dev.enable()
+        dev.close()
+        time.sleep(0.01)
+        assert not emu.enabled
+    finally:
+        emu.stop()

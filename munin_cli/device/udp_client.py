@@ -229,6 +229,18 @@ class UdpDevice(HapticDevice):
 
     homing_problem = "not homed"
 
+    def _switch_problem(self, st: wire.State) -> str | None:
+        """A limit switch that contradicts the homed angles (an encoder slipped, or offsets of
+        another device), or None; nothing to check without a [homing] section."""
+        from munin_cli.device.homing import check_switches_agree, load_homing_config
+
+        if "homing" not in self.params.extra:
+            return None
+        cfg = load_homing_config(self.params)
+        q = np.array(st.counts, dtype=float) * self._rad_per_count + self._offsets_rad
+        switches = [bool(st.limits >> i & 1) for i in range(4)]
+        return check_switches_agree(cfg, q, switches, margin_rad=0.02)
+
     @property
     def homed(self) -> bool:
         return self._homed
@@ -331,6 +343,13 @@ class UdpDevice(HapticDevice):
             raise DeviceFault(f"enable() refused: e-stop pressed on {self.url}")
         if st is not None and st.fault:
             raise DeviceFault(f"enable() refused: device fault {st.fault_code} latched on {self.url}")
+        if st is not None and self.require_homing:
+            problem = self._switch_problem(st)
+            if problem:
+                raise NotHomed(
+                    f"motors not enabled: the homing offsets of {self.url} disagree with its limit switches ({problem}); "
+                    f"run `munin home --device {self.url}`"
+                )
         if st is not None and st.watchdog:
             self._send(0)  # acknowledge the watchdog with a disabled command first
         self._enter_realtime()  # before the motors are on: gc.collect() takes time
