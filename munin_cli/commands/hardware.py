@@ -34,6 +34,7 @@ def emulate(
     watchdog_s: float,
     pose=(0.0, 0.0, 0.0),
     realtime: bool = True,
+    decoupled: bool = False,
 ) -> dict:
     """Run the emulator in the foreground until SIGINT/SIGTERM or ``duration_s``; returns its
     report. The first stdout line is a JSON object with the address, boot id and the offsets
@@ -60,6 +61,7 @@ def emulate(
         spin_s=2e-4,
         realtime=realtime,
         trace_ticks=16,
+        decoupled=decoupled,
     )
     sys.stdout.write(
         json.dumps(
@@ -112,6 +114,9 @@ def register(app: typer.Typer) -> None:
         duration: Annotated[Optional[float], typer.Option("--duration", help="Stop after S s (default: run until Ctrl-C).")] = None,
         watchdog_ms: Annotated[float, typer.Option("--watchdog-ms", help="Command watchdog timeout (ms).")] = 5.0,
         allow_remote: Annotated[bool, typer.Option("--allow-remote", help="Allow a non-loopback --bind address.")] = False,
+        decoupled: Annotated[
+            bool, typer.Option("--decoupled", help="Second links and handle removed (for identify-friction).")
+        ] = False,
         device_file: DeviceFileOption = None,
         json_out: JsonOption = False,
     ) -> None:
@@ -139,6 +144,7 @@ def register(app: typer.Typer) -> None:
             duration_s=duration,
             allow_remote=allow_remote,
             watchdog_s=watchdog_ms * 1e-3,
+            decoupled=decoupled,
         )
         t = rep["timing"]
         _say(

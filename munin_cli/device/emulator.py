@@ -22,7 +22,9 @@ this probability), ``delay_s`` (outgoing states are held this long before sendin
 ``duplicate`` (each state is sent twice with this probability), ``disconnect_after_s`` (the
 link goes down: nothing is sent or received from then on), ``glitch_at_s`` (one state
 carries encoder 1 off by ``glitch_counts``), ``estop_at_s`` (the e-stop is pressed),
-``command_gap`` (``(t_s, duration_s)``: host commands are lost for that window). Fault
+``command_gap`` (``(t_s, duration_s)``: host commands are lost for that window). With
+``decoupled=True`` the simulator has its second links and handle removed (four independent
+joints, as for friction identification), starting at the joint angles of ``p0``. Fault
 times count from the moment the first host binds (so a client that starts late still meets
 them). All random draws come from one ``numpy`` generator seeded by ``seed``.
 
@@ -121,6 +123,7 @@ class DeviceEmulator:
         trace_ticks: int = 120_000,
         spin_s: float = 0.0,
         realtime: bool = False,
+        decoupled: bool = False,
     ):
         host, port = bind
         if not allow_remote and not is_loopback(host):
@@ -153,6 +156,13 @@ class DeviceEmulator:
             from munin_cli.device.sim_device import open_sim_device
 
             cfg = load_homing_config(params)
+            extra: dict[str, Any] = {}
+            if decoupled:
+                # second links and handle removed (friction identification): the joints start
+                # where the assembled mechanism would hold them at p0
+                from munin_cli.model.kinematics import ik
+
+                extra = {"decoupled": True, "q0": ik(params.geometry, p0)}
             sim = open_sim_device(
                 params,
                 profile,
@@ -160,6 +170,7 @@ class DeviceEmulator:
                 seed=self.seed,
                 limit_switch_angles_rad=cfg.switch_angle_rad,
                 limit_switch_sides=cfg.side,
+                **extra,
             )
         self.sim = sim
         self.counters = wire.WireCounters()
