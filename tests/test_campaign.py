@@ -116,6 +116,10 @@ def test_second_campaign_compares_with_the_first(campaigns):
     # cable replaced on joint 2 (Coulomb +50 %, viscous +30 %): only joint 2 changed
     changed = dict(zip(fr.joint, fr.changed))
     assert changed == {1: False, 2: True, 3: False, 4: False}
+    side = pd.read_csv(rep / "friction_tables.csv")
+    assert {"torque_Nm", "baseline_torque_Nm", "difference_Nm"} <= set(side.columns)
+    assert (side[side.joint == 2].difference_Nm.abs().max() > 0.005) and (side[side.joint == 1].difference_Nm.abs().max() < 0.002)
+    assert (rep / "friction_tables.png").stat().st_size > 10_000
     timing = pd.read_csv(rep / "steps_timing.csv")
     assert list(timing.step) == ["friction", "observer", "step", "spring", "mass"]
     assert (timing.status == "done").all() and (timing.wall_s > 0).all()

@@ -71,4 +71,7 @@ def register(app: typer.Typer) -> None:
         if json_out:
             print_json(r)
         else:
-            print(f"{r.get('protocol', 'campaign')} report from {len(r.get('runs', []))} runs: {r['report']}")
+            if r.get("protocol") == "campaign":
+                print(f"campaign report: {r['report']}")
+            else:
+                print(f"{r['protocol']} report from {len(r['runs'])} runs: {r['report']}")

@@ -138,6 +138,43 @@ def _friction_compare(friction_dir: Path, ours_id: str, base_id: str) -> tuple[p
     return pd.DataFrame(rows), cmp["test"]
 
 
+def _friction_side_by_side(friction_dir: Path, ours_id: str, base_id: str) -> pd.DataFrame:
+    """Both tables' kept points, one row per joint and velocity: this campaign's torque and
+    spread, and the baseline's lookup (same interpolation as the controller) at that velocity."""
+    from munin_cli import friction_store
+
+    if not ours_id:
+        return pd.DataFrame()
+    ours = friction_store.load(friction_dir, ours_id)
+    rows = ours.rows[ours.rows.kept.astype(bool)][["joint", "velocity_rad_s", "torque_Nm", "spread_Nm"]].copy()
+    rows = rows.sort_values(["joint", "velocity_rad_s"]).reset_index(drop=True)
+    if base_id:
+        base = friction_store.load(friction_dir, base_id)
+        lut = base.table
+        rows["baseline_torque_Nm"] = [float(lut.evaluate(int(j) - 1, np.array([v]))[0]) for j, v in zip(rows.joint, rows.velocity_rad_s)]
+        rows["difference_Nm"] = rows.torque_Nm - rows.baseline_torque_Nm
+    return rows
+
+
+def _friction_figure(side: pd.DataFrame, ours_id: str, base_id: str):
+    from munin_cli.report.common import matplotlib_agg
+
+    plt = matplotlib_agg()
+    fig, axs = plt.subplots(2, 2, figsize=(10, 7))
+    for j, ax in zip(range(1, 5), axs.ravel()):
+        t = side[side.joint == j]
+        ax.plot(t.velocity_rad_s, t.torque_Nm, "o-", color="tab:red", ms=3, lw=1, label=f"this campaign ({ours_id})")
+        if "baseline_torque_Nm" in t:
+            ax.plot(t.velocity_rad_s, t.baseline_torque_Nm, "s--", color="0.4", ms=3, lw=1, label=f"baseline ({base_id})")
+        ax.set_title(f"joint {j} friction")
+        ax.set_xlabel("joint velocity [rad/s]")
+        ax.set_ylabel("torque [N m]")
+        ax.grid(alpha=0.3)
+    axs[0, 0].legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
 def build(state: Mapping, baseline: Mapping | None, out_dir: Path, *, data_dir: Path) -> dict:
     """Write the campaign report folder; returns its tables and path."""
     out_dir = Path(out_dir)
@@ -148,6 +185,13 @@ def build(state: Mapping, baseline: Mapping | None, out_dir: Path, *, data_dir: 
     tables: dict[str, pd.DataFrame] = {"steps_timing": _timing(state)}
     fr, fr_test = _friction_compare(Path(data_dir) / "friction", _friction_id(state), _friction_id(baseline))
     tables["friction_compare"] = fr
+    side = _friction_side_by_side(Path(data_dir) / "friction", _friction_id(state), _friction_id(baseline))
+    if len(side):
+        tables["friction_tables"] = side
+        fig = _friction_figure(side, _friction_id(state), _friction_id(baseline))
+        from munin_cli.report.common import save_figure
+
+        save_figure(fig, out_dir / "friction_tables.png")
     if "mass" in ours and ours["mass"] is not None:
         tables["mass_compare"] = _mass_compare(ours["mass"], base.get("mass"))
     if "spring" in ours and ours["spring"] is not None:
@@ -181,6 +225,12 @@ def build(state: Mapping, baseline: Mapping | None, out_dir: Path, *, data_dir: 
     if len(fr):
         L.append(markdown_table(fr))
     L.append("")
+    if "friction_tables" in tables:
+        L.append("Both tables side by side (this campaign's points; the baseline's lookup at the same velocities): "
+                 "`friction_tables.csv`.")
+        L.append("")
+        L.append("![friction tables](friction_tables.png)")
+        L.append("")
     floors = {
         "mass_compare": f"changed: dominant frequency moved by more than {MASS_FLOOR_PCT:g} %",
         "spring_compare": f"changed: estimate moved by more than {SPRING_FLOOR_N:g} N",
