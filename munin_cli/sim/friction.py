@@ -175,6 +175,18 @@ def _all_stuck(rows, b, lo, hi, tol_g, cache=None):
 
 
 _ENUM = {k: tuple(itertools.product((STUCK, SLIDE_POS, SLIDE_NEG), repeat=k)) for k in range(5)}
+_ORDER: dict = {}
+
+
+def _ordered(pred: tuple) -> tuple:
+    """Every active set of the joints with friction, nearest to the predicted one first
+    (fewest joints changed; ties in a fixed order): the solution is usually a neighbour."""
+    out = _ORDER.get(pred)
+    if out is None:
+        combos = _ENUM[len(pred)]
+        out = tuple(sorted(combos, key=lambda c: sum(1 for a, b in zip(c, pred) if a != b)))
+        _ORDER[pred] = out
+    return out
 
 
 def _try(s, us, G, lo, hi, tol_g):
@@ -245,7 +257,7 @@ def solve_coupled(us, G, lo, hi, rows, b, hint=None):
             else:
                 pred.append(STUCK)
         yield tuple(pred)
-        for combo in _ENUM[n_fr]:
+        for combo in _ordered(tuple(pred[i] for i in fr)):
             s = [FREE] * 4
             for k, i in enumerate(fr):
                 s[i] = combo[k]
