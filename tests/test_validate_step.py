@@ -104,3 +104,43 @@ def test_stiff_light_damping_saturates_and_overshoots(step_result):
     # zeta 0.2: the ideal overshoot is exp(-pi 0.2 / sqrt(0.96)) = 53 %
     assert g.loc["x", "overshoot_pct"] > 30
     assert np.isfinite(st.rms_from_ideal).all()
+
+
+def test_step_validation_on_the_hardware_path_against_the_emulator(munin_device, tmp_path):
+    """The hardware path end to end on loopback: UDP client paced by the device emulator, a
+    lead-in from wherever the handle is to the segment's start, then the step; the analysis
+    drops the lead-in and reads the step like a simulator run."""
+    import json
+    import subprocess
+    import sys
+
+    from munin_cli.device.emulator import DeviceEmulator
+    from munin_cli.device.homing import HomingRecord, save_homing
+
+    text = (REPO / "protocols" / "step.toml").read_text()
+    text = text.replace('axes = ["theta", "x", "y"]', 'axes = ["x"]').replace("duration_s = 1.5 ", "duration_s = 0.6 ")
+    text = text.replace("kpd_scales = [1.0, 0.2, 0.01]", "kpd_scales = []").replace(
+        'variants = ["full", "no_mass", "no_mass_no_friction"]', 'variants = ["full"]')
+    pf = tmp_path / "step_hw.toml"
+    pf.write_text(text)
+    emu = DeviceEmulator(munin_device, seed=11, watchdog_s=0.05).start()
+    try:
+        save_homing(tmp_path, HomingRecord(device=munin_device.name, address=f"{emu.address[0]}:{emu.address[1]}", boot_id=emu.boot_id,
+                                           offsets_rad=tuple(float(v) for v in emu.expected_offsets_rad), counts_at_switch=(0, 0, 0, 0),
+                                           switch_angle_rad=(0.0, 0.0, 0.0, 0.0), homed_utc="2026-01-01T00:00:00Z"))
+        cmd = [sys.executable, "-m", "munin_cli", "--data-dir", str(tmp_path), "--reports-dir", str(tmp_path / "reports"), "validate",
+               "--protocol", "step", "--device", emu.url, "--protocol-file", str(pf), "--yes", "--json"]
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=60, cwd=REPO)
+    finally:
+        emu.stop()
+    assert p.returncode == 0, p.stderr
+    assert "operator:" in p.stderr
+    out = json.loads(p.stdout.strip().splitlines()[-1])
+    (row,) = out["results"]
+    print(f"\nhardware path (emulator): {row}")
+    assert row["axis"] == "x" and row["variant"] == "full"
+    # the step happened: the handle went from -2.5 cm to about +2.5 cm without running away
+    import pandas as pd
+
+    st = pd.read_csv(Path(out["report"]) / "steps.csv")
+    assert 0 < st.overshoot_pct.iloc[0] < 60 and abs(st.steady_error.iloc[0]) < 0.005

@@ -108,7 +108,7 @@ def step_functions(context, spec, cfg, *, progress: BatchProgress | None = None,
                                protocol_file=Path(pfile) if pfile else None, seed=cfg.seed, backend=spec.backend,
                                tag=state["campaign_id"].split("-", 2)[-1], command_line=command_line,
                                progress=progress.within(kind) if progress is not None else None,
-                               report_info={"campaign": state["campaign_id"]})
+                               report_info={"campaign": state["campaign_id"]}, device_spec=spec)
             return {"report": r["report"], "report_id": r["report_id"], "runs": r["runs"], "run_dirs": r["run_dirs"],
                     "friction_table": r["friction_table"], "simulated_s": r["simulated_s"]}
 

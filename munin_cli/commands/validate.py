@@ -49,6 +49,8 @@ def run_validation(
     progress: Callable[[float, float], None] | None = None,
     keep_figures: bool = False,
     report_info: dict | None = None,
+    device_spec=None,
+    yes: bool = False,
 ) -> dict[str, Any]:
     """Plan, run and report one validation protocol; returns ``report`` (folder), ``runs``
     (ids), ``run_dirs``, ``results`` (rows of the main table), ``tables``, ``wall_s``."""
@@ -72,7 +74,13 @@ def run_validation(
 
     setup.group = logs.make_run_id(protocol, tag, logs.utc_now())
     if backend != "sim":
+        from munin_cli.device.factory import confirm_enable
+
+        if device_spec is None:
+            raise InputError("--device: a hardware validation needs the resolved device (udp://HOST:PORT)")
+        setup.device_spec = device_spec
         setup.prompt = lambda msg: print(f"munin: operator: {msg}", file=sys.stderr, flush=True)
+        setup.confirm = lambda dev: confirm_enable(dev, yes, what=f"run the {protocol} validation (motors enabled)")
     t0 = time.perf_counter()
     run_dirs = execute(protocol, specs, setup, progress=progress)
     wall_run = time.perf_counter() - t0
@@ -129,6 +137,7 @@ def register(app: typer.Typer) -> None:
         protocol_file: Annotated[Optional[Path], typer.Option("--protocol-file", help="Protocol file (default protocols/<protocol>.toml).")] = None,
         seed: Annotated[int, typer.Option("--seed", help="Seed of the simulator's randomness.")] = 0,
         tag: Annotated[Optional[str], typer.Option("--tag", help="Short tag at the end of the report id.")] = None,
+        yes: Annotated[bool, typer.Option("--yes", help="Hardware: skip the confirmation before the motors are enabled.")] = False,
         json_out: JsonOption = False,
     ) -> None:
         """Run a validation protocol of the thesis and write its report (report.md, CSV tables,
@@ -140,7 +149,7 @@ def register(app: typer.Typer) -> None:
         out = run_validation(
             protocol, spec.params, c.data_dir, c.reports_dir, profile=profile, protocol_file=protocol_file, seed=seed,
             backend=spec.backend, tag=tag, command_line=["munin", *sys.argv[1:]],
-            progress=None if json_out else progress_line(f"validate {protocol}"),
+            progress=None if json_out else progress_line(f"validate {protocol}"), device_spec=spec, yes=yes,
         )
         if json_out:
             print_json({k: out[k] for k in ("protocol", "report", "report_id", "runs", "results", "friction_table", "simulated_s", "wall_s")})

@@ -217,11 +217,19 @@ class AdmittanceRun:
     """Session controller: eq 5-4 (:class:`AdmittanceController`) with a reference schedule.
 
     ``step(sample)`` takes the measured angles, switches the reference when the schedule
-    says so, and returns the currents; ``log_values`` gives :data:`ADMITTANCE_COLUMNS`."""
+    says so, and returns the currents; ``log_values`` gives :data:`ADMITTANCE_COLUMNS`. Times
+    are relative to the first tick (hardware clocks need not start at 0).
+
+    ``lead_in`` (hardware): ``(duration_s, hold_gains, hold_options)``. The observer starts at
+    the first measured pose, the reference ramps from there to ``p0`` over 80 % of the
+    lead-in with the hold gains, then the segment's gains and options take over and its
+    schedule starts (its times shifted by the lead-in). ``prompts``: ``(t_s, text)`` printed
+    through ``prompt`` when due (hardware: the operator moves a spring anchor)."""
 
     columns = ADMITTANCE_COLUMNS
 
-    def __init__(self, controller, references: Sequence, p0, dither=(0.0, 0.0, 0.0), dither_hz: float = 0.0):
+    def __init__(self, controller, references: Sequence, p0, dither=(0.0, 0.0, 0.0), dither_hz: float = 0.0,
+                 lead_in=None, prompts: Sequence = (), prompt: Callable[[str], None] | None = None):
         from munin_cli.model.kinematics import fk
 
         self.ctl = controller
@@ -229,29 +237,66 @@ class AdmittanceRun:
         self._geom = controller.device.geometry
         self._refs = sorted(((float(t), tuple(float(v) for v in p)) for t, p in references), key=lambda r: r[0])
         self._ri = 0
-        controller.reset(p0, self._refs[0][1] if self._refs and self._refs[0][0] <= 0.0 else p0)
+        self._p0 = tuple(float(v) for v in p0)
         self._vals: tuple = (math.nan,) * len(self.columns)
         self._dither = tuple(float(v) for v in dither) if dither_hz > 0 and any(dither) else None
         self._w = 2.0 * math.pi * float(dither_hz)
+        self._t_first: float | None = None
+        self._lead = lead_in
+        self._t0 = float(lead_in[0]) if lead_in else 0.0
+        self._prompts = sorted(((float(t), str(m)) for t, m in prompts), key=lambda e: e[0])
+        self._pi = 0
+        self._prompt = prompt
+        if lead_in:
+            self._gains, self._options, self._friction = controller.gains, controller.options, controller.friction
+            controller.set_gains(lead_in[1])
+            controller.options = lead_in[2]
+            self._start = None
+        else:
+            controller.reset(p0, self._refs[0][1] if self._refs and self._refs[0][0] <= 0.0 else p0)
         self._base = list(self.ctl.p_ref)
+        self._leading = bool(lead_in)
 
     def step(self, sample):
-        refs = self._refs
-        t = sample.t_s
-        while self._ri < len(refs) and refs[self._ri][0] <= t + 1e-9:
-            self._base = list(refs[self._ri][1])
-            self.ctl.set_reference(self._base)
-            self._ri += 1
-        if self._dither is not None:
-            s, c = math.sin(self._w * t), math.cos(self._w * t)
-            b, a = self._base, self._dither
-            self.ctl.set_reference((b[0] + a[0] * s, b[1] + a[1] * s, b[2] + a[2] * s),
-                                   (a[0] * self._w * c, a[1] * self._w * c, a[2] * self._w * c))
-        cur = self.ctl.step_pose(self._fk(self._geom, sample.q_rad))
-        st = self.ctl.observer.state
-        r = self.ctl.p_ref
+        ctl = self.ctl
+        p = self._fk(self._geom, sample.q_rad)
+        if self._t_first is None:
+            self._t_first = sample.t_s
+            if self._lead:
+                self._start = tuple(float(v) for v in p)
+                ctl.reset(self._start, self._start)
+        t = sample.t_s - self._t_first
+        if self._leading:
+            if t < self._t0 - 1e-9:
+                s = min(1.0, t / (0.8 * self._t0)) if self._t0 > 0 else 1.0
+                a, b = self._start, self._p0
+                ctl.set_reference(tuple(a[i] + s * (b[i] - a[i]) for i in range(3)))
+            else:
+                self._leading = False
+                ctl.set_gains(self._gains)
+                ctl.options = self._options
+                ctl.friction = self._friction
+        if not self._leading:
+            ts = t - self._t0
+            refs = self._refs
+            while self._ri < len(refs) and refs[self._ri][0] <= ts + 1e-9:
+                self._base = list(refs[self._ri][1])
+                ctl.set_reference(self._base)
+                self._ri += 1
+            while self._pi < len(self._prompts) and self._prompts[self._pi][0] <= ts + 1e-9:
+                if self._prompt is not None:
+                    self._prompt(self._prompts[self._pi][1])
+                self._pi += 1
+            if self._dither is not None:
+                sn, c = math.sin(self._w * ts), math.cos(self._w * ts)
+                b, a = self._base, self._dither
+                ctl.set_reference((b[0] + a[0] * sn, b[1] + a[1] * sn, b[2] + a[2] * sn),
+                                  (a[0] * self._w * c, a[1] * self._w * c, a[2] * self._w * c))
+        cur = ctl.step_pose(p)
+        st = ctl.observer.state
+        r = ctl.p_ref
         pd, w = st.pdot_hat, st.w_ext_hat
-        self._vals = (r[0], r[1], r[2], pd[0], pd[1], pd[2], w[0], w[1], w[2], self.ctl.out.saturation_gain)
+        self._vals = (r[0], r[1], r[2], pd[0], pd[1], pd[2], w[0], w[1], w[2], ctl.out.saturation_gain)
         return cur
 
     def log_values(self) -> tuple:
@@ -278,6 +323,12 @@ class Setup:
     prompt: Callable[[str], None] | None = None  # hardware: tell the operator what to do
     safety: Mapping[str, Any] = field(default_factory=dict)  # overrides of the supervisor limits
     group: str = ""  # id shared by the runs of one validation (``settings.validation`` in run.toml)
+    device_spec: Any = None  # hardware: the resolved --device (DeviceSpec)
+    data_dir: Path | None = None
+    confirm: Callable[[Any], None] | None = None  # hardware: asked once before the motors are enabled
+    lead_in_s: float = 2.0  # hardware: move from wherever the handle is to the segment's start
+    hold_kp: tuple = (0.085, 640.0, 640.0)  # hardware lead-in gains (the fig 6-1 gains, eqs 6-5..6-7)
+    hold_kd: tuple = (0.0023, 11.3, 11.3)
 
 
 def load_setup(params, data_dir: Path, *, profile: str = "realistic", seed: int = 0, backend: str = "sim",
@@ -305,17 +356,41 @@ def load_setup(params, data_dir: Path, *, profile: str = "realistic", seed: int 
             raise
     return Setup(params=params, runs_dir=data_dir / "runs", observer=design, observer_source=src, friction=table,
                  friction_id=tid, backend=backend, profile=profile, seed=seed, protocol_file=protocol_file,
-                 command_line=command_line)
+                 command_line=command_line, data_dir=data_dir)
 
 
 def _open_device(setup: Setup, spec: RunSpec):
+    """(device, extras): the simulator with the segment's springs, or the hardware (UDP
+    client of :mod:`munin_cli.device.factory`, paced by the device)."""
     if setup.backend != "sim":
-        raise InputError("--device: the validation protocols run on the simulator for now (no UDP hardware client in this build)")
+        from munin_cli.device.factory import open_device, session_extras
+
+        device = open_device(setup.device_spec, data_dir=setup.data_dir)
+        try:
+            if setup.confirm is not None:
+                setup.confirm(device)
+                setup.confirm = None  # once per validation
+        except BaseException:
+            device.close()
+            raise
+        return device, session_extras(device)
     from munin_cli.device.sim_device import open_sim_device
     from munin_cli.sim.environment import Environment, Spring
 
     env = Environment(springs=[Spring(k, a) for k, a in spec.springs])
-    return open_sim_device(setup.params, setup.profile, p0=spec.p0, environment=env, seed=setup.seed)
+    return open_sim_device(setup.params, setup.profile, p0=spec.p0, environment=env, seed=setup.seed), {"pacer": None, "wrap": lambda c: c}
+
+
+def operator_instructions(spec: RunSpec) -> str:
+    """What the operator sets up before a hardware run of this segment."""
+    parts = [f"segment {spec.name}:"]
+    if spec.springs:
+        sp = ", ".join(f"{k:g} N/m to ({a[0]:.3f}, {a[1]:.3f}) m" for k, a in spec.springs)
+        parts.append(f"attach the springs {sp};")
+    else:
+        parts.append("no springs attached;")
+    parts.append("the handle is moved to its start and the run begins; keep clear of the handle.")
+    return " ".join(parts)
 
 
 def execute(protocol: str, specs: Sequence[RunSpec], setup: Setup, *, progress: Callable[[float, float], None] | None = None,
@@ -334,22 +409,33 @@ def execute(protocol: str, specs: Sequence[RunSpec], setup: Setup, *, progress: 
     total = sum(s.duration_s for s in specs)
     done = 0.0
     out: list[Path] = []
+    hardware = setup.backend != "sim"
     for index, spec in enumerate(specs):
-        device = _open_device(setup, spec)
+        if hardware and setup.prompt is not None:
+            setup.prompt(operator_instructions(spec))
+        device, extras = _open_device(setup, spec)
         try:
             gains = AdmittanceGains(md=spec.md, kd=spec.kd, kp=spec.kp)
             opts = ControllerOptions(force_estimate=spec.force_estimate, mass_compensation=spec.mass_compensation,
                                      friction_compensation=spec.friction_compensation)
             ctl = AdmittanceController(model, setup.observer, gains, opts,
                                        friction=setup.friction if spec.friction_compensation else None)
-            run_ctl = AdmittanceRun(ctl, spec.references, spec.p0, spec.dither, spec.dither_hz)
-            actions = []
-            for t, i, a in spec.anchor_moves:
-                actions.append(Action(t_s=t, fn=_anchor_mover(i, a, setup.prompt), name=f"anchor {i} -> {a}"))
+            actions, prompts, lead = [], [], None
+            if hardware:
+                lead = (setup.lead_in_s, AdmittanceGains(md=spec.md, kd=setup.hold_kd, kp=setup.hold_kp),
+                        ControllerOptions(force_estimate=False, mass_compensation=True, friction_compensation=True))
+                prompts = [(t, f"move spring {i + 1}'s anchor to x = {a[0]:.3f} m, y = {a[1]:.3f} m now") for t, i, a in spec.anchor_moves]
+            else:
+                for t, i, a in spec.anchor_moves:
+                    actions.append(Action(t_s=t, fn=_anchor_mover(i, a, setup.prompt), name=f"anchor {i} -> {a}"))
+            run_ctl = AdmittanceRun(ctl, spec.references, spec.p0, spec.dither, spec.dither_hz, lead_in=lead,
+                                    prompts=prompts, prompt=setup.prompt)
+            session_ctl = extras["wrap"](run_ctl)
             seg = spec.to_dict()
+            seg["t0_s"] = float(setup.lead_in_s) if hardware else 0.0
             seg["friction_compensation_active"] = bool(spec.friction_compensation and setup.friction is not None)
             writer = start_run(
-                setup.runs_dir, protocol, device, run_ctl, tag=spec.name.replace(".", "p"), command_line=setup.command_line,
+                setup.runs_dir, protocol, device, session_ctl, tag=spec.name.replace(".", "p"), command_line=setup.command_line,
                 protocol_file=setup.protocol_file, friction_table=setup.friction_id,
                 observer_gains=setup.observer.to_dict() | {"source": setup.observer_source}, seed=setup.seed,
                 settings={"profile": setup.profile, "segment": seg, "safety": dict(setup.safety), "validation": setup.group, "validation_index": index},
@@ -361,7 +447,8 @@ def execute(protocol: str, specs: Sequence[RunSpec], setup: Setup, *, progress: 
                     progress(base + dur * k / max(n, 1), total)
 
             sup = Supervisor(setup.params, limits, sample_time_s=device.sample_time_s)
-            res = run_session(device, run_ctl, duration_s=spec.duration_s, writer=writer, actions=actions, supervisor=sup,
+            res = run_session(device, session_ctl, duration_s=spec.duration_s + (setup.lead_in_s if hardware else 0.0), writer=writer,
+                              actions=actions, supervisor=sup, pacer=extras["pacer"],
                               progress=prog if progress is not None else None)
         finally:
             device.close()
@@ -416,6 +503,14 @@ def load_runs(run_dirs: Sequence[str | Path]) -> list[tuple[dict, Any, RunSpec]]
     out = []
     for d in run_dirs:
         meta, df = read_run(d)
+        t0 = float(meta.get("settings", {}).get("segment", {}).get("t0_s", 0.0) or 0.0)
+        if len(df):
+            t = df["t_s"].to_numpy(dtype=float)
+            rel = t - t[0]
+            if t0 > 0 or t[0] != 0.0:
+                keep = rel >= t0 - 1e-9
+                df = df[keep].reset_index(drop=True)
+                df["t_s"] = rel[keep] - t0
         out.append((meta, df, segment_of(meta)))
     return out
 
