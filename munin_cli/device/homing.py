@@ -405,6 +405,10 @@ def run_homing(
             where = f"leg {leg + 1} ({phase})" if leg >= 0 else phase
             raise SafetyStop(f"homing stopped at {where}: {what}")
 
+    # everything heavy is computed before the motors are on (the device watchdog is 5 ms)
+    n_loop = int(round(explore_s / ts))
+    amp = np.array(explore_amplitude)
+    q_loop = [ik(device.params.geometry, park + amp * _loop(k / n_loop)) for k in range(n_loop + 1)] if locate else []
     device.enable()
     try:
         s = device.read()
@@ -413,10 +417,7 @@ def run_homing(
         if locate:
             # explore: a small smooth loop around the parking pose through varied configurations
             say("locating the handle (small loop around the parking pose)")
-            n_loop = int(round(explore_s / ts))
-            amp = np.array(explore_amplitude)
             samples = []
-            q_loop = [ik(device.params.geometry, park + amp * _loop(k / n_loop)) for k in range(n_loop + 1)]
             for k in range(n_loop + 200):
                 check(s, -1, "locate")
                 q_ref = q_loop[min(k, n_loop)]
