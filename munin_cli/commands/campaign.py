@@ -197,7 +197,7 @@ def register(app: typer.Typer) -> None:
     @app.command("campaign")
     def campaign_cmd(
         ctx: typer.Context,
-        campaign_file: Annotated[Optional[Path], typer.Argument(metavar="[FILE]", help="Campaign file (default protocols/campaign.toml).")] = None,
+        campaign_file: Annotated[Optional[Path], typer.Argument(metavar="FILE", help="Campaign file (default protocols/campaign.toml).")] = None,
         resume: Annotated[bool, typer.Option("--resume", help="Continue the newest unfinished campaign of this file, skipping done steps.")] = False,
         profile: Annotated[Optional[str], typer.Option("--profile", help="Override the file's simulator truth profile.")] = None,
         max_steps: Annotated[Optional[int], typer.Option("--max-steps", help="Stop after this many steps (resume later with --resume).")] = None,
