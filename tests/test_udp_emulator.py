@@ -448,3 +448,39 @@ def test_offsets_that_contradict_the_limit_switches_are_refused(params, tmp_path
         assert not emu.enabled
     finally:
         emu.stop()
+
+
+def test_confirmation_before_enabling_hardware(params):
+    import io
+
+    from munin_cli.commands.common import DeviceSpec
+    from munin_cli.device.factory import confirm_enable, open_device, session_extras
+    from munin_cli.errors import SafetyStop
+
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+
+    class Hw:
+        lockstep = False
+        url = "udp://127.0.0.1:1"
+
+    confirm_enable(Hw(), yes=True)  # --yes: no question
+    with pytest.raises(InputError, match="--yes"):
+        confirm_enable(Hw(), yes=False, stream=io.StringIO("y\n"))  # no terminal
+    with pytest.raises(SafetyStop, match="not confirmed"):
+        confirm_enable(Hw(), yes=False, stream=Tty("n\n"))
+    confirm_enable(Hw(), yes=False, stream=Tty("yes\n"))
+    sim = open_device(DeviceSpec(backend="sim", params=params), profile="ideal")
+    confirm_enable(sim, yes=False)  # the simulator needs no confirmation
+    assert session_extras(sim)["pacer"] is None and sim.lockstep
+    emu = _emulator(params, seed=20)
+    try:
+        dev = open_device(DeviceSpec(backend="udp", params=params, host=emu.address[0], port=emu.address[1]), data_dir=Path("/nonexistent"))
+        ex = session_extras(dev)
+        assert type(ex["pacer"]).__name__ == "DevicePaced"
+        wrapped = ex["wrap"](sim_controller := type("C", (), {"columns": ("a",), "step": lambda s, x: None, "log_values": lambda s: (1.0,)})())
+        assert wrapped.columns == ("a", "period_s", "compute_s", "late") and sim_controller is wrapped.controller
+        dev.close()
+    finally:
+        emu.stop()
