@@ -484,3 +484,31 @@ def test_confirmation_before_enabling_hardware(params):
         dev.close()
     finally:
         emu.stop()
+
+
+def test_a_diverged_simulation_becomes_a_latched_device_fault(params):
+    from munin_cli.errors import MuninError
+
+    emu = _emulator(params, seed=21)
+    dev = UdpDevice(params, *emu.address, offsets_rad=emu.expected_offsets_rad, realtime=False)
+    try:
+        dev.enable()
+        orig = emu.sim.command
+
+        def breaking(currents):
+            raise MuninError("simulation diverged (test)")
+
+        emu.sim.command = breaking
+        for _ in range(200):
+            s = dev.read()
+            if s.status.fault:
+                break
+            dev.command([0.0] * 4)
+        assert s.status.fault and not s.status.enabled and np.all(s.currents_A == 0.0)
+        assert emu.error is None and emu._thread.is_alive() and emu.fault_code == wire.FAULT_SIMULATION
+        emu.sim.command = orig
+        with pytest.raises(Exception, match="fault"):
+            dev.enable()
+    finally:
+        dev.close()
+        emu.stop()

@@ -48,7 +48,7 @@ import numpy as np
 
 from munin_cli.device import wire
 from munin_cli.device.realtime import RealtimeContext, Scheduler, TickTimer
-from munin_cli.errors import InputError
+from munin_cli.errors import InputError, MuninError
 from munin_cli.model.params import Device as DeviceParams
 
 DEFAULT_PORT = 47000
@@ -189,6 +189,7 @@ class DeviceEmulator:
         self.enabled = False
         self.estop = False
         self.fault_code = wire.FAULT_NONE
+        self.fault_detail = ""
         self.watchdog = False
         self.watchdog_trips = 0
         self.last_cmd_seq = 0
@@ -315,7 +316,13 @@ class DeviceEmulator:
             self.applied_A = np.zeros(4)
             if self.sim.enabled:
                 self.sim.disable()
-        self.sim.command(self.applied_A)
+        try:
+            self.sim.command(self.applied_A)
+        except MuninError as exc:  # the simulated mechanism broke (singular pose): a device fault
+            self.fault_code = wire.FAULT_SIMULATION
+            self.fault_detail = str(exc)
+            self.enabled = False
+            self.applied_A = np.zeros(4)
         self.ticks += 1
         i = self.n_trace
         if i < self.trace_t.size:
@@ -395,7 +402,7 @@ class DeviceEmulator:
             if cmd.release:
                 self._unbind()
                 continue
-            if cmd.flags & wire.FLAG_CLEAR_FAULT and not cmd.enable:
+            if cmd.flags & wire.FLAG_CLEAR_FAULT and not cmd.enable and self.fault_code != wire.FAULT_SIMULATION:
                 self.fault_code = wire.FAULT_NONE
             if cmd.enable:
                 if self.estop or self.fault_code != wire.FAULT_NONE or self.watchdog:

@@ -54,6 +54,7 @@ FLAG_KNOWN_BITS = FLAG_ENABLE | FLAG_RELEASE | FLAG_CLEAR_FAULT
 FAULT_NONE = 0
 FAULT_ENCODER = 1  # an encoder jumped by more than physically possible in one tick
 FAULT_OVERCURRENT = 2  # reserved for the amplifier's own protection
+FAULT_SIMULATION = 3  # emulator only: the simulated mechanism left the region where it assembles
 
 DROP_REASONS = (
     "bad_size",
