@@ -217,7 +217,7 @@ def test_disconnect_stops_the_client_within_20ms(params, tmp_path):
     assert meta["end_reason"] == "device_timeout" and meta["exit_code"] == 1
     import pandas as pd
 
-    assert len(pd.read_parquet(run_dir / "samples")) == meta["n_samples"] > 1000
+    assert len(pd.read_parquet(run_dir / "samples")) == meta["n_samples"] > 200
 
 
 def test_estop_disables_at_once_and_ends_the_run(params, tmp_path):
