@@ -214,7 +214,8 @@ def test_disconnect_stops_the_client_within_20ms(params, tmp_path):
     finally:
         emu.stop()
     meta, run_dir = _run_meta(tmp_path)
-    assert meta["end_reason"] == "device_timeout" and meta["exit_code"] == 1
+    assert meta["end_reason"] == "device_fault" and meta["exit_code"] == 1
+    assert "no reply from udp://" in meta["end_detail"]
     import pandas as pd
 
     assert len(pd.read_parquet(run_dir / "samples")) == meta["n_samples"] > 200

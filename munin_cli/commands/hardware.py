@@ -257,11 +257,11 @@ def hold_session(
         device.close()
         w = locals().get("writer")
         if w is not None and not w.closed:
-            from munin_cli.device.udp_client import DeviceTimeout
+            from munin_cli.device.base import DeviceError
 
             meta = device.run_metadata() if hasattr(device, "run_metadata") else {}
-            if isinstance(exc, DeviceTimeout):
-                reason, code = "device_timeout", 1
+            if isinstance(exc, DeviceError):
+                reason, code = "device_fault", 1
             elif isinstance(exc, KeyboardInterrupt):
                 reason, code = "interrupted", 130
             else:

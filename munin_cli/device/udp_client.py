@@ -40,17 +40,18 @@ import numpy as np
 from munin_cli.device import wire
 from munin_cli.device.base import CommandResult, DeviceClosed, DeviceError, DeviceFault, HapticDevice, Sample, status_of
 from munin_cli.device.realtime import TickTimer, format_summary
-from munin_cli.errors import InputError, SafetyStop
+from munin_cli.errors import InputError
 
 perf = time.perf_counter
 _ZERO4 = (0.0, 0.0, 0.0, 0.0)
 
 
-class DeviceTimeout(SafetyStop):
-    """No valid state datagram from the device within the timeout (exit 1)."""
+class DeviceTimeout(DeviceError):
+    """No valid state datagram from the device within the timeout (exit 1; the session ends
+    the run as ``device_fault`` with this message)."""
 
 
-class NotHomed(SafetyStop):
+class NotHomed(DeviceFault):
     """Motors may not be enabled before homing (exit 1)."""
 
 
