@@ -154,6 +154,8 @@ def register(app: typer.Typer) -> None:
         )
         if json_out:
             print_json(rep)
+        if rep["stopped"] == "interrupted":
+            raise typer.Exit(130)  # Ctrl-C, as every command (SIGTERM and --duration end with 0)
 
     @app.command("hold")
     def hold(
