@@ -39,6 +39,7 @@ from munin_cli.commands.common import (
     parse_vector,
     print_json,
     resolve_device,
+    run_summary,
 )
 from munin_cli.errors import InputError, SafetyStop
 
@@ -419,14 +420,7 @@ def run_admittance(
     finally:
         device.close()
     out: dict[str, Any] = {
-        "run_id": writer.meta["run_id"],
-        "run_dir": str(writer.run_dir),
-        "n_samples": writer.n_samples,
-        "end_reason": result.end_reason,
-        "detail": result.detail,
-        "exit_code": result.exit_code,
-        "t_end_s": result.t_end_s,
-        "wall_s": result.wall_s,
+        **run_summary(writer, result),
         "saturated_fraction": adapter.n_saturated / max(1, adapter.n_ticks),
         "warnings": list(warnings),
         "friction_table": fric_id,

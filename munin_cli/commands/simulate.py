@@ -9,7 +9,7 @@ from typing import Annotated, Any, Optional
 
 import typer
 
-from munin_cli.commands.common import DeviceFileOption, DeviceOption, JsonOption, ctx_obj, print_json, resolve_device, parse_vector
+from munin_cli.commands.common import DeviceFileOption, DeviceOption, JsonOption, ctx_obj, parse_vector, print_json, resolve_device, run_summary
 from munin_cli.errors import InputError, SafetyStop
 
 PROFILES = ("ideal", "realistic", "cable-replaced")
@@ -86,14 +86,7 @@ def simulate_run(
     finally:
         device.close()
     return {
-        "run_id": writer.meta["run_id"],
-        "run_dir": str(writer.run_dir),
-        "n_samples": writer.n_samples,
-        "end_reason": result.end_reason,
-        "detail": result.detail,
-        "exit_code": result.exit_code,
-        "t_end_s": result.t_end_s,
-        "wall_s": result.wall_s,
+        **run_summary(writer, result),
         "profile": profile,
         "substep_s": device.description.get("substep_s"),
     }

@@ -11,14 +11,15 @@ from pathlib import Path
 
 import numpy as np
 
-AXES = ("theta", "x", "y")
-P_COLS = ("p_theta_rad", "p_x_m", "p_y_m")
-P_HAT = ("p_hat_theta_rad", "p_hat_x_m", "p_hat_y_m")
-PDOT_HAT = ("pdot_hat_theta_rad_s", "pdot_hat_x_m_s", "pdot_hat_y_m_s")
-W_HAT = ("w_ext_hat_theta_Nm", "w_ext_hat_x_N", "w_ext_hat_y_N")
-W_TRUE = ("w_ext_true_theta_Nm", "w_ext_true_x_N", "w_ext_true_y_N")
-P_REF = ("p_ref_theta_rad", "p_ref_x_m", "p_ref_y_m")
-UNITS_P = ("rad", "m", "m")
+from munin_cli.protocols.common import AXES
+from munin_cli.protocols.common import PDOT_HAT_COLUMNS as PDOT_HAT
+from munin_cli.protocols.common import P_HAT_COLUMNS as P_HAT
+from munin_cli.protocols.common import POSE_COLUMNS as P_COLS
+from munin_cli.protocols.common import REF_COLUMNS as P_REF
+from munin_cli.protocols.common import UNITS as UNITS_P
+from munin_cli.protocols.common import W_HAT_COLUMNS as W_HAT
+from munin_cli.protocols.common import W_TRUE_COLUMNS as W_TRUE
+
 UNITS_W = ("N m", "N", "N")
 
 
