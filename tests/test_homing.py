@@ -147,7 +147,7 @@ def _munin(*args, timeout=60):
 
 def _start_emulator(device_file: Path, seed: int):
     p = subprocess.Popen(
-        [sys.executable, "-m", "munin_cli", "emulate-device", "--bind", "127.0.0.1:0", "--seed", str(seed), "--watchdog-ms", "50",
+        [sys.executable, "-m", "munin_cli", "emulate-device", "--bind", "127.0.0.1:0", "--seed", str(seed), "--watchdog-ms", "200",
          "--device-file", str(device_file), "--duration", "60"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,

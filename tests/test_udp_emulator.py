@@ -3,13 +3,13 @@ serves the simulated Munin; hardware sessions run in a subprocess (``munin hold`
 two 1 kHz loops do not share an interpreter.
 
 Watchdog times: this machine is a shared 2-core VM whose processes stall for up to ~9 ms now
-and then (measured with SCHED_FIFO on both sides), so sessions that must not be stopped by the
-device watchdog run with a 50 ms one; the watchdog test itself uses the 5 ms default."""
+and then (measured with SCHED_FIFO on both sides), and for tens of ms when other jobs load it,
+so sessions that must not be stopped by the device watchdog run with a 200 ms one; the
+watchdog test itself uses the 5 ms default."""
 
 from __future__ import annotations
 
 import json
-import os
 import re
 import signal
 import socket
@@ -43,7 +43,7 @@ def params():
 
 def _emulator(params, **kw) -> DeviceEmulator:
     kw.setdefault("seed", 11)
-    kw.setdefault("watchdog_s", 0.05)
+    kw.setdefault("watchdog_s", 0.2)
     return DeviceEmulator(params, **kw).start()
 
 
@@ -208,9 +208,20 @@ def test_disconnect_stops_the_client_within_20ms(params, tmp_path):
         silent_ms = float(m.group(1))
         print(f"\nclient stopped {silent_ms} ms after the last state")
         assert 20.0 <= silent_ms < 35.0  # 20 ms timeout plus scheduling latency on a shared VM
-        # the link is down, so the device hears no disable: its watchdog zeroed the currents
+        # the link is down, so the device hears no disable: its watchdog zeroes the currents
+        deadline = time.monotonic() + 2.0
+        while emu.watchdog_trips == 0 and time.monotonic() < deadline:
+            time.sleep(0.02)
         assert emu.link_down and emu.watchdog_trips == 1
         assert not emu.enabled and np.all(emu.applied_A == 0.0)
+        n = emu.n_trace
+        t = emu.trace_t[:n]
+        down = int(np.argmax(emu.fault_time(t) >= 1.5))
+        tripped = int(np.argmax(emu.trace_watchdog[:n]))
+        assert tripped > down
+        # currents zero no later than one watchdog time (plus a tick) after the last command
+        assert t[tripped] - t[down] <= emu.watchdog_s + 0.0011
+        assert np.all(emu.trace_imax[tripped:n] == 0.0)
     finally:
         emu.stop()
     meta, run_dir = _run_meta(tmp_path)

@@ -12,7 +12,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from munin_cli.commands.common import DeviceFileOption, JsonOption, ctx_obj, default_device_file, print_json, resolve_device
+from munin_cli.commands.common import DeviceFileOption, JsonOption, ctx_obj, print_json, resolve_device
 from munin_cli.errors import InputError
 
 PROFILES = ("ideal", "realistic", "cable-replaced")

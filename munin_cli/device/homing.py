@@ -38,7 +38,6 @@ homed angles.
 from __future__ import annotations
 
 import math
-import sys
 import time
 import tomllib
 from dataclasses import dataclass
@@ -546,6 +545,3 @@ def utc_text_now() -> str:
 
     return _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
 
-
-def _stderr(msg: str) -> None:  # pragma: no cover - CLI progress
-    print(msg, file=sys.stderr, flush=True)
