@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from munin_cli.model.kinematics import TWO_PI, AssemblyError, fk as _fk
+from munin_cli.model.kinematics import AssemblyError, fk as _fk
 from munin_cli.model.params import Device
 
 
@@ -90,108 +90,126 @@ class MuninModel:
         self._legs = tuple(legs)
         ee = it.ee
         self._ee = (ee.mass, ee.com, ee.Izz)
+        # per-leg constants of _core, unpacked in one go per leg (see _core for the algebra)
+        self._kc = tuple(
+            (
+                L.side,
+                L.bx,
+                L.by,
+                L.L1,
+                L.L1sq - L.L2sq,
+                0.5 / L.L1,
+                float(L.elbow_sign),
+                1.0 / L.L1,
+                1.0 / L.L2,
+                L.K1,
+                0.5 * (L.I2 + L.m2 * L.c2_from_distal**2),
+                L.m2 * L.c2_from_distal,
+                L.L2,
+            )
+            for L in legs
+        )
+        # pose-independent parts of M: every distal joint mass and link 2 mass moves with the
+        # handle's translation (m_sum), offset by +-r along the bar (S); plus the handle
+        m_sum = sum(L.m2 + L.md for L in legs)
+        S = sum(L.side * (L.m2 + L.md) for L in legs)
+        self._mq = S * self.r + ee.mass * ee.com  # first moment about P, along the bar
+        self._m00 = m_sum * self.r**2 + ee.Izz + ee.mass * ee.com**2
+        self._m11 = m_sum + ee.mass
 
     # ------------------------------------------------------------------ core, one pass
     def _core(self, th: float, x: float, y: float, pdot):
-        """Scalar one-pass evaluation. Returns (q tuple, Jinv rows, M entries, C or None)."""
+        """Scalar one-pass evaluation. Returns (q list, Jinv rows, M entries, C or None).
+
+        Per leg (base b, elbow E = b + L1 e(q), distal joint D = P + o, o = side r (cos th,
+        sin th), f the unit vector along link 2, d = D - b = L1 e(q) + L2 f):
+
+        - elbow without trigonometry: e(q) = rotation of d / |d| by the elbow angle alpha,
+          cos alpha = (L1^2 + |d|^2 - L2^2) / (2 L1 |d|), sin alpha = elbow_sign sqrt(1 - cos^2);
+        - rows, with sigma = sin(psi - q) (so d x f = L1 sigma and (b - D) x e(q) = L2 sigma):
+          q_dot row a = (o x f, f_x, f_y) / (L1 sigma), psi_dot row b = (o x e(q),
+          -cos q, -sin q) / (L2 sigma) (psi_dot = theta_dot - q_r3dot);
+        - link 2 (com at D - l f, l = L2 - com) and the distal joint mass: with V = dv_D/dpdot
+          = [[-o_y, 1, 0], [o_x, 0, 1]], the com's Jacobian is V + l (f_y, -f_x) b^T, so their
+          M part is (m2 + md) V^T V + (I2 + m2 l^2) b b^T + m2 l (z b^T + b z^T), z = (-o.f,
+          f_y, -f_x); V^T V summed over the legs is pose independent but for the +-r offsets
+          (precomputed in __init__ with the handle);
+        - C = sum J_b^T D_b (Jdot_b pdot): the velocity-product accelerations of q and psi
+          from the loop closure, the same for the link 2 com (its part along V collapses to
+          m2 l (psidd f_perp + psid^2 f) plus the translation of the masses, summed outside).
+        """
         r = self.r
         c, s = math.cos(th), math.sin(th)
         ux, uy = r * c, r * s
-        if pdot is not None:
+        sqrt = math.sqrt
+        dyn = pdot is not None
+        if dyn:
             wt, vx, vy = float(pdot[0]), float(pdot[1]), float(pdot[2])
+            wt2 = wt * wt
         # M accumulated as 6 symmetric entries
         m00 = m01 = m02 = m11 = m12 = m22 = 0.0
         c0 = c1 = c2 = 0.0
         qs = []
         rows = []
-        for L in self._legs:
-            ox, oy = L.side * ux, L.side * uy  # D - P
-            Dx, Dy = x + ox, y + oy
-            dx, dy = Dx - L.bx, Dy - L.by
+        for side, bx, by, L1, d12, h1, es, i1, i2, K, hIb, ml, L2 in self._kc:
+            ox, oy = side * ux, side * uy  # D - P
+            dx, dy = x + ox - bx, y + oy - by
             rho2 = dx * dx + dy * dy
-            rho = math.sqrt(rho2)
-            ca = (L.L1sq + rho2 - L.L2sq) / (2.0 * L.L1 * rho)
+            rho = sqrt(rho2)
+            ca = (d12 + rho2) * h1 / rho
             if not -1.0 < ca < 1.0:
                 raise AssemblyError(f"pose ({th:.4f}, {x:.4f}, {y:.4f}) out of reach of a leg")
-            q = math.atan2(dy, dx) + L.elbow_sign * math.acos(ca)
-            if q > math.pi:
-                q -= TWO_PI
-            elif q <= -math.pi:
-                q += TWO_PI
-            cq, sq = math.cos(q), math.sin(q)
-            ex, ey = L.bx + L.L1 * cq, L.by + L.L1 * sq
-            fx, fy = (Dx - ex) / L.L2, (Dy - ey) / L.L2  # unit vector along link 2 (cos psi, sin psi)
-            # row of q_dot: force along link 2 through D; den = (D - b) x f = L1 sin(psi - q)
-            den1 = dx * fy - dy * fx
-            a0 = (ox * fy - oy * fx) / den1
-            a1 = fx / den1
-            a2 = fy / den1
-            # row of q_r3dot: force along link 1 through b; den = (b - D) x h
-            den3 = -(dx * sq - dy * cq)
-            t3 = ((L.bx - x) * sq - (L.by - y) * cq) / den3
-            # psi_dot = theta_dot - q_r3dot
-            b0 = 1.0 - t3
-            b1 = -cq / den3
-            b2 = -sq / den3
-            qs.append(q)
+            sa = es * sqrt(1.0 - ca * ca)
+            ex, ey = dx / rho, dy / rho
+            cq = ex * ca - ey * sa
+            sq = ey * ca + ex * sa
+            qs.append(math.atan2(sq, cq))
+            fx, fy = (dx - L1 * cq) * i2, (dy - L1 * sq) * i2  # unit vector along link 2
+            isg = 1.0 / (fy * cq - fx * sq)  # 1 / sin(psi - q)
+            j1, j3 = isg * i1, isg * i2
+            n0 = ox * fy - oy * fx
+            a0, a1, a2 = n0 * j1, fx * j1, fy * j1
+            b0, b1, b2 = (oy * cq - ox * sq) * j3, -cq * j3, -sq * j3
             rows.append((a0, a1, a2))
-            # actuator + link 1 + elbow mass: K1 * a a^T
-            K = L.K1
-            m00 += K * a0 * a0
-            m01 += K * a0 * a1
-            m02 += K * a0 * a2
-            m11 += K * a1 * a1
-            m12 += K * a1 * a2
-            m22 += K * a2 * a2
-            # distal point velocity: v_D = (vx - oy wt, vy + ox wt)  => V_D = [[-oy,1,0],[ox,0,1]]
-            # link 2 com: v = v_D - l * psi_dot * (-fy, fx), l = L2 - com
-            l = L.c2_from_distal
-            g00 = -oy + l * fy * b0
-            g01 = 1.0 + l * fy * b1
-            g02 = l * fy * b2
-            g10 = ox - l * fx * b0
-            g11 = -l * fx * b1
-            g12 = 1.0 - l * fx * b2
-            m2, I2, md = L.m2, L.I2, L.md
-            m00 += m2 * (g00 * g00 + g10 * g10) + I2 * b0 * b0 + md * (oy * oy + ox * ox)
-            m01 += m2 * (g00 * g01 + g10 * g11) + I2 * b0 * b1 + md * (-oy)
-            m02 += m2 * (g00 * g02 + g10 * g12) + I2 * b0 * b2 + md * ox
-            m11 += m2 * (g01 * g01 + g11 * g11) + I2 * b1 * b1 + md
-            m12 += m2 * (g01 * g02 + g11 * g12) + I2 * b1 * b2
-            m22 += m2 * (g02 * g02 + g12 * g12) + I2 * b2 * b2 + md
-            if pdot is not None:
+            # K1 a a^T + u b^T + b u^T, u = (I2 + m2 l^2) b / 2 + m2 l z
+            Ka0, Ka1, Ka2 = K * a0, K * a1, K * a2
+            u0 = hIb * b0 - ml * (oy * fy + ox * fx)
+            u1 = hIb * b1 + ml * fy
+            u2 = hIb * b2 - ml * fx
+            m00 += Ka0 * a0 + 2.0 * u0 * b0
+            m01 += Ka0 * a1 + u0 * b1 + u1 * b0
+            m02 += Ka0 * a2 + u0 * b2 + u2 * b0
+            m11 += Ka1 * a1 + 2.0 * u1 * b1
+            m12 += Ka1 * a2 + u1 * b2 + u2 * b1
+            m22 += Ka2 * a2 + 2.0 * u2 * b2
+            if dyn:
                 qd = a0 * wt + a1 * vx + a2 * vy
                 psid = b0 * wt + b1 * vx + b2 * vy
-                # velocity-product accelerations (pddot = 0): D'' = -wt^2 (D - P)
-                Ax, Ay = -wt * wt * ox, -wt * wt * oy
-                # L1 qdd e_perp(q) + L2 psidd e_perp(psi) = D'' + L1 qd^2 e_q + L2 psid^2 e_psi
-                Rx = Ax + L.L1 * qd * qd * cq + L.L2 * psid * psid * fx
-                Ry = Ay + L.L1 * qd * qd * sq + L.L2 * psid * psid * fy
-                spq = fy * cq - fx * sq  # sin(psi - q)
-                qdd = (Rx * fx + Ry * fy) / (L.L1 * spq)
-                psidd = -(Rx * cq + Ry * sq) / (L.L2 * spq)
-                # link 2 com bias acceleration
-                acx = Ax - l * (-psidd * fy - psid * psid * fx)
-                acy = Ay - l * (psidd * fx - psid * psid * fy)
-                c0 += K * qdd * a0 + I2 * psidd * b0 + m2 * (g00 * acx + g10 * acy) + md * (-oy * Ax + ox * Ay)
-                c1 += K * qdd * a1 + I2 * psidd * b1 + m2 * (g01 * acx + g11 * acy) + md * Ax
-                c2 += K * qdd * a2 + I2 * psidd * b2 + m2 * (g02 * acx + g12 * acy) + md * Ay
-        # handle: com at P + com * (c, s)
-        me, ce, Ie = self._ee
-        ox, oy = ce * c, ce * s
-        m00 += Ie + me * (ox * ox + oy * oy)
-        m01 += me * (-oy)
-        m02 += me * ox
-        m11 += me
-        m22 += me
-        C = None
-        if pdot is not None:
-            Ax, Ay = -wt * wt * ox, -wt * wt * oy
-            c0 += me * (-oy * Ax + ox * Ay)
-            c1 += me * Ax
-            c2 += me * Ay
-            C = (c0, c1, c2)
-        return qs, rows, (m00, m01, m02, m11, m12, m22), C
+                lqd2, ps2 = L1 * qd * qd, psid * psid
+                # velocity-product accelerations (pddot = 0): D'' = -wt^2 o;
+                # L1 qdd e_perp(q) + L2 psidd f_perp = D'' + L1 qd^2 e(q) + L2 psid^2 f
+                Ax, Ay = -wt2 * ox, -wt2 * oy
+                Rx = Ax + lqd2 * cq + L2 * ps2 * fx
+                Ry = Ay + lqd2 * sq + L2 * ps2 * fy
+                qdd = (Rx * fx + Ry * fy) * j1
+                psidd = -(Rx * cq + Ry * sq) * j3
+                cb = 2.0 * hIb * psidd - ml * wt2 * n0
+                Ex = ml * (psidd * fy + ps2 * fx)
+                Ey = ml * (ps2 * fy - psidd * fx)
+                Kq = K * qdd
+                c0 += Kq * a0 + cb * b0 + ox * Ey - oy * Ex
+                c1 += Kq * a1 + cb * b1 + Ex
+                c2 += Kq * a2 + cb * b2 + Ey
+        mq = self._mq
+        m00 += self._m00
+        m01 -= mq * s
+        m02 += mq * c
+        m11 += self._m11
+        m22 += self._m11
+        if dyn:
+            w = wt2 * mq  # centripetal force of the masses offset along the bar
+            return qs, rows, (m00, m01, m02, m11, m12, m22), (c0, c1 - w * c, c2 - w * s)
+        return qs, rows, (m00, m01, m02, m11, m12, m22), None
 
     # ------------------------------------------------------------------ public API
     def evaluate(self, p, pdot=None) -> Evaluation:
