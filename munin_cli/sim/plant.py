@@ -120,6 +120,7 @@ class SimulatedMunin:
         self.model = MuninModel(self.true_device)
         self._core = self.model._core
         self._legs = self.model._legs
+        self._kc = self.model._kc
         self._r = self.model.r
         self.K1 = tuple(L.K1 for L in self._legs)
 
@@ -428,38 +429,37 @@ class SimulatedMunin:
         self._n += 1
 
     def _end_kinematics(self) -> None:
-        """Actuated angles and rates at the current pose (legs' IK and inverse Jacobian)."""
+        """Actuated angles and rates at the current pose (legs' IK and inverse Jacobian; the
+        elbow without trigonometry, as in :meth:`MuninModel._core`)."""
         th, x, y = self._p
         wt, vx, vy = self._v
         if not math.isfinite(th + x + y + wt + vx + vy):
             raise self._diverged("state not finite")
         c, s = math.cos(th), math.sin(th)
         ux, uy = self._r * c, self._r * s
+        sqrt, atan2 = math.sqrt, math.atan2
         qs = []
         qd = []
         i = 0
-        pi, two_pi, lim = math.pi, TWO_PI, 1.0 / _JINV_LIMIT
-        for L in self._legs:
+        lim = 1.0 / _JINV_LIMIT
+        for side, bx, by, L1, d12, h1, es, _i1, i2, _K, _hIb, _ml, _L2 in self._kc:
             i += 1
-            ox, oy = L.side * ux, L.side * uy
-            Dx, Dy = x + ox, y + oy
-            dx, dy = Dx - L.bx, Dy - L.by
+            ox, oy = side * ux, side * uy
+            dx, dy = x + ox - bx, y + oy - by
             rho2 = dx * dx + dy * dy
-            rho = math.sqrt(rho2)
-            ca = (L.L1sq + rho2 - L.L2sq) / (2.0 * L.L1 * rho) if rho > 0.0 else 2.0
+            rho = sqrt(rho2)
+            ca = (d12 + rho2) * h1 / rho if rho > 0.0 else 2.0
             if not -1.0 < ca < 1.0:
                 raise self._diverged(f"leg {i} out of reach: the mechanism does not assemble there")
-            q = math.atan2(dy, dx) + L.elbow_sign * math.acos(ca)
-            if q > pi:
-                q -= two_pi
-            elif q <= -pi:
-                q += two_pi
-            cq, sq = math.cos(q), math.sin(q)
-            fx, fy = (Dx - L.bx - L.L1 * cq) / L.L2, (Dy - L.by - L.L1 * sq) / L.L2
+            sa = es * sqrt(1.0 - ca * ca)
+            ex, ey = dx / rho, dy / rho
+            cq = ex * ca - ey * sa
+            sq = ey * ca + ex * sa
+            fx, fy = (dx - L1 * cq) * i2, (dy - L1 * sq) * i2
             den = dx * fy - dy * fx
             if not (den > lim or den < -lim):
                 raise self._diverged(f"leg {i} at a singularity")
-            qs.append(q)
+            qs.append(atan2(sq, cq))
             qd.append(((ox * fy - oy * fx) * wt + fx * vx + fy * vy) / den)
         self._q = qs
         self._qd = qd
