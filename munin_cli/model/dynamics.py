@@ -102,7 +102,8 @@ class MuninModel:
                 float(L.elbow_sign),
                 1.0 / L.L1,
                 1.0 / L.L2,
-                L.K1,
+                L.K1,  # in M
+                L.K1,  # in C
                 0.5 * (L.I2 + L.m2 * L.c2_from_distal**2),
                 L.m2 * L.c2_from_distal,
                 L.L2,
@@ -151,7 +152,7 @@ class MuninModel:
         c0 = c1 = c2 = 0.0
         qs = []
         rows = []
-        for side, bx, by, L1, d12, h1, es, i1, i2, K, hIb, ml, L2 in self._kc:
+        for side, bx, by, L1, d12, h1, es, i1, i2, KM, K, hIb, ml, L2 in self._kc:
             ox, oy = side * ux, side * uy  # D - P
             dx, dy = x + ox - bx, y + oy - by
             rho2 = dx * dx + dy * dy
@@ -172,7 +173,7 @@ class MuninModel:
             b0, b1, b2 = (oy * cq - ox * sq) * j3, -cq * j3, -sq * j3
             rows.append((a0, a1, a2))
             # K1 a a^T + u b^T + b u^T, u = (I2 + m2 l^2) b / 2 + m2 l z
-            Ka0, Ka1, Ka2 = K * a0, K * a1, K * a2
+            Ka0, Ka1, Ka2 = KM * a0, KM * a1, KM * a2
             u0 = hIb * b0 - ml * (oy * fy + ox * fx)
             u1 = hIb * b1 + ml * fy
             u2 = hIb * b2 - ml * fx
@@ -210,6 +211,16 @@ class MuninModel:
             w = wt2 * mq  # centripetal force of the masses offset along the bar
             return qs, rows, (m00, m01, m02, m11, m12, m22), (c0, c1 - w * c, c2 - w * s)
         return qs, rows, (m00, m01, m02, m11, m12, m22), None
+
+    def _core_shifted(self, extra_joint_inertia):
+        """A :meth:`_core` whose mass matrix has ``extra_joint_inertia[i]`` added to the
+        inertia of actuated joint i, i.e. ``M + J^T diag(extra) J`` (the Coriolis term is that
+        of the true masses). The simulator's implicit viscous step uses it for ``M + h J^T B
+        J``."""
+        shifted = object.__new__(MuninModel)
+        shifted.__dict__.update(self.__dict__)
+        shifted._kc = tuple(kc[:9] + (kc[9] + float(e),) + kc[10:] for kc, e in zip(self._kc, extra_joint_inertia))
+        return shifted._core
 
     # ------------------------------------------------------------------ public API
     def evaluate(self, p, pdot=None) -> Evaluation:

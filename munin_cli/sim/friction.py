@@ -274,22 +274,37 @@ def solve_coupled(us, G, lo, hi, rows, b, hint=None):
     raise ArithmeticError("no consistent friction active set (degenerate pose)")
 
 
-def solve_step(rows, minv, vstar, h, lo, hi, b, hint, cache=None):
+_HINTS: dict = {}
+
+
+def _hint_info(s: tuple) -> tuple:
+    """``(number of stuck joints, indices of the stuck joints, FREE mask, sliding joints as
+    (index, slides positive) pairs)`` of an active set (cached: 3^4 sets at most)."""
+    info = _HINTS.get(s)
+    if info is None:
+        S = tuple(i for i in range(4) if s[i] == STUCK)
+        slides = tuple((i, s[i] == SLIDE_POS) for i in range(4) if s[i] in (SLIDE_POS, SLIDE_NEG))
+        info = (len(S), S, tuple(v == FREE for v in s), slides)
+        _HINTS[s] = info
+    return info
+
+
+def solve_step(rows, minv, vstar, h, lo, hi, R, hint, cache=None, free=None):
     """The friction solve of one substep with the two common cases first, cheaply.
 
     ``rows`` the inverse Jacobian rows (4 x 3), ``minv`` the 6 entries (00, 01, 02, 11, 12,
-    22) of ``Mt^-1``, ``vstar`` (3) the velocity without dry friction, ``b = -(M v + h F) /
-    h``, ``hint`` the previous active set. If the previous set was 'all stuck' it is checked
-    without building ``G`` (no matrix needed: v+ = 0); if it had no stuck joint the velocity is
-    updated with the torques at their levels and the signs are checked. Otherwise
-    :func:`solve_coupled`. Returns ``(g, active_set, locked, v+)``."""
-    i00, i01, i02, i11, i12, i22 = minv
-    n0, n1, n2 = vstar
+    22) of ``Mt^-1``, ``vstar`` (3) the velocity without dry friction, ``R = M v + h F`` (3)
+    (so ``b = -R / h`` for the all-stuck case), ``hint`` the previous active set, ``free``
+    (optional) the joints without dry friction (``lo == hi == 0``) if the caller knows them.
+    If the previous set was 'all stuck' it is checked without building ``G`` (no matrix
+    needed: v+ = 0); if it had no stuck joint the velocity is updated with the torques at
+    their levels and the signs are checked; one to three stuck joints: :func:`_partial`.
+    Otherwise :func:`solve_coupled`. Returns ``(g, active_set, locked, v+)``."""
     if hint is not None:
-        n_stuck = 0
-        for v in hint:
-            if v == STUCK:
-                n_stuck += 1
+        info = _HINTS.get(hint)
+        if info is None:
+            info = _hint_info(hint)
+        n_stuck = info[0]
         if n_stuck == 4:
             tol_g = (
                 _TOL_G_REL * (hi[0] - lo[0]) + 1e-15,
@@ -297,36 +312,43 @@ def solve_step(rows, minv, vstar, h, lo, hi, b, hint, cache=None):
                 _TOL_G_REL * (hi[2] - lo[2]) + 1e-15,
                 _TOL_G_REL * (hi[3] - lo[3]) + 1e-15,
             )
-            g = _all_stuck(rows, b, lo, hi, tol_g, cache)
+            g = _all_stuck(rows, (-R[0] / h, -R[1] / h, -R[2] / h), lo, hi, tol_g, cache)
             if g is not None:
                 return g, hint, True, (0.0, 0.0, 0.0)
-        elif n_stuck == 0 and all((hint[i] == FREE) == (lo[i] == 0.0 and hi[i] == 0.0) for i in range(4)):
-            g = [lo[i] if hint[i] == SLIDE_POS else (hi[i] if hint[i] == SLIDE_NEG else 0.0) for i in range(4)]
-            f0 = f1 = f2 = 0.0
-            for i in range(4):
-                r = rows[i]
-                gi = h * g[i]
-                f0 += r[0] * gi
-                f1 += r[1] * gi
-                f2 += r[2] * gi
-            v0 = n0 + i00 * f0 + i01 * f1 + i02 * f2
-            v1 = n1 + i01 * f0 + i11 * f1 + i12 * f2
-            v2 = n2 + i02 * f0 + i12 * f1 + i22 * f2
-            ok = True
-            for i in range(4):
-                s = hint[i]
-                if s != FREE:
-                    r = rows[i]
-                    u = r[0] * v0 + r[1] * v1 + r[2] * v2
-                    if (s == SLIDE_POS and not u > 0.0) or (s == SLIDE_NEG and not u < 0.0):
-                        ok = False
-                        break
-            if ok:
-                return g, hint, False, (v0, v1, v2)
-        elif 0 < n_stuck < 4:
-            res = _partial(rows, minv, vstar, h, lo, hi, hint)
-            if res is not None:
-                return res[0], hint, n_stuck >= 3, res[1]
+        else:
+            if free is None:
+                free = (lo[0] == 0.0 and hi[0] == 0.0, lo[1] == 0.0 and hi[1] == 0.0, lo[2] == 0.0 and hi[2] == 0.0, lo[3] == 0.0 and hi[3] == 0.0)
+            if info[2] == free:
+                if n_stuck == 0:
+                    # every joint with friction slides: torques at their levels, then the signs
+                    i00, i01, i02, i11, i12, i22 = minv
+                    g = [0.0, 0.0, 0.0, 0.0]
+                    f0 = f1 = f2 = 0.0
+                    slides = info[3]
+                    for i, pos in slides:
+                        gi = g[i] = lo[i] if pos else hi[i]
+                        r = rows[i]
+                        gi *= h
+                        f0 += r[0] * gi
+                        f1 += r[1] * gi
+                        f2 += r[2] * gi
+                    v0 = vstar[0] + i00 * f0 + i01 * f1 + i02 * f2
+                    v1 = vstar[1] + i01 * f0 + i11 * f1 + i12 * f2
+                    v2 = vstar[2] + i02 * f0 + i12 * f1 + i22 * f2
+                    for i, pos in slides:
+                        r = rows[i]
+                        u = r[0] * v0 + r[1] * v1 + r[2] * v2
+                        if not (u > 0.0 if pos else u < 0.0):
+                            break
+                    else:
+                        return g, hint, False, (v0, v1, v2)
+                else:
+                    res = _partial(rows, minv, vstar, h, lo, hi, info)
+                    if res is not None:
+                        return res[0], hint, n_stuck >= 3, res[1]
+    i00, i01, i02, i11, i12, i22 = minv
+    n0, n1, n2 = vstar
+    b = (-R[0] / h, -R[1] / h, -R[2] / h)
     (a00, a01, a02), (a10, a11, a12), (a20, a21, a22), (a30, a31, a32) = rows
     us = [a00 * n0 + a01 * n1 + a02 * n2, a10 * n0 + a11 * n1 + a12 * n2, a20 * n0 + a21 * n1 + a22 * n2, a30 * n0 + a31 * n1 + a32 * n2]
     y0 = (i00 * a00 + i01 * a01 + i02 * a02, i01 * a00 + i11 * a01 + i12 * a02, i02 * a00 + i12 * a01 + i22 * a02)
@@ -358,28 +380,17 @@ def solve_step(rows, minv, vstar, h, lo, hi, b, hint, cache=None):
     return g, s, False, (n0, n1, n2)
 
 
-def _partial(rows, minv, vstar, h, lo, hi, s):
-    """Equality solve of an active set with one to three stuck joints, using only the rows of
-    G that it needs. Returns ``(g, v+)`` if every condition holds, else None."""
+def _partial(rows, minv, vstar, h, lo, hi, info):
+    """Equality solve of an active set with one to three stuck joints (``info`` from
+    :func:`_hint_info`), using only the rows of G that it needs (the caller checked that the
+    set's free joints are the joints without friction). Returns ``(g, v+)`` if every
+    condition holds, else None."""
     i00, i01, i02, i11, i12, i22 = minv
+    _n, S, _free, slides = info
     g = [0.0, 0.0, 0.0, 0.0]
-    S = []
     f0 = f1 = f2 = 0.0
-    for i in range(4):
-        si = s[i]
-        free = lo[i] == 0.0 and hi[i] == 0.0
-        if (si == FREE) != free:
-            return None
-        if si == STUCK:
-            S.append(i)
-            continue
-        if si == SLIDE_POS:
-            gi = lo[i]
-        elif si == SLIDE_NEG:
-            gi = hi[i]
-        else:
-            continue
-        g[i] = gi
+    for i, pos in slides:
+        gi = g[i] = lo[i] if pos else hi[i]
         r = rows[i]
         gi *= h
         f0 += r[0] * gi
@@ -392,13 +403,27 @@ def _partial(rows, minv, vstar, h, lo, hi, s):
     for i in S:
         r0, r1, r2 = rows[i]
         ys.append((i00 * r0 + i01 * r1 + i02 * r2, i01 * r0 + i11 * r1 + i12 * r2, i02 * r0 + i12 * r1 + i22 * r2))
-    if len(S) == 1:
+    n = len(S)
+    if n == 1:
         r = rows[S[0]]
         y = ys[0]
         a = h * (r[0] * y[0] + r[1] * y[1] + r[2] * y[2])
         if not a > 0.0:
             return None
-        lam = [-(r[0] * v0 + r[1] * v1 + r[2] * v2) / a]
+        lam = (-(r[0] * v0 + r[1] * v1 + r[2] * v2) / a,)
+    elif n == 2:
+        (p0, p1, p2), (q0, q1, q2) = rows[S[0]], rows[S[1]]
+        (y00, y01, y02), (y10, y11, y12) = ys
+        a = h * (p0 * y00 + p1 * y01 + p2 * y02)
+        b = h * (p0 * y10 + p1 * y11 + p2 * y12)
+        c = h * (q0 * y00 + q1 * y01 + q2 * y02)
+        d = h * (q0 * y10 + q1 * y11 + q2 * y12)
+        det = a * d - b * c
+        if not abs(det) > 1e-12 * (abs(a * d) + abs(b * c)):
+            return None
+        e0 = -(p0 * v0 + p1 * v1 + p2 * v2)
+        e1 = -(q0 * v0 + q1 * v1 + q2 * v2)
+        lam = ((e0 * d - b * e1) / det, (a * e1 - c * e0) / det)
     else:
         A = [[h * (rows[i][0] * y[0] + rows[i][1] * y[1] + rows[i][2] * y[2]) for y in ys] for i in S]
         lam = _solve_small(A, [-(rows[i][0] * v0 + rows[i][1] * v1 + rows[i][2] * v2) for i in S])
@@ -407,8 +432,9 @@ def _partial(rows, minv, vstar, h, lo, hi, s):
     k = 0
     for i in S:
         lk = lam[k]
-        tol = _TOL_G_REL * (hi[i] - lo[i]) + 1e-15
-        if not (lo[i] - tol <= lk <= hi[i] + tol):
+        loi, hii = lo[i], hi[i]
+        tol = _TOL_G_REL * (hii - loi) + 1e-15
+        if not (loi - tol <= lk <= hii + tol):
             return None
         g[i] = lk
         hl = h * lk
@@ -418,14 +444,12 @@ def _partial(rows, minv, vstar, h, lo, hi, s):
         v2 += y[2] * hl
         k += 1
     scale = 1e-10 * (abs(vstar[0]) + abs(vstar[1]) + abs(vstar[2]))
-    for i in range(4):
-        si = s[i]
-        if si == SLIDE_POS or si == SLIDE_NEG:
-            r = rows[i]
-            u = r[0] * v0 + r[1] * v1 + r[2] * v2
-            tol_u = _TOL_U + scale * (abs(r[0]) + abs(r[1]) + abs(r[2]))
-            if (si == SLIDE_POS and u < -tol_u) or (si == SLIDE_NEG and u > tol_u):
-                return None
-    if len(S) >= 3:
+    for i, pos in slides:
+        r = rows[i]
+        u = r[0] * v0 + r[1] * v1 + r[2] * v2
+        tol_u = _TOL_U + scale * (abs(r[0]) + abs(r[1]) + abs(r[2]))
+        if (u < -tol_u) if pos else (u > tol_u):
+            return None
+    if n >= 3:
         return g, (0.0, 0.0, 0.0)
     return g, (v0, v1, v2)

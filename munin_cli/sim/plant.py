@@ -119,6 +119,9 @@ class SimulatedMunin:
         self.true_device = profile.true_device(device)
         self.model = MuninModel(self.true_device)
         self._core = self.model._core
+        h = self.substep_s
+        # the semi-implicit substep solves with Mt = M + h J^T B J (viscous friction implicit)
+        self._core_t = self.model._core_shifted(tuple(h * b for b in profile.viscous_Nms_rad)) if any(v > 0.0 for v in profile.viscous_Nms_rad) else self._core
         self._legs = self.model._legs
         self._kc = self.model._kc
         self._r = self.model.r
@@ -138,6 +141,10 @@ class SimulatedMunin:
         self._lo_static = tuple(-c * r for c, r in zip(self._cpos, self._ratio))
         self._hi_static = tuple(c * r for c, r in zip(self._cneg, self._ratio))
         self._visc = any(v > 0.0 for v in self._b)
+        # per joint: (-F+ Coulomb, F- Coulomb, ratio - 1, Stribeck velocity) for the boxes
+        self._stribeck = tuple((-cp, cn, rt - 1.0, vs) for cp, cn, rt, vs in zip(self._cpos, self._cneg, self._ratio, self._vs))
+        # joints without dry friction (their box is lo == hi == 0 at every speed: ratio >= 1)
+        self._free = tuple(lo == 0.0 and hi == 0.0 for lo, hi in zip(self._lo_static, self._hi_static))
 
         if self.decoupled:
             if q0 is None:
@@ -229,32 +236,33 @@ class SimulatedMunin:
         th, x, y = self._p
         wt, vx, vy = self._v
         pm0, pm1, pm2 = th + hh * wt, x + hh * vx, y + hh * vy
-        a, a2 = self._a, self._a_prev
+        a = self._a
+        moving = wt != 0.0 or vx != 0.0 or vy != 0.0
         # velocity at mid-substep for C: the acceleration extrapolated to t + h/4 from the
         # last two substeps' mean accelerations (at t - h/2 and t - 3h/2)
         # (a substep that starts at rest, e.g. just after stiction stopped the handle, takes 0:
         # C is quadratic in the velocity and the extrapolation across the stop is meaningless)
-        if wt == 0.0 and vx == 0.0 and vy == 0.0:
-            key = (pm0, pm1, pm2, 0.0, 0.0, 0.0)
-        else:
-            key = (
-                pm0,
-                pm1,
-                pm2,
+        if moving:
+            a2 = self._a_prev
+            vm = (
                 wt + hh * (1.75 * a[0] - 0.75 * a2[0]),
                 vx + hh * (1.75 * a[1] - 0.75 * a2[1]),
                 vy + hh * (1.75 * a[2] - 0.75 * a2[2]),
             )
+        else:
+            vm = (0.0, 0.0, 0.0)
         env = self.environment
         if env is not None:  # at the mid pose, time and (estimated) velocity
-            W0, W1, W2 = env.wrench((self._n + 0.5) * h, (pm0, pm1, pm2), key[3:])
+            W0, W1, W2 = env.wrench((self._n + 0.5) * h, (pm0, pm1, pm2), vm)
         else:
             W0 = W1 = W2 = 0.0
+        key = (pm0, pm1, pm2, vm)
         if key == self._core_key:  # at rest: the same pose and velocity as the last substep
             rows, m, C = self._core_val
         else:
             try:
-                _q, rows, m, C = self._core(pm0, pm1, pm2, key[3:])
+                # m is Mt = M + h J^T B J (viscous friction implicit) for the velocity solve
+                _q, rows, m, C = self._core_t(pm0, pm1, pm2, vm)
             except AssemblyError as exc:
                 raise self._diverged(str(exc)) from None
             self._core_key = key
@@ -266,19 +274,24 @@ class SimulatedMunin:
         F1 = W1 - C[1] + r01 * t0 + r11 * t1 + r21 * t2 + r31 * t3
         F2 = W2 - C[2] + r02 * t0 + r12 * t1 + r22 * t2 + r32 * t3
         m00, m01, m02, m11, m12, m22 = m
-        # right-hand side M v + h F
-        R0 = m00 * wt + m01 * vx + m02 * vy + h * F0
-        R1 = m01 * wt + m11 * vx + m12 * vy + h * F1
-        R2 = m02 * wt + m12 * vx + m22 * vy + h * F2
-        b0, b1, b2, b3 = b = self._b
-        if self._visc:  # Mt = M + h J^T B J
-            hb0, hb1, hb2, hb3 = h * b0, h * b1, h * b2, h * b3
-            m00 += hb0 * r00 * r00 + hb1 * r10 * r10 + hb2 * r20 * r20 + hb3 * r30 * r30
-            m01 += hb0 * r00 * r01 + hb1 * r10 * r11 + hb2 * r20 * r21 + hb3 * r30 * r31
-            m02 += hb0 * r00 * r02 + hb1 * r10 * r12 + hb2 * r20 * r22 + hb3 * r30 * r32
-            m11 += hb0 * r01 * r01 + hb1 * r11 * r11 + hb2 * r21 * r21 + hb3 * r31 * r31
-            m12 += hb0 * r01 * r02 + hb1 * r11 * r12 + hb2 * r21 * r22 + hb3 * r31 * r32
-            m22 += hb0 * r02 * r02 + hb1 * r12 * r12 + hb2 * r22 * r22 + hb3 * r32 * r32
+        b0, b1, b2, b3 = self._b
+        # right-hand side M v + h F = Mt v + h (F - J^T B u), u = J v the joint rates
+        if moving:
+            u0 = r00 * wt + r01 * vx + r02 * vy
+            u1 = r10 * wt + r11 * vx + r12 * vy
+            u2 = r20 * wt + r21 * vx + r22 * vy
+            u3 = r30 * wt + r31 * vx + r32 * vy
+            if self._visc:
+                e0, e1, e2, e3 = b0 * u0, b1 * u1, b2 * u2, b3 * u3
+                F0 -= r00 * e0 + r10 * e1 + r20 * e2 + r30 * e3
+                F1 -= r01 * e0 + r11 * e1 + r21 * e2 + r31 * e3
+                F2 -= r02 * e0 + r12 * e1 + r22 * e2 + r32 * e3
+            R0 = m00 * wt + m01 * vx + m02 * vy + h * F0
+            R1 = m01 * wt + m11 * vx + m12 * vy + h * F1
+            R2 = m02 * wt + m12 * vx + m22 * vy + h * F2
+        else:
+            u0 = u1 = u2 = u3 = 0.0
+            R0, R1, R2 = h * F0, h * F1, h * F2
         # inverse of the symmetric 3x3 Mt
         c00 = m11 * m22 - m12 * m12
         c01 = m02 * m12 - m01 * m22
@@ -294,62 +307,60 @@ class SimulatedMunin:
         n0 = i00 * R0 + i01 * R1 + i02 * R2
         n1 = i01 * R0 + i11 * R1 + i12 * R2
         n2 = i02 * R0 + i12 * R1 + i22 * R2
+        g0 = g1 = g2 = g3 = 0.0
         if self._dry:
             # friction boxes from the joint rates at the start of the substep (Stribeck level
             # in the direction of motion, static level otherwise)
-            lo = list(self._lo_static)
-            hi = list(self._hi_static)
-            if wt != 0.0 or vx != 0.0 or vy != 0.0:
-                cp, cn, rt, vs = self._cpos, self._cneg, self._ratio, self._vs
+            if moving:
+                lo = list(self._lo_static)
+                hi = list(self._hi_static)
+                exp = math.exp
                 k = 0
-                for u in (r00 * wt + r01 * vx + r02 * vy, r10 * wt + r11 * vx + r12 * vy, r20 * wt + r21 * vx + r22 * vy, r30 * wt + r31 * vx + r32 * vy):
+                for u in (u0, u1, u2, u3):
                     if u > 0.0:
-                        z = u / vs[k]
-                        lo[k] = -cp[k] * (1.0 + (rt[k] - 1.0) * math.exp(-z * z))
+                        ncp, _cn, rt1, vs = self._stribeck[k]
+                        z = u / vs
+                        lo[k] = ncp * (1.0 + rt1 * exp(-z * z))
                     elif u < 0.0:
-                        z = u / vs[k]
-                        hi[k] = cn[k] * (1.0 + (rt[k] - 1.0) * math.exp(-z * z))
+                        _ncp, cn, rt1, vs = self._stribeck[k]
+                        z = u / vs
+                        hi[k] = cn * (1.0 + rt1 * exp(-z * z))
                     k += 1
+            else:
+                lo, hi = self._lo_static, self._hi_static
             try:
-                g, self._hint, locked, (n0, n1, n2) = solve_step(
-                    rows, (i00, i01, i02, i11, i12, i22), (n0, n1, n2), h, lo, hi, (-R0 / h, -R1 / h, -R2 / h), self._hint, self
+                (g0, g1, g2, g3), self._hint, locked, (n0, n1, n2) = solve_step(
+                    rows, (i00, i01, i02, i11, i12, i22), (n0, n1, n2), h, lo, hi, (R0, R1, R2), self._hint, self, self._free
                 )
             except ArithmeticError as exc:
                 raise self._diverged(str(exc)) from None
-            f0 = g[0] - b0 * (r00 * n0 + r01 * n1 + r02 * n2)
-            f1 = g[1] - b1 * (r10 * n0 + r11 * n1 + r12 * n2)
-            f2 = g[2] - b2 * (r20 * n0 + r21 * n1 + r22 * n2)
-            f3 = g[3] - b3 * (r30 * n0 + r31 * n1 + r32 * n2)
-        elif self._visc:
-            f0 = -b0 * (r00 * n0 + r01 * n1 + r02 * n2)
-            f1 = -b1 * (r10 * n0 + r11 * n1 + r12 * n2)
-            f2 = -b2 * (r20 * n0 + r21 * n1 + r22 * n2)
-            f3 = -b3 * (r30 * n0 + r31 * n1 + r32 * n2)
-        else:
-            f0 = f1 = f2 = f3 = 0.0
         if not (abs(n0) < _SPEED_LIMIT[0] and abs(n1) < _SPEED_LIMIT[1] and abs(n2) < _SPEED_LIMIT[2]):
             raise self._diverged(f"velocity ({n0:.3g}, {n1:.3g}, {n2:.3g}) not finite or beyond the speed limit")
-        self._fric = [f0, f1, f2, f3]
-        if n0 == 0.0 and n1 == 0.0 and n2 == 0.0 and wt == 0.0 and vx == 0.0 and vy == 0.0:
+        if not moving and n0 == 0.0 and n1 == 0.0 and n2 == 0.0:
+            self._fric = [g0, g1, g2, g3]
             self._a_prev = a
             self._a = [0.0, 0.0, 0.0]  # at rest and held: nothing moves, no work
             self._n += 1
             return
-        p0, p1, p2 = pm0 + hh * n0, pm1 + hh * n1, pm2 + hh * n2
-        # work over the substep, as the integrator applies it: constant forces over dp
-        d0, d1, d2 = p0 - th, p1 - x, p2 - y
-        q0 = r00 * d0 + r01 * d1 + r02 * d2
-        q1 = r10 * d0 + r11 * d1 + r12 * d2
-        q2 = r20 * d0 + r21 * d1 + r22 * d2
-        q3 = r30 * d0 + r31 * d1 + r32 * d2
+        # joint rates at the end of the substep; friction torques (dry + viscous at u+)
+        w0 = r00 * n0 + r01 * n1 + r02 * n2
+        w1 = r10 * n0 + r11 * n1 + r12 * n2
+        w2 = r20 * n0 + r21 * n1 + r22 * n2
+        w3 = r30 * n0 + r31 * n1 + r32 * n2
+        f0, f1, f2, f3 = g0 - b0 * w0, g1 - b1 * w1, g2 - b2 * w2, g3 - b3 * w3
+        self._fric = [f0, f1, f2, f3]
+        # work over the substep, as the integrator applies it: constant forces over the
+        # displacement h/2 (v + v+), joint displacements h/2 (u + u+)
+        q0, q1, q2, q3 = hh * (u0 + w0), hh * (u1 + w1), hh * (u2 + w2), hh * (u3 + w3)
         wk = self._work
         wk[0] += t0 * q0 + t1 * q1 + t2 * q2 + t3 * q3
-        wk[1] += W0 * d0 + W1 * d1 + W2 * d2
+        if env is not None:
+            wk[1] += hh * (W0 * (wt + n0) + W1 * (vx + n1) + W2 * (vy + n2))
         wk[2] += f0 * q0 + f1 * q1 + f2 * q2 + f3 * q3
         ih = 1.0 / h
         self._a_prev = a
         self._a = [(n0 - wt) * ih, (n1 - vx) * ih, (n2 - vy) * ih]
-        self._p = [p0, p1, p2]
+        self._p = [pm0 + hh * n0, pm1 + hh * n1, pm2 + hh * n2]
         self._v = [n0, n1, n2]
         self._n += 1
 
@@ -442,7 +453,7 @@ class SimulatedMunin:
         qd = []
         i = 0
         lim = 1.0 / _JINV_LIMIT
-        for side, bx, by, L1, d12, h1, es, _i1, i2, _K, _hIb, _ml, _L2 in self._kc:
+        for side, bx, by, L1, d12, h1, es, _i1, i2, _KM, _K, _hIb, _ml, _L2 in self._kc:
             i += 1
             ox, oy = side * ux, side * uy
             dx, dy = x + ox - bx, y + oy - by
