@@ -446,6 +446,7 @@ def run_session(
     command = device.command
     check = supervisor.check
     fk = MeasuredPose(geom)
+    q_fk = p_fk = None  # the last angles given to fk and their pose
     isfinite = math.isfinite
     ndarray = np.ndarray
 
@@ -488,7 +489,10 @@ def run_session(
                 stop = check(sample.status, q, None, enable)
             else:
                 try:
-                    p = fk(q)
+                    if q != q_fk:  # the pose changes only when a count does
+                        p_fk = fk(q)
+                        q_fk = q
+                    p = p_fk
                     stop = check(sample.status, q, p, enable)
                 except AssemblyError as exc:
                     p = _NAN3

@@ -166,6 +166,9 @@ class SimDevice(HapticDevice):
         self._fast_truth = _is_simulated_munin(plant)
         prof = getattr(plant, "profile", None)
         self.counts_are_integers = bool(getattr(prof, "encoder_quantization", True))
+        self._counts_dtype = np.int64 if self.counts_are_integers else np.float64
+        #: the Status of every (enabled, estop, fault) combination (read() looks it up)
+        self._status_table = {(e, s, f): status_of(e, s, f, False) for e in (False, True) for s in (False, True) for f in (False, True)}
 
     # ----------------------------------------------------------------- status
     @property
@@ -202,8 +205,15 @@ class SimDevice(HapticDevice):
         if self._closed:
             raise DeviceClosed("read() on a closed device")
         plant = self.plant
-        counts = plant.encoder_counts()
-        q_rad = counts * self._rad_per_count
+        if self._fast_truth:
+            # one list of counts, two small arrays (no ufunc call: the same products)
+            cl = plant.encoder_counts_list()
+            counts = np.array(cl, dtype=self._counts_dtype)
+            k = self._rad_per_count
+            q_rad = np.array([cl[0] * k, cl[1] * k, cl[2] * k, cl[3] * k])
+        else:
+            counts = plant.encoder_counts()
+            q_rad = counts * self._rad_per_count
         if self._switches is None:
             switches = _NO_SWITCHES
         else:
@@ -211,7 +221,7 @@ class SimDevice(HapticDevice):
             switches = tuple(bool(s * (float(qt[i]) - a) >= 0.0) for i, (a, s) in enumerate(self._switches))
         t_s = float(plant.t_s)
         truth = SimTruth(t_s, self._truth_values(plant))
-        return Sample(t_s, counts, q_rad, switches, self._status(), self._applied, truth)
+        return Sample(t_s, counts, q_rad, switches, self._status_table[(self._enabled, self._estop, self._fault)], self._applied, truth)
 
     def _truth_values(self, plant) -> tuple:
         if self._fast_truth:

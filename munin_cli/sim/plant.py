@@ -522,10 +522,17 @@ class SimulatedMunin:
     def encoder_counts(self) -> np.ndarray:
         """Encoder readings (4,): int64 whole counts when the profile quantizes, else the
         exact float64 ``q * counts_per_rad``."""
+        if self.profile.encoder_quantization:
+            return np.array(self.encoder_counts_list(), dtype=np.int64)
+        return np.array(self.encoder_counts_list())
+
+    def encoder_counts_list(self) -> list:
+        """:meth:`encoder_counts` as a list of Python ints (quantized) or floats."""
         k = self.counts_per_rad
         if self.profile.encoder_quantization:
-            return np.array([math.floor(q * k + 0.5) for q in self._q], dtype=np.int64)
-        return np.array([q * k for q in self._q])
+            floor = math.floor
+            return [floor(q * k + 0.5) for q in self._q]
+        return [q * k for q in self._q]
 
     def q_measured(self) -> np.ndarray:
         """The angles the encoders report [rad]: ``encoder_counts() / counts_per_rad``."""
