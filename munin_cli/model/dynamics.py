@@ -110,6 +110,8 @@ class MuninModel:
             )
             for L in legs
         )
+        self._with_q = True
+        self._groups = self._five_bars()
         # pose-independent parts of M: every distal joint mass and link 2 mass moves with the
         # handle's translation (m_sum), offset by +-r along the bar (S); plus the handle
         m_sum = sum(L.m2 + L.md for L in legs)
@@ -128,21 +130,25 @@ class MuninModel:
         - elbow without trigonometry: e(q) = rotation of d / |d| by the elbow angle alpha,
           cos alpha = (L1^2 + |d|^2 - L2^2) / (2 L1 |d|), sin alpha = elbow_sign sqrt(1 - cos^2);
         - rows, with sigma = sin(psi - q) (so d x f = L1 sigma and (b - D) x e(q) = L2 sigma):
-          q_dot row a = (o x f, f_x, f_y) / (L1 sigma), psi_dot row b = (o x e(q),
-          -cos q, -sin q) / (L2 sigma) (psi_dot = theta_dot - q_r3dot);
-        - link 2 (com at D - l f, l = L2 - com) and the distal joint mass: with V = dv_D/dpdot
-          = [[-o_y, 1, 0], [o_x, 0, 1]], the com's Jacobian is V + l (f_y, -f_x) b^T, so their
-          M part is (m2 + md) V^T V + (I2 + m2 l^2) b b^T + m2 l (z b^T + b z^T), z = (-o.f,
-          f_y, -f_x); V^T V summed over the legs is pose independent but for the +-r offsets
-          (precomputed in __init__ with the handle);
+          q_dot row a = (o x f, f_x, f_y) / (L1 sigma), psi_dot row b = -(o x e(q),
+          cos q, sin q) / (L2 sigma) (psi_dot = theta_dot - q_r3dot);
+        - with V = dv_D/dpdot = [[-o_y, 1, 0], [o_x, 0, 1]] (the same for both legs of a
+          five-bar: legs 1, 2 share D, legs 3, 4 too) the rows are a = j1 V^T f and b = -j3
+          V^T e(q) (j1 = 1 / (L1 sigma), j3 = 1 / (L2 sigma)), and link 2's com (at D - l f,
+          l = L2 - com) has the Jacobian V + l (f_y, -f_x) b^T. So the legs' part of M is
+          (m2 + md) V^T V + V^T N V with the 2 x 2 N = K1 j1^2 f f^T + (I2 + m2 l^2) j3^2 e e^T
+          - m2 l j3 (f_perp e^T + e f_perp^T), f_perp = (f_y, -f_x), summed per five-bar
+          before the projection; V^T V summed over the legs is pose independent but for the
+          +-r offsets (precomputed in __init__ with the handle);
         - C = sum J_b^T D_b (Jdot_b pdot): the velocity-product accelerations of q and psi
-          from the loop closure, the same for the link 2 com (its part along V collapses to
-          m2 l (psidd f_perp + psid^2 f) plus the translation of the masses, summed outside).
+          from the loop closure, the same for the link 2 com; per five-bar a 2-vector h with
+          C_legs = V^T h, plus the translation of the masses (summed outside).
         """
         r = self.r
         c, s = math.cos(th), math.sin(th)
         ux, uy = r * c, r * s
-        sqrt = math.sqrt
+        sqrt, atan2 = math.sqrt, math.atan2
+        with_q = self._with_q
         dyn = pdot is not None
         if dyn:
             wt, vx, vy = float(pdot[0]), float(pdot[1]), float(pdot[2])
@@ -152,55 +158,71 @@ class MuninModel:
         c0 = c1 = c2 = 0.0
         qs = []
         rows = []
-        for side, bx, by, L1, d12, h1, es, i1, i2, KM, K, hIb, ml, L2 in self._kc:
-            ox, oy = side * ux, side * uy  # D - P
-            dx, dy = x + ox - bx, y + oy - by
-            rho2 = dx * dx + dy * dy
-            rho = sqrt(rho2)
-            ca = (d12 + rho2) * h1 / rho
-            if not -1.0 < ca < 1.0:
-                raise AssemblyError(f"pose ({th:.4f}, {x:.4f}, {y:.4f}) out of reach of a leg")
-            sa = es * sqrt(1.0 - ca * ca)
-            ex, ey = dx / rho, dy / rho
-            cq = ex * ca - ey * sa
-            sq = ey * ca + ex * sa
-            qs.append(math.atan2(sq, cq))
-            fx, fy = (dx - L1 * cq) * i2, (dy - L1 * sq) * i2  # unit vector along link 2
-            isg = 1.0 / (fy * cq - fx * sq)  # 1 / sin(psi - q)
-            j1, j3 = isg * i1, isg * i2
-            n0 = ox * fy - oy * fx
-            a0, a1, a2 = n0 * j1, fx * j1, fy * j1
-            b0, b1, b2 = (oy * cq - ox * sq) * j3, -cq * j3, -sq * j3
-            rows.append((a0, a1, a2))
-            # K1 a a^T + u b^T + b u^T, u = (I2 + m2 l^2) b / 2 + m2 l z
-            Ka0, Ka1, Ka2 = KM * a0, KM * a1, KM * a2
-            u0 = hIb * b0 - ml * (oy * fy + ox * fx)
-            u1 = hIb * b1 + ml * fy
-            u2 = hIb * b2 - ml * fx
-            m00 += Ka0 * a0 + 2.0 * u0 * b0
-            m01 += Ka0 * a1 + u0 * b1 + u1 * b0
-            m02 += Ka0 * a2 + u0 * b2 + u2 * b0
-            m11 += Ka1 * a1 + 2.0 * u1 * b1
-            m12 += Ka1 * a2 + u1 * b2 + u2 * b1
-            m22 += Ka2 * a2 + 2.0 * u2 * b2
+        for side, legs in self._groups:
+            ox, oy = side * ux, side * uy  # D - P, the same for both legs of a five-bar
+            Dx, Dy = x + ox, y + oy
             if dyn:
-                qd = a0 * wt + a1 * vx + a2 * vy
-                psid = b0 * wt + b1 * vx + b2 * vy
-                lqd2, ps2 = L1 * qd * qd, psid * psid
-                # velocity-product accelerations (pddot = 0): D'' = -wt^2 o;
-                # L1 qdd e_perp(q) + L2 psidd f_perp = D'' + L1 qd^2 e(q) + L2 psid^2 f
-                Ax, Ay = -wt2 * ox, -wt2 * oy
-                Rx = Ax + lqd2 * cq + L2 * ps2 * fx
-                Ry = Ay + lqd2 * sq + L2 * ps2 * fy
-                qdd = (Rx * fx + Ry * fy) * j1
-                psidd = -(Rx * cq + Ry * sq) * j3
-                cb = 2.0 * hIb * psidd - ml * wt2 * n0
-                Ex = ml * (psidd * fy + ps2 * fx)
-                Ey = ml * (ps2 * fy - psidd * fx)
-                Kq = K * qdd
-                c0 += Kq * a0 + cb * b0 + ox * Ey - oy * Ex
-                c1 += Kq * a1 + cb * b1 + Ex
-                c2 += Kq * a2 + cb * b2 + Ey
+                Ax, Ay = -wt2 * ox, -wt2 * oy  # D'' (pddot = 0)
+                ow, nw = ox * wt, oy * wt
+            # the legs' M and C parts in the translation of D: M_leg = V^T N V, C_leg = V^T h
+            n11 = n12 = n22 = 0.0
+            hx = hy = 0.0
+            for bx, by, L1, d12, h1, es, i1, i2, KM, K, Ib, ml, L2 in legs:
+                dx, dy = Dx - bx, Dy - by
+                rho2 = dx * dx + dy * dy
+                rho = sqrt(rho2)
+                ca = (d12 + rho2) * h1 / rho
+                if not -1.0 < ca < 1.0:
+                    raise AssemblyError(f"pose ({th:.4f}, {x:.4f}, {y:.4f}) out of reach of a leg")
+                sa = es * sqrt(1.0 - ca * ca)
+                ex, ey = dx / rho, dy / rho
+                cq = ex * ca - ey * sa
+                sq = ey * ca + ex * sa
+                if with_q:
+                    qs.append(atan2(sq, cq))
+                fx, fy = (dx - L1 * cq) * i2, (dy - L1 * sq) * i2  # unit vector along link 2
+                isg = 1.0 / (fy * cq - fx * sq)  # 1 / sin(psi - q)
+                j1, j3 = isg * i1, isg * i2
+                n0 = ox * fy - oy * fx
+                a0, a1, a2 = n0 * j1, fx * j1, fy * j1
+                rows.append((a0, a1, a2))
+                # N = K1 j1^2 f f^T + (I2 + m2 l^2) j3^2 e e^T - m2 l j3 (f_perp e^T + e f_perp^T)
+                al = KM * j1 * j1
+                be = Ib * j3 * j3
+                ga = ml * j3
+                alx = al * fx
+                gfy, gfx = ga * fy, ga * fx
+                n11 += alx * fx + (be * cq - 2.0 * gfy) * cq
+                n12 += alx * fy + be * cq * sq - gfy * sq + gfx * cq
+                n22 += al * fy * fy + (be * sq + 2.0 * gfx) * sq
+                if dyn:
+                    qd = a0 * wt + a1 * vx + a2 * vy
+                    psid = ((nw * cq - ow * sq) - cq * vx - sq * vy) * j3
+                    lqd2, ps2 = L1 * qd * qd, psid * psid
+                    lps2 = L2 * ps2
+                    # velocity-product accelerations: L1 qdd e_perp(q) + L2 psidd f_perp =
+                    # D'' + L1 qd^2 e(q) + L2 psid^2 f
+                    Rx = Ax + lqd2 * cq + lps2 * fx
+                    Ry = Ay + lqd2 * sq + lps2 * fy
+                    kj = K * (Rx * fx + Ry * fy) * j1 * j1  # K1 qdd j1
+                    psidd = -(Rx * cq + Ry * sq) * j3
+                    cj = (Ib * psidd - ml * wt2 * n0) * j3
+                    P = kj + ml * ps2
+                    Q = ml * psidd
+                    hx += P * fx + Q * fy - cj * cq
+                    hy += P * fy - Q * fx - cj * sq
+            # V^T N V and V^T h, V = dv_D/dpdot = [[-oy, 1, 0], [ox, 0, 1]]
+            t1 = ox * n12
+            m00 += (n11 * oy - 2.0 * t1) * oy + n22 * ox * ox
+            m01 += t1 - oy * n11
+            m02 += ox * n22 - oy * n12
+            m11 += n11
+            m12 += n12
+            m22 += n22
+            if dyn:
+                c0 += ox * hy - oy * hx
+                c1 += hx
+                c2 += hy
         mq = self._mq
         m00 += self._m00
         m01 -= mq * s
@@ -212,6 +234,19 @@ class MuninModel:
             return qs, rows, (m00, m01, m02, m11, m12, m22), (c0, c1 - w * c, c2 - w * s)
         return qs, rows, (m00, m01, m02, m11, m12, m22), None
 
+    def _five_bars(self) -> tuple:
+        """The legs' constants grouped by five-bar (legs 1, 2 then 3, 4: their distal joints
+        coincide), in leg order, for :meth:`_core`."""
+        out = []
+        for side in (-1.0, 1.0):
+            legs = tuple(
+                (bx, by, L1, d12, h1, es, i1, i2, KM, K, 2.0 * hIb, ml, L2)
+                for (sd, bx, by, L1, d12, h1, es, i1, i2, KM, K, hIb, ml, L2) in self._kc
+                if sd == side
+            )
+            out.append((side, legs))
+        return tuple(out)
+
     def _core_shifted(self, extra_joint_inertia):
         """A :meth:`_core` whose mass matrix has ``extra_joint_inertia[i]`` added to the
         inertia of actuated joint i, i.e. ``M + J^T diag(extra) J`` (the Coriolis term is that
@@ -220,6 +255,8 @@ class MuninModel:
         shifted = object.__new__(MuninModel)
         shifted.__dict__.update(self.__dict__)
         shifted._kc = tuple(kc[:9] + (kc[9] + float(e),) + kc[10:] for kc, e in zip(self._kc, extra_joint_inertia))
+        shifted._groups = shifted._five_bars()
+        shifted._with_q = False  # its user (the simulator's substep) needs no angles
         return shifted._core
 
     # ------------------------------------------------------------------ public API
