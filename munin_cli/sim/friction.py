@@ -191,8 +191,13 @@ def _ordered(pred: tuple) -> tuple:
 
 def _try(s, us, G, lo, hi, tol_g):
     """Equality solve of one active set; returns g (4) or None if a condition fails."""
-    S = [i for i in range(4) if s[i] == STUCK]
-    g = [lo[i] if s[i] == SLIDE_POS else (hi[i] if s[i] == SLIDE_NEG else 0.0) for i in range(4)]
+    info = _HINTS.get(s)
+    if info is None:
+        info = _hint_info(s)
+    _n, S, _free, slides = info
+    g = [0.0, 0.0, 0.0, 0.0]
+    for i, pos in slides:
+        g[i] = lo[i] if pos else hi[i]
     G0, G1, G2, G3 = G
     g0, g1, g2, g3 = g
     up = [
@@ -209,14 +214,13 @@ def _try(s, us, G, lo, hi, tol_g):
             if not (lo[i] - tol_g[i] <= lam[k] <= hi[i] + tol_g[i]):
                 return None
             g[i] = lam[k]
-        for i in range(4):
-            if s[i] != STUCK:
-                Gi = G[i]
-                for k, j in enumerate(S):
-                    up[i] += Gi[j] * lam[k]
+        for i, _pos in slides:  # (free joints need no check)
+            Gi = G[i]
+            for k, j in enumerate(S):
+                up[i] += Gi[j] * lam[k]
     tol_u = _TOL_U + 1e-10 * max(abs(us[0]), abs(us[1]), abs(us[2]), abs(us[3]))
-    for i in range(4):
-        if (s[i] == SLIDE_POS and up[i] < -tol_u) or (s[i] == SLIDE_NEG and up[i] > tol_u):
+    for i, pos in slides:
+        if (up[i] < -tol_u) if pos else (up[i] > tol_u):
             return None
     return g
 
@@ -235,10 +239,10 @@ def solve_coupled(us, G, lo, hi, rows, b, hint=None):
     n_fr = len(fr)
 
     def locked_of(s):
-        return sum(1 for v in s if v == STUCK) >= 3
+        return s.count(STUCK) >= 3
 
     def attempt(s):
-        if sum(1 for v in s if v == STUCK) == 4:
+        if s.count(STUCK) == 4:
             g = _all_stuck(rows, b, lo, hi, tol_g)
             return g
         return _try(s, us, G, lo, hi, tol_g)
