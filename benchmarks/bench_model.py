@@ -29,6 +29,9 @@ def main(n: int = 20000) -> None:
     poses = np.column_stack([rng.uniform(-0.8, 0.8, 256), rng.uniform(-0.06, 0.06, 256), rng.uniform(-0.06, 0.06, 256)])
     qs = [kin.ik(geom, p) for p in poses]
     pdots = rng.normal(size=(256, 3)) * 0.1
+    # the scalar core wants Python floats (numpy scalars make every operation slower)
+    poses_f = poses.tolist()
+    pdots_f = pdots.tolist()
 
     def run(fn) -> np.ndarray:
         out = np.empty(n)
@@ -52,8 +55,8 @@ def main(n: int = 20000) -> None:
         return model.evaluate(p, pdots[j])
 
     def core_only(j):
-        p = poses[j]
-        return model._core(p[0], p[1], p[2], pdots[j])
+        p = poses_f[j]
+        return model._core(p[0], p[1], p[2], pdots_f[j])
 
     for name, fn in (("FK + Jinv + M (arrays out)", fk_jinv_m), ("FK + Jinv + M + complete C", fk_jinv_m_c), ("scalar core (Jinv, M, C)", core_only)):
         run(fn)  # warm-up
