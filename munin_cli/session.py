@@ -541,7 +541,14 @@ def run_session(
             detail = f"{detail}; disable() failed: {exc}"
         try:
             if close_writer:
-                writer.close(end_reason, end_detail=detail, exit_code=exit_code, n_ticks=k, t_end_s=t_s + ts if k else 0.0, wall_s=wall)
+                end_fields = {}
+                hw_meta = getattr(device, "run_metadata", None)  # hardware: timing and link counters
+                if callable(hw_meta):
+                    try:
+                        end_fields["hardware"] = hw_meta()
+                    except Exception:  # pragma: no cover - metadata must not hide the end reason
+                        pass
+                writer.close(end_reason, end_detail=detail, exit_code=exit_code, n_ticks=k, t_end_s=t_s + ts if k else 0.0, wall_s=wall, **end_fields)
         finally:
             flag.__exit__(None, None, None)
     if progress is not None:
