@@ -524,3 +524,24 @@ def test_a_diverged_simulation_becomes_a_latched_device_fault(params):
     finally:
         dev.close()
         emu.stop()
+
+
+def test_any_session_on_the_udp_device_records_its_timing_in_run_toml(params, tmp_path):
+    from munin_cli.device.factory import session_extras
+    from munin_cli.session import ConstantCurrents, run_session, start_run
+
+    emu = _emulator(params, seed=22)
+    dev = UdpDevice(params, *emu.address, offsets_rad=emu.expected_offsets_rad)
+    try:
+        extras = session_extras(dev)
+        ctl = extras["wrap"](ConstantCurrents([0.0, 0.0, 0.0, 0.0]))
+        writer = start_run(tmp_path / "runs", "test", dev, ctl)
+        res = run_session(dev, ctl, duration_s=0.3, writer=writer, pacer=extras["pacer"])
+    finally:
+        dev.close()
+        emu.stop()
+    assert res.end_reason == "completed" and res.n_ticks == 300
+    meta = tomllib.loads((writer.run_dir / "run.toml").read_text())
+    hw = meta["hardware"]
+    assert hw["timing"]["ticks"] == 300 and hw["boot_id"] == emu.boot_id
+    assert hw["link"]["states_accepted"] >= 300 and "sched_fifo" in hw["realtime"]
