@@ -220,6 +220,28 @@ def test_analysis_refuses_a_short_log(tmp_path, munin_device):
         pf.analyze(logs, proto)
 
 
+def test_analysis_tolerates_a_few_missing_ticks_like_a_hardware_log(tmp_path, munin_device):
+    # a UDP log misses a tick now and then (lost or stale states): the window means come from
+    # the samples present, and a window missing more than 5 % is refused
+    proto = pf.load_protocol(_write(tmp_path, SHORT), munin_device)
+    plan = pf.plan(proto)
+    logs = _synthetic_logs(proto, plan)
+    full = pf.analyze(logs, proto)
+    rng = np.random.default_rng(3)
+    gappy = []
+    for s, df in logs:
+        drop = rng.choice(np.arange(1, len(df) - 1), size=len(df) // 100, replace=False)
+        gappy.append((s, df.drop(df.index[drop])))
+    res = pf.analyze(gappy, proto)
+    a, b = full.table.set_index(["joint", "velocity_rad_s"]), res.table.set_index(["joint", "velocity_rad_s"])
+    np.testing.assert_allclose(b["torque_Nm"], a["torque_Nm"], rtol=0.02, atol=2e-4)
+    s, df = logs[0]
+    drop = rng.choice(np.arange(1, len(df) - 1), size=len(df) // 10, replace=False)
+    logs[0] = (s, df.drop(df.index[drop]))
+    with pytest.raises(InputError, match="fewer than 95%"):
+        pf.analyze(logs, proto)
+
+
 def _rows(offsets_Nm, spread_Nm=1e-4):
     rows = []
     for j in range(1, 5):

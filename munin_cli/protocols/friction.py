@@ -61,6 +61,9 @@ _KEYS = (
 )
 _GAIN_KEYS = ("kp_Nm_per_rad", "kd_Nm_s_per_rad", "velocity_filter_hz")
 _MIN_WINDOW_SAMPLES = 20
+# share of a window's samples that must be in the log: a hardware log may miss a few ticks
+# (states lost on the wire, stale ones skipped); a run that ended early misses far more
+_MIN_PRESENT_FRACTION = 0.95
 
 
 # --------------------------------------------------------------------------------------------
@@ -525,10 +528,10 @@ def window_means(session: SessionPlan, log: pd.DataFrame, protocol: FrictionProt
         mask = (k >= seg.k_window) & (k < seg.k_end)
         n = int(np.count_nonzero(mask))
         expected = seg.k_end - seg.k_window
-        if n < expected:
+        if n < _MIN_PRESENT_FRACTION * expected or n < 2:
             raise InputError(
                 f"run log of session {session.tag}: joint {j} segment {seg.velocity_rad_s:+g} rad/s has "
-                f"{n} of {expected} samples (run ended early?)"
+                f"{n} of {expected} samples, fewer than {_MIN_PRESENT_FRACTION:.0%} (run ended early?)"
             )
         i = log[f"i{j}_A"].to_numpy(dtype=float)[mask]
         q = log[f"q{j}_rad"].to_numpy(dtype=float)[mask]
@@ -544,7 +547,7 @@ def window_means(session: SessionPlan, log: pd.DataFrame, protocol: FrictionProt
                 "joint": j,
                 "velocity_rad_s": seg.velocity_rad_s,
                 "torque_Nm": float(np.mean(tau)),
-                "velocity_measured_rad_s": float((q[-1] - q[0]) / ((n - 1) * ts)) if n > 1 else math.nan,
+                "velocity_measured_rad_s": float((q[-1] - q[0]) / (ts * (k[mask][-1] - k[mask][0]))),
                 "true_torque_Nm": true_tau,
                 "saturated_fraction": float(np.mean(sat)),
             }
