@@ -11,7 +11,7 @@ simulator's own step cost (median / p99) and what is left for the adapter + loop
 the peak memory (``ru_maxrss``; goal < 300 MB).
 
     python benchmarks/bench_sim_loop.py [--duration 30] [--profile realistic] [--motion circle|hold]
-                                        [--substep S] [--cprofile]
+                                        [--substep S] [--runs N] [--cprofile]
 """
 
 from __future__ import annotations
@@ -88,9 +88,27 @@ def main() -> None:
     ap.add_argument("--substep", type=float, default=None, help="physics substep [s] (default: the simulator's)")
     ap.add_argument("--background", action="store_true", help="write the Parquet parts on a worker thread")
     ap.add_argument("--cprofile", action="store_true", help="print the 25 most expensive functions")
+    ap.add_argument("--runs", type=int, default=3, help="uninstrumented runs for the real-time factor (median)")
     args = ap.parse_args()
 
     params = load_device(REPO / "data" / "devices" / "munin.toml")
+    # the real-time factor from plain runs (no timing wrapper around the simulator's step)
+    rtfs, cpus = [], []
+    for _ in range(max(1, args.runs)):
+        rtf, cpu_rtf = run(args, params, instrument=False)
+        rtfs.append(rtf)
+        cpus.append(cpu_rtf)
+    med = float(np.median(rtfs))
+    print(
+        f"real-time factor over {len(rtfs)} plain runs of {args.duration:.0f} s: median {med:.1f}x "
+        f"(runs {', '.join(f'{r:.1f}' for r in rtfs)}; CPU median {np.median(cpus):.1f}x) (goal >= 20x) -> "
+        f"{'met' if med >= 20 else 'MISSED'}"
+    )
+    # then one instrumented run for the cost breakdown
+    run(args, params, instrument=True)
+
+
+def run(args, params, *, instrument: bool):
     p0 = (0.05, 0.01, -0.01)
     dev = open_sim_device(params, args.profile, p0=p0, substep_s=args.substep, seed=1)
     q_start = dev.read().q_rad
@@ -119,7 +137,8 @@ def main() -> None:
         t_step[cnt[0]] = perf() - t0
         cnt[0] += 1
 
-    plant.step = timed_step
+    if instrument:
+        plant.step = timed_step
 
     with tempfile.TemporaryDirectory() as td:
         writer = start_run(td, "bench", dev, ctl, seed=1, command_line=sys.argv, background=args.background)
@@ -143,17 +162,20 @@ def main() -> None:
     dev.close()
 
     n = res.n_ticks
+    sim_s = n * dev.sample_time_s
+    if not instrument:
+        return sim_s / wall, sim_s / cpu
+    print("instrumented run (the simulator's step timed; adds two clock reads per tick):")
     tick = np.diff(ctl.t_tick[: ctl.n])  # start-to-start wall time of each tick
     step = t_step[: cnt[0]]
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    sim_s = n * dev.sample_time_s
     rtf = sim_s / wall
     q_log = df[[f"q{i}_rad" for i in range(1, 5)]].to_numpy()
     q_err = np.max(np.abs(q_log - (np.asarray(q_ref) if np.ndim(q_ref) == 1 else np.asarray(q_ref)[: len(q_log)])))
     travel = float(np.sum(np.hypot(np.diff(df["p_true_x_m"]), np.diff(df["p_true_y_m"]))))
     print(f"run: {args.profile} profile, motion {args.motion}, parts written {'on a worker thread' if args.background else 'inline'}, {n} ticks ({sim_s:.1f} s simulated), end reason {res.end_reason}, {len(df)} rows logged ({disk / 1e6:.1f} MB)")
     print(f"control period: {dev.sample_time_s * 1e3:.3f} ms; physics substep: {plant.substep_s * 1e3:.4f} ms ({plant.n_substeps} per period)")
-    print(f"wall time: {wall:.2f} s; real-time factor: {rtf:.1f}x (goal >= 20x) -> {'met' if rtf >= 20 else 'MISSED'}")
+    print(f"wall time: {wall:.2f} s; real-time factor of this instrumented run: {rtf:.1f}x")
     print(f"CPU time: {cpu:.2f} s; CPU real-time factor {sim_s / cpu:.1f}x (what an unloaded core would give; the machine is shared)")
     print(f"per tick (start to start): median {np.median(tick) * 1e6:.1f} us, p99 {np.percentile(tick, 99) * 1e6:.1f} us, max {tick.max() * 1e3:.2f} ms")
     print(f"simulator step: median {np.median(step) * 1e6:.1f} us, p99 {np.percentile(step, 99) * 1e6:.1f} us ({step.sum() / wall * 100:.0f} % of the wall time)")
