@@ -1,0 +1,83 @@
+"""Friction identification over the hardware path: `munin identify-friction --device udp://...`
+against the device emulator in decoupled mode (second links and handle removed), on loopback.
+
+The emulator's encoders start at an unknown origin; the homing record that a lab would take
+with the mechanism assembled (before removing the links, same power cycle) is written from
+the emulator's own offsets, as in tests/test_udp_emulator.py.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from munin_cli import friction_store
+from munin_cli.device.emulator import DeviceEmulator
+from munin_cli.device.homing import HomingRecord, save_homing
+from munin_cli.sim.profiles import load_profile
+
+PROTOCOL = """
+name = "friction"
+joints = [1, 2, 3, 4]
+runs = 2
+speeds_rad_s = [0.03, 0.13, 0.35, 1.0]
+constant_velocity_s = 0.5
+discard_s = 0.2
+hold_s = 0.05
+settle_s = 0.2
+range_margin_rad = 0.05
+run_shift_rad = 0.05
+
+[gains]
+kp_Nm_per_rad = 6.0
+kd_Nm_s_per_rad = 0.075
+velocity_filter_hz = 40.0
+"""
+
+
+def test_identify_friction_over_udp_matches_the_emulated_truth(munin_device, tmp_path):
+    proto = tmp_path / "friction-udp.toml"
+    proto.write_text(PROTOCOL, encoding="utf-8")
+    data = tmp_path / "data"
+    emu = DeviceEmulator(munin_device, profile="realistic", seed=11, watchdog_s=0.2, decoupled=True).start()
+    try:
+        save_homing(
+            data,
+            HomingRecord(
+                device=emu.params.name,
+                address=f"{emu.address[0]}:{emu.address[1]}",
+                boot_id=emu.boot_id,
+                offsets_rad=tuple(float(v) for v in emu.expected_offsets_rad),
+                counts_at_switch=(0, 0, 0, 0),
+                switch_angle_rad=(0.0, 0.0, 0.0, 0.0),
+                homed_utc="2026-01-01T00:00:00Z",
+            ),
+        )
+        url = f"udp://{emu.address[0]}:{emu.address[1]}"
+        cmd = [sys.executable, "-m", "munin_cli", "--data-dir", str(data), "--reports-dir", str(tmp_path / "reports"),
+               "identify-friction", "--device", url, "--yes", "--protocol", str(proto), "--json"]
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)
+    finally:
+        emu.stop()
+    assert p.returncode == 0, p.stderr
+    res = json.loads(p.stdout.strip().splitlines()[-1])
+    assert len(res["runs"]) == 2
+    rows = friction_store.load(data / "friction", res["table"]).rows
+    kept = rows[rows.kept]
+    assert set(kept.joint) == {1, 2, 3, 4}
+    # the same tolerance as on the simulator: 5 % or 2 mN m against the emulated device's
+    # friction law at the commanded velocity (hardware logs carry no truth column)
+    prof = load_profile(munin_device, "realistic")
+    law = np.array([-prof.friction_torque(int(j) - 1, float(v)) for j, v in zip(kept.joint, kept.velocity_rad_s)])
+    err = np.abs(kept.torque_Nm.to_numpy() - law)
+    print(f"\nidentify-friction over udp: {len(kept)} kept points, max |table - truth| = {err.max() * 1e3:.3f} mN m")
+    assert np.all(err <= np.maximum(0.05 * np.abs(law), 0.002))
+    # the hardware runs record their link and timing statistics
+    from munin_cli.logs import read_meta
+
+    meta = read_meta(res["runs"][0])
+    assert "hardware" in meta and meta["hardware"]["timing"]["ticks"] > 0
