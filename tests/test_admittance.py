@@ -110,15 +110,6 @@ def identified_friction(munin_device, tmp_path_factory):
     return friction_store.load_active(ctx.friction_dir).table
 
 
-def truth_friction_table(device_params, profile="realistic"):
-    """A lookup table sampled from the simulator's true kinetic friction law (compensation =
-    minus the friction torque) at the velocities an identification would keep."""
-    prof = load_profile(device_params, profile)
-    v = np.array([-8, -4, -2, -1, -0.5, -0.3, -0.2, -0.1, 0.1, 0.2, 0.3, 0.5, 1, 2, 4, 8], dtype=float)
-    tq = [[-prof.friction_torque(j, float(w)) for w in v] for j in range(4)]
-    return FrictionTable([v] * 4, tq)
-
-
 # ----------------------------------------------------------------------------- ideal profile
 @pytest.mark.parametrize("axis, F", [(1, 1.0), (2, 1.0), (0, 1e-3)])
 def test_ideal_force_step_estimated_within_2_percent_and_displacement_is_F_over_KPd(munin_device, model, design, axis, F, capsys):

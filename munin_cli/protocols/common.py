@@ -349,12 +349,11 @@ def load_setup(params, data_dir: Path, *, profile: str = "realistic", seed: int 
     design, src = observer_store.load_active(data_dir / "observers", params.sample_time)
     table, tid = None, ""
     fdir = data_dir / "friction"
-    try:
+    # no active table yet: run without friction compensation (what the report says); an
+    # active marker naming a missing or broken table is an error, never a silent "no table"
+    if friction_ref or friction_store.active_id(fdir) is not None:
         stored = friction_store.load(fdir, friction_ref) if friction_ref else friction_store.load_active(fdir)
         table, tid = stored.table, stored.id
-    except InputError:
-        if friction_ref:
-            raise
     return Setup(params=params, runs_dir=data_dir / "runs", observer=design, observer_source=src, friction=table,
                  friction_id=tid, backend=backend, profile=profile, seed=seed, protocol_file=protocol_file,
                  command_line=command_line, data_dir=data_dir)
@@ -540,22 +539,3 @@ def reference_csv(name: str):
 
 def reference_toml() -> dict:
     return tomllib.loads((REFERENCE_DIR / "thesis_reference.toml").read_text(encoding="utf-8"))
-
-
-def truth_friction_rows(params, profile: str, speeds_rad_s=(0.09, 0.12, 0.16, 0.21, 0.27, 0.35, 0.45, 0.6, 0.8, 1.05, 1.4, 1.8)):
-    """A friction table (rows for :func:`munin_cli.friction_store.save_table`) read off the
-    simulator's truth profile at the given speeds: what an identification converges to with
-    many runs. For tests that need friction compensation without running the identification;
-    a real campaign identifies the table (``munin identify-friction``)."""
-    from munin_cli.sim.profiles import load_profile
-
-    prof = load_profile(params, profile)
-    rows = []
-    for j in range(4):
-        for v in speeds_rad_s:
-            for sgn in (-1.0, 1.0):
-                w = sgn * v
-                rows.append({"joint": j + 1, "velocity_rad_s": w, "torque_Nm": -prof.friction_torque(j, w),
-                             "spread_Nm": 0.0, "range_Nm": 0.0, "n_runs": 1, "true_torque_Nm": -prof.friction_torque(j, w),
-                             "kept": True})
-    return pd.DataFrame(rows)
