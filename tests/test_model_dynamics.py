@@ -91,7 +91,7 @@ def test_translational_mass_range_over_the_box(model):
     # device-munin.md: over the box M_xx and M_yy range 0.18-0.27 kg; average ~0.21 kg
     vals = np.array([[model.mass_matrix(p)[1, 1], model.mass_matrix(p)[2, 2]] for p in grid(5, 7)])
     print(f"M_xx, M_yy over the box: {vals.min():.4f} .. {vals.max():.4f} kg, mean {vals.mean():.4f}")
-    assert 0.17 < vals.min() and vals.max() < 0.28
+    assert vals.min() == pytest.approx(0.185, abs=0.005) and vals.max() == pytest.approx(0.265, abs=0.005)
     assert 0.19 < vals.mean() < 0.23
 
 
@@ -113,40 +113,53 @@ def test_mass_matrix_equals_kinetic_energy_computation(device, model):
     assert worst < 1e-6
 
 
+def _projection_eq_2_32(device, p):
+    """M(p) assembled literally as eqs 2-31..2-35: for every body of leg r, its twist Jacobian
+    J_L (the unit twists of the joints between the base and the body, zeros for the others,
+    taken at the body's centre of mass), times the leg's inverse Jacobian J_r^-1, projected
+    with the body's inertia diag(Izz, m, m); plus the handle once."""
+    g, it, act = device.geometry, device.inertia, device.actuation
+    M = np.zeros((3, 3))
+
+    def twist_at(c, a):
+        # unit rotation about point a, as a planar twist (omega, v) at point c
+        return np.array([1.0, -(c[1] - a[1]), c[0] - a[0]])
+
+    for r, lk in enumerate(kin.ik_legs(g, p)):
+        leg = g.legs[r]
+        base, E, D = np.array(leg.base), np.array(lk.elbow), np.array(lk.distal)
+        Jr_inv = kin.leg_inverse_jacobian(g, p, r)
+        eq = np.array([math.cos(lk.q), math.sin(lk.q)])
+        ep = np.array([math.cos(lk.psi), math.sin(lk.psi)])
+        c1 = base + it.link1[r].com * eq
+        c2 = E + it.link2[r].com * ep
+        bodies = [
+            # (joints moving the body, point, Izz, mass)
+            (1, base, act.joint_inertia, 0.0),  # actuator inertia
+            (1, c1, it.link1[r].Izz, it.link1[r].mass),
+            (1, E, 0.0, it.joint2_mass),  # elbow joint mass
+            (2, c2, it.link2[r].Izz, it.link2[r].mass),
+            (3, D, 0.0, it.joint3_mass),  # distal joint mass
+        ]
+        for n_joints, c, Izz, m in bodies:
+            J_L = np.zeros((3, 3))
+            for k, a in enumerate((base, E, D)[:n_joints]):
+                J_L[:, k] = twist_at(c, a)
+            B = J_L @ Jr_inv
+            M += B.T @ np.diag([Izz, m, m]) @ B
+    ee = it.ee
+    c_ee = np.array([p[1] + ee.com * math.cos(p[0]), p[2] + ee.com * math.sin(p[0])])
+    B = np.eye(3)
+    B[:, 0] = twist_at(c_ee, (p[1], p[2]))  # rotation of the handle about P, seen at its com
+    M += B.T @ np.diag([ee.Izz, ee.mass, ee.mass]) @ B
+    return M
+
+
 def test_mass_matrix_matches_thesis_projection_eq_2_32(device, model):
-    # eq 2-32 for a link: M_L = (J_L J_r^-1)^T I_L (J_L J_r^-1) with the link twist from
-    # the leg's unit twists; here checked for link 2 of leg 1 alone against the polarization
-    # formula restricted to that body.
-    p = np.array([0.2, 0.01, -0.02])
-    g, it = device.geometry, device.inertia
-    lk = kin.ik_legs(g, p)[0]
-    Jr_inv = kin.leg_inverse_jacobian(g, p, 0)  # (q11, q12, q13)dot from pdot
-    # link 2 twist at its com (planar [w, vx, vy]) from the joint rates: J_L = [T1 T2 0] at com
-    ep = np.array([math.cos(lk.psi), math.sin(lk.psi)])
-    com = np.array(lk.elbow) + it.link2[0].com * ep
-    cols = []
-    for a in (g.legs[0].base, lk.elbow):
-        cols.append([1.0, -(com[1] - a[1]), com[0] - a[0]])
-    J_L = np.column_stack(cols + [[0.0, 0.0, 0.0]])
-    B = J_L @ Jr_inv
-    I_L = np.diag([it.link2[0].Izz, it.link2[0].mass, it.link2[0].mass])
-    M_L = B.T @ I_L @ B
-    # the same body by finite differences of its position and angle
-    h = 1e-6
-    E = np.eye(3)
-
-    def vel(v):
-        def state(pp):
-            l = kin.ik_legs(g, pp)[0]
-            e = np.array([math.cos(l.psi), math.sin(l.psi)])
-            c = np.array(l.elbow) + it.link2[0].com * e
-            return np.array([l.psi, c[0], c[1]])
-
-        return (state(p + h * v) - state(p - h * v)) / (2 * h)
-
-    Bfd = np.column_stack([vel(E[k]) for k in range(3)])
-    M_fd = Bfd.T @ I_L @ Bfd
-    np.testing.assert_allclose(M_L, M_fd, rtol=1e-6, atol=1e-14)
+    # the one-pass core (reciprocal rows, bodies grouped per leg) against the literal
+    # projection of every body through its leg's Jacobians (eq 2-32)
+    for p in grid(3, 3) + [np.array([0.37, -0.021, 0.043])]:
+        np.testing.assert_allclose(model.mass_matrix(p), _projection_eq_2_32(device, p), rtol=1e-10, atol=1e-16)
 
 
 def _dM(model, p, h=1e-6):
