@@ -61,6 +61,12 @@ def test_thesis_protocol_realistic(setup_dir, munin_device):
     assert len(t) == 12
     assert np.allclose(t.real_force_N, t.true_force_N, rtol=0.01, atol=0.005)
     assert (np.abs(t.real_force_N[t.axis == "p_x"]) > 3.0).all() and (np.abs(t.real_force_N[t.axis == "p_y"]) > 1.5).all()
+    # the estimate itself: right sign, and within the thesis' error range (up to 28 %): static
+    # friction holds at most the break-away force (~0.4 N at the centre) of each step
+    rel = (t.estimate_N - t.true_force_N) / t.true_force_N
+    assert (np.sign(t.estimate_N) == np.sign(t.true_force_N)).all()
+    assert (rel.abs() < 0.30).all(), rel.round(4).tolist()
+    assert ((t.estimate_N - t.true_force_N).abs() < 0.45).all()
 
 
 def test_estimates_within_10pct_of_true_force_with_dither(setup_dir, munin_device, tmp_path):
