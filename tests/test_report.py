@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import math
+
 import json
 from pathlib import Path
 
@@ -166,6 +168,12 @@ def test_validate_json_cli(built, run_cli):
     (row,) = obj["results"]
     assert set(row) == {"md_kg", "axis", "expected_rad_s", "predicted_rad_s", "dominant_rad_s", "error_pct"}
     assert row["axis"] == "y" and row["md_kg"] == 1.0
+    # the numbers are the analysis', not placeholders: expected sqrt(k/Md), the error against
+    # it, and the measured frequency near the predicted rendered one
+    assert row["expected_rad_s"] == pytest.approx(math.sqrt(118.0 / 1.0), rel=1e-3)
+    assert row["error_pct"] == pytest.approx(100 * (row["dominant_rad_s"] - row["expected_rad_s"]) / row["expected_rad_s"], abs=1e-6)
+    assert abs(row["dominant_rad_s"] - row["predicted_rad_s"]) / row["predicted_rad_s"] < 0.03
+    assert row["predicted_rad_s"] < row["expected_rad_s"]  # the estimator's design renders it slower
 
 
 def test_bad_protocol_is_exit_2(run_cli, tmp_path):
