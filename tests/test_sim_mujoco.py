@@ -12,7 +12,7 @@ from munin_cli.model.params import load_device
 from munin_cli.sim.plant import SimulatedMunin
 from munin_cli.sim.profiles import load_profile
 
-mujoco = pytest.importorskip("mujoco")
+import mujoco  # noqa: E402  (in the test extra: the independent physics referee must not be skipped)
 
 from munin_cli.sim.referee import MujocoReferee, mujoco_xml  # noqa: E402
 

@@ -98,7 +98,7 @@ def test_admittance_session_5s_against_the_emulator(params, tmp_path):
 
     df = pd.read_parquet(run_dir / "samples")
     assert len(df) == 5000
-    for col in ("period_s", "compute_s", "late", "p_hat_x_m" if "p_hat_x_m" in df else "t_s"):
+    for col in ("period_s", "compute_s", "late", "p_hat_x_m", "w_ext_hat_x_N"):
         assert col in df.columns
     assert np.nanmedian(df["period_s"]) == pytest.approx(0.001, abs=3e-4)
     assert int(df["late"].sum()) == t["missed_deadlines"]

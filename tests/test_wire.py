@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import struct
+import time
 import zlib
 
 import numpy as np
@@ -158,8 +159,10 @@ def test_fuzz_random_bytes_never_raise_and_are_never_accepted():
                     assert kind == 3 and all(math.isfinite(x) for x in msg.current_A)
     assert counters.received == counters.accepted + counters.dropped
     assert counters.bad_crc > 3000 and counters.bad_size > 5000 and counters.bad_value > 3000
-    # bit flips on a CRC-protected frame never pass (CRC-32 detects all 1..3-bit errors)
-    assert counters.accepted <= 10000
+    # random bytes, truncated frames and bit flips on a CRC-protected frame never pass (the
+    # loop asserts every accepted frame is of kind 3); some kind-3 frames do pass the CRC and
+    # the value checks, so acceptance is really exercised
+    assert 0 < counters.accepted < 10000
 
 
 def test_sequence_filter_counts_gaps_replays_and_duplicates():
@@ -182,6 +185,10 @@ def test_tick_timer_and_scheduler():
     assert s["missed_deadlines"] == 2  # compute > T at tick 10, period 2.5 T before tick 21
     assert abs(s["jitter_max_s"] - 0.0015) < 1e-12 and s["jitter_p50_s"] < 1e-12
     sched = Scheduler(0.002, spin_s=0.0)
+    t0 = time.perf_counter()
     r = [sched.wait() for _ in range(5)]
+    elapsed = time.perf_counter() - t0
     assert np.allclose(np.diff(r), 0.002)
+    # it really waited for the releases (>= 4 periods after the first), unless it fell behind
+    assert elapsed >= 4 * 0.002 - 1e-4 or sched.skipped > 0
     assert timing_summary([], [], [], T)["ticks"] == 0
