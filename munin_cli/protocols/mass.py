@@ -211,15 +211,28 @@ def predicted(design, params, axis: int, md: float, k: float):
 
 
 def device_from_meta(meta: Mapping):
+    """The device file a run used (for the predicted frequency). A warning says when its
+    contents are no longer the ones the run recorded (sha256 in run.toml), or when it has
+    moved and the checkout's device file stands in: the prediction may then be of another
+    device."""
+    import sys
+
     from munin_cli.errors import InputError
     from munin_cli.model.params import load_device
 
-    path = meta.get("device", {}).get("file", "")
+    dev = meta.get("device", {})
+    path, sha = dev.get("file", ""), dev.get("sha256", "")
+    run = meta.get("run_id", "?")
     try:
-        return load_device(path)
+        params = load_device(path)
     except InputError:
-        # the run's device file moved: the checkout's device file
-        return load_device(Path(__file__).resolve().parents[2] / "data" / "devices" / "munin.toml")
+        fallback = Path(__file__).resolve().parents[2] / "data" / "devices" / "munin.toml"
+        print(f"munin: warning: run {run}: device file {path!r} is not readable; predicted frequencies use {fallback}", file=sys.stderr)
+        return load_device(fallback)
+    if sha and params.sha256 != sha:
+        print(f"munin: warning: run {run}: {path} changed since the run (sha256 {sha[:12]} then, {params.sha256[:12]} now); "
+              "predicted frequencies use its current contents", file=sys.stderr)
+    return params
 
 
 def analyze(runs: Sequence[tuple[dict, pd.DataFrame, RunSpec]], cfg: MassConfig | None = None, params=None) -> ProtocolResult:
