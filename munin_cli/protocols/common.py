@@ -519,16 +519,28 @@ def group_runs(runs_dir: str | Path, group: str) -> list[Path]:
     """The run folders under ``runs_dir`` whose ``settings.validation`` is ``group``, in order."""
     from munin_cli.logs import list_runs, read_meta
 
+    import sys
+
     out = []
+    unreadable = 0
     for r in list_runs(runs_dir):
         try:
             meta = read_meta(r["path"])
         except InputError:
+            unreadable += 1
             continue
         st = meta.get("settings", {})
         if group and st.get("validation") == group:
             out.append((int(st.get("validation_index", 0)), Path(r["path"])))
-    return [p for _, p in sorted(out, key=lambda e: e[0])]
+    out.sort(key=lambda e: e[0])
+    indices = [i for i, _ in out]
+    if out and indices != list(range(indices[0], indices[0] + len(indices))):
+        print(
+            f"munin: warning: validation {group}: runs missing from the sequence (indices {indices}); "
+            f"{unreadable} run folder(s) under {runs_dir} have no readable run.toml",
+            file=sys.stderr,
+        )
+    return [p for _, p in out]
 
 
 def reference_csv(name: str):
