@@ -209,6 +209,7 @@ _SAFETY_KEYS = {
     "max_angular_speed_rad_s": (30.0, "a rate > 0 in rad/s"),
     "max_joint_speed_rad_s": (30.0, "a rate > 0 in rad/s"),
     "speed_window": (5, "an integer number of ticks >= 1"),
+    "reply_timeout_s": (0.020, "a time in s, 0 < t <= 1 (hardware: no valid state for this long stops the run)"),
 }
 
 
@@ -222,6 +223,7 @@ class SafetyLimits:
     max_angular_speed_rad_s: float = 30.0
     max_joint_speed_rad_s: float = 30.0
     speed_window: int = 5
+    reply_timeout_s: float = 0.020  # hardware only: the UDP client's limit without a valid state
 
     @classmethod
     def from_device(cls, params, **overrides) -> "SafetyLimits":
@@ -242,7 +244,11 @@ class SafetyLimits:
             else:
                 if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                     raise InputError(f"{src}: key 'safety.{k}': expected {what}, got {v!r}")
-                if (k.startswith("workspace") and v < 0) or (k.startswith("max") and v <= 0):
+                if (
+                    (k.startswith("workspace") and v < 0)
+                    or (k.startswith("max") and v <= 0)
+                    or (k == "reply_timeout_s" and not 0 < v <= 1.0)
+                ):
                     raise InputError(f"{src}: key 'safety.{k}': expected {what}, got {v!r}")
                 values[k] = float(v)
         return cls(**values)

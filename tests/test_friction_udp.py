@@ -43,6 +43,9 @@ def test_identify_friction_over_udp_matches_the_emulated_truth(munin_device, tmp
     proto = tmp_path / "friction-udp.toml"
     proto.write_text(PROTOCOL, encoding="utf-8")
     data = tmp_path / "data"
+    from test_udp_emulator import relaxed_device_file
+
+    relaxed_device_file(data)  # not a test of the 20 ms stop (see there)
     emu = DeviceEmulator(munin_device, profile="realistic", seed=11, watchdog_s=0.2, decoupled=True).start()
     try:
         save_homing(

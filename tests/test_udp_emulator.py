@@ -62,7 +62,20 @@ def _home_record(data_dir: Path, emu: DeviceEmulator) -> None:
     )
 
 
-def _hold(data_dir: Path, url: str, duration_s: float, *extra: str) -> subprocess.Popen:
+def relaxed_device_file(data_dir: Path, reply_timeout_s: float = 0.2) -> Path:
+    """``<data_dir>/devices/munin.toml`` (the device file commands look up first): the Munin's
+    file with a longer reply timeout, for tests that are not about the 20 ms stop. This shared
+    VM stalls a process now and then for tens of ms; a real-time host does not."""
+    f = data_dir / "devices" / "munin.toml"
+    f.parent.mkdir(parents=True, exist_ok=True)
+    f.write_text(DEVICE_FILE.read_text(encoding="utf-8") + f"\n[safety]\nreply_timeout_s = {reply_timeout_s}\n", encoding="utf-8")
+    return f
+
+
+def _hold(data_dir: Path, url: str, duration_s: float, *extra: str, reply_timeout_s: float | None = 0.2) -> subprocess.Popen:
+    """``munin hold`` in a subprocess; ``reply_timeout_s=None`` keeps the device file's 20 ms."""
+    if reply_timeout_s is not None:
+        relaxed_device_file(data_dir, reply_timeout_s)
     cmd = [sys.executable, "-m", "munin_cli", "--data-dir", str(data_dir), "hold", "--device", url, "--duration", str(duration_s), *extra]
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
 
@@ -84,6 +97,8 @@ def test_admittance_session_5s_against_the_emulator(params, tmp_path):
     assert p.returncode == 0, err
     res = json.loads(out.strip().splitlines()[-1])
     assert res["end_reason"] == "completed" and res["n_samples"] == 5000
+    meta, _ = _run_meta(tmp_path)
+    assert meta["device"]["file"] == str(tmp_path / "devices" / "munin.toml")  # the relaxed reply timeout
     t = res["timing"]
     print(f"\nhost session timing: {t}\nlink: {res['link']}\nrealtime: {res.get('realtime')}")
     print(f"emulator timing: {emu.report()['timing']}")
@@ -198,7 +213,7 @@ def test_disconnect_stops_the_client_within_20ms(params, tmp_path):
     emu = _emulator(params, faults=Faults(disconnect_after_s=1.5), seed=13)
     try:
         _home_record(tmp_path, emu)
-        p = _hold(tmp_path, emu.url, 20.0, "--yes")
+        p = _hold(tmp_path, emu.url, 20.0, "--yes", reply_timeout_s=None)  # the real 20 ms
         out, err = p.communicate(timeout=30)
         time.sleep(0.06)
         assert p.returncode == 1, err
@@ -251,9 +266,12 @@ def test_estop_disables_at_once_and_ends_the_run(params, tmp_path):
     import pandas as pd
 
     df = pd.read_parquet(run_dir / "samples")
-    # the session stopped on the first state that showed the e-stop (device time of a state is
-    # the end of the tick it reports)
-    assert df["t_s"].iloc[-1] <= emu.trace_t[np.argmax(pressed)] + 0.0011 + 1e-9
+    # the session stopped on the first state it received that showed the e-stop: exactly one
+    # logged sample lies after the press (device time of a state is the end of the tick it
+    # reports; after a stall the client takes the newest waiting state, so which tick that is
+    # depends on scheduling, not on the session)
+    t_press = emu.trace_t[np.argmax(pressed)]
+    assert int(np.count_nonzero(df["t_s"].to_numpy() > t_press + 0.0005)) == 1, df["t_s"].iloc[-3:].tolist()
     assert not df["enabled"].iloc[-1] and df[["i1_A", "i2_A", "i3_A", "i4_A"]].iloc[-1].abs().max() == 0.0
 
 
@@ -545,3 +563,14 @@ def test_any_session_on_the_udp_device_records_its_timing_in_run_toml(params, tm
     hw = meta["hardware"]
     assert hw["timing"]["ticks"] == 300 and hw["boot_id"] == emu.boot_id
     assert hw["link"]["states_accepted"] >= 300 and "sched_fifo" in hw["realtime"]
+
+
+def test_reply_timeout_comes_from_the_device_file_and_is_validated(params, tmp_path):
+    from munin_cli.device.factory import reply_timeout_s
+
+    assert reply_timeout_s(params) == 0.020  # the default: 20 ms
+    assert reply_timeout_s(load_device(relaxed_device_file(tmp_path, 0.15))) == 0.15
+    f = tmp_path / "bad.toml"
+    f.write_text(DEVICE_FILE.read_text(encoding="utf-8") + "\n[safety]\nreply_timeout_s = 5.0\n", encoding="utf-8")
+    with pytest.raises(InputError, match="safety.reply_timeout_s"):
+        reply_timeout_s(load_device(f))

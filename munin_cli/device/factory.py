@@ -37,10 +37,12 @@ def open_device(
     p0=(0.0, 0.0, 0.0),
     seed: int = 0,
     require_homing: bool = True,
-    timeout_s: float = 0.020,
+    timeout_s: float | None = None,
     **sim_kwargs: Any,
 ):
-    """Build the device of ``spec`` (see the module docstring)."""
+    """Build the device of ``spec`` (see the module docstring). ``timeout_s``: the UDP
+    client's limit without a valid state, by default the device file's
+    ``safety.reply_timeout_s`` (20 ms)."""
     backend = getattr(spec, "backend", None)
     if backend == "sim":
         from munin_cli.device.sim_device import open_sim_device
@@ -49,6 +51,8 @@ def open_device(
     if backend == "udp":
         from munin_cli.device.udp_client import UdpDevice
 
+        if timeout_s is None:
+            timeout_s = reply_timeout_s(spec.params)
         return UdpDevice(
             spec.params,
             spec.host,
@@ -58,6 +62,16 @@ def open_device(
             timeout_s=timeout_s,
         )
     raise InputError(f"--device: expected sim, a device file or udp://HOST:PORT, got backend {backend!r}")
+
+
+def reply_timeout_s(params) -> float:
+    """``safety.reply_timeout_s`` of the device file (default 0.020 s): how long the UDP
+    client waits for a valid state before the run stops. (The session's supervisor validates
+    the whole ``[safety]`` section with the same rule.)"""
+    v = params.extra.get("safety", {}).get("reply_timeout_s", 0.020)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v <= 1.0:
+        raise InputError(f"{params.source}: key 'safety.reply_timeout_s': expected a time in s, 0 < t <= 1, got {v!r}")
+    return float(v)
 
 
 def is_hardware(device) -> bool:
