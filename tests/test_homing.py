@@ -136,6 +136,9 @@ def _fast_device_file(tmp_path: Path) -> Path:
     text = DEVICE_FILE.read_text()
     assert "\nspeed = 0.3 " in text and "\nslow_speed = 0.05 " in text
     text = text.replace("\nspeed = 0.3 ", "\nspeed = 1.0 ").replace("\nslow_speed = 0.05 ", "\nslow_speed = 0.1 ")
+    # not a test of the 20 ms reply stop (tests/test_udp_emulator.py is): this VM stalls a
+    # process for tens of ms now and then
+    text += "\n[safety]\nreply_timeout_s = 0.2\n"
     path = tmp_path / "munin-fast-homing.toml"
     path.write_text(text)
     return path

@@ -123,6 +123,9 @@ def test_step_validation_on_the_hardware_path_against_the_emulator(munin_device,
         'variants = ["full", "no_mass", "no_mass_no_friction"]', 'variants = ["full"]')
     pf = tmp_path / "step_hw.toml"
     pf.write_text(text)
+    from test_udp_emulator import relaxed_device_file
+
+    relaxed_device_file(tmp_path)  # <data-dir>/devices/munin.toml: not a test of the 20 ms stop
     emu = DeviceEmulator(munin_device, seed=11, watchdog_s=0.05).start()
     try:
         save_homing(tmp_path, HomingRecord(device=munin_device.name, address=f"{emu.address[0]}:{emu.address[1]}", boot_id=emu.boot_id,

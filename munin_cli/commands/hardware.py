@@ -295,12 +295,14 @@ def hold_session(
 
 def home_device(spec, data_dir: Path, *, yes: bool, progress=None, cfg=None) -> dict:
     """Connect, confirm, run the homing sequence, store and return the offsets."""
-    from munin_cli.device.factory import confirm_enable
+    from munin_cli.device.factory import confirm_enable, reply_timeout_s
     from munin_cli.device.homing import HomingRecord, load_homing_config, run_homing, save_homing, utc_text_now
     from munin_cli.device.udp_client import UdpDevice
 
     cfg = cfg or load_homing_config(spec.params)
-    dev = UdpDevice(spec.params, spec.host, spec.port, require_homing=False, current_limit_A=cfg.current_limit_A)
+    dev = UdpDevice(
+        spec.params, spec.host, spec.port, require_homing=False, current_limit_A=cfg.current_limit_A, timeout_s=reply_timeout_s(spec.params)
+    )
     try:
         confirm_enable(dev, yes, what=f"home (motors on, at most {cfg.current_limit_A:g} A per motor)")
         res = run_homing(dev, cfg, progress=progress)
