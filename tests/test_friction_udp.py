@@ -13,53 +13,28 @@ import subprocess
 import sys
 
 import numpy as np
-import pytest
 
 from munin_cli import friction_store
 from munin_cli.device.emulator import DeviceEmulator
-from munin_cli.device.homing import HomingRecord, save_homing
 from munin_cli.sim.profiles import load_profile
+from test_friction_protocol import SHORT
+from test_udp_emulator import _home_record, relaxed_device_file
 
-PROTOCOL = """
-name = "friction"
-joints = [1, 2, 3, 4]
-runs = 2
-speeds_rad_s = [0.03, 0.13, 0.35, 1.0]
-constant_velocity_s = 0.5
-discard_s = 0.2
-hold_s = 0.05
-settle_s = 0.2
-range_margin_rad = 0.05
-run_shift_rad = 0.05
-
-[gains]
-kp_Nm_per_rad = 6.0
-kd_Nm_s_per_rad = 0.075
-velocity_filter_hz = 40.0
-"""
+# the shortened protocol of the friction tests, fewer speeds and runs (real time on loopback)
+assert "runs = 3" in SHORT and "speeds_rad_s = [0.015, 0.03, 0.075, 0.13, 0.22, 0.35, 0.6, 1.0, 1.6]" in SHORT
+PROTOCOL = SHORT.replace("runs = 3", "runs = 2").replace(
+    "speeds_rad_s = [0.015, 0.03, 0.075, 0.13, 0.22, 0.35, 0.6, 1.0, 1.6]", "speeds_rad_s = [0.03, 0.13, 0.35, 1.0]"
+)
 
 
 def test_identify_friction_over_udp_matches_the_emulated_truth(munin_device, tmp_path):
     proto = tmp_path / "friction-udp.toml"
     proto.write_text(PROTOCOL, encoding="utf-8")
     data = tmp_path / "data"
-    from test_udp_emulator import relaxed_device_file
-
     relaxed_device_file(data)  # not a test of the 20 ms stop (see there)
     emu = DeviceEmulator(munin_device, profile="realistic", seed=11, watchdog_s=0.2, decoupled=True).start()
     try:
-        save_homing(
-            data,
-            HomingRecord(
-                device=emu.params.name,
-                address=f"{emu.address[0]}:{emu.address[1]}",
-                boot_id=emu.boot_id,
-                offsets_rad=tuple(float(v) for v in emu.expected_offsets_rad),
-                counts_at_switch=(0, 0, 0, 0),
-                switch_angle_rad=(0.0, 0.0, 0.0, 0.0),
-                homed_utc="2026-01-01T00:00:00Z",
-            ),
-        )
+        _home_record(data, emu)
         url = f"udp://{emu.address[0]}:{emu.address[1]}"
         cmd = [sys.executable, "-m", "munin_cli", "--data-dir", str(data), "--reports-dir", str(tmp_path / "reports"),
                "identify-friction", "--device", url, "--yes", "--protocol", str(proto), "--json"]
