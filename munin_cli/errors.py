@@ -23,3 +23,10 @@ class SafetyStop(MuninError):
     """A run was stopped by a safety check or a device fault (exit 1)."""
 
     exit_code = 1
+
+
+def warn(message: str) -> None:
+    """One ``munin: warning: ...`` line on stderr (the one format of every warning)."""
+    import sys
+
+    print(f"munin: warning: {message}", file=sys.stderr)

@@ -220,26 +220,50 @@ def test_analysis_refuses_a_short_log(tmp_path, munin_device):
         pf.analyze(logs, proto)
 
 
-def test_analysis_tolerates_a_few_missing_ticks_like_a_hardware_log(tmp_path, munin_device):
-    # a UDP log misses a tick now and then (lost or stale states): the window means come from
-    # the samples present, and a window missing more than 5 % is refused
+def test_analysis_tolerates_missing_ticks_like_a_hardware_log(tmp_path, munin_device):
+    # a UDP log misses ticks (lost or stale states, late releases under load): the window means
+    # come from the samples present as long as they cover the window (coverage.RULE); the
+    # table records the missing fraction and the longest gap per window
     proto = pf.load_protocol(_write(tmp_path, SHORT), munin_device)
     plan = pf.plan(proto)
     logs = _synthetic_logs(proto, plan)
     full = pf.analyze(logs, proto)
+    assert (full.table["missing_fraction"] == 0).all() and (full.table["max_gap_s"] == 0).all()
     rng = np.random.default_rng(3)
     gappy = []
     for s, df in logs:
-        drop = rng.choice(np.arange(1, len(df) - 1), size=len(df) // 100, replace=False)
+        # 20 % of the ticks lost at random: far beyond the old 5 % limit, still an unbiased mean
+        drop = rng.choice(np.arange(1, len(df) - 1), size=len(df) // 5, replace=False)
         gappy.append((s, df.drop(df.index[drop])))
     res = pf.analyze(gappy, proto)
     a, b = full.table.set_index(["joint", "velocity_rad_s"]), res.table.set_index(["joint", "velocity_rad_s"])
     np.testing.assert_allclose(b["torque_Nm"], a["torque_Nm"], rtol=0.02, atol=2e-4)
+    assert ((b["missing_fraction"] > 0.1) & (b["missing_fraction"] < 0.3)).all()
+    assert (b["max_gap_s"] > 0).all()
+
+    # a stall: one contiguous stretch of more than a quarter of a window missing is refused
+    seg = plan.sessions[0].segments[0]
     s, df = logs[0]
-    drop = rng.choice(np.arange(1, len(df) - 1), size=len(df) // 10, replace=False)
-    logs[0] = (s, df.drop(df.index[drop]))
-    with pytest.raises(InputError, match="fewer than 95%"):
-        pf.analyze(logs, proto)
+    k = np.rint((df["t_s"].to_numpy() - df["t_s"].iloc[0]) / proto.sample_time_s)
+    width = seg.k_end - seg.k_window
+    stall = (k >= seg.k_window + 10) & (k < seg.k_window + 10 + width // 4 + 1)
+    bad = list(logs)
+    bad[0] = (s, df[~stall])
+    with pytest.raises(InputError, match=r"consecutive ticks .* missing, at most"):
+        pf.analyze(bad, proto)
+    # exactly a quarter missing in one stretch is still accepted (the boundary of the rule)
+    stall = (k >= seg.k_window + 10) & (k < seg.k_window + 10 + width // 4)
+    ok = list(logs)
+    ok[0] = (s, df[~stall])
+    pf.analyze(ok, proto)
+
+    # too few samples, however spread: 60 % of the ticks lost at random
+    s, df = logs[0]
+    drop = rng.choice(np.arange(1, len(df) - 1), size=int(0.6 * len(df)), replace=False)
+    bad = list(logs)
+    bad[0] = (s, df.drop(df.index[drop]))
+    with pytest.raises(InputError, match="samples, at least"):
+        pf.analyze(bad, proto)
 
 
 def _rows(offsets_Nm, spread_Nm=1e-4):

@@ -40,6 +40,8 @@ from munin_cli.errors import InputError
 from munin_cli.model.friction import FrictionTable
 from munin_cli.model.kinematics import ik
 from munin_cli.model.params import Device, _Reader
+from munin_cli.protocols.coverage import RULE as COVERAGE_RULE
+from munin_cli.protocols.coverage import MIN_WINDOW_SAMPLES, tick_indices, window_coverage
 
 N_JOINTS = 4
 DEFAULT_PROTOCOL_PATH = Path("protocols/friction.toml")
@@ -60,10 +62,6 @@ _KEYS = (
     "joint_range_rad",
 )
 _GAIN_KEYS = ("kp_Nm_per_rad", "kd_Nm_s_per_rad", "velocity_filter_hz")
-_MIN_WINDOW_SAMPLES = 20
-# share of a window's samples that must be in the log: a hardware log may miss a few ticks
-# (states lost on the wire, stale ones skipped); a run that ended early misses far more
-_MIN_PRESENT_FRACTION = 0.95
 
 
 # --------------------------------------------------------------------------------------------
@@ -214,11 +212,11 @@ def parse_protocol(data: Mapping, device: Device, source: str = "<memory>", text
     margin = r.number(data, "range_margin_rad", "", nonneg=True) if "range_margin_rad" in data else 0.05
     shift = r.number(data, "run_shift_rad", "", nonneg=True) if "run_shift_rad" in data else 0.0
     ts = device.sample_time
-    if (cv - discard) / ts < _MIN_WINDOW_SAMPLES:
+    if (cv - discard) / ts < MIN_WINDOW_SAMPLES:
         raise r.fail(
             "constant_velocity_s",
-            f"a duration leaving at least {_MIN_WINDOW_SAMPLES} samples after discard_s = {discard} s "
-            f"(> {discard + _MIN_WINDOW_SAMPLES * ts:g} s)",
+            f"a duration leaving at least {MIN_WINDOW_SAMPLES} samples after discard_s = {discard} s "
+            f"(> {discard + MIN_WINDOW_SAMPLES * ts:g} s)",
             cv,
         )
 
@@ -521,18 +519,17 @@ def window_means(session: SessionPlan, log: pd.DataFrame, protocol: FrictionProt
     t = log["t_s"].to_numpy(dtype=float)
     if t.size == 0:
         raise InputError(f"run log of session {session.tag}: no samples")
-    k = np.rint((t - t[0]) / ts).astype(np.int64)
+    k = tick_indices(t, ts, t[0])
     out = []
     for seg in session.segments:
         j = seg.joint
-        mask = (k >= seg.k_window) & (k < seg.k_end)
-        n = int(np.count_nonzero(mask))
-        expected = seg.k_end - seg.k_window
-        if n < _MIN_PRESENT_FRACTION * expected or n < 2:
+        cov = window_coverage(k, seg.k_window, seg.k_end, ts)
+        if not cov.ok:
             raise InputError(
-                f"run log of session {session.tag}: joint {j} segment {seg.velocity_rad_s:+g} rad/s has "
-                f"{n} of {expected} samples, fewer than {_MIN_PRESENT_FRACTION:.0%} (run ended early?)"
+                f"run log of session {session.tag}: joint {j} segment {seg.velocity_rad_s:+g} rad/s: "
+                f"{cov.problem()} (run ended early, or the host lost that many states?)"
             )
+        mask = (k >= seg.k_window) & (k < seg.k_end)
         i = log[f"i{j}_A"].to_numpy(dtype=float)[mask]
         q = log[f"q{j}_rad"].to_numpy(dtype=float)[mask]
         tau = protocol.torque_per_amp * i
@@ -550,6 +547,8 @@ def window_means(session: SessionPlan, log: pd.DataFrame, protocol: FrictionProt
                 "velocity_measured_rad_s": float((q[-1] - q[0]) / (ts * (k[mask][-1] - k[mask][0]))),
                 "true_torque_Nm": true_tau,
                 "saturated_fraction": float(np.mean(sat)),
+                "missing_fraction": cov.missing_fraction,
+                "max_gap_s": cov.max_gap_s,
             }
         )
     return out
@@ -624,6 +623,8 @@ def analyze(logs: Sequence[tuple[SessionPlan, pd.DataFrame]], protocol: Friction
         true_torque_Nm=("true_torque_Nm", "mean"),
         velocity_measured_rad_s=("velocity_measured_rad_s", "mean"),
         saturated_fraction=("saturated_fraction", "max"),
+        missing_fraction=("missing_fraction", "max"),
+        max_gap_s=("max_gap_s", "max"),
     ).reset_index()
     table["joint_inertia_kg_m2"] = J[table["joint"].to_numpy() - 1]
     side = np.sign(table["velocity_rad_s"])
@@ -667,6 +668,7 @@ def analyze(logs: Sequence[tuple[SessionPlan, pd.DataFrame]], protocol: Friction
         "joint_inertia_kg_m2": {f"joint{j}": float(J[j - 1]) for j in joints},
         "joint_inertia_source": "device file: actuation.joint_inertia + link1 Izz + link1 mass com^2 + joint2_mass L1^2",
         "spread": "sample standard deviation across runs of the per-run window means (ddof=1)",
+        "coverage": COVERAGE_RULE + "; the table gives the largest missing fraction and gap over the runs",
     }
     for j in joints:
         cj: dict[str, Any] = {"joint_inertia_kg_m2": float(J[j - 1])}

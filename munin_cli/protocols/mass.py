@@ -34,7 +34,9 @@ from typing import Mapping, Sequence
 import numpy as np
 import pandas as pd
 
+from munin_cli.errors import warn
 from munin_cli.protocols.common import AXES, POSE_COLUMNS, ProtocolResult, Reader, RunSpec, read_protocol_file
+from munin_cli.protocols.coverage import tick_indices, window_coverage
 
 NAME = "mass"
 _KEYS = ("name", "axes", "md_kg", "spring_N_m", "anchor_distance_m", "release_m", "duration_s", "md_theta", "kpd_theta",
@@ -235,6 +237,25 @@ def device_from_meta(meta: Mapping):
     return params
 
 
+def measure(t: np.ndarray, x: np.ndarray, dt: float, duration_s: float, expected_rad_s: float, zero_pad: int = 8):
+    """Dominant frequency and damped-sine fit of one run's position ``x`` at times ``t``:
+    ``({"dominant_rad_s", "fit"}, coverage)``, or ``(None, coverage)`` when the samples do not
+    cover the run (``coverage.RULE`` over ``[0, duration_s)``, gaps at most 1/20 of the period
+    ``2 pi / expected_rad_s``). The spectrum needs the tick grid: gaps are filled by linear
+    interpolation."""
+    ks = tick_indices(t, dt)
+    n_ticks = int(round(duration_s / dt))
+    cov = window_coverage(ks, 0, n_ticks, dt, max_gap_s=2.0 * math.pi / expected_rad_s / 20.0)
+    if not cov.ok:
+        return None, cov
+    inside = (ks >= 0) & (ks < n_ticks)
+    t, x, ks = t[inside], x[inside], ks[inside]
+    if cov.n < n_ticks:
+        t, x = np.arange(n_ticks) * dt, np.interp(np.arange(n_ticks), ks, x)
+    dom = dominant_frequency(x, dt, zero_pad)
+    return {"dominant_rad_s": dom, "fit": fit_damped_sine(t, x, dom)}, cov
+
+
 def analyze(runs: Sequence[tuple[dict, pd.DataFrame, RunSpec]], cfg: MassConfig | None = None, params=None) -> ProtocolResult:
     rows = []
     dev_cache: dict = {}
@@ -242,12 +263,14 @@ def analyze(runs: Sequence[tuple[dict, pd.DataFrame, RunSpec]], cfg: MassConfig 
         lab = spec.labels
         i = AXES.index(lab["axis"])
         md, k = float(lab["md_kg"]), float(lab["k_total_N_m"])
-        t = df["t_s"].to_numpy(dtype=float)
-        x = df[POSE_COLUMNS[i]].to_numpy(dtype=float)
-        dt = float(meta.get("sample_time_s", t[1] - t[0]))
-        dom = dominant_frequency(x, dt, int(lab.get("zero_pad", 8)))
-        fit = fit_damped_sine(t, x, dom)
+        dt = float(meta.get("sample_time_s", 1e-3))
         expected = math.sqrt(k / md)
+        meas, cov = measure(df["t_s"].to_numpy(dtype=float), df[POSE_COLUMNS[i]].to_numpy(dtype=float), dt,
+                            spec.duration_s, expected, int(lab.get("zero_pad", 8)))
+        if meas is None:
+            warn(f"run {meta.get('run_id', '?')}: left out of the mass table: {cov.problem()}")
+            continue
+        dom, fit = meas["dominant_rad_s"], meas["fit"]
         p = params
         if p is None:
             key = meta.get("device", {}).get("file", "")
@@ -270,6 +293,8 @@ def analyze(runs: Sequence[tuple[dict, pd.DataFrame, RunSpec]], cfg: MassConfig 
             "decay_1_s": fit["decay_1_s"],
             "predicted_decay_1_s": mode.decay_rate_1_s,
             "m_model_kg": m,
+            "missing_fraction": cov.missing_fraction,
+            "max_gap_s": cov.max_gap_s,
             "run_id": meta.get("run_id", ""),
         })
     table = pd.DataFrame(rows)

@@ -29,7 +29,7 @@ from typing import Mapping, Sequence
 import numpy as np
 import pandas as pd
 
-from munin_cli.errors import InputError
+from munin_cli.errors import InputError, warn
 from munin_cli.protocols.common import (
     AXES,
     POSE_COLUMNS,
@@ -41,6 +41,7 @@ from munin_cli.protocols.common import (
     read_protocol_file,
 )
 from munin_cli.protocols.step import kdd_for
+from munin_cli.protocols.coverage import tick_indices, window_coverage
 
 NAME = "spring"
 _KEYS = ("name", "axes", "dither_m", "dither_hz", "spring_N_m", "springs_per_axis", "anchor_offsets_m", "settle_s", "window_s", "md", "kpd", "zeta")
@@ -148,21 +149,28 @@ def plan(cfg: SpringConfig) -> list[RunSpec]:
     return specs
 
 
-def hold_means(df: pd.DataFrame, spec: RunSpec) -> pd.DataFrame:
-    """One row per hold: window means of estimate, pose, true force, and the model force."""
+def hold_means(df: pd.DataFrame, spec: RunSpec, sample_time_s: float) -> pd.DataFrame:
+    """One row per hold: window means of estimate, pose, true force, and the model force.
+    Raises :class:`InputError` when the samples do not cover a window (``coverage.RULE``)."""
     lab = spec.labels
     i = AXES.index(lab["axis"])
     t = df["t_s"].to_numpy(dtype=float)
+    ks = tick_indices(t, sample_time_s)
     k_total = float(lab["n_springs"]) * float(lab["spring_N_m"])
     rows = []
     for h, off in enumerate(lab["anchor_offsets_m"]):
         t1 = (h + 1) * float(lab["hold_s"])
+        k1 = int(round(t1 / sample_time_s))
+        cov = window_coverage(ks, k1 - int(round(float(lab["window_s"]) / sample_time_s)), k1, sample_time_s)
+        if not cov.ok:
+            raise InputError(f"hold {h} (anchor {float(off):+g} m): {cov.problem()}")
         m = (t >= t1 - float(lab["window_s"]) - 1e-9) & (t < t1 - 1e-9)
         p = float(df[POSE_COLUMNS[i]].to_numpy()[m].mean())
         w_hat = float(df[W_HAT_COLUMNS[i]].to_numpy()[m].mean())
         w_true = float(df[W_TRUE_COLUMNS[i]].to_numpy()[m].mean()) if W_TRUE_COLUMNS[i] in df else math.nan
         rows.append({"axis": lab["axis"], "hold": h, "anchor_m": float(off), "p_m": p,
-                     "model_force_N": k_total * (float(off) - p), "estimate_N": w_hat, "true_force_N": w_true})
+                     "model_force_N": k_total * (float(off) - p), "estimate_N": w_hat, "true_force_N": w_true,
+                     "missing_fraction": cov.missing_fraction, "max_gap_s": cov.max_gap_s})
     return pd.DataFrame(rows)
 
 
@@ -170,7 +178,11 @@ def analyze(runs: Sequence[tuple[dict, pd.DataFrame, RunSpec]], cfg: SpringConfi
     holds = []
     rows = []
     for meta, df, spec in runs:
-        hm = hold_means(df, spec)
+        try:
+            hm = hold_means(df, spec, float(meta.get("sample_time_s", 1e-3)))
+        except InputError as exc:
+            warn(f"run {meta.get('run_id', '?')}: left out of the static-force table: {exc}")
+            continue
         hm["run_id"] = meta.get("run_id", "")
         holds.append(hm)
         for h in range(1, len(hm)):

@@ -36,7 +36,8 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import pandas as pd
 
-from munin_cli.errors import InputError
+from munin_cli.errors import InputError, warn
+from munin_cli.protocols.coverage import tick_indices, window_coverage
 from munin_cli.protocols.common import (
     AXES,
     PDOT_HAT_COLUMNS,
@@ -184,7 +185,9 @@ def plan(cfg: StepConfig) -> list[RunSpec]:
 # ----------------------------------------------------------------------------- ideal response
 def ideal_response(t: np.ndarray, ref: np.ndarray, p0: float, md: float, kp: float, kd: float) -> tuple[np.ndarray, np.ndarray]:
     """Position and velocity of ``md pdd = kp (ref - p) - kd pd`` from ``(p0, 0)`` at the
-    samples ``t`` (uniform) with the reference ``ref`` held between samples (exact ZOH)."""
+    samples ``t`` with the reference ``ref`` held from each sample to the next (exact ZOH).
+    The samples need not be uniform (a hardware log misses ticks): each interval uses the
+    transition matrix of its own length."""
     from scipy.linalg import expm
 
     n = len(t)
@@ -192,6 +195,25 @@ def ideal_response(t: np.ndarray, ref: np.ndarray, p0: float, md: float, kp: flo
     vel = np.empty(n)
     if n == 0:
         return pos, vel
+    A = np.array([[0.0, 1.0], [-kp / md, -kd / md]])
+    B = np.array([0.0, kp / md])
+    big = np.zeros((3, 3))
+    big[:2, :2] = A
+    big[:2, 2] = B
+    steps: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+    dts = np.diff(np.asarray(t, dtype=float))
+    x = np.array([p0, 0.0])
+    for k in range(n):
+        pos[k], vel[k] = x
+        if k == n - 1:
+            break
+        key = round(float(dts[k]), 12)
+        if key not in steps:
+            E = expm(big * key)
+            steps[key] = (E[:2, :2], E[:2, 2])
+        Ad, Bd = steps[key]
+        x = Ad @ x + Bd * ref[k]
+    return pos, vel
     dt = float(t[1] - t[0]) if n > 1 else 0.0
     A = np.array([[0.0, 1.0], [-kp / md, -kd / md]])
     B = np.array([0.0, kp / md])
@@ -281,7 +303,15 @@ def step_metrics(df: pd.DataFrame, spec: RunSpec, cfg: StepConfig) -> dict[str, 
 def analyze(runs: Sequence[tuple[dict, pd.DataFrame, RunSpec]], cfg: StepConfig) -> ProtocolResult:
     rows = []
     for meta, df, spec in runs:
+        dt = float(meta.get("sample_time_s", 1e-3))
+        cov = window_coverage(tick_indices(df["t_s"].to_numpy(dtype=float), dt), 0, int(round(spec.duration_s / dt)), dt)
+        if not cov.ok:
+            warn(f"run {meta.get('run_id', '?')}: left out of the step table: {cov.problem()}")
+            continue
         row = step_metrics(df, spec, cfg)
+        # times (rise, settling) are read from the samples present: to within the longest gap
+        row["missing_fraction"] = cov.missing_fraction
+        row["max_gap_s"] = cov.max_gap_s
         row["run_id"] = meta.get("run_id", "")
         row["friction_compensation_active"] = bool(meta.get("settings", {}).get("segment", {}).get("friction_compensation_active", False))
         rows.append(row)

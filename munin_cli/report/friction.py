@@ -97,6 +97,10 @@ def table_markdown(st: StoredTable) -> str:
         f"- torque: mean control torque tau = gear_ratio x torque_constant x i (applied current) over each "
         f"constant-velocity segment without its first {m.get('protocol', {}).get('discard_s', '?')} s (thesis ch 4-2-2)",
         f"- spread: {m.get('spread', '')}",
+    ]
+    if crit.get("coverage"):
+        lines.append(f"- samples per window: {crit['coverage']}")
+    lines += [
         "",
         "## Near-zero velocities (thesis ch 4-2-2)",
         "",
@@ -142,14 +146,16 @@ def table_markdown(st: StoredTable) -> str:
         lines.append(f"![joint {j}](joint{j}.png)")
     lines += [
         "",
-        "| joint | velocity [rad/s] | torque [mN m] | spread [mN m] | max-min [mN m] | runs | kept |"
+        "| joint | velocity [rad/s] | torque [mN m] | spread [mN m] | max-min [mN m] | runs | kept | missing [%] | gap [ms] |"
         + (" truth [mN m] | error [mN m] |" if truth else ""),
-        "|---|---|---|---|---|---|---|" + ("---|---|" if truth else ""),
+        "|---|---|---|---|---|---|---|---|---|" + ("---|---|" if truth else ""),
     ]
+    cover = "missing_fraction" in st.rows
     for _, r in st.rows.sort_values(["joint", "velocity_rad_s"]).iterrows():
         row = (
             f"| {int(r.joint)} | {r.velocity_rad_s:+.3f} | {r.torque_Nm * 1e3:.3f} | {r.spread_Nm * 1e3:.3f} | "
-            f"{r.range_Nm * 1e3:.3f} | {int(r.n_runs)} | {'yes' if r.kept else 'no'} |"
+            f"{r.range_Nm * 1e3:.3f} | {int(r.n_runs)} | {'yes' if r.kept else 'no'} | "
+            + (f"{r.missing_fraction * 100:.1f} | {r.max_gap_s * 1e3:.0f} |" if cover else "- | - |")
         )
         if truth:
             row += f" {r.true_torque_Nm * 1e3:.3f} | {(r.torque_Nm - r.true_torque_Nm) * 1e3:+.3f} |"
