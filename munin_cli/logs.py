@@ -208,8 +208,14 @@ class RunWriter:
     ``background=True`` writes the parts on one worker thread (double buffering: the loop
     fills the next buffer while the previous part is encoded; at most three buffers, after
     which ``append`` waits for the oldest write). Use it for real-time loops, where a part's
-    encoding (about 1 ms per 1000 rows) must not delay a tick. An error of the worker is
-    raised by the next ``append``/``flush``/``close``.
+    encoding (about 1 ms per 1000 rows) must not delay a tick.
+
+    An error of a background write (disk full, folder gone) is raised once, by the first of
+    these calls after the write has failed: an ``append`` that hands over a part (it checks
+    the worker without waiting, right after the hand-over; appends that only buffer a row do
+    not check), ``flush``, or ``close``, which waits for every write and so never loses one.
+    Which of them raises depends on how fast the worker fails; ``close`` still rewrites
+    ``run.toml`` when it raises.
     """
 
     _MAX_BUFFERS = 3

@@ -103,16 +103,99 @@ def test_background_writer_gives_the_same_parts(tmp_path):
 
 
 def test_background_write_error_is_raised(tmp_path):
+    """A failed background write is raised exactly once, by whichever comes first after it
+    failed: the append that hands over the next part (here the 10th, which hands over this
+    very part and checks the worker right after) or close (which waits for every write).
+    Either is right, depending on how fast the worker fails; run.toml is still rewritten."""
     import shutil
 
     _, run_dir = logs.new_run_dir(tmp_path, "test", "err")
     w = logs.RunWriter(run_dir, COLS, {}, part_rows=10, background=True)
     shutil.rmtree(run_dir / "samples")
+    raised = []
+    try:
+        for k in range(10):
+            w.append((k * 1e-3, k, False, 0.0))
+    except OSError as exc:
+        raised.append(("append", k, exc))
+    try:
+        w.close("completed")
+    except OSError as exc:
+        raised.append(("close", None, exc))
+    assert len(raised) == 1, raised
+    assert raised[0][0] == "close" or raised[0][1] == 9
+    assert logs.read_meta(run_dir)["end_reason"] == "completed"  # run.toml is still rewritten
+
+
+def _gated_writer(tmp_path, tag):
+    """A background writer of 10-row parts whose FIRST part write waits for ``gate`` and then
+    fails; later parts are written normally."""
+    import threading
+
+    _, run_dir = logs.new_run_dir(tmp_path, "test", tag)
+    w = logs.RunWriter(run_dir, COLS, {}, part_rows=10, part_wall_s=1e9, background=True)
+    gate = threading.Event()
+    real = w._write_part
+    calls = []
+
+    def first_fails(buf, k, index):
+        calls.append(index)
+        if index == 0:
+            assert gate.wait(30.0)
+            raise OSError(28, "No space left on device")
+        return real(buf, k, index)
+
+    w._write_part = first_fails  # what flush hands to the worker
+    return w, gate, calls
+
+
+def test_background_write_error_comes_from_close_while_the_write_runs(tmp_path):
+    """The write is still running when the loop stops: the appends do not raise (they never
+    wait for the worker), close waits for it and raises."""
+    w, gate, _ = _gated_writer(tmp_path, "errclose")
+    for k in range(15):
+        w.append((k * 1e-3, k, False, 0.0))  # the 10th hands part 0 over; its write is held
+    gate.set()
+    with pytest.raises(OSError, match="No space left"):
+        w.close("completed")
+    meta = logs.read_meta(w.run_dir)
+    assert meta["end_reason"] == "completed" and meta["n_parts"] == 2
+    assert logs.read_run(w.run_dir)[1]["counts1"].tolist() == list(range(10, 15))
+
+
+def test_background_write_error_comes_from_the_next_check_after_it_failed(tmp_path):
+    """Once the write has failed, the next call that checks the worker raises it: the append
+    that hands over the next part (appends in between only buffer), once; close then does
+    not raise it again."""
+    from concurrent.futures import wait
+
+    w, gate, calls = _gated_writer(tmp_path, "errappend")
     for k in range(10):
         w.append((k * 1e-3, k, False, 0.0))
-    with pytest.raises(OSError):
-        w.close("completed")
-    assert logs.read_meta(run_dir)["end_reason"] == "completed"  # run.toml is still rewritten
+    gate.set()
+    wait([f for f, _, _ in w._pending])  # part 0's write has failed
+    for k in range(10, 19):
+        w.append((k * 1e-3, k, False, 0.0))  # buffering only: no check
+    with pytest.raises(OSError, match="No space left"):
+        w.append((19e-3, 19, False, 0.0))  # hands part 1 over, then checks
+    w.close("error")  # raised once: not again
+    assert calls == [0, 1]
+    assert logs.read_meta(w.run_dir)["end_reason"] == "error"
+    assert logs.read_run(w.run_dir)[1]["counts1"].tolist() == list(range(10, 20))
+
+
+def test_background_write_error_comes_from_flush(tmp_path):
+    """flush checks the worker too, even with nothing buffered."""
+    from concurrent.futures import wait
+
+    w, gate, _ = _gated_writer(tmp_path, "errflush")
+    for k in range(10):
+        w.append((k * 1e-3, k, False, 0.0))
+    gate.set()
+    wait([f for f, _, _ in w._pending])
+    with pytest.raises(OSError, match="No space left"):
+        w.flush()
+    w.close("error")
 
 
 def test_wall_time_flush(tmp_path):

@@ -1,0 +1,159 @@
+"""Log parts are written atomically (munin_cli/logs.py, docs/logs.md "Crash safety"): a part
+appears under its final name ``part-NNNNNN.parquet`` only complete. Checked while a part is
+being written, after a write that fails half-way, and after a real SIGKILL in the middle of a
+part's write."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from munin_cli import logs
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+COLS = [("t_s", "f8"), ("counts1", "i8"), ("saturated", "bool"), ("x_m", "f8")]
+
+
+def _row(k: int) -> tuple:
+    return (k * 1e-3, k, k % 2 == 0, 0.5 * k)
+
+
+def _assert_every_part_complete(run_dir: Path) -> int:
+    """Every ``part-*.parquet`` reads in full (footer and data); returns the rows."""
+    n = 0
+    for f in sorted((run_dir / "samples").glob("part-*.parquet")):
+        n += pq.read_table(f).num_rows  # raises on a torn file
+    assert len(pd.read_parquet(run_dir / "samples")) == n
+    return n
+
+
+def _file_sink(where) -> bool:
+    return isinstance(where, (str, os.PathLike))
+
+
+def test_no_final_name_exists_while_a_part_is_written(tmp_path, monkeypatch):
+    """During pyarrow's write of part i, no ``part-<i>.parquet`` exists yet and the file
+    being written is not one the readers pick up (``part-*.parquet``); right after, it is
+    there and complete."""
+    _, run_dir = logs.new_run_dir(tmp_path, "test", "atomic")
+    w = logs.RunWriter(run_dir, COLS, {}, part_rows=10, part_wall_s=1e9)
+    real = pq.write_table
+    seen = []
+
+    def observing(table, where, *args, **kwargs):
+        if _file_sink(where):
+            seen.append((Path(where).name, sorted(f.name for f in (run_dir / "samples").glob("part-*.parquet"))))
+        return real(table, where, *args, **kwargs)
+
+    monkeypatch.setattr(pq, "write_table", observing)
+    for k in range(30):
+        w.append(_row(k))
+    w.close("completed")
+    assert len(seen) == 3
+    for i, (sink, finals) in enumerate(seen):
+        assert not Path(sink).match("part-*.parquet"), sink  # readers never see the file being written
+        assert f"part-{i:06d}.parquet" not in finals  # nothing under the final name yet
+        assert finals == [f"part-{j:06d}.parquet" for j in range(i)]  # the earlier parts, complete
+    assert _assert_every_part_complete(run_dir) == 30
+
+
+@pytest.mark.parametrize("background", [False, True])
+def test_a_write_that_fails_half_way_leaves_no_torn_part(tmp_path, monkeypatch, background):
+    """The second part's write puts half of its bytes in the file and then fails (disk full):
+    the error reaches the caller, and every ``part-*.parquet`` is still complete: the first
+    part's 10 rows, nothing of the second."""
+    _, run_dir = logs.new_run_dir(tmp_path, "test", "torn")
+    w = logs.RunWriter(run_dir, COLS, {}, part_rows=10, part_wall_s=1e9, background=background)
+    real = pq.write_table
+    calls = []
+
+    def half_then_fail(table, where, *args, **kwargs):
+        if not _file_sink(where):
+            return real(table, where, *args, **kwargs)
+        calls.append(Path(where).name)
+        if len(calls) == 1:
+            return real(table, where, *args, **kwargs)
+        buf = pa.BufferOutputStream()
+        real(table, buf, *args, **kwargs)
+        data = buf.getvalue().to_pybytes()
+        with open(where, "wb") as fh:
+            fh.write(data[: len(data) // 2])
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(pq, "write_table", half_then_fail)
+    with pytest.raises(OSError, match="No space left"):
+        for k in range(20):
+            w.append(_row(k))
+        w.close("completed")
+    w.close("error")
+    assert len(calls) == 2
+    assert _assert_every_part_complete(run_dir) == 10
+    assert [f.name for f in logs.part_files(run_dir)] == ["part-000000.parquet"]
+    meta, df = logs.read_run(run_dir)
+    assert df["counts1"].tolist() == list(range(10))
+
+
+# The child writes parts of 100 rows; the third part's write stops half-way (half of the real
+# Parquet bytes in the file, flushed to the OS) and tells the parent, which SIGKILLs it there.
+_CHILD = r"""
+import os, sys, time
+import pyarrow as pa, pyarrow.parquet as pq
+from munin_cli import logs
+
+run_dir = sys.argv[1]
+w = logs.RunWriter(run_dir, [("t_s", "f8"), ("counts1", "i8"), ("saturated", "bool"), ("x_m", "f8")], {}, part_rows=100, part_wall_s=1e9)
+real = pq.write_table
+n = [0]
+
+def stalls_in_the_third(table, where, *args, **kwargs):
+    if not isinstance(where, (str, os.PathLike)):
+        return real(table, where, *args, **kwargs)
+    n[0] += 1
+    if n[0] < 3:
+        return real(table, where, *args, **kwargs)
+    buf = pa.BufferOutputStream()
+    real(table, buf, *args, **kwargs)
+    data = buf.getvalue().to_pybytes()
+    fh = open(where, "wb")
+    fh.write(data[: len(data) // 2])
+    fh.flush()
+    os.fsync(fh.fileno())
+    print("half-written", os.path.basename(str(where)), flush=True)
+    time.sleep(60)
+
+pq.write_table = stalls_in_the_third
+for k in range(1000):
+    w.append((k * 1e-3, k, k % 2 == 0, 0.5 * k))
+"""
+
+
+def test_sigkill_in_the_middle_of_a_part_write_leaves_only_complete_parts(tmp_path):
+    _, run_dir = logs.new_run_dir(tmp_path, "test", "kill")
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(REPO_ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    proc = subprocess.Popen([sys.executable, "-c", _CHILD, str(run_dir)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        line = proc.stdout.readline()  # blocks until the third write is half done
+        assert line.startswith("half-written"), (line, proc.stderr.read() if proc.poll() is not None else "")
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    written = line.split()[1]
+    assert (run_dir / "samples" / written).stat().st_size > 0  # the kill landed in the write
+    assert _assert_every_part_complete(run_dir) == 200
+    assert [f.name for f in logs.part_files(run_dir)] == ["part-000000.parquet", "part-000001.parquet"]
+    meta, df = logs.read_run(run_dir)
+    assert meta["end_reason"] == "running"
+    assert df["counts1"].tolist() == list(range(200))
