@@ -337,15 +337,23 @@ class RunWriter:
             return
         fut = self._executor.submit(self._write_part, self._buf, k, index)
         self._pending.append((fut, self._buf, self._mem))
-        self._reap(wait_all=False)
+        # take the loop's next buffer before checking the worker: a write error raised by the
+        # check must not leave the loop filling the buffer it has just handed over
         if self._free:
             self._buf, self._mem = self._free.pop()
         elif len(self._pending) < self._MAX_BUFFERS:
             self._buf, self._mem = self._new_buffer()
         else:
-            fut0, b0, m0 = self._pending.pop(0)
-            fut0.result()
+            fut0, b0, m0 = self._pending[0]
+            try:
+                fut0.exception()  # wait for the oldest write (its error is raised just below)
+            except BaseException:
+                self._buf, self._mem = self._new_buffer()  # interrupted while waiting
+                raise
+            self._pending.pop(0)
             self._buf, self._mem = b0, m0
+            fut0.result()
+        self._reap(wait_all=False)
 
     def _reap(self, wait_all: bool) -> None:
         """Recycle the buffers of finished writes (all of them, waiting, if ``wait_all``);

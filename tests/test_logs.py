@@ -198,6 +198,45 @@ def test_background_write_error_comes_from_flush(tmp_path):
     w.close("error")
 
 
+def test_rows_appended_after_a_write_error_land_in_their_own_part(tmp_path):
+    """A caller may go on logging after a write error (a transient disk-full): the rows
+    appended after it must go to the next part and must not overwrite a part still queued
+    for the worker. Part 0's write fails (raised by the 10th or the 20th append, whichever
+    checks the worker first after the failure); part 1's write is held until rows 20-29 are
+    buffered."""
+    import threading
+    from concurrent.futures import wait
+
+    _, run_dir = logs.new_run_dir(tmp_path, "test", "afterr")
+    w = logs.RunWriter(run_dir, COLS, {}, part_rows=10, part_wall_s=1e9, background=True)
+    hold = threading.Event()
+    real = w._write_part
+
+    def write(buf, k, index):
+        if index == 0:
+            raise OSError(28, "No space left on device")
+        if index == 1:
+            assert hold.wait(30.0)
+        return real(buf, k, index)
+
+    w._write_part = write
+    raised = 0
+    for k in range(30):
+        try:
+            w.append((k * 1e-3, k, False, 0.0))
+        except OSError:
+            raised += 1
+        if k == 9:
+            wait([f for f, _, _ in w._pending])  # part 0 has failed before the next check
+    hold.set()
+    w.close("completed")
+    assert raised == 1
+    import pyarrow.parquet as pq
+
+    parts = {f.name: pq.read_table(f).column("counts1").to_pylist() for f in logs.part_files(run_dir)}
+    assert parts == {"part-000001.parquet": list(range(10, 20)), "part-000002.parquet": list(range(20, 30))}
+
+
 def test_wall_time_flush(tmp_path):
     w = _writer(tmp_path, part_rows=10_000, part_wall_s=0.0)
     for k in range(130):
