@@ -17,7 +17,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from munin_cli.control.admittance import AdmittanceController, AdmittanceGains, ControllerOptions, SessionAdmittance
+from munin_cli.control.admittance import AdmittanceController, AdmittanceGains, ControllerOptions, AdmittanceSession
 from munin_cli.control.observer import design_observer
 from munin_cli.model.dynamics import MuninModel
 from munin_cli.model.friction import FrictionTable
@@ -47,7 +47,7 @@ def main() -> None:
         ("complete Coriolis, no friction", ControllerOptions(friction_compensation=False), None),
     ):
         ctl = AdmittanceController(model, design_observer(dev.sample_time), AdmittanceGains((6.39e-5, 0.2, 0.2), (0.0023, 11.3, 11.3), (0.085, 640, 640)), opts, friction=fric)
-        sa = SessionAdmittance(ctl, p_ref=(0.0, 0.0, 0.0))
+        sa = AdmittanceSession(ctl, p_ref=(0.0, 0.0, 0.0))
         samples = [SimpleNamespace(t_s=float(tt), q_rad=q) for tt, q in zip(t, qs)]
         for s in samples[:500]:  # warm-up
             sa.step(s)
@@ -62,7 +62,7 @@ def main() -> None:
         gc.enable()
         us = dt / 1e3
         results[label] = (float(np.median(us)), float(np.percentile(us, 99)), float(np.max(us)))
-    print(f"controller tick (SessionAdmittance.step + log_values), {n} ticks each")
+    print(f"controller tick (AdmittanceSession.step + log_values), {n} ticks each")
     for label, (med, p99, mx) in results.items():
         ok = "ok" if med <= 100 and p99 <= 250 else "ABOVE TARGET"
         print(f"  {label:36s} median {med:7.1f} us   p99 {p99:7.1f} us   max {mx:8.1f} us   (targets 100 / 250 us: {ok})")

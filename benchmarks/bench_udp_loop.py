@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from munin_cli.control.admittance import AdmittanceController, AdmittanceGains, SessionAdmittance
+from munin_cli.control.admittance import AdmittanceController, AdmittanceGains, AdmittanceSession
 from munin_cli.control.observer import design_observer
 from munin_cli.device import wire
 from munin_cli.device.realtime import format_summary
@@ -59,7 +59,7 @@ def main(duration_s: float = 10.0) -> None:
     info = json.loads(emu.stdout.readline())
     host, port = info["address"].split(":")
     dev = UdpDevice(params, host, int(port), offsets_rad=info["expected_offsets_rad"])
-    ctl = SessionAdmittance(
+    ctl = AdmittanceSession(
         AdmittanceController(MuninModel(params), design_observer(params.sample_time), AdmittanceGains(**HOLD_GAINS))
     )
     n = int(round(duration_s / params.sample_time))

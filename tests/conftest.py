@@ -53,3 +53,17 @@ def run_cli(capsys):
         return CliResult(exit_code=0 if code is None else int(code), stdout=out, stderr=err)
 
     return _run
+
+
+def run_protocol_plans(plans, params, data_dir, *, profile: str = "realistic", protocol_file="", safety=None, seed: int = 0):
+    """Bind a protocol's plans to the simulator and the active stores of ``data_dir`` (as
+    ``munin validate`` does), execute them, and return the run folders (a run that does not
+    complete fails the test)."""
+    from munin_cli.engine import active_friction_table, active_observer, execute
+    from munin_cli.protocols.common import bind
+
+    bound = bind(plans, params, profile=profile, seed=seed, observer=active_observer(data_dir),
+                 friction_table=active_friction_table(data_dir), safety=safety, protocol_file=protocol_file, group="test")
+    results = execute(bound, data_dir)
+    assert [r.end_reason for r in results] == ["completed"] * len(bound)
+    return [r.run_dir for r in results]

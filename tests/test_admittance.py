@@ -15,7 +15,7 @@ from munin_cli.control.admittance import (
     AdmittanceController,
     AdmittanceGains,
     ControllerOptions,
-    SessionAdmittance,
+    AdmittanceSession,
     saturate_common,
 )
 from munin_cli.control.observer import design_observer
@@ -42,11 +42,11 @@ def design(munin_device):
 
 
 def run_loop(device_params, model, design, *, gains, profile="ideal", env=None, p0=(0.0, 0.0, 0.0), T=1.0,
-             options=ControllerOptions(), friction=None, reference=None, p_ref=(0.0, 0.0, 0.0), seed=0):
+             options=ControllerOptions(), friction=None, references=(), p_ref=(0.0, 0.0, 0.0), seed=0):
     """Lockstep loop: simulator, controller; returns time, true pose, estimated and true wrench."""
     dev = open_sim_device(device_params, profile, p0=p0, environment=env, seed=seed)
     ctl = AdmittanceController(model, design, gains, options, friction=friction)
-    sa = SessionAdmittance(ctl, p_ref=p_ref, reference=reference)
+    sa = AdmittanceSession(ctl, p_ref=p_ref, references=references)
     dev.enable()
     n = int(round(T / device_params.sample_time))
     t = np.empty(n)
@@ -207,8 +207,7 @@ def test_ablations_make_the_cross_coupling_of_a_5_cm_x_step_worse(munin_device, 
     mass and friction compensation off, on the realistic profile."""
     fric = identified_friction
 
-    def reference(t):
-        return ((0.0, 0.05 if t >= 0.1 else 0.0, 0.0), (0.0, 0.0, 0.0))
+    reference = ((0.1, (0.0, 0.05, 0.0), (0.0, 0.0, 0.0)),)  # a 5 cm x step at 0.1 s
 
     out = {}
     for name, opts in (
@@ -218,7 +217,7 @@ def test_ablations_make_the_cross_coupling_of_a_5_cm_x_step_worse(munin_device, 
         ("no mass, no friction comp", ControllerOptions(force_estimate=False, mass_compensation=False, friction_compensation=False)),
     ):
         t, p, *_ = run_loop(munin_device, model, design, gains=AdmittanceGains(THESIS_MD, THESIS_KD, THESIS_KP), profile="realistic",
-                            T=0.8, options=opts, friction=fric, reference=reference)
+                            T=0.8, options=opts, friction=fric, references=reference)
         sel = t >= 0.1
         out[name] = (float(np.max(np.abs(p[sel, 2]))), float(np.max(np.abs(p[sel, 0]))), float(p[-1, 1]))
     with capsys.disabled():
@@ -240,13 +239,12 @@ def test_complete_coriolis_couples_less_than_the_thesis_approximation(munin_devi
     -1/2 d(pdot^T M pdot)/dp, which shows as a y response to an x step (fig 6-1). Ideal
     profile, force estimate off, 5 cm x step: complete < thesis < none, in y and in theta."""
 
-    def reference(t):
-        return ((0.0, 0.05 if t >= 0.1 else 0.0, 0.0), (0.0, 0.0, 0.0))
+    reference = ((0.1, (0.0, 0.05, 0.0), (0.0, 0.0, 0.0)),)  # a 5 cm x step at 0.1 s
 
     out = {}
     for mode in ("complete", "thesis", "none"):
         t, p, *_ = run_loop(munin_device, model, design, gains=AdmittanceGains(THESIS_MD, THESIS_KD, THESIS_KP), T=0.8,
-                            options=ControllerOptions(force_estimate=False, coriolis=mode), reference=reference)
+                            options=ControllerOptions(force_estimate=False, coriolis=mode), references=reference)
         sel = t >= 0.1
         out[mode] = (float(np.max(np.abs(p[sel, 2]))), float(np.max(np.abs(p[sel, 0]))))
     with capsys.disabled():
@@ -304,7 +302,7 @@ def test_run_admittance_writes_the_log_and_report(run_cli, tmp_path):
               "p_ref_x_m", "pddot_d_x_m_s2", "w_c_x_N", "w_ext_true_x_N", "p_true_x_m", "i1_cmd_A"):
         assert c in df.columns, c
     assert len(df) == 1000
-    assert meta["settings"]["scenario"] == "push-x"
+    assert meta["plan"]["labels"]["scenario"] == "push-x" and meta["plan"]["controller"]["kind"] == "admittance"
     rep = obj["report"]
     for f in ("trajectory.png", "wrench.png", "phase.png", "report.md"):
         assert (tmp_path / "r").exists() and __import__("pathlib").Path(rep, f).exists()

@@ -59,15 +59,15 @@ def test_quantized_sine_still_sub_bin():
 @pytest.fixture(scope="module")
 def mass_result(tmp_path_factory, munin_device):
     from munin_cli import friction_store
-    from munin_cli.protocols.common import execute, load_runs, load_setup
+    from conftest import run_protocol_plans
+
+    from munin_cli.protocols.common import load_runs
 
     d = tmp_path_factory.mktemp("mass")
     tid = identified_friction(d, munin_device)
     assert friction_store.active_id(d / "friction") == tid
     cfg = mass.load_config(REPO / "protocols" / "mass.toml")
-    setup = load_setup(munin_device, d, profile="realistic", protocol_file=REPO / "protocols" / "mass.toml")
-    assert setup.friction is not None
-    runs = execute("mass", mass.plan(cfg), setup)
+    runs = run_protocol_plans(mass.plan(cfg), munin_device, d, protocol_file=REPO / "protocols" / "mass.toml")
     return mass.analyze(load_runs(runs), cfg, params=munin_device)
 
 
@@ -77,7 +77,7 @@ def test_default_protocol_is_the_thesis_experiment():
     specs = mass.plan(cfg)
     assert len(specs) == 6
     for s in specs:
-        assert s.kp[1:] == (0.0, 0.0) and s.kd[1:] == (0.0, 0.0) and s.force_estimate
+        assert s.controller.kp[1:] == (0.0, 0.0) and s.controller.kd[1:] == (0.0, 0.0) and s.controller.force_estimate
     # several periods of the 6 kg case
     assert cfg.duration_s * math.sqrt(118.0 / 6.0) / (2 * math.pi) > 5
 

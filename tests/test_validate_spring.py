@@ -23,12 +23,14 @@ def setup_dir(tmp_path_factory, munin_device):
 
 
 def _run(d, params, protocol_file: Path):
-    from munin_cli.protocols.common import execute, load_runs, load_setup
+    from conftest import run_protocol_plans
+
+    from munin_cli.engine import active_friction_table
+    from munin_cli.protocols.common import load_runs
 
     cfg = spring.load_config(protocol_file)
-    setup = load_setup(params, d, profile="realistic", protocol_file=protocol_file)
-    assert setup.friction is not None
-    runs = execute("spring", spring.plan(cfg), setup)
+    assert active_friction_table(d)
+    runs = run_protocol_plans(spring.plan(cfg), params, d, protocol_file=protocol_file)
     return spring.analyze(load_runs(runs), cfg), runs
 
 
@@ -43,12 +45,12 @@ def test_default_protocol_is_the_thesis_experiment():
     assert cfg.spring_N_m == 59.0 and cfg.springs_per_axis == (2, 1)
     specs = spring.plan(cfg)
     x, y = specs
-    assert len(x.springs) == 2 and len(y.springs) == 1
+    assert len(x.device.environment.springs) == 2 and len(y.device.environment.springs) == 1
     steps = np.diff(cfg.anchor_offsets_m["x"])
     assert np.allclose(np.abs(steps), 0.03)
     assert len(cfg.anchor_offsets_m["x"]) - 1 == 4 and len(cfg.anchor_offsets_m["y"]) - 1 == 8  # rows of table 6-1
     assert cfg.dither_m == 0.0  # as the thesis
-    assert all(s.force_estimate for s in specs)
+    assert all(s.controller.force_estimate for s in specs)
 
 
 def test_thesis_protocol_realistic(setup_dir, munin_device):

@@ -29,26 +29,26 @@ def test_default_protocol_is_the_thesis_experiment():
     cfg = step.load_config(REPO / "protocols" / "step.toml")
     specs = step.plan(cfg)
     assert len(specs) == 9 * 3 + 3 * 3
-    assert all(not s.force_estimate for s in specs)
+    assert all(not s.controller.force_estimate for s in specs)
     assert cfg.md == (6.389e-5, 0.2, 0.2)
     grid = [s for s in specs if s.labels["group"] == "grid"]
     # eqs B-2..B-4: KPd = scale x max, KDd = 2 zeta sqrt(KPd Md)
-    kps = sorted({s.kp for s in grid})
+    kps = sorted({s.controller.kp for s in grid})
     assert (0.4, 3158.0, 3158.0) in kps
     assert any(np.allclose(k, (0.08, 631.6, 631.6)) for k in kps)  # 0.2 x max (thesis prints 0.085, 639.55)
     for s in grid:
         z = s.labels["zeta"]
-        assert np.allclose(s.kd, [2 * z * math.sqrt(k * m) for k, m in zip(s.kp, s.md)])
+        assert np.allclose(s.controller.kd, [2 * z * math.sqrt(k * m) for k, m in zip(s.controller.kp, s.controller.md)])
     # steps of 0.5 rad, 5 cm, 5 cm, one coordinate at a time
     for s in specs:
         i = ("theta", "x", "y").index(s.labels["axis"])
-        d = np.subtract(s.references[1][1], s.references[0][1])
+        d = np.subtract(s.controller.references[1][1], s.controller.references[0][1])
         assert np.count_nonzero(d) == 1 and d[i] == pytest.approx((0.5, 0.05, 0.05)[i])
     variants = {s.labels["variant"]: s for s in specs if s.labels["group"] == "comparison" and s.labels["axis"] == "x"}
-    assert variants["full"].mass_compensation and variants["full"].friction_compensation
-    assert not variants["no_mass"].mass_compensation and variants["no_mass"].friction_compensation
-    assert not variants["no_mass_no_friction"].mass_compensation and not variants["no_mass_no_friction"].friction_compensation
-    assert variants["full"].kp == (0.085, 640.0, 640.0) and variants["full"].kd == (0.0023, 11.3, 11.3)
+    assert variants["full"].controller.mass_compensation and variants["full"].controller.friction_compensation
+    assert not variants["no_mass"].controller.mass_compensation and variants["no_mass"].controller.friction_compensation
+    assert not variants["no_mass_no_friction"].controller.mass_compensation and not variants["no_mass_no_friction"].controller.friction_compensation
+    assert variants["full"].controller.kp == (0.085, 640.0, 640.0) and variants["full"].controller.kd == (0.0023, 11.3, 11.3)
 
 
 def test_ideal_response_matches_closed_form():
@@ -66,16 +66,15 @@ def test_ideal_response_matches_closed_form():
 def step_result(tmp_path_factory, munin_device):
     from test_validate_mass import identified_friction
 
-    from munin_cli.protocols.common import execute, load_runs, load_setup
+    from conftest import run_protocol_plans
+
+    from munin_cli.protocols.common import load_runs
 
     d = tmp_path_factory.mktemp("step")
     identified_friction(d, munin_device)
     pf = short_step_file(d)
     cfg = step.load_config(pf)
-    setup = load_setup(munin_device, d, profile="realistic", protocol_file=pf)
-    setup.safety = dict(cfg.safety)
-    assert setup.friction is not None
-    runs = execute("step", step.plan(cfg), setup)
+    runs = run_protocol_plans(step.plan(cfg), munin_device, d, protocol_file=pf, safety=cfg.safety)
     return step.analyze(load_runs(runs), cfg)
 
 

@@ -28,9 +28,9 @@ from munin_cli.commands.common import (
     resolve_device,
 )
 from munin_cli.context import Context
-from munin_cli.errors import InputError, MuninError, SafetyStop
+from munin_cli.errors import InputError
 
-PROFILES = ("ideal", "realistic", "cable-replaced")
+from munin_cli.sim.profiles import PROFILE_NAMES as PROFILES
 DEFAULT_PROTOCOL = Path("protocols") / "friction.toml"
 _LOG_COLUMNS = ("t_s",) + tuple(
     f"{c}{j}{u}" for j in range(1, 5) for c, u in (("q", "_rad"), ("i", "_A"), ("tau_fric_true", "_Nm"))
@@ -104,29 +104,6 @@ class Progress:
             self.stream.flush()
 
 
-def _open_device(spec: DeviceSpec, profile: str, session, seed: int, data_dir: Path):
-    """The device of one session and its session extras (pacer, controller wrapper).
-
-    Simulator: decoupled mode (second links and handle removed) starting at the session's
-    start angles. Hardware: the UDP client of munin_cli.device.factory, marked decoupled for
-    the session (the operator removed the second links, so there is no pose to check); the
-    PD's lead-in moves the joints from wherever they are to the start angles."""
-    if spec.is_hardware:
-        try:
-            from munin_cli.device.factory import open_device, session_extras
-        except ImportError:
-            raise InputError(
-                f"--device udp://{spec.host}:{spec.port}: the UDP hardware client is not available in this build"
-            ) from None
-        device = open_device(spec, data_dir=data_dir)
-        device.decoupled = True
-        return device, session_extras(device)
-    from munin_cli.device.sim_device import open_sim_device
-
-    device = open_sim_device(spec.params, profile, decoupled=True, q0=session.q0_rad, seed=seed)
-    return device, {"pacer": None, "wrap": lambda c: c}
-
-
 def identify_friction(
     context: Context,
     spec: DeviceSpec,
@@ -145,9 +122,9 @@ def identify_friction(
     report. Returns ``table`` (its folder), ``table_id``, ``runs`` (run folders), ``report``,
     ``active``, ``dropped`` (per joint), ``max_spread_Nm`` (per joint), ``wall_s``."""
     from munin_cli import friction_store, logs
-    from munin_cli.control.joint_pd import JointPD
+    from munin_cli.engine import Stores, execute, raise_for
+    from munin_cli.plan import device_plan_fields
     from munin_cli.protocols import friction as pf
-    from munin_cli.session import run_session, start_run
 
     if profile not in PROFILES:
         raise InputError(f"--profile: expected one of {', '.join(PROFILES)}, got {profile!r}")
@@ -156,6 +133,8 @@ def identify_friction(
     friction_store._check_tag(tag)
     protocol = pf.load_protocol(protocol_path, spec.params)
     fplan = pf.plan(protocol, seed=seed)
+    address = f"{spec.host}:{spec.port}" if spec.is_hardware else ""
+    plans = pf.run_plans(fplan, device_plan_fields(spec.params, backend=spec.backend, address=address), profile=profile, tag=tag)
     if spec.is_hardware:
         if confirm is None or not confirm(HARDWARE_PROMPT):
             raise typer.Abort()
@@ -164,64 +143,17 @@ def identify_friction(
     logs_in: list = []
     run_dirs: list[str] = []
     run_ids: list[str] = []
+    stores = Stores(context.data_dir)
     try:
-        for session in fplan.sessions:
+        for session, plan in zip(fplan.sessions, plans):
             prog.start(session)
-            device, extras = _open_device(spec, profile, session, seed + session.index, context.data_dir)
-            try:
-                pd_controller = JointPD(
-                    session.reference,
-                    kp=protocol.kp,
-                    kd=protocol.kd,
-                    torque_per_amp=protocol.torque_per_amp,
-                    current_limit=protocol.current_limit_A,
-                    sample_time_s=protocol.sample_time_s,
-                    velocity_filter_hz=protocol.velocity_filter_hz,
-                    n_samples=session.n_samples,
-                    lead_in_s=protocol.settle_s,
-                )
-                controller = extras["wrap"](pd_controller)
-                run_tag = f"{tag}-{session.tag}" if tag else session.tag
-                writer = start_run(
-                    context.runs_dir,
-                    "friction",
-                    device,
-                    controller,
-                    tag=run_tag,
-                    command_line=command_line,
-                    protocol_file=protocol_path,
-                    seed=seed + session.index,
-                    settings={
-                        "profile": profile if not spec.is_hardware else "",
-                        "run": session.run,
-                        "joints": list(session.joints),
-                        "session_index": session.index,
-                        "q0_rad": list(session.q0_rad),
-                        "decoupled": True,
-                    },
-                    part_rows=5000,
-                )
-                res = run_session(
-                    device,
-                    controller,
-                    duration_s=session.n_samples * protocol.sample_time_s,
-                    writer=writer,
-                    progress=prog.update,
-                    progress_every=200,
-                    pacer=extras["pacer"],
-                )
-            finally:
-                device.close()
-            run_dirs.append(str(writer.run_dir))
-            run_ids.append(str(writer.meta["run_id"]))
-            prog.finish_session(writer.run_dir)
-            if res.exit_code == 130:
-                raise KeyboardInterrupt
-            if not res.ok:
-                raise SafetyStop(
-                    f"friction run {session.tag} stopped: {res.end_reason}: {res.detail} (log in {writer.run_dir})"
-                )
-            _, df = logs.read_run(writer.run_dir, columns=[c for c in _LOG_COLUMNS if c in writer.columns])
+            res = execute(plan, context.data_dir, command_line=command_line, stores=stores, part_rows=5000,
+                          progress=lambda _i, k, n, _c: prog.update(k, n), progress_every=200)
+            run_dirs.append(str(res.run_dir))
+            run_ids.append(res.run_id)
+            prog.finish_session(res.run_dir)
+            raise_for(res, f"friction run {session.tag}")
+            _, df = logs.read_run(res.run_dir, columns=[c for c in _LOG_COLUMNS if c in logs.read_meta(res.run_dir)["columns"]])
             logs_in.append((session, df))
     finally:
         prog.close()

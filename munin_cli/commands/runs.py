@@ -1,4 +1,4 @@
-"""``munin runs list`` and ``munin runs show RUN``."""
+"""``munin runs list``, ``munin runs show RUN`` and ``munin runs rerun RUN``."""
 
 from __future__ import annotations
 
@@ -78,6 +78,14 @@ def register(app: typer.Typer) -> None:
         for sect in ("device", "sim", "settings", "observer_gains"):
             if sect in meta:
                 typer.echo(f"  [{sect}] " + ", ".join(f"{k}={_fmt(v)}" for k, v in meta[sect].items()))
+        if "plan" in meta:
+            pl = meta["plan"]
+            d, c = pl.get("device", {}), pl.get("controller", {})
+            typer.echo(
+                f"  [plan] {pl.get('protocol')}/{pl.get('name')}: {c.get('kind')} controller on {d.get('backend')}"
+                + (f" (profile {d.get('profile')}, seed {d.get('seed')})" if d.get("backend") == "sim" else f" ({d.get('address')})")
+                + f", {_fmt(pl.get('duration_s'))} s; rerun with `munin runs rerun {meta.get('run_id', '?')}`"
+            )
         if "protocol_file" in meta:
             typer.echo(f"  protocol_file: {meta['protocol_file'].get('path')} (sha256 {meta['protocol_file'].get('sha256', '')[:12]})")
         typer.echo("samples:")
@@ -90,3 +98,34 @@ def register(app: typer.Typer) -> None:
             typer.echo(f"  saturated: {100.0 * s['saturated_share']:.2f} % of samples")
         if "max_abs_current_A" in s:
             typer.echo(f"  max |i| [A]: {_fmt(s['max_abs_current_A'])}")
+
+    @runs_app.command("rerun")
+    def rerun_cmd(
+        ctx: typer.Context,
+        run: Annotated[str, typer.Argument(help="Run id (or a unique prefix of it) or run folder.")],
+        yes: Annotated[bool, typer.Option("--yes", help="Hardware: enable the motors without asking.")] = False,
+        json_out: JsonOption = False,
+    ) -> None:
+        """Execute the plan a run recorded (run.toml [plan]) again, as a new run. On the
+        simulator with the same seed the new samples are bit-identical to the old ones; a
+        hardware plan asks for confirmation like any hardware run."""
+        import sys
+
+        from munin_cli import logs
+        from munin_cli.device.factory import confirm_enable
+        from munin_cli.engine import execute, raise_for
+        from munin_cli.plan import plan_of
+
+        context = ctx_obj(ctx)
+        run_dir = logs._resolve_run_dir(run, context.runs_dir)
+        meta = logs.read_meta(run_dir)
+        plan = plan_of(meta)
+        res = execute(plan, context.data_dir, command_line=["munin", *sys.argv[1:]],
+                      confirm=lambda dev: confirm_enable(dev, yes, what=f"rerun {meta.get('run_id')} (motors enabled)"),
+                      prompt=lambda text: print(text, file=sys.stderr, flush=True))
+        out = {**res.summary(), "rerun_of": str(meta.get("run_id", ""))}
+        if json_out:
+            print_json(out)
+        else:
+            typer.echo(f"run {out['run_id']} (rerun of {out['rerun_of']}): {out['end_reason']}, {out['n_samples']} samples, log in {out['run_dir']}")
+        raise_for(res, f"rerun of {meta.get('run_id')}")

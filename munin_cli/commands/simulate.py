@@ -9,10 +9,11 @@ from typing import Annotated, Any, Optional
 
 import typer
 
-from munin_cli.commands.common import DeviceFileOption, DeviceOption, JsonOption, ctx_obj, parse_vector, print_json, resolve_device, run_summary
+from munin_cli.commands.common import DeviceFileOption, DeviceOption, JsonOption, ctx_obj, parse_vector, print_json, resolve_device
+from munin_cli.engine import execute
 from munin_cli.errors import InputError, SafetyStop
-
-PROFILES = ("ideal", "realistic", "cable-replaced")
+from munin_cli.plan import ConstantPlan, DevicePlan, RunPlan, device_plan_fields
+from munin_cli.sim.profiles import PROFILE_NAMES as PROFILES
 
 
 def _progress_line(total_s: float):
@@ -28,26 +29,8 @@ def _progress_line(total_s: float):
     return show
 
 
-def simulate_run(
-    params,
-    runs_dir: Path,
-    *,
-    profile: str,
-    pose,
-    pdot,
-    currents,
-    duration_s: float,
-    seed: int = 0,
-    tag: str | None = None,
-    command_line: list[str] | None = None,
-    progress=None,
-    part_rows: int | None = None,
-) -> dict[str, Any]:
-    """Open-loop run with constant currents; returns what the command prints (run_dir,
-    n_samples, end_reason, exit_code, ...). The caller maps exit_code to the exit status."""
-    from munin_cli.device.sim_device import open_sim_device
-    from munin_cli.session import ConstantCurrents, run_session, start_run
-
+def simulate_plan(params, *, profile: str, pose, pdot, currents, duration_s: float, seed: int = 0, tag: str | None = None) -> RunPlan:
+    """The plan of an open-loop run with constant currents (checked against the device)."""
     if profile not in PROFILES:
         raise InputError(f"--profile: expected one of {', '.join(PROFILES)}, got {profile!r}")
     if not (math.isfinite(duration_s) and duration_s > 0):
@@ -62,34 +45,18 @@ def simulate_run(
         )
     if seed < 0:
         raise InputError(f"--seed: expected an integer >= 0, got {seed}")
-    device = open_sim_device(params, profile, p0=pose, pdot0=pdot, seed=seed)
-    controller = ConstantCurrents(currents)
-    try:
-        writer = start_run(
-            runs_dir,
-            "simulate",
-            device,
-            controller,
-            tag=tag,
-            command_line=command_line,
-            seed=seed,
-            settings={
-                "profile": profile,
-                "pose": [float(v) for v in pose],
-                "pdot": [float(v) for v in pdot],
-                "currents_A": [float(v) for v in currents],
-                "duration_s": float(duration_s),
-            },
-            part_rows=part_rows,
-        )
-        result = run_session(device, controller, duration_s=duration_s, writer=writer, progress=progress)
-    finally:
-        device.close()
-    return {
-        **run_summary(writer, result),
-        "profile": profile,
-        "substep_s": device.description.get("substep_s"),
-    }
+    return RunPlan(
+        protocol="simulate",
+        name="simulate",
+        tag=tag or "",
+        device=DevicePlan(**device_plan_fields(params), profile=profile, seed=int(seed), start_pose=_vec(pose), start_pdot=_vec(pdot)),
+        controller=ConstantPlan(currents_A=_vec(currents)),
+        duration_s=float(duration_s),
+    )
+
+
+def _vec(v) -> tuple:
+    return tuple(float(x) for x in v)
 
 
 def register(app: typer.Typer) -> None:
@@ -116,19 +83,11 @@ def register(app: typer.Typer) -> None:
         p = parse_vector(pose, 3, "--pose", names="T,X,Y (rad, m, m)")
         pd_ = parse_vector(pdot, 3, "--pdot", names="A,B,C (rad/s, m/s, m/s)")
         i = parse_vector(currents, 4, "--currents", names="I1,I2,I3,I4 (A)")
-        out = simulate_run(
-            spec.params,
-            context.runs_dir,
-            profile=profile,
-            pose=p,
-            pdot=pd_,
-            currents=i,
-            duration_s=duration,
-            seed=seed,
-            tag=tag,
-            command_line=["munin", *sys.argv[1:]],
-            progress=None if json_out else _progress_line(duration),
-        )
+        plan = simulate_plan(spec.params, profile=profile, pose=p, pdot=pd_, currents=i, duration_s=duration, seed=seed, tag=tag)
+        show = None if json_out else _progress_line(duration)
+        res = execute(plan, context.data_dir, command_line=["munin", *sys.argv[1:]],
+                      progress=None if show is None else (lambda _i, k, n, _c: show(k, n)))
+        out = {**res.summary(), "profile": profile}
         if json_out:
             print_json(out)
         else:

@@ -54,39 +54,54 @@ def run_validation(
 ) -> dict[str, Any]:
     """Plan, run and report one validation protocol; returns ``report`` (folder), ``runs``
     (ids), ``run_dirs``, ``results`` (rows of the main table), ``tables``, ``wall_s``."""
-    from munin_cli.protocols.common import default_protocol_file, execute, load_setup
+    from munin_cli import logs
+    from munin_cli.engine import active_friction_table, active_observer, execute, raise_for
+    from munin_cli.protocols.common import bind, default_protocol_file
     from munin_cli.report import validation as rv
     from munin_cli.report.common import new_report_dir
+    from munin_cli.sim.profiles import PROFILE_NAMES
 
     if protocol not in PROTOCOL_NAMES:
         raise InputError(f"--protocol: expected one of {', '.join(PROTOCOL_NAMES)}, got {protocol!r}")
+    if backend == "sim" and profile not in PROFILE_NAMES:
+        raise InputError(f"--profile: expected one of {', '.join(PROFILE_NAMES)}, got {profile!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise InputError(f"--seed: expected an integer >= 0, got {seed!r}")
     mod = rv.PROTOCOLS[protocol]
     pf = Path(protocol_file) if protocol_file is not None else default_protocol_file(protocol)
     cfg = mod.load_config(pf)
-    specs = mod.plan(cfg)
-    ws = params.workspace
-    for s in specs:
-        if not ws.contains(s.p0):
-            raise InputError(f"{pf}: segment {s.name}: start pose {list(s.p0)} outside the workspace of {params.source}")
-    setup = load_setup(params, data_dir, profile=profile, seed=seed, backend=backend, protocol_file=pf, command_line=command_line)
-    setup.safety = dict(getattr(cfg, "safety", {}) or {})
-    from munin_cli import logs
+    group = logs.make_run_id(protocol, tag, logs.utc_now())
+    observer, friction_id = active_observer(data_dir), active_friction_table(data_dir)
+    address = ""
+    if backend != "sim":
+        if device_spec is None:
+            raise InputError("--device: a hardware validation needs the resolved device (udp://HOST:PORT)")
+        address = f"{device_spec.host}:{device_spec.port}"
+    plans = bind(mod.plan(cfg), params, backend=backend, address=address, profile=profile, seed=seed, observer=observer,
+                 friction_table=friction_id, safety=dict(getattr(cfg, "safety", {}) or {}), protocol_file=pf, group=group)
+    total = sum(p.duration_s for p in plans)
+    starts = [sum(p.duration_s for p in plans[:i]) for i in range(len(plans))]
 
-    setup.group = logs.make_run_id(protocol, tag, logs.utc_now())
+    def tick(i, k, n, _c):
+        if progress is not None:
+            progress(starts[i] + plans[i].duration_s * k / max(n, 1), total)
+
+    confirm = prompt = None
     if backend != "sim":
         from munin_cli.device.factory import confirm_enable
 
-        if device_spec is None:
-            raise InputError("--device: a hardware validation needs the resolved device (udp://HOST:PORT)")
-        setup.device_spec = device_spec
-        setup.prompt = lambda msg: print(f"munin: operator: {msg}", file=sys.stderr, flush=True)
-        setup.confirm = lambda dev: confirm_enable(dev, yes, what=f"run the {protocol} validation (motors enabled)")
+        prompt = lambda msg: print(f"munin: operator: {msg}", file=sys.stderr, flush=True)  # noqa: E731
+        confirm = lambda dev: confirm_enable(dev, yes, what=f"run the {protocol} validation (motors enabled)")  # noqa: E731
     t0 = time.perf_counter()
-    run_dirs = execute(protocol, specs, setup, progress=progress)
+    results = execute(plans, data_dir, command_line=command_line, confirm=confirm, prompt=prompt,
+                      progress=tick if progress is not None else None)
+    for r in results:
+        raise_for(r, f"{protocol} segment {r.plan.name}")
+    run_dirs = [r.run_dir for r in results]
     wall_run = time.perf_counter() - t0
     rid, out = new_report_dir(reports_dir, protocol, tag)
-    info = {"validation": setup.group, "profile": profile, "seed": seed, "protocol_file": str(pf), "friction_table": setup.friction_id,
-            "observer": setup.observer.name, "device": params.name}
+    info = {"validation": group, "profile": profile, "seed": seed, "protocol_file": str(pf), "friction_table": friction_id,
+            "observer": observer or "thesis-default", "device": params.name}
     info.update(report_info or {})
     built = rv.build(protocol, run_dirs, out, info=info, keep_figures=keep_figures)
     res = built["result"]
@@ -101,8 +116,8 @@ def run_validation(
         "results": rows,
         "tables": built["tables"],
         "figures": built["figures"],
-        "friction_table": setup.friction_id,
-        "simulated_s": sum(s.duration_s for s in specs),
+        "friction_table": friction_id,
+        "simulated_s": total,
         "wall_s": time.perf_counter() - t0,
         "wall_run_s": wall_run,
     }

@@ -302,30 +302,99 @@ LOG_COLUMNS: tuple[str, ...] = (
 )
 
 
-class SessionAdmittance:
-    """The controller as the session loop wants it (``columns``, ``step(sample)``,
-    ``log_values()``). The observer starts at the first measured pose; the reference is
-    ``p_ref`` (default: that first pose) or, if given, ``reference(t_s) -> (p_ref, pdot_ref)``."""
+class AdmittanceSession:
+    """The controller as the session loop wants it (``columns`` = :data:`LOG_COLUMNS`,
+    ``step(sample)``, ``log_values()``), with a reference schedule. The one adapter of every
+    admittance run (run-admittance, hold, the validations).
+
+    - The observer starts at the first measured pose. The reference is ``p_ref`` (None: that
+      first pose) until the first of ``references`` = ``(t_s, p_ref, pdot_ref)`` changes; times
+      are relative to the first tick (hardware clocks need not start at 0).
+    - ``dither``: amplitude per coordinate of a sine of ``dither_hz`` added to the reference
+      (with its derivative as the velocity reference).
+    - ``lead_in`` (hardware): ``(duration_s, hold_gains, hold_options)``: the reference ramps
+      from the first measured pose to ``start_pose`` over 80 % of the lead-in with the hold
+      gains, then the run's gains and options take over and the schedule starts (its times
+      shifted by the lead-in). ``prompts``: ``(t_s, text)`` given to ``prompt`` when due
+      (hardware: the operator moves a spring anchor).
+    - ``n_ticks``, ``n_saturated``: counters of the run.
+    """
 
     columns = LOG_COLUMNS
 
-    def __init__(self, controller: AdmittanceController, *, p_ref=None, reference=None):
+    def __init__(self, controller: AdmittanceController, *, p_ref=None, references=(), dither=(0.0, 0.0, 0.0),
+                 dither_hz: float = 0.0, start_pose=None, lead_in=None, prompts=(), prompt=None):
+        from munin_cli.model.kinematics import MeasuredPose
+
         self.controller = controller
+        self._pose = MeasuredPose(controller.device.geometry)
         self._p_ref = None if p_ref is None else [float(v) for v in p_ref]
-        self.reference = reference
-        self._started = False
+        self._refs = sorted(
+            ((float(r[0]), [float(v) for v in r[1]], [float(v) for v in (r[2] if len(r) > 2 else (0.0, 0.0, 0.0))]) for r in references),
+            key=lambda r: r[0],
+        )
+        self._ri = 0
+        self._dither = tuple(float(v) for v in dither) if dither_hz > 0 and any(dither) else None
+        self._w = 2.0 * math.pi * float(dither_hz)
+        self._start_pose = None if start_pose is None else tuple(float(v) for v in start_pose)
+        self._lead = lead_in
+        self._t_lead = float(lead_in[0]) if lead_in else 0.0
+        self._prompts = sorted(((float(t), str(m)) for t, m in prompts), key=lambda e: e[0])
+        self._pi = 0
+        self._prompt = prompt
+        self._t_first: float | None = None
+        self._leading = bool(lead_in)
+        self._base = None
+        self._base_v = [0.0, 0.0, 0.0]
         self.n_saturated = 0
         self.n_ticks = 0
 
+    def _first(self, p, t_s: float) -> None:
+        ctl = self.controller
+        self._t_first = t_s
+        if self._lead:
+            self._final = (ctl.gains, ctl.options)
+            ctl.set_gains(self._lead[1])
+            ctl.options = self._lead[2]
+            self._lead_from = tuple(p)
+            ctl.reset(p, p)
+        else:
+            ctl.reset(p, self._p_ref if self._p_ref is not None else p)
+        self._base = list(ctl.p_ref)
+
     def step(self, sample):
         ctl = self.controller
-        p = fk(ctl.device.geometry, sample.q_rad)
-        if not self._started:
-            ctl.reset(p, self._p_ref)
-            self._started = True
-        if self.reference is not None:
-            pr, vr = self.reference(sample.t_s)
-            ctl.set_reference(pr, vr)
+        p = self._pose(sample.q_rad)
+        if self._t_first is None:
+            self._first(p, sample.t_s)
+        t = sample.t_s - self._t_first
+        if self._leading:
+            if t < self._t_lead - 1e-9:
+                s = min(1.0, t / (0.8 * self._t_lead)) if self._t_lead > 0 else 1.0
+                a, b = self._lead_from, self._start_pose or self._lead_from
+                ctl.set_reference(tuple(a[i] + s * (b[i] - a[i]) for i in range(3)))
+            else:
+                self._leading = False
+                ctl.set_gains(self._final[0])
+                ctl.options = self._final[1]
+                self._base = list(self._p_ref) if self._p_ref is not None else list(ctl.p_ref)
+                ctl.set_reference(self._base)
+        if not self._leading:
+            ts = t - self._t_lead
+            refs = self._refs
+            while self._ri < len(refs) and refs[self._ri][0] <= ts + 1e-9:
+                _, self._base, self._base_v = refs[self._ri]
+                ctl.set_reference(self._base, self._base_v)
+                self._ri += 1
+            while self._pi < len(self._prompts) and self._prompts[self._pi][0] <= ts + 1e-9:
+                if self._prompt is not None:
+                    self._prompt(self._prompts[self._pi][1])
+                self._pi += 1
+            if self._dither is not None:
+                sn, c = math.sin(self._w * ts), math.cos(self._w * ts)
+                b, a, bv = self._base, self._dither, self._base_v
+                ctl.set_reference((b[0] + a[0] * sn, b[1] + a[1] * sn, b[2] + a[2] * sn),
+                                  (bv[0] + a[0] * self._w * c, bv[1] + a[1] * self._w * c, bv[2] + a[2] * self._w * c))
         cur = ctl.step_pose(p)
         self.n_ticks += 1
         if ctl.out.saturation_gain < 1.0:

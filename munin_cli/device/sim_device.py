@@ -306,7 +306,7 @@ class SimDevice(HapticDevice):
 
 
 # ----------------------------------------------------------------------------- factory
-PROFILES = ("ideal", "realistic", "cable-replaced")
+from munin_cli.sim.profiles import PROFILE_NAMES as PROFILES  # noqa: E402
 
 
 def open_sim_device(

@@ -271,3 +271,49 @@ def inverse_jacobian_screw6(geom: Geometry, p) -> np.ndarray:
         row6 = (W_B @ Ad_PB) / screw.power(W_B, T1_B)
         rows.append([row6[2], row6[3], row6[4]])
     return np.array(rows)
+
+
+class MeasuredPose:
+    """Forward kinematics of the measured angles on the 1 kHz path: the same closed form as
+    :func:`fk` (five-bars A and B closed by circle intersection,
+    pose = midpoint and angle of the bar) with the leg constants precomputed, on plain floats.
+    ``__call__(q) -> (theta, x, y)`` or raises :class:`AssemblyError`."""
+
+    def __init__(self, geometry, *, bar_tolerance_m: float = 2e-3):
+        legs = geometry.legs
+        self._legs = tuple((float(l.base[0]), float(l.base[1]), float(l.L1)) for l in legs)
+        self._l2 = tuple(float(l.L2) for l in legs)
+        self._sa, self._sb = (int(v) for v in geometry.assembly_sign)
+        self._bar = 2.0 * float(geometry.ee_half_length)
+        self._tol = float(bar_tolerance_m)
+
+    @staticmethod
+    def _meet(e1x, e1y, e2x, e2y, l1, l2, sign, name):
+        ux = e2x - e1x
+        uy = e2y - e1y
+        d2 = ux * ux + uy * uy
+        d = math.sqrt(d2)
+        if d <= 0.0:
+            raise AssemblyError(f"five-bar {name}: the two elbows coincide")
+        a = (l1 * l1 - l2 * l2 + d2) / (2.0 * d)
+        h2 = l1 * l1 - a * a
+        if not h2 > 0.0:
+            raise AssemblyError(f"five-bar {name}: elbows {d:.4f} m apart cannot close with second links {l1:.4f} m and {l2:.4f} m")
+        h = math.sqrt(h2)
+        ux /= d
+        uy /= d
+        return e1x + a * ux - sign * h * uy, e1y + a * uy + sign * h * ux
+
+    def __call__(self, q):
+        q1, q2, q3, q4 = q
+        cos, sin = math.cos, math.sin
+        (b1x, b1y, a1), (b2x, b2y, a2), (b3x, b3y, a3), (b4x, b4y, a4) = self._legs
+        l21, l22, l23, l24 = self._l2
+        ax, ay = self._meet(b1x + a1 * cos(q1), b1y + a1 * sin(q1), b2x + a2 * cos(q2), b2y + a2 * sin(q2), l21, l22, self._sa, "A (legs 1, 2)")
+        bx, by = self._meet(b3x + a3 * cos(q3), b3y + a3 * sin(q3), b4x + a4 * cos(q4), b4y + a4 * sin(q4), l23, l24, self._sb, "B (legs 3, 4)")
+        dx = bx - ax
+        dy = by - ay
+        bar = math.sqrt(dx * dx + dy * dy)
+        if abs(bar - self._bar) > self._tol:
+            raise AssemblyError(f"distal joints {bar:.4f} m apart, the handle is {self._bar:.4f} m")
+        return (math.atan2(dy, dx), 0.5 * (ax + bx), 0.5 * (ay + by))

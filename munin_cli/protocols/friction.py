@@ -40,6 +40,7 @@ from munin_cli.errors import InputError
 from munin_cli.model.friction import FrictionTable
 from munin_cli.model.kinematics import ik
 from munin_cli.model.params import Device, _Reader
+from munin_cli.plan import DevicePlan, JointPDPlan, RunPlan
 from munin_cli.protocols.coverage import RULE as COVERAGE_RULE
 from munin_cli.protocols.coverage import MIN_WINDOW_SAMPLES, tick_indices, window_coverage
 
@@ -442,6 +443,30 @@ def plan(protocol: FrictionProtocol, seed: int = 0) -> FrictionPlan:
             )
             index += 1
     return FrictionPlan(protocol=p, sessions=tuple(sessions), seed=int(seed))
+
+
+def run_plans(fplan: FrictionPlan, device_fields: Mapping[str, Any], *, profile: str = "realistic", tag: str = "") -> list[RunPlan]:
+    """One :class:`munin_cli.plan.RunPlan` per session: the decoupled joints (second links
+    removed) starting at the session's angles, a joint PD on its references (lead-in
+    ``settle_s`` from wherever the joints are), the simulator seeded with the plan's seed plus
+    the session index. ``device_fields``: :func:`munin_cli.plan.device_plan_fields`."""
+    p = fplan.protocol
+    hardware = device_fields.get("backend") == "udp"
+    out = []
+    for s in fplan.sessions:
+        ctl = JointPDPlan(
+            times_s=s.reference.times_s, positions_rad=s.reference.positions_rad, kp=tuple(p.kp), kd=tuple(p.kd),
+            torque_per_amp=float(p.torque_per_amp), current_limit_A=float(p.current_limit_A),
+            velocity_filter_hz=float(p.velocity_filter_hz), lead_in_s=float(p.settle_s),
+        )
+        dev = DevicePlan(**device_fields, profile="" if hardware else profile, seed=int(fplan.seed + s.index), decoupled=True,
+                         q0_rad=tuple(s.q0_rad))
+        out.append(RunPlan(
+            protocol="friction", name=s.tag, tag=f"{tag}-{s.tag}" if tag else s.tag, device=dev, controller=ctl,
+            duration_s=s.n_samples * p.sample_time_s, protocol_file=p.source,
+            labels={"run": s.run, "joints": tuple(s.joints), "session_index": s.index},
+        ))
+    return out
 
 
 # --------------------------------------------------------------------------------------------

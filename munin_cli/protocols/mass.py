@@ -35,7 +35,8 @@ import numpy as np
 import pandas as pd
 
 from munin_cli.errors import warn
-from munin_cli.protocols.common import AXES, POSE_COLUMNS, ProtocolResult, Reader, RunSpec, read_protocol_file
+from munin_cli.protocols.common import AXES, POSE_COLUMNS, ProtocolResult, Reader, read_protocol_file, segment
+from munin_cli.plan import RunPlan
 from munin_cli.protocols.coverage import tick_indices, window_coverage
 
 NAME = "mass"
@@ -101,7 +102,7 @@ def config_from_meta(meta: Mapping) -> MassConfig:
     return parse(tomllib.loads(pf.get("contents", "")), str(pf.get("path", "<run.toml>")), pf.get("contents", ""))
 
 
-def plan(cfg: MassConfig) -> list[RunSpec]:
+def plan(cfg: MassConfig) -> list[RunPlan]:
     specs = []
     for axis in cfg.axes:
         i = AXES.index(axis)
@@ -111,7 +112,8 @@ def plan(cfg: MassConfig) -> list[RunSpec]:
             d = cfg.anchor_distance_m
             anchors = ((-d, 0.0), (d, 0.0)) if axis == "x" else ((0.0, -d), (0.0, d))
             specs.append(
-                RunSpec(
+                segment(
+                NAME,
                     name=f"mass-{axis}-md{md:g}",
                     duration_s=cfg.duration_s,
                     p0=tuple(p0),
@@ -256,7 +258,7 @@ def measure(t: np.ndarray, x: np.ndarray, dt: float, duration_s: float, expected
     return {"dominant_rad_s": dom, "fit": fit_damped_sine(t, x, dom)}, cov
 
 
-def analyze(runs: Sequence[tuple[dict, pd.DataFrame, RunSpec]], cfg: MassConfig | None = None, params=None) -> ProtocolResult:
+def analyze(runs: Sequence[tuple[dict, pd.DataFrame, RunPlan]], cfg: MassConfig | None = None, params=None) -> ProtocolResult:
     rows = []
     dev_cache: dict = {}
     for meta, df, spec in runs:

@@ -37,10 +37,11 @@ from munin_cli.protocols.common import (
     W_TRUE_COLUMNS,
     ProtocolResult,
     Reader,
-    RunSpec,
+    segment,
     read_protocol_file,
 )
 from munin_cli.protocols.step import kdd_for
+from munin_cli.plan import RunPlan
 from munin_cli.protocols.coverage import tick_indices, window_coverage
 
 NAME = "spring"
@@ -115,7 +116,7 @@ def config_from_meta(meta: Mapping) -> SpringConfig:
     return parse(tomllib.loads(pf.get("contents", "")), str(pf.get("path", "<run.toml>")), pf.get("contents", ""))
 
 
-def plan(cfg: SpringConfig) -> list[RunSpec]:
+def plan(cfg: SpringConfig) -> list[RunPlan]:
     specs = []
     kd = kdd_for(cfg.kpd, cfg.md, cfg.zeta)
     for axis in cfg.axes:
@@ -129,7 +130,8 @@ def plan(cfg: SpringConfig) -> list[RunSpec]:
         springs = tuple((cfg.spring_N_m, anchor(offs[0])) for _ in range(n))
         moves = tuple((h * cfg.hold_s, s, anchor(o)) for h, o in enumerate(offs) if h > 0 for s in range(n))
         specs.append(
-            RunSpec(
+            segment(
+                NAME,
                 name=f"spring-{axis}",
                 duration_s=len(offs) * cfg.hold_s,
                 p0=(0.0, 0.0, 0.0),
@@ -149,7 +151,7 @@ def plan(cfg: SpringConfig) -> list[RunSpec]:
     return specs
 
 
-def hold_means(df: pd.DataFrame, spec: RunSpec, sample_time_s: float) -> pd.DataFrame:
+def hold_means(df: pd.DataFrame, spec: RunPlan, sample_time_s: float) -> pd.DataFrame:
     """One row per hold: window means of estimate, pose, true force, and the model force.
     Raises :class:`InputError` when the samples do not cover a window (``coverage.RULE``)."""
     lab = spec.labels
@@ -174,7 +176,7 @@ def hold_means(df: pd.DataFrame, spec: RunSpec, sample_time_s: float) -> pd.Data
     return pd.DataFrame(rows)
 
 
-def analyze(runs: Sequence[tuple[dict, pd.DataFrame, RunSpec]], cfg: SpringConfig | None = None) -> ProtocolResult:
+def analyze(runs: Sequence[tuple[dict, pd.DataFrame, RunPlan]], cfg: SpringConfig | None = None) -> ProtocolResult:
     holds = []
     rows = []
     for meta, df, spec in runs:

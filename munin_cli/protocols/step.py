@@ -37,6 +37,7 @@ import numpy as np
 import pandas as pd
 
 from munin_cli.errors import InputError, warn
+from munin_cli.plan import RunPlan
 from munin_cli.protocols.coverage import tick_indices, window_coverage
 from munin_cli.protocols.common import (
     AXES,
@@ -45,7 +46,7 @@ from munin_cli.protocols.common import (
     REF_COLUMNS,
     ProtocolResult,
     Reader,
-    RunSpec,
+    segment,
     read_protocol_file,
     saturated_mask,
 )
@@ -140,9 +141,9 @@ def _variant_options(variant: str) -> dict:
     }[variant]
 
 
-def plan(cfg: StepConfig) -> list[RunSpec]:
+def plan(cfg: StepConfig) -> list[RunPlan]:
     """Grid runs first (scale, zeta, axis), then the comparison (variant, axis)."""
-    specs: list[RunSpec] = []
+    specs: list[RunPlan] = []
 
     def one(name, axis, md, kp, kd, variant, labels):
         i = AXES.index(axis)
@@ -151,7 +152,8 @@ def plan(cfg: StepConfig) -> list[RunSpec]:
         p1 = list(p0)
         p1[i] = 0.5 * cfg.steps[i]
         specs.append(
-            RunSpec(
+            segment(
+                NAME,
                 name=name,
                 duration_s=cfg.duration_s,
                 p0=tuple(p0),
@@ -230,7 +232,7 @@ def ideal_response(t: np.ndarray, ref: np.ndarray, p0: float, md: float, kp: flo
 
 
 # ----------------------------------------------------------------------------- analysis
-def run_series(df: pd.DataFrame, spec: RunSpec) -> dict[str, Any]:
+def run_series(df: pd.DataFrame, spec: RunPlan) -> dict[str, Any]:
     """Time, measured pose, velocity estimate, reference, ideal response and saturation of
     one step run (what the metrics and the figures use)."""
     t = df["t_s"].to_numpy(dtype=float)
@@ -238,17 +240,17 @@ def run_series(df: pd.DataFrame, spec: RunSpec) -> dict[str, Any]:
     v = df[list(PDOT_HAT_COLUMNS)].to_numpy(dtype=float)
     ref = df[list(REF_COLUMNS)].to_numpy(dtype=float)
     i = AXES.index(spec.labels["axis"])
-    ideal_p, ideal_v = ideal_response(t, ref[:, i], spec.p0[i], spec.md[i], spec.kp[i], spec.kd[i])
+    ideal_p, ideal_v = ideal_response(t, ref[:, i], spec.device.start_pose[i], spec.controller.md[i], spec.controller.kp[i], spec.controller.kd[i])
     return {"t": t, "p": p, "v": v, "ref": ref, "axis": i, "ideal_p": ideal_p, "ideal_v": ideal_v, "sat": saturated_mask(df)}
 
 
-def step_metrics(df: pd.DataFrame, spec: RunSpec, cfg: StepConfig) -> dict[str, Any]:
+def step_metrics(df: pd.DataFrame, spec: RunPlan, cfg: StepConfig) -> dict[str, Any]:
     s = run_series(df, spec)
     t, p, ref, i = s["t"], s["p"], s["ref"], s["axis"]
     step = float(spec.labels["step"])
-    t_step = spec.references[1][0]
+    t_step = spec.controller.references[1][0]
     after = t >= t_step - 1e-9
-    start = np.array(spec.p0)
+    start = np.array(spec.device.start_pose)
     norm = (p[:, i] - start[i]) / step
     na, ta = norm[after], t[after]
     overshoot = 100.0 * max(0.0, float(np.max(na)) - 1.0) if na.size else math.nan
@@ -284,8 +286,8 @@ def step_metrics(df: pd.DataFrame, spec: RunSpec, cfg: StepConfig) -> dict[str, 
         "axis": lab["axis"],
         "group": lab.get("group", ""),
         "kpd_scale": float(lab.get("kpd_scale", math.nan)),
-        "kpd": float(spec.kp[i]),
-        "kdd": float(spec.kd[i]),
+        "kpd": float(spec.controller.kp[i]),
+        "kdd": float(spec.controller.kd[i]),
         "zeta": float(lab.get("zeta", math.nan)),
         "variant": lab["variant"],
         "step": step,
@@ -300,7 +302,7 @@ def step_metrics(df: pd.DataFrame, spec: RunSpec, cfg: StepConfig) -> dict[str, 
     }
 
 
-def analyze(runs: Sequence[tuple[dict, pd.DataFrame, RunSpec]], cfg: StepConfig) -> ProtocolResult:
+def analyze(runs: Sequence[tuple[dict, pd.DataFrame, RunPlan]], cfg: StepConfig) -> ProtocolResult:
     rows = []
     for meta, df, spec in runs:
         dt = float(meta.get("sample_time_s", 1e-3))
@@ -313,7 +315,7 @@ def analyze(runs: Sequence[tuple[dict, pd.DataFrame, RunSpec]], cfg: StepConfig)
         row["missing_fraction"] = cov.missing_fraction
         row["max_gap_s"] = cov.max_gap_s
         row["run_id"] = meta.get("run_id", "")
-        row["friction_compensation_active"] = bool(meta.get("settings", {}).get("segment", {}).get("friction_compensation_active", False))
+        row["friction_compensation_active"] = bool(spec.controller.friction_compensation and meta.get("friction_table"))
         rows.append(row)
     steps = pd.DataFrame(rows)
     cmp_ = steps[steps.group == "comparison"]

@@ -113,16 +113,18 @@ def write_report(run_dir, reports_dir) -> Path:
     plt.close(fig)
 
     s = summarize(run_dir)
-    settings = meta.get("settings", {})
+    plan = meta.get("plan", {})
+    dev, ctl, lab = plan.get("device", {}), plan.get("controller", {}), plan.get("labels", {})
     md_lines = [
         f"# Admittance run {run_id}",
         "",
         f"- end reason: {meta.get('end_reason', '')}",
-        f"- scenario: {settings.get('scenario', '') or '(none)'} {settings.get('scenario_description', '')}",
-        f"- profile: {settings.get('profile', '')}; Md {settings.get('md')}, KDd {settings.get('kd')}, KPd {settings.get('kp')}",
-        f"- force estimate {settings.get('force_estimate')}, mass compensation {settings.get('mass_compensation')}, "
-        f"friction compensation {settings.get('friction_compensation')}, Coriolis {settings.get('coriolis')}",
-        f"- observer: {settings.get('observer_source', '')}; friction table: {meta.get('friction_table', '') or '(none)'}",
+        f"- scenario: {lab.get('scenario', '') or '(none)'} {lab.get('scenario_description', '')}",
+        f"- device: {dev.get('backend', '')}" + (f", profile {dev.get('profile')}, seed {dev.get('seed')}" if dev.get("backend") == "sim" else "")
+        + f"; Md {ctl.get('md')}, KDd {ctl.get('kd')}, KPd {ctl.get('kp')}",
+        f"- force estimate {ctl.get('force_estimate')}, mass compensation {ctl.get('mass_compensation')}, "
+        f"friction compensation {ctl.get('friction_compensation')}, Coriolis {ctl.get('coriolis')}",
+        f"- observer: {meta.get('observer_gains', {}).get('source', '')}; friction table: {meta.get('friction_table', '') or '(none)'}",
         "",
         *[f"- {line}" for line in s.get("lines", [])],
         "",

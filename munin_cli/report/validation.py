@@ -103,14 +103,14 @@ def step_comparison_figure(runs, axes_present: Sequence[str]):
             a_ph.plot(ser["p"][:, i], ser["v"][:, i], color=col, lw=1.0, label=_VARIANT_TEXT.get(v, v))
             saturated_segments(a_ph, ser["p"][:, i], ser["v"][:, i], ser["sat"])
             for ax_, j in ((a_c1, others[0]), (a_c2, others[1])):
-                ax_.plot(t, ser["p"][:, j] - s.p0[j], color=col, lw=1.0, label=_VARIANT_TEXT.get(v, v))
-                saturated_segments(ax_, t, ser["p"][:, j] - s.p0[j], ser["sat"])
+                ax_.plot(t, ser["p"][:, j] - s.device.start_pose[j], color=col, lw=1.0, label=_VARIANT_TEXT.get(v, v))
+                saturated_segments(ax_, t, ser["p"][:, j] - s.device.start_pose[j], ser["sat"])
         if series:
             s0, spec0 = series[0], sel[0][2]
             a_t.plot(s0["t"], s0["ideal_p"], "b:", lw=1.4, label="ideal (desired dynamics)")
             a_t.plot(s0["t"], s0["ref"][:, i], color="0.6", lw=0.8, ls="--", label="reference")
             xl, yl = _phase_limits(series, i)
-            _desired_field(a_ph, spec0.md[i], spec0.kp[i], spec0.kd[i], s0["ref"][-1, i], xl, yl)
+            _desired_field(a_ph, spec0.controller.md[i], spec0.controller.kp[i], spec0.controller.kd[i], s0["ref"][-1, i], xl, yl)
             a_ph.plot(s0["ideal_p"], s0["ideal_v"], "b:", lw=1.4, label="ideal path")
             a_ph.set_xlim(*xl)
             a_ph.set_ylim(*yl)
@@ -155,13 +155,13 @@ def step_grid_figure(runs, scale: float, axes_present: Sequence[str]):
                 saturated_segments(a_t, ser["t"], ser["p"][:, i], ser["sat"])
                 a_t.plot(ser["t"], ser["ideal_p"], "b:", lw=1.3, label="ideal")
                 xl, yl = _phase_limits([ser], i)
-                _desired_field(a_ph, s.md[i], s.kp[i], s.kd[i], ser["ref"][-1, i], xl, yl)
+                _desired_field(a_ph, s.controller.md[i], s.controller.kp[i], s.controller.kd[i], ser["ref"][-1, i], xl, yl)
                 a_ph.plot(ser["p"][:, i], ser["v"][:, i], color="tab:green", lw=1.0, label="measured")
                 saturated_segments(a_ph, ser["p"][:, i], ser["v"][:, i], ser["sat"])
                 a_ph.plot(ser["ideal_p"], ser["ideal_v"], "b:", lw=1.3, label="ideal path")
                 a_ph.set_xlim(*xl)
                 a_ph.set_ylim(*yl)
-                kp, kd = s.kp[i], s.kd[i]
+                kp, kd = s.controller.kp[i], s.controller.kd[i]
             a_t.set_title(f"{axis} step, zeta {zeta:g}: position")
             a_t.set_xlabel("t [s]")
             a_t.set_ylabel(f"p_{axis} [{u}]")
@@ -315,7 +315,7 @@ def _thesis_tables(protocol: str, result: ProtocolResult) -> dict[str, pd.DataFr
 
 def _md_intro(protocol: str, meta0: Mapping, result: ProtocolResult, cfg) -> list[str]:
     lines = []
-    prof = meta0.get("settings", {}).get("profile", "?")
+    prof = meta0.get("plan", {}).get("device", {}).get("profile", "?") or "hardware"
     dev = meta0.get("device", {})
     lines.append(f"Device `{dev.get('name', '?')}` ({dev.get('backend', '?')}, profile `{prof}`), seed {meta0.get('seed')}, "
                  f"observer `{meta0.get('observer_gains', {}).get('name', '?')}` ({meta0.get('observer_gains', {}).get('source', '')}), "

@@ -24,6 +24,8 @@ import math
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
+import numpy as np
+
 from munin_cli.errors import InputError
 
 Vec3 = tuple[float, float, float]
@@ -175,6 +177,31 @@ class HandImpedance:
             raise InputError("hand impedance: expected stiffness and damping >= 0")
         if not callable(self.path):
             raise InputError("hand impedance: path must be a function of time")
+
+    @classmethod
+    def from_waypoints(cls, stiffness, damping, waypoints) -> "HandImpedance":
+        """A hand pulling along waypoints ``(t_s, theta, x, y)`` (increasing times): linear in
+        between, held before the first and after the last; the target's velocity is the slope
+        of the interval (zero outside)."""
+        arr = np.asarray(waypoints, dtype=float)
+        if arr.ndim != 2 or arr.shape[1] != 4 or len(arr) < 1:
+            raise InputError(f"hand path: expected waypoints [t_s, theta, x, y], got shape {arr.shape}")
+        if not np.all(np.isfinite(arr)) or np.any(np.diff(arr[:, 0]) <= 0):
+            raise InputError("hand path: expected finite waypoints with increasing times")
+        t = arr[:, 0].tolist()
+        cols = [arr[:, j].tolist() for j in (1, 2, 3)]
+
+        def path(tt: float):
+            return tuple(float(np.interp(tt, t, c)) for c in cols)
+
+        def vel(tt: float):
+            if len(t) < 2 or tt < t[0] or tt >= t[-1]:
+                return (0.0, 0.0, 0.0)
+            i = int(np.searchsorted(t, tt, side="right")) - 1
+            dt = t[i + 1] - t[i]
+            return tuple((c[i + 1] - c[i]) / dt for c in cols)
+
+        return cls(stiffness, damping, path, vel)
 
     def wrench_at(self, t: float, p, pdot) -> Vec3:
         tg = self.path(t)

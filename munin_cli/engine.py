@@ -1,0 +1,347 @@
+"""The run engine: the one place that executes :class:`munin_cli.plan.RunPlan` s.
+
+For each plan, :func:`execute` does what every run needs, in one way:
+
+1. loads the plan's device file (once per file) and warns when its sha256 differs from the
+   one the plan was made with;
+2. selects the stores by id, once per batch: the observer named by the plan (``""``: the
+   thesis' default design) and the friction table (``""``: none; compensation then uses zero
+   friction, as for the joints a table does not cover);
+3. opens the device: the simulator with the plan's profile, seed, start pose or joint angles
+   and environment, or the UDP hardware client (asking once per batch before the motors are
+   enabled, and showing the operator the plan's instructions before each run);
+4. builds the controller of the plan (admittance, joint PD, constant currents) and the
+   session's supervisor with the plan's safety overrides;
+5. creates the run folder, whose ``run.toml`` records the plan (``[plan]``), starts the log
+   writer, runs the session (:func:`munin_cli.session.run_session`, called from nowhere
+   else), closes the device, and returns a :class:`RunResult` with the exit code of the
+   outcome (0 done, 1 safety stop or device fault, 130 interrupted).
+
+A batch stops at the first run that did not complete (``stop_on_failure``). Errors raised
+here are domain errors (values, limits, files); the CLI turns them into its one-line message.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+from munin_cli.errors import InputError, warn
+from munin_cli.plan import AdmittancePlan, ConstantPlan, EnvironmentPlan, JointPDPlan, RunPlan
+
+
+@dataclass
+class RunResult:
+    """What one executed plan gave: where its log is, how it ended, and its counters."""
+
+    plan: RunPlan
+    run_id: str
+    run_dir: Path
+    end_reason: str
+    exit_code: int
+    detail: str
+    n_samples: int
+    t_end_s: float
+    wall_s: float
+    stats: dict = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return self.exit_code == 0
+
+    def summary(self) -> dict[str, Any]:
+        """The fields every run-producing command reports (and prints with ``--json``)."""
+        return {
+            "run_id": self.run_id,
+            "run_dir": str(self.run_dir),
+            "n_samples": self.n_samples,
+            "end_reason": self.end_reason,
+            "detail": self.detail,
+            "exit_code": self.exit_code,
+            "t_end_s": self.t_end_s,
+            "wall_s": self.wall_s,
+            **self.stats,
+        }
+
+
+@dataclass
+class Stores:
+    """Where runs go and where the observer and friction stores are; loaded designs and
+    tables are cached by id for the batch."""
+
+    data_dir: Path
+    _observers: dict = field(default_factory=dict)
+    _tables: dict = field(default_factory=dict)
+    _devices: dict = field(default_factory=dict)
+
+    @property
+    def runs_dir(self) -> Path:
+        return Path(self.data_dir) / "runs"
+
+    def device(self, plan: RunPlan):
+        from munin_cli.model.params import load_device
+
+        path = plan.device.device_file
+        if not path:
+            raise InputError("plan: no device file")
+        if path not in self._devices:
+            params = load_device(path)
+            if plan.device.device_sha256 and params.sha256 != plan.device.device_sha256:
+                warn(f"{path} changed since the plan was made (sha256 {plan.device.device_sha256[:12]} then, "
+                     f"{params.sha256[:12]} now); running with the file as it is now")
+            self._devices[path] = params
+        return self._devices[path]
+
+    def observer(self, name: str, sample_time_s: float):
+        """``(design, source)`` of an observer name (``""``: the thesis' default design)."""
+        from munin_cli.control import observer_store
+        from munin_cli.control.observer import design_observer
+
+        key = (name, float(sample_time_s))
+        if key not in self._observers:
+            if name:
+                d = Path(self.data_dir) / "observers"
+                self._observers[key] = (observer_store.load_named(d, name), str(d / f"{name}.toml"))
+            else:
+                self._observers[key] = (design_observer(sample_time_s, name="thesis-default"), "thesis defaults (no observer file)")
+        return self._observers[key]
+
+    def friction(self, table_id: str):
+        """The friction lookup of a table id (``""``: None)."""
+        if not table_id:
+            return None
+        if table_id not in self._tables:
+            from munin_cli import friction_store
+
+            self._tables[table_id] = friction_store.load(Path(self.data_dir) / "friction", table_id).table
+        return self._tables[table_id]
+
+
+def active_observer(data_dir: Path) -> str:
+    """The name of the active observer (``""`` when there is none: the thesis' defaults)."""
+    from munin_cli.control import observer_store
+
+    return observer_store.active_name(Path(data_dir) / "observers") or ""
+
+
+def active_friction_table(data_dir: Path) -> str:
+    """The id of the active friction table (``""`` when there is none). An ``active`` marker
+    naming a missing or broken table is an error, never a silent "no table"."""
+    from munin_cli import friction_store
+
+    fdir = Path(data_dir) / "friction"
+    if friction_store.active_id(fdir) is None:
+        return ""
+    return friction_store.load_active(fdir).id
+
+
+# ----------------------------------------------------------------------------- builders
+def build_environment(env: EnvironmentPlan, prompt: Callable[[str], None] | None = None):
+    """The simulator's :class:`munin_cli.sim.environment.Environment` of a plan and the
+    session actions that move its spring anchors."""
+    from munin_cli.session import Action
+    from munin_cli.sim.environment import ChirpWrench, Environment, HandImpedance, RampWrench, Spring, StepWrench
+
+    e = Environment()
+    for w in env.wrenches:
+        if w.kind == "step":
+            e.add_wrench(StepWrench(w.wrench, t_on_s=w.t_start_s, t_off_s=w.t_end_s))
+        elif w.kind == "ramp":
+            e.add_wrench(RampWrench(w.wrench, t_start_s=w.t_start_s, t_end_s=w.t_end_s))
+        elif w.kind == "chirp":
+            e.add_wrench(ChirpWrench(w.wrench, f0_Hz=w.f0_Hz, f1_Hz=w.f1_Hz, duration_s=w.t_end_s - w.t_start_s, t_start_s=w.t_start_s))
+        else:
+            raise InputError(f"wrench kind: expected step, ramp or chirp, got {w.kind!r}")
+    for s in env.springs:
+        e.add_spring(Spring(s.stiffness_N_m, s.anchor_m, s.rest_length_m))
+    for h in env.hands:
+        e.add_hand(HandImpedance.from_waypoints(h.stiffness, h.damping, h.path))
+    actions = [
+        Action(m.t_s, _anchor_mover(m.spring, m.anchor_m), f"spring {m.spring} anchor -> {list(m.anchor_m)}")
+        for m in env.anchor_moves
+    ]
+    return e, actions
+
+
+def _anchor_mover(index: int, anchor):
+    def move(device):
+        device.environment.set_anchor(index, anchor)
+
+    return move
+
+
+def _anchor_prompts(env: EnvironmentPlan) -> list[tuple[float, str]]:
+    return [(m.t_s, f"move spring {m.spring + 1}'s anchor to x = {m.anchor_m[0]:.3f} m, y = {m.anchor_m[1]:.3f} m now")
+            for m in env.anchor_moves]
+
+
+def open_device(plan: RunPlan, params, data_dir: Path):
+    """``(device, actions)`` of the plan's device (see the module docstring)."""
+    d = plan.device
+    if d.is_hardware:
+        from munin_cli.device.factory import reply_timeout_s
+        from munin_cli.device.udp_client import UdpDevice
+
+        host, _, port = d.address.rpartition(":")
+        device = UdpDevice(params, host, int(port), data_dir=data_dir, require_homing=True, timeout_s=reply_timeout_s(params))
+        device.decoupled = bool(d.decoupled)
+        return device, []
+    from munin_cli.device.sim_device import open_sim_device
+
+    env, actions = (None, []) if d.environment.empty else build_environment(d.environment)
+    device = open_sim_device(
+        params, d.profile, p0=d.start_pose, pdot0=d.start_pdot, q0=d.q0_rad or None, decoupled=d.decoupled,
+        environment=env, seed=d.seed,
+    )
+    return device, actions
+
+
+def build_controller(plan: RunPlan, params, stores: Stores, *, prompt: Callable[[str], None] | None = None):
+    """``(session controller, provenance)`` of the plan's controller spec."""
+    c = plan.controller
+    if isinstance(c, ConstantPlan):
+        from munin_cli.session import ConstantCurrents
+
+        return ConstantCurrents(c.currents_A), {}
+    if isinstance(c, JointPDPlan):
+        from munin_cli.control.joint_pd import JointPD, JointReference
+
+        ts = float(params.sample_time)
+        ctl = JointPD(
+            JointReference(c.times_s, c.positions_rad), kp=c.kp, kd=c.kd, torque_per_amp=c.torque_per_amp,
+            current_limit=c.current_limit_A, sample_time_s=ts, velocity_filter_hz=c.velocity_filter_hz,
+            n_samples=int(round(plan.duration_s / ts)), lead_in_s=c.lead_in_s,
+        )
+        return ctl, {}
+    if isinstance(c, AdmittancePlan):
+        from munin_cli.control.admittance import AdmittanceController, AdmittanceGains, AdmittanceSession, ControllerOptions
+        from munin_cli.model.dynamics import MuninModel
+
+        if not c.md:
+            raise InputError("admittance plan: no desired mass md")
+        design, source = stores.observer(plan.observer, float(params.sample_time))
+        table = stores.friction(plan.friction_table) if c.friction_compensation else None
+        gains = AdmittanceGains(md=c.md, kd=c.kd, kp=c.kp)
+        opts = ControllerOptions(force_estimate=c.force_estimate, mass_compensation=c.mass_compensation,
+                                 friction_compensation=c.friction_compensation, coriolis=c.coriolis)
+        ctl = AdmittanceController(MuninModel(params), design, gains, opts, friction=table)
+        lead = None
+        prompts: list = []
+        if plan.device.is_hardware:
+            if c.lead_in_s > 0:
+                lead = (c.lead_in_s, AdmittanceGains(md=c.md, kd=c.hold_kd, kp=c.hold_kp),
+                        ControllerOptions(force_estimate=False, mass_compensation=True, friction_compensation=True))
+            prompts = _anchor_prompts(plan.device.environment)
+        session_ctl = AdmittanceSession(
+            ctl, p_ref=c.p_ref or None, references=c.references, dither=c.dither, dither_hz=c.dither_hz,
+            start_pose=plan.device.start_pose, lead_in=lead, prompts=prompts, prompt=prompt,
+        )
+        prov = {"observer_gains": design.to_dict() | {"source": source}, "friction_active": table is not None}
+        return session_ctl, prov
+    raise InputError(f"plan controller: unknown kind {getattr(c, 'kind', type(c).__name__)!r}")
+
+
+# ----------------------------------------------------------------------------- execute
+def execute(
+    plans: RunPlan | Sequence[RunPlan],
+    data_dir: str | Path,
+    *,
+    command_line: Sequence[str] | None = None,
+    confirm: Callable[[Any], None] | None = None,
+    prompt: Callable[[str], None] | None = None,
+    progress: Callable[[int, int, int, Any], None] | None = None,
+    progress_every: int = 1000,
+    stop_on_failure: bool = True,
+    stores: Stores | None = None,
+    part_rows: int | None = None,
+):
+    """Execute one plan (returns its :class:`RunResult`) or a sequence (returns the list,
+    stopping after the first that did not complete when ``stop_on_failure``).
+
+    ``confirm(device)``: asked once before the first hardware run enables the motors (it raises
+    to refuse). ``prompt(text)``: tells the hardware operator what to do (the plan's
+    ``instructions`` before a run, spring-anchor moves during it). ``progress(index, k, n,
+    controller)``: every ``progress_every`` ticks of run ``index``."""
+    single = isinstance(plans, RunPlan)
+    batch = [plans] if single else list(plans)
+    stores = stores or Stores(Path(data_dir))
+    results: list[RunResult] = []
+    confirmed = False
+    for index, plan in enumerate(batch):
+        res = _execute_one(
+            plan, index, stores, command_line=command_line, confirm=None if confirmed else confirm, prompt=prompt,
+            progress=progress, progress_every=progress_every, part_rows=part_rows,
+        )
+        confirmed = confirmed or plan.device.is_hardware
+        results.append(res)
+        if stop_on_failure and not res.ok:
+            break
+    return results[0] if single else results
+
+
+def _execute_one(plan: RunPlan, index: int, stores: Stores, *, command_line, confirm, prompt, progress, progress_every, part_rows) -> RunResult:
+    from munin_cli.device.factory import session_extras
+    from munin_cli.session import SafetyLimits, Supervisor, run_session, start_run
+
+    params = stores.device(plan)
+    if plan.device.is_hardware and plan.instructions and prompt is not None:
+        prompt(plan.instructions)
+    controller, prov = build_controller(plan, params, stores, prompt=prompt)
+    limits = SafetyLimits.from_device(params, **dict(plan.safety))
+    device, actions = open_device(plan, params, stores.data_dir)
+    writer = None
+    try:
+        if plan.device.is_hardware and confirm is not None:
+            confirm(device)
+        extras = session_extras(device)
+        session_ctl = extras["wrap"](controller)
+        writer = start_run(
+            stores.runs_dir, plan.protocol, device, session_ctl, tag=plan.tag or (plan.name if plan.name != plan.protocol else None),
+            command_line=command_line,
+            protocol_file=plan.protocol_file or None, friction_table=plan.friction_table if prov.get("friction_active") else "",
+            observer_gains=prov.get("observer_gains"), seed=plan.device.seed, plan=plan.to_dict(), part_rows=part_rows,
+        )
+        sup = Supervisor(params, limits, decoupled=plan.device.decoupled, sample_time_s=device.sample_time_s)
+        lead = plan.controller.lead_in_s if isinstance(plan.controller, AdmittancePlan) and plan.device.is_hardware else 0.0
+        tick = None
+        if progress is not None:
+            def tick(k, n, _i=index, _c=controller):
+                progress(_i, k, n, _c)
+        res = run_session(device, session_ctl, duration_s=plan.duration_s + lead, writer=writer, supervisor=sup,
+                          actions=actions, pacer=extras["pacer"], progress=tick, progress_every=progress_every)
+    except BaseException as exc:
+        if writer is not None and not writer.closed:
+            code = 130 if isinstance(exc, KeyboardInterrupt) else getattr(exc, "exit_code", 1)
+            writer.close("interrupted" if code == 130 else "error", end_detail=f"{type(exc).__name__}: {exc}", exit_code=code)
+        raise
+    finally:
+        device.close()
+    stats = {}
+    n_sat = getattr(controller, "n_saturated", None)
+    if n_sat is not None:
+        stats["saturated_fraction"] = n_sat / max(1, getattr(controller, "n_ticks", 0))
+    hw = writer.meta.get("hardware")
+    if hw:
+        stats["hardware"] = hw
+    return RunResult(plan, str(writer.meta["run_id"]), Path(writer.run_dir), res.end_reason, res.exit_code, res.detail,
+                     writer.n_samples, res.t_end_s, res.wall_s, stats)
+
+
+def rerun(run_dir: str | Path, data_dir: str | Path, **kwargs) -> RunResult:
+    """Execute the plan recorded in a run's ``run.toml`` again."""
+    from munin_cli.logs import read_meta
+    from munin_cli.plan import plan_of
+
+    return execute(plan_of(read_meta(run_dir)), data_dir, **kwargs)
+
+
+def raise_for(result: RunResult, what: str) -> None:
+    """Turn a run that did not complete into the CLI's exception: KeyboardInterrupt for an
+    interrupted run, :class:`munin_cli.errors.SafetyStop` naming the run otherwise."""
+    from munin_cli.errors import SafetyStop
+
+    if result.exit_code == 130:
+        raise KeyboardInterrupt
+    if result.exit_code != 0:
+        raise SafetyStop(f"{what}: run stopped: {result.end_reason}: {result.detail} (log in {result.run_dir})")
