@@ -25,7 +25,7 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=1)
     args = ap.parse_args()
 
-    from munin_cli.commands.campaign import run_campaign
+    from munin_cli.jobs.campaign import run_campaign
     from munin_cli.commands.common import resolve_device
     from munin_cli.context import Context
 

@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def bench_identification() -> None:
     from munin_cli.commands.common import resolve_device
-    from munin_cli.commands.friction import identify_friction
+    from munin_cli.jobs.friction import identify_friction
     from munin_cli.context import Context
 
     spec = resolve_device("sim", ROOT / "data" / "devices" / "munin.toml")

@@ -2,6 +2,7 @@
 
 - ``InputError``: bad file, key, option or value -> exit 2, one line, no traceback.
 - ``SafetyStop``: a run stopped by a safety check or a device fault -> exit 1.
+- ``Declined``: the operator answered no at a confirmation -> exit 130.
 """
 
 from __future__ import annotations
@@ -23,6 +24,12 @@ class SafetyStop(MuninError):
     """A run was stopped by a safety check or a device fault (exit 1)."""
 
     exit_code = 1
+
+
+class Declined(MuninError):
+    """The operator answered no at a confirmation: nothing was run (exit 130, as an interrupt)."""
+
+    exit_code = 130
 
 
 def warn(message: str) -> None:

@@ -101,8 +101,6 @@ def truth_columns(device) -> tuple[str, ...]:
 def log_columns(device, controller) -> list[tuple[str, str]]:
     """The ``(name, kind)`` columns a session with this device and controller logs."""
     cols = list(BASE_COLUMNS)
-    if not getattr(device, "counts_are_integers", True):
-        cols = [(n, "f8") if n.startswith("counts") else (n, k) for n, k in cols]
     cols += [(c, "f8") for c in truth_columns(device)]
     cols += [(c, "f8") for c in getattr(controller, "columns", ())]
     return cols

@@ -100,7 +100,7 @@ def identified_friction(munin_device, tmp_path_factory):
     (default protocol, 3 runs: about 5 s)."""
     from munin_cli import friction_store
     from munin_cli.commands.common import resolve_device
-    from munin_cli.commands.friction import default_protocol_path, identify_friction
+    from munin_cli.jobs.friction import default_protocol_path, identify_friction
     from munin_cli.context import Context
 
     base = tmp_path_factory.mktemp("friction")

@@ -19,7 +19,7 @@ import pytest
 
 from munin_cli import friction_store
 from munin_cli.commands.common import resolve_device
-from munin_cli.commands.friction import identify_friction
+from munin_cli.jobs.friction import identify_friction
 from munin_cli.context import Context
 from munin_cli.protocols import friction as pf
 from munin_cli.sim.profiles import load_profile
@@ -213,3 +213,23 @@ def test_friction_cli_errors_and_activate(ident, run_cli):
     res = run_cli(*base, "identify-friction", "--protocol", ident["proto_path"], "--profile", "worn")
     assert res.exit_code == 2 and "--profile" in res.stderr
     friction_store.activate(ctx.friction_dir, ident["cable"]["table_id"])  # leave the fixture's state as it was
+
+
+def test_a_subset_of_joints_is_identified_and_the_rest_get_zero_friction(tmp_path, run_cli, munin_device):
+    # joints = [1, 2]: the table covers those two; compensation uses zero friction for 3 and 4
+    proto = tmp_path / "f12.toml"
+    proto.write_text(SHORT.replace("joints = [1, 2, 3, 4]", "joints = [1, 2]"), encoding="utf-8")
+    r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "identify-friction", "--protocol", proto, "--json")
+    assert r.exit_code == 0, r.stderr
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    st = friction_store.load(tmp_path / "d" / "friction", out["table_id"])
+    assert st.joints == (1, 2) and st.table.joints == (1, 2)
+    assert sorted(st.rows.joint.unique()) == [1, 2]
+    tau = st.table.torque(np.array([0.5, -0.5, 0.5, -0.5]))
+    assert tau[0] > 0 and tau[1] < 0 and tau[2] == 0.0 and tau[3] == 0.0
+    assert "joints without a table: 3, 4" in Path(out["report"]).read_text(encoding="utf-8")
+    # an admittance run with that table active runs and records it
+    r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "run-admittance", "--scenario", "push-x",
+                "--profile", "realistic", "--duration", "0.3", "--no-report", "--json")
+    assert r.exit_code == 0, r.stderr
+    assert json.loads(r.stdout.strip().splitlines()[-1])["friction_table"] == out["table_id"]

@@ -121,3 +121,21 @@ def test_reference_sampling_and_pd_tracks_a_ramp():
     v_mean = (hist[599] - hist[350]) / (249 * ts)
     assert v_mean == pytest.approx(1.0, rel=0.01)
     assert abs(hist[-1] - 1.0) < 5e-3
+
+
+def test_a_joint_without_points_has_zero_friction_and_a_partial_one_is_refused():
+    import numpy as np
+    import pytest
+
+    from munin_cli.model.friction import FrictionTable
+
+    v = [np.array([-1.0, -0.5, 0.5, 1.0]), np.array([]), np.array([-1.0, -0.5, 0.5, 1.0]), np.array([])]
+    t = [np.array([-0.02, -0.015, 0.015, 0.02]), np.array([]), np.array([-0.01, -0.008, 0.008, 0.01]), np.array([])]
+    tab = FrictionTable(v, t)
+    assert tab.joints == (1, 3)
+    for x in (-3.0, -0.1, 0.0, 0.2, 5.0):
+        assert tab.torque_joint(1, x) == 0.0 and tab.torque_joint(3, x) == 0.0
+    assert np.all(tab.evaluate(1, np.linspace(-2, 2, 9)) == 0.0)
+    assert tab.torque_joint(0, 0.75) == pytest.approx(0.0175)
+    with pytest.raises(ValueError, match="joint 2: expected at least two points on each side"):
+        FrictionTable([v[0], np.array([0.5, 1.0]), v[2], v[3]], [t[0], np.array([0.01, 0.02]), t[2], t[3]])

@@ -36,7 +36,7 @@ def short_files(tmp: Path) -> dict[str, Path]:
 def built(tmp_path_factory, munin_device):
     from test_validate_mass import identified_friction
 
-    from munin_cli.commands.validate import run_validation
+    from munin_cli.jobs.validation import run_validation
 
     d = tmp_path_factory.mktemp("report")
     identified_friction(d, munin_device)

@@ -273,7 +273,7 @@ def test_writer_columns_must_match(tmp_path, munin_device):
     with pytest.raises(InputError, match="--duration"):
         run_session(dev, ConstantCurrents([0, 0, 0, 0]), duration_s=-1.0, writer=w)
     assert [c for c, _ in log_columns(dev, Scripted([0, 0, 0, 0]))][-1] == "tick_count"
-    assert dict(log_columns(dev, ConstantCurrents([0, 0, 0, 0])))["counts1"] == "f8"  # ideal: exact counts
+    assert dict(log_columns(dev, ConstantCurrents([0, 0, 0, 0])))["counts1"] == "i8"  # int64 in every profile
 
 
 def test_safety_section_of_the_device_file(munin_device):
@@ -304,7 +304,8 @@ def test_cli_simulate_json_and_runs_commands(run_cli, tmp_path):
     assert out["end_reason"] == "completed" and out["n_samples"] == 300
     assert out["run_dir"].startswith(str(tmp_path / "runs")) and out["run_dir"].endswith("-simulate-t1")
     meta, df = logs.read_run(out["run_dir"])
-    assert meta["settings"]["currents_A"] == [0.1, 0.0, 0.0, -0.1] and meta["seed"] == 4 and meta["sim"]["profile"] == "realistic"
+    assert meta["plan"]["controller"] == {"kind": "constant", "currents_A": [0.1, 0.0, 0.0, -0.1]}
+    assert meta["seed"] == 4 and meta["sim"]["profile"] == "realistic" and meta["plan"]["device"]["seed"] == 4
     assert meta["command_line"][0] == "munin"
     assert len(df) == 300 and df["counts1"].dtype == np.int64
     res = run_cli("--data-dir", tmp_path, "runs", "list")

@@ -17,7 +17,7 @@ REPO = Path(__file__).resolve().parents[1]
 def identified_friction(data_dir: Path, params, profile: str = "realistic") -> str:
     """Identify the friction table with a shortened friction protocol (2 runs, 8 speeds)."""
     from munin_cli.commands.common import DeviceSpec
-    from munin_cli.commands.friction import identify_friction
+    from munin_cli.jobs.friction import identify_friction
     from munin_cli.context import Context
 
     text = (REPO / "protocols" / "friction.toml").read_text()

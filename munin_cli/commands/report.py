@@ -45,7 +45,7 @@ def regenerate(target: str, runs_dir: Path, reports_dir: Path, *, out: Path | No
     protocol = meta.get("protocol", "")
     if protocol not in rv.PROTOCOLS:
         raise InputError(f"RUN_OR_REPORT: run {meta.get('run_id')} is a {protocol!r} run; reports exist for {', '.join(rv.PROTOCOLS)} runs")
-    group = meta.get("settings", {}).get("validation", "")
+    group = meta.get("plan", {}).get("labels", {}).get("validation", "")
     run_dirs = group_runs(run_dir.parent, group) if group else [run_dir]
     if run_dir.resolve() not in [d.resolve() for d in run_dirs]:
         run_dirs = [run_dir]

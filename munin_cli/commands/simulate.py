@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import math
 import sys
-from pathlib import Path
-from typing import Annotated, Any, Optional
+from typing import Annotated, Optional
 
 import typer
 

@@ -3,9 +3,9 @@
 Units and signs (every backend follows them):
 
 - time ``t_s`` [s]: the device's own clock (simulation time for the simulator);
-- encoder ``counts`` (4,) int64, one per actuated joint (exact float64 values on a simulator
-  profile without encoder quantization, see ``counts_are_integers``), increasing with the joint angle
-  (counter-clockwise); angle [rad] = ``counts / counts_per_rad`` (+ a per-joint offset found
+- encoder ``counts`` (4,) int64, one per actuated joint, increasing with the joint angle
+  (counter-clockwise; on a simulator profile without encoder quantization, e.g. ``ideal``, the
+  angles ``q_rad`` are exact and ``counts`` their nearest whole counts); angle [rad] = ``counts / counts_per_rad`` (+ a per-joint offset found
   by homing on hardware; the simulator's encoders are absolute, offset 0);
 - motor currents [A] (4,), one per actuated joint. A positive current gives a positive
   (counter-clockwise) actuated joint torque ``tau_i = gear_ratio * torque_constant * i_i``
@@ -131,10 +131,6 @@ class HapticDevice(abc.ABC):
     decoupled: bool = False
     #: True if samples carry simulator ground truth.
     has_truth: bool = False
-    #: False when ``counts`` are exact float64 values instead of whole int64 counts (a
-    #: simulator profile without encoder quantization, e.g. ``ideal``).
-    counts_are_integers: bool = True
-
     def __init__(self, params: DeviceParams):
         self.params = params
         self._sample_time_s = float(params.sample_time)

@@ -165,8 +165,9 @@ class SimDevice(HapticDevice):
         self.diverged: BaseException | None = None
         self._fast_truth = _is_simulated_munin(plant)
         prof = getattr(plant, "profile", None)
-        self.counts_are_integers = bool(getattr(prof, "encoder_quantization", True))
-        self._counts_dtype = np.int64 if self.counts_are_integers else np.float64
+        # without encoder quantization (the ideal profile) the angles are exact and the logged
+        # counts are the nearest whole counts: int64 in every profile
+        self._exact = not bool(getattr(prof, "encoder_quantization", True))
         #: the Status of every (enabled, estop, fault) combination (read() looks it up)
         self._status_table = {(e, s, f): status_of(e, s, f, False) for e in (False, True) for s in (False, True) for f in (False, True)}
 
@@ -208,12 +209,17 @@ class SimDevice(HapticDevice):
         if self._fast_truth:
             # one list of counts, two small arrays (no ufunc call: the same products)
             cl = plant.encoder_counts_list()
-            counts = np.array(cl, dtype=self._counts_dtype)
             k = self._rad_per_count
             q_rad = np.array([cl[0] * k, cl[1] * k, cl[2] * k, cl[3] * k])
+            if self._exact:
+                f = math.floor
+                counts = np.array([f(cl[0] + 0.5), f(cl[1] + 0.5), f(cl[2] + 0.5), f(cl[3] + 0.5)], dtype=np.int64)
+            else:
+                counts = np.array(cl, dtype=np.int64)
         else:
-            counts = plant.encoder_counts()
-            q_rad = counts * self._rad_per_count
+            c = plant.encoder_counts()
+            q_rad = c * self._rad_per_count
+            counts = np.floor(c + 0.5).astype(np.int64) if self._exact else c.astype(np.int64)
         if self._switches is None:
             switches = _NO_SWITCHES
         else:

@@ -25,8 +25,10 @@ Interpolation (per joint, the same in :meth:`FrictionTable.torque`,
   so that a noisy last point can never make the torque fall with speed. No clipping of the
   value itself: the controller's current limit does that.
 
-Each joint needs at least two points on each side of zero (so the outer slopes come from
-measured points, never from the ``(0, 0)`` knot).
+Each identified joint needs at least two points on each side of zero (so the outer slopes
+come from measured points, never from the ``(0, 0)`` knot). A joint with no points at all was
+not identified: its torque is zero at every velocity (no compensation), and it is left out of
+:attr:`FrictionTable.joints`.
 """
 
 from __future__ import annotations
@@ -47,7 +49,7 @@ class FrictionTable:
     construction.
     """
 
-    __slots__ = ("_v", "_t", "_s", "_lo_slope", "_hi_slope", "velocities", "torques")
+    __slots__ = ("_v", "_t", "_s", "_lo_slope", "_hi_slope", "velocities", "torques", "joints")
 
     def __init__(self, velocities: Sequence[Sequence[float]], torques: Sequence[Sequence[float]]):
         if len(velocities) != N_JOINTS or len(torques) != N_JOINTS:
@@ -61,6 +63,15 @@ class FrictionTable:
             t = np.asarray(torques[j], dtype=float).ravel()
             if v.shape != t.shape:
                 raise ValueError(f"joint {j + 1}: expected as many torques as velocities instead of {t.size} and {v.size}")
+            if v.size == 0:  # not identified: zero friction
+                v_pub.append(v.copy())
+                t_pub.append(t.copy())
+                vs.append([0.0])
+                ts.append([0.0])
+                ss.append([])
+                lo.append(0.0)
+                hi.append(0.0)
+                continue
             if not (np.all(np.isfinite(v)) and np.all(np.isfinite(t))):
                 raise ValueError(f"joint {j + 1}: expected finite velocities and torques")
             if np.any(v == 0.0):
@@ -91,6 +102,8 @@ class FrictionTable:
         self._lo_slope, self._hi_slope = lo, hi
         self.velocities: tuple[np.ndarray, ...] = tuple(v_pub)
         self.torques: tuple[np.ndarray, ...] = tuple(t_pub)
+        #: the joints (1-based) the table has points for; the others get zero friction
+        self.joints: tuple[int, ...] = tuple(j + 1 for j in range(N_JOINTS) if v_pub[j].size)
 
     # -- evaluation -------------------------------------------------------------------------
     def torque_joint(self, joint_index: int, qdot_rad_s: float) -> float:

@@ -671,9 +671,9 @@ def analyze(logs: Sequence[tuple[SessionPlan, pd.DataFrame]], protocol: Friction
                 )
             vel.append(rows_j.velocity_rad_s.to_numpy())
             tor.append(rows_j.torque_Nm.to_numpy())
-        else:
-            vel.append(np.array([-2.0, -1.0, 1.0, 2.0]))
-            tor.append(np.zeros(4))
+        else:  # not identified: no points, zero friction in the lookup
+            vel.append(np.array([]))
+            tor.append(np.array([]))
     lookup = FrictionTable(vel, tor)
 
     kept_keys = set(zip(table.joint[table.kept], table.velocity_rad_s[table.kept]))

@@ -36,7 +36,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import pandas as pd
 
-from munin_cli.errors import InputError, warn
+from munin_cli.errors import warn
 from munin_cli.plan import RunPlan
 from munin_cli.protocols.coverage import tick_indices, window_coverage
 from munin_cli.protocols.common import (
@@ -214,19 +214,6 @@ def ideal_response(t: np.ndarray, ref: np.ndarray, p0: float, md: float, kp: flo
             E = expm(big * key)
             steps[key] = (E[:2, :2], E[:2, 2])
         Ad, Bd = steps[key]
-        x = Ad @ x + Bd * ref[k]
-    return pos, vel
-    dt = float(t[1] - t[0]) if n > 1 else 0.0
-    A = np.array([[0.0, 1.0], [-kp / md, -kd / md]])
-    B = np.array([0.0, kp / md])
-    big = np.zeros((3, 3))
-    big[:2, :2] = A
-    big[:2, 2] = B
-    E = expm(big * dt)
-    Ad, Bd = E[:2, :2], E[:2, 2]
-    x = np.array([p0, 0.0])
-    for k in range(n):
-        pos[k], vel[k] = x
         x = Ad @ x + Bd * ref[k]
     return pos, vel
 

@@ -93,6 +93,11 @@ def table_markdown(st: StoredTable) -> str:
         f"- created: {m.get('created_utc', '')}; tag: {m.get('tag', '') or '-'}; backend: {m.get('backend', '?')}"
         + (f"; profile: {m['profile']}" if m.get("profile") else ""),
         f"- joints: {', '.join(str(j) for j in st.joints)}; runs: {m.get('n_runs', '?')}; active: {'yes' if st.active else 'no'}",
+        *(
+            [f"- joints without a table: {', '.join(str(j) for j in range(1, 5) if j not in st.joints)}; friction compensation "
+             "uses zero friction for them"]
+            if len(st.joints) < 4 else []
+        ),
         f"- protocol: {m.get('protocol', {}).get('source', '')} (sha256 {str(m.get('protocol', {}).get('sha256', ''))[:12]})",
         f"- torque: mean control torque tau = gear_ratio x torque_constant x i (applied current) over each "
         f"constant-velocity segment without its first {m.get('protocol', {}).get('discard_s', '?')} s (thesis ch 4-2-2)",

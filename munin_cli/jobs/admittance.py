@@ -1,0 +1,156 @@
+"""An admittance session as a job (eq 5-4 with the observer of ch 5-1): plan (scenario and
+options), check the gains, execute, report."""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from typing import Any
+
+from munin_cli.errors import InputError
+from munin_cli.sim.profiles import PROFILE_NAMES as PROFILES
+
+
+# ----------------------------------------------------------------------------- the run
+def _status_printer(total_s: float, adapter, stream):
+    state = {"wall0": time.perf_counter()}
+
+    def show(k: int, n: int) -> None:
+        ctl = adapter.controller
+        w = ctl.observer.state.w_ext_hat
+        t = k / n * total_s
+        wall = time.perf_counter() - state["wall0"]
+        rate = k / wall if wall > 0 else 0.0
+        sat = adapter.n_saturated / max(1, adapter.n_ticks)
+        stream.write(
+            f"\rrun-admittance: t {t:7.2f}/{total_s:.2f} s  {rate:8.0f} ticks/s  "
+            f"W_ext_hat ({w[0] * 1e3:+7.2f} mN m, {w[1]:+6.2f} N, {w[2]:+6.2f} N)  saturated {100 * sat:5.1f} %"
+        )
+        if k >= n:
+            stream.write("\n")
+        stream.flush()
+
+    return show
+
+
+def admittance_plan(
+    spec,
+    context,
+    *,
+    md=None,
+    kd=None,
+    kp=None,
+    p_ref=None,
+    duration_s: float | None = None,
+    scenario: str | None = None,
+    profile: str = "ideal",
+    seed: int = 0,
+    force_estimate: bool = True,
+    mass_compensation: bool = True,
+    friction_compensation: bool = True,
+    coriolis: str = "complete",
+    observer_name: str | None = None,
+    friction_ref: str | None = None,
+    tag: str | None = None,
+):
+    """The plan of one admittance session: the scenario's (if any) with the options on top,
+    the stores chosen now (the named or active observer and friction table)."""
+    from munin_cli import friction_store
+    from munin_cli.control import observer_store
+    from munin_cli.control.admittance import CORIOLIS_MODES
+    from munin_cli.engine import active_friction_table, active_observer
+    from munin_cli.plan import AdmittancePlan, DevicePlan, RunPlan, device_plan_fields
+    from munin_cli.protocols.scenario import load_scenario
+
+    params = spec.params
+    if scenario and spec.is_hardware:
+        raise InputError("--scenario: scenarios drive the simulator's environment; not available with a udp:// device")
+    try:
+        base = load_scenario(scenario) if scenario else None
+    except InputError as exc:
+        raise InputError(str(exc).replace("scenario: expected", "--scenario: expected", 1)) from None
+    if base is None:
+        base = RunPlan(protocol="admittance", name="", device=DevicePlan(), controller=AdmittancePlan(), duration_s=0.0)
+    c0 = base.controller
+    md = tuple(md) if md is not None else c0.md
+    if not md:
+        raise InputError("--md: expected the desired mass T,X,Y (kg m^2, kg, kg) (or a --scenario with [gains])")
+    duration_s = duration_s if duration_s is not None else (base.duration_s or None)
+    if duration_s is None:
+        raise InputError("--duration: expected a duration in s (or a --scenario with duration_s)")
+    if not (math.isfinite(duration_s) and duration_s > 0):
+        raise InputError(f"--duration: expected a duration > 0 s, got {duration_s!r}")
+    if coriolis not in CORIOLIS_MODES:
+        raise InputError(f"--coriolis: expected one of {', '.join(CORIOLIS_MODES)}, got {coriolis!r}")
+    if any(not (math.isfinite(m) and m > 0) for m in md):
+        raise InputError(f"--md: expected desired masses > 0, got {list(md)}")
+    if not spec.is_hardware:
+        if profile not in PROFILES:
+            raise InputError(f"--profile: expected one of {', '.join(PROFILES)}, got {profile!r}")
+        if not params.workspace.contains(base.device.start_pose):
+            raise InputError(f"start pose {list(base.device.start_pose)} outside the workspace of {params.source}")
+    if seed < 0:
+        raise InputError(f"--seed: expected an integer >= 0, got {seed}")
+    if observer_name:
+        observer_store.load_named(context.observers_dir, observer_name)  # refuse a bad name now
+        obs = observer_name
+    else:
+        obs = active_observer(context.data_dir)
+    fric = ""
+    if friction_compensation:
+        fric = friction_store.load(context.friction_dir, friction_ref).id if friction_ref else active_friction_table(context.data_dir)
+    dev = DevicePlan(
+        **device_plan_fields(params, backend=spec.backend, address=f"{spec.host}:{spec.port}" if spec.is_hardware else ""),
+        profile=profile if not spec.is_hardware else "", seed=int(seed), start_pose=base.device.start_pose,
+        environment=base.device.environment,
+    )
+    ctl = AdmittancePlan(
+        md=md, kd=tuple(kd) if kd is not None else c0.kd, kp=tuple(kp) if kp is not None else c0.kp,
+        force_estimate=force_estimate, mass_compensation=mass_compensation, friction_compensation=friction_compensation,
+        coriolis=coriolis, p_ref=tuple(p_ref) if p_ref is not None else (0.0, 0.0, 0.0), references=c0.references,
+    )
+    return base.replace(device=dev, controller=ctl, duration_s=float(duration_s), tag=tag or base.name, observer=obs,
+                        friction_table=fric)
+
+
+def run_admittance(spec, context, *, force: bool = False, yes: bool = False, report: bool = True, command_line=None,
+                   status_stream=None, warn_stream=None, **plan_options) -> dict[str, Any]:
+    """Plan, check the gains against the device's stable ranges (refused on hardware unless
+    ``force``, a warning on the simulator), execute, and (optionally) write the report."""
+    from munin_cli.control.limits import enforce, limits_of_device
+    from munin_cli.device.factory import confirm_enable
+    from munin_cli.engine import execute
+
+    plan = admittance_plan(spec, context, **plan_options)
+    c = plan.controller
+    warnings = enforce(limits_of_device(spec.params), c.md, c.kd, c.kp, hardware=spec.is_hardware, force=force)
+    for w in warnings:
+        print(f"munin: warning: gains outside the stable range: {w}", file=warn_stream or sys.stderr)
+    plan = plan.replace(labels={**plan.labels, "gain_warnings": tuple(warnings)})
+    progress = None
+    if status_stream is not None:
+        shows: dict = {}
+
+        def progress(i, k, n, adapter):
+            if i not in shows:
+                shows[i] = _status_printer(plan.duration_s, adapter, status_stream)
+            shows[i](k, n)
+
+    res = execute(plan, context.data_dir, command_line=command_line, progress=progress, progress_every=250,
+                  confirm=lambda dev: confirm_enable(dev, yes, what="run an admittance session (motors enabled)"))
+    out: dict[str, Any] = {
+        **res.summary(),
+        "warnings": list(warnings),
+        "friction_table": plan.friction_table if c.friction_compensation else "",
+        "observer": plan.observer or "thesis defaults",
+    }
+    out.setdefault("saturated_fraction", 0.0)
+    from munin_cli.report.admittance import summarize, write_report
+
+    out["summary"] = summarize(res.run_dir)
+    if report:
+        out["report"] = str(write_report(res.run_dir, context.reports_dir))
+    return out
+
+

@@ -1,0 +1,192 @@
+"""The campaign as a job: the batch a lab reruns after a change (friction, observer, step,
+spring, mass) and one report compared with the baseline campaign."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+from munin_cli.errors import InputError
+
+
+class BatchProgress:
+    """One stderr line over the whole batch, weighted by each step's simulated seconds."""
+
+    def __init__(self, weights: dict[str, float], enabled: bool):
+        self.weights = weights
+        self.total = sum(weights.values()) or 1.0
+        self.done = 0.0
+        self.enabled = enabled
+        self.t0 = time.perf_counter()
+        self.label = ""
+
+    def within(self, kind: str) -> Callable[[float, float], None]:
+        base = self.done
+        w = self.weights.get(kind, 0.0)
+
+        def upd(d: float, t: float) -> None:
+            self.show(base + (w * d / t if t > 0 else 0.0))
+
+        return upd
+
+    def finish(self, kind: str) -> None:
+        self.done += self.weights.get(kind, 0.0)
+        self.show(self.done)
+
+    def show(self, x: float) -> None:
+        if not self.enabled:
+            return
+        frac = min(1.0, x / self.total)
+        n = int(30 * frac)
+        sys.stderr.write(f"\rcampaign {self.label:<10s} [{'#' * n}{'.' * (30 - n)}] {100 * frac:5.1f}%  {time.perf_counter() - self.t0:6.1f} s")
+        sys.stderr.flush()
+
+    def line(self, text: str) -> None:
+        if self.enabled:
+            sys.stderr.write("\r" + " " * 78 + "\r")
+        print(text, file=sys.stderr, flush=True)
+
+
+def _weights(cfg, params) -> dict[str, float]:
+    """Simulated seconds per step (for the batch progress)."""
+    from munin_cli.protocols import friction as pf
+    from munin_cli.protocols.common import default_protocol_file
+    from munin_cli.report.validation import PROTOCOLS
+
+    w: dict[str, float] = {}
+    for s in cfg.steps:
+        try:
+            if s.kind == "friction":
+                proto = pf.load_protocol(s.settings.get("protocol_file") or "protocols/friction.toml", params)
+                w[s.kind] = pf.plan(proto).duration_s * 0.3  # decoupled joints simulate faster
+            elif s.kind == "observer":
+                w[s.kind] = 0.5
+            else:
+                mod = PROTOCOLS[s.kind]
+                cfgp = mod.load_config(s.settings.get("protocol_file") or default_protocol_file(s.kind))
+                w[s.kind] = sum(x.duration_s for x in mod.plan(cfgp))
+        except InputError:
+            w[s.kind] = 1.0
+    return w
+
+
+def step_functions(context, spec, cfg, *, progress: BatchProgress | None = None, command_line=None) -> dict[str, Callable]:
+    """The campaign's step functions ``(step, state) -> outputs``."""
+    from munin_cli.jobs.validation import run_validation
+
+    params = spec.params
+
+    def friction(step, state):
+        from munin_cli.jobs.friction import identify_friction
+
+        pfile = Path(step.settings.get("protocol_file") or "protocols/friction.toml")
+        r = identify_friction(context, spec, pfile, profile=cfg.profile, tag=state["campaign_id"].split("-", 2)[-1] + "-fr",
+                              activate=True, seed=cfg.seed, progress=False, command_line=command_line, write_report=True)
+        return {"table_id": r["table_id"], "table": r["table"], "report": r["report"], "runs": [Path(d).name for d in r["runs"]],
+                "run_dirs": list(r["runs"]), "simulated_s": r.get("simulated_s", 0.0)}
+
+    def observer(step, state):
+        from munin_cli.jobs.observer import place_observer
+
+        s = step.settings
+        name = "obs-" + state["campaign_id"].split("-", 1)[0]
+        r = place_observer(params, context.observers_dir, context.reports_dir, theta_hz=float(s.get("theta_hz", 10.0)),
+                           xy_hz=float(s.get("xy_hz", 20.0)), zeta=float(s.get("zeta", 0.5)), filter_hz=float(s.get("filter_hz", 10.0)),
+                           filter_zeta=float(s.get("filter_zeta", 0.8)), filter_mode=str(s.get("filter_mode", "derivative")),
+                           name=name, activate=True, plot=False)
+        return {"observer": r["name"], "file": r["file"]}
+
+    def validation(kind):
+        def fn(step, state):
+            pfile = step.settings.get("protocol_file")
+            r = run_validation(kind, params, context.data_dir, context.reports_dir, profile=cfg.profile,
+                               protocol_file=Path(pfile) if pfile else None, seed=cfg.seed, backend=spec.backend,
+                               tag=state["campaign_id"].split("-", 2)[-1], command_line=command_line,
+                               progress=progress.within(kind) if progress is not None else None,
+                               report_info={"campaign": state["campaign_id"]}, device_spec=spec)
+            return {"report": r["report"], "report_id": r["report_id"], "runs": r["runs"], "run_dirs": r["run_dirs"],
+                    "friction_table": r["friction_table"], "simulated_s": r["simulated_s"]}
+
+        return fn
+
+    return {"friction": friction, "observer": observer, "step": validation("step"), "spring": validation("spring"),
+            "mass": validation("mass")}
+
+
+def run_campaign(
+    context,
+    spec,
+    campaign_file: Path,
+    *,
+    resume: bool = False,
+    profile: str | None = None,
+    max_steps: int | None = None,
+    show_progress: bool = True,
+    command_line=None,
+    functions: dict[str, Callable] | None = None,
+) -> dict[str, Any]:
+    """Run (or resume) a campaign and write its report; returns the campaign id, its folder,
+    the report, per-step wall times and the changes against the baseline."""
+    from dataclasses import replace
+
+    from munin_cli.protocols import campaign as pc
+    from munin_cli.report.campaign import build
+    from munin_cli.report.common import new_report_dir
+
+    cfg = pc.load_config(campaign_file)
+    if profile is not None:
+        cfg = replace(cfg, profile=profile)
+    if max_steps is not None and max_steps < 0:
+        raise InputError(f"--max-steps: expected an integer >= 0, got {max_steps}")
+    found = pc.find_resumable(context.data_dir, cfg.source) if resume else None
+    if resume and found is None:
+        raise InputError(f"--resume: no unfinished campaign from {cfg.source} under {pc.campaigns_dir(context.data_dir)}")
+    if found is not None:
+        cdir, state = found
+        if state.get("profile") != cfg.profile:
+            raise InputError(f"--resume: campaign {state['campaign_id']} ran with profile {state.get('profile')!r}, not {cfg.profile!r}")
+    else:
+        cdir, state = pc.new_campaign(context.data_dir, cfg)
+    prog = BatchProgress(_weights(cfg, spec.params), enabled=show_progress and sys.stderr.isatty())
+    fns = functions or step_functions(context, spec, cfg, progress=prog, command_line=command_line)
+    n = len(cfg.steps)
+
+    def on_step(step, event, rec):
+        prog.label = step.kind
+        if event == "skip":
+            prog.finish(step.kind)
+            prog.line(f"[{step.index + 1}/{n}] {step.kind}: already done ({rec.get('wall_s', 0.0):.1f} s), skipped")
+        elif event == "start":
+            prog.show(prog.done)
+        elif event == "done":
+            prog.finish(step.kind)
+            prog.line(f"[{step.index + 1}/{n}] {step.kind}: done in {rec['wall_s']:.1f} s")
+
+    t0 = time.perf_counter()
+    stopped = ""
+    try:
+        state = pc.run(cdir, state, cfg.steps, fns, max_steps=max_steps, on_step=on_step)
+    except pc.StopCampaign as exc:
+        stopped = str(exc)
+    out: dict[str, Any] = {
+        "campaign_id": state["campaign_id"],
+        "campaign_dir": str(cdir),
+        "state": str(cdir / pc.STATE_FILE),
+        "steps": {k: {"status": v.get("status"), "wall_s": v.get("wall_s")} for k, v in state["steps"].items()},
+        "wall_s": time.perf_counter() - t0,
+        "complete": pc.is_complete(state),
+    }
+    if stopped:
+        out["stopped"] = stopped
+        return out
+    baseline = pc.find_baseline(context.data_dir, cfg.baseline, state["campaign_id"])
+    _, rdir = new_report_dir(context.reports_dir, "campaign", state["campaign_id"].split("-", 2)[-1])
+    b = build(state, baseline, rdir, data_dir=context.data_dir)
+    state["report"] = str(rdir)
+    pc.write_state(cdir, state)
+    out.update({"report": str(rdir), "baseline": b["baseline"], "changed": b["changed"]})
+    return out
+
+

@@ -1,0 +1,205 @@
+"""Friction identification as a job (thesis ch 4-2-2): plan, execute, analyse, store, report.
+
+With the second links and the end effector removed, a PD controller per joint tracks
+constant-velocity segments (fig 4-2); the mean control torque over each segment (after the
+first ``discard_s``) is the friction at that velocity. Every session is a run plan executed
+by the engine and logged (``<data-dir>/runs/<run-id>/``); the analysis gives a table under
+``<data-dir>/friction/<table-id>/`` and a report under ``<reports-dir>/friction/<table-id>/``.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+from munin_cli.context import Context
+from munin_cli.errors import Declined, InputError
+from munin_cli.protocols.common import default_protocol_file
+from munin_cli.sim.profiles import PROFILE_NAMES as PROFILES
+
+_LOG_COLUMNS = ("t_s",) + tuple(
+    f"{c}{j}{u}" for j in range(1, 5) for c, u in (("q", "_rad"), ("i", "_A"), ("tau_fric_true", "_Nm"))
+)
+HARDWARE_PROMPT = (
+    "Friction identification needs the mechanism opened up: remove the second link of every "
+    "leg and the end effector, so that each first link turns freely over its range. Done?"
+)
+
+
+def default_protocol_path() -> Path:
+    return default_protocol_file("friction")
+
+
+class Progress:
+    """One stderr line over runs, joints and velocities (redrawn on a terminal; on a
+    non-terminal one line per finished session)."""
+
+    def __init__(self, plan, stream=None, enabled: bool = True):
+        self.plan = plan
+        self.stream = stream or sys.stderr
+        self.enabled = enabled
+        self.tty = enabled and hasattr(self.stream, "isatty") and self.stream.isatty()
+        self.total = sum(s.n_samples for s in plan.sessions)
+        self.done_before = 0
+        self.session = None
+        self._last = ""
+        self.t0 = time.perf_counter()
+
+    def start(self, session) -> None:
+        self.session = session
+
+    def _label(self, k: int) -> str:
+        s = self.session
+        v = None
+        for seg in s.segments:
+            if seg.k_start <= k < seg.k_end:
+                v = seg.velocity_rad_s
+                break
+        joints = ",".join(str(j) for j in s.joints)
+        vtxt = f"v {v:+.3f} rad/s" if v is not None else "hold"
+        return f"run {s.run}/{self.plan.protocol.runs} joint{'s' if len(s.joints) > 1 else ''} {joints} {vtxt}"
+
+    def update(self, k: int, n: int) -> None:
+        if not self.tty:
+            return
+        frac = (self.done_before + k) / max(1, self.total)
+        width = 30
+        bar = "#" * int(frac * width)
+        line = f"\ridentify-friction [{bar:<{width}}] {frac * 100:5.1f}%  {self._label(k)}"
+        if line != self._last:
+            self.stream.write(line.ljust(100))
+            self.stream.flush()
+            self._last = line
+
+    def finish_session(self, run_dir) -> None:
+        s = self.session
+        self.done_before += s.n_samples
+        if self.enabled and not self.tty:
+            self.stream.write(
+                f"identify-friction: run {s.run}/{self.plan.protocol.runs} joints "
+                f"{','.join(map(str, s.joints))} done ({self.done_before}/{self.total} samples, "
+                f"{time.perf_counter() - self.t0:.1f} s): {run_dir}\n"
+            )
+            self.stream.flush()
+
+    def close(self) -> None:
+        if self.tty:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def identify_friction(
+    context: Context,
+    spec,
+    protocol_path: Path,
+    *,
+    profile: str = "realistic",
+    tag: str = "",
+    activate: bool = True,
+    seed: int = 0,
+    confirm: Callable[[str], bool] | None = None,
+    progress: bool = True,
+    command_line: list[str] | None = None,
+    write_report: bool = True,
+) -> dict[str, Any]:
+    """Run the friction protocol, analyse it, store (and activate) the table, write the
+    report. Returns ``table`` (its folder), ``table_id``, ``runs`` (run folders), ``report``,
+    ``active``, ``dropped`` (per joint), ``max_spread_Nm`` (per joint), ``wall_s``."""
+    from munin_cli import friction_store, logs
+    from munin_cli.engine import Stores, execute, raise_for
+    from munin_cli.plan import device_plan_fields
+    from munin_cli.protocols import friction as pf
+
+    if profile not in PROFILES:
+        raise InputError(f"--profile: expected one of {', '.join(PROFILES)}, got {profile!r}")
+    if seed < 0:
+        raise InputError(f"--seed: expected an integer >= 0, got {seed}")
+    friction_store._check_tag(tag)
+    protocol = pf.load_protocol(protocol_path, spec.params)
+    fplan = pf.plan(protocol, seed=seed)
+    address = f"{spec.host}:{spec.port}" if spec.is_hardware else ""
+    plans = pf.run_plans(fplan, device_plan_fields(spec.params, backend=spec.backend, address=address), profile=profile, tag=tag)
+    if spec.is_hardware:
+        if confirm is None or not confirm(HARDWARE_PROMPT):
+            raise Declined("friction identification on hardware: not confirmed that the second links are removed; nothing was run")
+    wall0 = time.perf_counter()
+    prog = Progress(fplan, enabled=progress)
+    logs_in: list = []
+    run_dirs: list[str] = []
+    run_ids: list[str] = []
+    stores = Stores(context.data_dir)
+    try:
+        for session, plan in zip(fplan.sessions, plans):
+            prog.start(session)
+            res = execute(plan, context.data_dir, command_line=command_line, stores=stores, part_rows=5000,
+                          progress=lambda _i, k, n, _c: prog.update(k, n), progress_every=200)
+            run_dirs.append(str(res.run_dir))
+            run_ids.append(res.run_id)
+            prog.finish_session(res.run_dir)
+            raise_for(res, f"friction run {session.tag}")
+            _, df = logs.read_run(res.run_dir, columns=[c for c in _LOG_COLUMNS if c in logs.read_meta(res.run_dir)["columns"]])
+            logs_in.append((session, df))
+    finally:
+        prog.close()
+
+    result = pf.analyze(logs_in, protocol)
+    params = spec.params
+    meta = {
+        "device": {"name": params.name, "file": str(params.source), "sha256": params.sha256},
+        "backend": "hardware" if spec.is_hardware else "sim",
+        "profile": "" if spec.is_hardware else profile,
+        "seed": seed,
+        "protocol": {
+            **protocol.to_dict(),
+            "source": str(protocol_path),
+        },
+        "source_runs": run_ids,
+        "source_run_dirs": run_dirs,
+        **result.meta(),
+    }
+    stored = friction_store.save_table(context.friction_dir, result.table, meta, points=result.points, tag=tag)
+    if activate:
+        stored = friction_store.activate(context.friction_dir, stored.path)
+    report = None
+    if write_report:
+        from munin_cli.report.friction import write_table_report
+
+        report = write_table_report(stored, context.reports_dir)
+    return {
+        "table": str(stored.path),
+        "table_id": stored.id,
+        "active": bool(activate),
+        "runs": run_dirs,
+        "report": str(report["markdown"]) if report else "",
+        "dropped_rad_s": {str(j): v for j, v in result.dropped().items()},
+        "max_spread_Nm": result.meta()["max_spread_Nm"],
+        "wall_s": time.perf_counter() - wall0,
+        "simulated_s": fplan.duration_s,
+    }
+
+
+def compare_tables(context: Context, ref_a: str, ref_b: str, *, k: float, floor_Nm: float, write_report: bool = True) -> dict[str, Any]:
+    from munin_cli import friction_store
+    from munin_cli.protocols import friction as pf
+
+    if not (math.isfinite(k) and k > 0):
+        raise InputError(f"--k: expected a number > 0, got {k}")
+    if not (math.isfinite(floor_Nm) and floor_Nm >= 0):
+        raise InputError(f"--floor: expected a torque >= 0 in N m, got {floor_Nm}")
+    a = friction_store.load(context.friction_dir, ref_a)
+    b = friction_store.load(context.friction_dir, ref_b)
+    cmp = pf.compare(a.rows, b.rows, k=k, floor_Nm=floor_Nm)
+    if not cmp["joints"]:
+        raise InputError(f"friction compare: tables {a.id} and {b.id} have no joint in common")
+    out = {"a": a.id, "b": b.id, "test": cmp["test"], "k": k, "floor_Nm": floor_Nm, "joints": cmp["joints"]}
+    if write_report:
+        from munin_cli.report.friction import write_compare_report
+
+        rep = write_compare_report(a, b, cmp, context.reports_dir)
+        out["report"] = str(rep["markdown"])
+    return out
+
+

@@ -1,0 +1,122 @@
+"""A validation protocol as a job (step, spring, mass; thesis ch 6): plan, bind to the device
+and the stores, execute, and write the report."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+from munin_cli.errors import InputError
+
+PROTOCOL_NAMES = ("step", "spring", "mass")
+
+
+def progress_line(label: str) -> Callable[[float, float], None] | None:
+    """A one-line stderr progress bar (only on a terminal)."""
+    if not sys.stderr.isatty():
+        return None
+    t0 = time.perf_counter()
+
+    def show(done: float, total: float) -> None:
+        frac = done / total if total > 0 else 1.0
+        n = int(30 * frac)
+        el = time.perf_counter() - t0
+        sys.stderr.write(f"\r{label} [{'#' * n}{'.' * (30 - n)}] {100 * frac:5.1f}%  {done:6.1f}/{total:.1f} s simulated, {el:5.1f} s")
+        if done >= total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+    return show
+
+
+def run_validation(
+    protocol: str,
+    params,
+    data_dir: Path,
+    reports_dir: Path,
+    *,
+    profile: str = "realistic",
+    protocol_file: Path | None = None,
+    seed: int = 0,
+    backend: str = "sim",
+    tag: str | None = None,
+    command_line=None,
+    progress: Callable[[float, float], None] | None = None,
+    keep_figures: bool = False,
+    report_info: dict | None = None,
+    device_spec=None,
+    yes: bool = False,
+) -> dict[str, Any]:
+    """Plan, run and report one validation protocol; returns ``report`` (folder), ``runs``
+    (ids), ``run_dirs``, ``results`` (rows of the main table), ``tables``, ``wall_s``."""
+    from munin_cli import logs
+    from munin_cli.engine import active_friction_table, active_observer, execute, raise_for
+    from munin_cli.protocols.common import bind, default_protocol_file
+    from munin_cli.report import validation as rv
+    from munin_cli.report.common import new_report_dir
+    from munin_cli.sim.profiles import PROFILE_NAMES
+
+    if protocol not in PROTOCOL_NAMES:
+        raise InputError(f"--protocol: expected one of {', '.join(PROTOCOL_NAMES)}, got {protocol!r}")
+    if backend == "sim" and profile not in PROFILE_NAMES:
+        raise InputError(f"--profile: expected one of {', '.join(PROFILE_NAMES)}, got {profile!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise InputError(f"--seed: expected an integer >= 0, got {seed!r}")
+    mod = rv.PROTOCOLS[protocol]
+    pf = Path(protocol_file) if protocol_file is not None else default_protocol_file(protocol)
+    cfg = mod.load_config(pf)
+    group = logs.make_run_id(protocol, tag, logs.utc_now())
+    observer, friction_id = active_observer(data_dir), active_friction_table(data_dir)
+    address = ""
+    if backend != "sim":
+        if device_spec is None:
+            raise InputError("--device: a hardware validation needs the resolved device (udp://HOST:PORT)")
+        address = f"{device_spec.host}:{device_spec.port}"
+    plans = bind(mod.plan(cfg), params, backend=backend, address=address, profile=profile, seed=seed, observer=observer,
+                 friction_table=friction_id, safety=dict(getattr(cfg, "safety", {}) or {}), protocol_file=pf, group=group)
+    total = sum(p.duration_s for p in plans)
+    starts = [sum(p.duration_s for p in plans[:i]) for i in range(len(plans))]
+
+    def tick(i, k, n, _c):
+        if progress is not None:
+            progress(starts[i] + plans[i].duration_s * k / max(n, 1), total)
+
+    confirm = prompt = None
+    if backend != "sim":
+        from munin_cli.device.factory import confirm_enable
+
+        prompt = lambda msg: print(f"munin: operator: {msg}", file=sys.stderr, flush=True)  # noqa: E731
+        confirm = lambda dev: confirm_enable(dev, yes, what=f"run the {protocol} validation (motors enabled)")  # noqa: E731
+    t0 = time.perf_counter()
+    results = execute(plans, data_dir, command_line=command_line, confirm=confirm, prompt=prompt,
+                      progress=tick if progress is not None else None)
+    for r in results:
+        raise_for(r, f"{protocol} segment {r.plan.name}")
+    run_dirs = [r.run_dir for r in results]
+    wall_run = time.perf_counter() - t0
+    rid, out = new_report_dir(reports_dir, protocol, tag)
+    info = {"validation": group, "profile": profile, "seed": seed, "protocol_file": str(pf), "friction_table": friction_id,
+            "observer": observer or "thesis-default", "device": params.name}
+    info.update(report_info or {})
+    built = rv.build(protocol, run_dirs, out, info=info, keep_figures=keep_figures)
+    res = built["result"]
+    fields = mod.JSON_FIELDS
+    rows = [{k: r.get(k) for k in fields} for r in res.rows()]
+    return {
+        "protocol": protocol,
+        "report": str(out),
+        "report_id": rid,
+        "runs": built["runs"],
+        "run_dirs": [str(d) for d in run_dirs],
+        "results": rows,
+        "tables": built["tables"],
+        "figures": built["figures"],
+        "friction_table": friction_id,
+        "simulated_s": total,
+        "wall_s": time.perf_counter() - t0,
+        "wall_run_s": wall_run,
+    }
+
+

@@ -1,0 +1,170 @@
+"""The run engine: plans are data, one module executes them, every run records its plan and
+reruns bit-identical on the simulator."""
+
+from __future__ import annotations
+
+import ast
+import json
+import pickle
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from conftest import REPO_ROOT
+
+from munin_cli import logs
+from munin_cli.plan import RunPlan, from_dict, plan_of
+
+PACKAGE = REPO_ROOT / "munin_cli"
+
+
+def _calls(tree: ast.AST, name: str) -> list[int]:
+    out = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Call):
+            f = node.func
+            called = f.id if isinstance(f, ast.Name) else f.attr if isinstance(f, ast.Attribute) else None
+            if called == name:
+                out.append(node.lineno)
+    return out
+
+
+def test_exactly_one_module_calls_run_session_and_start_run():
+    callers = {}
+    for path in sorted(PACKAGE.rglob("*.py")):
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        for name in ("run_session", "start_run"):
+            if _calls(tree, name):
+                callers.setdefault(name, []).append(str(path.relative_to(REPO_ROOT)))
+    assert callers == {"run_session": ["munin_cli/engine.py"], "start_run": ["munin_cli/engine.py"]}
+
+
+def test_commands_do_not_import_each_other():
+    bad = []
+    for path in sorted((PACKAGE / "commands").glob("*.py")):
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("munin_cli.commands."):
+                if node.module != "munin_cli.commands.common":
+                    bad.append(f"{path.name}: {node.module}")
+    assert bad == []
+
+
+def test_protocol_plans_are_picklable_data_and_survive_toml():
+    from munin_cli.protocols import mass, spring, step
+    from munin_cli.protocols.scenario import list_scenarios, load_scenario
+
+    plans = []
+    for mod in (step, spring, mass):
+        plans += mod.plan(mod.load_config(REPO_ROOT / "protocols" / f"{mod.NAME}.toml"))
+    plans += [load_scenario(n) for n in list_scenarios()]
+    assert len(plans) > 40
+    for p in plans:
+        assert pickle.loads(pickle.dumps(p)) == p
+        text = logs.dumps_toml({"plan": p.to_dict()})
+        assert from_dict(tomllib.loads(text)["plan"]) == p, p.name
+
+
+def test_a_plan_with_an_unknown_key_or_kind_is_an_input_error():
+    from munin_cli.errors import InputError
+    from munin_cli.protocols.scenario import load_scenario
+
+    d = load_scenario("push-x").to_dict()
+    d["controller"]["kind"] = "magic"
+    with pytest.raises(InputError, match="controller.kind: expected one of admittance, joint_pd, constant"):
+        from_dict(d)
+    d = load_scenario("push-x").to_dict()
+    d["device"]["colour"] = "red"
+    with pytest.raises(InputError, match=r"plan.device: unknown key\(s\) colour"):
+        from_dict(d)
+
+
+def _samples(run_dir) -> pd.DataFrame:
+    return pd.read_parquet(Path(run_dir) / "samples")
+
+
+def _assert_bit_identical(a: pd.DataFrame, b: pd.DataFrame) -> None:
+    assert list(a.columns) == list(b.columns) and len(a) == len(b) and len(a) > 0
+    assert list(a.dtypes) == list(b.dtypes)
+    for c in a.columns:
+        x, y = a[c].to_numpy(), b[c].to_numpy()
+        if x.dtype.kind == "f":
+            # bit for bit, NaN included
+            assert np.array_equal(x.view(np.int64), y.view(np.int64)), c
+        else:
+            assert np.array_equal(x, y), c
+
+
+def _rerun(run_cli, data_dir, run_dir):
+    r = run_cli("--data-dir", data_dir, "runs", "rerun", Path(run_dir).name, "--json")
+    assert r.exit_code == 0, r.stderr
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["rerun_of"] == Path(run_dir).name
+    return out
+
+
+def test_admittance_run_reruns_bit_identical(run_cli, tmp_path):
+    d = tmp_path / "d"
+    r = run_cli("--data-dir", d, "--reports-dir", tmp_path / "r", "run-admittance", "--scenario", "push-x", "--profile", "realistic",
+                "--duration", "0.6", "--seed", "3", "--no-report", "--json")
+    assert r.exit_code == 0, r.stderr
+    first = json.loads(r.stdout.strip().splitlines()[-1])
+    meta = logs.read_meta(first["run_dir"])
+    plan = plan_of(meta)
+    assert plan.protocol == "admittance" and plan.device.seed == 3 and plan.device.profile == "realistic"
+    assert plan.controller.kind == "admittance" and plan.duration_s == 0.6 and plan.labels["scenario"] == "push-x"
+    again = _rerun(run_cli, d, first["run_dir"])
+    assert again["run_dir"] != first["run_dir"]
+    _assert_bit_identical(_samples(first["run_dir"]), _samples(again["run_dir"]))
+    assert plan_of(logs.read_meta(again["run_dir"])) == plan
+
+
+def test_validation_run_reruns_bit_identical(run_cli, tmp_path):
+    from munin_cli.engine import active_friction_table, execute
+    from munin_cli.protocols import mass
+    from munin_cli.protocols.common import bind
+    from munin_cli.model.params import load_device
+
+    params = load_device(REPO_ROOT / "data" / "devices" / "munin.toml")
+    d = tmp_path / "d"
+    plans = mass.plan(mass.load_config(REPO_ROOT / "protocols" / "mass.toml"))[:1]
+    plans = [p.replace(duration_s=0.5) for p in plans]
+    bound = bind(plans, params, profile="realistic", seed=2, friction_table=active_friction_table(d), group="g")
+    res = execute(bound, d)
+    assert res[0].ok
+    meta = logs.read_meta(res[0].run_dir)
+    assert meta["plan"]["labels"]["validation"] == "g" and meta["plan"]["device"]["environment"]["springs"]
+    again = _rerun(run_cli, d, res[0].run_dir)
+    _assert_bit_identical(_samples(res[0].run_dir), _samples(again["run_dir"]))
+
+
+def test_friction_run_reruns_bit_identical(run_cli, tmp_path):
+    from test_friction_protocol import SHORT
+
+    proto = tmp_path / "friction.toml"
+    proto.write_text(SHORT, encoding="utf-8")
+    d = tmp_path / "d"
+    r = run_cli("--data-dir", d, "--reports-dir", tmp_path / "r", "identify-friction", "--protocol", proto, "--json")
+    assert r.exit_code == 0, r.stderr
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    run0 = out["runs"][1]
+    plan = plan_of(logs.read_meta(run0))
+    assert plan.controller.kind == "joint_pd" and plan.device.decoupled and len(plan.device.q0_rad) == 4
+    again = _rerun(run_cli, d, run0)
+    _assert_bit_identical(_samples(run0), _samples(again["run_dir"]))
+
+
+def test_simulate_run_reruns_and_counts_are_int64(run_cli, tmp_path):
+    d = tmp_path / "d"
+    for profile in ("ideal", "realistic"):
+        r = run_cli("--data-dir", d, "simulate", "--pose", "0,0.01,0", "--currents", "0.05,-0.05,0.05,-0.05", "--duration", "0.2",
+                    "--profile", profile, "--json")
+        assert r.exit_code == 0, r.stderr
+        first = json.loads(r.stdout.strip().splitlines()[-1])
+        df = _samples(first["run_dir"])
+        assert all(df[f"counts{j}"].dtype == np.int64 for j in range(1, 5)), profile
+        again = _rerun(run_cli, d, first["run_dir"])
+        _assert_bit_identical(df, _samples(again["run_dir"]))
