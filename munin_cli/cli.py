@@ -9,6 +9,7 @@ code (2 bad input, 1 safety stop / device fault); Ctrl-C exits 130.
 from __future__ import annotations
 
 import importlib
+import re
 import sys
 from pathlib import Path
 from typing import Annotated
@@ -59,6 +60,9 @@ for _name in _COMMAND_MODULES:
     importlib.import_module(_name).register(app)
 
 
+_NUMPY_REPR = re.compile(r"np\.(float|int|bool_|str_)\w*\(([^()]*)\)")
+
+
 def _click_exceptions():
     """The click exception module: typer >= 0.2x vendors click as ``typer._click``, older
     typer versions depend on the ``click`` package."""
@@ -79,6 +83,7 @@ def main(argv: list[str] | None = None) -> None:
         rv = app(args=argv, prog_name="munin", standalone_mode=False)
     except MuninError as exc:
         msg = "; ".join(line.strip() for line in str(exc).splitlines() if line.strip())
+        msg = _NUMPY_REPR.sub(r"\2", msg)  # np.float64(0.5) -> 0.5: users see numbers, not reprs
         print(f"munin: error: {msg}", file=sys.stderr)
         sys.exit(exc.exit_code)
     except (KeyboardInterrupt, typer.Abort):

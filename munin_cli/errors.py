@@ -7,6 +7,10 @@
 
 from __future__ import annotations
 
+import re
+
+_FIELD = re.compile(r"^([a-z][a-z0-9_]*): ")
+
 
 class MuninError(Exception):
     """Base of every error munin reports to the user without a traceback."""
@@ -15,9 +19,36 @@ class MuninError(Exception):
 
 
 class InputError(MuninError, ValueError):
-    """A file, key, option or value is not what munin expects (exit 2)."""
+    """A file, key, option or value is not what munin expects (exit 2).
+
+    Below the CLI an error about a value names the value, not an option: ``field`` is its
+    name (``md``, ``duration_s``, ...) and the message starts with ``"<field>: "``. The CLI
+    boundary (:func:`munin_cli.commands.common.options`) turns the field into the option the
+    user typed; a protocol or campaign file names its file and key instead."""
 
     exit_code = 2
+
+    def __init__(self, message: str, *, field: str | None = None):
+        super().__init__(message)
+        if field is None:
+            m = _FIELD.match(message)
+            field = m.group(1) if m else None
+        self.field = field
+
+
+def bad_value(field: str, expected: str, got=None) -> InputError:
+    """``InputError("<field>: expected <expected>, got <got>")`` with its ``field``; numpy
+    scalars are shown as plain numbers."""
+    tail = "" if got is None else f", got {_plain(got)!r}"
+    return InputError(f"{field}: expected {expected}{tail}", field=field)
+
+
+def _plain(v):
+    if hasattr(v, "tolist"):
+        return v.tolist()
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    return v
 
 
 class SafetyStop(MuninError):

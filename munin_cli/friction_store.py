@@ -79,7 +79,7 @@ def _parquet_bytes(df: pd.DataFrame) -> bytes:
 
 def _check_tag(tag: str) -> None:
     if tag and not all(c.isalnum() or c in "-_" for c in tag):
-        raise InputError(f"--tag: expected letters, digits, '-' or '_', got {tag!r}")
+        raise InputError(f"tag: expected letters, digits, '-' or '_', got {tag!r}")
 
 
 def new_table_id(friction_dir: Path, tag: str, when: _dt.datetime) -> str:

@@ -163,7 +163,7 @@ def file_sha256(path: str | Path) -> str:
 
 def make_run_id(protocol: str, tag: str | None, when: _dt.datetime) -> str:
     """``<UTC yyyymmddThhmmssZ>-<protocol>-<tag>``; a 4-hex tag from time and pid if none."""
-    for what, text in (("protocol", protocol), ("--tag", tag or "")):
+    for what, text in (("protocol", protocol), ("tag", tag or "")):
         if text and not all(c.isalnum() or c in "-_" for c in text):
             raise InputError(f"{what}: expected letters, digits, '-' or '_', got {text!r}")
     if not protocol:

@@ -379,10 +379,10 @@ def run_session(
     :class:`Lockstep` for a lockstep device and :class:`RealTime` otherwise."""
     ts = float(device.sample_time_s)
     if not (isinstance(duration_s, (int, float)) and math.isfinite(duration_s) and duration_s > 0):
-        raise InputError(f"--duration: expected a duration > 0 in s, got {duration_s!r}")
+        raise InputError(f"duration_s: expected a duration > 0 in s, got {duration_s!r}")
     n_total = int(round(duration_s / ts))
     if n_total < 1:
-        raise InputError(f"--duration: expected at least one sample time ({ts} s), got {duration_s!r}")
+        raise InputError(f"duration_s: expected at least one sample time ({ts} s), got {duration_s!r}")
     expected = [c for c, _ in log_columns(device, controller)]
     if list(writer.columns) != expected:
         raise InputError("log columns of the writer do not match the device and controller (use session.log_columns)")

@@ -266,5 +266,5 @@ def test_fast_truth_equals_public_properties(munin_device):
 
 
 def test_unknown_profile_is_input_error(munin_device):
-    with pytest.raises(InputError, match="--profile"):
+    with pytest.raises(InputError, match="^profile: expected"):
         open_sim_device(munin_device, "nope")

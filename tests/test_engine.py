@@ -168,3 +168,45 @@ def test_simulate_run_reruns_and_counts_are_int64(run_cli, tmp_path):
         assert all(df[f"counts{j}"].dtype == np.int64 for j in range(1, 5)), profile
         again = _rerun(run_cli, d, first["run_dir"])
         _assert_bit_identical(df, _samples(again["run_dir"]))
+
+
+def _literal_text(node: ast.AST) -> str:
+    if isinstance(node, ast.Constant) and isinstance(node.value, str):
+        return node.value
+    if isinstance(node, ast.JoinedStr):
+        return "".join(v.value if isinstance(v, ast.Constant) else "{}" for v in node.values)
+    return ""
+
+
+def test_no_error_below_the_cli_names_a_cli_option():
+    # domain errors name the value (field), the CLI boundary names the option (commands/common.options)
+    bad = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        rel = path.relative_to(REPO_ROOT).as_posix()
+        if rel.startswith("munin_cli/commands/") or rel == "munin_cli/cli.py":
+            continue
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Call) and getattr(node.func, "id", getattr(node.func, "attr", "")) in ("InputError", "bad_value"):
+                text = " ".join(_literal_text(a) for a in node.args)
+                if "--" in text.replace("---", ""):
+                    bad.append(f"{rel}:{node.lineno}: {text[:60]}")
+    assert bad == []
+
+
+@pytest.mark.parametrize(
+    "args, expected",
+    [
+        (("run-admittance", "--md", "0,1,1", "--duration", "1"), "munin: error: --md: expected desired masses > 0, got [0.0, 1.0, 1.0]"),
+        (("run-admittance", "--md", "1,1,1", "--duration", "-1"), "munin: error: --duration: expected a duration > 0 s, got -1.0"),
+        (("run-admittance", "--md", "1,1,1", "--duration", "1", "--coriolis", "x"), "munin: error: --coriolis: expected one of complete, thesis, none, got 'x'"),
+        (("validate", "--protocol", "nope"), "munin: error: --protocol: expected one of step, spring, mass, got 'nope'"),
+        (("identify-friction", "--seed", "-3"), "munin: error: --seed: expected an integer >= 0, got -3"),
+        (("simulate", "--pose", "0,0,0", "--currents", "0,0,0,0", "--duration", "1", "--profile", "nope"),
+         "munin: error: --profile: expected one of ideal, realistic, cable-replaced, got 'nope'"),
+        (("run-admittance", "--scenario", "nope", "--md", "1,1,1", "--duration", "1"), "munin: error: --scenario: expected one of guide-path"),
+    ],
+)
+def test_the_cli_names_the_option_the_user_typed(run_cli, tmp_path, args, expected):
+    r = run_cli("--data-dir", tmp_path, "--reports-dir", tmp_path / "r", *args)
+    assert r.exit_code == 2
+    assert r.stderr.strip().splitlines()[-1].startswith(expected), r.stderr

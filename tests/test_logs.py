@@ -49,7 +49,7 @@ def test_run_id_and_folder(tmp_path):
     b = logs.new_run_dir(tmp_path, "step", "x", when)[0]
     assert b == a + "-2"
     assert len(logs.make_run_id("simulate", None, when).split("-")[2]) == 4
-    with pytest.raises(InputError, match="--tag"):
+    with pytest.raises(InputError, match="^tag: "):
         logs.make_run_id("simulate", "a/b", when)
 
 

@@ -153,7 +153,7 @@ def test_observer_store_round_trip_and_active(tmp_path):
     got, src = observer_store.load_active(tmp_path, 0.001)
     assert got.name == "lab-a" and src.endswith("lab-a.toml")
     assert observer_store.list_names(tmp_path) == ["lab-a", "lab-b"]
-    with pytest.raises(InputError, match="--name"):
+    with pytest.raises(InputError, match="^name: expected"):
         observer_store.check_name("../evil")
     bad = tmp_path / "bad.toml"
     bad.write_text(path.read_text().replace("filter_mode = \"derivative\"", "filter_mode = \"both\""))
@@ -206,11 +206,11 @@ def test_stable_range_guard_refuses_on_hardware_and_warns_on_the_simulator(munin
     kd = (0.0023, 60.0, 11.3)  # 300 1/s in x > 250
     bad = violations(lim, md, kd, kp)
     assert len(bad) == 1 and bad[0].startswith("x: Md^-1 KDd = 300")
-    with pytest.raises(InputError, match="--force"):
+    with pytest.raises(InputError, match="^force: gains outside"):
         enforce(lim, md, kd, kp, hardware=True, force=False)
     assert enforce(lim, md, kd, kp, hardware=True, force=True) == bad
     assert enforce(lim, md, kd, kp, hardware=False, force=False) == bad
     assert len(violations(lim, (6.389e-5, 0.05, 0.2), (0, 0, 0), (0, 0, 0))) == 1  # Md below 0.1 kg
     assert len(violations(lim, md, (0, 0, 0), (0, 3200.0, 0))) == 1  # 16000 1/s^2 > 15790
-    with pytest.raises(InputError, match="--md"):
+    with pytest.raises(InputError, match="^md: expected"):
         violations(lim, (0.0, 0.2, 0.2), (0, 0, 0), (0, 0, 0))

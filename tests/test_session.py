@@ -270,7 +270,7 @@ def test_writer_columns_must_match(tmp_path, munin_device):
     w = start_run(tmp_path, "test", dev, ConstantCurrents([0, 0, 0, 0]))
     with pytest.raises(InputError, match="columns"):
         run_session(dev, Scripted([0, 0, 0, 0]), duration_s=0.1, writer=w)
-    with pytest.raises(InputError, match="--duration"):
+    with pytest.raises(InputError, match="^duration_s: expected"):
         run_session(dev, ConstantCurrents([0, 0, 0, 0]), duration_s=-1.0, writer=w)
     assert [c for c, _ in log_columns(dev, Scripted([0, 0, 0, 0]))][-1] == "tick_count"
     assert dict(log_columns(dev, ConstantCurrents([0, 0, 0, 0])))["counts1"] == "i8"  # int64 in every profile

@@ -12,13 +12,14 @@ from typing import Annotated, Optional
 
 import typer
 
-from munin_cli.commands.common import DeviceFileOption, DeviceOption, JsonOption, ctx_obj, parse_vector, print_json, resolve_device
+from munin_cli.commands.common import DeviceFileOption, DeviceOption, JsonOption, ctx_obj, parse_vector, print_json, resolve_device, with_options, RUN_OPTIONS
 from munin_cli.errors import SafetyStop
 from munin_cli.jobs.admittance import run_admittance
 
 
 def register(app: typer.Typer) -> None:
     @app.command("run-admittance")
+    @with_options(**RUN_OPTIONS, md="--md", kd="--kd", kp="--kp", p_ref="--ref", scenario="--scenario", coriolis="--coriolis", force="--force")
     def run_admittance_cmd(
         ctx: typer.Context,
         md: Annotated[Optional[str], typer.Option("--md", help="Desired mass T,X,Y (kg m^2, kg, kg).")] = None,

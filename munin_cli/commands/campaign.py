@@ -9,12 +9,13 @@ from typing import Annotated, Optional
 
 import typer
 
-from munin_cli.commands.common import DeviceFileOption, DeviceOption, JsonOption, ctx_obj, print_json, resolve_device
+from munin_cli.commands.common import DeviceFileOption, DeviceOption, JsonOption, ctx_obj, print_json, resolve_device, with_options
 from munin_cli.jobs.campaign import run_campaign
 
 
 def register(app: typer.Typer) -> None:
     @app.command("campaign")
+    @with_options(profile="--profile", device="--device", max_steps="--max-steps", resume="--resume")
     def campaign_cmd(
         ctx: typer.Context,
         campaign_file: Annotated[Optional[Path], typer.Argument(metavar="FILE", help="Campaign file (default protocols/campaign.toml).")] = None,

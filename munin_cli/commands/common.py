@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import sys
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Optional
@@ -48,6 +49,41 @@ class DeviceSpec:
     @property
     def is_hardware(self) -> bool:
         return self.backend == "udp"
+
+
+@contextmanager
+def options(**field_options: str):
+    """``with options(md="--md", duration_s="--duration"):`` around a command's body: an
+    :class:`InputError` about one of these fields (raised below the CLI, naming the value) is
+    re-raised naming the option the user typed."""
+    try:
+        yield
+    except InputError as exc:
+        f = getattr(exc, "field", None)
+        if f in field_options:
+            msg = str(exc)
+            rest = msg[len(f):] if msg.startswith(f) else f": {msg}"
+            raise InputError(field_options[f] + rest) from None
+        raise
+
+
+def with_options(**field_options: str):
+    """Decorator form of :func:`options` for a command function (under ``@app.command``)."""
+    import functools
+
+    def deco(fn):
+        @functools.wraps(fn)
+        def wrapper(*args, **kwargs):
+            with options(**field_options):
+                return fn(*args, **kwargs)
+
+        return wrapper
+
+    return deco
+
+
+#: the options of the commands that run the device, by the field their values go to
+RUN_OPTIONS = dict(profile="--profile", seed="--seed", tag="--tag", device="--device", yes="--yes", duration_s="--duration")
 
 
 def ctx_obj(ctx: typer.Context) -> Context:

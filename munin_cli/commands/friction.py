@@ -16,10 +16,11 @@ from typing import Annotated, Optional
 
 import typer
 
-from munin_cli.commands.common import DeviceFileOption, DeviceOption, JsonOption, ctx_obj, print_json, resolve_device
+from munin_cli.commands.common import DeviceFileOption, DeviceOption, JsonOption, ctx_obj, print_json, resolve_device, with_options, RUN_OPTIONS
 from munin_cli.jobs.friction import compare_tables, default_protocol_path, identify_friction
 def register(app: typer.Typer) -> None:
     @app.command("identify-friction")
+    @with_options(**RUN_OPTIONS, protocol_file="--protocol")
     def identify_friction_cmd(
         ctx: typer.Context,
         device: DeviceOption = "sim",
@@ -94,6 +95,7 @@ def register(app: typer.Typer) -> None:
             )
 
     @fr.command("compare")
+    @with_options(k="--k", floor_Nm="--floor")
     def compare_cmd(
         ctx: typer.Context,
         a: Annotated[str, typer.Argument(help="Table A (id, unique id prefix or folder).")],

@@ -8,7 +8,7 @@ import typer
 
 from munin_cli.jobs.observer import place_observer
 
-from munin_cli.commands.common import DeviceFileOption, JsonOption, ctx_obj, print_json, resolve_device
+from munin_cli.commands.common import DeviceFileOption, JsonOption, ctx_obj, print_json, resolve_device, with_options
 
 
 def _print_human(r: dict) -> None:
@@ -51,6 +51,7 @@ def _print_human(r: dict) -> None:
 
 def register(app: typer.Typer) -> None:
     @app.command("place-observer")
+    @with_options(name="--name")
     def place_observer_cmd(
         ctx: typer.Context,
         theta_hz: Annotated[float, typer.Option("--theta-hz", help="Observer natural frequency for theta [Hz].")] = 10.0,

@@ -6,7 +6,7 @@ from typing import Annotated
 
 import typer
 
-from munin_cli.commands.common import JsonOption, ctx_obj, print_json
+from munin_cli.commands.common import JsonOption, ctx_obj, print_json, with_options
 
 
 def _table(rows: list[list[str]], header: list[str]) -> str:
@@ -100,6 +100,7 @@ def register(app: typer.Typer) -> None:
             typer.echo(f"  max |i| [A]: {_fmt(s['max_abs_current_A'])}")
 
     @runs_app.command("rerun")
+    @with_options(yes="--yes")
     def rerun_cmd(
         ctx: typer.Context,
         run: Annotated[str, typer.Argument(help="Run id (or a unique prefix of it) or run folder.")],

@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from munin_cli.commands.common import DeviceFileOption, DeviceOption, JsonOption, ctx_obj, parse_vector, print_json, resolve_device
+from munin_cli.commands.common import DeviceFileOption, DeviceOption, JsonOption, ctx_obj, parse_vector, print_json, resolve_device, with_options, RUN_OPTIONS
 from munin_cli.engine import execute
 from munin_cli.errors import InputError, SafetyStop
 from munin_cli.plan import ConstantPlan, DevicePlan, RunPlan, device_plan_fields
@@ -60,6 +60,7 @@ def _vec(v) -> tuple:
 
 def register(app: typer.Typer) -> None:
     @app.command("simulate")
+    @with_options(**RUN_OPTIONS, pose="--pose", currents="--currents")
     def simulate(
         ctx: typer.Context,
         pose: Annotated[str, typer.Option("--pose", help="Start pose T,X,Y (rad, m, m).")],

@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from munin_cli.commands.common import DeviceFileOption, DeviceOption, JsonOption, ctx_obj, print_json, resolve_device
+from munin_cli.commands.common import DeviceFileOption, DeviceOption, JsonOption, ctx_obj, print_json, resolve_device, with_options, RUN_OPTIONS
 from munin_cli.errors import InputError
 from munin_cli.jobs.validation import PROTOCOL_NAMES, progress_line, run_validation
 
@@ -32,6 +32,7 @@ def _print_human(out: dict) -> None:
 
 def register(app: typer.Typer) -> None:
     @app.command("validate")
+    @with_options(**RUN_OPTIONS, protocol="--protocol", protocol_file="--protocol-file")
     def validate_cmd(
         ctx: typer.Context,
         protocol: Annotated[str, typer.Option("--protocol", help="step (ch 6-1, app. B), spring (ch 6-2) or mass (ch 6-3).")],

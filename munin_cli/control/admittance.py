@@ -52,10 +52,10 @@ class AdmittanceGains:
         for name in ("md", "kd", "kp"):
             v = getattr(self, name)
             if len(v) != 3:
-                raise InputError(f"--{name}: expected 3 values (theta, x, y) instead of {len(v)}")
+                raise InputError(f"{name}: expected 3 values (theta, x, y) instead of {len(v)}")
             object.__setattr__(self, name, tuple(float(e) for e in v))
         if any(not (m > 0 and math.isfinite(m)) for m in self.md):
-            raise InputError(f"--md: expected desired masses > 0 instead of {self.md!r}")
+            raise InputError(f"md: expected desired masses > 0 instead of {self.md!r}")
 
 
 @dataclass(frozen=True)
@@ -69,7 +69,7 @@ class ControllerOptions:
 
     def __post_init__(self):
         if self.coriolis not in CORIOLIS_MODES:
-            raise InputError(f"--coriolis: expected one of {', '.join(CORIOLIS_MODES)} instead of {self.coriolis!r}")
+            raise InputError(f"coriolis: expected one of {', '.join(CORIOLIS_MODES)} instead of {self.coriolis!r}")
 
 
 @dataclass

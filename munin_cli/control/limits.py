@@ -70,11 +70,11 @@ def check_basic(md, kd, kp) -> None:
     """Gains that no device can use: Md <= 0, negative damping or stiffness (always refused)."""
     for i, axis in enumerate(AXES):
         if not (math.isfinite(md[i]) and md[i] > 0):
-            raise InputError(f"--md: expected a desired mass/inertia > 0 for {axis}, got {md[i]!r}")
+            raise InputError(f"md: expected a desired mass/inertia > 0 for {axis}, got {md[i]!r}")
         if not (math.isfinite(kd[i]) and kd[i] >= 0):
-            raise InputError(f"--kd: expected a damping >= 0 for {axis}, got {kd[i]!r}")
+            raise InputError(f"kd: expected a damping >= 0 for {axis}, got {kd[i]!r}")
         if not (math.isfinite(kp[i]) and kp[i] >= 0):
-            raise InputError(f"--kp: expected a stiffness >= 0 for {axis}, got {kp[i]!r}")
+            raise InputError(f"kp: expected a stiffness >= 0 for {axis}, got {kp[i]!r}")
 
 
 def violations(limits: ControlLimits, md, kd, kp) -> list[str]:
@@ -99,8 +99,8 @@ def enforce(limits: ControlLimits, md, kd, kp, *, hardware: bool, force: bool) -
     bad = violations(limits, md, kd, kp)
     if bad and hardware and not force:
         raise InputError(
-            f"gains outside the stable range of {limits.source} ([control_limits]): "
+            f"force: gains outside the stable range of {limits.source} ([control_limits]): "
             + "; ".join(bad)
-            + " (use --force to run anyway)"
+            + " (refused on hardware unless forced)"
         )
     return bad

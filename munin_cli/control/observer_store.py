@@ -25,7 +25,7 @@ _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
 def check_name(name: str) -> str:
     if not _NAME_RE.match(name) or name.endswith(".toml"):
-        raise InputError(f"--name: expected letters, digits, '_', '-', '.' (at most 64, no '.toml') instead of {name!r}")
+        raise InputError(f"name: expected letters, digits, '_', '-', '.' (at most 64, no '.toml') instead of {name!r}")
     return name
 
 

@@ -61,7 +61,7 @@ def open_device(
             require_homing=require_homing,
             timeout_s=timeout_s,
         )
-    raise InputError(f"--device: expected sim, a device file or udp://HOST:PORT, got backend {backend!r}")
+    raise InputError(f"device: expected sim, a device file or udp://HOST:PORT, got backend {backend!r}")
 
 
 def reply_timeout_s(params) -> float:
@@ -85,7 +85,7 @@ def confirm_enable(device, yes: bool, *, what: str = "enable the motors", stream
     url = getattr(device, "url", "the device")
     stdin = sys.stdin if stream is None else stream
     if not stdin.isatty():
-        raise InputError(f"--yes: about to {what} on {url} and there is no terminal to confirm; give --yes to proceed")
+        raise InputError(f"yes: about to {what} on {url} and there is no terminal to confirm; confirm with yes to proceed")
     sys.stderr.write(f"About to {what} on {url}. Keep clear of the handle; e-stop within reach. Proceed? [y/N] ")
     sys.stderr.flush()
     answer = stdin.readline().strip().lower()

@@ -332,7 +332,7 @@ def open_sim_device(
     """A :class:`SimDevice` around a new :class:`munin_cli.sim.plant.SimulatedMunin` with the
     named truth profile (``ideal``, ``realistic``, ``cable-replaced``) of the device file."""
     if profile not in PROFILES:
-        raise InputError(f"--profile: expected one of {', '.join(PROFILES)}, got {profile!r}")
+        raise InputError(f"profile: expected one of {', '.join(PROFILES)}, got {profile!r}")
     from munin_cli.sim.plant import SimulatedMunin
     from munin_cli.sim.profiles import load_profile
 

@@ -65,33 +65,30 @@ def admittance_plan(
 
     params = spec.params
     if scenario and spec.is_hardware:
-        raise InputError("--scenario: scenarios drive the simulator's environment; not available with a udp:// device")
-    try:
-        base = load_scenario(scenario) if scenario else None
-    except InputError as exc:
-        raise InputError(str(exc).replace("scenario: expected", "--scenario: expected", 1)) from None
+        raise InputError("scenario: scenarios drive the simulator's environment; not available with a udp:// device")
+    base = load_scenario(scenario) if scenario else None
     if base is None:
         base = RunPlan(protocol="admittance", name="", device=DevicePlan(), controller=AdmittancePlan(), duration_s=0.0)
     c0 = base.controller
     md = tuple(md) if md is not None else c0.md
     if not md:
-        raise InputError("--md: expected the desired mass T,X,Y (kg m^2, kg, kg) (or a --scenario with [gains])")
+        raise InputError("md: expected the desired mass T,X,Y (kg m^2, kg, kg) (or a scenario with [gains])")
     duration_s = duration_s if duration_s is not None else (base.duration_s or None)
     if duration_s is None:
-        raise InputError("--duration: expected a duration in s (or a --scenario with duration_s)")
+        raise InputError("duration_s: expected a duration in s (or a scenario with duration_s)")
     if not (math.isfinite(duration_s) and duration_s > 0):
-        raise InputError(f"--duration: expected a duration > 0 s, got {duration_s!r}")
+        raise InputError(f"duration_s: expected a duration > 0 s, got {duration_s!r}")
     if coriolis not in CORIOLIS_MODES:
-        raise InputError(f"--coriolis: expected one of {', '.join(CORIOLIS_MODES)}, got {coriolis!r}")
+        raise InputError(f"coriolis: expected one of {', '.join(CORIOLIS_MODES)}, got {coriolis!r}")
     if any(not (math.isfinite(m) and m > 0) for m in md):
-        raise InputError(f"--md: expected desired masses > 0, got {list(md)}")
+        raise InputError(f"md: expected desired masses > 0, got {[float(m) for m in md]}")
     if not spec.is_hardware:
         if profile not in PROFILES:
-            raise InputError(f"--profile: expected one of {', '.join(PROFILES)}, got {profile!r}")
+            raise InputError(f"profile: expected one of {', '.join(PROFILES)}, got {profile!r}")
         if not params.workspace.contains(base.device.start_pose):
             raise InputError(f"start pose {list(base.device.start_pose)} outside the workspace of {params.source}")
     if seed < 0:
-        raise InputError(f"--seed: expected an integer >= 0, got {seed}")
+        raise InputError(f"seed: expected an integer >= 0, got {seed}")
     if observer_name:
         observer_store.load_named(context.observers_dir, observer_name)  # refuse a bad name now
         obs = observer_name

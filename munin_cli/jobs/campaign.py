@@ -139,14 +139,14 @@ def run_campaign(
     if profile is not None:
         cfg = replace(cfg, profile=profile)
     if max_steps is not None and max_steps < 0:
-        raise InputError(f"--max-steps: expected an integer >= 0, got {max_steps}")
+        raise InputError(f"max_steps: expected an integer >= 0, got {max_steps}")
     found = pc.find_resumable(context.data_dir, cfg.source) if resume else None
     if resume and found is None:
-        raise InputError(f"--resume: no unfinished campaign from {cfg.source} under {pc.campaigns_dir(context.data_dir)}")
+        raise InputError(f"resume: no unfinished campaign from {cfg.source} under {pc.campaigns_dir(context.data_dir)}")
     if found is not None:
         cdir, state = found
         if state.get("profile") != cfg.profile:
-            raise InputError(f"--resume: campaign {state['campaign_id']} ran with profile {state.get('profile')!r}, not {cfg.profile!r}")
+            raise InputError(f"resume: campaign {state['campaign_id']} ran with profile {state.get('profile')!r}, not {cfg.profile!r}")
     else:
         cdir, state = pc.new_campaign(context.data_dir, cfg)
     prog = BatchProgress(_weights(cfg, spec.params), enabled=show_progress and sys.stderr.isatty())

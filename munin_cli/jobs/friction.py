@@ -114,9 +114,9 @@ def identify_friction(
     from munin_cli.protocols import friction as pf
 
     if profile not in PROFILES:
-        raise InputError(f"--profile: expected one of {', '.join(PROFILES)}, got {profile!r}")
+        raise InputError(f"profile: expected one of {', '.join(PROFILES)}, got {profile!r}")
     if seed < 0:
-        raise InputError(f"--seed: expected an integer >= 0, got {seed}")
+        raise InputError(f"seed: expected an integer >= 0, got {seed}")
     friction_store._check_tag(tag)
     protocol = pf.load_protocol(protocol_path, spec.params)
     fplan = pf.plan(protocol, seed=seed)
@@ -186,9 +186,9 @@ def compare_tables(context: Context, ref_a: str, ref_b: str, *, k: float, floor_
     from munin_cli.protocols import friction as pf
 
     if not (math.isfinite(k) and k > 0):
-        raise InputError(f"--k: expected a number > 0, got {k}")
+        raise InputError(f"k: expected a number > 0, got {k}")
     if not (math.isfinite(floor_Nm) and floor_Nm >= 0):
-        raise InputError(f"--floor: expected a torque >= 0 in N m, got {floor_Nm}")
+        raise InputError(f"floor_Nm: expected a torque >= 0 in N m, got {floor_Nm}")
     a = friction_store.load(context.friction_dir, ref_a)
     b = friction_store.load(context.friction_dir, ref_b)
     cmp = pf.compare(a.rows, b.rows, k=k, floor_Nm=floor_Nm)

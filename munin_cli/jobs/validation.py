@@ -59,11 +59,11 @@ def run_validation(
     from munin_cli.sim.profiles import PROFILE_NAMES
 
     if protocol not in PROTOCOL_NAMES:
-        raise InputError(f"--protocol: expected one of {', '.join(PROTOCOL_NAMES)}, got {protocol!r}")
+        raise InputError(f"protocol: expected one of {', '.join(PROTOCOL_NAMES)}, got {protocol!r}")
     if backend == "sim" and profile not in PROFILE_NAMES:
-        raise InputError(f"--profile: expected one of {', '.join(PROFILE_NAMES)}, got {profile!r}")
+        raise InputError(f"profile: expected one of {', '.join(PROFILE_NAMES)}, got {profile!r}")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise InputError(f"--seed: expected an integer >= 0, got {seed!r}")
+        raise InputError(f"seed: expected an integer >= 0, got {seed!r}")
     mod = rv.PROTOCOLS[protocol]
     pf = Path(protocol_file) if protocol_file is not None else default_protocol_file(protocol)
     cfg = mod.load_config(pf)
@@ -72,7 +72,7 @@ def run_validation(
     address = ""
     if backend != "sim":
         if device_spec is None:
-            raise InputError("--device: a hardware validation needs the resolved device (udp://HOST:PORT)")
+            raise InputError("device: a hardware validation needs the resolved device (udp://HOST:PORT)")
         address = f"{device_spec.host}:{device_spec.port}"
     plans = bind(mod.plan(cfg), params, backend=backend, address=address, profile=profile, seed=seed, observer=observer,
                  friction_table=friction_id, safety=dict(getattr(cfg, "safety", {}) or {}), protocol_file=pf, group=group)

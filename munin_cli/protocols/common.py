@@ -196,7 +196,7 @@ def read_protocol_file(path: str | Path, name: str) -> tuple[dict, str]:
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise InputError(f"--protocol-file: {path}: file not found") from None
+        raise InputError(f"protocol_file: {path}: file not found") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

@@ -51,7 +51,7 @@ def config_from_runs(protocol: str, runs) -> Any:
 
 def analyze(protocol: str, runs) -> ProtocolResult:
     if protocol not in PROTOCOLS:
-        raise InputError(f"--protocol: expected one of {', '.join(PROTOCOLS)}, got {protocol!r}")
+        raise InputError(f"protocol: expected one of {', '.join(PROTOCOLS)}, got {protocol!r}")
     if not runs:
         raise InputError(f"{protocol}: no runs to analyse")
     return PROTOCOLS[protocol].analyze(runs, config_from_runs(protocol, runs))

@@ -95,13 +95,13 @@ class SimulatedMunin:
         try:
             substep_s = float(substep_s)
         except (TypeError, ValueError):
-            raise InputError(f"--substep: expected a number of seconds, got {substep_s!r}") from None
+            raise InputError(f"substep_s: expected a number of seconds, got {substep_s!r}") from None
         if not (math.isfinite(substep_s) and substep_s > 0.0):
-            raise InputError(f"--substep: expected a substep > 0 s, got {substep_s!r}")
+            raise InputError(f"substep_s: expected a substep > 0 s, got {substep_s!r}")
         n = round(T / substep_s)
         if n < 1 or abs(n * substep_s - T) > 1e-9 * T:
             raise InputError(
-                f"--substep: {substep_s!r} s does not divide the control period {T!r} s "
+                f"substep_s: {substep_s!r} s does not divide the control period {T!r} s "
                 "into a whole number of substeps"
             )
         self.n_substeps = int(n)
