@@ -107,6 +107,15 @@ class Stores:
                 self._observers[key] = (design_observer(sample_time_s, name="thesis-default"), "thesis defaults (no observer file)")
         return self._observers[key]
 
+    def for_plan(self, plan: RunPlan):
+        """``(params, observer, friction)``: what a plan's run needs from the files, as data
+        (a worker without the data directory can run the plan with them)."""
+        params = self.device(plan)
+        c = plan.controller
+        if isinstance(c, AdmittancePlan):
+            return params, self.observer(plan.observer, float(params.sample_time)), self.friction(plan.friction_table) if c.friction_compensation else None
+        return params, None, None
+
     def friction(self, table_id: str):
         """The friction lookup of a table id (``""``: None)."""
         if not table_id:
@@ -197,8 +206,10 @@ def open_device(plan: RunPlan, params, data_dir: Path):
     return device, actions
 
 
-def build_controller(plan: RunPlan, params, stores: Stores, *, prompt: Callable[[str], None] | None = None):
-    """``(session controller, provenance)`` of the plan's controller spec."""
+def build_controller(plan: RunPlan, params, observer=None, friction=None, *, prompt: Callable[[str], None] | None = None):
+    """``(session controller, provenance)`` of the plan's controller spec; ``observer`` is the
+    ``(design, source)`` and ``friction`` the lookup (or None) the stores gave for the plan's
+    ids (:meth:`Stores.for_plan`)."""
     c = plan.controller
     if isinstance(c, ConstantPlan):
         from munin_cli.session import ConstantCurrents
@@ -220,8 +231,8 @@ def build_controller(plan: RunPlan, params, stores: Stores, *, prompt: Callable[
 
         if not c.md:
             raise InputError("admittance plan: no desired mass md")
-        design, source = stores.observer(plan.observer, float(params.sample_time))
-        table = stores.friction(plan.friction_table) if c.friction_compensation else None
+        design, source = observer
+        table = friction if c.friction_compensation else None
         gains = AdmittanceGains(md=c.md, kd=c.kd, kp=c.kp)
         opts = ControllerOptions(force_estimate=c.force_estimate, mass_compensation=c.mass_compensation,
                                  friction_compensation=c.friction_compensation, coriolis=c.coriolis)
@@ -255,17 +266,31 @@ def execute(
     stop_on_failure: bool = True,
     stores: Stores | None = None,
     part_rows: int | None = None,
+    executor=None,
 ):
-    """Execute one plan (returns its :class:`RunResult`) or a sequence (returns the list,
-    stopping after the first that did not complete when ``stop_on_failure``).
+    """Execute one plan (returns its :class:`RunResult`) or a sequence (returns the list, in
+    plan order, stopping after the first that did not complete when ``stop_on_failure``).
 
     ``confirm(device)``: asked once before the first hardware run enables the motors (it raises
     to refuse). ``prompt(text)``: tells the hardware operator what to do (the plan's
     ``instructions`` before a run, spring-anchor moves during it). ``progress(index, k, n,
-    controller)``: every ``progress_every`` ticks of run ``index``."""
+    controller)``: every ``progress_every`` ticks of run ``index`` (``controller`` None when
+    the run went to a worker; ``k == n`` when it is done).
+
+    ``executor``: an object with ``submit(fn, *args)`` returning futures with ``result()``
+    (a :class:`concurrent.futures.ProcessPoolExecutor`, a ``dask.distributed.Client``; see
+    :func:`make_executor`). Simulator plans then run on it in parallel as data: each worker
+    gets the plan, the device parameters, the observer design and the friction lookup, runs
+    the session into memory and returns the samples (Arrow tables); only this process writes
+    run folders, so workers need no shared file system. Same plans and seeds give the same
+    samples on any executor. Hardware plans always run here, one at a time, logged as they go."""
     single = isinstance(plans, RunPlan)
     batch = [plans] if single else list(plans)
     stores = stores or Stores(Path(data_dir))
+    if executor is not None and len(batch) > 1 and not any(p.device.is_hardware for p in batch):
+        results = _execute_parallel(batch, stores, executor, command_line=command_line, progress=progress,
+                                    stop_on_failure=stop_on_failure)
+        return results[0] if single else results
     results: list[RunResult] = []
     confirmed = False
     for index, plan in enumerate(batch):
@@ -280,16 +305,23 @@ def execute(
     return results[0] if single else results
 
 
-def _execute_one(plan: RunPlan, index: int, stores: Stores, *, command_line, confirm, prompt, progress, progress_every, part_rows) -> RunResult:
+def _tag(plan: RunPlan):
+    return plan.tag or (plan.name if plan.name != plan.protocol else None)
+
+
+def _session(plan: RunPlan, params, observer, friction, *, runs_dir, data_dir, command_line, confirm, prompt, progress,
+             progress_every, part_rows, index: int = 0):
+    """Open the device, build the controller, run the session into a writer (a run folder under
+    ``runs_dir``, or memory when ``runs_dir`` is None); returns ``(session result, writer,
+    controller)``. The device is closed on every path."""
     from munin_cli.device.factory import session_extras
     from munin_cli.session import SafetyLimits, Supervisor, run_session, start_run
 
-    params = stores.device(plan)
     if plan.device.is_hardware and plan.instructions and prompt is not None:
         prompt(plan.instructions)
-    controller, prov = build_controller(plan, params, stores, prompt=prompt)
+    controller, prov = build_controller(plan, params, observer, friction, prompt=prompt)
     limits = SafetyLimits.from_device(params, **dict(plan.safety))
-    device, actions = open_device(plan, params, stores.data_dir)
+    device, actions = open_device(plan, params, data_dir)
     writer = None
     try:
         if plan.device.is_hardware and confirm is not None:
@@ -297,8 +329,7 @@ def _execute_one(plan: RunPlan, index: int, stores: Stores, *, command_line, con
         extras = session_extras(device)
         session_ctl = extras["wrap"](controller)
         writer = start_run(
-            stores.runs_dir, plan.protocol, device, session_ctl, tag=plan.tag or (plan.name if plan.name != plan.protocol else None),
-            command_line=command_line,
+            runs_dir, plan.protocol, device, session_ctl, tag=_tag(plan), command_line=command_line,
             protocol_file=plan.protocol_file or None, friction_table=plan.friction_table if prov.get("friction_active") else "",
             observer_gains=prov.get("observer_gains"), seed=plan.device.seed, plan=plan.to_dict(), part_rows=part_rows,
         )
@@ -317,6 +348,10 @@ def _execute_one(plan: RunPlan, index: int, stores: Stores, *, command_line, con
         raise
     finally:
         device.close()
+    return res, writer, controller
+
+
+def _stats(controller, writer) -> dict:
     stats = {}
     n_sat = getattr(controller, "n_saturated", None)
     if n_sat is not None:
@@ -324,8 +359,82 @@ def _execute_one(plan: RunPlan, index: int, stores: Stores, *, command_line, con
     hw = writer.meta.get("hardware")
     if hw:
         stats["hardware"] = hw
+    return stats
+
+
+def _execute_one(plan: RunPlan, index: int, stores: Stores, *, command_line, confirm, prompt, progress, progress_every, part_rows) -> RunResult:
+    params, observer, friction = stores.for_plan(plan)
+    res, writer, controller = _session(
+        plan, params, observer, friction, runs_dir=stores.runs_dir, data_dir=stores.data_dir, command_line=command_line,
+        confirm=confirm, prompt=prompt, progress=progress, progress_every=progress_every, part_rows=part_rows, index=index,
+    )
     return RunResult(plan, str(writer.meta["run_id"]), Path(writer.run_dir), res.end_reason, res.exit_code, res.detail,
-                     writer.n_samples, res.t_end_s, res.wall_s, stats)
+                     writer.n_samples, res.t_end_s, res.wall_s, _stats(controller, writer))
+
+
+def run_in_memory(plan: RunPlan, params, observer, friction, command_line=None) -> dict:
+    """Worker side of a parallel batch: run a simulator plan with the given device parameters,
+    observer and friction lookup, into memory. Returns plain data: the run.toml fields, the
+    sample parts (Arrow tables) and the outcome."""
+    res, writer, controller = _session(
+        plan, params, observer, friction, runs_dir=None, data_dir=None, command_line=command_line, confirm=None,
+        prompt=None, progress=None, progress_every=1000, part_rows=None,
+    )
+    return {"meta": dict(writer.meta), "parts": list(writer.parts), "end_reason": res.end_reason, "exit_code": res.exit_code,
+            "detail": res.detail, "n_samples": writer.n_samples, "t_end_s": res.t_end_s, "wall_s": res.wall_s,
+            "stats": _stats(controller, writer)}
+
+
+def _execute_parallel(batch, stores: Stores, executor, *, command_line, progress, stop_on_failure) -> list[RunResult]:
+    from munin_cli import logs
+
+    futures = []
+    for plan in batch:
+        params, observer, friction = stores.for_plan(plan)
+        futures.append(executor.submit(run_in_memory, plan, params, observer, friction, list(command_line or [])))
+    results: list[RunResult] = []
+    failed = False
+    for index, (plan, fut) in enumerate(zip(batch, futures)):
+        out = fut.result()
+        if failed:
+            continue  # a later plan of a stopped batch: computed, not logged
+        run_id, run_dir = logs.write_run_folder(stores.runs_dir, plan.protocol, _tag(plan), out["meta"], out["parts"],
+                                                protocol_file=plan.protocol_file or None)
+        results.append(RunResult(plan, run_id, run_dir, out["end_reason"], out["exit_code"], out["detail"], out["n_samples"],
+                                 out["t_end_s"], out["wall_s"], out["stats"]))
+        if progress is not None:
+            progress(index, 1, 1, None)
+        if stop_on_failure and out["exit_code"] != 0:
+            failed = True
+    return results
+
+
+def make_executor(workers: int | None = None, scheduler: str | None = None):
+    """The executor of a parallel batch: a ``dask.distributed.Client`` for ``scheduler``
+    (``tcp://HOST:PORT``; the optional extra ``pip install -e '.[cluster]'``), else a local
+    process pool of ``workers`` processes (default: the number of cores; 1: None, everything
+    runs in this process). Use it as a context manager."""
+    import contextlib
+    import os
+
+    if scheduler:
+        try:
+            from dask.distributed import Client
+        except ImportError:
+            raise InputError("scheduler: a Dask cluster needs dask.distributed (pip install -e '.[cluster]')") from None
+        try:
+            return Client(scheduler, timeout=10)
+        except (OSError, TimeoutError) as exc:
+            raise InputError(f"scheduler: cannot reach the Dask scheduler at {scheduler} ({exc})") from None
+    n = workers if workers is not None else (os.cpu_count() or 1)
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise InputError(f"workers: expected an integer >= 1, got {workers!r}")
+    if n == 1:
+        return contextlib.nullcontext(None)
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    return ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn"))
 
 
 def rerun(run_dir: str | Path, data_dir: str | Path, **kwargs) -> RunResult:

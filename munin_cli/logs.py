@@ -242,9 +242,16 @@ class RunWriter:
                 raise InputError(f"log column {name!r}: kind must be f8, i8 or bool, got {kind!r}")
         if part_rows < 1:
             raise InputError(f"part_rows: expected >= 1, got {part_rows}")
-        self.run_dir = Path(run_dir)
-        self.samples_dir = self.run_dir / SAMPLES_DIR
-        self.samples_dir.mkdir(parents=True, exist_ok=True)
+        # run_dir None: memory mode (a worker of a parallel batch): parts are kept as Arrow
+        # tables in ``parts`` and nothing is written; :func:`write_run_folder` stores them
+        self.run_dir = Path(run_dir) if run_dir is not None else None
+        self.parts: list = []
+        if self.run_dir is not None:
+            self.samples_dir = self.run_dir / SAMPLES_DIR
+            self.samples_dir.mkdir(parents=True, exist_ok=True)
+        else:
+            self.samples_dir = None
+            background = False
         self.columns = tuple(names)
         self.kinds = tuple(kind for _, kind in columns)
         self.part_rows = int(part_rows)
@@ -269,7 +276,8 @@ class RunWriter:
         self.meta = dict(meta)
         self.meta.setdefault("end_reason", RUNNING)
         self.meta["columns"] = list(self.columns)
-        write_run_toml(self.run_dir, self.meta)
+        if self.run_dir is not None:
+            write_run_toml(self.run_dir, self.meta)
         self._warm_up()
 
     def _new_buffer(self):
@@ -302,6 +310,9 @@ class RunWriter:
         import pyarrow.parquet as pq
 
         table = self._table(buf[:k])
+        if self.run_dir is None:
+            self.parts.append(table)
+            return
         name = f"part-{index:06d}.parquet"
         tmp = self.samples_dir / f".{name}.tmp"
         # no dictionary encoding: float samples rarely repeat, and it triples the write time
@@ -389,7 +400,38 @@ class RunWriter:
             self.meta["end_utc"] = utc_text(utc_now())
             self.meta["n_samples"] = self.n_samples
             self.meta["n_parts"] = self.n_parts
-            write_run_toml(self.run_dir, self.meta)
+            if self.run_dir is not None:
+                write_run_toml(self.run_dir, self.meta)
+
+
+def protocol_file_meta(path: str | Path) -> dict:
+    """``run.toml``'s ``[protocol_file]``: the file's path, sha256 and full contents."""
+    pf = Path(path)
+    return {"path": str(pf), "sha256": file_sha256(pf), "contents": pf.read_text(encoding="utf-8")}
+
+
+def write_run_folder(runs_dir: str | Path, protocol: str, tag: str | None, meta: Mapping[str, Any], parts: Sequence,
+                     *, protocol_file: str | Path | None = None) -> tuple[str, Path]:
+    """Store a run made in memory (a worker's :class:`RunWriter` without a folder): a new run
+    folder with its parts (each written under a hidden name, then renamed) and ``run.toml``
+    (with the ``[protocol_file]`` of ``protocol_file``, read here). Returns ``(run_id, run_dir)``."""
+    import pyarrow.parquet as pq
+
+    run_id, run_dir = new_run_dir(runs_dir, protocol, tag)
+    samples = run_dir / SAMPLES_DIR
+    samples.mkdir(parents=True, exist_ok=True)
+    full = dict(meta)
+    full["run_id"] = run_id
+    full["tag"] = run_id.split("-", 2)[2] if run_id.count("-") >= 2 else ""
+    if protocol_file:
+        full["protocol_file"] = protocol_file_meta(protocol_file)
+    for i, table in enumerate(parts):
+        name = f"part-{i:06d}.parquet"
+        tmp = samples / f".{name}.tmp"
+        pq.write_table(table, tmp, use_dictionary=False)
+        os.replace(tmp, samples / name)
+    write_run_toml(run_dir, full)
+    return run_id, run_dir
 
 
 # ----------------------------------------------------------------------------- readers

@@ -541,12 +541,14 @@ def start_run(
     """Create the run folder and its :class:`munin_cli.logs.RunWriter` with the provenance of
     ``run.toml`` (see docs/logs.md). ``background`` (parts written on a worker thread)
     defaults to True for a real-time device and False for the lockstep simulator."""
-    from pathlib import Path
 
     from munin_cli import logs
 
     when = logs.utc_now()
-    run_id, run_dir = logs.new_run_dir(runs_dir, protocol, tag, when)
+    if runs_dir is not None:
+        run_id, run_dir = logs.new_run_dir(runs_dir, protocol, tag, when)
+    else:  # memory: the caller stores the run later (logs.write_run_folder)
+        run_id, run_dir = "", None
     params = device.params
     meta: dict[str, Any] = {
         "run_id": run_id,
@@ -567,9 +569,8 @@ def start_run(
         },
         "friction_table": friction_table or "",
     }
-    if protocol_file is not None:
-        pf = Path(protocol_file)
-        meta["protocol_file"] = {"path": str(pf), "sha256": logs.file_sha256(pf), "contents": pf.read_text(encoding="utf-8")}
+    if protocol_file is not None and run_dir is not None:
+        meta["protocol_file"] = logs.protocol_file_meta(protocol_file)
     if observer_gains:
         meta["observer_gains"] = dict(observer_gains)
     desc = getattr(device, "description", None)

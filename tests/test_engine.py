@@ -210,3 +210,26 @@ def test_the_cli_names_the_option_the_user_typed(run_cli, tmp_path, args, expect
     r = run_cli("--data-dir", tmp_path, "--reports-dir", tmp_path / "r", *args)
     assert r.exit_code == 2
     assert r.stderr.strip().splitlines()[-1].startswith(expected), r.stderr
+
+
+def test_a_process_pool_gives_the_same_samples_as_inline_execution(tmp_path):
+    # workers get plans and data (device parameters, observer, friction lookup), run into
+    # memory and return Arrow tables; the client writes the run folders
+    from munin_cli.engine import execute, make_executor
+    from munin_cli.model.params import load_device
+    from munin_cli.protocols import mass
+    from munin_cli.protocols.common import bind
+
+    params = load_device(REPO_ROOT / "data" / "devices" / "munin.toml")
+    plans = [p.replace(duration_s=0.4) for p in mass.plan(mass.load_config(REPO_ROOT / "protocols" / "mass.toml"))[:3]]
+    bound = bind(plans, params, profile="realistic", seed=5, group="g", protocol_file=REPO_ROOT / "protocols" / "mass.toml")
+    inline = execute(bound, tmp_path / "a")
+    with make_executor(workers=2) as ex:
+        pooled = execute(bound, tmp_path / "b", executor=ex)
+    assert [r.plan for r in pooled] == bound and all(r.ok for r in pooled)
+    for a, b in zip(inline, pooled):
+        _assert_bit_identical(_samples(a.run_dir), _samples(b.run_dir))
+        ma, mb = logs.read_meta(a.run_dir), logs.read_meta(b.run_dir)
+        assert ma["plan"] == mb["plan"] and ma["n_samples"] == mb["n_samples"] == 400
+        assert ma["protocol_file"] == mb["protocol_file"] and mb["observer_gains"] == ma["observer_gains"]
+        assert mb["run_id"] == Path(b.run_dir).name and mb["end_reason"] == "completed"
