@@ -50,6 +50,26 @@ def _wait_for_run(runs_dir: Path, proc, timeout_s: float = 60.0) -> Path:
     raise AssertionError("no run folder appeared")
 
 
+def _wait_for_rows(run_dir: Path, proc, rows: int, timeout_s: float = 60.0) -> int:
+    """Wait until the run's complete parts hold at least ``rows`` samples (how fast the
+    simulator runs depends on the machine's load; this test is about what a kill leaves)."""
+    import pyarrow.parquet as pq
+
+    t0 = time.monotonic()
+    n = 0
+    while time.monotonic() - t0 < timeout_s:
+        try:
+            n = sum(pq.read_metadata(f).num_rows for f in logs.part_files(run_dir))
+        except (OSError, ValueError):  # a part renamed into place just now: read again
+            n = 0
+        if n >= rows:
+            return n
+        if proc.poll() is not None:
+            raise AssertionError(f"the run ended early: {proc.returncode} {proc.stderr.read()}")
+        time.sleep(0.05)
+    raise AssertionError(f"only {n} samples written after {timeout_s:.0f} s")
+
+
 def _env():
     env = dict(os.environ)
     env["PYTHONPATH"] = str(REPO_ROOT) + os.pathsep + env.get("PYTHONPATH", "")
@@ -66,7 +86,8 @@ def test_sigkill_leaves_readable_parts(tmp_path, device_file):
     )
     try:
         run_dir = _wait_for_run(tmp_path, proc)
-        time.sleep(2.0)
+        _wait_for_rows(run_dir, proc, 1100)  # more than one part of 1000
+        time.sleep(0.3)  # and a part being written, likely
         assert proc.poll() is None, proc.stderr.read()
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
@@ -106,7 +127,7 @@ def test_sigint_records_end_reason_and_all_samples(tmp_path):
     )
     try:
         run_dir = _wait_for_run(tmp_path / "runs", proc)
-        time.sleep(1.5)
+        _wait_for_rows(run_dir, proc, 600)
         assert proc.poll() is None
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=60)

@@ -18,7 +18,7 @@ from munin_cli import friction_store
 from munin_cli.device.emulator import DeviceEmulator
 from munin_cli.sim.profiles import load_profile
 from test_friction_protocol import SHORT
-from test_udp_emulator import _home_record, relaxed_device_file
+from test_udp_emulator import _home_record, print_rt_figures, relaxed_device_file
 
 # the shortened protocol of the friction tests, fewer speeds and runs (real time on loopback)
 assert "runs = 3" in SHORT and "speeds_rad_s = [0.015, 0.03, 0.075, 0.13, 0.22, 0.35, 0.6, 1.0, 1.6]" in SHORT
@@ -32,16 +32,23 @@ def test_identify_friction_over_udp_matches_the_emulated_truth(munin_device, tmp
     proto.write_text(PROTOCOL, encoding="utf-8")
     data = tmp_path / "data"
     relaxed_device_file(data)  # not a test of the 20 ms stop (see there)
+    # not a test of the watchdog either (200 ms); the emulator's loop runs at SCHED_FIFO where
+    # allowed (DeviceEmulator's default): at normal priority a loaded machine preempts it for
+    # tens of ms, and the host then skips the states that piled up (missing log samples)
     emu = DeviceEmulator(munin_device, profile="realistic", seed=11, watchdog_s=0.2, decoupled=True).start()
     try:
         _home_record(data, emu)
         url = f"udp://{emu.address[0]}:{emu.address[1]}"
         cmd = [sys.executable, "-m", "munin_cli", "--data-dir", str(data), "--reports-dir", str(tmp_path / "reports"),
                "identify-friction", "--device", url, "--yes", "--protocol", str(proto), "--json"]
-        p = subprocess.run(cmd, capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)
+        # the runs take about 40 s of device time; the limit only catches a hang
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=300, stdin=subprocess.DEVNULL)
     finally:
         emu.stop()
-    assert p.returncode == 0, p.stderr
+    rep = emu.report()
+    emu_info = {k: rep[k] for k in ("ticks", "skipped_releases", "watchdog_trips", "watchdog_events", "max_command_gap_s", "timing")}
+    print(f"\nemulator: {emu_info}; real-time set-up {emu.realtime_report.as_dict() if emu.realtime_report else {}}")
+    assert p.returncode == 0, f"{p.stderr}\nemulator: {emu_info}"
     res = json.loads(p.stdout.strip().splitlines()[-1])
     assert len(res["runs"]) == 2
     rows = friction_store.load(data / "friction", res["table"]).rows
@@ -57,5 +64,8 @@ def test_identify_friction_over_udp_matches_the_emulated_truth(munin_device, tmp
     # the hardware runs record their link and timing statistics
     from munin_cli.logs import read_meta
 
-    meta = read_meta(res["runs"][0])
-    assert "hardware" in meta and meta["hardware"]["timing"]["ticks"] > 0
+    for run in res["runs"]:
+        meta = read_meta(run)
+        assert "hardware" in meta and meta["hardware"]["timing"]["ticks"] > 0
+        print_rt_figures("identify-friction runs (host loop)", meta["hardware"]["timing"], meta["hardware"]["link"])
+    print_rt_figures("emulator loop (identify-friction)", rep["timing"])

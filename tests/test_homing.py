@@ -149,9 +149,12 @@ def _munin(*args, timeout=60):
 
 
 def _start_emulator(device_file: Path, seed: int):
+    # a 200 ms watchdog: not a test of the 5 ms one (tests/test_udp_emulator.py is), and this
+    # shared VM stalls a process for tens of ms now and then; --duration counts device ticks,
+    # which a loaded machine delivers slowly: it only ends an emulator a failed test left
     p = subprocess.Popen(
         [sys.executable, "-m", "munin_cli", "emulate-device", "--bind", "127.0.0.1:0", "--seed", str(seed), "--watchdog-ms", "200",
-         "--device-file", str(device_file), "--duration", "60"],
+         "--device-file", str(device_file), "--duration", "240"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -159,6 +162,18 @@ def _start_emulator(device_file: Path, seed: int):
     )
     info = json.loads(p.stdout.readline())
     return p, info
+
+
+def _emulator_log(emu) -> str:
+    """For a failure message: stop the emulator and return what it printed (its summary line
+    has the watchdog trips and the longest gap between commands)."""
+    emu.terminate()
+    try:
+        _, err = emu.communicate(timeout=10)
+    except subprocess.TimeoutExpired:
+        emu.kill()
+        _, err = emu.communicate()
+    return f"\nemulator: {err}"
 
 
 def test_munin_home_against_the_emulator_and_sessions_refused_without_it(tmp_path):
@@ -173,8 +188,8 @@ def test_munin_home_against_the_emulator_and_sessions_refused_without_it(tmp_pat
         # no terminal and no --yes: refused before the motors are enabled
         r = _munin("--data-dir", str(data), "home", "--device", url, "--device-file", str(dfile))
         assert r.returncode == 2 and "--yes" in r.stderr, r.stderr
-        r = _munin("--data-dir", str(data), "home", "--device", url, "--device-file", str(dfile), "--yes", "--json", timeout=90)
-        assert r.returncode == 0, r.stderr
+        r = _munin("--data-dir", str(data), "home", "--device", url, "--device-file", str(dfile), "--yes", "--json", timeout=180)
+        assert r.returncode == 0, r.stderr + _emulator_log(emu)
         out = json.loads(r.stdout.strip().splitlines()[-1])
         print(f"\nhoming: {out['duration_s']:.1f} s, legs {out['legs_s']}, residual {out['bar_residual_m']:.2e} m")
         cpr = 500 * 4 * 5.89 / (2 * np.pi)
@@ -185,10 +200,11 @@ def test_munin_home_against_the_emulator_and_sessions_refused_without_it(tmp_pat
         assert rec is not None and rec.boot_id == info["boot_id"] and rec.address == info["address"]
         # with the record: a session runs
         r = _munin("--data-dir", str(data), "hold", "--device", url, "--device-file", str(dfile), "--duration", "0.5", "--yes")
-        assert r.returncode == 0, r.stderr
+        assert r.returncode == 0, r.stderr + _emulator_log(emu)
     finally:
-        emu.terminate()
-        emu.wait(10)
+        if emu.poll() is None:
+            emu.terminate()
+            emu.wait(10)
     # a power cycle (another boot id, another encoder origin): the record is refused
     emu, info2 = _start_emulator(dfile, seed=22)
     try:

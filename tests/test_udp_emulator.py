@@ -2,10 +2,21 @@
 serves the simulated Munin; hardware sessions run in a subprocess (``munin hold``), so that the
 two 1 kHz loops do not share an interpreter.
 
-Watchdog times: this machine is a shared 2-core VM whose processes stall for up to ~9 ms now
-and then (measured with SCHED_FIFO on both sides), and for tens of ms when other jobs load it,
-so sessions that must not be stopped by the device watchdog run with a 200 ms one; the
-watchdog test itself uses the 5 ms default."""
+These tests must pass on a shared 2-core machine, also with another process keeping one core
+busy (benchmarks/rt_repeat.py runs them 20 times in a row, with and without such a hog). So:
+
+- they assert the safety behaviour (stops, zero currents, motors disabled, what is logged)
+  with margins such a machine meets; the real-time figures (jitter, missed deadlines) are
+  printed (``RT-FIGURES`` lines, collected by rt_repeat), not asserted;
+- the emulator's loop takes what the OS offers (``DeviceEmulator``'s default: SCHED_FIFO for
+  its thread, gc paused, memory locked), as ``munin emulate-device`` does; at normal priority
+  a loaded machine preempts it for tens of ms;
+- watchdog and reply-timeout limits: this VM stalls a process for up to ~9 ms now and then
+  (measured with SCHED_FIFO on both sides) and for tens of ms when other jobs load it, so
+  sessions that must not be stopped by the device watchdog run with a 200 ms one and the
+  relaxed 200 ms reply timeout; the tests of those stops use the real 5 ms / 20 ms;
+- injected fault times lie well after the host's set-up (connect to enable takes 0.1-0.3 s, more
+  under load), and what the emulator does after the host left is polled for, not slept on."""
 
 from __future__ import annotations
 
@@ -43,8 +54,36 @@ def params():
 
 def _emulator(params, **kw) -> DeviceEmulator:
     kw.setdefault("seed", 11)
-    kw.setdefault("watchdog_s", 0.2)
+    kw.setdefault("watchdog_s", 0.2)  # not a test of the watchdog unless given (see above)
     return DeviceEmulator(params, **kw).start()
+
+
+def print_rt_figures(source: str, timing: dict, link: dict | None = None) -> None:
+    """One ``RT-FIGURES {json}`` line (benchmarks/rt_repeat.py collects them): jitter p99 / max
+    and the missed-deadline fraction of a loop. Reported, not asserted."""
+    ticks = int(timing.get("ticks", 0) or 0)
+    fig = {
+        "source": source,
+        "ticks": ticks,
+        "jitter_p99_s": timing.get("jitter_p99_s"),
+        "jitter_max_s": timing.get("jitter_max_s"),
+        "missed_fraction": timing.get("missed_deadlines", 0) / ticks if ticks else None,
+    }
+    if link:
+        fig["stale"] = link.get("stale")
+        fig["lost"] = link.get("lost")
+    print("\nRT-FIGURES " + json.dumps(fig))
+
+
+def wait_until(cond, timeout_s: float = 5.0) -> bool:
+    """Poll ``cond()`` until it is true or ``timeout_s`` passed (what the emulator does after
+    the host left: its loop may be a few ms late on a loaded machine)."""
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.005)
+    return True
 
 
 def _home_record(data_dir: Path, emu: DeviceEmulator) -> None:
@@ -94,7 +133,7 @@ def test_admittance_session_5s_against_the_emulator(params, tmp_path):
         out, err = p.communicate(timeout=40)
     finally:
         emu.stop()
-    assert p.returncode == 0, err
+    assert p.returncode == 0, f"{err}\nemulator: {emu.report()}"
     res = json.loads(out.strip().splitlines()[-1])
     assert res["end_reason"] == "completed" and res["n_samples"] == 5000
     meta, _ = _run_meta(tmp_path)
@@ -102,13 +141,32 @@ def test_admittance_session_5s_against_the_emulator(params, tmp_path):
     t = res["timing"]
     print(f"\nhost session timing: {t}\nlink: {res['link']}\nrealtime: {res.get('realtime')}")
     print(f"emulator timing: {emu.report()['timing']}")
+    print_rt_figures("munin hold 5 s (host loop)", t, res["link"])
+    print_rt_figures("emulator loop (hold 5 s)", emu.report()["timing"])
     assert t["ticks"] == 5000
-    # the device paces the loop: the mean period is the device's 1 ms (loose; no jitter claim)
-    assert 0.0009 < t["period_mean_s"] < 0.0013
+    # the device paces the loop: the host never runs faster than the device's 1 ms (the upper
+    # bound only catches a broken loop; how late it got is a figure, not a claim)
+    assert 0.0009 < t["period_mean_s"] < 0.002
     meta, run_dir = _run_meta(tmp_path)
     assert meta["end_reason"] == "completed" and meta["n_samples"] == 5000
     assert meta["hardware"]["timing"]["ticks"] == 5000 and "jitter_p99_s" in meta["hardware"]["timing"]
     assert "lost" in meta["hardware"]["link"]
+    # what the host loop got is recorded: priority, CPU, memory lock, gc, GIL switch interval, wait
+    rt = meta["hardware"]["realtime"]
+    for key in ("sched_fifo", "cpu_affinity", "memory_locked", "gc_disabled", "switch_interval_s", "wait", "notes"):
+        assert key in rt, key
+    assert rt["gc_disabled"] and rt["wait"].startswith("device-paced")
+    assert rt["sched_fifo"] or "SCHED_FIFO not available" in rt["notes"]
+    assert rt["memory_locked"] or "memory not locked" in rt["notes"]
+    # the verdict: printed with its thresholds, recorded, and the pure function's on these figures
+    from munin_cli.device.realtime import fitness_verdict
+
+    v = res["fitness"]
+    assert v["fit"] == fitness_verdict(t).fit and v["failed"] == fitness_verdict(t).failed
+    assert meta["hardware"]["fitness"]["fit"] == v["fit"]
+    assert f"hold: fit for hardware sessions: {'yes' if v['fit'] else 'NO'} (jitter p99 " in err
+    assert "[limit 250]" in err and "[limit 2000]" in err and "[limit 1 %]" in err
+    assert ("missed their deadline" in err) == (v["missed_fraction"] > 0.01)
     import pandas as pd
 
     df = pd.read_parquet(run_dir / "samples")
@@ -140,6 +198,10 @@ def test_packet_loss_is_survived_and_counted(params, tmp_path):
     missing = emu.report()["commands_missing_seq"]
     assert 0.025 < missing / emu.counters.accepted < 0.08
     assert emu.watchdog_trips == 0
+    # a lost state makes a 2 ms period, a missed deadline: with 5 % of them lost, more than 1 %
+    # of the ticks are late, which `munin hold` warns about and judges unfit
+    assert res["fitness"]["missed_fraction"] > 0.01 and not res["fitness"]["fit"]
+    assert "hold: fit for hardware sessions: NO" in err and "missed their deadline, more than 1 %" in err, err
 
 
 _PRELOAD_SCRIPT = r"""
@@ -147,7 +209,10 @@ import sys, time, numpy as np
 from munin_cli.model.params import load_device
 from munin_cli.device.udp_client import UdpDevice
 params = load_device(sys.argv[1])
-dev = UdpDevice(params, sys.argv[2], int(sys.argv[3]), offsets_rad=[float(v) for v in sys.argv[4].split(",")])
+# no start-up ramp: the full preload from the first tick, whenever the watchdog trips; a 200 ms
+# reply timeout: this is a test of the device's watchdog, not of the host's 20 ms stop
+dev = UdpDevice(params, sys.argv[2], int(sys.argv[3]), offsets_rad=[float(v) for v in sys.argv[4].split(",")], ramp_s=0.0,
+                timeout_s=0.2)
 preload = np.array([float(v) for v in sys.argv[5].split(",")])
 dev.enable()
 n = 0
@@ -172,7 +237,8 @@ def test_watchdog_zeroes_the_currents_during_a_command_gap(params, tmp_path):
     null = vt[-1] / np.max(np.abs(vt[-1]))
     assert np.allclose(Jinv.T @ null, 0.0, atol=1e-9)
     preload = 0.3 * null
-    emu = _emulator(params, profile="ideal", watchdog_s=0.005, faults=Faults(command_gap=(0.8, 0.03)))
+    # the real 5 ms watchdog; commands stop reaching the device for 30 ms at 0.4 s
+    emu = _emulator(params, profile="ideal", watchdog_s=0.005, faults=Faults(command_gap=(0.4, 0.03)))
     try:
         p = subprocess.run(
             [
@@ -187,10 +253,10 @@ def test_watchdog_zeroes_the_currents_during_a_command_gap(params, tmp_path):
             ],
             capture_output=True,
             text=True,
-            timeout=30,
+            timeout=60,
             cwd=REPO,
         )
-        time.sleep(0.05)
+        wait_until(lambda: emu.bound is None, 2.0)  # the client's release arrived
     finally:
         emu.stop()
     assert p.returncode == 0, p.stderr
@@ -206,32 +272,35 @@ def test_watchdog_zeroes_the_currents_during_a_command_gap(params, tmp_path):
     first = int(np.argmax(emu.trace_watchdog[:n]))
     assert first > 0 and starved[first] and not starved[first - 1]
     assert imax[first - 1] == pytest.approx(0.3, rel=1e-6) and imax[first] == 0.0
-    print(f"\nwatchdog tripped at device time {emu.trace_t[first]:.3f} s (gap injected at 0.800 s)")
+    # (a stall of this machine longer than 5 ms before the injected gap trips it just the same:
+    # that is the watchdog doing its job, and the invariant above is what is tested)
+    t_gap = emu.t_first_bind_s + 0.4
+    print(f"\nwatchdog tripped at device time {emu.trace_t[first]:.3f} s (gap injected at {t_gap:.3f} s); events {emu.watchdog_events}")
 
 
 def test_disconnect_stops_the_client_within_20ms(params, tmp_path):
-    emu = _emulator(params, faults=Faults(disconnect_after_s=1.5), seed=13)
+    # link down 2 s after the host bound: well after its set-up (it must be enabled by then)
+    emu = _emulator(params, faults=Faults(disconnect_after_s=2.0), seed=13)
     try:
         _home_record(tmp_path, emu)
         p = _hold(tmp_path, emu.url, 20.0, "--yes", reply_timeout_s=None)  # the real 20 ms
-        out, err = p.communicate(timeout=30)
-        time.sleep(0.06)
+        out, err = p.communicate(timeout=60)
         assert p.returncode == 1, err
         assert "no reply from udp://" in err and "for 20 ms" in err
+        # the message says what to check, naming the device-file key
+        assert "safety.reply_timeout_s" in err and "real-time setup" in err, err
         m = re.search(r"run stopped ([0-9.]+) ms after the last state", err)
         assert m, err
         silent_ms = float(m.group(1))
         print(f"\nclient stopped {silent_ms} ms after the last state")
         assert 20.0 <= silent_ms < 35.0  # 20 ms timeout plus scheduling latency on a shared VM
         # the link is down, so the device hears no disable: its watchdog zeroes the currents
-        deadline = time.monotonic() + 2.0
-        while emu.watchdog_trips == 0 and time.monotonic() < deadline:
-            time.sleep(0.02)
+        wait_until(lambda: emu.watchdog_trips > 0, 5.0)
         assert emu.link_down and emu.watchdog_trips == 1
         assert not emu.enabled and np.all(emu.applied_A == 0.0)
         n = emu.n_trace
         t = emu.trace_t[:n]
-        down = int(np.argmax(emu.fault_time(t) >= 1.5))
+        down = int(np.argmax(emu.fault_time(t) >= 2.0))
         tripped = int(np.argmax(emu.trace_watchdog[:n]))
         assert tripped > down
         # currents zero no later than one watchdog time (plus a tick) after the last command
@@ -248,17 +317,17 @@ def test_disconnect_stops_the_client_within_20ms(params, tmp_path):
 
 
 def test_estop_disables_at_once_and_ends_the_run(params, tmp_path):
-    emu = _emulator(params, faults=Faults(estop_at_s=1.2), seed=14)
+    emu = _emulator(params, faults=Faults(estop_at_s=2.0), seed=14)  # after the host's set-up
     try:
         _home_record(tmp_path, emu)
         p = _hold(tmp_path, emu.url, 20.0, "--yes")
-        out, err = p.communicate(timeout=30)
+        out, err = p.communicate(timeout=60)
     finally:
         emu.stop()
     assert p.returncode == 1, err
     n = emu.n_trace
     t, en, imax = emu.trace_t[:n], emu.trace_enabled[:n], emu.trace_imax[:n]
-    pressed = emu.fault_time(t) >= 1.2  # the same test as the emulator's
+    pressed = emu.fault_time(t) >= 2.0  # the same test as the emulator's
     # the device disables in the very tick the e-stop is pressed
     assert en[~pressed].any() and not en[pressed].any() and np.all(imax[pressed] == 0.0)
     meta, run_dir = _run_meta(tmp_path)
@@ -301,7 +370,9 @@ def _fuzz_datagrams(rng, good: bytes, n: int, replays: list[bytes]) -> list[tupl
 def test_fuzzed_datagrams_are_never_acted_on(params):
     rng = np.random.default_rng(5)
     emu = _emulator(params, seed=15)
-    dev = UdpDevice(params, *emu.address, require_homing=False, realtime=False)
+    # a 0.5 s reply timeout: this test sends 40 datagrams between reads from Python, and is not
+    # about the 20 ms stop
+    dev = UdpDevice(params, *emu.address, require_homing=False, realtime=False, timeout_s=0.5)
     foreign = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     foreign.bind(("127.0.0.1", 0))
     try:
@@ -327,7 +398,8 @@ def test_fuzzed_datagrams_are_never_acted_on(params):
         for _ in range(30):
             dev.read()
             dev.command([0.0] * 4)
-        time.sleep(0.01)  # the last command in flight
+        # the last command in flight: the emulator's next tick takes it
+        wait_until(lambda: emu.counters.accepted - acc0 >= dev._cmd_seq - base_seq, 2.0)
         c = emu.counters
         print(f"\nemulator counters after fuzz: {c.as_dict()}")
         assert c.dropped - drop0 == 10_000
@@ -386,14 +458,12 @@ def test_sigint_during_a_hardware_session(params, tmp_path):
     try:
         _home_record(tmp_path, emu)
         p = _hold(tmp_path, emu.url, 30.0, "--yes")
-        deadline = time.monotonic() + 15
-        while time.monotonic() < deadline and not (emu.enabled and emu.ticks > 1500):
-            time.sleep(0.05)
+        wait_until(lambda: emu.enabled and emu.ticks > 1500, 30.0)
         assert emu.enabled, "the session did not start"
         time.sleep(0.7)
         p.send_signal(signal.SIGINT)
-        out, err = p.communicate(timeout=20)
-        time.sleep(0.05)
+        out, err = p.communicate(timeout=30)
+        wait_until(lambda: emu.bound is None and not emu.enabled, 2.0)  # the release reached the device
         assert p.returncode == 130, err
         # the client disabled the motors itself (no watchdog needed) and released the device
         assert not emu.enabled and np.all(emu.applied_A == 0.0)
@@ -424,7 +494,7 @@ def test_duplicates_and_delay_are_counted_and_survived(params, tmp_path):
     try:
         _home_record(tmp_path, emu)
         p = _hold(tmp_path, emu.url, 1.5, "--yes", "--json")
-        out, err = p.communicate(timeout=30)
+        out, err = p.communicate(timeout=60)
     finally:
         emu.stop()
     assert p.returncode == 0, err
@@ -438,12 +508,12 @@ def test_duplicates_and_delay_are_counted_and_survived(params, tmp_path):
 
 
 def test_encoder_glitch_stops_the_session(params, tmp_path):
-    emu = _emulator(params, faults=Faults(glitch_at_s=1.0), seed=18)
+    emu = _emulator(params, faults=Faults(glitch_at_s=2.0), seed=18)  # after the host's set-up
     try:
         _home_record(tmp_path, emu)
         p = _hold(tmp_path, emu.url, 20.0, "--yes")
-        out, err = p.communicate(timeout=30)
-        time.sleep(0.05)
+        out, err = p.communicate(timeout=60)
+        wait_until(lambda: emu.bound is None, 2.0)  # the host's disable and release arrived
         assert not emu.enabled and np.all(emu.applied_A == 0.0) and emu.watchdog_trips == 0
     finally:
         emu.stop()
@@ -459,7 +529,7 @@ def test_offsets_that_contradict_the_limit_switches_are_refused(params, tmp_path
     emu = _emulator(params, seed=19)
     try:
         _home_record(tmp_path, emu)
-        good = UdpDevice(params, *emu.address, data_dir=tmp_path, realtime=False)
+        good = UdpDevice(params, *emu.address, data_dir=tmp_path, realtime=False, timeout_s=0.2)
         assert good.homed
         good.enable()  # the switches agree with the true offsets
         good.close()
@@ -470,11 +540,11 @@ def test_offsets_that_contradict_the_limit_switches_are_refused(params, tmp_path
             tmp_path,
             HomingRecord("munin", f"{emu.address[0]}:{emu.address[1]}", emu.boot_id, tuple(bad), (0, 0, 0, 0), (0.0,) * 4, "2026-01-01T00:00:00Z"),
         )
-        dev = UdpDevice(params, *emu.address, data_dir=tmp_path, realtime=False)
+        dev = UdpDevice(params, *emu.address, data_dir=tmp_path, realtime=False, timeout_s=0.2)
         with pytest.raises(NotHomed, match="disagree"):
             dev.enable()
         dev.close()
-        time.sleep(0.01)
+        wait_until(lambda: not emu.enabled, 2.0)  # the good client's disable arrived
         assert not emu.enabled
     finally:
         emu.stop()
@@ -496,7 +566,7 @@ def test_confirmation_before_enabling_hardware(params):
         url = "udp://127.0.0.1:1"
 
     confirm_enable(Hw(), yes=True)  # --yes: no question
-    with pytest.raises(InputError, match="--yes"):
+    with pytest.raises(InputError, match="^yes: about to"):
         confirm_enable(Hw(), yes=False, stream=io.StringIO("y\n"))  # no terminal
     with pytest.raises(SafetyStop, match="not confirmed"):
         confirm_enable(Hw(), yes=False, stream=Tty("n\n"))
@@ -520,7 +590,7 @@ def test_a_diverged_simulation_becomes_a_latched_device_fault(params):
     from munin_cli.errors import MuninError
 
     emu = _emulator(params, seed=21)
-    dev = UdpDevice(params, *emu.address, offsets_rad=emu.expected_offsets_rad, realtime=False)
+    dev = UdpDevice(params, *emu.address, offsets_rad=emu.expected_offsets_rad, realtime=False, timeout_s=0.2)
     try:
         dev.enable()
         orig = emu.sim.command
@@ -549,7 +619,7 @@ def test_any_session_on_the_udp_device_records_its_timing_in_run_toml(params, tm
     from munin_cli.session import ConstantCurrents, run_session, start_run
 
     emu = _emulator(params, seed=22)
-    dev = UdpDevice(params, *emu.address, offsets_rad=emu.expected_offsets_rad)
+    dev = UdpDevice(params, *emu.address, offsets_rad=emu.expected_offsets_rad, timeout_s=0.2)
     try:
         extras = session_extras(dev)
         ctl = extras["wrap"](ConstantCurrents([0.0, 0.0, 0.0, 0.0]))
@@ -562,7 +632,7 @@ def test_any_session_on_the_udp_device_records_its_timing_in_run_toml(params, tm
     meta = tomllib.loads((writer.run_dir / "run.toml").read_text())
     hw = meta["hardware"]
     assert hw["timing"]["ticks"] == 300 and hw["boot_id"] == emu.boot_id
-    assert hw["link"]["states_accepted"] >= 300 and "sched_fifo" in hw["realtime"]
+    assert hw["link"]["states_accepted"] >= 300 and "sched_fifo" in hw["realtime"] and "memory_locked" in hw["realtime"]
 
 
 def test_reply_timeout_comes_from_the_device_file_and_is_validated(params, tmp_path):
@@ -574,3 +644,160 @@ def test_reply_timeout_comes_from_the_device_file_and_is_validated(params, tmp_p
     f.write_text(DEVICE_FILE.read_text(encoding="utf-8") + "\n[safety]\nreply_timeout_s = 5.0\n", encoding="utf-8")
     with pytest.raises(InputError, match="safety.reply_timeout_s"):
         reply_timeout_s(load_device(f))
+
+
+# ----------------------------------------------------------------------------- real time
+def test_fitness_verdict_on_known_figures():
+    """The verdict of `munin hold` as a pure function: fit iff jitter p99 <= 250 us, jitter max
+    <= 2 ms and missed deadlines <= 1 %; a warning above 1 % missed; advice for what is missing."""
+    from munin_cli.device.realtime import FIT_THRESHOLDS, fitness_lines, fitness_verdict
+
+    assert FIT_THRESHOLDS == {"jitter_p99_s": 250e-6, "jitter_max_s": 2e-3, "missed_fraction": 0.01}
+    good_rt = {"sched_fifo": True, "cpu_affinity": 1, "cpu_isolated": True, "memory_locked": True, "gc_disabled": True}
+    good_sys = {"cpus": 4, "isolated_cpus": [3], "governors": ["performance"], "rt_kernel": True, "virtual_machine": False,
+                "load_1min": 1.2, "root": False}
+    # a real-time host: fit, nothing to say; exactly at the thresholds is still fit
+    ok = fitness_verdict({"ticks": 10000, "jitter_p99_s": 40e-6, "jitter_max_s": 300e-6, "missed_deadlines": 0}, good_rt, good_sys)
+    assert ok.fit and ok.failed == [] and ok.warnings == [] and ok.advice == []
+    edge = fitness_verdict({"ticks": 10000, "jitter_p99_s": 250e-6, "jitter_max_s": 2e-3, "missed_deadlines": 100}, good_rt, good_sys)
+    assert edge.fit and edge.warnings == [] and edge.figures["missed_fraction"] == pytest.approx(0.01)
+    # one more late tick than 1 %: unfit and warned
+    over = fitness_verdict({"ticks": 10000, "jitter_p99_s": 100e-6, "jitter_max_s": 1e-3, "missed_deadlines": 101}, good_rt, good_sys)
+    assert not over.fit and len(over.failed) == 1 and "missed deadlines 1.01 % > 1 %" in over.failed[0]
+    assert len(over.warnings) == 1 and "101 of 10000 ticks (1.0 %)" in over.warnings[0] and "more than 1 %" in over.warnings[0]
+    # this VM as measured (docs/hardware.md): every figure fails, and the advice names the fixes
+    vm = fitness_verdict(
+        {"ticks": 5000, "jitter_p99_s": 1.08e-3, "jitter_max_s": 4.4e-3, "missed_deadlines": 115},
+        {"sched_fifo": False, "cpu_affinity": -1, "cpu_isolated": False, "memory_locked": False, "gc_disabled": True},
+        {"cpus": 2, "isolated_cpus": [], "governors": ["powersave"], "rt_kernel": False, "virtual_machine": True, "load_1min": 3.6,
+         "root": False},
+    )
+    assert not vm.fit
+    assert vm.failed == ["period jitter p99 1080 us > 250 us", "period jitter max 4400 us > 2000 us", "missed deadlines 2.30 % > 1 %"]
+    assert "115 of 5000 ticks (2.3 %)" in vm.warnings[0]
+    text = " | ".join(vm.advice)
+    for what in ("SCHED_FIFO", "rtprio", "isolcpus", "performance", "ulimit -l", "PREEMPT_RT", "virtual machine", "load average 3.6 on 2 CPUs"):
+        assert what in text, what
+    assert "as root" in text  # not root: run as root or set an rtprio limit
+    as_root = fitness_verdict({"ticks": 1, "jitter_p99_s": 0.0, "jitter_max_s": 0.0, "missed_deadlines": 0}, {"sched_fifo": False}, {"root": True})
+    assert "CAP_SYS_NICE" in as_root.advice[0]
+    # no ticks: no verdict but unfit
+    none = fitness_verdict({"ticks": 0, "jitter_p99_s": float("nan"), "jitter_max_s": float("nan"), "missed_deadlines": 0})
+    assert not none.fit and "no ticks" in none.warnings[0]
+    # the printed form: thresholds on the first line, then warnings and advice
+    lines = fitness_lines(vm.as_dict(), "hold: ")
+    assert lines[0] == (
+        "hold: fit for hardware sessions: NO (jitter p99 1080 us [limit 250], max 4400 us [limit 2000], missed deadlines 2.30 % "
+        "[limit 1 %] over 5000 ticks)"
+    )
+    assert lines[1].startswith("hold: warning: 115 of 5000") and lines[2] == "hold: to improve the timing:"
+    assert all(line.startswith("hold:   - ") for line in lines[3:]) and len(lines) == 3 + len(vm.advice)
+    assert fitness_lines(ok.as_dict()) == [
+        "fit for hardware sessions: yes (jitter p99 40 us [limit 250], max 300 us [limit 2000], missed deadlines 0.00 % [limit 1 %] "
+        "over 10000 ticks)"
+    ]
+
+
+def _vm_locked_kb() -> int:
+    for line in open("/proc/self/status"):
+        if line.startswith("VmLck:"):
+            return int(line.split()[1])
+    return -1
+
+
+def test_realtime_context_takes_what_it_can_and_restores_everything():
+    import gc
+    import os
+    import threading
+
+    from munin_cli.device import realtime as rtm
+
+    assert rtm.parse_cpu_list("1,3-5") == [1, 3, 4, 5] and rtm.parse_cpu_list("") == []
+    old_si, gc_was = sys.getswitchinterval(), gc.isenabled()
+    old_policy = os.sched_getscheduler(0) if hasattr(os, "sched_getscheduler") else None
+    old_aff = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    ev = threading.Event()
+    helper = threading.Thread(target=ev.wait, daemon=True)  # stands in for the log writer
+    helper.start()
+    helper_aff = os.sched_getaffinity(helper.native_id) if old_aff is not None else None
+    try:
+        with rtm.RealtimeContext(other_threads=True, wait="test wait") as rep:
+            d = rep.as_dict()
+            print(f"\nreal-time set-up in the test process: {d}")
+            assert d["wait"] == "test wait" and d["gc_disabled"] and not gc.isenabled()
+            assert sys.getswitchinterval() == pytest.approx(2e-4) and d["switch_interval_s"] == pytest.approx(2e-4)
+            if d["memory_locked"]:
+                assert sys.platform != "linux" or _vm_locked_kb() > 0
+                with rtm.RealtimeContext(fifo=False, cpu=None) as inner:  # nested: shares the lock
+                    assert inner.memory_locked
+                assert sys.platform != "linux" or _vm_locked_kb() > 0  # still locked for the outer one
+            else:
+                assert "memory not locked" in d["notes"]
+            if d["sched_fifo"]:
+                assert os.sched_getscheduler(0) & ~getattr(os, "SCHED_RESET_ON_FORK", 0) == os.SCHED_FIFO
+                assert d["cpu_affinity"] in old_aff and os.sched_getaffinity(0) == {d["cpu_affinity"]}
+                # the other thread (it could hold the GIL) went to the loop's CPU, one priority below
+                assert d["other_threads_on_cpu"] >= 1 and os.sched_getaffinity(helper.native_id) == {d["cpu_affinity"]}
+                assert os.sched_getparam(helper.native_id).sched_priority == d["priority"] - 1
+            else:
+                assert "SCHED_FIFO not available" in d["notes"] or "not supported" in d["notes"]
+                assert d["cpu_affinity"] == -1  # no pinning without real-time priority (or an isolated CPU)
+    finally:
+        ev.set()
+    assert gc.isenabled() == gc_was and sys.getswitchinterval() == old_si
+    if old_policy is not None:
+        assert os.sched_getscheduler(0) == old_policy and os.sched_getaffinity(0) == old_aff
+    if helper_aff is not None and helper.is_alive():
+        assert os.sched_getaffinity(helper.native_id) == helper_aff
+    if sys.platform == "linux":
+        assert _vm_locked_kb() == 0
+    helper.join(1.0)
+
+
+def test_watchdog_stop_of_a_session_says_what_to_check(params, tmp_path):
+    # commands stop reaching the device for 200 ms at 2 s, past its 50 ms watchdog
+    emu = _emulator(params, watchdog_s=0.05, faults=Faults(command_gap=(2.0, 0.2)), seed=24)
+    try:
+        _home_record(tmp_path, emu)
+        p = _hold(tmp_path, emu.url, 20.0, "--yes")
+        out, err = p.communicate(timeout=60)
+        wait_until(lambda: emu.bound is None, 2.0)
+        assert not emu.enabled and np.all(emu.applied_A == 0.0) and emu.watchdog_trips >= 1
+    finally:
+        emu.stop()
+    assert p.returncode == 1, err
+    assert "hold: watchdog after" in err and "device watchdog expired" in err
+    # what to check: the real-time setup, the watchdog setting and the emulator's option
+    assert "real-time setup" in err and "--watchdog-ms" in err and "`munin hold`" in err, err
+    meta, _ = _run_meta(tmp_path)
+    assert meta["end_reason"] == "watchdog" and meta["exit_code"] == 1
+    print(f"\nwatchdog events: {emu.report()['watchdog_events']}")
+
+
+def test_reply_timeout_message_tells_a_host_stall_from_a_silent_device(params):
+    from munin_cli.device.udp_client import DeviceTimeout
+
+    emu = _emulator(params, seed=23)
+    dev = UdpDevice(params, *emu.address, require_homing=False, realtime=False, timeout_s=0.02)
+    try:
+        dev.read()
+        dev.command([0.0] * 4)
+        # the host "stalled" 100 ms while the device kept sending (white box: the clocks of the
+        # last state and the last command are set back as a stall would leave them)
+        assert wait_until(lambda: emu.ticks > 5 + emu.ticks // 2, 1.0)
+        time.sleep(0.01)
+        dev._t_state -= 0.1
+        dev._t_last_send = time.perf_counter()
+        with pytest.raises(DeviceTimeout, match="this host stalled, not the device") as exc:
+            dev.read()
+        assert "safety.reply_timeout_s" in str(exc.value) and "real-time setup" in str(exc.value)
+        # a device that stopped sending: "no reply", with what to check
+        emu.stop()
+        dev._count_waiting()
+        dev._t_state = dev._t_last_send = time.perf_counter()
+        with pytest.raises(DeviceTimeout, match="no reply from udp://") as exc:
+            dev.read()
+        assert "check the device" in str(exc.value) and "safety.reply_timeout_s" in str(exc.value)
+    finally:
+        dev.close()
+        emu.stop()

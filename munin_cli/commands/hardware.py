@@ -12,7 +12,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from munin_cli.commands.common import DeviceFileOption, JsonOption, ctx_obj, print_json, resolve_device
+from munin_cli.commands.common import RUN_OPTIONS, DeviceFileOption, JsonOption, ctx_obj, print_json, resolve_device, with_options
 from munin_cli.errors import InputError
 
 PROFILES = ("ideal", "realistic", "cable-replaced")
@@ -48,6 +48,10 @@ def emulate(
     if duration_s is not None and not duration_s > 0:
         raise InputError(f"--duration: expected a duration > 0 in s, got {duration_s!r}")
     host, port = parse_bind(bind)
+    from munin_cli.device.emulator import is_loopback
+
+    if not allow_remote and not is_loopback(host):
+        raise InputError(f"--bind: {host} is not a loopback address; the emulator binds to loopback unless --allow-remote is given")
     emu = DeviceEmulator(
         params,
         profile=profile,
@@ -78,6 +82,15 @@ def emulate(
     )
     sys.stdout.flush()
     _say(f"emulate-device: serving the simulated {params.name} ({profile}) on {emu.url}; Ctrl-C to stop")
+    if watchdog_s < 0.02:
+        from munin_cli.device.realtime import system_facts
+
+        if not system_facts().get("rt_kernel"):
+            _say(
+                f"emulate-device: watchdog {watchdog_s * 1e3:g} ms, as on the Munin; this kernel is not PREEMPT_RT, so a host or "
+                "emulator stall of a few ms trips it (the run stops safely, motors off): for long runs such as `munin home` "
+                "give --watchdog-ms 50 or more"
+            )
 
     def _term(signum, frame):
         emu._stop.set()
@@ -100,6 +113,10 @@ def emulate(
 
 def register(app: typer.Typer) -> None:
     @app.command("emulate-device")
+    @with_options(
+        bind="--bind", loss="--loss", duplicate="--duplicate", delay_ms="--delay-ms", watchdog_ms="--watchdog-ms",
+        disconnect_after_s="--disconnect-after", glitch_at_s="--glitch-at", estop_at_s="--estop-at", seed="--seed",
+    )
     def emulate_device(
         ctx: typer.Context,
         bind: Annotated[str, typer.Option("--bind", help="HOST:PORT to serve on (port 0: any free port).")] = "127.0.0.1:47000",
@@ -150,14 +167,22 @@ def register(app: typer.Typer) -> None:
         _say(
             f"emulate-device: stopped ({rep['stopped']}) after {rep['ticks']} ticks; period jitter p50/p99/max "
             f"{t['jitter_p50_s'] * 1e6:.0f}/{t['jitter_p99_s'] * 1e6:.0f}/{t['jitter_max_s'] * 1e6:.0f} us; "
-            f"{rep['counters']['dropped']} datagrams dropped, {rep['watchdog_trips']} watchdog trips"
+            f"{rep['counters']['dropped']} datagrams dropped, {rep['watchdog_trips']} watchdog trips "
+            f"(watchdog {rep['watchdog_s'] * 1e3:g} ms; longest gap between commands {rep['max_command_gap_s'] * 1e3:.1f} ms)"
         )
+        if rep["watchdog_trips"]:
+            when = ", ".join(f"{e['t_s']:.3f} s" for e in rep["watchdog_events"][:5])
+            _say(
+                f"emulate-device: the watchdog tripped at device time {when}: no valid command for more than "
+                f"{rep['watchdog_s'] * 1e3:g} ms; check the host's real-time setup (`munin hold`), or give a longer --watchdog-ms"
+            )
         if json_out:
             print_json(rep)
         if rep["stopped"] == "interrupted":
             raise typer.Exit(130)  # Ctrl-C, as every command (SIGTERM and --duration end with 0)
 
     @app.command("hold")
+    @with_options(**RUN_OPTIONS)
     def hold(
         ctx: typer.Context,
         device: Annotated[str, typer.Option("--device", help="The hardware device, udp://HOST:PORT (or sim).")] = "udp://127.0.0.1:47000",
@@ -169,23 +194,21 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Hold the handle where it is with a soft admittance spring for --duration s: a
         complete hardware session (homing check, confirmation, ramp, supervisor, log) that
-        reports the loop timing and the link counters. Exit 1 on a safety stop, 130 on Ctrl-C."""
+        reports the loop timing and the link counters, and whether this machine is fit for
+        hardware sessions (jitter p99 <= 250 us, max <= 2 ms, missed deadlines <= 1 %) with
+        what to change. Exit 1 on a safety stop, 130 on Ctrl-C."""
         context = ctx_obj(ctx)
         spec = resolve_device(device, device_file, context)
         out = hold_session(spec, context, duration_s=duration, yes=yes, tag=tag, command_line=["munin", *sys.argv[1:]])
-        t = out.get("timing")
-        if t:
-            from munin_cli.device.realtime import format_summary
-
-            link = out["link"]
-            _say(f"hold: {format_summary(t)}; {link['lost']} lost, {link['late']} late, {link['stale']} stale packets")
-        _say(f"hold: {out['end_reason']} after {out['n_samples']} samples{(': ' + out['detail']) if out['detail'] else ''}; log {out['run_dir']}")
+        for line in hold_report_lines(out):
+            _say(line)
         if json_out:
             print_json(out)
         if out["exit_code"]:
             raise typer.Exit(out["exit_code"])
 
     @app.command("home")
+    @with_options(**RUN_OPTIONS)
     def home(
         ctx: typer.Context,
         device: Annotated[str, typer.Option("--device", help="The hardware device, udp://HOST:PORT.")] = "udp://127.0.0.1:47000",
@@ -209,6 +232,30 @@ def register(app: typer.Typer) -> None:
             print_json(out)
 
 
+def hold_report_lines(out: dict) -> list[str]:
+    """The lines ``munin hold`` prints for :func:`hold_session`'s summary: timing and link,
+    the fitness verdict with its thresholds, warnings and advice, the end of the run (with
+    what to check after a watchdog or reply-timeout stop)."""
+    from munin_cli.device.realtime import fitness_lines, format_summary
+
+    lines = []
+    t = out.get("timing")
+    if t:
+        link = out["link"]
+        lines.append(f"hold: {format_summary(t)}; {link['lost']} lost, {link['late']} late, {link['stale']} stale packets")
+    v = out.get("fitness")
+    if v:
+        lines += fitness_lines(v, "hold: ")
+    detail = out.get("detail") or ""
+    if out.get("end_reason") == "watchdog":
+        from munin_cli.device.udp_client import watchdog_advice
+
+        addr = out.get("address")
+        detail = f"{detail}: {watchdog_advice(f'udp://{addr}' if addr else 'the device')}"
+    lines.append(f"hold: {out['end_reason']} after {out['n_samples']} samples{(': ' + detail) if detail else ''}; log {out['run_dir']}")
+    return lines
+
+
 HOLD_GAINS = {"md": (1e-4, 0.3, 0.3), "kd": (0.005, 20.0, 20.0), "kp": (0.1, 200.0, 200.0)}
 
 
@@ -226,7 +273,7 @@ def hold_session(
     measured pose, gains :data:`HOLD_GAINS`, the active observer): the smallest complete
     hardware session, for checking the link, homing, safety and timing. Returns the summary
     (run_dir, n_samples, end_reason, exit_code, timing, link)."""
-    from munin_cli.control.admittance import AdmittanceController, AdmittanceGains, SessionAdmittance
+    from munin_cli.control.admittance import AdmittanceController, AdmittanceGains, AdmittanceSession
     from munin_cli.control.observer_store import load_active
     from munin_cli.device.factory import confirm_enable, open_device, session_extras
     from munin_cli.model.dynamics import MuninModel
@@ -241,7 +288,7 @@ def hold_session(
     try:
         confirm_enable(device, yes)
         extras = session_extras(device)
-        controller = extras["wrap"](SessionAdmittance(AdmittanceController(MuninModel(params), design, gains)))
+        controller = extras["wrap"](AdmittanceSession(AdmittanceController(MuninModel(params), design, gains)))
         writer = start_run(
             context.runs_dir,
             "hold",
@@ -272,6 +319,11 @@ def hold_session(
         raise
     hw = device.run_metadata() if hasattr(device, "run_metadata") else {}
     device.close()
+    if hw.get("timing"):
+        from munin_cli.device.realtime import fitness_verdict, system_facts
+
+        verdict = fitness_verdict(hw["timing"], hw.get("realtime"), system_facts())
+        hw = {**hw, "fitness": verdict.as_dict()}  # run.toml [hardware.fitness] and the summary
     writer.close(
         result.end_reason,
         end_detail=result.detail,

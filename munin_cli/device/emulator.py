@@ -71,13 +71,13 @@ class Faults:
         for name in ("loss", "duplicate"):
             v = getattr(self, name)
             if not (math.isfinite(v) and 0.0 <= v < 1.0):
-                raise InputError(f"--{name}: expected a probability in [0, 1), got {v!r}")
+                raise InputError(f"{name}: expected a probability in [0, 1), got {v!r}", field=name)
         if not (math.isfinite(self.delay_s) and 0.0 <= self.delay_s <= 1.0):
-            raise InputError(f"--delay-ms: expected 0..1000 ms, got {self.delay_s * 1e3!r}")
-        for name, opt in (("disconnect_after_s", "--disconnect-after"), ("glitch_at_s", "--glitch-at"), ("estop_at_s", "--estop-at")):
+            raise InputError(f"delay_ms: expected 0..1000 ms, got {self.delay_s * 1e3!r}", field="delay_ms")
+        for name in ("disconnect_after_s", "glitch_at_s", "estop_at_s"):
             v = getattr(self, name)
             if v is not None and not (math.isfinite(v) and v >= 0.0):
-                raise InputError(f"{opt}: expected a time >= 0 in s, got {v!r}")
+                raise InputError(f"{name}: expected a time >= 0 in s, got {v!r}", field=name)
 
 
 def is_loopback(host: str) -> bool:
@@ -90,10 +90,10 @@ def is_loopback(host: str) -> bool:
 
 
 def parse_bind(text: str) -> tuple[str, int]:
-    """``HOST:PORT`` -> (host, port); InputError naming --bind otherwise."""
+    """``HOST:PORT`` -> (host, port); InputError naming the field ``bind`` otherwise."""
     host, sep, port = text.rpartition(":")
     if not sep or not host or not port.isdigit() or not 0 <= int(port) < 65536:
-        raise InputError(f"--bind: expected HOST:PORT with a port 0..65535, got {text!r}")
+        raise InputError(f"bind: expected HOST:PORT with a port 0..65535, got {text!r}", field="bind")
     return host, int(port)
 
 
@@ -103,7 +103,12 @@ class DeviceEmulator:
     ``sim``: a lockstep :class:`munin_cli.device.base.HapticDevice` with limit switches to
     serve (default: :func:`munin_cli.device.sim_device.open_sim_device` with ``profile``,
     ``p0``, ``seed`` and the device file's switches). ``bind``: (host, port), port 0 for an
-    ephemeral port; a non-loopback host needs ``allow_remote=True``."""
+    ephemeral port; a non-loopback host needs ``allow_remote=True``. ``watchdog_s``: the
+    command watchdog, 5 ms as on the Munin (on a machine without a real-time kernel, runs that
+    must not be stopped by a stall of a few ms need more, e.g. 0.05 to 0.2 s). ``realtime``
+    (default): the loop takes what the OS offers (:class:`munin_cli.device.realtime.RealtimeContext`:
+    ``SCHED_FIFO`` for the loop's thread, memory locked and garbage collection paused for the
+    process, all restored when it stops); ``realtime=False``: a plain thread."""
 
     def __init__(
         self,
@@ -122,16 +127,16 @@ class DeviceEmulator:
         duration_s: float | None = None,
         trace_ticks: int = 120_000,
         spin_s: float = 0.0,
-        realtime: bool = False,
+        realtime: bool = True,
         decoupled: bool = False,
     ):
         host, port = bind
         if not allow_remote and not is_loopback(host):
             raise InputError(
-                f"--bind: {host} is not a loopback address; the emulator binds to loopback unless --allow-remote is given"
+                f"bind: expected a loopback address unless remote access is allowed, got {host!r}", field="bind"
             )
         if not (math.isfinite(watchdog_s) and 0.001 <= watchdog_s <= 1.0):
-            raise InputError(f"--watchdog-ms: expected 1..1000 ms, got {watchdog_s * 1e3!r}")
+            raise InputError(f"watchdog_ms: expected 1..1000 ms, got {watchdog_s * 1e3!r}", field="watchdog_ms")
         self.params = params
         self.faults = faults or Faults()
         self.faults.validate()
@@ -180,7 +185,7 @@ class DeviceEmulator:
             self._sock.bind((host, port))
         except OSError as exc:
             self._sock.close()
-            raise InputError(f"--bind: cannot bind {host}:{port} ({exc.strerror or exc})") from None
+            raise InputError(f"bind: cannot bind {host}:{port} ({exc.strerror or exc})", field="bind") from None
         self._sock.setblocking(False)
         self.address: tuple[str, int] = self._sock.getsockname()[:2]
         # state machine
@@ -192,10 +197,17 @@ class DeviceEmulator:
         self.fault_detail = ""
         self.watchdog = False
         self.watchdog_trips = 0
+        #: every watchdog trip: (device time, device time since the last valid command, wall
+        #: time since it [s], datagrams received so far)
+        self.watchdog_events: list[tuple[float, float, float, int]] = []
+        #: the longest time between two valid commands while enabled (or until the watchdog
+        #: was acknowledged) [s, device time]
+        self.max_command_gap_s = 0.0
         self.last_cmd_seq = 0
         self._cmd = np.zeros(4)
         self.applied_A = np.zeros(4)
         self._t_last_valid = -math.inf
+        self._t_last_valid_wall = -math.inf
         self.seq = 0
         self.ticks = 0
         self.sent = 0
@@ -207,6 +219,8 @@ class DeviceEmulator:
         self.t_first_bind_s = math.inf
         self._outq: collections.deque = collections.deque()
         self._stop = threading.Event()
+        self._serving = threading.Event()
+        self._sched: Scheduler | None = None
         self._thread: threading.Thread | None = None
         self.error: BaseException | None = None
         self.timer = TickTimer(float(params.sample_time))
@@ -221,10 +235,15 @@ class DeviceEmulator:
         self.stopped_reason = ""
 
     # ----------------------------------------------------------------- control
-    def start(self) -> "DeviceEmulator":
-        """Run the device loop in a daemon thread."""
+    def start(self, timeout_s: float = 30.0) -> "DeviceEmulator":
+        """Run the device loop in a daemon thread; returns once the loop serves (its real-time
+        set-up, a garbage collection and the memory lock, can take a moment in a big process)."""
         self._thread = threading.Thread(target=self._run_guarded, name="munin-emulator", daemon=True)
         self._thread.start()
+        if not self._serving.wait(timeout_s) and self.error is None:
+            raise MuninError(f"device emulator: the loop did not start within {timeout_s:g} s")
+        if self.error is not None:
+            raise self.error
         return self
 
     def stop(self, timeout_s: float = 2.0) -> None:
@@ -249,6 +268,7 @@ class DeviceEmulator:
             self.run()
         except BaseException as exc:  # pragma: no cover - reported through .error
             self.error = exc
+            self._serving.set()
 
     def _shutdown(self) -> None:
         self.enabled = False
@@ -271,10 +291,19 @@ class DeviceEmulator:
         """The device loop in the calling thread, until :meth:`stop` or ``duration_s``."""
         ts = float(self.params.sample_time)
         n_end = None if self.duration_s is None else int(round(self.duration_s / ts))
-        ctx = RealtimeContext(fifo=self.realtime, cpu=None, gc_off=self.realtime)
+        wait = (
+            f"Scheduler: sleep until {self.spin_s * 1e3:g} ms before each release, then spin"
+            if self.spin_s > 0
+            else "Scheduler: sleep to each release (no spin: the loop shares its interpreter)"
+        )
+        # unpinned: the host loop pins itself to the last CPU. SCHED_FIFO applies to this
+        # thread; memory lock and gc pause to the process (a collection triggered by any
+        # thread would stop the loop for tens of ms in a large process)
+        ctx = RealtimeContext(fifo=self.realtime, cpu=None, gc_off=self.realtime, mlock=self.realtime, wait=wait)
         with ctx as rep:
             self.realtime_report = rep
-            sched = Scheduler(ts, spin_s=self.spin_s)
+            sched = self._sched = Scheduler(ts, spin_s=self.spin_s)
+            self._serving.set()
             try:
                 while not self._stop.is_set():
                     if n_end is not None and self.ticks >= n_end:
@@ -304,6 +333,7 @@ class DeviceEmulator:
             self.enabled = False
             self.watchdog = True
             self.watchdog_trips += 1
+            self.watchdog_events.append((now_dev, since, time.perf_counter() - self._t_last_valid_wall, self.counters.received))
         if self.bound is not None and since > self.release_timeout_s:
             self._unbind()
         if self.estop:
@@ -397,7 +427,12 @@ class DeviceEmulator:
                 c.drop("old_seq")
                 continue
             c.accepted += 1
+            if self.enabled or self.watchdog:
+                gap = now_dev - self._t_last_valid
+                if gap > self.max_command_gap_s:
+                    self.max_command_gap_s = gap
             self._t_last_valid = now_dev
+            self._t_last_valid_wall = time.perf_counter()
             self.last_cmd_seq = cmd.seq
             if cmd.release:
                 self._unbind()
@@ -478,7 +513,14 @@ class DeviceEmulator:
             "states_lost_injected": self.lost_out,
             "commands_lost_injected": self.lost_in,
             "commands_missing_seq": self.commands_missing_total + self.cmd_seq.lost,
+            "skipped_releases": self._sched.skipped if self._sched is not None else 0,
             "watchdog_trips": self.watchdog_trips,
+            "watchdog_s": self.watchdog_s,
+            "max_command_gap_s": self.max_command_gap_s,
+            "watchdog_events": [
+                {"t_s": float(t), "since_command_s": float(g), "since_command_wall_s": float(w), "received": int(n)}
+                for t, g, w, n in self.watchdog_events[:100]
+            ],
             "releases": self.releases,
             "counters": self.counters.as_dict(),
             "timing": self.timer.summary(),

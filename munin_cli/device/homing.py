@@ -402,9 +402,13 @@ def run_homing(
                 "e-stop pressed" if st.estop else "device fault" if st.fault else "device watchdog" if st.watchdog else "motors disabled by the device"
             )
             where = f"leg {leg + 1} ({phase})" if leg >= 0 else phase
+            if st.watchdog and not (st.estop or st.fault):
+                from munin_cli.device.udp_client import watchdog_advice
+
+                what = f"{what}: {watchdog_advice(getattr(device, 'url', 'the device'))}; then run `munin home` again"
             raise SafetyStop(f"homing stopped at {where}: {what}")
 
-    # everything heavy is computed before the motors are on (the device watchdog is 5 ms)
+    # everything heavy is computed before the motors are on (the Munin's watchdog is 5 ms)
     n_loop = int(round(explore_s / ts))
     amp = np.array(explore_amplitude)
     q_loop = [ik(device.params.geometry, park + amp * _loop(k / n_loop)) for k in range(n_loop + 1)] if locate else []

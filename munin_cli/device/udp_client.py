@@ -3,15 +3,17 @@
 
 - ``read()`` blocks for the next valid state datagram from the device's address and returns
   the newest one waiting (older ones still queued are skipped and counted ``stale``): the
-  device paces the loop. No valid state for ``timeout_s`` (20 ms) raises
-  :class:`DeviceTimeout` (exit 1) naming the device and the last sequence number.
+  device paces the loop. No valid state for ``timeout_s`` (20 ms, the device file's
+  ``safety.reply_timeout_s``) raises :class:`DeviceTimeout` (exit 1) naming the device, the
+  last sequence number and what to check (:func:`reply_timeout_advice`); when states were
+  waiting unread the message says that this host stalled, not the device.
 - ``command(currents)`` clips to the current limit, applies the start-up ramp (for
   ``ramp_s`` after ``enable()`` the allowed magnitude grows linearly from 0 to the limit, so
   there is no step at enable) and sends one command datagram.
 - ``enable()`` refuses before homing (``require_homing``; offsets from
   ``<data-dir>/homing/<device>.toml`` whose boot id matches the device's), with the e-stop
   pressed or a fault latched, then sends ENABLE with zero current until the device reports
-  enabled (at most 50 ms).
+  enabled (at most 50 ms, or the reply timeout if longer).
 - ``disable()`` sends zero current with ENABLE clear (three times: a lost datagram must not
   leave the motors on; the device's watchdog is the last line); ``close()`` disables, sends
   RELEASE and closes the socket.
@@ -32,6 +34,7 @@ from __future__ import annotations
 import math
 import os
 import socket
+import threading
 import time
 from pathlib import Path
 
@@ -44,6 +47,25 @@ from munin_cli.errors import InputError
 
 perf = time.perf_counter
 _ZERO4 = (0.0, 0.0, 0.0, 0.0)
+
+
+def reply_timeout_advice(timeout_s: float, *, host_stalled: bool = False) -> str:
+    """What to check after a reply-timeout stop (part of the :class:`DeviceTimeout` message)."""
+    limit = f"the device file's `safety.reply_timeout_s` (now {timeout_s:g} s; at most 1 s)"
+    rt = "this host's real-time setup (`munin hold` reports whether the machine is fit and what to change: SCHED_FIFO, an isolated CPU, other load)"
+    if host_stalled:
+        return f"check {rt}; on a machine that stalls for longer than the limit raise {limit}"
+    return f"check the device (power, e-stop, fault) and the link, {rt}, and {limit}"
+
+
+def watchdog_advice(url: str = "the device") -> str:
+    """What to check after the device's watchdog stopped a run (homing, ``munin hold``)."""
+    return (
+        f"no command from this host reached {url} within its watchdog time, so it zeroed the currents: check this host's real-time "
+        "setup (`munin hold` reports whether the machine is fit and what to change: SCHED_FIFO, an isolated CPU, other load); the "
+        "watchdog is a device setting (5 ms on the Munin); the emulator's is `munin emulate-device --watchdog-ms` "
+        "(DeviceEmulator(watchdog_s=...)): give it 50 ms or more on a machine without a real-time kernel"
+    )
 
 
 class DeviceTimeout(DeviceError):
@@ -93,7 +115,7 @@ class UdpDevice(HapticDevice):
         try:
             infos = socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)
         except socket.gaierror as exc:
-            raise InputError(f"--device: cannot resolve {host!r} ({exc.strerror})") from None
+            raise InputError(f"device: cannot resolve {host!r} ({exc.strerror})", field="device") from None
         self._peer = infos[0][4][:2]
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.bind(("127.0.0.1" if self._peer[0].startswith("127.") else "0.0.0.0", 0))
@@ -117,6 +139,7 @@ class UdpDevice(HapticDevice):
         self.end_detail = ""
         self.realtime = bool(realtime)
         self._rt = None
+        self._rt_threads = 0
         self.realtime_report = None
         self._connect()
         if offsets_rad is not None:
@@ -289,17 +312,49 @@ class UdpDevice(HapticDevice):
         if st is None:
             last = self._state.seq if self._state is not None else 0
             silent = perf() - self._t_state
-            self.end_detail = (
-                f"no reply from {self.url} for {self.timeout_s * 1e3:.0f} ms: run stopped {silent * 1e3:.1f} ms after "
-                f"the last state (seq {last})"
-            )
+            waiting = self._count_waiting()
+            if waiting:
+                # the device did send: this host did not run its loop in time
+                self.end_detail = (
+                    f"no state from {self.url} handled for {self.timeout_s * 1e3:.0f} ms: run stopped {silent * 1e3:.1f} ms after "
+                    f"the last state (seq {last}) although {waiting} newer states were waiting: this host stalled, not the device; "
+                    + reply_timeout_advice(self.timeout_s, host_stalled=True)
+                )
+            else:
+                self.end_detail = (
+                    f"no reply from {self.url} for {self.timeout_s * 1e3:.0f} ms: run stopped {silent * 1e3:.1f} ms after "
+                    f"the last state (seq {last}); " + reply_timeout_advice(self.timeout_s)
+                )
             self._enabled = False
             raise DeviceTimeout(self.end_detail)
         self._note_state(st)
         self.timer.start(self._t_state)
+        if self._rt is not None and threading.active_count() != self._rt_threads:
+            self._rt_threads = self._rt.adopt_threads()  # a new thread (the log writer's) may hold the GIL
         if self._enabled and (st.estop or st.fault or st.watchdog or not st.enabled):
             self._enabled = False  # the device disabled itself; the status says why
+            if st.watchdog and not (st.estop or st.fault):
+                self.end_detail = f"device watchdog expired: {watchdog_advice(self.url)}"
         return self._sample(st)
+
+    def _count_waiting(self) -> int:
+        """How many valid states are waiting unread (after a timeout: did the host stall?)."""
+        n = 0
+        sock = self._sock
+        sock.setblocking(False)
+        try:
+            while True:
+                try:
+                    data, addr = sock.recvfrom(256)
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError:
+                    break
+                if self._accept(data, addr) is not None:
+                    n += 1
+        finally:
+            sock.setblocking(True)
+        return n
 
     def command(self, currents_A) -> CommandResult:
         if self._closed:
@@ -355,7 +410,9 @@ class UdpDevice(HapticDevice):
             self._send(0)  # acknowledge the watchdog with a disabled command first
         self._enter_realtime()  # before the motors are on: gc.collect() takes time
         self._send(0)
-        deadline = perf() + 0.05
+        # the device answers within a tick or two; allow the reply timeout if it is longer
+        window_s = max(0.05, self.timeout_s)
+        deadline = perf() + window_s
         while perf() < deadline:
             self._send(wire.FLAG_ENABLE, _ZERO4)
             st2 = self._wait_state(min(deadline, perf() + 0.005))
@@ -373,7 +430,7 @@ class UdpDevice(HapticDevice):
                 return
         self._send(0)
         self._leave_realtime()
-        raise DeviceFault(f"enable() refused: {self.url} did not report enabled within 50 ms")
+        raise DeviceFault(f"enable() refused: {self.url} did not report enabled within {window_s * 1e3:.0f} ms")
 
     def disable(self) -> None:
         self._enabled = False
@@ -386,14 +443,18 @@ class UdpDevice(HapticDevice):
         self._leave_realtime()
 
     def _enter_realtime(self) -> None:
-        """While the motors are enabled: SCHED_FIFO and one CPU where allowed, no garbage
-        collection (:class:`munin_cli.device.realtime.RealtimeContext`)."""
+        """While the motors are enabled: SCHED_FIFO and one CPU where allowed, memory locked,
+        no garbage collection (:class:`munin_cli.device.realtime.RealtimeContext`)."""
         if not self.realtime or self._rt is not None:
             return
         from munin_cli.device.realtime import RealtimeContext
 
-        self._rt = RealtimeContext()
+        self._rt = RealtimeContext(
+            other_threads=True,
+            wait=f"device-paced: blocking receive of the next state (limit {self.timeout_s * 1e3:g} ms, safety.reply_timeout_s)"
+        )
         self.realtime_report = self._rt.__enter__()
+        self._rt_threads = threading.active_count()
         if self.realtime_report.notes:
             import sys
 
