@@ -115,10 +115,20 @@ def save_table(
     friction_dir = Path(friction_dir)
     friction_dir.mkdir(parents=True, exist_ok=True)
     when = when or _dt.datetime.now(_dt.timezone.utc)
+    # claim the id by creating its (empty) folder: two commands in the same second get two ids
     tid = new_table_id(friction_dir, tag, when)
+    base, n = tid, 1
+    while True:
+        try:
+            (friction_dir / tid).mkdir()
+            break
+        except FileExistsError:
+            n += 1
+            tid = f"{base}-{n}"
     path = friction_dir / tid
-    tmpdir = friction_dir / f".{tid}.tmp"
-    tmpdir.mkdir(parents=True, exist_ok=False)
+    import tempfile
+
+    tmpdir = Path(tempfile.mkdtemp(prefix=f".{tid}.", suffix=".tmp", dir=friction_dir))
     full_meta = {
         "table_id": tid,
         "created_utc": when.strftime("%Y-%m-%dT%H:%M:%SZ"),
@@ -129,7 +139,7 @@ def save_table(
     if points is not None:
         (tmpdir / POINTS_FILE).write_bytes(_parquet_bytes(points.reset_index(drop=True)))
     (tmpdir / META_FILE).write_text(dumps_toml(full_meta), encoding="utf-8")
-    os.replace(tmpdir, path)
+    os.replace(tmpdir, path)  # onto the claimed empty folder: the table appears complete
     return StoredTable(tid, path, tomllib.loads((path / META_FILE).read_text()), rows.reset_index(drop=True), points, False, lookup)
 
 

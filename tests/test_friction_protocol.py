@@ -266,38 +266,34 @@ def test_analysis_tolerates_missing_ticks_like_a_hardware_log(tmp_path, munin_de
         pf.analyze(bad, proto)
 
 
-def _rows(offsets_Nm, spread_Nm=1e-4):
-    rows = []
+def _stored(offsets_Nm, noise_Nm=1e-4, runs=3, seed=0):
+    """Rows and per-run points of a 4-joint table: the friction law plus per-run noise."""
+    rng = np.random.default_rng(seed)
+    rows, pts = [], []
     for j in range(1, 5):
         for v in (-1.5, -0.6, -0.2, -0.1, -0.02, 0.02, 0.1, 0.2, 0.6, 1.5):
-            rows.append(
-                {
-                    "joint": j,
-                    "velocity_rad_s": v,
-                    "torque_Nm": _friction(j, v) + math.copysign(offsets_Nm.get(j, 0.0), v),
-                    "spread_Nm": spread_Nm,
-                    "kept": abs(v) > 0.05,
-                }
-            )
-    return pd.DataFrame(rows)
+            tau = _friction(j, v) + math.copysign(offsets_Nm.get(j, 0.0), v)
+            runs_tau = tau + noise_Nm * rng.standard_normal(runs)
+            rows.append({"joint": j, "velocity_rad_s": v, "torque_Nm": float(runs_tau.mean()), "spread_Nm": float(runs_tau.std(ddof=1)),
+                         "kept": abs(v) > 0.05})
+            pts += [{"run": r + 1, "joint": j, "velocity_rad_s": v, "torque_Nm": float(x)} for r, x in enumerate(runs_tau)]
+    return pd.DataFrame(rows), pd.DataFrame(pts)
 
 
 def test_compare_flags_exactly_the_changed_joint():
-    a = _rows({})
-    b = _rows({3: 0.004})
-    cmp = pf.compare(a, b)
+    a = _stored({}, seed=1)
+    b = _stored({3: 0.004}, seed=2)
+    cmp = pf.compare(*a, *b)
     assert [c["changed"] for c in cmp["joints"]] == [False, False, True, False]
     c3 = cmp["joints"][2]
-    assert c3["max_difference_Nm"] == pytest.approx(0.004, abs=1e-12)
-    assert c3["spread_Nm"] == pytest.approx(math.sqrt(2) * 1e-4)
+    assert c3["max_difference_Nm"] == pytest.approx(0.004, abs=5e-4)
     assert c3["n_flagged"] == c3["n_velocities"] == 8  # the dropped near-zero rows are not compared
 
 
-def test_compare_needs_both_the_spread_test_and_the_floor():
-    a = _rows({})
-    # 1.5 mN m with a tiny spread: below the 2 mN m floor
-    assert not any(c["changed"] for c in pf.compare(a, _rows({2: 0.0015}))["joints"])
-    # 3 mN m above the floor but within 3 x combined spread (2 mN m each -> 8.5 mN m)
-    assert not any(c["changed"] for c in pf.compare(_rows({}, 2e-3), _rows({2: 0.003}, 2e-3))["joints"])
+def test_compare_needs_both_significance_and_the_floor():
+    # 1.5 mN m with a tiny spread: significant, below the 2 mN m floor
+    assert not any(c["changed"] for c in pf.compare(*_stored({}, seed=1), *_stored({2: 0.0015}, seed=2))["joints"])
+    # 3 mN m above the floor but lost in a 4 mN m run-to-run spread (3 runs): not significant
+    assert not any(c["changed"] for c in pf.compare(*_stored({}, 4e-3, seed=1), *_stored({2: 0.003}, 4e-3, seed=2))["joints"])
     # the same 3 mN m with a small spread is a change
-    assert [c["changed"] for c in pf.compare(a, _rows({2: 0.003}))["joints"]] == [False, True, False, False]
+    assert [c["changed"] for c in pf.compare(*_stored({}, seed=1), *_stored({2: 0.003}, seed=2))["joints"]] == [False, True, False, False]

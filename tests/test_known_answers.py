@@ -6,7 +6,7 @@ independently of the code under test.
 - step-response metrics on synthetic responses with closed-form metrics;
 - the controller's thesis-mode Coriolis term, tick by tick, against (M(p_k) - M(p_{k-1})) / Ts
   pdot_hat_k and against the model's ``coriolis_thesis``;
-- the friction ``compare`` verdict on both sides of 3 combined spreads and of the floor.
+- the friction ``compare`` verdict (Welch + Holm + floor) on both sides of the significance level and of the floor.
 """
 
 from __future__ import annotations
@@ -397,65 +397,80 @@ def test_thesis_coriolis_equals_the_models_coriolis_thesis(munin_device):
 
 
 # =============================================================================================
-# 4. Friction compare: the "changed" threshold, between thresholds
+# 4. Friction compare: the "changed" rule (Welch + Holm + floor), between thresholds
 # =============================================================================================
-_V = (-1.5, -0.6, -0.2, -0.1, 0.1, 0.2, 0.6, 1.5)
+_V = (-1.5, -0.6, 0.6, 1.5)
 
 
-def _table(offset_joint2_Nm: float, spread_Nm: float) -> pd.DataFrame:
-    """Four joints, a Coulomb-plus-viscous law, every row kept, one spread for every row;
-    joint 2 shifted by ``offset`` against the direction of motion (its level raised)."""
-    rows = []
-    for j in range(1, 5):
-        for v in _V:
-            tau = -math.copysign(0.012 + 0.001 * j, v) - 0.004 * v
-            if j == 2:
-                tau -= math.copysign(offset_joint2_Nm, v)
-            rows.append({"joint": j, "velocity_rad_s": v, "torque_Nm": tau, "spread_Nm": spread_Nm, "kept": True})
-    return pd.DataFrame(rows)
+def _tables(runs_a, runs_b, v_changed=0.6):
+    """Rows (kept) and per-run points of two tables of joint 1 at the velocities ``_V``: the
+    runs' window means are ``base(v) + runs_a`` in A and ``base(v) + runs_b`` in B at
+    ``v_changed``, identical (A's) elsewhere."""
+    rows, pa, pb = [], [], []
+    for v in _V:
+        base = math.copysign(0.012, v) + 0.004 * v
+        rows.append({"joint": 1, "velocity_rad_s": v, "torque_Nm": base, "spread_Nm": 1e-4, "kept": True})
+        for r, x in enumerate(runs_a):
+            pa.append({"run": r + 1, "joint": 1, "velocity_rad_s": v, "torque_Nm": base + x})
+        for r, x in enumerate(runs_b if v == v_changed else runs_a):
+            pb.append({"run": r + 1, "joint": 1, "velocity_rad_s": v, "torque_Nm": base + x})
+    rows = pd.DataFrame(rows)
+    return rows, pd.DataFrame(pa), rows, pd.DataFrame(pb)
 
 
-# documented rule (friction.py compare docstring, docs/friction.md): changed when at some
-# velocity |B - A| > 3 sqrt(sA^2 + sB^2) and |B - A| > 2 mN m
-_K, _FLOOR = 3.0, 0.002
+def test_compare_p_values_are_welch_and_holm():
+    # an independent Welch test (scipy) and Holm by hand: four velocities, one differs; the
+    # other three have identical runs in A and B (t = 0, p = 1)
+    from scipy import stats
+
+    a = np.array([0.0, 1e-4, -1e-4])
+    b = np.array([3e-3, 3.3e-3, 2.8e-3])
+    cmp = pf.compare(*_tables(a, b))
+    (j1,) = cmp["joints"]
+    i = j1["velocities_rad_s"].index(0.6)
+    p_ref = stats.ttest_ind(b, a, equal_var=False).pvalue
+    assert j1["p"][i] == pytest.approx(p_ref, rel=1e-9)
+    assert j1["p_holm"][i] == pytest.approx(min(1.0, 4 * p_ref), rel=1e-9)  # smallest of 4: times 4
+    assert all(q == pytest.approx(1.0) for k, q in enumerate(j1["p_holm"]) if k != i)
+    assert j1["difference_Nm"][i] == pytest.approx(b.mean() - a.mean(), rel=1e-12)
+    # the CI of the difference: Welch-Satterthwaite degrees of freedom, Student's t
+    va, vb = a.var(ddof=1) / 3, b.var(ddof=1) / 3
+    df = (va + vb) ** 2 / (va**2 / 2 + vb**2 / 2)
+    half = stats.t.ppf(0.975, df) * math.sqrt(va + vb)
+    assert j1["ci95_lo_Nm"][i] == pytest.approx(b.mean() - a.mean() - half, rel=1e-9)
+    assert j1["changed"] and j1["n_flagged"] == 1
 
 
-def _verdicts(d: float, sa: float, sb: float) -> list[bool]:
-    return [c["changed"] for c in pf.compare(_table(0.0, sa), _table(d, sb))["joints"]]
+@pytest.mark.parametrize("scale, expect", [(0.97, False), (1.03, True)])
+def test_compare_alpha_boundary_after_holm(scale, expect):
+    # the shift that puts the Holm-corrected p exactly at 0.05 (found by bisection on an
+    # independent scipy Welch test), then 3 % less and 3 % more: a large shift relative to
+    # the floor, so only the significance decides
+    from scipy import optimize, stats
+
+    a = np.array([-2e-3, 0.0, 2e-3, 1e-3, -1e-3])
+    b0 = np.array([1e-3, -1e-3, 0.0, 2e-3, -2e-3])
+
+    def holm_p(shift):
+        return min(1.0, 4 * stats.ttest_ind(b0 + shift, a, equal_var=False).pvalue) - 0.05
+
+    shift = optimize.brentq(holm_p, 1e-4, 0.05, xtol=1e-14)
+    assert shift > 0.002  # above the floor on both sides of the test
+    (j1,) = pf.compare(*_tables(a, b0 + scale * shift))["joints"]
+    assert j1["changed"] is expect
 
 
-@pytest.mark.parametrize("side", [0.98, 1.02])
-def test_compare_threshold_is_three_combined_spreads(side):
-    """Spreads 1.0 and 2.0 mN m: combined sqrt(1 + 4) = 2.236 mN m, threshold 3 x = 6.708
-    mN m, above the 2 mN m floor. A difference 2 % below it is no change, 2 % above it is one.
-    The 2 % margins separate the rule from its neighbours: k = 2 (4.47) or 4 (8.94), the sum
-    of the spreads (9.0), the larger one (6.0), their mean (4.5), or the root mean square
-    (4.74) all give the other verdict on one side."""
-    sa, sb = 1.0e-3, 2.0e-3
-    threshold = _K * math.hypot(sa, sb)
-    assert threshold > _FLOOR
-    d = side * threshold
-    cmp = pf.compare(_table(0.0, sa), _table(d, sb))
-    j2 = cmp["joints"][1]
-    assert [c["changed"] for c in cmp["joints"]] == [False, side > 1.0, False, False]
-    assert j2["max_difference_Nm"] == pytest.approx(d, rel=1e-9)
-    assert j2["spread_Nm"] == pytest.approx(math.hypot(sa, sb), rel=1e-12)
-    assert j2["n_velocities"] == len(_V) and j2["n_flagged"] == (len(_V) if side > 1.0 else 0)
+@pytest.mark.parametrize("scale, expect", [(0.95, False), (1.05, True)])
+def test_compare_floor_is_two_millinewton_metres(scale, expect):
+    # a tiny spread (highly significant either way): the 2 mN m floor decides
+    a = np.array([0.0, 1e-6, -1e-6])
+    (j1,) = pf.compare(*_tables(a, a + scale * 0.002))["joints"]
+    assert j1["changed"] is expect
+    assert j1["p_holm_at_max"] < 1e-6
 
 
-@pytest.mark.parametrize("side", [0.95, 1.05])
-def test_compare_floor_is_two_millinewton_metres(side):
-    """Tiny spreads (10 uN m each, 3 x combined = 42 uN m): the floor decides. 1.9 mN m is no
-    change, 2.1 mN m is one; a floor of 1 or 3 mN m gives the other verdict on one side."""
-    d = side * _FLOOR
-    assert d > 10 * _K * math.hypot(1e-5, 1e-5)
-    assert _verdicts(d, 1e-5, 1e-5) == [False, side > 1.0, False, False]
+def test_compare_without_repeats_is_not_tested():
+    # one run per table: no spread to test against; never called a change
+    (j1,) = pf.compare(*_tables(np.array([0.0]), np.array([0.01])))["joints"]
+    assert not j1["changed"] and j1["n_tested"] == 0 and j1["max_difference_Nm"] == pytest.approx(0.01)
 
-
-def test_compare_needs_both_conditions():
-    """Above the floor but below 3 combined spreads, and above 3 combined spreads but below
-    the floor: neither is a change (the rule is 'and', not 'or')."""
-    # 5 mN m > floor, < 3 x hypot(2, 2) = 8.49 mN m
-    assert _verdicts(0.005, 2e-3, 2e-3) == [False] * 4
-    # 1.5 mN m > 3 x hypot(0.1, 0.1) = 0.42 mN m, < floor
-    assert _verdicts(0.0015, 1e-4, 1e-4) == [False] * 4

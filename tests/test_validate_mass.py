@@ -86,7 +86,7 @@ def test_realistic_dominant_within_3pct_of_predicted(mass_result):
     t = mass_result.tables["desired_mass"]
     with pd.option_context("display.width", 200, "display.max_columns", 20):
         print()
-        print(t.drop(columns=["run_id"]).round(4).to_string())
+        print(t[[c for c in t.columns if not c.endswith(("_std", "_n", "_ci95_lo", "_ci95_hi"))]].round(4).to_string())
         print(mass_result.tables["table_6_2"].round(3).to_string())
     assert len(t) == 6
     dev = (t.dominant_rad_s - t.predicted_rad_s).abs() / t.predicted_rad_s

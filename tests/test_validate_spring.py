@@ -37,7 +37,7 @@ def _run(d, params, protocol_file: Path):
 def _show(title, res):
     with pd.option_context("display.width", 200, "display.max_columns", 20):
         print(f"\n{title}")
-        print(res.tables["static_force"].drop(columns=["run_id"]).round(4).to_string())
+        print(res.tables["static_force_runs"].drop(columns=["run_id"]).round(4).to_string())
 
 
 def test_default_protocol_is_the_thesis_experiment():

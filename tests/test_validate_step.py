@@ -82,7 +82,7 @@ def test_full_controller_has_less_cross_coupling_than_both_ablations(step_result
     st = step_result.tables["steps"]
     with pd.option_context("display.width", 250, "display.max_columns", 30):
         print()
-        print(st.drop(columns=["run_id"]).round(5).to_string())
+        print(st[[c for c in st.columns if not c.endswith(("_std", "_n", "_ci95_lo", "_ci95_hi"))]].round(5).to_string())
         print(step_result.tables["comparison_summary"].round(5).to_string())
     cmp_ = st[st.group == "comparison"]
     total = cmp_.groupby("variant").cross_coupling_peak.sum()

@@ -1,5 +1,6 @@
 """``munin campaign [FILE]``: identify friction, place the observer, validate step, spring and
-mass, and write one campaign report compared with the baseline campaign."""
+mass, and write one campaign report compared with the baseline campaign; ``munin campaign
+list|show ID|discard ID``."""
 
 from __future__ import annotations
 
@@ -8,33 +9,77 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
+from typer.core import TyperGroup
 
-from munin_cli.commands.common import DeviceFileOption, DeviceOption, JsonOption, ctx_obj, print_json, resolve_device, with_options
+from munin_cli.commands.common import (
+    DeviceFileOption,
+    DeviceOption,
+    JsonOption,
+    SchedulerOption,
+    WorkersOption,
+    ctx_obj,
+    print_json,
+    resolve_device,
+    with_options,
+)
 from munin_cli.jobs.campaign import run_campaign
+
+SUBCOMMANDS = ("list", "show", "discard")
+
+
+class _CampaignGroup(TyperGroup):
+    """``munin campaign [FILE] [options]`` runs a campaign; ``list``, ``show``, ``discard`` are
+    subcommands. Anything that is not a subcommand goes to the hidden ``run`` command."""
+
+    def parse_args(self, ctx, args):
+        if not args or args[0] not in self.commands or args[0] == "run":
+            if not (args and args[0] in ("--help", "-h")):
+                args = ["run", *[a for a in args if a != "run" or args.index(a) != 0]]
+        return super().parse_args(ctx, args)
+
+
+def _fmt_state(st: dict) -> str:
+    from munin_cli.protocols import campaign as pc
+
+    steps = " ".join(f"{k}:{v.get('status', '?')}" for k, v in st.get("steps", {}).items())
+    return (f"{st.get('campaign_id', '?')}  {'complete' if pc.is_complete(st) else 'unfinished'}  profile {st.get('profile', '?')}  "
+            f"repeats {st.get('repeats', 1)}  started {st.get('started_utc', '')}  {steps}")
 
 
 def register(app: typer.Typer) -> None:
-    @app.command("campaign")
-    @with_options(profile="--profile", device="--device", max_steps="--max-steps", resume="--resume")
+    camp = typer.Typer(cls=_CampaignGroup, help=(
+        "The batch a lab reruns after a change (friction, observer, step, spring, mass) and one report compared with the "
+        "previous campaign: `munin campaign [FILE] [OPTIONS]` runs one (options: `munin campaign run --help`); "
+        "`munin campaign list|show ID|discard ID`."), no_args_is_help=False)
+    app.add_typer(camp, name="campaign")
+
+    @camp.command("run")
+    @with_options(profile="--profile", device="--device", max_steps="--max-steps", resume="--resume", repeats="--repeats",
+                  workers="--workers", scheduler="--scheduler", protocol_file="FILE")
     def campaign_cmd(
         ctx: typer.Context,
         campaign_file: Annotated[Optional[Path], typer.Argument(metavar="FILE", help="Campaign file (default protocols/campaign.toml).")] = None,
-        resume: Annotated[bool, typer.Option("--resume", help="Continue the newest unfinished campaign of this file, skipping done steps.")] = False,
+        resume: Annotated[bool, typer.Option("--resume", help="Continue the newest unfinished campaign (of FILE if given), skipping done steps.")] = False,
+        resume_id: Annotated[Optional[str], typer.Option("--id", help="With --resume: the campaign to continue (id or unique prefix).")] = None,
         profile: Annotated[Optional[str], typer.Option("--profile", help="Override the file's simulator truth profile.")] = None,
+        repeats: Annotated[Optional[int], typer.Option("--repeats", help="Runs per validation condition (default: the file's, 5).")] = None,
         max_steps: Annotated[Optional[int], typer.Option("--max-steps", help="Stop after this many steps (resume later with --resume).")] = None,
+        workers: WorkersOption = None,
+        scheduler: SchedulerOption = None,
         device: DeviceOption = "sim",
         device_file: DeviceFileOption = None,
         json_out: JsonOption = False,
     ) -> None:
-        """The batch a lab reruns after a change: friction, observer, step, spring, mass, and one
-        report compared with the previous campaign. On the simulator by default."""
-        from munin_cli.protocols.common import default_protocol_file
+        """Run (or --resume) a campaign and write its report against the baseline campaign (the default:
+        `munin campaign [FILE]` is `munin campaign run [FILE]`)."""
+        from munin_cli.engine import make_executor
 
         c = ctx_obj(ctx)
         spec = resolve_device(device, device_file, c)
-        f = campaign_file if campaign_file is not None else default_protocol_file("campaign")
-        out = run_campaign(c, spec, f, resume=resume, profile=profile, max_steps=max_steps, show_progress=not json_out,
-                           command_line=["munin", *sys.argv[1:]])
+        with make_executor(workers, scheduler) as ex:
+            out = run_campaign(c, spec, campaign_file, resume=(resume_id or True) if resume else False, profile=profile, repeats=repeats,
+                               max_steps=max_steps, show_progress=not json_out, command_line=["munin", *sys.argv[1:]],
+                               executor=ex if not spec.is_hardware else None)
         if json_out:
             print_json(out)
             return
@@ -44,5 +89,55 @@ def register(app: typer.Typer) -> None:
         if out.get("stopped"):
             print(f"campaign {out['campaign_id']}: {out['stopped']}")
             return
-        print(f"campaign {out['campaign_id']} in {out['wall_s']:.1f} s; baseline {out['baseline'] or 'none'}; "
-              f"changed rows: {out['changed']}; report {out['report']}")
+        changed = ", ".join(f"{k}: {n} of {out.get('compared', {}).get(k, '?')} rows changed" for k, n in out["changed"].items()) or "nothing compared"
+        print(f"campaign {out['campaign_id']} in {out['wall_s']:.1f} s ({out['repeats']} repeats); baseline {out['baseline'] or 'none'}; "
+              f"{changed}; report {out['report']}")
+
+    @camp.command("list")
+    def list_cmd(ctx: typer.Context, json_out: JsonOption = False) -> None:
+        """The campaigns under <data-dir>/campaigns, oldest first."""
+        from munin_cli.protocols import campaign as pc
+
+        rows = pc.list_campaigns(ctx_obj(ctx).data_dir)
+        if json_out:
+            print_json({"campaigns": [{"campaign_id": r.get("campaign_id"), "complete": pc.is_complete(r), "profile": r.get("profile"),
+                                       "repeats": r.get("repeats", 1), "started_utc": r.get("started_utc", ""),
+                                       "finished_utc": r.get("finished_utc", ""), "report": r.get("report", "")} for r in rows]})
+            return
+        if not rows:
+            print(f"no campaigns in {pc.campaigns_dir(ctx_obj(ctx).data_dir)}")
+        for r in rows:
+            print(_fmt_state(r))
+
+    @camp.command("show")
+    def show_cmd(ctx: typer.Context, campaign: Annotated[str, typer.Argument(metavar="ID", help="Campaign id or unique prefix.")],
+                 json_out: JsonOption = False) -> None:
+        """One campaign's state: steps, their outputs (tables, observers, reports), the pinned stores."""
+        from munin_cli.errors import InputError
+        from munin_cli.jobs.campaign import store_ids
+        from munin_cli.protocols import campaign as pc
+
+        found = pc.find_campaign(ctx_obj(ctx).data_dir, campaign)
+        if found is None:
+            raise InputError(f"ID: no campaign {campaign!r} under {pc.campaigns_dir(ctx_obj(ctx).data_dir)}")
+        cdir, st = found
+        if json_out:
+            print_json({"campaign_dir": str(cdir), "stores": store_ids(st), **{k: v for k, v in st.items() if k != "file_contents"}})
+            return
+        print(_fmt_state(st))
+        print(f"  folder {cdir}; file {st.get('file')}; seed {st.get('seed')}; baseline setting {st.get('baseline')}")
+        print(f"  stores: {store_ids(st)}")
+        for k, v in st.get("steps", {}).items():
+            o = v.get("outputs", {})
+            what = o.get("report") or o.get("table_id") or o.get("observer") or v.get("error", "")
+            print(f"  {k:10s} {v.get('status', '?'):11s} {v.get('wall_s', float('nan')):7.1f} s  {what}")
+        if st.get("report"):
+            print(f"  report {st['report']}")
+
+    @camp.command("discard")
+    def discard_cmd(ctx: typer.Context, campaign: Annotated[str, typer.Argument(metavar="ID", help="Campaign id or unique prefix.")]) -> None:
+        """Delete a campaign's state folder (its runs, friction table, observer and reports stay)."""
+        from munin_cli.protocols import campaign as pc
+
+        cid = pc.discard(ctx_obj(ctx).data_dir, campaign)
+        print(f"campaign {cid} discarded")

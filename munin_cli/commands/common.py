@@ -82,8 +82,19 @@ def with_options(**field_options: str):
     return deco
 
 
+WorkersOption = Annotated[
+    Optional[int],
+    typer.Option("--workers", help="Simulator runs in parallel on this many local processes (default: the number of cores; 1: in this process)."),
+]
+SchedulerOption = Annotated[
+    Optional[str],
+    typer.Option("--scheduler", help="Run the simulator runs on a Dask cluster, tcp://HOST:PORT (needs pip install -e '.[cluster]')."),
+]
+
+
 #: the options of the commands that run the device, by the field their values go to
-RUN_OPTIONS = dict(profile="--profile", seed="--seed", tag="--tag", device="--device", yes="--yes", duration_s="--duration")
+RUN_OPTIONS = dict(profile="--profile", seed="--seed", tag="--tag", device="--device", yes="--yes", duration_s="--duration",
+                   repeats="--repeats", workers="--workers", scheduler="--scheduler")
 
 
 def ctx_obj(ctx: typer.Context) -> Context:

@@ -95,22 +95,23 @@ def register(app: typer.Typer) -> None:
             )
 
     @fr.command("compare")
-    @with_options(k="--k", floor_Nm="--floor")
+    @with_options(floor_Nm="--floor")
     def compare_cmd(
         ctx: typer.Context,
         a: Annotated[str, typer.Argument(help="Table A (id, unique id prefix or folder).")],
         b: Annotated[str, typer.Argument(help="Table B (id, unique id prefix or folder).")],
-        k: Annotated[float, typer.Option("--k", help="Changed if |B - A| > k x combined spread (and > --floor).")] = 3.0,
-        floor: Annotated[float, typer.Option("--floor", help="Absolute floor of a change [N m].")] = 0.002,
+        floor: Annotated[float, typer.Option("--floor", help="Practically relevant difference [N m]: a change must be larger.")] = 0.002,
         json_out: JsonOption = False,
     ) -> None:
-        """Per joint: did the friction change from A to B beyond the run-to-run spread?"""
+        """Per joint: did the friction change from A to B? Per velocity, Welch's t-test on the runs'
+        window means, Holm-corrected over all compared velocities, and a difference above --floor."""
         context = ctx_obj(ctx)
-        out = compare_tables(context, a, b, k=k, floor_Nm=floor)
+        out = compare_tables(context, a, b, floor_Nm=floor)
         if json_out:
             slim = dict(out)
             slim["joints"] = [
-                {kk: c[kk] for kk in ("joint", "changed", "max_difference_Nm", "spread_Nm", "max_difference_at_rad_s", "n_flagged", "n_velocities")}
+                {kk: c[kk] for kk in ("joint", "changed", "max_difference_Nm", "max_difference_at_rad_s", "ci95_at_max_Nm", "p_holm_at_max",
+                                      "min_p_holm", "n_flagged", "n_velocities", "n_tested")}
                 for c in out["joints"]
             ]
             print_json(slim)
@@ -118,10 +119,12 @@ def register(app: typer.Typer) -> None:
         typer.echo(f"A {out['a']}  vs  B {out['b']}")
         typer.echo(f"test: {out['test']}")
         for c in out["joints"]:
+            lo, hi = c["ci95_at_max_Nm"]
             typer.echo(
-                f"  joint {c['joint']}: {'CHANGED' if c['changed'] else 'unchanged'}  max |B-A| "
-                f"{c['max_difference_Nm'] * 1e3:.3f} mN m at {c['max_difference_at_rad_s']:+g} rad/s, "
-                f"combined spread there {c['spread_Nm'] * 1e3:.3f} mN m ({c['n_flagged']}/{c['n_velocities']} velocities flagged)"
+                f"  joint {c['joint']}: {'CHANGED' if c['changed'] else 'unchanged'}  largest B-A "
+                f"{c['max_difference_Nm'] * 1e3:.3f} mN m at {c['max_difference_at_rad_s']:+g} rad/s "
+                f"(95 % CI [{lo * 1e3:+.3f}, {hi * 1e3:+.3f}] mN m, Holm p {c['p_holm_at_max']:.2g}); "
+                f"{c['n_flagged']}/{c['n_velocities']} velocities flagged"
             )
         typer.echo(f"report: {out['report']}")
 

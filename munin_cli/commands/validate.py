@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from munin_cli.commands.common import DeviceFileOption, DeviceOption, JsonOption, ctx_obj, print_json, resolve_device, with_options, RUN_OPTIONS
+from munin_cli.commands.common import DeviceFileOption, DeviceOption, JsonOption, SchedulerOption, WorkersOption, ctx_obj, print_json, resolve_device, with_options, RUN_OPTIONS
 from munin_cli.errors import InputError
 from munin_cli.jobs.validation import PROTOCOL_NAMES, progress_line, run_validation
 
@@ -43,6 +43,9 @@ def register(app: typer.Typer) -> None:
         seed: Annotated[int, typer.Option("--seed", help="Seed of the simulator's randomness.")] = 0,
         tag: Annotated[Optional[str], typer.Option("--tag", help="Short tag at the end of the report id.")] = None,
         yes: Annotated[bool, typer.Option("--yes", help="Hardware: skip the confirmation before the motors are enabled.")] = False,
+        repeats: Annotated[Optional[int], typer.Option("--repeats", help="Runs per condition (default: the protocol file's repeats).")] = None,
+        workers: WorkersOption = None,
+        scheduler: SchedulerOption = None,
         json_out: JsonOption = False,
     ) -> None:
         """Run a validation protocol of the thesis and write its report (report.md, CSV tables,
@@ -51,12 +54,17 @@ def register(app: typer.Typer) -> None:
         if protocol not in PROTOCOL_NAMES:
             raise InputError(f"--protocol: expected one of {', '.join(PROTOCOL_NAMES)}, got {protocol!r}")
         spec = resolve_device(device, device_file, c)
-        out = run_validation(
-            protocol, spec.params, c.data_dir, c.reports_dir, profile=profile, protocol_file=protocol_file, seed=seed,
-            backend=spec.backend, tag=tag, command_line=["munin", *sys.argv[1:]],
-            progress=None if json_out else progress_line(f"validate {protocol}"), device_spec=spec, yes=yes,
-        )
+        from munin_cli.engine import make_executor
+
+        with make_executor(workers, scheduler) as ex:
+            out = run_validation(
+                protocol, spec.params, c.data_dir, c.reports_dir, profile=profile, protocol_file=protocol_file, seed=seed,
+                backend=spec.backend, tag=tag, command_line=["munin", *sys.argv[1:]],
+                progress=None if json_out else progress_line(f"validate {protocol}"), device_spec=spec, yes=yes,
+                repeats=repeats, executor=ex if not spec.is_hardware else None,
+            )
         if json_out:
-            print_json({k: out[k] for k in ("protocol", "report", "report_id", "runs", "results", "friction_table", "simulated_s", "wall_s")})
+            print_json({k: out[k] for k in ("protocol", "report", "report_id", "runs", "results", "friction_table", "repeats", "simulated_s",
+                                            "wall_s")})
         else:
             _print_human(out)

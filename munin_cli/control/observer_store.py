@@ -70,11 +70,14 @@ def to_toml(design: ObserverDesign, *, device_name: str = "", device_sha256: str
     return "\n".join(lines) + "\n"
 
 
-def save(observers_dir: Path, design: ObserverDesign, *, activate: bool = True, device=None) -> Path:
-    """Write ``<observers_dir>/<name>.toml`` (and mark it active). Returns the path."""
+def save(observers_dir: Path, design: ObserverDesign, *, activate: bool = True, device=None, replace: bool = False) -> Path:
+    """Write ``<observers_dir>/<name>.toml`` (and mark it active). Returns the path. An
+    observer of that name is never overwritten unless ``replace`` (runs name observers by name)."""
     name = check_name(design.name or default_name())
     observers_dir.mkdir(parents=True, exist_ok=True)
     path = observers_dir / f"{name}.toml"
+    if path.exists() and not replace:
+        raise InputError(f"name: an observer {name!r} exists already ({path}); choose another name")
     text = to_toml(
         design,
         device_name=getattr(device, "name", "") if device is not None else "",

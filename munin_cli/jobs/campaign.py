@@ -49,30 +49,43 @@ class BatchProgress:
         print(text, file=sys.stderr, flush=True)
 
 
-def _weights(cfg, params) -> dict[str, float]:
-    """Simulated seconds per step (for the batch progress)."""
+def check_steps(cfg, params) -> dict[str, float]:
+    """Load every step's protocol file against the device before anything is created (a
+    campaign rejected for bad input leaves nothing behind); returns the simulated seconds per
+    step (for the batch progress)."""
     from munin_cli.protocols import friction as pf
     from munin_cli.protocols.common import default_protocol_file
     from munin_cli.report.validation import PROTOCOLS
 
     w: dict[str, float] = {}
     for s in cfg.steps:
-        try:
-            if s.kind == "friction":
-                proto = pf.load_protocol(s.settings.get("protocol_file") or "protocols/friction.toml", params)
-                w[s.kind] = pf.plan(proto).duration_s * 0.3  # decoupled joints simulate faster
-            elif s.kind == "observer":
-                w[s.kind] = 0.5
-            else:
-                mod = PROTOCOLS[s.kind]
-                cfgp = mod.load_config(s.settings.get("protocol_file") or default_protocol_file(s.kind))
-                w[s.kind] = sum(x.duration_s for x in mod.plan(cfgp))
-        except InputError:
-            w[s.kind] = 1.0
+        if s.kind == "friction":
+            proto = pf.load_protocol(s.settings.get("protocol_file") or default_protocol_file("friction"), params)
+            w[s.kind] = pf.plan(proto).duration_s * 0.3  # decoupled joints simulate faster
+        elif s.kind == "observer":
+            w[s.kind] = 0.5
+        else:
+            mod = PROTOCOLS[s.kind]
+            cfgp = mod.load_config(s.settings.get("protocol_file") or default_protocol_file(s.kind))
+            w[s.kind] = sum(x.duration_s for x in mod.plan(cfgp)) * cfg.repeats
     return w
 
 
-def step_functions(context, spec, cfg, *, progress: BatchProgress | None = None, command_line=None) -> dict[str, Callable]:
+def store_ids(state) -> dict[str, str]:
+    """The observer and friction table a campaign's validations use: the ones its own earlier
+    steps produced, else the ones that were active when it started (pinned in state.toml)."""
+    pinned = dict(state.get("stores", {}))
+    steps = state.get("steps", {})
+    fr = steps.get("friction", {})
+    if fr.get("status") == "done":
+        pinned["friction_table"] = fr.get("outputs", {}).get("table_id", "")
+    ob = steps.get("observer", {})
+    if ob.get("status") == "done":
+        pinned["observer"] = ob.get("outputs", {}).get("observer", "")
+    return {"observer": str(pinned.get("observer", "")), "friction_table": str(pinned.get("friction_table", ""))}
+
+
+def step_functions(context, spec, cfg, *, progress: BatchProgress | None = None, command_line=None, executor=None) -> dict[str, Callable]:
     """The campaign's step functions ``(step, state) -> outputs``."""
     from munin_cli.jobs.validation import run_validation
 
@@ -91,7 +104,7 @@ def step_functions(context, spec, cfg, *, progress: BatchProgress | None = None,
         from munin_cli.jobs.observer import place_observer
 
         s = step.settings
-        name = "obs-" + state["campaign_id"].split("-", 1)[0]
+        name = "obs-" + state["campaign_id"]  # the campaign's own: never another's, never overwritten
         r = place_observer(params, context.observers_dir, context.reports_dir, theta_hz=float(s.get("theta_hz", 10.0)),
                            xy_hz=float(s.get("xy_hz", 20.0)), zeta=float(s.get("zeta", 0.5)), filter_hz=float(s.get("filter_hz", 10.0)),
                            filter_zeta=float(s.get("filter_zeta", 0.8)), filter_mode=str(s.get("filter_mode", "derivative")),
@@ -101,13 +114,17 @@ def step_functions(context, spec, cfg, *, progress: BatchProgress | None = None,
     def validation(kind):
         def fn(step, state):
             pfile = step.settings.get("protocol_file")
+            ids = store_ids(state)
             r = run_validation(kind, params, context.data_dir, context.reports_dir, profile=cfg.profile,
                                protocol_file=Path(pfile) if pfile else None, seed=cfg.seed, backend=spec.backend,
                                tag=state["campaign_id"].split("-", 2)[-1], command_line=command_line,
                                progress=progress.within(kind) if progress is not None else None,
-                               report_info={"campaign": state["campaign_id"]}, device_spec=spec)
+                               report_info={"campaign": state["campaign_id"]}, device_spec=spec, repeats=cfg.repeats,
+                               executor=executor if not spec.is_hardware else None, observer=ids["observer"],
+                               friction_table=ids["friction_table"])
             return {"report": r["report"], "report_id": r["report_id"], "runs": r["runs"], "run_dirs": r["run_dirs"],
-                    "friction_table": r["friction_table"], "simulated_s": r["simulated_s"]}
+                    "friction_table": r["friction_table"], "observer": r["observer"], "repeats": r["repeats"],
+                    "simulated_s": r["simulated_s"]}
 
         return fn
 
@@ -118,39 +135,68 @@ def step_functions(context, spec, cfg, *, progress: BatchProgress | None = None,
 def run_campaign(
     context,
     spec,
-    campaign_file: Path,
+    campaign_file: Path | None = None,
     *,
-    resume: bool = False,
+    resume: bool | str = False,
     profile: str | None = None,
+    repeats: int | None = None,
     max_steps: int | None = None,
     show_progress: bool = True,
     command_line=None,
     functions: dict[str, Callable] | None = None,
+    executor=None,
 ) -> dict[str, Any]:
     """Run (or resume) a campaign and write its report; returns the campaign id, its folder,
-    the report, per-step wall times and the changes against the baseline."""
+    the report, per-step wall times and the changes against the baseline.
+
+    ``resume``: True for the newest unfinished campaign (of ``campaign_file`` if given), or a
+    campaign id (prefix). ``repeats``: runs per validation condition (default: the file's,
+    5). Every input is checked before a campaign folder is created."""
     from dataclasses import replace
 
+    from munin_cli.engine import active_friction_table, active_observer
     from munin_cli.protocols import campaign as pc
+    from munin_cli.protocols.common import default_protocol_file
     from munin_cli.report.campaign import build
     from munin_cli.report.common import new_report_dir
 
-    cfg = pc.load_config(campaign_file)
-    if profile is not None:
-        cfg = replace(cfg, profile=profile)
     if max_steps is not None and max_steps < 0:
         raise InputError(f"max_steps: expected an integer >= 0, got {max_steps}")
-    found = pc.find_resumable(context.data_dir, cfg.source) if resume else None
-    if resume and found is None:
-        raise InputError(f"resume: no unfinished campaign from {cfg.source} under {pc.campaigns_dir(context.data_dir)}")
-    if found is not None:
+    found = None
+    if resume:
+        found = pc.find_campaign(context.data_dir, resume) if isinstance(resume, str) else pc.find_resumable(
+            context.data_dir, str(campaign_file) if campaign_file is not None else None)
+        if found is None:
+            raise InputError(f"resume: no unfinished campaign{' from ' + str(campaign_file) if campaign_file else ''} under "
+                             f"{pc.campaigns_dir(context.data_dir)}")
         cdir, state = found
-        if state.get("profile") != cfg.profile:
-            raise InputError(f"resume: campaign {state['campaign_id']} ran with profile {state.get('profile')!r}, not {cfg.profile!r}")
+        if pc.is_complete(state):
+            raise InputError(f"resume: campaign {state['campaign_id']} is complete")
+        cfg = pc.parse_text(state["file_contents"], state["file"])
+        cfg = replace(cfg, profile=state.get("profile", cfg.profile), seed=int(state.get("seed", cfg.seed)),
+                      repeats=int(state.get("repeats", cfg.repeats)))
+        if profile is not None and profile != cfg.profile:
+            raise InputError(f"profile: campaign {state['campaign_id']} ran with profile {cfg.profile!r}, not {profile!r}")
+        if repeats is not None and repeats != cfg.repeats:
+            raise InputError(f"repeats: campaign {state['campaign_id']} runs {cfg.repeats} repeats, not {repeats}")
     else:
-        cdir, state = pc.new_campaign(context.data_dir, cfg)
-    prog = BatchProgress(_weights(cfg, spec.params), enabled=show_progress and sys.stderr.isatty())
-    fns = functions or step_functions(context, spec, cfg, progress=prog, command_line=command_line)
+        cfg = pc.load_config(campaign_file if campaign_file is not None else default_protocol_file("campaign"))
+        if profile is not None:
+            cfg = replace(cfg, profile=profile)
+        if repeats is not None:
+            if isinstance(repeats, bool) or not isinstance(repeats, int) or not 1 <= repeats <= 1000:
+                raise InputError(f"repeats: expected an integer in 1..1000, got {repeats!r}")
+            cfg = replace(cfg, repeats=repeats)
+    from munin_cli.sim.profiles import PROFILE_NAMES
+
+    if not spec.is_hardware and cfg.profile not in PROFILE_NAMES:
+        raise InputError(f"profile: expected one of {', '.join(PROFILE_NAMES)}, got {cfg.profile!r}")
+    weights = check_steps(cfg, spec.params)
+    if found is None:
+        stores = {"observer": active_observer(context.data_dir), "friction_table": active_friction_table(context.data_dir)}
+        cdir, state = pc.new_campaign(context.data_dir, cfg, stores=stores)
+    prog = BatchProgress(weights, enabled=show_progress and sys.stderr.isatty())
+    fns = functions or step_functions(context, spec, cfg, progress=prog, command_line=command_line, executor=executor)
     n = len(cfg.steps)
 
     def on_step(step, event, rec):
@@ -174,6 +220,8 @@ def run_campaign(
         "campaign_id": state["campaign_id"],
         "campaign_dir": str(cdir),
         "state": str(cdir / pc.STATE_FILE),
+        "repeats": cfg.repeats,
+        "stores": store_ids(state),
         "steps": {k: {"status": v.get("status"), "wall_s": v.get("wall_s")} for k, v in state["steps"].items()},
         "wall_s": time.perf_counter() - t0,
         "complete": pc.is_complete(state),
@@ -181,12 +229,10 @@ def run_campaign(
     if stopped:
         out["stopped"] = stopped
         return out
-    baseline = pc.find_baseline(context.data_dir, cfg.baseline, state["campaign_id"])
+    baseline = pc.find_baseline(context.data_dir, cfg.baseline, state)
     _, rdir = new_report_dir(context.reports_dir, "campaign", state["campaign_id"].split("-", 2)[-1])
     b = build(state, baseline, rdir, data_dir=context.data_dir)
     state["report"] = str(rdir)
     pc.write_state(cdir, state)
-    out.update({"report": str(rdir), "baseline": b["baseline"], "changed": b["changed"]})
+    out.update({"report": str(rdir), "baseline": b["baseline"], "changed": b["changed"], "compared": b.get("compared", {})})
     return out
-
-

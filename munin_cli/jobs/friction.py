@@ -181,25 +181,26 @@ def identify_friction(
     }
 
 
-def compare_tables(context: Context, ref_a: str, ref_b: str, *, k: float, floor_Nm: float, write_report: bool = True) -> dict[str, Any]:
+def compare_tables(context: Context, ref_a: str, ref_b: str, *, floor_Nm: float, write_report: bool = True) -> dict[str, Any]:
+    """Compare two stored tables (:func:`munin_cli.protocols.friction.compare`) and write the
+    comparison report."""
     from munin_cli import friction_store
     from munin_cli.protocols import friction as pf
 
-    if not (math.isfinite(k) and k > 0):
-        raise InputError(f"k: expected a number > 0, got {k}")
     if not (math.isfinite(floor_Nm) and floor_Nm >= 0):
         raise InputError(f"floor_Nm: expected a torque >= 0 in N m, got {floor_Nm}")
     a = friction_store.load(context.friction_dir, ref_a)
     b = friction_store.load(context.friction_dir, ref_b)
-    cmp = pf.compare(a.rows, b.rows, k=k, floor_Nm=floor_Nm)
+    for st in (a, b):
+        if st.points is None:
+            raise InputError(f"friction table {st.id}: no per-run points ({st.path / friction_store.POINTS_FILE}); cannot compare runs")
+    cmp = pf.compare(a.rows, a.points, b.rows, b.points, floor_Nm=floor_Nm)
     if not cmp["joints"]:
         raise InputError(f"friction compare: tables {a.id} and {b.id} have no joint in common")
-    out = {"a": a.id, "b": b.id, "test": cmp["test"], "k": k, "floor_Nm": floor_Nm, "joints": cmp["joints"]}
+    out = {"a": a.id, "b": b.id, "test": cmp["test"], "floor_Nm": floor_Nm, "joints": cmp["joints"]}
     if write_report:
         from munin_cli.report.friction import write_compare_report
 
         rep = write_compare_report(a, b, cmp, context.reports_dir)
         out["report"] = str(rep["markdown"])
     return out
-
-

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 def place_observer(
     device,
     observers_dir,
@@ -25,7 +27,14 @@ def place_observer(
     from munin_cli.control.predict import axis_masses, mass_test_table, rendered_dynamics
     from munin_cli.model.dynamics import MuninModel
 
-    name = observer_store.check_name(name) if name else observer_store.default_name()
+    if name:
+        name = observer_store.check_name(name)
+    else:  # a new name, never an existing observer's
+        base = name = observer_store.default_name()
+        n = 1
+        while (Path(observers_dir) / f"{name}.toml").exists():
+            n += 1
+            name = f"{base}-{n}"
     design = design_observer(
         device.sample_time,
         theta_hz=theta_hz,

@@ -48,9 +48,17 @@ def run_validation(
     report_info: dict | None = None,
     device_spec=None,
     yes: bool = False,
+    repeats: int | None = None,
+    executor=None,
+    observer: str | None = None,
+    friction_table: str | None = None,
 ) -> dict[str, Any]:
     """Plan, run and report one validation protocol; returns ``report`` (folder), ``runs``
-    (ids), ``run_dirs``, ``results`` (rows of the main table), ``tables``, ``wall_s``."""
+    (ids), ``run_dirs``, ``results`` (rows of the main table), ``tables``, ``wall_s``.
+
+    ``repeats``: runs per condition (default: the protocol file's ``repeats``). ``executor``:
+    run the simulator plans in parallel on it (:func:`munin_cli.engine.make_executor`).
+    ``observer`` / ``friction_table``: the stores by id (default: the active ones)."""
     from munin_cli import logs
     from munin_cli.engine import active_friction_table, active_observer, execute, raise_for
     from munin_cli.protocols.common import bind, default_protocol_file
@@ -68,14 +76,20 @@ def run_validation(
     pf = Path(protocol_file) if protocol_file is not None else default_protocol_file(protocol)
     cfg = mod.load_config(pf)
     group = logs.make_run_id(protocol, tag, logs.utc_now())
-    observer, friction_id = active_observer(data_dir), active_friction_table(data_dir)
+    if repeats is None:
+        repeats = cfg.repeats
+    if isinstance(repeats, bool) or not isinstance(repeats, int) or not 1 <= repeats <= 1000:
+        raise InputError(f"repeats: expected an integer in 1..1000, got {repeats!r}")
+    observer = active_observer(data_dir) if observer is None else observer
+    friction_id = active_friction_table(data_dir) if friction_table is None else friction_table
     address = ""
     if backend != "sim":
         if device_spec is None:
             raise InputError("device: a hardware validation needs the resolved device (udp://HOST:PORT)")
         address = f"{device_spec.host}:{device_spec.port}"
     plans = bind(mod.plan(cfg), params, backend=backend, address=address, profile=profile, seed=seed, observer=observer,
-                 friction_table=friction_id, safety=dict(getattr(cfg, "safety", {}) or {}), protocol_file=pf, group=group)
+                 friction_table=friction_id, safety=dict(getattr(cfg, "safety", {}) or {}), protocol_file=pf, group=group,
+                 repeats=repeats)
     total = sum(p.duration_s for p in plans)
     starts = [sum(p.duration_s for p in plans[:i]) for i in range(len(plans))]
 
@@ -91,13 +105,13 @@ def run_validation(
         confirm = lambda dev: confirm_enable(dev, yes, what=f"run the {protocol} validation (motors enabled)")  # noqa: E731
     t0 = time.perf_counter()
     results = execute(plans, data_dir, command_line=command_line, confirm=confirm, prompt=prompt,
-                      progress=tick if progress is not None else None)
+                      progress=tick if progress is not None else None, executor=executor)
     for r in results:
         raise_for(r, f"{protocol} segment {r.plan.name}")
     run_dirs = [r.run_dir for r in results]
     wall_run = time.perf_counter() - t0
     rid, out = new_report_dir(reports_dir, protocol, tag)
-    info = {"validation": group, "profile": profile, "seed": seed, "protocol_file": str(pf), "friction_table": friction_id,
+    info = {"validation": group, "profile": profile, "seed": seed, "repeats": repeats, "protocol_file": str(pf), "friction_table": friction_id,
             "observer": observer or "thesis-default", "device": params.name}
     info.update(report_info or {})
     built = rv.build(protocol, run_dirs, out, info=info, keep_figures=keep_figures)
@@ -114,6 +128,8 @@ def run_validation(
         "tables": built["tables"],
         "figures": built["figures"],
         "friction_table": friction_id,
+        "observer": observer,
+        "repeats": repeats,
         "simulated_s": total,
         "wall_s": time.perf_counter() - t0,
         "wall_run_s": wall_run,

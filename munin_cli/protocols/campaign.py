@@ -25,7 +25,8 @@ from munin_cli.protocols.common import Reader, read_protocol_file
 NAME = "campaign"
 STEP_KINDS = ("friction", "observer", "step", "spring", "mass")
 STATE_FILE = "state.toml"
-_KEYS = ("name", "profile", "seed", "steps", "baseline", "friction", "observer", "step", "spring", "mass", "tag")
+_KEYS = ("name", "profile", "seed", "steps", "baseline", "friction", "observer", "step", "spring", "mass", "tag", "repeats")
+DEFAULT_REPEATS = 5
 _STEP_KEYS = {
     "friction": ("protocol_file",),
     "observer": ("theta_hz", "xy_hz", "zeta", "filter_hz", "filter_zeta", "filter_mode"),
@@ -51,6 +52,7 @@ class CampaignConfig:
     steps: tuple[CampaignStep, ...]
     baseline: str  # "previous", "none" or a campaign id
     tag: str = ""
+    repeats: int = DEFAULT_REPEATS  # runs per condition of every validation step
 
 
 def parse(data: Mapping, source: str = "<memory>", text: str = "", base_dir: Path | None = None) -> CampaignConfig:
@@ -68,6 +70,7 @@ def parse(data: Mapping, source: str = "<memory>", text: str = "", base_dir: Pat
     baseline = data.get("baseline", "previous")
     if not isinstance(baseline, str) or not baseline:
         raise r.fail("baseline", "'previous', 'none' or a campaign id", baseline)
+    repeats = r.integer(data, "repeats", default=DEFAULT_REPEATS, lo=1, hi=1000)
     tag = data.get("tag", "")
     if not isinstance(tag, str) or (tag and not all(c.isalnum() or c in "-_" for c in tag)):
         raise r.fail("tag", "letters, digits, '-' or '_'", tag)
@@ -94,13 +97,24 @@ def parse(data: Mapping, source: str = "<memory>", text: str = "", base_dir: Pat
     for k in STEP_KINDS:
         if k in data and k not in kinds:
             raise r.fail(k, f"a step listed in 'steps' (its settings are given but the step is not run)")
-    return CampaignConfig(source=source, text=text, profile=profile, seed=seed, steps=tuple(steps), baseline=baseline, tag=tag)
+    return CampaignConfig(source=source, text=text, profile=profile, seed=seed, steps=tuple(steps), baseline=baseline, tag=tag,
+                          repeats=repeats)
 
 
 def load_config(path: str | Path) -> CampaignConfig:
     data, text = read_protocol_file(path, NAME)
     path = Path(path)
     return parse(data, str(path), text, base_dir=path.resolve().parent.parent)
+
+
+def parse_text(text: str, source: str) -> CampaignConfig:
+    """The config of a campaign's recorded file contents (state.toml ``file_contents``)."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"{source}: not valid TOML ({exc})") from None
+    p = Path(source)
+    return parse(data, source, text, base_dir=p.resolve().parent.parent)
 
 
 def plan(cfg: CampaignConfig) -> tuple[CampaignStep, ...]:
@@ -149,7 +163,9 @@ def is_complete(state: Mapping) -> bool:
     return bool(order) and all(steps.get(k, {}).get("status") == "done" for k in order)
 
 
-def new_campaign(data_dir: str | Path, cfg: CampaignConfig) -> tuple[Path, dict]:
+def new_campaign(data_dir: str | Path, cfg: CampaignConfig, *, stores: Mapping[str, str] | None = None) -> tuple[Path, dict]:
+    """Create the campaign's folder (a unique id, claimed by an exclusive mkdir) and its state;
+    ``stores``: the observer and friction table ids active now, pinned for its steps."""
     from munin_cli import logs
 
     when = logs.utc_now()
@@ -170,7 +186,9 @@ def new_campaign(data_dir: str | Path, cfg: CampaignConfig) -> tuple[Path, dict]
         "file_contents": cfg.text,
         "profile": cfg.profile,
         "seed": cfg.seed,
+        "repeats": cfg.repeats,
         "baseline": cfg.baseline,
+        "stores": dict(stores or {}),
         "started_utc": logs.utc_text(when),
         "order": [s.kind for s in cfg.steps],
         "steps": {s.kind: {"status": "pending"} for s in cfg.steps},
@@ -190,19 +208,47 @@ def find_resumable(data_dir: str | Path, source: str | None = None) -> tuple[Pat
     return None
 
 
-def find_baseline(data_dir: str | Path, cfg_baseline: str, current_id: str) -> dict | None:
-    """The baseline campaign's state: the newest complete one before ``current_id``
-    (``previous``), a given id, or None (``none``)."""
+def find_campaign(data_dir: str | Path, ref: str) -> tuple[Path, dict] | None:
+    """A campaign by id or unique id prefix (InputError when ambiguous)."""
+    matches = [st for st in list_campaigns(data_dir) if str(st.get("campaign_id", "")).startswith(ref)]
+    exact = [st for st in matches if st.get("campaign_id") == ref]
+    if exact:
+        matches = exact
+    if len(matches) > 1:
+        raise InputError(f"campaign {ref!r}: matches {len(matches)} campaigns; give more of the id")
+    if not matches:
+        return None
+    return campaigns_dir(data_dir) / matches[0]["campaign_id"], matches[0]
+
+
+def find_baseline(data_dir: str | Path, cfg_baseline: str, state: Mapping) -> dict | None:
+    """The baseline campaign's state: ``previous``, the newest *complete* campaign that
+    finished before this one started; a given id; or None (``none``)."""
     if cfg_baseline == "none":
         return None
+    current_id = state.get("campaign_id", "")
     camps = [c for c in list_campaigns(data_dir) if c.get("campaign_id") != current_id]
     if cfg_baseline == "previous":
-        done = [c for c in camps if is_complete(c) and c.get("campaign_id", "") < current_id]
+        started = str(state.get("started_utc", ""))
+        done = [c for c in camps if is_complete(c) and str(c.get("finished_utc", "")) and str(c.get("finished_utc", "")) <= started]
+        done.sort(key=lambda c: str(c.get("finished_utc", "")))
         return done[-1] if done else None
-    for c in camps:
-        if c.get("campaign_id", "").startswith(cfg_baseline):
-            return c
-    raise InputError(f"baseline: no campaign {cfg_baseline!r} in {campaigns_dir(data_dir)}")
+    found = find_campaign(data_dir, cfg_baseline)
+    if found is None or found[1].get("campaign_id") == current_id:
+        raise InputError(f"baseline: no campaign {cfg_baseline!r} in {campaigns_dir(data_dir)}")
+    return found[1]
+
+
+def discard(data_dir: str | Path, ref: str) -> str:
+    """Delete a campaign's folder (its state; the runs, tables and reports it made stay)."""
+    import shutil
+
+    found = find_campaign(data_dir, ref)
+    if found is None:
+        raise InputError(f"campaign {ref!r}: no such campaign under {campaigns_dir(data_dir)}")
+    cdir, st = found
+    shutil.rmtree(cdir)
+    return str(st.get("campaign_id", cdir.name))
 
 
 class StopCampaign(Exception):
@@ -241,6 +287,10 @@ def run(
         t0 = time.perf_counter()
         try:
             outputs = dict(functions[step.kind](step, state))
+        except KeyboardInterrupt:
+            rec.update({"status": "interrupted", "error": "", "wall_s": time.perf_counter() - t0})
+            write_state(cdir, state)
+            raise
         except BaseException as exc:
             rec.update({"status": "failed", "error": f"{type(exc).__name__}: {exc}"[:500], "wall_s": time.perf_counter() - t0})
             write_state(cdir, state)

@@ -91,25 +91,41 @@ def operator_instructions(plan: RunPlan) -> str:
     return " ".join(parts)
 
 
+def run_seed(seed: int, repeat: int) -> int:
+    """The simulator seed of repeat ``repeat`` of a validation with seed ``seed``: repeat 0 runs
+    with ``seed`` itself, the others with independent streams of numpy's SeedSequence (so the
+    repeats of two validations with different seeds never share a seed)."""
+    if repeat == 0:
+        return int(seed)
+    return int(np.random.SeedSequence([int(seed), int(repeat)]).generate_state(1)[0])
+
+
 def bind(plans: Sequence[RunPlan], params, *, backend: str = "sim", address: str = "", profile: str = "realistic", seed: int = 0,
          observer: str = "", friction_table: str = "", safety: Mapping[str, float] | None = None, protocol_file: str | Path = "",
-         group: str = "", lead_in_s: float = 2.0) -> list[RunPlan]:
+         group: str = "", lead_in_s: float = 2.0, repeats: int = 1) -> list[RunPlan]:
     """The protocol's plans bound to a device (file, backend, profile, seed) and the stores (by
-    id), numbered as one validation ``group`` (labels ``validation``, ``validation_index``).
-    On hardware every run starts with a ``lead_in_s`` move to its start pose."""
+    id), ``repeats`` times (label ``repeat``; simulator seed :func:`run_seed`), numbered as one
+    validation ``group`` (labels ``validation``, ``validation_index``). On hardware every run
+    starts with a ``lead_in_s`` move to its start pose."""
     from munin_cli.plan import device_plan_fields
 
     ws = params.workspace
     dev = device_plan_fields(params, backend=backend, address=address)
-    out = []
-    for index, p in enumerate(plans):
+    for p in plans:
         if not ws.contains(p.device.start_pose):
             raise InputError(f"{protocol_file}: segment {p.name}: start pose {list(p.device.start_pose)} outside the workspace of {params.source}")
-        q = p.with_device(**dev, profile=profile if backend == "sim" else "", seed=int(seed))
-        if backend != "sim":
-            q = q.with_controller(lead_in_s=float(lead_in_s))
-        out.append(q.replace(observer=observer, friction_table=friction_table, safety=dict(safety or {}),
-                             protocol_file=str(protocol_file), labels={**p.labels, "validation": group, "validation_index": index}))
+    if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
+        raise InputError(f"repeats: expected an integer >= 1, got {repeats!r}")
+    out = []
+    for r in range(repeats):
+        for p in plans:
+            q = p.with_device(**dev, profile=profile if backend == "sim" else "", seed=run_seed(seed, r))
+            if backend != "sim":
+                q = q.with_controller(lead_in_s=float(lead_in_s))
+            tag = q.tag if repeats == 1 else f"{q.tag}-r{r}"
+            out.append(q.replace(observer=observer, friction_table=friction_table, safety=dict(safety or {}), tag=tag,
+                                 protocol_file=str(protocol_file),
+                                 labels={**p.labels, "repeat": r, "validation": group, "validation_index": len(out)}))
     return out
 
 
@@ -143,6 +159,18 @@ class Reader:
         if nonneg and v < 0:
             raise self.fail(prefix + key, "a number >= 0", v)
         return float(v)
+
+    def integer(self, tbl: Mapping, key: str, *, default: int | None = None, lo: int | None = None, hi: int | None = None,
+                prefix: str = "") -> int:
+        if key not in tbl:
+            if default is None:
+                raise self.fail(prefix + key, "an integer (missing)")
+            return int(default)
+        v = tbl[key]
+        rng = f" in {lo}..{hi}" if lo is not None and hi is not None else f" >= {lo}" if lo is not None else ""
+        if isinstance(v, bool) or not isinstance(v, int) or (lo is not None and v < lo) or (hi is not None and v > hi):
+            raise self.fail(prefix + key, f"an integer{rng}", v)
+        return int(v)
 
     def vector(self, tbl: Mapping, key: str, n: int, *, default=None, positive: bool = False,
                nonneg: bool = False, prefix: str = "") -> tuple[float, ...]:
@@ -190,6 +218,23 @@ class Reader:
         return v
 
 
+MAX_REPEATS = 1000
+
+
+def repeats_and_compare(r: Reader, data: Mapping, defaults: Mapping[str, Any]) -> tuple[int, dict]:
+    """A protocol file's ``repeats`` (runs per condition, default 1) and ``[compare]`` (the
+    practically relevant difference per quantity, :mod:`munin_cli.protocols.stats`; the
+    protocol's defaults for the quantities not given)."""
+    from munin_cli.protocols.stats import parse_min_differences
+
+    repeats = r.integer(data, "repeats", default=1, lo=1, hi=MAX_REPEATS)
+    tbl = data.get("compare", {})
+    if not isinstance(tbl, Mapping):
+        raise r.fail("compare", "a table of quantities")
+    given = parse_min_differences(tbl, r, "compare.", tuple(defaults))
+    return repeats, {**defaults, **given}
+
+
 def read_protocol_file(path: str | Path, name: str) -> tuple[dict, str]:
     """(table, text) of a protocol file whose ``name`` must be ``name``."""
     path = Path(path)
@@ -224,6 +269,7 @@ class ProtocolResult:
     tables: dict[str, pd.DataFrame]
     main: str
     notes: dict[str, Any] = field(default_factory=dict)
+    runs_table: str = ""  # the per-run rows behind the main table's summaries (repeats)
 
     def rows(self) -> list[dict]:
         return self.tables[self.main].to_dict(orient="records")

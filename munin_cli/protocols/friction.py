@@ -711,113 +711,89 @@ def analyze(logs: Sequence[tuple[SessionPlan, pd.DataFrame]], protocol: Friction
 # --------------------------------------------------------------------------------------------
 # comparison of two identified tables
 # --------------------------------------------------------------------------------------------
-COMPARE_K = 3.0
 COMPARE_FLOOR_NM = 0.002
 COMPARE_RATIONALE = (
-    "k = 3: the spread is the standard deviation of single runs, not of their mean, so for two "
-    "3-run tables of an unchanged joint |B - A| has a standard deviation of about "
-    "sqrt(sA^2/3 + sB^2/3) = s/sqrt(3), and k s is about 5 standard errors of the difference. "
-    "A standard deviation from 3 runs is itself uncertain (2 degrees of freedom), so ratios "
-    "|B - A|/s of 3 to 4 still turn up at about 1 velocity in 100 (two repeat identifications "
-    "on the simulator: median 0.44, largest 3.8 over 104 velocities); the absolute floor of "
-    "2 mN m (the identification's accuracy tolerance, about 15% of the lowest Coulomb level) "
-    "keeps those from being called changes. A replaced cable changes the Coulomb level by tens "
-    "of percent, several mN m, far above both."
+    "per velocity, the runs' window means of the two tables are compared with Welch's t-test "
+    "(the run-to-run spread is measured, not assumed), the p-values of all compared velocities "
+    "of all joints corrected together by Holm's method (with nothing changed, the chance that "
+    "any velocity of the comparison is flagged is at most 5 %); the floor of 2 mN m (the "
+    "identification's accuracy tolerance, about 15 % of the lowest Coulomb level) is the "
+    "practically relevant difference. A replaced cable changes the Coulomb level by tens of "
+    "percent, several mN m, far above it."
 )
 
 
-def _kept(table: pd.DataFrame, j: int) -> pd.DataFrame:
-    t = table[table.joint == j]
+def _kept_velocities(rows: pd.DataFrame, j: int) -> np.ndarray:
+    t = rows[rows.joint == j]
     if "kept" in t.columns:
         t = t[t.kept.astype(bool)]
-    return t.sort_values("velocity_rad_s")
+    return np.sort(t.velocity_rad_s.to_numpy(dtype=float))
 
 
 def compare(
-    table_a: pd.DataFrame,
-    table_b: pd.DataFrame,
+    rows_a: pd.DataFrame,
+    points_a: pd.DataFrame,
+    rows_b: pd.DataFrame,
+    points_b: pd.DataFrame,
     *,
-    k: float = COMPARE_K,
     floor_Nm: float = COMPARE_FLOOR_NM,
 ) -> dict[str, Any]:
-    """Per joint: did the friction change from table A to table B beyond the spread?
+    """Per joint: did the friction change from table A to table B?
 
-    Both tables are evaluated (with the lookup interpolation) at every kept velocity of
-    either table that lies, on its side of zero, inside both tables' kept ranges (no
-    extrapolation, not in the near-zero gap). At each such v: difference d = B - A and
-    combined spread s = sqrt(s_A^2 + s_B^2) with s_A, s_B each table's run-to-run standard
-    deviation interpolated at v. A joint has changed when, at some v,
-    ``|d| > k * s  and  |d| > floor_Nm``. Why these defaults: :data:`COMPARE_RATIONALE`.
+    Compared: every velocity kept in both tables (``rows``: the lookup's points with ``kept``)
+    at which both have per-run window means (``points``: columns ``joint``, ``velocity_rad_s``,
+    ``torque_Nm``, one row per run). At each: d = mean_B - mean_A with its 95 % CI and Welch's
+    p; Holm's correction over every compared velocity of every joint; a velocity is flagged
+    when the corrected p < 0.05 **and** |d| > ``floor_Nm``; a joint changed when any of its
+    velocities is flagged. Why: :data:`COMPARE_RATIONALE`.
     """
-    joints_a = set(int(j) for j in table_a.joint.unique())
-    joints_b = set(int(j) for j in table_b.joint.unique())
+    from munin_cli.protocols.stats import ALPHA, TEST, holm, welch
+
+    joints = sorted(set(int(j) for j in rows_a.joint.unique()) & set(int(j) for j in rows_b.joint.unique()))
+    per = []
+    for j in joints:
+        va, vb = _kept_velocities(rows_a, j), _kept_velocities(rows_b, j)
+        common = [v for v in va if np.any(np.isclose(vb, v, rtol=0, atol=1e-9))]
+        pa, pb = points_a[points_a.joint == j], points_b[points_b.joint == j]
+        for v in common:
+            xa = pa.torque_Nm[np.isclose(pa.velocity_rad_s, v, rtol=0, atol=1e-9)].to_numpy(dtype=float)
+            xb = pb.torque_Nm[np.isclose(pb.velocity_rad_s, v, rtol=0, atol=1e-9)].to_numpy(dtype=float)
+            w = welch(xa, xb)
+            per.append({"joint": j, "velocity_rad_s": float(v), "n_a": int(xa.size), "n_b": int(xb.size), **w})
+    p_adj = holm([r["p"] for r in per])
+    for r, q in zip(per, p_adj):
+        r["p_holm"] = float(q)
+        r["flagged"] = bool(math.isfinite(q) and q < ALPHA and abs(r["difference"]) > floor_Nm)
     out = []
-    for j in sorted(joints_a & joints_b):
-        ta, tb = _kept(table_a, j), _kept(table_b, j)
-        fa, fb = FrictionTable.from_frame(_full4(ta, j)), FrictionTable.from_frame(_full4(tb, j))
-        vs = []
-        for side in (-1.0, 1.0):
-            va = ta.velocity_rad_s[np.sign(ta.velocity_rad_s) == side].to_numpy()
-            vb = tb.velocity_rad_s[np.sign(tb.velocity_rad_s) == side].to_numpy()
-            if va.size == 0 or vb.size == 0:
-                continue
-            lo = max(np.min(np.abs(va)), np.min(np.abs(vb)))
-            hi = min(np.max(np.abs(va)), np.max(np.abs(vb)))
-            cand = np.union1d(np.abs(va), np.abs(vb))
-            cand = cand[(cand >= lo - 1e-12) & (cand <= hi + 1e-12)]
-            vs.extend((side * cand).tolist())
-        vs = np.array(sorted(vs))
-        d = fb.evaluate(j - 1, vs) - fa.evaluate(j - 1, vs)
-        sa = _interp_spread(ta, vs)
-        sb = _interp_spread(tb, vs)
-        s = np.sqrt(sa**2 + sb**2)
-        flagged = (np.abs(d) > k * s) & (np.abs(d) > floor_Nm)
-        imax = int(np.argmax(np.abs(d))) if d.size else -1
+    for j in joints:
+        rj = [r for r in per if r["joint"] == j]
+        d = np.array([r["difference"] for r in rj])
+        imax = int(np.nanargmax(np.abs(d))) if d.size and np.isfinite(d).any() else -1
         out.append(
             {
                 "joint": j,
-                "changed": bool(np.any(flagged)),
-                "max_difference_Nm": float(np.abs(d[imax])) if imax >= 0 else math.nan,
-                "max_difference_at_rad_s": float(vs[imax]) if imax >= 0 else math.nan,
-                "spread_Nm": float(s[imax]) if imax >= 0 else math.nan,
-                "max_spread_Nm": float(np.max(s)) if s.size else math.nan,
-                "n_velocities": int(vs.size),
-                "n_flagged": int(np.count_nonzero(flagged)),
-                "velocities_rad_s": vs.tolist(),
-                "difference_Nm": d.tolist(),
-                "combined_spread_Nm": s.tolist(),
+                "changed": any(r["flagged"] for r in rj),
+                "max_difference_Nm": float(abs(d[imax])) if imax >= 0 else math.nan,
+                "max_difference_at_rad_s": float(rj[imax]["velocity_rad_s"]) if imax >= 0 else math.nan,
+                "ci95_at_max_Nm": [float(rj[imax]["ci95_lo"]), float(rj[imax]["ci95_hi"])] if imax >= 0 else [math.nan, math.nan],
+                "p_holm_at_max": float(rj[imax]["p_holm"]) if imax >= 0 else math.nan,
+                "min_p_holm": float(np.nanmin([r["p_holm"] for r in rj])) if rj and np.isfinite([r["p_holm"] for r in rj]).any() else math.nan,
+                "n_velocities": len(rj),
+                "n_flagged": sum(r["flagged"] for r in rj),
+                "n_tested": sum(math.isfinite(r["p"]) for r in rj),
+                "velocities_rad_s": [r["velocity_rad_s"] for r in rj],
+                "difference_Nm": [r["difference"] for r in rj],
+                "ci95_lo_Nm": [r["ci95_lo"] for r in rj],
+                "ci95_hi_Nm": [r["ci95_hi"] for r in rj],
+                "p": [r["p"] for r in rj],
+                "p_holm": [r["p_holm"] for r in rj],
+                "flagged": [r["flagged"] for r in rj],
             }
         )
     return {
-        "test": f"changed if |B - A| > {k:g} * sqrt(sA^2 + sB^2) and |B - A| > {floor_Nm * 1000:g} mN m at some compared velocity",
-        "k": k,
+        "test": f"changed at a velocity if {TEST} gives p < {ALPHA:g} and |B - A| > {floor_Nm * 1000:g} mN m",
         "floor_Nm": floor_Nm,
+        "alpha": ALPHA,
         "rationale": COMPARE_RATIONALE,
         "joints": out,
     }
-
-
-def _full4(t: pd.DataFrame, j: int) -> pd.DataFrame:
-    """A 4-joint frame where only joint j carries the points (others get a dummy table)."""
-    parts = [t[["joint", "velocity_rad_s", "torque_Nm"]]]
-    for other in range(1, N_JOINTS + 1):
-        if other != j:
-            parts.append(
-                pd.DataFrame({"joint": other, "velocity_rad_s": [-2.0, -1.0, 1.0, 2.0], "torque_Nm": 0.0})
-            )
-    return pd.concat(parts, ignore_index=True)
-
-
-def _interp_spread(t: pd.DataFrame, vs: np.ndarray) -> np.ndarray:
-    out = np.zeros(vs.shape)
-    spread = t.spread_Nm.fillna(0.0)
-    for side in (-1.0, 1.0):
-        sel = np.sign(t.velocity_rad_s.to_numpy()) == side
-        if not np.any(sel):
-            continue
-        vv = t.velocity_rad_s.to_numpy()[sel]
-        ss = spread.to_numpy()[sel]
-        o = np.argsort(vv)
-        m = np.sign(vs) == side
-        out[m] = np.interp(vs[m], vv[o], ss[o])
-    return out

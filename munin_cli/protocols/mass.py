@@ -27,21 +27,26 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
 
 from munin_cli.errors import warn
-from munin_cli.protocols.common import AXES, POSE_COLUMNS, ProtocolResult, Reader, read_protocol_file, segment
+from munin_cli.protocols.common import AXES, POSE_COLUMNS, ProtocolResult, Reader, read_protocol_file, repeats_and_compare, segment
 from munin_cli.plan import RunPlan
+from munin_cli.protocols.stats import MinDifference, summarize
 from munin_cli.protocols.coverage import tick_indices, window_coverage
 
 NAME = "mass"
 _KEYS = ("name", "axes", "md_kg", "spring_N_m", "anchor_distance_m", "release_m", "duration_s", "md_theta", "kpd_theta",
-         "kdd_theta", "zero_pad")
+         "kdd_theta", "zero_pad", "repeats", "compare")
+COMPARE_DEFAULTS = {"dominant_rad_s": MinDifference(rel=0.01)}
+KEYS = ("md_kg", "axis", "k_N_m")
+QUANTITIES = ("expected_rad_s", "predicted_rad_s", "dominant_rad_s", "error_pct", "predicted_error_pct", "dominant_vs_predicted_pct",
+              "fit_rad_s", "decay_1_s", "predicted_decay_1_s", "m_model_kg", "missing_fraction", "max_gap_s")
 JSON_FIELDS = ("md_kg", "axis", "expected_rad_s", "predicted_rad_s", "dominant_rad_s", "error_pct")
 WINDOW = "Hann"
 INTERPOLATION = "parabolic on the log magnitude of the peak bin and its two neighbours"
@@ -61,6 +66,8 @@ class MassConfig:
     kpd_theta: float
     kdd_theta: float
     zero_pad: int
+    repeats: int = 1
+    compare: Mapping[str, Any] = field(default_factory=lambda: dict(COMPARE_DEFAULTS))
 
     @property
     def k_total_N_m(self) -> float:
@@ -86,6 +93,7 @@ def parse(data: Mapping, source: str = "<memory>", text: str = "") -> MassConfig
         kpd_theta=r.number(data, "kpd_theta", default=0.085, nonneg=True),
         kdd_theta=r.number(data, "kdd_theta", default=0.0023, nonneg=True),
         zero_pad=zp,
+        **dict(zip(("repeats", "compare"), repeats_and_compare(r, data, COMPARE_DEFAULTS))),
     )
     if not 0 < abs(cfg.release_m) <= 0.05:
         raise r.fail("release_m", "an offset with 0 < |offset| <= 0.05 m", cfg.release_m)
@@ -297,9 +305,11 @@ def analyze(runs: Sequence[tuple[dict, pd.DataFrame, RunPlan]], cfg: MassConfig 
             "m_model_kg": m,
             "missing_fraction": cov.missing_fraction,
             "max_gap_s": cov.max_gap_s,
+            "repeat": int(lab.get("repeat", 0)),
             "run_id": meta.get("run_id", ""),
         })
-    table = pd.DataFrame(rows)
+    per_run = pd.DataFrame(rows)
+    table = summarize(per_run, KEYS, QUANTITIES)
     # the thesis' layout: one row per Md, x and y side by side
     wide = []
     for md in sorted(table.md_kg.unique()) if len(table) else []:
@@ -311,5 +321,6 @@ def analyze(runs: Sequence[tuple[dict, pd.DataFrame, RunPlan]], cfg: MassConfig 
                 row[f"error_{a}_pct"] = float(sub.loc[a, "error_pct"])
                 row[f"predicted_{a}_rad_s"] = float(sub.loc[a, "predicted_rad_s"])
         wide.append(row)
-    return ProtocolResult(NAME, {"desired_mass": table, "table_6_2": pd.DataFrame(wide)}, "desired_mass",
-                          notes={"window": WINDOW, "interpolation": INTERPOLATION})
+    return ProtocolResult(NAME, {"desired_mass": table, "desired_mass_runs": per_run, "table_6_2": pd.DataFrame(wide)}, "desired_mass",
+                          notes={"window": WINDOW, "interpolation": INTERPOLATION,
+                                 "compare": dict(cfg.compare if cfg is not None else COMPARE_DEFAULTS)}, runs_table="desired_mass_runs")

@@ -22,9 +22,9 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
@@ -37,15 +37,21 @@ from munin_cli.protocols.common import (
     W_TRUE_COLUMNS,
     ProtocolResult,
     Reader,
-    segment,
     read_protocol_file,
+    repeats_and_compare,
+    segment,
 )
 from munin_cli.protocols.step import kdd_for
 from munin_cli.plan import RunPlan
+from munin_cli.protocols.stats import MinDifference, summarize
 from munin_cli.protocols.coverage import tick_indices, window_coverage
 
 NAME = "spring"
-_KEYS = ("name", "axes", "dither_m", "dither_hz", "spring_N_m", "springs_per_axis", "anchor_offsets_m", "settle_s", "window_s", "md", "kpd", "zeta")
+_KEYS = ("name", "axes", "dither_m", "dither_hz", "spring_N_m", "springs_per_axis", "anchor_offsets_m", "settle_s", "window_s", "md", "kpd", "zeta",
+         "repeats", "compare")
+COMPARE_DEFAULTS = {"estimate_N": MinDifference(abs=0.05)}
+KEYS = ("axis", "step", "anchor_from_m", "anchor_to_m")
+QUANTITIES = ("real_force_N", "estimate_N", "error_N", "error_pct", "true_force_N", "error_true_pct")
 JSON_FIELDS = ("axis", "real_force_N", "estimate_N", "error_pct", "true_force_N")
 
 
@@ -64,6 +70,8 @@ class SpringConfig:
     zeta: float
     dither_m: float = 0.0
     dither_hz: float = 0.0
+    repeats: int = 1
+    compare: Mapping[str, Any] = field(default_factory=lambda: dict(COMPARE_DEFAULTS))
 
     @property
     def hold_s(self) -> float:
@@ -103,6 +111,7 @@ def parse(data: Mapping, source: str = "<memory>", text: str = "") -> SpringConf
         zeta=r.number(data, "zeta", default=1.0, positive=True),
         dither_m=r.number(data, "dither_m", default=0.0, nonneg=True),
         dither_hz=r.number(data, "dither_hz", default=0.0, nonneg=True),
+        **dict(zip(("repeats", "compare"), repeats_and_compare(r, data, COMPARE_DEFAULTS))),
     )
 
 
@@ -203,8 +212,11 @@ def analyze(runs: Sequence[tuple[dict, pd.DataFrame, RunPlan]], cfg: SpringConfi
                 "error_pct": 100.0 * (est - real) / real if real != 0 else math.nan,
                 "true_force_N": true,
                 "error_true_pct": 100.0 * (est - true) / true if true != 0 and math.isfinite(true) else math.nan,
+                "repeat": int(spec.labels.get("repeat", 0)),
                 "run_id": meta.get("run_id", ""),
             })
-    table = pd.DataFrame(rows)
-    return ProtocolResult(NAME, {"static_force": table, "holds": pd.concat(holds, ignore_index=True) if holds else pd.DataFrame()},
-                          "static_force")
+    per_run = pd.DataFrame(rows)
+    table = summarize(per_run, KEYS, QUANTITIES)
+    return ProtocolResult(NAME, {"static_force": table, "static_force_runs": per_run,
+                                 "holds": pd.concat(holds, ignore_index=True) if holds else pd.DataFrame()}, "static_force",
+                          notes={"compare": dict(cfg.compare if cfg is not None else COMPARE_DEFAULTS)}, runs_table="static_force_runs")

@@ -38,6 +38,7 @@ import pandas as pd
 
 from munin_cli.errors import warn
 from munin_cli.plan import RunPlan
+from munin_cli.protocols.stats import MinDifference, summarize
 from munin_cli.protocols.coverage import tick_indices, window_coverage
 from munin_cli.protocols.common import (
     AXES,
@@ -46,6 +47,7 @@ from munin_cli.protocols.common import (
     REF_COLUMNS,
     ProtocolResult,
     Reader,
+    repeats_and_compare,
     segment,
     read_protocol_file,
     saturated_mask,
@@ -53,7 +55,17 @@ from munin_cli.protocols.common import (
 
 NAME = "step"
 VARIANTS = ("full", "no_mass", "no_mass_no_friction")
-_KEYS = ("name", "axes", "steps", "md", "step_at_s", "duration_s", "settle_band", "steady_window_s", "grid", "comparison", "safety")
+_KEYS = ("name", "axes", "steps", "md", "step_at_s", "duration_s", "settle_band", "steady_window_s", "grid", "comparison", "safety",
+         "repeats", "compare")
+#: the practically relevant differences of a campaign comparison (protocol file [compare])
+COMPARE_DEFAULTS = {
+    "cross_coupling_peak": MinDifference(abs=0.003, rel=0.2),
+    "rms_from_ideal": MinDifference(abs=1e-4, rel=0.2),
+}
+#: the condition of a row and the measured quantities (summaries over the repeats)
+KEYS = ("axis", "group", "kpd_scale", "kpd", "kdd", "zeta", "variant", "step")
+QUANTITIES = ("overshoot_pct", "rise_s", "settling_s", "steady_error", "cross_theta_peak", "cross_x_peak", "cross_y_peak",
+              "cross_coupling_peak", "saturated_pct", "rms_from_ideal", "missing_fraction", "max_gap_s")
 _SAFETY_KEYS = ("max_speed_m_s", "max_angular_speed_rad_s", "max_joint_speed_rad_s", "workspace_margin_m", "workspace_margin_rad")
 
 
@@ -76,6 +88,8 @@ class StepConfig:
     cmp_md: tuple[float, float, float]
     variants: tuple[str, ...]
     safety: Mapping[str, float] = field(default_factory=dict)
+    repeats: int = 1
+    compare: Mapping[str, Any] = field(default_factory=lambda: dict(COMPARE_DEFAULTS))
 
 
 def parse(data: Mapping, source: str = "<memory>", text: str = "") -> StepConfig:
@@ -108,6 +122,7 @@ def parse(data: Mapping, source: str = "<memory>", text: str = "") -> StepConfig
         cmp_md=r.vector(cmp_, "md", 3, default=(6.39e-5, 0.2, 0.2), positive=True, prefix="comparison."),
         variants=r.strings(cmp_, "variants", VARIANTS, default=VARIANTS, prefix="comparison.") if cmp_.get("variants", None) != [] else (),
         safety={k: r.number(safety, k, positive=k.startswith("max"), nonneg=True, prefix="safety.") for k in safety},
+        **dict(zip(("repeats", "compare"), repeats_and_compare(r, data, COMPARE_DEFAULTS))),
     )
     if cfg.step_at_s + cfg.steady_window_s >= cfg.duration_s:
         raise r.fail("duration_s", f"more than step_at_s + steady_window_s = {cfg.step_at_s + cfg.steady_window_s:g} s", cfg.duration_s)
@@ -301,11 +316,15 @@ def analyze(runs: Sequence[tuple[dict, pd.DataFrame, RunPlan]], cfg: StepConfig)
         # times (rise, settling) are read from the samples present: to within the longest gap
         row["missing_fraction"] = cov.missing_fraction
         row["max_gap_s"] = cov.max_gap_s
+        row["repeat"] = int(spec.labels.get("repeat", 0))
         row["run_id"] = meta.get("run_id", "")
         row["friction_compensation_active"] = bool(spec.controller.friction_compensation and meta.get("friction_table"))
         rows.append(row)
-    steps = pd.DataFrame(rows)
-    cmp_ = steps[steps.group == "comparison"]
+    per_run = pd.DataFrame(rows)
+    steps = summarize(per_run, KEYS, QUANTITIES)
+    if len(per_run):
+        steps["friction_compensation_active"] = per_run.groupby(list(KEYS), sort=False, dropna=False)["friction_compensation_active"].any().to_numpy()
+    cmp_ = steps[steps.group == "comparison"] if len(steps) else steps
     summary = []
     for axis in AXES:
         sub = cmp_[cmp_.axis == axis].set_index("variant")
@@ -316,9 +335,10 @@ def analyze(runs: Sequence[tuple[dict, pd.DataFrame, RunPlan]], cfg: StepConfig)
             row[f"cross_coupling_{v}"] = float(sub.cross_coupling_peak.get(v, math.nan))
             row[f"rms_from_ideal_{v}"] = float(sub.rms_from_ideal.get(v, math.nan))
         summary.append(row)
-    tables = {"steps": steps, "comparison_summary": pd.DataFrame(summary)}
+    tables = {"steps": steps, "steps_runs": per_run, "comparison_summary": pd.DataFrame(summary)}
     fr_active = bool(steps.friction_compensation_active.any()) if len(steps) else False
-    return ProtocolResult(NAME, tables, "steps", notes={"friction_table_used": fr_active})
+    return ProtocolResult(NAME, tables, "steps", notes={"friction_table_used": fr_active, "compare": dict(cfg.compare)},
+                          runs_table="steps_runs")
 
 
 JSON_FIELDS = ("axis", "kpd", "zeta", "variant", "overshoot_pct", "settling_s", "steady_error", "cross_coupling_peak",

@@ -1,18 +1,16 @@
 """The campaign report: this campaign's friction table and validation results beside the
-baseline campaign's, and what changed beyond the run-to-run spread.
+baseline campaign's, and what changed, judged on repeated runs.
 
 Everything is recomputed from the logs and stored tables named in the campaigns' state files
 (``<data-dir>/campaigns/<id>/state.toml``): the validation runs are analysed again with the
-protocols' ``analyze``, the friction tables are read from the friction store and compared with
-:func:`munin_cli.protocols.friction.compare` (changed where ``|B - A| > 3 x`` the combined
-run-to-run spread and above 2 mN m). The validations have one run per condition, so their
-run-to-run spread is not measured; a change is flagged where it exceeds a stated floor instead:
-
-- mass: dominant frequency changed by more than ``MASS_FLOOR_PCT`` (the FFT estimator's
-  accuracy on an 8 s record, see tests/test_validate_mass.py);
-- spring: estimate changed by more than ``SPRING_FLOOR_N``;
-- step: cross-coupling or RMS deviation from the ideal changed by more than
-  ``STEP_FLOOR_REL`` (relative) and by more than one encoder count's worth of motion.
+protocols' ``analyze`` (per-run rows, several repeats per condition), the friction tables'
+per-run points are compared with :func:`munin_cli.protocols.friction.compare`. A row changed
+only when the difference is statistically significant (Welch's t-test, Holm-corrected over the
+rows and quantities of one comparison, :mod:`munin_cli.protocols.stats`) **and** larger than the
+practically relevant difference its protocol file states (``[compare]``; the defaults: mass
+dominant frequency 1 %, spring estimate 0.05 N, step cross-coupling 0.003 of the step and 20 %,
+RMS from the ideal 0.1 mm and 20 %). Each compared quantity comes with the difference, its 95 %
+confidence interval and the corrected p-value.
 """
 
 from __future__ import annotations
@@ -24,13 +22,8 @@ from typing import Any, Mapping
 import numpy as np
 import pandas as pd
 
-from munin_cli.errors import InputError
 from munin_cli.report.common import MARKDOWN_FILE, markdown_table, write_csv, write_report_toml, write_text
 
-MASS_FLOOR_PCT = 1.0
-SPRING_FLOOR_N = 0.05
-STEP_FLOOR_REL = 0.2
-STEP_FLOOR_ABS = 0.003  # cross-coupling relative to the step size (a few encoder counts of theta)
 VALIDATIONS = ("step", "spring", "mass")
 
 
@@ -77,46 +70,22 @@ def _timing(state: Mapping) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def _mass_compare(ours, base) -> pd.DataFrame:
-    a = ours.tables["desired_mass"][["md_kg", "axis", "expected_rad_s", "predicted_rad_s", "dominant_rad_s", "error_pct", "decay_1_s"]]
-    if base is None:
-        return a.assign(baseline_dominant_rad_s=math.nan, change_pct=math.nan, changed=False)
-    b = base.tables["desired_mass"][["md_kg", "axis", "dominant_rad_s", "decay_1_s"]].rename(
-        columns={"dominant_rad_s": "baseline_dominant_rad_s", "decay_1_s": "baseline_decay_1_s"})
-    m = a.merge(b, on=["md_kg", "axis"], how="left")
-    m["change_pct"] = 100.0 * (m.dominant_rad_s - m.baseline_dominant_rad_s) / m.baseline_dominant_rad_s
-    m["changed"] = m.change_pct.abs() > MASS_FLOOR_PCT
-    return m
+def _validation_compare(kind: str, ours, base) -> tuple[pd.DataFrame, str]:
+    """The statistical comparison of one validation (per-run rows of both campaigns)."""
+    from munin_cli.protocols import stats
+    from munin_cli.report.validation import PROTOCOLS
 
-
-def _spring_compare(ours, base) -> pd.DataFrame:
-    a = ours.tables["static_force"][["axis", "step", "real_force_N", "estimate_N", "error_pct", "true_force_N", "error_true_pct"]]
-    if base is None:
-        return a.assign(baseline_estimate_N=math.nan, change_N=math.nan, changed=False)
-    b = base.tables["static_force"][["axis", "step", "estimate_N", "error_pct"]].rename(
-        columns={"estimate_N": "baseline_estimate_N", "error_pct": "baseline_error_pct"})
-    m = a.merge(b, on=["axis", "step"], how="left")
-    m["change_N"] = m.estimate_N - m.baseline_estimate_N
-    m["changed"] = m.change_N.abs() > SPRING_FLOOR_N
-    return m
-
-
-def _step_compare(ours, base) -> pd.DataFrame:
-    cols = ["axis", "group", "kpd_scale", "zeta", "variant", "overshoot_pct", "steady_error", "cross_coupling_peak", "saturated_pct", "rms_from_ideal"]
-    a = ours.tables["steps"][cols]
-    if base is None:
-        return a.assign(baseline_cross_coupling_peak=math.nan, baseline_rms_from_ideal=math.nan, changed=False)
-    b = base.tables["steps"][["axis", "group", "kpd_scale", "zeta", "variant", "cross_coupling_peak", "rms_from_ideal"]].rename(
-        columns={"cross_coupling_peak": "baseline_cross_coupling_peak", "rms_from_ideal": "baseline_rms_from_ideal"})
-    key = ["axis", "group", "kpd_scale", "zeta", "variant"]
-    a = a.assign(kpd_scale=a.kpd_scale.round(6), zeta=a.zeta.round(6))
-    b = b.assign(kpd_scale=b.kpd_scale.round(6), zeta=b.zeta.round(6))
-    m = a.merge(b, on=key, how="left")
-    dc = (m.cross_coupling_peak - m.baseline_cross_coupling_peak).abs()
-    dr = (m.rms_from_ideal - m.baseline_rms_from_ideal).abs()
-    m["changed"] = ((dc > STEP_FLOOR_REL * m.baseline_cross_coupling_peak.abs()) & (dc > STEP_FLOOR_ABS)) | (
-        (dr > STEP_FLOOR_REL * m.baseline_rms_from_ideal.abs()) & (dr > 1e-4))
-    return m
+    mod = PROTOCOLS[kind]
+    thresholds = dict(ours.notes.get("compare") or mod.COMPARE_DEFAULTS)
+    runs_o = ours.tables[ours.runs_table]
+    runs_b = base.tables[base.runs_table] if base is not None else None
+    keys = [k for k in mod.KEYS if k in runs_o.columns]
+    for t in (runs_o, runs_b):
+        if t is not None:
+            for k in keys:
+                if t[k].dtype.kind == "f":
+                    t[k] = t[k].round(9)
+    return stats.compare(runs_o, runs_b, keys, thresholds), stats.rule_text(thresholds)
 
 
 def _friction_compare(friction_dir: Path, ours_id: str, base_id: str) -> tuple[pd.DataFrame, str]:
@@ -132,9 +101,15 @@ def _friction_compare(friction_dir: Path, ours_id: str, base_id: str) -> tuple[p
                                                                   max_spread_Nm=("spread_Nm", "max")).reset_index()
         return summ, "no baseline friction table"
     base = friction_store.load(friction_dir, base_id)
-    cmp = pf.compare(base.rows, ours.rows)
-    rows = [{k: j[k] for k in ("joint", "changed", "max_difference_Nm", "max_difference_at_rad_s", "spread_Nm", "max_spread_Nm",
-                               "n_velocities", "n_flagged")} for j in cmp["joints"]]
+    if ours.points is None or base.points is None:
+        return pd.DataFrame(), "a table has no per-run points: not compared"
+    cmp = pf.compare(base.rows, base.points, ours.rows, ours.points)
+    rows = []
+    for j in cmp["joints"]:
+        lo, hi = j["ci95_at_max_Nm"]
+        rows.append({"joint": j["joint"], "changed": j["changed"], "max_difference_Nm": j["max_difference_Nm"],
+                     "max_difference_at_rad_s": j["max_difference_at_rad_s"], "difference_ci95_lo_Nm": lo, "difference_ci95_hi_Nm": hi,
+                     "p_holm_at_max": j["p_holm_at_max"], "n_velocities": j["n_velocities"], "n_flagged": j["n_flagged"]})
     return pd.DataFrame(rows), cmp["test"]
 
 
@@ -192,15 +167,15 @@ def build(state: Mapping, baseline: Mapping | None, out_dir: Path, *, data_dir: 
         from munin_cli.report.common import save_figure
 
         save_figure(fig, out_dir / "friction_tables.png")
-    if "mass" in ours and ours["mass"] is not None:
-        tables["mass_compare"] = _mass_compare(ours["mass"], base.get("mass"))
-    if "spring" in ours and ours["spring"] is not None:
-        tables["spring_compare"] = _spring_compare(ours["spring"], base.get("spring"))
-    if "step" in ours and ours["step"] is not None:
-        tables["step_compare"] = _step_compare(ours["step"], base.get("step"))
+    rules: dict[str, str] = {}
+    for kind in ("mass", "spring", "step"):
+        if ours.get(kind) is not None:
+            tables[f"{kind}_compare"], rules[f"{kind}_compare"] = _validation_compare(kind, ours[kind], base.get(kind))
     for name, df in tables.items():
         write_csv(df, out_dir, name)
     changed = {name: int(df["changed"].astype(bool).sum()) for name, df in tables.items() if "changed" in df}
+    compared = {name: int(len(df)) for name, df in tables.items() if "changed" in df}
+    untested = {name: int((~df["tested"].astype(bool)).sum()) for name, df in tables.items() if "tested" in df}
     bid = baseline.get("campaign_id", "") if baseline else ""
     L = [f"# Campaign {state.get('campaign_id')}", ""]
     L.append(f"File `{state.get('file')}`, profile `{state.get('profile')}`, seed {state.get('seed')}. "
@@ -216,7 +191,14 @@ def build(state: Mapping, baseline: Mapping | None, out_dir: Path, *, data_dir: 
         L.append("No baseline campaign: the tables below show this campaign only.")
     else:
         for name, n in changed.items():
-            L.append(f"- {name}: {n} of {len(tables[name])} rows changed")
+            extra = f" ({untested[name]} not tested: fewer than two repeats on a side)" if untested.get(name) else ""
+            L.append(f"- {name}: {n} of {len(tables[name])} rows changed{extra}")
+        L.append("")
+        L.append("How to read it: a row changed only when the difference of the means (this campaign minus the baseline) is "
+                 "statistically significant after the Holm correction over the whole comparison *and* larger than the practically "
+                 "relevant difference. `<q>_difference_ci95_lo/hi` is the 95 % confidence interval of the difference: an interval "
+                 "that contains 0 is no evidence of a change; one that excludes 0 but stays within the practical difference is a "
+                 "real but irrelevant change.")
     L.append("")
     L.append(f"## Friction ({_friction_id(state) or 'none'} vs baseline {_friction_id(baseline) or 'none'})")
     L.append("")
@@ -231,21 +213,20 @@ def build(state: Mapping, baseline: Mapping | None, out_dir: Path, *, data_dir: 
         L.append("")
         L.append("![friction tables](friction_tables.png)")
         L.append("")
-    floors = {
-        "mass_compare": f"changed: dominant frequency moved by more than {MASS_FLOOR_PCT:g} %",
-        "spring_compare": f"changed: estimate moved by more than {SPRING_FLOOR_N:g} N",
-        "step_compare": f"changed: cross-coupling or RMS from ideal moved by more than {100 * STEP_FLOOR_REL:g} % (and above {STEP_FLOOR_ABS:g} of the step for the coupling)",
-    }
     for name in ("mass_compare", "spring_compare", "step_compare"):
         if name in tables:
             L.append(f"## {name.replace('_', ' ')}")
             L.append("")
-            L.append(floors[name] + "; one run per condition, so a floor stands in for the run-to-run spread.")
+            L.append(rules[name] + ".")
             L.append("")
             df = tables[name]
-            if name == "step_compare":
-                df = df[df.group == "comparison"] if (df.group == "comparison").any() else df
-            L.append(markdown_table(df))
+            if name == "step_compare" and (df.group == "comparison").any():
+                df = df[df.group == "comparison"]
+            qs = [c[: -len("_p_holm")] for c in df.columns if c.endswith("_p_holm")]
+            cols = [c for c in df.columns if not any(c.startswith(q) or c.startswith("baseline_" + q) for q in qs)] + [
+                c for q in qs for c in (q, f"baseline_{q}", f"{q}_difference", f"{q}_difference_ci95_lo", f"{q}_difference_ci95_hi",
+                                         f"{q}_p_holm", f"{q}_n")]
+            L.append(markdown_table(df, [c for c in cols if c in df.columns and c not in ("tested",)]))
             L.append("")
     for kind in VALIDATIONS:
         rep = state.get("steps", {}).get(kind, {}).get("outputs", {}).get("report")
@@ -256,7 +237,7 @@ def build(state: Mapping, baseline: Mapping | None, out_dir: Path, *, data_dir: 
     info = {"kind": "campaign", "campaign_id": state.get("campaign_id", ""), "baseline_id": bid,
             "data_dir": str(Path(data_dir).resolve()), "tables": list(tables)}
     write_report_toml(out_dir, info)
-    return {"dir": out_dir, "tables": tables, "changed": changed, "baseline": bid}
+    return {"dir": out_dir, "tables": tables, "changed": changed, "compared": compared, "baseline": bid}
 
 
 def rebuild(report_dir: Path, dest: Path, *, runs_dir: Path) -> dict:

@@ -207,15 +207,18 @@ def compare_figure(a: StoredTable, b: StoredTable, comparison: Mapping[str, Any]
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=6, loc="upper left")
         ax2 = fig.add_subplot(n, 2, 2 * row + 2)
-        v = np.asarray(c["velocities_rad_s"])
-        d = np.asarray(c["difference_Nm"])
-        s = np.asarray(c["combined_spread_Nm"])
-        thr = np.maximum(comparison["k"] * s, comparison["floor_Nm"])
-        for side in (-1, 1):
-            m = np.sign(v) == side
-            ax2.plot(v[m], d[m] * 1e3, "o-", color="k", ms=3, lw=1, label="B - A" if side > 0 else None)
-            ax2.plot(v[m], thr[m] * 1e3, ":", color="tab:orange", label="threshold" if side > 0 else None)
-            ax2.plot(v[m], -thr[m] * 1e3, ":", color="tab:orange")
+        v = np.asarray(c["velocities_rad_s"], dtype=float)
+        d = np.asarray(c["difference_Nm"], dtype=float)
+        lo = np.asarray(c["ci95_lo_Nm"], dtype=float)
+        hi = np.asarray(c["ci95_hi_Nm"], dtype=float)
+        fl = np.asarray(c["flagged"], dtype=bool)
+        yerr = np.vstack([np.nan_to_num(d - lo), np.nan_to_num(hi - d)]) * 1e3
+        ax2.errorbar(v, d * 1e3, yerr=yerr, fmt="o", ms=3, color="k", capsize=2, lw=1, label="B - A, 95 % CI")
+        if fl.any():
+            ax2.plot(v[fl], d[fl] * 1e3, "o", ms=6, mfc="none", color="tab:red", label="flagged")
+        fl_nm = comparison["floor_Nm"] * 1e3
+        ax2.axhline(fl_nm, ls=":", color="tab:orange", label="practical difference")
+        ax2.axhline(-fl_nm, ls=":", color="tab:orange")
         ax2.axhline(0, color="0.8", lw=0.8)
         ax2.set_xlabel("velocity [rad/s]")
         ax2.set_ylabel("difference [mN m]")
@@ -227,25 +230,32 @@ def compare_figure(a: StoredTable, b: StoredTable, comparison: Mapping[str, Any]
 
 def compare_markdown(a: StoredTable, b: StoredTable, comparison: Mapping[str, Any]) -> str:
     lines = [
-        f"# Friction comparison",
+        "# Friction comparison",
         "",
         f"- A: {a.id} ({a.meta.get('created_utc', '')}, tag {a.meta.get('tag', '') or '-'})",
         f"- B: {b.id} ({b.meta.get('created_utc', '')}, tag {b.meta.get('tag', '') or '-'})",
         f"- test: {comparison['test']}",
-        f"- spread: per table, the standard deviation across its runs (ddof=1) at each velocity, "
-        f"interpolated; combined as sqrt(sA² + sB²)",
-        f"- why k = {comparison['k']:g} and the floor (defaults): {comparison.get('rationale', '')}",
+        f"- why: {comparison.get('rationale', '')}",
         "",
         "![overlay](compare.png)",
         "",
-        "| joint | changed | max abs(B - A) [mN m] | at [rad/s] | combined spread there [mN m] | velocities flagged |",
-        "|---|---|---|---|---|---|",
+        "| joint | changed | largest B - A [mN m] | at [rad/s] | 95 % CI [mN m] | Holm p there | velocities flagged |",
+        "|---|---|---|---|---|---|---|",
     ]
     for c in comparison["joints"]:
+        lo, hi = c["ci95_at_max_Nm"]
         lines.append(
             f"| {c['joint']} | {'yes' if c['changed'] else 'no'} | {c['max_difference_Nm'] * 1e3:.3f} | "
-            f"{c['max_difference_at_rad_s']:+g} | {c['spread_Nm'] * 1e3:.3f} | {c['n_flagged']} of {c['n_velocities']} |"
+            f"{c['max_difference_at_rad_s']:+g} | [{lo * 1e3:+.3f}, {hi * 1e3:+.3f}] | {c['p_holm_at_max']:.2g} | "
+            f"{c['n_flagged']} of {c['n_velocities']} |"
         )
+    lines += ["", "Per velocity:", "", "| joint | velocity [rad/s] | B - A [mN m] | 95 % CI [mN m] | p | Holm p | flagged |",
+              "|---|---|---|---|---|---|---|"]
+    for c in comparison["joints"]:
+        for v, d, lo, hi, p, q, f in zip(c["velocities_rad_s"], c["difference_Nm"], c["ci95_lo_Nm"], c["ci95_hi_Nm"], c["p"],
+                                         c["p_holm"], c["flagged"]):
+            lines.append(f"| {c['joint']} | {v:+g} | {d * 1e3:+.3f} | [{lo * 1e3:+.3f}, {hi * 1e3:+.3f}] | {p:.2g} | {q:.2g} | "
+                         f"{'yes' if f else 'no'} |")
     return "\n".join(lines) + "\n"
 
 

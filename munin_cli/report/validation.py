@@ -336,6 +336,11 @@ def markdown(protocol: str, runs, result: ProtocolResult, cfg, figures: Mapping[
     L = [f"# {title}", ""]
     L += _md_intro(protocol, meta0, result, cfg)
     L.append("")
+    n_rep = max(int(s.labels.get("repeat", 0)) for _, _, s in runs) + 1
+    L.append(f"Repeats: {n_rep} run(s) per condition (simulator seeds from the validation's seed). Each value below is the "
+             "mean over the repeats; the CSV tables also have, per quantity, the standard deviation (`_std`), `_n` and the "
+             "95 % confidence interval of the mean (`_ci95_lo`, `_ci95_hi`, Student's t), and the per-run rows (`*_runs.csv`).")
+    L.append("")
     if protocol == "step":
         st = result.tables["steps"]
         L.append("Force estimate off; one step at a time from rest at -step/2 to +step/2. Metrics as defined in "
@@ -423,12 +428,13 @@ def build(protocol: str, run_dirs: Sequence[str | Path], out_dir: str | Path, *,
             raise InputError(f"run {meta.get('run_id')}: protocol {meta.get('protocol')!r}, expected {protocol!r}")
     cfg = config_from_runs(protocol, runs)
     result = PROTOCOLS[protocol].analyze(runs, cfg)
+    fig_runs = [r for r in runs if int(r[2].labels.get("repeat", 0)) == 0]  # one repeat in the figures
     if protocol == "step":
-        figs = step_figures(runs, result, cfg)
+        figs = step_figures(fig_runs, result, cfg)
     elif protocol == "spring":
-        figs = spring_figure(runs, result)
+        figs = spring_figure(fig_runs, result)
     else:
-        figs = mass_figure(runs, result)
+        figs = mass_figure(fig_runs, result)
     extra = _thesis_tables(protocol, result)
     tables = dict(result.tables)
     tables.update(extra)
