@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from munin_cli.errors import InputError, warn
-from munin_cli.plan import AdmittancePlan, ConstantPlan, EnvironmentPlan, JointPDPlan, RunPlan
+from munin_cli.plan import AdmittancePlan, ConstantPlan, EnvironmentPlan, HomingPlan, JointPDPlan, RunPlan
 
 
 @dataclass
@@ -193,8 +193,11 @@ def open_device(plan: RunPlan, params, data_dir: Path):
         from munin_cli.device.udp_client import UdpDevice
 
         host, _, port = d.address.rpartition(":")
-        device = UdpDevice(params, host, int(port), data_dir=data_dir, require_homing=True, timeout_s=reply_timeout_s(params))
-        device.decoupled = bool(d.decoupled)
+        kw = {}
+        if isinstance(plan.controller, HomingPlan):
+            kw["current_limit_A"] = plan.controller.current_limit_A
+        device = UdpDevice(params, host, int(port), data_dir=data_dir, require_homing=d.homed, timeout_s=reply_timeout_s(params), **kw)
+        device.decoupled = bool(d.decoupled) or not d.homed  # no pose before homing
         return device, []
     from munin_cli.device.sim_device import open_sim_device
 
@@ -225,6 +228,14 @@ def build_controller(plan: RunPlan, params, observer=None, friction=None, *, pro
             n_samples=int(round(plan.duration_s / ts)), lead_in_s=c.lead_in_s,
         )
         return ctl, {}
+    if isinstance(c, HomingPlan):
+        from munin_cli.device.homing_control import LegsController, LocateController
+
+        if c.phase == "locate":
+            return LocateController(params, c), {}
+        if c.phase == "legs":
+            return LegsController(params, c), {}
+        raise InputError(f"homing plan: phase: expected locate or legs, got {c.phase!r}")
     if isinstance(c, AdmittancePlan):
         from munin_cli.control.admittance import AdmittanceController, AdmittanceGains, AdmittanceSession, ControllerOptions
         from munin_cli.model.dynamics import MuninModel
@@ -333,7 +344,7 @@ def _session(plan: RunPlan, params, observer, friction, *, runs_dir, data_dir, c
             protocol_file=plan.protocol_file or None, friction_table=plan.friction_table if prov.get("friction_active") else "",
             observer_gains=prov.get("observer_gains"), seed=plan.device.seed, plan=plan.to_dict(), part_rows=part_rows,
         )
-        sup = Supervisor(params, limits, decoupled=plan.device.decoupled, sample_time_s=device.sample_time_s)
+        sup = Supervisor(params, limits, decoupled=plan.device.decoupled or not plan.device.homed, sample_time_s=device.sample_time_s)
         lead = plan.controller.lead_in_s if isinstance(plan.controller, AdmittancePlan) and plan.device.is_hardware else 0.0
         tick = None
         if progress is not None:
@@ -353,6 +364,9 @@ def _session(plan: RunPlan, params, observer, friction, *, runs_dir, data_dir, c
 
 def _stats(controller, writer) -> dict:
     stats = {}
+    result = getattr(controller, "result", None)
+    if callable(result):
+        stats["result"] = result()
     n_sat = getattr(controller, "n_saturated", None)
     if n_sat is not None:
         stats["saturated_fraction"] = n_sat / max(1, getattr(controller, "n_ticks", 0))

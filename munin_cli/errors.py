@@ -68,3 +68,17 @@ def warn(message: str) -> None:
     import sys
 
     print(f"munin: warning: {message}", file=sys.stderr)
+
+
+class RunComplete(Exception):
+    """Raised by a controller's ``step`` when its task is done before the run's duration (a
+    homing sequence): the session ends as ``completed``."""
+
+
+class ControllerStop(SafetyStop):
+    """Raised by a controller's ``step`` when its own safety check fails: the session ends with
+    end reason ``reason`` (exit 1), the message as the detail, motors disabled."""
+
+    def __init__(self, reason: str, message: str):
+        super().__init__(message)
+        self.reason = reason

@@ -106,6 +106,7 @@ class DevicePlan:
     decoupled: bool = False
     q0_rad: tuple[float, ...] = ()
     environment: EnvironmentPlan = field(default_factory=EnvironmentPlan)
+    homed: bool = True  # False: hardware before homing (encoder offsets unknown: no pose, the homing current limit)
 
     @property
     def is_hardware(self) -> bool:
@@ -173,8 +174,35 @@ class ConstantPlan:
     currents_A: tuple[float, float, float, float]
 
 
-ControllerPlan = Union[AdmittancePlan, JointPDPlan, ConstantPlan]
-CONTROLLERS: dict[str, type] = {c.kind: c for c in (AdmittancePlan, JointPDPlan, ConstantPlan)}
+@dataclass(frozen=True)
+class HomingPlan:
+    """Homing at the limit switches (hardware, ``munin home``; docs/hardware.md), in two runs:
+    ``phase`` ``locate`` (a small loop around ``park_pose`` to find where the handle rests) and
+    ``legs`` (each leg to its switch, with the located ``offsets_rad``, paths from
+    ``park_pose``). The device file's ``[homing]`` values are copied in (``switch_angle_rad``,
+    ``side``, ``current_limit_A``, speeds, ``backoff_rad``, ``leg_timeout_s``)."""
+
+    kind = "homing"
+    phase: str
+    park_pose: Vec3
+    switch_angle_rad: tuple[float, ...]
+    side: tuple[int, ...]
+    current_limit_A: float
+    speed_rad_s: float
+    slow_speed_rad_s: float
+    backoff_rad: float
+    leg_timeout_s: float
+    offsets_rad: tuple[float, ...] = ()
+    kp_A_per_rad: float = 10.0
+    kd_A_per_rad_s: float = 0.3
+    max_tracking_error_rad: float = 0.15
+    max_bar_residual_m: float = 0.003
+    explore_s: float = 2.0
+    explore_amplitude: Vec3 = (0.15, 0.006, 0.006)
+
+
+ControllerPlan = Union[AdmittancePlan, JointPDPlan, ConstantPlan, HomingPlan]
+CONTROLLERS: dict[str, type] = {c.kind: c for c in (AdmittancePlan, JointPDPlan, ConstantPlan, HomingPlan)}
 
 
 # ----------------------------------------------------------------------------- the plan

@@ -18,7 +18,9 @@ This is the only module that knows about time. One tick, at device time ``t``:
 End reasons and exit codes: ``completed`` 0; ``interrupted`` (Ctrl-C / SIGINT) 130; safety
 stops exit 1: ``nan``, ``workspace``, ``overspeed``, ``pose_invalid``, ``simulation_diverged``,
 ``estop``, ``device_fault`` (also a :class:`munin_cli.device.base.DeviceError` from ``read`` or
-``command``), ``watchdog``, ``device_disabled``; an unexpected exception is
+``command``), ``watchdog``, ``device_disabled``, and a controller's own stop
+(:class:`munin_cli.errors.ControllerStop`, e.g. ``homing``); a controller whose task is done
+early raises :class:`munin_cli.errors.RunComplete` (``completed``); an unexpected exception is
 recorded as ``error`` and re-raised. Shutdown always runs (``finally``): the device is
 disabled (zero current) and the log is closed with the end reason; the device itself is left
 open for the caller to inspect and close.
@@ -44,7 +46,7 @@ from typing import Any, Callable, Mapping, Protocol, Sequence, runtime_checkable
 import numpy as np
 
 from munin_cli.device.base import DeviceError, status_of
-from munin_cli.errors import InputError, MuninError
+from munin_cli.errors import ControllerStop, InputError, MuninError, RunComplete
 from munin_cli.model.kinematics import AssemblyError, MeasuredPose
 
 # ----------------------------------------------------------------------------- columns
@@ -461,7 +463,17 @@ def run_session(
                 append((t_s, *counts, *q, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, *p, *truth, *_nan_tuple(controller)))
                 k += 1
                 break
-            cmd = ctl_step(sample)
+            try:
+                cmd = ctl_step(sample)
+            except RunComplete:  # the controller's task is done (homing): a zero-current last row
+                append((t_s, *counts, *q, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, *p, *truth, *ctl_log()))
+                k += 1
+                break
+            except ControllerStop as exc:  # the controller's own safety check
+                end_reason, detail, exit_code = exc.reason, str(exc), EXIT_SAFETY
+                append((t_s, *counts, *q, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, *p, *truth, *ctl_log()))
+                k += 1
+                break
             # plain floats from here on (unpacking an ndarray gives slow numpy scalars)
             cmd = cmd.tolist() if type(cmd) is ndarray else [float(v) for v in cmd]
             c0, c1, c2, c3 = cmd
