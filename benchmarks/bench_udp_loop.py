@@ -46,7 +46,7 @@ def codec(n: int = 20000) -> None:
 
 
 def main(duration_s: float = 10.0) -> None:
-    from munin_cli.commands.hardware import HOLD_GAINS
+    from munin_cli.jobs.hardware import HOLD_GAINS
 
     params = load_device(ROOT / "data" / "devices" / "munin.toml")
     emu = subprocess.Popen(

@@ -193,19 +193,24 @@ def open_device(plan: RunPlan, params, data_dir: Path):
         from munin_cli.device.udp_client import UdpDevice
 
         host, _, port = d.address.rpartition(":")
-        kw = {}
+        device = UdpDevice(params, host, int(port), data_dir=data_dir, require_homing=d.homed, timeout_s=reply_timeout_s(params))
         if isinstance(plan.controller, HomingPlan):
-            kw["current_limit_A"] = plan.controller.current_limit_A
-        device = UdpDevice(params, host, int(port), data_dir=data_dir, require_homing=d.homed, timeout_s=reply_timeout_s(params), **kw)
+            device.limit_current(plan.controller.current_limit_A)
         device.decoupled = bool(d.decoupled) or not d.homed  # no pose before homing
         return device, []
     from munin_cli.device.sim_device import open_sim_device
 
     env, actions = (None, []) if d.environment.empty else build_environment(d.environment)
+    kw = {}
+    c = plan.controller
+    if isinstance(c, HomingPlan):  # the simulated limit switches of the [homing] section
+        kw = {"limit_switch_angles_rad": c.switch_angle_rad, "limit_switch_sides": c.side}
     device = open_sim_device(
         params, d.profile, p0=d.start_pose, pdot0=d.start_pdot, q0=d.q0_rad or None, decoupled=d.decoupled,
-        environment=env, seed=d.seed,
+        environment=env, seed=d.seed, **kw,
     )
+    if isinstance(c, HomingPlan):
+        device.limit_current(c.current_limit_A)
     return device, actions
 
 

@@ -392,6 +392,7 @@ def run_session(
     decoupled = bool(getattr(device, "decoupled", False))
     if supervisor is None:
         supervisor = Supervisor(params, decoupled=decoupled, sample_time_s=ts)
+    decoupled = decoupled or supervisor.decoupled  # no pose: the joints only (or before homing)
     if pacer is None:
         pacer = Lockstep() if getattr(device, "lockstep", False) else RealTime(ts)
     geom = params.geometry

@@ -8,10 +8,11 @@ import json
 import subprocess
 import sys
 import tomllib
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+
+from munin_cli.device.base import counts_per_rad
 import pytest
 
 from munin_cli.device.homing import (
@@ -19,7 +20,6 @@ from munin_cli.device.homing import (
     check_switches_agree,
     load_homing,
     load_homing_config,
-    run_homing,
     switch_poses,
 )
 from munin_cli.device.sim_device import open_sim_device
@@ -80,46 +80,94 @@ def test_switch_angles_lie_between_the_box_and_the_enlarged_box(params):
         assert np.all(np.abs(p_star) <= 1.1 * np.array([0.8, 0.06, 0.06]) + 1e-12)
 
 
+def _sim_homing(params, tmp_path, profile, p0, device_params=None):
+    """The homing sequence through the engine on the lockstep simulator (its limit switches from
+    the [homing] section; absolute encoders, so the true offsets are zero)."""
+    from munin_cli.jobs.hardware import homing_plans_base, homing_runs
+    from munin_cli.plan import DevicePlan, device_plan_fields
+
+    cfg, fields = homing_plans_base(params)
+    fields = {**fields, "speed_rad_s": 1.0, "slow_speed_rad_s": 0.1}
+    dp = device_params or params
+    dev = DevicePlan(**device_plan_fields(dp), profile=profile, start_pose=tuple(p0), homed=False)
+    return cfg, homing_runs(dp, dev, tmp_path, fields)
+
+
 @pytest.mark.parametrize("profile,p0", [("realistic", (0.0, 0.0, 0.0)), ("cable-replaced", (0.15, 0.0005, -0.0005))])
-def test_homing_sequence_on_the_lockstep_simulator(params, profile, p0):
-    cfg = replace(load_homing_config(params), speed_rad_s=1.0, slow_speed_rad_s=0.1)
-    dev = open_sim_device(params, profile, p0=p0, limit_switch_angles_rad=cfg.switch_angle_rad, limit_switch_sides=cfg.side)
-    dev._current_limit_A = cfg.current_limit_A  # the homing current cap, as UdpDevice(current_limit_A=...)
-    res = run_homing(dev, cfg)
+def test_homing_sequence_on_the_lockstep_simulator(params, profile, p0, tmp_path):
+    from munin_cli import logs
+
+    cfg, res = _sim_homing(params, tmp_path, profile, p0)
     # the simulator's encoders are absolute: the true offsets are zero; the edge is found to
     # within one count (quantized encoders)
-    err_counts = res.offsets_rad * dev.counts_per_rad
+    err_counts = np.asarray(res["offsets_rad"]) * counts_per_rad(params)
     assert np.all(np.abs(err_counts) <= 1.0), err_counts
-    assert res.bar_residual_m < 2e-4
-    assert not dev.enabled
-    s = dev.read()
-    assert check_switches_agree(cfg, s.q_rad, s.limit_switches) is None
+    assert res["bar_residual_m"] < 2e-4 and all(res["exact"])
+    # both runs are logged like every run, with their plans, and end with zero current
+    r1, r2 = res["runs"]
+    for r in (r1, r2):
+        meta, df = logs.read_run(r.run_dir)
+        assert meta["end_reason"] == "completed" and meta["plan"]["controller"]["kind"] == "homing"
+        assert (df[["i1_A", "i2_A", "i3_A", "i4_A"]].iloc[-1] == 0.0).all()
+    meta, df = logs.read_run(r2.run_dir)
+    q = df[[f"q_true{j}_rad" for j in range(1, 5)]].to_numpy()[-1]
+    switches_open = tuple(bool(cfg.side[i] * (q[i] - cfg.switch_angle_rad[i]) >= 0.0) for i in range(4))
+    assert check_switches_agree(cfg, q, switches_open) is None
     # it ends back at the parking pose
-    assert np.allclose(dev.plant.p_true[1:], 0.0, atol=2e-3)
+    assert np.allclose(df[["p_true_x_m", "p_true_y_m"]].to_numpy()[-1], 0.0, atol=2e-3)
 
 
-def test_homing_locates_a_handle_that_was_not_parked(params):
-    cfg = replace(load_homing_config(params), speed_rad_s=1.0, slow_speed_rad_s=0.1)
+def test_homing_locates_a_handle_that_was_not_parked(params, tmp_path):
     p0 = (0.3, 0.05, -0.05)
-    dev = open_sim_device(params, "realistic", p0=p0, limit_switch_angles_rad=cfg.switch_angle_rad, limit_switch_sides=cfg.side)
-    dev._current_limit_A = cfg.current_limit_A
-    res = run_homing(dev, cfg)
-    assert np.all(np.abs(res.offsets_rad * dev.counts_per_rad) <= 1.0)
+    _, res = _sim_homing(params, tmp_path, "realistic", p0)
+    assert np.all(np.abs(np.asarray(res["offsets_rad"]) * counts_per_rad(params)) <= 1.0)
     # the start pose found from the small loop's motion alone (before any switch)
-    assert abs(res.start_pose[0] - p0[0]) < 0.02 and np.all(np.abs(res.start_pose[1:] - p0[1:]) < 2e-3)
+    sp = np.asarray(res["start_pose"])
+    assert abs(sp[0] - p0[0]) < 0.02 and np.all(np.abs(sp[1:] - p0[1:]) < 2e-3)
 
 
-def test_homing_refuses_when_the_kinematics_do_not_fit_the_motion(params):
+def test_homing_refuses_when_the_kinematics_do_not_fit_the_motion(params, tmp_path):
     """A device file whose geometry is not the mechanism's (leg 1's second link 3 mm long):
-    the motion cannot be explained, homing stops with the motors disabled."""
-    cfg = replace(load_homing_config(params), speed_rad_s=1.0, slow_speed_rad_s=0.1)
-    dev = open_sim_device(params, "realistic", limit_switch_angles_rad=cfg.switch_angle_rad, limit_switch_sides=cfg.side)
-    dev._current_limit_A = cfg.current_limit_A
+    the motion cannot be explained, homing stops. The simulated mechanism keeps the true
+    geometry while the homing controllers use the wrong file, so they are driven here
+    directly (a lockstep loop as the session's), the locate solve as the job does it."""
+    from munin_cli.device.homing import locate_start_pose
+    from munin_cli.device.homing_control import LegsController, LocateController
+    from munin_cli.errors import ControllerStop, RunComplete
+    from munin_cli.jobs.hardware import homing_plans_base
+    from munin_cli.plan import HomingPlan
+
     data = tomllib.loads(DEVICE_FILE.read_text())
     data["geometry"]["leg1"]["L2"] += 0.003
-    dev.params = parse_device(data, source="wrong.toml")
-    with pytest.raises(SafetyStop, match="homing"):
-        run_homing(dev, cfg)
+    wrong = parse_device(data, source="wrong.toml")
+    cfg, fields = homing_plans_base(params)
+    fields = {**fields, "speed_rad_s": 1.0, "slow_speed_rad_s": 0.1}
+    dev = open_sim_device(params, "realistic", limit_switch_angles_rad=cfg.switch_angle_rad, limit_switch_sides=cfg.side)
+    dev.limit_current(cfg.current_limit_A)
+
+    def drive(ctl, n):
+        dev.enable()
+        try:
+            for _ in range(n):
+                dev.command(ctl.step(dev.read()))
+        except RunComplete:
+            return "complete"
+        except ControllerStop as exc:
+            return str(exc)
+        finally:
+            dev.disable()
+        return "timeout"
+
+    loc = LocateController(wrong, HomingPlan(phase="locate", park_pose=(0.0, 0.0, 0.0), **fields))
+    assert drive(loc, 5000) == "complete"
+    p_s, rms = locate_start_pose(wrong, np.asarray(loc.result()["samples"]), np.zeros(3))
+    # 3 mm on one link still fits the loop to ~40 um (below the locate limit, 200 um): the
+    # legs must catch it, when the estimated angles stop describing an assembled mechanism
+    assert rms < 2e-4, rms
+    offsets = ik(wrong.geometry, p_s) - np.asarray(loc.result()["counts0"]) / counts_per_rad(params)
+    legs = LegsController(wrong, HomingPlan(phase="legs", park_pose=tuple(p_s), offsets_rad=tuple(offsets), **fields))
+    out = drive(legs, 200000)
+    assert out.startswith("homing:"), out
     assert not dev.enabled and np.all(dev.read().currents_A == 0.0)
 
 

@@ -7,10 +7,11 @@ import json
 import signal
 import sys
 import threading
-from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
+
+from munin_cli.jobs.hardware import home_device, hold_session
 
 from munin_cli.commands.common import RUN_OPTIONS, DeviceFileOption, JsonOption, ctx_obj, print_json, resolve_device, with_options
 from munin_cli.errors import InputError
@@ -254,123 +255,3 @@ def hold_report_lines(out: dict) -> list[str]:
         detail = f"{detail}: {watchdog_advice(f'udp://{addr}' if addr else 'the device')}"
     lines.append(f"hold: {out['end_reason']} after {out['n_samples']} samples{(': ' + detail) if detail else ''}; log {out['run_dir']}")
     return lines
-
-
-HOLD_GAINS = {"md": (1e-4, 0.3, 0.3), "kd": (0.005, 20.0, 20.0), "kp": (0.1, 200.0, 200.0)}
-
-
-def hold_session(
-    spec,
-    context,
-    *,
-    duration_s: float,
-    yes: bool,
-    tag: str | None = None,
-    command_line: list[str] | None = None,
-    progress=None,
-) -> dict:
-    """An admittance session that holds the handle where it is (soft spring to the first
-    measured pose, gains :data:`HOLD_GAINS`, the active observer): the smallest complete
-    hardware session, for checking the link, homing, safety and timing. Returns the summary
-    (run_dir, n_samples, end_reason, exit_code, timing, link)."""
-    from munin_cli.control.admittance import AdmittanceController, AdmittanceGains, AdmittanceSession
-    from munin_cli.control.observer_store import load_active
-    from munin_cli.device.factory import confirm_enable, open_device, session_extras
-    from munin_cli.model.dynamics import MuninModel
-    from munin_cli.session import run_session, start_run
-
-    if not (duration_s > 0 and duration_s < 1e6):
-        raise InputError(f"--duration: expected a duration > 0 in s, got {duration_s!r}")
-    params = spec.params
-    design, observer_source = load_active(context.observers_dir, float(params.sample_time))
-    gains = AdmittanceGains(**HOLD_GAINS)
-    device = open_device(spec, data_dir=context.data_dir)
-    try:
-        confirm_enable(device, yes)
-        extras = session_extras(device)
-        controller = extras["wrap"](AdmittanceSession(AdmittanceController(MuninModel(params), design, gains)))
-        writer = start_run(
-            context.runs_dir,
-            "hold",
-            device,
-            controller,
-            tag=tag,
-            command_line=command_line,
-            observer_gains={"source": observer_source, **design.to_dict()} if hasattr(design, "to_dict") else None,
-            settings={"duration_s": float(duration_s), **{k: list(v) for k, v in HOLD_GAINS.items()}},
-        )
-        result = run_session(
-            device, controller, duration_s=duration_s, writer=writer, pacer=extras["pacer"], progress=progress, close_writer=False
-        )
-    except BaseException as exc:
-        device.close()
-        w = locals().get("writer")
-        if w is not None and not w.closed:
-            from munin_cli.device.base import DeviceError
-
-            meta = device.run_metadata() if hasattr(device, "run_metadata") else {}
-            if isinstance(exc, DeviceError):
-                reason, code = "device_fault", 1
-            elif isinstance(exc, KeyboardInterrupt):
-                reason, code = "interrupted", 130
-            else:
-                reason, code = "error", getattr(exc, "exit_code", 1)
-            w.close(reason, end_detail=str(exc), exit_code=code, hardware=meta)
-        raise
-    hw = device.run_metadata() if hasattr(device, "run_metadata") else {}
-    device.close()
-    if hw.get("timing"):
-        from munin_cli.device.realtime import fitness_verdict, system_facts
-
-        verdict = fitness_verdict(hw["timing"], hw.get("realtime"), system_facts())
-        hw = {**hw, "fitness": verdict.as_dict()}  # run.toml [hardware.fitness] and the summary
-    writer.close(
-        result.end_reason,
-        end_detail=result.detail,
-        exit_code=result.exit_code,
-        n_ticks=result.n_ticks,
-        t_end_s=result.t_end_s,
-        wall_s=result.wall_s,
-        hardware=hw,
-    )
-    return {
-        "run_id": writer.meta["run_id"],
-        "run_dir": str(writer.run_dir),
-        "n_samples": writer.n_samples,
-        "end_reason": result.end_reason,
-        "detail": result.detail,
-        "exit_code": result.exit_code,
-        "wall_s": result.wall_s,
-        **hw,
-    }
-
-
-def home_device(spec, data_dir: Path, *, yes: bool, progress=None, cfg=None) -> dict:
-    """Connect, confirm, run the homing sequence, store and return the offsets."""
-    from munin_cli.device.factory import confirm_enable, reply_timeout_s
-    from munin_cli.device.homing import HomingRecord, load_homing_config, run_homing, save_homing, utc_text_now
-    from munin_cli.device.udp_client import UdpDevice
-
-    cfg = cfg or load_homing_config(spec.params)
-    dev = UdpDevice(
-        spec.params, spec.host, spec.port, require_homing=False, current_limit_A=cfg.current_limit_A, timeout_s=reply_timeout_s(spec.params)
-    )
-    try:
-        confirm_enable(dev, yes, what=f"home (motors on, at most {cfg.current_limit_A:g} A per motor)")
-        res = run_homing(dev, cfg, progress=progress)
-        rec = HomingRecord(
-            device=spec.params.name,
-            address=f"{spec.host}:{spec.port}",
-            boot_id=int(dev.boot_id or 0),
-            offsets_rad=tuple(float(v) for v in res.offsets_rad),  # type: ignore[arg-type]
-            counts_at_switch=tuple(int(v) for v in res.counts_at_switch),  # type: ignore[arg-type]
-            switch_angle_rad=cfg.switch_angle_rad,
-            homed_utc=utc_text_now(),
-            bar_residual_m=res.bar_residual_m,
-        )
-        path = save_homing(data_dir, rec)
-        out = rec.as_dict()
-        out.update(path=str(path), duration_s=res.duration_s, legs_s=res.legs_s, link=dev.link_stats())
-        return out
-    finally:
-        dev.close()

@@ -134,7 +134,7 @@ class HapticDevice(abc.ABC):
     def __init__(self, params: DeviceParams):
         self.params = params
         self._sample_time_s = float(params.sample_time)
-        self._counts_per_rad = params.sensing.counts_per_joint_rev(params.actuation.gear_ratio) / (2.0 * np.pi)
+        self._counts_per_rad = counts_per_rad(params)
         self._rad_per_count = 1.0 / self._counts_per_rad
         self._offsets_rad = np.zeros(4)
         self._current_limit_A = float(params.actuation.current_limit)
@@ -155,6 +155,10 @@ class HapticDevice(abc.ABC):
     def current_limit_A(self) -> float:
         """Largest current magnitude the device applies [A]."""
         return self._current_limit_A
+
+    def limit_current(self, limit_A: float) -> None:
+        """Lower the current limit for this connection (homing runs at a few hundred mA)."""
+        self._current_limit_A = min(float(limit_A), self._current_limit_A)
 
     @property
     def torque_per_amp(self) -> float:
@@ -193,3 +197,8 @@ class HapticDevice(abc.ABC):
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def counts_per_rad(params) -> float:
+    """Encoder counts per radian of actuated joint angle of a device file."""
+    return params.sensing.counts_per_joint_rev(params.actuation.gear_ratio) / (2.0 * np.pi)

@@ -8,7 +8,8 @@ edge where the switch closes, ``q_i = switch_angle_i`` and so
 
     offset_i = switch_angle_i - counts_i / counts_per_rad   (counts_i at the first closed sample)
 
-The sequence (:func:`run_homing`, docs/hardware.md), with the mechanism assembled and every
+The sequence (:mod:`munin_cli.device.homing_control`, run as two plans by
+:func:`munin_cli.jobs.hardware.homing_runs`; docs/hardware.md), with the mechanism assembled and every
 motor current capped at ``current_limit``:
 
 1. *locate*: a joint PD moves the handle through a small closed loop (0.15 rad, 6 mm, 12 mm)
@@ -38,15 +39,14 @@ homed angles.
 from __future__ import annotations
 
 import math
-import time
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Mapping
 
 import numpy as np
 
-from munin_cli.errors import InputError, SafetyStop
+from munin_cli.errors import InputError
 from munin_cli.model.params import Device as DeviceParams
 
 _LEG_KEYS = ("switch_angle", "side")
@@ -230,34 +230,6 @@ def bar_residual_m(params: DeviceParams, q_rad) -> float:
 
 
 # ----------------------------------------------------------------------------- sequence
-@dataclass
-class HomingResult:
-    offsets_rad: np.ndarray
-    counts_at_switch: np.ndarray
-    bar_residual_m: float
-    duration_s: float
-    legs_s: list[float]
-    start_pose: np.ndarray | None = None
-
-
-class _Vel:
-    """Joint velocities from count differences over a window (no offset needed)."""
-
-    def __init__(self, window: int, ts: float, rad_per_count: float):
-        self.w = window
-        self.ts = ts
-        self.rpc = rad_per_count
-        self.hist: list = []
-
-    def update(self, counts) -> np.ndarray:
-        self.hist.append(np.asarray(counts, dtype=float))
-        if len(self.hist) > self.w + 1:
-            self.hist.pop(0)
-        if len(self.hist) < 2:
-            return np.zeros(4)
-        return (self.hist[-1] - self.hist[0]) * self.rpc / ((len(self.hist) - 1) * self.ts)
-
-
 def switch_poses(params: DeviceParams, cfg: HomingConfig, *, enlarge: float = 1.1, n: int = 17) -> list[tuple[np.ndarray, np.ndarray]]:
     """For each leg, the pose of the workspace box enlarged by ``enlarge`` where its first
     link is outermost, and the joint-space direction from the box centre to it: ``[(p_i,
@@ -347,201 +319,6 @@ def _path(params: DeviceParams, start, target, n: int = 400) -> np.ndarray:
     g = params.geometry
     start, target = np.asarray(start, dtype=float), np.asarray(target, dtype=float)
     return np.array([ik(g, start + lam * (target - start)) for lam in np.linspace(0.0, 1.0, n)])
-
-
-def run_homing(
-    device,
-    cfg: HomingConfig,
-    *,
-    progress: Callable[[str], None] | None = None,
-    should_stop: Callable[[], bool] | None = None,
-    park_pose=None,
-    kp_A_per_rad: float = 10.0,
-    kd_A_per_rad_s: float = 0.3,
-    max_tracking_error_rad: float = 0.15,
-    max_bar_residual_m: float = 0.003,
-    locate: bool = True,
-    explore_s: float = 2.0,
-    explore_amplitude=(0.15, 0.006, 0.006),
-) -> HomingResult:
-    """Run the homing sequence on a connected device (normally a
-    :class:`munin_cli.device.udp_client.UdpDevice` opened for homing with its current limit
-    at ``cfg.current_limit_A``), following the module docstring. The handle may rest
-    anywhere in the workspace: with ``locate`` (default) the start pose is found from a small
-    loop around ``park_pose`` (default: the workspace centre), without it the handle must rest
-    at ``park_pose`` within about a millimetre. Enables the motors and always leaves them
-    disabled with zero current. Raises :class:`munin_cli.errors.SafetyStop` when a leg fails,
-    on e-stop, fault, watchdog or when the mechanism cannot follow the path. The result's
-    ``start_pose`` is the located (or assumed) start pose."""
-    ts = device.sample_time_s
-    rpc = 1.0 / device.counts_per_rad
-    ilim = min(cfg.current_limit_A, device.current_limit_A)
-    say = progress or (lambda m: None)
-    ws = device.params.workspace
-    park = np.array([0.5 * (lo + hi) for lo, hi in (ws.theta, ws.x, ws.y)]) if park_pose is None else np.asarray(park_pose, float)
-    from munin_cli.model.kinematics import AssemblyError, fk, ik
-
-    q_park = ik(device.params.geometry, park)
-    start_pose = park.copy()
-    at_switch = np.zeros(4, dtype=np.int64)
-    exact = np.zeros(4, dtype=bool)
-    legs_s: list[float] = []
-    targets = [p for p, _ in switch_poses(device.params, cfg)]
-    paths = [_path(device.params, park, t) for t in targets]  # before enabling: no work inside the loop
-    steps = [np.max(np.abs(np.diff(pth, axis=0)), axis=1) for pth in paths]  # rad per index, per segment
-    t_start = time.perf_counter()
-    zero = np.zeros(4)
-    vel = _Vel(5, ts, rpc)
-
-    def check(s, leg, phase):
-        if should_stop is not None and should_stop():
-            raise KeyboardInterrupt
-        st = s.status
-        if st.estop or st.fault or st.watchdog or not st.enabled:
-            what = (
-                "e-stop pressed" if st.estop else "device fault" if st.fault else "device watchdog" if st.watchdog else "motors disabled by the device"
-            )
-            where = f"leg {leg + 1} ({phase})" if leg >= 0 else phase
-            if st.watchdog and not (st.estop or st.fault):
-                from munin_cli.device.udp_client import watchdog_advice
-
-                what = f"{what}: {watchdog_advice(getattr(device, 'url', 'the device'))}; then run `munin home` again"
-            raise SafetyStop(f"homing stopped at {where}: {what}")
-
-    # everything heavy is computed before the motors are on (the Munin's watchdog is 5 ms)
-    n_loop = int(round(explore_s / ts))
-    amp = np.array(explore_amplitude)
-    q_loop = [ik(device.params.geometry, park + amp * _loop(k / n_loop)) for k in range(n_loop + 1)] if locate else []
-    device.enable()
-    try:
-        s = device.read()
-        counts0 = np.asarray(s.counts, dtype=float).copy()
-        offsets = q_park - counts0 * rpc  # coarse: the handle is at the parking pose
-        if locate:
-            # explore: a small smooth loop around the parking pose through varied configurations
-            say("locating the handle (small loop around the parking pose)")
-            samples = []
-            for k in range(n_loop + 200):
-                check(s, -1, "locate")
-                q_ref = q_loop[min(k, n_loop)]
-                q = np.asarray(s.counts, dtype=float) * rpc + offsets
-                qd = vel.update(s.counts)
-                device.command(np.clip(kp_A_per_rad * (q_ref - q) - kd_A_per_rad_s * qd, -ilim, ilim))
-                s = device.read()
-                if k % 10 == 0:
-                    samples.append((np.asarray(s.counts, dtype=float) - counts0) * rpc)
-            counts_back = np.asarray(s.counts, dtype=float).copy()
-            device.command(zero)
-            device.disable()  # solve with the motors off (the handle rests; no gravity in the plane)
-            p_s, rms = locate_start_pose(device.params, np.array(samples), park)
-            if not (rms < 2e-4 and device.params.workspace.contains(p_s)):
-                raise SafetyStop(
-                    f"homing: could not locate the handle from its motion (handle-length mismatch {rms * 1e3:.2f} mm rms, "
-                    f"start pose estimate {np.round(p_s, 4).tolist()}); park it at {park.tolist()} and run `munin home` again"
-                )
-            say(f"handle started at ({p_s[0]:+.4f} rad, {p_s[1] * 1e3:+.2f} mm, {p_s[2] * 1e3:+.2f} mm); mismatch {rms * 1e6:.0f} um rms")
-            start_pose = p_s
-            offsets = ik(device.params.geometry, p_s) - counts0 * rpc
-            # paths from the located pose (computed with the motors off)
-            q_now = counts_back * rpc + offsets
-            try:
-                here = fk(device.params.geometry, q_now)
-            except AssemblyError:
-                here = p_s
-            park = np.asarray(here, dtype=float)
-            paths[:] = [_path(device.params, park, t) for t in targets]
-            steps[:] = [np.max(np.abs(np.diff(pth, axis=0)), axis=1) for pth in paths]
-            device.enable()
-            s = device.read()
-        for leg in range(4):
-            side = cfg.side[leg]
-            t_leg = time.perf_counter()
-            path = paths[leg]
-            n = len(path)
-            step_max = steps[leg]
-            u = 0.0
-            t_err = None
-
-            def tick(direction: float, speed: float, phase: str):
-                nonlocal u, s, t_err
-                check(s, leg, phase)
-                k = min(n - 2, int(u))
-                du = speed * ts / max(step_max[k], 1e-9)
-                u_new = min(float(n - 1), max(0.0, u + direction * du))
-                k0 = min(n - 2, int(u_new))
-                frac = u_new - k0
-                q_ref = path[k0] + frac * (path[k0 + 1] - path[k0])
-                qd_ref = direction * speed * (path[k0 + 1] - path[k0]) / max(step_max[k0], 1e-9) if u_new != u else np.zeros(4)
-                u = u_new
-                q = np.asarray(s.counts, dtype=float) * rpc + offsets
-                qd = vel.update(s.counts)
-                err = q_ref - q
-                if not exact.all():
-                    bar = bar_residual_m(device.params, q)
-                    if bar > max_bar_residual_m:
-                        raise SafetyStop(
-                            f"homing: leg {leg + 1} ({phase}): the estimated joint angles stopped describing an assembled "
-                            f"mechanism (handle length off by {bar * 1e3:.1f} mm): the start pose was not located right, or the "
-                            f"device file's geometry is not the mechanism's; check that the handle moves freely and run `munin home` again"
-                        )
-                if float(np.max(np.abs(err))) > max_tracking_error_rad:
-                    now = time.perf_counter()
-                    t_err = now if t_err is None else t_err
-                    if now - t_err > 0.5:
-                        raise SafetyStop(
-                            f"homing: leg {leg + 1} ({phase}): the mechanism does not follow the homing path "
-                            f"(joint error {float(np.max(np.abs(err))):.2f} rad); is the handle free and was it at the parking pose?"
-                        )
-                else:
-                    t_err = None
-                if time.perf_counter() - t_leg > cfg.leg_timeout_s:
-                    raise SafetyStop(f"homing: leg {leg + 1} took longer than {cfg.leg_timeout_s:.0f} s")
-                device.command(np.clip(kp_A_per_rad * err + kd_A_per_rad_s * (qd_ref - qd), -ilim, ilim))
-                s = device.read()
-
-            say(f"leg {leg + 1}: approach")
-            while not s.limit_switches[leg]:
-                if u >= n - 1:
-                    raise SafetyStop(f"homing: leg {leg + 1} reached the end of its path without closing its switch; check the [homing] switch angles")
-                tick(+1, cfg.speed_rad_s, "approach")
-            say(f"leg {leg + 1}: back off")
-            c_rel = None
-            while True:
-                if not s.limit_switches[leg] and c_rel is None:
-                    c_rel = float(s.counts[leg])
-                if c_rel is not None and abs(float(s.counts[leg]) - c_rel) * rpc >= cfg.backoff_rad:
-                    break
-                if u <= 0:
-                    raise SafetyStop(f"homing: leg {leg + 1}: switch still closed at the parking pose")
-                tick(-1, cfg.speed_rad_s, "back off")
-            say(f"leg {leg + 1}: slow approach")
-            while not s.limit_switches[leg]:
-                if u >= n - 1:
-                    raise SafetyStop(f"homing: leg {leg + 1} reached the end of its path without closing its switch")
-                tick(+1, cfg.slow_speed_rad_s, "slow approach")
-            at_switch[leg] = int(s.counts[leg])
-            offsets[leg] = cfg.switch_angle_rad[leg] - float(s.counts[leg]) * rpc
-            exact[leg] = True
-            say(f"leg {leg + 1}: offset {offsets[leg]:+.5f} rad; returning")
-            while u > 0:
-                tick(-1, cfg.speed_rad_s, "return")
-            for _ in range(100):  # settle at the parking pose
-                tick(0, 0.0, "return")
-            legs_s.append(time.perf_counter() - t_leg)
-    finally:
-        try:
-            device.command(zero)
-        except Exception:
-            pass
-        device.disable()
-    q = np.asarray(s.counts, dtype=float) * rpc + offsets
-    res = bar_residual_m(device.params, q)
-    if not res < 1e-3:
-        raise SafetyStop(
-            f"homing: the homed angles do not describe an assembled mechanism (handle length off by {res * 1e3:.2f} mm); "
-            "check the switch angles in the device file"
-        )
-    return HomingResult(offsets, at_switch, res, time.perf_counter() - t_start, legs_s, np.asarray(start_pose, dtype=float))
 
 
 def utc_text_now() -> str:

@@ -22,6 +22,8 @@ watchdog is 5 ms). A failed check raises :class:`munin_cli.errors.ControllerStop
 
 from __future__ import annotations
 
+from munin_cli.device.base import counts_per_rad  # noqa: E402
+
 import math
 
 import numpy as np
@@ -62,7 +64,7 @@ class LocateController:
         from munin_cli.model.kinematics import ik
 
         self.ts = float(params.sample_time)
-        self.rpc = 1.0 / float(params.actuation.counts_per_rad)
+        self.rpc = 1.0 / counts_per_rad(params)
         self.park = np.asarray(c.park_pose, dtype=float)
         self.q_park = ik(params.geometry, self.park)
         self.n_loop = int(round(c.explore_s / self.ts))
@@ -114,7 +116,7 @@ class LegsController:
 
         self.params = params
         self.ts = float(params.sample_time)
-        self.rpc = 1.0 / float(params.actuation.counts_per_rad)
+        self.rpc = 1.0 / counts_per_rad(params)
         self.cfg = HomingConfig(tuple(c.switch_angle_rad), tuple(c.side), c.current_limit_A, c.speed_rad_s, c.slow_speed_rad_s,
                                 c.backoff_rad, c.leg_timeout_s)
         self.offsets = np.asarray(c.offsets_rad, dtype=float).copy()
@@ -220,11 +222,12 @@ class LegsController:
                 return self._track(counts, -1, self.cfg.speed_rad_s, ph)
             self.phase, self.settle = 4, 0
         # settle at the parking pose, then the next leg
+        cmd = self._track(counts, 0, 0.0, "settle")
         self.settle += 1
         if self.settle >= 100:
             self.legs_ticks.append(self.k_leg)
             self.leg, self.phase, self.u, self.k_leg, self.k_err = leg + 1, 0, 0.0, 0, 0
-        return self._track(counts, 0, 0.0, "settle")
+        return cmd
 
     def log_values(self) -> tuple:
         return self._vals

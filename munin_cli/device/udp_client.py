@@ -270,7 +270,7 @@ class UdpDevice(HapticDevice):
         return self._homed
 
     def set_offsets(self, offsets_rad) -> None:
-        """Use these homing offsets [rad] (after :func:`munin_cli.device.homing.run_homing`)."""
+        """Use these homing offsets [rad] (after :func:`munin_cli.jobs.hardware.homing_runs`)."""
         self._offsets_rad = np.asarray(offsets_rad, dtype=float).copy()
         self._homed = True
 
