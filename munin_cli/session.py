@@ -294,26 +294,6 @@ class Lockstep:
         pass
 
 
-class RealTime:
-    """Waits until ``t0 + k * sample_time_s`` (wall clock) before tick ``k``."""
-
-    def __init__(self, sample_time_s: float):
-        self.sample_time_s = float(sample_time_s)
-        self._t0 = 0.0
-
-    def start(self) -> None:
-        self._t0 = time.perf_counter()
-
-    def wait(self, k: int) -> None:
-        target = self._t0 + k * self.sample_time_s
-        while True:
-            dt = target - time.perf_counter()
-            if dt <= 0.0:
-                return
-            if dt > 0.002:
-                time.sleep(dt - 0.001)
-
-
 # ----------------------------------------------------------------------------- session
 @dataclass
 class SessionResult:
@@ -378,7 +358,8 @@ def run_session(
     ticks), logging every tick to ``writer`` (a :class:`munin_cli.logs.RunWriter` whose
     columns are :func:`log_columns`). See the module docstring for the tick, the end reasons
     and the shutdown. ``supervisor`` defaults to the device file's limits; ``pacer`` to
-    :class:`Lockstep` for a lockstep device and :class:`RealTime` otherwise."""
+    :class:`Lockstep` for a lockstep device and :class:`munin_cli.device.realtime.FixedRate`
+    (sleep, then spin to each deadline) otherwise."""
     ts = float(device.sample_time_s)
     if not (isinstance(duration_s, (int, float)) and math.isfinite(duration_s) and duration_s > 0):
         raise InputError(f"duration_s: expected a duration > 0 in s, got {duration_s!r}")
@@ -394,7 +375,12 @@ def run_session(
         supervisor = Supervisor(params, decoupled=decoupled, sample_time_s=ts)
     decoupled = decoupled or supervisor.decoupled  # no pose: the joints only (or before homing)
     if pacer is None:
-        pacer = Lockstep() if getattr(device, "lockstep", False) else RealTime(ts)
+        if getattr(device, "lockstep", False):
+            pacer = Lockstep()
+        else:
+            from munin_cli.device.realtime import FixedRate
+
+            pacer = FixedRate(ts)
     geom = params.geometry
     acts = sorted(actions, key=lambda a: a.t_s)
     n_act = len(acts)
@@ -545,7 +531,6 @@ def start_run(
     friction_table: str | None = None,
     observer_gains: Mapping | None = None,
     seed: int | None = None,
-    settings: Mapping | None = None,
     plan: Mapping | None = None,
     part_rows: int | None = None,
     part_wall_s: float | None = None,
@@ -589,8 +574,6 @@ def start_run(
     desc = getattr(device, "description", None)
     if desc:
         meta["sim"] = dict(desc)
-    if settings:
-        meta["settings"] = dict(settings)
     if plan:
         meta["plan"] = dict(plan)
     kw = {}

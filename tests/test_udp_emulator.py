@@ -553,9 +553,14 @@ def test_offsets_that_contradict_the_limit_switches_are_refused(params, tmp_path
 def test_confirmation_before_enabling_hardware(params):
     import io
 
-    from munin_cli.commands.common import DeviceSpec
-    from munin_cli.device.factory import confirm_enable, open_device, session_extras
+    from munin_cli.device.factory import confirm_enable, session_extras
+    from munin_cli.engine import open_device
     from munin_cli.errors import SafetyStop
+    from munin_cli.plan import ConstantPlan, DevicePlan, RunPlan, device_plan_fields
+
+    def plan(**dev):
+        return RunPlan(protocol="t", name="t", device=DevicePlan(**{**device_plan_fields(params), **dev}),
+                       controller=ConstantPlan((0.0, 0.0, 0.0, 0.0)), duration_s=0.1)
 
     class Tty(io.StringIO):
         def isatty(self):
@@ -571,12 +576,12 @@ def test_confirmation_before_enabling_hardware(params):
     with pytest.raises(SafetyStop, match="not confirmed"):
         confirm_enable(Hw(), yes=False, stream=Tty("n\n"))
     confirm_enable(Hw(), yes=False, stream=Tty("yes\n"))
-    sim = open_device(DeviceSpec(backend="sim", params=params), profile="ideal")
+    sim, _ = open_device(plan(profile="ideal"), params, None)
     confirm_enable(sim, yes=False)  # the simulator needs no confirmation
     assert session_extras(sim)["pacer"] is None and sim.lockstep
     emu = _emulator(params, seed=20)
     try:
-        dev = open_device(DeviceSpec(backend="udp", params=params, host=emu.address[0], port=emu.address[1]), data_dir=Path("/nonexistent"))
+        dev, _ = open_device(plan(backend="udp", address=f"{emu.address[0]}:{emu.address[1]}"), params, Path("/nonexistent"))
         ex = session_extras(dev)
         assert type(ex["pacer"]).__name__ == "DevicePaced"
         wrapped = ex["wrap"](sim_controller := type("C", (), {"columns": ("a",), "step": lambda s, x: None, "log_values": lambda s: (1.0,)})())

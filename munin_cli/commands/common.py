@@ -131,21 +131,6 @@ def resolve_device(device: str, device_file: Path | None = None, context: Contex
     return DeviceSpec(backend="sim", params=load_device(path))
 
 
-def run_summary(writer, result) -> dict[str, Any]:
-    """The fields every run-producing command reports (and prints with ``--json``): the run
-    folder, sample count, end reason, exit code and timing of a finished session."""
-    return {
-        "run_id": writer.meta["run_id"],
-        "run_dir": str(writer.run_dir),
-        "n_samples": writer.n_samples,
-        "end_reason": result.end_reason,
-        "detail": result.detail,
-        "exit_code": result.exit_code,
-        "t_end_s": result.t_end_s,
-        "wall_s": result.wall_s,
-    }
-
-
 def parse_vector(text: str, n: int, option: str, *, names: str = "") -> np.ndarray:
     """``"a,b,c"`` -> float array of length n, or InputError naming the option."""
     parts = [s.strip() for s in text.split(",")]

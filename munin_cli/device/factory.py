@@ -1,13 +1,5 @@
-"""One place that turns a ``--device`` spec into a device object.
-
-``open_device(spec, ...)`` takes a :class:`munin_cli.commands.common.DeviceSpec` (or anything
-with ``backend``, ``params``, ``host``, ``port``) and returns:
-
-- ``backend == "sim"``: a lockstep :class:`munin_cli.device.sim_device.SimDevice`
-  (``open_sim_device(params, profile, p0=..., seed=..., **sim_kwargs)``);
-- ``backend == "udp"``: a connected :class:`munin_cli.device.udp_client.UdpDevice` with the
-  homing offsets of ``<data_dir>/homing/<device>.toml`` (its ``enable()`` refuses without
-  them). ``p0``, ``profile`` and ``seed`` do not apply to hardware and are ignored.
+"""What a session needs around a device (devices are opened by :func:`munin_cli.engine.open_device`
+from a plan).
 
 ``confirm_enable(device, yes)`` asks on the terminal before the motors of a hardware device
 are enabled (``--yes`` skips it; without a terminal and without ``--yes`` it refuses with
@@ -23,45 +15,8 @@ per-tick timing columns are logged.
 from __future__ import annotations
 
 import sys
-from pathlib import Path
-from typing import Any
 
 from munin_cli.errors import InputError, SafetyStop
-
-
-def open_device(
-    spec,
-    *,
-    data_dir: str | Path | None = None,
-    profile: str = "ideal",
-    p0=(0.0, 0.0, 0.0),
-    seed: int = 0,
-    require_homing: bool = True,
-    timeout_s: float | None = None,
-    **sim_kwargs: Any,
-):
-    """Build the device of ``spec`` (see the module docstring). ``timeout_s``: the UDP
-    client's limit without a valid state, by default the device file's
-    ``safety.reply_timeout_s`` (20 ms)."""
-    backend = getattr(spec, "backend", None)
-    if backend == "sim":
-        from munin_cli.device.sim_device import open_sim_device
-
-        return open_sim_device(spec.params, profile, p0=p0, seed=seed, **sim_kwargs)
-    if backend == "udp":
-        from munin_cli.device.udp_client import UdpDevice
-
-        if timeout_s is None:
-            timeout_s = reply_timeout_s(spec.params)
-        return UdpDevice(
-            spec.params,
-            spec.host,
-            spec.port,
-            data_dir=data_dir if data_dir is not None else Path("data"),
-            require_homing=require_homing,
-            timeout_s=timeout_s,
-        )
-    raise InputError(f"device: expected sim, a device file or udp://HOST:PORT, got backend {backend!r}")
 
 
 def reply_timeout_s(params) -> float:
