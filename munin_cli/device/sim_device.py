@@ -14,7 +14,13 @@ by :func:`open_sim_device`) and behaves like the hardware as seen through
 - a :class:`munin_cli.sim.plant.SimulationDiverged` inside ``command()`` latches ``fault``,
   disables the motors and is re-raised; further commands apply zero current and do not
   advance the (broken) simulation;
-- ``inject_estop()`` / ``inject_fault()`` let tests exercise the safety paths.
+- ``inject_estop()`` / ``inject_fault()`` let tests exercise the safety paths;
+- the applied currents it reports (``CommandResult.applied_A``, the log's ``i1_A`` ..
+  ``i4_A``) are the set points the drive applied (clipped, zero while disabled); the
+  amplifier's current noise of a profile with run-to-run variation is inside the plant, added
+  to the torque while the motors are enabled (the adapter keeps the plant's
+  ``amplifier_enabled`` in step with ``enabled``), and is not in the reported currents, as a
+  real drive does not report its own error.
 
 The plant contract used here: ``step(joint_torque_Nm (4,))``, properties ``t_s``,
 ``p_true``, ``pdot_true``, ``q_true``, ``qdot_true``, ``w_ext_true``, ``tau_fric_true`` and
@@ -164,6 +170,7 @@ class SimDevice(HapticDevice):
             self._switches = None
         self.diverged: BaseException | None = None
         self._fast_truth = _is_simulated_munin(plant)
+        self._set_amplifier(False)
         prof = getattr(plant, "profile", None)
         # without encoder quantization (the ideal profile) the angles are exact and the logged
         # counts are the nearest whole counts: int64 in every profile
@@ -198,8 +205,15 @@ class SimDevice(HapticDevice):
 
     def _zero(self) -> None:
         self._enabled = False
+        self._set_amplifier(False)
         self._applied = _ZERO4
         self._applied_list = [0.0, 0.0, 0.0, 0.0]
+
+    def _set_amplifier(self, on: bool) -> None:
+        """The simulated drive is on exactly while the motors are enabled: its current noise
+        flows only then."""
+        if self._fast_truth:
+            self.plant.amplifier_enabled = bool(on)
 
     # ----------------------------------------------------------------- interface
     def read(self) -> Sample:
@@ -301,6 +315,7 @@ class SimDevice(HapticDevice):
         if self._fault:
             raise DeviceFault("enable() refused: device fault latched")
         self._enabled = True
+        self._set_amplifier(True)
 
     def disable(self) -> None:
         self._zero()
@@ -325,40 +340,49 @@ def open_sim_device(
     decoupled: bool = False,
     environment: Any = None,
     substep_s: float | None = None,
-    seed: int = 0,
+    seed: int | None = None,
     limit_switch_angles_rad: Sequence[float] | None = None,
     limit_switch_sides: Sequence[int] | None = None,
 ) -> SimDevice:
     """A :class:`SimDevice` around a new :class:`munin_cli.sim.plant.SimulatedMunin` with the
-    named truth profile (``ideal``, ``realistic``, ``cable-replaced``) of the device file."""
+    named truth profile (``ideal``, ``realistic``, ``cable-replaced``) of the device file.
+    ``seed`` (an integer >= 0) drives the profile's run-to-run variation (docs/simulator.md):
+    the same seed gives the same run bit for bit; ``ideal`` is the same for every seed. The
+    draws are recorded in ``description["variation"]`` when the profile has variation.
+    Without a seed (``None``, the default) nothing is drawn: the nominal device, the profile's
+    values exactly (randomness only through an explicit seed). The engine, the device factory
+    and the emulator always pass the run's seed."""
     if profile not in PROFILES:
         raise InputError(f"profile: expected one of {', '.join(PROFILES)}, got {profile!r}")
     from munin_cli.sim.plant import SimulatedMunin
     from munin_cli.sim.profiles import load_profile
 
     prof = load_profile(params, profile)
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0):
+        raise InputError(f"seed: expected an integer >= 0, got {seed!r}")
     kwargs: dict[str, Any] = dict(
         substep_s=substep_s,
         environment=environment,
         decoupled=decoupled,
         p0=None if decoupled else np.asarray(p0, dtype=float),
         pdot0=None if decoupled else np.asarray(pdot0, dtype=float),
-        seed=seed,
+        seed=None if seed is None else int(seed),
     )
     if q0 is not None:
         kwargs["q0"] = np.asarray(q0, dtype=float)
     plant = SimulatedMunin(params, prof, **kwargs)
-    description = {
-        "profile": profile,
-        "seed": int(seed),
-        "decoupled": bool(decoupled),
-        "substep_s": float(getattr(plant, "substep_s", substep_s if substep_s is not None else math.nan)),
-    }
+    description: dict[str, Any] = {"profile": profile}
+    if seed is not None:  # (no seed: the nominal device, nothing drawn)
+        description["seed"] = int(seed)
+    description["decoupled"] = bool(decoupled)
+    description["substep_s"] = float(getattr(plant, "substep_s", substep_s if substep_s is not None else math.nan))
     if not decoupled:
         description["p0"] = [float(v) for v in p0]
         description["pdot0"] = [float(v) for v in pdot0]
     if q0 is not None:
         description["q0"] = [float(v) for v in q0]
+    if prof.has_variation and seed is not None:
+        description["variation"] = plant.variation.to_dict(bool(decoupled))
     return SimDevice(
         params,
         plant,

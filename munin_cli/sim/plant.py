@@ -26,9 +26,20 @@ joint2_mass L1^2`` of the true instance, each limited to ``q0_i +- decoupled_ran
 (:class:`SimulationDiverged` when exceeded). There ``p_true``, ``pdot_true`` and ``w_ext_true``
 are NaN (3,).
 
-Encoders: :meth:`encoder_counts` is ``round(q * counts_per_rad)`` as int64 when the profile
-quantizes, and the exact (float64) ``q * counts_per_rad`` when it does not, so ``counts /
-counts_per_rad`` is always the measured angle (:meth:`q_measured`).
+Encoders: :meth:`encoder_counts` is ``floor(q * counts_per_rad + phase)`` as int64 when the
+profile quantizes (``phase`` the run's grid phase, 0.5 = rounding to the nearest count), and
+the exact (float64) ``q * counts_per_rad`` when it does not, so ``counts / counts_per_rad`` is
+always the measured angle (:meth:`q_measured`).
+
+Run-to-run variation (docs/simulator.md): with an integer ``seed`` the plant draws, from one
+``numpy`` Generator seeded by it, the run's :class:`munin_cli.sim.profiles.RunVariation`
+(encoder grid phase, friction factors, start pose or start joint offsets, in that order) and
+then, in blocks of :data:`NOISE_BLOCK` control periods, the amplifier's current noise (one
+value per motor per control period, added to the torque as ``torque_per_amp * noise`` while
+``amplifier_enabled``; the row is used up whether or not). Magnitudes come from the profile
+(all 0 in ``ideal``). ``seed=None`` (the default here) draws nothing: the nominal device, the
+profile's values exactly. The engine (and so every protocol), the device factory and the UDP
+emulator pass the run's seed.
 """
 
 from __future__ import annotations
@@ -42,9 +53,13 @@ from munin_cli.model.dynamics import MuninModel
 from munin_cli.model.kinematics import TWO_PI, AssemblyError
 from munin_cli.model.params import Device
 from munin_cli.sim.friction import levels, solve_scalar, solve_step
-from munin_cli.sim.profiles import TruthProfile
+from munin_cli.sim.profiles import RunVariation, TruthProfile
+
+#: control periods of current noise drawn at a time (one (NOISE_BLOCK, 4) standard normal draw)
+NOISE_BLOCK = 1024
 
 _NAN3 = np.array([math.nan, math.nan, math.nan])
+_ZERO4 = (0.0, 0.0, 0.0, 0.0)
 #: beyond these the state is called diverged (inverse-Jacobian entries and speeds)
 _JINV_LIMIT = 5e3
 _SPEED_LIMIT = (1e3, 1e2, 1e2)  # rad/s, m/s, m/s
@@ -66,7 +81,13 @@ class SimulatedMunin:
     wrench at the end of the step), ``tau_fric_true`` (4,) (friction torque on each joint
     during the last substep), ``encoder_counts()``, ``q_measured()``, ``kinetic_energy()``,
     ``spring_energy()``, ``energy_flows`` (work done since the start by the motors, the
-    environment and friction, accounted the way the integrator applies them)."""
+    environment and friction, accounted the way the integrator applies them).
+
+    Run-to-run variation (module docstring): ``variation`` (the run's draws, a
+    :class:`RunVariation`), ``run_profile`` (the profile with this run's friction factors
+    applied: the friction the plant really has), ``current_noise_A`` (4,) (the amplifier
+    noise of the last control period [A]), ``amplifier_enabled`` (the device adapter sets it:
+    no noise current while the drive is off)."""
 
     def __init__(
         self,
@@ -79,7 +100,7 @@ class SimulatedMunin:
         p0=(0.0, 0.0, 0.0),
         pdot0=(0.0, 0.0, 0.0),
         q0=None,
-        seed: int = 0,
+        seed: int | None = None,
         integrator: str = "semi-implicit",
         decoupled_range_rad: float = 1.2,
     ):
@@ -87,7 +108,25 @@ class SimulatedMunin:
             raise InputError(f"simulator: expected a TruthProfile, got {profile!r}")
         self.device = device
         self.profile = profile
-        self.seed = int(seed)  # no random draw in the physics; kept for provenance
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0):
+            raise InputError(f"seed: expected an integer >= 0 or None, got {seed!r}")
+        self.seed = None if seed is None else int(seed)
+        # the run's draws, in the fixed order of RunVariation.draw; the same generator then
+        # gives the current noise
+        if self.seed is None:
+            self._rng = None
+            self.variation = RunVariation.nominal()
+        else:
+            self._rng = np.random.default_rng(self.seed)
+            self.variation = RunVariation.draw(profile, self._rng)
+            self._rng_state = self._rng.bit_generator.state
+        var = self.variation
+        self.run_profile = profile if var.friction_scale == (1.0, 1.0, 1.0, 1.0) else profile.with_dry_friction_scale(var.friction_scale)
+        self._noise_std = var.current_noise_A if self._rng is not None else 0.0
+        self._noise_on = self._noise_std > 0.0
+        self.amplifier_enabled = True
+        self._noise_row = _ZERO4
+        self._noise_it = iter(())
         self.control_period_s = float(device.sample_time)
         T = self.control_period_s
         if substep_s is None:
@@ -130,8 +169,10 @@ class SimulatedMunin:
         s = device.sensing
         self.counts_per_rad = s.encoder_cpr * s.quadrature * device.actuation.gear_ratio / TWO_PI
         self.torque_limit_Nm = device.actuation.torque_limit
+        self._torque_per_amp = float(device.actuation.torque_per_amp)
+        self._phase = tuple(float(v) for v in var.encoder_phase_counts)
 
-        pr = profile
+        pr = self.run_profile
         self._cpos = tuple(float(v) for v in pr.coulomb_pos_Nm)
         self._cneg = tuple(float(v) for v in pr.coulomb_neg_Nm)
         self._ratio = tuple(float(v) for v in pr.stribeck_ratio)
@@ -149,7 +190,10 @@ class SimulatedMunin:
         if self.decoupled:
             if q0 is None:
                 q0 = self.model.ik((0.0, 0.0, 0.0))
+            #: the start angles as given (the decoupled range is about them) and as placed
             self._q0 = tuple(float(v) for v in np.asarray(q0, dtype=float).reshape(4))
+            dq = var.start_joint_offset_rad
+            self._q_start = self._q0 if dq == (0.0, 0.0, 0.0, 0.0) else tuple(a + b for a, b in zip(self._q0, dq))
             self._p0 = None
             self._v0 = (0.0, 0.0, 0.0, 0.0)
         else:
@@ -158,6 +202,9 @@ class SimulatedMunin:
             if pdot0 is None:
                 pdot0 = (0.0, 0.0, 0.0)
             self._p0 = tuple(float(v) for v in np.asarray(p0, dtype=float).reshape(3))
+            dp = var.start_pose_offset
+            if dp != (0.0, 0.0, 0.0):  # the handle as placed (a hand, a spring anchor)
+                self._p0 = tuple(a + b for a, b in zip(self._p0, dp))
             self._v0 = tuple(float(v) for v in np.asarray(pdot0, dtype=float).reshape(3))
             if q0 is not None:
                 raise InputError("simulator: q0 is for decoupled mode; give the pose p0 instead")
@@ -176,8 +223,13 @@ class SimulatedMunin:
         self._core_key = None
         self._core_val = None
         self._pinv = None
+        # the current noise starts again from the same draws (a reset run repeats the run)
+        if self._rng is not None:
+            self._rng.bit_generator.state = self._rng_state
+        self._noise_it = iter(())
+        self._noise_row = _ZERO4
         if self.decoupled:
-            self._q = list(self._q0)
+            self._q = list(self._q_start)
             self._qd = list(self._v0)
         else:
             self._p = list(self._p0)
@@ -208,7 +260,22 @@ class SimulatedMunin:
     def step(self, joint_torque_Nm) -> None:
         """Advance one control period holding the four actuated-joint torques [N m]."""
         t0, t1, t2, t3 = joint_torque_Nm
-        tau = (float(t0), float(t1), float(t2), float(t3))
+        if self._noise_on:
+            # one row of amplifier noise (as joint torques) per control period, used up
+            # whether the drive is on or not
+            row = next(self._noise_it, None)
+            if row is None:
+                self._noise_it = it = iter(self._noise_block())
+                row = next(it)
+            if self.amplifier_enabled:
+                self._noise_row = row
+                n0, n1, n2, n3 = row
+                tau = (float(t0) + n0, float(t1) + n1, float(t2) + n2, float(t3) + n3)
+            else:
+                self._noise_row = _ZERO4
+                tau = (float(t0), float(t1), float(t2), float(t3))
+        else:
+            tau = (float(t0), float(t1), float(t2), float(t3))
         if not math.isfinite(tau[0] + tau[1] + tau[2] + tau[3]):
             raise SimulationDiverged(f"t = {self.t_s:.4f} s: non-finite joint torque {tau}")
         self._w_cache = None
@@ -224,6 +291,11 @@ class SimulatedMunin:
             self._end_kinematics()
         else:
             self._qd = [0.0, 0.0, 0.0, 0.0]
+
+    def _noise_block(self) -> list:
+        """The next :data:`NOISE_BLOCK` control periods of amplifier noise, as joint torques
+        ``torque_per_amp * current_noise_A * z`` [N m] (rows of 4)."""
+        return ((self._torque_per_amp * self._noise_std) * self._rng.standard_normal((NOISE_BLOCK, 4))).tolist()
 
     def _diverged(self, why: str) -> SimulationDiverged:
         p = getattr(self, "_p", None)
@@ -501,6 +573,18 @@ class SimulatedMunin:
         return np.array(self._qd)
 
     @property
+    def current_noise_A(self) -> np.ndarray:
+        """The amplifier's noise current in the last control period (4,) [A] (0 while the
+        drive was off or without noise)."""
+        return np.array(self._noise_row, dtype=float) / self._torque_per_amp
+
+    @property
+    def start_state(self) -> np.ndarray:
+        """Where the run started: the pose (3,) (coupled) or the joint angles (4,) (decoupled),
+        start jitter included."""
+        return np.array(self._q_start if self.decoupled else self._p0)
+
+    @property
     def tau_fric_true(self) -> np.ndarray:
         return np.array(self._fric)
 
@@ -520,8 +604,9 @@ class SimulatedMunin:
         return {"work_motor_J": self._work[0], "work_external_J": self._work[1], "work_friction_J": self._work[2]}
 
     def encoder_counts(self) -> np.ndarray:
-        """Encoder readings (4,): int64 whole counts when the profile quantizes, else the
-        exact float64 ``q * counts_per_rad``."""
+        """Encoder readings (4,): int64 whole counts ``floor(q * counts_per_rad + phase)``
+        when the profile quantizes (``phase``: the run's ``variation.encoder_phase_counts``,
+        0.5 without variation, i.e. rounding), else the exact float64 ``q * counts_per_rad``."""
         if self.profile.encoder_quantization:
             return np.array(self.encoder_counts_list(), dtype=np.int64)
         return np.array(self.encoder_counts_list())
@@ -531,7 +616,9 @@ class SimulatedMunin:
         k = self.counts_per_rad
         if self.profile.encoder_quantization:
             floor = math.floor
-            return [floor(q * k + 0.5) for q in self._q]
+            q0, q1, q2, q3 = self._q
+            f0, f1, f2, f3 = self._phase
+            return [floor(q0 * k + f0), floor(q1 * k + f1), floor(q2 * k + f2), floor(q3 * k + f3)]
         return [q * k for q in self._q]
 
     def q_measured(self) -> np.ndarray:

@@ -14,6 +14,21 @@ A profile is read from the device file's ``[profiles.<name>]`` table (``device.e
 ``viscous_scale``             factors on the viscous coefficient [-]
 ``encoder_quantization``      true: encoders report whole counts; false: exact angles
 ``current_saturation``        true: the device clips currents at ``actuation.current_limit``
+
+Run-to-run variation (one number each, 0 = off; drawn per run from the run's seed, see
+:class:`RunVariation`; ``ideal`` has all of them at 0):
+
+``encoder_phase_counts``      width [counts] of the uniform spread of each encoder's grid
+                              phase (where the count boundaries sit relative to the joint
+                              angle), in [0, 1]; 1 = anywhere in a whole count
+``current_noise_A``           std of zero-mean Gaussian noise on each motor's applied current,
+                              one value per control period per motor [A]
+``friction_spread``           std of the per-run, per-joint relative change ``e`` of the dry
+                              friction (Coulomb and static levels both multiplied by 1 + e) [-]
+``start_pose_std``            std of the Gaussian offset of the start pose (theta, x, y)
+                              [rad, m, m] (list of 3)
+``start_joint_std_rad``       decoupled mode: std of the Gaussian offset of each start joint
+                              angle [rad]
 ``[profiles.<name>.body_scale]`` explicit factors on the model's body parameters (no random
                               draw): ``link1_mass``, ``link1_Izz``, ``link2_mass``,
                               ``link2_Izz`` (lists of 4), ``joint2_mass``, ``joint3_mass``,
@@ -38,6 +53,8 @@ import math
 from dataclasses import dataclass, field, replace
 from typing import Any, Mapping
 
+import numpy as np
+
 from munin_cli.errors import InputError
 from munin_cli.model.params import Actuation, Body, Device, Inertia
 
@@ -53,7 +70,15 @@ _JOINT_KEYS = (
     "viscous_scale",
 )
 _BOOL_KEYS = ("encoder_quantization", "current_saturation")
-_TOP_KEYS = ("description", "base", "body_scale") + _JOINT_KEYS + _BOOL_KEYS
+#: run-to-run variation: key -> (lower bound, upper bound) of a number
+_VAR_NUM_KEYS = {
+    "encoder_phase_counts": (0.0, 1.0),
+    "current_noise_A": (0.0, 0.25),
+    "friction_spread": (0.0, 0.2),
+    "start_joint_std_rad": (0.0, 0.1),
+}
+_START_POSE_STD_HI = (0.1, 0.01, 0.01)  # rad, m, m
+_TOP_KEYS = ("description", "base", "body_scale") + _JOINT_KEYS + _BOOL_KEYS + tuple(_VAR_NUM_KEYS) + ("start_pose_std",)
 _BODY_LIST_KEYS = ("link1_mass", "link1_Izz", "link2_mass", "link2_Izz")
 _BODY_NUM_KEYS = ("joint2_mass", "joint3_mass", "ee_mass", "ee_Izz", "joint_inertia")
 
@@ -117,6 +142,12 @@ class TruthProfile:
     encoder_quantization: bool = False
     current_saturation: bool = True
     description: str = ""
+    #: run-to-run variation magnitudes (module docstring); all 0 = every run the same
+    encoder_phase_counts: float = 0.0
+    current_noise_A: float = 0.0
+    friction_spread: float = 0.0
+    start_pose_std: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    start_joint_std_rad: float = 0.0
 
     @classmethod
     def ideal(cls) -> "TruthProfile":
@@ -126,6 +157,32 @@ class TruthProfile:
     @property
     def has_friction(self) -> bool:
         return any(v > 0.0 for v in self.coulomb_pos_Nm + self.coulomb_neg_Nm + self.viscous_Nms_rad)
+
+    @property
+    def has_variation(self) -> bool:
+        """True when a run's seed changes anything (some variation magnitude is nonzero)."""
+        return (
+            (self.encoder_phase_counts > 0.0 and self.encoder_quantization)
+            or self.current_noise_A > 0.0
+            or self.friction_spread > 0.0
+            or any(v > 0.0 for v in self.start_pose_std)
+            or self.start_joint_std_rad > 0.0
+        )
+
+    def nominal(self) -> "TruthProfile":
+        """The same profile with every run-to-run variation magnitude at 0."""
+        return replace(self, encoder_phase_counts=0.0, current_noise_A=0.0, friction_spread=0.0,
+                       start_pose_std=(0.0, 0.0, 0.0), start_joint_std_rad=0.0)
+
+    def with_dry_friction_scale(self, scale) -> "TruthProfile":
+        """The profile with each joint's Coulomb levels (and so its static levels) multiplied
+        by ``scale`` (4,); viscous friction unchanged."""
+        sc = tuple(float(v) for v in scale)
+        return replace(
+            self,
+            coulomb_pos_Nm=tuple(c * f for c, f in zip(self.coulomb_pos_Nm, sc)),
+            coulomb_neg_Nm=tuple(c * f for c, f in zip(self.coulomb_neg_Nm, sc)),
+        )
 
     @property
     def static_pos_Nm(self) -> tuple[float, ...]:
@@ -151,6 +208,68 @@ class TruthProfile:
     def true_device(self, device: Device) -> Device:
         """The simulated device's own parameter instance (masses and inertias scaled)."""
         return self.body_scale.apply(device)
+
+
+# ----------------------------------------------------------------------------- run-to-run variation
+@dataclass(frozen=True)
+class RunVariation:
+    """What one run of the simulated device draws from its seed (docs/simulator.md, "Run-to-run
+    variation"). :meth:`draw` takes them from a ``numpy`` Generator in this fixed order, always
+    all of them whatever the magnitudes (so switching one source off leaves the others' values
+    unchanged):
+
+    1. ``rng.random(4)``: encoder grid phase ``0.5 + w (u - 0.5)`` [counts], ``w`` =
+       ``encoder_phase_counts`` (a quantizing encoder reports ``floor(q k + phase)``; 0.5 is
+       rounding to the nearest count, the phase when ``w = 0``);
+    2. ``rng.standard_normal(4)``: friction factors ``max(0, 1 + friction_spread z)`` per joint;
+    3. ``rng.standard_normal(3)``: start pose offset ``start_pose_std * z`` [rad, m, m];
+    4. ``rng.standard_normal(4)``: decoupled start joint offset ``start_joint_std_rad * z`` [rad].
+
+    The same generator then gives the current noise, in blocks (the plant's business).
+    ``nominal()`` is the run without variation (what a plant without a seed is)."""
+
+    encoder_phase_counts: tuple[float, float, float, float] = (0.5, 0.5, 0.5, 0.5)
+    friction_scale: tuple[float, float, float, float] = _ONES
+    start_pose_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    start_joint_offset_rad: tuple[float, float, float, float] = _ZEROS
+    current_noise_A: float = 0.0
+
+    @classmethod
+    def nominal(cls) -> "RunVariation":
+        return cls()
+
+    @classmethod
+    def draw(cls, profile: TruthProfile, rng: np.random.Generator) -> "RunVariation":
+        u = rng.random(4)
+        zf = rng.standard_normal(4)
+        zp = rng.standard_normal(3)
+        zq = rng.standard_normal(4)
+        w = profile.encoder_phase_counts if profile.encoder_quantization else 0.0
+        phase = tuple(0.5 + w * (float(v) - 0.5) for v in u) if w > 0.0 else (0.5, 0.5, 0.5, 0.5)
+        sf = profile.friction_spread
+        scale = tuple(max(0.0, 1.0 + sf * float(z)) for z in zf) if sf > 0.0 else _ONES
+        sp = profile.start_pose_std
+        dp = tuple(s * float(z) if s > 0.0 else 0.0 for s, z in zip(sp, zp))
+        sq = profile.start_joint_std_rad
+        dq = tuple(sq * float(z) for z in zq) if sq > 0.0 else _ZEROS
+        return cls(phase, scale, dp, dq, float(profile.current_noise_A))  # type: ignore[arg-type]
+
+    @property
+    def is_nominal(self) -> bool:
+        return self == RunVariation()
+
+    def to_dict(self, decoupled: bool) -> dict:
+        """The draws as plain lists (for the run's provenance, ``run.toml [sim.variation]``)."""
+        out: dict = {
+            "encoder_phase_counts": list(self.encoder_phase_counts),
+            "friction_scale": list(self.friction_scale),
+            "current_noise_A": self.current_noise_A,
+        }
+        if decoupled:
+            out["start_joint_offset_rad"] = list(self.start_joint_offset_rad)
+        else:
+            out["start_pose_offset"] = list(self.start_pose_offset)
+        return out
 
 
 # ----------------------------------------------------------------------------- loading
@@ -249,6 +368,15 @@ def load_profile(device: Device, name: str) -> TruthProfile:
     desc = tbl.get("description", "")
     if not isinstance(desc, str):
         raise p.fail("description", "a string", desc)
+    var: dict[str, Any] = {}
+    for k, (lo, hi) in _VAR_NUM_KEYS.items():
+        if k in tbl:
+            var[k] = p.num(tbl[k], k, lo=lo, hi=hi)
+    if "start_pose_std" in tbl:
+        sps = tbl["start_pose_std"]
+        if not isinstance(sps, list) or len(sps) != 3:
+            raise p.fail("start_pose_std", "a list of 3 numbers (theta [rad], x [m], y [m])", sps)
+        var["start_pose_std"] = tuple(p.num(v, "start_pose_std", lo=0.0, hi=h) for v, h in zip(sps, _START_POSE_STD_HI))
 
     body_tbl = tbl.get("body_scale", {})
     bk: dict[str, Any] = {}
@@ -273,4 +401,5 @@ def load_profile(device: Device, name: str) -> TruthProfile:
         encoder_quantization=flags["encoder_quantization"],
         current_saturation=flags["current_saturation"],
         description=desc,
+        **var,
     )
