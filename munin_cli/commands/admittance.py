@@ -12,7 +12,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from munin_cli.commands.common import DeviceFileOption, DeviceOption, JsonOption, ctx_obj, parse_vector, print_json, resolve_device, with_options, RUN_OPTIONS
+from munin_cli.commands.common import DEFAULT_PROFILE, ProfileOption, DeviceFileOption, DeviceOption, JsonOption, ctx_obj, parse_vector, print_json, resolve_device, with_options, RUN_OPTIONS
 from munin_cli.errors import SafetyStop
 from munin_cli.jobs.admittance import run_admittance
 
@@ -28,7 +28,7 @@ def register(app: typer.Typer) -> None:
         ref: Annotated[Optional[str], typer.Option("--ref", help="Reference pose T,X,Y (rad, m, m); default 0,0,0.")] = None,
         duration: Annotated[Optional[float], typer.Option("--duration", help="Run length (s); default: the scenario's.")] = None,
         scenario: Annotated[Optional[str], typer.Option("--scenario", help="Simulator scenario (protocols/scenarios/NAME.toml) or file.")] = None,
-        profile: Annotated[str, typer.Option("--profile", help="Simulator truth profile: ideal, realistic, cable-replaced.")] = "ideal",
+        profile: ProfileOption = DEFAULT_PROFILE,
         force: Annotated[bool, typer.Option("--force", help="Run on hardware even with gains outside the stable range.")] = False,
         yes: Annotated[bool, typer.Option("--yes", help="Hardware: enable the motors without asking.")] = False,
         seed: Annotated[int, typer.Option("--seed", help="Seed of the simulator's randomness.")] = 0,

@@ -36,6 +36,17 @@ DeviceFileOption = Annotated[
 ]
 JsonOption = Annotated[bool, typer.Option("--json", help="End with one JSON object on the last line.")]
 
+from munin_cli.jobs.checks import DEFAULT_PROFILE  # noqa: E402  (one default for every command)
+
+ProfileOption = Annotated[
+    str,
+    typer.Option(
+        "--profile",
+        help="Simulator truth profile: realistic (friction, stiction, quantization, noise), ideal (none of those) or "
+        "cable-replaced (realistic, joint 2's transmission cable replaced).",
+    ),
+]
+
 
 @dataclass(frozen=True)
 class DeviceSpec:

@@ -16,7 +16,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from munin_cli.commands.common import DeviceFileOption, DeviceOption, JsonOption, ctx_obj, print_json, resolve_device, with_options, RUN_OPTIONS
+from munin_cli.commands.common import DEFAULT_PROFILE, ProfileOption, DeviceFileOption, DeviceOption, JsonOption, ctx_obj, print_json, resolve_device, with_options, RUN_OPTIONS
 from munin_cli.jobs.friction import compare_tables, default_protocol_path, identify_friction
 def register(app: typer.Typer) -> None:
     @app.command("identify-friction")
@@ -25,7 +25,7 @@ def register(app: typer.Typer) -> None:
         ctx: typer.Context,
         device: DeviceOption = "sim",
         device_file: DeviceFileOption = None,
-        profile: Annotated[str, typer.Option("--profile", help="Simulator truth profile: ideal, realistic or cable-replaced.")] = "realistic",
+        profile: ProfileOption = DEFAULT_PROFILE,
         protocol: Annotated[
             Optional[Path], typer.Option("--protocol", help="Protocol file (default protocols/friction.toml).")
         ] = None,

@@ -13,10 +13,10 @@ import typer
 
 from munin_cli.jobs.hardware import home_device, hold_session
 
-from munin_cli.commands.common import RUN_OPTIONS, DeviceFileOption, JsonOption, ctx_obj, print_json, resolve_device, with_options
+from munin_cli.commands.common import DEFAULT_PROFILE, ProfileOption, RUN_OPTIONS, DeviceFileOption, JsonOption, ctx_obj, print_json, resolve_device, with_options
 from munin_cli.errors import InputError
 
-PROFILES = ("ideal", "realistic", "cable-replaced")
+from munin_cli.sim.profiles import PROFILE_NAMES as PROFILES  # noqa: E402
 
 
 def _say(msg: str) -> None:
@@ -121,7 +121,7 @@ def register(app: typer.Typer) -> None:
     def emulate_device(
         ctx: typer.Context,
         bind: Annotated[str, typer.Option("--bind", help="HOST:PORT to serve on (port 0: any free port).")] = "127.0.0.1:47000",
-        profile: Annotated[str, typer.Option("--profile", help="Truth profile: ideal, realistic or cable-replaced.")] = "realistic",
+        profile: ProfileOption = DEFAULT_PROFILE,
         loss: Annotated[float, typer.Option("--loss", help="Probability that a datagram (either way) is lost.")] = 0.0,
         delay_ms: Annotated[float, typer.Option("--delay-ms", help="Added delay of every state datagram (ms).")] = 0.0,
         duplicate: Annotated[float, typer.Option("--duplicate", help="Probability that a state datagram is sent twice.")] = 0.0,

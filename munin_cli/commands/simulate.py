@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from munin_cli.commands.common import DeviceFileOption, DeviceOption, JsonOption, ctx_obj, parse_vector, print_json, resolve_device, with_options, RUN_OPTIONS
+from munin_cli.commands.common import DEFAULT_PROFILE, ProfileOption, DeviceFileOption, DeviceOption, JsonOption, ctx_obj, parse_vector, print_json, resolve_device, with_options, RUN_OPTIONS
 from munin_cli.engine import execute
 from munin_cli.errors import InputError, SafetyStop
 from munin_cli.plan import ConstantPlan, DevicePlan, RunPlan, device_plan_fields
@@ -66,7 +66,7 @@ def register(app: typer.Typer) -> None:
         pose: Annotated[str, typer.Option("--pose", help="Start pose T,X,Y (rad, m, m).")],
         currents: Annotated[str, typer.Option("--currents", help="Constant motor currents I1,I2,I3,I4 (A).")],
         duration: Annotated[float, typer.Option("--duration", help="Run length (s).")],
-        profile: Annotated[str, typer.Option("--profile", help="Truth profile: ideal, realistic or cable-replaced.")] = "ideal",
+        profile: ProfileOption = DEFAULT_PROFILE,
         pdot: Annotated[str, typer.Option("--pdot", help="Start velocity A,B,C (rad/s, m/s, m/s).")] = "0,0,0",
         seed: Annotated[int, typer.Option("--seed", help="Seed of the simulator's randomness.")] = 0,
         device: DeviceOption = "sim",

@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from munin_cli.commands.common import DeviceFileOption, DeviceOption, JsonOption, SchedulerOption, WorkersOption, ctx_obj, print_json, resolve_device, with_options, RUN_OPTIONS
+from munin_cli.commands.common import DEFAULT_PROFILE, ProfileOption, DeviceFileOption, DeviceOption, JsonOption, SchedulerOption, WorkersOption, ctx_obj, print_json, resolve_device, with_options, RUN_OPTIONS
 from munin_cli.errors import InputError
 from munin_cli.jobs.validation import PROTOCOL_NAMES, progress_line, run_validation
 
@@ -38,7 +38,7 @@ def register(app: typer.Typer) -> None:
         protocol: Annotated[str, typer.Option("--protocol", help="step (ch 6-1, app. B), spring (ch 6-2) or mass (ch 6-3).")],
         device: DeviceOption = "sim",
         device_file: DeviceFileOption = None,
-        profile: Annotated[str, typer.Option("--profile", help="Simulator truth profile: ideal, realistic or cable-replaced.")] = "realistic",
+        profile: ProfileOption = DEFAULT_PROFILE,
         protocol_file: Annotated[Optional[Path], typer.Option("--protocol-file", help="Protocol file (default protocols/<protocol>.toml).")] = None,
         seed: Annotated[int, typer.Option("--seed", help="Seed of the simulator's randomness.")] = 0,
         tag: Annotated[Optional[str], typer.Option("--tag", help="Short tag at the end of the report id.")] = None,

@@ -9,6 +9,7 @@ import time
 from typing import Any
 
 from munin_cli.errors import InputError
+from munin_cli.jobs.checks import DEFAULT_PROFILE, warn_friction_table
 from munin_cli.sim.profiles import PROFILE_NAMES as PROFILES
 
 
@@ -44,7 +45,7 @@ def admittance_plan(
     p_ref=None,
     duration_s: float | None = None,
     scenario: str | None = None,
-    profile: str = "ideal",
+    profile: str = DEFAULT_PROFILE,
     seed: int = 0,
     force_estimate: bool = True,
     mass_compensation: bool = True,
@@ -125,6 +126,11 @@ def run_admittance(spec, context, *, force: bool = False, yes: bool = False, rep
     for w in warnings:
         print(f"munin: warning: gains outside the stable range: {w}", file=warn_stream or sys.stderr)
     plan = plan.replace(labels={**plan.labels, "gain_warnings": tuple(warnings)})
+    friction_warnings = []
+    if c.friction_compensation:
+        friction_warnings = warn_friction_table(
+            context.data_dir, plan.friction_table, plan.device, device_name=spec.params.name, stream=warn_stream,
+            alternatives="pick another table (--friction-table ID), or run without it (--no-friction-compensation)")
     progress = None
     if status_stream is not None:
         shows: dict = {}
@@ -138,7 +144,7 @@ def run_admittance(spec, context, *, force: bool = False, yes: bool = False, rep
                   confirm=lambda dev: confirm_enable(dev, yes, what="run an admittance session (motors enabled)"))
     out: dict[str, Any] = {
         **res.summary(),
-        "warnings": list(warnings),
+        "warnings": list(warnings) + friction_warnings,
         "friction_table": plan.friction_table if c.friction_compensation else "",
         "observer": plan.observer or "thesis defaults",
     }

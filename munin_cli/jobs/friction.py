@@ -17,6 +17,7 @@ from typing import Any, Callable
 
 from munin_cli.context import Context
 from munin_cli.errors import Declined, InputError
+from munin_cli.jobs.checks import DEFAULT_PROFILE
 from munin_cli.protocols.common import default_protocol_file
 from munin_cli.sim.profiles import PROFILE_NAMES as PROFILES
 
@@ -96,7 +97,7 @@ def identify_friction(
     spec,
     protocol_path: Path,
     *,
-    profile: str = "realistic",
+    profile: str = DEFAULT_PROFILE,
     tag: str = "",
     activate: bool = True,
     seed: int = 0,

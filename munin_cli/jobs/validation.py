@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from munin_cli.errors import InputError
+from munin_cli.jobs.checks import DEFAULT_PROFILE, warn_friction_table
 
 PROTOCOL_NAMES = ("step", "spring", "mass")
 
@@ -37,7 +38,7 @@ def run_validation(
     data_dir: Path,
     reports_dir: Path,
     *,
-    profile: str = "realistic",
+    profile: str = DEFAULT_PROFILE,
     protocol_file: Path | None = None,
     seed: int = 0,
     backend: str = "sim",
@@ -90,6 +91,8 @@ def run_validation(
     plans = bind(mod.plan(cfg), params, backend=backend, address=address, profile=profile, seed=seed, observer=observer,
                  friction_table=friction_id, safety=dict(getattr(cfg, "safety", {}) or {}), protocol_file=pf, group=group,
                  repeats=repeats)
+    if plans and friction_id:
+        warn_friction_table(data_dir, friction_id, plans[0].device, device_name=params.name)
     total = sum(p.duration_s for p in plans)
     starts = [sum(p.duration_s for p in plans[:i]) for i in range(len(plans))]
 

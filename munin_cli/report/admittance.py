@@ -21,6 +21,23 @@ from munin_cli.protocols.common import W_HAT_COLUMNS as W_HAT
 from munin_cli.protocols.common import W_TRUE_COLUMNS as W_TRUE
 
 UNITS_W = ("N m", "N", "N")
+#: after a step of the true external wrench, the estimate needs the filter's settling time:
+#: the "settled" force-estimate error leaves out this long after each step
+SETTLE_S = 0.3
+
+
+def _settled_mask(t: np.ndarray, w_true: list[np.ndarray], settle_s: float = SETTLE_S) -> np.ndarray:
+    """Samples not within ``settle_s`` after a step of the true wrench (a jump of more than
+    10 % of that coordinate's largest magnitude from one sample to the next)."""
+    keep = np.ones(len(t), dtype=bool)
+    for w in w_true:
+        big = np.nanmax(np.abs(w)) if len(w) else 0.0
+        if not big > 0:
+            continue
+        jumps = np.flatnonzero(np.abs(np.diff(w)) > 0.1 * big) + 1
+        for j in jumps:
+            keep &= ~((t >= t[j]) & (t < t[j] + settle_s))
+    return keep
 
 
 def _load(run_dir):
@@ -50,6 +67,12 @@ def summarize(run_dir) -> dict:
         err = [df[h].to_numpy() - df[t].to_numpy() for h, t in zip(W_HAT, W_TRUE)]
         out["rms_w_ext_error"] = [float(np.sqrt(np.nanmean(e * e))) for e in err]
         lines.append("rms force-estimate error ({:.2e} N m, {:.3f} N, {:.3f} N)".format(*out["rms_w_ext_error"]))
+        keep = _settled_mask(df["t_s"].to_numpy(), [df[c].to_numpy() for c in W_TRUE])
+        if keep.sum() and not keep.all():
+            out["rms_w_ext_error_settled"] = [float(np.sqrt(np.nanmean(e[keep] ** 2))) for e in err]
+            out["settle_s"] = SETTLE_S
+            lines.append("settled rms force-estimate error, leaving out the {:g} s after each step of the true wrench "
+                         "({:.2e} N m, {:.3f} N, {:.3f} N)".format(SETTLE_S, *out["rms_w_ext_error_settled"]))
     if "saturation_gain" in df.columns:
         out["saturated_fraction"] = float(np.mean(df["saturation_gain"].to_numpy() < 1.0))
     out["lines"] = lines
