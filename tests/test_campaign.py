@@ -26,6 +26,7 @@ def short_campaign(tmp: Path) -> Path:
     text = text.replace('"protocols/friction.toml"', json.dumps(str(tmp / "friction_short.toml")))
     for name, p in files.items():
         text = text.replace(f'"protocols/{name}.toml"', json.dumps(str(p)))
+    text = text.replace("seed = 0\n", "seed = 0\nrepeats = 2\n", 1)  # 2 repeats: the statistics work, CI stays short
     c = tmp / "campaign_short.toml"
     c.write_text(text)
     return c
@@ -135,3 +136,70 @@ def test_munin_report_rebuilds_the_campaign_report(campaigns, tmp_path):
     assert code == 0, err
     for p in sorted(rep.glob("*.csv")):
         pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "again" / p.name), pd.read_csv(p))
+
+
+def test_campaign_list_show_discard_and_resume_by_id(campaigns):
+    cli = campaigns["cli"]
+    code, out, err = cli("campaign", "list", "--json")
+    assert code == 0, err
+    ids = [c["campaign_id"] for c in json.loads(out.strip().splitlines()[-1])["campaigns"]]
+    assert ids == [campaigns["first"]["campaign_id"], campaigns["second"]["campaign_id"]]
+    code, out, err = cli("campaign", "show", ids[0][:-1], "--json")  # a unique prefix
+    assert code == 0, err
+    shown = json.loads(out.strip().splitlines()[-1])
+    assert shown["campaign_id"] == ids[0] and shown["repeats"] == 2
+    # the campaign's validations used its own friction table and observer (pinned ids)
+    st = shown["steps"]
+    assert shown["stores"] == {"observer": st["observer"]["outputs"]["observer"], "friction_table": st["friction"]["outputs"]["table_id"]}
+    for k in ("step", "spring", "mass"):
+        assert st[k]["outputs"]["friction_table"] == shown["stores"]["friction_table"]
+        assert st[k]["outputs"]["observer"] == shown["stores"]["observer"]
+    code, out, err = cli("campaign", "show", "nope")
+    assert code == 2 and "no campaign 'nope'" in err
+    code, out, err = cli("campaign", "--resume", "--id", ids[0])
+    assert code == 2 and "is complete" in err
+
+
+def test_a_rejected_campaign_creates_nothing(tmp_path, run_cli):
+    bad = tmp_path / "bad.toml"
+    text = (REPO / "protocols" / "campaign.toml").read_text().replace('"protocols/mass.toml"', '"protocols/nope.toml"')
+    bad.write_text(text)
+    r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "campaign", bad)
+    assert r.exit_code == 2 and "nope.toml" in r.stderr
+    assert not (tmp_path / "d" / "campaigns").exists() and not (tmp_path / "d" / "runs").exists()
+
+
+def test_two_campaigns_at_the_same_time_use_only_their_own_stores(tmp_path):
+    """Two campaign processes started together on one data dir: every run of each uses the
+    friction table and observer its own campaign produced (the ids in every run.toml)."""
+    import subprocess
+    import sys
+
+    cfile = short_campaign(tmp_path)
+    text = cfile.read_text().replace('steps = ["friction", "observer", "step", "spring", "mass"]', 'steps = ["friction", "observer", "mass"]')
+    text = text.replace("\n[step]\n", "\n[unused_step]\n").replace("\n[spring]\n", "\n[unused_spring]\n")
+    import re
+
+    text = re.sub(r"\n\[unused_(step|spring)\]\nprotocol_file = [^\n]*\n", "\n", text)
+    cfile.write_text(text)
+    data = tmp_path / "data"
+    cmd = [sys.executable, "-m", "munin_cli", "--data-dir", str(data), "--reports-dir", str(tmp_path / "reports"), "campaign", str(cfile),
+           "--workers", "1", "--json"]
+    procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO) for _ in range(2)]
+    outs = []
+    for p in procs:
+        o, e = p.communicate(timeout=600)
+        assert p.returncode == 0, e
+        outs.append(json.loads(o.strip().splitlines()[-1]))
+    assert outs[0]["campaign_id"] != outs[1]["campaign_id"]
+    assert outs[0]["stores"]["friction_table"] != outs[1]["stores"]["friction_table"]
+    assert outs[0]["stores"]["observer"] != outs[1]["stores"]["observer"]
+    from munin_cli import logs
+    from munin_cli.protocols import campaign as pc
+
+    for out in outs:
+        _, st = pc.find_campaign(data, out["campaign_id"])
+        for d in st["steps"]["mass"]["outputs"]["run_dirs"]:
+            meta = logs.read_meta(d)
+            assert meta["friction_table"] == out["stores"]["friction_table"]
+            assert meta["plan"]["observer"] == out["stores"]["observer"]

@@ -102,11 +102,14 @@ def test_cable_replaced_flags_exactly_joint_2(ident, run_cli):
     verdict = {c["joint"]: c["changed"] for c in out["joints"]}
     assert verdict == {1: False, 2: True, 3: False, 4: False}
     for c in out["joints"]:
-        assert set(c) >= {"joint", "changed", "max_difference_Nm", "spread_Nm"}
+        assert set(c) >= {"joint", "changed", "max_difference_Nm", "ci95_at_max_Nm", "p_holm_at_max"}
     j2 = out["joints"][1]
-    # Coulomb +50% on 12.5-13.2 mN m: several mN m, far above spread and floor
+    # Coulomb +50% on 12.5-13.2 mN m: several mN m, its whole 95 % CI far above the 2 mN m
+    # floor, and significant after the Holm correction
     assert j2["max_difference_Nm"] > 0.005
-    assert j2["max_difference_Nm"] > 10 * 3 * j2["spread_Nm"]
+    lo, hi = j2["ci95_at_max_Nm"]
+    assert min(abs(lo), abs(hi)) > 0.002 and (lo > 0) == (hi > 0)
+    assert j2["p_holm_at_max"] < 1e-3
     for c in out["joints"]:
         if c["joint"] != 2:
             assert c["max_difference_Nm"] < 0.5e-3

@@ -98,9 +98,12 @@ def test_homing_sequence_on_the_lockstep_simulator(params, profile, p0, tmp_path
     from munin_cli import logs
 
     cfg, res = _sim_homing(params, tmp_path, profile, p0)
-    # the simulator's encoders are absolute: the true offsets are zero; the edge is found to
-    # within one count (quantized encoders)
-    err_counts = np.asarray(res["offsets_rad"]) * counts_per_rad(params)
+    # the simulator's encoders are absolute: counts = floor(q k + phase) with the run's grid
+    # phase, so the true offsets are (0.5 - phase) / k (zero for rounding); the edge is found
+    # to within one count (quantized encoders)
+    meta = logs.read_meta(res["runs"][1].run_dir)
+    phase = np.asarray(meta["sim"]["variation"]["encoder_phase_counts"])
+    err_counts = np.asarray(res["offsets_rad"]) * counts_per_rad(params) - (0.5 - phase)
     assert np.all(np.abs(err_counts) <= 1.0), err_counts
     assert res["bar_residual_m"] < 2e-4 and all(res["exact"])
     # both runs are logged like every run, with their plans, and end with zero current
@@ -120,7 +123,10 @@ def test_homing_sequence_on_the_lockstep_simulator(params, profile, p0, tmp_path
 def test_homing_locates_a_handle_that_was_not_parked(params, tmp_path):
     p0 = (0.3, 0.05, -0.05)
     _, res = _sim_homing(params, tmp_path, "realistic", p0)
-    assert np.all(np.abs(np.asarray(res["offsets_rad"]) * counts_per_rad(params)) <= 1.0)
+    from munin_cli import logs
+
+    phase = np.asarray(logs.read_meta(res["runs"][1].run_dir)["sim"]["variation"]["encoder_phase_counts"])
+    assert np.all(np.abs(np.asarray(res["offsets_rad"]) * counts_per_rad(params) - (0.5 - phase)) <= 1.0)
     # the start pose found from the small loop's motion alone (before any switch)
     sp = np.asarray(res["start_pose"])
     assert abs(sp[0] - p0[0]) < 0.02 and np.all(np.abs(sp[1:] - p0[1:]) < 2e-3)

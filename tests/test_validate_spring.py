@@ -63,12 +63,32 @@ def test_thesis_protocol_realistic(setup_dir, munin_device):
     assert len(t) == 12
     assert np.allclose(t.real_force_N, t.true_force_N, rtol=0.01, atol=0.005)
     assert (np.abs(t.real_force_N[t.axis == "p_x"]) > 3.0).all() and (np.abs(t.real_force_N[t.axis == "p_y"]) > 1.5).all()
-    # the estimate itself: right sign, and within the thesis' error range (up to 28 %): static
-    # friction holds at most the break-away force (~0.4 N at the centre) of each step
+    # the estimate itself: right sign, and within the thesis' error range (up to 28 %)
     rel = (t.estimate_N - t.true_force_N) / t.true_force_N
     assert (np.sign(t.estimate_N) == np.sign(t.true_force_N)).all()
     assert (rel.abs() < 0.30).all(), rel.round(4).tolist()
-    assert ((t.estimate_N - t.true_force_N).abs() < 0.45).all()
+    # and within what static friction can hold: at each hold the joints' stiction holds a
+    # handle force of at most S(p) = sum_i |Jinv_i,axis(p)| tau_static_i (the simulator's
+    # break-away torques, +3 sigma of the run-to-run friction spread), so the error of a step
+    # (the change between two holds) is at most S(p_from) + S(p_to) (about 1 N at the centre;
+    # measured over seeds 0-3: up to 1.06 S of one hold)
+    from munin_cli.model.kinematics import inverse_jacobian
+    from munin_cli.sim.profiles import load_profile
+
+    prof = load_profile(munin_device, "realistic")
+    tau_s = np.maximum(np.abs(prof.static_pos_Nm), np.abs(prof.static_neg_Nm)) * (1 + 3 * prof.friction_spread)
+    holds = res.tables["holds"]
+
+    def held(axis, hold):
+        i = 1 if axis == "x" else 2
+        pose = np.zeros(3)
+        pose[i] = holds[(holds.axis == axis) & (holds.hold == hold)].p_m.iloc[0]
+        return float(np.sum(np.abs(inverse_jacobian(munin_device.geometry, pose)[:, i]) * tau_s))
+
+    bound = np.array([held(r.axis[2:], r.step - 1) + held(r.axis[2:], r.step) for r in t.itertuples()])
+    err = (t.estimate_N - t.true_force_N).abs().to_numpy()
+    print(f"stiction bound: largest error {err.max():.3f} N, largest error / one hold's S {np.max(2 * err / bound):.3f}")
+    assert (err <= bound).all(), (err / bound).round(3).tolist()
 
 
 def test_estimates_within_10pct_of_true_force_with_dither(setup_dir, munin_device, tmp_path):

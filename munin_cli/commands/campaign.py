@@ -122,7 +122,7 @@ def register(app: typer.Typer) -> None:
             raise InputError(f"ID: no campaign {campaign!r} under {pc.campaigns_dir(ctx_obj(ctx).data_dir)}")
         cdir, st = found
         if json_out:
-            print_json({"campaign_dir": str(cdir), "stores": store_ids(st), **{k: v for k, v in st.items() if k != "file_contents"}})
+            print_json({"campaign_dir": str(cdir), **{k: v for k, v in st.items() if k != "file_contents"}, "stores": store_ids(st)})
             return
         print(_fmt_state(st))
         print(f"  folder {cdir}; file {st.get('file')}; seed {st.get('seed')}; baseline setting {st.get('baseline')}")

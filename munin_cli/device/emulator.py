@@ -178,6 +178,12 @@ class DeviceEmulator:
                 **extra,
             )
         self.sim = sim
+        # the simulator's encoder grid phase (a run's variation; 0.5 = rounding) moves the
+        # count edges by (phase - 0.5) counts: a correct homing finds that too
+        var = getattr(getattr(sim, "plant", None), "variation", None)
+        phase = getattr(var, "encoder_phase_counts", None)
+        if phase is not None and getattr(getattr(sim.plant, "profile", None), "encoder_quantization", False):
+            self.expected_offsets_rad = self.expected_offsets_rad + (0.5 - np.asarray(phase, dtype=float)) / self.counts_per_rad
         self.counters = wire.WireCounters()
         self.cmd_seq = wire.SequenceFilter()
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
