@@ -428,6 +428,44 @@ def _execute_parallel(batch, stores: Stores, executor, *, command_line, progress
     return results
 
 
+def run_and_summarize(plan: RunPlan, params, observer, friction, summarize) -> dict:
+    """Worker side of :func:`summarize_plans`: run into memory, keep only ``summarize(plan,
+    samples)`` (a DataFrame of the run's samples) and the outcome."""
+    import pyarrow as pa
+
+    out = run_in_memory(plan, params, observer, friction)
+    table = pa.concat_tables(out["parts"]).to_pandas() if out["parts"] else None
+    return {"end_reason": out["end_reason"], "exit_code": out["exit_code"], "detail": out["detail"], "n_samples": out["n_samples"],
+            "wall_s": out["wall_s"], **summarize(plan, table)}
+
+
+def summarize_plans(plans: Sequence[RunPlan], data_dir: str | Path, summarize, *, executor=None, stores: Stores | None = None,
+                    progress: Callable[[int, int], None] | None = None) -> list[dict]:
+    """Run many simulator plans (thousands: a stability map) and keep only a summary of each:
+    ``summarize(plan, samples) -> dict`` (a module-level function, so a worker can import it;
+    ``samples`` a DataFrame or None), with the run's end reason, exit code, detail. No run
+    folders are written (runs that must be kept go through :func:`execute`). On ``executor``
+    in parallel, else here; same numbers either way. ``progress(done, total)``."""
+    plans = list(plans)
+    if any(p.device.is_hardware for p in plans):
+        raise InputError("summarize_plans: simulator plans only (hardware runs go through execute, one at a time, logged)")
+    stores = stores or Stores(Path(data_dir))
+    args = [(p, *stores.for_plan(p)) for p in plans]
+    out: list[dict] = []
+    if executor is None:
+        for i, a in enumerate(args):
+            out.append(run_and_summarize(*a, summarize))
+            if progress is not None:
+                progress(i + 1, len(args))
+        return out
+    futures = [executor.submit(run_and_summarize, *a, summarize) for a in args]
+    for i, f in enumerate(futures):
+        out.append(f.result())
+        if progress is not None:
+            progress(i + 1, len(futures))
+    return out
+
+
 def make_executor(workers: int | None = None, scheduler: str | None = None):
     """The executor of a parallel batch: a ``dask.distributed.Client`` for ``scheduler``
     (``tcp://HOST:PORT``; the optional extra ``pip install -e '.[cluster]'``), else a local

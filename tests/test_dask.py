@@ -91,3 +91,15 @@ def test_a_campaign_on_a_dask_cluster_equals_the_local_pool(cluster, run_cli, tm
     with Client(cluster, timeout=30) as c:
         prefixes = c.run_on_scheduler(lambda dask_scheduler: sorted(dask_scheduler.task_prefixes))
     assert "run_in_memory" in prefixes, prefixes
+
+
+def test_a_zwidth_map_on_the_cluster_equals_the_local_pool(cluster, run_cli, tmp_path):
+    outs = []
+    for d, ex in (("local", ("--workers", "2")), ("dask", ("--scheduler", cluster))):
+        r = run_cli("--data-dir", tmp_path / d, "--reports-dir", tmp_path / d / "reports", "explore-limits", "--md", "0.2,6",
+                    "--rays", "5", "--steps", "3", *ex, "--json")
+        assert r.exit_code == 0, r.stderr
+        outs.append(json.loads(r.stdout.strip().splitlines()[-1]))
+    a, b = (pd.read_csv(Path(o["report"]) / "points.csv") for o in outs)
+    assert len(a) == 2 * 5 * 3
+    pd.testing.assert_frame_equal(a, b, check_exact=True)

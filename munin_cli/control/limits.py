@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+
+import numpy as np
 from typing import Mapping
 
 from munin_cli.errors import InputError
@@ -93,13 +95,49 @@ def violations(limits: ControlLimits, md, kd, kp) -> list[str]:
     return out
 
 
-def enforce(limits: ControlLimits, md, kd, kp, *, hardware: bool, force: bool) -> list[str]:
+def zwidth_violations(zmap: Mapping, md, kd, kp) -> list[str]:
+    """Violations of a measured Z-width map (a limits file of ``munin explore-limits``) on its
+    axis: Md outside the measured range, or the gain point outside the allowed radius along
+    its ray (linear in log Md between the measured masses, linear in the ray angle)."""
+    i = AXES.index(str(zmap["axis"]))
+    mds = np.asarray(zmap["md_kg"], dtype=float)
+    order = np.argsort(mds)
+    mds = mds[order]
+    phis = np.radians(np.asarray(zmap["phi_deg"], dtype=float))
+    r_allowed = np.asarray(zmap["r_allowed"], dtype=float)[order]
+    m, where = float(md[i]), f"{AXES[i]}"
+    if not mds[0] - 1e-12 <= m <= mds[-1] + 1e-12:
+        return [f"{where}: Md = {m:g} kg outside the measured range {mds[0]:g}..{mds[-1]:g} kg of the Z-width map"]
+    k = kp[i] / (m * float(zmap["kp_ref"]))
+    d = kd[i] / (m * float(zmap["kd_ref"]))
+    r = math.hypot(k, d)
+    if r == 0.0:
+        return []
+    phi = math.atan2(d, k)
+    lm = np.log(mds)
+    per_ray = np.array([np.interp(math.log(m), lm, r_allowed[:, j]) for j in range(len(phis))])
+    allowed = float(np.interp(phi, phis, per_ray))
+    if r > allowed:
+        return [f"{where}: (Md^-1 KPd, Md^-1 KDd) = ({kp[i] / m:g}, {kd[i] / m:g}) outside the measured stable region "
+                f"(radius {r:.3g} > {allowed:.3g} x the thesis box along {math.degrees(phi):.0f} deg)"]
+    return []
+
+
+def enforce(limits: ControlLimits, md, kd, kp, *, hardware: bool, force: bool, zmap: Mapping | None = None) -> list[str]:
     """Refuse (hardware, not forced: InputError naming the gain and the range) or return the
-    warnings (simulator, or forced) for gains outside the stable ranges."""
-    bad = violations(limits, md, kd, kp)
+    warnings (simulator, or forced) for gains outside the stable ranges: the measured Z-width
+    map ``zmap`` (the active limits file) on its axis when there is one, the device file's
+    ``[control_limits]`` box otherwise (and on the other axes)."""
+    if zmap is None:
+        bad = violations(limits, md, kd, kp)
+        source = f"{limits.source} ([control_limits])"
+    else:
+        i = AXES.index(str(zmap["axis"]))
+        bad = [v for v in violations(limits, md, kd, kp) if not v.startswith(f"{AXES[i]}:")] + zwidth_violations(zmap, md, kd, kp)
+        source = f"the Z-width map {zmap.get('limits_id', '')} on {AXES[i]}, {limits.source} elsewhere"
     if bad and hardware and not force:
         raise InputError(
-            f"force: gains outside the stable range of {limits.source} ([control_limits]): "
+            f"force: gains outside the stable range of {source}: "
             + "; ".join(bad)
             + " (refused on hardware unless forced)"
         )

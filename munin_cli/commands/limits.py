@@ -1,0 +1,67 @@
+"""``munin explore-limits``: the Z-width map (the stable range of the admittance gains)."""
+
+from __future__ import annotations
+
+import sys
+from typing import Annotated, Optional
+
+import typer
+
+from munin_cli.commands.common import DeviceFileOption, DeviceOption, JsonOption, SchedulerOption, WorkersOption, ctx_obj, parse_vector
+from munin_cli.commands.common import print_json, resolve_device, with_options
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("explore-limits")
+    @with_options(md_kg="--md", axis="--axis", profile="--profile", rays="--rays", design="--design", device="--device",
+                  workers="--workers", scheduler="--scheduler", name="--design")
+    def explore_cmd(
+        ctx: typer.Context,
+        md: Annotated[str, typer.Option("--md", help="Desired masses [kg], comma-separated.")] = "0.2,1,6",
+        axis: Annotated[str, typer.Option("--axis", help="x or y.")] = "x",
+        design: Annotated[Optional[str], typer.Option("--design", help="Observer file name (default: the active one).")] = None,
+        profile: Annotated[str, typer.Option("--profile", help="Simulator truth profile.")] = "realistic",
+        rays: Annotated[int, typer.Option("--rays", help="Rays from the origin of the (KPd, KDd) plane.")] = 24,
+        steps: Annotated[int, typer.Option("--steps", help="Simulated bisection steps per ray.")] = 6,
+        seed: Annotated[int, typer.Option("--seed", help="Seed of the simulator's randomness.")] = 0,
+        keep_runs: Annotated[bool, typer.Option("--keep-runs", help="Log every simulated run (default: summaries only).")] = False,
+        no_activate: Annotated[bool, typer.Option("--no-activate", help="Write the limits file without making it the active one.")] = False,
+        workers: WorkersOption = None,
+        scheduler: SchedulerOption = None,
+        device: DeviceOption = "sim",
+        device_file: DeviceFileOption = None,
+        json_out: JsonOption = False,
+    ) -> None:
+        """Map the stable range of the admittance gains (the Z-width): the predicted boundary in
+        the (KPd, KDd) plane per Md, bisected along rays by parallel simulation; writes a
+        report and a limits file that the gain guard of run-admittance uses."""
+        from munin_cli.engine import make_executor
+        from munin_cli.jobs.limits import explore_limits
+
+        c = ctx_obj(ctx)
+        spec = resolve_device(device, device_file, c)
+        mds = [float(v) for v in parse_vector(md, len(md.split(",")), "--md", names="desired masses [kg], comma-separated")]
+        with make_executor(workers, scheduler) as ex:
+            out = explore_limits(c, spec, md_kg=mds, axis=axis, design=design, profile=profile, rays=rays, steps=steps, seed=seed,
+                                 executor=ex, keep_runs=keep_runs, activate=not no_activate,
+                                 progress=None if json_out or not sys.stderr.isatty() else _bar())
+        if json_out:
+            print_json({k: v for k, v in out.items() if k not in ("points", "boundary", "box")})
+            return
+        b = out["boundary"]
+        for md_kg in mds:
+            sel = b[b.md_kg == md_kg]
+            print(f"Md {md_kg:g} kg: simulated stable radius (x the thesis box) per ray: "
+                  + ", ".join(f"{p:.0f} deg {r:.2f}" for p, r in zip(sel.phi_deg, sel.r_sim_stable)))
+        print(f"{out['runs']} runs ({out['runs_per_s']:.1f} runs/s); {out['disagreements']} of {out['judged']} judged points disagree "
+              f"with the prediction; report {out['report']}; limits {out['limits']}")
+
+
+def _bar():
+    def show(done, total):
+        sys.stderr.write(f"\rexplore-limits {done}/{total} runs")
+        if done >= total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+    return show

@@ -1,0 +1,132 @@
+"""``munin explore-limits``: the Z-width map, predicted and confirmed by parallel simulation
+(:mod:`munin_cli.protocols.zwidth` has the criteria), written as a report and an active limits
+file that the gain guard uses (:mod:`munin_cli.control.limits`)."""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import pandas as pd
+
+from munin_cli.errors import InputError
+
+
+def explore_limits(context, spec, *, md_kg: Sequence[float], axis: str = "x", design: str | None = None, profile: str = "realistic",
+                   rays: int = 24, steps: int = 6, seed: int = 0, executor=None, keep_runs: bool = False, activate: bool = True,
+                   progress=None) -> dict[str, Any]:
+    """Predict the boundary along ``rays`` rays per Md, bisect it ``steps`` times by simulation,
+    write the report and the limits file; returns the tables, the agreement counts and paths."""
+    from munin_cli import limits_store
+    from munin_cli.control import observer_store
+    from munin_cli.engine import Stores, active_friction_table, active_observer, execute, summarize_plans
+    from munin_cli.plan import AdmittancePlan, DevicePlan, RunPlan, device_plan_fields
+    from munin_cli.protocols import zwidth as zw
+    from munin_cli.sim.profiles import PROFILE_NAMES
+
+    if spec.is_hardware:
+        raise InputError("device: the explorer maps the stable range on the simulator; stepping it on hardware is not built yet")
+    if axis not in ("x", "y"):
+        raise InputError(f"axis: expected x or y, got {axis!r}")
+    if profile not in PROFILE_NAMES:
+        raise InputError(f"profile: expected one of {', '.join(PROFILE_NAMES)}, got {profile!r}")
+    md_kg = [float(m) for m in md_kg]
+    if not md_kg or any(not (math.isfinite(m) and 0.01 <= m <= 100.0) for m in md_kg):
+        raise InputError(f"md_kg: expected desired masses in 0.01..100 kg, got {md_kg}")
+    if not (2 <= rays <= 360) or not (1 <= steps <= 20):
+        raise InputError(f"rays: expected 2..360 rays and 1..20 bisection steps, got {rays} and {steps}")
+    i = ("theta", "x", "y").index(axis)
+    params = spec.params
+    obs = design if design is not None else active_observer(context.data_dir)
+    stores = Stores(Path(context.data_dir))
+    des, des_source = stores.observer(obs, float(params.sample_time))
+    if design:
+        observer_store.check_name(design)
+    fric = active_friction_table(context.data_dir)
+    t0 = time.perf_counter()
+    masses = zw.axis_masses(params, i)
+    m_ext = [float(masses.min()), float(masses.max())]
+    angles = zw.ray_angles(rays)
+    pred = {(md, k): zw.predicted_radius(des, i, md, phi, m_ext, n_scan=80) for md in md_kg for k, phi in enumerate(angles)}
+    dense = zw.ray_angles(46)
+    pred_dense = {md: [zw.predicted_radius(des, i, md, phi, m_ext, n_scan=80) for phi in dense] for md in md_kg}
+    t_pred = time.perf_counter() - t0
+    base = RunPlan(protocol="zwidth", name="zwidth", device=DevicePlan(**device_plan_fields(params), profile=profile, seed=int(seed)),
+                   controller=AdmittancePlan(md=(1.0, 1.0, 1.0)), duration_s=1.0, observer=obs, friction_table=fric)
+    states = []
+    for md in md_kg:
+        for k, phi in enumerate(angles):
+            lo, hi = zw.initial_bracket(pred[(md, k)])
+            states.append(zw.RayState(i, md, k, float(phi), pred[(md, k)], lo, hi))
+    points: list[dict] = []
+    total = steps * len(states)
+    for step in range(steps):
+        plans = []
+        for st in states:
+            r = 0.5 * (st.lo + st.hi)
+            kp, kd = zw.gains(i, st.md, st.phi_rad, r)
+            plans.append(zw.point_plan(base, i, st.md, kp, kd, ray=st.ray, step=step, r=r, phi_rad=st.phi_rad))
+        if keep_runs:
+            res = execute(plans, context.data_dir, executor=executor, stop_on_failure=False, stores=stores)
+            from munin_cli.logs import read_run
+
+            out = [{**zw.verdict(p, read_run(r.run_dir)[1]), "end_reason": r.end_reason, "run_id": r.run_id} for p, r in zip(plans, res)]
+        else:
+            def prog(done, n, _s=step):
+                if progress is not None:
+                    progress(_s * len(states) + done, total)
+
+            out = summarize_plans(plans, context.data_dir, zw.verdict, executor=executor, stores=stores, progress=prog)
+        for st, o in zip(states, out):
+            r = o["r"]
+            o["r_pred"] = st.r_pred
+            points.append(o)
+            if o["stable"]:
+                st.lo = r
+            else:
+                st.hi = r
+    t_sim = time.perf_counter() - t0 - t_pred
+    pts = pd.DataFrame(points)
+    # agreement: a point more than MARGIN away from the predicted boundary must get the
+    # prediction's class in simulation
+    margin = 0.15
+    rel = pts.r / pts.r_pred.replace(0.0, np.nan)
+    pred_stable = (pts.r < pts.r_pred)
+    judged = ~((rel > 1 - margin) & (rel < 1 + margin))
+    pts["predicted_stable"] = pred_stable
+    pts["judged"] = judged
+    pts["agrees"] = ~judged | (pred_stable == pts.stable)
+    bnd = pd.DataFrame([{
+        "axis": axis, "md_kg": st.md, "ray": st.ray, "phi_deg": math.degrees(st.phi_rad), "r_predicted": st.r_pred,
+        "r_sim_stable": st.lo, "r_sim_unstable": st.hi,
+        "kpd_over_md_sim": st.lo * math.cos(st.phi_rad) * zw.KP_REF[i], "kdd_over_md_sim": st.lo * math.sin(st.phi_rad) * zw.KD_REF[i],
+    } for st in states])
+    n_disagree = int((~pts.agrees).sum())
+    # the thesis' box (r <= 1 along every ray, corners at r = sqrt 2) against the simulated map
+    box = []
+    for st in states:
+        c, s = math.cos(st.phi_rad), math.sin(st.phi_rad)
+        r_box = 1.0 / max(c, s)
+        box.append({"md_kg": st.md, "ray": st.ray, "r_box": r_box, "box_within_sim": r_box <= st.lo})
+    box = pd.DataFrame(box)
+    from munin_cli.report.common import new_report_dir
+    from munin_cli.report.limits import write_report
+
+    rid, rdir = new_report_dir(context.reports_dir, "zwidth", axis)
+    lim = limits_store.save(Path(context.data_dir) / "limits", {
+        "axis": axis, "device": {"name": params.name, "file": str(params.source), "sha256": params.sha256},
+        "profile": profile, "observer": obs or "thesis-default", "safety": zw.SAFETY, "report": str(rdir),
+        "md_kg": md_kg, "phi_deg": [float(math.degrees(a)) for a in angles],
+        "r_allowed": [[zw.SAFETY * float(bnd[(bnd.md_kg == md) & (bnd.ray == k)].r_sim_stable.iloc[0]) for k in range(rays)] for md in md_kg],
+        "kp_ref": zw.KP_REF[i], "kd_ref": zw.KD_REF[i],
+    }, activate=activate)
+    info = {"axis": axis, "md_kg": md_kg, "observer": des_source, "profile": profile, "rays": rays, "steps": steps,
+            "runs": len(pts), "wall_predicted_s": t_pred, "wall_simulated_s": t_sim, "limits_file": str(lim), "disagreements": n_disagree,
+            "judged": int(pts.judged.sum())}
+    write_report(rdir, info, pts, bnd, box, pred_dense, dense, i)
+    return {"report": str(rdir), "report_id": rid, "limits": str(lim), "points": pts, "boundary": bnd, "box": box, **info,
+            "runs_per_s": len(pts) / t_sim if t_sim > 0 else math.nan}
+

@@ -1,0 +1,186 @@
+"""The Z-width map (Colgate and Brown 1994): the (KPd, KDd) a device renders stably, per axis and Md.
+
+Coordinates: a gain pair is a point of the plane ``(k, d) = (KPd / (Md KP_REF), KDd / (Md KD_REF))``
+with the thesis' box as reference (``KP_REF = 15790 1/s^2``, ``KD_REF = 250 1/s`` in x and y,
+eqs 6-1..6-4: the box is the square ``k <= 1, d <= 1``). Rays leave the origin at angles
+``phi`` in [0, 90] degrees (``k = r cos phi``, ``d = r sin phi``); the boundary along a ray is
+the radius ``r`` where the loop stops being stable.
+
+**Predicted** (:func:`predicted_radius`): the discrete closed loop of one axis
+(:func:`munin_cli.control.predict.closed_loop`: plant mass, observer, force-estimate filter,
+the law of eq 5-4, ZOH, the controller's one-sample structure) at every pose of a workspace grid
+(the model's ``M(p)_ii`` from the lightest to the heaviest pose): stable when every closed-loop
+eigenvalue but the free mass's drift (a pole at ``z = 1`` when ``KPd = 0``, which renders a free
+mass and grows nothing) lies inside the unit circle (``|z| < 1``: every envelope decays), at
+every pose. Along a ray: scanned from ``R_MAX / n_scan`` outwards, the first radius where
+that fails, refined by bisection (0 when the ray is unstable already at the first step: masses
+below the handle's own need damping first). The limits file keeps ``SAFETY`` (80 %) of the
+simulated boundary.
+
+**Simulated** (:func:`point_plan`, :func:`verdict`): a closed-loop run on the simulator's
+truth (``realistic``: friction with stiction, quantization, saturation, current noise) with the
+gains on the axis under test (the other axes held with the fig 6-1 gains): at rest at the
+centre, a short push of the simulated operator (``PUSH_N`` for ``PUSH_S``) along the axis, then
+released for ``WATCH_S``. The verdict reads the true handle velocity on that axis after the
+release: rms over an early window ``W1`` = [0.1, 0.45] s and a late one ``W2`` = [0.55, 1.0] s
+after the release; growth ``g = rms(W2) / rms(W1)``, decay rate ``ln(1/g) / 0.5 s``.
+**stable** when the run completed and either the late motion is below the floor
+(``V_FLOOR`` = 2 mm/s: below a limit cycle's buzz, e.g. 400 Hz at 5 um is 13 mm/s) or it decays
+(``g < G_STABLE`` = 0.8); otherwise **unstable** (a run the supervisor stopped, a growing
+oscillation, or a sustained one: a limit cycle held up by saturation or friction). Along each
+ray the simulated boundary is bisected in ``[R_LO r_pred, R_HI r_pred]``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import numpy as np
+
+AXES = ("theta", "x", "y")
+KP_REF = (6667.725, 15790.0, 15790.0)  # Md^-1 KPd of the thesis' box [1/s^2] (eqs 6-3, 6-4)
+KD_REF = (156.5, 250.0, 250.0)  # Md^-1 KDd of the thesis' box [1/s] (eqs 6-1, 6-2)
+SAFETY = 0.8  # share of the simulated boundary the limits file allows
+R_MAX = 20.0  # rays are searched up to 20 x the thesis box
+PUSH_N, PUSH_S, WATCH_S = 0.5, 0.01, 1.0
+T_PUSH = 0.05
+V_FLOOR = 2e-3
+G_STABLE = 0.8
+R_LO, R_HI = 0.5, 2.0
+HOLD_KP = (0.085, 640.0, 640.0)  # the other axes: the fig 6-1 gains (eqs 6-5..6-7)
+HOLD_KD = (0.0023, 11.3, 11.3)
+HOLD_MD = (6.39e-5, 0.2, 0.2)
+
+
+def gains(axis: int, md: float, phi_rad: float, r: float) -> tuple[float, float]:
+    """``(KPd, KDd)`` of the point at radius ``r`` on the ray at ``phi_rad``."""
+    return r * math.cos(phi_rad) * md * KP_REF[axis], r * math.sin(phi_rad) * md * KD_REF[axis]
+
+
+def ray_angles(n: int) -> np.ndarray:
+    """``n`` ray angles [rad] evenly over [0, pi/2]."""
+    return np.linspace(0.0, 0.5 * math.pi, n)
+
+
+def axis_masses(params, axis: int, n: int = 5) -> np.ndarray:
+    """The model's ``M(p)_ii`` over an ``n^3`` grid of the workspace box."""
+    from munin_cli.model.dynamics import MuninModel
+
+    model = MuninModel(params)
+    ws = params.workspace
+    grid = [np.linspace(lo, hi, n) for lo, hi in (ws.theta, ws.x, ws.y)]
+    out = []
+    for a in grid[0]:
+        for b in grid[1]:
+            for c in grid[2]:
+                try:
+                    out.append(float(model.mass_matrix(np.array([a, b, c]))[axis, axis]))
+                except Exception:  # a pose that does not assemble: not part of the workspace
+                    continue
+    return np.array(sorted(set(np.round(out, 12))))
+
+
+def spectral_radius(design, axis: int, md: float, kp: float, kd: float, m: float) -> float:
+    """The largest ``|z|`` of the closed loop, the free mass's drift pole (``z = 1``) left out."""
+    from munin_cli.control.predict import closed_loop
+
+    z = np.linalg.eigvals(closed_loop(design, axis, m=m, md=md, kd=kd, kp=kp).A)
+    z = z[np.abs(z - 1.0) > 1e-7]
+    return float(np.max(np.abs(z))) if z.size else 0.0
+
+
+def predicted_stable(design, axis: int, md: float, kp: float, kd: float, masses: Sequence[float]) -> bool:
+    """Stable with the margin at every mass of the workspace (the extremes decide: the lightest
+    and the heaviest pose; the prediction is monotone in between for these loops, and every
+    given mass is checked anyway)."""
+    return all(spectral_radius(design, axis, md, kp, kd, m) < 1.0 - 1e-12 for m in masses)
+
+
+def predicted_radius(design, axis: int, md: float, phi_rad: float, masses: Sequence[float], *, n_scan: int = 40,
+                     n_bisect: int = 20) -> float:
+    """The predicted boundary along a ray (``inf`` when stable up to ``R_MAX``, 0 when unstable
+    from the origin on)."""
+    def ok(r):
+        kp, kd = gains(axis, md, phi_rad, r)
+        return predicted_stable(design, axis, md, kp, kd, masses)
+
+    rs = np.linspace(0.0, R_MAX, n_scan + 1)[1:]
+    if not ok(rs[0]):
+        return 0.0
+    prev = rs[0]
+    for r in rs[1:]:
+        if not ok(r):
+            lo, hi = prev, r
+            for _ in range(n_bisect):
+                mid = 0.5 * (lo + hi)
+                lo, hi = (mid, hi) if ok(mid) else (lo, mid)
+            return 0.5 * (lo + hi)
+        prev = r
+    return math.inf
+
+
+# ----------------------------------------------------------------------------- simulation
+def point_plan(base, axis: int, md: float, kp: float, kd: float, *, ray: int, step: int, r: float, phi_rad: float):
+    """The simulation plan of one point (see the module docstring); ``base``: a bound plan
+    whose device (file, profile, seed) and stores are used."""
+    from munin_cli.plan import AdmittancePlan, EnvironmentPlan, ScriptedWrench
+
+    w = [0.0, 0.0, 0.0]
+    w[axis] = PUSH_N if axis else PUSH_N * 1e-3  # theta: a moment [N m]
+    md3, kp3, kd3 = list(HOLD_MD), list(HOLD_KP), list(HOLD_KD)
+    md3[axis], kp3[axis], kd3[axis] = md, kp, kd
+    env = EnvironmentPlan(wrenches=(ScriptedWrench("step", tuple(w), T_PUSH, T_PUSH + PUSH_S),))
+    ctl = AdmittancePlan(md=tuple(md3), kd=tuple(kd3), kp=tuple(kp3), p_ref=(0.0, 0.0, 0.0))
+    return base.replace(
+        protocol="zwidth", name=f"{AXES[axis]}-md{md:g}-ray{ray}-s{step}", tag="", controller=ctl,
+        device=base.device.__class__(**{**base.device.__dict__, "environment": env}),
+        duration_s=T_PUSH + PUSH_S + WATCH_S,
+        labels={"axis": AXES[axis], "md_kg": md, "ray": ray, "step": step, "r": r, "phi_rad": phi_rad, "kpd": kp, "kdd": kd},
+    )
+
+
+def verdict(plan, samples) -> dict[str, Any]:
+    """The stability verdict of one simulated point (module docstring); a module-level
+    function, so parallel workers import it (``engine.summarize_plans``)."""
+    lab = plan.labels
+    out = {k: lab[k] for k in ("axis", "md_kg", "ray", "step", "r", "phi_rad", "kpd", "kdd")}
+    if samples is None or len(samples) == 0:
+        return {**out, "stable": False, "growth": math.nan, "decay_1_s": math.nan, "v_late_rms": math.nan}
+    axis = AXES.index(lab["axis"])
+    col = ("pdot_true_theta_rad_s", "pdot_true_x_m_s", "pdot_true_y_m_s")[axis]
+    t = samples["t_s"].to_numpy(dtype=float)
+    v = samples[col].to_numpy(dtype=float)
+    t_rel = T_PUSH + PUSH_S
+    w1 = (t >= t_rel + 0.1) & (t < t_rel + 0.45)
+    w2 = (t >= t_rel + 0.55) & (t < t_rel + 1.0)
+    completed = bool(w2.any()) and float(t[-1]) >= t_rel + 0.99
+    if not (w1.any() and w2.any()):
+        return {**out, "stable": False, "growth": math.inf, "decay_1_s": -math.inf, "v_late_rms": math.nan}
+    a1 = float(np.sqrt(np.mean(v[w1] ** 2)))
+    a2 = float(np.sqrt(np.mean(v[w2] ** 2)))
+    floor = V_FLOOR if axis else V_FLOOR / 0.05  # theta: rad/s (a 5 cm lever)
+    g = a2 / a1 if a1 > 0 else (math.inf if a2 > 0 else 0.0)
+    stable = completed and (a2 <= floor or g < G_STABLE)
+    return {**out, "stable": bool(stable), "growth": g, "decay_1_s": math.log(1.0 / g) / 0.5 if 0 < g < math.inf else math.nan,
+            "v_late_rms": a2}
+
+
+@dataclass
+class RayState:
+    axis: int
+    md: float
+    ray: int
+    phi_rad: float
+    r_pred: float
+    lo: float
+    hi: float
+
+
+def initial_bracket(r_pred: float) -> tuple[float, float]:
+    if r_pred == 0.0:
+        return 0.0, 0.25
+    if not math.isfinite(r_pred):
+        return 0.5 * R_MAX, R_MAX
+    return R_LO * r_pred, min(R_HI * r_pred, R_MAX)

@@ -1,0 +1,104 @@
+"""The Z-width explorer: predicted boundary, simulated verdicts, the limits file and the guard."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from munin_cli.protocols import zwidth as zw
+
+
+@pytest.fixture(scope="module")
+def masses(munin_device):
+    m = zw.axis_masses(munin_device, 1)
+    return [float(m.min()), float(m.max())]
+
+
+def _designs(munin_device):
+    from munin_cli.control.observer import design_observer
+
+    return {"thesis": design_observer(munin_device.sample_time), "fast": design_observer(munin_device.sample_time, xy_hz=40.0, theta_hz=20.0)}
+
+
+def test_workspace_masses_span_the_known_range(masses):
+    # device notes: M_xx over the box 0.18-0.27 kg
+    assert 0.17 < masses[0] < 0.20 and 0.25 < masses[1] < 0.28
+
+
+@pytest.mark.parametrize("name", ["thesis", "fast"])
+def test_predicted_verdicts_far_inside_and_outside(munin_device, masses, name):
+    d = _designs(munin_device)[name]
+    phi = math.radians(60)
+    for md in (0.2, 1.0, 6.0):
+        r = zw.predicted_radius(d, 1, md, phi, masses, n_scan=80)
+        assert 2.0 < r < 20.0, (name, md, r)
+        for scale, stable in ((0.3, True), (1.5, False)):
+            kp, kd = zw.gains(1, md, phi, scale * r)
+            assert zw.predicted_stable(d, 1, md, kp, kd, masses) is stable, (name, md, scale)
+    # an undamped spring (KDd = 0) is never predicted stable: the estimate's lag feeds energy in
+    kp, kd = zw.gains(1, 1.0, 0.0, 0.5)
+    assert not zw.predicted_stable(d, 1, 1.0, kp, kd, masses)
+
+
+def test_simulated_verdicts_far_inside_and_outside_for_two_designs(munin_device, masses, tmp_path):
+    # closed-loop simulations on realistic agree with the prediction far from the boundary,
+    # for the thesis design and a faster observer (an observer file)
+    from munin_cli.control import observer_store
+    from munin_cli.engine import summarize_plans
+    from munin_cli.plan import AdmittancePlan, DevicePlan, RunPlan, device_plan_fields
+
+    obs = tmp_path / "observers"
+    observer_store.save(obs, _designs(munin_device)["fast"].__class__(**{**_designs(munin_device)["fast"].__dict__, "name": "fast"}),
+                        activate=False, device=munin_device)
+    plans, expect = [], []
+    phi = math.radians(72)
+    for name, obs_name in (("thesis", ""), ("fast", "fast")):
+        d = _designs(munin_device)[name]
+        base = RunPlan(protocol="zwidth", name="z", device=DevicePlan(**device_plan_fields(munin_device), profile="realistic", seed=1),
+                       controller=AdmittancePlan(md=(1.0, 1.0, 1.0)), duration_s=1.0, observer=obs_name)
+        r = zw.predicted_radius(d, 1, 1.0, phi, masses, n_scan=80)
+        for scale, stable in ((0.3, True), (1.6, False)):
+            kp, kd = zw.gains(1, 1.0, phi, scale * r)
+            plans.append(zw.point_plan(base, 1, 1.0, kp, kd, ray=0, step=0, r=scale * r, phi_rad=phi))
+            expect.append((name, scale, stable))
+    out = summarize_plans(plans, tmp_path, zw.verdict)
+    got = [(n, s, o["stable"]) for (n, s, _), o in zip(expect, out)]
+    print("\n", [(n, s, o["stable"], round(o["growth"], 3), round(o["v_late_rms"], 5)) for (n, s, _), o in zip(expect, out)])
+    assert got == expect
+
+
+def test_explorer_map_limits_file_and_guard(run_cli, tmp_path):
+    """A small map from the command line; the active limits file then refuses on hardware a
+    point the thesis box allows (no damping: KDd = 0 at half the box's stiffness), and lets a
+    damped point through."""
+    import json
+
+    d = tmp_path / "d"
+    r = run_cli("--data-dir", d, "--reports-dir", tmp_path / "r", "explore-limits", "--md", "0.2,1", "--rays", "4", "--steps", "3",
+                "--workers", "1", "--json")
+    assert r.exit_code == 0, r.stderr
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["runs"] == 2 * 4 * 3 and (tmp_path / "r").exists()
+    from munin_cli import limits_store
+
+    lim = limits_store.load_active(d / "limits")
+    assert lim["axis"] == "x" and lim["md_kg"] == [0.2, 1.0] and len(lim["r_allowed"][0]) == 4
+    from munin_cli.control.limits import THESIS_LIMITS, ControlLimits, violations
+
+    box = ControlLimits(**THESIS_LIMITS)
+    md, kd, kp = (6.39e-5, 0.5, 0.5), (0.0023, 0.0, 11.3), (0.085, 0.5 * 0.5 * 15790.0, 640.0)
+    assert violations(box, md, kd, kp) == []  # inside the thesis' box
+    args = ("--data-dir", d, "--reports-dir", tmp_path / "r", "run-admittance", "--md", ",".join(map(str, md)), "--kd",
+            ",".join(map(str, kd)), "--kp", ",".join(map(str, kp)), "--duration", "0.05", "--no-report")
+    r = run_cli(*args, "--device", "udp://127.0.0.1:9")
+    assert r.exit_code == 2 and "outside the measured stable region" in r.stderr and "--force" in r.stderr, r.stderr
+    damped = ("--data-dir", d, "--reports-dir", tmp_path / "r", "run-admittance", "--md", "6.39e-5,0.5,0.5", "--kd", "0.0023,60,11.3",
+              "--kp", "0.085,2000,640", "--duration", "0.05", "--no-report")
+    r = run_cli(*damped)
+    assert r.exit_code == 0 and "outside the measured" not in r.stderr, r.stderr
+    # Md outside the measured masses: refused on hardware
+    r = run_cli("--data-dir", d, "run-admittance", "--md", "6.39e-5,3,0.5", "--kd", "0.0023,60,11.3", "--kp", "0.085,2000,640",
+                "--duration", "0.05", "--no-report", "--device", "udp://127.0.0.1:9")
+    assert r.exit_code == 2 and "outside the measured range" in r.stderr
