@@ -110,9 +110,11 @@ def test_sigkill_leaves_readable_parts(tmp_path, device_file):
     meta = tomllib.loads((run_dir / "run.toml").read_text())
     assert meta["end_reason"] == "running"
     [entry] = logs.list_runs(tmp_path)
-    assert entry["end_reason"] == "unfinished" and entry["n_samples"] == len(df)
+    # munin's readers add the journal of the part that was being filled: pandas' rows, then more
     m, df2 = logs.read_run(run_dir)
-    pd.testing.assert_frame_equal(df, df2)
+    assert entry["end_reason"] == "unfinished" and entry["n_samples"] == len(df2) >= len(df)
+    pd.testing.assert_frame_equal(df, df2.iloc[: len(df)])
+    np.testing.assert_allclose(np.diff(df2["t_s"].to_numpy()), 1e-3, rtol=0, atol=1e-9)
 
 
 def test_sigint_records_end_reason_and_all_samples(tmp_path):

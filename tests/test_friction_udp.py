@@ -34,7 +34,9 @@ def test_identify_friction_over_udp_matches_the_emulated_truth(munin_device, tmp
     relaxed_device_file(data)  # not a test of the 20 ms stop (see there)
     # not a test of the watchdog either (200 ms); the emulator's loop runs at SCHED_FIFO where
     # allowed (DeviceEmulator's default): at normal priority a loaded machine preempts it for
-    # tens of ms, and the host then skips the states that piled up (missing log samples)
+    # tens of ms, and the host then skips the states that piled up (missing log samples); and it
+    # waits for a host that stalled (also the default): a decoupled joint driven on with the last
+    # current for 100 ms overspeeds, which stops the run (rightly, but that is not this test)
     emu = DeviceEmulator(munin_device, profile="realistic", seed=11, watchdog_s=0.2, decoupled=True).start()
     try:
         _home_record(data, emu)
@@ -46,7 +48,8 @@ def test_identify_friction_over_udp_matches_the_emulated_truth(munin_device, tmp
     finally:
         emu.stop()
     rep = emu.report()
-    emu_info = {k: rep[k] for k in ("ticks", "skipped_releases", "watchdog_trips", "watchdog_events", "max_command_gap_s", "timing")}
+    emu_info = {k: rep[k] for k in ("ticks", "skipped_releases", "watchdog_trips", "watchdog_events", "max_command_gap_s", "held_ticks",
+                                    "held_max_s", "hold_timeouts", "timing")}
     print(f"\nemulator: {emu_info}; real-time set-up {emu.realtime_report.as_dict() if emu.realtime_report else {}}")
     assert p.returncode == 0, f"{p.stderr}\nemulator: {emu_info}"
     res = json.loads(p.stdout.strip().splitlines()[-1])

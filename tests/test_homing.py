@@ -204,11 +204,14 @@ def _munin(*args, timeout=60):
 
 def _start_emulator(device_file: Path, seed: int):
     # a 200 ms watchdog: not a test of the 5 ms one (tests/test_udp_emulator.py is), and this
-    # shared VM stalls a process for tens of ms now and then; --duration counts device ticks,
-    # which a loaded machine delivers slowly: it only ends an emulator a failed test left
+    # shared VM stalls a process for tens (once 150) of ms now and then; --wait-for-host: a
+    # device that runs on with the last currents while the host stalls lets the handle drift off
+    # the homing path (the stop then is right, but not what this test is about); --duration
+    # counts device ticks, which a loaded machine delivers slowly: it only ends an emulator a
+    # failed test left
     p = subprocess.Popen(
         [sys.executable, "-m", "munin_cli", "emulate-device", "--bind", "127.0.0.1:0", "--seed", str(seed), "--watchdog-ms", "200",
-         "--device-file", str(device_file), "--duration", "240"],
+         "--wait-for-host", "--device-file", str(device_file), "--duration", "240"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,

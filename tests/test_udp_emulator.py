@@ -11,6 +11,9 @@ busy (benchmarks/rt_repeat.py runs them 20 times in a row, with and without such
 - the emulator's loop takes what the OS offers (``DeviceEmulator``'s default: SCHED_FIFO for
   its thread, gc paused, memory locked), as ``munin emulate-device`` does; at normal priority
   a loaded machine preempts it for tens of ms;
+- the emulator waits for a host that stalled (``wait_for_host``, its default unless a link
+  fault is injected): the host is then never handed a device that ran on for 100 ms with the
+  last currents, and never skips a state (the encoder glitch is one state);
 - watchdog and reply-timeout limits: this VM stalls a process for up to ~9 ms now and then
   (measured with SCHED_FIFO on both sides) and for tens of ms when other jobs load it, so
   sessions that must not be stopped by the device watchdog run with a 200 ms one and the
@@ -803,6 +806,38 @@ def test_reply_timeout_message_tells_a_host_stall_from_a_silent_device(params):
         with pytest.raises(DeviceTimeout, match="no reply from udp://") as exc:
             dev.read()
         assert "check the device" in str(exc.value) and "safety.reply_timeout_s" in str(exc.value)
+    finally:
+        dev.close()
+        emu.stop()
+
+
+@pytest.mark.parametrize("wait_for_host", [True, False])
+def test_emulator_waits_for_a_stalled_host_only_when_asked(params, wait_for_host):
+    """``wait_for_host``: a host that stalls 40 ms finds the device where it left it (no device
+    time passed) instead of one that ran on with the last currents for 40 ms (here less than
+    the 50 ms watchdog, so that both end enabled)."""
+    emu = _emulator(params, seed=25, watchdog_s=0.05, wait_for_host=wait_for_host, profile="ideal")
+    dev = UdpDevice(params, *emu.address, offsets_rad=emu.expected_offsets_rad, realtime=False, timeout_s=0.5)
+    try:
+        assert emu.wait_for_host == wait_for_host
+        dev.enable()
+        for _ in range(50):
+            dev.read()
+            dev.command([0.0] * 4)
+        t_before = dev.read().t_s
+        dev.command([0.0] * 4)
+        time.sleep(0.04)  # the host stalls
+        s = dev.read()  # the newest state waiting
+        dev.command([0.0] * 4)
+        ran_on_s = s.t_s - t_before
+        print(f"\nwait_for_host={wait_for_host}: device time ran on {ran_on_s * 1e3:.0f} ms during a 40 ms host stall; "
+              f"held ticks {emu.held_ticks}, longest hold {emu.held_max_s * 1e3:.1f} ms")
+        assert s.status.enabled and emu.watchdog_trips == 0
+        if wait_for_host:
+            assert ran_on_s < 0.01 and emu.held_ticks >= 1 and emu.held_max_s > 0.02
+            assert emu.hold_timeouts == 0  # the host answered every state (also the one that said enabled)
+        else:
+            assert ran_on_s > 0.025 and emu.held_ticks == 0
     finally:
         dev.close()
         emu.stop()

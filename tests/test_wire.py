@@ -188,7 +188,11 @@ def test_tick_timer_and_scheduler():
     t0 = time.perf_counter()
     r = [sched.wait() for _ in range(5)]
     elapsed = time.perf_counter() - t0
-    assert np.allclose(np.diff(r), 0.002)
+    # releases on the 2 ms grid, one period apart unless a stall of the machine (more than a
+    # period late) skipped some, which the scheduler counts
+    d = np.diff(r) / 0.002
+    assert np.allclose(d, np.round(d)) and np.all(np.round(d) >= 1)
+    assert np.allclose(d, 1.0) or sched.skipped == int(np.round(d).sum()) - len(d)
     # it really waited for the releases (>= 4 periods after the first), unless it fell behind
     assert elapsed >= 4 * 0.002 - 1e-4 or sched.skipped > 0
     assert timing_summary([], [], [], T)["ticks"] == 0

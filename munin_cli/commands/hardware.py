@@ -36,6 +36,7 @@ def emulate(
     pose=(0.0, 0.0, 0.0),
     realtime: bool = True,
     decoupled: bool = False,
+    wait_for_host: bool = False,
 ) -> dict:
     """Run the emulator in the foreground until SIGINT/SIGTERM or ``duration_s``; returns its
     report. The first stdout line is a JSON object with the address, boot id and the offsets
@@ -67,6 +68,7 @@ def emulate(
         realtime=realtime,
         trace_ticks=16,
         decoupled=decoupled,
+        wait_for_host=wait_for_host,
     )
     sys.stdout.write(
         json.dumps(
@@ -135,6 +137,13 @@ def register(app: typer.Typer) -> None:
         decoupled: Annotated[
             bool, typer.Option("--decoupled", help="Second links and handle removed (for identify-friction).")
         ] = False,
+        wait_for_host: Annotated[
+            bool,
+            typer.Option(
+                "--wait-for-host",
+                help="While enabled, hold a tick back (up to 1 s) until the host's command arrived: for tests on a loaded machine; a real device runs on.",
+            ),
+        ] = False,
         device_file: DeviceFileOption = None,
         json_out: JsonOption = False,
     ) -> None:
@@ -163,6 +172,7 @@ def register(app: typer.Typer) -> None:
             allow_remote=allow_remote,
             watchdog_s=watchdog_ms * 1e-3,
             decoupled=decoupled,
+            wait_for_host=wait_for_host,
         )
         t = rep["timing"]
         _say(

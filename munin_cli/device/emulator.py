@@ -11,7 +11,8 @@ the foreground: ``run()``). Each tick ``k`` (device-paced, docs/wire-protocol.md
    command with ENABLE clear), release (RELEASE flag or ``release_timeout_s`` without a valid
    command: unbound);
 3. the applied currents (the command's when enabled, else zero) drive the simulator for one
-   control period (:class:`munin_cli.device.sim_device.SimDevice`, lockstep);
+   control period (:class:`munin_cli.device.sim_device.SimDevice`, lockstep); with
+   ``wait_for_host`` a tick whose host has not answered yet waits for it (class docstring);
 4. the new state is sent to the bound host: encoder counts with the encoder origin of this
    "power cycle" (a random offset per seed, so homing is needed), the limit switches of the
    device file's ``[homing]`` section, status bits, the last command applied and the applied
@@ -38,6 +39,7 @@ from __future__ import annotations
 import collections
 import ipaddress
 import math
+import select
 import socket
 import threading
 import time
@@ -108,7 +110,19 @@ class DeviceEmulator:
     must not be stopped by a stall of a few ms need more, e.g. 0.05 to 0.2 s). ``realtime``
     (default): the loop takes what the OS offers (:class:`munin_cli.device.realtime.RealtimeContext`:
     ``SCHED_FIFO`` for the loop's thread, memory locked and garbage collection paused for the
-    process, all restored when it stops); ``realtime=False``: a plain thread."""
+    process, all restored when it stops); ``realtime=False``: a plain thread.
+
+    ``wait_for_host`` (default; ``munin emulate-device --wait-for-host``): while the motors are
+    enabled, a tick whose release finds no datagram from the host waiting is held back (no
+    physics, no device time) until one arrives, for at most ``host_wait_max_s`` (1 s). A host
+    that stalled (a loaded or virtual machine deschedules it for tens, now and then a hundred
+    and more ms) then finds the device where it left it instead of one that ran on for that
+    long with the last currents, and it does not skip states; a host silent for longer still
+    trips the watchdog, ``watchdog_s`` of device time later. For tests whose subject is not the
+    timing; a real device runs on regardless (``wait_for_host=False``, the command's default).
+    Off whenever a fault of the link is injected (loss, delay, command gap, disconnect). The
+    host must answer every state it is given (:class:`munin_cli.device.udp_client.UdpDevice`
+    does, also the one that reports the motors enabled)."""
 
     def __init__(
         self,
@@ -129,6 +143,8 @@ class DeviceEmulator:
         spin_s: float = 0.0,
         realtime: bool = True,
         decoupled: bool = False,
+        wait_for_host: bool = True,
+        host_wait_max_s: float = 1.0,
     ):
         host, port = bind
         if not allow_remote and not is_loopback(host):
@@ -146,6 +162,17 @@ class DeviceEmulator:
         self.duration_s = duration_s
         self.spin_s = spin_s
         self.realtime = realtime
+        f = self.faults
+        #: hold a tick back for a host that has not answered yet (see the class docstring);
+        #: off with faults of the link, whose tests need the device to run on regardless
+        self.wait_for_host = bool(wait_for_host) and not (
+            f.loss > 0 or f.delay_s > 0 or f.command_gap is not None or f.disconnect_after_s is not None
+        )
+        self.host_wait_max_s = max(float(host_wait_max_s), self.watchdog_s)
+        self._host_gone = False
+        self.held_ticks = 0
+        self.held_max_s = 0.0
+        self.hold_timeouts = 0
         self.profile = profile
         self._rng = np.random.default_rng(self.seed)
         cpr = params.sensing.counts_per_joint_rev(params.actuation.gear_ratio)
@@ -316,6 +343,8 @@ class DeviceEmulator:
                         self.stopped_reason = "duration"
                         break
                     sched.wait()
+                    if self.wait_for_host and self.enabled and not self._host_gone:
+                        self._hold_for_host()
                     self.timer.start()
                     self._tick(ts)
                     self.timer.end()
@@ -324,6 +353,33 @@ class DeviceEmulator:
                 self.applied_A = np.zeros(4)
                 self.sim.disable()
         self.skipped_ticks = sched.skipped
+
+    def _hold_for_host(self) -> None:
+        """Hold this tick back until a datagram from the host is waiting, for at most
+        ``host_wait_max_s`` (then the host counts as gone: ticks run on, the watchdog trips in
+        ``watchdog_s`` of device time, until a valid command comes again)."""
+        sock = self._sock
+        try:
+            if select.select([sock], [], [], 0)[0]:
+                return
+        except (OSError, ValueError):
+            return
+        t0 = time.perf_counter()
+        while not self._stop.is_set():
+            left = self.host_wait_max_s - (time.perf_counter() - t0)
+            if left <= 0:
+                self._host_gone = True
+                self.hold_timeouts += 1
+                break
+            try:
+                if select.select([sock], [], [], min(left, 0.002))[0]:
+                    break
+            except (OSError, ValueError):
+                break
+        held = time.perf_counter() - t0
+        self.held_ticks += 1
+        if held > self.held_max_s:
+            self.held_max_s = held
 
     def _tick(self, ts: float) -> None:
         now_dev = self.ticks * ts  # device time at the start of this tick
@@ -433,6 +489,7 @@ class DeviceEmulator:
                 c.drop("old_seq")
                 continue
             c.accepted += 1
+            self._host_gone = False
             if self.enabled or self.watchdog:
                 gap = now_dev - self._t_last_valid
                 if gap > self.max_command_gap_s:
@@ -520,6 +577,10 @@ class DeviceEmulator:
             "commands_lost_injected": self.lost_in,
             "commands_missing_seq": self.commands_missing_total + self.cmd_seq.lost,
             "skipped_releases": self._sched.skipped if self._sched is not None else 0,
+            "wait_for_host": self.wait_for_host,
+            "held_ticks": self.held_ticks,
+            "held_max_s": self.held_max_s,
+            "hold_timeouts": self.hold_timeouts,
             "watchdog_trips": self.watchdog_trips,
             "watchdog_s": self.watchdog_s,
             "max_command_gap_s": self.max_command_gap_s,

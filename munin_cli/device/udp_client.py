@@ -427,6 +427,10 @@ class UdpDevice(HapticDevice):
                 self._n_since_enable = 0
                 self._enable_t = perf()
                 self.reset_stats()
+                # answer the state that reported enabled (zero current): every state handed out
+                # gets a command before the next is waited for, as a device that waits for a
+                # late host (the emulator's wait_for_host) expects
+                self._send(wire.FLAG_ENABLE, _ZERO4)
                 return
         self._send(0)
         self._leave_realtime()
