@@ -89,3 +89,58 @@ def test_friction_table_mismatches_name_profile_device_file_and_device():
     assert "device 'munin'" in friction_table_mismatches(meta, other, device_name="munin2")[0]
     hw = DevicePlan(backend="udp", address="127.0.0.1:9", device_file="/a/munin.toml", device_sha256="a" * 64, profile="")
     assert "identified on the simulator, this run is on the hardware" in friction_table_mismatches(meta, hw, device_name="munin")[0]
+
+
+# ----------------------------------------------------------------------------- progress
+def _short_mass_protocol(tmp_path) -> Path:
+    text = (REPO_ROOT / "protocols" / "mass.toml").read_text(encoding="utf-8")
+    text = text.replace("md_kg = [0.2, 1.0, 6.0]", "md_kg = [0.2, 1.0]").replace("duration_s = 8.0 ", "duration_s = 2.0 ")
+    p = tmp_path / "mass_short.toml"
+    p.write_text(text, encoding="utf-8")
+    return p
+
+
+def test_a_non_terminal_validate_shows_progress_lines(run_cli, tmp_path, monkeypatch):
+    from munin_cli import progress
+
+    monkeypatch.setattr(progress, "DELAY_S", 0.0)  # the test's validation is shorter than the 2 s of a real one
+    monkeypatch.setattr(progress, "EVERY_S", 0.3)
+    proto = _short_mass_protocol(tmp_path)
+    r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "validate", "--protocol", "mass", "--protocol-file", proto,
+                "--workers", "1", "--json")
+    assert r.exit_code == 0, r.stderr
+    _json(r)  # stdout: one JSON object, progress on stderr only
+    lines = [ln for ln in r.stderr.splitlines() if ln.startswith("munin: validate mass:")]
+    assert any("running:" in ln and "/4 runs" in ln and "elapsed" in ln for ln in lines), r.stderr
+    assert any("building the report" in ln for ln in lines), r.stderr
+    assert lines[-1].startswith("munin: validate mass: 4 runs and the report in"), r.stderr
+    assert "\r" not in r.stderr and "\x1b[" not in r.stderr  # plain lines, no redrawing
+
+
+def test_progress_lines_say_done_of_total_elapsed_and_eta():
+    import io
+    import time
+
+    from munin_cli.progress import Progress
+
+    buf = io.StringIO()
+    p = Progress("validate step", total=36, unit="runs", phase="running", stream=buf, mode_="plain", delay_s=0.0, every_s=0.2)
+    p.update(12, fraction=1 / 3)
+    time.sleep(0.6)
+    p.phase("building the report")
+    p.close("36 runs and the report in 1.0 s")
+    lines = buf.getvalue().splitlines()
+    assert lines[0].startswith("munin: validate step: running: 12/36 runs (33 %), ") and " elapsed, ETA " in lines[0], lines
+    assert any(ln.startswith("munin: validate step: building the report: ") for ln in lines), lines
+    assert lines[-1] == "munin: validate step: 36 runs and the report in 1.0 s"
+
+
+def test_short_work_shows_no_progress():
+    import io
+
+    from munin_cli.progress import Progress
+
+    buf = io.StringIO()
+    with Progress("simulate", total=1.0, unit="s", stream=buf, mode_="plain") as p:
+        p.update(1.0)
+    assert buf.getvalue() == ""

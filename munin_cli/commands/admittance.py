@@ -14,6 +14,7 @@ import typer
 
 from munin_cli.commands.common import DEFAULT_PROFILE, ProfileOption, DeviceFileOption, DeviceOption, JsonOption, ctx_obj, parse_vector, print_json, resolve_device, with_options, RUN_OPTIONS
 from munin_cli.errors import SafetyStop
+from munin_cli.jobs.interrupts import Interrupted
 from munin_cli.jobs.admittance import run_admittance
 
 
@@ -70,7 +71,7 @@ def register(app: typer.Typer) -> None:
             report=not no_report,
             tag=tag,
             command_line=["munin", *sys.argv[1:]],
-            status_stream=sys.stderr if sys.stderr.isatty() and not json_out else None,
+            progress=True,
         )
         if not json_out:
             s = out["summary"]
@@ -86,7 +87,7 @@ def register(app: typer.Typer) -> None:
         else:
             print_json(out)
         if out["exit_code"] == 130:
-            print(f"munin: interrupted; {out['n_samples']} samples saved in {out['run_dir']}", file=sys.stderr)
-            sys.exit(130)
+            raise Interrupted(f"run-admittance: stopped at {out['t_end_s']:.3f} s; the {out['n_samples']} samples so far are saved in "
+                              f"{out['run_dir']} (end reason interrupted){'; report ' + out['report'] if 'report' in out else ''}")
         if out["exit_code"] != 0:
             raise SafetyStop(f"run stopped: {out['end_reason']}: {out['detail']} (log in {out['run_dir']})")

@@ -78,7 +78,7 @@ def register(app: typer.Typer) -> None:
         spec = resolve_device(device, device_file, c)
         with make_executor(workers, scheduler) as ex:
             out = run_campaign(c, spec, campaign_file, resume=(resume_id or True) if resume else False, profile=profile, repeats=repeats,
-                               max_steps=max_steps, show_progress=not json_out, command_line=["munin", *sys.argv[1:]],
+                               max_steps=max_steps, show_progress=True, command_line=["munin", *sys.argv[1:]],
                                executor=ex if not spec.is_hardware else None)
         if json_out:
             print_json(out)

@@ -55,7 +55,7 @@ def register(app: typer.Typer) -> None:
             activate=not no_activate,
             seed=seed,
             confirm=ask,
-            progress=not json_out,
+            progress=True,
             command_line=["munin", *sys.argv[1:]],
         )
         if json_out:

@@ -171,10 +171,20 @@ def register(app: typer.Typer) -> None:
         context = ctx_obj(ctx)
         params = resolve_device(device, context=context).params
         out_dir = context.reports_dir / "model"
-        print(f"munin: computing M(p) on {points}x{points} points for 3 angles ...", file=sys.stderr)
-        figures = model_plots.mass_matrix_figures(params, model_plots.APPENDIX_A_THETAS_RAD, points)
-        paths = model_plots.save_figures(figures, out_dir)
-        for path in paths:
-            typer.echo(str(path))
+        from munin_cli.model.dynamics import MuninModel as _Model
+        from munin_cli.progress import Progress
+
+        thetas = model_plots.APPENDIX_A_THETAS_RAD
+        model = _Model(params)
+        paths = []
+        with Progress("model plot", total=len(thetas), unit="figures", phase=f"M(p) on {points}x{points} points") as prog:
+            for k, th in enumerate(thetas):
+                prog.update(k, detail=f"theta = {th:g} rad")
+                fig = model_plots.mass_matrix_figure(model, float(th), points)
+                paths += model_plots.save_figures({float(th): fig}, out_dir)
+            prog.update(len(thetas))
+        if not json_out:
+            for path in paths:
+                typer.echo(str(path))
         if json_out:
             print_json({"figures": paths, "device_file": params.source, "points": points})

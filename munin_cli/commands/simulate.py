@@ -11,21 +11,9 @@ import typer
 from munin_cli.commands.common import DEFAULT_PROFILE, ProfileOption, DeviceFileOption, DeviceOption, JsonOption, ctx_obj, parse_vector, print_json, resolve_device, with_options, RUN_OPTIONS
 from munin_cli.engine import execute
 from munin_cli.errors import InputError, SafetyStop
+from munin_cli.jobs.interrupts import Interrupted
 from munin_cli.plan import ConstantPlan, DevicePlan, RunPlan, device_plan_fields
 from munin_cli.sim.profiles import PROFILE_NAMES as PROFILES
-
-
-def _progress_line(total_s: float):
-    if not sys.stderr.isatty():
-        return None
-
-    def show(k: int, n: int) -> None:
-        sys.stderr.write(f"\rsimulate: {k / n * total_s:8.2f} / {total_s:.2f} s")
-        if k >= n:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
-
-    return show
 
 
 def simulate_plan(params, *, profile: str, pose, pdot, currents, duration_s: float, seed: int = 0, tag: str | None = None) -> RunPlan:
@@ -84,9 +72,14 @@ def register(app: typer.Typer) -> None:
         pd_ = parse_vector(pdot, 3, "--pdot", names="A,B,C (rad/s, m/s, m/s)")
         i = parse_vector(currents, 4, "--currents", names="I1,I2,I3,I4 (A)")
         plan = simulate_plan(spec.params, profile=profile, pose=p, pdot=pd_, currents=i, duration_s=duration, seed=seed, tag=tag)
-        show = None if json_out else _progress_line(duration)
-        res = execute(plan, context.data_dir, command_line=["munin", *sys.argv[1:]],
-                      progress=None if show is None else (lambda _i, k, n, _c: show(k, n)))
+        from munin_cli.progress import Progress
+
+        prog = Progress("simulate", total=duration, unit="s simulated", phase="running")
+        try:
+            res = execute(plan, context.data_dir, command_line=["munin", *sys.argv[1:]],
+                          progress=lambda _i, k, n, _c: prog.update(duration * k / max(n, 1)))
+        finally:
+            prog.close()
         out = {**res.summary(), "profile": profile}
         if json_out:
             print_json(out)
@@ -96,7 +89,7 @@ def register(app: typer.Typer) -> None:
                 f"({out['t_end_s']:.3f} s simulated in {out['wall_s']:.2f} s), log in {out['run_dir']}"
             )
         if out["exit_code"] == 130:
-            print(f"munin: interrupted; {out['n_samples']} samples saved in {out['run_dir']}", file=sys.stderr)
-            sys.exit(130)
+            raise Interrupted(f"simulate: stopped at {out['t_end_s']:.3f} of {duration:g} s; the {out['n_samples']} samples so far are "
+                              f"saved in {out['run_dir']} (end reason interrupted)")
         if out["exit_code"] != 0:
             raise SafetyStop(f"run stopped: {out['end_reason']}: {out['detail']} (log in {out['run_dir']})")

@@ -10,7 +10,7 @@ import typer
 
 from munin_cli.commands.common import DEFAULT_PROFILE, ProfileOption, DeviceFileOption, DeviceOption, JsonOption, SchedulerOption, WorkersOption, ctx_obj, print_json, resolve_device, with_options, RUN_OPTIONS
 from munin_cli.errors import InputError
-from munin_cli.jobs.validation import PROTOCOL_NAMES, progress_line, run_validation
+from munin_cli.jobs.validation import PROTOCOL_NAMES, run_validation
 
 def _print_human(out: dict) -> None:
     from munin_cli.report.common import markdown_table
@@ -60,7 +60,7 @@ def register(app: typer.Typer) -> None:
             out = run_validation(
                 protocol, spec.params, c.data_dir, c.reports_dir, profile=profile, protocol_file=protocol_file, seed=seed,
                 backend=spec.backend, tag=tag, command_line=["munin", *sys.argv[1:]],
-                progress=None if json_out else progress_line(f"validate {protocol}"), device_spec=spec, yes=yes,
+                device_spec=spec, yes=yes,
                 repeats=repeats, executor=ex if not spec.is_hardware else None,
             )
         if json_out:

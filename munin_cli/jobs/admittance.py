@@ -14,25 +14,12 @@ from munin_cli.sim.profiles import PROFILE_NAMES as PROFILES
 
 
 # ----------------------------------------------------------------------------- the run
-def _status_printer(total_s: float, adapter, stream):
-    state = {"wall0": time.perf_counter()}
-
-    def show(k: int, n: int) -> None:
-        ctl = adapter.controller
-        w = ctl.observer.state.w_ext_hat
-        t = k / n * total_s
-        wall = time.perf_counter() - state["wall0"]
-        rate = k / wall if wall > 0 else 0.0
-        sat = adapter.n_saturated / max(1, adapter.n_ticks)
-        stream.write(
-            f"\rrun-admittance: t {t:7.2f}/{total_s:.2f} s  {rate:8.0f} ticks/s  "
-            f"W_ext_hat ({w[0] * 1e3:+7.2f} mN m, {w[1]:+6.2f} N, {w[2]:+6.2f} N)  saturated {100 * sat:5.1f} %"
-        )
-        if k >= n:
-            stream.write("\n")
-        stream.flush()
-
-    return show
+def _status(adapter) -> str:
+    """What the handle feels now: the force estimate and the share of saturated ticks."""
+    ctl = adapter.controller
+    w = ctl.observer.state.w_ext_hat
+    sat = adapter.n_saturated / max(1, adapter.n_ticks)
+    return f"W_ext_hat ({w[0]:+.4f} N m, {w[1]:+.2f} N, {w[2]:+.2f} N), saturated {100 * sat:.1f} %"
 
 
 def admittance_plan(
@@ -113,16 +100,20 @@ def admittance_plan(
 
 
 def run_admittance(spec, context, *, force: bool = False, yes: bool = False, report: bool = True, command_line=None,
-                   status_stream=None, warn_stream=None, **plan_options) -> dict[str, Any]:
+                   progress=False, warn_stream=None, **plan_options) -> dict[str, Any]:
     """Plan, check the gains against the device's stable ranges (refused on hardware unless
-    ``force``, a warning on the simulator), execute, and (optionally) write the report."""
+    ``force``, a warning on the simulator), execute, and (optionally) write the report.
+    ``progress``: True for progress on stderr (s simulated of total, the force estimate)."""
     from munin_cli.control.limits import enforce, limits_of_device
     from munin_cli.device.factory import confirm_enable
     from munin_cli.engine import execute
 
     plan = admittance_plan(spec, context, **plan_options)
     c = plan.controller
-    warnings = enforce(limits_of_device(spec.params), c.md, c.kd, c.kp, hardware=spec.is_hardware, force=force)
+    from munin_cli import limits_store
+
+    warnings = enforce(limits_of_device(spec.params), c.md, c.kd, c.kp, hardware=spec.is_hardware, force=force,
+                       zmap=limits_store.load_active(context.data_dir / "limits"))
     for w in warnings:
         print(f"munin: warning: gains outside the stable range: {w}", file=warn_stream or sys.stderr)
     plan = plan.replace(labels={**plan.labels, "gain_warnings": tuple(warnings)})
@@ -131,20 +122,28 @@ def run_admittance(spec, context, *, force: bool = False, yes: bool = False, rep
         friction_warnings = warn_friction_table(
             context.data_dir, plan.friction_table, plan.device, device_name=spec.params.name, stream=warn_stream,
             alternatives="pick another table (--friction-table ID), or run without it (--no-friction-compensation)")
-    progress = None
-    if status_stream is not None:
-        shows: dict = {}
+    from munin_cli.progress import Progress
 
-        def progress(i, k, n, adapter):
-            if i not in shows:
-                shows[i] = _status_printer(plan.duration_s, adapter, status_stream)
-            shows[i](k, n)
+    prog = Progress("run-admittance", total=plan.duration_s, unit="s", phase="running") if progress else None
 
-    res = execute(plan, context.data_dir, command_line=command_line, progress=progress, progress_every=250,
-                  confirm=lambda dev: confirm_enable(dev, yes, what="run an admittance session (motors enabled)"))
+    def tick(_i, k, n, adapter):
+        if prog is not None:
+            prog.update(plan.duration_s * k / max(n, 1), detail=_status(adapter) if adapter is not None else None)
+
+    try:
+        res = execute(plan, context.data_dir, command_line=command_line, progress=tick if prog is not None else None, progress_every=250,
+                      confirm=lambda dev: confirm_enable(dev, yes, what="run an admittance session (motors enabled)"))
+        out = _summary(res, plan, c, warnings + friction_warnings, context, report, prog)
+    finally:
+        if prog is not None:
+            prog.close()
+    return out
+
+
+def _summary(res, plan, c, warnings, context, report, prog) -> dict[str, Any]:
     out: dict[str, Any] = {
         **res.summary(),
-        "warnings": list(warnings) + friction_warnings,
+        "warnings": list(warnings),
         "friction_table": plan.friction_table if c.friction_compensation else "",
         "observer": plan.observer or "thesis defaults",
     }
@@ -153,6 +152,8 @@ def run_admittance(spec, context, *, force: bool = False, yes: bool = False, rep
 
     out["summary"] = summarize(res.run_dir)
     if report:
+        if prog is not None:
+            prog.phase("writing the report")
         out["report"] = str(write_report(res.run_dir, context.reports_dir))
     return out
 

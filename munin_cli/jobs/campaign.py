@@ -9,44 +9,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from munin_cli.errors import InputError
-
-
-class BatchProgress:
-    """One stderr line over the whole batch, weighted by each step's simulated seconds."""
-
-    def __init__(self, weights: dict[str, float], enabled: bool):
-        self.weights = weights
-        self.total = sum(weights.values()) or 1.0
-        self.done = 0.0
-        self.enabled = enabled
-        self.t0 = time.perf_counter()
-        self.label = ""
-
-    def within(self, kind: str) -> Callable[[float, float], None]:
-        base = self.done
-        w = self.weights.get(kind, 0.0)
-
-        def upd(d: float, t: float) -> None:
-            self.show(base + (w * d / t if t > 0 else 0.0))
-
-        return upd
-
-    def finish(self, kind: str) -> None:
-        self.done += self.weights.get(kind, 0.0)
-        self.show(self.done)
-
-    def show(self, x: float) -> None:
-        if not self.enabled:
-            return
-        frac = min(1.0, x / self.total)
-        n = int(30 * frac)
-        sys.stderr.write(f"\rcampaign {self.label:<10s} [{'#' * n}{'.' * (30 - n)}] {100 * frac:5.1f}%  {time.perf_counter() - self.t0:6.1f} s")
-        sys.stderr.flush()
-
-    def line(self, text: str) -> None:
-        if self.enabled:
-            sys.stderr.write("\r" + " " * 78 + "\r")
-        print(text, file=sys.stderr, flush=True)
+from munin_cli.jobs.interrupts import Interrupted
 
 
 def check_steps(cfg, params) -> dict[str, float]:
@@ -85,7 +48,7 @@ def store_ids(state) -> dict[str, str]:
     return {"observer": str(pinned.get("observer", "")), "friction_table": str(pinned.get("friction_table", ""))}
 
 
-def step_functions(context, spec, cfg, *, progress: BatchProgress | None = None, command_line=None, executor=None) -> dict[str, Callable]:
+def step_functions(context, spec, cfg, *, progress=None, command_line=None, executor=None) -> dict[str, Callable]:
     """The campaign's step functions ``(step, state) -> outputs``."""
     from munin_cli.jobs.validation import run_validation
 
@@ -96,7 +59,7 @@ def step_functions(context, spec, cfg, *, progress: BatchProgress | None = None,
 
         pfile = Path(step.settings.get("protocol_file") or "protocols/friction.toml")
         r = identify_friction(context, spec, pfile, profile=cfg.profile, tag=state["campaign_id"].split("-", 2)[-1] + "-fr",
-                              activate=True, seed=cfg.seed, progress=False, command_line=command_line, write_report=True)
+                              activate=True, seed=cfg.seed, progress=progress or False, command_line=command_line, write_report=True)
         return {"table_id": r["table_id"], "table": r["table"], "report": r["report"], "runs": [Path(d).name for d in r["runs"]],
                 "run_dirs": list(r["runs"]), "simulated_s": r.get("simulated_s", 0.0)}
 
@@ -118,7 +81,7 @@ def step_functions(context, spec, cfg, *, progress: BatchProgress | None = None,
             r = run_validation(kind, params, context.data_dir, context.reports_dir, profile=cfg.profile,
                                protocol_file=Path(pfile) if pfile else None, seed=cfg.seed, backend=spec.backend,
                                tag=state["campaign_id"].split("-", 2)[-1], command_line=command_line,
-                               progress=progress.within(kind) if progress is not None else None,
+                               progress=progress or False,
                                report_info={"campaign": state["campaign_id"]}, device_spec=spec, repeats=cfg.repeats,
                                executor=executor if not spec.is_hardware else None, observer=ids["observer"],
                                friction_table=ids["friction_table"])
@@ -157,8 +120,6 @@ def run_campaign(
     from munin_cli.engine import active_friction_table, active_observer
     from munin_cli.protocols import campaign as pc
     from munin_cli.protocols.common import default_protocol_file
-    from munin_cli.report.campaign import build
-    from munin_cli.report.common import new_report_dir
 
     if max_steps is not None and max_steps < 0:
         raise InputError(f"max_steps: expected an integer >= 0, got {max_steps}")
@@ -170,8 +131,8 @@ def run_campaign(
             raise InputError(f"resume: no unfinished campaign{' from ' + str(campaign_file) if campaign_file else ''} under "
                              f"{pc.campaigns_dir(context.data_dir)}")
         cdir, state = found
-        if pc.is_complete(state):
-            raise InputError(f"resume: campaign {state['campaign_id']} is complete")
+        if pc.is_complete(state) and state.get("report"):
+            raise InputError(f"resume: campaign {state['campaign_id']} is complete (report {state['report']})")
         cfg = pc.parse_text(state["file_contents"], state["file"])
         cfg = replace(cfg, profile=state.get("profile", cfg.profile), seed=int(state.get("seed", cfg.seed)),
                       repeats=int(state.get("repeats", cfg.repeats)))
@@ -195,20 +156,43 @@ def run_campaign(
     if found is None:
         stores = {"observer": active_observer(context.data_dir), "friction_table": active_friction_table(context.data_dir)}
         cdir, state = pc.new_campaign(context.data_dir, cfg, stores=stores)
-    prog = BatchProgress(weights, enabled=show_progress and sys.stderr.isatty())
-    fns = functions or step_functions(context, spec, cfg, progress=prog, command_line=command_line, executor=executor)
+    from munin_cli.progress import Progress, fmt_duration
+
+    report_w = 0.1 * sum(weights.values())  # the campaign report, as a share of the batch
+    total_w = (sum(weights.values()) + report_w) or 1.0
     n = len(cfg.steps)
+    prog = Progress(f"campaign {state['campaign_id']}", total=n, unit="steps") if show_progress else None
+    fns = functions or step_functions(context, spec, cfg, progress=prog, command_line=command_line, executor=executor)
+    starts, acc = {}, 0.0
+    for st_ in cfg.steps:
+        starts[st_.kind] = acc / total_w
+        acc += weights.get(st_.kind, 0.0)
+    n_done = [0]
+
+    def in_part(kind, fn):
+        def run_step(step, state_):
+            if prog is None:
+                return fn(step, state_)
+            prog.prefix = f"[{step.index + 1}/{n}] {kind}: "
+            prog.phase("starting", fraction=0.0)
+            with prog.part(starts[kind], weights.get(kind, 0.0) / total_w):
+                try:
+                    return fn(step, state_)
+                finally:
+                    prog.prefix = ""
+
+        return run_step
+
+    fns = {k: in_part(k, f) for k, f in fns.items()}
 
     def on_step(step, event, rec):
-        prog.label = step.kind
-        if event == "skip":
-            prog.finish(step.kind)
-            prog.line(f"[{step.index + 1}/{n}] {step.kind}: already done ({rec.get('wall_s', 0.0):.1f} s), skipped")
-        elif event == "start":
-            prog.show(prog.done)
-        elif event == "done":
-            prog.finish(step.kind)
-            prog.line(f"[{step.index + 1}/{n}] {step.kind}: done in {rec['wall_s']:.1f} s")
+        if prog is None:
+            if event in ("skip", "done"):
+                print(_step_line(step, n, event, rec), file=sys.stderr, flush=True)
+            return
+        if event in ("skip", "done"):
+            n_done[0] += 1
+            prog.line(_step_line(step, n, event, rec))
 
     t0 = time.perf_counter()
     stopped = ""
@@ -216,6 +200,14 @@ def run_campaign(
         state = pc.run(cdir, state, cfg.steps, fns, max_steps=max_steps, on_step=on_step)
     except pc.StopCampaign as exc:
         stopped = str(exc)
+    except KeyboardInterrupt as exc:
+        if prog is not None:
+            prog.close()
+        raise Interrupted(_interrupted_text(cdir, state, exc)) from None
+    except BaseException:
+        if prog is not None:
+            prog.close()
+        raise
     out: dict[str, Any] = {
         "campaign_id": state["campaign_id"],
         "campaign_dir": str(cdir),
@@ -227,12 +219,62 @@ def run_campaign(
         "complete": pc.is_complete(state),
     }
     if stopped:
+        if prog is not None:
+            prog.close(stopped)
         out["stopped"] = stopped
         return out
+    try:
+        if prog is not None:
+            prog.prefix = ""
+            prog.phase("building the campaign report", fraction=(total_w - report_w) / total_w)
+            prog.update(fraction=(total_w - report_w) / total_w)
+        out.update(_report(context, cfg, state, cdir))
+    except KeyboardInterrupt:
+        if prog is not None:
+            prog.close()
+        raise Interrupted(f"campaign {state['campaign_id']}: every step is done (state {cdir / pc.STATE_FILE}), the report was "
+                          f"not finished: rebuild it with `munin campaign --resume --id {state['campaign_id']}`") from None
+    except BaseException:
+        if prog is not None:
+            prog.close()
+        raise
+    out["wall_s"] = time.perf_counter() - t0
+    if prog is not None:
+        prog.close(f"{n} steps and the report in {fmt_duration(prog.elapsed())}")
+    return out
+
+
+def _step_line(step, n: int, event: str, rec) -> str:
+    from munin_cli.progress import fmt_duration
+
+    if event == "skip":
+        return f"munin: campaign [{step.index + 1}/{n}] {step.kind}: already done ({fmt_duration(rec.get('wall_s', 0.0))}), skipped"
+    return f"munin: campaign [{step.index + 1}/{n}] {step.kind}: done in {fmt_duration(rec['wall_s'])}"
+
+
+def _interrupted_text(cdir, state, exc) -> str:
+    """Which steps a campaign finished, which one was interrupted (with what it saved), how to go on."""
+    from munin_cli.protocols import campaign as pc
+
+    steps = state.get("steps", {})
+    done = [k for k in state.get("order", []) if steps.get(k, {}).get("status") == "done"]
+    cut = [k for k in state.get("order", []) if steps.get(k, {}).get("status") == "interrupted"]
+    inner = str(exc).strip()
+    what = f"step {cut[0]} interrupted" if cut else "interrupted between steps"
+    if inner:
+        what += f" ({inner})"
+    return (f"campaign {state['campaign_id']}: steps done: {', '.join(done) or 'none'}; {what}; state in {cdir / pc.STATE_FILE}; "
+            f"go on with `munin campaign --resume --id {state['campaign_id']}` (the done steps are skipped)")
+
+
+def _report(context, cfg, state, cdir) -> dict:
+    from munin_cli.protocols import campaign as pc
+    from munin_cli.report.campaign import build
+    from munin_cli.report.common import new_report_dir
+
     baseline = pc.find_baseline(context.data_dir, cfg.baseline, state)
     _, rdir = new_report_dir(context.reports_dir, "campaign", state["campaign_id"].split("-", 2)[-1])
     b = build(state, baseline, rdir, data_dir=context.data_dir)
     state["report"] = str(rdir)
     pc.write_state(cdir, state)
-    out.update({"report": str(rdir), "baseline": b["baseline"], "changed": b["changed"], "compared": b.get("compared", {})})
-    return out
+    return {"report": str(rdir), "baseline": b["baseline"], "changed": b["changed"], "compared": b.get("compared", {})}

@@ -18,6 +18,7 @@ from typing import Any, Callable
 from munin_cli.context import Context
 from munin_cli.errors import Declined, InputError
 from munin_cli.jobs.checks import DEFAULT_PROFILE
+from munin_cli.jobs.interrupts import Interrupted
 from munin_cli.protocols.common import default_protocol_file
 from munin_cli.sim.profiles import PROFILE_NAMES as PROFILES
 
@@ -34,20 +35,17 @@ def default_protocol_path() -> Path:
     return default_protocol_file("friction")
 
 
-class Progress:
-    """One stderr line over runs, joints and velocities (redrawn on a terminal; on a
-    non-terminal one line per finished session)."""
+class _FrictionProgress:
+    """Feeds a :class:`munin_cli.progress.Progress` with the friction runs: runs done of
+    total, the fraction by samples, the joint and velocity being identified."""
 
-    def __init__(self, plan, stream=None, enabled: bool = True):
+    def __init__(self, plan, prog):
         self.plan = plan
-        self.stream = stream or sys.stderr
-        self.enabled = enabled
-        self.tty = enabled and hasattr(self.stream, "isatty") and self.stream.isatty()
+        self.prog = prog
         self.total = sum(s.n_samples for s in plan.sessions)
         self.done_before = 0
+        self.n_done = 0
         self.session = None
-        self._last = ""
-        self.t0 = time.perf_counter()
 
     def start(self, session) -> None:
         self.session = session
@@ -64,32 +62,14 @@ class Progress:
         return f"run {s.run}/{self.plan.protocol.runs} joint{'s' if len(s.joints) > 1 else ''} {joints} {vtxt}"
 
     def update(self, k: int, n: int) -> None:
-        if not self.tty:
-            return
-        frac = (self.done_before + k) / max(1, self.total)
-        width = 30
-        bar = "#" * int(frac * width)
-        line = f"\ridentify-friction [{bar:<{width}}] {frac * 100:5.1f}%  {self._label(k)}"
-        if line != self._last:
-            self.stream.write(line.ljust(100))
-            self.stream.flush()
-            self._last = line
+        if self.prog is not None:
+            self.prog.update(self.n_done, fraction=(self.done_before + k) / max(1, self.total), detail=self._label(k))
 
-    def finish_session(self, run_dir) -> None:
-        s = self.session
-        self.done_before += s.n_samples
-        if self.enabled and not self.tty:
-            self.stream.write(
-                f"identify-friction: run {s.run}/{self.plan.protocol.runs} joints "
-                f"{','.join(map(str, s.joints))} done ({self.done_before}/{self.total} samples, "
-                f"{time.perf_counter() - self.t0:.1f} s): {run_dir}\n"
-            )
-            self.stream.flush()
-
-    def close(self) -> None:
-        if self.tty:
-            self.stream.write("\n")
-            self.stream.flush()
+    def finish_session(self, n_samples: int) -> None:
+        self.done_before += self.session.n_samples
+        self.n_done += 1
+        if self.prog is not None:
+            self.prog.update(self.n_done, fraction=self.done_before / max(1, self.total), detail="")
 
 
 def identify_friction(
@@ -102,13 +82,15 @@ def identify_friction(
     activate: bool = True,
     seed: int = 0,
     confirm: Callable[[str], bool] | None = None,
-    progress: bool = True,
+    progress=True,
     command_line: list[str] | None = None,
     write_report: bool = True,
 ) -> dict[str, Any]:
     """Run the friction protocol, analyse it, store (and activate) the table, write the
     report. Returns ``table`` (its folder), ``table_id``, ``runs`` (run folders), ``report``,
-    ``active``, ``dropped`` (per joint), ``max_spread_Nm`` (per joint), ``wall_s``."""
+    ``active``, ``dropped`` (per joint), ``max_spread_Nm`` (per joint), ``wall_s``.
+    ``progress``: True for this job's own progress on stderr, False for none, or a
+    :class:`munin_cli.progress.Progress` to feed (a campaign's)."""
     from munin_cli import friction_store, logs
     from munin_cli.engine import Stores, execute, raise_for
     from munin_cli.plan import device_plan_fields
@@ -127,24 +109,58 @@ def identify_friction(
         if confirm is None or not confirm(HARDWARE_PROMPT):
             raise Declined("friction identification on hardware: not confirmed that the second links are removed; nothing was run")
     wall0 = time.perf_counter()
-    prog = Progress(fplan, enabled=progress)
+    from munin_cli.progress import Progress, fmt_duration
+
+    own = progress is True
+    prog = Progress("identify-friction", total=len(plans), unit="runs", phase="running") if own else (progress or None)
+    fprog = _FrictionProgress(fplan, prog)
     logs_in: list = []
     run_dirs: list[str] = []
     run_ids: list[str] = []
     stores = Stores(context.data_dir)
     try:
         for session, plan in zip(fplan.sessions, plans):
-            prog.start(session)
-            res = execute(plan, context.data_dir, command_line=command_line, stores=stores, part_rows=5000,
-                          progress=lambda _i, k, n, _c: prog.update(k, n), progress_every=200)
+            fprog.start(session)
+            try:
+                res = execute(plan, context.data_dir, command_line=command_line, stores=stores, part_rows=5000,
+                              progress=lambda _i, k, n, _c: fprog.update(k, n), progress_every=200)
+            except KeyboardInterrupt:
+                raise Interrupted(_interrupted_text(len(run_dirs), len(plans), session, None, context)) from None
             run_dirs.append(str(res.run_dir))
             run_ids.append(res.run_id)
-            prog.finish_session(res.run_dir)
+            if res.exit_code == 130:
+                raise Interrupted(_interrupted_text(len(run_dirs) - 1, len(plans), session, res, context))
             raise_for(res, f"friction run {session.tag}")
+            fprog.finish_session(res.n_samples)
             _, df = logs.read_run(res.run_dir, columns=[c for c in _LOG_COLUMNS if c in logs.read_meta(res.run_dir)["columns"]])
             logs_in.append((session, df))
-    finally:
-        prog.close()
+        if prog is not None:
+            prog.phase("table and report")
+        out = _store_and_report(context, spec, protocol, protocol_path, fplan, logs_in, run_dirs, run_ids, profile=profile, seed=seed,
+                                tag=tag, activate=activate, write_report=write_report, wall0=wall0)
+    except BaseException:
+        if own:
+            prog.close()
+        raise
+    if own:
+        prog.close(f"{len(plans)} runs, table and report in {fmt_duration(prog.elapsed())}")
+    return out
+
+
+def _interrupted_text(n_done: int, n_total: int, session, res, context) -> str:
+    """What an interrupted identification saved and how to go on."""
+    if res is not None:
+        cut = f"run {session.run} interrupted after {res.n_samples} of {session.n_samples} samples (log {res.run_dir})"
+    else:
+        cut = f"run {session.run} interrupted"
+    return (f"identify-friction: {n_done} of {n_total} runs complete under {context.runs_dir}, {cut}; no friction table "
+            f"was stored (the active one is unchanged); run `munin identify-friction` again for a table")
+
+
+def _store_and_report(context, spec, protocol, protocol_path, fplan, logs_in, run_dirs, run_ids, *, profile, seed, tag, activate,
+                      write_report, wall0):
+    from munin_cli import friction_store
+    from munin_cli.protocols import friction as pf
 
     result = pf.analyze(logs_in, protocol)
     params = spec.params

@@ -6,30 +6,20 @@ from __future__ import annotations
 import sys
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from munin_cli.errors import InputError
 from munin_cli.jobs.checks import DEFAULT_PROFILE, warn_friction_table
 
 PROTOCOL_NAMES = ("step", "spring", "mass")
+#: the share of a validation's wall time its runs take (the rest: the report), for the ETA
+RUN_SHARE = 0.55
 
 
-def progress_line(label: str) -> Callable[[float, float], None] | None:
-    """A one-line stderr progress bar (only on a terminal)."""
-    if not sys.stderr.isatty():
-        return None
-    t0 = time.perf_counter()
+def _nothing():
+    import contextlib
 
-    def show(done: float, total: float) -> None:
-        frac = done / total if total > 0 else 1.0
-        n = int(30 * frac)
-        el = time.perf_counter() - t0
-        sys.stderr.write(f"\r{label} [{'#' * n}{'.' * (30 - n)}] {100 * frac:5.1f}%  {done:6.1f}/{total:.1f} s simulated, {el:5.1f} s")
-        if done >= total:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
-
-    return show
+    return contextlib.nullcontext()
 
 
 def run_validation(
@@ -44,7 +34,7 @@ def run_validation(
     backend: str = "sim",
     tag: str | None = None,
     command_line=None,
-    progress: Callable[[float, float], None] | None = None,
+    progress=True,
     keep_figures: bool = False,
     report_info: dict | None = None,
     device_spec=None,
@@ -59,12 +49,13 @@ def run_validation(
 
     ``repeats``: runs per condition (default: the protocol file's ``repeats``). ``executor``:
     run the simulator plans in parallel on it (:func:`munin_cli.engine.make_executor`).
-    ``observer`` / ``friction_table``: the stores by id (default: the active ones)."""
+    ``observer`` / ``friction_table``: the stores by id (default: the active ones).
+    ``progress``: a :class:`munin_cli.progress.Progress` to feed (a campaign's), True for
+    this job's own (runs done of total, elapsed, ETA, then the report), False for none."""
     from munin_cli import logs
-    from munin_cli.engine import active_friction_table, active_observer, execute, raise_for
+    from munin_cli.engine import active_friction_table, active_observer
     from munin_cli.protocols.common import bind, default_protocol_file
     from munin_cli.report import validation as rv
-    from munin_cli.report.common import new_report_dir
     from munin_cli.sim.profiles import PROFILE_NAMES
 
     if protocol not in PROTOCOL_NAMES:
@@ -94,11 +85,30 @@ def run_validation(
     if plans and friction_id:
         warn_friction_table(data_dir, friction_id, plans[0].device, device_name=params.name)
     total = sum(p.duration_s for p in plans)
-    starts = [sum(p.duration_s for p in plans[:i]) for i in range(len(plans))]
+    from munin_cli.progress import Progress, fmt_duration
 
-    def tick(i, k, n, _c):
-        if progress is not None:
-            progress(starts[i] + plans[i].duration_s * k / max(n, 1), total)
+    own = progress is True
+    prog = Progress(f"validate {protocol}") if own else (progress or None)
+    try:
+        out = _run_and_report(protocol, mod, plans, params, data_dir, reports_dir, prog, group=group, profile=profile, seed=seed,
+                              repeats=repeats, pf=pf, friction_id=friction_id, observer=observer, backend=backend, tag=tag,
+                              command_line=command_line, keep_figures=keep_figures, report_info=report_info, yes=yes,
+                              executor=executor, total=total)
+    except BaseException:
+        if own:
+            prog.close()
+        raise
+    if own:
+        prog.close(f"{len(plans)} runs and the report in {fmt_duration(prog.elapsed())}")
+    return out
+
+
+def _run_and_report(protocol, mod, plans, params, data_dir, reports_dir, prog, *, group, profile, seed, repeats, pf, friction_id,
+                    observer, backend, tag, command_line, keep_figures, report_info, yes, executor, total):
+    from munin_cli.engine import execute, raise_for
+    from munin_cli.progress import ticks
+    from munin_cli.report import validation as rv
+    from munin_cli.report.common import new_report_dir
 
     confirm = prompt = None
     if backend != "sim":
@@ -107,8 +117,11 @@ def run_validation(
         prompt = lambda msg: print(f"munin: operator: {msg}", file=sys.stderr, flush=True)  # noqa: E731
         confirm = lambda dev: confirm_enable(dev, yes, what=f"run the {protocol} validation (motors enabled)")  # noqa: E731
     t0 = time.perf_counter()
-    results = execute(plans, data_dir, command_line=command_line, confirm=confirm, prompt=prompt,
-                      progress=tick if progress is not None else None, executor=executor)
+    if prog is not None:
+        prog.phase("running", total=len(plans), unit="runs")
+    with prog.part(0.0, RUN_SHARE) if prog is not None else _nothing():
+        results = execute(plans, data_dir, command_line=command_line, confirm=confirm, prompt=prompt,
+                          progress=ticks(prog, [p.duration_s for p in plans]), executor=executor)
     for r in results:
         raise_for(r, f"{protocol} segment {r.plan.name}")
     run_dirs = [r.run_dir for r in results]
@@ -117,7 +130,8 @@ def run_validation(
     info = {"validation": group, "profile": profile, "seed": seed, "repeats": repeats, "protocol_file": str(pf), "friction_table": friction_id,
             "observer": observer or "thesis-default", "device": params.name}
     info.update(report_info or {})
-    built = rv.build(protocol, run_dirs, out, info=info, keep_figures=keep_figures)
+    with prog.part(RUN_SHARE, 1.0 - RUN_SHARE) if prog is not None else _nothing():
+        built = rv.build(protocol, run_dirs, out, info=info, keep_figures=keep_figures, progress=prog or False)
     res = built["result"]
     fields = mod.JSON_FIELDS
     rows = [{k: r.get(k) for k in fields} for r in res.rows()]

@@ -318,7 +318,8 @@ def _md_intro(protocol: str, meta0: Mapping, result: ProtocolResult, cfg) -> lis
     prof = meta0.get("plan", {}).get("device", {}).get("profile", "?") or "hardware"
     dev = meta0.get("device", {})
     lines.append(f"Device `{dev.get('name', '?')}` ({dev.get('backend', '?')}, profile `{prof}`), seed {meta0.get('seed')}, "
-                 f"observer `{meta0.get('observer_gains', {}).get('name', '?')}` ({meta0.get('observer_gains', {}).get('source', '')}), "
+                 f"observer `{meta0.get('observer_gains', {}).get('name', '?')}` ({meta0.get('observer_gains', {}).get('source', '')}; "
+                 f"estimator `{meta0.get('observer_gains', {}).get('estimator', 'thesis')}`, law `{meta0.get('observer_gains', {}).get('law', 'thesis')}`), "
                  f"friction table `{meta0.get('friction_table') or 'none'}`.")
     if not meta0.get("friction_table"):
         lines.append("")
@@ -417,17 +418,44 @@ def markdown(protocol: str, runs, result: ProtocolResult, cfg, figures: Mapping[
 
 # ----------------------------------------------------------------------------- build
 def build(protocol: str, run_dirs: Sequence[str | Path], out_dir: str | Path, *, info: Mapping[str, Any] | None = None,
-          keep_figures: bool = False) -> dict:
+          keep_figures: bool = False, progress=None) -> dict:
     """Analyse the runs and write the report folder; returns ``{"dir", "result", "tables",
-    "figures" (Figure objects if ``keep_figures``, else names), "files"}``."""
+    "figures" (Figure objects if ``keep_figures``, else names), "files"}``.
+
+    ``progress``: a :class:`munin_cli.progress.Progress` to feed (phases "building the
+    report: ..."), None for its own (shown when the build takes over 2 s), False for none."""
+    from munin_cli.progress import Progress
+
+    own = progress is None
+    prog = Progress(f"report {protocol}") if own else (progress or None)
+    try:
+        out = _build(protocol, run_dirs, out_dir, info=info, keep_figures=keep_figures, prog=prog)
+    except BaseException:
+        if own:
+            prog.close()
+        raise
+    if own:
+        prog.close("written")
+    return out
+
+
+def _phase(prog, name: str, total=None, unit=None, at: float = 0.0):
+    if prog is not None:
+        prog.phase(name, total=total, unit=unit, fraction=at)
+
+
+def _build(protocol, run_dirs, out_dir, *, info, keep_figures, prog) -> dict:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    _phase(prog, f"building the report: reading {len(run_dirs)} runs")
     runs = load_runs(run_dirs)
     for meta, _, _ in runs:
         if meta.get("protocol") != protocol:
             raise InputError(f"run {meta.get('run_id')}: protocol {meta.get('protocol')!r}, expected {protocol!r}")
     cfg = config_from_runs(protocol, runs)
+    _phase(prog, "building the report: analysing", at=0.3)
     result = PROTOCOLS[protocol].analyze(runs, cfg)
+    _phase(prog, "building the report: drawing the figures", at=0.5)
     fig_runs = [r for r in runs if int(r[2].labels.get("repeat", 0)) == 0]  # one repeat in the figures
     if protocol == "step":
         figs = step_figures(fig_runs, result, cfg)
@@ -442,7 +470,8 @@ def build(protocol: str, run_dirs: Sequence[str | Path], out_dir: str | Path, *,
     for name, df in tables.items():
         files.append(write_csv(df, out_dir, name))
     md = markdown(protocol, runs, result, cfg, figs, extra)
-    for name, fig in figs.items():
+    for k, (name, fig) in enumerate(figs.items()):
+        _phase(prog, f"building the report: writing figure {k + 1}/{len(figs)}", at=0.7 + 0.3 * k / max(1, len(figs)))
         files.append(out_dir / f"{name}.png")
         fig.savefig(out_dir / f"{name}.png", dpi=100)
     if not keep_figures:
