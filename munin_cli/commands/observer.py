@@ -33,25 +33,36 @@ def _print_human(r: dict) -> None:
         f"filter B ({r['filter_hz']:g} Hz, zeta {r['filter_zeta']:g}, ZOH): "
         f"({b[1]:.6g} z + {b[2]:.6g}) / (z^2 {a[1]:+.6g} z {a[2]:+.6g})   applied to the {r['filter_mode']} term"
     )
+    print(f"estimator {r['estimator']}, law {r['law']}" + "".join(
+        f"; {k} = {', '.join(f'{e:.6g}' for e in v) if isinstance(v, list) else f'{v:.6g}'}" for k, v in r["law_params"].items()))
     pr = r["predicted"]
     print(
         "predicted spring-mass test (118 N/m, KPd = KDd = 0, model at p = 0, "
         f"m_x = {pr['m_model'][1]:.4f} kg, m_y = {pr['m_model'][2]:.4f} kg):"
     )
-    print(f"  {'filter on':10s} {'axis':4s} {'Md kg':>6s} {'sqrt(k/Md)':>10s} {'freq rad/s':>10s} {'err %':>7s} {'zeta':>7s} {'decay 1/s':>9s}")
-    for row in pr["mass_test"]:
+    print(f"  {'filter on':10s} {'axis':4s} {'Md kg':>6s} {'sqrt(k/Md)':>10s} {'freq rad/s':>10s} {'err %':>7s} {'zeta':>7s} {'decay 1/s':>9s}"
+          f" {'added N s/m':>11s}")
+    rows = pr.get("mass_test") or pr["design_mass_test"]
+    for row in rows:
         f = f"{row['frequency_rad_s']:10.3f}" if row["oscillates"] else f"{'none':>10s}"
+        added = 2.0 * row["md_kg"] * row["decay_rate_1_s"]
         print(
             f"  {row['filter_mode']:10s} {row['axis']:4s} {row['md_kg']:6g} {row['expected_rad_s']:10.3f} {f} "
-            f"{row['frequency_error_pct']:7.2f} {row['damping_ratio']:7.4f} {row['decay_rate_1_s']:9.4f}"
+            f"{row['frequency_error_pct']:7.2f} {row['damping_ratio']:7.4f} {row['decay_rate_1_s']:9.4f} {added:11.4f}"
+            + ("" if row["decay_rate_1_s"] > 0 else "  GROWS")
         )
+    print("predicted force-estimate response G(jw) (model-perfect):")
+    for axis, g in pr["estimate_response"].items():
+        pts = ", ".join(f"{f:g} Hz {db:+.2f} dB {ph:+.1f} deg" for f, db, ph in zip(g["at_hz"], g["gain_db"], g["phase_deg"]))
+        print(f"  {axis:5s} -3 dB at {g['bandwidth_hz']:.1f} Hz; {pts}")
     for p in r.get("plots", []):
         print(f"plot: {p}")
 
 
 def register(app: typer.Typer) -> None:
     @app.command("place-observer")
-    @with_options(name="--name")
+    @with_options(name="--name", estimator="--estimator", law="--law", kalman_q_w="--kalman-q-w", current_noise_A="--current-noise",
+                  inner_hz="--inner-hz", inner_zeta="--inner-zeta", lead_s="--lead")
     def place_observer_cmd(
         ctx: typer.Context,
         theta_hz: Annotated[float, typer.Option("--theta-hz", help="Observer natural frequency for theta [Hz].")] = 10.0,
@@ -62,6 +73,13 @@ def register(app: typer.Typer) -> None:
         filter_mode: Annotated[
             str, typer.Option("--filter-mode", help="What filter B filters: 'derivative' (the thesis' text) or 'whole' estimate.")
         ] = "derivative",
+        estimator: Annotated[str, typer.Option("--estimator", help="Force estimator: thesis (eq 5-2), momentum (generalized momentum) or kalman.")] = "thesis",
+        law: Annotated[str, typer.Option("--law", help="Admittance law: thesis (eq 5-4) or virtual (virtual model with an inner loop).")] = "thesis",
+        kalman_q_w: Annotated[Optional[float], typer.Option("--kalman-q-w", help="Kalman: random-walk intensity of the force in x, y [N/sqrt(s)] (theta scaled by 0.0025 m).")] = None,
+        current_noise: Annotated[Optional[float], typer.Option("--current-noise", help="Kalman: amplifier current noise per motor per period [A].")] = None,
+        inner_hz: Annotated[Optional[float], typer.Option("--inner-hz", help="Virtual law: inner-loop natural frequency in x, y [Hz] (theta half of it).")] = None,
+        inner_zeta: Annotated[Optional[float], typer.Option("--inner-zeta", help="Virtual law: inner-loop damping ratio.")] = None,
+        lead: Annotated[Optional[float], typer.Option("--lead", help="Virtual law: lead on the estimate [s] (default: the estimate's delay + 1 sample).")] = None,
         name: Annotated[Optional[str], typer.Option("--name", help="Observer file name (default: obs-<UTC time>).")] = None,
         no_activate: Annotated[bool, typer.Option("--no-activate", help="Write the file without making it the active one.")] = False,
         plot: Annotated[bool, typer.Option("--plot", help="Write the pole map and the force-estimate response under the reports dir.")] = False,
@@ -85,6 +103,13 @@ def register(app: typer.Typer) -> None:
             name=name,
             activate=not no_activate,
             plot=plot,
+            estimator=estimator,
+            law=law,
+            kalman_q_w=None if kalman_q_w is None else (0.0025 * kalman_q_w, kalman_q_w, kalman_q_w),
+            current_noise_A=current_noise,
+            inner_hz=None if inner_hz is None else (0.5 * inner_hz, inner_hz, inner_hz),
+            inner_zeta=inner_zeta,
+            lead_s="auto" if lead is None else lead,
         )
         if json_out:
             print_json(r)

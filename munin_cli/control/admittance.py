@@ -113,7 +113,21 @@ class AdmittanceController:
         self.model = model
         self.device = model.device
         self.Ts = float(self.device.sample_time)
-        self.observer = Observer(observer, self.Ts)
+        self.design = observer
+        self.observer = make_estimator(observer, self.Ts)
+        # the virtual-model law (issue 14; munin_cli/control/designs.py): virtual pose,
+        # velocity and the last estimate (for the lead), and the inner loop's gains per axis
+        self._vm = observer.law == "virtual"
+        self._pv = [0.0, 0.0, 0.0]
+        self._vv = [0.0, 0.0, 0.0]
+        self._wp = [0.0, 0.0, 0.0]
+        self._vf = [0.0, 0.0, 0.0]
+        if self._vm:
+            lp = observer.law_params
+            w = [2.0 * math.pi * float(f) for f in lp["inner_hz"]]
+            self._ikp = tuple(v * v for v in w)
+            self._ikv = tuple(2.0 * float(z) * v for z, v in zip(lp["inner_zeta"], w))
+            self._lead = tuple(float(t) / self.Ts for t in lp["lead_s"])
         self.gains = gains
         self.options = options
         self.friction = friction if options.friction_compensation else None
@@ -147,6 +161,26 @@ class AdmittanceController:
         self.observer.reset(p0)
         self.set_reference(p0 if p_ref is None else p_ref)
         self._m_prev = None
+        for i in range(3):
+            self._pv[i] = float(p0[i])
+            self._vv[i] = 0.0
+            self._wp[i] = 0.0
+
+    # linearization support (munin_cli/control/predict.py; not on the tick path)
+    def axis_state(self, i: int) -> list:
+        """The controller's state of axis ``i`` as floats: the estimator's, then (virtual
+        law) the virtual pose, velocity and last estimate."""
+        vals = list(self.observer.axis_state(i))
+        if self._vm:
+            vals += [self._pv[i], self._vv[i], self._wp[i]]
+        return vals
+
+    def set_axis_state(self, i: int, values) -> None:
+        values = [float(v) for v in values]
+        n = len(values) - (3 if self._vm else 0)
+        self.observer.set_axis_state(i, values[:n])
+        if self._vm:
+            self._pv[i], self._vv[i], self._wp[i] = values[n:]
 
     @property
     def state(self):
@@ -190,6 +224,17 @@ class AdmittanceController:
         else:
             obs.wrench(M)  # still estimated (logged), not used
             w = (0.0, 0.0, 0.0)
+        if self._vm:
+            c0, c1, c2 = self._virtual(th, x, y, pdh, w, m, C)
+            return self._apply(c0, c1, c2, self._vf, rows, m, C)
+        c0, c1, c2 = self._thesis_law(th, x, y, pdh, w, m, C)
+        return self._apply(c0, c1, c2, pdh, rows, m, C)
+
+    def _thesis_law(self, th, x, y, pdh, w, m, C):
+        """Eq 2-42 and eq 5-4: the control wrench (before saturation)."""
+        out = self.out
+        opt = self.options
+        m00, m01, m02, m11, m12, m22 = m
         # desired acceleration (eq 2-42)
         pr, vr, kp, kd, imd = self.p_ref, self.pdot_ref, self._kp, self._kd, self._inv_md
         wd0 = w[0] + kp[0] * (pr[0] - th) + kd[0] * (vr[0] - pdh[0])
@@ -206,6 +251,58 @@ class AdmittanceController:
             c0 = wd0 + C[0] - w[0]
             c1 = wd1 + C[1] - w[1]
             c2 = wd2 + C[2] - w[2]
+        return c0, c1, c2
+
+    def _virtual(self, th, x, y, pdh, w, m, C):
+        """Virtual-model admittance (designs.py): ``Md pddot_v = W_lead + KDd (pdot_ref -
+        pdot_v) + KPd (p_ref - p_v)`` with ``W_lead = W_ext_hat + lead (W_ext_hat -
+        W_ext_hat_prev) / Ts``; the handle tracks ``p_v`` with the inner loop and feed-forward
+        ``W_c = M(p) (pddot_v + Kv (pdot_v - pdot_hat) + Kp (p_v - p)) + C - W_ext_hat``;
+        then ``p_v``, ``pdot_v`` advance exactly over the sample (constant ``pddot_v``)."""
+        out = self.out
+        pv, vv, wp, ld = self._pv, self._vv, self._wp, self._lead
+        pr, vr, kp, kd, imd = self.p_ref, self.pdot_ref, self._kp, self._kd, self._inv_md
+        ikp, ikv = self._ikp, self._ikv
+        w0, w1, w2 = w[0], w[1], w[2]
+        a0 = imd[0] * (w0 + ld[0] * (w0 - wp[0]) + kp[0] * (pr[0] - pv[0]) + kd[0] * (vr[0] - vv[0]))
+        a1 = imd[1] * (w1 + ld[1] * (w1 - wp[1]) + kp[1] * (pr[1] - pv[1]) + kd[1] * (vr[1] - vv[1]))
+        a2 = imd[2] * (w2 + ld[2] * (w2 - wp[2]) + kp[2] * (pr[2] - pv[2]) + kd[2] * (vr[2] - vv[2]))
+        out.pddot_d[0], out.pddot_d[1], out.pddot_d[2] = a0, a1, a2
+        u0 = a0 + ikv[0] * (vv[0] - pdh[0]) + ikp[0] * (pv[0] - th)
+        u1 = a1 + ikv[1] * (vv[1] - pdh[1]) + ikp[1] * (pv[1] - x)
+        u2 = a2 + ikv[2] * (vv[2] - pdh[2]) + ikp[2] * (pv[2] - y)
+        if self.options.mass_compensation:
+            m00, m01, m02, m11, m12, m22 = m
+            c0 = m00 * u0 + m01 * u1 + m02 * u2 + C[0] - w0
+            c1 = m01 * u0 + m11 * u1 + m12 * u2 + C[1] - w1
+            c2 = m02 * u0 + m12 * u1 + m22 * u2 + C[2] - w2
+        else:
+            md = self._md
+            c0 = md[0] * u0 + C[0] - w0
+            c1 = md[1] * u1 + C[1] - w1
+            c2 = md[2] * u2 + C[2] - w2
+        Ts = self.Ts
+        h = 0.5 * Ts * Ts
+        # friction compensation at the virtual velocity in the middle of the coming sample:
+        # the handle follows it, and it has neither the estimate's lag nor its noise
+        vf = self._vf
+        vf[0], vf[1], vf[2] = vv[0] + 0.5 * Ts * a0, vv[1] + 0.5 * Ts * a1, vv[2] + 0.5 * Ts * a2
+        pv[0] += Ts * vv[0] + h * a0
+        pv[1] += Ts * vv[1] + h * a1
+        pv[2] += Ts * vv[2] + h * a2
+        vv[0] += Ts * a0
+        vv[1] += Ts * a1
+        vv[2] += Ts * a2
+        wp[0], wp[1], wp[2] = w0, w1, w2
+        return c0, c1, c2
+
+    def _apply(self, c0, c1, c2, pdh, rows, m, C):
+        """Joint torques, friction compensation (at the joint velocities of ``pdh``),
+        saturation, currents, estimator update."""
+        out = self.out
+        opt = self.options
+        obs = self.observer
+        m00, m01, m02, m11, m12, m22 = m
         # minimum-norm joint torques: tau = Jinv (Jinv^T Jinv)^-1 W_c
         g00 = g01 = g02 = g11 = g12 = g22 = 0.0
         for r0, r1, r2 in rows:
@@ -247,6 +344,20 @@ class AdmittanceController:
         Minv = _inv_sym3(m00, m01, m02, m11, m12, m22)
         obs.update(wc, Minv, C if opt.coriolis != "none" else None)
         return cur
+
+
+def make_estimator(design: ObserverDesign, sample_time_s: float):
+    """The per-tick force estimator of a design (the thesis observer, the momentum observer or
+    the Kalman filter)."""
+    if design.estimator == "thesis":
+        return Observer(design, sample_time_s)
+    from munin_cli.control import estimators
+
+    if design.estimator == "momentum":
+        return estimators.MomentumObserver(design, sample_time_s)
+    if design.estimator == "kalman":
+        return estimators.KalmanEstimator(design, sample_time_s)
+    raise InputError(f"estimator: expected thesis, momentum or kalman instead of {design.estimator!r}")
 
 
 def _inv_sym3(a, b, c, d, e, f):

@@ -55,7 +55,9 @@ from munin_cli.control.filters import Biquad, FilterDesign, design_filter
 from munin_cli.errors import InputError
 
 AXES = ("theta", "x", "y")
-FILTER_MODES = ("derivative", "whole")
+FILTER_MODES = ("derivative", "whole", "none")
+ESTIMATORS = ("thesis", "momentum", "kalman")
+LAWS = ("thesis", "virtual")
 
 # thesis defaults (ch 5-1)
 DEFAULT_THETA_HZ = 10.0
@@ -103,6 +105,17 @@ class ObserverDesign:
     filter: FilterDesign
     filter_mode: str = "derivative"
     name: str = ""
+    # issue 14: which force estimator and which admittance law (the thesis' by default), and
+    # their parameters (munin_cli/control/designs.py documents each key)
+    estimator: str = "thesis"
+    law: str = "thesis"
+    params: dict = field(default_factory=dict)
+    law_params: dict = field(default_factory=dict)
+
+    @property
+    def is_thesis(self) -> bool:
+        """The thesis' structure (observer of eq 5-2 with the law of eq 5-4)."""
+        return self.estimator == "thesis" and self.law == "thesis"
 
     @property
     def sample_time_s(self) -> float:
@@ -125,7 +138,30 @@ class ObserverDesign:
             "filter_a": list(self.filter.a),
             "filter_mode": self.filter_mode,
             "sample_time_s": self.sample_time_s,
+            "estimator": self.estimator,
+            "law": self.law,
+            "estimator_params": {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.params.items()},
+            "law_params": {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.law_params.items()},
         }
+
+    @classmethod
+    def from_dict(cls, g) -> "ObserverDesign":
+        """The design of :meth:`to_dict` (e.g. a run.toml's ``[observer_gains]``)."""
+        tup = lambda d: {k: (tuple(float(e) for e in v) if isinstance(v, list) else v) for k, v in dict(d or {}).items()}  # noqa: E731
+        return cls(
+            natural_frequency_hz=tuple(g["natural_frequency_hz"]),
+            damping_ratio=tuple(g["damping_ratio"]),
+            L_pdot=tuple(g["L_pdot"]),
+            L_pddot=tuple(g["L_pddot"]),
+            filter=FilterDesign(natural_frequency_hz=g["filter_hz"], damping_ratio=g["filter_zeta"], sample_time_s=g["sample_time_s"],
+                                b=tuple(g["filter_b"]), a=tuple(g["filter_a"])),
+            filter_mode=g.get("filter_mode", "derivative"),
+            name=str(g.get("name", "")),
+            estimator=str(g.get("estimator", "thesis")),
+            law=str(g.get("law", "thesis")),
+            params=tup(g.get("estimator_params")),
+            law_params=tup(g.get("law_params")),
+        )
 
 
 def design_observer(
@@ -158,10 +194,17 @@ def design_observer(
         damping_ratio=zetas,  # type: ignore[arg-type]
         L_pdot=tuple(g[0] for g in gains),  # type: ignore[arg-type]
         L_pddot=tuple(g[1] for g in gains),  # type: ignore[arg-type]
-        filter=design_filter(filter_hz, filter_zeta, sample_time_s),
+        filter=pass_through(sample_time_s) if filter_mode == "none" else design_filter(filter_hz, filter_zeta, sample_time_s),
         filter_mode=filter_mode,
         name=name,
     )
+
+
+def pass_through(sample_time_s: float) -> FilterDesign:
+    """The identity "filter" of ``filter_mode = "none"`` (``B(z) = 1``): the estimate
+    ``M (L_pddot e + L_pdot (e - e_prev) / Ts)`` unfiltered."""
+    return FilterDesign(natural_frequency_hz=0.0, damping_ratio=0.0, sample_time_s=float(sample_time_s), b=(1.0, 0.0, 0.0),
+                        a=(1.0, 0.0, 0.0))
 
 
 def _discrete_error_matrix(l1: float, l2: float, Ts: float) -> np.ndarray:
@@ -205,6 +248,15 @@ class Observer:
         self.whole = design.filter_mode == "whole"
         self.filters = [Biquad(design.filter.b, design.filter.a) for _ in range(3)]
         self.state = ObserverState()
+
+    # linearization support (munin_cli/control/predict.py; not on the tick path)
+    def axis_state(self, i: int) -> list:
+        s, f = self.state, self.filters[i]
+        return [s.p_hat[i], s.v[i], s.e_prev[i], f.s1, f.s2]
+
+    def set_axis_state(self, i: int, values) -> None:
+        s, f = self.state, self.filters[i]
+        s.p_hat[i], s.v[i], s.e_prev[i], f.s1, f.s2 = (float(v) for v in values)
 
     def reset(self, p) -> None:
         """Start at rest at pose ``p``: p_hat = p, velocity and error zero, filters cleared."""

@@ -16,7 +16,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 from munin_cli.control.filters import FilterDesign
-from munin_cli.control.observer import FILTER_MODES, ObserverDesign, design_observer
+from munin_cli.control.observer import ESTIMATORS, FILTER_MODES, LAWS, ObserverDesign, design_observer
 from munin_cli.errors import InputError
 
 ACTIVE_FILE = "ACTIVE"
@@ -66,7 +66,14 @@ def to_toml(design: ObserverDesign, *, device_name: str = "", device_sha256: str
         f"filter_b = {_fmt(d['filter_b'])}",
         f"filter_a = {_fmt(d['filter_a'])}",
         f"filter_mode = {_fmt(d['filter_mode'])}",
+        "# force estimator (thesis, momentum, kalman) and admittance law (thesis = eq 5-4, virtual)",
+        f"estimator = {_fmt(d['estimator'])}",
+        f"law = {_fmt(d['law'])}",
     ]
+    for table in ("estimator_params", "law_params"):
+        if d[table]:
+            lines.append(f"[{table}]")
+            lines.extend(f"{k} = {_fmt(v)}" for k, v in d[table].items())
     return "\n".join(lines) + "\n"
 
 
@@ -152,20 +159,47 @@ def load(path: Path) -> ObserverDesign:
     mode = data.get("filter_mode", "derivative")
     if mode not in FILTER_MODES:
         raise InputError(f"{path}: key 'filter_mode': expected one of {', '.join(FILTER_MODES)}, got {mode!r}")
+    estimator = data.get("estimator", "thesis")
+    if estimator not in ESTIMATORS:
+        raise InputError(f"{path}: key 'estimator': expected one of {', '.join(ESTIMATORS)}, got {estimator!r}")
+    law = data.get("law", "thesis")
+    if law not in LAWS:
+        raise InputError(f"{path}: key 'law': expected one of {', '.join(LAWS)}, got {law!r}")
+    tables = {}
+    for table in ("estimator_params", "law_params"):
+        t = data.get(table, {})
+        if not isinstance(t, dict):
+            raise InputError(f"{path}: [{table}]: expected a table, got {t!r}")
+        out = {}
+        for k, v in t.items():
+            if isinstance(v, list) and len(v) == 3 and all(isinstance(e, (int, float)) and not isinstance(e, bool) for e in v):
+                out[k] = tuple(float(e) for e in v)
+            elif isinstance(v, (int, float)) and not isinstance(v, bool):
+                out[k] = float(v)
+            else:
+                raise InputError(f"{path}: [{table}] key '{k}': expected a number or a list of 3 numbers, got {v!r}")
+        tables[table] = out
+    from munin_cli.control.designs import check_params
+
+    check_params(estimator, law, tables["estimator_params"], tables["law_params"], str(path))
     return ObserverDesign(
         natural_frequency_hz=_vec(data, "natural_frequency_hz", 3, path),  # type: ignore[arg-type]
         damping_ratio=_vec(data, "damping_ratio", 3, path),  # type: ignore[arg-type]
         L_pdot=l1,  # type: ignore[arg-type]
         L_pddot=l2,  # type: ignore[arg-type]
         filter=FilterDesign(
-            natural_frequency_hz=_num(data, "filter_hz", path),
-            damping_ratio=_num(data, "filter_zeta", path),
+            natural_frequency_hz=_num(data, "filter_hz", path, positive=mode != "none"),
+            damping_ratio=_num(data, "filter_zeta", path, positive=mode != "none"),
             sample_time_s=Ts,
             b=b,  # type: ignore[arg-type]
             a=a,  # type: ignore[arg-type]
         ),
         filter_mode=mode,
         name=str(data.get("name", path.stem)),
+        estimator=estimator,
+        law=law,
+        params=tables["estimator_params"],
+        law_params=tables["law_params"],
     )
 
 

@@ -194,8 +194,9 @@ def oscillation_mode(loop: AxisLoop) -> Mode | None:
 
 
 def spring_mode(design: ObserverDesign, axis: int, *, m: float, md: float, k_spring: float, **kw) -> Mode:
-    """Dominant closed-loop mode with an external spring ``k_spring`` (the thesis' mass test)."""
-    return dominant_mode(closed_loop(design, axis, m=m, md=md, k_spring=k_spring, **kw))
+    """Dominant closed-loop mode with an external spring ``k_spring`` (the thesis' mass test),
+    for any design (:func:`design_loop`)."""
+    return dominant_mode(design_loop(design, axis, m=m, md=md, k_spring=k_spring, **kw))
 
 
 @dataclass(frozen=True)
@@ -379,3 +380,126 @@ def coupled_spring_mode(design: ObserverDesign, M, axis: int, *, md, k_spring: f
     if z.imag < 0:
         z = z.conjugate()
     return _mode(z, design.sample_time_s)
+
+
+# ----------------------------------------------------------------------------- any design (issue 14)
+class LinearAxisModel:
+    """A decoupled, constant stand-in for :class:`MuninModel` (diagonal mass ``masses``, no
+    Coriolis, tau_i = W_i on the first three joints): with it the controller's tick is linear
+    in its state, so :func:`linear_loop` can build the closed loop from the controller code."""
+
+    def __init__(self, masses, Ts: float):
+        from types import SimpleNamespace
+
+        self.m = tuple(float(v) for v in masses)
+        act = SimpleNamespace(torque_limit=1e30, torque_per_amp=1.0)
+        self.device = SimpleNamespace(sample_time=float(Ts), actuation=act, geometry=None)
+        self.rows = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0), (0.0, 0.0, 0.0))
+
+    def _core(self, th, x, y, pdot):
+        m0, m1, m2 = self.m
+        return None, self.rows, (m0, 0.0, 0.0, m1, 0.0, m2), None if pdot is None else (0.0, 0.0, 0.0)
+
+
+_OTHER_MASS = (6.4e-5, 0.2, 0.2)
+
+
+def linear_loop(design: ObserverDesign, axis: int, *, m: float, md: float, kd: float = 0.0, kp: float = 0.0,
+                k_spring: float = 0.0, m_hat: float | None = None, force_estimate: bool = True,
+                mass_compensation: bool = True, filter_mode: str | None = None) -> AxisLoop:
+    """The discrete closed loop of one axis for any design, built from the controller itself
+    (:class:`~munin_cli.control.admittance.AdmittanceController` on :class:`LinearAxisModel`):
+    state = plant (x, xd) then the controller's :meth:`axis_state`; one tick applied to each
+    unit vector gives ``A``, to a unit external force ``B``; ``C_w`` reads the force estimate.
+    Same conventions as :func:`closed_loop` (reference 0, ZOH plant with a spring)."""
+    import dataclasses
+
+    from munin_cli.control.admittance import AdmittanceController, AdmittanceGains, ControllerOptions
+
+    if filter_mode is not None and filter_mode != design.filter_mode:
+        design = dataclasses.replace(design, filter_mode=filter_mode)
+    Ts = design.sample_time_s
+    mh = m if m_hat is None else m_hat
+    masses = list(_OTHER_MASS)
+    masses[axis] = mh
+    mds = list(_OTHER_MASS)
+    mds[axis] = md
+    kds, kps = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+    kds[axis], kps[axis] = kd, kp
+    ctl = AdmittanceController(LinearAxisModel(masses, Ts), design, AdmittanceGains(md=mds, kd=kds, kp=kps),
+                               ControllerOptions(force_estimate=force_estimate, mass_compensation=mass_compensation,
+                                                 friction_compensation=False, coriolis="none"))
+    ctl.reset((0.0, 0.0, 0.0), p_ref=(0.0, 0.0, 0.0))
+    n_c = len(ctl.axis_state(axis))
+    n = 2 + n_c
+    Ad, Bd = _plant(m, k_spring, Ts)
+
+    def tick(s, F):
+        ctl.reset((0.0, 0.0, 0.0), p_ref=(0.0, 0.0, 0.0))
+        ctl.set_axis_state(axis, s[2:])
+        p = [0.0, 0.0, 0.0]
+        p[axis] = float(s[0])
+        ctl.step_pose(p)
+        wc = ctl.out.w_c[axis]
+        w = ctl.state.w_ext_hat[axis]
+        nxt = np.empty(n)
+        nxt[0:2] = Ad @ s[0:2] + Bd * (wc + F)
+        nxt[2:] = ctl.axis_state(axis)
+        return nxt, w
+
+    cols = [tick(col, 0.0) for col in np.eye(n)]
+    A = np.column_stack([c[0] for c in cols])
+    C_w = np.array([[c[1] for c in cols]])
+    B = tick(np.zeros(n), 1.0)[0].reshape(-1, 1)
+    C = np.zeros((1, n))
+    C[0, 0] = 1.0
+    return AxisLoop(A=A, B=B, C=C, sample_time_s=Ts, C_w=C_w)
+
+
+def design_loop(design: ObserverDesign, axis: int, **kw) -> AxisLoop:
+    """The closed loop of a design: :func:`closed_loop` for the thesis' structure (unchanged),
+    :func:`linear_loop` (from the controller code) for every other estimator or law."""
+    if design.is_thesis:
+        return closed_loop(design, axis, **kw)
+    return linear_loop(design, axis, **kw)
+
+
+def estimate_response(design: ObserverDesign, axis: int, w_rad_s, *, m: float, md: float | None = None, kd: float = 0.0,
+                      kp: float = 0.0) -> np.ndarray:
+    """``G(e^{jwTs}) = W_ext_hat / W_ext`` of a design with a model-perfect plant while the
+    controller renders ``md``, ``kd``, ``kp`` (default: ``md = m``, no gains, i.e. the free
+    handle; with a perfect model the estimators' G does not depend on the law)."""
+    loop = design_loop(design, axis, m=m, md=m if md is None else md, kd=kd, kp=kp)
+    return loop.force_estimate_response(np.asarray(w_rad_s, dtype=float))
+
+
+def bandwidth_hz(design: ObserverDesign, axis: int, *, m: float, f_max_hz: float = 200.0) -> float:
+    """The -3 dB frequency of ``|G|`` (first crossing below 1/sqrt 2 from the low end)."""
+    f = np.logspace(-1, math.log10(f_max_hz), 800)
+    g = np.abs(estimate_response(design, axis, 2 * math.pi * f, m=m))
+    below = np.nonzero(g < 1.0 / math.sqrt(2.0))[0]
+    if not len(below):
+        return math.inf
+    j = int(below[0])
+    if j == 0:
+        return float(f[0])
+    # interpolate in log f between the last point above and the first below
+    lg = np.log10(f[j - 1]) + (np.log10(f[j]) - np.log10(f[j - 1])) * (g[j - 1] - 1 / math.sqrt(2)) / (g[j - 1] - g[j])
+    return float(10**lg)
+
+
+def design_mass_test(design: ObserverDesign, masses, *, md_values=(0.2, 1.0, 6.0), k_spring: float = 118.0,
+                     axes=(1, 2)) -> list[dict]:
+    """The mass test predicted for this design as it is (its estimator, filter and law)."""
+    rows = []
+    for axis in axes:
+        for md in md_values:
+            dom = dominant_mode(design_loop(design, axis, m=masses[axis], md=md, k_spring=k_spring))
+            expected = math.sqrt(k_spring / md)
+            freq = dom.damped_frequency_rad_s
+            rows.append({"estimator": design.estimator, "law": design.law, "filter_mode": design.filter_mode, "axis": AXES[axis],
+                         "md_kg": md, "m_kg": masses[axis], "k_spring_N_m": k_spring, "expected_rad_s": expected,
+                         "frequency_rad_s": freq, "frequency_error_pct": 100.0 * (freq - expected) / expected,
+                         "damping_ratio": dom.damping_ratio, "decay_rate_1_s": dom.decay_rate_1_s,
+                         "added_damping_N_s_m": 2.0 * md * dom.decay_rate_1_s, "oscillates": freq > 0.0})
+    return rows

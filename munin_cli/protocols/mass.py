@@ -196,21 +196,11 @@ def fit_damped_sine(t: np.ndarray, x: np.ndarray, w0: float) -> dict:
 
 
 def observer_from_meta(meta: Mapping):
-    """The :class:`ObserverDesign` a run used (``[observer_gains]`` of its run.toml)."""
-    from munin_cli.control.filters import FilterDesign
+    """The :class:`ObserverDesign` a run used (``[observer_gains]`` of its run.toml), with its
+    estimator and law (issue 14; older runs: the thesis' structure)."""
     from munin_cli.control.observer import ObserverDesign
 
-    g = meta["observer_gains"]
-    return ObserverDesign(
-        natural_frequency_hz=tuple(g["natural_frequency_hz"]),
-        damping_ratio=tuple(g["damping_ratio"]),
-        L_pdot=tuple(g["L_pdot"]),
-        L_pddot=tuple(g["L_pddot"]),
-        filter=FilterDesign(natural_frequency_hz=g["filter_hz"], damping_ratio=g["filter_zeta"], sample_time_s=g["sample_time_s"],
-                            b=tuple(g["filter_b"]), a=tuple(g["filter_a"])),
-        filter_mode=g.get("filter_mode", "derivative"),
-        name=str(g.get("name", "")),
-    )
+    return ObserverDesign.from_dict(meta["observer_gains"])
 
 
 def predicted(design, params, axis: int, md: float, k: float):

@@ -105,3 +105,25 @@ def plot_rendered(design: ObserverDesign, masses, path: Path, *, md_values=(0.2,
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def plot_design_response(design: ObserverDesign, predicted: dict, path: Path) -> Path:
+    """Bode plot of the design's predicted G(jw) = W_ext_hat / W_ext per axis (issue 14)."""
+    plt = _plt()
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    for axis, g in predicted["estimate_response"].items():
+        lab = f"{axis}: -3 dB at {g['bandwidth_hz']:.1f} Hz"
+        a1.semilogx(g["grid_hz"], g["grid_gain_db"], label=lab)
+        a2.semilogx(g["grid_hz"], g["grid_phase_deg"], label=lab)
+    a1.set_ylabel("|W_ext_hat / W_ext| [dB]")
+    a2.set_ylabel("phase [deg]")
+    a2.set_xlabel("frequency [Hz]")
+    for a in (a1, a2):
+        a.grid(True, which="both", lw=0.3)
+    a1.legend(fontsize=7)
+    a1.set_title(f"predicted force estimate response: estimator {design.estimator}, law {design.law}")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

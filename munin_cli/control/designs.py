@@ -1,0 +1,161 @@
+"""Designs: a force estimator with an admittance law (issue 14), made and checked here.
+
+A design is an :class:`~munin_cli.control.observer.ObserverDesign`: the thesis' observer
+gains and filter B (kept, also for the other estimators: ``natural_frequency_hz`` and
+``damping_ratio`` are the estimator's own dynamics) plus
+
+- ``estimator``: ``thesis`` (eq 5-2), ``momentum`` (generalized-momentum observer) or
+  ``kalman`` (wrench as a random-walk state); see :mod:`munin_cli.control.estimators`;
+- ``law``: ``thesis`` (eq 5-4) or ``virtual`` (virtual-model admittance, below);
+- ``params`` (the estimator's): ``momentum_K1``, ``momentum_K2`` [1/s] (for the record);
+  ``kalman_q_w`` (random-walk intensity per axis [N m/sqrt(s), N/sqrt(s)]), ``kalman_r_std``
+  (pose quantization std per axis), ``kalman_f_std`` (wrench noise std per axis from the
+  current noise), ``kalman_current_noise_A``, ``kalman_m`` (model masses at the design pose),
+  ``kalman_k_p``, ``kalman_k_v``, ``kalman_k_w`` (the steady-state gain);
+- ``law_params`` (the virtual law's): ``inner_hz``, ``inner_zeta`` (inner loop per axis),
+  ``lead_s`` (per axis: the lead added to the estimate fed to the virtual model).
+
+Virtual-model law
+-----------------
+``Md pddot_v = W_lead + KDd (pdot_ref - pdot_v) + KPd (p_ref - p_v)`` with ``W_lead =
+W_ext_hat + lead_s d/dt W_ext_hat`` (backward difference), integrated exactly over each sample;
+the handle tracks ``p_v`` with ``W_c = M(p) (pddot_v + Kv (pdot_v - pdot_hat) + Kp (p_v -
+p)) + C - W_ext_hat`` (``Kp = w_i^2``, ``Kv = 2 zeta_i w_i``). The estimate is fed forward
+and cancelled, so the handle's tracking error is driven by ``(1 - G) W_ext`` only, and the
+handle feels ``X / W = G / (Md s^2) + (1 - G) / (m (s^2 + Kv s + Kp))``: the estimate's error
+is no longer multiplied by ``Md / m`` as with eq 5-4, where ``X / W = G / (Md s^2) + (1 - G) /
+(m s^2)``. A lag of the estimate (``G ~ 1 - s tau``) is a delayed spring that injects
+energy (decay ``-k tau / (2 Md)``); ``lead_s`` gives it back. ``lead_s = "auto"``: the
+estimate's phase lag at 1 Hz over 2 pi 1 Hz (its low-frequency delay) plus
+:data:`LEAD_MARGIN_S` (one sample: half a sample of zero-order hold on the command and half a
+sample of the backward differences inside the estimate), chosen so that the predicted mass
+test stays damped (decay > 0) for 50-400 N/m and Md 0.2-20 kg with every estimator.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Mapping
+
+from munin_cli.control.observer import ESTIMATORS, LAWS, ObserverDesign, design_observer
+from munin_cli.errors import InputError
+
+DEFAULT_INNER_HZ = (10.0, 20.0, 20.0)  # within the device's kp_over_md_max (thesis eqs 6-3, 6-4)
+DEFAULT_INNER_ZETA = (0.7, 0.7, 0.7)
+LEAD_MARGIN_S = 1e-3
+DEFAULT_KALMAN_Q_W = (0.05, 20.0, 20.0)  # N m/sqrt(s), N/sqrt(s), N/sqrt(s)
+DEFAULT_CURRENT_NOISE_A = 0.003  # A per motor per period (as the simulator's realistic profile; assumed)
+
+_EST_KEYS = {
+    "thesis": (),
+    "momentum": ("momentum_K1", "momentum_K2"),
+    "kalman": ("kalman_q_w", "kalman_r_std", "kalman_f_std", "kalman_m", "kalman_k_p", "kalman_k_v", "kalman_k_w"),
+}
+_LAW_KEYS = {"thesis": (), "virtual": ("inner_hz", "inner_zeta", "lead_s")}
+
+
+def check_params(estimator: str, law: str, params: Mapping, law_params: Mapping, where: str = "design") -> None:
+    """Every key the estimator and the law need is there (a 3-list where per axis)."""
+    if estimator not in ESTIMATORS:
+        raise InputError(f"{where}: estimator: expected one of {', '.join(ESTIMATORS)} instead of {estimator!r}")
+    if law not in LAWS:
+        raise InputError(f"{where}: law: expected one of {', '.join(LAWS)} instead of {law!r}")
+    for table, keys, got in (("estimator_params", _EST_KEYS[estimator], params), ("law_params", _LAW_KEYS[law], law_params)):
+        for k in keys:
+            v = got.get(k)
+            if not (isinstance(v, tuple) and len(v) == 3 and all(math.isfinite(e) for e in v)):
+                raise InputError(f"{where}: [{table}] key '{k}': expected a list of 3 finite numbers, got {v!r}")
+    if law == "virtual":
+        if any(v <= 0 for v in law_params["inner_hz"] + law_params["inner_zeta"]):
+            raise InputError(f"{where}: [law_params] inner_hz, inner_zeta: expected values > 0")
+        if any(v < 0 for v in law_params["lead_s"]):
+            raise InputError(f"{where}: [law_params] lead_s: expected values >= 0")
+
+
+def _vec3(v, what: str) -> tuple[float, float, float]:
+    if isinstance(v, (int, float)) and not isinstance(v, bool):
+        v = (float(v),) * 3
+    v = tuple(float(e) for e in v)
+    if len(v) != 3 or not all(math.isfinite(e) for e in v):
+        raise InputError(f"{what}: expected a number or 3 numbers (theta, x, y) instead of {v!r}")
+    return v  # type: ignore[return-value]
+
+
+def make_design(
+    params,
+    *,
+    estimator: str = "thesis",
+    law: str = "thesis",
+    theta_hz: float = 10.0,
+    xy_hz: float = 20.0,
+    zeta: float = 0.5,
+    filter_hz: float = 10.0,
+    filter_zeta: float = 0.8,
+    filter_mode: str = "derivative",
+    kalman_q_w=DEFAULT_KALMAN_Q_W,
+    current_noise_A: float = DEFAULT_CURRENT_NOISE_A,
+    inner_hz=DEFAULT_INNER_HZ,
+    inner_zeta=DEFAULT_INNER_ZETA,
+    lead_s="auto",
+    name: str = "",
+) -> ObserverDesign:
+    """A design for the device ``params`` (module docstring). ``estimator="thesis",
+    law="thesis"`` is exactly :func:`design_observer`."""
+    import dataclasses
+
+    from munin_cli.control.predict import axis_masses
+    from munin_cli.model.dynamics import MuninModel
+
+    if estimator not in ESTIMATORS:
+        raise InputError(f"estimator: expected one of {', '.join(ESTIMATORS)} instead of {estimator!r}")
+    if law not in LAWS:
+        raise InputError(f"law: expected one of {', '.join(LAWS)} instead of {law!r}")
+    Ts = float(params.sample_time)
+    base = design_observer(Ts, theta_hz=theta_hz, xy_hz=xy_hz, zeta=zeta, filter_hz=filter_hz, filter_zeta=filter_zeta,
+                           filter_mode=filter_mode, name=name)
+    prm: dict = {}
+    masses = axis_masses(MuninModel(params), (0.0, 0.0, 0.0))
+    if estimator == "momentum":
+        from munin_cli.control.estimators import momentum_gains
+
+        k1, k2 = momentum_gains(base.natural_frequency_hz, base.damping_ratio)
+        prm = {"momentum_K1": k1, "momentum_K2": k2}
+    elif estimator == "kalman":
+        from munin_cli.control.estimators import force_noise_std, kalman_gain, measurement_std
+
+        qw = _vec3(kalman_q_w, "kalman_q_w")
+        if not (math.isfinite(current_noise_A) and current_noise_A >= 0):
+            raise InputError(f"current noise: expected a current >= 0 A instead of {current_noise_A!r}")
+        r_std = measurement_std(params)
+        f_std = force_noise_std(params, current_noise_A)
+        gains = [kalman_gain(masses[i], Ts, r_std[i], f_std[i], qw[i]) for i in range(3)]
+        prm = {"kalman_q_w": qw, "kalman_r_std": r_std, "kalman_f_std": f_std, "kalman_m": tuple(masses),
+               "kalman_k_p": tuple(g[0] for g in gains), "kalman_k_v": tuple(g[1] for g in gains),
+               "kalman_k_w": tuple(g[2] for g in gains), "kalman_current_noise_A": float(current_noise_A)}
+    design = dataclasses.replace(base, estimator=estimator, law=law, params=prm)
+    if law == "virtual":
+        lp = {"inner_hz": _vec3(inner_hz, "inner_hz"), "inner_zeta": _vec3(inner_zeta, "inner_zeta"), "lead_s": (0.0, 0.0, 0.0)}
+        if lead_s == "auto":
+            lead = auto_lead(dataclasses.replace(design, law="thesis"), masses)
+        else:
+            lead = _vec3(lead_s, "lead_s")
+        lp["lead_s"] = lead
+        design = dataclasses.replace(design, law_params=lp)
+        check_params(estimator, law, prm, lp)
+    return design
+
+
+def estimate_delay_s(design: ObserverDesign, axis: int, m: float, f_hz: float = 1.0) -> float:
+    """The estimate's low-frequency delay ``-arg G(j 2 pi f) / (2 pi f)`` [s] (negative: a lead)."""
+    import numpy as np
+
+    from munin_cli.control.predict import estimate_response
+
+    w = 2 * math.pi * f_hz
+    g = estimate_response(design, axis, [w], m=m)[0]
+    return float(-np.angle(g) / w)
+
+
+def auto_lead(design: ObserverDesign, masses) -> tuple[float, float, float]:
+    """``lead_s = "auto"`` per axis (module docstring), never below 0."""
+    return tuple(max(0.0, estimate_delay_s(design, i, masses[i]) + LEAD_MARGIN_S) for i in range(3))  # type: ignore[return-value]

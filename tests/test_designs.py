@@ -1,0 +1,120 @@
+"""Issue 14: force estimators and admittance laws beyond the thesis (designs.py, estimators.py),
+their store, and their predicted closed loop built from the controller code."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+from scipy import signal
+
+from munin_cli.control import observer_store
+from munin_cli.control.admittance import AdmittanceController, AdmittanceGains, ControllerOptions
+from munin_cli.control.designs import make_design
+from munin_cli.control.estimators import kalman_gain
+from munin_cli.control.predict import LinearAxisModel, closed_loop, design_mass_test, dominant_mode, estimate_response, linear_loop
+
+DESIGNS = {
+    "thesis": {},
+    "thesis-virtual": {"law": "virtual"},
+    "momentum": {"estimator": "momentum", "xy_hz": 40.0, "zeta": 0.7},
+    "momentum-virtual": {"estimator": "momentum", "law": "virtual", "xy_hz": 40.0, "zeta": 0.7},
+    "kalman": {"estimator": "kalman"},
+    "kalman-virtual": {"estimator": "kalman", "law": "virtual"},
+}
+
+
+@pytest.fixture(scope="module")
+def designs(munin_device):
+    return {k: make_design(munin_device, name=k, **kw) for k, kw in DESIGNS.items()}
+
+
+def test_the_thesis_design_is_unchanged(munin_device):
+    from munin_cli.control.observer import design_observer
+
+    d = make_design(munin_device)
+    assert d == dataclasses.replace(design_observer(munin_device.sample_time), name="")
+    assert d.is_thesis and d.estimator == "thesis" and d.law == "thesis"
+
+
+def test_linear_loop_from_the_controller_equals_the_hand_written_thesis_loop(designs):
+    d = designs["thesis"]
+    for md, kd, kp, k in ((1.0, 0.0, 0.0, 118.0), (0.3, 8.0, 300.0, 59.0)):
+        a = closed_loop(d, 1, m=0.2, md=md, kd=kd, kp=kp, k_spring=k)
+        b = linear_loop(d, 1, m=0.2, md=md, kd=kd, kp=kp, k_spring=k)
+        np.testing.assert_allclose(b.A, a.A, atol=1e-12)
+        np.testing.assert_allclose(b.B, a.B, atol=1e-15)
+        np.testing.assert_allclose(b.C_w, a.C_w, atol=1e-9)
+
+
+@pytest.mark.parametrize("key", [k for k in DESIGNS if k != "thesis"])
+def test_linear_loop_equals_the_controller_tick_by_tick(designs, key):
+    """The controller on an exactly discretized plant (x axis, spring, gains) against the
+    linear loop: all state is captured by axis_state (else the two would part)."""
+    d = designs[key]
+    Ts = d.sample_time_s
+    masses, k, md, kd, kp = (6.4e-5, 0.2, 0.21), 118.0, 0.5, 2.0, 50.0
+    ctl = AdmittanceController(LinearAxisModel(masses, Ts), d, AdmittanceGains(md=(6.4e-5, md, 0.3), kd=(0, kd, 0), kp=(0, kp, 0)),
+                               ControllerOptions(friction_compensation=False, coriolis="none"))
+    x0 = 0.01
+    ctl.reset((0.0, x0, 0.0), p_ref=(0.0, 0.0, 0.0))
+    sysd = signal.cont2discrete((np.array([[0, 1], [-k / 0.2, 0]]), np.array([[0], [1 / 0.2]]), np.eye(2), np.zeros((2, 1))), Ts)
+    s = np.array([x0, 0.0])
+    loop = linear_loop(d, 1, m=0.2, md=md, kd=kd, kp=kp, k_spring=k)
+    z = np.concatenate([[x0, 0.0], ctl.axis_state(1)])
+    for n in range(600):
+        assert abs(s[0] - z[0]) <= 1e-9 * x0, n
+        ctl.step_pose((0.0, s[0], 0.0))
+        F = 0.3 if n > 100 else 0.0
+        s = sysd[0] @ s + sysd[1][:, 0] * (ctl.out.w_c[1] + F)
+        z = loop.A @ z + loop.B[:, 0] * F
+
+
+@pytest.mark.parametrize("key", list(DESIGNS))
+def test_store_round_trip(tmp_path, designs, key):
+    d = designs[key]
+    observer_store.save(tmp_path, d)
+    back = observer_store.load_named(tmp_path, key)
+    assert back == d
+    assert type(back).from_dict(d.to_dict()) == d
+
+
+def test_kalman_gain_is_the_steady_state_of_the_covariance_recursion():
+    m, Ts, r, f, q = 0.2, 1e-3, 1.3e-5, 0.008, 20.0
+    A = np.array([[1.0, Ts, Ts * Ts / (2 * m)], [0.0, 1.0, Ts / m], [0.0, 0.0, 1.0]])
+    g = np.array([Ts * Ts / (2 * m), Ts / m, 0.0])
+    Q = f * f * np.outer(g, g)
+    Q[2, 2] += q * q * Ts
+    P = np.eye(3)
+    H = np.array([1.0, 0.0, 0.0])
+    for _ in range(200000):
+        K = P @ H / (H @ P @ H + r * r)
+        P = A @ ((np.eye(3) - np.outer(K, H)) @ P) @ A.T + Q
+        K_new = P @ H / (H @ P @ H + r * r)
+        if np.allclose(K_new, K, rtol=1e-12, atol=0):
+            break
+    np.testing.assert_allclose(kalman_gain(m, Ts, r, f, q), K_new, rtol=1e-6)
+
+
+@pytest.mark.parametrize("key", list(DESIGNS))
+def test_every_estimate_is_exact_at_dc_and_the_prediction_is_stable(designs, key):
+    d = designs[key]
+    for axis, m in ((0, 6.4e-5), (1, 0.2)):
+        g = estimate_response(d, axis, [2 * math.pi * 1e-3], m=m)[0]
+        assert abs(g - 1) < 1e-3
+    if d.law == "virtual" and d.estimator != "thesis":
+        for r in design_mass_test(d, (6.4e-5, 0.1998, 0.2001)):
+            assert r["decay_rate_1_s"] > 0 and abs(r["frequency_error_pct"]) < 0.5, r
+
+
+def test_virtual_law_predicted_stable_over_springs_and_masses(designs):
+    """With the auto lead the kalman and momentum virtual designs stay damped from the handle's
+    own mass to 20 kg and 50-400 N/m (the energy a late estimate injects is given back)."""
+    for key in ("kalman-virtual", "momentum-virtual"):
+        d = designs[key]
+        for k in (50.0, 118.0, 400.0):
+            for md in (0.2, 0.5, 1.0, 6.0, 20.0):
+                mo = dominant_mode(linear_loop(d, 1, m=0.1998, md=md, k_spring=k))
+                assert mo.decay_rate_1_s > 0, (key, k, md, mo)
