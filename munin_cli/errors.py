@@ -57,6 +57,31 @@ class SafetyStop(MuninError):
     exit_code = 1
 
 
+class DiskError(MuninError, OSError):
+    """The operating system refused a file operation (disk full, read-only or missing folder,
+    permission, file-size limit): exit 1 with one line saying what was being done, the path and
+    the errno text. It is an :class:`OSError` too (``errno``, ``strerror``, ``filename``)."""
+
+    exit_code = 1
+
+    def __init__(self, what: str, path, exc: BaseException | None = None):
+        errno_ = getattr(exc, "errno", None)
+        text = getattr(exc, "strerror", None) or (str(exc) if exc is not None else "failed")
+        OSError.__init__(self, errno_, text)
+        self.what = what
+        self.filename = str(path)
+
+    def __str__(self) -> str:
+        return f"{self.what}: {self.filename}: {self.strerror}"
+
+    def __reduce__(self):  # picklable across process pools
+        return (_disk_error, (self.what, self.filename, self.errno, self.strerror))
+
+
+def _disk_error(what, path, errno_, strerror):
+    return DiskError(what, path, OSError(errno_, strerror))
+
+
 class Declined(MuninError):
     """The operator answered no at a confirmation: nothing was run (exit 130, as an interrupt)."""
 

@@ -4,16 +4,21 @@ Layout (docs/logs.md documents every key and column)::
 
     data/runs/<run-id>/              <run-id> = <UTC yyyymmddThhmmssZ>-<protocol>-<tag>
         run.toml                     provenance, written at the start and rewritten at the end
-        samples/part-000000.parquet  the samples, one part per 1000 ticks or 0.5 s wall time
+        samples/part-000000.parquet  the samples, one part per 1000 ticks
         samples/part-000001.parquet
+        samples/_journal-000002.rows the rows of the part being filled (raw float64 rows)
         ...
 
-Crash safety: every file is first written under a hidden name (``.`` prefix, which pyarrow
-datasets ignore) and then renamed atomically (``os.replace``), so at any moment the folder
-holds only complete files. ``pandas.read_parquet(run_dir / "samples")`` reads a finished run
-and every complete part of a killed one (only the part being buffered is lost, at most
-``part_rows`` ticks or ``part_wall_s`` of wall time). The samples live in their own folder
-because pyarrow would try to read ``run.toml`` as Parquet.
+Durability (docs/logs.md "Crash safety"): the rows of the part being filled are appended to
+an append-only journal (``_journal-NNNNNN.rows``: a small header, then raw float64 rows) every
+``journal_rows`` rows (50 ms of device time at the session's sample time), so a process killed
+at any moment (SIGKILL) loses at most that many rows; the journal of a part is removed once the
+part is on disk. Readers read the parts and, for a part that is missing, its journal. Parts and
+``run.toml`` are written under a unique hidden name (``.`` prefix, created exclusively and
+never through a symbolic link), fsynced (each part as it is written in background mode, all of
+them at close otherwise) and renamed atomically (``os.replace``), so a final name holds only a
+complete file. The samples live in their own folder because pyarrow would try to read
+``run.toml`` as Parquet; pyarrow ignores the ``.`` and ``_`` names.
 
 Rows are buffered in one preallocated float64 array (no per-tick DataFrame or dict); integer
 and boolean columns are cast when a part is written (exact: counts stay far below 2**53).
@@ -26,21 +31,24 @@ import hashlib
 import json
 import math
 import os
+import secrets
 import struct
 import subprocess
+import sys
 import time
 import tomllib
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from munin_cli.errors import InputError
+from munin_cli.errors import DiskError, InputError, warn
 
 SAMPLES_DIR = "samples"
 RUN_FILE = "run.toml"
 PART_ROWS = 1000
-PART_WALL_S = 0.5
+PART_WALL_S = None  # parts by rows only; the journal bounds what a kill loses
 RUNNING = "running"
 
 
@@ -107,17 +115,104 @@ def dumps_toml(data: Mapping[str, Any]) -> str:
     return "\n".join(lines).lstrip("\n") + "\n"
 
 
-def write_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a hidden temporary file and an atomic rename."""
+_O_NOFOLLOW = getattr(os, "O_NOFOLLOW", 0)
+_O_CLOEXEC = getattr(os, "O_CLOEXEC", 0)
+
+
+def _nofollow_opener(path, flags):
+    return os.open(path, flags | _O_NOFOLLOW | _O_CLOEXEC, 0o644)
+
+
+def temp_name(path: Path) -> Path:
+    """A unique hidden name beside ``path`` (``.<name>.<pid>-<random>.tmp``)."""
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-    os.replace(tmp, path)
+    return path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp")
+
+
+def open_exclusive(path: Path):
+    """Open a new file for writing: created exclusively (``O_EXCL``: an existing file or a
+    symbolic link at ``path`` is an error, never followed)."""
+    return open(path, "xb", opener=_nofollow_opener)
+
+
+def fsync_dir(path: Path) -> None:
+    """fsync a folder (makes a rename in it durable); quietly nothing where not supported."""
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0) | _O_CLOEXEC)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def write_file_atomic(path: Path, write: Callable[[Any], None], *, what: str = "writing", sync: bool = True) -> None:
+    """``write(fh)`` into a new hidden temporary file beside ``path`` (unique name, created
+    exclusively, never through a link), fsync it (``sync``), then rename it over ``path`` and
+    fsync the folder. On any error the temporary file is removed and nothing is left under
+    ``path``'s name that was not there before; an OS error becomes a :class:`DiskError`
+    naming ``what`` and the path."""
+    path = Path(path)
+    tmp = temp_name(path)
+    try:
+        with open_exclusive(tmp) as fh:
+            write(fh)
+            fh.flush()
+            if sync:
+                os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException as exc:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        if isinstance(exc, OSError) and not isinstance(exc, DiskError):
+            raise DiskError(what, getattr(exc, "filename", None) or path, exc) from None
+        raise
+    if sync:
+        fsync_dir(path.parent)
+
+
+def write_atomic(path: Path, data: bytes, *, what: str = "writing") -> None:
+    """Write ``data`` to ``path`` atomically and durably (:func:`write_file_atomic`)."""
+    write_file_atomic(path, lambda fh: fh.write(data), what=what)
 
 
 def write_run_toml(run_dir: Path, meta: Mapping[str, Any]) -> None:
-    write_atomic(Path(run_dir) / RUN_FILE, dumps_toml(meta).encode("utf-8"))
+    write_atomic(Path(run_dir) / RUN_FILE, dumps_toml(meta).encode("utf-8"), what="writing the run file")
+
+
+def read_text_file(path: str | Path, what: str = "file") -> str:
+    """The UTF-8 text of a small input file; a missing, unreadable, binary or non-UTF-8 file is
+    an :class:`InputError` naming it (exit 2)."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise InputError(f"{path}: {what} not found") from None
+    except IsADirectoryError:
+        raise InputError(f"{path}: {what}: expected a file, got a folder") from None
+    except OSError as exc:
+        raise InputError(f"{path}: {what}: cannot read ({exc.strerror or exc})") from None
+    if b"\x00" in data:
+        raise InputError(f"{path}: {what}: expected UTF-8 text, got a binary file")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{path}: {what}: not UTF-8 text (byte {exc.start})") from None
+
+
+def read_toml_file(path: str | Path, what: str = "file") -> dict:
+    """A TOML file as a dict; missing, unreadable, binary, non-UTF-8 or invalid TOML is an
+    :class:`InputError` naming the file (exit 2)."""
+    text = read_text_file(path, what)
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"{path}: not valid TOML ({exc})") from None
 
 
 # ----------------------------------------------------------------------------- provenance
@@ -161,11 +256,16 @@ def file_sha256(path: str | Path) -> str:
     return h.hexdigest()
 
 
+MAX_NAME = 64  # longest protocol name or tag in a run id (file names stay far below NAME_MAX)
+
+
 def make_run_id(protocol: str, tag: str | None, when: _dt.datetime) -> str:
     """``<UTC yyyymmddThhmmssZ>-<protocol>-<tag>``; a 4-hex tag from time and pid if none."""
     for what, text in (("protocol", protocol), ("tag", tag or "")):
-        if text and not all(c.isalnum() or c in "-_" for c in text):
+        if text and not all(c.isalnum() and c.isascii() or c in "-_" for c in text):
             raise InputError(f"{what}: expected letters, digits, '-' or '_', got {text!r}")
+        if len(text) > MAX_NAME:
+            raise InputError(f"{what}: expected at most {MAX_NAME} characters, got {len(text)}")
     if not protocol:
         raise InputError("protocol: expected a non-empty name")
     if not tag:
@@ -173,13 +273,38 @@ def make_run_id(protocol: str, tag: str | None, when: _dt.datetime) -> str:
     return f"{when.strftime('%Y%m%dT%H%M%SZ')}-{protocol}-{tag}"
 
 
+def check_writable_dir(path: str | Path, what: str = "output folder") -> Path:
+    """Create ``path`` (and its parents) if needed and check that a file can be created in it,
+    before a run starts: a path that is a file, lies under a file, or is read-only or full is a
+    :class:`DiskError` (exit 1) naming it."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise DiskError(f"creating the {what}", path, OSError(20, "Not a directory (a file is in the way)"))
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise DiskError(f"creating the {what}", getattr(exc, "filename", None) or path, exc) from None
+    probe = temp_name(path / "probe")
+    try:
+        with open_exclusive(probe) as fh:
+            fh.write(b"munin")
+    except OSError as exc:
+        raise DiskError(f"writing in the {what}", path, exc) from None
+    finally:
+        try:
+            os.unlink(probe)
+        except OSError:
+            pass
+    return path
+
+
 def new_run_dir(runs_dir: str | Path, protocol: str, tag: str | None = None, when: _dt.datetime | None = None) -> tuple[str, Path]:
     """Create ``runs_dir/<run-id>/samples`` and return (run_id, run_dir); a clash with an
-    existing folder gets a ``-2``, ``-3``... suffix."""
+    existing folder gets a ``-2``, ``-3``... suffix. A folder that cannot be created is a
+    :class:`DiskError` naming it."""
     when = when or utc_now()
     run_id = make_run_id(protocol, tag, when)
-    runs_dir = Path(runs_dir)
-    runs_dir.mkdir(parents=True, exist_ok=True)
+    runs_dir = check_writable_dir(runs_dir, "runs folder")
     base, n = run_id, 1
     while True:
         run_dir = runs_dir / run_id
@@ -189,33 +314,70 @@ def new_run_dir(runs_dir: str | Path, protocol: str, tag: str | None = None, whe
         except FileExistsError:
             n += 1
             run_id = f"{base}-{n}"
-    (run_dir / SAMPLES_DIR).mkdir()
+        except OSError as exc:
+            raise DiskError("creating the run folder", run_dir, exc) from None
+    try:
+        (run_dir / SAMPLES_DIR).mkdir()
+    except OSError as exc:
+        raise DiskError("creating the run folder", run_dir / SAMPLES_DIR, exc) from None
     return run_id, run_dir
 
 
 # ----------------------------------------------------------------------------- writer
 _KINDS = {"f8": np.float64, "i8": np.int64, "bool": np.bool_}
+JOURNAL_PREFIX = "_journal-"
+JOURNAL_SUFFIX = ".rows"
+JOURNAL_MAGIC = b"MUNINJL1"
+JOURNAL_ROWS = 50  # rows between journal writes (50 ms of device time at 1 kHz)
+JOURNAL_DEVICE_S = 0.05  # device time between journal writes that start_run asks for
+
+
+def part_name(index: int) -> str:
+    return f"part-{index:06d}.parquet"
+
+
+def journal_name(index: int) -> str:
+    return f"{JOURNAL_PREFIX}{index:06d}{JOURNAL_SUFFIX}"
+
+
+def journal_header(columns: Sequence[str], kinds: Sequence[str], index: int) -> bytes:
+    """The journal's header: magic, a little-endian uint32 length, then JSON (columns,
+    kinds, part index, byte order), padded with spaces so that the rows start at a multiple
+    of 8 bytes."""
+    head = json.dumps({"columns": list(columns), "kinds": list(kinds), "index": int(index), "byteorder": sys.byteorder,
+                       "dtype": "float64"}).encode()
+    pad = (-(len(JOURNAL_MAGIC) + 4 + len(head))) % 8
+    head += b" " * pad
+    return JOURNAL_MAGIC + struct.pack("<I", len(head)) + head
 
 
 class RunWriter:
-    """Buffers rows in a preallocated array and writes Parquet parts atomically.
+    """Buffers rows in a preallocated array, journals them, and writes Parquet parts.
 
     ``columns``: sequence of ``(name, kind)`` with kind ``"f8"``, ``"i8"`` or ``"bool"``.
     ``append(row)`` takes one tuple of numbers in column order (bools and ints as numbers).
     ``meta`` is written to ``run.toml`` at once (``end_reason = "running"``) and again with
     the end fields by :meth:`close`.
 
-    ``background=True`` writes the parts on one worker thread (double buffering: the loop
-    fills the next buffer while the previous part is encoded; at most three buffers, after
-    which ``append`` waits for the oldest write). Use it for real-time loops, where a part's
-    encoding (about 1 ms per 1000 rows) must not delay a tick.
+    Every ``journal_rows`` rows the rows buffered since the last journal write are appended to
+    the part's journal (``samples/_journal-NNNNNN.rows``, raw float64 rows after a header):
+    a SIGKILL loses at most ``journal_rows`` rows. Every ``part_rows`` rows (or ``part_wall_s``
+    of wall time, checked at the journal writes, when given) the buffer becomes the next
+    Parquet part and its journal is removed. ``n_samples`` counts the rows on disk.
 
-    An error of a background write (disk full, folder gone) is raised once, by the first of
-    these calls after the write has failed: an ``append`` that hands over a part (it checks
-    the worker without waiting, right after the hand-over; appends that only buffer a row do
-    not check), ``flush``, or ``close``, which waits for every write and so never loses one.
-    Which of them raises depends on how fast the worker fails; ``close`` still rewrites
-    ``run.toml`` when it raises.
+    ``background=True`` does the journal writes on one worker thread and the parts' encoding
+    and fsync on another (double buffering: the loop fills the next buffer while the previous
+    part is encoded; at most three buffers, after which ``append`` waits for the oldest
+    write), so that no tick waits for the disk: for real-time loops. Inline (the lockstep
+    simulator) the parts are fsynced at close.
+
+    An error of a write (disk full, folder gone; a :class:`munin_cli.errors.DiskError`, an
+    ``OSError``) is raised once, by the first of these calls after the write has failed: an
+    ``append`` that hands over a part or a journal write (it checks the workers without waiting,
+    right after the hand-over; appends that only buffer a row do not check), ``flush``, or
+    ``close``, which waits for every write and so never loses one. Which of them raises depends
+    on how fast the worker fails; ``close`` still rewrites ``run.toml`` when it raises. The
+    journal of a part whose write failed stays on disk and is read in its place.
     """
 
     _MAX_BUFFERS = 3
@@ -227,7 +389,8 @@ class RunWriter:
         meta: Mapping[str, Any],
         *,
         part_rows: int = PART_ROWS,
-        part_wall_s: float = PART_WALL_S,
+        part_wall_s: float | None = PART_WALL_S,
+        journal_rows: int = JOURNAL_ROWS,
         background: bool = False,
     ):
         import pyarrow as pa  # noqa: F401  (import cost paid before the loop)
@@ -240,42 +403,61 @@ class RunWriter:
         for name, kind in columns:
             if kind not in _KINDS:
                 raise InputError(f"log column {name!r}: kind must be f8, i8 or bool, got {kind!r}")
-        if part_rows < 1:
-            raise InputError(f"part_rows: expected >= 1, got {part_rows}")
+        if isinstance(part_rows, bool) or not isinstance(part_rows, int) or part_rows < 1:
+            raise InputError(f"part_rows: expected an integer >= 1, got {part_rows!r}")
+        if isinstance(journal_rows, bool) or not isinstance(journal_rows, int) or journal_rows < 1:
+            raise InputError(f"journal_rows: expected an integer >= 1, got {journal_rows!r}")
         # run_dir None: memory mode (a worker of a parallel batch): parts are kept as Arrow
         # tables in ``parts`` and nothing is written; :func:`write_run_folder` stores them
         self.run_dir = Path(run_dir) if run_dir is not None else None
         self.parts: list = []
         if self.run_dir is not None:
             self.samples_dir = self.run_dir / SAMPLES_DIR
-            self.samples_dir.mkdir(parents=True, exist_ok=True)
+            try:
+                self.samples_dir.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise DiskError("creating the run folder", self.samples_dir, exc) from None
         else:
             self.samples_dir = None
             background = False
         self.columns = tuple(names)
         self.kinds = tuple(kind for _, kind in columns)
         self.part_rows = int(part_rows)
-        self.part_wall_s = float(part_wall_s)
+        self.part_wall_s = float(part_wall_s) if part_wall_s is not None and math.isfinite(part_wall_s) else None
+        # memory mode: no journal (the rows only exist in this process anyway)
+        self.journal_rows = int(journal_rows) if self.run_dir is not None else self.part_rows
         # rows are packed straight into the buffer's bytes (half the cost of buf[k] = row)
         self._pack = struct.Struct(f"={len(names)}d").pack_into
         self._row_bytes = 8 * len(names)
         self._buf, self._mem = self._new_buffer()
         self._k = 0
-        self.n_samples = 0
+        self._j0 = 0  # rows of the buffer already journaled
+        self._jnext = min(self.part_rows, self.journal_rows)  # append checks only this
+        self.n_samples = 0  # rows on disk (in parts; after a failed part: see close)
+        self.n_appended = 0
         self.n_parts = 0
         self._t_part = time.monotonic()
         self._closed = False
+        self._failed = False
+        self._jfds: dict[int, int] = {}
+        self._unsynced: list[Path] = []
         self.background = bool(background)
         self._free: list = []
         self._pending: list = []  # (future, buffer, memoryview), oldest first
+        self._jpending: list = []  # journal write futures, oldest first
         self._executor = None
+        self._jexecutor = None
         if self.background:
             from concurrent.futures import ThreadPoolExecutor
 
             self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="munin-log")
+            self._jexecutor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="munin-journal")
         self.meta = dict(meta)
         self.meta.setdefault("end_reason", RUNNING)
         self.meta["columns"] = list(self.columns)
+        self.meta["journal_rows"] = self.journal_rows if self.run_dir is not None else 0
+        self._raised = False
+        self.n_later_errors = 0
         if self.run_dir is not None:
             write_run_toml(self.run_dir, self.meta)
         self._warm_up()
@@ -293,31 +475,90 @@ class RunWriter:
         pq.write_table(self._table(np.zeros((1, len(self.columns)))), pa.BufferOutputStream(), use_dictionary=False)
 
     def _table(self, buf):
-        import pyarrow as pa
+        return rows_table(buf, self.columns, self.kinds)
 
-        arrays = []
-        for j, kind in enumerate(self.kinds):
-            col = buf[:, j]
-            if kind == "f8":
-                arrays.append(pa.array(col.copy()))
-            elif kind == "i8":
-                arrays.append(pa.array(col.astype(np.int64)))
-            else:
-                arrays.append(pa.array(col != 0.0))
-        return pa.Table.from_arrays(arrays, names=list(self.columns))
+    # -- journal
+    def _jwrite(self, index: int, mem, a: int, b: int) -> None:
+        """Append bytes ``mem[a:b]`` (whole rows) to the journal of part ``index``."""
+        fd = self._jfds.get(index)
+        path = self.samples_dir / journal_name(index)
+        try:
+            if fd is None:
+                fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | _O_NOFOLLOW | _O_CLOEXEC, 0o644)
+                self._jfds[index] = fd
+                _write_all(fd, journal_header(self.columns, self.kinds, index))
+            _write_all(fd, mem[a:b])
+        except OSError as exc:
+            self._failed = True
+            raise DiskError("writing the run log journal", path, exc) from None
 
-    def _write_part(self, buf, k: int, index: int) -> None:
+    def _jclose(self, index: int) -> None:
+        fd = self._jfds.pop(index, None)
+        if fd is not None:
+            os.close(fd)
+
+    def _journal(self, k: int) -> None:
+        """Journal rows ``_j0 .. k`` of the current buffer (part ``n_parts``)."""
+        rb = self._row_bytes
+        a, self._j0 = self._j0, k
+        self._jnext = min(self.part_rows, k + self.journal_rows)
+        if self._jexecutor is None:
+            self._jwrite(self.n_parts, self._mem, a * rb, k * rb)
+            return
+        self._jpending.append(self._jexecutor.submit(self._jwrite, self.n_parts, self._mem, a * rb, k * rb))
+        self._jreap(wait_all=False)
+
+    def _jreap(self, wait_all: bool, collect: list | None = None) -> None:
+        while self._jpending and (wait_all or self._jpending[0].done()):
+            fut = self._jpending.pop(0)
+            try:
+                fut.result()
+            except BaseException as exc:
+                self._worker_error(exc, collect)
+
+    def _worker_error(self, exc: BaseException, collect: list | None) -> None:
+        """A background write failed: raise it, unless one was raised already (then it is only
+        counted: the caller knows the log is failing); ``collect`` gathers instead (close)."""
+        self._failed = True
+        if collect is not None:
+            collect.append(exc)
+            return
+        if self._raised:
+            self.n_later_errors += 1
+            return
+        self._raised = True
+        raise exc
+
+    # -- parts
+    def _write_part(self, buf, k: int, index: int, journal_closed=None) -> None:
         import pyarrow.parquet as pq
 
         table = self._table(buf[:k])
         if self.run_dir is None:
             self.parts.append(table)
+            self.n_samples += k
             return
-        name = f"part-{index:06d}.parquet"
-        tmp = self.samples_dir / f".{name}.tmp"
+        if journal_closed is not None:
+            journal_closed.exception()  # the journal's last rows are written and its file closed
+        else:
+            self._jclose(index)
+        final = self.samples_dir / part_name(index)
         # no dictionary encoding: float samples rarely repeat, and it triples the write time
-        pq.write_table(table, tmp, use_dictionary=False)
-        os.replace(tmp, self.samples_dir / name)
+        try:
+            write_file_atomic(final, lambda fh: pq.write_table(table, fh, use_dictionary=False),
+                              what="writing the run log", sync=self.background)
+        except BaseException:
+            self._failed = True
+            raise
+        if not self.background:
+            self._unsynced.append(final)
+        try:
+            os.unlink(self.samples_dir / journal_name(index))
+        except FileNotFoundError:
+            pass
+        except OSError as exc:
+            raise DiskError("removing the run log journal", self.samples_dir / journal_name(index), exc) from None
+        self.n_samples += k
 
     def append(self, row) -> None:
         """Add one row (a tuple of numbers in column order; bools and ints are fine)."""
@@ -328,8 +569,14 @@ class RunWriter:
             raise ValueError(f"log row: expected {len(self.columns)} numbers in column order ({exc})") from None
         k += 1
         self._k = k
-        if k == self.part_rows or ((k & 63) == 0 and time.monotonic() - self._t_part >= self.part_wall_s):
+        if k >= self._jnext:
+            self._due(k)
+
+    def _due(self, k: int) -> None:
+        if k >= self.part_rows or (self.part_wall_s is not None and time.monotonic() - self._t_part >= self.part_wall_s):
             self.flush()
+        else:
+            self._journal(k)
 
     def flush(self) -> None:
         """Write the buffered rows as the next part (nothing if the buffer is empty); in
@@ -338,15 +585,33 @@ class RunWriter:
         self._t_part = time.monotonic()
         if k == 0:
             self._reap(wait_all=False)
+            self._jreap(wait_all=False)
             return
         index = self.n_parts
         self.n_parts += 1
-        self.n_samples += k
+        self.n_appended += k
+        j0 = self._j0
         self._k = 0
+        self._j0 = 0
+        self._jnext = min(self.part_rows, self.journal_rows)
+        rb = self._row_bytes
         if self._executor is None:
-            self._write_part(self._buf, k, index)
+            try:
+                self._write_part(self._buf, k, index)
+            except BaseException:
+                if self.run_dir is not None and j0 < k:  # keep the rows in the part's journal
+                    try:
+                        self._jwrite(index, self._mem, j0 * rb, k * rb)
+                    except OSError:
+                        pass
+                    finally:
+                        self._jclose(index)
+                raise
             return
-        fut = self._executor.submit(self._write_part, self._buf, k, index)
+        if self.run_dir is not None and j0 < k:  # the last rows go to the journal too, until the part is on disk
+            self._jpending.append(self._jexecutor.submit(self._jwrite, index, self._mem, j0 * rb, k * rb))
+        closed = self._jexecutor.submit(self._jclose, index)
+        fut = self._executor.submit(self._write_part, self._buf, k, index, closed)
         self._pending.append((fut, self._buf, self._mem))
         # take the loop's next buffer before checking the worker: a write error raised by the
         # check must not leave the loop filling the buffer it has just handed over
@@ -363,158 +628,465 @@ class RunWriter:
                 raise
             self._pending.pop(0)
             self._buf, self._mem = b0, m0
-            fut0.result()
+            try:
+                fut0.result()
+            except BaseException as exc:
+                self._worker_error(exc, None)
         self._reap(wait_all=False)
+        self._jreap(wait_all=False)
 
-    def _reap(self, wait_all: bool) -> None:
+    def _reap(self, wait_all: bool, collect: list | None = None) -> None:
         """Recycle the buffers of finished writes (all of them, waiting, if ``wait_all``);
-        re-raise a worker's error."""
+        re-raise a worker's error (:meth:`_worker_error`)."""
         while self._pending and (wait_all or self._pending[0][0].done()):
             fut, b, m = self._pending.pop(0)
             self._free.append((b, m))
-            fut.result()
+            try:
+                fut.result()
+            except BaseException as exc:
+                self._worker_error(exc, collect)
 
     @property
     def closed(self) -> bool:
         return self._closed
 
+    def _sync_parts(self) -> None:
+        """fsync the parts written inline since the last sync, then the samples folder."""
+        for f in self._unsynced:
+            try:
+                fd = os.open(f, os.O_RDONLY | _O_CLOEXEC)
+            except FileNotFoundError:
+                continue
+            except OSError as exc:
+                raise DiskError("syncing the run log", f, exc) from None
+            try:
+                os.fsync(fd)
+            except OSError as exc:
+                raise DiskError("syncing the run log", f, exc) from None
+            finally:
+                os.close(fd)
+        if self._unsynced or self.background:
+            fsync_dir(self.samples_dir)
+        self._unsynced = []
+
     def close(self, end_reason: str, **end_fields: Any) -> None:
-        """Write the last part (and wait for the worker) and rewrite ``run.toml`` with the end
-        reason, ``end_utc``, ``n_samples``, ``n_parts`` and any ``end_fields``. A second call
-        does nothing."""
+        """Write the last part (and wait for the workers), fsync the parts, and rewrite
+        ``run.toml`` with the end reason, ``end_utc``, ``n_samples`` (the rows on disk: the
+        parts', plus a failed part's journal rows), ``n_parts`` and any ``end_fields``. A
+        second call does nothing. The first write error is raised (after ``run.toml``)."""
         if self._closed:
             return
+        errors: list = []
         try:
             try:
                 self.flush()
             finally:
                 if self._executor is not None:
                     try:
-                        self._reap(wait_all=True)
+                        self._reap(wait_all=True, collect=errors)
+                        self._jreap(wait_all=True, collect=errors)
                     finally:
                         self._executor.shutdown(wait=True)
+                        self._jexecutor.shutdown(wait=True)
+                for index in list(self._jfds):
+                    self._jclose(index)
+            if errors and not self._raised:
+                self._raised = True
+                raise errors[0]
+            if self.run_dir is not None:
+                self._sync_parts()
         finally:
             self._closed = True
             self.meta.update(end_fields)
             self.meta["end_reason"] = end_reason
             self.meta["end_utc"] = utc_text(utc_now())
-            self.meta["n_samples"] = self.n_samples
+            n = self.n_samples
+            if self._failed and self.run_dir is not None:
+                try:
+                    n = count_samples(self.run_dir)
+                except Exception:  # pragma: no cover - counting must not hide the write error
+                    pass
+            self.meta["n_samples"] = n
             self.meta["n_parts"] = self.n_parts
             if self.run_dir is not None:
                 write_run_toml(self.run_dir, self.meta)
 
 
+def _write_all(fd: int, data) -> None:
+    view = memoryview(data)
+    while view:
+        n = os.write(fd, view)
+        view = view[n:]
+
+
+def rows_table(buf, columns: Sequence[str], kinds: Sequence[str]):
+    """An Arrow table of float64 rows ``buf`` (n, len(columns)), columns cast to their kinds."""
+    import pyarrow as pa
+
+    arrays = []
+    for j, kind in enumerate(kinds):
+        col = buf[:, j]
+        if kind == "f8":
+            arrays.append(pa.array(np.ascontiguousarray(col)))
+        elif kind == "i8":
+            arrays.append(pa.array(col.astype(np.int64)))
+        else:
+            arrays.append(pa.array(col != 0.0))
+    return pa.Table.from_arrays(arrays, names=list(columns))
+
+
 def protocol_file_meta(path: str | Path) -> dict:
     """``run.toml``'s ``[protocol_file]``: the file's path, sha256 and full contents."""
     pf = Path(path)
-    return {"path": str(pf), "sha256": file_sha256(pf), "contents": pf.read_text(encoding="utf-8")}
+    return {"path": str(pf), "sha256": file_sha256(pf), "contents": read_text_file(pf, "protocol file")}
 
 
 def write_run_folder(runs_dir: str | Path, protocol: str, tag: str | None, meta: Mapping[str, Any], parts: Sequence,
                      *, protocol_file: str | Path | None = None) -> tuple[str, Path]:
     """Store a run made in memory (a worker's :class:`RunWriter` without a folder): a new run
-    folder with its parts (each written under a hidden name, then renamed) and ``run.toml``
-    (with the ``[protocol_file]`` of ``protocol_file``, read here). Returns ``(run_id, run_dir)``."""
+    folder with its parts (each written under a unique hidden name, fsynced, then renamed) and
+    ``run.toml`` (with the ``[protocol_file]`` of ``protocol_file``, read here; its
+    ``n_samples`` counts the rows written). Returns ``(run_id, run_dir)``."""
     import pyarrow.parquet as pq
 
     run_id, run_dir = new_run_dir(runs_dir, protocol, tag)
     samples = run_dir / SAMPLES_DIR
-    samples.mkdir(parents=True, exist_ok=True)
     full = dict(meta)
     full["run_id"] = run_id
     full["tag"] = run_id.split("-", 2)[2] if run_id.count("-") >= 2 else ""
     if protocol_file:
         full["protocol_file"] = protocol_file_meta(protocol_file)
+    full["journal_rows"] = 0
+    n = 0
     for i, table in enumerate(parts):
-        name = f"part-{i:06d}.parquet"
-        tmp = samples / f".{name}.tmp"
-        pq.write_table(table, tmp, use_dictionary=False)
-        os.replace(tmp, samples / name)
+        write_file_atomic(samples / part_name(i), lambda fh, t=table: pq.write_table(t, fh, use_dictionary=False),
+                          what="writing the run log")
+        n += table.num_rows
+    full["n_samples"] = n
+    full["n_parts"] = len(parts)
     write_run_toml(run_dir, full)
     return run_id, run_dir
 
 
 # ----------------------------------------------------------------------------- readers
 def _resolve_run_dir(run: str | Path, runs_dir: str | Path | None = None) -> Path:
-    p = Path(run)
-    if (p / RUN_FILE).exists():
-        return p
-    if runs_dir is not None:
-        cand = Path(runs_dir) / str(run)
-        if (cand / RUN_FILE).exists():
-            return cand
-        matches = sorted(d for d in Path(runs_dir).glob(f"{run}*") if (d / RUN_FILE).exists()) if Path(runs_dir).is_dir() else []
+    """The run folder of ``run``: a folder with a ``run.toml``, or the id (or a unique prefix of
+    an id) of a run under ``runs_dir``."""
+    text = str(run)
+    if not text or "\x00" in text:
+        raise InputError(f"RUN: expected a run id or a run folder, got {text!r}")
+    p = Path(text)
+    try:
+        if (p / RUN_FILE).is_file():
+            return p
+    except OSError:
+        pass
+    if runs_dir is not None and "/" not in text and text not in (".", ".."):
+        rd = Path(runs_dir)
+        cand = rd / text
+        try:
+            if (cand / RUN_FILE).is_file():
+                return cand
+            matches = sorted(d for d in rd.iterdir() if d.name.startswith(text) and (d / RUN_FILE).is_file()) if rd.is_dir() else []
+        except OSError as exc:
+            raise DiskError("reading the runs folder", rd, exc) from None
         if len(matches) == 1:
             return matches[0]
         if len(matches) > 1:
-            raise InputError(f"RUN: {str(run)!r} matches {len(matches)} runs in {runs_dir}; give more of the id")
+            raise InputError(f"RUN: {text!r} matches {len(matches)} runs in {runs_dir}; give more of the id")
     where = f" (nor in {runs_dir})" if runs_dir is not None else ""
-    raise InputError(f"RUN: no run folder with a {RUN_FILE} at {str(run)!r}{where}")
+    raise InputError(f"RUN: no run folder with a {RUN_FILE} at {text!r}{where}")
 
 
 def read_meta(run_dir: str | Path) -> dict:
-    path = Path(run_dir) / RUN_FILE
-    try:
-        return tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError(f"{path}: run file not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"{path}: not valid TOML ({exc})") from None
+    """The parsed ``run.toml`` of a run folder; a missing, binary, non-UTF-8 or invalid file is
+    an :class:`InputError` naming it."""
+    return read_toml_file(Path(run_dir) / RUN_FILE, "run file")
 
 
 def part_files(run_dir: str | Path) -> list[Path]:
-    """The complete sample parts of a run, in order."""
+    """The sample parts of a run, in order."""
     d = Path(run_dir) / SAMPLES_DIR
-    if not d.is_dir():
+    try:
+        return sorted(f for f in d.glob("part-*.parquet") if _index_of(f.name) is not None)
+    except OSError:
         return []
-    return sorted(f for f in d.glob("part-*.parquet"))
 
 
-def read_run(run_dir: str | Path, *, runs_dir: str | Path | None = None, columns: Sequence[str] | None = None):
-    """``(meta, samples)``: the parsed ``run.toml`` and a DataFrame of every complete part in
-    order (an empty DataFrame with the logged column names if there is none yet)."""
+def journal_files(run_dir: str | Path) -> list[Path]:
+    """The journals of a run (parts being filled when the run was killed, or whose write
+    failed), in order."""
+    d = Path(run_dir) / SAMPLES_DIR
+    try:
+        return sorted(f for f in d.glob(f"{JOURNAL_PREFIX}*{JOURNAL_SUFFIX}") if _index_of(f.name) is not None)
+    except OSError:
+        return []
+
+
+def _index_of(name: str) -> int | None:
+    for pre, suf in (("part-", ".parquet"), (JOURNAL_PREFIX, JOURNAL_SUFFIX)):
+        if name.startswith(pre) and name.endswith(suf):
+            mid = name[len(pre): len(name) - len(suf)]
+            if mid.isdigit() and mid.isascii():
+                return int(mid)
+    return None
+
+
+class DamagedFile(Exception):
+    pass
+
+
+def read_journal_header(path: str | Path) -> tuple[dict, int]:
+    """``(header, offset of the first row)`` of a journal; :class:`DamagedFile` if it is not one."""
+    with open(path, "rb") as fh:
+        head = fh.read(12)
+        if len(head) < 12 or head[:8] != JOURNAL_MAGIC:
+            raise DamagedFile("not a munin journal (bad magic)")
+        (n,) = struct.unpack("<I", head[8:12])
+        if n > 1 << 20:
+            raise DamagedFile("header too long")
+        raw = fh.read(n)
+    if len(raw) < n:
+        raise DamagedFile("header cut short")
+    try:
+        hdr = json.loads(raw.decode("utf-8"))
+        cols, kinds = list(hdr["columns"]), list(hdr["kinds"])
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError):
+        raise DamagedFile("header is not valid") from None
+    if len(cols) != len(kinds) or any(k not in _KINDS for k in kinds) or hdr.get("byteorder") not in ("little", "big"):
+        raise DamagedFile("header is not valid")
+    return hdr, 12 + n
+
+
+def read_journal(path: str | Path, columns: Sequence[str] | None = None):
+    """The rows of a journal as an Arrow table (a torn last row, from a kill in the middle of
+    a write, is left out); :class:`DamagedFile` if it is not readable."""
+    hdr, off = read_journal_header(path)
+    cols, kinds = hdr["columns"], hdr["kinds"]
+    dtype = np.dtype("<f8" if hdr["byteorder"] == "little" else ">f8")
+    with open(path, "rb") as fh:
+        fh.seek(off)
+        raw = fh.read()
+    rb = 8 * len(cols)
+    n = len(raw) // rb if rb else 0
+    arr = np.frombuffer(raw, dtype=dtype, count=n * len(cols)).reshape(n, len(cols)).astype(np.float64)
+    table = rows_table(arr, cols, kinds)
+    if columns is not None:
+        missing = [c for c in columns if c not in cols]
+        if missing:
+            raise DamagedFile(f"no column(s) {', '.join(missing)}")
+        table = table.select(list(columns))
+    return table
+
+
+def _journal_rows(path: Path) -> int:
+    hdr, off = read_journal_header(path)
+    return max(0, (path.stat().st_size - off) // (8 * len(hdr["columns"]))) if hdr["columns"] else 0
+
+
+@dataclass
+class RunData:
+    """A run as read: ``meta`` (run.toml), ``samples`` (DataFrame), ``problems`` (one line per
+    unreadable or missing file, naming it), ``journal_rows`` (rows recovered from journals)."""
+
+    run_dir: Path
+    meta: dict
+    samples: Any
+    problems: list = field(default_factory=list)
+    journal_rows: int = 0
+
+    @property
+    def damaged(self) -> bool:
+        return bool(self.problems)
+
+    @property
+    def unfinished(self) -> bool:
+        return str(self.meta.get("end_reason", RUNNING)) == RUNNING
+
+    @property
+    def state(self) -> str:
+        """``damaged``, ``unfinished`` (killed or still going), or ``complete``."""
+        return "damaged" if self.damaged else "unfinished" if self.unfinished else "complete"
+
+
+def _short(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    return text[:200]
+
+
+def _sample_sources(run_dir: Path, meta: Mapping, problems: list) -> list[tuple[int, str, Path]]:
+    """``(index, "part"|"journal", path)`` in order: each part, and the journal of each index
+    that has no part; missing files become problems."""
+    sdir = run_dir / SAMPLES_DIR
+    # journals first: a live run renames part i into place before it removes journal i
+    journals = {_index_of(f.name): f for f in journal_files(run_dir)}
+    parts = {_index_of(f.name): f for f in part_files(run_dir)}
+    n_meta = meta.get("n_samples")
+    finished = str(meta.get("end_reason", RUNNING)) != RUNNING
+    if not sdir.is_dir():
+        if (isinstance(n_meta, int) and n_meta > 0) or not finished:
+            problems.append(f"{sdir}: samples folder missing" + (f" (run.toml says {n_meta} samples)" if isinstance(n_meta, int) else ""))
+        return []
+    out = []
+    indices = sorted(set(parts) | set(journals))
+    n_parts = meta.get("n_parts") if finished else None
+    top = max(indices[-1] + 1 if indices else 0, n_parts if isinstance(n_parts, int) and n_parts >= 0 else 0)
+    for i in range(top):
+        if i in parts:
+            out.append((i, "part", parts[i]))
+        elif i in journals:
+            out.append((i, "journal", journals[i]))
+        else:
+            problems.append(f"{sdir / part_name(i)}: sample part missing")
+    return out
+
+
+def load_run(run: str | Path, *, runs_dir: str | Path | None = None, columns: Sequence[str] | None = None,
+             warn_problems: bool = True) -> RunData:
+    """Read a run tolerantly: every readable part (and the journal of a part that is missing),
+    skipping what cannot be read with one warning naming the file (``warn_problems``); the
+    run is ``damaged`` if anything was skipped or is missing. A missing or unreadable
+    ``run.toml`` is an :class:`InputError`."""
     import pandas as pd
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    run_dir = _resolve_run_dir(run_dir, runs_dir)
+    run_dir = _resolve_run_dir(run, runs_dir)
     meta = read_meta(run_dir)
-    files = part_files(run_dir)
-    if not files:
-        cols = list(columns) if columns is not None else list(meta.get("columns", []))
-        return meta, pd.DataFrame({c: pd.Series(dtype=float) for c in cols})
-    tables = [pq.read_table(f, columns=list(columns) if columns is not None else None) for f in files]
-    df = pa.concat_tables(tables).to_pandas()
-    return meta, df
+    problems: list[str] = []
+    cols = list(columns) if columns is not None else None
+    tables = []
+    jrows = 0
+    for index, kind, path in _sample_sources(run_dir, meta, problems):
+        try:
+            if kind == "part":
+                t = pq.read_table(path, columns=cols)
+            else:
+                t = read_journal(path, cols)
+                jrows += t.num_rows
+        except Exception as exc:  # a torn or foreign file: skip it, say which
+            what = "sample part" if kind == "part" else "journal"
+            problems.append(f"{path}: unreadable {what} skipped ({_short(exc)})")
+            continue
+        if tables and t.schema.names != tables[0].schema.names:
+            problems.append(f"{path}: columns differ from the run's first part; skipped")
+            continue
+        tables.append(t)
+    df = None
+    if tables:
+        try:
+            df = pa.concat_tables(tables, promote_options="permissive").to_pandas()
+        except (pa.ArrowInvalid, pa.ArrowTypeError, TypeError) as exc:
+            problems.append(f"{run_dir / SAMPLES_DIR}: parts do not fit together ({_short(exc)})")
+            df = tables[0].to_pandas()
+    if df is None:
+        names = cols if cols is not None else [str(c) for c in meta.get("columns", [])] if isinstance(meta.get("columns"), list) else []
+        df = pd.DataFrame({c: pd.Series(dtype=float) for c in names})
+    n_meta = meta.get("n_samples")
+    if str(meta.get("end_reason", RUNNING)) != RUNNING and isinstance(n_meta, int) and not isinstance(n_meta, bool) and len(df) < n_meta:
+        problems.append(f"{run_dir / RUN_FILE}: n_samples = {n_meta} but {len(df)} samples are readable")
+    if warn_problems:
+        for p in problems:
+            warn(p)
+    return RunData(run_dir, meta, df, problems, jrows)
+
+
+def read_run(run_dir: str | Path, *, runs_dir: str | Path | None = None, columns: Sequence[str] | None = None):
+    """``(meta, samples)``: the parsed ``run.toml`` and a DataFrame of every readable part in
+    order, plus the journal of a part a kill left unwritten (an empty DataFrame with the logged
+    column names if there is none yet). Unreadable files are skipped with a warning
+    (:func:`load_run`)."""
+    r = load_run(run_dir, runs_dir=runs_dir, columns=columns)
+    return r.meta, r.samples
 
 
 def count_samples(run_dir: str | Path) -> int:
-    """Rows in the complete parts (from the Parquet footers, without reading the data)."""
+    """Rows on disk: the parts' (from their Parquet footers, without reading the data) and the
+    journals' of parts that are missing; unreadable files count 0."""
     import pyarrow.parquet as pq
 
-    return sum(pq.read_metadata(f).num_rows for f in part_files(run_dir))
+    n = 0
+    run_dir = Path(run_dir)
+    for _, kind, path in _sample_sources(run_dir, {}, []):
+        try:
+            n += pq.read_metadata(path).num_rows if kind == "part" else _journal_rows(path)
+        except Exception:
+            pass
+    return n
 
 
-def list_runs(runs_dir: str | Path) -> list[dict]:
+def _quick_problems(d: Path, meta: Mapping) -> list[str]:
+    """Cheap checks of a finished run (no data read): the parts run.toml counts are there and
+    none is empty."""
+    out = []
+    sdir = d / SAMPLES_DIR
+    n_meta, n_parts = meta.get("n_samples"), meta.get("n_parts")
+    if not sdir.is_dir():
+        if isinstance(n_meta, int) and n_meta > 0:
+            out.append(f"{sdir}: samples folder missing (run.toml says {n_meta} samples)")
+        return out
+    parts = part_files(d)
+    idx = {_index_of(f.name) for f in parts} | {_index_of(f.name) for f in journal_files(d)}
+    if isinstance(n_parts, int) and not isinstance(n_parts, bool):
+        for i in range(n_parts):
+            if i not in idx:
+                out.append(f"{sdir / part_name(i)}: sample part missing")
+    for f in parts:
+        try:
+            if f.stat().st_size < 12:
+                out.append(f"{f}: empty sample part")
+        except OSError as exc:
+            out.append(f"{f}: unreadable sample part ({exc.strerror})")
+    return out
+
+
+def list_runs(runs_dir: str | Path, *, warn_problems: bool = False) -> list[dict]:
     """One dict per run folder under ``runs_dir`` (sorted by id): ``id``, ``path``,
     ``protocol``, ``start_utc``, ``n_samples``, ``end_reason`` (``"unfinished"`` for a run whose
-    ``run.toml`` still says running: killed, or still going)."""
+    ``run.toml`` still says running: killed, or still going), ``state`` (``complete``,
+    ``unfinished``, ``damaged``) and ``problems`` (cheap checks: run.toml readable, the parts it
+    counts present and not empty; unfinished runs' parts are counted from their footers)."""
     runs_dir = Path(runs_dir)
     if not runs_dir.is_dir():
         return []
     out = []
-    for d in sorted(runs_dir.iterdir()):
-        if not (d / RUN_FILE).is_file():
+    try:
+        entries = sorted(runs_dir.iterdir())
+    except OSError as exc:
+        raise DiskError("reading the runs folder", runs_dir, exc) from None
+    for d in entries:
+        try:
+            if not (d / RUN_FILE).is_file():
+                continue
+        except OSError:
             continue
         try:
             meta = read_meta(d)
-        except InputError:
-            out.append({"id": d.name, "path": d, "protocol": "?", "start_utc": "", "n_samples": count_samples(d), "end_reason": "unreadable run.toml"})
+        except InputError as exc:
+            probs = [str(exc)]
+            out.append({"id": d.name, "path": d, "protocol": "?", "start_utc": "", "n_samples": count_samples(d),
+                        "end_reason": "unreadable run.toml", "state": "damaged", "problems": probs})
+            if warn_problems:
+                warn(probs[0])
             continue
         reason = str(meta.get("end_reason", RUNNING))
         n = meta.get("n_samples")
+        probs = []
         if reason == RUNNING:
             reason = "unfinished"
+            n = count_samples(d)
+            for f in part_files(d):
+                try:
+                    if f.stat().st_size < 12:
+                        probs.append(f"{f}: empty sample part")
+                except OSError:
+                    pass
+        else:
+            probs = _quick_problems(d, meta)
+        if warn_problems:
+            for p in probs:
+                warn(p)
+        if not isinstance(n, int) or isinstance(n, bool):
             n = count_samples(d)
         out.append(
             {
@@ -522,8 +1094,10 @@ def list_runs(runs_dir: str | Path) -> list[dict]:
                 "path": d,
                 "protocol": str(meta.get("protocol", "?")),
                 "start_utc": str(meta.get("start_utc", "")),
-                "n_samples": int(n) if n is not None else count_samples(d),
+                "n_samples": int(n),
                 "end_reason": reason,
+                "state": "damaged" if probs else "unfinished" if reason == "unfinished" else "complete",
+                "problems": probs,
             }
         )
     return out

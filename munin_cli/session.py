@@ -52,6 +52,7 @@ from munin_cli.model.kinematics import AssemblyError, MeasuredPose
 # ----------------------------------------------------------------------------- columns
 BASE_COLUMNS: tuple[tuple[str, str], ...] = (
     ("t_s", "f8"),
+    ("host_unix_s", "f8"),
     ("counts1", "i8"),
     ("counts2", "i8"),
     ("counts3", "i8"),
@@ -389,6 +390,7 @@ def run_session(
     ctl_log = controller.log_values
     append = writer.append
     read = device.read
+    host_clock = time.time
     command = device.command
     check = supervisor.check
     fk = MeasuredPose(geom)
@@ -427,6 +429,7 @@ def run_session(
             except DeviceError as exc:  # hardware: lost link, bad datagram, ...
                 end_reason, detail, exit_code = "device_fault", str(exc), EXIT_SAFETY
                 break
+            t_host = host_clock()  # the host's UNIX time at the tick's read
             t_s = sample.t_s
             counts = sample.counts.tolist()
             q = sample.q_rad.tolist()
@@ -447,18 +450,18 @@ def run_session(
             if stop is not None:
                 end_reason, detail = stop
                 exit_code = EXIT_SAFETY
-                append((t_s, *counts, *q, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, *p, *truth, *_nan_tuple(controller)))
+                append((t_s, t_host, *counts, *q, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, *p, *truth, *_nan_tuple(controller)))
                 k += 1
                 break
             try:
                 cmd = ctl_step(sample)
             except RunComplete:  # the controller's task is done (homing): a zero-current last row
-                append((t_s, *counts, *q, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, *p, *truth, *ctl_log()))
+                append((t_s, t_host, *counts, *q, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, *p, *truth, *ctl_log()))
                 k += 1
                 break
             except ControllerStop as exc:  # the controller's own safety check
                 end_reason, detail, exit_code = exc.reason, str(exc), EXIT_SAFETY
-                append((t_s, *counts, *q, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, *p, *truth, *ctl_log()))
+                append((t_s, t_host, *counts, *q, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, *p, *truth, *ctl_log()))
                 k += 1
                 break
             # plain floats from here on (unpacking an ndarray gives slow numpy scalars)
@@ -467,7 +470,7 @@ def run_session(
             if not (isfinite(c0) and isfinite(c1) and isfinite(c2) and isfinite(c3)):
                 end_reason, exit_code = "nan", EXIT_SAFETY
                 detail = f"non-finite commanded currents [{c0}, {c1}, {c2}, {c3}]"
-                append((t_s, *counts, *q, c0, c1, c2, c3, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, *p, *truth, *ctl_log()))
+                append((t_s, t_host, *counts, *q, c0, c1, c2, c3, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, *p, *truth, *ctl_log()))
                 k += 1
                 break
             try:
@@ -476,10 +479,10 @@ def run_session(
                 end_reason, detail, exit_code = "simulation_diverged", str(exc), EXIT_SAFETY
                 if type(exc).__name__ != "SimulationDiverged":
                     end_reason = "device_fault"
-                append((t_s, *counts, *q, c0, c1, c2, c3, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, *p, *truth, *ctl_log()))
+                append((t_s, t_host, *counts, *q, c0, c1, c2, c3, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, *p, *truth, *ctl_log()))
                 k += 1
                 break
-            append((t_s, *counts, *q, c0, c1, c2, c3, *res.applied_A.tolist(), res.clipped, res.enabled, *p, *truth, *ctl_log()))
+            append((t_s, t_host, *counts, *q, c0, c1, c2, c3, *res.applied_A.tolist(), res.clipped, res.enabled, *p, *truth, *ctl_log()))
             k += 1
             if progress is not None and k % progress_every == 0:
                 progress(k, n_total)
@@ -581,6 +584,8 @@ def start_run(
         kw["part_rows"] = part_rows
     if part_wall_s is not None:
         kw["part_wall_s"] = part_wall_s
+    # the journal bounds what a kill loses: rows of at most JOURNAL_DEVICE_S of device time
+    kw["journal_rows"] = max(1, int(logs.JOURNAL_DEVICE_S / float(device.sample_time_s) + 1e-9))
     if background is None:
         background = not getattr(device, "lockstep", False)
     return logs.RunWriter(run_dir, log_columns(device, controller), meta, background=background, **kw)

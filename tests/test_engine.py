@@ -90,6 +90,8 @@ def _assert_bit_identical(a: pd.DataFrame, b: pd.DataFrame) -> None:
     assert list(a.columns) == list(b.columns) and len(a) == len(b) and len(a) > 0
     assert list(a.dtypes) == list(b.dtypes)
     for c in a.columns:
+        if c == "host_unix_s":  # the host's clock at each read: the one column a rerun changes
+            continue
         x, y = a[c].to_numpy(), b[c].to_numpy()
         if x.dtype.kind == "f":
             # bit for bit, NaN included

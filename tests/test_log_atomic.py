@@ -36,7 +36,9 @@ def _assert_every_part_complete(run_dir: Path) -> int:
 
 
 def _file_sink(where) -> bool:
-    return isinstance(where, (str, os.PathLike))
+    """pyarrow writes a part into a file the writer opened itself (exclusively, without
+    following links): a binary file object with the temporary path as its name."""
+    return hasattr(where, "write") and isinstance(getattr(where, "name", None), (str, os.PathLike))
 
 
 def test_no_final_name_exists_while_a_part_is_written(tmp_path, monkeypatch):
@@ -50,7 +52,7 @@ def test_no_final_name_exists_while_a_part_is_written(tmp_path, monkeypatch):
 
     def observing(table, where, *args, **kwargs):
         if _file_sink(where):
-            seen.append((Path(where).name, sorted(f.name for f in (run_dir / "samples").glob("part-*.parquet"))))
+            seen.append((Path(where.name).name, sorted(f.name for f in (run_dir / "samples").glob("part-*.parquet"))))
         return real(table, where, *args, **kwargs)
 
     monkeypatch.setattr(pq, "write_table", observing)
@@ -78,14 +80,14 @@ def test_a_write_that_fails_half_way_leaves_no_torn_part(tmp_path, monkeypatch, 
     def half_then_fail(table, where, *args, **kwargs):
         if not _file_sink(where):
             return real(table, where, *args, **kwargs)
-        calls.append(Path(where).name)
+        calls.append(Path(where.name).name)
         if len(calls) == 1:
             return real(table, where, *args, **kwargs)
         buf = pa.BufferOutputStream()
         real(table, buf, *args, **kwargs)
         data = buf.getvalue().to_pybytes()
-        with open(where, "wb") as fh:
-            fh.write(data[: len(data) // 2])
+        where.write(data[: len(data) // 2])
+        where.flush()
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(pq, "write_table", half_then_fail)
@@ -97,8 +99,11 @@ def test_a_write_that_fails_half_way_leaves_no_torn_part(tmp_path, monkeypatch, 
     assert len(calls) == 2
     assert _assert_every_part_complete(run_dir) == 10
     assert [f.name for f in logs.part_files(run_dir)] == ["part-000000.parquet"]
+    # the failed part's rows stay in its journal, which the readers read in its place
+    assert [f.name for f in logs.journal_files(run_dir)] == ["_journal-000001.rows"]
     meta, df = logs.read_run(run_dir)
-    assert df["counts1"].tolist() == list(range(10))
+    assert df["counts1"].tolist() == list(range(20))
+    assert meta["n_samples"] == 20
 
 
 # The child writes parts of 100 rows; the third part's write stops half-way (half of the real
@@ -114,7 +119,7 @@ real = pq.write_table
 n = [0]
 
 def stalls_in_the_third(table, where, *args, **kwargs):
-    if not isinstance(where, (str, os.PathLike)):
+    if not hasattr(where, "write") or not isinstance(getattr(where, "name", None), str):
         return real(table, where, *args, **kwargs)
     n[0] += 1
     if n[0] < 3:
@@ -122,11 +127,10 @@ def stalls_in_the_third(table, where, *args, **kwargs):
     buf = pa.BufferOutputStream()
     real(table, buf, *args, **kwargs)
     data = buf.getvalue().to_pybytes()
-    fh = open(where, "wb")
-    fh.write(data[: len(data) // 2])
-    fh.flush()
-    os.fsync(fh.fileno())
-    print("half-written", os.path.basename(str(where)), flush=True)
+    where.write(data[: len(data) // 2])
+    where.flush()
+    os.fsync(where.fileno())
+    print("half-written", os.path.basename(where.name), flush=True)
     time.sleep(60)
 
 pq.write_table = stalls_in_the_third
@@ -154,6 +158,8 @@ def test_sigkill_in_the_middle_of_a_part_write_leaves_only_complete_parts(tmp_pa
     assert (run_dir / "samples" / written).stat().st_size > 0  # the kill landed in the write
     assert _assert_every_part_complete(run_dir) == 200
     assert [f.name for f in logs.part_files(run_dir)] == ["part-000000.parquet", "part-000001.parquet"]
+    # the third part's first 50 rows were journaled (journal_rows 50) before its write began
+    assert [f.name for f in logs.journal_files(run_dir)] == ["_journal-000002.rows"]
     meta, df = logs.read_run(run_dir)
     assert meta["end_reason"] == "running"
-    assert df["counts1"].tolist() == list(range(200))
+    assert df["counts1"].tolist() == list(range(250))

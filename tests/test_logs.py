@@ -64,10 +64,12 @@ def test_parts_are_written_while_running_and_read_back(tmp_path):
     assert meta["end_reason"] == "running" and meta["columns"] == [c for c, _ in COLS]
     for k in range(250):
         w.append((k * 1e-3, k - 100, k % 3 == 0, math.sin(k)))
-    # two full parts on disk, 50 rows buffered
+    # two full parts on disk, 50 rows buffered and journaled (journal_rows 50)
     assert [f.name for f in logs.part_files(w.run_dir)] == ["part-000000.parquet", "part-000001.parquet"]
-    assert len(pd.read_parquet(w.run_dir / "samples")) == 200
-    assert logs.count_samples(w.run_dir) == 200
+    assert [f.name for f in logs.journal_files(w.run_dir)] == ["_journal-000002.rows"]
+    assert len(pd.read_parquet(w.run_dir / "samples")) == 200  # pyarrow ignores the journal
+    assert logs.count_samples(w.run_dir) == 250
+    assert logs.read_run(w.run_dir)[1]["counts1"].tolist() == list(range(-100, 150))
     w.close("completed", exit_code=0)
     w.close("again")  # second close does nothing
     meta, df = logs.read_run(w.run_dir)
@@ -138,12 +140,12 @@ def _gated_writer(tmp_path, tag):
     real = w._write_part
     calls = []
 
-    def first_fails(buf, k, index):
+    def first_fails(buf, k, index, *rest):
         calls.append(index)
         if index == 0:
             assert gate.wait(30.0)
             raise OSError(28, "No space left on device")
-        return real(buf, k, index)
+        return real(buf, k, index, *rest)
 
     w._write_part = first_fails  # what flush hands to the worker
     return w, gate, calls
@@ -160,7 +162,10 @@ def test_background_write_error_comes_from_close_while_the_write_runs(tmp_path):
         w.close("completed")
     meta = logs.read_meta(w.run_dir)
     assert meta["end_reason"] == "completed" and meta["n_parts"] == 2
-    assert logs.read_run(w.run_dir)[1]["counts1"].tolist() == list(range(10, 15))
+    # part 0's rows stay in its journal, read in its place; n_samples counts them
+    assert [f.name for f in logs.journal_files(w.run_dir)] == ["_journal-000000.rows"]
+    assert logs.read_run(w.run_dir)[1]["counts1"].tolist() == list(range(15))
+    assert meta["n_samples"] == 15
 
 
 def test_background_write_error_comes_from_the_next_check_after_it_failed(tmp_path):
@@ -181,7 +186,7 @@ def test_background_write_error_comes_from_the_next_check_after_it_failed(tmp_pa
     w.close("error")  # raised once: not again
     assert calls == [0, 1]
     assert logs.read_meta(w.run_dir)["end_reason"] == "error"
-    assert logs.read_run(w.run_dir)[1]["counts1"].tolist() == list(range(10, 20))
+    assert logs.read_run(w.run_dir)[1]["counts1"].tolist() == list(range(20))  # part 0 from its journal
 
 
 def test_background_write_error_comes_from_flush(tmp_path):
@@ -212,12 +217,12 @@ def test_rows_appended_after_a_write_error_land_in_their_own_part(tmp_path):
     hold = threading.Event()
     real = w._write_part
 
-    def write(buf, k, index):
+    def write(buf, k, index, *rest):
         if index == 0:
             raise OSError(28, "No space left on device")
         if index == 1:
             assert hold.wait(30.0)
-        return real(buf, k, index)
+        return real(buf, k, index, *rest)
 
     w._write_part = write
     raised = 0
@@ -238,10 +243,10 @@ def test_rows_appended_after_a_write_error_land_in_their_own_part(tmp_path):
 
 
 def test_wall_time_flush(tmp_path):
-    w = _writer(tmp_path, part_rows=10_000, part_wall_s=0.0)
+    w = _writer(tmp_path, part_rows=10_000, part_wall_s=0.0, journal_rows=64)
     for k in range(130):
         w.append((k * 1e-3, k, False, 0.0))
-    # the wall-time check runs every 64 rows: parts of 64 rows
+    # the wall-time check runs at the journal writes, every 64 rows here: parts of 64 rows
     assert logs.count_samples(w.run_dir) == 128
     w.close("completed")
     assert logs.read_run(w.run_dir)[0]["n_samples"] == 130

@@ -262,7 +262,9 @@ def test_determinism_bit_identical(tmp_path, munin_device):
         assert res.end_reason == "completed"
         runs.append(df)
     assert runs[0]["p_true_x_m"].std() > 1e-4  # it moved
-    pd.testing.assert_frame_equal(runs[0], runs[1], check_exact=True)
+    # every column but the host's clock (docs/logs.md)
+    pd.testing.assert_frame_equal(runs[0].drop(columns="host_unix_s"), runs[1].drop(columns="host_unix_s"), check_exact=True)
+    assert (runs[1]["host_unix_s"].to_numpy() > runs[0]["host_unix_s"].to_numpy()[-1]).all()
 
 
 def test_writer_columns_must_match(tmp_path, munin_device):

@@ -1,0 +1,219 @@
+"""Log durability (issue 12; docs/logs.md "Crash safety"): a run killed with SIGKILL at a random
+moment loses at most 100 ms of device time, on the lockstep simulator (parts inline), with the
+writer's background threads and the loop paced in real time (as on hardware), and on the UDP hardware path (the emulator on
+loopback); every sample carries the host's clock ``host_unix_s``; parts and run.toml are
+fsynced at close; ``n_samples`` counts what is on disk.
+
+How the lost device time is measured: on the simulator the child's controller writes the
+device time of every tick it reaches into a shared memory-mapped file (it survives the kill);
+lost = that time minus the last logged ``t_s``. On the hardware path the host loop runs in real
+time, so lost = the wall time of the kill minus the last logged ``host_unix_s``."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from munin_cli import logs
+
+REPO = Path(__file__).resolve().parents[1]
+LIMIT_S = 0.100
+
+_SIM_CHILD = r"""
+import sys
+import numpy as np
+from munin_cli.device.sim_device import open_sim_device
+from munin_cli.model.params import load_device
+from munin_cli.session import ConstantCurrents, run_session, start_run
+from munin_cli.sim.environment import Environment, HandImpedance
+
+runs, device_file, reached_file, background = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4] == "1"
+reached = np.memmap(reached_file, dtype=np.float64, mode="r+", shape=(1,))
+
+
+class Tracking(ConstantCurrents):
+    def step(self, sample):
+        reached[0] = sample.t_s  # the device time this process has reached (survives SIGKILL)
+        return self.currents_A
+
+
+params = load_device(device_file)
+env = Environment(hands=[HandImpedance((0.5, 100.0, 100.0), (1e-4, 0.05, 0.05), lambda t: (0.0, 0.0, 0.0))])
+dev = open_sim_device(params, "ideal", p0=(0.0, 0.02, -0.01), environment=env)
+ctl = Tracking([0.0, 0.0, 0.0, 0.0])
+writer = start_run(runs, "killtest", dev, ctl, seed=0, background=background)
+print("started", writer.run_dir, flush=True)
+pacer = None
+if background:  # the hardware's writer threads, with the loop paced in real time as on hardware
+    from munin_cli.device.realtime import FixedRate
+
+    pacer = FixedRate(dev.sample_time_s)
+run_session(dev, ctl, duration_s=600.0, writer=writer, pacer=pacer)
+"""
+
+
+def _env():
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    return env
+
+
+def _kill_sim_run(tmp_path: Path, device_file: Path, background: bool, delay_s: float, i: int) -> dict:
+    runs = tmp_path / f"runs{i}"
+    reached_file = tmp_path / f"reached{i}.f8"
+    np.zeros(1).tofile(reached_file)
+    proc = subprocess.Popen([sys.executable, "-c", _SIM_CHILD, str(runs), str(device_file), str(reached_file), "1" if background else "0"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("started"), proc.stderr.read() if proc.poll() is not None else line
+        run_dir = Path(line.split(maxsplit=1)[1].strip())
+        reached = np.memmap(reached_file, dtype=np.float64, mode="r", shape=(1,))
+        t0 = time.monotonic()
+        while reached[0] < 0.3 and time.monotonic() - t0 < 60:  # the loop is running
+            time.sleep(0.01)
+        time.sleep(delay_s)
+        assert proc.poll() is None, proc.stderr.read()
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    t_reached = float(np.fromfile(reached_file, dtype=np.float64)[0])
+    r = logs.load_run(run_dir, warn_problems=False)
+    t = r.samples["t_s"].to_numpy()
+    assert not r.damaged, r.problems
+    assert r.meta["end_reason"] == "running" and r.state == "unfinished"
+    assert t[0] == 0.0
+    np.testing.assert_allclose(np.diff(t), 1e-3, rtol=0, atol=1e-9)  # no gap, no repeat, in order
+    h = r.samples["host_unix_s"].to_numpy()
+    assert (np.diff(h) >= 0).all() and abs(h[-1] - time.time()) < 120  # the host clock, monotonic here
+    [entry] = logs.list_runs(runs)
+    assert entry["end_reason"] == "unfinished" and entry["n_samples"] == len(t)
+    return {"lost_s": t_reached - t[-1], "reached_s": t_reached, "rows": len(t), "journal_rows": r.journal_rows}
+
+
+@pytest.mark.parametrize("background", [False, True], ids=["inline", "background"])
+def test_sigkill_at_random_points_loses_at_most_100ms_of_device_time(tmp_path, device_file, background):
+    rng = random.Random(12 + background)
+    figures = []
+    for i in range(4 if not background else 3):
+        figures.append(_kill_sim_run(tmp_path, device_file, background, rng.uniform(0.0, 0.6), i))
+    lost = [f["lost_s"] for f in figures]
+    print("\nDURABILITY " + json.dumps({"backend": f"sim ({'background' if background else 'inline'} writer)", "lost_device_s": lost,
+                                        "reached_s": [f["reached_s"] for f in figures], "journal_rows": [f["journal_rows"] for f in figures]}))
+    assert max(lost) <= LIMIT_S, figures
+    assert min(lost) >= 0.0
+
+
+def test_udp_hardware_run_killed_loses_at_most_100ms(tmp_path):
+    """``munin hold`` against the emulator, SIGKILLed at a random moment: the host's clock of
+    the last logged sample is at most 100 ms before the kill."""
+    from munin_cli.device.emulator import DeviceEmulator
+    from munin_cli.model.params import load_device
+    from test_udp_emulator import DEVICE_FILE, _home_record, relaxed_device_file
+
+    params = load_device(DEVICE_FILE)
+    rng = random.Random(5)
+    lost = []
+    for i in range(2):
+        data = tmp_path / f"d{i}"
+        emu = DeviceEmulator(params, seed=11, watchdog_s=0.2).start()
+        try:
+            _home_record(data, emu)
+            relaxed_device_file(data, 0.2)
+            proc = subprocess.Popen([sys.executable, "-m", "munin_cli", "--data-dir", str(data), "hold", "--device", emu.url,
+                                     "--duration", "60", "--yes"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
+                                    env=_env())
+            try:
+                t0 = time.monotonic()
+                run_dir = None
+                while time.monotonic() - t0 < 60:
+                    found = list((data / "runs").glob("*/run.toml")) if (data / "runs").exists() else []
+                    if found and logs.count_samples(found[0].parent) > 500:
+                        run_dir = found[0].parent
+                        break
+                    assert proc.poll() is None, proc.stderr.read()
+                    time.sleep(0.02)
+                assert run_dir is not None
+                time.sleep(rng.uniform(0.0, 1.0))
+                assert proc.poll() is None, proc.stderr.read()
+                t_kill = time.time()
+                proc.send_signal(signal.SIGKILL)
+                proc.wait(timeout=30)
+            finally:
+                if proc.poll() is None:
+                    proc.kill()
+                    proc.wait()
+        finally:
+            emu.stop()
+        r = logs.load_run(run_dir, warn_problems=False)
+        assert not r.damaged, r.problems
+        h = r.samples["host_unix_s"].to_numpy()
+        lost.append(t_kill - h[-1])
+    print("\nDURABILITY " + json.dumps({"backend": "udp (munin hold against the emulator)", "lost_wall_s": lost}))
+    assert max(lost) <= LIMIT_S, lost
+
+
+def test_close_fsyncs_parts_and_run_toml_and_counts_what_is_on_disk(tmp_path, monkeypatch):
+    """Every part and run.toml are fsynced before run.toml's final rename; n_samples is what
+    the parts hold; no journal or temporary file is left."""
+    synced = []
+    real = os.fsync
+
+    def spy(fd):
+        synced.append(os.readlink(f"/proc/self/fd/{fd}") if os.path.exists(f"/proc/self/fd/{fd}") else fd)
+        return real(fd)
+
+    monkeypatch.setattr(os, "fsync", spy)
+    _, run_dir = logs.new_run_dir(tmp_path, "test", "sync")
+    cols = [("t_s", "f8"), ("counts1", "i8")]
+    w = logs.RunWriter(run_dir, cols, {}, part_rows=100, journal_rows=10)
+    for k in range(250):
+        w.append((k * 1e-3, k))
+    w.close("completed")
+    names = [Path(str(s)).name for s in synced]
+    for i in range(3):
+        assert f"part-{i:06d}.parquet" in names, names
+    assert any(n.startswith(".run.toml.") for n in names)  # the temporary run.toml, before its rename
+    assert "samples" in names and run_dir.name in names  # the folders of the renames
+    meta = logs.read_meta(run_dir)
+    assert meta["n_samples"] == 250 == logs.count_samples(run_dir)
+    assert not logs.journal_files(run_dir)
+    assert not [f for f in run_dir.rglob(".*")]
+
+
+def test_host_clock_column_is_documented_and_first_after_t_s():
+    from munin_cli.session import BASE_COLUMNS
+
+    assert BASE_COLUMNS[:2] == (("t_s", "f8"), ("host_unix_s", "f8"))
+    doc = (REPO / "docs" / "logs.md").read_text(encoding="utf-8")
+    assert "`host_unix_s`" in doc
+
+
+def test_journal_of_a_killed_part_is_read_and_a_torn_row_dropped(tmp_path):
+    _, run_dir = logs.new_run_dir(tmp_path, "test", "torn")
+    cols = [("t_s", "f8"), ("counts1", "i8"), ("saturated", "bool")]
+    w = logs.RunWriter(run_dir, cols, {}, part_rows=100, journal_rows=7)
+    for k in range(130):
+        w.append((k * 1e-3, k - 5, k % 2 == 0))
+    # not closed: like a kill. Part 0 on disk, rows 100..127 journaled (every 7 rows)
+    j = logs.journal_files(run_dir)
+    assert [f.name for f in j] == ["_journal-000001.rows"]
+    with open(j[0], "ab") as fh:
+        fh.write(b"\x01\x02\x03")  # a row cut short by the kill
+    meta, df = logs.read_run(run_dir)
+    assert df["counts1"].tolist() == [k - 5 for k in range(128)]
+    assert df["saturated"].dtype == bool and df["counts1"].dtype == np.int64
+    assert logs.count_samples(run_dir) == 128
