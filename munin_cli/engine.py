@@ -160,8 +160,12 @@ def build_environment(env: EnvironmentPlan, prompt: Callable[[str], None] | None
             e.add_wrench(RampWrench(w.wrench, t_start_s=w.t_start_s, t_end_s=w.t_end_s))
         elif w.kind == "chirp":
             e.add_wrench(ChirpWrench(w.wrench, f0_Hz=w.f0_Hz, f1_Hz=w.f1_Hz, duration_s=w.t_end_s - w.t_start_s, t_start_s=w.t_start_s))
+        elif w.kind == "multisine":
+            from munin_cli.sim.environment import MultisineWrench
+
+            e.add_wrench(MultisineWrench(w.wrench, w.f0_Hz, w.f1_Hz, w.period_s, w.n_lines, t_start_s=w.t_start_s, t_end_s=w.t_end_s))
         else:
-            raise InputError(f"wrench kind: expected step, ramp or chirp, got {w.kind!r}")
+            raise InputError(f"wrench kind: expected step, ramp, chirp or multisine, got {w.kind!r}")
     for s in env.springs:
         e.add_spring(Spring(s.stiffness_N_m, s.anchor_m, s.rest_length_m))
     for h in env.hands:
@@ -343,7 +347,12 @@ def _session(plan: RunPlan, params, observer, friction, *, runs_dir, data_dir, c
         if plan.device.is_hardware and confirm is not None:
             confirm(device)
         extras = session_extras(device)
-        session_ctl = extras["wrap"](controller)
+        watched = controller
+        if isinstance(plan.controller, AdmittancePlan):  # every rendering session: the oscillation detector
+            from munin_cli.oscillation import OscillationWatch
+
+            watched = OscillationWatch(controller, limits, float(params.sample_time), float(device.current_limit_A))
+        session_ctl = extras["wrap"](watched)
         writer = start_run(
             runs_dir, plan.protocol, device, session_ctl, tag=_tag(plan), command_line=command_line,
             protocol_file=plan.protocol_file or None, friction_table=plan.friction_table if prov.get("friction_active") else "",

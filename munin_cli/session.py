@@ -164,6 +164,10 @@ _SAFETY_KEYS = {
     "max_joint_speed_rad_s": (30.0, "a rate > 0 in rad/s"),
     "speed_window": (5, "an integer number of ticks >= 1"),
     "reply_timeout_s": (0.020, "a time in s, 0 < t <= 1 (hardware: no valid state for this long stops the run)"),
+    "oscillation_window_s": (0.05, "a time > 0 in s (the oscillation detector's window, munin_cli/oscillation.py)"),
+    "oscillation_current_step_A": (0.2, "a current > 0 in A (a tick-to-tick change of a commanded current that alternates: a buzz)"),
+    "oscillation_growth": (1.5, "a factor > 0 (window-to-window growth of the joint speed rms)"),
+    "oscillation_speed_rad_s": (0.05, "a rate > 0 in rad/s (below it no growth counts)"),
 }
 
 
@@ -178,6 +182,10 @@ class SafetyLimits:
     max_joint_speed_rad_s: float = 30.0
     speed_window: int = 5
     reply_timeout_s: float = 0.020  # hardware only: the UDP client's limit without a valid state
+    oscillation_window_s: float = 0.05
+    oscillation_current_step_A: float = 0.2
+    oscillation_growth: float = 1.5
+    oscillation_speed_rad_s: float = 0.05
 
     @classmethod
     def from_device(cls, params, **overrides) -> "SafetyLimits":
@@ -202,6 +210,7 @@ class SafetyLimits:
                     (k.startswith("workspace") and v < 0)
                     or (k.startswith("max") and v <= 0)
                     or (k == "reply_timeout_s" and not 0 < v <= 1.0)
+                    or (k.startswith("oscillation") and not 0 < v < 1e6)
                 ):
                     raise InputError(f"{src}: key 'safety.{k}': expected {what}, got {v!r}")
                 values[k] = float(v)
