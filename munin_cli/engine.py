@@ -163,7 +163,8 @@ def build_environment(env: EnvironmentPlan, prompt: Callable[[str], None] | None
         elif w.kind == "multisine":
             from munin_cli.sim.environment import MultisineWrench
 
-            e.add_wrench(MultisineWrench(w.wrench, w.f0_Hz, w.f1_Hz, w.period_s, w.n_lines, t_start_s=w.t_start_s, t_end_s=w.t_end_s))
+            e.add_wrench(MultisineWrench(w.wrench, w.f0_Hz, w.f1_Hz, w.period_s, w.n_lines, t_start_s=w.t_start_s, t_end_s=w.t_end_s,
+                                         ramp_s=w.ramp_s))
         else:
             raise InputError(f"wrench kind: expected step, ramp, chirp or multisine, got {w.kind!r}")
     for s in env.springs:
@@ -326,7 +327,11 @@ def execute(
 
 
 def _tag(plan: RunPlan):
-    return plan.tag or (plan.name if plan.name != plan.protocol else None)
+    """The run id's tag: the plan's tag, else its name (a dot reads 'p': md0.2 -> md0p2)."""
+    import re
+
+    tag = plan.tag or (plan.name if plan.name != plan.protocol else None)
+    return re.sub(r"[^A-Za-z0-9_-]", "-", tag.replace(".", "p")) if tag else tag
 
 
 def _session(plan: RunPlan, params, observer, friction, *, runs_dir, data_dir, command_line, confirm, prompt, progress,
@@ -342,6 +347,8 @@ def _session(plan: RunPlan, params, observer, friction, *, runs_dir, data_dir, c
     controller, prov = build_controller(plan, params, observer, friction, prompt=prompt)
     limits = SafetyLimits.from_device(params, **dict(plan.safety))
     device, actions = open_device(plan, params, data_dir)
+    if getattr(plan.controller, "current_limit_A", 0.0) > 0 and not isinstance(plan.controller, HomingPlan):
+        device.limit_current(plan.controller.current_limit_A)
     writer = None
     try:
         if plan.device.is_hardware and confirm is not None:

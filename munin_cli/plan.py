@@ -153,6 +153,7 @@ class AdmittancePlan:
 @dataclass(frozen=True)
 class JointPDPlan:
     """Joint PD tracking piecewise-linear references (friction identification, ch 4-2-2):
+    current_limit_A: float = 0.0  # > 0: a lower current limit for this run (stepping the stable range on hardware)
     knots ``times_s[j]``, ``positions_rad[j]`` per joint; gains and limits of the protocol."""
 
     kind = "joint_pd"

@@ -102,3 +102,44 @@ def test_explorer_map_limits_file_and_guard(run_cli, tmp_path):
     r = run_cli("--data-dir", d, "run-admittance", "--md", "6.39e-5,3,0.5", "--kd", "0.0023,60,11.3", "--kp", "0.085,2000,640",
                 "--duration", "0.05", "--no-report", "--device", "udp://127.0.0.1:9")
     assert r.exit_code == 2 and "outside the measured range" in r.stderr
+
+
+def test_stepping_the_stable_range_on_the_emulator(munin_device, tmp_path):
+    """The hardware path on loopback: the active map's points along a ray, from the inside out
+    at a reduced current limit, each a short logged session; a point beyond the boundary
+    (here a pure-damping ray pushed to 1.6 x the simulated map: a buzz) is stopped by the
+    oscillation detector and the ray goes no further."""
+    import json
+    import subprocess
+    import sys
+
+    from munin_cli import limits_store
+    from test_udp_emulator import _emulator, _home_record, relaxed_device_file
+
+    from munin_cli.logs import read_meta
+
+    ldir = tmp_path / "limits"
+    # a map of one mass and one ray (pure damping, 90 deg): allowed radius 24 (Md^-1 KDd 6000 1/s,
+    # beyond the ~1900 1/s boundary) so that its last points must stop
+    limits_store.save(ldir, {"axis": "x", "md_kg": [1.0], "phi_deg": [90.0], "r_allowed": [[24.0]], "kp_ref": 15790.0, "kd_ref": 250.0})
+    relaxed_device_file(tmp_path)
+    emu = _emulator(munin_device, seed=31, profile="realistic")  # its current noise excites an unstable loop
+    try:
+        _home_record(tmp_path, emu)
+        cmd = [sys.executable, "-m", "munin_cli", "--data-dir", str(tmp_path), "--reports-dir", str(tmp_path / "r"), "explore-limits",
+               "--device", emu.url, "--md", "1", "--yes", "--hold-s", "1.0", "--current-limit", "2.0", "--json"]
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    finally:
+        emu.stop()
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout.strip().splitlines()[-1])
+    import pandas as pd
+
+    pts = pd.read_csv(f"{out['report']}/hardware_points.csv")
+    print("\n", pts[["fraction", "r", "kdd", "end_reason"]].to_string())
+    assert list(pts.fraction) == sorted(pts.fraction)  # from the inside outwards
+    assert pts.stable.iloc[0] and pts.end_reason.iloc[0] == "completed"  # 0.25 x 24 = 6 (1500 1/s): inside
+    assert (pts.end_reason == "oscillation").any() and pts.end_reason.iloc[-1] == "oscillation"  # stopped, and no further
+    for rid in pts.run_id:
+        meta = read_meta(tmp_path / "runs" / rid)
+        assert meta["plan"]["controller"]["current_limit_A"] == 2.0 and meta["plan"]["device"]["backend"] == "udp"

@@ -14,7 +14,7 @@ from munin_cli.commands.common import print_json, resolve_device, with_options
 def register(app: typer.Typer) -> None:
     @app.command("explore-limits")
     @with_options(md_kg="--md", axis="--axis", profile="--profile", rays="--rays", design="--design", device="--device",
-                  workers="--workers", scheduler="--scheduler", name="--design")
+                  workers="--workers", scheduler="--scheduler", name="--design", yes="--yes")
     def explore_cmd(
         ctx: typer.Context,
         md: Annotated[str, typer.Option("--md", help="Desired masses [kg], comma-separated.")] = "0.2,1,6",
@@ -26,6 +26,9 @@ def register(app: typer.Typer) -> None:
         seed: Annotated[int, typer.Option("--seed", help="Seed of the simulator's randomness.")] = 0,
         keep_runs: Annotated[bool, typer.Option("--keep-runs", help="Log every simulated run (default: summaries only).")] = False,
         no_activate: Annotated[bool, typer.Option("--no-activate", help="Write the limits file without making it the active one.")] = False,
+        yes: Annotated[bool, typer.Option("--yes", help="Hardware: enable the motors without asking.")] = False,
+        hold_s: Annotated[float, typer.Option("--hold-s", help="Hardware: seconds per point.")] = 3.0,
+        current_limit: Annotated[float, typer.Option("--current-limit", help="Hardware: current limit while stepping [A].")] = 1.0,
         workers: WorkersOption = None,
         scheduler: SchedulerOption = None,
         device: DeviceOption = "sim",
@@ -43,10 +46,15 @@ def register(app: typer.Typer) -> None:
         mds = [float(v) for v in parse_vector(md, len(md.split(",")), "--md", names="desired masses [kg], comma-separated")]
         with make_executor(workers, scheduler) as ex:
             out = explore_limits(c, spec, md_kg=mds, axis=axis, design=design, profile=profile, rays=rays, steps=steps, seed=seed,
-                                 executor=ex, keep_runs=keep_runs, activate=not no_activate,
-                                 progress=None if json_out or not sys.stderr.isatty() else _bar())
+                                 executor=ex if not spec.is_hardware else None, keep_runs=keep_runs, activate=not no_activate,
+                                 progress=None if json_out or not sys.stderr.isatty() else _bar(),
+                                 hardware={"yes": yes, "hold_s": hold_s, "current_limit_A": current_limit,
+                                           "command_line": ["munin", *sys.argv[1:]]})
         if json_out:
             print_json({k: v for k, v in out.items() if k not in ("points", "boundary", "box")})
+            return
+        if spec.is_hardware:
+            print(f"{out['runs']} points stepped on {device}, {out['unstable']} did not complete; report {out['report']}")
             return
         b = out["boundary"]
         for md_kg in mds:

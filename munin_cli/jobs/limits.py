@@ -5,6 +5,7 @@ file that the gain guard uses (:mod:`munin_cli.control.limits`)."""
 from __future__ import annotations
 
 import math
+import sys
 import time
 from pathlib import Path
 from typing import Any, Sequence
@@ -17,7 +18,7 @@ from munin_cli.errors import InputError
 
 def explore_limits(context, spec, *, md_kg: Sequence[float], axis: str = "x", design: str | None = None, profile: str = "realistic",
                    rays: int = 24, steps: int = 6, seed: int = 0, executor=None, keep_runs: bool = False, activate: bool = True,
-                   progress=None) -> dict[str, Any]:
+                   progress=None, hardware: dict | None = None) -> dict[str, Any]:
     """Predict the boundary along ``rays`` rays per Md, bisect it ``steps`` times by simulation,
     write the report and the limits file; returns the tables, the agreement counts and paths."""
     from munin_cli import limits_store
@@ -27,8 +28,6 @@ def explore_limits(context, spec, *, md_kg: Sequence[float], axis: str = "x", de
     from munin_cli.protocols import zwidth as zw
     from munin_cli.sim.profiles import PROFILE_NAMES
 
-    if spec.is_hardware:
-        raise InputError("device: the explorer maps the stable range on the simulator; stepping it on hardware is not built yet")
     if axis not in ("x", "y"):
         raise InputError(f"axis: expected x or y, got {axis!r}")
     if profile not in PROFILE_NAMES:
@@ -39,6 +38,8 @@ def explore_limits(context, spec, *, md_kg: Sequence[float], axis: str = "x", de
     if not (2 <= rays <= 360) or not (1 <= steps <= 20):
         raise InputError(f"rays: expected 2..360 rays and 1..20 bisection steps, got {rays} and {steps}")
     i = ("theta", "x", "y").index(axis)
+    if spec.is_hardware:
+        return step_hardware(context, spec, md_kg=md_kg, axis=axis, design=design, progress=progress, **(hardware or {}))
     params = spec.params
     obs = design if design is not None else active_observer(context.data_dir)
     stores = Stores(Path(context.data_dir))
@@ -130,3 +131,81 @@ def explore_limits(context, spec, *, md_kg: Sequence[float], axis: str = "x", de
     return {"report": str(rdir), "report_id": rid, "limits": str(lim), "points": pts, "boundary": bnd, "box": box, **info,
             "runs_per_s": len(pts) / t_sim if t_sim > 0 else math.nan}
 
+
+
+FRACTIONS = (0.25, 0.5, 0.75, 1.0)
+DITHER_M, DITHER_HZ = 20e-6, 5.0  # a small reference dither on the axis: excites the loop, so an unstable point shows itself
+
+
+def step_hardware(context, spec, *, md_kg, axis: str, design: str | None = None, yes: bool = False, hold_s: float = 3.0,
+                  current_limit_A: float = 1.0, fractions=FRACTIONS, command_line=None, prompt=None, progress=None) -> dict[str, Any]:
+    """Step the stable range on the hardware: along each ray of the active (simulated) map, the
+    points at ``fractions`` of its allowed radius, from the inside outwards, each a short
+    session (``hold_s``; a 20 um, 5 Hz reference dither along the axis excites the loop, and the
+    operator may give the handle a light push when told) at a reduced current limit, ended by the oscillation detector at the first sign of growth;
+    a ray stops at its first point that did not complete. Asks once before enabling."""
+    from munin_cli import limits_store
+    from munin_cli.device.factory import confirm_enable
+    from munin_cli.engine import Stores, active_observer, execute
+    from munin_cli.plan import AdmittancePlan, DevicePlan, RunPlan, device_plan_fields
+    from munin_cli.protocols import zwidth as zw
+
+    zmap = limits_store.load_active(Path(context.data_dir) / "limits")
+    if zmap is None or zmap.get("axis") != axis:
+        raise InputError(f"device: stepping the stable range on hardware needs an active simulated map of axis {axis} "
+                         "(run `munin explore-limits` on the simulator first)")
+    i = ("theta", "x", "y").index(axis)
+    mds = [float(m) for m in zmap["md_kg"]]
+    params = spec.params
+    obs = design if design is not None else active_observer(context.data_dir)
+    dev = DevicePlan(**device_plan_fields(params, backend="udp", address=f"{spec.host}:{spec.port}"), profile="")
+    stores = Stores(Path(context.data_dir))
+    say = prompt or (lambda m: print(f"munin: operator: {m}", file=sys.stderr, flush=True))
+    rows = []
+    confirmed = {"done": False}
+
+    def confirm(d):
+        if not confirmed["done"]:
+            confirm_enable(d, yes, what=f"step the stable range of {axis} (motors on, at most {current_limit_A:g} A)")
+            confirmed["done"] = True
+
+    dither = [0.0, 0.0, 0.0]
+    dither[i] = DITHER_M if i else DITHER_M / 0.05
+    for md in md_kg:
+        if md not in mds:
+            raise InputError(f"md_kg: {md:g} kg is not a mass of the active map ({', '.join(f'{m:g}' for m in mds)} kg)")
+        k_md = mds.index(md)
+        for ray, phi_deg in enumerate(zmap["phi_deg"]):
+            phi = math.radians(float(phi_deg))
+            for f in fractions:
+                r = f * float(zmap["r_allowed"][k_md][ray])
+                kp, kd = zw.gains(i, md, phi, r)
+                md3, kp3, kd3 = list(zw.HOLD_MD), list(zw.HOLD_KP), list(zw.HOLD_KD)
+                md3[i], kp3[i], kd3[i] = md, kp, kd
+                plan = RunPlan(protocol="zwidth", name=f"hw-{axis}-md{md:g}-ray{ray}-f{f:g}", tag="", device=dev, duration_s=float(hold_s),
+                               controller=AdmittancePlan(md=tuple(md3), kd=tuple(kd3), kp=tuple(kp3), p_ref=(), friction_compensation=False,
+                                                         current_limit_A=float(current_limit_A), dither=tuple(dither), dither_hz=DITHER_HZ),
+                               observer=obs, instructions=f"Md {md:g} kg, ray {phi_deg:.0f} deg at {f:g} of the allowed radius: once the "
+                               f"handle holds, give it a light push along {axis} and let go", labels={"axis": axis, "md_kg": md, "ray": ray,
+                                                                                                       "fraction": f, "r": r})
+                res = execute(plan, context.data_dir, command_line=command_line, stores=stores, confirm=confirm, prompt=say)
+                rows.append({"md_kg": md, "ray": ray, "phi_deg": float(phi_deg), "fraction": f, "r": r, "kpd": kp, "kdd": kd,
+                             "end_reason": res.end_reason, "stable": res.ok, "run_id": res.run_id})
+                if progress is not None:
+                    progress(len(rows), len(md_kg) * len(zmap["phi_deg"]) * len(fractions))
+                if res.exit_code == 130:
+                    raise KeyboardInterrupt
+                if not res.ok:
+                    break  # never past the first unstable point of a ray
+    pts = pd.DataFrame(rows)
+    from munin_cli.report.common import MARKDOWN_FILE, markdown_table, new_report_dir, write_csv, write_text
+
+    rid, rdir = new_report_dir(context.reports_dir, "zwidth-hw", axis)
+    write_csv(pts, rdir, "hardware_points")
+    write_text(rdir / MARKDOWN_FILE, "\n".join([
+        f"# Stable range stepped on the hardware, axis {axis}", "",
+        f"Map {zmap.get('limits_id', '')}; current limit {current_limit_A:g} A; {hold_s:g} s per point; a ray stops at its first "
+        "point that did not complete (the oscillation detector or the supervisor ended it).", "", markdown_table(pts), ""]))
+    return {"report": str(rdir), "report_id": rid, "points": pts, "runs": len(pts), "unstable": int((~pts.stable).sum()) if len(pts) else 0,
+            "limits": zmap.get("limits_id", ""), "axis": axis, "md_kg": list(md_kg), "runs_per_s": math.nan, "disagreements": 0,
+            "judged": 0, "boundary": pd.DataFrame(), "box": pd.DataFrame()}
