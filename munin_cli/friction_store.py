@@ -64,11 +64,17 @@ class StoredTable:
         return tuple(int(j) for j in self.meta.get("joints", sorted(self.rows.joint.unique())))
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-    os.replace(tmp, path)
+def _write_atomic(path: Path, data: bytes, what: str = "writing the friction store") -> None:
+    """Unique exclusive temporary file (never through a link), fsync, rename (logs.write_atomic)."""
+    from munin_cli.logs import write_atomic
+
+    write_atomic(path, data, what=what)
+
+
+def _read_meta(path: Path) -> dict:
+    from munin_cli.logs import read_toml_file
+
+    return read_toml_file(path, "friction table metadata file")
 
 
 def _parquet_bytes(df: pd.DataFrame) -> bytes:
@@ -113,7 +119,9 @@ def save_table(
             raise InputError(f"friction table: missing column {col!r}")
     lookup = FrictionTable.from_frame(rows)
     friction_dir = Path(friction_dir)
-    friction_dir.mkdir(parents=True, exist_ok=True)
+    from munin_cli.logs import check_writable_dir
+
+    check_writable_dir(friction_dir, "friction tables folder")
     when = when or _dt.datetime.now(_dt.timezone.utc)
     # claim the id by creating its (empty) folder: two commands in the same second get two ids
     tid = new_table_id(friction_dir, tag, when)
@@ -128,28 +136,53 @@ def save_table(
     path = friction_dir / tid
     import tempfile
 
-    tmpdir = Path(tempfile.mkdtemp(prefix=f".{tid}.", suffix=".tmp", dir=friction_dir))
+    import shutil
+
+    from munin_cli.errors import DiskError
+    from munin_cli.logs import fsync_dir
+
     full_meta = {
         "table_id": tid,
         "created_utc": when.strftime("%Y-%m-%dT%H:%M:%SZ"),
         "tag": tag,
         **dict(meta),
     }
-    (tmpdir / TABLE_FILE).write_bytes(_parquet_bytes(rows.reset_index(drop=True)))
-    if points is not None:
-        (tmpdir / POINTS_FILE).write_bytes(_parquet_bytes(points.reset_index(drop=True)))
-    (tmpdir / META_FILE).write_text(dumps_toml(full_meta), encoding="utf-8")
-    os.replace(tmpdir, path)  # onto the claimed empty folder: the table appears complete
-    return StoredTable(tid, path, tomllib.loads((path / META_FILE).read_text()), rows.reset_index(drop=True), points, False, lookup)
+    tmpdir = None
+    try:
+        # a fresh folder only this process knows (mkdtemp: exclusive, mode 0700 until renamed)
+        tmpdir = Path(tempfile.mkdtemp(prefix=f".{tid}.", suffix=".tmp", dir=friction_dir))
+        _write_atomic(tmpdir / TABLE_FILE, _parquet_bytes(rows.reset_index(drop=True)))
+        if points is not None:
+            _write_atomic(tmpdir / POINTS_FILE, _parquet_bytes(points.reset_index(drop=True)))
+        _write_atomic(tmpdir / META_FILE, dumps_toml(full_meta).encode("utf-8"))
+        os.chmod(tmpdir, 0o755)
+        os.replace(tmpdir, path)  # onto the claimed empty folder: the table appears complete
+        tmpdir = None
+        fsync_dir(friction_dir)
+    except OSError as exc:
+        if not isinstance(exc, DiskError):
+            exc = DiskError("writing the friction table", getattr(exc, "filename", None) or path, exc)
+        raise exc from None
+    finally:
+        if tmpdir is not None:
+            shutil.rmtree(tmpdir, ignore_errors=True)
+            try:
+                path.rmdir()  # the claimed id, still empty
+            except OSError:
+                pass
+    return StoredTable(tid, path, _read_meta(path / META_FILE), rows.reset_index(drop=True), points, False, lookup)
 
 
 def active_id(friction_dir: str | Path) -> str | None:
     """The id in the ``active`` marker, or None."""
+    from munin_cli.logs import read_text_file
+
     f = Path(friction_dir) / ACTIVE_FILE
-    try:
-        text = f.read_text(encoding="utf-8").strip()
-    except FileNotFoundError:
+    if not f.exists() and not f.is_symlink():
         return None
+    text = read_text_file(f, "active friction table marker").strip()
+    if text and not all(c.isalnum() and c.isascii() or c in "-_" for c in text):
+        raise InputError(f"{f}: expected a friction table id, got {text[:80]!r}")
     return text or None
 
 
@@ -173,12 +206,7 @@ def load(friction_dir: str | Path, ref: str | Path) -> StoredTable:
     """A table by id, unique id prefix, or folder path (InputError if none or ambiguous)."""
     friction_dir = Path(friction_dir)
     path = _resolve(friction_dir, ref)
-    try:
-        meta = tomllib.loads((path / META_FILE).read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError(f"{path / META_FILE}: metadata file not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"{path / META_FILE}: not valid TOML ({exc})") from None
+    meta = _read_meta(path / META_FILE)
     try:
         rows = pd.read_parquet(path / TABLE_FILE)
         points = pd.read_parquet(path / POINTS_FILE) if (path / POINTS_FILE).is_file() else None
@@ -209,8 +237,7 @@ def activate(friction_dir: str | Path, ref: str | Path) -> StoredTable:
     st.table  # refuse an unusable table before activating it
     if st.path.parent.resolve() != friction_dir.resolve():
         raise InputError(f"friction table {str(ref)!r}: only tables inside {friction_dir} can be activated")
-    friction_dir.mkdir(parents=True, exist_ok=True)
-    _write_atomic(friction_dir / ACTIVE_FILE, (st.path.name + "\n").encode())
+    _write_atomic(friction_dir / ACTIVE_FILE, (st.path.name + "\n").encode(), what="writing the active friction table marker")
     st.active = True
     return st
 
@@ -221,14 +248,21 @@ def list_tables(friction_dir: str | Path) -> list[dict[str, Any]]:
     friction_dir = Path(friction_dir)
     if not friction_dir.is_dir():
         return []
-    act = active_id(friction_dir)
+    from munin_cli.errors import warn
+
+    try:
+        act = active_id(friction_dir)
+    except InputError as exc:
+        warn(f"{exc}; no table is shown as active")
+        act = None
     out = []
     for d in sorted(friction_dir.iterdir()):
         if d.name.startswith(".") or not (d / TABLE_FILE).is_file():
             continue
         try:
-            meta = tomllib.loads((d / META_FILE).read_text(encoding="utf-8"))
-        except (OSError, tomllib.TOMLDecodeError):
+            meta = _read_meta(d / META_FILE)
+        except InputError as exc:
+            warn(f"{exc}; listed without its metadata")
             meta = {}
         dev = meta.get("device", {})
         out.append(

@@ -776,18 +776,15 @@ def _resolve_run_dir(run: str | Path, runs_dir: str | Path | None = None) -> Pat
     if not text or "\x00" in text:
         raise InputError(f"RUN: expected a run id or a run folder, got {text!r}")
     p = Path(text)
-    try:
-        if (p / RUN_FILE).is_file():
-            return p
-    except OSError:
-        pass
+    if _probe_file(p / RUN_FILE):
+        return p
     if runs_dir is not None and "/" not in text and text not in (".", ".."):
         rd = Path(runs_dir)
         cand = rd / text
+        if _probe_file(cand / RUN_FILE):
+            return cand
         try:
-            if (cand / RUN_FILE).is_file():
-                return cand
-            matches = sorted(d for d in rd.iterdir() if d.name.startswith(text) and (d / RUN_FILE).is_file()) if rd.is_dir() else []
+            matches = sorted(d for d in rd.iterdir() if d.name.startswith(text) and _probe_file(d / RUN_FILE)) if rd.is_dir() else []
         except OSError as exc:
             raise DiskError("reading the runs folder", rd, exc) from None
         if len(matches) == 1:
@@ -796,6 +793,14 @@ def _resolve_run_dir(run: str | Path, runs_dir: str | Path | None = None) -> Pat
             raise InputError(f"RUN: {text!r} matches {len(matches)} runs in {runs_dir}; give more of the id")
     where = f" (nor in {runs_dir})" if runs_dir is not None else ""
     raise InputError(f"RUN: no run folder with a {RUN_FILE} at {text!r}{where}")
+
+
+def _probe_file(p: Path) -> bool:
+    """``p.is_file()``, False for a name the OS refuses (too long, ...)."""
+    try:
+        return p.is_file()
+    except (OSError, ValueError):
+        return False
 
 
 def read_meta(run_dir: str | Path) -> dict:
@@ -1032,12 +1037,26 @@ def _quick_problems(d: Path, meta: Mapping) -> list[str]:
             if i not in idx:
                 out.append(f"{sdir / part_name(i)}: sample part missing")
     for f in parts:
-        try:
-            if f.stat().st_size < 12:
-                out.append(f"{f}: empty sample part")
-        except OSError as exc:
-            out.append(f"{f}: unreadable sample part ({exc.strerror})")
+        p = _parquet_magic_problem(f)
+        if p:
+            out.append(p)
     return out
+
+
+def _parquet_magic_problem(f: Path) -> str:
+    """"" if ``f`` starts and ends with Parquet's magic (a cheap check: no data read)."""
+    try:
+        with open(f, "rb") as fh:
+            head = fh.read(4)
+            if len(head) < 4:
+                return f"{f}: empty sample part"
+            fh.seek(-4, os.SEEK_END)
+            tail = fh.read(4)
+    except OSError as exc:
+        return f"{f}: unreadable sample part ({exc.strerror or exc})"
+    if head != b"PAR1" or tail != b"PAR1":
+        return f"{f}: not a Parquet file (damaged sample part)"
+    return ""
 
 
 def list_runs(runs_dir: str | Path, *, warn_problems: bool = False) -> list[dict]:
@@ -1075,12 +1094,7 @@ def list_runs(runs_dir: str | Path, *, warn_problems: bool = False) -> list[dict
         if reason == RUNNING:
             reason = "unfinished"
             n = count_samples(d)
-            for f in part_files(d):
-                try:
-                    if f.stat().st_size < 12:
-                        probs.append(f"{f}: empty sample part")
-                except OSError:
-                    pass
+            probs = [p for p in map(_parquet_magic_problem, part_files(d)) if p]
         else:
             probs = _quick_problems(d, meta)
         if warn_problems:

@@ -7,23 +7,82 @@ from typing import Annotated, Any, Optional
 
 import typer
 
-from munin_cli.commands.common import JsonOption, ctx_obj, print_json
+from munin_cli.commands.common import JsonOption, ctx_obj, options, print_json
 from munin_cli.errors import InputError
 
 
-def regenerate(target: str, runs_dir: Path, reports_dir: Path, *, out: Path | None = None) -> dict[str, Any]:
+def _is_file(p: Path) -> bool:
+    try:
+        return p.is_file()
+    except (OSError, ValueError):
+        return False
+
+
+def _check_out(out: Path | None) -> None:
+    if out is not None and Path(out).exists() and not Path(out).is_dir():
+        raise InputError(f"out: {out} exists and is not a folder; give a folder for the report")
+
+
+def _build(rv, protocol: str, run_dirs, dest: Path, info: dict, *, created: bool) -> dict:
+    """``rv.build`` with the runs that did not complete or are damaged left out (warned about,
+    listed in report.toml ``left_out``) unless --include-unfinished; a failure of the analysis
+    removes a report folder made for it and is one line (exit 2), never a traceback."""
+    import shutil
+
+    from munin_cli.errors import MuninError
+    from munin_cli.protocols.common import load_runs
+
+    try:
+        built = rv.build(protocol, run_dirs, dest, info=info)
+    except MuninError:
+        if created:
+            shutil.rmtree(dest, ignore_errors=True)
+        raise
+    except (ArithmeticError, LookupError, ValueError, TypeError) as exc:
+        if created:
+            shutil.rmtree(dest, ignore_errors=True)
+        raise InputError(f"RUN_OR_REPORT: the {protocol} runs cannot be analysed ({type(exc).__name__}: {exc}); "
+                         "a cut-short or damaged run is the usual cause (leave out --include-unfinished)") from None
+    kept = set(built.get("runs", []))
+    left = [str(d) for d in run_dirs if Path(d).name not in kept]
+    if left:
+        from munin_cli.report.common import read_report_toml, write_report_toml
+
+        rinfo = read_report_toml(dest)
+        rinfo["left_out"] = left
+        write_report_toml(dest, rinfo)
+        built["left_out"] = left
+    return built
+
+
+def regenerate(target: str, runs_dir: Path, reports_dir: Path, *, out: Path | None = None,
+               include_unfinished: bool = False) -> dict[str, Any]:
     """``target``: a report folder (with report.toml; rebuilt in place unless ``out``), or a
     run folder / run id of a validation (the report of all runs of that validation goes to
-    ``out`` or a new folder under ``reports_dir``)."""
-    from munin_cli.logs import _resolve_run_dir, read_meta
+    ``out`` or a new folder under ``reports_dir``). Runs that did not complete, or whose logs
+    are damaged, are left out of the tables with a warning (and listed in report.toml
+    ``left_out``) unless ``include_unfinished``."""
+    from munin_cli.protocols.common import including_unfinished
+    from munin_cli.report.common import REPORT_FILE
+
+    _check_out(out)
+    text = str(target)
+    if not text or "\x00" in text or len(text) > 4096:
+        raise InputError(f"RUN_OR_REPORT: expected a report folder, a run folder or a run id, got {text[:80]!r}")
+    p = Path(text)
+    if not _is_file(p / REPORT_FILE) and "/" not in text and _is_file(reports_dir / text / REPORT_FILE):
+        p = reports_dir / text
+    with including_unfinished(include_unfinished):
+        return _regenerate(p, text, Path(runs_dir), Path(reports_dir), out)
+
+
+def _regenerate(p: Path, target: str, runs_dir: Path, reports_dir: Path, out: Path | None) -> dict[str, Any]:
+    from munin_cli.logs import _resolve_run_dir, check_writable_dir, read_meta
     from munin_cli.protocols.common import group_runs
     from munin_cli.report import validation as rv
     from munin_cli.report.common import REPORT_FILE, new_report_dir, read_report_toml
 
-    p = Path(target)
-    if not (p / REPORT_FILE).exists() and (reports_dir / target / REPORT_FILE).exists():
-        p = reports_dir / target
-    if (p / REPORT_FILE).exists():
+    if _is_file(p / REPORT_FILE):
         info = read_report_toml(p)
         kind = info.get("kind", "validation")
         dest = Path(out) if out is not None else p
@@ -31,30 +90,46 @@ def regenerate(target: str, runs_dir: Path, reports_dir: Path, *, out: Path | No
             from munin_cli.report.campaign import rebuild
 
             return rebuild(p, dest, runs_dir=runs_dir)
+        runs, dirs = info.get("runs", []), info.get("run_dirs", [])
+        if not isinstance(runs, list) or not isinstance(dirs, list):
+            raise InputError(f"{p / REPORT_FILE}: key 'runs': expected a list of run ids")
+        dirs = dirs + [None] * (len(runs) - len(dirs))
         run_dirs = []
-        for rid, d in zip(info.get("runs", []), info.get("run_dirs", [None] * len(info.get("runs", [])))):
-            if d and Path(d).is_dir():
-                run_dirs.append(Path(d))
+        for rid, d in zip(runs, dirs):
+            if d and Path(str(d)).is_dir():
+                run_dirs.append(Path(str(d)))
             else:
-                run_dirs.append(_resolve_run_dir(rid, runs_dir))
-        keep = {k: v for k, v in info.items() if k not in ("kind", "protocol", "report_id", "runs", "run_dirs", "main_table", "tables", "figures")}
-        built = rv.build(info["protocol"], run_dirs, dest, info=keep)
-        return {"report": str(dest), "protocol": info["protocol"], "runs": built["runs"], "tables": list(built["tables"])}
+                run_dirs.append(_resolve_run_dir(str(rid), runs_dir))
+        left = info.get("left_out", [])  # left out last time: judged again
+        run_dirs += [Path(str(d)) for d in (left if isinstance(left, list) else []) if Path(str(d)).is_dir()]
+        keep = {k: v for k, v in info.items() if k not in ("kind", "protocol", "report_id", "runs", "run_dirs", "main_table", "tables", "figures", "left_out")}
+        if out is not None:
+            check_writable_dir(dest, "report folder")
+        built = _build(rv, str(info.get("protocol", "")), run_dirs, dest, keep, created=False)
+        return {"report": str(dest), "protocol": info["protocol"], "runs": built["runs"], "tables": list(built["tables"]),
+                "left_out": built.get("left_out", [])}
     run_dir = _resolve_run_dir(target, runs_dir)
     meta = read_meta(run_dir)
     protocol = meta.get("protocol", "")
     if protocol not in rv.PROTOCOLS:
         raise InputError(f"RUN_OR_REPORT: run {meta.get('run_id')} is a {protocol!r} run; reports exist for {', '.join(rv.PROTOCOLS)} runs")
-    group = meta.get("plan", {}).get("labels", {}).get("validation", "")
+    plan = meta.get("plan", {})
+    labels = plan.get("labels", {}) if isinstance(plan, dict) else {}
+    group = str(labels.get("validation", "")) if isinstance(labels, dict) else ""
     run_dirs = group_runs(run_dir.parent, group) if group else [run_dir]
     if run_dir.resolve() not in [d.resolve() for d in run_dirs]:
         run_dirs = [run_dir]
     if out is not None:
         dest = Path(out)
+        created = not dest.exists()
+        check_writable_dir(dest, "report folder")
     else:
+        check_writable_dir(reports_dir, "reports folder")
         _, dest = new_report_dir(reports_dir, protocol, "regen")
-    built = rv.build(protocol, run_dirs, dest, info={"validation": group, "regenerated_from": str(target)})
-    return {"report": str(dest), "protocol": protocol, "runs": built["runs"], "tables": list(built["tables"])}
+        created = True
+    built = _build(rv, protocol, run_dirs, dest, {"validation": group, "regenerated_from": str(target)}, created=created)
+    return {"report": str(dest), "protocol": protocol, "runs": built["runs"], "tables": list(built["tables"]),
+            "left_out": built.get("left_out", [])}
 
 
 def register(app: typer.Typer) -> None:
@@ -63,11 +138,15 @@ def register(app: typer.Typer) -> None:
         ctx: typer.Context,
         target: Annotated[str, typer.Argument(metavar="RUN_OR_REPORT", help="A report folder, or a run folder / run id of a validation.")],
         out: Annotated[Optional[Path], typer.Option("--out", help="Write the report here (default: in place for a report folder).")] = None,
+        include_unfinished: Annotated[bool, typer.Option("--include-unfinished", help="Keep runs that did not complete (killed, stopped early) or whose logs are damaged in the tables (default: left out, with a warning).")] = False,
         json_out: JsonOption = False,
     ) -> None:
-        """Regenerate a validation or campaign report from its run logs (no rerun)."""
+        """Regenerate a validation or campaign report from its run logs (no rerun). Runs that
+        did not complete or are damaged are left out of the tables (with a warning, and listed
+        in report.toml) unless --include-unfinished."""
         c = ctx_obj(ctx)
-        r = regenerate(target, c.runs_dir, c.reports_dir, out=out)
+        with options(out="--out"):
+            r = regenerate(target, c.runs_dir, c.reports_dir, out=out, include_unfinished=include_unfinished)
         if json_out:
             print_json(r)
         else:

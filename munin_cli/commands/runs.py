@@ -17,15 +17,18 @@ def _table(rows: list[list[str]], header: list[str]) -> str:
 
 
 def show_run(run: str, runs_dir) -> dict:
-    """Provenance (run.toml without its column list) and a summary of the samples."""
+    """Provenance (run.toml without its column list), a summary of the samples, and the run's
+    state (``complete``, ``unfinished``, ``damaged``) with the problems found (each unreadable
+    or missing file is also one warning)."""
     from munin_cli import logs
 
-    run_dir = logs._resolve_run_dir(run, runs_dir)
-    meta, df = logs.read_run(run_dir)
-    meta = dict(meta)
-    columns = meta.pop("columns", list(df.columns))
-    summary = logs.summarize_samples(df, meta.get("sample_time_s"))
-    return {"run_dir": str(run_dir), "meta": meta, "columns": columns, "summary": summary}
+    r = logs.load_run(run, runs_dir=runs_dir)
+    meta = dict(r.meta)
+    columns = meta.pop("columns", list(r.samples.columns))
+    st = meta.get("sample_time_s")
+    summary = logs.summarize_samples(r.samples, st if isinstance(st, (int, float)) and not isinstance(st, bool) and st > 0 else None)
+    return {"run_dir": str(r.run_dir), "meta": meta, "columns": columns, "summary": summary, "state": r.state,
+            "problems": list(r.problems), "journal_rows": r.journal_rows}
 
 
 def _fmt(v) -> str:
@@ -42,19 +45,21 @@ def register(app: typer.Typer) -> None:
 
     @runs_app.command("list")
     def list_cmd(ctx: typer.Context, json_out: JsonOption = False) -> None:
-        """Table of the runs: id, protocol, start time, samples, end reason."""
+        """Table of the runs: id, protocol, start time, samples, end reason, state (complete,
+        unfinished: killed or still running, damaged: a file is missing or unreadable, warned
+        about)."""
         from munin_cli import logs
 
         runs_dir = ctx_obj(ctx).runs_dir
-        runs = logs.list_runs(runs_dir)
+        runs = logs.list_runs(runs_dir, warn_problems=True)
         if json_out:
             print_json({"runs_dir": str(runs_dir), "runs": [{**r, "path": str(r["path"])} for r in runs]})
             return
         if not runs:
             typer.echo(f"no runs in {runs_dir}")
             return
-        rows = [[r["id"], r["protocol"], r["start_utc"], str(r["n_samples"]), r["end_reason"]] for r in runs]
-        typer.echo(_table(rows, ["id", "protocol", "start (UTC)", "samples", "end reason"]))
+        rows = [[r["id"], r["protocol"], r["start_utc"], str(r["n_samples"]), r["end_reason"], r["state"]] for r in runs]
+        typer.echo(_table(rows, ["id", "protocol", "start (UTC)", "samples", "end reason", "state"]))
 
     @runs_app.command("show")
     def show_cmd(
@@ -70,23 +75,25 @@ def register(app: typer.Typer) -> None:
             return
         meta, s = out["meta"], out["summary"]
         typer.echo(f"run {meta.get('run_id', '?')}  ({out['run_dir']})")
+        typer.echo(f"  state: {out['state']}" + (f" ({len(out['problems'])} problem(s), warned above)" if out["problems"] else "")
+                   + (f"; {out['journal_rows']} samples read from the journal of a killed run" if out["journal_rows"] else ""))
         for key in ("protocol", "start_utc", "end_utc", "end_reason", "end_detail", "exit_code", "n_samples", "seed", "sample_time_s", "package_version", "git_revision", "friction_table"):
             if key in meta and meta[key] != "":
                 typer.echo(f"  {key}: {_fmt(meta[key])}")
-        if "command_line" in meta:
-            typer.echo(f"  command_line: {' '.join(meta['command_line'])}")
+        if isinstance(meta.get("command_line"), list):
+            typer.echo(f"  command_line: {' '.join(str(w) for w in meta['command_line'])}")
         for sect in ("device", "sim", "settings", "observer_gains"):
-            if sect in meta:
+            if isinstance(meta.get(sect), dict):
                 typer.echo(f"  [{sect}] " + ", ".join(f"{k}={_fmt(v)}" for k, v in meta[sect].items()))
-        if "plan" in meta:
+        if isinstance(meta.get("plan"), dict):
             pl = meta["plan"]
-            d, c = pl.get("device", {}), pl.get("controller", {})
+            d, c = (pl.get(k) if isinstance(pl.get(k), dict) else {} for k in ("device", "controller"))
             typer.echo(
                 f"  [plan] {pl.get('protocol')}/{pl.get('name')}: {c.get('kind')} controller on {d.get('backend')}"
                 + (f" (profile {d.get('profile')}, seed {d.get('seed')})" if d.get("backend") == "sim" else f" ({d.get('address')})")
                 + f", {_fmt(pl.get('duration_s'))} s; rerun with `munin runs rerun {meta.get('run_id', '?')}`"
             )
-        if "protocol_file" in meta:
+        if isinstance(meta.get("protocol_file"), dict):
             typer.echo(f"  protocol_file: {meta['protocol_file'].get('path')} (sha256 {meta['protocol_file'].get('sha256', '')[:12]})")
         typer.echo("samples:")
         typer.echo(f"  rows: {s['n_samples']}")

@@ -91,9 +91,9 @@ def save(observers_dir: Path, design: ObserverDesign, *, activate: bool = True, 
         device_sha256=getattr(device, "sha256", "") if device is not None else "",
         created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
     )
-    tmp = path.with_suffix(".toml.tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
+    from munin_cli.logs import write_atomic
+
+    write_atomic(path, text.encode("utf-8"), what="writing the observer file")
     if activate:
         set_active(observers_dir, name)
     return path
@@ -103,16 +103,23 @@ def set_active(observers_dir: Path, name: str) -> None:
     check_name(name)
     if not (observers_dir / f"{name}.toml").exists():
         raise InputError(f"{observers_dir / (name + '.toml')}: observer file not found")
-    tmp = observers_dir / (ACTIVE_FILE + ".tmp")
-    tmp.write_text(name + "\n")
-    tmp.replace(observers_dir / ACTIVE_FILE)
+    from munin_cli.logs import write_atomic
+
+    write_atomic(observers_dir / ACTIVE_FILE, (name + "\n").encode("utf-8"), what="writing the active observer marker")
 
 
 def active_name(observers_dir: Path) -> str | None:
-    f = observers_dir / ACTIVE_FILE
-    if not f.exists():
+    from munin_cli.logs import read_text_file
+
+    f = Path(observers_dir) / ACTIVE_FILE
+    if not f.exists() and not f.is_symlink():
         return None
-    name = f.read_text().strip()
+    name = read_text_file(f, "active observer marker").strip()
+    if name:
+        try:
+            check_name(name)
+        except InputError:
+            raise InputError(f"{f}: expected an observer name, got {name[:80]!r}") from None
     return name or None
 
 
@@ -141,12 +148,9 @@ def _num(data, key, path, positive=True):
 def load(path: Path) -> ObserverDesign:
     """Read and validate one observer file."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError(f"{path}: observer file not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"{path}: not valid TOML ({exc})") from None
+    from munin_cli.logs import read_toml_file
+
+    data = read_toml_file(path, "observer file")
     Ts = _num(data, "sample_time_s", path)
     l1 = _vec(data, "L_pdot", 3, path)
     l2 = _vec(data, "L_pddot", 3, path)

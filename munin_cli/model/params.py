@@ -341,8 +341,14 @@ def load_device(path: str | Path = DEFAULT_DEVICE_PATH) -> Device:
         raise InputError(f"{path}: device file not found") from None
     except OSError as exc:
         raise InputError(f"{path}: cannot read device file ({exc.strerror})") from None
+    if b"\x00" in raw:
+        raise InputError(f"{path}: device file: expected UTF-8 text, got a binary file")
     try:
-        data = tomllib.loads(raw.decode("utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{path}: device file: not UTF-8 text (byte {exc.start})") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
         raise InputError(f"{path}: not valid TOML ({exc})") from None
     return parse_device(data, source=str(path), sha256=hashlib.sha256(raw).hexdigest())

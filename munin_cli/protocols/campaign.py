@@ -127,19 +127,16 @@ def campaigns_dir(data_dir: str | Path) -> Path:
 
 
 def read_state(cdir: Path) -> dict:
-    path = Path(cdir) / STATE_FILE
-    try:
-        return tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError(f"{path}: campaign state file not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"{path}: not valid TOML ({exc})") from None
+    """A campaign's state; a missing, binary, non-UTF-8 or invalid file is an InputError naming it."""
+    from munin_cli.logs import read_toml_file
+
+    return read_toml_file(Path(cdir) / STATE_FILE, "campaign state file")
 
 
 def write_state(cdir: Path, state: Mapping) -> None:
     from munin_cli.logs import dumps_toml, write_atomic
 
-    write_atomic(Path(cdir) / STATE_FILE, dumps_toml(state).encode("utf-8"))
+    write_atomic(Path(cdir) / STATE_FILE, dumps_toml(state).encode("utf-8"), what="writing the campaign state")
 
 
 def list_campaigns(data_dir: str | Path) -> list[dict]:

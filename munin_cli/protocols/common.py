@@ -15,6 +15,8 @@ of ch 5-2, 1 when nothing saturates).
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -237,11 +239,12 @@ def repeats_and_compare(r: Reader, data: Mapping, defaults: Mapping[str, Any]) -
 
 def read_protocol_file(path: str | Path, name: str) -> tuple[dict, str]:
     """(table, text) of a protocol file whose ``name`` must be ``name``."""
+    from munin_cli.logs import read_text_file
+
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError(f"protocol_file: {path}: file not found") from None
+    if not path.exists():
+        raise InputError(f"protocol_file: {path}: file not found")
+    text = read_text_file(path, "protocol file")
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -284,18 +287,68 @@ def saturated_mask(df: pd.DataFrame) -> np.ndarray:
     return m
 
 
-def load_runs(run_dirs: Sequence[str | Path]) -> list[tuple[dict, Any, RunPlan]]:
-    """``(meta, samples, plan)`` of each run folder; on hardware the lead-in is cut off and
-    times start at the plan's t = 0."""
-    from munin_cli.logs import read_run
+#: set by :func:`including_unfinished` (``munin report --include-unfinished``)
+_INCLUDE_UNFINISHED: contextvars.ContextVar[bool] = contextvars.ContextVar("munin_include_unfinished", default=False)
 
-    out = []
+
+@contextlib.contextmanager
+def including_unfinished(on: bool = True):
+    """Within this block :func:`load_runs` keeps unfinished and damaged runs (with a warning)."""
+    tok = _INCLUDE_UNFINISHED.set(bool(on))
+    try:
+        yield
+    finally:
+        _INCLUDE_UNFINISHED.reset(tok)
+
+
+class LoadedRuns(list):
+    """:func:`load_runs`' answer: a list of ``(meta, samples, plan)``, with ``left_out``: one
+    ``{"run_id", "run_dir", "state", "end_reason", "why"}`` per run it did not keep."""
+
+    left_out: list
+
+
+def run_verdict(r) -> str:
+    """Why a run read by :func:`munin_cli.logs.load_run` is not fit for a results table (""
+    if it is): killed or still running, stopped early, or damaged files."""
+    reason = str(r.meta.get("end_reason", "running"))
+    if r.damaged:
+        return "damaged (" + "; ".join(r.problems[:2]) + (f"; {len(r.problems) - 2} more" if len(r.problems) > 2 else "") + ")"
+    if reason == "running":
+        return "unfinished (killed, or still running)"
+    if reason != "completed":
+        return f"ended early ({reason})"
+    return ""
+
+
+def load_runs(run_dirs: Sequence[str | Path], *, include_unfinished: bool | None = None) -> LoadedRuns:
+    """``(meta, samples, plan)`` of each run folder; on hardware the lead-in is cut off and
+    times start at the plan's t = 0. Unreadable parts are skipped with one warning naming the
+    file. Runs that did not complete (killed, stopped early) or are damaged are left out with a
+    warning (listed in ``left_out``) unless ``include_unfinished`` (default: the
+    :func:`including_unfinished` block's setting), which keeps them, warned about."""
+    from munin_cli.errors import warn
+    from munin_cli.logs import load_run
+
+    keep_all = _INCLUDE_UNFINISHED.get() if include_unfinished is None else bool(include_unfinished)
+    out = LoadedRuns()
+    out.left_out = []
     for d in run_dirs:
-        meta, df = read_run(d)
+        r = load_run(d)
+        meta, df = r.meta, r.samples
+        why = run_verdict(r)
+        if why:
+            rid = str(meta.get("run_id", Path(d).name))
+            if not keep_all:
+                warn(f"run {rid}: {why}: left out of the results (include it with --include-unfinished)")
+                out.left_out.append({"run_id": rid, "run_dir": str(r.run_dir), "state": r.state,
+                                     "end_reason": str(meta.get("end_reason", "running")), "why": why})
+                continue
+            warn(f"run {rid}: {why}: included as asked (--include-unfinished)")
         plan = plan_of(meta)
         c = plan.controller
         t0 = float(getattr(c, "lead_in_s", 0.0)) if plan.device.is_hardware else 0.0
-        if len(df):
+        if len(df) and "t_s" in df:
             t = df["t_s"].to_numpy(dtype=float)
             rel = t - t[0]
             if t0 > 0 or t[0] != 0.0:
@@ -307,30 +360,32 @@ def load_runs(run_dirs: Sequence[str | Path]) -> list[tuple[dict, Any, RunPlan]]
 
 
 def group_runs(runs_dir: str | Path, group: str) -> list[Path]:
-    """The run folders under ``runs_dir`` whose ``settings.validation`` is ``group``, in order."""
+    """The run folders under ``runs_dir`` whose ``[plan.labels] validation`` is ``group``, in
+    order; run folders whose run.toml cannot be read are skipped with one warning each."""
+    from munin_cli.errors import warn
     from munin_cli.logs import list_runs, read_meta
-
-    import sys
 
     out = []
     unreadable = 0
     for r in list_runs(runs_dir):
         try:
             meta = read_meta(r["path"])
-        except InputError:
+        except InputError as exc:
             unreadable += 1
+            warn(f"{exc}; run skipped")
             continue
-        lab = meta.get("plan", {}).get("labels", {})
+        plan = meta.get("plan", {})
+        lab = plan.get("labels", {}) if isinstance(plan, Mapping) else {}
+        if not isinstance(lab, Mapping):
+            continue
+        idx = lab.get("validation_index", 0)
         if group and lab.get("validation") == group:
-            out.append((int(lab.get("validation_index", 0)), Path(r["path"])))
+            out.append((int(idx) if isinstance(idx, int) and not isinstance(idx, bool) else 0, Path(r["path"])))
     out.sort(key=lambda e: e[0])
     indices = [i for i, _ in out]
     if out and indices != list(range(indices[0], indices[0] + len(indices))):
-        print(
-            f"munin: warning: validation {group}: runs missing from the sequence (indices {indices}); "
-            f"{unreadable} run folder(s) under {runs_dir} have no readable run.toml",
-            file=sys.stderr,
-        )
+        warn(f"validation {group}: runs missing from the sequence (indices {indices}); "
+             f"{unreadable} run folder(s) under {runs_dir} have no readable run.toml")
     return [p for _, p in out]
 
 

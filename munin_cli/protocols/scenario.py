@@ -75,15 +75,16 @@ def load_scenario(name_or_path: str) -> RunPlan:
     plan of an admittance run on the simulator (see the module docstring). Without
     ``duration_s`` the plan's duration is 0 and without ``[gains] md`` its ``md`` is ``()``:
     the caller supplies them."""
-    p = Path(name_or_path)
+    from munin_cli.logs import read_toml_file
+
+    text = str(name_or_path)
+    p = Path(text) if text and "\x00" not in text else Path("-")
     if not (p.suffix == ".toml" and p.exists()):
-        p = scenarios_dir() / f"{name_or_path}.toml"
+        ok_name = text and len(text) <= 200 and "/" not in text and "\x00" not in text
+        p = scenarios_dir() / f"{text}.toml" if ok_name else Path("/nonexistent")
     if not p.exists():
-        raise InputError(f"scenario: expected one of {', '.join(list_scenarios())} or a scenario file, got {name_or_path!r}")
-    try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"{p}: not valid TOML ({exc})") from None
+        raise InputError(f"scenario: expected one of {', '.join(list_scenarios())} or a scenario file, got {text[:200]!r}")
+    data = read_toml_file(p, "scenario file")
     src = str(p)
     _only(data, SCENARIO_KEYS, src)
     duration = 0.0
