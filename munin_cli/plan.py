@@ -54,7 +54,9 @@ class ScriptedWrench:
     """A scripted external wrench (theta, x, y) on the simulated handle: ``step`` (``wrench``
     from ``t_start_s`` to ``t_end_s``), ``ramp`` (0 at ``t_start_s`` to ``wrench`` at
     ``t_end_s``, held), ``chirp`` (amplitude ``wrench``, ``f0_Hz`` to ``f1_Hz`` from
-    ``t_start_s`` to ``t_end_s``)."""
+    ``t_start_s`` to ``t_end_s``), ``multisine`` (``wrench`` the rms per axis, ``n_lines``
+    lines from ``f0_Hz`` to ``f1_Hz`` on the grid of ``period_s``, from ``t_start_s`` to
+    ``t_end_s``; issue 14's bandwidth protocol)."""
 
     kind: str
     wrench: Vec3
@@ -62,6 +64,9 @@ class ScriptedWrench:
     t_end_s: float = math.inf
     f0_Hz: float = 0.0
     f1_Hz: float = 0.0
+    period_s: float = 0.0  # multisine: the period [s] (lines on its grid)
+    n_lines: int = 0  # multisine: number of log-spaced lines from f0_Hz to f1_Hz
+    ramp_s: float = 0.0  # multisine: amplitude faded in over this time
 
 
 @dataclass(frozen=True)

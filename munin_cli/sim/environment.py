@@ -158,6 +158,64 @@ class ChirpWrench:
         return (s * a[0], s * a[1], s * a[2])
 
 
+def multisine_lines(f0_Hz: float, f1_Hz: float, period_s: float, n_lines: int, must=(1.0, 5.0, 10.0)):
+    """``(frequencies [Hz], phases [rad])`` of a multisine: ``n_lines`` lines log-spaced from
+    ``f0_Hz`` to ``f1_Hz`` on the grid of the period (multiples of ``1 / period_s``, distinct),
+    plus the grid lines of ``must`` inside the band; phases uniform random from a fixed seed
+    (a stationary signal: Schroeder phases sweep the frequency like a chirp within each
+    period, which a growth detector takes for an oscillation)."""
+    df = 1.0 / float(period_s)
+    want = np.geomspace(float(f0_Hz), float(f1_Hz), int(n_lines))
+    k = sorted(set(int(max(1, round(f / df))) for f in want) | {int(round(f / df)) for f in must if f0_Hz <= f <= f1_Hz})
+    n = len(k)
+    freqs = tuple(float(i * df) for i in k)
+    phases = tuple(float(v) for v in np.random.default_rng(14).uniform(-math.pi, math.pi, n))
+    return freqs, phases
+
+
+@dataclass(frozen=True)
+class MultisineWrench:
+    """A periodic multisine per axis from ``t_start_s`` to ``t_end_s`` (zero outside):
+    ``sum_j a sin(2 pi f_j (t - t_start_s) + phi_j)`` with the lines of :func:`multisine_lines`
+    and ``a = rms sqrt(2 / n)`` so that ``rms`` (per axis) is the signal's rms (over whole
+    periods)."""
+
+    rms: Vec3
+    f0_Hz: float
+    f1_Hz: float
+    period_s: float
+    n_lines: int
+    t_start_s: float = 0.0
+    t_end_s: float = math.inf
+    ramp_s: float = 0.0  # amplitude faded in linearly over this time from t_start_s
+
+    def __post_init__(self):
+        object.__setattr__(self, "rms", _vec3(self.rms, "multisine rms"))
+        _finite(self.f0_Hz, "multisine f0_Hz", positive=True)
+        _finite(self.f1_Hz, "multisine f1_Hz", positive=True)
+        _finite(self.period_s, "multisine period_s", positive=True)
+        if not (self.f1_Hz > self.f0_Hz and int(self.n_lines) >= 1):
+            raise InputError(f"multisine: expected f1_Hz > f0_Hz and n_lines >= 1, got {self.f0_Hz!r}, {self.f1_Hz!r}, {self.n_lines!r}")
+        f, ph = multisine_lines(self.f0_Hz, self.f1_Hz, self.period_s, int(self.n_lines))
+        object.__setattr__(self, "_w", tuple(2.0 * math.pi * v for v in f))
+        object.__setattr__(self, "_ph", ph)
+        object.__setattr__(self, "_a", math.sqrt(2.0 / len(f)))
+
+    def wrench(self, t: float) -> Vec3:
+        if t < self.t_start_s or t > self.t_end_s:
+            return (0.0, 0.0, 0.0)
+        tau = t - self.t_start_s
+        sn = math.sin
+        s = 0.0
+        for w, ph in zip(self._w, self._ph):
+            s += sn(w * tau + ph)
+        s *= self._a
+        if tau < self.ramp_s:
+            s *= tau / self.ramp_s
+        r = self.rms
+        return (s * r[0], s * r[1], s * r[2])
+
+
 @dataclass(frozen=True)
 class HandImpedance:
     """A hand as a spring-damper in (theta, x, y) to a moving target:

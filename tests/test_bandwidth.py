@@ -1,0 +1,81 @@
+"""Bandwidth protocol (issue 14): the measured response of every design's force estimate to the
+simulator's true wrench (H1 over whole multisine periods) agrees with the predicted G(jw)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from munin_cli.control import observer_store
+from munin_cli.control.designs import make_design
+from munin_cli.protocols import bandwidth as bw
+from munin_cli.protocols.common import load_runs
+from munin_cli.sim.environment import MultisineWrench, multisine_lines
+
+REPO = Path(__file__).resolve().parents[1]
+DESIGNS = {
+    "thesis": {},
+    "momentum-virtual": {"estimator": "momentum", "law": "virtual", "xy_hz": 40.0, "zeta": 0.7},
+}
+# the kalman designs (thesis or virtual law): predicted stable per axis, but in the current
+# tree their simulator runs grow from rest on all axes and the session's oscillation detector
+# stops them (issue 14, open: see docs/control.md); they are left out here until that is found.
+
+
+def test_multisine_lines_and_rms():
+    f, ph = multisine_lines(0.2, 50.0, 10.0, 40)
+    assert min(f) >= 0.2 - 1e-12 and max(f) <= 50.0 + 1e-12
+    assert all(abs(v * 10.0 - round(v * 10.0)) < 1e-9 for v in f)  # on the period's grid
+    assert {1.0, 5.0, 10.0} <= set(f) and len(set(f)) == len(f)
+    w = MultisineWrench((0.0, 1.5, 0.0), 0.2, 50.0, 10.0, 40)
+    t = np.arange(0, 10.0, 1e-3)
+    x = np.array([w.wrench(v)[1] for v in t])
+    assert abs(np.sqrt(np.mean(x**2)) - 1.5) < 1e-6
+    X = np.fft.rfft(x)
+    k = np.rint(np.array(f) * 10.0).astype(int)
+    assert np.sum(np.abs(X[k]) ** 2) / np.sum(np.abs(X) ** 2) > 1 - 1e-9  # energy only on the lines
+
+
+def test_hardware_refuses_with_one_line(munin_device, tmp_path):
+    from munin_cli.errors import InputError
+    from munin_cli.jobs.bandwidth import run_bandwidth
+
+    with pytest.raises(InputError) as e:
+        run_bandwidth(munin_device, tmp_path, tmp_path, backend="udp")
+    assert "\n" not in str(e.value) and "simulator" in str(e.value)
+
+
+@pytest.fixture(scope="module")
+def short_file(tmp_path_factory):
+    """Other values than the default protocol file: x only, 2 periods of 8 s, another admittance."""
+    p = tmp_path_factory.mktemp("bw") / "bandwidth_short.toml"
+    p.write_text((REPO / "protocols" / "bandwidth.toml").read_text().replace('axes = ["x", "y"]', 'axes = ["x"]')
+                 .replace("period_s = 10.0", "period_s = 8.0").replace("periods = 3", "periods = 2")
+                 .replace("md = [6.389e-5, 0.5, 0.5]", "md = [6.389e-5, 0.8, 0.8]").replace("kp = [0.085, 100.0, 100.0]", "kp = [0.085, 150.0, 150.0]"))
+    return p
+
+
+@pytest.mark.parametrize("key", list(DESIGNS))
+def test_measured_response_agrees_with_the_prediction_up_to_10_hz(munin_device, tmp_path, short_file, key, capsys):
+    """Ideal profile (the linear loop's assumptions: no friction, no quantization, exact model):
+    within 1 dB and 5 degrees up to 10 Hz (in fact within hundredths). On ``realistic`` see
+    README (issue 14 results)."""
+    from conftest import run_protocol_plans
+
+    d = make_design(munin_device, name=key, **DESIGNS[key])
+    observer_store.save(tmp_path / "observers", d)
+    cfg = bw.load_config(short_file)
+    runs = run_protocol_plans(bw.plan(cfg), munin_device, tmp_path, profile="ideal", protocol_file=short_file)
+    res = bw.analyze(load_runs(runs), cfg, params=munin_device)
+    t = res.tables["bandwidth"]
+    with capsys.disabled():
+        print(f"\n{key}: " + t[["axis", "bandwidth_hz", "predicted_bandwidth_hz", "gain_err_1hz_db", "phase_err_1hz_deg", "gain_err_10hz_db",
+                                "phase_err_10hz_deg", "max_gain_err_db", "max_phase_err_deg"]].round(4).to_string())
+    assert (t.lines_checked > 10).all()
+    assert (t.max_gain_err_db < 1.0).all() and (t.max_phase_err_deg < 5.0).all()
+    assert (t.max_gain_err_db < 0.05).all() and (t.max_phase_err_deg < 0.5).all()
+    r = res.tables["response"]
+    assert np.isfinite(r.gain_db).all()
