@@ -74,6 +74,13 @@ def _click_exceptions():
     return exceptions
 
 
+def _os_error_line(exc: OSError) -> str:
+    """``<path>: <errno text>`` of an OS error that no layer below turned into a DiskError."""
+    where = ": ".join(str(f) for f in (exc.filename, exc.filename2) if f)
+    text = exc.strerror or str(exc) or type(exc).__name__
+    return f"{where}: {text}" if where else f"{type(exc).__name__}: {text}"
+
+
 def main(argv: list[str] | None = None) -> None:
     """Console entry point: runs the app and maps errors to one stderr line and exit codes.
 
@@ -87,6 +94,9 @@ def main(argv: list[str] | None = None) -> None:
         msg = _NUMPY_REPR.sub(r"\2", msg)  # np.float64(0.5) -> 0.5: users see numbers, not reprs
         print(f"munin: error: {msg}", file=sys.stderr)
         sys.exit(exc.exit_code)
+    except OSError as exc:  # a file operation the OS refused (full disk, read-only, ...): exit 1, one line
+        print(f"munin: error: {_os_error_line(exc)}", file=sys.stderr)
+        sys.exit(1)
     except (KeyboardInterrupt, typer.Abort):
         print("munin: interrupted", file=sys.stderr)
         sys.exit(130)

@@ -459,8 +459,24 @@ class RunWriter:
         self._raised = False
         self.n_later_errors = 0
         if self.run_dir is not None:
-            write_run_toml(self.run_dir, self.meta)
+            try:
+                write_run_toml(self.run_dir, self.meta)
+            except BaseException:
+                self._discard_empty_folder()
+                raise
         self._warm_up()
+
+    def _discard_empty_folder(self) -> None:
+        """A run folder whose run.toml could not be written at the start holds nothing: remove
+        it (only if empty), so no run folder without a run.toml is left behind."""
+        if self._executor is not None:
+            self._executor.shutdown(wait=False)
+            self._jexecutor.shutdown(wait=False)
+        for d in (self.samples_dir, self.run_dir):
+            try:
+                d.rmdir()
+            except OSError:
+                break
 
     def _new_buffer(self):
         buf = np.zeros((self.part_rows, len(self.columns)), dtype=np.float64)

@@ -46,7 +46,7 @@ from typing import Any, Callable, Mapping, Protocol, Sequence, runtime_checkable
 import numpy as np
 
 from munin_cli.device.base import DeviceError, status_of
-from munin_cli.errors import ControllerStop, InputError, MuninError, RunComplete
+from munin_cli.errors import ControllerStop, DiskError, InputError, MuninError, RunComplete
 from munin_cli.model.kinematics import AssemblyError, MeasuredPose
 
 # ----------------------------------------------------------------------------- columns
@@ -498,6 +498,9 @@ def run_session(
             pacer.wait(k)
     except KeyboardInterrupt:
         end_reason, detail, exit_code = "interrupted", "KeyboardInterrupt", EXIT_INTERRUPTED
+    except DiskError as exc:  # the log cannot be written (disk full, file-size limit, folder gone)
+        end_reason, detail, exit_code = "disk_error", str(exc), EXIT_SAFETY
+        pending_exc = exc
     except BaseException as exc:
         end_reason, detail, exit_code = "error", f"{type(exc).__name__}: {exc}", EXIT_SAFETY
         pending_exc = exc

@@ -52,10 +52,10 @@ def new_report_dir(reports_dir: str | Path, protocol: str, tag: str | None = Non
 
 
 def write_csv(df: pd.DataFrame, out_dir: Path, name: str) -> Path:
+    from munin_cli.logs import write_atomic  # unique exclusive temporary file, fsync, rename
+
     path = Path(out_dir) / f"{name}.csv"
-    tmp = path.with_name(f".{path.name}.tmp")
-    df.to_csv(tmp, index=False, float_format="%.10g")
-    tmp.replace(path)
+    write_atomic(path, df.to_csv(index=False, float_format="%.10g").encode("utf-8"), what="writing the report")
     return path
 
 
@@ -66,9 +66,9 @@ def read_csv(out_dir: Path, name: str) -> pd.DataFrame:
 def save_figure(fig, path: Path, dpi: int = 110) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp.png")
-    fig.savefig(tmp, dpi=dpi)
-    tmp.replace(path)
+    from munin_cli.logs import write_file_atomic
+
+    write_file_atomic(path, lambda fh: fig.savefig(fh, dpi=dpi, format=path.suffix.lstrip(".") or "png"), what="writing the report")
     plt = matplotlib_agg()
     plt.close(fig)
     return path
@@ -102,10 +102,10 @@ def markdown_table(df: pd.DataFrame, columns: Sequence[str] | None = None, digit
 
 
 def write_text(path: Path, text: str) -> Path:
+    from munin_cli.logs import write_atomic
+
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text, encoding="utf-8")
-    tmp.replace(path)
+    write_atomic(path, text.encode("utf-8"), what="writing the report")
     return path
 
 
