@@ -45,6 +45,7 @@ from munin_cli.device.base import (
 )
 from munin_cli.errors import InputError, MuninError
 from munin_cli.model.params import Device as DeviceParams
+from munin_cli.sim.environment import _EPOCH as _env_epoch
 
 #: ground-truth log columns, in the order of :attr:`SimTruth.values`
 TRUTH_COLUMNS: tuple[str, ...] = (
@@ -177,6 +178,13 @@ class SimDevice(HapticDevice):
         self._exact = not bool(getattr(prof, "encoder_quantization", True))
         #: the Status of every (enabled, estop, fault) combination (read() looks it up)
         self._status_table = {(e, s, f): status_of(e, s, f, False) for e in (False, True) for s in (False, True) for f in (False, True)}
+        # the compiled plant (munin_cli.fast) reads counts, angles and truth in one call into
+        # these two buffers (copied into each Sample)
+        self._cbuf = np.zeros(4, dtype=np.int64)
+        self._qbuf = np.zeros(4)
+        kp = getattr(plant, "_kp", None) if self._fast_truth else None
+        if kp is not None:
+            kp.bind(self._cbuf, self._qbuf, self._rad_per_count)
 
     # ----------------------------------------------------------------- status
     @property
@@ -220,6 +228,23 @@ class SimDevice(HapticDevice):
         if self._closed:
             raise DeviceClosed("read() on a closed device")
         plant = self.plant
+        kp = plant._kp if self._fast_truth else None
+        if kp is not None:
+            # the compiled plant: counts, angles and the truth tuple in one call (the same
+            # numbers as the branch below; tests/test_fast_paths.py)
+            if _env_epoch[0] != plant._env_epoch:
+                plant._env_sync()
+            r = kp.read() if plant._kp is not None else None
+            if r is not None:
+                t_s, truth = r
+                if self._switches is None:
+                    switches = _NO_SWITCHES
+                else:
+                    switches = tuple(bool(s * (truth[13 + i] - a) >= 0.0) for i, (a, s) in enumerate(self._switches))
+                return Sample(t_s, self._cbuf.copy(), self._qbuf.copy(), switches, self._status_table[(self._enabled, self._estop, self._fault)],
+                              self._applied, SimTruth(t_s, truth))
+            if plant._stale:
+                plant._pull()
         if self._fast_truth:
             # one list of counts, two small arrays (no ufunc call: the same products)
             cl = plant.encoder_counts_list()

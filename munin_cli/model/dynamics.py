@@ -14,7 +14,10 @@ The Coriolis/centrifugal wrench comes two ways:
   ``-1/2 d(pdot^T M pdot)/dp`` (ch 7-1).
 
 :class:`MuninModel` precomputes the per-leg constants once and evaluates everything in one
-pass of scalar arithmetic; it is the function on the 1 kHz path (see benchmarks/).
+pass of scalar arithmetic; it is the function on the 1 kHz path (see benchmarks/). That pass,
+:meth:`MuninModel._core`, is the reference; with the compiled extension (:mod:`munin_cli.fast`,
+docs/simulator.md "Compiled path") each model binds ``_core`` to its C transcription, which
+gives the same numbers bit for bit (``MUNIN_NO_JIT=1`` keeps the reference).
 """
 
 from __future__ import annotations
@@ -119,6 +122,32 @@ class MuninModel:
         self._mq = S * self.r + ee.mass * ee.com  # first moment about P, along the bar
         self._m00 = m_sum * self.r**2 + ee.Izz + ee.mass * ee.com**2
         self._m11 = m_sum + ee.mass
+        self._attach_compiled()
+
+    def _attach_compiled(self) -> None:
+        """Bind ``self._core`` to the compiled core (:mod:`munin_cli.fast`) when it is
+        available and not switched off (``MUNIN_NO_JIT``); the method below stays the
+        reference, and the compiled one hands it every input where it would raise."""
+        self.__dict__.pop("_core", None)
+        from munin_cli import fast
+
+        k = fast.kernels()
+        if k is None:
+            return
+        # the reference the compiled core calls on failure: a copy without the compiled core
+        # (no reference cycle between the model and the extension object)
+        ref = object.__new__(MuninModel)
+        ref.__dict__.update(self.__dict__)
+        self._core = k.Core((self.r, self._mq, self._m00, self._m11), self._groups, self._with_q, ref._core).eval
+
+    def __getstate__(self):  # (pickle, copy: the compiled core is rebuilt, not copied)
+        d = dict(self.__dict__)
+        d.pop("_core", None)
+        return d
+
+    def __setstate__(self, d):
+        self.__dict__.update(d)
+        self._attach_compiled()
 
     # ------------------------------------------------------------------ core, one pass
     def _core(self, th: float, x: float, y: float, pdot):
@@ -252,12 +281,17 @@ class MuninModel:
         inertia of actuated joint i, i.e. ``M + J^T diag(extra) J`` (the Coriolis term is that
         of the true masses). The simulator's implicit viscous step uses it for ``M + h J^T B
         J``."""
+        return self._shifted(extra_joint_inertia)._core
+
+    def _shifted(self, extra_joint_inertia) -> "MuninModel":
+        """The model whose :meth:`_core` is :meth:`_core_shifted`'s (no angles)."""
         shifted = object.__new__(MuninModel)
         shifted.__dict__.update(self.__dict__)
         shifted._kc = tuple(kc[:9] + (kc[9] + float(e),) + kc[10:] for kc, e in zip(self._kc, extra_joint_inertia))
         shifted._groups = shifted._five_bars()
         shifted._with_q = False  # its user (the simulator's substep) needs no angles
-        return shifted._core
+        shifted._attach_compiled()
+        return shifted
 
     # ------------------------------------------------------------------ public API
     def evaluate(self, p, pdot=None) -> Evaluation:

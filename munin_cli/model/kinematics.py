@@ -277,7 +277,9 @@ class MeasuredPose:
     """Forward kinematics of the measured angles on the 1 kHz path: the same closed form as
     :func:`fk` (five-bars A and B closed by circle intersection,
     pose = midpoint and angle of the bar) with the leg constants precomputed, on plain floats.
-    ``__call__(q) -> (theta, x, y)`` or raises :class:`AssemblyError`."""
+    ``__call__(q) -> (theta, x, y)`` or raises :class:`AssemblyError`. With the compiled
+    extension (:mod:`munin_cli.fast`) the call runs its C transcription (the same numbers bit
+    for bit; ``MUNIN_NO_JIT=1`` keeps this reference)."""
 
     def __init__(self, geometry, *, bar_tolerance_m: float = 2e-3):
         legs = geometry.legs
@@ -286,6 +288,30 @@ class MeasuredPose:
         self._sa, self._sb = (int(v) for v in geometry.assembly_sign)
         self._bar = 2.0 * float(geometry.ee_half_length)
         self._tol = float(bar_tolerance_m)
+        self._c = None
+        from munin_cli import fast
+
+        k = fast.kernels()
+        if k is not None:
+            # the compiled transcription; where it would raise it calls this reference copy
+            ref = object.__new__(MeasuredPose)
+            ref.__dict__.update(self.__dict__)
+            self._c = k.FK(self._legs, self._l2, float(self._sa), float(self._sb), self._bar, self._tol, ref)
+
+    def __getstate__(self):  # (pickle, copy: the compiled call is rebuilt, not copied)
+        d = dict(self.__dict__)
+        d["_c"] = None
+        return d
+
+    def __setstate__(self, d):
+        self.__dict__.update(d)
+        from munin_cli import fast
+
+        k = fast.kernels()
+        if k is not None:
+            ref = object.__new__(MeasuredPose)
+            ref.__dict__.update(d)
+            self._c = k.FK(self._legs, self._l2, float(self._sa), float(self._sb), self._bar, self._tol, ref)
 
     @staticmethod
     def _meet(e1x, e1y, e2x, e2y, l1, l2, sign, name):
@@ -305,6 +331,9 @@ class MeasuredPose:
         return e1x + a * ux - sign * h * uy, e1y + a * uy + sign * h * ux
 
     def __call__(self, q):
+        c = self._c
+        if c is not None:
+            return c(q)
         q1, q2, q3, q4 = q
         cos, sin = math.cos, math.sin
         (b1x, b1y, a1), (b2x, b2y, a2), (b3x, b3y, a3), (b4x, b4y, a4) = self._legs

@@ -16,6 +16,13 @@ about and at the handle centre P, in the base frame (the thesis' W_P,ext reduced
 simulator calls it every physics substep, so it works on plain floats, not arrays).
 ``Environment.potential_energy(p)`` is the springs' stored energy [J] (moving an anchor
 changes it without work by the handle: account anchor moves separately in energy budgets).
+
+The compiled plant (:mod:`munin_cli.fast`) evaluates the same wrench from a packed copy of
+springs, step/ramp/chirp wrenches and hands made by :meth:`HandImpedance.from_waypoints`; it
+packs again whenever anything here changes through these classes (``add_*``,
+``set_anchor``, a spring's attributes: :data:`_EPOCH`). Change environments that way, not by
+editing their lists in place. Anything else (a hand on other path functions, a scripted
+wrench of another class) runs the plant on the reference.
 """
 
 from __future__ import annotations
@@ -29,6 +36,10 @@ import numpy as np
 from munin_cli.errors import InputError
 
 Vec3 = tuple[float, float, float]
+
+#: bumped by every change of any environment or spring (added parts, moved anchors, a spring's
+#: attributes): the compiled plant (munin_cli.fast) packs its environment again when it moved
+_EPOCH = [0]
 
 
 def _vec3(v, what: str) -> Vec3:
@@ -56,6 +67,10 @@ class Spring:
     """Linear spring from the handle centre to a movable anchor (x, y) [m]."""
 
     __slots__ = ("stiffness_N_m", "rest_length_m", "ax", "ay")
+
+    def __setattr__(self, name, value):
+        object.__setattr__(self, name, value)
+        _EPOCH[0] += 1
 
     def __init__(self, stiffness_N_m: float, anchor_m: Sequence[float], rest_length_m: float = 0.0):
         self.stiffness_N_m = _finite(stiffness_N_m, "spring stiffness_N_m", nonneg=True)
@@ -259,6 +274,10 @@ class HandImpedance:
             dt = t[i + 1] - t[i]
             return tuple((c[i + 1] - c[i]) / dt for c in cols)
 
+        # the waypoints as data for the compiled plant (munin_cli.fast), tied to these two
+        # functions: a hand built on other functions runs on the reference
+        path._munin_waypoints = (tuple(t), tuple(tuple(c) for c in cols))
+        path._munin_velocity = vel
         return cls(stiffness, damping, path, vel)
 
     def wrench_at(self, t: float, p, pdot) -> Vec3:
@@ -297,24 +316,27 @@ class Environment:
         if not isinstance(spring, Spring):
             raise InputError(f"environment: expected a Spring, got {spring!r}")
         self.springs.append(spring)
+        _EPOCH[0] += 1
         return len(self.springs) - 1
 
     def add_wrench(self, w) -> None:
         if not callable(getattr(w, "wrench", None)):
             raise InputError(f"environment: expected a scripted wrench with wrench(t), got {w!r}")
         self.wrenches.append(w)
+        _EPOCH[0] += 1
 
     def add_hand(self, hand: HandImpedance) -> None:
         if not isinstance(hand, HandImpedance):
             raise InputError(f"environment: expected a HandImpedance, got {hand!r}")
         self.hands.append(hand)
+        _EPOCH[0] += 1
 
     def set_anchor(self, index: int, anchor_m: Sequence[float]) -> None:
         """Move spring ``index``'s anchor to (x, y) [m] (takes effect at the next substep)."""
         if not 0 <= index < len(self.springs):
             raise InputError(f"set_anchor: spring index {index} out of range 0..{len(self.springs) - 1}")
         s = self.springs[index]
-        s.ax, s.ay = Spring._xy(anchor_m)
+        s.ax, s.ay = Spring._xy(anchor_m)  # (Spring.__setattr__ bumps _EPOCH)
 
     @property
     def is_empty(self) -> bool:

@@ -52,6 +52,7 @@ from munin_cli.errors import InputError, MuninError
 from munin_cli.model.dynamics import MuninModel
 from munin_cli.model.kinematics import TWO_PI, AssemblyError
 from munin_cli.model.params import Device
+from munin_cli.sim.environment import _EPOCH as _env_epoch
 from munin_cli.sim.friction import levels, solve_scalar, solve_step
 from munin_cli.sim.profiles import RunVariation, TruthProfile
 
@@ -160,7 +161,8 @@ class SimulatedMunin:
         self._core = self.model._core
         h = self.substep_s
         # the semi-implicit substep solves with Mt = M + h J^T B J (viscous friction implicit)
-        self._core_t = self.model._core_shifted(tuple(h * b for b in profile.viscous_Nms_rad)) if any(v > 0.0 for v in profile.viscous_Nms_rad) else self._core
+        self._core_t_model = self.model._shifted(tuple(h * b for b in profile.viscous_Nms_rad)) if any(v > 0.0 for v in profile.viscous_Nms_rad) else self.model
+        self._core_t = self._core_t_model._core
         self._legs = self.model._legs
         self._kc = self.model._kc
         self._r = self.model.r
@@ -208,7 +210,11 @@ class SimulatedMunin:
             self._v0 = tuple(float(v) for v in np.asarray(pdot0, dtype=float).reshape(3))
             if q0 is not None:
                 raise InputError("simulator: q0 is for decoupled mode; give the pose p0 instead")
+        #: the compiled plant (munin_cli.fast) while this plant runs on it, else None
+        self._kp = None
+        self._stale = False  # the compiled state is ahead of the Python attributes
         self.reset()
+        self._attach_compiled()
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
@@ -235,11 +241,15 @@ class SimulatedMunin:
             self._p = list(self._p0)
             self._v = list(self._v0)
             self._end_kinematics()
+        if self._kp is not None:
+            self._push(noise=True)
 
     def set_state(self, p, pdot=(0.0, 0.0, 0.0)) -> None:
         """Put the handle at pose ``p`` with velocity ``pdot`` (time and counters kept)."""
         if self.decoupled:
             raise InputError("set_state: the plant is in decoupled mode; use set_joint_state")
+        if self._stale:
+            self._pull()
         self._p = [float(v) for v in p]
         self._v = [float(v) for v in pdot]
         self._hint = None
@@ -248,13 +258,19 @@ class SimulatedMunin:
         self._w_cache = None
         self._core_key = None
         self._end_kinematics()
+        if self._kp is not None:
+            self._push()
 
     def set_joint_state(self, q, qdot=(0.0, 0.0, 0.0, 0.0)) -> None:
         """Decoupled mode: put the joints at ``q`` with rates ``qdot``."""
         if not self.decoupled:
             raise InputError("set_joint_state: only in decoupled mode; use set_state")
+        if self._stale:
+            self._pull()
         self._q = [float(v) for v in q]
         self._qd = [float(v) for v in qdot]
+        if self._kp is not None:
+            self._push()
 
     # ------------------------------------------------------------------ stepping
     def step(self, joint_torque_Nm) -> None:
@@ -291,6 +307,165 @@ class SimulatedMunin:
             self._end_kinematics()
         else:
             self._qd = [0.0, 0.0, 0.0, 0.0]
+
+    # ------------------------------------------------------------------ compiled path
+    def _attach_compiled(self) -> None:
+        """Run on the compiled plant (:mod:`munin_cli.fast`) when it is available, not switched
+        off (``MUNIN_NO_JIT``) and this configuration is one it transcribes: the semi-implicit
+        integrator (RK4 stays on the reference) and an environment of data (springs, step /
+        ramp / chirp wrenches, hands on waypoints). Same numbers bit for bit either way."""
+        from munin_cli import fast
+
+        k = fast.kernels()
+        if k is None or self.integrator != "semi-implicit":
+            return
+        packed = None
+        if self.environment is not None:
+            packed = fast.pack_environment(self.environment)
+            if packed is None:
+                return
+        cfg = fast.plant_config(self)
+        if cfg is None:
+            return
+        kp = k.Plant(cfg)
+        kp.set_env(packed)
+        self._env_packed = packed
+        self._env_epoch = _env_epoch[0]
+        self._noise_arr = None
+        self._kp = kp
+        self._kstep = kp.step
+        self._push(noise=True)
+        # the per-tick calls go straight to the compiled ones
+        self.step = self._step_compiled
+        self.encoder_counts_list = self._counts_compiled
+
+    def __getstate__(self):  # (pickle, copy: the state goes as the reference's, compiled again after)
+        if self._stale:
+            self._pull()
+        d = dict(self.__dict__)
+        compiled = d.pop("_kp", None) is not None
+        for name in ("_kstep", "step", "encoder_counts_list", "_noise_arr", "_env_packed", "_core", "_core_t"):
+            d.pop(name, None)
+        d["_kp"] = None
+        d["_stale"] = False
+        if compiled:
+            d["_noise_it"] = self._noise_rows_left()
+        d["_compiled"] = compiled
+        return d
+
+    def __setstate__(self, d):
+        compiled = d.pop("_compiled", False)
+        self.__dict__.update(d)
+        self._core = self.model._core
+        self._core_t = self._core_t_model._core
+        if compiled:
+            rows = self._noise_it
+            self._noise_it = iter(rows)
+            self._attach_compiled()
+            if self._kp is not None and rows:
+                # the rest of the current noise block, as the compiled plant's block
+                blk = np.zeros((NOISE_BLOCK, 4))
+                blk[NOISE_BLOCK - len(rows):] = rows
+                self._noise_arr = blk
+                self._kp.set_noise(blk)
+                self._kp.set_state({"noise_idx": NOISE_BLOCK - len(rows), "noise_row": self._noise_row})
+
+    def _noise_rows_left(self) -> list:
+        if not self._noise_on:
+            return []
+        idx = self._kp.get_state()["noise_idx"]
+        arr = self._noise_arr
+        return [] if arr is None or idx >= NOISE_BLOCK else arr[idx:].tolist()
+
+    def _drop_compiled(self) -> None:
+        """Back to the reference for good (the Python attributes take the state over)."""
+        if self._kp is None:
+            return
+        if self._stale:
+            self._pull()
+        self._kp = None
+        self._stale = False
+        for name in ("step", "encoder_counts_list"):
+            self.__dict__.pop(name, None)
+
+    def _pull(self) -> None:
+        """The compiled state into the Python attributes (the reference's state)."""
+        d = self._kp.get_state()
+        if not self.decoupled:
+            self._p, self._v, self._a, self._a_prev = d["p"], d["v"], d["a"], d["a_prev"]
+            self._core_key = None
+            self._core_val = None
+            self._pinv = None
+        self._fric, self._work, self._q, self._qd, self._n = d["fric"], d["work"], d["q"], d["qd"], d["n"]
+        self._hint = d["hint"]
+        self._w_cache = d["w"]
+        if self._noise_on:
+            idx = d["noise_idx"]
+            arr = self._noise_arr
+            self._noise_it = iter(()) if arr is None or idx >= NOISE_BLOCK else iter(arr[idx:].tolist())
+            self._noise_row = d["noise_row"]  # (zeros while the drive was off, as _ZERO4)
+        self._stale = False
+
+    def _push(self, noise: bool = False) -> None:
+        """The Python attributes into the compiled state (after reset / set_state); ``noise``:
+        the noise block starts again (reset)."""
+        d = {
+            "fric": self._fric, "work": self._work, "q": self._q, "qd": self._qd, "n": self._n,
+            "hint": self._hint, "w": self._w_cache,
+        }
+        if not self.decoupled:
+            d.update(p=self._p, v=self._v, a=self._a, a_prev=self._a_prev)
+        if noise:
+            d.update(noise_idx=NOISE_BLOCK, noise_row=(0.0, 0.0, 0.0, 0.0))
+            self._noise_arr = None
+        self._kp.set_state(d)
+        self._stale = False
+
+    def _env_sync(self) -> None:
+        """The environment changed (an anchor moved, a spring added): pack it again (or go
+        back to the reference if it no longer is data)."""
+        from munin_cli import fast
+
+        self._env_epoch = _env_epoch[0]
+        if self.environment is None:
+            return
+        packed = fast.pack_environment(self.environment)
+        if packed is None:
+            self._drop_compiled()
+            return
+        self._env_packed = packed
+        self._kp.set_env(packed)
+
+    def _step_compiled(self, joint_torque_Nm) -> None:
+        """:meth:`step` on the compiled plant."""
+        if _env_epoch[0] != self._env_epoch:
+            self._env_sync()
+            if self._kp is None:
+                return SimulatedMunin.step(self, joint_torque_Nm)
+        rc = self._kstep(joint_torque_Nm, self.amplifier_enabled)
+        self._stale = True
+        if rc:
+            self._step_compiled_slow(rc, joint_torque_Nm)
+
+    def _step_compiled_slow(self, rc: int, joint_torque_Nm) -> None:
+        while rc == 1:  # the next block of amplifier noise, drawn as the reference draws it
+            self._noise_arr = np.ascontiguousarray((self._torque_per_amp * self._noise_std) * self._rng.standard_normal((NOISE_BLOCK, 4)))
+            self._kp.set_noise(self._noise_arr)
+            rc = self._kstep(joint_torque_Nm, self.amplifier_enabled)
+        if rc == 2:
+            # where the reference raises (diverged, out of reach, no friction set, ...): it runs
+            # this control period from the same state and raises what it always raised; the
+            # plant stays on the reference from here
+            self._drop_compiled()
+            SimulatedMunin.step(self, joint_torque_Nm)
+
+    def _counts_compiled(self) -> list:
+        c = self._kp.counts()
+        if c is None:
+            if self._stale:
+                self._pull()
+            return SimulatedMunin.encoder_counts_list(self)
+        return c
 
     def _noise_block(self) -> list:
         """The next :data:`NOISE_BLOCK` control periods of amplifier noise, as joint torques
@@ -550,32 +725,46 @@ class SimulatedMunin:
     # ------------------------------------------------------------------ ground truth
     @property
     def t_s(self) -> float:
+        if self._stale:
+            self._pull()
         return self._n * self.substep_s
 
     @property
     def p_true(self) -> np.ndarray:
+        if self._stale:
+            self._pull()
         return _NAN3.copy() if self.decoupled else np.array(self._p)
 
     @property
     def pdot_true(self) -> np.ndarray:
+        if self._stale:
+            self._pull()
         return _NAN3.copy() if self.decoupled else np.array(self._v)
 
     @property
     def pddot_true(self) -> np.ndarray:
+        if self._stale:
+            self._pull()
         return _NAN3.copy() if self.decoupled else np.array(self._a)
 
     @property
     def q_true(self) -> np.ndarray:
+        if self._stale:
+            self._pull()
         return np.array(self._q)
 
     @property
     def qdot_true(self) -> np.ndarray:
+        if self._stale:
+            self._pull()
         return np.array(self._qd)
 
     @property
     def current_noise_A(self) -> np.ndarray:
         """The amplifier's noise current in the last control period (4,) [A] (0 while the
         drive was off or without noise)."""
+        if self._stale:
+            self._pull()
         return np.array(self._noise_row, dtype=float) / self._torque_per_amp
 
     @property
@@ -586,12 +775,23 @@ class SimulatedMunin:
 
     @property
     def tau_fric_true(self) -> np.ndarray:
+        if self._stale:
+            self._pull()
         return np.array(self._fric)
 
     @property
     def w_ext_true(self) -> np.ndarray:
         if self.decoupled:
             return _NAN3.copy()
+        if self._kp is not None:
+            if _env_epoch[0] != self._env_epoch:
+                self._env_sync()
+            if self._kp is not None:
+                w = self._kp.w_ext()
+                if w is not None:
+                    return np.array(w)
+        if self._stale:
+            self._pull()
         if self._w_cache is None:
             env = self.environment
             self._w_cache = (0.0, 0.0, 0.0) if env is None else tuple(env.wrench(self.t_s, tuple(self._p), tuple(self._v)))
@@ -601,6 +801,8 @@ class SimulatedMunin:
     def energy_flows(self) -> dict:
         """Work since the start [J] by the motors, the environment (external wrench) and
         friction (negative: dissipated), summed per substep as the integrator applies them."""
+        if self._stale:
+            self._pull()
         return {"work_motor_J": self._work[0], "work_external_J": self._work[1], "work_friction_J": self._work[2]}
 
     def encoder_counts(self) -> np.ndarray:
@@ -627,6 +829,8 @@ class SimulatedMunin:
 
     def kinetic_energy(self) -> float:
         """True kinetic energy [J] (the plant's own M(p))."""
+        if self._stale:
+            self._pull()
         if self.decoupled:
             return sum(0.5 * K * w * w for K, w in zip(self.K1, self._qd))
         return self.model.kinetic_energy(self._p, self._v)
@@ -635,6 +839,8 @@ class SimulatedMunin:
         """Energy stored in the environment's springs [J] (0 in decoupled mode)."""
         if self.decoupled or self.environment is None:
             return 0.0
+        if self._stale:
+            self._pull()
         return float(self.environment.potential_energy(self._p))
 
     def torques_from_currents(self, currents_A):

@@ -1,0 +1,1730 @@
+/* munin_cli.fast._kernels: the compiled hot paths of the simulator and the model core.
+ *
+ * Every function here is a line-by-line transcription of the plain-Python reference
+ * (munin_cli/model/dynamics.py MuninModel._core, munin_cli/model/kinematics.py MeasuredPose,
+ * munin_cli/sim/plant.py SimulatedMunin._substep / _substep_decoupled / _end_kinematics /
+ * encoder_counts_list, munin_cli/sim/friction.py solve_step and what it calls,
+ * munin_cli/sim/environment.py Environment.wrench for springs, step/ramp/chirp wrenches and
+ * hands on waypoints): the same operations in the same order on IEEE doubles, compiled without
+ * floating-point contraction or reassociation (setup.py: -ffp-contract=off, no -ffast-math),
+ * the same libm functions as CPython's math module. So the results are the reference's bit for
+ * bit (tests/test_fast_paths.py compares them).
+ *
+ * Nothing here raises the reference's domain errors itself: wherever the reference would raise
+ * (a leg out of reach, a singular leg, a diverged state, no friction active set, a division by
+ * zero), the compiled code gives up and its Python caller runs the reference on the same input,
+ * which raises exactly what it always raised (munin_cli/fast/__init__.py, docs/simulator.md).
+ *
+ * Bump KERNELS_VERSION with every change (munin_cli/fast/__init__.py refuses a stale build).
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <string.h>
+#include <stdint.h>
+
+#define KERNELS_VERSION 1
+
+/* step() results */
+#define RC_OK 0
+#define RC_NEED_NOISE 1
+#define RC_FALLBACK 2
+
+#define NOISE_BLOCK 1024
+#define SPEED0 1e3
+#define SPEED1 1e2
+#define SPEED2 1e2
+#define JINV_LIMIT 5e3
+#define TOL_U 1e-13
+#define TOL_G_REL 1e-9
+
+/* active-set codes (munin_cli/sim/friction.py) */
+#define SLIDE_POS 1
+#define SLIDE_NEG (-1)
+#define STUCK 0
+#define FREE 2
+
+/* ------------------------------------------------------------------------- helpers */
+static int seq_doubles(PyObject *o, double *out, Py_ssize_t n)
+{
+    /* n floats from a list, tuple, or anything indexable (numpy arrays), as float(o[i]) */
+    if (PyList_CheckExact(o) || PyTuple_CheckExact(o)) {
+        if (PySequence_Fast_GET_SIZE(o) != n) {
+            PyErr_Format(PyExc_ValueError, "expected %zd values", n);
+            return -1;
+        }
+        PyObject **items = PySequence_Fast_ITEMS(o);
+        for (Py_ssize_t i = 0; i < n; i++) {
+            PyObject *it = items[i];
+            double v = PyFloat_CheckExact(it) ? PyFloat_AS_DOUBLE(it) : PyFloat_AsDouble(it);
+            if (v == -1.0 && PyErr_Occurred()) return -1;
+            out[i] = v;
+        }
+        return 0;
+    }
+    Py_buffer view;
+    if (PyObject_CheckBuffer(o) && PyObject_GetBuffer(o, &view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) == 0) {
+        int ok = view.format != NULL && strcmp(view.format, "d") == 0 && view.ndim == 1 && view.shape[0] == n;
+        if (ok) memcpy(out, view.buf, (size_t)n * sizeof(double));
+        PyBuffer_Release(&view);
+        if (ok) return 0;
+    } else {
+        PyErr_Clear();
+    }
+    PyObject *f = PySequence_Fast(o, "expected a sequence of numbers");
+    if (f == NULL) return -1;
+    int rc = 0;
+    if (PySequence_Fast_GET_SIZE(f) != n) {
+        PyErr_Format(PyExc_ValueError, "expected %zd values", n);
+        rc = -1;
+    } else {
+        PyObject **items = PySequence_Fast_ITEMS(f);
+        for (Py_ssize_t i = 0; i < n; i++) {
+            double v = PyFloat_AsDouble(items[i]);
+            if (v == -1.0 && PyErr_Occurred()) { rc = -1; break; }
+            out[i] = v;
+        }
+    }
+    Py_DECREF(f);
+    return rc;
+}
+
+static PyObject *tuple3(double a, double b, double c)
+{
+    PyObject *t = PyTuple_New(3);
+    if (t == NULL) return NULL;
+    PyTuple_SET_ITEM(t, 0, PyFloat_FromDouble(a));
+    PyTuple_SET_ITEM(t, 1, PyFloat_FromDouble(b));
+    PyTuple_SET_ITEM(t, 2, PyFloat_FromDouble(c));
+    return t;
+}
+
+/* ------------------------------------------------------------------------- model core */
+typedef struct {
+    double bx, by, L1, d12, h1, es, i1, i2, KM, K, Ib, ml, L2;
+} CoreLeg;
+
+typedef struct {
+    double r, mq, m00, m11;
+    double side[2];
+    CoreLeg legs[4]; /* legs[2 g + j]: leg j of five-bar g, in MuninModel._groups order */
+    int with_q;
+} CoreC;
+
+/* MuninModel._core. Returns 0, or 1 where the reference raises (AssemblyError or a division by
+ * zero): the caller then runs the reference. */
+static int core_eval(const CoreC *cc, double th, double x, double y, int dyn, double wt, double vx, double vy,
+                     double qs[4], double rows[4][3], double m[6], double Cout[3])
+{
+    double r = cc->r;
+    double c = cos(th), s = sin(th);
+    double ux = r * c, uy = r * s;
+    double wt2 = 0.0;
+    if (dyn) wt2 = wt * wt;
+    double m00 = 0.0, m01 = 0.0, m02 = 0.0, m11 = 0.0, m12 = 0.0, m22 = 0.0;
+    double c0 = 0.0, c1 = 0.0, c2 = 0.0;
+    int k = 0;
+    for (int g = 0; g < 2; g++) {
+        double side = cc->side[g];
+        double ox = side * ux, oy = side * uy;
+        double Dx = x + ox, Dy = y + oy;
+        double Ax = 0.0, Ay = 0.0, ow = 0.0, nw = 0.0;
+        if (dyn) {
+            Ax = -wt2 * ox;
+            Ay = -wt2 * oy;
+            ow = ox * wt;
+            nw = oy * wt;
+        }
+        double n11 = 0.0, n12 = 0.0, n22 = 0.0;
+        double hx = 0.0, hy = 0.0;
+        for (int j = 0; j < 2; j++) {
+            const CoreLeg *L = &cc->legs[2 * g + j];
+            double dx = Dx - L->bx, dy = Dy - L->by;
+            double rho2 = dx * dx + dy * dy;
+            double rho = sqrt(rho2);
+            if (rho == 0.0) return 1;
+            double ca = (L->d12 + rho2) * L->h1 / rho;
+            if (!(-1.0 < ca && ca < 1.0)) return 1;
+            double sa = L->es * sqrt(1.0 - ca * ca);
+            double ex = dx / rho, ey = dy / rho;
+            double cq = ex * ca - ey * sa;
+            double sq = ey * ca + ex * sa;
+            if (cc->with_q) qs[k] = atan2(sq, cq);
+            double fx = (dx - L->L1 * cq) * L->i2, fy = (dy - L->L1 * sq) * L->i2;
+            double den = fy * cq - fx * sq;
+            if (den == 0.0) return 1;
+            double isg = 1.0 / den;
+            double j1 = isg * L->i1, j3 = isg * L->i2;
+            double n0 = ox * fy - oy * fx;
+            double a0 = n0 * j1, a1 = fx * j1, a2 = fy * j1;
+            rows[k][0] = a0;
+            rows[k][1] = a1;
+            rows[k][2] = a2;
+            double al = L->KM * j1 * j1;
+            double be = L->Ib * j3 * j3;
+            double ga = L->ml * j3;
+            double alx = al * fx;
+            double gfy = ga * fy, gfx = ga * fx;
+            n11 += alx * fx + (be * cq - 2.0 * gfy) * cq;
+            n12 += alx * fy + be * cq * sq - gfy * sq + gfx * cq;
+            n22 += al * fy * fy + (be * sq + 2.0 * gfx) * sq;
+            if (dyn) {
+                double qd = a0 * wt + a1 * vx + a2 * vy;
+                double psid = ((nw * cq - ow * sq) - cq * vx - sq * vy) * j3;
+                double lqd2 = L->L1 * qd * qd, ps2 = psid * psid;
+                double lps2 = L->L2 * ps2;
+                double Rx = Ax + lqd2 * cq + lps2 * fx;
+                double Ry = Ay + lqd2 * sq + lps2 * fy;
+                double kj = L->K * (Rx * fx + Ry * fy) * j1 * j1;
+                double psidd = -(Rx * cq + Ry * sq) * j3;
+                double cj = (L->Ib * psidd - L->ml * wt2 * n0) * j3;
+                double P = kj + L->ml * ps2;
+                double Q = L->ml * psidd;
+                hx += P * fx + Q * fy - cj * cq;
+                hy += P * fy - Q * fx - cj * sq;
+            }
+            k++;
+        }
+        double t1 = ox * n12;
+        m00 += (n11 * oy - 2.0 * t1) * oy + n22 * ox * ox;
+        m01 += t1 - oy * n11;
+        m02 += ox * n22 - oy * n12;
+        m11 += n11;
+        m12 += n12;
+        m22 += n22;
+        if (dyn) {
+            c0 += ox * hy - oy * hx;
+            c1 += hx;
+            c2 += hy;
+        }
+    }
+    double mq = cc->mq;
+    m00 += cc->m00;
+    m01 -= mq * s;
+    m02 += mq * c;
+    m11 += cc->m11;
+    m22 += cc->m11;
+    m[0] = m00; m[1] = m01; m[2] = m02; m[3] = m11; m[4] = m12; m[5] = m22;
+    if (dyn) {
+        double w = wt2 * mq;
+        Cout[0] = c0;
+        Cout[1] = c1 - w * c;
+        Cout[2] = c2 - w * s;
+    }
+    return 0;
+}
+
+/* Core(consts, groups, with_q, reference): consts = (r, mq, m00, m11); groups =
+ * ((side, (leg, leg)), (side, (leg, leg))) with each leg the 13 floats of
+ * MuninModel._five_bars; reference = the plain-Python _core (called where it would raise). */
+static int parse_core(CoreC *cc, PyObject *consts, PyObject *groups, int with_q)
+{
+    double cs[4];
+    if (seq_doubles(consts, cs, 4) < 0) return -1;
+    cc->r = cs[0]; cc->mq = cs[1]; cc->m00 = cs[2]; cc->m11 = cs[3];
+    cc->with_q = with_q;
+    if (!PyTuple_Check(groups) || PyTuple_GET_SIZE(groups) != 2) {
+        PyErr_SetString(PyExc_ValueError, "expected 2 five-bars");
+        return -1;
+    }
+    for (int g = 0; g < 2; g++) {
+        PyObject *grp = PyTuple_GET_ITEM(groups, g);
+        if (!PyTuple_Check(grp) || PyTuple_GET_SIZE(grp) != 2) {
+            PyErr_SetString(PyExc_ValueError, "expected (side, legs)");
+            return -1;
+        }
+        cc->side[g] = PyFloat_AsDouble(PyTuple_GET_ITEM(grp, 0));
+        if (PyErr_Occurred()) return -1;
+        PyObject *legs = PyTuple_GET_ITEM(grp, 1);
+        if (!PyTuple_Check(legs) || PyTuple_GET_SIZE(legs) != 2) {
+            PyErr_SetString(PyExc_ValueError, "expected 2 legs per five-bar");
+            return -1;
+        }
+        for (int j = 0; j < 2; j++) {
+            double v[13];
+            if (seq_doubles(PyTuple_GET_ITEM(legs, j), v, 13) < 0) return -1;
+            CoreLeg *L = &cc->legs[2 * g + j];
+            L->bx = v[0]; L->by = v[1]; L->L1 = v[2]; L->d12 = v[3]; L->h1 = v[4]; L->es = v[5];
+            L->i1 = v[6]; L->i2 = v[7]; L->KM = v[8]; L->K = v[9]; L->Ib = v[10]; L->ml = v[11]; L->L2 = v[12];
+        }
+    }
+    return 0;
+}
+
+typedef struct {
+    PyObject_HEAD
+    CoreC c;
+    PyObject *reference;
+} CoreObject;
+
+static int Core_init(CoreObject *self, PyObject *args, PyObject *kwds)
+{
+    PyObject *consts, *groups, *ref;
+    int with_q;
+    if (!PyArg_ParseTuple(args, "OOpO", &consts, &groups, &with_q, &ref)) return -1;
+    if (parse_core(&self->c, consts, groups, with_q) < 0) return -1;
+    Py_XSETREF(self->reference, Py_NewRef(ref));
+    return 0;
+}
+
+static void Core_dealloc(CoreObject *self)
+{
+    Py_XDECREF(self->reference);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+/* eval(th, x, y, pdot) -> (q list, rows list of 4 tuples, M 6-tuple, C 3-tuple or None), as
+ * MuninModel._core */
+static PyObject *Core_eval(CoreObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 4) {
+        PyErr_SetString(PyExc_TypeError, "eval(th, x, y, pdot)");
+        return NULL;
+    }
+    double th = PyFloat_AsDouble(args[0]);
+    double x = PyFloat_AsDouble(args[1]);
+    double y = PyFloat_AsDouble(args[2]);
+    if (PyErr_Occurred()) return NULL;
+    int dyn = args[3] != Py_None;
+    double v[3] = {0.0, 0.0, 0.0};
+    if (dyn && seq_doubles(args[3], v, 3) < 0) return NULL;
+    double qs[4], rows[4][3], m[6], C[3];
+    if (core_eval(&self->c, th, x, y, dyn, v[0], v[1], v[2], qs, rows, m, C))
+        return PyObject_Vectorcall(self->reference, args, 4, NULL);
+    PyObject *ql = PyList_New(self->c.with_q ? 4 : 0);
+    PyObject *rl = PyList_New(4);
+    PyObject *mt = PyTuple_New(6);
+    PyObject *out = PyTuple_New(4);
+    if (ql == NULL || rl == NULL || mt == NULL || out == NULL) {
+        Py_XDECREF(ql); Py_XDECREF(rl); Py_XDECREF(mt); Py_XDECREF(out);
+        return NULL;
+    }
+    for (int i = 0; i < 4; i++) {
+        if (self->c.with_q) PyList_SET_ITEM(ql, i, PyFloat_FromDouble(qs[i]));
+        PyList_SET_ITEM(rl, i, tuple3(rows[i][0], rows[i][1], rows[i][2]));
+    }
+    for (int i = 0; i < 6; i++) PyTuple_SET_ITEM(mt, i, PyFloat_FromDouble(m[i]));
+    PyTuple_SET_ITEM(out, 0, ql);
+    PyTuple_SET_ITEM(out, 1, rl);
+    PyTuple_SET_ITEM(out, 2, mt);
+    if (dyn) {
+        PyTuple_SET_ITEM(out, 3, tuple3(C[0], C[1], C[2]));
+    } else {
+        PyTuple_SET_ITEM(out, 3, Py_NewRef(Py_None));
+    }
+    return out;
+}
+
+static PyMethodDef Core_methods[] = {
+    {"eval", (PyCFunction)(void (*)(void))Core_eval, METH_FASTCALL, "MuninModel._core, compiled"},
+    {NULL, NULL, 0, NULL},
+};
+
+static PyTypeObject CoreType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "munin_cli.fast._kernels.Core",
+    .tp_basicsize = sizeof(CoreObject),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_new = PyType_GenericNew,
+    .tp_init = (initproc)Core_init,
+    .tp_dealloc = (destructor)Core_dealloc,
+    .tp_methods = Core_methods,
+};
+
+/* ------------------------------------------------------------------------- measured pose (FK) */
+typedef struct {
+    PyObject_HEAD
+    double b[4][3]; /* base x, base y, L1 */
+    double l2[4];
+    double sa, sb, bar, tol;
+    PyObject *reference;
+} FKObject;
+
+static int FK_init(FKObject *self, PyObject *args, PyObject *kwds)
+{
+    PyObject *legs, *l2, *ref;
+    double sa, sb;
+    if (!PyArg_ParseTuple(args, "OOddddO", &legs, &l2, &sa, &sb, &self->bar, &self->tol, &ref)) return -1;
+    if (!PyTuple_Check(legs) || PyTuple_GET_SIZE(legs) != 4) {
+        PyErr_SetString(PyExc_ValueError, "expected 4 legs");
+        return -1;
+    }
+    for (int i = 0; i < 4; i++)
+        if (seq_doubles(PyTuple_GET_ITEM(legs, i), self->b[i], 3) < 0) return -1;
+    if (seq_doubles(l2, self->l2, 4) < 0) return -1;
+    self->sa = sa;
+    self->sb = sb;
+    Py_XSETREF(self->reference, Py_NewRef(ref));
+    return 0;
+}
+
+static void FK_dealloc(FKObject *self)
+{
+    Py_XDECREF(self->reference);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+/* MeasuredPose._meet; 1 where the reference raises */
+static int fk_meet(double e1x, double e1y, double e2x, double e2y, double l1, double l2, double sign, double *ox, double *oy)
+{
+    double ux = e2x - e1x;
+    double uy = e2y - e1y;
+    double d2 = ux * ux + uy * uy;
+    double d = sqrt(d2);
+    if (d <= 0.0) return 1;
+    double a = (l1 * l1 - l2 * l2 + d2) / (2.0 * d);
+    double h2 = l1 * l1 - a * a;
+    if (!(h2 > 0.0)) return 1;
+    double h = sqrt(h2);
+    ux /= d;
+    uy /= d;
+    *ox = e1x + a * ux - sign * h * uy;
+    *oy = e1y + a * uy + sign * h * ux;
+    return 0;
+}
+
+static PyObject *FK_call(FKObject *self, PyObject *args, PyObject *kwds)
+{
+    PyObject *q;
+    if (!PyArg_ParseTuple(args, "O", &q)) return NULL;
+    double v[4];
+    if (seq_doubles(q, v, 4) < 0) {
+        PyErr_Clear();
+        return PyObject_CallOneArg(self->reference, q);
+    }
+    for (int i = 0; i < 4; i++)
+        if (!isfinite(v[i])) return PyObject_CallOneArg(self->reference, q);
+    double E[4][2];
+    for (int i = 0; i < 4; i++) {
+        E[i][0] = self->b[i][0] + self->b[i][2] * cos(v[i]);
+        E[i][1] = self->b[i][1] + self->b[i][2] * sin(v[i]);
+    }
+    double ax, ay, bx, by;
+    if (fk_meet(E[0][0], E[0][1], E[1][0], E[1][1], self->l2[0], self->l2[1], self->sa, &ax, &ay)
+        || fk_meet(E[2][0], E[2][1], E[3][0], E[3][1], self->l2[2], self->l2[3], self->sb, &bx, &by))
+        return PyObject_CallOneArg(self->reference, q);
+    double dx = bx - ax;
+    double dy = by - ay;
+    double bar = sqrt(dx * dx + dy * dy);
+    if (fabs(bar - self->bar) > self->tol) return PyObject_CallOneArg(self->reference, q);
+    return tuple3(atan2(dy, dx), 0.5 * (ax + bx), 0.5 * (ay + by));
+}
+
+static PyTypeObject FKType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "munin_cli.fast._kernels.FK",
+    .tp_basicsize = sizeof(FKObject),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_new = PyType_GenericNew,
+    .tp_init = (initproc)FK_init,
+    .tp_dealloc = (destructor)FK_dealloc,
+    .tp_call = (ternaryfunc)FK_call,
+};
+
+/* ------------------------------------------------------------------------- friction (sim/friction.py) */
+typedef struct {
+    int n;       /* stuck joints */
+    int S[4];    /* their indices */
+    int ns;      /* sliding joints */
+    int sl[4];   /* their indices */
+    int pos[4];  /* slides positive (per sliding joint) */
+    int freem[4];
+} SetInfo;
+
+static void set_info(const int s[4], SetInfo *in)
+{
+    in->n = 0;
+    in->ns = 0;
+    for (int i = 0; i < 4; i++) {
+        if (s[i] == STUCK) in->S[in->n++] = i;
+        if (s[i] == SLIDE_POS || s[i] == SLIDE_NEG) {
+            in->sl[in->ns] = i;
+            in->pos[in->ns] = s[i] == SLIDE_POS;
+            in->ns++;
+        }
+        in->freem[i] = s[i] == FREE;
+    }
+}
+
+/* _solve_small: 0 ok, 1 None (singular), 2 the reference raises (division by zero) */
+static int solve_small(int n, double A[3][3], const double *rhs, double *out)
+{
+    if (n == 1) {
+        double a = A[0][0];
+        if (!(fabs(a) > 1e-300)) return 1;
+        out[0] = rhs[0] / a;
+        return 0;
+    }
+    if (n == 2) {
+        double a = A[0][0], b = A[0][1], c = A[1][0], d = A[1][1];
+        double det = a * d - b * c;
+        double scale = fabs(a * d) + fabs(b * c);
+        if (!(fabs(det) > 1e-12 * scale)) return 1;
+        out[0] = (rhs[0] * d - b * rhs[1]) / det;
+        out[1] = (a * rhs[1] - c * rhs[0]) / det;
+        return 0;
+    }
+    double a = A[0][0], b = A[0][1], c = A[0][2];
+    double d = A[1][0], e = A[1][1], f = A[1][2];
+    double g = A[2][0], h = A[2][1], i = A[2][2];
+    double c0 = e * i - f * h;
+    double c1 = f * g - d * i;
+    double c2 = d * h - e * g;
+    double det = a * c0 + b * c1 + c * c2;
+    double scale = fabs(a * c0) + fabs(b * c1) + fabs(c * c2);
+    if (!(fabs(det) > 1e-12 * scale)) return 1;
+    double r0 = rhs[0], r1 = rhs[1], r2 = rhs[2];
+    out[0] = (r0 * c0 + r1 * (c * h - b * i) + r2 * (b * f - c * e)) / det;
+    out[1] = (r0 * c1 + r1 * (a * i - c * g) + r2 * (c * d - a * f)) / det;
+    out[2] = (r0 * c2 + r1 * (b * g - a * h) + r2 * (a * e - b * d)) / det;
+    return 0;
+}
+
+static double det3(const double *r0, const double *r1, const double *r2)
+{
+    return r0[0] * (r1[1] * r2[2] - r1[2] * r2[1]) - r0[1] * (r1[0] * r2[2] - r1[2] * r2[0])
+           + r0[2] * (r1[0] * r2[1] - r1[1] * r2[0]);
+}
+
+/* _pinv_null: 0 ok, 1 None, 2 raises */
+static int pinv_null(double rows[4][3], double P[4][3], double nv[4])
+{
+    double a00 = rows[0][0], a01 = rows[0][1], a02 = rows[0][2];
+    double a10 = rows[1][0], a11 = rows[1][1], a12 = rows[1][2];
+    double a20 = rows[2][0], a21 = rows[2][1], a22 = rows[2][2];
+    double a30 = rows[3][0], a31 = rows[3][1], a32 = rows[3][2];
+    double n00 = a00 * a00 + a10 * a10 + a20 * a20 + a30 * a30;
+    double n01 = a00 * a01 + a10 * a11 + a20 * a21 + a30 * a31;
+    double n02 = a00 * a02 + a10 * a12 + a20 * a22 + a30 * a32;
+    double n11 = a01 * a01 + a11 * a11 + a21 * a21 + a31 * a31;
+    double n12 = a01 * a02 + a11 * a12 + a21 * a22 + a31 * a32;
+    double n22 = a02 * a02 + a12 * a12 + a22 * a22 + a32 * a32;
+    double c00 = n11 * n22 - n12 * n12;
+    double c01 = n02 * n12 - n01 * n22;
+    double c02 = n01 * n12 - n02 * n11;
+    double c11 = n00 * n22 - n02 * n02;
+    double c12 = n01 * n02 - n00 * n12;
+    double c22 = n00 * n11 - n01 * n01;
+    double det = n00 * c00 + n01 * c01 + n02 * c02;
+    if (!(det > 1e-12 * n00 * n11 * n22)) return 1;
+    if (det == 0.0) return 2;
+    c00 = c00 / det; c01 = c01 / det; c02 = c02 / det; c11 = c11 / det; c12 = c12 / det; c22 = c22 / det;
+    for (int i = 0; i < 4; i++) {
+        double r0 = rows[i][0], r1 = rows[i][1], r2 = rows[i][2];
+        P[i][0] = r0 * c00 + r1 * c01 + r2 * c02;
+        P[i][1] = r0 * c01 + r1 * c11 + r2 * c12;
+        P[i][2] = r0 * c02 + r1 * c12 + r2 * c22;
+    }
+    double n[4];
+    n[0] = det3(rows[1], rows[2], rows[3]);
+    n[1] = -det3(rows[0], rows[2], rows[3]);
+    n[2] = det3(rows[0], rows[1], rows[3]);
+    n[3] = -det3(rows[0], rows[1], rows[2]);
+    double nn = sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2] + n[3] * n[3]);
+    if (!(nn > 0.0)) return 1;
+    for (int i = 0; i < 4; i++) nv[i] = n[i] / nn;
+    return 0;
+}
+
+typedef struct {
+    int valid;
+    double P[4][3];
+    double n[4];
+} PinvCache;
+
+/* _all_stuck: 0 found (g), 1 None, 2 raises. cache may be NULL */
+static int all_stuck(double rows[4][3], const double b[3], const double lo[4], const double hi[4], const double tol_g[4],
+                     PinvCache *cache, double g[4])
+{
+    PinvCache local;
+    PinvCache *pn = cache;
+    if (pn == NULL || !pn->valid) {
+        if (pn == NULL) pn = &local;
+        int rc = pinv_null(rows, pn->P, pn->n);
+        if (rc) return rc;
+        pn->valid = 1;
+    }
+    double b0 = b[0], b1 = b[1], b2 = b[2];
+    double g0[4];
+    for (int i = 0; i < 4; i++) g0[i] = pn->P[i][0] * b0 + pn->P[i][1] * b1 + pn->P[i][2] * b2;
+    double alo = -INFINITY, ahi = INFINITY;
+    for (int i = 0; i < 4; i++) {
+        double ni = pn->n[i];
+        if (fabs(ni) > 1e-12) {
+            double t1 = (lo[i] - tol_g[i] - g0[i]) / ni;
+            double t2 = (hi[i] + tol_g[i] - g0[i]) / ni;
+            if (t1 > t2) { double t = t1; t1 = t2; t2 = t; }
+            if (t1 > alo) alo = t1;
+            if (t2 < ahi) ahi = t2;
+        } else if (!(lo[i] - tol_g[i] <= g0[i] && g0[i] <= hi[i] + tol_g[i])) {
+            return 1;
+        }
+    }
+    if (!(alo <= ahi)) return 1;
+    double alpha = (alo <= 0.0 && 0.0 <= ahi) ? 0.0 : (alo > 0.0 ? alo : ahi);
+    for (int i = 0; i < 4; i++) g[i] = g0[i] + alpha * pn->n[i];
+    return 0;
+}
+
+/* _try: 0 found, 1 None, 2 raises */
+static int try_set(const int s[4], const double us[4], double G[4][4], const double lo[4], const double hi[4],
+                   const double tol_g[4], double g[4])
+{
+    SetInfo in;
+    set_info(s, &in);
+    for (int i = 0; i < 4; i++) g[i] = 0.0;
+    for (int k = 0; k < in.ns; k++) {
+        int i = in.sl[k];
+        g[i] = in.pos[k] ? lo[i] : hi[i];
+    }
+    double g0 = g[0], g1 = g[1], g2 = g[2], g3 = g[3];
+    double up[4];
+    for (int i = 0; i < 4; i++) up[i] = us[i] + G[i][0] * g0 + G[i][1] * g1 + G[i][2] * g2 + G[i][3] * g3;
+    if (in.n > 3) return 1; /* (attempt gives four stuck joints to all_stuck) */
+    if (in.n) {
+        double A[3][3] = {{0.0}}, rhs[3] = {0.0, 0.0, 0.0}, lam[3];
+        for (int a = 0; a < in.n; a++) {
+            for (int b = 0; b < in.n; b++) A[a][b] = G[in.S[a]][in.S[b]];
+            rhs[a] = -up[in.S[a]];
+        }
+        int rc = solve_small(in.n, A, rhs, lam);
+        if (rc) return rc;
+        for (int k = 0; k < in.n; k++) {
+            int i = in.S[k];
+            if (!(lo[i] - tol_g[i] <= lam[k] && lam[k] <= hi[i] + tol_g[i])) return 1;
+            g[i] = lam[k];
+        }
+        for (int t = 0; t < in.ns; t++) {
+            int i = in.sl[t];
+            for (int k = 0; k < in.n; k++) up[i] += G[i][in.S[k]] * lam[k];
+        }
+    }
+    double mx = fabs(us[0]);
+    for (int i = 1; i < 4; i++)
+        if (fabs(us[i]) > mx) mx = fabs(us[i]);
+    double tol_u = TOL_U + 1e-10 * mx;
+    for (int t = 0; t < in.ns; t++) {
+        int i = in.sl[t];
+        if (in.pos[t] ? (up[i] < -tol_u) : (up[i] > tol_u)) return 1;
+    }
+    return 0;
+}
+
+static int code_of(const int s[4])
+{
+    return (s[0] + 1) + 4 * (s[1] + 1) + 16 * (s[2] + 1) + 64 * (s[3] + 1);
+}
+
+/* attempt() of solve_coupled: 0 found, 1 None, 2 raises */
+static int attempt(const int s[4], double rows[4][3], const double b[3], const double us[4], double G[4][4],
+                   const double lo[4], const double hi[4], const double tol_g[4], double g[4])
+{
+    int nst = 0;
+    for (int i = 0; i < 4; i++) nst += s[i] == STUCK;
+    if (nst == 4) return all_stuck(rows, b, lo, hi, tol_g, NULL, g);
+    return try_set(s, us, G, lo, hi, tol_g, g);
+}
+
+/* solve_coupled: 0 found (g, s_out, *locked), 1 no set (the reference raises ArithmeticError),
+ * 2 raises */
+static int solve_coupled(const double us[4], double G[4][4], const double lo[4], const double hi[4], double rows[4][3],
+                         const double b[3], int has_hint, const int hint[4], double g[4], int s_out[4], int *locked)
+{
+    double tol_g[4];
+    int freem[4], fr[4], nfr = 0;
+    for (int i = 0; i < 4; i++) {
+        double m = -lo[i];
+        if (hi[i] > m) m = hi[i];
+        tol_g[i] = TOL_G_REL * m + 1e-15;
+        freem[i] = lo[i] == 0.0 && hi[i] == 0.0;
+        if (!freem[i]) fr[nfr++] = i;
+    }
+    unsigned char seen[256];
+    memset(seen, 0, sizeof(seen));
+    int s[4];
+#define TRY_CANDIDATE()                                                              \
+    do {                                                                             \
+        int code_ = code_of(s);                                                      \
+        if (!seen[code_]) {                                                          \
+            seen[code_] = 1;                                                         \
+            int rc_ = attempt(s, rows, b, us, G, lo, hi, tol_g, g);                  \
+            if (rc_ == 2) return 2;                                                  \
+            if (rc_ == 0) {                                                          \
+                int nst_ = 0;                                                        \
+                for (int i_ = 0; i_ < 4; i_++) { s_out[i_] = s[i_]; nst_ += s[i_] == STUCK; } \
+                *locked = nst_ >= 3;                                                 \
+                return 0;                                                            \
+            }                                                                        \
+        }                                                                            \
+    } while (0)
+    if (has_hint) {
+        int ok = 1;
+        for (int i = 0; i < 4; i++)
+            if ((hint[i] == FREE) != freem[i]) ok = 0;
+        if (ok) {
+            for (int i = 0; i < 4; i++) s[i] = hint[i];
+            TRY_CANDIDATE();
+        }
+    }
+    int pred[4];
+    for (int i = 0; i < 4; i++) {
+        if (freem[i]) pred[i] = FREE;
+        else if (us[i] + G[i][i] * lo[i] > 0.0) pred[i] = SLIDE_POS;
+        else if (us[i] + G[i][i] * hi[i] < 0.0) pred[i] = SLIDE_NEG;
+        else pred[i] = STUCK;
+    }
+    for (int i = 0; i < 4; i++) s[i] = pred[i];
+    TRY_CANDIDATE();
+    /* every combination of (STUCK, SLIDE_POS, SLIDE_NEG) over the joints with friction, in
+     * itertools.product order, stably sorted by the number of joints that differ from pred */
+    static const int vals[3] = {STUCK, SLIDE_POS, SLIDE_NEG};
+    int total = 1;
+    for (int k = 0; k < nfr; k++) total *= 3;
+    for (int d = 0; d <= nfr; d++) {
+        for (int idx = 0; idx < total; idx++) {
+            int combo[4];
+            int rem = idx;
+            for (int k = nfr - 1; k >= 0; k--) {
+                combo[k] = vals[rem % 3];
+                rem /= 3;
+            }
+            int dist = 0;
+            for (int k = 0; k < nfr; k++) dist += combo[k] != pred[fr[k]];
+            if (dist != d) continue;
+            for (int i = 0; i < 4; i++) s[i] = FREE;
+            for (int k = 0; k < nfr; k++) s[fr[k]] = combo[k];
+            TRY_CANDIDATE();
+        }
+    }
+#undef TRY_CANDIDATE
+    return 1;
+}
+
+/* _partial: 0 found (g, v), 1 None, 2 raises */
+static int partial(double rows[4][3], const double minv[6], const double vstar[3], double h, const double lo[4],
+                   const double hi[4], const SetInfo *in, double g[4], double vout[3])
+{
+    double i00 = minv[0], i01 = minv[1], i02 = minv[2], i11 = minv[3], i12 = minv[4], i22 = minv[5];
+    for (int i = 0; i < 4; i++) g[i] = 0.0;
+    double f0 = 0.0, f1 = 0.0, f2 = 0.0;
+    for (int t = 0; t < in->ns; t++) {
+        int i = in->sl[t];
+        double gi = g[i] = in->pos[t] ? lo[i] : hi[i];
+        const double *r = rows[i];
+        gi *= h;
+        f0 += r[0] * gi;
+        f1 += r[1] * gi;
+        f2 += r[2] * gi;
+    }
+    double v0 = vstar[0] + i00 * f0 + i01 * f1 + i02 * f2;
+    double v1 = vstar[1] + i01 * f0 + i11 * f1 + i12 * f2;
+    double v2 = vstar[2] + i02 * f0 + i12 * f1 + i22 * f2;
+    double ys[3][3];
+    int n = in->n;
+    for (int k = 0; k < n; k++) {
+        const double *r = rows[in->S[k]];
+        double r0 = r[0], r1 = r[1], r2 = r[2];
+        ys[k][0] = i00 * r0 + i01 * r1 + i02 * r2;
+        ys[k][1] = i01 * r0 + i11 * r1 + i12 * r2;
+        ys[k][2] = i02 * r0 + i12 * r1 + i22 * r2;
+    }
+    double lam[3];
+    if (n == 1) {
+        const double *r = rows[in->S[0]];
+        const double *y = ys[0];
+        double a = h * (r[0] * y[0] + r[1] * y[1] + r[2] * y[2]);
+        if (!(a > 0.0)) return 1;
+        lam[0] = -(r[0] * v0 + r[1] * v1 + r[2] * v2) / a;
+    } else if (n == 2) {
+        const double *pp = rows[in->S[0]], *qq = rows[in->S[1]];
+        double p0 = pp[0], p1 = pp[1], p2 = pp[2], q0 = qq[0], q1 = qq[1], q2 = qq[2];
+        double y00 = ys[0][0], y01 = ys[0][1], y02 = ys[0][2], y10 = ys[1][0], y11 = ys[1][1], y12 = ys[1][2];
+        double a = h * (p0 * y00 + p1 * y01 + p2 * y02);
+        double b = h * (p0 * y10 + p1 * y11 + p2 * y12);
+        double c = h * (q0 * y00 + q1 * y01 + q2 * y02);
+        double d = h * (q0 * y10 + q1 * y11 + q2 * y12);
+        double det = a * d - b * c;
+        if (!(fabs(det) > 1e-12 * (fabs(a * d) + fabs(b * c)))) return 1;
+        double e0 = -(p0 * v0 + p1 * v1 + p2 * v2);
+        double e1 = -(q0 * v0 + q1 * v1 + q2 * v2);
+        lam[0] = (e0 * d - b * e1) / det;
+        lam[1] = (a * e1 - c * e0) / det;
+    } else {
+        double A[3][3], rhs[3];
+        for (int a = 0; a < n; a++) {
+            const double *r = rows[in->S[a]];
+            for (int k = 0; k < n; k++) A[a][k] = h * (r[0] * ys[k][0] + r[1] * ys[k][1] + r[2] * ys[k][2]);
+            rhs[a] = -(r[0] * v0 + r[1] * v1 + r[2] * v2);
+        }
+        int rc = solve_small(n, A, rhs, lam);
+        if (rc) return rc;
+    }
+    for (int k = 0; k < n; k++) {
+        int i = in->S[k];
+        double lk = lam[k];
+        double loi = lo[i], hii = hi[i];
+        double tol = TOL_G_REL * (hii - loi) + 1e-15;
+        if (!(loi - tol <= lk && lk <= hii + tol)) return 1;
+        g[i] = lk;
+        double hl = h * lk;
+        v0 += ys[k][0] * hl;
+        v1 += ys[k][1] * hl;
+        v2 += ys[k][2] * hl;
+    }
+    double scale = 1e-10 * (fabs(vstar[0]) + fabs(vstar[1]) + fabs(vstar[2]));
+    for (int t = 0; t < in->ns; t++) {
+        const double *r = rows[in->sl[t]];
+        double u = r[0] * v0 + r[1] * v1 + r[2] * v2;
+        double tol_u = TOL_U + scale * (fabs(r[0]) + fabs(r[1]) + fabs(r[2]));
+        if (in->pos[t] ? (u < -tol_u) : (u > tol_u)) return 1;
+    }
+    if (n >= 3) {
+        vout[0] = vout[1] = vout[2] = 0.0;
+    } else {
+        vout[0] = v0; vout[1] = v1; vout[2] = v2;
+    }
+    return 0;
+}
+
+/* solve_step: 0 ok (g, hint updated, *locked, v), 1 the reference raises (ArithmeticError or a
+ * division by zero) */
+static int solve_step(double rows[4][3], const double minv[6], const double vstar[3], double h, const double lo[4],
+                      const double hi[4], const double R[3], int *has_hint, int hint[4], PinvCache *cache,
+                      const int freem_static[4], double g[4], int *locked, double vout[3])
+{
+    if (*has_hint) {
+        SetInfo in;
+        set_info(hint, &in);
+        if (in.n == 4) {
+            double tol_g[4];
+            for (int i = 0; i < 4; i++) tol_g[i] = TOL_G_REL * (hi[i] - lo[i]) + 1e-15;
+            double b[3] = {-R[0] / h, -R[1] / h, -R[2] / h};
+            int rc = all_stuck(rows, b, lo, hi, tol_g, cache, g);
+            if (rc == 2) return 1;
+            if (rc == 0) {
+                *locked = 1;
+                vout[0] = vout[1] = vout[2] = 0.0;
+                return 0;
+            }
+        } else {
+            int same = 1;
+            for (int i = 0; i < 4; i++)
+                if (in.freem[i] != freem_static[i]) same = 0;
+            if (same) {
+                if (in.n == 0) {
+                    double i00 = minv[0], i01 = minv[1], i02 = minv[2], i11 = minv[3], i12 = minv[4], i22 = minv[5];
+                    double gg[4] = {0.0, 0.0, 0.0, 0.0};
+                    double f0 = 0.0, f1 = 0.0, f2 = 0.0;
+                    for (int t = 0; t < in.ns; t++) {
+                        int i = in.sl[t];
+                        double gi = gg[i] = in.pos[t] ? lo[i] : hi[i];
+                        const double *r = rows[i];
+                        gi *= h;
+                        f0 += r[0] * gi;
+                        f1 += r[1] * gi;
+                        f2 += r[2] * gi;
+                    }
+                    double v0 = vstar[0] + i00 * f0 + i01 * f1 + i02 * f2;
+                    double v1 = vstar[1] + i01 * f0 + i11 * f1 + i12 * f2;
+                    double v2 = vstar[2] + i02 * f0 + i12 * f1 + i22 * f2;
+                    int ok = 1;
+                    for (int t = 0; t < in.ns; t++) {
+                        const double *r = rows[in.sl[t]];
+                        double u = r[0] * v0 + r[1] * v1 + r[2] * v2;
+                        if (!(in.pos[t] ? u > 0.0 : u < 0.0)) { ok = 0; break; }
+                    }
+                    if (ok) {
+                        for (int i = 0; i < 4; i++) g[i] = gg[i];
+                        *locked = 0;
+                        vout[0] = v0; vout[1] = v1; vout[2] = v2;
+                        return 0;
+                    }
+                } else {
+                    int rc = partial(rows, minv, vstar, h, lo, hi, &in, g, vout);
+                    if (rc == 2) return 1;
+                    if (rc == 0) {
+                        *locked = in.n >= 3;
+                        return 0;
+                    }
+                }
+            }
+        }
+    }
+    double i00 = minv[0], i01 = minv[1], i02 = minv[2], i11 = minv[3], i12 = minv[4], i22 = minv[5];
+    double n0 = vstar[0], n1 = vstar[1], n2 = vstar[2];
+    double b[3] = {-R[0] / h, -R[1] / h, -R[2] / h};
+    double us[4], ys[4][3];
+    for (int i = 0; i < 4; i++) {
+        const double *a = rows[i];
+        us[i] = a[0] * n0 + a[1] * n1 + a[2] * n2;
+        ys[i][0] = i00 * a[0] + i01 * a[1] + i02 * a[2];
+        ys[i][1] = i01 * a[0] + i11 * a[1] + i12 * a[2];
+        ys[i][2] = i02 * a[0] + i12 * a[1] + i22 * a[2];
+    }
+    double G[4][4];
+    for (int i = 0; i < 4; i++) {
+        const double *a = rows[i];
+        for (int j = i; j < 4; j++) {
+            G[i][j] = h * (a[0] * ys[j][0] + a[1] * ys[j][1] + a[2] * ys[j][2]);
+            G[j][i] = G[i][j];
+        }
+    }
+    int s[4], lk = 0;
+    int rc = solve_coupled(us, G, lo, hi, rows, b, *has_hint, hint, g, s, &lk);
+    if (rc) return 1;
+    *has_hint = 1;
+    for (int i = 0; i < 4; i++) hint[i] = s[i];
+    if (lk) {
+        *locked = 1;
+        vout[0] = vout[1] = vout[2] = 0.0;
+        return 0;
+    }
+    for (int j = 0; j < 4; j++) {
+        double gj = h * g[j];
+        if (gj != 0.0 || isnan(gj)) {
+            n0 += ys[j][0] * gj;
+            n1 += ys[j][1] * gj;
+            n2 += ys[j][2] * gj;
+        }
+    }
+    *locked = 0;
+    vout[0] = n0; vout[1] = n1; vout[2] = n2;
+    return 0;
+}
+
+/* ------------------------------------------------------------------------- environment */
+/* packed by munin_cli/fast/__init__.py pack_environment: [n_springs, n_wrenches, n_hands,
+ * springs (k, L0, ax, ay) ..., wrenches (kind, 7 values) ..., hands (k0, k1, k2, d0, d1, d2,
+ * npts, t[npts], th[npts], x[npts], y[npts]) ...] */
+static double interp(double x, const double *xp, const double *fp, long n)
+{
+    /* numpy.interp for one x (numpy/_core/src/multiarray/compiled_base.c arr_interp) */
+    if (n == 1) return fp[0]; /* left, right and fp[0] are all fp[0] */
+    if (isnan(x)) return x;
+    long j;
+    if (x > xp[n - 1]) return fp[n - 1];
+    if (x < xp[0]) return fp[0];
+    if (x == xp[n - 1]) return fp[n - 1];
+    long lo = 0, hi = n - 1; /* xp[lo] <= x < xp[hi] */
+    while (hi - lo > 1) {
+        long mid = lo + (hi - lo) / 2;
+        if (x >= xp[mid]) lo = mid;
+        else hi = mid;
+    }
+    j = lo;
+    if (xp[j] == x) return fp[j];
+    double slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j]);
+    double r = slope * (x - xp[j]) + fp[j];
+    if (isnan(r)) {
+        r = slope * (x - xp[j + 1]) + fp[j + 1];
+        if (isnan(r) && fp[j] == fp[j + 1]) r = fp[j];
+    }
+    return r;
+}
+
+/* Environment.wrench; returns 1 where the reference raises (division by zero) */
+static int env_wrench(const double *env, double t, const double p[3], const double pd[3], double W[3])
+{
+    double tz = 0.0, fx = 0.0, fy = 0.0;
+    double x = p[1], y = p[2];
+    long ns = (long)env[0], nw = (long)env[1], nh = (long)env[2];
+    const double *e = env + 3;
+    for (long i = 0; i < ns; i++, e += 4) {
+        double k = e[0], L0 = e[1];
+        double dx = x - e[2], dy = y - e[3];
+        double a, b;
+        if (L0 == 0.0) {
+            a = -k * dx;
+            b = -k * dy;
+        } else {
+            double d = sqrt(dx * dx + dy * dy);
+            if (d == 0.0) {
+                a = 0.0;
+                b = 0.0;
+            } else {
+                double f = -k * (d - L0) / d;
+                a = f * dx;
+                b = f * dy;
+            }
+        }
+        fx += a;
+        fy += b;
+    }
+    for (long i = 0; i < nw; i++, e += 8) {
+        int kind = (int)e[0];
+        double a = 0.0, b = 0.0, c = 0.0;
+        if (kind == 1) { /* step: w0 w1 w2 t_on t_off */
+            if (e[4] <= t && t < e[5]) { a = e[1]; b = e[2]; c = e[3]; }
+        } else if (kind == 2) { /* ramp: w0 w1 w2 t_start t_end */
+            if (!(t <= e[4])) {
+                double s;
+                if (t >= e[5]) s = 1.0;
+                else {
+                    double den = e[5] - e[4];
+                    if (den == 0.0) return 1;
+                    s = (t - e[4]) / den;
+                }
+                a = s * e[1]; b = s * e[2]; c = s * e[3];
+            }
+        } else { /* chirp: a0 a1 a2 f0 f1 duration t_start */
+            double tau = t - e[7];
+            if (!(tau < 0.0 || tau > e[6])) {
+                if (e[6] == 0.0) return 1;
+                double s = sin(2.0 * M_PI * (e[4] * tau + 0.5 * (e[5] - e[4]) * tau * tau / e[6]));
+                a = s * e[1]; b = s * e[2]; c = s * e[3];
+            }
+        }
+        tz += a;
+        fx += b;
+        fy += c;
+    }
+    for (long i = 0; i < nh; i++) {
+        const double *k = e, *d = e + 3;
+        long n = (long)e[6];
+        const double *tt = e + 7, *c0 = tt + n, *c1 = c0 + n, *c2 = c1 + n;
+        double tg0 = interp(t, tt, c0, n), tg1 = interp(t, tt, c1, n), tg2 = interp(t, tt, c2, n);
+        double tv0 = 0.0, tv1 = 0.0, tv2 = 0.0;
+        if (!(n < 2 || t < tt[0] || t >= tt[n - 1])) {
+            /* searchsorted(t, tt, side="right") - 1 */
+            long lo = 0, hi = n; /* first index with tt[idx] > t */
+            while (lo < hi) {
+                long mid = lo + (hi - lo) / 2;
+                if (tt[mid] <= t) lo = mid + 1;
+                else hi = mid;
+            }
+            long j = lo - 1;
+            double dt = tt[j + 1] - tt[j];
+            if (dt == 0.0) return 1;
+            tv0 = (c0[j + 1] - c0[j]) / dt;
+            tv1 = (c1[j + 1] - c1[j]) / dt;
+            tv2 = (c2[j + 1] - c2[j]) / dt;
+        }
+        tz += k[0] * (tg0 - p[0]) + d[0] * (tv0 - pd[0]);
+        fx += k[1] * (tg1 - p[1]) + d[1] * (tv1 - pd[1]);
+        fy += k[2] * (tg2 - p[2]) + d[2] * (tv2 - pd[2]);
+        e += 7 + 4 * n;
+    }
+    W[0] = tz;
+    W[1] = fx;
+    W[2] = fy;
+    return 0;
+}
+
+/* ------------------------------------------------------------------------- plant */
+typedef struct {
+    double side, bx, by, L1, d12, h1, es, i2;
+} KinLeg;
+
+typedef struct {
+    double p[3], v[3], a[3], a_prev[3], fric[4], work[3], q[4], qd[4];
+    long long n;
+    int has_hint, hint[4];
+    int core_valid;
+    double key[6], rows[4][3], m[6], C[3];
+    PinvCache pinv;
+    long noise_idx; /* next row of the noise block (NOISE_BLOCK: used up) */
+    double noise_row[4];
+    int w_valid;
+    double w[3];
+} PlantState;
+
+typedef struct {
+    PyObject_HEAD
+    CoreC core_t;       /* MuninModel._core_shifted (M + h J^T B J), no angles */
+    KinLeg kin[4];      /* the true model's _kc (leg order), for _end_kinematics */
+    double r;           /* ee half length */
+    double h;
+    int nsub;
+    double b[4];
+    int visc, dry, decoupled, quantized, env_on, noise_on;
+    double lo_static[4], hi_static[4];
+    double strib[4][4]; /* -F+, F-, ratio - 1, Stribeck velocity */
+    int freem[4];
+    double cpos[4], cneg[4], ratio[4], vs[4];
+    double K1[4], q0[4], range;
+    double cpr, phase[4], rad_per_count;
+    PlantState st;
+    Py_buffer noise;
+    int noise_set;
+    Py_buffer envbuf;
+    int env_set;
+    Py_buffer cbuf, qbuf; /* int64 (4,) counts, float64 (4,) angles: read() fills them */
+    int bufs_set;
+} PlantObject;
+
+static void plant_release(PlantObject *self)
+{
+    if (self->noise_set) { PyBuffer_Release(&self->noise); self->noise_set = 0; }
+    if (self->env_set) { PyBuffer_Release(&self->envbuf); self->env_set = 0; }
+    if (self->bufs_set) { PyBuffer_Release(&self->cbuf); PyBuffer_Release(&self->qbuf); self->bufs_set = 0; }
+}
+
+static void Plant_dealloc(PlantObject *self)
+{
+    plant_release(self);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+static int get_int(PyObject *d, const char *key, int *out)
+{
+    PyObject *o = PyDict_GetItemString(d, key);
+    if (o == NULL) { PyErr_Format(PyExc_KeyError, "%s", key); return -1; }
+    long v = PyLong_AsLong(o);
+    if (v == -1 && PyErr_Occurred()) return -1;
+    *out = (int)v;
+    return 0;
+}
+
+static int get_double(PyObject *d, const char *key, double *out)
+{
+    PyObject *o = PyDict_GetItemString(d, key);
+    if (o == NULL) { PyErr_Format(PyExc_KeyError, "%s", key); return -1; }
+    double v = PyFloat_AsDouble(o);
+    if (v == -1.0 && PyErr_Occurred()) return -1;
+    *out = v;
+    return 0;
+}
+
+static int get_vec(PyObject *d, const char *key, double *out, Py_ssize_t n)
+{
+    PyObject *o = PyDict_GetItemString(d, key);
+    if (o == NULL) { PyErr_Format(PyExc_KeyError, "%s", key); return -1; }
+    return seq_doubles(o, out, n);
+}
+
+/* Plant(config dict): see munin_cli/fast/__init__.py plant_config */
+static int Plant_init(PlantObject *self, PyObject *args, PyObject *kwds)
+{
+    PyObject *d;
+    if (!PyArg_ParseTuple(args, "O!", &PyDict_Type, &d)) return -1;
+    plant_release(self);
+    memset(&self->st, 0, sizeof(self->st));
+    PyObject *core_consts = PyDict_GetItemString(d, "core_consts");
+    PyObject *core_groups = PyDict_GetItemString(d, "core_groups");
+    PyObject *kc = PyDict_GetItemString(d, "kc");
+    if (core_consts == NULL || core_groups == NULL || kc == NULL) {
+        PyErr_SetString(PyExc_KeyError, "core_consts, core_groups, kc");
+        return -1;
+    }
+    if (parse_core(&self->core_t, core_consts, core_groups, 0) < 0) return -1;
+    if (!PyTuple_Check(kc) || PyTuple_GET_SIZE(kc) != 4) {
+        PyErr_SetString(PyExc_ValueError, "kc: expected 4 legs");
+        return -1;
+    }
+    for (int i = 0; i < 4; i++) {
+        double v[8];
+        if (seq_doubles(PyTuple_GET_ITEM(kc, i), v, 8) < 0) return -1;
+        KinLeg *L = &self->kin[i];
+        L->side = v[0]; L->bx = v[1]; L->by = v[2]; L->L1 = v[3]; L->d12 = v[4]; L->h1 = v[5]; L->es = v[6]; L->i2 = v[7];
+    }
+    double strib[16], fm[4];
+    if (get_double(d, "r", &self->r) < 0 || get_double(d, "h", &self->h) < 0 || get_int(d, "nsub", &self->nsub) < 0
+        || get_vec(d, "b", self->b, 4) < 0 || get_int(d, "visc", &self->visc) < 0 || get_int(d, "dry", &self->dry) < 0
+        || get_int(d, "decoupled", &self->decoupled) < 0 || get_int(d, "quantized", &self->quantized) < 0
+        || get_int(d, "env_on", &self->env_on) < 0 || get_int(d, "noise_on", &self->noise_on) < 0
+        || get_vec(d, "lo_static", self->lo_static, 4) < 0 || get_vec(d, "hi_static", self->hi_static, 4) < 0
+        || get_vec(d, "stribeck", strib, 16) < 0 || get_vec(d, "free", fm, 4) < 0 || get_vec(d, "cpos", self->cpos, 4) < 0
+        || get_vec(d, "cneg", self->cneg, 4) < 0 || get_vec(d, "ratio", self->ratio, 4) < 0 || get_vec(d, "vs", self->vs, 4) < 0
+        || get_vec(d, "K1", self->K1, 4) < 0 || get_vec(d, "q0", self->q0, 4) < 0 || get_double(d, "range", &self->range) < 0
+        || get_double(d, "cpr", &self->cpr) < 0 || get_vec(d, "phase", self->phase, 4) < 0)
+        return -1;
+    for (int i = 0; i < 4; i++) {
+        for (int k = 0; k < 4; k++) self->strib[i][k] = strib[4 * i + k];
+        self->freem[i] = fm[i] != 0.0;
+    }
+    self->st.noise_idx = NOISE_BLOCK;
+    return 0;
+}
+
+/* one semi-implicit substep (SimulatedMunin._substep); 1: the reference raises here */
+static int substep(PlantObject *P, PlantState *s, const double tau[4], int *moved)
+{
+    double h = P->h;
+    double hh = 0.5 * h;
+    double th = s->p[0], x = s->p[1], y = s->p[2];
+    double wt = s->v[0], vx = s->v[1], vy = s->v[2];
+    double pm0 = th + hh * wt, pm1 = x + hh * vx, pm2 = y + hh * vy;
+    double a[3] = {s->a[0], s->a[1], s->a[2]};
+    int moving = wt != 0.0 || vx != 0.0 || vy != 0.0;
+    double vm[3];
+    if (moving) {
+        const double *a2 = s->a_prev;
+        vm[0] = wt + hh * (1.75 * a[0] - 0.75 * a2[0]);
+        vm[1] = vx + hh * (1.75 * a[1] - 0.75 * a2[1]);
+        vm[2] = vy + hh * (1.75 * a[2] - 0.75 * a2[2]);
+    } else {
+        vm[0] = vm[1] = vm[2] = 0.0;
+    }
+    double W0 = 0.0, W1 = 0.0, W2 = 0.0;
+    if (P->env_on) {
+        double pm[3] = {pm0, pm1, pm2}, W[3];
+        if (env_wrench((const double *)P->envbuf.buf, ((double)s->n + 0.5) * h, pm, vm, W)) return 1;
+        W0 = W[0]; W1 = W[1]; W2 = W[2];
+    }
+    if (!(s->core_valid && s->key[0] == pm0 && s->key[1] == pm1 && s->key[2] == pm2 && s->key[3] == vm[0]
+          && s->key[4] == vm[1] && s->key[5] == vm[2])) {
+        double qs[4];
+        if (core_eval(&P->core_t, pm0, pm1, pm2, 1, vm[0], vm[1], vm[2], qs, s->rows, s->m, s->C)) return 1;
+        s->core_valid = 1;
+        s->key[0] = pm0; s->key[1] = pm1; s->key[2] = pm2; s->key[3] = vm[0]; s->key[4] = vm[1]; s->key[5] = vm[2];
+        s->pinv.valid = 0;
+    }
+    double (*rows)[3] = s->rows;
+    const double *m = s->m, *C = s->C;
+    double r00 = rows[0][0], r01 = rows[0][1], r02 = rows[0][2];
+    double r10 = rows[1][0], r11 = rows[1][1], r12 = rows[1][2];
+    double r20 = rows[2][0], r21 = rows[2][1], r22 = rows[2][2];
+    double r30 = rows[3][0], r31 = rows[3][1], r32 = rows[3][2];
+    double t0 = tau[0], t1 = tau[1], t2 = tau[2], t3 = tau[3];
+    double F0 = W0 - C[0] + r00 * t0 + r10 * t1 + r20 * t2 + r30 * t3;
+    double F1 = W1 - C[1] + r01 * t0 + r11 * t1 + r21 * t2 + r31 * t3;
+    double F2 = W2 - C[2] + r02 * t0 + r12 * t1 + r22 * t2 + r32 * t3;
+    double m00 = m[0], m01 = m[1], m02 = m[2], m11 = m[3], m12 = m[4], m22 = m[5];
+    double b0 = P->b[0], b1 = P->b[1], b2 = P->b[2], b3 = P->b[3];
+    double u0, u1, u2, u3, R0, R1, R2;
+    if (moving) {
+        u0 = r00 * wt + r01 * vx + r02 * vy;
+        u1 = r10 * wt + r11 * vx + r12 * vy;
+        u2 = r20 * wt + r21 * vx + r22 * vy;
+        u3 = r30 * wt + r31 * vx + r32 * vy;
+        if (P->visc) {
+            double e0 = b0 * u0, e1 = b1 * u1, e2 = b2 * u2, e3 = b3 * u3;
+            F0 -= r00 * e0 + r10 * e1 + r20 * e2 + r30 * e3;
+            F1 -= r01 * e0 + r11 * e1 + r21 * e2 + r31 * e3;
+            F2 -= r02 * e0 + r12 * e1 + r22 * e2 + r32 * e3;
+        }
+        R0 = m00 * wt + m01 * vx + m02 * vy + h * F0;
+        R1 = m01 * wt + m11 * vx + m12 * vy + h * F1;
+        R2 = m02 * wt + m12 * vx + m22 * vy + h * F2;
+    } else {
+        u0 = u1 = u2 = u3 = 0.0;
+        R0 = h * F0;
+        R1 = h * F1;
+        R2 = h * F2;
+    }
+    double c00 = m11 * m22 - m12 * m12;
+    double c01 = m02 * m12 - m01 * m22;
+    double c02 = m01 * m12 - m02 * m11;
+    double c11 = m00 * m22 - m02 * m02;
+    double c12 = m01 * m02 - m00 * m12;
+    double c22 = m00 * m11 - m01 * m01;
+    double det = m00 * c00 + m01 * c01 + m02 * c02;
+    if (!(det > 0.0 && isfinite(det))) return 1;
+    double inv = 1.0 / det;
+    double minv[6] = {c00 * inv, c01 * inv, c02 * inv, c11 * inv, c12 * inv, c22 * inv};
+    double i00 = minv[0], i01 = minv[1], i02 = minv[2], i11 = minv[3], i12 = minv[4], i22 = minv[5];
+    double n0 = i00 * R0 + i01 * R1 + i02 * R2;
+    double n1 = i01 * R0 + i11 * R1 + i12 * R2;
+    double n2 = i02 * R0 + i12 * R1 + i22 * R2;
+    double g[4] = {0.0, 0.0, 0.0, 0.0};
+    if (P->dry) {
+        double lo[4], hi[4];
+        for (int k = 0; k < 4; k++) { lo[k] = P->lo_static[k]; hi[k] = P->hi_static[k]; }
+        if (moving) {
+            double us[4] = {u0, u1, u2, u3};
+            for (int k = 0; k < 4; k++) {
+                double u = us[k];
+                if (u > 0.0) {
+                    if (P->strib[k][3] == 0.0) return 1;
+                    double z = u / P->strib[k][3];
+                    lo[k] = P->strib[k][0] * (1.0 + P->strib[k][2] * exp(-z * z));
+                } else if (u < 0.0) {
+                    if (P->strib[k][3] == 0.0) return 1;
+                    double z = u / P->strib[k][3];
+                    hi[k] = P->strib[k][1] * (1.0 + P->strib[k][2] * exp(-z * z));
+                }
+            }
+        }
+        double vstar[3] = {n0, n1, n2}, R[3] = {R0, R1, R2}, vo[3];
+        int locked = 0;
+        if (h == 0.0) return 1;
+        if (solve_step(rows, minv, vstar, h, lo, hi, R, &s->has_hint, s->hint, &s->pinv, P->freem, g, &locked, vo)) return 1;
+        n0 = vo[0]; n1 = vo[1]; n2 = vo[2];
+    }
+    if (!(fabs(n0) < SPEED0 && fabs(n1) < SPEED1 && fabs(n2) < SPEED2)) return 1;
+    if (!moving && n0 == 0.0 && n1 == 0.0 && n2 == 0.0) {
+        for (int k = 0; k < 4; k++) s->fric[k] = g[k];
+        for (int k = 0; k < 3; k++) { s->a_prev[k] = a[k]; s->a[k] = 0.0; }
+        s->n += 1;
+        return 0;
+    }
+    double w0 = r00 * n0 + r01 * n1 + r02 * n2;
+    double w1 = r10 * n0 + r11 * n1 + r12 * n2;
+    double w2 = r20 * n0 + r21 * n1 + r22 * n2;
+    double w3 = r30 * n0 + r31 * n1 + r32 * n2;
+    double f0 = g[0] - b0 * w0, f1 = g[1] - b1 * w1, f2 = g[2] - b2 * w2, f3 = g[3] - b3 * w3;
+    s->fric[0] = f0; s->fric[1] = f1; s->fric[2] = f2; s->fric[3] = f3;
+    double q0 = hh * (u0 + w0), q1 = hh * (u1 + w1), q2 = hh * (u2 + w2), q3 = hh * (u3 + w3);
+    s->work[0] += t0 * q0 + t1 * q1 + t2 * q2 + t3 * q3;
+    if (P->env_on) s->work[1] += hh * (W0 * (wt + n0) + W1 * (vx + n1) + W2 * (vy + n2));
+    s->work[2] += f0 * q0 + f1 * q1 + f2 * q2 + f3 * q3;
+    double ih = 1.0 / h;
+    for (int k = 0; k < 3; k++) s->a_prev[k] = a[k];
+    s->a[0] = (n0 - wt) * ih;
+    s->a[1] = (n1 - vx) * ih;
+    s->a[2] = (n2 - vy) * ih;
+    s->p[0] = pm0 + hh * n0;
+    s->p[1] = pm1 + hh * n1;
+    s->p[2] = pm2 + hh * n2;
+    s->v[0] = n0; s->v[1] = n1; s->v[2] = n2;
+    s->n += 1;
+    *moved = 1;
+    return 0;
+}
+
+/* SimulatedMunin._end_kinematics; 1 where the reference raises */
+static int end_kinematics(PlantObject *P, PlantState *s)
+{
+    double th = s->p[0], x = s->p[1], y = s->p[2];
+    double wt = s->v[0], vx = s->v[1], vy = s->v[2];
+    if (!isfinite(th + x + y + wt + vx + vy)) return 1;
+    double c = cos(th), sn = sin(th);
+    double ux = P->r * c, uy = P->r * sn;
+    double lim = 1.0 / JINV_LIMIT;
+    double qs[4], qd[4];
+    for (int i = 0; i < 4; i++) {
+        const KinLeg *L = &P->kin[i];
+        double ox = L->side * ux, oy = L->side * uy;
+        double dx = x + ox - L->bx, dy = y + oy - L->by;
+        double rho2 = dx * dx + dy * dy;
+        double rho = sqrt(rho2);
+        double ca = rho > 0.0 ? (L->d12 + rho2) * L->h1 / rho : 2.0;
+        if (!(-1.0 < ca && ca < 1.0)) return 1;
+        double sa = L->es * sqrt(1.0 - ca * ca);
+        double ex = dx / rho, ey = dy / rho;
+        double cq = ex * ca - ey * sa;
+        double sq = ey * ca + ex * sa;
+        double fx = (dx - L->L1 * cq) * L->i2, fy = (dy - L->L1 * sq) * L->i2;
+        double den = dx * fy - dy * fx;
+        if (!(den > lim || den < -lim)) return 1;
+        qs[i] = atan2(sq, cq);
+        qd[i] = ((ox * fy - oy * fx) * wt + fx * vx + fy * vy) / den;
+    }
+    for (int i = 0; i < 4; i++) { s->q[i] = qs[i]; s->qd[i] = qd[i]; }
+    return 0;
+}
+
+/* SimulatedMunin._substep_decoupled; 1 where the reference raises */
+static int substep_decoupled(PlantObject *P, PlantState *s, const double tau[4])
+{
+    double h = P->h;
+    double wm = 0.0, wf = 0.0;
+    for (int i = 0; i < 4; i++) {
+        double K = P->K1[i];
+        double u = s->qd[i];
+        double den = K + h * P->b[i];
+        if (den == 0.0) return 1;
+        double u_free = (K * u + h * tau[i]) / den;
+        double un, g;
+        if (P->dry) {
+            double cpos = P->cpos[i], cneg = P->cneg[i], ratio = P->ratio[i], vs = P->vs[i];
+            double lo, hi;
+            if (u > 0.0) {
+                if (vs == 0.0) return 1;
+                lo = -cpos * (1.0 + (ratio - 1.0) * exp(-(u / vs) * (u / vs)));
+                hi = cneg * ratio;
+            } else if (u < 0.0) {
+                if (vs == 0.0) return 1;
+                lo = -cpos * ratio;
+                hi = cneg * (1.0 + (ratio - 1.0) * exp(-(u / vs) * (u / vs)));
+            } else {
+                lo = -cpos * ratio;
+                hi = cneg * ratio;
+            }
+            double G = h / den;
+            if (u_free + G * lo > 0.0) {
+                un = u_free + G * lo;
+                g = lo;
+            } else if (u_free + G * hi < 0.0) {
+                un = u_free + G * hi;
+                g = hi;
+            } else {
+                if (G == 0.0) return 1;
+                un = 0.0;
+                g = -u_free / G;
+            }
+        } else {
+            un = u_free;
+            g = 0.0;
+        }
+        s->fric[i] = g - P->b[i] * un;
+        double dq = 0.5 * h * (u + un);
+        double qn = s->q[i] + dq;
+        if (!(isfinite(qn) && fabs(un) < SPEED0)) return 1;
+        if (fabs(qn - P->q0[i]) > P->range) return 1;
+        wm += tau[i] * dq;
+        wf += s->fric[i] * dq;
+        s->q[i] = qn;
+        s->qd[i] = un;
+    }
+    s->work[0] += wm;
+    s->work[2] += wf;
+    s->n += 1;
+    return 0;
+}
+
+/* step(tau, amplifier_enabled) -> 0 done, 1 needs a noise block (set_noise, then again), 2
+ * the reference must run this control period (it raises there); nothing changes unless 0 */
+static PyObject *Plant_step(PlantObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "step(tau, amplifier_enabled)");
+        return NULL;
+    }
+    double t[4];
+    if (seq_doubles(args[0], t, 4) < 0) return NULL;
+    int amp = PyObject_IsTrue(args[1]);
+    if (amp < 0) return NULL;
+    PlantState s = self->st;
+    double tau[4];
+    if (self->noise_on) {
+        if (!self->noise_set || s.noise_idx >= NOISE_BLOCK) return PyLong_FromLong(RC_NEED_NOISE);
+        const double *row = (const double *)self->noise.buf + 4 * s.noise_idx;
+        s.noise_idx += 1;
+        if (amp) {
+            for (int i = 0; i < 4; i++) { s.noise_row[i] = row[i]; tau[i] = t[i] + row[i]; }
+        } else {
+            for (int i = 0; i < 4; i++) { s.noise_row[i] = 0.0; tau[i] = t[i]; }
+        }
+    } else {
+        for (int i = 0; i < 4; i++) tau[i] = t[i];
+    }
+    if (!isfinite(tau[0] + tau[1] + tau[2] + tau[3])) return PyLong_FromLong(RC_FALLBACK);
+    s.w_valid = 0;
+    if (self->decoupled) {
+        for (int k = 0; k < self->nsub; k++)
+            if (substep_decoupled(self, &s, tau)) return PyLong_FromLong(RC_FALLBACK);
+        self->st = s;
+        return PyLong_FromLong(RC_OK);
+    }
+    int moved = 0;
+    for (int k = 0; k < self->nsub; k++)
+        if (substep(self, &s, tau, &moved)) return PyLong_FromLong(RC_FALLBACK);
+    if (moved) {
+        if (end_kinematics(self, &s)) return PyLong_FromLong(RC_FALLBACK);
+    } else {
+        for (int i = 0; i < 4; i++) s.qd[i] = 0.0;
+    }
+    self->st = s;
+    return PyLong_FromLong(RC_OK);
+}
+
+static PyObject *Plant_set_noise(PlantObject *self, PyObject *block)
+{
+    Py_buffer view;
+    if (PyObject_GetBuffer(block, &view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) return NULL;
+    if (view.format == NULL || strcmp(view.format, "d") != 0 || view.len != (Py_ssize_t)(NOISE_BLOCK * 4 * sizeof(double))) {
+        PyBuffer_Release(&view);
+        PyErr_SetString(PyExc_ValueError, "noise block: expected float64 (NOISE_BLOCK, 4)");
+        return NULL;
+    }
+    if (self->noise_set) PyBuffer_Release(&self->noise);
+    self->noise = view;
+    self->noise_set = 1;
+    self->st.noise_idx = 0;
+    Py_RETURN_NONE;
+}
+
+static PyObject *Plant_set_env(PlantObject *self, PyObject *arr)
+{
+    if (self->env_set) { PyBuffer_Release(&self->envbuf); self->env_set = 0; }
+    if (arr == Py_None) {
+        self->env_on = 0;
+        Py_RETURN_NONE;
+    }
+    Py_buffer view;
+    if (PyObject_GetBuffer(arr, &view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) return NULL;
+    if (view.format == NULL || strcmp(view.format, "d") != 0 || view.len < (Py_ssize_t)(3 * sizeof(double))) {
+        PyBuffer_Release(&view);
+        PyErr_SetString(PyExc_ValueError, "environment: expected a packed float64 array");
+        return NULL;
+    }
+    self->envbuf = view;
+    self->env_set = 1;
+    self->env_on = 1;
+    self->st.w_valid = 0;
+    Py_RETURN_NONE;
+}
+
+static PyObject *Plant_bind(PlantObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 3) {
+        PyErr_SetString(PyExc_TypeError, "bind(counts int64 (4,), q float64 (4,), rad_per_count)");
+        return NULL;
+    }
+    double rpc = PyFloat_AsDouble(args[2]);
+    if (rpc == -1.0 && PyErr_Occurred()) return NULL;
+    Py_buffer c, q;
+    if (PyObject_GetBuffer(args[0], &c, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | PyBUF_WRITABLE) < 0) return NULL;
+    if (PyObject_GetBuffer(args[1], &q, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | PyBUF_WRITABLE) < 0) {
+        PyBuffer_Release(&c);
+        return NULL;
+    }
+    if (c.itemsize != 8 || c.len != 32 || (strcmp(c.format, "l") != 0 && strcmp(c.format, "q") != 0) || q.len != 32
+        || strcmp(q.format, "d") != 0) {
+        PyBuffer_Release(&c);
+        PyBuffer_Release(&q);
+        PyErr_SetString(PyExc_ValueError, "bind: expected int64 (4,) and float64 (4,)");
+        return NULL;
+    }
+    if (self->bufs_set) { PyBuffer_Release(&self->cbuf); PyBuffer_Release(&self->qbuf); }
+    self->cbuf = c;
+    self->qbuf = q;
+    self->bufs_set = 1;
+    self->rad_per_count = rpc;
+    Py_RETURN_NONE;
+}
+
+/* the wrench at the current state with w_ext_true's cache; 1 where the reference raises */
+static int plant_w(PlantObject *self, double W[3])
+{
+    PlantState *s = &self->st;
+    if (!s->w_valid) {
+        if (!self->env_on) {
+            s->w[0] = s->w[1] = s->w[2] = 0.0;
+        } else if (env_wrench((const double *)self->envbuf.buf, (double)s->n * self->h, s->p, s->v, s->w)) {
+            return 1;
+        }
+        s->w_valid = 1;
+    }
+    W[0] = s->w[0]; W[1] = s->w[1]; W[2] = s->w[2];
+    return 0;
+}
+
+/* read() -> (t_s, truth 21-tuple in TRUTH_COLUMNS order) or None (the reference must do it);
+ * fills the bound counts and angle buffers as SimDevice.read does (no truth of the wrench
+ * without an environment: zeros) */
+static PyObject *Plant_read(PlantObject *self, PyObject *unused)
+{
+    PlantState *s = &self->st;
+    if (!self->bufs_set) Py_RETURN_NONE;
+    int64_t *cb = (int64_t *)self->cbuf.buf;
+    double *qb = (double *)self->qbuf.buf;
+    double k = self->cpr, rpc = self->rad_per_count;
+    for (int i = 0; i < 4; i++) {
+        if (self->quantized) {
+            double f = floor(s->q[i] * k + self->phase[i]);
+            if (!(fabs(f) < 9.0e15)) Py_RETURN_NONE;
+            cb[i] = (int64_t)f;
+            qb[i] = (double)cb[i] * rpc;
+        } else {
+            double cl = s->q[i] * k;
+            double f = floor(cl + 0.5);
+            if (!(fabs(f) < 9.0e15)) Py_RETURN_NONE;
+            qb[i] = cl * rpc;
+            cb[i] = (int64_t)f;
+        }
+    }
+    PyObject *tv = PyTuple_New(21);
+    if (tv == NULL) return NULL;
+    int j = 0;
+    if (self->decoupled) {
+        for (; j < 9; j++) PyTuple_SET_ITEM(tv, j, PyFloat_FromDouble(NAN));
+    } else {
+        double W[3];
+        if (plant_w(self, W)) {
+            Py_DECREF(tv);
+            Py_RETURN_NONE;
+        }
+        for (int i = 0; i < 3; i++) PyTuple_SET_ITEM(tv, j++, PyFloat_FromDouble(s->p[i]));
+        for (int i = 0; i < 3; i++) PyTuple_SET_ITEM(tv, j++, PyFloat_FromDouble(s->v[i]));
+        for (int i = 0; i < 3; i++) PyTuple_SET_ITEM(tv, j++, PyFloat_FromDouble(W[i]));
+    }
+    for (int i = 0; i < 4; i++) PyTuple_SET_ITEM(tv, j++, PyFloat_FromDouble(s->fric[i]));
+    for (int i = 0; i < 4; i++) PyTuple_SET_ITEM(tv, j++, PyFloat_FromDouble(s->q[i]));
+    for (int i = 0; i < 4; i++) PyTuple_SET_ITEM(tv, j++, PyFloat_FromDouble(s->qd[i]));
+    PyObject *t = PyFloat_FromDouble((double)s->n * self->h);
+    if (t == NULL) {
+        Py_DECREF(tv);
+        return NULL;
+    }
+    PyObject *out = PyTuple_Pack(2, t, tv);
+    Py_DECREF(t);
+    Py_DECREF(tv);
+    return out;
+}
+
+/* w_ext() -> 3-tuple or None (the reference must do it) */
+static PyObject *Plant_w_ext(PlantObject *self, PyObject *unused)
+{
+    double W[3];
+    if (plant_w(self, W)) Py_RETURN_NONE;
+    return tuple3(W[0], W[1], W[2]);
+}
+
+/* encoder_counts_list() -> 4 ints (quantized) or 4 floats, or None (the reference must) */
+static PyObject *Plant_counts(PlantObject *self, PyObject *unused)
+{
+    PlantState *s = &self->st;
+    PyObject *l = PyList_New(4);
+    if (l == NULL) return NULL;
+    for (int i = 0; i < 4; i++) {
+        PyObject *v;
+        if (self->quantized) {
+            double f = floor(s->q[i] * self->cpr + self->phase[i]);
+            if (!isfinite(f)) {
+                Py_DECREF(l);
+                Py_RETURN_NONE;
+            }
+            v = PyLong_FromDouble(f);
+        } else {
+            v = PyFloat_FromDouble(s->q[i] * self->cpr);
+        }
+        if (v == NULL) {
+            Py_DECREF(l);
+            return NULL;
+        }
+        PyList_SET_ITEM(l, i, v);
+    }
+    return l;
+}
+
+static PyObject *list_of(const double *v, int n)
+{
+    PyObject *l = PyList_New(n);
+    if (l == NULL) return NULL;
+    for (int i = 0; i < n; i++) PyList_SET_ITEM(l, i, PyFloat_FromDouble(v[i]));
+    return l;
+}
+
+/* get_state() -> dict of the state (SimulatedMunin's attributes) */
+static PyObject *Plant_get_state(PlantObject *self, PyObject *unused)
+{
+    PlantState *s = &self->st;
+    PyObject *hint;
+    if (s->has_hint) {
+        hint = Py_BuildValue("(iiii)", s->hint[0], s->hint[1], s->hint[2], s->hint[3]);
+    } else {
+        hint = Py_NewRef(Py_None);
+    }
+    PyObject *w = s->w_valid ? tuple3(s->w[0], s->w[1], s->w[2]) : Py_NewRef(Py_None);
+    PyObject *d = Py_BuildValue("{s:N,s:N,s:N,s:N,s:N,s:N,s:N,s:N,s:L,s:N,s:l,s:N,s:N}",
+                                "p", list_of(s->p, 3), "v", list_of(s->v, 3), "a", list_of(s->a, 3),
+                                "a_prev", list_of(s->a_prev, 3), "fric", list_of(s->fric, 4), "work", list_of(s->work, 3),
+                                "q", list_of(s->q, 4), "qd", list_of(s->qd, 4), "n", s->n, "hint", hint,
+                                "noise_idx", s->noise_idx, "noise_row", list_of(s->noise_row, 4), "w", w);
+    return d;
+}
+
+static int dict_vec(PyObject *d, const char *key, double *out, Py_ssize_t n)
+{
+    PyObject *o = PyDict_GetItemString(d, key);
+    if (o == NULL) return 0; /* absent: kept */
+    return seq_doubles(o, out, n);
+}
+
+/* set_state(dict): the keys of get_state (absent ones are kept); caches cleared */
+static PyObject *Plant_set_state(PlantObject *self, PyObject *d)
+{
+    if (!PyDict_Check(d)) {
+        PyErr_SetString(PyExc_TypeError, "set_state(dict)");
+        return NULL;
+    }
+    PlantState s = self->st;
+    if (dict_vec(d, "p", s.p, 3) < 0 || dict_vec(d, "v", s.v, 3) < 0 || dict_vec(d, "a", s.a, 3) < 0
+        || dict_vec(d, "a_prev", s.a_prev, 3) < 0 || dict_vec(d, "fric", s.fric, 4) < 0 || dict_vec(d, "work", s.work, 3) < 0
+        || dict_vec(d, "q", s.q, 4) < 0 || dict_vec(d, "qd", s.qd, 4) < 0 || dict_vec(d, "noise_row", s.noise_row, 4) < 0)
+        return NULL;
+    PyObject *o = PyDict_GetItemString(d, "n");
+    if (o != NULL) {
+        s.n = PyLong_AsLongLong(o);
+        if (s.n == -1 && PyErr_Occurred()) return NULL;
+    }
+    o = PyDict_GetItemString(d, "noise_idx");
+    if (o != NULL) {
+        s.noise_idx = PyLong_AsLong(o);
+        if (s.noise_idx == -1 && PyErr_Occurred()) return NULL;
+    }
+    o = PyDict_GetItemString(d, "hint");
+    if (o != NULL) {
+        if (o == Py_None) {
+            s.has_hint = 0;
+        } else {
+            double hv[4];
+            if (seq_doubles(o, hv, 4) < 0) return NULL;
+            s.has_hint = 1;
+            for (int i = 0; i < 4; i++) s.hint[i] = (int)hv[i];
+        }
+    }
+    o = PyDict_GetItemString(d, "w");
+    if (o != NULL) {
+        if (o == Py_None) {
+            s.w_valid = 0;
+        } else {
+            if (seq_doubles(o, s.w, 3) < 0) return NULL;
+            s.w_valid = 1;
+        }
+    }
+    s.core_valid = 0;
+    s.pinv.valid = 0;
+    self->st = s;
+    Py_RETURN_NONE;
+}
+
+static PyMethodDef Plant_methods[] = {
+    {"step", (PyCFunction)(void (*)(void))Plant_step, METH_FASTCALL, "one control period"},
+    {"set_noise", (PyCFunction)Plant_set_noise, METH_O, "the next block of amplifier noise (torques)"},
+    {"set_env", (PyCFunction)Plant_set_env, METH_O, "the packed environment (or None)"},
+    {"bind", (PyCFunction)(void (*)(void))Plant_bind, METH_FASTCALL, "buffers read() fills"},
+    {"read", (PyCFunction)Plant_read, METH_NOARGS, "(t_s, truth) and the bound buffers"},
+    {"w_ext", (PyCFunction)Plant_w_ext, METH_NOARGS, "the environment's wrench now"},
+    {"counts", (PyCFunction)Plant_counts, METH_NOARGS, "encoder_counts_list"},
+    {"get_state", (PyCFunction)Plant_get_state, METH_NOARGS, "the state as a dict"},
+    {"set_state", (PyCFunction)Plant_set_state, METH_O, "set the state from a dict"},
+    {NULL, NULL, 0, NULL},
+};
+
+static PyTypeObject PlantType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "munin_cli.fast._kernels.Plant",
+    .tp_basicsize = sizeof(PlantObject),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_new = PyType_GenericNew,
+    .tp_init = (initproc)Plant_init,
+    .tp_dealloc = (destructor)Plant_dealloc,
+    .tp_methods = Plant_methods,
+};
+
+/* ------------------------------------------------------------------------- module */
+static PyObject *env_wrench_py(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
+{
+    /* env_wrench(packed, t, p, pdot) -> 3-tuple or None: for tests */
+    if (nargs != 4) {
+        PyErr_SetString(PyExc_TypeError, "env_wrench(packed, t, p, pdot)");
+        return NULL;
+    }
+    Py_buffer view;
+    if (PyObject_GetBuffer(args[0], &view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) return NULL;
+    double t = PyFloat_AsDouble(args[1]);
+    double p[3], pd[3], W[3];
+    PyObject *out = NULL;
+    if (!(t == -1.0 && PyErr_Occurred()) && seq_doubles(args[2], p, 3) == 0 && seq_doubles(args[3], pd, 3) == 0) {
+        if (env_wrench((const double *)view.buf, t, p, pd, W)) out = Py_NewRef(Py_None);
+        else out = tuple3(W[0], W[1], W[2]);
+    }
+    PyBuffer_Release(&view);
+    return out;
+}
+
+static PyMethodDef module_methods[] = {
+    {"env_wrench", (PyCFunction)(void (*)(void))env_wrench_py, METH_FASTCALL, "Environment.wrench on a packed environment"},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef kernels_module = {
+    PyModuleDef_HEAD_INIT, "_kernels", "Compiled hot paths of munin_cli (see munin_cli/fast/__init__.py).", -1, module_methods,
+};
+
+PyMODINIT_FUNC PyInit__kernels(void)
+{
+    if (PyType_Ready(&CoreType) < 0 || PyType_Ready(&FKType) < 0 || PyType_Ready(&PlantType) < 0) return NULL;
+    PyObject *m = PyModule_Create(&kernels_module);
+    if (m == NULL) return NULL;
+    if (PyModule_AddObjectRef(m, "Core", (PyObject *)&CoreType) < 0 || PyModule_AddObjectRef(m, "FK", (PyObject *)&FKType) < 0
+        || PyModule_AddObjectRef(m, "Plant", (PyObject *)&PlantType) < 0
+        || PyModule_AddIntConstant(m, "VERSION", KERNELS_VERSION) < 0 || PyModule_AddIntConstant(m, "NOISE_BLOCK", NOISE_BLOCK) < 0) {
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
+}

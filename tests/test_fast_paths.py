@@ -1,0 +1,389 @@
+"""The compiled hot paths (munin_cli/fast, docs/simulator.md "Compiled path") against the
+plain-Python reference: the same inputs must give the same numbers, bit for bit (the kernels
+are transcriptions with the same operations in the same order; no tolerance is needed, so
+none is allowed), the same exceptions with the same messages, on every run path.
+
+``MUNIN_NO_JIT=1`` selects the reference; it is read when a model, measured pose or plant is
+built, so each test builds one object of each kind under each setting."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import REPO_ROOT
+from munin_cli import fast
+from munin_cli.model.params import load_device
+
+pytestmark = pytest.mark.skipif(fast.kernels() is None, reason=f"compiled path not available: {fast.status()}")
+
+DEVICE = REPO_ROOT / "data" / "devices" / "munin.toml"
+
+
+@pytest.fixture(scope="module")
+def params():
+    return load_device(DEVICE)
+
+
+def _both(monkeypatch, build):
+    """``build()`` once on the compiled path and once on the reference."""
+    monkeypatch.delenv("MUNIN_NO_JIT", raising=False)
+    a = build()
+    monkeypatch.setenv("MUNIN_NO_JIT", "1")
+    b = build()
+    monkeypatch.delenv("MUNIN_NO_JIT", raising=False)
+    return a, b
+
+
+def _bits(x):
+    """Exact comparison key: floats by their bit patterns (so -0.0 != 0.0, NaN == NaN)."""
+    if isinstance(x, float):
+        return ("f", np.float64(x).view(np.int64).item())
+    if isinstance(x, (list, tuple)):
+        return (type(x).__name__, tuple(_bits(v) for v in x))
+    if isinstance(x, np.ndarray):
+        return ("a", x.dtype.str, x.shape, x.tobytes())
+    return ("o", repr(x))
+
+
+def _outcome(fn, *args):
+    try:
+        return ("ok", _bits(fn(*args)))
+    except Exception as exc:  # the exceptions must be the same too
+        return ("raised", type(exc).__name__, str(exc))
+
+
+# ----------------------------------------------------------------------------- switch
+def test_the_switch_selects_the_reference(monkeypatch, params):
+    from munin_cli.model.dynamics import MuninModel
+    from munin_cli.model.kinematics import MeasuredPose
+    from munin_cli.sim.plant import SimulatedMunin
+    from munin_cli.sim.profiles import load_profile
+
+    monkeypatch.delenv("MUNIN_NO_JIT", raising=False)
+    assert fast.status() == "compiled"
+    assert MuninModel(params)._core.__self__.__class__.__name__ == "Core"
+    assert MeasuredPose(params.geometry)._c is not None
+    assert SimulatedMunin(params, load_profile(params, "realistic"))._kp is not None
+    monkeypatch.setenv("MUNIN_NO_JIT", "1")
+    assert fast.status().startswith("reference (MUNIN_NO_JIT")
+    assert "_core" not in vars(MuninModel(params))
+    assert MeasuredPose(params.geometry)._c is None
+    assert SimulatedMunin(params, load_profile(params, "realistic"))._kp is None
+    monkeypatch.setenv("MUNIN_NO_JIT", "0")  # "0" means: not forced
+    assert fast.status() == "compiled"
+
+
+# ----------------------------------------------------------------------------- model core
+def test_model_core_is_the_reference_bit_for_bit(monkeypatch, params):
+    from munin_cli.model.dynamics import MuninModel
+
+    fastm, ref = _both(monkeypatch, lambda: MuninModel(params))
+    fs, rs = _both(monkeypatch, lambda: MuninModel(params)._shifted((1e-4, 2e-4, 0.0, 3e-4)))
+    rng = np.random.default_rng(7)
+    n = 0
+    for k in range(4000):
+        p = (float(rng.uniform(-1.0, 1.0)), float(rng.uniform(-0.08, 0.08)), float(rng.uniform(-0.08, 0.08)))
+        pd = None if k % 3 == 0 else rng.normal(size=3) * (0.1, 0.05, 0.05) * 10 ** rng.uniform(-3, 2)
+        pd = pd.tolist() if k % 3 == 1 else pd  # lists (the controller) and arrays
+        for a, b in ((fastm, ref), (fs, rs)):
+            oa, ob = _outcome(a._core, *p, pd), _outcome(b._core, *p, pd)
+            assert oa == ob, (p, pd)
+            n += oa[0] == "ok"
+    assert n > 4000  # most poses assemble; the rest raised the same AssemblyError
+    # the public API on top of it
+    p, pd = (0.2, 0.01, -0.02), (0.3, 0.05, -0.04)
+    for name in ("mass_matrix", "inverse_jacobian", "ik"):
+        assert np.array_equal(getattr(fastm, name)(p), getattr(ref, name)(p))
+    assert np.array_equal(fastm.coriolis_complete(p, pd), ref.coriolis_complete(p, pd))
+    assert np.array_equal(fastm.coriolis_thesis(p, pd), ref.coriolis_thesis(p, pd))
+    assert fastm.kinetic_energy(p, pd) == ref.kinetic_energy(p, pd)
+    # numpy scalars and a division the reference refuses
+    assert _outcome(fastm._core, np.float64(0.1), np.float64(0.0), np.float64(0.0), None) == _outcome(ref._core, 0.1, 0.0, 0.0, None)
+
+
+def test_measured_pose_is_the_reference_bit_for_bit(monkeypatch, params):
+    from munin_cli.model.kinematics import MeasuredPose, ik
+
+    fk_c, fk_r = _both(monkeypatch, lambda: MeasuredPose(params.geometry))
+    rng = np.random.default_rng(3)
+    for k in range(3000):
+        p = (rng.uniform(-0.8, 0.8), rng.uniform(-0.06, 0.06), rng.uniform(-0.06, 0.06))
+        q = ik(params.geometry, p) + rng.normal(size=4) * (0.0 if k % 2 else 10 ** rng.uniform(-6, -1))
+        for arg in (q, q.tolist(), tuple(q.tolist())):
+            assert _outcome(fk_c, arg) == _outcome(fk_r, arg)
+    for bad in ([0.0, 3.0, 1.0, 2.0], [math.nan, 0.0, 0.0, 0.0], [math.inf, 0.0, 0.0, 0.0], [1.0, 2.0, 3.0]):
+        oc, orf = _outcome(fk_c, bad), _outcome(fk_r, bad)
+        assert oc == orf and oc[0] == "raised", bad
+
+
+# ----------------------------------------------------------------------------- environment
+def test_packed_environment_gives_the_same_wrench(params):
+    from munin_cli.fast import _kernels
+    from munin_cli.sim.environment import ChirpWrench, Environment, HandImpedance, RampWrench, Spring, StepWrench
+
+    hand = HandImpedance.from_waypoints((0.02, 300.0, 300.0), (5e-4, 5.0, 5.0),
+                                        [[0.0, 0.0, 0.0, 0.0], [0.25, 0.1, 0.03, 0.0], [0.5, 0.0, 0.03, 0.03], [1.0, -0.1, 0.0, 0.0]])
+    one = HandImpedance.from_waypoints((1.0, 2.0, 3.0), (0.1, 0.2, 0.3), [[0.3, 0.1, 0.2, 0.3]])
+    env = Environment(
+        [Spring(59.0, (0.0, 0.01)), Spring(100.0, (0.01, -0.02), rest_length_m=0.005)],
+        [StepWrench((0.01, 1.0, -2.0), 0.1, 0.6), RampWrench((0.0, -1.5, 0.5), 0.2, 0.7), ChirpWrench((0.001, 0.5, 0.5), 1.0, 20.0, 0.5, 0.3),
+         StepWrench((0.0, 0.3, 0.3))],
+        [hand, one],
+    )
+    packed = fast.pack_environment(env)
+    assert packed is not None
+    rng = np.random.default_rng(1)
+    knots = [0.0, 0.25, 0.5, 1.0, 0.1, 0.6, 0.2, 0.7, 0.3, 0.8]
+    for k in range(3000):
+        t = knots[k % len(knots)] if k < 200 else float(rng.uniform(-0.2, 1.3))
+        p = (rng.normal() * 0.2, rng.normal() * 0.03, rng.normal() * 0.03)
+        pd = tuple(rng.normal(size=3) * 0.1)
+        assert _bits(_kernels.env_wrench(packed, t, p, pd)) == _bits(env.wrench(t, p, pd)), t
+    # a spring on its anchor with a rest length (no direction): zero force, like the reference
+    e2 = Environment([Spring(10.0, (0.0, 0.0), rest_length_m=0.01)])
+    assert _kernels.env_wrench(fast.pack_environment(e2), 0.0, (0.0, 0.0, 0.0), (0, 0, 0)) == e2.wrench(0.0, (0.0, 0.0, 0.0), (0, 0, 0))
+    # not data: the plant stays on the reference
+    assert fast.pack_environment(Environment(hands=[HandImpedance((1, 1, 1), (0, 0, 0), lambda t: (0.0, 0.0, 0.0))])) is None
+
+
+# ----------------------------------------------------------------------------- plant
+def _record(plant, torques, *, toggle_amp=False, actions=None):
+    rows = []
+    for k, tau in enumerate(torques):
+        if actions and k in actions:
+            actions[k](plant)
+        if toggle_amp:
+            plant.amplifier_enabled = (k // 97) % 3 != 2
+        plant.step(tau)
+        rows.append((plant.t_s, *plant.p_true, *plant.pdot_true, *plant.pddot_true, *plant.q_true, *plant.qdot_true, *plant.tau_fric_true,
+                     *plant.encoder_counts(), *plant.w_ext_true, *plant.current_noise_A, *plant.energy_flows.values(),
+                     plant.kinetic_energy(), plant.spring_energy()))
+    return np.array(rows)
+
+
+def _same(a, b):
+    assert a.shape == b.shape
+    assert np.array_equal(a.view(np.int64), b.view(np.int64))
+
+
+def _scenarios(params):
+    """(name, plant factory, torques, options) covering every branch of the substep: at rest,
+    sticking, sliding, stick-slip transitions with the general active-set search, viscous
+    friction, substeps, noise, decoupled joints, every kind of environment."""
+    import sys as _sys
+
+    _sys.path.insert(0, str(REPO_ROOT / "benchmarks"))
+    import bench_sim_step as bss
+    from munin_cli.sim.environment import Environment, HandImpedance, Spring, StepWrench
+    from munin_cli.sim.plant import SimulatedMunin
+    from munin_cli.sim.profiles import load_profile
+
+    n = 1500
+    out = []
+    for i, (name, _plant, torque) in enumerate(bss.scenarios(params)):
+        if name.startswith("realistic, hand"):
+            continue  # its hand runs on Python functions: the reference on both sides
+
+        def make(i=i):
+            return list(bss.scenarios(params))[i][1]
+
+        out.append((name, make, [torque(k) for k in range(n)], {}))
+    rng = np.random.default_rng(11)
+    stickslip = [tuple(0.04 * math.sin(k * 2e-3 + j) * (k % 400 < 300) + 0.004 * rng.normal() for j in range(4)) for k in range(3000)]
+    for profile in ("realistic", "cable-replaced", "ideal"):
+        for seed in (None, 4):
+
+            def make(profile=profile, seed=seed):
+                env = Environment([Spring(59.0, (0.0, 0.0))], [StepWrench((0.0, 0.5, -0.3), 0.4, 1.2)],
+                                  [HandImpedance.from_waypoints((0.01, 150.0, 150.0), (1e-4, 2.0, 2.0),
+                                                                [[0.0, 0.0, 0.0, 0.0], [1.0, 0.05, 0.02, 0.01], [2.0, 0.0, 0.0, 0.02]])])
+                return SimulatedMunin(params, load_profile(params, profile), environment=env, p0=(0.02, 0.005, -0.004), seed=seed,
+                                      substep_s=5e-4 if seed else None)
+
+            out.append((f"{profile} seed {seed} stick-slip, env", make, stickslip, {"toggle_amp": True}))
+
+    def moves():
+        def mv(anchor):
+            return lambda plant: plant.environment.set_anchor(0, anchor)
+
+        return {300: mv((0.0, 0.03)), 900: mv((0.02, -0.01)), 1200: lambda plant: plant.set_state((0.01, 0.0, 0.01), (0.0, 0.01, 0.0)),
+                1400: lambda plant: plant.reset(), 1700: lambda plant: plant.environment.add_spring(Spring(20.0, (0.0, 0.01)))}
+
+    out.append(("realistic, anchor moves, set_state, reset, added spring",
+                lambda: SimulatedMunin(params, load_profile(params, "realistic"), environment=Environment([Spring(59.0, (0.0, 0.0))]),
+                                       seed=2),
+                [(0.0, 0.0, 0.0, 0.0)] * 2000, {"actions": moves()}))
+    out.append(("decoupled, seeded, stick-slip",
+                lambda: SimulatedMunin(params, load_profile(params, "realistic"), decoupled=True, seed=9),
+                [tuple(0.6 * v for v in t) for t in stickslip], {"toggle_amp": True}))
+    return out
+
+
+def test_plant_steps_are_the_reference_bit_for_bit(monkeypatch, params):
+    from munin_cli.sim import friction
+
+    # count the friction solver's branches on the reference: the scenarios must reach them
+    calls = {"solve_coupled": 0, "_partial": 0, "_all_stuck": 0, "_try": 0}
+    for name in calls:
+        orig = getattr(friction, name)
+
+        def counted(*a, _orig=orig, _name=name, **k):
+            calls[_name] += 1
+            return _orig(*a, **k)
+
+        monkeypatch.setattr(friction, name, counted)
+    import munin_cli.sim.plant as plant_mod
+
+    monkeypatch.setattr(plant_mod, "solve_step", friction.solve_step)
+    for name, make, torques, opts in _scenarios(params):
+        a, b = _both(monkeypatch, make)
+        assert a._kp is not None and b._kp is None, name
+        _same(_record(a, torques, **opts), _record(b, torques, **opts))
+        assert a._kp is not None, f"{name}: fell back to the reference"
+    assert all(v > 20 for v in calls.values()), calls
+
+
+def test_divergence_raises_the_same_error(monkeypatch, params):
+    from munin_cli.sim.plant import SimulatedMunin, SimulationDiverged
+    from munin_cli.sim.profiles import load_profile
+
+    for kw, tau in (({}, (3.0, -3.0, 3.0, -3.0)), ({"decoupled": True, "decoupled_range_rad": 0.05}, (0.5, 0.5, 0.5, 0.5)),
+                    ({}, (math.nan, 0.0, 0.0, 0.0))):
+        a, b = _both(monkeypatch, lambda kw=kw: SimulatedMunin(params, load_profile(params, "realistic"), seed=1, **kw))
+        errs = []
+        for plant in (a, b):
+            rows = []
+            try:
+                for _ in range(3000):
+                    plant.step(tau)
+                    rows.append((plant.t_s, *plant.q_true, *plant.qdot_true, *plant.tau_fric_true))
+                errs.append(None)
+            except SimulationDiverged as exc:
+                errs.append(str(exc))
+            rows.append((plant.t_s, *plant.q_true, *plant.qdot_true, *plant.tau_fric_true))
+            errs.append(np.array(rows))
+            errs.append(np.array(list(plant.energy_flows.values())))
+        assert errs[0] is not None and errs[0] == errs[3], (kw, errs[0], errs[3])
+        _same(errs[1], errs[4])
+        _same(errs[2], errs[5])
+        assert a._kp is None  # after a fault the plant stays on the reference
+
+
+# ----------------------------------------------------------------------------- run paths
+def _plans(params):
+    from munin_cli.protocols import friction as friction_protocol
+    from munin_cli.protocols import spring, step
+    from munin_cli.protocols.common import bind
+    from munin_cli.protocols.scenario import load_scenario
+
+    plans = []
+    for name in ("push-x", "guide-path", "spring-anchor-steps"):
+        plans += bind([load_scenario(name).replace(duration_s=1.5)], params, profile="realistic", seed=3, group="g")
+    for mod, file in ((step, "step.toml"), (spring, "spring.toml")):
+        ps = [p.replace(duration_s=1.0) for p in mod.plan(mod.load_config(REPO_ROOT / "protocols" / file))[:1]]
+        plans += bind(ps, params, profile="cable-replaced", seed=5, group="g")
+    import tomllib
+
+    from munin_cli.plan import device_plan_fields
+    from test_friction_protocol import SHORT
+
+    fplan = friction_protocol.plan(friction_protocol.parse_protocol(tomllib.loads(SHORT), params), seed=1)
+    plans += [p.replace(duration_s=min(p.duration_s, 1.0)) for p in friction_protocol.run_plans(fplan, device_plan_fields(params))[:2]]
+    return plans
+
+
+def _run(plan, params, tmp_path):
+    from munin_cli.engine import Stores, run_in_memory
+
+    stores = Stores(tmp_path)
+    _p, observer, friction = stores.for_plan(plan)
+    out = run_in_memory(plan, params, observer, friction)
+    import pyarrow as pa
+
+    return out, pa.concat_tables(out["parts"])
+
+
+def test_engine_runs_give_the_same_samples(monkeypatch, params, tmp_path):
+    from munin_cli.sim.plant import SimulatedMunin
+
+    compiled = []
+    attach = SimulatedMunin._attach_compiled
+
+    def spy(self):
+        attach(self)
+        compiled.append(self._kp is not None)
+
+    monkeypatch.setattr(SimulatedMunin, "_attach_compiled", spy)
+    plans = _plans(params)
+    assert {p.protocol for p in plans} >= {"admittance", "friction"} and len(plans) >= 7
+    for plan in plans:
+        compiled.clear()
+        (ra, ta), (rb, tb) = _both(monkeypatch, lambda plan=plan: _run(plan, params, tmp_path))
+        assert compiled == [True, False], plan.name  # (every plan's environment is data)
+        assert ra["end_reason"] == rb["end_reason"] and ra["n_samples"] == rb["n_samples"] > 0, plan.name
+        assert ta.column_names == tb.column_names
+        for c in ta.column_names:
+            if c == "host_unix_s":
+                continue
+            x, y = ta[c].to_numpy(), tb[c].to_numpy()
+            if x.dtype.kind == "f":
+                assert np.array_equal(x.view(np.int64), y.view(np.int64)), (plan.name, c)
+            else:
+                assert np.array_equal(x, y), (plan.name, c)
+
+
+def _worker_status():
+    from munin_cli import fast as f
+    from munin_cli.model.params import load_device as ld
+    from munin_cli.sim.plant import SimulatedMunin
+    from munin_cli.sim.profiles import load_profile
+
+    p = ld(DEVICE)
+    return f.status(), SimulatedMunin(p, load_profile(p, "realistic"))._kp is not None
+
+
+def test_a_spawned_worker_runs_compiled(monkeypatch):
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    monkeypatch.delenv("MUNIN_NO_JIT", raising=False)
+    with cf.ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as ex:
+        assert ex.submit(_worker_status).result(timeout=120) == ("compiled", True)
+
+
+def test_help_loads_no_compiled_code():
+    code = "import sys; sys.argv = ['munin', '--help']\ntry:\n    from munin_cli.cli import main; main()\nexcept SystemExit: pass\n" \
+           "print('LOADED' if 'munin_cli.fast._kernels' in sys.modules or 'numba' in sys.modules else 'CLEAN')"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=REPO_ROOT)
+    assert out.stdout.strip().splitlines()[-1] == "CLEAN", out.stdout[-500:] + out.stderr[-500:]
+
+
+def test_copies_and_pickles_go_on_compiled_with_the_same_numbers(monkeypatch, params):
+    import copy
+    import pickle
+
+    from munin_cli.model.dynamics import MuninModel
+    from munin_cli.model.kinematics import MeasuredPose
+    from munin_cli.sim.plant import SimulatedMunin
+    from munin_cli.sim.profiles import load_profile
+
+    monkeypatch.delenv("MUNIN_NO_JIT", raising=False)
+    m2 = pickle.loads(pickle.dumps(MuninModel(params)))
+    assert m2._core.__self__.__class__.__name__ == "Core" and m2._core(0.1, 0.0, 0.0, None) == MuninModel(params)._core(0.1, 0.0, 0.0, None)
+    fk2 = copy.deepcopy(MeasuredPose(params.geometry))
+    q = [1.9, 1.3, 1.8, 1.2]
+    assert fk2._c is not None and _outcome(fk2, q) == _outcome(MeasuredPose(params.geometry), q)
+    taus = [(0.02 * math.sin(k * 3e-3), -0.01, 0.01, 0.0) for k in range(1500)]
+    a, b = _both(monkeypatch, lambda: SimulatedMunin(params, load_profile(params, "realistic"), seed=6))
+    for plant in (a, b):
+        for t in taus[:700]:
+            plant.step(t)
+    a2, b2 = pickle.loads(pickle.dumps(a)), copy.deepcopy(b)
+    assert a2._kp is not None and b2._kp is None
+    _same(_record(a2, taus[700:], toggle_amp=True), _record(b2, taus[700:], toggle_amp=True))
+    _same(_record(a, taus[700:], toggle_amp=True), _record(b, taus[700:], toggle_amp=True))
