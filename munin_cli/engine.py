@@ -308,6 +308,10 @@ def execute(
     single = isinstance(plans, RunPlan)
     batch = [plans] if single else list(plans)
     stores = stores or Stores(Path(data_dir))
+    from munin_cli.limits import check_plan
+
+    for p in batch:  # every plan of the batch within its physical ranges before the first run (docs/limits.md)
+        check_plan(p, stores.device(p) if p.device.device_file else None)
     if executor is not None and len(batch) > 1 and not any(p.device.is_hardware for p in batch):
         results = _execute_parallel(batch, stores, executor, command_line=command_line, progress=progress,
                                     stop_on_failure=stop_on_failure)

@@ -214,6 +214,11 @@ class SafetyLimits:
                 ):
                     raise InputError(f"{src}: key 'safety.{k}': expected {what}, got {v!r}")
                 values[k] = float(v)
+            from munin_cli.limits import SAFETY  # the physical ranges (docs/limits.md)
+
+            rng = SAFETY.get(k)
+            if rng is not None and not rng.ok(float(v)):
+                raise InputError(f"{src}: key 'safety.{k}': expected {rng.text()} (physical range, docs/limits.md), got {v!r}")
         return cls(**values)
 
 

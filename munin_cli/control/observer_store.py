@@ -145,19 +145,35 @@ def _num(data, key, path, positive=True):
     return float(v)
 
 
+def _within(path, key, values, rng) -> None:
+    for v in values:
+        if not rng.ok(float(v)):
+            raise InputError(f"{path}: key '{key}': expected {rng.text()} (docs/limits.md), got {v!r}")
+
+
 def load(path: Path) -> ObserverDesign:
     """Read and validate one observer file."""
     path = Path(path)
     from munin_cli.logs import read_toml_file
 
     data = read_toml_file(path, "observer file")
+    from munin_cli.limits import DEVICE, Range
+
     Ts = _num(data, "sample_time_s", path)
+    _within(path, "sample_time_s", [Ts], DEVICE["sample_time"])
+    nyq = Range(0.0, 0.5 / Ts, f"Hz (below the Nyquist frequency of {Ts:g} s)", lo_open=True)
     l1 = _vec(data, "L_pdot", 3, path)
     l2 = _vec(data, "L_pddot", 3, path)
     if any(v <= 0 for v in l1 + l2):
         raise InputError(f"{path}: keys 'L_pdot', 'L_pddot': expected gains > 0")
+    _within(path, "L_pdot", l1, Range(0.0, 1e9, "1/s", lo_open=True))
+    _within(path, "L_pddot", l2, Range(0.0, 1e12, "1/s^2", lo_open=True))
+    _within(path, "natural_frequency_hz", _vec(data, "natural_frequency_hz", 3, path), nyq)
+    _within(path, "damping_ratio", _vec(data, "damping_ratio", 3, path), Range(0.0, 10.0, ""))
     b = _vec(data, "filter_b", 3, path)
     a = _vec(data, "filter_a", 3, path)
+    _within(path, "filter_b", b, Range(-1e6, 1e6, ""))
+    _within(path, "filter_a", a, Range(-1e6, 1e6, ""))
     if a[0] != 1.0:
         raise InputError(f"{path}: key 'filter_a': expected a[0] = 1, got {a[0]!r}")
     mode = data.get("filter_mode", "derivative")
@@ -176,16 +192,20 @@ def load(path: Path) -> ObserverDesign:
             raise InputError(f"{path}: [{table}]: expected a table, got {t!r}")
         out = {}
         for k, v in t.items():
-            if isinstance(v, list) and len(v) == 3 and all(isinstance(e, (int, float)) and not isinstance(e, bool) for e in v):
+            if (isinstance(v, list) and len(v) == 3 and all(isinstance(e, (int, float)) and not isinstance(e, bool) for e in v)
+                    and all(math.isfinite(float(e)) and abs(float(e)) <= 1e12 for e in v)):
                 out[k] = tuple(float(e) for e in v)
-            elif isinstance(v, (int, float)) and not isinstance(v, bool):
+            elif isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(float(v)) and abs(float(v)) <= 1e12:
                 out[k] = float(v)
             else:
-                raise InputError(f"{path}: [{table}] key '{k}': expected a number or a list of 3 numbers, got {v!r}")
+                raise InputError(f"{path}: [{table}] key '{k}': expected a finite number or a list of 3 (|v| <= 1e12), got {v!r}")
         tables[table] = out
     from munin_cli.control.designs import check_params
 
     check_params(estimator, law, tables["estimator_params"], tables["law_params"], str(path))
+    if mode != "none":
+        _within(path, "filter_hz", [_num(data, "filter_hz", path)], nyq)
+        _within(path, "filter_zeta", [_num(data, "filter_zeta", path)], Range(0.0, 10.0, "", lo_open=True))
     return ObserverDesign(
         natural_frequency_hz=_vec(data, "natural_frequency_hz", 3, path),  # type: ignore[arg-type]
         damping_ratio=_vec(data, "damping_ratio", 3, path),  # type: ignore[arg-type]

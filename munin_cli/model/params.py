@@ -171,7 +171,16 @@ class _Reader:
             raise self.fail(full, "a number > 0", val)
         if nonneg and not val >= 0:
             raise self.fail(full, "a number >= 0", val)
+        self.bounds(full, val)
         return val
+
+    def bounds(self, full: str, val: float) -> None:
+        """The key's physical range (munin_cli/limits.py, docs/limits.md)."""
+        from munin_cli.limits import device_range
+
+        rng = device_range(full)
+        if rng is not None and not rng.ok(float(val)):
+            raise self.fail(full, f"{rng.text()} (physical range, docs/limits.md)", val)
 
     def integer(self, tbl: Mapping, key: str, path: str, *, positive=False) -> int:
         full = f"{path}.{key}" if path else key
@@ -182,6 +191,7 @@ class _Reader:
             raise self.fail(full, "an integer", val)
         if positive and val <= 0:
             raise self.fail(full, "an integer > 0", val)
+        self.bounds(full, val)
         return val
 
     def sign(self, tbl: Mapping, key: str, path: str) -> int:
@@ -205,6 +215,8 @@ class _Reader:
             or any(not math.isfinite(float(v)) for v in val)
         ):
             raise self.fail(full, f"a list of {n} finite numbers", val)
+        for v in val:
+            self.bounds(full, v)
         return tuple(float(v) for v in val)
 
     def range(self, tbl: Mapping, key: str, path: str) -> tuple[float, float]:

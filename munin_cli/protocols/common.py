@@ -160,7 +160,15 @@ class Reader:
             raise self.fail(prefix + key, "a number > 0", v)
         if nonneg and v < 0:
             raise self.fail(prefix + key, "a number >= 0", v)
+        self.bounds(key, v, prefix=prefix)
         return float(v)
+
+    def bounds(self, key: str, v, index: int | None = None, n: int | None = None, prefix: str = "") -> None:
+        """The key's physical range (munin_cli/limits.py, docs/limits.md): every protocol file
+        is checked completely when it is read, before its first run."""
+        from munin_cli.limits import check_protocol_value
+
+        check_protocol_value(lambda k, e, g: self.fail(prefix + k, e, g), key, v, index, n)
 
     def integer(self, tbl: Mapping, key: str, *, default: int | None = None, lo: int | None = None, hi: int | None = None,
                 prefix: str = "") -> int:
@@ -172,6 +180,7 @@ class Reader:
         rng = f" in {lo}..{hi}" if lo is not None and hi is not None else f" >= {lo}" if lo is not None else ""
         if isinstance(v, bool) or not isinstance(v, int) or (lo is not None and v < lo) or (hi is not None and v > hi):
             raise self.fail(prefix + key, f"an integer{rng}", v)
+        self.bounds(key, v, prefix=prefix)
         return int(v)
 
     def vector(self, tbl: Mapping, key: str, n: int, *, default=None, positive: bool = False,
@@ -189,6 +198,8 @@ class Reader:
             raise self.fail(prefix + key, "numbers > 0", v)
         if nonneg and any(e < 0 for e in v):
             raise self.fail(prefix + key, "numbers >= 0", v)
+        for i, e in enumerate(v):
+            self.bounds(key, e, i, n, prefix=prefix)
         return tuple(float(e) for e in v)
 
     def numbers(self, tbl: Mapping, key: str, *, default=None, positive: bool = False, prefix: str = "") -> tuple[float, ...]:
@@ -201,6 +212,10 @@ class Reader:
             raise self.fail(prefix + key, "a non-empty list of numbers", v)
         if positive and any(not (math.isfinite(e) and e > 0) for e in v):
             raise self.fail(prefix + key, "numbers > 0", v)
+        if any(not math.isfinite(float(e)) for e in v):
+            raise self.fail(prefix + key, "finite numbers", v)
+        for e in v:
+            self.bounds(key, e, prefix=prefix)
         return tuple(float(e) for e in v)
 
     def strings(self, tbl: Mapping, key: str, allowed: Sequence[str], *, default=None, prefix: str = "") -> tuple[str, ...]:

@@ -299,11 +299,10 @@ def parse_protocol(data: Mapping, device: Device, source: str = "<memory>", text
 
 def load_protocol(path: str | Path, device: Device) -> FrictionProtocol:
     """Read and validate a friction protocol file (InputError naming file and key)."""
+    from munin_cli.logs import read_text_file  # missing, binary, non-UTF-8: InputError naming the file
+
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise InputError(f"{path}: cannot read the protocol file ({exc.strerror or exc})") from None
+    text = read_text_file(path, "protocol file")
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

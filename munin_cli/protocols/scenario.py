@@ -50,7 +50,16 @@ def _vec(tbl, key, n, where, default=None):
         raise InputError(f"{where}: key '{key}': expected a list of {n} numbers, got {v!r}")
     if not all(math.isfinite(float(e)) for e in v):
         raise InputError(f"{where}: key '{key}': expected finite numbers, got {v!r}")
+    for i, e in enumerate(v):
+        _bounds(key, e, where, i, n)
     return tuple(float(e) for e in v)
+
+
+def _bounds(key, v, where, index=None, n=None):
+    """The key's physical range (munin_cli/limits.py, docs/limits.md)."""
+    from munin_cli.limits import check_protocol_value
+
+    check_protocol_value(lambda k, e, g: InputError(f"{where}: key '{k}': expected {e}, got {g!r}"), key, v, index, n)
 
 
 def _num(tbl, key, where, default=None, *, nonneg=False):
@@ -61,7 +70,23 @@ def _num(tbl, key, where, default=None, *, nonneg=False):
     v = tbl[key]
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)) or (nonneg and v < 0):
         raise InputError(f"{where}: key '{key}': expected a finite number{' >= 0' if nonneg else ''}, got {v!r}")
+    _bounds(key, v, where)
     return float(v)
+
+
+def _tables(data, key, where):
+    """``[[key]]``: a list of tables (empty if absent)."""
+    v = data.get(key, [])
+    if not isinstance(v, list) or any(not isinstance(e, dict) for e in v):
+        raise InputError(f"{where}: key '{key}': expected an array of tables [[{key}]], got {str(v)[:80]}")
+    return v
+
+
+def _table(data, key, where):
+    v = data.get(key, {})
+    if not isinstance(v, dict):
+        raise InputError(f"{where}: key '{key}': expected a table [{key}], got {str(v)[:80]}")
+    return v
 
 
 def _only(tbl, allowed, where):
@@ -93,11 +118,11 @@ def load_scenario(name_or_path: str) -> RunPlan:
         if duration <= 0:
             raise InputError(f"{src}: key 'duration_s': expected a duration > 0 s, got {duration!r}")
     start_pose = _vec(data, "start_pose", 3, src, default=(0.0, 0.0, 0.0))
-    g = data.get("gains", {})
+    g = _table(data, "gains", src)
     _only(g, ("md", "kd", "kp"), f"{src} [gains]")
     gains = {k: _vec(g, k, 3, f"{src} [gains]") for k in g}
     wrenches = []
-    for i, w in enumerate(data.get("wrench", [])):
+    for i, w in enumerate(_tables(data, "wrench", src)):
         where = f"{src} [[wrench]] #{i + 1}"
         kind = w.get("type")
         if kind == "step":
@@ -114,13 +139,13 @@ def load_scenario(name_or_path: str) -> RunPlan:
         else:
             raise InputError(f"{where}: key 'type': expected one of step, ramp, chirp, got {kind!r}")
     springs = []
-    for i, s in enumerate(data.get("spring", [])):
+    for i, s in enumerate(_tables(data, "spring", src)):
         where = f"{src} [[spring]] #{i + 1}"
         _only(s, ("stiffness_N_m", "anchor_m", "rest_length_m"), where)
         springs.append(Spring(_num(s, "stiffness_N_m", where, nonneg=True), _vec(s, "anchor_m", 2, where),
                               _num(s, "rest_length_m", where, 0.0, nonneg=True)))
     moves = []
-    for i, a in enumerate(data.get("anchor_move", [])):
+    for i, a in enumerate(_tables(data, "anchor_move", src)):
         where = f"{src} [[anchor_move]] #{i + 1}"
         _only(a, ("t_s", "spring", "anchor_m"), where)
         idx = a.get("spring")
@@ -128,7 +153,7 @@ def load_scenario(name_or_path: str) -> RunPlan:
             raise InputError(f"{where}: key 'spring': expected a spring index 0..{len(springs) - 1}, got {idx!r}")
         moves.append(AnchorMove(_num(a, "t_s", where, nonneg=True), idx, _vec(a, "anchor_m", 2, where)))
     hands = []
-    for i, h in enumerate(data.get("hand", [])):
+    for i, h in enumerate(_tables(data, "hand", src)):
         where = f"{src} [[hand]] #{i + 1}"
         _only(h, ("stiffness", "damping", "path"), where)
         path = h.get("path")
@@ -140,14 +165,18 @@ def load_scenario(name_or_path: str) -> RunPlan:
             raise InputError(f"{where}: key 'path': expected numbers in the waypoints, got {path!r}") from None
         if not all(math.isfinite(v) for r in arr for v in r) or any(b[0] <= a[0] for a, b in zip(arr, arr[1:])):
             raise InputError(f"{where}: key 'path': expected finite waypoints with increasing times")
+        for r in arr:
+            _bounds("t_s", r[0], f"{where} path")
+            for j in range(3):
+                _bounds("pose", r[1 + j], f"{where} path", j, 3)
         hands.append(Hand(_vec(h, "stiffness", 3, where), _vec(h, "damping", 3, where), tuple(arr)))
     refs = []
-    for i, r in enumerate(data.get("reference", [])):
+    for i, r in enumerate(_tables(data, "reference", src)):
         where = f"{src} [[reference]] #{i + 1}"
         _only(r, ("t_s", "p_ref", "pdot_ref"), where)
         refs.append((_num(r, "t_s", where, nonneg=True), _vec(r, "p_ref", 3, where), _vec(r, "pdot_ref", 3, where, default=(0.0, 0.0, 0.0))))
     refs.sort(key=lambda e: e[0])
-    sf = data.get("safety", {})
+    sf = _table(data, "safety", src)
     _only(sf, SAFETY_OVERRIDES, f"{src} [safety]")
     safety = {}
     for k in sf:
