@@ -184,10 +184,11 @@ class Progress:
             tot = f"{self.total:.0f}" if float(self.total).is_integer() else f"{self.total:.1f}"
             count = f"{n}/{tot} {self.unit}"
         tail = []
+        whole = "" if self._parts[-1] == (0.0, 1.0) else " of the whole"
         if count:
-            tail.append(count + (f" ({100 * f:.0f} %)" if f is not None else ""))
+            tail.append(count + (f" ({100 * f:.0f} %{whole})" if f is not None else ""))
         elif f is not None:
-            tail.append(f"{100 * f:.0f} %")
+            tail.append(f"{100 * f:.0f} %{whole}")
         tail.append(f"{fmt_duration(el)} elapsed")
         if f is not None and 0.02 <= f < 1.0:
             tail.append(f"ETA {fmt_duration(el * (1 - f) / f)}")

@@ -144,3 +144,189 @@ def test_short_work_shows_no_progress():
     with Progress("simulate", total=1.0, unit="s", stream=buf, mode_="plain") as p:
         p.update(1.0)
     assert buf.getvalue() == ""
+
+
+# ----------------------------------------------------------------------------- Ctrl-C
+def _interrupt_after_runs(cmd, runs_dir: Path, n_complete: int, timeout_s: float = 240.0):
+    """Start ``cmd`` in its own process group, send SIGINT to the group (as a terminal's
+    Ctrl-C does, workers included) once ``n_complete`` runs completed; return (rc, stderr)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    import tomllib
+
+    p = subprocess.Popen([sys.executable, "-m", "munin_cli", *map(str, cmd)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, start_new_session=True, cwd=REPO_ROOT)
+    t0 = time.time()
+    try:
+        while time.time() - t0 < timeout_s and p.poll() is None:
+            done = 0
+            for f in runs_dir.glob("*/run.toml") if runs_dir.is_dir() else []:
+                try:
+                    done += tomllib.loads(f.read_text()).get("end_reason") == "completed"
+                except (OSError, tomllib.TOMLDecodeError):
+                    pass
+            if done >= n_complete:
+                break
+            time.sleep(0.05)
+        assert p.poll() is None, "finished before it could be interrupted"
+        os.killpg(p.pid, signal.SIGINT)
+        out, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+    return p.returncode, err
+
+
+def test_ctrl_c_in_validate_says_what_is_saved_and_resume_runs_only_the_rest(run_cli, tmp_path):
+    import tomllib
+
+    d, r = tmp_path / "d", tmp_path / "r"
+    proto = _short_mass_protocol(tmp_path)
+    rc, err = _interrupt_after_runs(["--data-dir", d, "--reports-dir", r, "validate", "--protocol", "mass", "--protocol-file", proto,
+                                     "--workers", "1"], d / "runs", 1)
+    assert rc == 130, err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("munin: interrupted: validate mass "), err
+    assert " of 4 runs complete under " in last and "missing; no report written" in last and "--resume --id " in last, last
+    assert "Traceback" not in err
+    vid = last.split("--resume --id ")[1].split("`")[0]
+    state = tomllib.loads((d / "validations" / f"{vid}.toml").read_text())
+    assert state["status"] == "interrupted" and state["n_runs"] == 4
+    kept = state["n_complete"]
+    assert 1 <= kept < 4
+    before = {p.name for p in (d / "runs").iterdir()}
+    res = run_cli("--data-dir", d, "--reports-dir", r, "validate", "--protocol", "mass", "--resume", "--id", vid, "--workers", "1", "--json")
+    assert res.exit_code == 0, res.stderr
+    out = _json(res)
+    assert out["validation"] == vid and len(out["runs"]) == 4
+    new = {p.name for p in (d / "runs").iterdir()} - before
+    assert len(new) == 4 - kept  # only the missing runs ran
+    assert len(set(out["runs"]) & before) == kept
+    assert tomllib.loads((d / "validations" / f"{vid}.toml").read_text())["status"] == "done"
+    again = run_cli("--data-dir", d, "--reports-dir", r, "validate", "--protocol", "mass", "--resume", "--id", vid)
+    assert again.exit_code == 2 and "is done" in again.stderr
+
+
+def test_ctrl_c_in_identify_friction_counts_true_samples(tmp_path):
+    import tomllib
+
+    d = tmp_path / "d"
+    rc, err = _interrupt_after_runs(["--data-dir", d, "--reports-dir", tmp_path / "r", "identify-friction"], d / "runs", 1)
+    assert rc == 130, err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("munin: interrupted: identify-friction: 1 of 3 runs complete"), err
+    assert "no friction table was stored" in last and "done (" not in err
+    if " samples (log " in last:  # the second run was cut in its loop (not between two runs): its true count
+        cut = [p for p in (d / "runs").iterdir() if tomllib.loads((p / "run.toml").read_text())["end_reason"] == "interrupted"]
+        meta = tomllib.loads((cut[0] / "run.toml").read_text())
+        assert f"after {meta['n_samples']} of " in last and str(cut[0]) in last, (last, meta["n_samples"])
+        assert meta["n_samples"] < 60000
+    assert not (d / "friction").exists() or not any((d / "friction").iterdir())
+
+
+def test_ctrl_c_in_a_campaign_marks_the_step_interrupted_and_resume_keeps_its_runs(run_cli, tmp_path):
+    import json as _j
+    import tomllib
+
+    d, r = tmp_path / "d", tmp_path / "r"
+    proto = _short_mass_protocol(tmp_path)
+    text = (REPO_ROOT / "protocols" / "campaign.toml").read_text()
+    text = text.replace('steps = ["friction", "observer", "step", "spring", "mass"]', 'steps = ["observer", "mass"]')
+    for sec in ("friction", "step", "spring"):  # no settings for steps that do not run
+        text = text.replace(f'[{sec}]\nprotocol_file = "protocols/{sec}.toml"\n', "")
+    text = text.replace('"protocols/mass.toml"', _j.dumps(str(proto))).replace("seed = 0\n", "seed = 0\nrepeats = 1\n", 1)
+    cfile = tmp_path / "campaign.toml"
+    cfile.write_text(text)
+    rc, err = _interrupt_after_runs(["--data-dir", d, "--reports-dir", r, "campaign", cfile, "--workers", "1"], d / "runs", 1)
+    assert rc == 130, err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("munin: interrupted: campaign ") and "steps done: observer" in last and "the mass step was interrupted" in last
+    cid = last.split("--resume --id ")[1].split("`")[0]
+    state = tomllib.loads((d / "campaigns" / cid / "state.toml").read_text())
+    assert state["steps"]["observer"]["status"] == "done"
+    assert state["steps"]["mass"]["status"] == "interrupted" and state["steps"]["mass"]["error"] == ""
+    res = run_cli("--data-dir", d, "--reports-dir", r, "campaign", "--resume", "--id", cid, "--workers", "1", "--json")
+    assert res.exit_code == 0, res.stderr
+    assert _json(res)["complete"] is True
+    metas = [tomllib.loads(p.read_text()) for p in (d / "runs").glob("*/run.toml")]
+    assert sum(m["end_reason"] == "completed" for m in metas) == 4  # the runs done before Ctrl-C were kept
+
+
+# ----------------------------------------------------------------------------- conventions
+@pytest.mark.parametrize(
+    "args, expected",
+    [
+        (("simulate", "--pose", "0,0,0", "--currents", "0,0,0,0", "--duration", "x"),
+         "munin: error: --duration: expected a number, got 'x' (see `munin simulate --help`)"),
+        (("model", "show", "--pose", "0,0,0", "--no-such-option"), "munin: error: munin model show: No such option: --no-such-option"),
+        (("model", "show"), "munin: error: munin model show: --pose: required, not given"),
+        (("model", "show", "--pose"), "munin: error: --pose: expected a value after it"),
+        (("nosuch",), "munin: error: no such command 'nosuch' (commands: "),
+        (("validate", "--protocol", "mass", "--workers", "two"), "munin: error: --workers: expected an integer, got 'two'"),
+        (("validate", "--protocol", "mass", "--device", "tcp://127.0.0.1:1"),
+         "munin: error: --device: expected sim, a device file PATH or udp://HOST:PORT, got 'tcp://127.0.0.1:1'"),
+        (("validate", "--protocol", "mass", "--protocol-file", "nope.toml"), "munin: error: --protocol-file: 'nope.toml': no such file"),
+        (("identify-friction", "--protocol", "nope.toml"), "munin: error: --protocol: 'nope.toml': no such file"),
+        (("place-observer", "--xy-hz", "900"), "munin: error: --xy-hz: expected a frequency between 0 and the Nyquist frequency 500 Hz"),
+        (("place-observer", "--filter-zeta", "0"), "munin: error: --filter-zeta: expected a damping ratio > 0, got 0"),
+        (("friction", "compare", "a", "b", "--floor", "-1"), "munin: error: --floor: expected a torque >= 0 in N m, got -1.0"),
+        (("simulate", "--pose", "0,0,0", "--currents", "0,0,0,0", "--duration", "0.01", "--tag", "a b"),
+         "munin: error: --tag: expected letters, digits, '-' or '_', got 'a b'"),
+        (("campaign", "nope.toml"), "munin: error: FILE: nope.toml: file not found"),
+    ],
+)
+def test_every_error_is_one_line_naming_what_was_typed(run_cli, tmp_path, args, expected):
+    r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", *args)
+    assert r.exit_code == 2, (r.stdout, r.stderr)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    assert lines[0].startswith(expected), lines[0]
+    assert "Usage:" not in r.stderr and "Traceback" not in r.stderr and "np.float" not in r.stderr
+
+
+def test_version(run_cli):
+    from munin_cli import __version__
+
+    r = run_cli("--version")
+    assert r.exit_code == 0 and r.stdout.strip() == f"munin {__version__}"
+
+
+def test_completion_is_installable(run_cli):
+    r = run_cli("--help")
+    assert "--install-completion" in r.stdout and "--show-completion" in r.stdout
+
+
+def test_global_options_before_or_after_the_command_and_from_the_environment(run_cli, tmp_path, monkeypatch):
+    for where in ("before", "after", "env"):
+        d = tmp_path / where
+        if where == "before":
+            r = run_cli("--data-dir", d / "d", "--reports-dir", d / "r", "model", "plot", "--points", "2", "--json")
+        elif where == "after":
+            r = run_cli("model", "plot", "--points", "2", "--reports-dir", d / "r", "--json", "--data-dir", d / "d")
+        else:
+            monkeypatch.setenv("MUNIN_DATA_DIR", str(d / "d"))
+            monkeypatch.setenv("MUNIN_REPORTS_DIR", str(d / "r"))
+            r = run_cli("model", "plot", "--points", "2", "--json")
+        assert r.exit_code == 0, (where, r.stderr)
+        assert all(Path(f).parent == d / "r" / "model" for f in _json(r)["figures"]), where
+        r = run_cli("friction", "list", "--data-dir", d / "d") if where != "env" else run_cli("friction", "list")
+        assert r.stdout.strip() == f"no friction tables in {d / 'd' / 'friction'}", (where, r.stdout)
+
+
+def test_flags_show_no_value_in_help(run_cli):
+    import typer
+
+    from munin_cli.cli import app
+
+    def walk(cmd, path=()):
+        yield path, cmd
+        for name, sub in sorted(getattr(cmd, "commands", {}).items()):
+            yield from walk(sub, path + (name,))
+
+    for path, cmd in walk(typer.main.get_command(app)):
+        r = run_cli(*path, "--help")
+        assert r.exit_code == 0, path
+        assert "<bool>" not in r.stdout, (path, r.stdout)

@@ -12,7 +12,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from munin_cli.commands.common import DEFAULT_PROFILE, ProfileOption, DeviceFileOption, DeviceOption, JsonOption, ctx_obj, parse_vector, print_json, resolve_device, with_options, RUN_OPTIONS
+from munin_cli.commands.common import check_tag, DEFAULT_PROFILE, ProfileOption, DeviceFileOption, DeviceOption, JsonOption, ctx_obj, parse_vector, print_json, resolve_device, with_options, RUN_OPTIONS
 from munin_cli.errors import SafetyStop
 from munin_cli.jobs.interrupts import Interrupted
 from munin_cli.jobs.admittance import run_admittance
@@ -49,6 +49,7 @@ def register(app: typer.Typer) -> None:
         external wrench estimated by the observer; log the run and write a short report."""
         c = ctx_obj(ctx)
         spec = resolve_device(device, device_file, c)
+        check_tag(tag)
         out = run_admittance(
             spec,
             c,

@@ -17,6 +17,7 @@ from munin_cli.commands.common import (
     JsonOption,
     SchedulerOption,
     WorkersOption,
+    cancel_on_interrupt,
     ctx_obj,
     print_json,
     resolve_device,
@@ -76,7 +77,7 @@ def register(app: typer.Typer) -> None:
 
         c = ctx_obj(ctx)
         spec = resolve_device(device, device_file, c)
-        with make_executor(workers, scheduler) as ex:
+        with make_executor(workers, scheduler) as ex, cancel_on_interrupt(ex):
             out = run_campaign(c, spec, campaign_file, resume=(resume_id or True) if resume else False, profile=profile, repeats=repeats,
                                max_steps=max_steps, show_progress=True, command_line=["munin", *sys.argv[1:]],
                                executor=ex if not spec.is_hardware else None)

@@ -71,6 +71,11 @@ def options(**field_options: str):
         yield
     except InputError as exc:
         f = getattr(exc, "field", None)
+        if f is None:  # a field with capitals (floor_Nm) is not found by errors.InputError
+            import re
+
+            m = re.match(r"^([A-Za-z][A-Za-z0-9_]*): ", str(exc))
+            f = m.group(1) if m else None
         if f in field_options:
             msg = str(exc)
             rest = msg[len(f):] if msg.startswith(f) else f": {msg}"
@@ -127,8 +132,33 @@ def default_device_file(context: Context | None = None) -> Path:
     return REPO_ROOT / "data" / "devices" / DEFAULT_DEVICE_NAME
 
 
+def existing_file(path: Path | None, option: str, what: str = "file") -> Path | None:
+    """``path`` if it is a file, else InputError naming the option and the path as typed."""
+    if path is None:
+        return None
+    p = Path(path)
+    if not p.is_file():
+        why = "a folder, not a file" if p.is_dir() else "no such file"
+        raise InputError(f"{option}: {str(path)!r}: {why} (expected a {what})")
+    return p
+
+
+def check_tag(tag: str | None, option: str = "--tag") -> str | None:
+    """A tag the user typed for run and report ids: letters, digits, '-' or '_' (refused
+    here, never rewritten)."""
+    if tag and not all((c.isascii() and c.isalnum()) or c in "-_" for c in tag):
+        raise InputError(f"{option}: expected letters, digits, '-' or '_', got {tag!r}")
+    return tag
+
+
 def resolve_device(device: str, device_file: Path | None = None, context: Context | None = None) -> DeviceSpec:
     """Parse ``--device`` (sim | PATH | udp://HOST:PORT) and load the device file."""
+    expected = "sim, a device file PATH or udp://HOST:PORT"
+    if "://" in device and not device.startswith("udp://"):
+        raise InputError(f"--device: expected {expected}, got {device!r} (the hardware speaks UDP only)")
+    existing_file(device_file, "--device-file", "device file (TOML)")
+    if device not in ("sim",) and not device.startswith("udp://"):
+        existing_file(Path(device), "--device", f"device file (TOML); or {expected}")
     if device.startswith("udp://"):
         hostport = device[len("udp://") :]
         host, sep, port_text = hostport.rpartition(":")
@@ -181,3 +211,36 @@ def print_json(obj: Any) -> None:
     """Print one JSON object on one line (the last line of a ``--json`` command)."""
     sys.stdout.write(json.dumps(_jsonable(obj)) + "\n")
     sys.stdout.flush()
+
+
+@contextmanager
+def cancel_on_interrupt(executor):
+    """Around a parallel batch on ``executor``: Ctrl-C is the parent's alone, and it cancels
+    the runs still queued.
+
+    A terminal sends Ctrl-C to the whole process group, worker processes included: a worker
+    still importing would print a traceback, and a pool would finish every queued run before
+    the command could stop. So a local pool's workers are started here with SIGINT ignored
+    (they inherit that, and Python then installs no KeyboardInterrupt handler), and on Ctrl-C
+    the queued runs are cancelled."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    if isinstance(executor, ProcessPoolExecutor):
+        import signal
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+            try:  # one trivial task per worker starts them all now
+                for _ in range(getattr(executor, "_max_workers", 1)):
+                    executor.submit(int)
+            finally:
+                signal.signal(signal.SIGINT, old)
+    try:
+        yield
+    except KeyboardInterrupt:
+        from concurrent.futures import Executor
+
+        if isinstance(executor, Executor):  # not a dask Client: its shutdown() stops the cluster
+            executor.shutdown(wait=False, cancel_futures=True)
+        raise

@@ -16,7 +16,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from munin_cli.commands.common import DEFAULT_PROFILE, ProfileOption, DeviceFileOption, DeviceOption, JsonOption, ctx_obj, print_json, resolve_device, with_options, RUN_OPTIONS
+from munin_cli.commands.common import existing_file, DEFAULT_PROFILE, ProfileOption, DeviceFileOption, DeviceOption, JsonOption, ctx_obj, print_json, resolve_device, with_options, RUN_OPTIONS
 from munin_cli.jobs.friction import compare_tables, default_protocol_path, identify_friction
 def register(app: typer.Typer) -> None:
     @app.command("identify-friction")
@@ -41,7 +41,7 @@ def register(app: typer.Typer) -> None:
         hardware (--device udp://HOST:PORT) the operator is asked to remove them first."""
         context = ctx_obj(ctx)
         spec = resolve_device(device, device_file, context)
-        path = protocol if protocol is not None else default_protocol_path()
+        path = existing_file(protocol, "--protocol", "friction protocol file (TOML)") or default_protocol_path()
 
         def ask(text: str) -> bool:
             return yes or typer.confirm(text, default=False, err=True)

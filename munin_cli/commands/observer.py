@@ -59,6 +59,28 @@ def _print_human(r: dict) -> None:
         print(f"plot: {p}")
 
 
+def _check_design_options(sample_time_s: float, **values) -> None:
+    """The pole-placement options, checked where the user typed them (the design functions
+    below the CLI speak of "observer natural frequency", not of --xy-hz)."""
+    import math
+
+    from munin_cli.control.observer import FILTER_MODES
+    from munin_cli.errors import InputError
+
+    nyquist = 0.5 / float(sample_time_s)
+    for key, opt in (("theta_hz", "--theta-hz"), ("xy_hz", "--xy-hz"), ("filter_hz", "--filter-hz")):
+        v = values[key]
+        if not (math.isfinite(v) and 0 < v < nyquist):
+            raise InputError(f"{opt}: expected a frequency between 0 and the Nyquist frequency {nyquist:g} Hz "
+                             f"(sample time {sample_time_s:g} s), got {v:g}")
+    for key, opt in (("zeta", "--zeta"), ("filter_zeta", "--filter-zeta")):
+        v = values[key]
+        if not (math.isfinite(v) and v > 0):
+            raise InputError(f"{opt}: expected a damping ratio > 0, got {v:g}")
+    if values["filter_mode"] not in FILTER_MODES:
+        raise InputError(f"--filter-mode: expected one of {', '.join(FILTER_MODES)}, got {values['filter_mode']!r}")
+
+
 def register(app: typer.Typer) -> None:
     @app.command("place-observer")
     @with_options(name="--name", estimator="--estimator", law="--law", kalman_q_w="--kalman-q-w", current_noise_A="--current-noise",
@@ -90,6 +112,8 @@ def register(app: typer.Typer) -> None:
         observer, and print the predicted rendered dynamics of the thesis' mass test."""
         c = ctx_obj(ctx)
         spec = resolve_device("sim", device_file, c)
+        _check_design_options(spec.params.sample_time, theta_hz=theta_hz, xy_hz=xy_hz, zeta=zeta, filter_hz=filter_hz,
+                              filter_zeta=filter_zeta, filter_mode=filter_mode)
         r = place_observer(
             spec.params,
             c.observers_dir,

@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from munin_cli.commands.common import DEFAULT_PROFILE, ProfileOption, DeviceFileOption, DeviceOption, JsonOption, ctx_obj, parse_vector, print_json, resolve_device, with_options, RUN_OPTIONS
+from munin_cli.commands.common import check_tag, DEFAULT_PROFILE, ProfileOption, DeviceFileOption, DeviceOption, JsonOption, ctx_obj, parse_vector, print_json, resolve_device, with_options, RUN_OPTIONS
 from munin_cli.engine import execute
 from munin_cli.errors import InputError, SafetyStop
 from munin_cli.jobs.interrupts import Interrupted
@@ -66,6 +66,7 @@ def register(app: typer.Typer) -> None:
         (data/runs/<run-id>/). Exit 1 if the safety supervisor stops it."""
         context = ctx_obj(ctx)
         spec = resolve_device(device, device_file, context)
+        check_tag(tag)
         if spec.is_hardware:
             raise InputError(f"--device: simulate runs the simulator only ('sim' or a device file), got {device!r}")
         p = parse_vector(pose, 3, "--pose", names="T,X,Y (rad, m, m)")

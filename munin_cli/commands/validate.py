@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from munin_cli.commands.common import DEFAULT_PROFILE, ProfileOption, DeviceFileOption, DeviceOption, JsonOption, SchedulerOption, WorkersOption, ctx_obj, print_json, resolve_device, with_options, RUN_OPTIONS
+from munin_cli.commands.common import check_tag, existing_file, cancel_on_interrupt, DEFAULT_PROFILE, ProfileOption, DeviceFileOption, DeviceOption, JsonOption, SchedulerOption, WorkersOption, ctx_obj, print_json, resolve_device, with_options, RUN_OPTIONS
 from munin_cli.errors import InputError
 from munin_cli.jobs.validation import PROTOCOL_NAMES, run_validation
 
@@ -32,7 +32,7 @@ def _print_human(out: dict) -> None:
 
 def register(app: typer.Typer) -> None:
     @app.command("validate")
-    @with_options(**RUN_OPTIONS, protocol="--protocol", protocol_file="--protocol-file")
+    @with_options(**RUN_OPTIONS, protocol="--protocol", protocol_file="--protocol-file", resume="--resume", resume_id="--id")
     def validate_cmd(
         ctx: typer.Context,
         protocol: Annotated[str, typer.Option("--protocol", help="step (ch 6-1, app. B), spring (ch 6-2) or mass (ch 6-3).")],
@@ -46,25 +46,32 @@ def register(app: typer.Typer) -> None:
         repeats: Annotated[Optional[int], typer.Option("--repeats", help="Runs per condition (default: the protocol file's repeats).")] = None,
         workers: WorkersOption = None,
         scheduler: SchedulerOption = None,
+        resume: Annotated[bool, typer.Option("--resume", help="Continue the newest unfinished validation of --protocol (or --id): run only its missing runs, then write the report.")] = False,
+        resume_id: Annotated[Optional[str], typer.Option("--id", help="With --resume: the validation to continue (id or unique prefix, from the interrupt message).")] = None,
         json_out: JsonOption = False,
     ) -> None:
         """Run a validation protocol of the thesis and write its report (report.md, CSV tables,
         PNG figures) under the reports dir; the runs are logged under the data dir."""
         c = ctx_obj(ctx)
+        check_tag(tag)
         if protocol not in PROTOCOL_NAMES:
             raise InputError(f"--protocol: expected one of {', '.join(PROTOCOL_NAMES)}, got {protocol!r}")
+        existing_file(protocol_file, "--protocol-file", f"{protocol} protocol file (TOML)")
         spec = resolve_device(device, device_file, c)
         from munin_cli.engine import make_executor
 
+        if resume_id and not resume:
+            raise InputError("--id: goes with --resume (the validation to continue)")
         with make_executor(workers, scheduler) as ex:
-            out = run_validation(
-                protocol, spec.params, c.data_dir, c.reports_dir, profile=profile, protocol_file=protocol_file, seed=seed,
-                backend=spec.backend, tag=tag, command_line=["munin", *sys.argv[1:]],
-                device_spec=spec, yes=yes,
-                repeats=repeats, executor=ex if not spec.is_hardware else None,
-            )
+            with cancel_on_interrupt(ex):
+                out = run_validation(
+                    protocol, spec.params, c.data_dir, c.reports_dir, profile=profile, protocol_file=protocol_file, seed=seed,
+                    backend=spec.backend, tag=tag, command_line=["munin", *sys.argv[1:]],
+                    device_spec=spec, yes=yes, repeats=repeats, executor=ex if not spec.is_hardware else None,
+                    resume=(resume_id or True) if resume else False,
+                )
         if json_out:
-            print_json({k: out[k] for k in ("protocol", "report", "report_id", "runs", "results", "friction_table", "repeats", "simulated_s",
-                                            "wall_s")})
+            print_json({k: out[k] for k in ("protocol", "validation", "report", "report_id", "runs", "results", "friction_table", "repeats",
+                                            "simulated_s", "wall_s")})
         else:
             _print_human(out)

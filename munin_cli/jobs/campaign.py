@@ -48,6 +48,23 @@ def store_ids(state) -> dict[str, str]:
     return {"observer": str(pinned.get("observer", "")), "friction_table": str(pinned.get("friction_table", ""))}
 
 
+def _resumable_validation(context, kind: str, group: str) -> str | bool:
+    """The id of the step's validation when an interrupted campaign left it unfinished (its
+    complete runs are kept), else False (a new validation)."""
+    from munin_cli.jobs.validation import validations_dir
+
+    if not group:
+        return False
+    import tomllib
+
+    f = validations_dir(context.data_dir) / f"{group}.toml"
+    try:
+        st = tomllib.loads(f.read_text(encoding="utf-8"))
+    except (OSError, tomllib.TOMLDecodeError):
+        return False
+    return group if st.get("status") != "done" and st.get("protocol") == kind else False
+
+
 def step_functions(context, spec, cfg, *, progress=None, command_line=None, executor=None) -> dict[str, Callable]:
     """The campaign's step functions ``(step, state) -> outputs``."""
     from munin_cli.jobs.validation import run_validation
@@ -78,13 +95,22 @@ def step_functions(context, spec, cfg, *, progress=None, command_line=None, exec
         def fn(step, state):
             pfile = step.settings.get("protocol_file")
             ids = store_ids(state)
+            rec = state["steps"].setdefault(kind, {})
+            resume = _resumable_validation(context, kind, rec.get("validation", ""))
+
+            def started(group):  # recorded now, so that a resumed campaign resumes this validation
+                from munin_cli.protocols import campaign as pc
+
+                rec["validation"] = group
+                pc.write_state(pc.campaigns_dir(context.data_dir) / state["campaign_id"], state)
+
             r = run_validation(kind, params, context.data_dir, context.reports_dir, profile=cfg.profile,
                                protocol_file=Path(pfile) if pfile else None, seed=cfg.seed, backend=spec.backend,
                                tag=state["campaign_id"].split("-", 2)[-1], command_line=command_line,
                                progress=progress or False,
                                report_info={"campaign": state["campaign_id"]}, device_spec=spec, repeats=cfg.repeats,
                                executor=executor if not spec.is_hardware else None, observer=ids["observer"],
-                               friction_table=ids["friction_table"])
+                               friction_table=ids["friction_table"], resume=resume, on_start=started)
             return {"report": r["report"], "report_id": r["report_id"], "runs": r["runs"], "run_dirs": r["run_dirs"],
                     "friction_table": r["friction_table"], "observer": r["observer"], "repeats": r["repeats"],
                     "simulated_s": r["simulated_s"]}
@@ -174,8 +200,8 @@ def run_campaign(
             if prog is None:
                 return fn(step, state_)
             prog.prefix = f"[{step.index + 1}/{n}] {kind}: "
-            prog.phase("starting", fraction=0.0)
             with prog.part(starts[kind], weights.get(kind, 0.0) / total_w):
+                prog.phase("starting", fraction=0.0)
                 try:
                     return fn(step, state_)
                 finally:
@@ -259,8 +285,8 @@ def _interrupted_text(cdir, state, exc) -> str:
     steps = state.get("steps", {})
     done = [k for k in state.get("order", []) if steps.get(k, {}).get("status") == "done"]
     cut = [k for k in state.get("order", []) if steps.get(k, {}).get("status") == "interrupted"]
-    inner = str(exc).strip()
-    what = f"step {cut[0]} interrupted" if cut else "interrupted between steps"
+    inner = str(getattr(exc, "saved", "") or exc).strip()
+    what = f"the {cut[0]} step was interrupted" if cut else "interrupted between steps"
     if inner:
         what += f" ({inner})"
     return (f"campaign {state['campaign_id']}: steps done: {', '.join(done) or 'none'}; {what}; state in {cdir / pc.STATE_FILE}; "

@@ -113,31 +113,44 @@ def identify_friction(
 
     own = progress is True
     prog = Progress("identify-friction", total=len(plans), unit="runs", phase="running") if own else (progress or None)
+    if prog is not None and not own:
+        prog.phase("running", total=len(plans), unit="runs")
     fprog = _FrictionProgress(fplan, prog)
     logs_in: list = []
     run_dirs: list[str] = []
     run_ids: list[str] = []
     stores = Stores(context.data_dir)
     try:
-        for session, plan in zip(fplan.sessions, plans):
-            fprog.start(session)
-            try:
+        session, completed = None, 0
+        try:
+            for session, plan in zip(fplan.sessions, plans):
+                fprog.start(session)
+                res = None
                 res = execute(plan, context.data_dir, command_line=command_line, stores=stores, part_rows=5000,
                               progress=lambda _i, k, n, _c: fprog.update(k, n), progress_every=200)
-            except KeyboardInterrupt:
-                raise Interrupted(_interrupted_text(len(run_dirs), len(plans), session, None, context)) from None
-            run_dirs.append(str(res.run_dir))
-            run_ids.append(res.run_id)
-            if res.exit_code == 130:
-                raise Interrupted(_interrupted_text(len(run_dirs) - 1, len(plans), session, res, context))
-            raise_for(res, f"friction run {session.tag}")
-            fprog.finish_session(res.n_samples)
-            _, df = logs.read_run(res.run_dir, columns=[c for c in _LOG_COLUMNS if c in logs.read_meta(res.run_dir)["columns"]])
-            logs_in.append((session, df))
+                run_dirs.append(str(res.run_dir))
+                run_ids.append(res.run_id)
+                if res.exit_code == 130:
+                    raise Interrupted(_interrupted_text(len(run_dirs) - 1, len(plans), session, res, context))
+                raise_for(res, f"friction run {session.tag}")
+                completed += 1
+                fprog.finish_session(res.n_samples)
+                _, df = logs.read_run(res.run_dir, columns=[c for c in _LOG_COLUMNS if c in logs.read_meta(res.run_dir)["columns"]])
+                logs_in.append((session, df))
+        except Interrupted:
+            raise
+        except KeyboardInterrupt:  # between two runs, or while a finished one was read
+            cur = None if session is None or completed >= session.run else session
+            raise Interrupted(_interrupted_text(completed, len(plans), cur, None, context)) from None
         if prog is not None:
             prog.phase("table and report")
-        out = _store_and_report(context, spec, protocol, protocol_path, fplan, logs_in, run_dirs, run_ids, profile=profile, seed=seed,
-                                tag=tag, activate=activate, write_report=write_report, wall0=wall0)
+        try:
+            out = _store_and_report(context, spec, protocol, protocol_path, fplan, logs_in, run_dirs, run_ids, profile=profile, seed=seed,
+                                    tag=tag, activate=activate, write_report=write_report, wall0=wall0)
+        except KeyboardInterrupt:
+            raise Interrupted(f"identify-friction: all {len(plans)} runs complete under {context.runs_dir}, interrupted while the "
+                              "table or its report was written; run `munin friction list` to see whether the table was stored, "
+                              "else `munin identify-friction` again") from None
     except BaseException:
         if own:
             prog.close()
@@ -151,8 +164,10 @@ def _interrupted_text(n_done: int, n_total: int, session, res, context) -> str:
     """What an interrupted identification saved and how to go on."""
     if res is not None:
         cut = f"run {session.run} interrupted after {res.n_samples} of {session.n_samples} samples (log {res.run_dir})"
+    elif session is not None:
+        cut = f"interrupted at the start of run {session.run}"
     else:
-        cut = f"run {session.run} interrupted"
+        cut = f"interrupted after run {n_done}" if n_done else "interrupted before the first run"
     return (f"identify-friction: {n_done} of {n_total} runs complete under {context.runs_dir}, {cut}; no friction table "
             f"was stored (the active one is unchanged); run `munin identify-friction` again for a table")
 

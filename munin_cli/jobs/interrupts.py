@@ -8,17 +8,13 @@ from __future__ import annotations
 
 
 class Interrupted(KeyboardInterrupt):
-    """Ctrl-C, with what was saved and how to go on (``str(exc)``)."""
+    """Ctrl-C, with what was saved and how to go on (``str(exc)``); ``saved`` alone is what
+    was saved (a campaign quotes it with its own way to go on)."""
 
-    def __init__(self, message: str = ""):
+    def __init__(self, message: str = "", *, saved: str = ""):
         super().__init__(message)
         self.message = message
+        self.saved = saved or message
 
     def __str__(self) -> str:
         return self.message
-
-
-def describe_runs(n_saved: int, n_total: int, runs_dir, *, partial: str = "") -> str:
-    """``12 of 36 runs saved under data/runs (run 13 interrupted after 812 of 1500 samples)``"""
-    text = f"{n_saved} of {n_total} run{'s' if n_total != 1 else ''} complete under {runs_dir}"
-    return text + (f" ({partial})" if partial else "")

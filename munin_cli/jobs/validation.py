@@ -1,5 +1,10 @@
 """A validation protocol as a job (step, spring, mass; thesis ch 6): plan, bind to the device
-and the stores, execute, and write the report."""
+and the stores, execute, and write the report.
+
+Every validation has a state file ``<data-dir>/validations/<validation-id>.toml`` (its
+settings, status ``running``, ``interrupted``, ``failed`` or ``done``, its report), so an
+interrupted validation can be resumed: ``munin validate --protocol P --resume`` runs only the
+runs still missing (the complete ones are kept) and writes the report from all of them."""
 
 from __future__ import annotations
 
@@ -10,6 +15,7 @@ from typing import Any
 
 from munin_cli.errors import InputError
 from munin_cli.jobs.checks import DEFAULT_PROFILE, warn_friction_table
+from munin_cli.jobs.interrupts import Interrupted
 
 PROTOCOL_NAMES = ("step", "spring", "mass")
 #: the share of a validation's wall time its runs take (the rest: the report), for the ETA
@@ -20,6 +26,58 @@ def _nothing():
     import contextlib
 
     return contextlib.nullcontext()
+
+
+def validations_dir(data_dir) -> Path:
+    return Path(data_dir) / "validations"
+
+
+def _write_state(data_dir, state: dict) -> Path:
+    from munin_cli.logs import dumps_toml
+
+    d = validations_dir(data_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    path = d / f"{state['validation']}.toml"
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(dumps_toml(state), encoding="utf-8")
+    tmp.replace(path)
+    return path
+
+
+def _read_states(data_dir) -> list[dict]:
+    import tomllib
+
+    d = validations_dir(data_dir)
+    out = []
+    if d.is_dir():
+        for f in sorted(d.glob("*.toml")):
+            try:
+                out.append(tomllib.loads(f.read_text(encoding="utf-8")))
+            except (OSError, tomllib.TOMLDecodeError):
+                continue
+    return out
+
+
+def find_resumable(data_dir, protocol: str, ref: str | None = None) -> dict:
+    """The state of the validation to resume: ``ref`` (an id or unique prefix), else the newest
+    of ``protocol`` that is not done. InputError naming what exists when there is none."""
+    states = [s for s in _read_states(data_dir) if s.get("protocol") == protocol]
+    if ref:
+        hits = [s for s in states if str(s.get("validation", "")).startswith(ref)]
+        exact = [s for s in hits if s.get("validation") == ref]
+        hits = exact or hits
+        if len(hits) > 1:
+            raise InputError(f"resume_id: {ref!r} matches {len(hits)} {protocol} validations; give more of the id")
+        if not hits:
+            raise InputError(f"resume_id: no {protocol} validation {ref!r} under {validations_dir(data_dir)}")
+        st = hits[0]
+        if st.get("status") == "done":
+            raise InputError(f"resume_id: validation {st['validation']} is done (report {st.get('report', '?')})")
+        return st
+    open_ = [s for s in states if s.get("status") != "done"]
+    if not open_:
+        raise InputError(f"resume: no unfinished {protocol} validation under {validations_dir(data_dir)}")
+    return open_[-1]
 
 
 def run_validation(
@@ -43,6 +101,8 @@ def run_validation(
     executor=None,
     observer: str | None = None,
     friction_table: str | None = None,
+    resume: bool | str = False,
+    on_start=None,
 ) -> dict[str, Any]:
     """Plan, run and report one validation protocol; returns ``report`` (folder), ``runs``
     (ids), ``run_dirs``, ``results`` (rows of the main table), ``tables``, ``wall_s``.
@@ -51,7 +111,12 @@ def run_validation(
     run the simulator plans in parallel on it (:func:`munin_cli.engine.make_executor`).
     ``observer`` / ``friction_table``: the stores by id (default: the active ones).
     ``progress``: a :class:`munin_cli.progress.Progress` to feed (a campaign's), True for
-    this job's own (runs done of total, elapsed, ETA, then the report), False for none."""
+    this job's own (runs done of total, elapsed, ETA, then the report), False for none.
+    ``resume``: True (the newest unfinished validation of ``protocol``) or its id: run only
+    its missing runs, with its own settings (the plan options given must agree with them).
+    Ctrl-C raises :class:`munin_cli.jobs.interrupts.Interrupted` saying which runs are
+    complete, how many are missing and how to resume. ``on_start(validation_id)`` is called
+    once the validation's state file exists (a campaign records the id to resume it)."""
     from munin_cli import logs
     from munin_cli.engine import active_friction_table, active_observer
     from munin_cli.protocols.common import bind, default_protocol_file
@@ -60,6 +125,18 @@ def run_validation(
 
     if protocol not in PROTOCOL_NAMES:
         raise InputError(f"protocol: expected one of {', '.join(PROTOCOL_NAMES)}, got {protocol!r}")
+    state = None
+    if resume:
+        state = find_resumable(data_dir, protocol, resume if isinstance(resume, str) else None)
+        given = {"profile": (profile, DEFAULT_PROFILE), "seed": (seed, 0), "repeats": (repeats, None), "tag": (tag, None),
+                 "protocol_file": (None if protocol_file is None else str(Path(protocol_file).resolve()), None)}
+        for key, (val, default) in given.items():
+            if val is not None and val != default and val != state.get(key):
+                raise InputError(f"{key}: validation {state['validation']} runs with {key} {state.get(key)!r}, not {val!r} "
+                                 "(a resumed validation keeps its settings)")
+        profile, seed, repeats = state["profile"], int(state["seed"]), int(state["repeats"])
+        tag = state.get("tag") or None
+        protocol_file, observer, friction_table = Path(state["protocol_file"]), state["observer"], state["friction_table"]
     if backend == "sim" and profile not in PROFILE_NAMES:
         raise InputError(f"profile: expected one of {', '.join(PROFILE_NAMES)}, got {profile!r}")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
@@ -67,7 +144,7 @@ def run_validation(
     mod = rv.PROTOCOLS[protocol]
     pf = Path(protocol_file) if protocol_file is not None else default_protocol_file(protocol)
     cfg = mod.load_config(pf)
-    group = logs.make_run_id(protocol, tag, logs.utc_now())
+    group = state["validation"] if state else logs.make_run_id(protocol, tag, logs.utc_now())
     if repeats is None:
         repeats = cfg.repeats
     if isinstance(repeats, bool) or not isinstance(repeats, int) or not 1 <= repeats <= 1000:
@@ -82,28 +159,86 @@ def run_validation(
     plans = bind(mod.plan(cfg), params, backend=backend, address=address, profile=profile, seed=seed, observer=observer,
                  friction_table=friction_id, safety=dict(getattr(cfg, "safety", {}) or {}), protocol_file=pf, group=group,
                  repeats=repeats)
+    kept = _complete_runs(data_dir, group, plans) if state else {}
+    if state and state.get("backend", "sim") != backend:
+        raise InputError(f"device: validation {group} ran on {state.get('backend')}, not {backend}")
     if plans and friction_id:
         warn_friction_table(data_dir, friction_id, plans[0].device, device_name=params.name)
+    if state is None:
+        state = {"validation": group, "protocol": protocol, "status": "running", "protocol_file": str(pf.resolve()),
+                 "profile": profile, "seed": seed, "repeats": repeats, "tag": tag or "", "observer": observer,
+                 "friction_table": friction_id, "backend": backend, "device_file": str(params.source), "n_runs": len(plans),
+                 "started_utc": logs.utc_text(logs.utc_now())}
+    state.update(status="running", n_runs=len(plans))
+    state.pop("error", None)
+    _write_state(data_dir, state)
+    if on_start is not None:
+        on_start(group)
     total = sum(p.duration_s for p in plans)
     from munin_cli.progress import Progress, fmt_duration
 
     own = progress is True
     prog = Progress(f"validate {protocol}") if own else (progress or None)
     try:
-        out = _run_and_report(protocol, mod, plans, params, data_dir, reports_dir, prog, group=group, profile=profile, seed=seed,
-                              repeats=repeats, pf=pf, friction_id=friction_id, observer=observer, backend=backend, tag=tag,
+        out = _run_and_report(protocol, mod, plans, kept, params, data_dir, reports_dir, prog, group=group, profile=profile,
+                              seed=seed, repeats=repeats, pf=pf, friction_id=friction_id, observer=observer, backend=backend, tag=tag,
                               command_line=command_line, keep_figures=keep_figures, report_info=report_info, yes=yes,
                               executor=executor, total=total)
-    except BaseException:
+    except KeyboardInterrupt:
         if own:
             prog.close()
+        done = _complete_runs(data_dir, group, plans)
+        state.update(status="interrupted", n_complete=len(done), interrupted_utc=logs.utc_text(logs.utc_now()))
+        _write_state(data_dir, state)
+        missing = len(plans) - len(done)
+        what = (f"{len(done)} of {len(plans)} runs complete under {Path(data_dir) / 'runs'}, {missing} missing; no report written"
+                if missing else f"all {len(plans)} runs complete, the report was not finished")
+        raise Interrupted(f"validate {protocol} {group}: {what}; go on with `munin validate --protocol {protocol} --resume "
+                          f"--id {group}` (runs only the missing runs, then writes the report)",
+                          saved=f"validation {group}: {what}") from None
+    except BaseException as exc:
+        if own:
+            prog.close()
+        state.update(status="failed", error=f"{type(exc).__name__}: {exc}"[:300])
+        _write_state(data_dir, state)
         raise
+    state.update(status="done", report=out["report"], n_complete=len(plans), finished_utc=logs.utc_text(logs.utc_now()))
+    _write_state(data_dir, state)
+    out["validation"] = group
     if own:
-        prog.close(f"{len(plans)} runs and the report in {fmt_duration(prog.elapsed())}")
+        prog.close(f"{len(plans) - len(kept)} runs{f' ({len(kept)} kept from before)' if kept else ''} and the report in "
+                   f"{fmt_duration(prog.elapsed())}")
     return out
 
 
-def _run_and_report(protocol, mod, plans, params, data_dir, reports_dir, prog, *, group, profile, seed, repeats, pf, friction_id,
+def _complete_runs(data_dir, group: str, plans) -> dict[int, Path]:
+    """``{index: run folder}`` of the validation's runs that completed with the plan they have
+    now (a run of a changed plan does not count)."""
+    from munin_cli.logs import read_meta
+    from munin_cli.plan import plan_of
+
+    out: dict[int, Path] = {}
+    runs_dir = Path(data_dir) / "runs"
+    if not runs_dir.is_dir():
+        return out
+    short = group.split("-", 1)[0]  # run ids start with the UTC time; the group's runs are not older than it
+    for d in sorted(runs_dir.iterdir()):
+        if d.name < short or not (d / "run.toml").is_file():
+            continue
+        try:
+            meta = read_meta(d)
+            if meta.get("plan", {}).get("labels", {}).get("validation") != group:
+                continue
+            plan = plan_of(meta)
+        except Exception:  # a damaged or half-written folder is not a complete run
+            continue
+        i = int(plan.labels.get("validation_index", -1))
+        if meta.get("end_reason") == "completed" and 0 <= i < len(plans) and plan == plans[i]:
+            out[i] = Path(d)
+    return out
+
+
+def _run_and_report(protocol, mod, plans, kept, params, data_dir, reports_dir, prog, *, group, profile, seed, repeats, pf, friction_id,
                     observer, backend, tag, command_line, keep_figures, report_info, yes, executor, total):
     from munin_cli.engine import execute, raise_for
     from munin_cli.progress import ticks
@@ -117,14 +252,17 @@ def _run_and_report(protocol, mod, plans, params, data_dir, reports_dir, prog, *
         prompt = lambda msg: print(f"munin: operator: {msg}", file=sys.stderr, flush=True)  # noqa: E731
         confirm = lambda dev: confirm_enable(dev, yes, what=f"run the {protocol} validation (motors enabled)")  # noqa: E731
     t0 = time.perf_counter()
+    todo = [p for i, p in enumerate(plans) if i not in kept]
     if prog is not None:
-        prog.phase("running", total=len(plans), unit="runs")
+        prog.phase("running", total=len(todo), unit="runs" + (f" ({len(kept)} kept)" if kept else ""))
     with prog.part(0.0, RUN_SHARE) if prog is not None else _nothing():
-        results = execute(plans, data_dir, command_line=command_line, confirm=confirm, prompt=prompt,
-                          progress=ticks(prog, [p.duration_s for p in plans]), executor=executor)
+        results = execute(todo, data_dir, command_line=command_line, confirm=confirm, prompt=prompt,
+                          progress=ticks(prog, [p.duration_s for p in todo]), executor=executor) if todo else []
     for r in results:
         raise_for(r, f"{protocol} segment {r.plan.name}")
-    run_dirs = [r.run_dir for r in results]
+    by_index = dict(kept)
+    by_index.update({int(r.plan.labels["validation_index"]): r.run_dir for r in results})
+    run_dirs = [by_index[i] for i in range(len(plans))]
     wall_run = time.perf_counter() - t0
     rid, out = new_report_dir(reports_dir, protocol, tag)
     info = {"validation": group, "profile": profile, "seed": seed, "repeats": repeats, "protocol_file": str(pf), "friction_table": friction_id,
