@@ -330,3 +330,26 @@ def test_flags_show_no_value_in_help(run_cli):
         r = run_cli(*path, "--help")
         assert r.exit_code == 0, path
         assert "<bool>" not in r.stdout, (path, r.stdout)
+
+
+def test_json_prints_exactly_one_object_on_stdout(run_cli, fresh_lab, tmp_path):
+    d, base = fresh_lab
+    table = _json(run_cli(*base, "friction", "list", "--json"))["tables"][0]["id"]
+    cmds = [
+        ("model", "show", "--pose", "0,0.01,0", "--pdot", "0,0.1,0", "--json"),
+        ("model", "plot", "--points", "2", "--json"),
+        ("simulate", "--pose", "0,0,0", "--currents", "0,0,0,0", "--duration", "0.05", "--json"),
+        ("run-admittance", "--scenario", "push-x", "--duration", "0.1", "--json"),
+        ("place-observer", "--name", "json-check", "--no-activate", "--json"),
+        ("friction", "list", "--json"),
+        ("friction", "compare", table, table, "--json"),
+        ("validate", "--protocol", "mass", "--protocol-file", _short_mass_protocol(tmp_path), "--workers", "1", "--json"),
+        ("campaign", "list", "--json"),
+        ("runs", "list", "--json"),
+        ("emulate-device", "--bind", "127.0.0.1:0", "--duration", "0.2", "--json"),
+    ]
+    for args in cmds:
+        r = run_cli(*base, *args)
+        assert r.exit_code == 0, (args, r.stderr)
+        out = _json(r)
+        assert isinstance(out, dict) and out, args

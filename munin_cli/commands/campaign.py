@@ -127,7 +127,8 @@ def register(app: typer.Typer) -> None:
             return
         print(_fmt_state(st))
         print(f"  folder {cdir}; file {st.get('file')}; seed {st.get('seed')}; baseline setting {st.get('baseline')}")
-        print(f"  stores: {store_ids(st)}")
+        ids = store_ids(st)
+        print(f"  stores: observer {ids['observer'] or 'thesis defaults'}, friction table {ids['friction_table'] or 'none'}")
         for k, v in st.get("steps", {}).items():
             o = v.get("outputs", {})
             what = o.get("report") or o.get("table_id") or o.get("observer") or v.get("error", "")

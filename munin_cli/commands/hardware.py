@@ -37,10 +37,12 @@ def emulate(
     realtime: bool = True,
     decoupled: bool = False,
     wait_for_host: bool = False,
+    announce: bool = True,
 ) -> dict:
     """Run the emulator in the foreground until SIGINT/SIGTERM or ``duration_s``; returns its
     report. The first stdout line is a JSON object with the address, boot id and the offsets
-    a correct homing finds (for scripts and tests)."""
+    a correct homing finds (for scripts and tests), unless ``announce`` is False (``--json``:
+    then those fields are the report's ``started``, stdout has that one object only)."""
     from munin_cli.device.emulator import DeviceEmulator, parse_bind
 
     if profile not in PROFILES:
@@ -70,20 +72,17 @@ def emulate(
         decoupled=decoupled,
         wait_for_host=wait_for_host,
     )
-    sys.stdout.write(
-        json.dumps(
-            {
-                "address": f"{emu.address[0]}:{emu.address[1]}",
-                "url": emu.url,
-                "boot_id": emu.boot_id,
-                "expected_offsets_rad": [float(v) for v in emu.expected_offsets_rad],
-                "profile": profile,
-                "seed": seed,
-            }
-        )
-        + "\n"
-    )
-    sys.stdout.flush()
+    started = {
+        "address": f"{emu.address[0]}:{emu.address[1]}",
+        "url": emu.url,
+        "boot_id": emu.boot_id,
+        "expected_offsets_rad": [float(v) for v in emu.expected_offsets_rad],
+        "profile": profile,
+        "seed": seed,
+    }
+    if announce:
+        sys.stdout.write(json.dumps(started) + "\n")
+        sys.stdout.flush()
     _say(f"emulate-device: serving the simulated {params.name} ({profile}) on {emu.url}; Ctrl-C to stop")
     if watchdog_s < 0.02:
         from munin_cli.device.realtime import system_facts
@@ -111,6 +110,7 @@ def emulate(
     rep["stopped"] = emu.stopped_reason or "signal"
     rep["applied_A_at_stop"] = [float(v) for v in emu.applied_A]
     rep["realtime"] = emu.realtime_report.as_dict() if emu.realtime_report is not None else {}
+    rep["started"] = started
     return rep
 
 
@@ -149,7 +149,8 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Serve the simulated Munin behind the UDP wire protocol in real time (1 kHz), with
         fault injection. Binds to loopback unless --allow-remote. Prints one JSON line with
-        the address first; ends on Ctrl-C, SIGTERM or --duration."""
+        the address first (with --json: the address on stderr, and one JSON object with the
+        report and the address, `started`, at the end); ends on Ctrl-C, SIGTERM or --duration."""
         from munin_cli.device.emulator import Faults
 
         context = ctx_obj(ctx)
@@ -173,6 +174,7 @@ def register(app: typer.Typer) -> None:
             watchdog_s=watchdog_ms * 1e-3,
             decoupled=decoupled,
             wait_for_host=wait_for_host,
+            announce=not json_out,
         )
         t = rep["timing"]
         _say(
