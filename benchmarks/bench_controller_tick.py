@@ -2,8 +2,12 @@
 measured angles, model (M, inverse Jacobian, complete Coriolis), observer, force estimate,
 control law (eq 5-4), friction compensation lookup, common saturation gain.
 
-Targets (issue): median <= 100 us, p99 <= 250 us. Run:
-    .venv/bin/python benchmarks/bench_controller_tick.py [--ticks 20000]
+Targets (issue): median <= 100 us, p99 <= 250 us. Issue 16: both paths in one run, the compiled
+model core (munin_cli.fast: FK of the measured angles, Jinv, M, complete C) and the
+plain-Python reference (``MUNIN_NO_JIT=1``), the same ticks alternating in blocks, with their
+ratio (goals: median 3x cheaper, p99 2x); the observer, the law, the friction lookup, the
+saturation and log_values are munin_cli/control code and the same on both paths. Run:
+    .venv/bin/python benchmarks/bench_controller_tick.py [--ticks 20000] [--path both|compiled|reference]
 """
 
 from __future__ import annotations
@@ -11,6 +15,7 @@ from __future__ import annotations
 import argparse
 import gc
 import math
+import os
 import time
 from pathlib import Path
 from types import SimpleNamespace
@@ -30,9 +35,15 @@ ROOT = Path(__file__).resolve().parents[1]
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--ticks", type=int, default=20000)
+    ap.add_argument("--path", choices=("both", "compiled", "reference"), default="both")
     args = ap.parse_args()
+    from munin_cli import fast
+
+    paths = ("compiled", "reference") if args.path == "both" else (args.path,)
+    if "compiled" in paths and fast.kernels() is None:
+        print(f"compiled path not available: {fast.status()}")
+        paths = tuple(p for p in paths if p != "compiled") or ("reference",)
     dev = load_device(ROOT / "data" / "devices" / "munin.toml")
-    model = MuninModel(dev)
     v = np.array([-8, -4, -2, -1, -0.5, -0.3, -0.2, -0.1, 0.1, 0.2, 0.3, 0.5, 1, 2, 4, 8], dtype=float)
     table = FrictionTable([v] * 4, [np.sign(v) * (0.015 + 0.004 * np.abs(v))] * 4)
     # a moving handle (circle of 2 cm at 1 Hz, theta swinging), angles precomputed
@@ -40,32 +51,58 @@ def main() -> None:
     t = np.arange(n) * dev.sample_time
     poses = np.column_stack([0.3 * np.sin(2 * math.pi * 0.7 * t), 0.02 * np.cos(2 * math.pi * t), 0.02 * np.sin(2 * math.pi * t)])
     qs = [ik(dev.geometry, p) for p in poses]
+    samples = [SimpleNamespace(t_s=float(tt), q_rad=q) for tt, q in zip(t, qs)]
     results = {}
     for label, opts, fric in (
         ("complete Coriolis, friction table", ControllerOptions(), table),
         ("thesis Coriolis, friction table", ControllerOptions(coriolis="thesis"), table),
         ("complete Coriolis, no friction", ControllerOptions(friction_compensation=False), None),
     ):
-        ctl = AdmittanceController(model, design_observer(dev.sample_time), AdmittanceGains((6.39e-5, 0.2, 0.2), (0.0023, 11.3, 11.3), (0.085, 640, 640)), opts, friction=fric)
-        sa = AdmittanceSession(ctl, p_ref=(0.0, 0.0, 0.0))
-        samples = [SimpleNamespace(t_s=float(tt), q_rad=q) for tt, q in zip(t, qs)]
-        for s in samples[:500]:  # warm-up
-            sa.step(s)
-        dt = np.empty(n)
-        gc.disable()
+        sessions, times = {}, {}
+        for path in paths:
+            old = os.environ.pop("MUNIN_NO_JIT", None)
+            if path == "reference":
+                os.environ["MUNIN_NO_JIT"] = "1"
+            try:  # the model and the measured pose are built on this path
+                ctl = AdmittanceController(MuninModel(dev), design_observer(dev.sample_time),
+                                           AdmittanceGains((6.39e-5, 0.2, 0.2), (0.0023, 11.3, 11.3), (0.085, 640, 640)), opts, friction=fric)
+                sessions[path] = AdmittanceSession(ctl, p_ref=(0.0, 0.0, 0.0))
+            finally:
+                os.environ.pop("MUNIN_NO_JIT", None)
+                if old is not None:
+                    os.environ["MUNIN_NO_JIT"] = old
+            for s in samples[:500]:  # warm-up
+                sessions[path].step(s)
+            times[path] = np.empty(n)
+        # the same ticks on both paths, alternating in blocks of 1000 (the machine is shared)
         clock = time.perf_counter_ns
-        for k, s in enumerate(samples):
-            t0 = clock()
-            sa.step(s)
-            sa.log_values()
-            dt[k] = clock() - t0
+        gc.disable()
+        for b0 in range(0, n, 1000):
+            for path in paths:
+                sa, dt = sessions[path], times[path]
+                for k in range(b0, min(n, b0 + 1000)):
+                    s = samples[k]
+                    t0 = clock()
+                    sa.step(s)
+                    sa.log_values()
+                    dt[k] = clock() - t0
         gc.enable()
-        us = dt / 1e3
-        results[label] = (float(np.median(us)), float(np.percentile(us, 99)), float(np.max(us)))
-    print(f"controller tick (AdmittanceSession.step + log_values), {n} ticks each")
-    for label, (med, p99, mx) in results.items():
+        for path in paths:
+            us = times[path] / 1e3
+            results[(label, path)] = (float(np.median(us)), float(np.percentile(us, 99)), float(np.max(us)))
+        if len(paths) == 2:
+            a = sessions["compiled"].controller.out
+            b = sessions["reference"].controller.out
+            assert a.currents == b.currents and a.w_c == b.w_c, "compiled and reference ticks differ"
+    print(f"controller tick (AdmittanceSession.step + log_values), {n} ticks each, paths: {', '.join(paths)}")
+    for (label, path), (med, p99, mx) in results.items():
         ok = "ok" if med <= 100 and p99 <= 250 else "ABOVE TARGET"
-        print(f"  {label:36s} median {med:7.1f} us   p99 {p99:7.1f} us   max {mx:8.1f} us   (targets 100 / 250 us: {ok})")
+        print(f"  {label:34s} {path:9s} median {med:6.1f} us   p99 {p99:6.1f} us   max {mx:8.1f} us   (targets 100 / 250 us: {ok})")
+    if len(paths) == 2:
+        for label in dict.fromkeys(lbl for lbl, _ in results):
+            (mc, pc, _), (mr, pr, _) = results[(label, "compiled")], results[(label, "reference")]
+            print(f"  {label:34s} reference / compiled: median {mr / mc:.2f}x (goal 3x: {'met' if mr / mc >= 3 else 'MISSED'}), "
+                  f"p99 {pr / pc:.2f}x (goal 2x: {'met' if pr / pc >= 2 else 'MISSED'})")
 
 
 if __name__ == "__main__":

@@ -10,14 +10,22 @@ real-time factor (goal >= 20x), the physics substep, the per-tick cost (median /
 simulator's own step cost (median / p99) and what is left for the adapter + loop + log, and
 the peak memory (``ru_maxrss``; goal < 300 MB).
 
+Both paths in one run (issue 16): every round runs the compiled path (munin_cli.fast) and the
+plain-Python reference (``MUNIN_NO_JIT=1``) on the same plan, alternating which goes first;
+it prints each path's real-time factor (wall and CPU), their ratio (goal >= 5x), and MuJoCo
+stepping the same plant (the referee's model, RK4 at 0.1 ms, the accuracy the MuJoCo tests
+match) without controller or log, as a yardstick for the physics alone.
+
     python benchmarks/bench_sim_loop.py [--duration 30] [--profile realistic] [--motion circle|hold]
-                                        [--substep S] [--runs N] [--cprofile]
+                                        [--substep S] [--runs N] [--path both|compiled|reference]
+                                        [--no-mujoco] [--cprofile]
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import resource
 import sys
 import tempfile
@@ -88,24 +96,96 @@ def main() -> None:
     ap.add_argument("--substep", type=float, default=None, help="physics substep [s] (default: the simulator's)")
     ap.add_argument("--background", action="store_true", help="write the Parquet parts on a worker thread")
     ap.add_argument("--cprofile", action="store_true", help="print the 25 most expensive functions")
-    ap.add_argument("--runs", type=int, default=3, help="uninstrumented runs for the real-time factor (median)")
+    ap.add_argument("--runs", type=int, default=3, help="uninstrumented runs per path for the real-time factor (median)")
+    ap.add_argument("--path", choices=("both", "compiled", "reference"), default="both", help="which implementation(s) to run")
+    ap.add_argument("--no-mujoco", action="store_true", help="skip MuJoCo stepping the same plant")
     args = ap.parse_args()
 
+    from munin_cli import fast
+
     params = load_device(REPO / "data" / "devices" / "munin.toml")
-    # the real-time factor from plain runs (no timing wrapper around the simulator's step)
-    rtfs, cpus = [], []
-    for _ in range(max(1, args.runs)):
-        rtf, cpu_rtf = run(args, params, instrument=False)
-        rtfs.append(rtf)
-        cpus.append(cpu_rtf)
-    med = float(np.median(rtfs))
-    print(
-        f"real-time factor over {len(rtfs)} plain runs of {args.duration:.0f} s: median {med:.1f}x "
-        f"(runs {', '.join(f'{r:.1f}' for r in rtfs)}; CPU median {np.median(cpus):.1f}x) (goal >= 20x) -> "
-        f"{'met' if med >= 20 else 'MISSED'}"
-    )
-    # then one instrumented run for the cost breakdown
-    run(args, params, instrument=True)
+    paths = ("compiled", "reference") if args.path == "both" else (args.path,)
+    if "compiled" in paths and fast.kernels() is None:
+        print(f"compiled path not available: {fast.status()}")
+        paths = tuple(p for p in paths if p != "compiled") or ("reference",)
+    # the real-time factor from plain runs (no timing wrapper around the simulator's step),
+    # the paths alternating (which goes first changes every round: the shared machine's load
+    # drifts)
+    rtfs = {p: [] for p in paths}
+    cpus = {p: [] for p in paths}
+    for k in range(max(1, args.runs)):
+        for path in paths if k % 2 == 0 else paths[::-1]:
+            with use_path(path):
+                rtf, cpu_rtf = run(args, params, instrument=False)
+            rtfs[path].append(rtf)
+            cpus[path].append(cpu_rtf)
+    print(f"closed loop: {args.profile} profile, motion {args.motion}, {args.duration:.0f} s per run, {len(rtfs[paths[0]])} plain runs per path")
+    for path in paths:
+        med = float(np.median(rtfs[path]))
+        print(
+            f"  {path:9s} real-time factor median {med:6.1f}x (runs {', '.join(f'{r:.1f}' for r in rtfs[path])}); "
+            f"CPU median {np.median(cpus[path]):6.1f}x (goal >= 20x: {'met' if med >= 20 else 'MISSED'})"
+        )
+    if len(paths) == 2:
+        wall = np.median(rtfs["compiled"]) / np.median(rtfs["reference"])
+        cpu = np.median(cpus["compiled"]) / np.median(cpus["reference"])
+        print(f"  compiled / reference: {wall:.2f}x wall, {cpu:.2f}x CPU (goal >= 5x: {'met' if min(wall, cpu) >= 5 else 'MISSED'})")
+    if not args.no_mujoco:
+        mj = mujoco_rtf(params, args)
+        if mj is not None:
+            print(f"MuJoCo stepping the same plant (RK4, 0.1 ms, physics only, no controller, no log): real-time factor {mj:.1f}x")
+            for path in paths:
+                print(f"  {path} closed loop / MuJoCo physics alone: {np.median(rtfs[path]) / mj:.2f}x")
+    # then one instrumented run per path for the cost breakdown
+    for path in paths:
+        print(f"[{path}]", end=" ")
+        with use_path(path):
+            run(args, params, instrument=True)
+
+
+class use_path:
+    """``with use_path("reference"):`` builds everything inside on the plain-Python reference
+    (``MUNIN_NO_JIT=1``), ``"compiled"`` on the compiled path."""
+
+    def __init__(self, path: str):
+        self.path = path
+
+    def __enter__(self):
+        self.old = os.environ.get("MUNIN_NO_JIT")
+        if self.path == "reference":
+            os.environ["MUNIN_NO_JIT"] = "1"
+        else:
+            os.environ.pop("MUNIN_NO_JIT", None)
+
+    def __exit__(self, *exc):
+        if self.old is None:
+            os.environ.pop("MUNIN_NO_JIT", None)
+        else:
+            os.environ["MUNIN_NO_JIT"] = self.old
+        return False
+
+
+def mujoco_rtf(params, args, sim_s: float = 3.0):
+    """Real-time factor of MuJoCo (:class:`munin_cli.sim.referee.MujocoReferee`: the same
+    device file, RK4 at 0.1 ms) stepping the plant in control periods of the device's sample
+    time under slowly varying joint torques, best of 3 (physics alone)."""
+    try:
+        from munin_cli.sim.referee import MujocoReferee
+    except ImportError:
+        return None
+    ts = params.sample_time
+    n = int(round(sim_s / ts))
+    best = math.inf
+    for _ in range(3):
+        try:
+            ref = MujocoReferee(params, (0.05, 0.01, -0.01))
+        except ImportError:
+            return None
+        t0 = time.perf_counter()
+        for k in range(n):
+            ref.step((0.002 * math.sin(k * 3e-3), -0.002, 0.001 * math.cos(k * 2e-3), 0.0), ts)
+        best = min(best, time.perf_counter() - t0)
+    return n * ts / best
 
 
 def run(args, params, *, instrument: bool):

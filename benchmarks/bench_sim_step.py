@@ -1,12 +1,16 @@
 """Cost of one SimulatedMunin.step() (one 1 ms control period) in microseconds.
 
 Prints median and p99 per scenario, the physics substep, and the real-time factor of the
-physics alone (control period / median step time). Run: python benchmarks/bench_sim_step.py
+physics alone (control period / median step time). Issue 16: each scenario on the compiled
+plant (munin_cli.fast) and on the plain-Python reference (``MUNIN_NO_JIT=1``) in one run, with
+their ratio ("hand + spring" drives a hand on Python path functions: the reference on both
+sides, by design). Run: python benchmarks/bench_sim_step.py
 """
 
 from __future__ import annotations
 
 import math
+import os
 import statistics
 import sys
 import time
@@ -54,23 +58,37 @@ def scenarios(device):
 
 
 def main(n: int = 5000) -> None:
+    from munin_cli import fast
+
     device = load_device(Path(__file__).resolve().parents[1] / "data/devices/munin.toml")
+    paths = ("compiled", "reference") if fast.kernels() is not None else ("reference",)
     print(f"SimulatedMunin.step(): {n} control periods of {device.sample_time * 1e3:g} ms per scenario")
-    print(f"{'scenario':32s} {'substep':>9s} {'median us':>10s} {'p99 us':>8s} {'RT factor':>10s} {'moving':>9s}")
-    for name, plant, torque in scenarios(device):
-        taus = [np.array(torque(k)) for k in range(n)]
-        times = []
-        moving = 0
-        clock = time.perf_counter
-        for k in range(n):
-            t0 = clock()
-            plant.step(taus[k])
-            plant.encoder_counts()
-            times.append(clock() - t0)
-            moving += bool(np.any(plant.qdot_true != 0.0))
-        med = statistics.median(times) * 1e6
-        p99 = float(np.percentile(times, 99)) * 1e6
-        print(f"{name:32s} {plant.substep_s * 1e3:7.3g}ms {med:10.1f} {p99:8.1f} {device.sample_time * 1e6 / med:9.1f}x {moving / n:9.0%}")
+    print(f"{'scenario':32s} {'path':9s} {'substep':>9s} {'median us':>10s} {'p99 us':>8s} {'RT factor':>10s} {'moving':>9s} {'ratio':>7s}")
+    plants = {}
+    for path in paths:
+        if path == "reference":
+            os.environ["MUNIN_NO_JIT"] = "1"
+        plants[path] = list(scenarios(device))
+        os.environ.pop("MUNIN_NO_JIT", None)
+    for i in range(len(plants[paths[0]])):
+        meds = {}
+        for path in paths:
+            name, plant, torque = plants[path][i]
+            taus = [tuple(torque(k)) for k in range(n)]
+            times = []
+            moving = 0
+            clock = time.perf_counter
+            for k in range(n):
+                t0 = clock()
+                plant.step(taus[k])
+                plant.encoder_counts_list()
+                times.append(clock() - t0)
+                moving += any(v != 0.0 for v in plant.qdot_true)
+            med = meds[path] = statistics.median(times) * 1e6
+            p99 = float(np.percentile(times, 99)) * 1e6
+            ratio = f"{meds['reference'] / meds['compiled']:6.1f}x" if path == "reference" and len(paths) == 2 else ""
+            kind = path if getattr(plant, "_kp", None) is not None or path == "reference" else "reference*"
+            print(f"{name:32s} {kind:9s} {plant.substep_s * 1e3:7.3g}ms {med:10.1f} {p99:8.1f} {device.sample_time * 1e6 / med:9.1f}x {moving / n:9.0%} {ratio:>7s}")
 
 
 if __name__ == "__main__":

@@ -387,3 +387,49 @@ def test_copies_and_pickles_go_on_compiled_with_the_same_numbers(monkeypatch, pa
     assert a2._kp is not None and b2._kp is None
     _same(_record(a2, taus[700:], toggle_amp=True), _record(b2, taus[700:], toggle_amp=True))
     _same(_record(a, taus[700:], toggle_amp=True), _record(b, taus[700:], toggle_amp=True))
+
+
+def test_sim_device_read_and_command_are_the_reference(monkeypatch, params):
+    from munin_cli.device.sim_device import open_sim_device
+    from munin_cli.errors import MuninError
+    from munin_cli.sim.environment import Environment, Spring
+
+    def build():
+        env = Environment([Spring(59.0, (0.0, 0.0))])
+        return open_sim_device(params, "realistic", p0=(0.01, 0.0, 0.0), environment=env, seed=8,
+                               limit_switch_angles_rad=(0.0, 1.0, 2.0, 3.0), limit_switch_sides=(1, -1, 1, -1))
+
+    a, b = _both(monkeypatch, build)
+    assert a.plant._kp is not None and b.plant._kp is None
+    lim = a.current_limit_A
+    script = []
+    for k in range(2500):
+        c = [0.3 * lim * math.sin(k * 1e-2 + j) for j in range(4)]
+        if k % 50 == 7:
+            c[1] = 3 * lim  # clipped
+        if k % 700 == 650:
+            c = np.array(c)  # an array of set points
+        script.append(c)
+    script[1800] = [0.0, math.nan, 0.0, 0.0]  # a non-finite set point latches the fault
+    out = []
+    for dev in (a, b):
+        rows = []
+        dev.enable()
+        for k, c in enumerate(script):
+            if k == 300:
+                dev.disable()
+            if k == 500:
+                dev.enable()
+            if k == 900:
+                dev.environment.set_anchor(0, (0.0, 0.02))
+            s = dev.read()
+            try:
+                res = dev.command(c)
+                rows.append((s.t_s, *s.counts.tolist(), *s.q_rad.tolist(), *s.truth.values, *s.limit_switches, *s.currents_A.tolist(),
+                             *res.applied_A.tolist(), res.clipped, res.enabled, dev.enabled, s.status.fault))
+            except MuninError as exc:
+                rows.append((repr(exc),))
+            if k == 1900:
+                dev.inject_estop()
+        out.append(rows)
+    assert [_bits(r) for r in out[0]] == [_bits(r) for r in out[1]]

@@ -182,6 +182,7 @@ class SimDevice(HapticDevice):
         # these two buffers (copied into each Sample)
         self._cbuf = np.zeros(4, dtype=np.int64)
         self._qbuf = np.zeros(4)
+        self._abuf = np.zeros(4)
         kp = getattr(plant, "_kp", None) if self._fast_truth else None
         if kp is not None:
             kp.bind(self._cbuf, self._qbuf, self._rad_per_count)
@@ -298,6 +299,25 @@ class SimDevice(HapticDevice):
     def command(self, currents_A) -> CommandResult:
         if self._closed:
             raise DeviceClosed("command() on a closed device")
+        plant = self.plant
+        kp = plant._kp if self._fast_truth and self.diverged is None else None
+        if kp is not None and _env_epoch[0] == plant._env_epoch:
+            # the compiled plant: the same clipping and torques as below, then its step
+            r = kp.command(currents_A, self._enabled, self._current_limit_A, self._torque_per_amp, plant.amplifier_enabled, self._abuf)
+            if r < 8:
+                plant._stale = True
+                self._applied = self._abuf.copy() if self._enabled else _ZERO4
+                if r >= 2:  # a noise block to draw, or the reference's control period
+                    k = self._torque_per_amp
+                    a0, a1, a2, a3 = self._abuf.tolist()
+                    try:
+                        plant._step_compiled_slow(r >> 1, (a0 * k, a1 * k, a2 * k, a3 * k))
+                    except MuninError as exc:
+                        self.diverged = exc
+                        self._fault = True
+                        self._zero()
+                        raise
+                return CommandResult(self._applied, bool(r & 1), self._enabled)
         if type(currents_A) is np.ndarray:
             currents_A = currents_A.tolist()  # plain floats (unpacking gives slow numpy scalars)
         c0, c1, c2, c3 = currents_A

@@ -23,7 +23,7 @@
 #include <string.h>
 #include <stdint.h>
 
-#define KERNELS_VERSION 1
+#define KERNELS_VERSION 2
 
 /* step() results */
 #define RC_OK 0
@@ -1409,6 +1409,58 @@ static PyObject *Plant_step(PlantObject *self, PyObject *const *args, Py_ssize_t
     return PyLong_FromLong(RC_OK);
 }
 
+/* command(currents, enabled, current_limit, torque_per_amp, amplifier_enabled, applied_out) ->
+ * code: SimDevice.command for finite set points (clip to the limit while enabled, zero
+ * otherwise, into applied_out float64 (4,)) and step() with the torques torque_per_amp * applied.
+ * code = 2 * step_rc + clipped; 8: not handled here (a set point not a finite number: the
+ * caller's reference path latches the fault), nothing done. */
+static PyObject *Plant_command(PlantObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 6) {
+        PyErr_SetString(PyExc_TypeError, "command(currents, enabled, limit, torque_per_amp, amplifier_enabled, applied_out)");
+        return NULL;
+    }
+    double c[4];
+    if (seq_doubles(args[0], c, 4) < 0) {
+        PyErr_Clear();
+        return PyLong_FromLong(8);
+    }
+    int enabled = PyObject_IsTrue(args[1]);
+    double lim = PyFloat_AsDouble(args[2]);
+    double k = PyFloat_AsDouble(args[3]);
+    if (enabled < 0 || PyErr_Occurred()) return NULL;
+    int clipped = 0;
+    for (int i = 0; i < 4; i++) clipped |= c[i] > lim || c[i] < -lim;
+    for (int i = 0; i < 4; i++)
+        if (!isfinite(c[i])) return PyLong_FromLong(8);
+    Py_buffer out;
+    if (PyObject_GetBuffer(args[5], &out, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | PyBUF_WRITABLE) < 0) return NULL;
+    if (out.len != 32 || strcmp(out.format, "d") != 0) {
+        PyBuffer_Release(&out);
+        PyErr_SetString(PyExc_ValueError, "applied_out: expected float64 (4,)");
+        return NULL;
+    }
+    double *a = (double *)out.buf;
+    for (int i = 0; i < 4; i++) {
+        if (enabled) a[i] = c[i] > lim ? lim : (c[i] < -lim ? -lim : c[i]);
+        else a[i] = 0.0;
+    }
+    PyObject *tau = PyTuple_New(4);
+    if (tau == NULL) {
+        PyBuffer_Release(&out);
+        return NULL;
+    }
+    for (int i = 0; i < 4; i++) PyTuple_SET_ITEM(tau, i, PyFloat_FromDouble(a[i] * k));
+    PyBuffer_Release(&out);
+    PyObject *sargs[2] = {tau, args[4]};
+    PyObject *rc = Plant_step(self, sargs, 2);
+    Py_DECREF(tau);
+    if (rc == NULL) return NULL;
+    long r = PyLong_AsLong(rc);
+    Py_DECREF(rc);
+    return PyLong_FromLong(2 * r + clipped);
+}
+
 static PyObject *Plant_set_noise(PlantObject *self, PyObject *block)
 {
     Py_buffer view;
@@ -1663,6 +1715,7 @@ static PyObject *Plant_set_state(PlantObject *self, PyObject *d)
 
 static PyMethodDef Plant_methods[] = {
     {"step", (PyCFunction)(void (*)(void))Plant_step, METH_FASTCALL, "one control period"},
+    {"command", (PyCFunction)(void (*)(void))Plant_command, METH_FASTCALL, "SimDevice.command, then step"},
     {"set_noise", (PyCFunction)Plant_set_noise, METH_O, "the next block of amplifier noise (torques)"},
     {"set_env", (PyCFunction)Plant_set_env, METH_O, "the packed environment (or None)"},
     {"bind", (PyCFunction)(void (*)(void))Plant_bind, METH_FASTCALL, "buffers read() fills"},
