@@ -432,6 +432,10 @@ def run_session(
         while k < n_total:
             if flag.hit:
                 end_reason, detail, exit_code = "interrupted", "SIGINT", EXIT_INTERRUPTED
+                if k:  # the last row: the currents commanded from here on (zero: the shutdown disables)
+                    t_s += ts
+                    append((t_s, host_clock(), *counts, *q, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, *p, *truth, *_nan_tuple(controller)))
+                    k += 1
                 break
             if ai < n_act:
                 t_tick = t_start + k * ts + 1e-9
@@ -442,6 +446,10 @@ def run_session(
                 sample = read()
             except DeviceError as exc:  # hardware: lost link, bad datagram, ...
                 end_reason, detail, exit_code = "device_fault", str(exc), EXIT_SAFETY
+                if k:  # the last row (the last measurement): zero commanded and applied, motors disabled
+                    t_s += ts
+                    append((t_s, host_clock(), *counts, *q, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, *p, *truth, *_nan_tuple(controller)))
+                    k += 1
                 break
             t_host = host_clock()  # the host's UNIX time at the tick's read
             t_s = sample.t_s
@@ -522,6 +530,7 @@ def run_session(
                 if callable(hw_meta):
                     try:
                         end_fields["hardware"] = hw_meta()
+                        _warn_missed_deadlines(end_fields["hardware"], getattr(device, "url", "the device"))
                     except Exception:  # pragma: no cover - metadata must not hide the end reason
                         pass
                 writer.close(end_reason, end_detail=detail, exit_code=exit_code, n_ticks=k, t_end_s=t_s + ts if k else 0.0, wall_s=wall, **end_fields)
@@ -532,6 +541,25 @@ def run_session(
     if pending_exc is not None:
         raise pending_exc
     return SessionResult(end_reason, exit_code, k, detail, t_s + ts if k else 0.0, wall, getattr(writer, "run_dir", None))
+
+
+MISSED_DEADLINES_WARN = 0.01  # more than 1 % of the ticks late: a warning, and run.toml says so
+
+
+def _warn_missed_deadlines(hw: dict, url: str) -> None:
+    """Record the missed-deadline share in ``[hardware.timing]`` and warn above 1 %."""
+    timing = hw.get("timing") if isinstance(hw, dict) else None
+    if not isinstance(timing, dict):
+        return
+    ticks, missed = int(timing.get("ticks", 0) or 0), int(timing.get("missed_deadlines", 0) or 0)
+    share = missed / ticks if ticks else 0.0
+    timing["missed_fraction"] = share
+    timing["missed_warning"] = share > MISSED_DEADLINES_WARN
+    if share > MISSED_DEADLINES_WARN:
+        from munin_cli.errors import warn
+
+        warn(f"{url}: {missed} of {ticks} ticks ({100 * share:.1f} %) were late, more than {100 * MISSED_DEADLINES_WARN:.0f} %: "
+             "the control was degraded (run.toml [hardware.timing]; munin hold judges the machine)")
 
 
 def _nan_tuple(controller) -> tuple:

@@ -192,7 +192,12 @@ def test_sigint_is_turned_into_a_clean_stop(tmp_path, munin_device):
     dev, res, meta, df = _run(tmp_path, munin_device, ctl, 1.0)
     assert signal.getsignal(signal.SIGINT) is old  # handler restored
     assert (res.end_reason, res.exit_code) == ("interrupted", 130)
-    assert len(df) == 101 == meta["n_samples"]  # the tick in progress completed and was logged
+    # the tick in progress completed and was logged, then the stop row: zero currents, disabled
+    assert len(df) == 102 == meta["n_samples"]
+    last = df.iloc[-1]
+    assert last["t_s"] == pytest.approx(df["t_s"].iloc[-2] + 1e-3)
+    assert [last[f"i{j}_cmd_A"] for j in range(1, 5)] == [0.0] * 4 and [last[f"i{j}_A"] for j in range(1, 5)] == [0.0] * 4
+    assert not last["enabled"]
     assert not dev.enabled
 
 
@@ -233,9 +238,14 @@ def test_device_error_on_read_is_a_device_fault(tmp_path, munin_device):
     ctl = ConstantCurrents([0.1, 0, 0, 0])
     w = start_run(tmp_path, "test", dev, ctl)
     res = run_session(dev, ctl, duration_s=1.0, writer=w)
-    assert (res.end_reason, res.exit_code, res.n_ticks) == ("device_fault", 1, 30)
-    meta = logs.read_meta(w.run_dir)
-    assert meta["end_reason"] == "device_fault" and "20 ms" in meta["end_detail"] and meta["n_samples"] == 30
+    assert (res.end_reason, res.exit_code, res.n_ticks) == ("device_fault", 1, 31)
+    meta, df = logs.read_run(w.run_dir)
+    assert meta["end_reason"] == "device_fault" and "20 ms" in meta["end_detail"] and meta["n_samples"] == 31
+    # 30 ticks with 0.1 A, then the stop row: the last measurement, zero currents, motors disabled
+    assert df["i1_cmd_A"].iloc[:30].tolist() == [0.1] * 30 and df["i1_A"].iloc[29] == pytest.approx(0.1)
+    last = df.iloc[-1]
+    assert last["i1_cmd_A"] == 0.0 and last["i1_A"] == 0.0 and not last["enabled"]
+    assert last["t_s"] == pytest.approx(df["t_s"].iloc[29] + 1e-3) and last["q1_rad"] == df["q1_rad"].iloc[29]
     assert not dev.enabled
 
 

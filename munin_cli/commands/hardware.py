@@ -7,6 +7,7 @@ import json
 import signal
 import sys
 import threading
+from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
@@ -17,6 +18,18 @@ from munin_cli.commands.common import DEFAULT_PROFILE, ProfileOption, RUN_OPTION
 from munin_cli.errors import InputError
 
 from munin_cli.sim.profiles import PROFILE_NAMES as PROFILES  # noqa: E402
+
+
+def _emulator_key(key_file, context, params) -> bytes | None:
+    """The emulated device's key (wire protocol version 2): ``--key-file``, else
+    ``<data-dir>/keys/<device>.key`` if it exists; None (version 1, warned) otherwise."""
+    from munin_cli.device import wire
+
+    path = key_file if key_file is not None else wire.key_path(context.data_dir, params.name)
+    if key_file is None and not path.exists():
+        _say(f"emulate-device: wire protocol version 1 (no key file {path}): datagrams are not authenticated")
+        return None
+    return wire.load_key(path)
 
 
 def _say(msg: str) -> None:
@@ -38,6 +51,7 @@ def emulate(
     decoupled: bool = False,
     wait_for_host: bool = False,
     announce: bool = True,
+    key: bytes | None = None,
 ) -> dict:
     """Run the emulator in the foreground until SIGINT/SIGTERM or ``duration_s``; returns its
     report. The first stdout line is a JSON object with the address, boot id and the offsets
@@ -68,6 +82,7 @@ def emulate(
         p0=pose,
         spin_s=2e-4,
         realtime=realtime,
+        key=key,
         trace_ticks=16,
         decoupled=decoupled,
         wait_for_host=wait_for_host,
@@ -145,6 +160,9 @@ def register(app: typer.Typer) -> None:
             ),
         ] = False,
         device_file: DeviceFileOption = None,
+        key_file: Annotated[
+            Optional[Path], typer.Option("--key-file", help="The device's key file: speak wire protocol version 2 (authenticated datagrams; default <data-dir>/keys/<device>.key if it exists, else version 1).")
+        ] = None,
         json_out: JsonOption = False,
     ) -> None:
         """Serve the simulated Munin behind the UDP wire protocol in real time (1 kHz), with
@@ -175,6 +193,7 @@ def register(app: typer.Typer) -> None:
             decoupled=decoupled,
             wait_for_host=wait_for_host,
             announce=not json_out,
+            key=_emulator_key(key_file, context, params),
         )
         t = rep["timing"]
         _say(

@@ -145,8 +145,15 @@ class DeviceEmulator:
         decoupled: bool = False,
         wait_for_host: bool = True,
         host_wait_max_s: float = 1.0,
+        key: bytes | None = None,
     ):
         host, port = bind
+        if key is not None and len(key) != wire.KEY_BYTES:
+            raise InputError(f"key: expected {wire.KEY_BYTES} bytes, got {len(key)}", field="key")
+        #: wire protocol version 2 (authenticated) with the device's key, version 1 without
+        self.key = key
+        self.max_epoch = 0  # version 2: the newest session epoch bound since boot
+        self._last_session_id = None
         if not allow_remote and not is_loopback(host):
             raise InputError(
                 f"bind: expected a loopback address unless remote access is allowed, got {host!r}", field="bind"
@@ -224,6 +231,7 @@ class DeviceEmulator:
         # state machine
         self.bound: tuple[str, int] | None = None
         self.session_id: int | None = None
+        self.session_epoch = 0
         self.enabled = False
         self.estop = False
         self.fault_code = wire.FAULT_NONE
@@ -432,9 +440,11 @@ class DeviceEmulator:
         return t_dev - self.t_first_bind_s
 
     def _unbind(self) -> None:
+        self._last_session_id = self.session_id
         self.commands_missing_total += self.cmd_seq.lost
         self.bound = None
         self.session_id = None
+        self.session_epoch = 0
         self.enabled = False
         self.watchdog = False
         self._cmd = np.zeros(4)
@@ -464,11 +474,27 @@ class DeviceEmulator:
                 continue
             c = self.counters
             c.received += 1
-            cmd, why = wire.decode_command(data, lim)
+            cmd, why = wire.decode_command(data, lim, self.key)
             if cmd is None:
                 c.drop(why)  # type: ignore[arg-type]
                 continue
             addr = addr[:2]
+            if self.key is not None:
+                # version 2: a command names this boot (0 only while the host does not know it
+                # yet, and then it may not enable) and a session epoch: a new session must be
+                # newer than every earlier one, a bound session keeps its own
+                if cmd.boot_id != self.boot_id and not (cmd.boot_id == 0 and cmd.flags == 0):
+                    c.drop("replayed")
+                    continue
+                if self.bound is None and cmd.epoch <= self.max_epoch:
+                    if cmd.release and cmd.epoch == self.max_epoch and cmd.session_id == self._last_session_id:
+                        c.accepted += 1  # the ended session's release, repeated (the host sends it more than once)
+                        continue
+                    c.drop("replayed")
+                    continue
+                if self.bound is not None and cmd.session_id == self.session_id and cmd.epoch != self.session_epoch:
+                    c.drop("replayed")
+                    continue
             if self.bound is None:
                 # a session must begin with the motors disabled
                 if cmd.enable or cmd.release:
@@ -476,6 +502,8 @@ class DeviceEmulator:
                     continue
                 self.bound = addr
                 self.session_id = cmd.session_id
+                self.session_epoch = cmd.epoch
+                self.max_epoch = max(self.max_epoch, cmd.epoch)
                 if self.t_first_bind_s == math.inf:
                     self.t_first_bind_s = now_dev
                 self.cmd_seq = wire.SequenceFilter()
@@ -545,7 +573,10 @@ class DeviceEmulator:
                 fault_code=self.fault_code,
                 last_cmd_seq=self.last_cmd_seq,
                 current_A=tuple(float(v) for v in self.applied_A),  # type: ignore[arg-type]
-            )
+                session_id=int(self.session_id or 0) if self.key is not None else 0,
+                epoch=int(self.session_epoch) if self.key is not None else 0,
+            ),
+            self.key,
         )
         if self.bound is None or self.link_down:
             self._outq.clear()
@@ -589,6 +620,7 @@ class DeviceEmulator:
                 for t, g, w, n in self.watchdog_events[:100]
             ],
             "releases": self.releases,
+            "wire_version": wire.VERSION if self.key is None else wire.VERSION_AUTH,
             "counters": self.counters.as_dict(),
             "timing": self.timer.summary(),
         }

@@ -23,6 +23,17 @@ version, CRC, value, sender), ``lost`` (gaps in the device's sequence numbers), 
 (states older than one already used: reordered or duplicated), ``stale`` (skipped for a newer
 one), ``commands_not_applied`` (gaps in the device's last-applied command number).
 
+Stale states: every state echoes the last command the device applied; a state whose echoed
+command was sent more than ``timeout_s`` ago (a link that delays states by more than the reply
+timeout, although they keep coming) is a link fault too (:class:`DeviceTimeout`, counted
+``stale_echo``): the loop must not act on states that old.
+
+Authentication (wire protocol version 2, docs/wire-protocol.md): with the device's key
+(``key``, or the key file ``key_file``, or ``<data-dir>/keys/<device name>.key`` when it
+exists) every datagram carries an HMAC tag; states that do not verify are dropped as
+``bad_auth``, states of another session as ``replayed``. Without a key the client speaks
+version 1 and warns once that the link is not authenticated.
+
 Per-tick timing: ``read()`` returning starts a tick, ``command()`` ends it
 (:class:`munin_cli.device.realtime.TickTimer`); :attr:`timing_columns` and
 :meth:`timing_values` give the ``period_s``, ``compute_s`` and ``late`` log columns of the last
@@ -47,6 +58,16 @@ from munin_cli.errors import InputError
 
 perf = time.perf_counter
 _ZERO4 = (0.0, 0.0, 0.0, 0.0)
+_SENT_RING = 4096  # send times kept: 4 s of commands at 1 kHz
+_last_epoch = 0
+
+
+def _next_epoch() -> int:
+    """The epoch of a new session (wire protocol version 2): the host's UNIX time in ns, and
+    strictly newer than the last one this process used."""
+    global _last_epoch
+    _last_epoch = max(time.time_ns(), _last_epoch + 1)
+    return _last_epoch
 
 
 def reply_timeout_advice(timeout_s: float, *, host_stalled: bool = False) -> str:
@@ -100,8 +121,24 @@ class UdpDevice(HapticDevice):
         ramp_s: float = 0.2,
         session_id: int | None = None,
         realtime: bool = True,
+        key: bytes | None = None,
+        key_file: str | Path | None = None,
     ):
         super().__init__(params)
+        if key is None and key_file is None and data_dir is not None and wire.key_path(data_dir, params.name).exists():
+            key_file = wire.key_path(data_dir, params.name)
+        if key is None and key_file is not None:
+            key = wire.load_key(key_file)
+        if key is not None and len(key) != wire.KEY_BYTES:
+            raise InputError(f"key: expected {wire.KEY_BYTES} bytes, got {len(key)}", field="key")
+        self.key = key
+        self.wire_version = wire.VERSION if key is None else wire.VERSION_AUTH
+        if key is None:
+            from munin_cli.errors import warn
+
+            where = f" (put the device's key in {wire.key_path(data_dir, params.name)})" if data_dir is not None else ""
+            warn(f"udp://{host}:{port}: wire protocol version 1: the link is not authenticated, anyone who can reach the "
+                 f"device can command it; use version 2 with a key file{where} (docs/wire-protocol.md)")
         self.host, self.port = host, int(port)
         self.url = f"udp://{host}:{port}"
         self.timeout_s = float(timeout_s)
@@ -112,6 +149,7 @@ class UdpDevice(HapticDevice):
             self._current_limit_A = min(float(current_limit_A), self._current_limit_A)
         self.ramp_s = max(0.0, float(ramp_s))
         self.session_id = int(session_id) if session_id is not None else int.from_bytes(os.urandom(4), "little") or 1
+        self.epoch = _next_epoch()  # version 2: newer than every earlier session of this host
         try:
             infos = socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)
         except socket.gaierror as exc:
@@ -126,6 +164,8 @@ class UdpDevice(HapticDevice):
         self._last_applied_seq = 0
         self._cmd_seq = 0
         self._t_last_send = -math.inf
+        self._t_sent = [-math.inf] * _SENT_RING  # send time of command seq, by seq % ring
+        self.stale_echo = 0
         self._closed = False
         self._enabled = False
         self._enable_t = 0.0
@@ -154,8 +194,10 @@ class UdpDevice(HapticDevice):
     # ----------------------------------------------------------------- link
     def _send(self, flags: int, currents=_ZERO4) -> None:
         self._cmd_seq += 1
-        data = wire.encode_command(wire.Command(self._cmd_seq, self.session_id, flags, tuple(currents)))
-        self._t_last_send = perf()
+        data = wire.encode_command(wire.Command(self._cmd_seq, self.session_id, flags, tuple(currents), self.epoch,
+                                                self.boot_id or 0), self.key)
+        self._t_last_send = t = perf()
+        self._t_sent[self._cmd_seq % _SENT_RING] = t
         try:
             self._sock.sendto(data, self._peer)
         except OSError as exc:
@@ -164,12 +206,15 @@ class UdpDevice(HapticDevice):
     def _accept(self, data: bytes, addr) -> wire.State | None:
         c = self.counters
         c.received += 1
-        st, why = wire.decode_state(data)
+        st, why = wire.decode_state(data, self.key)
         if st is None:
             c.drop(why)  # type: ignore[arg-type]
             return None
         if tuple(addr[:2]) != self._peer:
             c.drop("wrong_sender")
+            return None
+        if self.key is not None and st.session_id and (st.session_id != self.session_id or st.epoch != self.epoch):
+            c.drop("replayed")  # authentic, but a state of another session (recorded and sent again)
             return None
         if self.boot_id is not None and st.boot_id != self.boot_id:
             c.drop("wrong_session")
@@ -328,6 +373,8 @@ class UdpDevice(HapticDevice):
             self._enabled = False
             raise DeviceTimeout(self.end_detail)
         self._note_state(st)
+        if self._enabled:
+            self._check_echo(st)
         self.timer.start(self._t_state)
         if self._rt is not None and threading.active_count() != self._rt_threads:
             self._rt_threads = self._rt.adopt_threads()  # a new thread (the log writer's) may hold the GIL
@@ -336,6 +383,22 @@ class UdpDevice(HapticDevice):
             if st.watchdog and not (st.estop or st.fault):
                 self.end_detail = f"device watchdog expired: {watchdog_advice(self.url)}"
         return self._sample(st)
+
+    def _check_echo(self, st: wire.State) -> None:
+        """A state is as old as the command it echoes: one whose echoed command was sent more
+        than the reply timeout ago is a link fault (the states keep coming, but late)."""
+        seq = st.last_cmd_seq
+        age = self._t_state - self._t_sent[seq % _SENT_RING] if 0 < seq and self._cmd_seq - seq < _SENT_RING else math.inf
+        if age > self.timeout_s:
+            self.stale_echo += 1
+            self._enabled = False
+            self.end_detail = (
+                f"state from {self.url} too old: it echoes command {seq}, sent "
+                + (f"{age * 1e3:.1f} ms" if math.isfinite(age) else "too long")
+                + f" ago, more than the reply timeout {self.timeout_s * 1e3:.0f} ms (the link delays the states): run stopped; "
+                + reply_timeout_advice(self.timeout_s)
+            )
+            raise DeviceTimeout(self.end_detail)
 
     def _count_waiting(self) -> int:
         """How many valid states are waiting unread (after a timeout: did the host stall?)."""
@@ -508,6 +571,8 @@ class UdpDevice(HapticDevice):
             "late": self.seq_filter.old,
             "duplicates": self.seq_filter.duplicates,
             "stale": self.stale,
+            "stale_echo": self.stale_echo,
+            "wire_version": self.wire_version,
             "commands_sent": self._cmd_seq,
             "commands_not_applied": self.commands_not_applied,
         }
