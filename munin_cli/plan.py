@@ -153,12 +153,12 @@ class AdmittancePlan:
     lead_in_s: float = 0.0
     hold_kp: Vec3 = (0.085, 640.0, 640.0)  # hardware lead-in gains (the fig 6-1 gains, eqs 6-5..6-7)
     hold_kd: Vec3 = (0.0023, 11.3, 11.3)
+    current_limit_A: float = 0.0  # > 0: a lower current limit for this run (stepping the stable range on hardware)
 
 
 @dataclass(frozen=True)
 class JointPDPlan:
     """Joint PD tracking piecewise-linear references (friction identification, ch 4-2-2):
-    current_limit_A: float = 0.0  # > 0: a lower current limit for this run (stepping the stable range on hardware)
     knots ``times_s[j]``, ``positions_rad[j]`` per joint; gains and limits of the protocol."""
 
     kind = "joint_pd"
