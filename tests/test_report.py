@@ -114,16 +114,18 @@ def test_step_figures_have_their_panels(built):
 def test_mass_and_spring_figures(built):
     _, out = built
     mfig = out["mass"]["figures"]["mass_responses"]
-    assert [a.get_title() for a in mfig.axes][:2] == ["p_x responses", "p_y responses"]
-    spec_ax = mfig.axes[2]
-    assert spec_ax.get_title().startswith("spectrum")
+    titles = [a.get_title() for a in mfig.axes]
+    assert titles[0].startswith("p_x responses") and titles[1].startswith("p_y responses")
+    spectra = [a for a in mfig.axes if "spectrum" in a.get_title()]
+    assert [a.get_title()[:3] for a in spectra] == ["p_x", "p_y"]  # one spectrum per axis
     expected = out["mass"]["tables"]["desired_mass"].expected_rad_s.unique()
-    vlines = [l.get_xdata()[0] for l in spec_ax.get_lines() if len(set(np.atleast_1d(l.get_xdata()))) == 1]
-    for e in expected:
-        assert any(abs(v - e) < 1e-9 for v in vlines)
+    for spec_ax in spectra:
+        vlines = [l.get_xdata()[0] for l in spec_ax.get_lines() if len(set(np.atleast_1d(l.get_xdata()))) == 1]
+        for e in expected:
+            assert any(abs(v - e) < 1e-9 for v in vlines)
     sfig = out["spring"]["figures"]["spring_static_force"]
     t = _titles(sfig)
-    assert "p_x: force estimate" in t and "p_y: force estimate" in t and "estimate error per anchor step" in t
+    assert "p_x: force estimate" in t and "p_y: force estimate" in t and any("error per anchor step" in x for x in t)
 
 
 def _csvs(folder: Path) -> dict[str, pd.DataFrame]:

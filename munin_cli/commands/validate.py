@@ -14,17 +14,24 @@ from munin_cli.jobs.validation import PROTOCOL_NAMES, run_validation
 
 def _print_human(out: dict) -> None:
     from munin_cli.report.common import markdown_table
-    from munin_cli.report.validation import PROTOCOLS
+    from munin_cli.report.validation import TABLE_6_1_CONVENTION, TABLE_6_2_CONVENTION
 
-    mod = PROTOCOLS[out["protocol"]]
-    main = out["tables"][{"step": "steps", "spring": "static_force", "mass": "desired_mass"}[out["protocol"]]]
-    cols = list(mod.JSON_FIELDS)
-    if out["protocol"] == "spring":
-        cols = ["axis", "step", "real_force_N", "estimate_N", "error_N", "error_pct", "true_force_N", "error_true_pct"]
-    if out["protocol"] == "step":
+    if out["protocol"] == "spring":  # beside the thesis' table 6-1, in its convention
+        print(f"table 6-1 beside the thesis ({TABLE_6_1_CONVENTION}):")
+        print(markdown_table(out["tables"]["table_6_1_vs_thesis"], ["axis", "row", "ours_real_force_mag_N", "ours_estimate_mag_N",
+                                                                   "ours_error_thesis_N", "ours_error_thesis_pct", "thesis_error_pct"]))
+    elif out["protocol"] == "mass":  # beside the thesis' table 6-2, in its convention
+        print(f"table 6-2 beside the thesis ({TABLE_6_2_CONVENTION}), rad/s:")
+        print(markdown_table(out["tables"]["table_6_2_vs_thesis"], ["md_kg", "expected_rad_s", "ours_dominant_x_rad_s",
+                                                                   "ours_error_x_pct_thesis_def", "thesis_error_x_pct",
+                                                                   "ours_dominant_y_rad_s", "ours_error_y_pct_thesis_def",
+                                                                   "thesis_error_y_pct"]))
+    else:
         cols = ["axis", "group", "kpd", "zeta", "variant", "overshoot_pct", "settling_s", "steady_error", "cross_coupling_peak",
                 "saturated_pct", "rms_from_ideal"]
-    print(markdown_table(main, cols))
+        print(markdown_table(out["tables"]["steps"], cols))
+    for line in out.get("stability", []):
+        print(line.replace("**", ""))
     if not out["friction_table"]:
         print("note: no active friction table; the runs had no friction compensation (munin identify-friction)")
     print(f"{len(out['runs'])} runs, {out['simulated_s']:.1f} s simulated in {out['wall_s']:.1f} s; report in {out['report']}")

@@ -282,6 +282,7 @@ def _run_and_report(protocol, mod, plans, kept, params, data_dir, reports_dir, p
         "results": rows,
         "tables": built["tables"],
         "figures": built["figures"],
+        "stability": built.get("stability", []),
         "friction_table": friction_id,
         "observer": observer,
         "repeats": repeats,

@@ -20,7 +20,8 @@ from munin_cli.protocols.common import UNITS as UNITS_P
 from munin_cli.protocols.common import W_HAT_COLUMNS as W_HAT
 from munin_cli.protocols.common import W_TRUE_COLUMNS as W_TRUE
 
-UNITS_W = ("N m", "N", "N")
+UNITS_W = ("mN m", "N", "N")  # display units (report.common.DISPLAY_UNITS); the log columns are SI
+W_SCALE = (1e3, 1.0, 1.0)
 #: after a step of the true external wrench, the estimate needs the filter's settling time:
 #: the "settled" force-estimate error leaves out this long after each step
 SETTLE_S = 0.3
@@ -59,20 +60,22 @@ def summarize(run_dir) -> dict:
     out["final_pose"] = [float(last[c]) for c in P_COLS]
     out["max_abs_w_ext_hat"] = [float(np.nanmax(np.abs(df[c].to_numpy()))) for c in W_HAT]
     lines.append(
-        "final pose ({:.4f} rad, {:.4f} m, {:.4f} m); max |W_ext_hat| ({:.4f} N m, {:.3f} N, {:.3f} N)".format(
-            *out["final_pose"], *out["max_abs_w_ext_hat"]
+        "final pose ({:.4f} rad, {:.4f} m, {:.4f} m); max |W_ext_hat| ({:.2f} mN m, {:.3f} N, {:.3f} N)".format(
+            *out["final_pose"], out["max_abs_w_ext_hat"][0] * 1e3, *out["max_abs_w_ext_hat"][1:]
         )
     )
     if all(c in df.columns for c in W_TRUE):
         err = [df[h].to_numpy() - df[t].to_numpy() for h, t in zip(W_HAT, W_TRUE)]
         out["rms_w_ext_error"] = [float(np.sqrt(np.nanmean(e * e))) for e in err]
-        lines.append("rms force-estimate error ({:.2e} N m, {:.3f} N, {:.3f} N)".format(*out["rms_w_ext_error"]))
+        e = out["rms_w_ext_error"]
+        lines.append("rms force-estimate error ({:.3f} mN m, {:.3f} N, {:.3f} N)".format(e[0] * 1e3, *e[1:]))
         keep = _settled_mask(df["t_s"].to_numpy(), [df[c].to_numpy() for c in W_TRUE])
         if keep.sum() and not keep.all():
             out["rms_w_ext_error_settled"] = [float(np.sqrt(np.nanmean(e[keep] ** 2))) for e in err]
             out["settle_s"] = SETTLE_S
+            es = out["rms_w_ext_error_settled"]
             lines.append("settled rms force-estimate error, leaving out the {:g} s after each step of the true wrench "
-                         "({:.2e} N m, {:.3f} N, {:.3f} N)".format(SETTLE_S, *out["rms_w_ext_error_settled"]))
+                         "({:.3f} mN m, {:.3f} N, {:.3f} N)".format(SETTLE_S, es[0] * 1e3, *es[1:]))
     if "saturation_gain" in df.columns:
         out["saturated_fraction"] = float(np.mean(df["saturation_gain"].to_numpy() < 1.0))
     out["lines"] = lines
@@ -82,10 +85,11 @@ def summarize(run_dir) -> dict:
 
 def write_report(run_dir, reports_dir) -> Path:
     """Figures and ``report.md`` under ``<reports_dir>/<run-id>/``; returns the folder."""
-    import matplotlib
+    from matplotlib.ticker import MaxNLocator
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from munin_cli.report.common import matplotlib_agg
+
+    plt = matplotlib_agg()
 
     df, meta = _load(run_dir)
     run_id = meta.get("run_id", Path(run_dir).name)
@@ -103,7 +107,7 @@ def write_report(run_dir, reports_dir) -> Path:
             ax.plot(t, df[f"p_true_{AXES[i]}_{UNITS_P[i]}"], lw=0.6, alpha=0.6, label="true")
         ax.set_ylabel(f"{AXES[i]} [{UNITS_P[i]}]")
         ax.grid(True, lw=0.3)
-    axes[0].legend(fontsize=7)
+    axes[0].legend()
     axes[-1].set_xlabel("t [s]")
     axes[0].set_title(f"trajectory, {run_id}")
     fig.tight_layout()
@@ -112,12 +116,12 @@ def write_report(run_dir, reports_dir) -> Path:
 
     fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
     for i, ax in enumerate(axes):
-        ax.plot(t, df[W_HAT[i]], label="estimate")
+        ax.plot(t, df[W_HAT[i]] * W_SCALE[i], label="estimate")
         if has_truth:
-            ax.plot(t, df[W_TRUE[i]], "--", label="true")
+            ax.plot(t, df[W_TRUE[i]] * W_SCALE[i], "--", label="true")
         ax.set_ylabel(f"W_ext {AXES[i]} [{UNITS_W[i]}]")
         ax.grid(True, lw=0.3)
-    axes[0].legend(fontsize=7)
+    axes[0].legend()
     axes[-1].set_xlabel("t [s]")
     axes[0].set_title("external wrench: estimate vs truth")
     fig.tight_layout()
@@ -130,6 +134,8 @@ def write_report(run_dir, reports_dir) -> Path:
         ax.set_xlabel(f"{AXES[i]} [{UNITS_P[i]}]")
         ax.set_ylabel(f"d{AXES[i]}/dt (observer) [{UNITS_P[i]}/s]")
         ax.grid(True, lw=0.3)
+        ax.ticklabel_format(axis="both", style="sci", scilimits=(-3, 3))  # 1e-5 m as an offset, not overlapping labels
+        ax.xaxis.set_major_locator(MaxNLocator(5))
     axes[1].set_title("phase plot")
     fig.tight_layout()
     fig.savefig(out / "phase.png", dpi=110)

@@ -135,18 +135,19 @@ def _friction_figure(side: pd.DataFrame, ours_id: str, base_id: str):
     from munin_cli.report.common import matplotlib_agg
 
     plt = matplotlib_agg()
-    fig, axs = plt.subplots(2, 2, figsize=(10, 7))
+    fig, axs = plt.subplots(2, 2, figsize=(11, 8))
     for j, ax in zip(range(1, 5), axs.ravel()):
         t = side[side.joint == j]
-        ax.plot(t.velocity_rad_s, t.torque_Nm, "o-", color="tab:red", ms=3, lw=1, label=f"this campaign ({ours_id})")
+        ax.plot(t.velocity_rad_s, t.torque_Nm * 1e3, "o-", color="tab:red", ms=3, lw=1, label=f"this campaign ({ours_id})")
         if "baseline_torque_Nm" in t:
-            ax.plot(t.velocity_rad_s, t.baseline_torque_Nm, "s--", color="0.4", ms=3, lw=1, label=f"baseline ({base_id})")
+            ax.plot(t.velocity_rad_s, t.baseline_torque_Nm * 1e3, "s--", color="0.4", ms=3, lw=1, label=f"baseline ({base_id})")
         ax.set_title(f"joint {j} friction")
         ax.set_xlabel("joint velocity [rad/s]")
-        ax.set_ylabel("torque [N m]")
+        ax.set_ylabel("friction torque [mN m]")
         ax.grid(alpha=0.3)
-    axs[0, 0].legend(fontsize=7)
-    fig.tight_layout()
+    h, lab = axs[0, 0].get_legend_handles_labels()
+    fig.legend(h, lab, loc="upper center", ncol=2, frameon=False)  # above the panels, not over a curve
+    fig.tight_layout(rect=(0, 0, 1, 0.94))
     return fig
 
 

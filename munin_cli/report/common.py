@@ -22,13 +22,41 @@ REPORT_FILE = "report.toml"
 MARKDOWN_FILE = "report.md"
 
 
+#: one look for every report figure: text readable at 100 % zoom of the PNG (saved at
+#: 100-110 dpi, so 11 pt is about 15 px)
+REPORT_STYLE = {
+    "font.size": 11,
+    "axes.titlesize": 12,
+    "axes.labelsize": 11,
+    "xtick.labelsize": 10,
+    "ytick.labelsize": 10,
+    "legend.fontsize": 10,
+    "figure.titlesize": 14,
+    "lines.linewidth": 1.3,
+}
+
+#: one unit per quantity in every report's text and figures (CSV columns stay SI, the unit in
+#: the name): torques in mN m (friction and the theta wrench are a few mN m), forces in N,
+#: positions in m and rad, frequencies in rad/s (as the thesis' table 6-2), times in s
+DISPLAY_UNITS = {"torque": "mN m", "force": "N", "frequency": "rad/s", "time": "s"}
+TORQUE_SCALE = 1e3  # N m -> mN m
+
+
+def use_report_style() -> None:
+    """Apply :data:`REPORT_STYLE` (for figures made as ``matplotlib.figure.Figure`` directly)."""
+    import matplotlib
+
+    matplotlib.rcParams.update(REPORT_STYLE)
+
+
 def matplotlib_agg():
-    """``matplotlib.pyplot`` on the Agg backend (no display needed)."""
+    """``matplotlib.pyplot`` on the Agg backend (no display needed), with :data:`REPORT_STYLE`."""
     import matplotlib
 
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
 
+    plt.rcParams.update(REPORT_STYLE)
     return plt
 
 
@@ -89,10 +117,19 @@ def _fmt(v: Any, digits: int) -> str:
 
 def markdown_table(df: pd.DataFrame, columns: Sequence[str] | None = None, digits: int = 4,
                    headers: Mapping[str, str] | None = None) -> str:
-    """A GitHub markdown table of ``df`` (selected ``columns``; NaN shown as a dash)."""
+    """A GitHub markdown table of ``df`` (selected ``columns``; NaN shown as a dash).
+
+    Torque columns (``*_Nm``, SI in the CSV) are shown in mN m with the unit in the header
+    (:data:`DISPLAY_UNITS`), unless ``headers`` names them."""
     cols = list(columns) if columns is not None else list(df.columns)
     cols = [c for c in cols if c in df.columns]
-    headers = headers or {}
+    headers = dict(headers or {})
+    torque = [c for c in cols if c.endswith("_Nm") and c not in headers and pd.api.types.is_numeric_dtype(df[c])]
+    if torque:
+        df = df.copy()
+        for c in torque:
+            df[c] = df[c] * TORQUE_SCALE
+            headers[c] = f"{c[:-3]} [mN m]"
     head = "| " + " | ".join(headers.get(c, c) for c in cols) + " |"
     sep = "|" + "|".join("---" for _ in cols) + "|"
     lines = [head, sep]

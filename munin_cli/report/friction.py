@@ -27,6 +27,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from munin_cli.friction_store import StoredTable
+from munin_cli.report.common import use_report_style
 from munin_cli.protocols.friction import FIT_PARAMS, fit_torque
 
 _DIRS = (("pos", "+", 1.0), ("neg", "-", -1.0))
@@ -39,7 +40,8 @@ def _fit_of(meta: Mapping[str, Any], j: int, key: str) -> dict | None:
 
 def joint_figure(st: StoredTable, j: int) -> Figure:
     """Fig 4-3 style plot of one joint of a stored table."""
-    fig = Figure(figsize=(7.0, 4.6))
+    use_report_style()
+    fig = Figure(figsize=(8.0, 5.2))
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)
     rows = st.rows[st.rows.joint == j].sort_values("velocity_rad_s")
@@ -71,9 +73,9 @@ def joint_figure(st: StoredTable, j: int) -> Figure:
     ax.axvline(0, color="0.8", lw=0.8)
     ax.set_xlabel("joint velocity [rad/s]")
     ax.set_ylabel("friction torque to overcome [mN m]")
-    ax.set_title(f"Joint {j} friction ({st.id})", fontsize=9)
+    ax.set_title(f"Joint {j} friction ({st.id})")
     ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=7, loc="upper left")
+    ax.legend(loc="lower right")  # the lower right quadrant is empty (friction opposes the motion)
     fig.tight_layout()
     return fig
 
@@ -190,7 +192,8 @@ def write_table_report(st: StoredTable, reports_dir: str | Path) -> dict[str, An
 def compare_figure(a: StoredTable, b: StoredTable, comparison: Mapping[str, Any]) -> Figure:
     joints = [c["joint"] for c in comparison["joints"]]
     n = max(1, len(joints))
-    fig = Figure(figsize=(11.0, 2.9 * n))
+    use_report_style()
+    fig = Figure(figsize=(12.0, 3.3 * n))
     FigureCanvasAgg(fig)
     for row, c in enumerate(comparison["joints"]):
         j = c["joint"]
@@ -201,11 +204,13 @@ def compare_figure(a: StoredTable, b: StoredTable, comparison: Mapping[str, Any]
             vv = np.linspace(-vmax, vmax, 401)
             ax.plot(vv, st.table.evaluate(j - 1, vv) * 1e3, "-", color=color, lw=1.2, label=f"{name}: {st.id}")
             ax.errorbar(r.velocity_rad_s, r.torque_Nm * 1e3, yerr=r.spread_Nm.fillna(0) * 1e3, fmt="o", ms=2.5, color=color, capsize=2)
-        ax.set_title(f"joint {j}: {'CHANGED' if c['changed'] else 'unchanged'}", fontsize=9)
+        ax.set_title(f"joint {j}: {'CHANGED' if c['changed'] else 'unchanged'}")
         ax.set_xlabel("velocity [rad/s]")
         ax.set_ylabel("torque [mN m]")
         ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=6, loc="upper left")
+        if row == 0:  # one legend for the figure, above the panels (not over a curve)
+            h, lab = ax.get_legend_handles_labels()
+            fig.legend(h, lab, loc="upper center", ncol=2, frameon=False)
         ax2 = fig.add_subplot(n, 2, 2 * row + 2)
         v = np.asarray(c["velocities_rad_s"], dtype=float)
         d = np.asarray(c["difference_Nm"], dtype=float)
@@ -223,8 +228,8 @@ def compare_figure(a: StoredTable, b: StoredTable, comparison: Mapping[str, Any]
         ax2.set_xlabel("velocity [rad/s]")
         ax2.set_ylabel("difference [mN m]")
         ax2.grid(True, alpha=0.3)
-        ax2.legend(fontsize=6, loc="upper left")
-    fig.tight_layout()
+        ax2.legend(loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=3, frameon=False, borderaxespad=0.2)  # above the axes
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.35 / fig.get_size_inches()[1]))
     return fig
 
 

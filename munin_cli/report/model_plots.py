@@ -63,6 +63,9 @@ def mass_matrix_grid(model: MuninModel, theta_rad: float, points: int):
 def mass_matrix_figure(model: MuninModel, theta_rad: float, points: int = 25) -> Figure:
     """One appendix-A figure: nine surfaces of M(p) entries over x, y [mm] at ``theta_rad``."""
     X, Y, M = mass_matrix_grid(model, theta_rad, points)
+    from munin_cli.report.common import use_report_style
+
+    use_report_style()
     fig = Figure(figsize=(13.0, 11.0), dpi=100)
     FigureCanvasAgg(fig)
     fig.suptitle(
@@ -75,8 +78,8 @@ def mass_matrix_figure(model: MuninModel, theta_rad: float, points: int = 25) ->
             Z = M[:, :, i, j]
             ax.plot_surface(X * 1e3, Y * 1e3, Z, cmap="viridis", linewidth=0, antialiased=True)
             ax.set_title(entry_title(i, j), fontsize=10)
-            ax.set_xlabel("x [mm]", fontsize=8)
-            ax.set_ylabel("y [mm]", fontsize=8)
+            ax.set_xlabel("x [mm]")
+            ax.set_ylabel("y [mm]")
             ax.tick_params(labelsize=7)
             ax.zaxis.get_major_formatter().set_powerlimits((-2, 3))
     fig.subplots_adjust(left=0.02, right=0.96, bottom=0.03, top=0.93, wspace=0.12, hspace=0.22)

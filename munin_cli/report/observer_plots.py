@@ -11,12 +11,9 @@ from munin_cli.control.predict import closed_loop, force_estimate_loop, rendered
 
 
 def _plt():
-    import matplotlib
+    from munin_cli.report.common import matplotlib_agg
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+    return matplotlib_agg()
 
 
 def plot_pole_map(design: ObserverDesign, masses, path: Path, *, md_values=(0.2, 1.0, 6.0), k_spring: float = 118.0) -> Path:
@@ -49,8 +46,10 @@ def plot_pole_map(design: ObserverDesign, masses, path: Path, *, md_values=(0.2,
             ax.set_title("near z = 1")
         else:
             ax.set_title(f"pole map (Ts = {Ts:g} s, spring {k_spring:g} N/m)")
-    axes[0].legend(fontsize=6, loc="lower left")
-    fig.tight_layout()
+    h, lab = axes[0].get_legend_handles_labels()
+    fig.legend(h, lab, loc="lower center", ncol=3, frameon=False)  # below the panels: no pole or circle covered
+    fig.set_size_inches(11, 6.6)
+    fig.tight_layout(rect=(0, 0.2, 1, 1))
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -67,14 +66,14 @@ def plot_force_response(design: ObserverDesign, path: Path) -> Path:
         for mode, ls in zip(FILTER_MODES, ("-", "--")):
             H = force_estimate_loop(design, i, filter_mode=mode).force_estimate_response(w)
             lab = f"{axis}{' (= y)' if axis == 'x' else ''}, filter on {mode}"
-            a1.semilogx(w / (2 * np.pi), 20 * np.log10(np.abs(H)), ls, label=lab)
-            a2.semilogx(w / (2 * np.pi), np.degrees(np.unwrap(np.angle(H))), ls, label=lab)
+            a1.semilogx(w, 20 * np.log10(np.abs(H)), ls, label=lab)
+            a2.semilogx(w, np.degrees(np.unwrap(np.angle(H))), ls, label=lab)
     a1.set_ylabel("|W_ext_hat / W_ext| [dB]")
     a2.set_ylabel("phase [deg]")
-    a2.set_xlabel("frequency [Hz]")
+    a2.set_xlabel("angular frequency [rad/s]")
     a1.grid(True, which="both", lw=0.3)
     a2.grid(True, which="both", lw=0.3)
-    a1.legend(fontsize=7)
+    a1.legend()
     a1.set_title("force estimate response, model-perfect case")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -95,10 +94,11 @@ def plot_rendered(design: ObserverDesign, masses, path: Path, *, md_values=(0.2,
             a2.semilogx(w, r.damping, ls, label=f"Md = {md:g} kg, filter on {mode}")
     a1.set_ylabel("|rendered mass| [kg]")
     a2.set_ylabel("rendered damping [N s/m]")
-    a2.set_xlabel("frequency [rad/s]")
+    a2.set_xlabel("angular frequency [rad/s]")
     a1.grid(True, which="both", lw=0.3)
     a2.grid(True, which="both", lw=0.3)
-    a1.legend(fontsize=6)
+    a1.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)  # outside: every curve visible
+    fig.set_size_inches(12, 6.5)
     a1.set_title(f"rendered dynamics, x axis (m = {masses[1]:.4f} kg), from X(z)/F(z)")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -112,15 +112,15 @@ def plot_design_response(design: ObserverDesign, predicted: dict, path: Path) ->
     plt = _plt()
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
     for axis, g in predicted["estimate_response"].items():
-        lab = f"{axis}: -3 dB at {g['bandwidth_hz']:.1f} Hz"
-        a1.semilogx(g["grid_hz"], g["grid_gain_db"], label=lab)
-        a2.semilogx(g["grid_hz"], g["grid_phase_deg"], label=lab)
+        lab = f"{axis}: -3 dB at {2 * np.pi * g['bandwidth_hz']:.0f} rad/s"
+        a1.semilogx(2 * np.pi * np.asarray(g["grid_hz"]), g["grid_gain_db"], label=lab)
+        a2.semilogx(2 * np.pi * np.asarray(g["grid_hz"]), g["grid_phase_deg"], label=lab)
     a1.set_ylabel("|W_ext_hat / W_ext| [dB]")
     a2.set_ylabel("phase [deg]")
-    a2.set_xlabel("frequency [Hz]")
+    a2.set_xlabel("angular frequency [rad/s]")
     for a in (a1, a2):
         a.grid(True, which="both", lw=0.3)
-    a1.legend(fontsize=7)
+    a1.legend()
     a1.set_title(f"predicted force estimate response: estimator {design.estimator}, law {design.law}")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -87,7 +87,7 @@ def step_comparison_figure(runs, axes_present: Sequence[str]):
     plt = matplotlib_agg()
     cmp_runs = [(m, df, s) for m, df, s in runs if s.labels.get("group") == "comparison"]
     cols = [a for a in axes_present if any(s.labels["axis"] == a for _, _, s in cmp_runs)]
-    fig, axs = plt.subplots(4, len(cols), figsize=(5 * len(cols), 13), squeeze=False)
+    fig, axs = plt.subplots(4, len(cols), figsize=(6.2 * len(cols), 16), squeeze=False)
     for c, axis in enumerate(cols):
         i = AXES.index(axis)
         others = [j for j in range(3) if j != i]
@@ -129,9 +129,9 @@ def step_comparison_figure(runs, axes_present: Sequence[str]):
             ax_.set_ylabel(f"p_{AXES[j]} - start [{UNITS[j]}]")
         for ax_ in (a_t, a_ph, a_c1, a_c2):
             ax_.grid(alpha=0.3)
-        dedupe_legend(a_t, fontsize=7)
+        dedupe_legend(a_t)
     fig.suptitle("Step responses: total controller and ablations (thesis fig 6-1)")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 0.975))
     return fig
 
 
@@ -142,7 +142,7 @@ def step_grid_figure(runs, scale: float, axes_present: Sequence[str]):
     sel = [(m, df, s) for m, df, s in runs if s.labels.get("group") == "grid" and abs(float(s.labels["kpd_scale"]) - scale) < 1e-12]
     zetas = sorted({float(s.labels["zeta"]) for _, _, s in sel}, reverse=True)
     cols = [a for a in axes_present if any(s.labels["axis"] == a for _, _, s in sel)]
-    fig, axs = plt.subplots(len(zetas), 2 * len(cols), figsize=(4.2 * 2 * len(cols), 3.3 * len(zetas)), squeeze=False)
+    fig, axs = plt.subplots(len(zetas), 2 * len(cols), figsize=(5.4 * 2 * len(cols), 4.4 * len(zetas)), squeeze=False)
     for r, zeta in enumerate(zetas):
         for c, axis in enumerate(cols):
             i = AXES.index(axis)
@@ -171,9 +171,9 @@ def step_grid_figure(runs, scale: float, axes_present: Sequence[str]):
             for ax_ in (a_t, a_ph):
                 ax_.grid(alpha=0.3)
             if r == 0 and c == 0:
-                dedupe_legend(a_t, fontsize=7)
+                dedupe_legend(a_t)
     fig.suptitle(f"Step responses for KPd = {scale:g} x KPd,max (thesis appendix B); red: a motor saturated")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 0.97))
     return fig
 
 
@@ -190,7 +190,7 @@ def step_figures(runs, result: ProtocolResult, cfg) -> dict:
 # ----------------------------------------------------------------------------- spring figure
 def spring_figure(runs, result: ProtocolResult):
     plt = matplotlib_agg()
-    fig, axs = plt.subplots(len(runs) + 1, 1, figsize=(10, 3.2 * (len(runs) + 1)), squeeze=False)
+    fig, axs = plt.subplots(len(runs) + 1, 1, figsize=(12, 3.8 * (len(runs) + 1)), squeeze=False)
     for r, (meta, df, spec) in enumerate(runs):
         ax = axs[r, 0]
         axis = spec.labels["axis"]
@@ -209,92 +209,190 @@ def spring_figure(runs, result: ProtocolResult):
         ax.set_xlabel("t [s]")
         ax.set_ylabel(f"F_{axis} [N]")
         ax.grid(alpha=0.3)
-        dedupe_legend(ax, fontsize=7)
+        dedupe_legend(ax)
     ax = axs[-1, 0]
-    ours = result.tables["static_force"]
+    ours = static_force_thesis_convention(result.tables["static_force"])
     thesis = reference_csv("table_6_1_static_force.csv")
-    ax.bar(np.arange(len(ours)) - 0.2, ours.error_pct.to_numpy(), width=0.4, color="tab:green", label="ours (vs spring model)")
-    ax.bar(np.arange(len(thesis)) + 0.2, thesis.error_pct.to_numpy(), width=0.4, color="0.6", label="thesis table 6-1")
-    ax.set_title("estimate error per anchor step")
-    ax.set_xlabel("row (x rows first, then y)")
-    ax.set_ylabel("error [%]")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    labels, o_vals, t_vals = [], [], []
+    for axis in ("p_x", "p_y"):
+        o = ours[ours.axis == axis].error_thesis_pct.to_numpy()
+        th = thesis[thesis.direction == axis].error_pct.to_numpy()
+        for k in range(max(len(o), len(th))):
+            labels.append(f"{axis} {k + 1}")
+            o_vals.append(o[k] if k < len(o) else np.nan)
+            t_vals.append(th[k] if k < len(th) else np.nan)
+    xs = np.arange(len(labels))
+    ax.bar(xs - 0.2, o_vals, width=0.4, color="tab:green", label="ours (vs the spring model at the measured pose)")
+    ax.bar(xs + 0.2, t_vals, width=0.4, color="0.6", label="thesis table 6-1")
+    ax.axhline(0.0, color="k", lw=0.8)
+    ax.set_xticks(xs, labels, rotation=0)
+    ax.set_title("force estimation error per anchor step, as in thesis table 6-1: (estimate - real) / real of the magnitudes")
+    ax.set_xlabel("direction and row of table 6-1 (from 1)")
+    ax.set_ylabel("error [%] (< 0: too small)")
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend()
     fig.tight_layout()
     return {"spring_static_force": fig}
 
 
 # ----------------------------------------------------------------------------- mass figure
 def mass_figure(runs, result: ProtocolResult):
-    """Fig 6-3: the responses in x and in y, and the spectra with the expected frequencies
-    (vertical lines) and the predicted ones (dashed)."""
+    """Fig 6-3: the responses in x and in y, and per axis the spectrum with the expected
+    frequencies (solid vertical lines) and the predicted ones (dash-dot), each peak labelled;
+    legends outside the axes, so that no peak is covered. A growing oscillation (negative
+    decay) is marked in the legend."""
     plt = matplotlib_agg()
-    fig, axs = plt.subplots(3, 1, figsize=(10, 10))
     table = result.tables["desired_mass"]
+    axes_present = [a for a in ("x", "y") if any(s.labels["axis"] == a for _, _, s in runs)]
+    n = len(axes_present)
+    fig, axs = plt.subplots(2 * n, 1, figsize=(13, 4.2 * 2 * n), squeeze=False)
+    axs = axs[:, 0]
     mds = sorted({float(s.labels["md_kg"]) for _, _, s in runs})
     color = {md: _COLORS[k % len(_COLORS)] for k, md in enumerate(mds)}
-    panel = {"x": axs[0], "y": axs[1]}
+    resp = {a: axs[k] for k, a in enumerate(axes_present)}
+    spec_ax = {a: axs[n + k] for k, a in enumerate(axes_present)}
+    fmax = 1.25 * max(float(table.expected_rad_s.max()), 1.0) if len(table) else 40.0
+
+    def growing(md, axis):
+        row = table[(table.md_kg == md) & (table.axis == axis)]
+        return bool(len(row)) and float(row.decay_1_s.iloc[0]) < 0
+
     for meta, df, spec in runs:
         axis = spec.labels["axis"]
         i = AXES.index(axis)
         md = float(spec.labels["md_kg"])
         t = df["t_s"].to_numpy(dtype=float)
         x = df[POSE_COLUMNS[i]].to_numpy(dtype=float)
-        ls = "--" if axis == "x" else ":"
-        panel[axis].plot(t, x, color=color[md], lw=0.9, ls="-", label=f"Md = {md:g} kg")
+        tag = " (growing)" if growing(md, axis) else ""
+        resp[axis].plot(t, x, color=color[md], lw=1.0, label=f"Md = {md:g} kg{tag}")
         dt = float(meta.get("sample_time_s", t[1] - t[0]))
         f, mag = mass_p.spectrum(x, dt, int(spec.labels.get("zero_pad", 8)))
-        keep = f <= 40.0
-        axs[2].plot(f[keep], mag[keep], color=color[md], ls=ls, lw=1.0, label=f"p_{axis}, Md = {md:g} kg")
-    for md in mds:
-        sub = table[table.md_kg == md]
-        axs[2].axvline(float(sub.expected_rad_s.iloc[0]), color=color[md], lw=1.2, alpha=0.8, label=f"sqrt(k/Md), Md = {md:g} kg")
-        for _, row in sub.iterrows():
-            axs[2].axvline(float(row.predicted_rad_s), color=color[md], lw=0.8, ls="-.", alpha=0.6)
-    for axis, ax in panel.items():
-        ax.set_title(f"p_{axis} responses")
-        ax.set_xlabel("t [s]")
-        ax.set_ylabel(f"p_{axis} [m]")
-        ax.grid(alpha=0.3)
-        dedupe_legend(ax, fontsize=7)
-    axs[2].set_title(f"spectrum (FFT, {mass_p.WINDOW} window); lines: expected sqrt(k/Md), dash-dot: predicted")
-    axs[2].set_xlabel("angular frequency [rad/s]")
-    axs[2].set_ylabel("|X| [m]")
-    axs[2].grid(alpha=0.3)
-    axs[2].legend(fontsize=6, ncol=2)
-    fig.tight_layout()
+        keep = f <= fmax
+        a = spec_ax[axis]
+        a.plot(f[keep], mag[keep], color=color[md], lw=1.4, label=f"Md = {md:g} kg{tag}")
+        row = table[(table.md_kg == md) & (table.axis == axis)]
+        if len(row):
+            dom = float(row.dominant_rad_s.iloc[0])
+            k = int(np.argmax(np.where(keep, mag, -np.inf)))
+            a.annotate(f"{dom:.2f} rad/s", xy=(dom, mag[k]), xytext=(6, 6), textcoords="offset points", color=color[md])
+    for axis in axes_present:
+        a = spec_ax[axis]
+        for md in mds:
+            sub = table[(table.md_kg == md) & (table.axis == axis)]
+            if not len(sub):
+                continue
+            a.axvline(float(sub.expected_rad_s.iloc[0]), color=color[md], lw=1.2, alpha=0.8, label=f"expected sqrt(k/Md), {md:g} kg")
+            a.axvline(float(sub.predicted_rad_s.iloc[0]), color=color[md], lw=1.0, ls="-.", alpha=0.7, label=f"predicted, {md:g} kg")
+        a.set_xlim(0, fmax)
+        a.set_ylim(bottom=0, top=a.get_ylim()[1] * 1.15)  # room for the peak labels
+        a.set_title(f"p_{axis}: spectrum (FFT, {mass_p.WINDOW} window); solid: expected sqrt(k/Md), dash-dot: predicted")
+        a.set_xlabel("angular frequency [rad/s]")
+        a.set_ylabel(f"|P_{axis}| [m]")
+        a.grid(alpha=0.3)
+        a.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+        r = resp[axis]
+        r.set_title(f"p_{axis} responses (KPd = KDd = 0, springs 118 N/m)")
+        r.set_xlabel("t [s]")
+        r.set_ylabel(f"p_{axis} [m]")
+        r.grid(alpha=0.3)
+        dedupe_legend(r, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+    fig.suptitle("Rendered desired mass on springs (thesis fig 6-3)")
+    fig.tight_layout(rect=(0, 0, 1, 0.975))
     return {"mass_responses": fig}
 
 
 # ----------------------------------------------------------------------------- markdown
+#: the thesis' conventions, as the report says them
+TABLE_6_1_CONVENTION = (
+    "forces are the magnitudes of the force change at each anchor step; error = estimate - real (negative: the "
+    "estimate is too small); percentage = error / real x 100")
+TABLE_6_2_CONVENTION = "error = (expected - dominant) / expected x 100 (positive: the handle oscillates slower than expected)"
+
+
+def static_force_thesis_convention(ours: pd.DataFrame) -> pd.DataFrame:
+    """Our static-force rows in the thesis' table 6-1 convention (:data:`TABLE_6_1_CONVENTION`):
+    ``real_force_mag_N`` = |real|, ``estimate_mag_N`` = the estimate along the real force's
+    direction, ``error_thesis_N`` = estimate - real of those, ``error_thesis_pct`` = 100 error /
+    real (and the same against the simulator's true force). Our signed columns (along +x, +y;
+    ``error_pct`` = 100 (estimate - real) / real with signed forces) stay in static_force.csv."""
+    sign = np.sign(ours.real_force_N.to_numpy(dtype=float))
+    real = np.abs(ours.real_force_N.to_numpy(dtype=float))
+    est = sign * ours.estimate_N.to_numpy(dtype=float)
+    out = pd.DataFrame({"axis": ours.axis.to_numpy(), "row": np.arange(1, len(ours) + 1)})
+    out["row"] = out.groupby("axis").cumcount() + 1
+    out["real_force_mag_N"] = real
+    out["estimate_mag_N"] = est
+    out["error_thesis_N"] = est - real
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out["error_thesis_pct"] = 100.0 * (est - real) / real
+        if "true_force_N" in ours:
+            true = sign * ours.true_force_N.to_numpy(dtype=float)
+            out["true_force_mag_N"] = true
+            out["error_true_thesis_pct"] = 100.0 * (est - true) / true
+    return out
+
+
 def _thesis_tables(protocol: str, result: ProtocolResult) -> dict[str, pd.DataFrame]:
-    """Tables that put the thesis' numbers beside ours."""
+    """Tables that put the thesis' numbers beside ours, ours in the thesis' conventions
+    (column names say which: ``ours_...``, ``thesis_...``, ``..._thesis_def``); our signed
+    values are kept beside them (``..._signed``) and in the protocol's own tables."""
     out = {}
     if protocol == "mass":
         ref = reference_csv("table_6_2_desired_mass.csv")
         ours = result.tables["table_6_2"]
-        merged = ours.merge(ref.rename(columns={c: f"thesis_{c}" for c in ref.columns if c != "md_kg"}), on="md_kg", how="left")
-        out["table_6_2_vs_thesis"] = merged
+        m = ours.merge(ref, on="md_kg", how="left", suffixes=("", "_ref"))
+        t = pd.DataFrame({"md_kg": m.md_kg, "expected_rad_s": m.expected_rad_s})
+        for a in ("x", "y"):
+            if f"dominant_{a}_rad_s" not in m:
+                continue
+            dom = m[f"dominant_{a}_rad_s"]
+            t[f"ours_dominant_{a}_rad_s"] = dom
+            t[f"thesis_dominant_{a}_rad_s"] = m.get(f"dominant_{a}_rad_s_ref")
+            t[f"ours_error_{a}_pct_thesis_def"] = 100.0 * (m.expected_rad_s - dom) / m.expected_rad_s
+            t[f"thesis_error_{a}_pct"] = m.get(f"error_{a}_pct_ref")
+            if f"predicted_{a}_rad_s" in m:
+                t[f"ours_predicted_{a}_rad_s"] = m[f"predicted_{a}_rad_s"]
+        for a in ("x", "y"):
+            if f"error_{a}_pct" in m:
+                t[f"ours_error_{a}_pct_signed"] = m[f"error_{a}_pct"]  # 100 (dominant - expected) / expected
+        t["thesis_expected_rad_s"] = m.get("expected_rad_s_ref")
+        out["table_6_2_vs_thesis"] = t
     elif protocol == "spring":
         ref = reference_csv("table_6_1_static_force.csv")
-        ours = result.tables["static_force"]
+        conv = static_force_thesis_convention(result.tables["static_force"])
         rows = []
         for axis in ("p_x", "p_y"):
-            o = ours[ours.axis == axis]
+            o = conv[conv.axis == axis].reset_index(drop=True)
+            th = ref[ref.direction == axis].reset_index(drop=True)
+            for k in range(max(len(o), len(th))):
+                r = {"axis": axis, "row": k + 1}
+                if k < len(o):
+                    r.update({f"ours_{c}": o.loc[k, c] for c in ("real_force_mag_N", "estimate_mag_N", "error_thesis_N", "error_thesis_pct")})
+                    if "error_true_thesis_pct" in o:
+                        r["ours_error_true_thesis_pct"] = o.loc[k, "error_true_thesis_pct"]
+                if k < len(th):
+                    r.update({"thesis_real_force_N": th.loc[k, "real_force_N"], "thesis_estimate_N": th.loc[k, "estimate_N"],
+                              "thesis_error_N": th.loc[k, "error_N"], "thesis_error_pct": th.loc[k, "error_pct"]})
+                rows.append(r)
+        out["table_6_1_vs_thesis"] = pd.DataFrame(rows)
+        summ = []
+        for axis in ("p_x", "p_y"):
+            o = conv[conv.axis == axis]
             th = ref[ref.direction == axis]
-            rows.append({
+            summ.append({
                 "axis": axis,
-                "rows": len(o),
-                "mean_abs_real_force_N": float(o.real_force_N.abs().mean()) if len(o) else math.nan,
-                "mean_abs_error_pct": float(o.error_pct.abs().mean()) if len(o) else math.nan,
-                "max_abs_error_pct": float(o.error_pct.abs().max()) if len(o) else math.nan,
-                "max_abs_error_true_pct": float(o.error_true_pct.abs().max()) if len(o) else math.nan,
+                "ours_rows": len(o),
+                "ours_mean_real_force_N": float(o.real_force_mag_N.mean()) if len(o) else math.nan,
+                "ours_mean_error_thesis_pct": float(o.error_thesis_pct.mean()) if len(o) else math.nan,
+                "ours_mean_abs_error_pct": float(o.error_thesis_pct.abs().mean()) if len(o) else math.nan,
+                "ours_max_abs_error_pct": float(o.error_thesis_pct.abs().max()) if len(o) else math.nan,
                 "thesis_rows": len(th),
-                "thesis_mean_abs_real_force_N": float(th.real_force_N.abs().mean()),
+                "thesis_mean_real_force_N": float(th.real_force_N.mean()),
+                "thesis_mean_error_pct": float(th.error_pct.mean()),
                 "thesis_mean_abs_error_pct": float(th.error_pct.abs().mean()),
                 "thesis_max_abs_error_pct": float(th.error_pct.abs().max()),
             })
-        out["table_6_1_vs_thesis"] = pd.DataFrame(rows)
+        out["table_6_1_summary_vs_thesis"] = pd.DataFrame(summ)
     elif protocol == "step":
         ref = reference_toml()["step_test"]
         cfg_rows = []
@@ -311,6 +409,60 @@ def _thesis_tables(protocol: str, result: ProtocolResult) -> dict[str, pd.DataFr
             })
         out["thesis_step_gains"] = pd.DataFrame(cfg_rows)
     return out
+
+
+def stability_lines(protocol: str, runs, result: ProtocolResult, cfg=None) -> list[str]:
+    """What a reader must not miss: growing oscillations (an unstable rendering), responses
+    that never settle, and motor saturation (the controller did not get the current it asked
+    for), each named with its run or table row. One line "none" when there is nothing."""
+    from munin_cli.protocols.common import saturated_mask
+
+    L: list[str] = []
+    span = max((float(spec.duration_s) for _, _, spec in runs), default=8.0)
+    if protocol == "mass":
+        dm = result.tables.get("desired_mass")
+        if dm is not None and "decay_1_s" in dm:
+            for _, r in dm.iterrows():
+                d = float(r.decay_1_s)
+                if math.isfinite(d) and d < 0:
+                    pred = float(r.get("predicted_decay_1_s", math.nan))
+                    L.append(f"- **Growing oscillation (unstable): Md {r.md_kg:g} kg in {r.axis}**: decay {d:+.4f} 1/s (envelope "
+                             f"exp({-d:+.4f} t), the amplitude grows by {100 * (math.exp(-d * span) - 1):.0f} % in {span:g} s); predicted "
+                             f"decay {pred:+.4f} 1/s. The handle does not come to rest: this rendering is not stable on this device.")
+    if protocol == "step":
+        st = result.tables.get("steps")
+        if st is not None and "settling_s" in st:
+            bad = st[~np.isfinite(st.settling_s.to_numpy(dtype=float))]
+            band = float(getattr(cfg, "settle_band", 0.02))
+            steps = list(getattr(cfg, "steps", (1.0, 1.0, 1.0)))
+            off, osc = [], []
+            for _, r in bad.iterrows():
+                size = abs(float(steps[AXES.index(r.axis)])) or 1.0
+                rel = abs(float(r.steady_error)) / size
+                what = (f"{r.axis} {r.variant if r.group == 'comparison' else ''} KPd {r.kpd:.4g} zeta {r.zeta:.2g}".replace("  ", " "))
+                (off if rel > band else osc).append(f"{what} ({100 * rel:.1f} % of the step)")
+            if off:
+                L.append(f"- **Stopped off the reference** (steady-state error beyond the {100 * band:g} % settling band; friction "
+                         f"holds the handle at low stiffness, as the thesis' appendix B notes): {'; '.join(off)}.")
+            if osc:
+                L.append(f"- **Not settled at the end** (inside the band on average, still moving through it): {'; '.join(osc)}.")
+    sat_rows = []
+    for meta, df, spec in runs:
+        m = saturated_mask(df)
+        if m.size and m.any():
+            sat_rows.append((100.0 * float(m.mean()), spec.name, meta.get("run_id", "")))
+    if sat_rows:
+        sat_rows.sort(reverse=True)
+        worst = ", ".join(f"{name} {pct:.1f} %" for pct, name, _ in sat_rows[:6])
+        more = f" and {len(sat_rows) - 6} more" if len(sat_rows) > 6 else ""
+        L.append(f"- **Saturation**: the motor currents were limited (saturation gain < 1) in {len(sat_rows)} of {len(runs)} runs: "
+                 f"share of ticks {worst}{more}. While saturated the handle does not render the desired dynamics "
+                 "(red segments in the figures).")
+    for meta, _df, spec in runs:
+        er = meta.get("end_reason", "completed")
+        if er != "completed":
+            L.append(f"- **Run {meta.get('run_id')} ({spec.name}) ended `{er}`**: {meta.get('end_detail', '') or 'see its run.toml'}.")
+    return L or ["- None: no growing oscillation, every response settled, no motor saturated."]
 
 
 def _md_intro(protocol: str, meta0: Mapping, result: ProtocolResult, cfg) -> list[str]:
@@ -338,6 +490,10 @@ def markdown(protocol: str, runs, result: ProtocolResult, cfg, figures: Mapping[
     L += _md_intro(protocol, meta0, result, cfg)
     L.append("")
     n_rep = max(int(s.labels.get("repeat", 0)) for _, _, s in runs) + 1
+    L.append("## Instability and saturation")
+    L.append("")
+    L += stability_lines(protocol, runs, result, cfg)
+    L.append("")
     L.append(f"Repeats: {n_rep} run(s) per condition (simulator seeds from the validation's seed). Each value below is the "
              "mean over the repeats; the CSV tables also have, per quantity, the standard deviation (`_std`), `_n` and the "
              "95 % confidence interval of the mean (`_ci95_lo`, `_ci95_hi`, Student's t), and the per-run rows (`*_runs.csv`).")
@@ -376,14 +532,39 @@ def markdown(protocol: str, runs, result: ProtocolResult, cfg, figures: Mapping[
         L.append("Each row: one anchor step; real force = change of the spring model force at the measured pose; estimate = "
                  "change of the mean force estimate over the window; on the simulator also the true force change.")
         L.append("")
+        L.append("## Table 6-1 of the thesis beside ours")
+        L.append("")
+        L.append(f"*Table 6-1 (thesis ch 6-2, \"Static force estimations\"), row by row beside ours. Both in the thesis' "
+                 f"convention: {TABLE_6_1_CONVENTION}. Rows are numbered from 1 per direction. Our signed values (along +x, +y) "
+                 "are in `static_force.csv`.*")
+        L.append("")
+        t61 = extra["table_6_1_vs_thesis"]
+        L.append(markdown_table(t61, headers={
+            "axis": "direction", "row": "row",
+            "ours_real_force_mag_N": "ours: real force [N]", "ours_estimate_mag_N": "ours: estimate [N]",
+            "ours_error_thesis_N": "ours: error [N]", "ours_error_thesis_pct": "ours: error [%]",
+            "ours_error_true_thesis_pct": "ours: error vs true force [%]",
+            "thesis_real_force_N": "thesis: real force [N]", "thesis_estimate_N": "thesis: estimate [N]",
+            "thesis_error_N": "thesis: error [N]", "thesis_error_pct": "thesis: error [%]"}))
+        L.append("")
+        L.append("The thesis' last p_y row lists +0.2006 N and +12.3 % where 1.4368 - 1.6374 = -0.2006 N (-12.3 %); its numbers "
+                 "are shown as published.")
+        L.append("")
+        L.append("*Summary per direction (means over the rows; magnitudes of the errors for the mean and maximum absolute "
+                 "error), same convention.*")
+        L.append("")
+        L.append(markdown_table(extra["table_6_1_summary_vs_thesis"], headers={
+            "axis": "direction", "ours_rows": "ours: rows", "ours_mean_real_force_N": "ours: mean real force [N]",
+            "ours_mean_error_thesis_pct": "ours: mean error [%]", "ours_mean_abs_error_pct": "ours: mean abs error [%]",
+            "ours_max_abs_error_pct": "ours: max abs error [%]", "thesis_rows": "thesis: rows",
+            "thesis_mean_real_force_N": "thesis: mean real force [N]", "thesis_mean_error_pct": "thesis: mean error [%]",
+            "thesis_mean_abs_error_pct": "thesis: mean abs error [%]", "thesis_max_abs_error_pct": "thesis: max abs error [%]"}))
+        L.append("")
+        L.append("*Ours with signed forces (along +x, +y), as in `static_force.csv`: `error_pct` = 100 (estimate - real) / real of "
+                 "the signed changes, so its sign is that of `error_N` only for steps in the + direction.*")
+        L.append("")
         L.append(markdown_table(result.tables["static_force"], ["axis", "step", "anchor_from_m", "anchor_to_m", "real_force_N",
                                                                "estimate_N", "error_N", "error_pct", "true_force_N", "error_true_pct"]))
-        L.append("")
-        L.append("## Beside the thesis (table 6-1)")
-        L.append("")
-        L.append(markdown_table(extra["table_6_1_vs_thesis"]))
-        L.append("")
-        L.append(markdown_table(reference_csv("table_6_1_static_force.csv")))
         if getattr(cfg, "dither_m", 0.0) > 0:
             L.append("")
             L.append(f"Reference dither: {cfg.dither_m * 1000:g} mm at {cfg.dither_hz:g} Hz on the tested axis (not in the thesis).")
@@ -394,14 +575,31 @@ def markdown(protocol: str, runs, result: ProtocolResult, cfg, figures: Mapping[
         L.append("")
         L.append(markdown_table(result.tables["desired_mass"], ["md_kg", "axis", "expected_rad_s", "predicted_rad_s", "dominant_rad_s",
                                                                "error_pct", "predicted_error_pct", "dominant_vs_predicted_pct",
-                                                               "fit_rad_s", "decay_1_s", "predicted_decay_1_s"]))
+                                                               "fit_rad_s", "decay_1_s", "predicted_decay_1_s"], headers={
+            "md_kg": "Md [kg]", "expected_rad_s": "expected [rad/s]", "predicted_rad_s": "predicted [rad/s]",
+            "dominant_rad_s": "dominant [rad/s]", "error_pct": "error, signed: (dominant - expected)/expected [%]",
+            "predicted_error_pct": "predicted error, signed [%]", "dominant_vs_predicted_pct": "dominant vs predicted [%]",
+            "fit_rad_s": "fit [rad/s]", "decay_1_s": "decay [1/s] (< 0: growing)", "predicted_decay_1_s": "predicted decay [1/s]"}))
         L.append("")
-        L.append("`predicted_error_pct` is the part of the error the estimator's design explains; `dominant_vs_predicted_pct` "
-                 "is what the device adds.")
+        L.append("The predicted error is the part of the error the estimator's design explains; dominant vs predicted is what "
+                 "the device adds.")
         L.append("")
-        L.append("## Beside the thesis (table 6-2)")
+        L.append("## Table 6-2 of the thesis beside ours")
         L.append("")
-        L.append(markdown_table(extra["table_6_2_vs_thesis"]))
+        L.append(f"*Table 6-2 (thesis ch 6-3, \"Desired masses, the expected response frequencies and the most dominant frequency "
+                 f"in the FFT of the measurements\"), beside ours; external springs 118 N/m, frequencies in rad/s. Both in the "
+                 f"thesis' convention: {TABLE_6_2_CONVENTION}. Our signed errors, 100 (dominant - expected) / expected, are "
+                 "`error_pct` in `desired_mass.csv` and `ours_error_*_pct_signed` in `table_6_2_vs_thesis.csv`.*")
+        L.append("")
+        t62 = extra["table_6_2_vs_thesis"]
+        L.append(markdown_table(t62, ["md_kg", "expected_rad_s", "ours_dominant_x_rad_s", "thesis_dominant_x_rad_s",
+                                      "ours_error_x_pct_thesis_def", "thesis_error_x_pct", "ours_dominant_y_rad_s",
+                                      "thesis_dominant_y_rad_s", "ours_error_y_pct_thesis_def", "thesis_error_y_pct"], headers={
+            "md_kg": "Md [kg]", "expected_rad_s": "expected sqrt(118/Md) [rad/s]",
+            "ours_dominant_x_rad_s": "ours: dominant p_x [rad/s]", "thesis_dominant_x_rad_s": "thesis: dominant p_x [rad/s]",
+            "ours_error_x_pct_thesis_def": "ours: p_x error [%]", "thesis_error_x_pct": "thesis: p_x error [%]",
+            "ours_dominant_y_rad_s": "ours: dominant p_y [rad/s]", "thesis_dominant_y_rad_s": "thesis: dominant p_y [rad/s]",
+            "ours_error_y_pct_thesis_def": "ours: p_y error [%]", "thesis_error_y_pct": "thesis: p_y error [%]"}))
     L.append("")
     L.append("## Figures")
     L.append("")
@@ -470,6 +668,7 @@ def _build(protocol, run_dirs, out_dir, *, info, keep_figures, prog) -> dict:
     for name, df in tables.items():
         files.append(write_csv(df, out_dir, name))
     md = markdown(protocol, runs, result, cfg, figs, extra)
+    stability = stability_lines(protocol, runs, result, cfg)
     for k, (name, fig) in enumerate(figs.items()):
         _phase(prog, f"building the report: writing figure {k + 1}/{len(figs)}", at=0.7 + 0.3 * k / max(1, len(figs)))
         files.append(out_dir / f"{name}.png")
@@ -492,4 +691,4 @@ def _build(protocol, run_dirs, out_dir, *, info, keep_figures, prog) -> dict:
     rinfo.update(dict(info or {}))
     files.append(write_report_toml(out_dir, rinfo))
     return {"dir": out_dir, "result": result, "tables": tables, "figures": figs if keep_figures else list(figs), "files": files,
-            "runs": rinfo["runs"]}
+            "runs": rinfo["runs"], "stability": stability}
