@@ -353,3 +353,50 @@ def test_json_prints_exactly_one_object_on_stdout(run_cli, fresh_lab, tmp_path):
         assert r.exit_code == 0, (args, r.stderr)
         out = _json(r)
         assert isinstance(out, dict) and out, args
+
+
+# ----------------------------------------------------------------------------- hardware
+@pytest.fixture
+def emulator():
+    from munin_cli.device.emulator import DeviceEmulator
+    from munin_cli.model.params import load_device
+
+    emu = DeviceEmulator(load_device(REPO_ROOT / "data" / "devices" / "munin.toml"), seed=3, watchdog_s=0.2).start()
+    try:
+        yield emu
+    finally:
+        emu.stop()
+
+
+@pytest.mark.parametrize("cmd", [("hold", "--duration", "0.5", "--yes"),
+                                 ("run-admittance", "--md", "6.39e-5,0.2,0.2", "--kd", "0.0023,11.3,11.3", "--kp", "0.085,640,640",
+                                  "--duration", "0.5", "--yes", "--no-report")])
+def test_a_session_that_needs_homing_refuses_before_logging_anything(run_cli, tmp_path, emulator, cmd):
+    url = emulator.url
+    r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", *cmd, "--device", url)
+    assert r.exit_code == 1, (r.stdout, r.stderr)
+    lines = r.stderr.strip().splitlines()
+    assert lines[-1].startswith(f"munin: error: {url} is not homed: no homing record"), r.stderr
+    assert f"`munin home --device {url}`" in lines[-1] and "nothing was run or logged" in lines[-1]
+    runs = tmp_path / "d" / "runs"
+    assert not runs.exists() or not any(runs.iterdir())  # no empty run with jitter nan/nan/nan
+
+
+def test_a_reply_timeout_stop_says_what_to_check(run_cli, tmp_path):
+    from test_udp_emulator import _home_record, relaxed_device_file
+
+    from munin_cli.device.emulator import DeviceEmulator, Faults
+    from munin_cli.model.params import load_device
+
+    d = tmp_path / "d"
+    relaxed_device_file(d, 0.2)
+    emu = DeviceEmulator(load_device(REPO_ROOT / "data" / "devices" / "munin.toml"), seed=3, watchdog_s=0.2,
+                         faults=Faults(disconnect_after_s=1.0)).start()
+    try:
+        _home_record(d, emu)
+        r = run_cli("--data-dir", d, "hold", "--device", emu.url, "--duration", "5", "--yes")
+    finally:
+        emu.stop()
+    assert r.exit_code == 1, r.stderr
+    text = r.stderr
+    assert "device_fault" in text and "safety.reply_timeout_s" in text and "munin hold" in text, text

@@ -279,7 +279,7 @@ def hold_report_lines(out: dict) -> list[str]:
     if v:
         lines += fitness_lines(v, "hold: ")
     detail = out.get("detail") or ""
-    if out.get("end_reason") == "watchdog":
+    if out.get("end_reason") == "watchdog" and "watchdog time" not in detail:  # the device's detail may have it already
         from munin_cli.device.udp_client import watchdog_advice
 
         addr = out.get("address")

@@ -105,8 +105,8 @@ def run_admittance(spec, context, *, force: bool = False, yes: bool = False, rep
     ``force``, a warning on the simulator), execute, and (optionally) write the report.
     ``progress``: True for progress on stderr (s simulated of total, the force estimate)."""
     from munin_cli.control.limits import enforce, limits_of_device
-    from munin_cli.device.factory import confirm_enable
     from munin_cli.engine import execute
+    from munin_cli.jobs.hardware import hardware_confirm
 
     plan = admittance_plan(spec, context, **plan_options)
     c = plan.controller
@@ -132,7 +132,7 @@ def run_admittance(spec, context, *, force: bool = False, yes: bool = False, rep
 
     try:
         res = execute(plan, context.data_dir, command_line=command_line, progress=tick if prog is not None else None, progress_every=250,
-                      confirm=lambda dev: confirm_enable(dev, yes, what="run an admittance session (motors enabled)"))
+                      confirm=hardware_confirm(yes, what="run an admittance session (motors enabled)"))
         out = _summary(res, plan, c, warnings + friction_warnings, context, report, prog)
     finally:
         if prog is not None:

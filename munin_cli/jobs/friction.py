@@ -93,6 +93,7 @@ def identify_friction(
     :class:`munin_cli.progress.Progress` to feed (a campaign's)."""
     from munin_cli import friction_store, logs
     from munin_cli.engine import Stores, execute, raise_for
+    from munin_cli.jobs.hardware import require_homed
     from munin_cli.plan import device_plan_fields
     from munin_cli.protocols import friction as pf
 
@@ -127,7 +128,8 @@ def identify_friction(
                 fprog.start(session)
                 res = None
                 res = execute(plan, context.data_dir, command_line=command_line, stores=stores, part_rows=5000,
-                              progress=lambda _i, k, n, _c: fprog.update(k, n), progress_every=200)
+                              progress=lambda _i, k, n, _c: fprog.update(k, n), progress_every=200,
+                              confirm=require_homed if spec.is_hardware else None)
                 run_dirs.append(str(res.run_dir))
                 run_ids.append(res.run_id)
                 if res.exit_code == 130:

@@ -16,6 +16,42 @@ from munin_cli.errors import InputError, SafetyStop
 HOLD_GAINS = {"md": (1e-4, 0.3, 0.3), "kd": (0.005, 20.0, 20.0), "kp": (0.1, 200.0, 200.0)}
 
 
+def require_homed(device) -> None:
+    """Refuse a hardware session that needs homing before anything is run or logged (the
+    engine calls the jobs' confirmation with the connected device before it creates the run
+    folder): not homed, homed before the device's last power cycle, or offsets that disagree
+    with its limit switches; the message says which and the command to run."""
+    from munin_cli.device.udp_client import NotHomed
+
+    if not getattr(device, "require_homing", False):
+        return
+    url = getattr(device, "url", "the device")
+    if not getattr(device, "homed", True):
+        problem = getattr(device, "homing_problem", "not homed")
+        if "munin home" not in problem:
+            problem += f" (run `munin home --device {url}`)"
+        raise NotHomed(f"{url} is not homed: {problem}; nothing was run or logged")
+    check = getattr(device, "_switch_problem", None)
+    state = getattr(device, "_state", None)
+    if check is not None and state is not None:
+        problem = check(state)
+        if problem:
+            raise NotHomed(f"the homing offsets of {url} disagree with its limit switches ({problem}): run "
+                           f"`munin home --device {url}`; nothing was run or logged")
+
+
+def hardware_confirm(yes: bool, what: str = "enable the motors"):
+    """The engine's ``confirm(device)`` of a hardware session: :func:`require_homed`, then ask
+    before the motors are enabled (unless ``yes``)."""
+    from munin_cli.device.factory import confirm_enable
+
+    def confirm(device) -> None:
+        require_homed(device)
+        confirm_enable(device, yes, what=what)
+
+    return confirm
+
+
 def _address(spec) -> str:
     return f"{spec.host}:{spec.port}"
 
@@ -41,13 +77,12 @@ def hold_session(spec, context, *, duration_s: float, yes: bool, tag: str | None
     """Run the hold plan; returns the summary (run_dir, n_samples, end_reason, exit_code,
     timing, link, fitness). The fitness verdict goes into run.toml ``[hardware.fitness]``."""
     from munin_cli import logs
-    from munin_cli.device.factory import confirm_enable
     from munin_cli.engine import execute
 
     if not spec.is_hardware:
         raise InputError(f"device: hold needs a hardware device udp://HOST:PORT, got {spec.backend!r}")
     plan = hold_plan(spec, context, duration_s=duration_s, tag=tag)
-    res = execute(plan, context.data_dir, command_line=command_line, confirm=lambda dev: confirm_enable(dev, yes),
+    res = execute(plan, context.data_dir, command_line=command_line, confirm=hardware_confirm(yes),
                   progress=None if progress is None else (lambda _i, k, n, _c: progress(k, n)))
     hw = dict(res.stats.get("hardware", {}))
     if hw.get("timing"):

@@ -247,10 +247,10 @@ def _run_and_report(protocol, mod, plans, kept, params, data_dir, reports_dir, p
 
     confirm = prompt = None
     if backend != "sim":
-        from munin_cli.device.factory import confirm_enable
+        from munin_cli.jobs.hardware import hardware_confirm
 
         prompt = lambda msg: print(f"munin: operator: {msg}", file=sys.stderr, flush=True)  # noqa: E731
-        confirm = lambda dev: confirm_enable(dev, yes, what=f"run the {protocol} validation (motors enabled)")  # noqa: E731
+        confirm = hardware_confirm(yes, what=f"run the {protocol} validation (motors enabled)")
     t0 = time.perf_counter()
     todo = [p for i, p in enumerate(plans) if i not in kept]
     if prog is not None:
