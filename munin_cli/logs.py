@@ -976,30 +976,57 @@ def load_run(run: str | Path, *, runs_dir: str | Path | None = None, columns: Se
     meta = read_meta(run_dir)
     problems: list[str] = []
     cols = list(columns) if columns is not None else None
-    tables = []
-    jrows = 0
+    release_memory()  # what earlier reads freed, before this one allocates (a long run: hundreds of MB)
+    # pass 1: the parts' row counts (footers) and the journals (small: at most one part each)
+    plan: list = []  # (kind, path, rows, journal table or None)
     for index, kind, path in _sample_sources(run_dir, meta, problems):
         try:
             if kind == "part":
-                t = pq.read_table(path, columns=cols)
+                md = pq.read_metadata(path)
+                if cols is not None:
+                    have = set(md.schema.names)
+                    missing = [c for c in cols if c not in have]
+                    if missing:
+                        raise DamagedFile(f"no column(s) {', '.join(missing)}")
+                plan.append((kind, path, md.num_rows, None))
             else:
                 t = read_journal(path, cols)
-                jrows += t.num_rows
+                plan.append((kind, path, t.num_rows, t))
         except Exception as exc:  # a torn or foreign file: skip it, say which
             what = "sample part" if kind == "part" else "journal"
             problems.append(f"{path}: unreadable {what} skipped ({_short(exc)})")
+    # pass 2: one array per column, filled part by part (peak memory: the samples and one part)
+    arrays: dict = {}
+    names: list = []
+    n = 0
+    jrows = 0
+    total = sum(rows for _, _, rows, _ in plan)
+    for kind, path, rows, jt in plan:
+        try:
+            t = jt if jt is not None else pq.read_table(path, columns=cols)
+        except Exception as exc:
+            problems.append(f"{path}: unreadable sample part skipped ({_short(exc)})")
             continue
-        if tables and t.schema.names != tables[0].schema.names:
+        if not names:
+            names = list(t.schema.names)
+            for name, field_ in zip(names, t.schema):
+                arrays[name] = np.empty(total, dtype=_numpy_dtype(field_.type))
+        if list(t.schema.names) != names:
             problems.append(f"{path}: columns differ from the run's first part; skipped")
             continue
-        tables.append(t)
-    df = None
-    if tables:
+        m = min(t.num_rows, total - n)
         try:
-            df = pa.concat_tables(tables, promote_options="permissive").to_pandas()
-        except (pa.ArrowInvalid, pa.ArrowTypeError, TypeError) as exc:
-            problems.append(f"{run_dir / SAMPLES_DIR}: parts do not fit together ({_short(exc)})")
-            df = tables[0].to_pandas()
+            for name in names:
+                arrays[name][n: n + m] = t.column(name).to_numpy()[:m]
+        except (pa.ArrowInvalid, pa.ArrowTypeError, TypeError, ValueError) as exc:
+            problems.append(f"{path}: columns of other types than the run's first part ({_short(exc)}); skipped")
+            continue
+        n += m
+        if kind == "journal":
+            jrows += m
+        del t
+    df = pd.DataFrame({k: (v if n == total else v[:n]) for k, v in arrays.items()}, copy=False) if names else None
+    release_memory()  # the parts' decoding buffers
     if df is None:
         names = cols if cols is not None else [str(c) for c in meta.get("columns", [])] if isinstance(meta.get("columns"), list) else []
         df = pd.DataFrame({c: pd.Series(dtype=float) for c in names})
@@ -1010,6 +1037,42 @@ def load_run(run: str | Path, *, runs_dir: str | Path | None = None, columns: Se
         for p in problems:
             warn(p)
     return RunData(run_dir, meta, df, problems, jrows)
+
+
+def release_memory() -> None:
+    """Give freed memory back to the OS: Arrow's allocator and the C heap keep what a read
+    of a long run freed (hundreds of MB), which a report that reads the run again would
+    otherwise add on top. Quietly nothing where not supported."""
+    try:
+        import pyarrow as pa
+
+        pa.default_memory_pool().release_unused()
+    except Exception:  # pragma: no cover - older pyarrow
+        pass
+    global _LIBC
+    if _LIBC is None:
+        try:
+            import ctypes
+
+            _LIBC = ctypes.CDLL("libc.so.6")
+            _LIBC.malloc_trim.argtypes = [ctypes.c_size_t]
+        except (OSError, AttributeError):
+            _LIBC = False
+    if _LIBC:
+        _LIBC.malloc_trim(0)
+
+
+_LIBC: Any = None
+
+
+def _numpy_dtype(t) -> Any:
+    import pyarrow as pa
+
+    if pa.types.is_boolean(t):
+        return np.bool_
+    if pa.types.is_integer(t):
+        return np.int64
+    return np.float64
 
 
 def read_run(run_dir: str | Path, *, runs_dir: str | Path | None = None, columns: Sequence[str] | None = None):

@@ -41,16 +41,50 @@ def _settled_mask(t: np.ndarray, w_true: list[np.ndarray], settle_s: float = SET
     return keep
 
 
-def _load(run_dir):
+#: the columns the report reads (a long run's other columns are not loaded: memory)
+_COLUMNS = ("t_s", "saturation_gain", *P_COLS, *P_HAT, *P_REF, *W_HAT, *W_TRUE, *PDOT_HAT,
+            *(f"p_true_{a}_{u}" for a, u in zip(AXES, UNITS_P)))
+#: at most this many points per plotted line: longer runs are drawn as their min/max envelope
+MAX_PLOT_POINTS = 20_000
+
+
+_TRUE_P = tuple(f"p_true_{a}_{u}" for a, u in zip(AXES, UNITS_P))
+_SUMMARY_COLUMNS = ("t_s", "saturation_gain", *P_COLS, *W_HAT, *W_TRUE)
+
+
+def _load(run_dir, columns=_COLUMNS):
+    """``(samples, meta)`` with only ``columns`` (those the run logged) read: a long run is
+    read in the pieces each figure needs, never all of it at once."""
     from munin_cli import logs
 
-    meta, df = logs.read_run(run_dir)
+    logged = logs.read_meta(run_dir).get("columns", [])
+    cols = [c for c in columns if c in logged] if isinstance(logged, list) and logged else None
+    meta, df = logs.read_run(run_dir, columns=cols)
     return df, meta
 
 
-def summarize(run_dir) -> dict:
-    """Numbers of a run: final pose, extremes, force-estimate error against the truth (sim)."""
-    df, meta = _load(run_dir)
+def _env(t, y, max_points: int = MAX_PLOT_POINTS):
+    """``(t, y)`` to plot: as they are, or for a long run each bucket's min and max in time
+    order (the envelope: what the figure would show, at a fraction of the memory)."""
+    y = np.asarray(y, dtype=float)
+    n = len(y)
+    if n <= max_points:
+        return t, y
+    step = -(-2 * n // max_points)
+    nb = n // step
+    yb = y[: nb * step].reshape(nb, step)
+    base = np.arange(nb) * step
+    with np.errstate(invalid="ignore"):
+        i0 = base + np.nanargmin(np.where(np.isnan(yb), np.inf, yb), axis=1)
+        i1 = base + np.nanargmax(np.where(np.isnan(yb), -np.inf, yb), axis=1)
+    idx = np.sort(np.concatenate([np.minimum(i0, i1), np.maximum(i0, i1), np.arange(nb * step, n)]))
+    return t[idx], y[idx]
+
+
+def summarize(run_dir, loaded=None) -> dict:
+    """Numbers of a run: final pose, extremes, force-estimate error against the truth (sim).
+    ``loaded``: the run's ``(samples, meta)`` when the caller has read them already."""
+    df, meta = loaded if loaded is not None else _load(run_dir, _SUMMARY_COLUMNS)
     out: dict = {"n_samples": int(len(df))}
     lines = []
     if len(df) == 0:
@@ -91,20 +125,21 @@ def write_report(run_dir, reports_dir) -> Path:
 
     plt = matplotlib_agg()
 
-    df, meta = _load(run_dir)
+    df, meta = _load(run_dir, ("t_s", *P_COLS, *P_HAT, *P_REF, *_TRUE_P))
     run_id = meta.get("run_id", Path(run_dir).name)
     out = Path(reports_dir) / str(run_id)
     out.mkdir(parents=True, exist_ok=True)
     t = df["t_s"].to_numpy() if len(df) else np.zeros(0)
-    has_truth = all(c in df.columns for c in W_TRUE)
+    logged = meta.get("columns", [])
+    has_truth = all(c in logged for c in W_TRUE)
 
     fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
     for i, ax in enumerate(axes):
-        ax.plot(t, df[P_COLS[i]], label="measured")
-        ax.plot(t, df[P_HAT[i]], "--", lw=0.8, label="observer")
-        ax.plot(t, df[P_REF[i]], ":", label="reference")
+        ax.plot(*_env(t, df[P_COLS[i]]), label="measured")
+        ax.plot(*_env(t, df[P_HAT[i]]), "--", lw=0.8, label="observer")
+        ax.plot(*_env(t, df[P_REF[i]]), ":", label="reference")
         if has_truth:
-            ax.plot(t, df[f"p_true_{AXES[i]}_{UNITS_P[i]}"], lw=0.6, alpha=0.6, label="true")
+            ax.plot(*_env(t, df[f"p_true_{AXES[i]}_{UNITS_P[i]}"]), lw=0.6, alpha=0.6, label="true")
         ax.set_ylabel(f"{AXES[i]} [{UNITS_P[i]}]")
         ax.grid(True, lw=0.3)
     axes[0].legend()
@@ -113,12 +148,15 @@ def write_report(run_dir, reports_dir) -> Path:
     fig.tight_layout()
     fig.savefig(out / "trajectory.png", dpi=110)
     plt.close(fig)
+    del df, t
+    df, _ = _load(run_dir, ("t_s", *W_HAT, *W_TRUE))
+    t = df["t_s"].to_numpy() if len(df) else np.zeros(0)
 
     fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
     for i, ax in enumerate(axes):
-        ax.plot(t, df[W_HAT[i]] * W_SCALE[i], label="estimate")
+        ax.plot(*_env(t, df[W_HAT[i]] * W_SCALE[i]), label="estimate")
         if has_truth:
-            ax.plot(t, df[W_TRUE[i]] * W_SCALE[i], "--", label="true")
+            ax.plot(*_env(t, df[W_TRUE[i]] * W_SCALE[i]), "--", label="true")
         ax.set_ylabel(f"W_ext {AXES[i]} [{UNITS_W[i]}]")
         ax.grid(True, lw=0.3)
     axes[0].legend()
@@ -127,10 +165,13 @@ def write_report(run_dir, reports_dir) -> Path:
     fig.tight_layout()
     fig.savefig(out / "wrench.png", dpi=110)
     plt.close(fig)
+    del df, t
+    df, _ = _load(run_dir, (*P_COLS, *PDOT_HAT))
 
     fig, axes = plt.subplots(1, 3, figsize=(12, 4))
     for i, ax in enumerate(axes):
-        ax.plot(df[P_COLS[i]], df[PDOT_HAT[i]], lw=0.7)
+        stride = max(1, len(df) // MAX_PLOT_POINTS)  # a long run's phase plot: every stride-th sample
+        ax.plot(df[P_COLS[i]].to_numpy()[::stride], df[PDOT_HAT[i]].to_numpy()[::stride], lw=0.7)
         ax.set_xlabel(f"{AXES[i]} [{UNITS_P[i]}]")
         ax.set_ylabel(f"d{AXES[i]}/dt (observer) [{UNITS_P[i]}/s]")
         ax.grid(True, lw=0.3)
@@ -141,6 +182,7 @@ def write_report(run_dir, reports_dir) -> Path:
     fig.savefig(out / "phase.png", dpi=110)
     plt.close(fig)
 
+    del df
     s = summarize(run_dir)
     plan = meta.get("plan", {})
     dev, ctl, lab = plan.get("device", {}), plan.get("controller", {}), plan.get("labels", {})
