@@ -204,21 +204,23 @@ def run(args, params, *, instrument: bool):
         q_ref = np.array([ik(params.geometry, p) for p in path])
     ctl = JointHoldPD(q_ref, dev.sample_time_s, dev.torque_per_amp, n_ticks, kp=args.kp)
 
-    # time the simulator's own step by wrapping it (adds two perf_counter calls per tick)
+    # time the device's command by wrapping it (adds two perf_counter calls per tick)
+    # (the device's command: clipping + the simulator's step; on the compiled path one C call)
     plant = dev.plant
-    raw_step = plant.step
+    raw_step = dev.command
     t_step = np.zeros(n_ticks + 2)
     cnt = [0]
     perf = time.perf_counter
 
-    def timed_step(tau):
+    def timed_step(currents):
         t0 = perf()
-        raw_step(tau)
+        res = raw_step(currents)
         t_step[cnt[0]] = perf() - t0
         cnt[0] += 1
+        return res
 
     if instrument:
-        plant.step = timed_step
+        dev.command = timed_step
 
     with tempfile.TemporaryDirectory() as td:
         writer = start_run(td, "bench", dev, ctl, seed=1, command_line=sys.argv, background=args.background)
@@ -245,7 +247,7 @@ def run(args, params, *, instrument: bool):
     sim_s = n * dev.sample_time_s
     if not instrument:
         return sim_s / wall, sim_s / cpu
-    print("instrumented run (the simulator's step timed; adds two clock reads per tick):")
+    print("instrumented run (the device's command timed; adds two clock reads per tick):")
     tick = np.diff(ctl.t_tick[: ctl.n])  # start-to-start wall time of each tick
     step = t_step[: cnt[0]]
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
@@ -258,8 +260,8 @@ def run(args, params, *, instrument: bool):
     print(f"wall time: {wall:.2f} s; real-time factor of this instrumented run: {rtf:.1f}x")
     print(f"CPU time: {cpu:.2f} s; CPU real-time factor {sim_s / cpu:.1f}x (what an unloaded core would give; the machine is shared)")
     print(f"per tick (start to start): median {np.median(tick) * 1e6:.1f} us, p99 {np.percentile(tick, 99) * 1e6:.1f} us, max {tick.max() * 1e3:.2f} ms")
-    print(f"simulator step: median {np.median(step) * 1e6:.1f} us, p99 {np.percentile(step, 99) * 1e6:.1f} us ({step.sum() / wall * 100:.0f} % of the wall time)")
-    print(f"adapter + supervisor + controller + log: median {(np.median(tick) - np.median(step)) * 1e6:.1f} us per tick")
+    print(f"device command (clip + simulator step): median {np.median(step) * 1e6:.1f} us, p99 {np.percentile(step, 99) * 1e6:.1f} us ({step.sum() / wall * 100:.0f} % of the wall time)")
+    print(f"read + supervisor + controller + log: median {(np.median(tick) - np.median(step)) * 1e6:.1f} us per tick")
     print(f"peak memory (ru_maxrss): {rss_mb:.0f} MB (goal < 300 MB) -> {'met' if rss_mb < 300 else 'MISSED'}")
     print(f"tracking: max |q - q_ref| = {q_err * 1e3:.3f} mrad; handle travel {travel:.3f} m; saturated {100 * df['saturated'].mean():.1f} % of ticks")
     if prof is not None:

@@ -8,12 +8,16 @@ missed deadlines, the link counters, the emulator's own loop jitter and what rea
 setup was possible. Also the cost of encode/decode of one datagram pair.
 
 Goal: jitter p99 well under the 5 ms device watchdog; compute p99 under 0.5 ms.
-Run: python benchmarks/bench_udp_loop.py [S]
+Issue 16: the loop once on the compiled path (munin_cli.fast: the host's model core and
+measured pose, the emulator's simulator) and once on the plain-Python reference
+(``MUNIN_NO_JIT=1``, host and emulator), one after the other.
+Run: python benchmarks/bench_udp_loop.py [S] [both|compiled|reference]
 """
 
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -45,14 +49,31 @@ def codec(n: int = 20000) -> None:
     print(f"encode+decode state and command: median {np.median(t):.1f} us, p99 {np.percentile(t, 99):.1f} us")
 
 
-def main(duration_s: float = 10.0) -> None:
+def main(duration_s: float = 10.0, which: str = "both") -> None:
+    for path in (("compiled", "reference") if which == "both" else (which,)):
+        old = os.environ.pop("MUNIN_NO_JIT", None)
+        if path == "reference":
+            os.environ["MUNIN_NO_JIT"] = "1"
+        try:
+            print(f"--- {path} path (host and emulator)")
+            loop(duration_s)
+        finally:
+            os.environ.pop("MUNIN_NO_JIT", None)
+            if old is not None:
+                os.environ["MUNIN_NO_JIT"] = old
+    codec()
+
+
+def loop(duration_s: float) -> None:
     from munin_cli.jobs.hardware import HOLD_GAINS
 
     params = load_device(ROOT / "data" / "devices" / "munin.toml")
     emu = subprocess.Popen(
-        [sys.executable, "-m", "munin_cli", "emulate-device", "--bind", "127.0.0.1:0", "--json"],
+        # (without --json the first stdout line is the address object; the loop's timing is
+        # in its closing line on stderr)
+        [sys.executable, "-m", "munin_cli", "emulate-device", "--bind", "127.0.0.1:0"],
         stdout=subprocess.PIPE,
-        stderr=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
         text=True,
         cwd=ROOT,
     )
@@ -72,21 +93,24 @@ def main(duration_s: float = 10.0) -> None:
     finally:
         dev.close()
         emu.terminate()
-        out = emu.communicate(timeout=10)[0]
+        out, err = emu.communicate(timeout=10)
     summary = dev.timer.summary()
     print(f"host ({duration_s:g} s): {format_summary(summary)}")
     print(f"host link: {dev.link_stats()}")
     print(f"host real-time: {dev.realtime_report.as_dict() if dev.realtime_report else {}}")
-    last = [line for line in out.strip().splitlines() if line.startswith("{")][-1]
-    rep = json.loads(last)
-    t = rep["timing"]
-    print(
-        f"emulator loop: jitter p50/p99/max {t['jitter_p50_s'] * 1e6:.0f}/{t['jitter_p99_s'] * 1e6:.0f}/"
-        f"{t['jitter_max_s'] * 1e6:.0f} us, compute p50/p99 {t['compute_p50_s'] * 1e6:.0f}/{t['compute_p99_s'] * 1e6:.0f} us, "
-        f"real-time {rep.get('realtime')}"
-    )
-    codec()
+    jsons = [line for line in (out or "").strip().splitlines() if line.startswith("{")]
+    rep = json.loads(jsons[-1]) if len(jsons) > 1 else {}
+    t = rep.get("timing")
+    if t:
+        print(
+            f"emulator loop: jitter p50/p99/max {t['jitter_p50_s'] * 1e6:.0f}/{t['jitter_p99_s'] * 1e6:.0f}/"
+            f"{t['jitter_max_s'] * 1e6:.0f} us, compute p50/p99 {t['compute_p50_s'] * 1e6:.0f}/{t['compute_p99_s'] * 1e6:.0f} us, "
+            f"real-time {rep.get('realtime')}"
+        )
+    else:
+        closing = [line for line in (err or "").splitlines() if "jitter" in line or "stopped" in line]
+        print(f"emulator loop: {closing[-1] if closing else (err or '').strip().splitlines()[-1:]}")
 
 
 if __name__ == "__main__":
-    main(float(sys.argv[1]) if len(sys.argv) > 1 else 10.0)
+    main(float(sys.argv[1]) if len(sys.argv) > 1 else 10.0, sys.argv[2] if len(sys.argv) > 2 else "both")

@@ -102,8 +102,10 @@ def test_model_core_is_the_reference_bit_for_bit(monkeypatch, params):
     assert np.array_equal(fastm.coriolis_complete(p, pd), ref.coriolis_complete(p, pd))
     assert np.array_equal(fastm.coriolis_thesis(p, pd), ref.coriolis_thesis(p, pd))
     assert fastm.kinetic_energy(p, pd) == ref.kinetic_energy(p, pd)
-    # numpy scalars and a division the reference refuses
+    # numpy scalars, and inputs that are not three plain numbers (the reference decides)
     assert _outcome(fastm._core, np.float64(0.1), np.float64(0.0), np.float64(0.0), None) == _outcome(ref._core, 0.1, 0.0, 0.0, None)
+    for odd in ((0.1, 0.0, 0.0, np.arange(4.0) * 0.1), (0.1, 0.0, 0.0, (0.1, 0.2)), ("0.1", 0.0, 0.0, None), (0.1, 0.0, 0.0, "abc")):
+        assert _outcome(fastm._core, *odd) == _outcome(ref._core, *odd), odd
 
 
 def test_measured_pose_is_the_reference_bit_for_bit(monkeypatch, params):

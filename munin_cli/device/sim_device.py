@@ -183,9 +183,14 @@ class SimDevice(HapticDevice):
         self._cbuf = np.zeros(4, dtype=np.int64)
         self._qbuf = np.zeros(4)
         self._abuf = np.zeros(4)
-        kp = getattr(plant, "_kp", None) if self._fast_truth else None
-        if kp is not None:
-            kp.bind(self._cbuf, self._qbuf, self._rad_per_count)
+        if self._fast_truth and plant._kp is not None:
+            self._bind(plant)
+
+    def _bind(self, plant) -> None:
+        """The compiled plant's read() fills this device's buffers (a plant in two adapters:
+        the one reading binds)."""
+        plant._kp.bind(self._cbuf, self._qbuf, self._rad_per_count)
+        plant._bound_device = self
 
     # ----------------------------------------------------------------- status
     @property
@@ -235,6 +240,8 @@ class SimDevice(HapticDevice):
             # numbers as the branch below; tests/test_fast_paths.py)
             if _env_epoch[0] != plant._env_epoch:
                 plant._env_sync()
+            if getattr(plant, "_bound_device", None) is not self and plant._kp is not None:
+                self._bind(plant)
             r = kp.read() if plant._kp is not None else None
             if r is not None:
                 t_s, truth = r

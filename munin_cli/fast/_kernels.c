@@ -23,7 +23,7 @@
 #include <string.h>
 #include <stdint.h>
 
-#define KERNELS_VERSION 2
+#define KERNELS_VERSION 3
 
 /* step() results */
 #define RC_OK 0
@@ -284,10 +284,13 @@ static PyObject *Core_eval(CoreObject *self, PyObject *const *args, Py_ssize_t n
     double th = PyFloat_AsDouble(args[0]);
     double x = PyFloat_AsDouble(args[1]);
     double y = PyFloat_AsDouble(args[2]);
-    if (PyErr_Occurred()) return NULL;
     int dyn = args[3] != Py_None;
     double v[3] = {0.0, 0.0, 0.0};
-    if (dyn && seq_doubles(args[3], v, 3) < 0) return NULL;
+    if (PyErr_Occurred() || (dyn && seq_doubles(args[3], v, 3) < 0)) {
+        /* not plain numbers: the reference says what is wrong (or copes, as it does) */
+        PyErr_Clear();
+        return PyObject_Vectorcall(self->reference, args, 4, NULL);
+    }
     double qs[4], rows[4][3], m[6], C[3];
     if (core_eval(&self->c, th, x, y, dyn, v[0], v[1], v[2], qs, rows, m, C))
         return PyObject_Vectorcall(self->reference, args, 4, NULL);
@@ -1372,7 +1375,10 @@ static PyObject *Plant_step(PlantObject *self, PyObject *const *args, Py_ssize_t
         return NULL;
     }
     double t[4];
-    if (seq_doubles(args[0], t, 4) < 0) return NULL;
+    if (seq_doubles(args[0], t, 4) < 0) {
+        PyErr_Clear(); /* not four numbers: the reference says what is wrong */
+        return PyLong_FromLong(RC_FALLBACK);
+    }
     int amp = PyObject_IsTrue(args[1]);
     if (amp < 0) return NULL;
     PlantState s = self->st;
