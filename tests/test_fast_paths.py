@@ -9,6 +9,7 @@ built, so each test builds one object of each kind under each setting."""
 from __future__ import annotations
 
 import math
+import shutil
 import subprocess
 import sys
 
@@ -19,7 +20,11 @@ from conftest import REPO_ROOT
 from munin_cli import fast
 from munin_cli.model.params import load_device
 
-pytestmark = pytest.mark.skipif(fast.kernels() is None, reason=f"compiled path not available: {fast.status()}")
+# skipped only where the extension cannot be there: the reference forced, or no C compiler
+# (then the install built none); a missing or stale build on a machine with a compiler fails
+_NO_COMPILER = shutil.which("cc") is None and shutil.which("gcc") is None
+pytestmark = pytest.mark.skipif(fast.forced_reference() or (fast.kernels() is None and _NO_COMPILER),
+                                reason=f"compiled path not available: {fast.status()}")
 
 DEVICE = REPO_ROOT / "data" / "devices" / "munin.toml"
 
@@ -58,6 +63,10 @@ def _outcome(fn, *args):
 
 
 # ----------------------------------------------------------------------------- switch
+def test_the_extension_is_built():
+    assert fast.kernels() is not None, f"{fast.status()}: reinstall the package (pip install -e .) to build munin_cli/fast/_kernels.c"
+
+
 def test_the_switch_selects_the_reference(monkeypatch, params):
     from munin_cli.model.dynamics import MuninModel
     from munin_cli.model.kinematics import MeasuredPose
