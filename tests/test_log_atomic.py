@@ -35,27 +35,27 @@ def _assert_every_part_complete(run_dir: Path) -> int:
     return n
 
 
-def _file_sink(where) -> bool:
-    """pyarrow writes a part into a file the writer opened itself (exclusively, without
-    following links): a binary file object with the temporary path as its name."""
-    return hasattr(where, "write") and isinstance(getattr(where, "name", None), (str, os.PathLike))
+def _is_part_tmp(path) -> bool:
+    """A part's temporary file: the writer encodes a part in memory, then writes its bytes into
+    a file it opened itself (``logs.open_exclusive``: created exclusively, never through a
+    link) under a hidden name, and renames it."""
+    return Path(path).name.startswith(".part-")
 
 
 def test_no_final_name_exists_while_a_part_is_written(tmp_path, monkeypatch):
-    """During pyarrow's write of part i, no ``part-<i>.parquet`` exists yet and the file
-    being written is not one the readers pick up (``part-*.parquet``); right after, it is
-    there and complete."""
+    """While part i is written, no ``part-<i>.parquet`` exists yet and the file being written
+    is not one the readers pick up (``part-*.parquet``); right after, it is there and complete."""
     _, run_dir = logs.new_run_dir(tmp_path, "test", "atomic")
     w = logs.RunWriter(run_dir, COLS, {}, part_rows=10, part_wall_s=1e9)
-    real = pq.write_table
+    real = logs.open_exclusive
     seen = []
 
-    def observing(table, where, *args, **kwargs):
-        if _file_sink(where):
-            seen.append((Path(where.name).name, sorted(f.name for f in (run_dir / "samples").glob("part-*.parquet"))))
-        return real(table, where, *args, **kwargs)
+    def observing(path):
+        if _is_part_tmp(path):
+            seen.append((Path(path).name, sorted(f.name for f in (run_dir / "samples").glob("part-*.parquet"))))
+        return real(path)
 
-    monkeypatch.setattr(pq, "write_table", observing)
+    monkeypatch.setattr(logs, "open_exclusive", observing)
     for k in range(30):
         w.append(_row(k))
     w.close("completed")
@@ -67,6 +67,29 @@ def test_no_final_name_exists_while_a_part_is_written(tmp_path, monkeypatch):
     assert _assert_every_part_complete(run_dir) == 30
 
 
+class _HalfThenFail:
+    """A file that takes half of what it is given, then fails like a full disk."""
+
+    def __init__(self, fh):
+        self.fh = fh
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.fh.close()
+        return False
+
+    def write(self, data):
+        data = bytes(data)
+        self.fh.write(data[: len(data) // 2])
+        self.fh.flush()
+        raise OSError(28, "No space left on device")
+
+    def __getattr__(self, name):
+        return getattr(self.fh, name)
+
+
 @pytest.mark.parametrize("background", [False, True])
 def test_a_write_that_fails_half_way_leaves_no_torn_part(tmp_path, monkeypatch, background):
     """The second part's write puts half of its bytes in the file and then fails (disk full):
@@ -74,23 +97,16 @@ def test_a_write_that_fails_half_way_leaves_no_torn_part(tmp_path, monkeypatch, 
     part's 10 rows, nothing of the second."""
     _, run_dir = logs.new_run_dir(tmp_path, "test", "torn")
     w = logs.RunWriter(run_dir, COLS, {}, part_rows=10, part_wall_s=1e9, background=background)
-    real = pq.write_table
+    real = logs.open_exclusive
     calls = []
 
-    def half_then_fail(table, where, *args, **kwargs):
-        if not _file_sink(where):
-            return real(table, where, *args, **kwargs)
-        calls.append(Path(where.name).name)
-        if len(calls) == 1:
-            return real(table, where, *args, **kwargs)
-        buf = pa.BufferOutputStream()
-        real(table, buf, *args, **kwargs)
-        data = buf.getvalue().to_pybytes()
-        where.write(data[: len(data) // 2])
-        where.flush()
-        raise OSError(28, "No space left on device")
+    def half_then_fail(path):
+        if not _is_part_tmp(path):
+            return real(path)
+        calls.append(Path(path).name)
+        return real(path) if len(calls) == 1 else _HalfThenFail(real(path))
 
-    monkeypatch.setattr(pq, "write_table", half_then_fail)
+    monkeypatch.setattr(logs, "open_exclusive", half_then_fail)
     with pytest.raises(OSError, match="No space left"):
         for k in range(20):
             w.append(_row(k))
@@ -115,25 +131,37 @@ from munin_cli import logs
 
 run_dir = sys.argv[1]
 w = logs.RunWriter(run_dir, [("t_s", "f8"), ("counts1", "i8"), ("saturated", "bool"), ("x_m", "f8")], {}, part_rows=100, part_wall_s=1e9)
-real = pq.write_table
+real = logs.open_exclusive
 n = [0]
 
-def stalls_in_the_third(table, where, *args, **kwargs):
-    if not hasattr(where, "write") or not isinstance(getattr(where, "name", None), str):
-        return real(table, where, *args, **kwargs)
-    n[0] += 1
-    if n[0] < 3:
-        return real(table, where, *args, **kwargs)
-    buf = pa.BufferOutputStream()
-    real(table, buf, *args, **kwargs)
-    data = buf.getvalue().to_pybytes()
-    where.write(data[: len(data) // 2])
-    where.flush()
-    os.fsync(where.fileno())
-    print("half-written", os.path.basename(where.name), flush=True)
-    time.sleep(60)
 
-pq.write_table = stalls_in_the_third
+class Stalls:
+    def __init__(self, fh):
+        self.fh = fh
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def write(self, data):
+        data = bytes(data)
+        self.fh.write(data[: len(data) // 2])
+        self.fh.flush()
+        os.fsync(self.fh.fileno())
+        print("half-written", os.path.basename(self.fh.name), flush=True)
+        time.sleep(60)
+
+
+def stalls_in_the_third(path):
+    if not os.path.basename(str(path)).startswith(".part-"):
+        return real(path)
+    n[0] += 1
+    return real(path) if n[0] < 3 else Stalls(real(path))
+
+
+logs.open_exclusive = stalls_in_the_third
 for k in range(1000):
     w.append((k * 1e-3, k, k % 2 == 0, 0.5 * k))
 """
