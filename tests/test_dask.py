@@ -61,7 +61,7 @@ def _campaign_file(tmp: Path) -> Path:
 
     c = short_campaign(tmp)
     text = c.read_text()
-    text = text.replace('seed = 0\n', 'seed = 3\nrepeats = 2\n', 1)
+    text = text.replace('seed = 0\n', 'seed = 3\n', 1)  # short_campaign runs 2 repeats
     c.write_text(text)
     return c
 
@@ -100,6 +100,6 @@ def test_a_zwidth_map_on_the_cluster_equals_the_local_pool(cluster, run_cli, tmp
                     "--rays", "5", "--steps", "3", *ex, "--json")
         assert r.exit_code == 0, r.stderr
         outs.append(json.loads(r.stdout.strip().splitlines()[-1]))
-    a, b = (pd.read_csv(Path(o["report"]) / "points.csv") for o in outs)
+    a, b = (pd.read_csv(Path(o["report"]) / "points.csv").drop(columns=["wall_s"]) for o in outs)  # wall time differs
     assert len(a) == 2 * 5 * 3
     pd.testing.assert_frame_equal(a, b, check_exact=True)

@@ -108,7 +108,7 @@ def test_invalid_toml(tmp_path, device_text, run_cli):
 
 def test_missing_file(tmp_path, run_cli):
     missing = tmp_path / "no-such-device.toml"
-    _check_one_line_error(run_cli(*POSE, "--device", missing), missing, "not found")
+    _check_one_line_error(run_cli(*POSE, "--device", missing), missing, "no such file")
 
 
 def test_model_plot_uses_device_option(tmp_path, device_text, run_cli):
@@ -131,7 +131,7 @@ def test_bad_device_file_in_a_real_process(tmp_path, device_text, case):
         path.write_text(device_text.replace("\n[sensing]\n", "\n[sensing\n"), encoding="utf-8")
         want = "not valid TOML"
     else:
-        want = "not found"
+        want = "no such file"
     proc = subprocess.run(
         [sys.executable, "-m", "munin_cli", *POSE, "--device", str(path)],
         capture_output=True,
