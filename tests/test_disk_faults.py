@@ -69,16 +69,16 @@ def test_file_size_limit_mid_run_is_exit_1_with_one_line(tmp_path, limit):
 
 
 def test_full_disk_on_a_small_tmpfs(tmp_path):
-    """ENOSPC for real, on a 1 MB tmpfs (skipped where mounting is not allowed)."""
+    """ENOSPC for real, on a 512 kB tmpfs (skipped where mounting is not allowed)."""
     mnt = tmp_path / "small"
     mnt.mkdir()
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mnt)], capture_output=True, text=True)
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=512k", "tmpfs", str(mnt)], capture_output=True, text=True)
     if r.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip()}")
     try:
         p = subprocess.run(
             [sys.executable, "-m", "munin_cli", "--data-dir", str(mnt), "simulate", "--profile", "ideal", "--pose", "0,0,0",
-             "--currents", "0,0,0,0", "--duration", "20"],
+             "--currents", "0,0,0,0", "--duration", "120"],
             capture_output=True, text=True, env=_env(), cwd=REPO, timeout=300,
         )
         assert p.returncode == 1, p.stderr
