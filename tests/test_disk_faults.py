@@ -167,3 +167,16 @@ def test_a_run_folder_is_not_left_without_run_toml(tmp_path):
     with pytest.raises(TypeError):
         logs.RunWriter(run_dir, [("t_s", "f8")], {"bad": object()})  # run.toml cannot be written
     assert not run_dir.exists()
+
+
+def test_an_unwritable_reports_folder_is_found_before_the_session(tmp_path, run_cli):
+    f = tmp_path / "afile"
+    f.write_text("x")
+    res = run_cli("--data-dir", str(tmp_path / "d"), "--reports-dir", str(f), "run-admittance", "--profile", "ideal",
+                  "--md", "0.0001,0.5,0.5", "--duration", "0.05")
+    assert res.exit_code == 1 and str(f) in res.stderr and res.stderr.count("\n") == 1, res.stderr
+    assert not (tmp_path / "d" / "runs").exists() or not list((tmp_path / "d" / "runs").iterdir())  # nothing ran
+    res = run_cli("--data-dir", str(tmp_path / "d"), "--reports-dir", str(f / "sub"), "validate", "--protocol", "mass",
+                  "--profile", "ideal")
+    assert res.exit_code == 1 and str(f) in res.stderr and "Traceback" not in res.stderr, res.stderr
+    assert not (tmp_path / "d" / "runs").exists() or not list((tmp_path / "d" / "runs").iterdir())

@@ -122,6 +122,10 @@ def run_admittance(spec, context, *, force: bool = False, yes: bool = False, rep
         friction_warnings = warn_friction_table(
             context.data_dir, plan.friction_table, plan.device, device_name=spec.params.name, stream=warn_stream,
             alternatives="pick another table (--friction-table ID), or run without it (--no-friction-compensation)")
+    if report:  # an unwritable reports folder is found before the session, not after it
+        from munin_cli.logs import check_writable_dir
+
+        check_writable_dir(context.reports_dir, "reports folder")
     from munin_cli.progress import Progress
 
     prog = Progress("run-admittance", total=plan.duration_s, unit="s", phase="running") if progress else None

@@ -125,6 +125,7 @@ def run_validation(
 
     if protocol not in PROTOCOL_NAMES:
         raise InputError(f"protocol: expected one of {', '.join(PROTOCOL_NAMES)}, got {protocol!r}")
+    logs.check_writable_dir(reports_dir, "reports folder")  # found before the runs, not after them
     state = None
     if resume:
         state = find_resumable(data_dir, protocol, resume if isinstance(resume, str) else None)
