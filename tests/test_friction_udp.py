@@ -18,7 +18,7 @@ from munin_cli import friction_store
 from munin_cli.device.emulator import DeviceEmulator
 from munin_cli.sim.profiles import load_profile
 from test_friction_protocol import SHORT
-from test_udp_emulator import _home_record, print_rt_figures, relaxed_device_file
+from test_udp_emulator import RELAXED_S, _home_record, print_rt_figures, relaxed_device_file
 
 # the shortened protocol of the friction tests, fewer speeds and runs (real time on loopback)
 assert "runs = 3" in SHORT and "speeds_rad_s = [0.015, 0.03, 0.075, 0.13, 0.22, 0.35, 0.6, 1.0, 1.6]" in SHORT
@@ -32,12 +32,12 @@ def test_identify_friction_over_udp_matches_the_emulated_truth(munin_device, tmp
     proto.write_text(PROTOCOL, encoding="utf-8")
     data = tmp_path / "data"
     relaxed_device_file(data)  # not a test of the 20 ms stop (see there)
-    # not a test of the watchdog either (200 ms); the emulator's loop runs at SCHED_FIFO where
+    # not a test of the watchdog either (1 s); the emulator's loop runs at SCHED_FIFO where
     # allowed (DeviceEmulator's default): at normal priority a loaded machine preempts it for
     # tens of ms, and the host then skips the states that piled up (missing log samples); and it
     # waits for a host that stalled (also the default): a decoupled joint driven on with the last
     # current for 100 ms overspeeds, which stops the run (rightly, but that is not this test)
-    emu = DeviceEmulator(munin_device, profile="realistic", seed=11, watchdog_s=0.2, decoupled=True).start()
+    emu = DeviceEmulator(munin_device, profile="realistic", seed=11, watchdog_s=RELAXED_S, decoupled=True).start()
     try:
         _home_record(data, emu)
         url = f"udp://{emu.address[0]}:{emu.address[1]}"

@@ -191,8 +191,8 @@ def _fast_device_file(tmp_path: Path) -> Path:
     assert "\nspeed = 0.3 " in text and "\nslow_speed = 0.05 " in text
     text = text.replace("\nspeed = 0.3 ", "\nspeed = 1.0 ").replace("\nslow_speed = 0.05 ", "\nslow_speed = 0.1 ")
     # not a test of the 20 ms reply stop (tests/test_udp_emulator.py is): this VM stalls a
-    # process for tens of ms now and then
-    text += "\n[safety]\nreply_timeout_s = 0.2\n"
+    # process for tens, once in a while 100-250 ms (1 s, the largest allowed)
+    text += "\n[safety]\nreply_timeout_s = 1.0\n"
     path = tmp_path / "munin-fast-homing.toml"
     path.write_text(text)
     return path
@@ -203,14 +203,14 @@ def _munin(*args, timeout=60):
 
 
 def _start_emulator(device_file: Path, seed: int):
-    # a 200 ms watchdog: not a test of the 5 ms one (tests/test_udp_emulator.py is), and this
-    # shared VM stalls a process for tens (once 150) of ms now and then; --wait-for-host: a
+    # a 1 s watchdog: not a test of the 5 ms one (tests/test_udp_emulator.py is), and this
+    # shared VM stalls a process for tens, once in a while 100-250 ms; --wait-for-host: a
     # device that runs on with the last currents while the host stalls lets the handle drift off
     # the homing path (the stop then is right, but not what this test is about); --duration
     # counts device ticks, which a loaded machine delivers slowly: it only ends an emulator a
     # failed test left
     p = subprocess.Popen(
-        [sys.executable, "-m", "munin_cli", "emulate-device", "--bind", "127.0.0.1:0", "--seed", str(seed), "--watchdog-ms", "200",
+        [sys.executable, "-m", "munin_cli", "emulate-device", "--bind", "127.0.0.1:0", "--seed", str(seed), "--watchdog-ms", "1000",
          "--wait-for-host", "--device-file", str(device_file), "--duration", "240"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,

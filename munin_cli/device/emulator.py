@@ -26,8 +26,9 @@ carries encoder 1 off by ``glitch_counts``), ``estop_at_s`` (the e-stop is press
 ``command_gap`` (``(t_s, duration_s)``: host commands are lost for that window). With
 ``decoupled=True`` the simulator has its second links and handle removed (four independent
 joints, as for friction identification), starting at the joint angles of ``p0``. Fault
-times count from the moment the first host binds (so a client that starts late still meets
-them). All random draws come from one ``numpy`` generator seeded by ``seed``.
+times count from the moment the motors were first enabled (so a client that starts late, or
+takes a while to set up, still meets them during its session). All random draws come from
+one ``numpy`` generator seeded by ``seed``.
 
 :attr:`trace` records per tick (up to ``trace_ticks``): device time, time since the last
 valid command, enabled, watchdog, the largest applied current magnitude: tests use it to
@@ -258,6 +259,7 @@ class DeviceEmulator:
         self.releases = 0
         self.commands_missing_total = 0
         self.t_first_bind_s = math.inf
+        self.t_first_enable_s = math.inf
         self._outq: collections.deque = collections.deque()
         self._stop = threading.Event()
         self._serving = threading.Event()
@@ -435,9 +437,9 @@ class DeviceEmulator:
         self._send_state(now_dev + ts)
 
     def fault_time(self, t_dev: float) -> float:
-        """Time on the fault-injection clock: device time since the first host bound (-inf
-        before), so that a client that starts late still meets the injected faults."""
-        return t_dev - self.t_first_bind_s
+        """Time on the fault-injection clock: device time since the motors were first enabled
+        (-inf before), so that a client that starts late still meets the injected faults."""
+        return t_dev - self.t_first_enable_s
 
     def _unbind(self) -> None:
         self._last_session_id = self.session_id
@@ -536,6 +538,8 @@ class DeviceEmulator:
                     self._cmd = np.zeros(4)
                 else:
                     self.enabled = True
+                    if self.t_first_enable_s == math.inf:
+                        self.t_first_enable_s = now_dev
                     self._cmd = np.array(cmd.current_A, dtype=float)
             else:
                 self.enabled = False

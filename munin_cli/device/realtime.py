@@ -314,7 +314,7 @@ class RealtimeContext:
     def _release_other_threads(self) -> None:
         for tid, aff, policy, param in self._old_threads:
             try:
-                os.sched_setscheduler(tid, policy, param)
+                _restore_policy(tid, policy, param)
                 os.sched_setaffinity(tid, aff)
             except (OSError, ValueError):  # the thread has ended
                 pass
@@ -341,9 +341,18 @@ class RealtimeContext:
                 pass
         if self._old_policy is not None:
             try:
-                os.sched_setscheduler(0, self._old_policy[0], self._old_policy[1])
+                _restore_policy(0, self._old_policy[0], self._old_policy[1])
             except OSError:  # pragma: no cover
                 pass
+
+
+def _restore_policy(tid: int, policy: int, param) -> None:
+    """Set a thread's old policy back; without CAP_SYS_NICE the reset-on-fork flag cannot be
+    cleared again, so keep it then (it only affects threads and processes started later)."""
+    try:
+        os.sched_setscheduler(tid, policy, param)
+    except PermissionError:
+        os.sched_setscheduler(tid, policy | getattr(os, "SCHED_RESET_ON_FORK", 0), param)
 
 
 def realtime_setup(**kwargs) -> RealtimeContext:
