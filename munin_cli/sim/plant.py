@@ -40,6 +40,13 @@ value per motor per control period, added to the torque as ``torque_per_amp * no
 (all 0 in ``ideal``). ``seed=None`` (the default here) draws nothing: the nominal device, the
 profile's values exactly. The engine (and so every protocol), the device factory and the UDP
 emulator pass the run's seed.
+
+Compiled path (docs/simulator.md "Compiled path"): with the extension :mod:`munin_cli.fast`
+(and ``MUNIN_NO_JIT`` not set) a plant with the semi-implicit integrator and an environment of
+data runs each control period in C (``Plant.step``), a transcription of the methods below that
+gives the same numbers bit for bit; its state lives there and the properties copy it back on
+demand. Where the reference would raise, the control period is run here instead (same state,
+same exception) and the plant stays on the reference. The methods below are the reference.
 """
 
 from __future__ import annotations
