@@ -181,7 +181,7 @@ def test_a_state_older_than_the_reply_timeout_is_a_link_fault(params):
         dev.timeout_s = 0.2  # enable within the delay: the test is about the running loop
         dev.enable()
         dev.timeout_s = 0.020
-        with pytest.raises(DeviceTimeout, match=r"too old: it echoes command \d+, sent [0-9.]+ ms ago, more than the reply timeout 20 ms"):
+        with pytest.raises(DeviceTimeout, match=r"too old: the device had not applied command \d+, sent [0-9.]+ ms ago, more than the reply timeout 20 ms"):
             for _ in range(500):
                 dev.read()
                 dev.command([0.0, 0.0, 0.0, 0.0])

@@ -23,10 +23,10 @@ version, CRC, value, sender), ``lost`` (gaps in the device's sequence numbers), 
 (states older than one already used: reordered or duplicated), ``stale`` (skipped for a newer
 one), ``commands_not_applied`` (gaps in the device's last-applied command number).
 
-Stale states: every state echoes the last command the device applied; a state whose echoed
-command was sent more than ``timeout_s`` ago (a link that delays states by more than the reply
-timeout, although they keep coming) is a link fault too (:class:`DeviceTimeout`, counted
-``stale_echo``): the loop must not act on states that old.
+Stale states: every state echoes the last command the device applied; a state that does not
+reflect a command the host sent more than ``timeout_s`` ago (a link that delays the datagrams
+by more than the reply timeout, although they keep coming) is a link fault too
+(:class:`DeviceTimeout`, counted ``stale_echo``): the loop must not act on states that old.
 
 Authentication (wire protocol version 2, docs/wire-protocol.md): with the device's key
 (``key``, or the key file ``key_file``, or ``<data-dir>/keys/<device name>.key`` when it
@@ -385,17 +385,23 @@ class UdpDevice(HapticDevice):
         return self._sample(st)
 
     def _check_echo(self, st: wire.State) -> None:
-        """A state is as old as the command it echoes: one whose echoed command was sent more
-        than the reply timeout ago is a link fault (the states keep coming, but late)."""
+        """A state is as old as the first command it does not reflect yet: if the host sent a
+        command more than the reply timeout ago that the device had still not applied when it
+        sent this state (the state echoes an older one), the link delays the datagrams by more
+        than the reply timeout: a link fault. (A state echoing the newest command sent is
+        fresh, however long ago that was: then the host, not the link, was slow.)"""
         seq = st.last_cmd_seq
-        age = self._t_state - self._t_sent[seq % _SENT_RING] if 0 < seq and self._cmd_seq - seq < _SENT_RING else math.inf
+        lag = self._cmd_seq - seq
+        if lag <= 0:
+            return
+        age = self._t_state - self._t_sent[(seq + 1) % _SENT_RING] if lag < _SENT_RING else math.inf
         if age > self.timeout_s:
             self.stale_echo += 1
             self._enabled = False
             self.end_detail = (
-                f"state from {self.url} too old: it echoes command {seq}, sent "
-                + (f"{age * 1e3:.1f} ms" if math.isfinite(age) else "too long")
-                + f" ago, more than the reply timeout {self.timeout_s * 1e3:.0f} ms (the link delays the states): run stopped; "
+                f"state from {self.url} too old: the device had not applied command {seq + 1}, sent "
+                + (f"{age * 1e3:.1f} ms" if math.isfinite(age) else "long")
+                + f" ago, more than the reply timeout {self.timeout_s * 1e3:.0f} ms (the link delays the datagrams): run stopped; "
                 + reply_timeout_advice(self.timeout_s)
             )
             raise DeviceTimeout(self.end_detail)
