@@ -79,3 +79,17 @@ def test_measured_response_agrees_with_the_prediction_up_to_10_hz(munin_device, 
     assert (t.max_gain_err_db < 0.05).all() and (t.max_phase_err_deg < 0.5).all()
     r = res.tables["response"]
     assert np.isfinite(r.gain_db).all()
+
+
+def test_validate_bandwidth_from_the_command_line(run_cli, tmp_path):
+    import json
+
+    r = run_cli("--data-dir", tmp_path, "validate", "--protocol", "bandwidth", "--device", "udp://127.0.0.1:9")
+    assert r.exit_code == 2 and len(r.stderr.strip().splitlines()) == 1 and "only the simulator" in r.stderr
+    r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "validate", "--protocol", "bandwidth", "--profile", "ideal",
+                "--workers", "1", "--json")
+    assert r.exit_code == 0, r.stderr
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert {row["axis"] for row in out["results"]} >= {"x", "y"}
+    for row in out["results"]:  # ideal profile: the measured response is the predicted one
+        assert abs(row["bandwidth_hz"] - row["predicted_bandwidth_hz"]) < 0.05 * row["predicted_bandwidth_hz"], row

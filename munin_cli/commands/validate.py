@@ -42,7 +42,7 @@ def register(app: typer.Typer) -> None:
     @with_options(**RUN_OPTIONS, protocol="--protocol", protocol_file="--protocol-file", resume="--resume", resume_id="--id")
     def validate_cmd(
         ctx: typer.Context,
-        protocol: Annotated[str, typer.Option("--protocol", help="step (ch 6-1, app. B), spring (ch 6-2) or mass (ch 6-3).")],
+        protocol: Annotated[str, typer.Option("--protocol", help="step (ch 6-1, app. B), spring (ch 6-2), mass (ch 6-3) or bandwidth (the force estimate against the simulator's truth).")],
         device: DeviceOption = "sim",
         device_file: DeviceFileOption = None,
         profile: ProfileOption = DEFAULT_PROFILE,
@@ -61,11 +61,25 @@ def register(app: typer.Typer) -> None:
         PNG figures) under the reports dir; the runs are logged under the data dir."""
         c = ctx_obj(ctx)
         check_tag(tag)
-        if protocol not in PROTOCOL_NAMES:
-            raise InputError(f"--protocol: expected one of {', '.join(PROTOCOL_NAMES)}, got {protocol!r}")
+        if protocol not in PROTOCOL_NAMES + ("bandwidth",):
+            raise InputError(f"--protocol: expected one of {', '.join(PROTOCOL_NAMES + ('bandwidth',))}, got {protocol!r}")
         existing_file(protocol_file, "--protocol-file", f"{protocol} protocol file (TOML)")
         spec = resolve_device(device, device_file, c)
         from munin_cli.engine import make_executor
+
+        if protocol == "bandwidth":  # the force estimate's frequency response against the simulator's truth (issue 14)
+            from munin_cli.jobs.bandwidth import run_bandwidth
+
+            with make_executor(workers, scheduler) as ex:
+                out = run_bandwidth(spec.params, c.data_dir, c.reports_dir, profile=profile, protocol_file=protocol_file, seed=seed,
+                                    backend=spec.backend, tag=tag, executor=ex if not spec.is_hardware else None)
+            if json_out:
+                print_json({k: out[k] for k in ("protocol", "report", "report_id", "runs", "results", "friction_table", "wall_s")})
+            else:
+                for r in out["results"]:
+                    print("  " + ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in r.items()))
+                print(f"{len(out['runs'])} runs in {out['wall_s']:.1f} s; report in {out['report']}")
+            return
 
         if resume_id and not resume:
             raise InputError("--id: goes with --resume (the validation to continue)")
