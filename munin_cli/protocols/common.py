@@ -355,11 +355,11 @@ def load_runs(run_dirs: Sequence[str | Path], *, include_unfinished: bool | None
         if why:
             rid = str(meta.get("run_id", Path(d).name))
             if not keep_all:
-                warn(f"run {rid}: {why}: left out of the results (include it with --include-unfinished)")
+                warn(f"run {rid}: {why}: left out of the results (`munin report --include-unfinished` keeps it)")
                 out.left_out.append({"run_id": rid, "run_dir": str(r.run_dir), "state": r.state,
                                      "end_reason": str(meta.get("end_reason", "running")), "why": why})
                 continue
-            warn(f"run {rid}: {why}: included as asked (--include-unfinished)")
+            warn(f"run {rid}: {why}: included as asked")
         plan = plan_of(meta)
         c = plan.controller
         t0 = float(getattr(c, "lead_in_s", 0.0)) if plan.device.is_hardware else 0.0
