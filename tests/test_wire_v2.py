@@ -228,3 +228,32 @@ def test_missed_deadlines_above_1_percent_are_warned_and_recorded(capsys):
     hw = {"timing": {"ticks": 1000, "missed_deadlines": 10}}
     _warn_missed_deadlines(hw, "udp://x")
     assert hw["timing"]["missed_warning"] is False and capsys.readouterr().err == ""
+
+
+def test_munin_hold_speaks_version_2_with_the_data_dirs_key(params, tmp_path):
+    """The key file at <data-dir>/keys/munin.key is all it takes: ``munin hold`` (through the
+    engine) authenticates every datagram, without the version 1 warning; run.toml records it."""
+    from munin_cli import logs
+    from test_udp_emulator import _home_record, relaxed_device_file
+
+    keyfile = wire.key_path(tmp_path, params.name)
+    keyfile.parent.mkdir(parents=True)
+    keyfile.write_text(wire.new_key_text())
+    os.chmod(keyfile, 0o600)
+    emu = DeviceEmulator(params, seed=9, watchdog_s=0.2, key=wire.load_key(keyfile)).start()
+    try:
+        _home_record(tmp_path, emu)
+        relaxed_device_file(tmp_path, 0.2)
+        env = dict(os.environ)
+        env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+        p = subprocess.run([sys.executable, "-m", "munin_cli", "--data-dir", str(tmp_path), "hold", "--device", emu.url,
+                            "--duration", "1", "--yes"], capture_output=True, text=True, cwd=REPO, env=env, timeout=120)
+        rep = emu.report()
+    finally:
+        emu.stop()
+    assert p.returncode == 0, p.stderr
+    assert "not authenticated" not in p.stderr
+    [run_dir] = list((tmp_path / "runs").iterdir())
+    link = logs.read_meta(run_dir)["hardware"]["link"]
+    assert link["wire_version"] == 2 and link["dropped_by_reason"]["bad_auth"] == 0
+    assert rep["wire_version"] == 2 and rep["counters"]["bad_auth"] == 0 and rep["counters"]["accepted"] > 900
