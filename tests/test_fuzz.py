@@ -194,3 +194,34 @@ def test_run_admittance_options_exit_0_or_2(tmp_path, run_cli, opt, value):
     assert "Traceback" not in res.stderr, res.stderr
     if res.exit_code == 2:
         assert res.stderr.startswith("munin: error: ") and res.stderr.count("\n") == 1, res.stderr
+
+
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(
+    opt=st.sampled_from(["--theta-hz", "--xy-hz", "--zeta", "--filter-hz", "--filter-zeta", "--current-noise", "--kalman-q-w"]),
+    value=st.one_of(numbers, st.text(min_size=1, max_size=20).filter(lambda s: not s.startswith("-"))),
+)
+def test_place_observer_options_exit_0_or_2(tmp_path, run_cli, opt, value):
+    res = run_cli("--data-dir", str(tmp_path), "place-observer", opt, value, "--no-activate")
+    assert res.exit_code in (0, 2), (opt, value, res.exit_code, res.stderr)
+    assert "Traceback" not in res.stderr, res.stderr
+
+
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(
+    opt=st.sampled_from(["--pose", "--currents", "--duration", "--seed"]),
+    value=st.one_of(numbers, st.lists(numbers, min_size=1, max_size=5).map(",".join),
+                    st.text(min_size=1, max_size=30).filter(lambda s: not s.startswith("-"))),
+)
+def test_simulate_options_exit_0_or_2(tmp_path, run_cli, opt, value):
+    args = {"--pose": "0,0,0", "--currents": "0,0,0,0", "--duration": "0.01", "--profile": "ideal"}
+    if opt == "--duration":
+        try:
+            if float(value) > 0.02:
+                value = "0.02"
+        except ValueError:
+            pass
+    args[opt] = value
+    res = run_cli("--data-dir", str(tmp_path), "simulate", *[x for kv in args.items() for x in kv])
+    assert res.exit_code in (0, 1, 2), (opt, value, res.exit_code, res.stderr)  # 1: a safety stop of a wild pose
+    assert "Traceback" not in res.stderr, res.stderr
