@@ -201,7 +201,7 @@ def test_no_error_below_the_cli_names_a_cli_option():
         (("run-admittance", "--md", "0,1,1", "--duration", "1"), "munin: error: --md: expected desired masses > 0, got [0.0, 1.0, 1.0]"),
         (("run-admittance", "--md", "1,1,1", "--duration", "-1"), "munin: error: --duration: expected a duration > 0 s, got -1.0"),
         (("run-admittance", "--md", "1,1,1", "--duration", "1", "--coriolis", "x"), "munin: error: --coriolis: expected one of complete, thesis, none, got 'x'"),
-        (("validate", "--protocol", "nope"), "munin: error: --protocol: expected one of step, spring, mass, got 'nope'"),
+        (("validate", "--protocol", "nope"), "munin: error: --protocol: expected one of step, spring, mass, bandwidth, got 'nope'"),
         (("identify-friction", "--seed", "-3"), "munin: error: --seed: expected an integer >= 0, got -3"),
         (("simulate", "--pose", "0,0,0", "--currents", "0,0,0,0", "--duration", "1", "--profile", "nope"),
          "munin: error: --profile: expected one of ideal, realistic, cable-replaced, got 'nope'"),
