@@ -4,27 +4,45 @@ The supervisor's limits (speed, workspace) catch a runaway, not an oscillation: 
 oscillation may stay inside them for seconds, and a limit cycle held up by saturation or
 friction (a buzz near the Nyquist frequency: on ``realistic`` Md = 1 kg with KDd = 2000 N s/m
 buzzes at about 400 Hz with 1.5 A rms current and 5 um of motion) completes as if all were
-well. :class:`OscillationWatch` wraps the session's controller and looks, over consecutive
-windows of ``oscillation_window_s`` (device file ``[safety]``, default 50 ms), at
+well. :class:`OscillationWatch` wraps the session's controller. Thresholds are the device
+file's ``[safety]`` keys (defaults and meaning: docs/logs.md, "Safety supervisor limits";
+the reasoning and the measured latencies: docs/zwidth.md).
+
+**Within one period: the half-period growth test.** Per axis (theta, x, y) the controller's own
+velocity estimate ``pdot_hat`` is cut into half-periods at hysteresis crossings: a half-period
+starts when the estimate goes beyond ``+h`` after having been beyond ``-h`` (or the other way
+round), ``h`` = ``oscillation_half_speed_m_s`` (x, y; 20 mm/s) or
+``oscillation_half_speed_rad_s`` (theta; 0.4 rad/s), above the encoder's quantization noise
+in the estimate. The run stops as soon as the running peak ``|pdot_hat|`` of the half-period in
+progress reaches ``oscillation_half_growth`` (1.2) times the peak of the one before, both
+half-periods shorter than ``1 / (2 oscillation_min_hz)`` (15 Hz: 33 ms). An unstable loop's
+mode grows by ``|z|^(N/2)`` per half-period of ``N`` ticks (1.3 to 4 for the unstable points of
+the Z-width map, 4.3 per tick for a Nyquist buzz at Md^-1 KDd = 5000 1/s), so the stop comes
+in the second half-period above ``h``: within one period of the oscillation's onset. What a
+stable session does not do: a push or a reference step from rest is one large half-period
+after noise below ``h`` (no previous peak); a stable rendering's ringing decays from each
+half-period to the next; the operator's own back-and-forth motion is slower than 15 Hz; a
+reference that moves faster than ``h`` in one tick (a step of the schedule, which puts energy in
+on purpose, on any axis) makes the half-periods that started before it no base for a growth.
+
+**Slower or sustained** (the earlier checks, over consecutive windows of
+``oscillation_window_s``, 50 ms):
 
 - a buzz: the tick-to-tick change of a commanded current flips sign from one tick to the next
   with a magnitude above ``oscillation_current_step_A`` (0.2 A) on more than half the ticks of
-  a window (smooth commands, even large ones, change by milliamperes per tick; a reference step
-  is one jump, not an alternation);
-- the rms of the actuated joints' speed (from the measured angles): growing by at least
+  a window (a limit cycle near Nyquist that saturation holds at a constant amplitude);
+- the rms of the actuated joints' speed (from the measured angles) growing by at least
   ``oscillation_growth`` (1.5x) from each window to the next over three windows, above
-  ``oscillation_speed_rad_s`` (0.05 rad/s), the run stops (a push by the operator starts a
-  motion that grows for one window, not three);
+  ``oscillation_speed_rad_s`` (0.05 rad/s): growth slower than the half-period test sees;
 - a sustained oscillation held up by saturation: in three consecutive windows the commanded
   currents at the current limit for more than half the ticks while the fastest joint's speed
   reverses at least twice per window, stays above ``oscillation_speed_rad_s`` and does not
-  decay (each window's rms at least 0.8 of the one before): a stable rendering's transient
-  (a stiff, lightly damped step that saturates) decays within a few windows; an unstable one
-  that hits the current limit stops growing and would go on forever.
+  decay (each window's rms at least 0.8 of the one before).
 
 A stop raises :class:`munin_cli.errors.ControllerStop` with reason ``oscillation``: the session
-logs the row, zeroes the currents and ends with exit 1. The checks cost a few float operations
-per tick.
+logs the row, zeroes the currents and ends with exit 1. The checks are scalar float arithmetic
+on attributes and preallocated lists; nothing is allocated per tick (about 1.5 us per tick in
+CPython, benchmarks in docs/zwidth.md).
 """
 
 from __future__ import annotations
@@ -32,6 +50,9 @@ from __future__ import annotations
 import math
 
 from munin_cli.errors import ControllerStop
+
+_AXIS_NAMES = ("theta", "x", "y")
+_AXIS_UNITS = ("rad/s", "m/s", "m/s")
 
 
 class OscillationWatch:
@@ -47,17 +68,42 @@ class OscillationWatch:
         self.di_max = float(limits.oscillation_current_step_A)
         self.growth = float(limits.oscillation_growth)
         self.v_min = float(limits.oscillation_speed_rad_s)
-        self._prev_i = None
-        self._prev_q = None
+        self.i_lim = float(current_limit_A) * (1 - 1e-9)
+        # the half-period test: the inner controller's estimator state (None: not an
+        # admittance session, the test is off)
+        inner = getattr(controller, "controller", None)
+        self._obs = getattr(inner, "observer", None) if inner is not None else None
+        if self._obs is not None and not hasattr(getattr(self._obs, "state", None), "pdot_hat"):
+            self._obs = None
+        self._ref = getattr(inner, "p_ref", None) if self._obs is not None else None  # the reference, updated in place
+        self._ref_prev = [float(v) for v in self._ref] if self._ref is not None else [0.0, 0.0, 0.0]
+        self.half_growth = float(limits.oscillation_half_growth)
+        self.h = [float(limits.oscillation_half_speed_rad_s), float(limits.oscillation_half_speed_m_s),
+                  float(limits.oscillation_half_speed_m_s)]
+        self.max_half = max(1, int(0.5 / (float(limits.oscillation_min_hz) * self.ts)))
+        self._sign = [0, 0, 0]  # side of the half-period in progress (+1, -1; 0 before the first)
+        self._peak = [0.0, 0.0, 0.0]  # its running peak |pdot_hat|
+        self._prev = [0.0, 0.0, 0.0]  # the previous half-period's peak (0: none that counts)
+        self._prev_len = [0, 0, 0]  # its length in ticks
+        self._k0 = [0, 0, 0]  # tick its half-period started
+        self._tick = 0
+        self._mean = [0.0, 0.0, 0.0]
+        self._alpha = min(1.0, 2.0 * math.pi * float(limits.oscillation_min_hz) / 3.0 * self.ts)
+        self._k_step = 0  # tick of the last reference step (on any axis)
+        # the window checks
         self._k = 0
         self._alt = 0
-        self._prev_d = None
+        self._has_i = False
+        self._has_d = False
+        self._pi = [0.0, 0.0, 0.0, 0.0]  # previous commanded currents
+        self._pd = [0.0, 0.0, 0.0, 0.0]  # previous tick-to-tick changes
+        self._pq = [0.0, 0.0, 0.0, 0.0]  # previous measured angles
         self._v2 = 0.0
-        self._hist: list[float] = []
-        self.i_lim = float(current_limit_A) * (1 - 1e-9)
+        self._hist = [0.0, 0.0, 0.0, 0.0]  # the last four windows' speed rms, oldest first
+        self._n_hist = 0
         self._sat = 0
         self._rev = 0
-        self._sign = 0.0
+        self._vsign = 0.0
         self._held = 0
         self._v_prev = 0.0
 
@@ -66,52 +112,118 @@ class OscillationWatch:
 
     def step(self, sample):
         cmd = self._step(sample)
-        c = cmd.tolist() if hasattr(cmd, "tolist") else list(cmd)
-        q = sample.q_rad
-        q0, q1, q2, q3 = float(q[0]), float(q[1]), float(q[2]), float(q[3])
-        pi, pq = self._prev_i, self._prev_q
-        if pi is not None:
-            d0, d1, d2, d3 = c[0] - pi[0], c[1] - pi[1], c[2] - pi[2], c[3] - pi[3]
-            pd = self._prev_d
-            if pd is not None:
+        self._tick += 1
+        obs = self._obs
+        if obs is not None:
+            self._half_periods(obs.state.pdot_hat, self._ref)
+        self._windows(cmd, sample.q_rad)
+        return cmd
+
+    # ------------------------------------------------------------------ half-period growth
+    def _half_periods(self, v, ref) -> None:
+        k = self._tick
+        sign, peak, prev, k0, h = self._sign, self._peak, self._prev, self._k0, self.h
+        rp, ts = self._ref_prev, self.ts
+        mean, a_m = self._mean, self._alpha
+        for i in (0, 1, 2):
+            m = mean[i] + a_m * (v[i] - mean[i])  # a slow mean (first order, oscillation_min_hz / 3): a drift is not a half-period
+            mean[i] = m
+            x = v[i] - m
+            hi = h[i]
+            if ref is not None:
+                r = ref[i]
+                if abs(r - rp[i]) > hi * ts:  # the reference moved faster than h: a step of the schedule, not the loop
+                    self._k_step = k
+                rp[i] = r
+            if x > hi:
+                s = 1
+            elif x < -hi:
+                s = -1
+            else:
+                s = 0
+            if s != 0 and s != sign[i]:
+                # a hysteresis crossing closes the half-period in progress
+                n = k - k0[i]
+                prev[i] = peak[i] if sign[i] != 0 and n <= self.max_half and k0[i] > self._k_step else 0.0
+                self._prev_len[i] = n
+                sign[i] = s
+                peak[i] = 0.0
+                k0[i] = k
+            if s != 0 and s == sign[i]:
+                a = x if x > 0 else -x
+                if a > peak[i]:
+                    peak[i] = a
+                    p = prev[i]
+                    if p > 0.0 and a >= self.half_growth * p and k - k0[i] <= self.max_half:
+                        self._stop_half(i, p, a)
+
+    def _stop_half(self, i: int, p: float, a: float) -> None:
+        n = self._prev_len[i]
+        f = 1.0 / (2.0 * n * self.ts) if n > 0 else math.nan
+        raise ControllerStop("oscillation", f"oscillation: the velocity estimate in {_AXIS_NAMES[i]} grew from {p:.3g} to {a:.3g} "
+                             f"{_AXIS_UNITS[i]} from one half-period to the next ({n} ticks, about {f:.0f} Hz; limit "
+                             f"safety.oscillation_half_growth = {self.half_growth:g}): a growing oscillation, the gains are "
+                             "outside the stable range")
+
+    # ------------------------------------------------------------------ window checks
+    def _windows(self, c, q) -> None:
+        c0, c1, c2, c3 = c[0], c[1], c[2], c[3]
+        q0, q1, q2, q3 = q[0], q[1], q[2], q[3]
+        pi, pd, pq = self._pi, self._pd, self._pq
+        if self._has_i:
+            d0, d1, d2, d3 = c0 - pi[0], c1 - pi[1], c2 - pi[2], c3 - pi[3]
+            if self._has_d:
                 lim = self.di_max
                 if ((d0 * pd[0] < 0 and abs(d0) > lim) or (d1 * pd[1] < 0 and abs(d1) > lim) or (d2 * pd[2] < 0 and abs(d2) > lim)
                         or (d3 * pd[3] < 0 and abs(d3) > lim)):
                     self._alt += 1
-            self._prev_d = (d0, d1, d2, d3)
+            pd[0], pd[1], pd[2], pd[3] = d0, d1, d2, d3
+            self._has_d = True
             v0, v1, v2, v3 = q0 - pq[0], q1 - pq[1], q2 - pq[2], q3 - pq[3]
-            self._v2 += max(v0 * v0, v1 * v1, v2 * v2, v3 * v3) / (self.ts * self.ts)
-            vm = v0 if abs(v0) >= max(abs(v1), abs(v2), abs(v3)) else v1 if abs(v1) >= max(abs(v2), abs(v3)) else v2 if abs(v2) >= abs(v3) else v3
+            a0, a1, a2, a3 = abs(v0), abs(v1), abs(v2), abs(v3)
+            vm = v0
+            am = a0
+            if a1 > am:
+                vm, am = v1, a1
+            if a2 > am:
+                vm, am = v2, a2
+            if a3 > am:
+                vm, am = v3, a3
+            self._v2 += am * am
             if vm != 0.0:
                 sg = 1.0 if vm > 0 else -1.0
-                if self._sign and sg != self._sign:
+                if self._vsign and sg != self._vsign:
                     self._rev += 1
-                self._sign = sg
-        if max(abs(c[0]), abs(c[1]), abs(c[2]), abs(c[3])) >= self.i_lim:
+                self._vsign = sg
+        if max(abs(c0), abs(c1), abs(c2), abs(c3)) >= self.i_lim:
             self._sat += 1
-        self._prev_i, self._prev_q = c, (q0, q1, q2, q3)
+        pi[0], pi[1], pi[2], pi[3] = c0, c1, c2, c3
+        pq[0], pq[1], pq[2], pq[3] = q0, q1, q2, q3
+        self._has_i = True
         self._k += 1
         if self._k >= self.n:
-            alt = self._alt
-            v = math.sqrt(self._v2 / self.n)
-            held = self._sat > self.n // 2 and self._rev >= 2 and v > self.v_min and v >= 0.8 * self._v_prev
-            self._held = self._held + 1 if held else 0
-            self._v_prev = v
-            self._k, self._alt, self._v2, self._sat, self._rev = 0, 0, 0.0, 0, 0
-            if self._held >= 3:
-                raise ControllerStop("oscillation", f"oscillation: saturated current with the joints reversing over "
-                                     f"{3 * self.n * self.ts * 1e3:.0f} ms at {v:.2f} rad/s rms (a sustained oscillation held up by "
-                                     "saturation; the gains are outside the stable range)")
-            if alt > self.n // 2:
-                raise ControllerStop("oscillation", f"oscillation: a commanded current alternated by more than {self.di_max:g} A "
-                                     f"from tick to tick on {alt} of {self.n} ticks (a buzz near the Nyquist frequency; "
-                                     "safety.oscillation_current_step_A)")
-            h = self._hist
-            h.append(v)
-            if len(h) > 4:
-                h.pop(0)
-            if len(h) == 4 and h[-1] > self.v_min and all(b >= self.growth * a and a > 0 for a, b in zip(h, h[1:])):
-                raise ControllerStop("oscillation", f"oscillation: the joint speed rms grew {h[-1] / h[0]:.1f}x over "
-                                     f"{3 * self.n * self.ts * 1e3:.0f} ms to {h[-1]:.2f} rad/s (limit safety.oscillation_growth = "
-                                     f"{self.growth:g} per window)")
-        return cmd
+            self._close_window()
+
+    def _close_window(self) -> None:
+        alt = self._alt
+        v = math.sqrt(self._v2 / self.n) / self.ts
+        held = self._sat > self.n // 2 and self._rev >= 2 and v > self.v_min and v >= 0.8 * self._v_prev
+        self._held = self._held + 1 if held else 0
+        self._v_prev = v
+        self._k, self._alt, self._v2, self._sat, self._rev = 0, 0, 0.0, 0, 0
+        if self._held >= 3:
+            raise ControllerStop("oscillation", f"oscillation: saturated current with the joints reversing over "
+                                 f"{3 * self.n * self.ts * 1e3:.0f} ms at {v:.2f} rad/s rms (a sustained oscillation held up by "
+                                 "saturation; the gains are outside the stable range)")
+        if alt > self.n // 2:
+            raise ControllerStop("oscillation", f"oscillation: a commanded current alternated by more than {self.di_max:g} A "
+                                 f"from tick to tick on {alt} of {self.n} ticks (a buzz near the Nyquist frequency; "
+                                 "safety.oscillation_current_step_A)")
+        h = self._hist
+        h[0], h[1], h[2], h[3] = h[1], h[2], h[3], v
+        self._n_hist = min(4, self._n_hist + 1)
+        if (self._n_hist == 4 and h[3] > self.v_min and h[0] > 0 and h[1] >= self.growth * h[0] and h[2] >= self.growth * h[1]
+                and h[3] >= self.growth * h[2]):
+            raise ControllerStop("oscillation", f"oscillation: the joint speed rms grew {h[3] / h[0]:.1f}x over "
+                                 f"{3 * self.n * self.ts * 1e3:.0f} ms to {h[3]:.2f} rad/s (limit safety.oscillation_growth = "
+                                 f"{self.growth:g} per window)")

@@ -168,6 +168,10 @@ _SAFETY_KEYS = {
     "oscillation_current_step_A": (0.2, "a current > 0 in A (a tick-to-tick change of a commanded current that alternates: a buzz)"),
     "oscillation_growth": (1.5, "a factor > 0 (window-to-window growth of the joint speed rms)"),
     "oscillation_speed_rad_s": (0.05, "a rate > 0 in rad/s (below it no growth counts)"),
+    "oscillation_half_growth": (1.2, "a factor > 0 (a half-period's peak of the velocity estimate over the one before)"),
+    "oscillation_half_speed_m_s": (0.02, "a speed > 0 in m/s (x, y: the half-period test's hysteresis)"),
+    "oscillation_half_speed_rad_s": (0.4, "a rate > 0 in rad/s (theta: the half-period test's hysteresis)"),
+    "oscillation_min_hz": (15.0, "a frequency > 0 in Hz (slower half-periods are the operator's own motion)"),
 }
 
 
@@ -186,6 +190,10 @@ class SafetyLimits:
     oscillation_current_step_A: float = 0.2
     oscillation_growth: float = 1.5
     oscillation_speed_rad_s: float = 0.05
+    oscillation_half_growth: float = 1.2
+    oscillation_half_speed_m_s: float = 0.02
+    oscillation_half_speed_rad_s: float = 0.4
+    oscillation_min_hz: float = 15.0
 
     @classmethod
     def from_device(cls, params, **overrides) -> "SafetyLimits":
