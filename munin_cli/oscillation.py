@@ -41,8 +41,8 @@ on purpose, on any axis) makes the half-periods that started before it no base f
 
 A stop raises :class:`munin_cli.errors.ControllerStop` with reason ``oscillation``: the session
 logs the row, zeroes the currents and ends with exit 1. The checks are scalar float arithmetic
-on attributes and preallocated lists; nothing is allocated per tick (about 1.5 us per tick in
-CPython, benchmarks in docs/zwidth.md).
+on attributes and preallocated lists; no list, tuple or array is built per tick (the cost per
+tick: docs/zwidth.md).
 """
 
 from __future__ import annotations
