@@ -15,9 +15,8 @@ an append-only journal (``_journal-NNNNNN.rows``: a small header, then raw float
 at any moment (SIGKILL) loses at most that many rows; the journal of a part is removed once the
 part is on disk. Readers read the parts and, for a part that is missing, its journal. Parts and
 ``run.toml`` are written under a unique hidden name (``.`` prefix, created exclusively and
-never through a symbolic link), fsynced (each part as it is written in background mode, all of
-them at close otherwise) and renamed atomically (``os.replace``), so a final name holds only a
-complete file. The samples live in their own folder because pyarrow would try to read
+never through a symbolic link), fsynced (each part as it is written, on the writer's worker
+thread) and renamed atomically (``os.replace``), so a final name holds only a complete file. The samples live in their own folder because pyarrow would try to read
 ``run.toml`` as Parquet; pyarrow ignores the ``.`` and ``_`` names.
 
 Rows are buffered in one preallocated float64 array (no per-tick DataFrame or dict); integer
@@ -32,6 +31,7 @@ import json
 import math
 import os
 import secrets
+import socket
 import struct
 import subprocess
 import sys
@@ -127,6 +127,78 @@ def temp_name(path: Path) -> Path:
     """A unique hidden name beside ``path`` (``.<name>.<pid>-<random>.tmp``)."""
     path = Path(path)
     return path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp")
+
+
+def temp_files(run_dir: str | Path) -> list[Path]:
+    """The hidden temporary files (``.*.tmp``; munin names them :func:`temp_name`:
+    ``.<name>.<pid>-<random>.tmp``) in a run folder and its samples folder, in order: files
+    being written, or left by a write that a kill cut short. Every reader ignores them (pyarrow
+    and pandas too: the ``.`` prefix)."""
+    out: list[Path] = []
+    for d in (Path(run_dir), Path(run_dir) / SAMPLES_DIR):
+        try:
+            out += sorted(f for f in d.iterdir() if f.name.startswith(".") and f.name.endswith(".tmp") and f.is_file())
+        except OSError:
+            continue
+    return out
+
+
+def _temp_pid(name: str) -> int | None:
+    """The writer's process id in a :func:`temp_name`, or None if ``name`` is not one."""
+    stem = name[:-4] if name.endswith(".tmp") else ""
+    tail = stem.rsplit(".", 1)[-1] if "." in stem[1:] else ""
+    pid, _, token = tail.partition("-")
+    return int(pid) if pid.isdigit() and pid.isascii() and token and all(c in "0123456789abcdef" for c in token) else None
+
+
+def _process_gone(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except (PermissionError, OverflowError, OSError):
+        return False  # someone else's process (or not checkable): it may be writing
+    return False
+
+
+def tidy_temp_files(run_dir: str | Path, meta: Mapping | None = None) -> tuple[list[str], list[Path]]:
+    """Remove the temporary files of ``run_dir`` that no writer will finish: all of them when
+    ``run.toml`` says the run ended (its writer waited for every write before), else those of a
+    writer process that is gone (the writer's host and pid are in ``run.toml``'s ``[writer]``;
+    on another host, or for a name without a pid, nothing is removed). Returns ``(messages, kept)``: one line per file removed
+    or that could not be removed, naming it, and the files left (a writer may be writing them)."""
+    run_dir = Path(run_dir)
+    files = temp_files(run_dir)
+    if not files:
+        return [], []
+    if meta is None:
+        try:
+            meta = read_meta(run_dir)
+        except InputError:
+            meta = {}
+    finished = str(meta.get("end_reason", RUNNING)) != RUNNING
+    wr = meta.get("writer") if isinstance(meta.get("writer"), Mapping) else {}
+    here = wr.get("host") == socket.gethostname()
+    msgs, kept = [], []
+    for f in files:
+        pid = _temp_pid(f.name)
+        if finished:
+            why = "the run has ended"
+        elif here and pid is not None and _process_gone(pid):
+            why = f"its writer, process {pid}, is gone"
+        else:
+            kept.append(f)
+            continue
+        try:
+            f.unlink()
+        except FileNotFoundError:
+            continue
+        except OSError as exc:
+            msgs.append(f"{f}: temporary file left by a write cut short; cannot remove it ({exc.strerror or exc}); ignored")
+            kept.append(f)
+            continue
+        msgs.append(f"{f}: removed a temporary file left by a write cut short ({why}); the samples it held are in the run's journal")
+    return msgs, kept
 
 
 def open_exclusive(path: Path):
@@ -365,11 +437,13 @@ class RunWriter:
     of wall time, checked at the journal writes, when given) the buffer becomes the next
     Parquet part and its journal is removed. ``n_samples`` counts the rows on disk.
 
-    ``background=True`` does the journal writes on one worker thread and the parts' encoding
-    and fsync on another (double buffering: the loop fills the next buffer while the previous
-    part is encoded; at most three buffers, after which ``append`` waits for the oldest
-    write), so that no tick waits for the disk: for real-time loops. Inline (the lockstep
-    simulator) the parts are fsynced at close.
+    Parts are encoded, written, fsynced and renamed on a worker thread, every run on disk
+    (double buffering: the loop fills the next buffer while the previous part is written; at
+    most three buffers, after which ``append`` waits for the oldest write): a part is durable
+    about one write after its hand-over, not only at close, and the tick never waits for an
+    fsync. The journal writes are inline (one ``write()`` of the new rows), or with
+    ``background=True`` on a second worker thread, so that no tick waits for the disk at all:
+    for real-time loops. :meth:`wait_written` waits for the parts handed over.
 
     An error of a write (disk full, folder gone; a :class:`munin_cli.errors.DiskError`, an
     ``OSError``) is raised once, by the first of these calls after the write has failed: an
@@ -440,20 +514,23 @@ class RunWriter:
         self._closed = False
         self._failed = False
         self._jfds: dict[int, int] = {}
-        self._unsynced: list[Path] = []
         self.background = bool(background)
         self._free: list = []
         self._pending: list = []  # (future, buffer, memoryview), oldest first
         self._jpending: list = []  # journal write futures, oldest first
         self._executor = None
         self._jexecutor = None
-        if self.background:
+        if self.run_dir is not None:
             from concurrent.futures import ThreadPoolExecutor
 
+            # every run on disk: parts encoded, written, fsynced and renamed off the tick
             self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="munin-log")
-            self._jexecutor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="munin-journal")
+            if self.background:  # real-time loops: the journal writes off the tick too
+                self._jexecutor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="munin-journal")
         self.meta = dict(meta)
         self.meta.setdefault("end_reason", RUNNING)
+        # who writes this folder: a temporary file of a process that is gone is a leftover
+        self.meta.setdefault("writer", {"host": socket.gethostname(), "pid": os.getpid()})
         self.meta["columns"] = list(self.columns)
         self.meta["journal_rows"] = self.journal_rows if self.run_dir is not None else 0
         self._raised = False
@@ -469,9 +546,9 @@ class RunWriter:
     def _discard_empty_folder(self) -> None:
         """A run folder whose run.toml could not be written at the start holds nothing: remove
         it (only if empty), so no run folder without a run.toml is left behind."""
-        if self._executor is not None:
-            self._executor.shutdown(wait=False)
-            self._jexecutor.shutdown(wait=False)
+        for ex in (self._executor, self._jexecutor):
+            if ex is not None:
+                ex.shutdown(wait=False)
         for d in (self.samples_dir, self.run_dir):
             try:
                 d.rmdir()
@@ -560,12 +637,11 @@ class RunWriter:
         final = self.samples_dir / part_name(index)
         try:
             data = encode_part(table)
-            write_file_atomic(final, lambda fh: fh.write(data), what="writing the run log", sync=self.background)
+            # fsynced before its rename: a power cut leaves the part complete or not there
+            write_file_atomic(final, lambda fh: fh.write(data), what="writing the run log")
         except BaseException:
             self._failed = True
             raise
-        if not self.background:
-            self._unsynced.append(final)
         try:
             os.unlink(self.samples_dir / journal_name(index))
         except FileNotFoundError:
@@ -609,22 +685,25 @@ class RunWriter:
         self._j0 = 0
         self._jnext = min(self.part_rows, self.journal_rows)
         rb = self._row_bytes
-        if self._executor is None:
-            try:
-                self._write_part(self._buf, k, index)
-            except BaseException:
-                if self.run_dir is not None and j0 < k:  # keep the rows in the part's journal
-                    try:
-                        self._jwrite(index, self._mem, j0 * rb, k * rb)
-                    except OSError:
-                        pass
-                    finally:
-                        self._jclose(index)
-                raise
+        if self._executor is None:  # memory mode: the part is kept as an Arrow table
+            self._write_part(self._buf, k, index)
             return
-        if self.run_dir is not None and j0 < k:  # the last rows go to the journal too, until the part is on disk
-            self._jpending.append(self._jexecutor.submit(self._jwrite, index, self._mem, j0 * rb, k * rb))
-        closed = self._jexecutor.submit(self._jclose, index)
+        # the last rows go to the journal too, until the part is on disk (a kill between the
+        # hand-over and the rename loses nothing)
+        jerr = None
+        if self._jexecutor is None:
+            try:
+                if j0 < k:
+                    self._jwrite(index, self._mem, j0 * rb, k * rb)
+            except DiskError as exc:  # the part is still handed over; the error raised below
+                jerr = exc
+            finally:
+                self._jclose(index)
+            closed = None
+        else:
+            if j0 < k:
+                self._jpending.append(self._jexecutor.submit(self._jwrite, index, self._mem, j0 * rb, k * rb))
+            closed = self._jexecutor.submit(self._jclose, index)
         fut = self._executor.submit(self._write_part, self._buf, k, index, closed)
         self._pending.append((fut, self._buf, self._mem))
         # take the loop's next buffer before checking the worker: a write error raised by the
@@ -646,6 +725,8 @@ class RunWriter:
                 fut0.result()
             except BaseException as exc:
                 self._worker_error(exc, None)
+        if jerr is not None:
+            self._worker_error(jerr, None)
         self._reap(wait_all=False)
         self._jreap(wait_all=False)
 
@@ -664,24 +745,12 @@ class RunWriter:
     def closed(self) -> bool:
         return self._closed
 
-    def _sync_parts(self) -> None:
-        """fsync the parts written inline since the last sync, then the samples folder."""
-        for f in self._unsynced:
-            try:
-                fd = os.open(f, os.O_RDONLY | _O_CLOEXEC)
-            except FileNotFoundError:
-                continue
-            except OSError as exc:
-                raise DiskError("syncing the run log", f, exc) from None
-            try:
-                os.fsync(fd)
-            except OSError as exc:
-                raise DiskError("syncing the run log", f, exc) from None
-            finally:
-                os.close(fd)
-        if self._unsynced or self.background:
-            fsync_dir(self.samples_dir)
-        self._unsynced = []
+    def wait_written(self) -> None:
+        """Wait until every part handed over so far is on disk (written, fsynced, renamed, its
+        journal removed); raise a write error the way :meth:`flush` does. For tests and tools
+        that look at the folder while the run goes: the loop never needs it."""
+        self._reap(wait_all=True)
+        self._jreap(wait_all=True)
 
     def close(self, end_reason: str, **end_fields: Any) -> None:
         """Write the last part (and wait for the workers), fsync the parts, and rewrite
@@ -700,15 +769,16 @@ class RunWriter:
                         self._reap(wait_all=True, collect=errors)
                         self._jreap(wait_all=True, collect=errors)
                     finally:
-                        self._executor.shutdown(wait=True)
-                        self._jexecutor.shutdown(wait=True)
+                        for ex in (self._executor, self._jexecutor):
+                            if ex is not None:
+                                ex.shutdown(wait=True)
                 for index in list(self._jfds):
                     self._jclose(index)
             if errors and not self._raised:
                 self._raised = True
                 raise errors[0]
             if self.run_dir is not None:
-                self._sync_parts()
+                fsync_dir(self.samples_dir)  # the journals' removals (each part's rename was)
         finally:
             self._closed = True
             self.meta.update(end_fields)
@@ -918,13 +988,15 @@ def _journal_rows(path: Path) -> int:
 @dataclass
 class RunData:
     """A run as read: ``meta`` (run.toml), ``samples`` (DataFrame), ``problems`` (one line per
-    unreadable or missing file, naming it), ``journal_rows`` (rows recovered from journals)."""
+    unreadable or missing file, naming it), ``journal_rows`` (rows recovered from journals),
+    ``leftovers`` (temporary files of writes cut short: removed, or ignored; not damage)."""
 
     run_dir: Path
     meta: dict
     samples: Any
     problems: list = field(default_factory=list)
     journal_rows: int = 0
+    leftovers: list = field(default_factory=list)  # temporary files removed or ignored (one line each)
 
     @property
     def damaged(self) -> bool:
@@ -984,6 +1056,7 @@ def load_run(run: str | Path, *, runs_dir: str | Path | None = None, columns: Se
 
     run_dir = _resolve_run_dir(run, runs_dir)
     meta = read_meta(run_dir)
+    leftovers, _ = tidy_temp_files(run_dir, meta)
     problems: list[str] = []
     cols = list(columns) if columns is not None else None
     release_memory()  # what earlier reads freed, before this one allocates (a long run: hundreds of MB)
@@ -1044,9 +1117,9 @@ def load_run(run: str | Path, *, runs_dir: str | Path | None = None, columns: Se
     if str(meta.get("end_reason", RUNNING)) != RUNNING and isinstance(n_meta, int) and not isinstance(n_meta, bool) and len(df) < n_meta:
         problems.append(f"{run_dir / RUN_FILE}: n_samples = {n_meta} but {len(df)} samples are readable")
     if warn_problems:
-        for p in problems:
+        for p in leftovers + problems:
             warn(p)
-    return RunData(run_dir, meta, df, problems, jrows)
+    return RunData(run_dir, meta, df, problems, jrows, leftovers)
 
 
 def release_memory() -> None:
@@ -1152,8 +1225,10 @@ def list_runs(runs_dir: str | Path, *, warn_problems: bool = False) -> list[dict
     """One dict per run folder under ``runs_dir`` (sorted by id): ``id``, ``path``,
     ``protocol``, ``start_utc``, ``n_samples``, ``end_reason`` (``"unfinished"`` for a run whose
     ``run.toml`` still says running: killed, or still going), ``state`` (``complete``,
-    ``unfinished``, ``damaged``) and ``problems`` (cheap checks: run.toml readable, the parts it
-    counts present and not empty; unfinished runs' parts are counted from their footers)."""
+    ``unfinished``, ``damaged``), ``problems`` (cheap checks: run.toml readable, the parts it
+    counts present and not empty; unfinished runs' parts are counted from their footers) and
+    ``temp_files`` (temporary files a live writer may still be writing; those of a writer that
+    is gone are removed first, :func:`tidy_temp_files`, warned about with ``warn_problems``)."""
     runs_dir = Path(runs_dir)
     if not runs_dir.is_dir():
         return []
@@ -1173,12 +1248,17 @@ def list_runs(runs_dir: str | Path, *, warn_problems: bool = False) -> list[dict
         except InputError as exc:
             probs = [str(exc)]
             out.append({"id": d.name, "path": d, "protocol": "?", "start_utc": "", "n_samples": count_samples(d),
-                        "end_reason": "unreadable run.toml", "state": "damaged", "problems": probs})
+                        "end_reason": "unreadable run.toml", "state": "damaged", "problems": probs,
+                        "temp_files": [str(f) for f in temp_files(d)]})
             if warn_problems:
                 warn(probs[0])
             continue
         reason = str(meta.get("end_reason", RUNNING))
         n = meta.get("n_samples")
+        tidied, kept = tidy_temp_files(d, meta)
+        if warn_problems:
+            for m in tidied:
+                warn(m)
         probs = []
         if reason == RUNNING:
             reason = "unfinished"
@@ -1201,6 +1281,7 @@ def list_runs(runs_dir: str | Path, *, warn_problems: bool = False) -> list[dict
                 "end_reason": reason,
                 "state": "damaged" if probs else "unfinished" if reason == "unfinished" else "complete",
                 "problems": probs,
+                "temp_files": [str(f) for f in kept],
             }
         )
     return out

@@ -21,12 +21,16 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 
 from munin_cli import logs
 
 REPO = Path(__file__).resolve().parents[1]
 LIMIT_S = 0.100
+# a power cut loses the rows not in a part: the part being filled and at most the writer's
+# three buffers in flight (docs/logs.md): 4 parts of 1000 rows at 1 kHz
+POWER_CUT_LIMIT_S = (logs.RunWriter._MAX_BUFFERS + 1) * logs.PART_ROWS * 1e-3
 
 _SIM_CHILD = r"""
 import sys
@@ -91,7 +95,12 @@ def _kill_sim_run(tmp_path: Path, device_file: Path, background: bool, delay_s: 
             proc.wait()
     assert proc.returncode == -signal.SIGKILL
     t_reached = float(np.fromfile(reached_file, dtype=np.float64)[0])
+    # what a power cut at that moment would have lost: the rows not yet in a part (a part is
+    # renamed into place only after its fsync; the journal is not fsynced)
+    in_parts = sum(pq.read_metadata(f).num_rows for f in logs.part_files(run_dir))
+    left = logs.temp_files(run_dir)  # a part's write the kill cut short, if it landed in one
     r = logs.load_run(run_dir, warn_problems=False)
+    assert logs.temp_files(run_dir) == [] and len(r.leftovers) == len(left)  # the writer is gone: removed
     t = r.samples["t_s"].to_numpy()
     assert not r.damaged, r.problems
     assert r.meta["end_reason"] == "running" and r.state == "unfinished"
@@ -101,7 +110,8 @@ def _kill_sim_run(tmp_path: Path, device_file: Path, background: bool, delay_s: 
     assert (np.diff(h) >= 0).all() and abs(h[-1] - time.time()) < 120  # the host clock, monotonic here
     [entry] = logs.list_runs(runs)
     assert entry["end_reason"] == "unfinished" and entry["n_samples"] == len(t)
-    return {"lost_s": t_reached - t[-1], "reached_s": t_reached, "rows": len(t), "journal_rows": r.journal_rows}
+    return {"lost_s": t_reached - t[-1], "reached_s": t_reached, "rows": len(t), "journal_rows": r.journal_rows,
+            "power_cut_s": t_reached - (in_parts - 1) * 1e-3, "temp_files": len(left)}
 
 
 @pytest.mark.parametrize("background", [False, True], ids=["inline", "background"])
@@ -112,9 +122,12 @@ def test_sigkill_at_random_points_loses_at_most_100ms_of_device_time(tmp_path, d
         figures.append(_kill_sim_run(tmp_path, device_file, background, rng.uniform(0.0, 0.6), i))
     lost = [f["lost_s"] for f in figures]
     print("\nDURABILITY " + json.dumps({"backend": f"sim ({'background' if background else 'inline'} writer)", "lost_device_s": lost,
-                                        "reached_s": [f["reached_s"] for f in figures], "journal_rows": [f["journal_rows"] for f in figures]}))
+                                        "reached_s": [f["reached_s"] for f in figures], "journal_rows": [f["journal_rows"] for f in figures],
+                                        "power_cut_s": [f["power_cut_s"] for f in figures], "temp_files": [f["temp_files"] for f in figures]}))
     assert max(lost) <= LIMIT_S, figures
     assert min(lost) >= 0.0
+    # parts are fsynced as they are written: behind by the part being filled and those in flight
+    assert max(f["power_cut_s"] for f in figures) <= POWER_CUT_LIMIT_S, figures
 
 
 def test_udp_hardware_run_killed_loses_at_most_100ms(tmp_path):
@@ -166,28 +179,41 @@ def test_udp_hardware_run_killed_loses_at_most_100ms(tmp_path):
     assert max(lost) <= LIMIT_S, lost
 
 
-def test_close_fsyncs_parts_and_run_toml_and_counts_what_is_on_disk(tmp_path, monkeypatch):
-    """Every part and run.toml are fsynced before run.toml's final rename; n_samples is what
-    the parts hold; no journal or temporary file is left."""
-    synced = []
-    real = os.fsync
+def test_each_part_is_fsynced_before_its_rename_and_run_toml_at_close(tmp_path, monkeypatch):
+    """Every part is fsynced under its temporary name before it is renamed to its final name
+    (on the writer's thread, as it is written: a power cut during the run leaves each part
+    complete or absent, never torn), the folders of the renames are fsynced, run.toml at close;
+    n_samples is what the parts hold; no journal or temporary file is left."""
+    events = []
+    real_fsync, real_replace = os.fsync, os.replace
 
-    def spy(fd):
-        synced.append(os.readlink(f"/proc/self/fd/{fd}") if os.path.exists(f"/proc/self/fd/{fd}") else fd)
-        return real(fd)
+    def spy_fsync(fd):
+        events.append(("fsync", Path(os.readlink(f"/proc/self/fd/{fd}")).name))
+        return real_fsync(fd)
 
-    monkeypatch.setattr(os, "fsync", spy)
+    def spy_replace(a, b):
+        events.append(("replace", Path(a).name, Path(b).name))
+        return real_replace(a, b)
+
+    monkeypatch.setattr(os, "fsync", spy_fsync)
+    monkeypatch.setattr(os, "replace", spy_replace)
     _, run_dir = logs.new_run_dir(tmp_path, "test", "sync")
     cols = [("t_s", "f8"), ("counts1", "i8")]
     w = logs.RunWriter(run_dir, cols, {}, part_rows=100, journal_rows=10)
     for k in range(250):
         w.append((k * 1e-3, k))
+    w.wait_written()
+    # parts 0 and 1 are durable while the run goes, not only at close
+    assert [e[2] for e in events if e[0] == "replace" and e[2].startswith("part-")] == ["part-000000.parquet", "part-000001.parquet"]
     w.close("completed")
-    names = [Path(str(s)).name for s in synced]
     for i in range(3):
-        assert f"part-{i:06d}.parquet" in names, names
-    assert any(n.startswith(".run.toml.") for n in names)  # the temporary run.toml, before its rename
-    assert "samples" in names and run_dir.name in names  # the folders of the renames
+        [rep] = [j for j, e in enumerate(events) if e[0] == "replace" and e[2] == f"part-{i:06d}.parquet"]
+        tmp = events[rep][1]
+        assert tmp.startswith(f".part-{i:06d}.parquet.") and tmp.endswith(".tmp")
+        assert ("fsync", tmp) in events[:rep], events  # the data is on disk before the name is
+        assert ("fsync", "samples") in events[rep:], events  # and the rename after it
+    rep = max(j for j, e in enumerate(events) if e[0] == "replace" and e[2] == "run.toml")  # the one at close
+    assert ("fsync", events[rep][1]) in events[:rep] and ("fsync", run_dir.name) in events[rep:]
     meta = logs.read_meta(run_dir)
     assert meta["n_samples"] == 250 == logs.count_samples(run_dir)
     assert not logs.journal_files(run_dir)
@@ -208,6 +234,7 @@ def test_journal_of_a_killed_part_is_read_and_a_torn_row_dropped(tmp_path):
     w = logs.RunWriter(run_dir, cols, {}, part_rows=100, journal_rows=7)
     for k in range(130):
         w.append((k * 1e-3, k - 5, k % 2 == 0))
+    w.wait_written()
     # not closed: like a kill. Part 0 on disk, rows 100..127 journaled (every 7 rows)
     j = logs.journal_files(run_dir)
     assert [f.name for f in j] == ["_journal-000001.rows"]

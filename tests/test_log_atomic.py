@@ -162,8 +162,9 @@ def stalls_in_the_third(path):
 
 
 logs.open_exclusive = stalls_in_the_third
-for k in range(1000):
+for k in range(300):  # part 2 (rows 200..299) is handed over at the 300th row, and stalls
     w.append((k * 1e-3, k, k % 2 == 0, 0.5 * k))
+time.sleep(60)
 """
 
 
@@ -186,8 +187,13 @@ def test_sigkill_in_the_middle_of_a_part_write_leaves_only_complete_parts(tmp_pa
     assert (run_dir / "samples" / written).stat().st_size > 0  # the kill landed in the write
     assert _assert_every_part_complete(run_dir) == 200
     assert [f.name for f in logs.part_files(run_dir)] == ["part-000000.parquet", "part-000001.parquet"]
-    # the third part's first 50 rows were journaled (journal_rows 50) before its write began
+    # the third part's rows were all journaled (journal_rows 50, and the last 50 at the
+    # hand-over) before its write began
     assert [f.name for f in logs.journal_files(run_dir)] == ["_journal-000002.rows"]
     meta, df = logs.read_run(run_dir)
     assert meta["end_reason"] == "running"
-    assert df["counts1"].tolist() == list(range(250))
+    assert df["counts1"].tolist() == list(range(300))
+    # the kill left the third part's temporary file: the reader above ignored it and, its
+    # writer being gone, removed it
+    assert not (run_dir / "samples" / written).exists()
+    assert logs.temp_files(run_dir) == []

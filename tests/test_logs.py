@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 import tomllib
 
 import numpy as np
@@ -64,6 +65,7 @@ def test_parts_are_written_while_running_and_read_back(tmp_path):
     assert meta["end_reason"] == "running" and meta["columns"] == [c for c, _ in COLS]
     for k in range(250):
         w.append((k * 1e-3, k - 100, k % 3 == 0, math.sin(k)))
+    w.wait_written()  # the parts are written on the writer's thread
     # two full parts on disk, 50 rows buffered and journaled (journal_rows 50)
     assert [f.name for f in logs.part_files(w.run_dir)] == ["part-000000.parquet", "part-000001.parquet"]
     assert [f.name for f in logs.journal_files(w.run_dir)] == ["_journal-000002.rows"]
@@ -256,10 +258,87 @@ def test_hidden_temp_parts_are_ignored(tmp_path):
     w = _writer(tmp_path, part_rows=10)
     for k in range(10):
         w.append((k * 1e-3, k, False, 0.0))
+    w.wait_written()
     (w.run_dir / "samples" / ".part-000001.parquet.tmp").write_bytes(b"half a parquet file")
     df = pd.read_parquet(w.run_dir / "samples")
     assert len(df) == 10
     assert len(logs.read_run(w.run_dir)[1]) == 10
+
+
+def _dead_pid() -> int:
+    import subprocess
+    import sys
+
+    p = subprocess.Popen([sys.executable, "-c", "pass"])
+    p.wait()
+    return p.pid
+
+
+def _plant_temp(run_dir, name: str, pid: int):
+    f = run_dir / "samples" / f".{name}.{pid}-0badc0de.tmp"
+    f.write_bytes(b"PAR1 half a part, cut short by SIGKILL")
+    return f
+
+
+def test_a_temporary_part_left_by_a_killed_writer_is_ignored_and_removed(tmp_path, capsys):
+    """A kill in the middle of a part's write leaves its hidden temporary file: the next reader
+    ignores it (its rows are in the journal), removes it because its writer is gone, and says
+    so naming it; the run is unfinished, not damaged."""
+    w = _writer(tmp_path, part_rows=10, journal_rows=5)
+    for k in range(15):
+        w.append((k * 1e-3, k, False, 0.0))
+    w.wait_written()  # not closed: like a kill. Part 0 on disk, rows 10..14 journaled
+    f = _plant_temp(w.run_dir, "part-000001.parquet", _dead_pid())
+    r = logs.load_run(w.run_dir)
+    assert r.samples["counts1"].tolist() == list(range(15))
+    assert r.state == "unfinished" and not r.problems
+    assert not f.exists()
+    assert len(r.leftovers) == 1 and str(f) in r.leftovers[0] and "removed" in r.leftovers[0]
+    err = capsys.readouterr().err
+    assert err.count("munin: warning:") == 1 and str(f) in err
+    # list_runs cleans too (a second planted file), and reports nothing left
+    g = _plant_temp(w.run_dir, "part-000001.parquet", _dead_pid())
+    [entry] = logs.list_runs(tmp_path)
+    assert not g.exists() and entry["temp_files"] == [] and entry["state"] == "unfinished"
+    w.close("completed")
+
+
+def test_a_temporary_file_of_a_live_writer_is_kept(tmp_path):
+    """A temporary file whose writer process is alive (it may be writing it now), or one
+    written on another host, is ignored by the readers but never removed."""
+    w = _writer(tmp_path, part_rows=10, journal_rows=2)
+    for k in range(12):
+        w.append((k * 1e-3, k, False, 0.0))
+    w.wait_written()
+    live = _plant_temp(w.run_dir, "part-000001.parquet", os.getpid())
+    r = logs.load_run(w.run_dir, warn_problems=False)
+    assert live.exists() and r.leftovers == [] and len(r.samples) == 12
+    [entry] = logs.list_runs(tmp_path)
+    assert entry["temp_files"] == [str(live)]
+    live.unlink()
+    # a writer on another host: its pid says nothing here
+    meta = logs.read_meta(w.run_dir)
+    meta["writer"] = {"host": "another-" + meta["writer"]["host"], "pid": 1}
+    logs.write_run_toml(w.run_dir, meta)
+    foreign = _plant_temp(w.run_dir, "part-000001.parquet", _dead_pid())
+    logs.load_run(w.run_dir, warn_problems=False)
+    assert foreign.exists()
+    foreign.unlink()
+    w.close("completed")
+
+
+def test_temporary_files_of_an_ended_run_are_removed(tmp_path):
+    """Once run.toml says the run ended, no writer will finish any temporary file in its folder
+    (close waited for every write): each is removed, a foreign name without a pid too."""
+    w = _writer(tmp_path, part_rows=10)
+    for k in range(12):
+        w.append((k * 1e-3, k, False, 0.0))
+    w.close("completed")
+    planted = [_plant_temp(w.run_dir, "part-000001.parquet", os.getpid()), w.run_dir / ".run.toml.tmp"]
+    planted[1].write_bytes(b"end_reason = ")
+    r = logs.load_run(w.run_dir, warn_problems=False)
+    assert r.state == "complete" and len(r.samples) == 12
+    assert not any(f.exists() for f in planted) and len(r.leftovers) == 2
 
 
 def test_row_of_the_wrong_length_is_refused(tmp_path):
