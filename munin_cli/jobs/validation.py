@@ -33,14 +33,21 @@ def validations_dir(data_dir) -> Path:
 
 
 def _write_state(data_dir, state: dict) -> Path:
-    from munin_cli.logs import dumps_toml
+    """Write the state file atomically and durably: a unique temporary file beside it (created
+    exclusively, never through a link: a stale or planted ``.<id>.toml.tmp`` is neither followed
+    nor in the way), fsynced, renamed over the state file, the folder fsynced
+    (:func:`munin_cli.logs.write_atomic`). A folder that cannot be made or written is a
+    :class:`munin_cli.errors.DiskError` (exit 1) naming it."""
+    from munin_cli.errors import DiskError
+    from munin_cli.logs import dumps_toml, write_atomic
 
     d = validations_dir(data_dir)
-    d.mkdir(parents=True, exist_ok=True)
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise DiskError("creating the validations folder", getattr(exc, "filename", None) or d, exc) from None
     path = d / f"{state['validation']}.toml"
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(dumps_toml(state), encoding="utf-8")
-    tmp.replace(path)
+    write_atomic(path, dumps_toml(state).encode("utf-8"), what="writing the validation state")
     return path
 
 
@@ -51,9 +58,11 @@ def _read_states(data_dir) -> list[dict]:
     out = []
     if d.is_dir():
         for f in sorted(d.glob("*.toml")):
+            if f.name.startswith("."):  # a temporary file (being written, or left by a kill)
+                continue
             try:
                 out.append(tomllib.loads(f.read_text(encoding="utf-8")))
-            except (OSError, tomllib.TOMLDecodeError):
+            except (OSError, ValueError):  # unreadable, not UTF-8, not TOML: not a state to resume
                 continue
     return out
 
@@ -103,6 +112,7 @@ def run_validation(
     friction_table: str | None = None,
     resume: bool | str = False,
     on_start=None,
+    include_unfinished: bool = False,
 ) -> dict[str, Any]:
     """Plan, run and report one validation protocol; returns ``report`` (folder), ``runs``
     (ids), ``run_dirs``, ``results`` (rows of the main table), ``tables``, ``wall_s``.
@@ -116,7 +126,13 @@ def run_validation(
     its missing runs, with its own settings (the plan options given must agree with them).
     Ctrl-C raises :class:`munin_cli.jobs.interrupts.Interrupted` saying which runs are
     complete, how many are missing and how to resume. ``on_start(validation_id)`` is called
-    once the validation's state file exists (a campaign records the id to resume it)."""
+    once the validation's state file exists (a campaign records the id to resume it).
+
+    ``include_unfinished``: analyse runs that did not complete instead of stopping or rerunning:
+    a run a safety check stopped early is kept (warned about) instead of failing the validation
+    (SafetyStop, exit 1), and with ``resume`` a run an earlier session left unfinished (Ctrl-C,
+    kill, safety stop) is kept instead of run again; the report lists them as unfinished
+    (``unfinished``; the runs left out, by default, are in ``left_out``). Ctrl-C still stops."""
     from munin_cli import logs
     from munin_cli.engine import active_friction_table, active_observer
     from munin_cli.protocols.common import bind, default_protocol_file
@@ -160,7 +176,7 @@ def run_validation(
     plans = bind(mod.plan(cfg), params, backend=backend, address=address, profile=profile, seed=seed, observer=observer,
                  friction_table=friction_id, safety=dict(getattr(cfg, "safety", {}) or {}), protocol_file=pf, group=group,
                  repeats=repeats)
-    kept = _complete_runs(data_dir, group, plans) if state else {}
+    kept = _complete_runs(data_dir, group, plans, include_unfinished=include_unfinished) if state else {}
     if state and state.get("backend", "sim") != backend:
         raise InputError(f"device: validation {group} ran on {state.get('backend')}, not {backend}")
     if plans and friction_id:
@@ -184,7 +200,7 @@ def run_validation(
         out = _run_and_report(protocol, mod, plans, kept, params, data_dir, reports_dir, prog, group=group, profile=profile,
                               seed=seed, repeats=repeats, pf=pf, friction_id=friction_id, observer=observer, backend=backend, tag=tag,
                               command_line=command_line, keep_figures=keep_figures, report_info=report_info, yes=yes,
-                              executor=executor, total=total)
+                              executor=executor, total=total, include_unfinished=include_unfinished)
     except KeyboardInterrupt:
         if own:
             prog.close()
@@ -212,13 +228,15 @@ def run_validation(
     return out
 
 
-def _complete_runs(data_dir, group: str, plans) -> dict[int, Path]:
+def _complete_runs(data_dir, group: str, plans, *, include_unfinished: bool = False) -> dict[int, Path]:
     """``{index: run folder}`` of the validation's runs that completed with the plan they have
-    now (a run of a changed plan does not count)."""
+    now (a run of a changed plan does not count). ``include_unfinished``: for an index without
+    a completed run, the newest run that did not complete (killed, interrupted, stopped early)."""
     from munin_cli.logs import read_meta
     from munin_cli.plan import plan_of
 
     out: dict[int, Path] = {}
+    unfinished: dict[int, Path] = {}
     runs_dir = Path(data_dir) / "runs"
     if not runs_dir.is_dir():
         return out
@@ -234,15 +252,19 @@ def _complete_runs(data_dir, group: str, plans) -> dict[int, Path]:
         except Exception:  # a damaged or half-written folder is not a complete run
             continue
         i = int(plan.labels.get("validation_index", -1))
-        if meta.get("end_reason") == "completed" and 0 <= i < len(plans) and plan == plans[i]:
-            out[i] = Path(d)
+        if 0 <= i < len(plans) and plan == plans[i]:
+            (out if meta.get("end_reason") == "completed" else unfinished)[i] = Path(d)
+    if include_unfinished:
+        return {**unfinished, **out}
     return out
 
 
 def _run_and_report(protocol, mod, plans, kept, params, data_dir, reports_dir, prog, *, group, profile, seed, repeats, pf, friction_id,
-                    observer, backend, tag, command_line, keep_figures, report_info, yes, executor, total):
+                    observer, backend, tag, command_line, keep_figures, report_info, yes, executor, total, include_unfinished=False):
     from munin_cli.engine import execute, raise_for
+    from munin_cli.errors import warn
     from munin_cli.progress import ticks
+    from munin_cli.protocols.common import including_unfinished
     from munin_cli.report import validation as rv
     from munin_cli.report.common import new_report_dir
 
@@ -258,8 +280,13 @@ def _run_and_report(protocol, mod, plans, kept, params, data_dir, reports_dir, p
         prog.phase("running", total=len(todo), unit="runs" + (f" ({len(kept)} kept)" if kept else ""))
     with prog.part(0.0, RUN_SHARE) if prog is not None else _nothing():
         results = execute(todo, data_dir, command_line=command_line, confirm=confirm, prompt=prompt,
-                          progress=ticks(prog, [p.duration_s for p in todo]), executor=executor) if todo else []
+                          progress=ticks(prog, [p.duration_s for p in todo]), executor=executor,
+                          stop_on_failure=not include_unfinished) if todo else []
     for r in results:
+        if include_unfinished and r.exit_code not in (0, 130):  # a safety stop: analysed as it is
+            warn(f"{protocol} segment {r.plan.name}: run stopped: {r.end_reason}: {r.detail} (log in {r.run_dir}); "
+                 "analysed as it is (--include-unfinished)")
+            continue
         raise_for(r, f"{protocol} segment {r.plan.name}")
     by_index = dict(kept)
     by_index.update({int(r.plan.labels["validation_index"]): r.run_dir for r in results})
@@ -270,7 +297,8 @@ def _run_and_report(protocol, mod, plans, kept, params, data_dir, reports_dir, p
             "observer": observer or "thesis-default", "device": params.name}
     info.update(report_info or {})
     with prog.part(RUN_SHARE, 1.0 - RUN_SHARE) if prog is not None else _nothing():
-        built = rv.build(protocol, run_dirs, out, info=info, keep_figures=keep_figures, progress=prog or False)
+        with including_unfinished(include_unfinished):
+            built = rv.build(protocol, run_dirs, out, info=info, keep_figures=keep_figures, progress=prog or False)
     res = built["result"]
     fields = mod.JSON_FIELDS
     rows = [{k: r.get(k) for k in fields} for r in res.rows()]
@@ -284,6 +312,8 @@ def _run_and_report(protocol, mod, plans, kept, params, data_dir, reports_dir, p
         "tables": built["tables"],
         "figures": built["figures"],
         "stability": built.get("stability", []),
+        "left_out": built.get("left_out", []),
+        "unfinished": built.get("unfinished", []),
         "friction_table": friction_id,
         "observer": observer,
         "repeats": repeats,

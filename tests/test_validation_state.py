@@ -1,0 +1,75 @@
+"""The validation state file (munin_cli/jobs/validation.py, ``<data-dir>/validations/<id>.toml``)
+is written through a unique temporary file beside it (created exclusively, never through a
+link), fsynced, and renamed over it: a stale or planted file at the old predictable name
+``.<id>.toml.tmp`` (a symbolic link to a victim, a folder) is neither followed nor in the way,
+and foreign files in the folder do not break ``--resume``."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from munin_cli.jobs import validation as jv
+
+STATE = {"validation": "20261215T030000Z-mass-ab12", "protocol": "mass", "status": "running", "n_runs": 4}
+
+
+def test_a_link_at_the_old_temporary_name_is_not_followed(tmp_path):
+    d = jv.validations_dir(tmp_path)
+    d.mkdir(parents=True)
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious\n")
+    (d / f".{STATE['validation']}.toml.tmp").symlink_to(victim)
+    path = jv._write_state(tmp_path, STATE)
+    assert victim.read_text() == "precious\n"
+    assert path == d / f"{STATE['validation']}.toml" and not path.is_symlink()
+    assert jv.find_resumable(tmp_path, "mass")["status"] == "running"
+
+
+def test_a_folder_at_the_old_temporary_name_is_not_in_the_way(tmp_path):
+    d = jv.validations_dir(tmp_path)
+    (d / f".{STATE['validation']}.toml.tmp").mkdir(parents=True)
+    jv._write_state(tmp_path, STATE)
+    jv._write_state(tmp_path, {**STATE, "status": "interrupted"})
+    assert jv.find_resumable(tmp_path, "mass")["status"] == "interrupted"
+
+
+def test_foreign_and_stale_files_do_not_break_resume(tmp_path):
+    d = jv.validations_dir(tmp_path)
+    d.mkdir(parents=True)
+    # a temporary file a kill left half-written, a hidden file with a .toml name, a state that
+    # is not UTF-8, a folder with a .toml name
+    (d / f".{STATE['validation']}.toml.4242-0badc0de.tmp").write_text('validation = "x"\nprotocol = "mass"\nstatus = "run')
+    (d / ".zzz.toml").write_text('validation = "hidden"\nprotocol = "mass"\nstatus = "running"\n')
+    (d / "bad.toml").write_bytes(b"\xff\xfe validation = 1")
+    (d / "dir.toml").mkdir()
+    jv._write_state(tmp_path, STATE)
+    st = jv.find_resumable(tmp_path, "mass")
+    assert st["validation"] == STATE["validation"]
+    assert [s["validation"] for s in jv._read_states(tmp_path)] == [STATE["validation"]]
+
+
+def test_each_write_uses_a_unique_temporary_name_fsynced_before_the_rename(tmp_path, monkeypatch):
+    events = []
+    real_fsync, real_replace = os.fsync, os.replace
+
+    def spy_fsync(fd):
+        events.append(("fsync", Path(os.readlink(f"/proc/self/fd/{fd}")).name))
+        return real_fsync(fd)
+
+    def spy_replace(a, b):
+        events.append(("replace", Path(a).name, Path(b).name))
+        return real_replace(a, b)
+
+    monkeypatch.setattr(os, "fsync", spy_fsync)
+    monkeypatch.setattr(os, "replace", spy_replace)
+    jv._write_state(tmp_path, STATE)
+    jv._write_state(tmp_path, {**STATE, "status": "done"})
+    reps = [(j, e) for j, e in enumerate(events) if e[0] == "replace"]
+    assert len(reps) == 2 and reps[0][1][1] != reps[1][1][1]  # not a predictable name
+    for j, (_, tmp, final) in reps:
+        assert final == f"{STATE['validation']}.toml" and tmp.startswith(f".{final}.") and tmp != f".{final}.tmp"
+        assert ("fsync", tmp) in events[:j]  # the data is on disk before the name points at it
+        assert ("fsync", "validations") in events[j:]
+    assert not [f for f in jv.validations_dir(tmp_path).iterdir() if f.name.startswith(".")]
+    assert jv._read_states(tmp_path)[0]["status"] == "done"
