@@ -325,7 +325,7 @@ def execute(
         )
         confirmed = confirmed or plan.device.is_hardware
         results.append(res)
-        if stop_on_failure and not res.ok:
+        if not res.ok and (stop_on_failure or res.exit_code == 130):  # Ctrl-C stops the batch anyway
             break
     return results[0] if single else results
 

@@ -32,6 +32,10 @@ def _print_human(out: dict) -> None:
         print(markdown_table(out["tables"]["steps"], cols))
     for line in out.get("stability", []):
         print(line.replace("**", ""))
+    for e in out.get("left_out", []):
+        print(f"left out: run {e['run_id']} ({e['state']}): {e['why']}")
+    for e in out.get("unfinished", []):
+        print(f"unfinished, analysed as asked: run {e['run_id']} ({e['state']}): {e['why']}")
     if not out["friction_table"]:
         print("note: no active friction table; the runs had no friction compensation (munin identify-friction)")
     print(f"{len(out['runs'])} runs, {out['simulated_s']:.1f} s simulated in {out['wall_s']:.1f} s; report in {out['report']}")
@@ -39,7 +43,8 @@ def _print_human(out: dict) -> None:
 
 def register(app: typer.Typer) -> None:
     @app.command("validate")
-    @with_options(**RUN_OPTIONS, protocol="--protocol", protocol_file="--protocol-file", resume="--resume", resume_id="--id")
+    @with_options(**RUN_OPTIONS, protocol="--protocol", protocol_file="--protocol-file", resume="--resume", resume_id="--id",
+                  include_unfinished="--include-unfinished")
     def validate_cmd(
         ctx: typer.Context,
         protocol: Annotated[str, typer.Option("--protocol", help="step (ch 6-1, app. B), spring (ch 6-2), mass (ch 6-3) or bandwidth (the force estimate against the simulator's truth).")],
@@ -55,6 +60,11 @@ def register(app: typer.Typer) -> None:
         scheduler: SchedulerOption = None,
         resume: Annotated[bool, typer.Option("--resume", help="Continue the newest unfinished validation of --protocol (or --id): run only its missing runs, then write the report.")] = False,
         resume_id: Annotated[Optional[str], typer.Option("--id", help="With --resume: the validation to continue (id or unique prefix, from the interrupt message).")] = None,
+        include_unfinished: Annotated[bool, typer.Option("--include-unfinished", help=(
+            "Analyse runs that did not complete, as far as they were logged: a run a safety check stopped early is kept "
+            "instead of stopping the validation (exit 1), and with --resume a run an earlier session left unfinished "
+            "(Ctrl-C, killed, stopped) is kept instead of run again. The report names every such run as unfinished. "
+            "Default: they are not analysed (runs with damaged logs are left out and listed in the report)."))] = False,
         json_out: JsonOption = False,
     ) -> None:
         """Run a validation protocol of the thesis and write its report (report.md, CSV tables,
@@ -67,6 +77,8 @@ def register(app: typer.Typer) -> None:
         spec = resolve_device(device, device_file, c)
         from munin_cli.engine import make_executor
 
+        if protocol == "bandwidth" and include_unfinished:
+            raise InputError("--include-unfinished: goes with --protocol step, spring or mass (bandwidth runs are not kept unfinished)")
         if protocol == "bandwidth":  # the force estimate's frequency response against the simulator's truth (issue 14)
             from munin_cli.jobs.bandwidth import run_bandwidth
 
@@ -89,10 +101,10 @@ def register(app: typer.Typer) -> None:
                     protocol, spec.params, c.data_dir, c.reports_dir, profile=profile, protocol_file=protocol_file, seed=seed,
                     backend=spec.backend, tag=tag, command_line=["munin", *sys.argv[1:]],
                     device_spec=spec, yes=yes, repeats=repeats, executor=ex if not spec.is_hardware else None,
-                    resume=(resume_id or True) if resume else False,
+                    resume=(resume_id or True) if resume else False, include_unfinished=include_unfinished,
                 )
         if json_out:
             print_json({k: out[k] for k in ("protocol", "validation", "report", "report_id", "runs", "results", "friction_table", "repeats",
-                                            "simulated_s", "wall_s")})
+                                            "simulated_s", "wall_s", "left_out", "unfinished")})
         else:
             _print_human(out)

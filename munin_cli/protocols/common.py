@@ -302,7 +302,8 @@ def saturated_mask(df: pd.DataFrame) -> np.ndarray:
     return m
 
 
-#: set by :func:`including_unfinished` (``munin report --include-unfinished``)
+#: set by :func:`including_unfinished` (``munin report --include-unfinished``, ``munin validate
+#: --include-unfinished``)
 _INCLUDE_UNFINISHED: contextvars.ContextVar[bool] = contextvars.ContextVar("munin_include_unfinished", default=False)
 
 
@@ -318,9 +319,22 @@ def including_unfinished(on: bool = True):
 
 class LoadedRuns(list):
     """:func:`load_runs`' answer: a list of ``(meta, samples, plan)``, with ``left_out``: one
-    ``{"run_id", "run_dir", "state", "end_reason", "why"}`` per run it did not keep."""
+    ``{"run_id", "run_dir", "state", "end_reason", "why"}`` per run it did not keep, and
+    ``unfinished``: the same for each run it kept although it is not fit for a results table
+    (``--include-unfinished``), so a report can say which."""
 
     left_out: list
+    unfinished: list
+
+    def __init__(self, *args):
+        super().__init__(*args)
+        self.left_out = []
+        self.unfinished = []
+
+
+def left_out_entry(run_id: str, run_dir, state: str, end_reason: str, why: str) -> dict:
+    """One entry of :attr:`LoadedRuns.left_out` / ``unfinished`` (and of a report's list)."""
+    return {"run_id": str(run_id), "run_dir": str(run_dir), "state": str(state), "end_reason": str(end_reason), "why": str(why)}
 
 
 def run_verdict(r) -> str:
@@ -347,19 +361,21 @@ def load_runs(run_dirs: Sequence[str | Path], *, include_unfinished: bool | None
 
     keep_all = _INCLUDE_UNFINISHED.get() if include_unfinished is None else bool(include_unfinished)
     out = LoadedRuns()
-    out.left_out = []
     for d in run_dirs:
         r = load_run(d)
         meta, df = r.meta, r.samples
         why = run_verdict(r)
         if why:
             rid = str(meta.get("run_id", Path(d).name))
+            # killed or stopped early: unfinished (a run whose log is whole may still have stopped early)
+            entry = left_out_entry(rid, r.run_dir, "damaged" if r.damaged else "unfinished", meta.get("end_reason", "running"), why)
             if not keep_all:
-                warn(f"run {rid}: {why}: left out of the results (`munin report --include-unfinished` keeps it)")
-                out.left_out.append({"run_id": rid, "run_dir": str(r.run_dir), "state": r.state,
-                                     "end_reason": str(meta.get("end_reason", "running")), "why": why})
+                warn(f"run {rid}: {why}: left out of the results (--include-unfinished of `munin report` or "
+                     "`munin validate` keeps it)")
+                out.left_out.append(entry)
                 continue
-            warn(f"run {rid}: {why}: included as asked")
+            warn(f"run {rid}: {why}: included as asked (--include-unfinished)")
+            out.unfinished.append(entry)
         plan = plan_of(meta)
         c = plan.controller
         t0 = float(getattr(c, "lead_in_s", 0.0)) if plan.device.is_hardware else 0.0

@@ -458,11 +458,39 @@ def stability_lines(protocol: str, runs, result: ProtocolResult, cfg=None) -> li
         L.append(f"- **Saturation**: the motor currents were limited (saturation gain < 1) in {len(sat_rows)} of {len(runs)} runs: "
                  f"share of ticks {worst}{more}. While saturated the handle does not render the desired dynamics "
                  "(red segments in the figures).")
+    unfinished = {e["run_id"]: e for e in getattr(runs, "unfinished", [])}
     for meta, _df, spec in runs:
         er = meta.get("end_reason", "completed")
-        if er != "completed":
+        rid = str(meta.get("run_id"))
+        if rid in unfinished:
+            L.append(f"- **Run {rid} ({spec.name}) is {unfinished[rid]['why']}, analysed as it is (--include-unfinished)**"
+                     + (f": {meta['end_detail']}." if meta.get("end_detail") else "."))
+        elif er != "completed":
             L.append(f"- **Run {meta.get('run_id')} ({spec.name}) ended `{er}`**: {meta.get('end_detail', '') or 'see its run.toml'}.")
+    left = getattr(runs, "left_out", [])
+    if left:
+        L.append(f"- **{len(left)} run(s) left out of the results** (did not complete, or damaged logs): "
+                 + ", ".join(f"{e['run_id']} ({e['state']})" for e in left) + "; see *Runs left out* (`--include-unfinished` keeps them).")
     return L or ["- None: no growing oscillation, every response settled, no motor saturated."]
+
+
+def runs_left_out_lines(left_out: Sequence[Mapping], unfinished: Sequence[Mapping] = ()) -> list[str]:
+    """The report's *Runs left out* section: each run left out of the results with its state
+    and the reason, and the unfinished runs that were analysed as asked."""
+    L = ["## Runs left out", ""]
+    if not left_out:
+        L.append("None: every run of this validation completed and its log reads whole." if not unfinished else
+                 "None (`--include-unfinished`: the runs that did not complete are analysed, listed below).")
+    for e in left_out:
+        L.append(f"- `{e['run_id']}` ({e['state']}): {e['why']}; log in `{e['run_dir']}`")
+    if unfinished:
+        L.append("")
+        L.append("Analysed although they did not complete (`--include-unfinished`): their numbers cover only what was logged.")
+        L.append("")
+        for e in unfinished:
+            L.append(f"- `{e['run_id']}` ({e['state']}): {e['why']}")
+    L.append("")
+    return L
 
 
 def _md_intro(protocol: str, meta0: Mapping, result: ProtocolResult, cfg) -> list[str]:
@@ -608,9 +636,12 @@ def markdown(protocol: str, runs, result: ProtocolResult, cfg, figures: Mapping[
         L.append("")
     L.append("## Runs")
     L.append("")
+    unfinished = {e["run_id"]: e for e in getattr(runs, "unfinished", [])}
     for meta, _, spec in runs:
-        L.append(f"- `{meta.get('run_id')}` ({spec.name}, end: {meta.get('end_reason')})")
+        u = unfinished.get(str(meta.get("run_id")))
+        L.append(f"- `{meta.get('run_id')}` ({spec.name}, end: {meta.get('end_reason')})" + (f" **{u['state']}**" if u else ""))
     L.append("")
+    L += runs_left_out_lines(getattr(runs, "left_out", []), list(unfinished.values()))
     return "\n".join(L)
 
 
@@ -647,6 +678,9 @@ def _build(protocol, run_dirs, out_dir, *, info, keep_figures, prog) -> dict:
     out_dir.mkdir(parents=True, exist_ok=True)
     _phase(prog, f"building the report: reading {len(run_dirs)} runs")
     runs = load_runs(run_dirs)
+    if not runs and runs.left_out:
+        raise InputError(f"{protocol}: no run left to analyse: all {len(runs.left_out)} did not complete or are damaged "
+                         "(warned above)")
     for meta, _, _ in runs:
         if meta.get("protocol") != protocol:
             raise InputError(f"run {meta.get('run_id')}: protocol {meta.get('protocol')!r}, expected {protocol!r}")
@@ -689,6 +723,10 @@ def _build(protocol, run_dirs, out_dir, *, info, keep_figures, prog) -> dict:
         "figures": list(figs),
     }
     rinfo.update(dict(info or {}))
+    # judged now (a regenerated report's earlier lists do not stand)
+    rinfo["left_out"] = [e["run_dir"] for e in runs.left_out]
+    rinfo["left_out_runs"] = [dict(e) for e in runs.left_out]
+    rinfo["unfinished_runs"] = [dict(e) for e in runs.unfinished]
     files.append(write_report_toml(out_dir, rinfo))
     return {"dir": out_dir, "result": result, "tables": tables, "figures": figs if keep_figures else list(figs), "files": files,
-            "runs": rinfo["runs"], "stability": stability}
+            "runs": rinfo["runs"], "stability": stability, "left_out": list(runs.left_out), "unfinished": list(runs.unfinished)}
