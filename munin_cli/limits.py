@@ -77,6 +77,104 @@ SAFETY: dict[str, Range] = {
 }
 
 
+#: the device file's ``[homing]`` section (limit switches and the homing moves; docs/hardware.md);
+#: ``leg*.side`` is +1 or -1, and ``current_limit`` must not exceed ``actuation.current_limit``
+HOMING: dict[str, Range] = {
+    "leg*.switch_angle": Range(-2 * math.pi, 2 * math.pi, "rad"),
+    "current_limit": Range(0.0, 100.0, "A", lo_open=True),
+    "speed": Range(0.0, 30.0, "rad/s", lo_open=True),
+    "slow_speed": Range(0.0, 30.0, "rad/s", lo_open=True),
+    "backoff": Range(0.0, 0.5, "rad"),
+    "leg_timeout": Range(0.0, 3600.0, "s", lo_open=True),
+}
+
+#: the device file's ``[control_limits]`` section (stable ranges of the admittance gains per
+#: axis theta, x, y; munin_cli/control/limits.py)
+CONTROL_LIMITS: dict[str, tuple[Range, Range, Range]] = {
+    "kd_over_md_max": (Range(0.0, 1e5, "1/(rad s)", lo_open=True), Range(0.0, 1e5, "1/s", lo_open=True),
+                       Range(0.0, 1e5, "1/s", lo_open=True)),
+    "kp_over_md_max": (Range(0.0, 1e8, "1/(rad s^2)", lo_open=True), Range(0.0, 1e8, "1/s^2", lo_open=True),
+                       Range(0.0, 1e8, "1/s^2", lo_open=True)),
+    "md_min": (Range(0.0, 10.0, "kg m^2", lo_open=True), Range(0.0, 100.0, "kg", lo_open=True), Range(0.0, 100.0, "kg", lo_open=True)),
+}
+
+#: the device file's ``[profiles.<name>]`` tables (the simulator's truth; munin_cli/sim/profiles.py
+#: documents every key); lists of four are per actuated joint, each element in the range
+PROFILE: dict[str, Range | tuple[Range, Range, Range]] = {
+    "coulomb_pos_Nm": Range(0.0, 10.0, "N m"),
+    "coulomb_neg_Nm": Range(0.0, 10.0, "N m"),
+    "stribeck_ratio": Range(1.0, 100.0, ""),
+    "stribeck_velocity_rad_s": Range(0.0, 100.0, "rad/s"),
+    "viscous_Nms_rad": Range(0.0, 10.0, "N m s/rad"),
+    "coulomb_scale": Range(0.0, 100.0, ""),
+    "viscous_scale": Range(0.0, 100.0, ""),
+    "encoder_phase_counts": Range(0.0, 1.0, "counts"),
+    "current_noise_A": Range(0.0, 0.25, "A"),
+    "friction_spread": Range(0.0, 0.2, ""),
+    "start_pose_std": (Range(0.0, 0.1, "rad"), Range(0.0, 0.01, "m"), Range(0.0, 0.01, "m")),
+    "start_joint_std_rad": Range(0.0, 0.1, "rad"),
+    "body_scale.*": Range(0.0, 10.0, "", lo_open=True),
+}
+
+
+def _section_value(source: str, key: str, v: Any, r: Range | tuple) -> None:
+    """One value of a device-file section (a number, or a list of numbers element by element;
+    other types are left to the layer that reads the section) within ``r``."""
+    vals = v if isinstance(v, list) else [v]
+    for i, x in enumerate(vals):
+        if isinstance(x, bool) or not isinstance(x, (int, float)):
+            continue
+        if isinstance(r, tuple):
+            if len(vals) != 3:
+                continue  # the layer refuses a vector of another length
+            rng, axis = r[i], f" for {('theta', 'x', 'y')[i]}"
+        else:
+            rng, axis = r, ""
+        if not rng.ok(float(x)):
+            raise InputError(f"{source}: key '{key}': expected {rng.text()}{axis} (physical range, docs/limits.md), got {v!r}")
+
+
+def check_device_sections(extra: Mapping[str, Any], source: str, current_limit_A: float | None = None) -> None:
+    """The numbers of a device file's ``[homing]``, ``[control_limits]`` and every
+    ``[profiles.<name>]`` table within their physical ranges (:data:`HOMING`,
+    :data:`CONTROL_LIMITS`, :data:`PROFILE`), when the device file is loaded: an
+    :class:`InputError` naming the file, the key and the value (exit 2). Unknown keys and
+    types are left to the layer that reads the section."""
+    import re
+
+    homing = extra.get("homing")
+    if isinstance(homing, Mapping):
+        for k, v in homing.items():
+            if isinstance(v, Mapping) and re.fullmatch(r"leg\d", str(k)):
+                for kk, vv in v.items():
+                    r = HOMING.get(f"leg*.{kk}")
+                    if r is not None:
+                        _section_value(source, f"homing.{k}.{kk}", vv, r)
+            elif k in HOMING:
+                _section_value(source, f"homing.{k}", v, HOMING[k])
+        cl = homing.get("current_limit")
+        if (current_limit_A is not None and isinstance(cl, (int, float)) and not isinstance(cl, bool)
+                and math.isfinite(cl) and cl > current_limit_A):
+            raise InputError(f"{source}: key 'homing.current_limit': expected at most actuation.current_limit "
+                             f"({_g(current_limit_A)} A) (docs/limits.md), got {cl!r}")
+    cls = extra.get("control_limits")
+    if isinstance(cls, Mapping):
+        for k, v in cls.items():
+            if k in CONTROL_LIMITS:
+                _section_value(source, f"control_limits.{k}", v, CONTROL_LIMITS[k])
+    profiles = extra.get("profiles")
+    if isinstance(profiles, Mapping):
+        for name, tbl in profiles.items():
+            if not isinstance(tbl, Mapping):
+                continue
+            for k, v in tbl.items():
+                if k == "body_scale" and isinstance(v, Mapping):
+                    for kk, vv in v.items():
+                        _section_value(source, f"profiles.{name}.body_scale.{kk}", vv, PROFILE["body_scale.*"])
+                elif k in PROFILE:
+                    _section_value(source, f"profiles.{name}.{k}", v, PROFILE[k])
+
+
 def device_range(path: str) -> Range | None:
     """The range of a device-file key path (``geometry.leg2.L1`` -> ``geometry.leg*.L1``)."""
     import re
@@ -249,6 +347,11 @@ _DOC_NOTES = {
               "`com` must also lie within its link (0 .. link length). The workspace's corners and centre must assemble.",
     "safety": "Also the `[safety]` overrides of a protocol or scenario (`max_speed_m_s`, ...), and the `oscillation_*` "
               "keys (each in (0, 1e6)).",
+    "homing": "`leg*` is each of `leg1` .. `leg4` (its `side` is +1 or -1). The homing `current_limit` must not exceed "
+              "`actuation.current_limit`.",
+    "control_limits": "Per axis (theta, x, y).",
+    "profiles": "Every `[profiles.<name>]` table, whether or not the run uses it; lists of four (per actuated joint) "
+                "element by element; `body_scale.*` is each factor of `[profiles.<name>.body_scale]`.",
     "protocol": "By key name, wherever the key appears (a protocol's top level or its tables, a scenario's `[[wrench]]`, "
                 "`[[spring]]`, `[[hand]]` path waypoints, `[[reference]]`). Vectors of three are (theta, x, y). Integers "
                 "such as `repeats` (1 .. 1000) keep their own ranges.",
@@ -260,6 +363,9 @@ def docs_page() -> str:
     print(limits.docs_page(), end='')" > docs/limits.md``; tests/test_bounds.py checks it)."""
     out = [_DOC_INTRO]
     for title, table, note in (("Device file", DEVICE, "device"), ("Device file `[safety]`", SAFETY, "safety"),
+                               ("Device file `[homing]`", HOMING, "homing"),
+                               ("Device file `[control_limits]`", CONTROL_LIMITS, "control_limits"),
+                               ("Device file `[profiles.<name>]`", PROFILE, "profiles"),
                                ("Protocol and scenario files", PROTOCOL, "protocol")):
         out += ["", f"## {title}", "", _DOC_NOTES[note], "", "| key | range |", "| --- | --- |"]
         out += [f"| `{k}` | {t} |" for k, t in as_table(table)]

@@ -44,6 +44,54 @@ def test_device_file_values_out_of_range(tmp_path, old, new, key):
     assert msg.startswith(f"{p}: key '{key}': expected a value in ") and "docs/limits.md" in msg, msg
 
 
+@pytest.mark.parametrize(
+    "old,new,key,value",
+    [
+        # [homing]: a typo in a switch angle, a homing current above the device's, a zero or
+        # runaway approach speed, a back-off of a turn, a timeout that never fires
+        ("switch_angle = 1.7628", "switch_angle = 176.28", "homing.leg2.switch_angle", "176.28"),
+        ("current_limit = 0.35 ", "current_limit = 1e308 ", "homing.current_limit", "1e+308"),
+        ("current_limit = 0.35 ", "current_limit = 3.0 ", "homing.current_limit", "3.0"),
+        ("speed = 0.3 ", "speed = 0.0 ", "homing.speed", "0.0"),
+        ("slow_speed = 0.05 ", "slow_speed = 500.0 ", "homing.slow_speed", "500.0"),
+        ("backoff = 0.03 ", "backoff = 6.28 ", "homing.backoff", "6.28"),
+        ("leg_timeout = 20.0 ", "leg_timeout = 1e9 ", "homing.leg_timeout", "1000000000.0"),
+        # [control_limits]: per axis
+        ("kd_over_md_max = [156.5, 250.0, 250.0]", "kd_over_md_max = [156.5, 2.5e9, 250.0]", "control_limits.kd_over_md_max", "2500000000.0"),
+        ("kp_over_md_max = [6667.725, 15790.0, 15790.0]", "kp_over_md_max = [6667.725, 15790.0, -1.0]",
+         "control_limits.kp_over_md_max", "-1.0"),
+        ("md_min = [3.2e-5, 0.1, 0.1]", "md_min = [0.0, 0.1, 0.1]", "control_limits.md_min", "0.0"),
+        # [profiles.*]: friction levels, variation, body factors (in a profile the run need not use)
+        ("coulomb_pos_Nm = [0.0150, 0.0125, 0.0180, 0.0135]", "coulomb_pos_Nm = [0.0150, 0.0125, 1e300, 0.0135]",
+         "profiles.realistic.coulomb_pos_Nm", "1e+300"),
+        ("stribeck_ratio = [1.5, 1.5, 1.5, 1.5]", "stribeck_ratio = [1.5, 0.5, 1.5, 1.5]", "profiles.realistic.stribeck_ratio", "0.5"),
+        ("viscous_Nms_rad = [0.004, 0.004, 0.004, 0.004]", "viscous_Nms_rad = [0.004, 0.004, 0.004, -0.004]",
+         "profiles.realistic.viscous_Nms_rad", "-0.004"),
+        ("current_noise_A = 0.003 ", "current_noise_A = 3.0 ", "profiles.realistic.current_noise_A", "3.0"),
+        ("start_pose_std = [0.002, 0.0002, 0.0002]", "start_pose_std = [0.002, 0.2, 0.0002]", "profiles.realistic.start_pose_std", "0.2"),
+        ("ee_mass = 1.025", "ee_mass = 0.0", "profiles.realistic.body_scale.ee_mass", "0.0"),
+        ("coulomb_scale = [1.0, 1.5, 1.0, 1.0]", "coulomb_scale = [1.0, 1500.0, 1.0, 1.0]", "profiles.cable-replaced.coulomb_scale",
+         "1500.0"),
+    ],
+)
+def test_device_file_sections_out_of_range(tmp_path, old, new, key, value):
+    """[homing], [control_limits] and every [profiles.<name>] table are checked when the device
+    file is loaded: one line naming the file, the key, the range and the value."""
+    p = _device_with(tmp_path, old, new)
+    with pytest.raises(InputError) as ei:
+        load_device(p)
+    msg = str(ei.value)
+    assert msg.startswith(f"{p}: key '{key}': expected ") and "docs/limits.md" in msg and value in msg, msg
+
+
+def test_a_bad_profile_value_is_exit_2_on_the_command_line(tmp_path, run_cli):
+    p = _device_with(tmp_path, "current_noise_A = 0.003 ", "current_noise_A = 1e308 ")
+    res = run_cli("--data-dir", str(tmp_path), "simulate", "--device", str(p), "--profile", "ideal", "--pose", "0,0,0",
+                  "--currents", "0,0,0,0", "--duration", "0.01")
+    assert res.exit_code == 2 and "profiles.realistic.current_noise_A" in res.stderr and "[0, 0.25] A" in res.stderr, res.stderr
+    assert "Traceback" not in res.stderr and res.stderr.count("\n") == 1
+
+
 def test_safety_speed_window_is_bounded(tmp_path, run_cli):
     p = _device_with(tmp_path, "name = \"munin\"", "name = \"munin\"", "\n[safety]\nspeed_window = 100000000000\n")
     res = run_cli("--data-dir", str(tmp_path), "simulate", "--device", str(p), "--pose", "0,0,0", "--currents", "0,0,0,0",
@@ -131,6 +179,6 @@ def test_a_300_character_tag_is_exit_2(tmp_path, run_cli):
 def test_docs_list_every_range():
     doc = (REPO / "docs" / "limits.md").read_text(encoding="utf-8")
     assert doc == limits.docs_page()  # regenerate with limits.docs_page() after changing a range
-    for table in (limits.DEVICE, limits.SAFETY, limits.PROTOCOL):
+    for table in (limits.DEVICE, limits.SAFETY, limits.HOMING, limits.CONTROL_LIMITS, limits.PROFILE, limits.PROTOCOL):
         for key, text in limits.as_table(table):
             assert f"| `{key}` | {text} |" in doc, key

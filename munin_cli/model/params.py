@@ -311,6 +311,9 @@ def parse_device(data: Mapping, source: str = "<memory>", sha256: str = "") -> D
     for k, v in extra.items():
         if not isinstance(v, Mapping):
             raise r.fail(k, "a table", v)
+    from munin_cli.limits import check_device_sections
+
+    check_device_sections(extra, source, actuation.current_limit)  # physical ranges (docs/limits.md)
     device = Device(
         name=name,
         sample_time=sample_time,
