@@ -155,3 +155,27 @@ def test_help_explains_the_flag(run_cli):
     assert "--include-unfinished" in text and "stopped early" in text and "unfinished" in text
     res = run_cli("validate", "--protocol", "bandwidth", "--include-unfinished")
     assert res.exit_code == 2 and res.stderr.startswith("munin: error: --include-unfinished")
+
+
+def test_the_campaign_report_lists_the_runs_left_out(validation, tmp_path):
+    """A campaign report over a mass step whose runs include a killed one and one whose folder
+    is gone (deleted, or discarded) analyses the rest and lists both under *Runs left out*."""
+    from munin_cli.report import campaign as rc
+
+    data, vid, killed = _copy(validation, tmp_path)
+    runs = sorted((data / "runs").iterdir())
+    gone = runs[0]
+    shutil.rmtree(gone)
+    _, out = validation
+    state = {"campaign_id": "20261215T030000Z-campaign-t", "file": "x.toml", "profile": "ideal", "seed": 0, "baseline": "none",
+             "order": ["mass"], "steps": {"mass": {"status": "done", "outputs": {
+                 "runs": [d.name for d in runs], "run_dirs": [str(d) for d in runs], "report": out["report"]}}}}
+    built = rc.build(state, None, tmp_path / "rep", data_dir=data)
+    md = (tmp_path / "rep" / "report.md").read_text()
+    left = md.split("## Runs left out\n", 1)[1]
+    assert f"- this campaign, mass: `{killed.name}` (unfinished): unfinished (killed, or still running)" in left
+    assert f"- this campaign, mass: `{gone.name}` (missing): run folder gone (discarded or deleted)" in left
+    assert {e["run_id"] for e in built["left_out"]} == {killed.name, gone.name}
+    info = tomllib.loads((tmp_path / "rep" / "report.toml").read_text())
+    assert {e["run_id"]: e["state"] for e in info["left_out_runs"]} == {killed.name: "unfinished", gone.name: "missing"}
+    assert "mass_compare" in built["tables"] and len(built["tables"]["mass_compare"])  # the other runs are compared

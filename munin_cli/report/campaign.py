@@ -27,30 +27,48 @@ from munin_cli.report.common import MARKDOWN_FILE, markdown_table, write_csv, wr
 VALIDATIONS = ("step", "spring", "mass")
 
 
-def _analyze_step_output(kind: str, outputs: Mapping, runs_dir: Path | None):
+def _analyze_step_output(kind: str, outputs: Mapping, runs_dir: Path | None, left_out: list | None = None):
+    """The analysis of a campaign step's validation runs; the runs not analysed (folder gone:
+    discarded or deleted; unfinished; damaged) go to ``left_out`` with the reason."""
+    from munin_cli.errors import InputError, warn
     from munin_cli.logs import _resolve_run_dir
-    from munin_cli.protocols.common import load_runs
+    from munin_cli.protocols.common import left_out_entry, load_runs
     from munin_cli.report.validation import analyze
 
+    left_out = [] if left_out is None else left_out
     dirs = []
     for d, rid in zip(outputs.get("run_dirs", [None] * len(outputs.get("runs", []))), outputs.get("runs", [])):
         if d and Path(d).is_dir():
             dirs.append(Path(d))
-        else:
+            continue
+        try:
             dirs.append(_resolve_run_dir(rid, runs_dir))
+        except InputError:
+            why = "run folder gone (discarded or deleted)"
+            warn(f"run {rid}: {why}: left out of the campaign's results")
+            left_out.append(left_out_entry(rid, d or "", "missing", "", why))
     if not dirs:
         return None
-    return analyze(kind, load_runs(dirs))
+    runs = load_runs(dirs)
+    left_out.extend(runs.left_out)
+    if not runs:
+        return None
+    return analyze(kind, runs)
 
 
-def _results(state: Mapping | None, runs_dir: Path | None) -> dict:
+def _results(state: Mapping | None, runs_dir: Path | None, left_out: list | None = None) -> dict:
+    """``{kind: analysis}`` of the campaign's done validation steps; ``left_out`` collects
+    ``{"step", ...entry}`` for each run not analysed."""
     out: dict[str, Any] = {}
     if not state:
         return out
     for kind in VALIDATIONS:
         rec = state.get("steps", {}).get(kind, {})
         if rec.get("status") == "done":
-            out[kind] = _analyze_step_output(kind, rec.get("outputs", {}), runs_dir)
+            left: list = []
+            out[kind] = _analyze_step_output(kind, rec.get("outputs", {}), runs_dir, left)
+            if left_out is not None:
+                left_out.extend({"step": kind, **e} for e in left)
     return out
 
 
@@ -156,8 +174,10 @@ def build(state: Mapping, baseline: Mapping | None, out_dir: Path, *, data_dir: 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     runs_dir = Path(data_dir) / "runs"
-    ours = _results(state, runs_dir)
-    base = _results(baseline, runs_dir) if baseline else {}
+    left_ours: list = []
+    left_base: list = []
+    ours = _results(state, runs_dir, left_ours)
+    base = _results(baseline, runs_dir, left_base) if baseline else {}
     tables: dict[str, pd.DataFrame] = {"steps_timing": _timing(state)}
     fr, fr_test = _friction_compare(Path(data_dir) / "friction", _friction_id(state), _friction_id(baseline))
     tables["friction_compare"] = fr
@@ -234,11 +254,26 @@ def build(state: Mapping, baseline: Mapping | None, out_dir: Path, *, data_dir: 
         if rep:
             L.append(f"- {kind} report: `{rep}`")
     L.append("")
+    L += _left_out_lines(left_ours, left_base, bid)
     write_text(out_dir / MARKDOWN_FILE, "\n".join(L))
+    left_all = [{"campaign": state.get("campaign_id", ""), **e} for e in left_ours] + [{"campaign": bid, **e} for e in left_base]
     info = {"kind": "campaign", "campaign_id": state.get("campaign_id", ""), "baseline_id": bid,
-            "data_dir": str(Path(data_dir).resolve()), "tables": list(tables)}
+            "data_dir": str(Path(data_dir).resolve()), "tables": list(tables), "left_out_runs": left_all}
     write_report_toml(out_dir, info)
-    return {"dir": out_dir, "tables": tables, "changed": changed, "compared": compared, "baseline": bid}
+    return {"dir": out_dir, "tables": tables, "changed": changed, "compared": compared, "baseline": bid, "left_out": left_all}
+
+
+def _left_out_lines(ours: list, base: list, bid: str) -> list[str]:
+    """The *Runs left out* section: each run of this campaign's (and the baseline's) validation
+    steps that was not analysed, with its step, state and reason."""
+    L = ["## Runs left out", ""]
+    if not ours and not base:
+        L.append("None: every validation run of this campaign" + (" and of the baseline" if bid else "") + " was analysed.")
+    for who, entries in (("this campaign", ours), (f"baseline {bid}", base)):
+        for e in entries:
+            L.append(f"- {who}, {e['step']}: `{e['run_id']}` ({e['state']}): {e['why']}")
+    L.append("")
+    return L
 
 
 def rebuild(report_dir: Path, dest: Path, *, runs_dir: Path) -> dict:
