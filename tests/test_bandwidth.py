@@ -19,10 +19,9 @@ REPO = Path(__file__).resolve().parents[1]
 DESIGNS = {
     "thesis": {},
     "momentum-virtual": {"estimator": "momentum", "law": "virtual", "xy_hz": 40.0, "zeta": 0.7},
+    "kalman": {"estimator": "kalman"},
+    "kalman-virtual": {"estimator": "kalman", "law": "virtual"},
 }
-# the kalman designs (thesis or virtual law): predicted stable per axis, but in the current
-# tree their simulator runs grow from rest on all axes and the session's oscillation detector
-# stops them (issue 14, open: see docs/control.md); they are left out here until that is found.
 
 
 def test_multisine_lines_and_rms():

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -105,8 +106,10 @@ def test_every_estimate_is_exact_at_dc_and_the_prediction_is_stable(designs, key
         g = estimate_response(d, axis, [2 * math.pi * 1e-3], m=m)[0]
         assert abs(g - 1) < 1e-3
     if d.law == "virtual" and d.estimator != "thesis":
+        # within the issue's 1 %: the low-pass on the lead's derivative (designs.DEFAULT_LEAD_HZ)
+        # makes the virtual mass look 0.2-0.3 % lighter at 0.2 kg (0.75-0.8 % instead of 0.45-0.54 %)
         for r in design_mass_test(d, (6.4e-5, 0.1998, 0.2001)):
-            assert r["decay_rate_1_s"] > 0 and abs(r["frequency_error_pct"]) < 0.5, r
+            assert r["decay_rate_1_s"] > 0 and abs(r["frequency_error_pct"]) < 1.0, r
 
 
 def test_virtual_law_predicted_stable_over_springs_and_masses(designs):
@@ -118,3 +121,53 @@ def test_virtual_law_predicted_stable_over_springs_and_masses(designs):
             for md in (0.2, 0.5, 1.0, 6.0, 20.0):
                 mo = dominant_mode(linear_loop(d, 1, m=0.1998, md=md, k_spring=k))
                 assert mo.decay_rate_1_s > 0, (key, k, md, mo)
+
+
+def test_the_virtual_law_low_passes_the_lead(munin_device):
+    """The lead fed to the virtual model is ``lead_s`` times the estimate's backward difference,
+    through a first-order low-pass at ``lead_hz``: for a jump of the estimate, ``alpha lead/Ts
+    dW (1 - alpha)^n`` on the n-th tick after it, ``alpha = 1 - exp(-2 pi f Ts)``; with
+    ``lead_hz = 0`` a single spike ``lead/Ts dW`` (as before the filter)."""
+    Ts = munin_device.sample_time
+    for f in (0.0, 100.0):
+        d = make_design(munin_device, estimator="kalman", law="virtual", lead_hz=f)
+        lead = d.law_params["lead_s"][1]
+        md = 0.5
+        ctl = AdmittanceController(LinearAxisModel((6.4e-5, 0.2, 0.2), Ts), d, AdmittanceGains(md=(6.4e-5, md, 0.3), kd=(0, 0, 0), kp=(0, 0, 0)),
+                                   ControllerOptions(friction_compensation=False, coriolis="none"))
+        ctl.reset((0.0, 0.0, 0.0))
+        seq = [0.0] * 5 + [2.0] * 15  # the estimate in x [N]: a 2 N jump at tick 5
+        k = {"n": 0}
+        ctl.observer.wrench = lambda M: (0.0, seq[k["n"]], 0.0)
+        got = []
+        for n in range(len(seq)):
+            k["n"] = n
+            ctl.step_pose((0.0, 0.0, 0.0))
+            got.append(ctl.out.pddot_d[1] * md - seq[n])  # what the lead added to the estimate
+        a = 1.0 - math.exp(-2 * math.pi * f * Ts) if f > 0 else 1.0
+        want = [0.0] * 5 + [a * lead / Ts * 2.0 * (1 - a) ** j for j in range(15)]
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
+
+
+def test_the_virtual_model_does_not_wind_up_when_the_motors_saturate(munin_device, tmp_path):
+    """The step grid's lightly damped 5 cm x step at 0.2 KPd,max saturates the motors for tens of
+    ms; the virtual model advancing at the unrealised acceleration ran away from the handle, which
+    then overshot to 7.6 cm, out of the workspace (the run stopped). With the saturated part of
+    the command taken off the virtual acceleration the handle follows the rendered step."""
+    from conftest import run_protocol_plans
+
+    from munin_cli.logs import read_run
+    from munin_cli.protocols import step
+
+    d = make_design(munin_device, estimator="kalman", law="virtual", name="kv")
+    observer_store.save(tmp_path / "observers", d)
+    pf = Path(__file__).resolve().parents[1] / "protocols" / "step.toml"
+    cfg = step.load_config(pf)
+    plans = [p for p in step.plan(cfg) if p.name == "grid-k0.2-z0.2-x"]
+    assert len(plans) == 1
+    runs = run_protocol_plans(plans, munin_device, tmp_path, profile="realistic", protocol_file=pf, safety=cfg.safety)
+    meta, df = read_run(runs[0])
+    assert (df.saturation_gain < 0.9).sum() > 10  # the motors did saturate
+    x = df.p_x_m.to_numpy()
+    ideal_peak = 0.025 + 0.05 * math.exp(-math.pi * 0.2 / math.sqrt(1 - 0.2**2))  # 5 cm step from -2.5 cm, zeta 0.2
+    assert x.max() < ideal_peak + 0.005, (x.max(), ideal_peak)

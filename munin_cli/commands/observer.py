@@ -6,6 +6,7 @@ from typing import Annotated, Optional
 
 import typer
 
+from munin_cli.control.designs import DEFAULT_ESTIMATOR, DEFAULT_LAW
 from munin_cli.jobs.observer import place_observer
 
 from munin_cli.commands.common import DeviceFileOption, JsonOption, ctx_obj, print_json, resolve_device, with_options
@@ -84,7 +85,7 @@ def _check_design_options(sample_time_s: float, **values) -> None:
 def register(app: typer.Typer) -> None:
     @app.command("place-observer")
     @with_options(name="--name", estimator="--estimator", law="--law", kalman_q_w="--kalman-q-w", current_noise_A="--current-noise",
-                  inner_hz="--inner-hz", inner_zeta="--inner-zeta", lead_s="--lead")
+                  inner_hz="--inner-hz", inner_zeta="--inner-zeta", lead_s="--lead", lead_hz="--lead-hz")
     def place_observer_cmd(
         ctx: typer.Context,
         theta_hz: Annotated[float, typer.Option("--theta-hz", help="Observer natural frequency for theta [Hz].")] = 10.0,
@@ -95,13 +96,14 @@ def register(app: typer.Typer) -> None:
         filter_mode: Annotated[
             str, typer.Option("--filter-mode", help="What filter B filters: 'derivative' (the thesis' text) or 'whole' estimate.")
         ] = "derivative",
-        estimator: Annotated[str, typer.Option("--estimator", help="Force estimator: thesis (eq 5-2), momentum (generalized momentum) or kalman.")] = "thesis",
-        law: Annotated[str, typer.Option("--law", help="Admittance law: thesis (eq 5-4) or virtual (virtual model with an inner loop).")] = "thesis",
-        kalman_q_w: Annotated[Optional[float], typer.Option("--kalman-q-w", help="Kalman: random-walk intensity of the force in x, y [N/sqrt(s)] (theta scaled by 0.0025 m).")] = None,
+        estimator: Annotated[str, typer.Option("--estimator", help="Force estimator: thesis (eq 5-2), momentum (generalized momentum) or kalman (docs/control.md).")] = DEFAULT_ESTIMATOR,
+        law: Annotated[str, typer.Option("--law", help="Admittance law: thesis (eq 5-4) or virtual (virtual model with an inner loop).")] = DEFAULT_LAW,
+        kalman_q_w: Annotated[Optional[float], typer.Option("--kalman-q-w", help="Kalman: random-walk intensity of the force in x, y [N/sqrt(s)] (theta scaled by 0.0025 m; default 5).")] = None,
         current_noise: Annotated[Optional[float], typer.Option("--current-noise", help="Kalman: amplifier current noise per motor per period [A].")] = None,
         inner_hz: Annotated[Optional[float], typer.Option("--inner-hz", help="Virtual law: inner-loop natural frequency in x, y [Hz] (theta half of it).")] = None,
         inner_zeta: Annotated[Optional[float], typer.Option("--inner-zeta", help="Virtual law: inner-loop damping ratio.")] = None,
         lead: Annotated[Optional[float], typer.Option("--lead", help="Virtual law: lead on the estimate [s] (default: the estimate's delay + 1 sample).")] = None,
+        lead_hz: Annotated[Optional[float], typer.Option("--lead-hz", help="Virtual law: cutoff of the low-pass on the lead's derivative [Hz] (0: none; default 100).")] = None,
         name: Annotated[Optional[str], typer.Option("--name", help="Observer file name (default: obs-<UTC time>).")] = None,
         no_activate: Annotated[bool, typer.Option("--no-activate", help="Write the file without making it the active one.")] = False,
         plot: Annotated[bool, typer.Option("--plot", help="Write the pole map and the force-estimate response under the reports dir.")] = False,
@@ -134,6 +136,7 @@ def register(app: typer.Typer) -> None:
             inner_hz=None if inner_hz is None else (0.5 * inner_hz, inner_hz, inner_hz),
             inner_zeta=inner_zeta,
             lead_s="auto" if lead is None else lead,
+            lead_hz=lead_hz,
         )
         if json_out:
             print_json(r)

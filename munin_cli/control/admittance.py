@@ -122,12 +122,18 @@ class AdmittanceController:
         self._vv = [0.0, 0.0, 0.0]
         self._wp = [0.0, 0.0, 0.0]
         self._vf = [0.0, 0.0, 0.0]
+        self._df = [0.0, 0.0, 0.0]
+        self._av = [0.0, 0.0, 0.0]
+        self._lead_a = (1.0, 1.0, 1.0)
         if self._vm:
             lp = observer.law_params
             w = [2.0 * math.pi * float(f) for f in lp["inner_hz"]]
             self._ikp = tuple(v * v for v in w)
             self._ikv = tuple(2.0 * float(z) * v for z, v in zip(lp["inner_zeta"], w))
             self._lead = tuple(float(t) / self.Ts for t in lp["lead_s"])
+            # the lead's derivative through a first-order low-pass (lead_hz; absent or 0: none)
+            fh = lp.get("lead_hz", (0.0, 0.0, 0.0))
+            self._lead_a = tuple(1.0 - math.exp(-2.0 * math.pi * float(f) * self.Ts) if f > 0 else 1.0 for f in fh)
         self.gains = gains
         self.options = options
         self.friction = friction if options.friction_compensation else None
@@ -165,22 +171,23 @@ class AdmittanceController:
             self._pv[i] = float(p0[i])
             self._vv[i] = 0.0
             self._wp[i] = 0.0
+            self._df[i] = 0.0
 
     # linearization support (munin_cli/control/predict.py; not on the tick path)
     def axis_state(self, i: int) -> list:
         """The controller's state of axis ``i`` as floats: the estimator's, then (virtual
-        law) the virtual pose, velocity and last estimate."""
+        law) the virtual pose, velocity, last estimate and the lead's filtered difference."""
         vals = list(self.observer.axis_state(i))
         if self._vm:
-            vals += [self._pv[i], self._vv[i], self._wp[i]]
+            vals += [self._pv[i], self._vv[i], self._wp[i], self._df[i]]
         return vals
 
     def set_axis_state(self, i: int, values) -> None:
         values = [float(v) for v in values]
-        n = len(values) - (3 if self._vm else 0)
+        n = len(values) - (4 if self._vm else 0)
         self.observer.set_axis_state(i, values[:n])
         if self._vm:
-            self._pv[i], self._vv[i], self._wp[i] = values[n:]
+            self._pv[i], self._vv[i], self._wp[i], self._df[i] = values[n:]
 
     @property
     def state(self):
@@ -256,7 +263,7 @@ class AdmittanceController:
     def _virtual(self, th, x, y, pdh, w, m, C):
         """Virtual-model admittance (designs.py): ``Md pddot_v = W_lead + KDd (pdot_ref -
         pdot_v) + KPd (p_ref - p_v)`` with ``W_lead = W_ext_hat + lead (W_ext_hat -
-        W_ext_hat_prev) / Ts``; the handle tracks ``p_v`` with the inner loop and feed-forward
+        W_ext_hat_prev) / Ts`` (the difference low-passed at ``lead_hz``); the handle tracks ``p_v`` with the inner loop and feed-forward
         ``W_c = M(p) (pddot_v + Kv (pdot_v - pdot_hat) + Kp (p_v - p)) + C - W_ext_hat``;
         then ``p_v``, ``pdot_v`` advance exactly over the sample (constant ``pddot_v``)."""
         out = self.out
@@ -264,9 +271,14 @@ class AdmittanceController:
         pr, vr, kp, kd, imd = self.p_ref, self.pdot_ref, self._kp, self._kd, self._inv_md
         ikp, ikv = self._ikp, self._ikv
         w0, w1, w2 = w[0], w[1], w[2]
-        a0 = imd[0] * (w0 + ld[0] * (w0 - wp[0]) + kp[0] * (pr[0] - pv[0]) + kd[0] * (vr[0] - vv[0]))
-        a1 = imd[1] * (w1 + ld[1] * (w1 - wp[1]) + kp[1] * (pr[1] - pv[1]) + kd[1] * (vr[1] - vv[1]))
-        a2 = imd[2] * (w2 + ld[2] * (w2 - wp[2]) + kp[2] * (pr[2] - pv[2]) + kd[2] * (vr[2] - vv[2]))
+        # the lead: lead_s times the estimate's backward difference, low-passed (lead_hz)
+        df, la = self._df, self._lead_a
+        df[0] += la[0] * (ld[0] * (w0 - wp[0]) - df[0])
+        df[1] += la[1] * (ld[1] * (w1 - wp[1]) - df[1])
+        df[2] += la[2] * (ld[2] * (w2 - wp[2]) - df[2])
+        a0 = imd[0] * (w0 + df[0] + kp[0] * (pr[0] - pv[0]) + kd[0] * (vr[0] - vv[0]))
+        a1 = imd[1] * (w1 + df[1] + kp[1] * (pr[1] - pv[1]) + kd[1] * (vr[1] - vv[1]))
+        a2 = imd[2] * (w2 + df[2] + kp[2] * (pr[2] - pv[2]) + kd[2] * (vr[2] - vv[2]))
         out.pddot_d[0], out.pddot_d[1], out.pddot_d[2] = a0, a1, a2
         u0 = a0 + ikv[0] * (vv[0] - pdh[0]) + ikp[0] * (pv[0] - th)
         u1 = a1 + ikv[1] * (vv[1] - pdh[1]) + ikp[1] * (pv[1] - x)
@@ -282,19 +294,36 @@ class AdmittanceController:
             c1 = md[1] * u1 + C[1] - w1
             c2 = md[2] * u2 + C[2] - w2
         Ts = self.Ts
-        h = 0.5 * Ts * Ts
         # friction compensation at the virtual velocity in the middle of the coming sample:
         # the handle follows it, and it has neither the estimate's lag nor its noise
         vf = self._vf
         vf[0], vf[1], vf[2] = vv[0] + 0.5 * Ts * a0, vv[1] + 0.5 * Ts * a1, vv[2] + 0.5 * Ts * a2
+        av = self._av
+        av[0], av[1], av[2] = a0, a1, a2
+        wp[0], wp[1], wp[2] = w0, w1, w2
+        return c0, c1, c2
+
+    def _advance_virtual(self, s, c0, c1, c2, Minv) -> None:
+        """``p_v``, ``pdot_v`` advance exactly over the sample at the virtual acceleration less
+        what the saturation (common gain ``s``) takes from the command, ``M^-1 (1 - s) W_c``
+        (back-calculation anti-windup: the virtual model does not run away from a handle the
+        motors cannot move as fast; ``s = 1``: unchanged)."""
+        Ts = self.Ts
+        h = 0.5 * Ts * Ts
+        pv, vv, av = self._pv, self._vv, self._av
+        a0, a1, a2 = av
+        if s != 1.0:
+            k = 1.0 - s
+            r0, r1, r2 = Minv
+            a0 -= k * (r0[0] * c0 + r0[1] * c1 + r0[2] * c2)
+            a1 -= k * (r1[0] * c0 + r1[1] * c1 + r1[2] * c2)
+            a2 -= k * (r2[0] * c0 + r2[1] * c1 + r2[2] * c2)
         pv[0] += Ts * vv[0] + h * a0
         pv[1] += Ts * vv[1] + h * a1
         pv[2] += Ts * vv[2] + h * a2
         vv[0] += Ts * a0
         vv[1] += Ts * a1
         vv[2] += Ts * a2
-        wp[0], wp[1], wp[2] = w0, w1, w2
-        return c0, c1, c2
 
     def _apply(self, c0, c1, c2, pdh, rows, m, C):
         """Joint torques, friction compensation (at the joint velocities of ``pdh``),
@@ -342,6 +371,8 @@ class AdmittanceController:
             cur[i] = tau[i] * k
         # observer phase 2 (eq 2-50..2-52), control wrench without friction compensation
         Minv = _inv_sym3(m00, m01, m02, m11, m12, m22)
+        if self._vm:
+            self._advance_virtual(s, c0, c1, c2, Minv)
         obs.update(wc, Minv, C if opt.coriolis != "none" else None)
         return cur
 

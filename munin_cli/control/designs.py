@@ -13,12 +13,15 @@ gains and filter B (kept, also for the other estimators: ``natural_frequency_hz`
   current noise), ``kalman_current_noise_A``, ``kalman_m`` (model masses at the design pose),
   ``kalman_k_p``, ``kalman_k_v``, ``kalman_k_w`` (the steady-state gain);
 - ``law_params`` (the virtual law's): ``inner_hz``, ``inner_zeta`` (inner loop per axis),
-  ``lead_s`` (per axis: the lead added to the estimate fed to the virtual model).
+  ``lead_s`` (per axis: the lead added to the estimate fed to the virtual model), optional
+  ``lead_hz`` (per axis: cutoff of the first-order low-pass on the lead's derivative; absent
+  or 0: none).
 
 Virtual-model law
 -----------------
 ``Md pddot_v = W_lead + KDd (pdot_ref - pdot_v) + KPd (p_ref - p_v)`` with ``W_lead =
-W_ext_hat + lead_s d/dt W_ext_hat`` (backward difference), integrated exactly over each sample;
+W_ext_hat + lead_s d/dt W_ext_hat`` (backward difference through a first-order low-pass at
+``lead_hz``), integrated exactly over each sample;
 the handle tracks ``p_v`` with ``W_c = M(p) (pddot_v + Kv (pdot_v - pdot_hat) + Kp (p_v -
 p)) + C - W_ext_hat`` (``Kp = w_i^2``, ``Kv = 2 zeta_i w_i``). The estimate is fed forward
 and cancelled, so the handle's tracking error is driven by ``(1 - G) W_ext`` only, and the
@@ -27,9 +30,17 @@ is no longer multiplied by ``Md / m`` as with eq 5-4, where ``X / W = G / (Md s^
 (m s^2)``. A lag of the estimate (``G ~ 1 - s tau``) is a delayed spring that injects
 energy (decay ``-k tau / (2 Md)``); ``lead_s`` gives it back. ``lead_s = "auto"``: the
 estimate's phase lag at 1 Hz over 2 pi 1 Hz (its low-frequency delay) plus
-:data:`LEAD_MARGIN_S` (one sample: half a sample of zero-order hold on the command and half a
-sample of the backward differences inside the estimate), chosen so that the predicted mass
-test stays damped (decay > 0) for 50-400 N/m and Md 0.2-20 kg with every estimator.
+:data:`LEAD_MARGIN_S` (1.25 samples: half a sample of zero-order hold on the command, half a
+sample of the backward differences inside the estimate, and a quarter sample for the low-pass
+on the lead's derivative, whose lag takes some of the lead back at the rendered frequency:
+with one sample the stiffest light case, 400 N/m at 0.2 kg, grows at 0.02 1/s),
+chosen so that the predicted mass test stays damped (decay > 0) for 50-400 N/m and Md 0.2-20
+kg with every estimator (tests/test_designs.py).
+The low-pass on the derivative (:data:`DEFAULT_LEAD_HZ`) leaves the lead's low-frequency value
+(the energy it gives back at the rendered frequencies, a few Hz) unchanged to first order but
+keeps it from turning the estimate's sample-to-sample noise and the jump after a step of the
+operator's force into a current buzz: unfiltered, ``lead_s / Ts`` (4-17 for the designs here)
+multiplies each tick's change of the estimate.
 """
 
 from __future__ import annotations
@@ -42,8 +53,16 @@ from munin_cli.errors import InputError
 
 DEFAULT_INNER_HZ = (10.0, 20.0, 20.0)  # within the device's kp_over_md_max (thesis eqs 6-3, 6-4)
 DEFAULT_INNER_ZETA = (0.7, 0.7, 0.7)
-LEAD_MARGIN_S = 1e-3
-DEFAULT_KALMAN_Q_W = (0.05, 20.0, 20.0)  # N m/sqrt(s), N/sqrt(s), N/sqrt(s)
+LEAD_MARGIN_S = 1.25e-3
+DEFAULT_LEAD_HZ = (100.0, 100.0, 100.0)
+DEFAULT_KALMAN_Q_W = (0.0125, 5.0, 5.0)  # N m/sqrt(s), N/sqrt(s), N/sqrt(s) (theta: x times 0.0025 m)
+#: the design ``place-observer`` (and so a campaign) makes unless told otherwise. Still the
+#: thesis' (docs/control.md, "Designs beyond the thesis": the kalman + virtual design renders the
+#: asked mass within 0.4 % on ``realistic`` where the thesis design renders 6-7 % low, but its
+#: measured frequency at 0.2 kg is 1.0-1.2 % below its own prediction and its current noise is
+#: within 2x of the buzz detector's limit; the switch waits for those)
+DEFAULT_ESTIMATOR = "thesis"
+DEFAULT_LAW = "thesis"
 DEFAULT_CURRENT_NOISE_A = 0.003  # A per motor per period (as the simulator's realistic profile; assumed)
 
 _EST_KEYS = {
@@ -70,6 +89,9 @@ def check_params(estimator: str, law: str, params: Mapping, law_params: Mapping,
             raise InputError(f"{where}: [law_params] inner_hz, inner_zeta: expected values > 0")
         if any(v < 0 for v in law_params["lead_s"]):
             raise InputError(f"{where}: [law_params] lead_s: expected values >= 0")
+        fh = law_params.get("lead_hz", (0.0, 0.0, 0.0))
+        if not (isinstance(fh, tuple) and len(fh) == 3 and all(math.isfinite(e) and e >= 0 for e in fh)):
+            raise InputError(f"{where}: [law_params] key 'lead_hz': expected a list of 3 numbers >= 0 (0: no filter), got {fh!r}")
 
 
 def _vec3(v, what: str) -> tuple[float, float, float]:
@@ -97,6 +119,7 @@ def make_design(
     inner_hz=DEFAULT_INNER_HZ,
     inner_zeta=DEFAULT_INNER_ZETA,
     lead_s="auto",
+    lead_hz=DEFAULT_LEAD_HZ,
     name: str = "",
 ) -> ObserverDesign:
     """A design for the device ``params`` (module docstring). ``estimator="thesis",
@@ -140,6 +163,7 @@ def make_design(
         else:
             lead = _vec3(lead_s, "lead_s")
         lp["lead_s"] = lead
+        lp["lead_hz"] = _vec3(lead_hz, "lead_hz")
         design = dataclasses.replace(design, law_params=lp)
         check_params(estimator, law, prm, lp)
     return design

@@ -88,8 +88,8 @@ def step_functions(context, spec, cfg, *, progress=None, command_line=None, exec
         r = place_observer(params, context.observers_dir, context.reports_dir, theta_hz=float(s.get("theta_hz", 10.0)),
                            xy_hz=float(s.get("xy_hz", 20.0)), zeta=float(s.get("zeta", 0.5)), filter_hz=float(s.get("filter_hz", 10.0)),
                            filter_zeta=float(s.get("filter_zeta", 0.8)), filter_mode=str(s.get("filter_mode", "derivative")),
-                           name=name, activate=True, plot=False)
-        return {"observer": r["name"], "file": r["file"]}
+                           name=name, activate=True, plot=False, estimator=s.get("estimator"), law=s.get("law"))
+        return {"observer": r["name"], "file": r["file"], "estimator": r["estimator"], "law": r["law"]}
 
     def validation(kind):
         def fn(step, state):

@@ -76,13 +76,14 @@ def place_observer(
     name: str | None,
     activate: bool,
     plot: bool,
-    estimator: str = "thesis",
-    law: str = "thesis",
+    estimator: str | None = None,
+    law: str | None = None,
     kalman_q_w=None,
     current_noise_A: float | None = None,
     inner_hz=None,
     inner_zeta=None,
     lead_s="auto",
+    lead_hz=None,
 ) -> dict:
     """Design, store and analyse an observer; returns everything the command prints."""
     from munin_cli.control import designs, observer_store
@@ -96,12 +97,14 @@ def place_observer(
             n += 1
             name = f"{base}-{n}"
     design = designs.make_design(
-        device, estimator=estimator, law=law, theta_hz=theta_hz, xy_hz=xy_hz, zeta=zeta, filter_hz=filter_hz,
+        device, estimator=designs.DEFAULT_ESTIMATOR if estimator is None else estimator,
+        law=designs.DEFAULT_LAW if law is None else law, theta_hz=theta_hz, xy_hz=xy_hz, zeta=zeta, filter_hz=filter_hz,
         filter_zeta=filter_zeta, filter_mode=filter_mode, name=name,
         kalman_q_w=designs.DEFAULT_KALMAN_Q_W if kalman_q_w is None else kalman_q_w,
         current_noise_A=designs.DEFAULT_CURRENT_NOISE_A if current_noise_A is None else current_noise_A,
         inner_hz=designs.DEFAULT_INNER_HZ if inner_hz is None else inner_hz,
         inner_zeta=designs.DEFAULT_INNER_ZETA if inner_zeta is None else inner_zeta, lead_s=lead_s,
+        lead_hz=designs.DEFAULT_LEAD_HZ if lead_hz is None else lead_hz,
     )
     path = observer_store.save(observers_dir, design, activate=activate, device=device)
     predicted = predictions(design, device)

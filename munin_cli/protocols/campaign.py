@@ -29,7 +29,7 @@ _KEYS = ("name", "profile", "seed", "steps", "baseline", "friction", "observer",
 DEFAULT_REPEATS = 5
 _STEP_KEYS = {
     "friction": ("protocol_file",),
-    "observer": ("theta_hz", "xy_hz", "zeta", "filter_hz", "filter_zeta", "filter_mode"),
+    "observer": ("theta_hz", "xy_hz", "zeta", "filter_hz", "filter_zeta", "filter_mode", "estimator", "law"),
     "step": ("protocol_file",),
     "spring": ("protocol_file",),
     "mass": ("protocol_file",),
@@ -93,6 +93,11 @@ def parse(data: Mapping, source: str = "<memory>", text: str = "", base_dir: Pat
             for k in ("theta_hz", "xy_hz", "zeta", "filter_hz", "filter_zeta"):
                 if k in settings:
                     r.number(settings, k, positive=True, prefix="observer.")
+            from munin_cli.control.observer import ESTIMATORS, LAWS
+
+            for k, allowed in (("estimator", ESTIMATORS), ("law", LAWS)):
+                if k in settings and settings[k] not in allowed:
+                    raise r.fail(f"observer.{k}", "one of " + ", ".join(allowed), settings[k])
         steps.append(CampaignStep(i, kind, settings))
     for k in STEP_KINDS:
         if k in data and k not in kinds:
