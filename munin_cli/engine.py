@@ -362,7 +362,9 @@ def _session(plan: RunPlan, params, observer, friction, *, runs_dir, data_dir, c
         if isinstance(plan.controller, AdmittancePlan):  # every rendering session: the oscillation detector
             from munin_cli.oscillation import OscillationWatch
 
-            watched = OscillationWatch(controller, limits, float(params.sample_time), float(device.current_limit_A))
+            broadband = any(w.kind in ("multisine", "chirp") for w in plan.device.environment.wrenches)
+            watched = OscillationWatch(controller, limits, float(params.sample_time), float(device.current_limit_A),
+                                       half_period=not broadband)
         session_ctl = extras["wrap"](watched)
         writer = start_run(
             runs_dir, plan.protocol, device, session_ctl, tag=_tag(plan), command_line=command_line,

@@ -15,13 +15,14 @@ round), ``h`` = ``oscillation_half_speed_m_s`` (x, y; 20 mm/s) or
 ``oscillation_half_speed_rad_s`` (theta; 0.4 rad/s), above the encoder's quantization noise
 in the estimate. The run stops as soon as the running peak ``|pdot_hat|`` of the half-period in
 progress reaches ``oscillation_half_growth`` (1.2) times the peak of the one before, both
-half-periods shorter than ``1 / (2 oscillation_min_hz)`` (15 Hz: 33 ms). An unstable loop's
+half-periods shorter than ``1 / (2 oscillation_min_hz)`` (40 Hz: 12.5 ms; docs/zwidth.md says
+why not slower). An unstable loop's
 mode grows by ``|z|^(N/2)`` per half-period of ``N`` ticks (1.3 to 4 for the unstable points of
 the Z-width map, 4.3 per tick for a Nyquist buzz at Md^-1 KDd = 5000 1/s), so the stop comes
 in the second half-period above ``h``: within one period of the oscillation's onset. What a
 stable session does not do: a push or a reference step from rest is one large half-period
 after noise below ``h`` (no previous peak); a stable rendering's ringing decays from each
-half-period to the next; the operator's own back-and-forth motion is slower than 15 Hz; a
+half-period to the next; the operator's own back-and-forth motion is slower than 40 Hz; a
 reference that moves faster than ``h`` in one tick (a step of the schedule, which puts energy in
 on purpose, on any axis) makes the half-periods that started before it no base for a growth.
 
@@ -58,7 +59,7 @@ _AXIS_UNITS = ("rad/s", "m/s", "m/s")
 class OscillationWatch:
     """Wraps a session controller (``columns``, ``step``, ``log_values`` pass through)."""
 
-    def __init__(self, controller, limits, sample_time_s: float, current_limit_A: float = math.inf):
+    def __init__(self, controller, limits, sample_time_s: float, current_limit_A: float = math.inf, *, half_period: bool = True):
         self.controller = controller
         self.columns = tuple(getattr(controller, "columns", ()))
         self._step = controller.step
@@ -72,7 +73,10 @@ class OscillationWatch:
         # the half-period test: the inner controller's estimator state (None: not an
         # admittance session, the test is off)
         inner = getattr(controller, "controller", None)
-        self._obs = getattr(inner, "observer", None) if inner is not None else None
+        # off too (``half_period=False``) under a scripted broadband wrench (multisine, chirp):
+        # its half-periods' peaks differ by 2x and more from one to the next by design, so the
+        # test cannot tell them from growth; the window checks stay on
+        self._obs = getattr(inner, "observer", None) if inner is not None and half_period else None
         if self._obs is not None and not hasattr(getattr(self._obs, "state", None), "pdot_hat"):
             self._obs = None
         self._ref = getattr(inner, "p_ref", None) if self._obs is not None else None  # the reference, updated in place
@@ -90,6 +94,8 @@ class OscillationWatch:
         self._mean = [0.0, 0.0, 0.0]
         self._alpha = min(1.0, 2.0 * math.pi * float(limits.oscillation_min_hz) / 3.0 * self.ts)
         self._k_step = 0  # tick of the last reference step (on any axis)
+        self._quiet = int(round(float(limits.oscillation_step_quiet_s) / self.ts))  # ticks after it the test waits
+        self._k_free = 0  # first tick a half-period may start and count
         # the window checks
         self._k = 0
         self._alt = 0
@@ -132,8 +138,9 @@ class OscillationWatch:
             hi = h[i]
             if ref is not None:
                 r = ref[i]
-                if abs(r - rp[i]) > hi * ts:  # the reference moved faster than h: a step of the schedule, not the loop
-                    self._k_step = k
+                if abs(r - rp[i]) > hi * ts and k > 1:  # the reference moved faster than h: a step of the schedule, not the loop
+                    self._k_step = k                          # (on the first tick: the session setting its first reference)
+                    self._k_free = k + self._quiet
                 rp[i] = r
             if x > hi:
                 s = 1
@@ -144,7 +151,7 @@ class OscillationWatch:
             if s != 0 and s != sign[i]:
                 # a hysteresis crossing closes the half-period in progress
                 n = k - k0[i]
-                prev[i] = peak[i] if sign[i] != 0 and n <= self.max_half and k0[i] > self._k_step else 0.0
+                prev[i] = peak[i] if sign[i] != 0 and n <= self.max_half and k0[i] > self._k_step and k0[i] >= self._k_free else 0.0
                 self._prev_len[i] = n
                 sign[i] = s
                 peak[i] = 0.0

@@ -171,7 +171,8 @@ _SAFETY_KEYS = {
     "oscillation_half_growth": (1.2, "a factor > 0 (a half-period's peak of the velocity estimate over the one before)"),
     "oscillation_half_speed_m_s": (0.02, "a speed > 0 in m/s (x, y: the half-period test's hysteresis)"),
     "oscillation_half_speed_rad_s": (0.4, "a rate > 0 in rad/s (theta: the half-period test's hysteresis)"),
-    "oscillation_min_hz": (15.0, "a frequency > 0 in Hz (slower half-periods are the operator's own motion)"),
+    "oscillation_min_hz": (40.0, "a frequency > 0 in Hz (slower half-periods are the operator's own motion)"),
+    "oscillation_step_quiet_s": (0.5, "a time > 0 in s (after a reference step the half-period test waits this long: the step's own transients)"),
 }
 
 
@@ -193,7 +194,8 @@ class SafetyLimits:
     oscillation_half_growth: float = 1.2
     oscillation_half_speed_m_s: float = 0.02
     oscillation_half_speed_rad_s: float = 0.4
-    oscillation_min_hz: float = 15.0
+    oscillation_min_hz: float = 40.0
+    oscillation_step_quiet_s: float = 0.5
 
     @classmethod
     def from_device(cls, params, **overrides) -> "SafetyLimits":
