@@ -80,10 +80,10 @@ def summarise(figs: list[dict]) -> list[str]:
     lines = []
     for src, fs in sorted(by.items()):
         parts = [f"{src} ({len(fs)} sessions):"]
-        for key, unit, scale in (("jitter_p99_s", "us", 1e6), ("jitter_max_s", "us", 1e6), ("missed_fraction", "%", 100.0)):
+        for key, unit, scale, nd in (("jitter_p99_s", "us", 1e6, 0), ("jitter_max_s", "us", 1e6, 0), ("missed_fraction", "%", 100.0, 2)):
             vals = [float(f[key]) for f in fs if isinstance(f.get(key), (int, float)) and f[key] == f[key]]
             if vals:
-                parts.append(f"{key} median {statistics.median(vals) * scale:.0f} / worst {max(vals) * scale:.0f} {unit}")
+                parts.append(f"{key} median {statistics.median(vals) * scale:.{nd}f} / worst {max(vals) * scale:.{nd}f} {unit}")
         lines.append(" ".join(parts[:1]) + " " + "; ".join(parts[1:]))
     return lines
 

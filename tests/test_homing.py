@@ -23,7 +23,7 @@ from munin_cli.device.homing import (
     switch_poses,
 )
 from munin_cli.device.sim_device import open_sim_device
-from munin_cli.errors import InputError, SafetyStop
+from munin_cli.errors import InputError
 from munin_cli.model.kinematics import ik
 from munin_cli.model.params import load_device, parse_device
 

@@ -851,8 +851,9 @@ def test_reply_timeout_message_tells_a_host_stall_from_a_silent_device(params):
 def test_emulator_waits_for_a_stalled_host_only_when_asked(params, wait_for_host):
     """``wait_for_host``: a host that stalls 40 ms finds the device where it left it (no device
     time passed) instead of one that ran on with the last currents for 40 ms (here less than
-    the 50 ms watchdog, so that both end enabled)."""
-    emu = _emulator(params, seed=25, watchdog_s=0.05, wait_for_host=wait_for_host, profile="ideal")
+    the 250 ms watchdog, so that both end enabled: with a 50 ms watchdog a loaded machine that
+    overslept the 40 ms sleep by 13 ms tripped it, 1 run in 20)."""
+    emu = _emulator(params, seed=25, watchdog_s=0.25, wait_for_host=wait_for_host, profile="ideal")
     dev = UdpDevice(params, *emu.address, offsets_rad=emu.expected_offsets_rad, realtime=False, timeout_s=RELAXED_S)
     try:
         assert emu.wait_for_host == wait_for_host
