@@ -106,7 +106,7 @@ _COMMAND_MODULES = [
     "munin_cli.commands.friction",
     "munin_cli.commands.hardware",
     "munin_cli.commands.validate", "munin_cli.commands.report", "munin_cli.commands.campaign",
-    "munin_cli.commands.limits",
+    "munin_cli.commands.limits", "munin_cli.commands.designs",
 ]
 
 

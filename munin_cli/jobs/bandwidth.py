@@ -18,7 +18,7 @@ def _execute(mod, cfg, pf, params, data_dir, *, profile, seed, observer, frictio
     from munin_cli.protocols.common import bind, load_runs
 
     plans = bind(mod.plan(cfg), params, backend="sim", profile=profile, seed=seed, observer=observer, friction_table=friction_id,
-                 protocol_file=pf, group=group, repeats=1)
+                 protocol_file=pf, group=group, repeats=1, safety=getattr(cfg, "safety", None) or None)
     results = execute(plans, data_dir, executor=executor)
     for r in results:
         raise_for(r, f"{mod.NAME} segment {r.plan.name}")
@@ -91,11 +91,13 @@ def tick_cost_us(params, design, n: int = 3000) -> float:
 
 def compare_designs(params, data_dir: Path, reports_dir: Path, designs: Sequence[str], *, profile: str = "realistic", seed: int = 0,
                     mass_file: Path | None = None, bandwidth_file: Path | None = None, step_file: Path | None = None,
-                    spring_file: Path | None = None, friction_table: str | None = None, tag: str | None = None, executor=None) -> dict:
+                    spring_file: Path | None = None, friction_table: str | None = None, tag: str | None = None, executor=None,
+                    progress=None) -> dict:
     """Run the mass, bandwidth, step and spring protocols with each observer name of
     ``designs`` (``thesis-default`` or ``""``: the thesis' design) and write one table and one
     figure: rendered frequency error per Md, added damping, bandwidth, rest noise, step-test
-    cross-coupling and overshoot, spring-test static error, tick cost."""
+    cross-coupling and overshoot, spring-test static error, tick cost. ``progress(i, n, design,
+    protocol)`` is called before each protocol of each design."""
     import numpy as np
     import pandas as pd
 
@@ -112,11 +114,13 @@ def compare_designs(params, data_dir: Path, reports_dir: Path, designs: Sequence
     files = {"mass": mass_file, "bandwidth": bandwidth_file, "step": step_file, "spring": spring_file}
     mods = {"mass": mass, "bandwidth": bw, "step": step, "spring": spring}
     rows, mass_rows = [], []
-    for name in designs:
+    for i_design, name in enumerate(designs):
         obs = "" if name in ("", "thesis-default") else name
         design, _ = stores.observer(obs, float(params.sample_time))
         row: dict = {"design": name or "thesis-default", "estimator": design.estimator, "law": design.law}
         for key, mod in mods.items():
+            if progress is not None:
+                progress(i_design, len(designs), name or "thesis-default", key)
             pf = Path(files[key]) if files[key] is not None else default_protocol_file(mod.NAME)
             cfg = mod.load_config(pf)
             _, runs = _execute(mod, cfg, pf, params, data_dir, profile=profile, seed=seed, observer=obs, friction_id=friction_id,
