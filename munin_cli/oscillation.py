@@ -12,7 +12,7 @@ the reasoning and the measured latencies: docs/zwidth.md).
 velocity estimate ``pdot_hat`` is cut into half-periods at hysteresis crossings: a half-period
 starts when the estimate goes beyond ``+h`` after having been beyond ``-h`` (or the other way
 round), ``h`` = ``oscillation_half_speed_m_s`` (x, y; 20 mm/s) or
-``oscillation_half_speed_rad_s`` (theta; 0.4 rad/s), above the encoder's quantization noise
+``oscillation_half_speed_rad_s`` (theta; 1 rad/s), above the encoder's quantization noise
 in the estimate. The run stops as soon as the running peak ``|pdot_hat|`` of the half-period in
 progress reaches ``oscillation_half_growth`` (1.2) times the peak of the one before, both
 half-periods shorter than ``1 / (2 oscillation_min_hz)`` (40 Hz: 12.5 ms; docs/zwidth.md says

@@ -170,7 +170,7 @@ _SAFETY_KEYS = {
     "oscillation_speed_rad_s": (0.05, "a rate > 0 in rad/s (below it no growth counts)"),
     "oscillation_half_growth": (1.2, "a factor > 0 (a half-period's peak of the velocity estimate over the one before)"),
     "oscillation_half_speed_m_s": (0.02, "a speed > 0 in m/s (x, y: the half-period test's hysteresis)"),
-    "oscillation_half_speed_rad_s": (0.4, "a rate > 0 in rad/s (theta: the half-period test's hysteresis)"),
+    "oscillation_half_speed_rad_s": (1.0, "a rate > 0 in rad/s (theta: the half-period test's hysteresis)"),
     "oscillation_min_hz": (40.0, "a frequency > 0 in Hz (slower half-periods are the operator's own motion)"),
     "oscillation_step_quiet_s": (0.5, "a time > 0 in s (after a reference step the half-period test waits this long: the step's own transients)"),
 }
@@ -193,7 +193,7 @@ class SafetyLimits:
     oscillation_speed_rad_s: float = 0.05
     oscillation_half_growth: float = 1.2
     oscillation_half_speed_m_s: float = 0.02
-    oscillation_half_speed_rad_s: float = 0.4
+    oscillation_half_speed_rad_s: float = 1.0
     oscillation_min_hz: float = 40.0
     oscillation_step_quiet_s: float = 0.5
 
