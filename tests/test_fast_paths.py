@@ -444,3 +444,121 @@ def test_sim_device_read_and_command_are_the_reference(monkeypatch, params):
                 dev.inject_estop()
         out.append(rows)
     assert [_bits(r) for r in out[0]] == [_bits(r) for r in out[1]]
+
+
+# ----------------------------------------------------------------------------- controller tick
+def _friction_table():
+    from munin_cli.model.friction import FrictionTable
+
+    v = np.array([-8, -4, -2, -1, -0.5, -0.3, -0.2, -0.1, 0.1, 0.2, 0.3, 0.5, 1, 2, 4, 8], dtype=float)
+    # asymmetric per joint, a noisy outer point (end slope clipped at 0 on joint 2), one joint
+    # not identified (zero compensation)
+    tabs = [np.sign(v) * (0.004 + 0.001 * np.abs(v)) + 0.0002 * j for j in range(3)]
+    tabs[1][-1] = tabs[1][-2] - 0.002
+    return FrictionTable([v, v, v, []], [*tabs, []])
+
+
+def _tick_state(ctl, sess):
+    """Everything a tick writes, exactly (observer state, filters, out, references, M_prev)."""
+    s, o = ctl.observer.state, ctl.out
+    m_prev = ctl._tick.m_prev() if ctl._tick is not None else ctl._m_prev
+    return _bits((list(s.p_hat), list(s.v), list(s.e_prev), list(s.e), list(s.pdot_hat), list(s.w_ext_hat), list(s.pddot_hat),
+                  list(s.acc), [(f.s1, f.s2) for f in ctl.observer.filters], list(o.p), list(o.p_hat), list(o.pddot_d),
+                  list(o.w_c), list(o.tau), list(o.tau_fric_comp), list(o.currents), o.saturation_gain, list(ctl.p_ref),
+                  list(ctl.pdot_ref), m_prev, sess.log_values(), sess.n_saturated))
+
+
+def _controller_pair(monkeypatch, params, *, options, filter_mode="derivative", friction=True, lead_in=None):
+    from munin_cli.control.admittance import AdmittanceController, AdmittanceGains, AdmittanceSession
+    from munin_cli.control.observer import design_observer
+    from munin_cli.model.dynamics import MuninModel
+
+    gains = AdmittanceGains((6.39e-5, 0.2, 0.2), (0.0023, 11.3, 11.3), (0.085, 640, 640))
+    refs = [(0.25, (0.0, 0.01, -0.005)), (0.45, (0.02, -0.01, 0.01), (0.0, 0.02, 0.0))]
+
+    def build():
+        ctl = AdmittanceController(MuninModel(params), design_observer(params.sample_time, filter_mode=filter_mode), gains, options,
+                                   friction=_friction_table() if friction else None)
+        return AdmittanceSession(ctl, p_ref=None, references=refs, dither=(0.005, 0.001, 0.0), dither_hz=7.0, lead_in=lead_in,
+                                 start_pose=(0.0, 0.0, 0.0) if lead_in else None)
+
+    return _both(monkeypatch, build)
+
+
+@pytest.mark.parametrize("case", ["complete", "thesis", "none", "whole-filter", "no-mass-no-estimate", "no-friction", "lead-in"])
+def test_controller_tick_is_the_reference_tick_by_tick(monkeypatch, params, case):
+    """A realistic simulated session (friction, quantized encoders, a 40 N push that saturates
+    the motors, reference steps and dither): the reference controller drives the plant; the
+    compiled tick sees the same samples and must write the same state, currents and logged
+    values bit for bit at every tick."""
+    from munin_cli.control.admittance import ControllerOptions
+    from munin_cli.control.observer import design_observer  # noqa: F401
+    from munin_cli.device.sim_device import open_sim_device
+    from munin_cli.sim.environment import Environment, Spring, StepWrench
+
+    opts = {
+        "complete": ControllerOptions(),
+        "thesis": ControllerOptions(coriolis="thesis"),
+        "none": ControllerOptions(coriolis="none"),
+        "whole-filter": ControllerOptions(coriolis="thesis"),
+        "no-mass-no-estimate": ControllerOptions(mass_compensation=False, force_estimate=False),
+        "no-friction": ControllerOptions(friction_compensation=False),
+        "lead-in": ControllerOptions(coriolis="thesis"),
+    }[case]
+    lead = None
+    if case == "lead-in":
+        from munin_cli.control.admittance import AdmittanceGains
+
+        lead = (0.2, AdmittanceGains((1e-4, 0.5, 0.5), (0.01, 20.0, 20.0), (0.2, 300.0, 300.0)), ControllerOptions(coriolis="complete"))
+    a, b = _controller_pair(monkeypatch, params, options=opts, filter_mode="whole" if case == "whole-filter" else "derivative",
+                            friction=case != "no-friction", lead_in=lead)
+    assert a.controller._tick is not None and b.controller._tick is None
+    env = Environment(springs=[Spring(150.0, (0.01, 0.0))], wrenches=[StepWrench((0.0, 8.0, -5.0), 0.6, 0.7)])
+    dev = open_sim_device(params, "realistic", p0=(0.0, 0.0, 0.0), environment=env, seed=2)
+    dev.enable()
+    for s in (a, b):  # a lower current limit (rebinds the compiled tick): the push saturates
+        s.controller.torque_limit = 0.25
+    n, saturated, moving = 1200, 0, 0
+    for k in range(n):
+        sample = dev.read()
+        cb = list(b.step(sample))
+        ca = list(a.step(sample))
+        assert _bits(ca) == _bits(cb), k
+        assert _tick_state(a.controller, a) == _tick_state(b.controller, b), k
+        saturated += b.controller.out.saturation_gain < 1.0
+        moving += any(abs(t) > 0.0 for t in b.controller.out.tau_fric_comp)
+        dev.command(cb)
+    dev.close()
+    assert saturated >= 5, saturated  # the push saturates the motors
+    if case != "no-friction":
+        assert moving > n // 2  # the friction compensation is on
+
+
+def test_controller_tick_falls_back_and_rebinds(monkeypatch, params):
+    """Inputs the kernel does not take (not plain numbers, out of reach) go to the reference with
+    the same state; swapped options or gains are picked up; copies and pickles rebuild it."""
+    import copy
+    import pickle
+
+    from munin_cli.control.admittance import AdmittanceGains, ControllerOptions
+
+    a, b = _controller_pair(monkeypatch, params, options=ControllerOptions(coriolis="thesis"))
+    pa, pb = a.controller, b.controller
+    for c in (pa, pb):
+        c.reset((0.0, 0.0, 0.0), (0.01, 0.0, 0.0))
+    poses = [(0.0, 0.001 * k, -0.0005 * k) for k in range(40)]
+    for k, p in enumerate(poses):
+        if k == 10:
+            p = np.array(p)  # not a plain sequence of floats
+        if k == 15:
+            for c in (pa, pb):
+                c.options = ControllerOptions(coriolis="none", mass_compensation=False)
+        if k == 20:
+            for c in (pa, pb):
+                c.set_gains(AdmittanceGains((1e-4, 0.3, 0.4), (0.002, 5.0, 6.0), (0.1, 100.0, 200.0)))
+        if k == 25:
+            pa, pb = copy.deepcopy(pa), pickle.loads(pickle.dumps(pb))
+            assert pa._tick is not None
+        assert _outcome(pa.step_pose, p) == _outcome(pb.step_pose, p), k
+    for p in [(0.0, 5.0, 5.0), (float("nan"), 0.0, 0.0)]:  # out of reach: the reference's error; NaN: its numbers
+        assert _outcome(pa.step_pose, p) == _outcome(pb.step_pose, p)

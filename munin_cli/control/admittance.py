@@ -146,7 +146,67 @@ class AdmittanceController:
         self._m_prev = None
         self._qd = [0.0, 0.0, 0.0, 0.0]
         self._fric_out = np.zeros(4)
+        self._tick = None
         self.set_gains(gains)
+        self._attach_compiled()
+
+    # ------------------------------------------------------------------ compiled tick
+    def _attach_compiled(self) -> None:
+        """Bind the compiled tick (:mod:`munin_cli.fast`, ``Tick``: :meth:`step_pose` of the
+        thesis design in one C call, the same operations in the same order) when the extension
+        is available and not switched off, the design is the thesis' (estimator and law), the
+        estimator an :class:`Observer`, the model's core the compiled one and the friction
+        table (if any) a :class:`FrictionTable`; otherwise every tick runs the Python below.
+        The state stays in the Python objects the kernel reads and writes (observer state,
+        filters, :attr:`out`, the references), so both paths can take turns."""
+        self._tick = None
+        self._k_key = None
+        from munin_cli import fast
+
+        k = fast.kernels()
+        if k is None or self._vm or not self.design.is_thesis or type(self.observer) is not Observer:
+            return
+        core = getattr(self.model.__dict__.get("_core"), "__self__", None)
+        if type(core) is not k.Core:
+            return
+        from munin_cli.model.friction import FrictionTable
+
+        fr = self.friction
+        if fr is not None and type(fr) is not FrictionTable:
+            return
+        obs = self.observer
+        f0 = obs.filters[0]
+        if any(type(f) is not type(f0) or (f.b0, f.b1, f.b2, f.a1, f.a2) != (f0.b0, f0.b1, f0.b2, f0.a1, f0.a2) for f in obs.filters):
+            return
+        fric = None if fr is None else tuple(fr.tick_knots(j) for j in range(4))
+        s, o = obs.state, self.out
+        lists = (self.p_ref, self.pdot_ref, s.p_hat, s.v, s.e_prev, s.e, s.pdot_hat, s.w_ext_hat, s.pddot_hat, s.acc,
+                 o.p, o.p_hat, o.pddot_d, o.w_c, o.tau, o.tau_fric_comp, o.currents)
+        t = k.Tick(core, obs.l1, obs.l2, obs.Ts, obs.whole, (f0.b0, f0.b1, f0.b2, f0.a1, f0.a2), tuple(obs.filters), fric,
+                   self.torque_limit, self.torque_per_amp, lists, o)
+        t.set_gains(self._kp, self._kd, self._inv_md)
+        t.set_m_prev(self._m_prev)
+        self._tick = t
+        self._k_sync()
+
+    def _k_sync(self) -> None:
+        """The compiled tick takes the current options (the lead-in swaps them)."""
+        opt = self.options
+        self._tick.set_options(CORIOLIS_MODES.index(opt.coriolis), bool(opt.force_estimate), bool(opt.mass_compensation))
+        self._k_key = (opt, self.friction, self.observer, self.out, self.model.__dict__.get("_core"), self.observer.state,
+                       self.p_ref, self.pdot_ref, self.torque_limit, self.torque_per_amp)
+
+    def __getstate__(self):  # (pickle, copy: the compiled tick is rebuilt, not copied)
+        d = dict(self.__dict__)
+        t = d.pop("_tick", None)
+        d.pop("_k_key", None)
+        if t is not None:
+            d["_m_prev"] = t.m_prev()
+        return d
+
+    def __setstate__(self, d):
+        self.__dict__.update(d)
+        self._attach_compiled()
 
     # ------------------------------------------------------------------ setup
     def set_gains(self, gains: AdmittanceGains) -> None:
@@ -155,6 +215,9 @@ class AdmittanceController:
         self._inv_md = tuple(1.0 / m for m in gains.md)
         self._kd = gains.kd
         self._kp = gains.kp
+        t = self.__dict__.get("_tick")
+        if t is not None:
+            t.set_gains(self._kp, self._kd, self._inv_md)
 
     def set_reference(self, p_ref, pdot_ref=(0.0, 0.0, 0.0)) -> None:
         for i in range(3):
@@ -167,6 +230,8 @@ class AdmittanceController:
         self.observer.reset(p0)
         self.set_reference(p0 if p_ref is None else p_ref)
         self._m_prev = None
+        if self._tick is not None:
+            self._tick.set_m_prev(None)
         for i in range(3):
             self._pv[i] = float(p0[i])
             self._vv[i] = 0.0
@@ -200,6 +265,29 @@ class AdmittanceController:
 
     def step_pose(self, p) -> list:
         """One tick from the measured pose (theta, x, y) to motor currents [A] (4,)."""
+        t = self._tick
+        if t is not None:
+            k = self._k_key
+            if k[0] is not self.options or k[1] is not self.friction or k[2] is not self.observer or k[3] is not self.out \
+                    or k[4] is not self.model.__dict__.get("_core") or k[5] is not self.observer.state or k[6] is not self.p_ref \
+                    or k[7] is not self.pdot_ref or k[8] is not self.torque_limit or k[9] is not self.torque_per_amp:
+                self._attach_compiled()  # something was swapped: rebind (or fall back for good)
+                t = self._tick
+        if t is not None:
+            cur = t.tick(p)
+            if cur is not None:
+                return cur
+            # where the reference would raise (or inputs that are not plain finite numbers):
+            # the reference on the same input and state, then the kernel takes its M back
+            self._m_prev = t.m_prev()
+            try:
+                return self._step_pose(p)
+            finally:
+                t.set_m_prev(self._m_prev)
+        return self._step_pose(p)
+
+    def _step_pose(self, p) -> list:
+        """The reference of :meth:`step_pose` (plain Python)."""
         obs = self.observer
         out = self.out
         opt = self.options
@@ -545,6 +633,9 @@ class AdmittanceSession:
 
     def log_values(self) -> tuple:
         ctl = self.controller
+        t = ctl._tick
+        if t is not None:
+            return t.log_values()
         o = ctl.out
         s = ctl.observer.state
         return (

@@ -32,7 +32,7 @@ from __future__ import annotations
 import os
 
 #: the extension's version this Python side speaks (``KERNELS_VERSION`` in _kernels.c)
-VERSION = 3
+VERSION = 4
 #: the environment variable that forces the plain-Python reference
 ENV_SWITCH = "MUNIN_NO_JIT"
 

@@ -23,7 +23,7 @@
 #include <string.h>
 #include <stdint.h>
 
-#define KERNELS_VERSION 3
+#define KERNELS_VERSION 4
 
 /* step() results */
 #define RC_OK 0
@@ -1744,6 +1744,425 @@ static PyTypeObject PlantType = {
     .tp_methods = Plant_methods,
 };
 
+/* ------------------------------------------------------------------------- controller tick */
+/* One tick of munin_cli/control/admittance.py AdmittanceController.step_pose for the thesis
+ * design (Observer of munin_cli/control/observer.py, law _thesis_law, _apply without the
+ * virtual model): observer estimate (filter B, direct form II transposed as Biquad.step),
+ * model core (core_eval), Coriolis (complete / thesis difference / none), wrench estimate,
+ * eq 2-42 and 5-4, minimum-norm torques (_solve_sym3), FrictionTable.torque_joint,
+ * saturate_common, currents, observer update. The same operations in the same order as the
+ * Python. The state stays in the Python objects (the observer's state lists, its filters' s1 and
+ * s2, the TickOutput lists, the controller's p_ref / pdot_ref): read at the start of the tick,
+ * written at its end, so the reference path, log_values and the linearization read the same
+ * objects. Where the reference would raise (core, a zero determinant) nothing is written and
+ * tick() returns None: the caller runs the reference on the same input. */
+typedef struct {
+    PyObject_HEAD
+    PyObject *core;               /* the CoreObject of the controller's model */
+    double l1[3], l2[3], Ts;
+    int whole;
+    double fb0, fb1, fb2, fa1, fa2;
+    PyObject *filters[3];
+    int fric;
+    double *fv[4], *ft[4], *fs[4];
+    long fn[4];
+    double flo[4], fhi[4];
+    double tlim, tpa;
+    double kp[3], kd[3], imd[3];
+    int coriolis, force_est, mass_comp;
+    int have_mprev;
+    double mprev[6];
+    PyObject *lists[17];          /* see TICK_* */
+    PyObject *out;                /* the TickOutput (saturation_gain) */
+} TickObject;
+
+enum { T_PREF, T_VREF, S_PHAT, S_V, S_EPREV, S_E, S_PDH, S_W, S_PDDH, S_ACC,
+       O_P, O_PHAT, O_PDD, O_WC, O_TAU, O_TF, O_CUR };
+
+static PyObject *str_s1, *str_s2, *str_sat;
+
+static void tick_free_fric(TickObject *self)
+{
+    for (int j = 0; j < 4; j++) {
+        PyMem_Free(self->fv[j]); PyMem_Free(self->ft[j]); PyMem_Free(self->fs[j]);
+        self->fv[j] = self->ft[j] = self->fs[j] = NULL;
+    }
+}
+
+static void Tick_dealloc(TickObject *self)
+{
+    Py_XDECREF(self->core);
+    for (int i = 0; i < 3; i++) Py_XDECREF(self->filters[i]);
+    for (int i = 0; i < 17; i++) Py_XDECREF(self->lists[i]);
+    Py_XDECREF(self->out);
+    tick_free_fric(self);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+static int get_list3(PyObject *l, double *out, Py_ssize_t n)
+{
+    for (Py_ssize_t i = 0; i < n; i++) {
+        PyObject *it = PyList_GET_ITEM(l, i);
+        double v = PyFloat_CheckExact(it) ? PyFloat_AS_DOUBLE(it) : PyFloat_AsDouble(it);
+        if (v == -1.0 && PyErr_Occurred()) return -1;
+        out[i] = v;
+    }
+    return 0;
+}
+
+static int set_list(PyObject *l, const double *v, Py_ssize_t n)
+{
+    for (Py_ssize_t i = 0; i < n; i++) {
+        PyObject *f = PyFloat_FromDouble(v[i]);
+        if (f == NULL) return -1;
+        PyObject *old = PyList_GET_ITEM(l, i);
+        PyList_SET_ITEM(l, i, f);
+        Py_DECREF(old);
+    }
+    return 0;
+}
+
+static int attr_double(PyObject *o, PyObject *name, double *out)
+{
+    PyObject *v = PyObject_GetAttr(o, name);
+    if (v == NULL) return -1;
+    *out = PyFloat_AsDouble(v);
+    Py_DECREF(v);
+    return (*out == -1.0 && PyErr_Occurred()) ? -1 : 0;
+}
+
+static int set_attr_double(PyObject *o, PyObject *name, double v)
+{
+    PyObject *f = PyFloat_FromDouble(v);
+    if (f == NULL) return -1;
+    int rc = PyObject_SetAttr(o, name, f);
+    Py_DECREF(f);
+    return rc;
+}
+
+/* Tick(core, l1, l2, Ts, whole, (b0, b1, b2, a1, a2), filters, friction or None, torque_limit,
+ *      torque_per_amp, lists (17), out); friction = 4 tuples (v knots, t knots, slopes, lo, hi) */
+static int Tick_init(TickObject *self, PyObject *args, PyObject *kwds)
+{
+    PyObject *core, *l1, *l2, *coef, *filters, *fric, *lists, *out;
+    int whole;
+    double c[5];
+    if (!PyArg_ParseTuple(args, "OOOdpOOOddOO", &core, &l1, &l2, &self->Ts, &whole, &coef, &filters, &fric, &self->tlim,
+                          &self->tpa, &lists, &out))
+        return -1;
+    if (!PyObject_TypeCheck(core, &CoreType)) {
+        PyErr_SetString(PyExc_TypeError, "expected a compiled Core");
+        return -1;
+    }
+    if (seq_doubles(l1, self->l1, 3) < 0 || seq_doubles(l2, self->l2, 3) < 0 || seq_doubles(coef, c, 5) < 0) return -1;
+    self->whole = whole;
+    self->fb0 = c[0]; self->fb1 = c[1]; self->fb2 = c[2]; self->fa1 = c[3]; self->fa2 = c[4];
+    if (!PyTuple_Check(filters) || PyTuple_GET_SIZE(filters) != 3 || !PyTuple_Check(lists) || PyTuple_GET_SIZE(lists) != 17) {
+        PyErr_SetString(PyExc_ValueError, "expected 3 filters and 17 lists");
+        return -1;
+    }
+    static const Py_ssize_t lens[17] = {3, 3, 3, 3, 3, 3, 3, 3, 3, 3, 3, 3, 3, 3, 4, 4, 4};
+    for (int i = 0; i < 17; i++) {
+        PyObject *l = PyTuple_GET_ITEM(lists, i);
+        if (!PyList_CheckExact(l) || PyList_GET_SIZE(l) != lens[i]) {
+            PyErr_Format(PyExc_ValueError, "list %d: expected a list of %zd", i, lens[i]);
+            return -1;
+        }
+    }
+    tick_free_fric(self);
+    self->fric = fric != Py_None;
+    if (self->fric) {
+        if (!PyTuple_Check(fric) || PyTuple_GET_SIZE(fric) != 4) {
+            PyErr_SetString(PyExc_ValueError, "expected 4 joints of friction knots");
+            return -1;
+        }
+        for (int j = 0; j < 4; j++) {
+            PyObject *jt = PyTuple_GET_ITEM(fric, j);
+            if (!PyTuple_Check(jt) || PyTuple_GET_SIZE(jt) != 5) {
+                PyErr_SetString(PyExc_ValueError, "expected (v, t, slopes, lo, hi)");
+                return -1;
+            }
+            PyObject *v = PyTuple_GET_ITEM(jt, 0), *t = PyTuple_GET_ITEM(jt, 1), *s = PyTuple_GET_ITEM(jt, 2);
+            Py_ssize_t n = PySequence_Size(v);
+            if (n < 1 || PySequence_Size(t) != n || PySequence_Size(s) != n - 1) {
+                PyErr_SetString(PyExc_ValueError, "friction knots: bad lengths");
+                return -1;
+            }
+            self->fn[j] = (long)n;
+            self->fv[j] = PyMem_Malloc(sizeof(double) * n);
+            self->ft[j] = PyMem_Malloc(sizeof(double) * n);
+            self->fs[j] = PyMem_Malloc(sizeof(double) * (n > 1 ? n - 1 : 1));
+            if (!self->fv[j] || !self->ft[j] || !self->fs[j]) { PyErr_NoMemory(); return -1; }
+            if (seq_doubles(v, self->fv[j], n) < 0 || seq_doubles(t, self->ft[j], n) < 0 || seq_doubles(s, self->fs[j], n - 1) < 0)
+                return -1;
+            self->flo[j] = PyFloat_AsDouble(PyTuple_GET_ITEM(jt, 3));
+            self->fhi[j] = PyFloat_AsDouble(PyTuple_GET_ITEM(jt, 4));
+            if (PyErr_Occurred()) return -1;
+        }
+    }
+    Py_XSETREF(self->core, Py_NewRef(core));
+    for (int i = 0; i < 3; i++) Py_XSETREF(self->filters[i], Py_NewRef(PyTuple_GET_ITEM(filters, i)));
+    for (int i = 0; i < 17; i++) Py_XSETREF(self->lists[i], Py_NewRef(PyTuple_GET_ITEM(lists, i)));
+    Py_XSETREF(self->out, Py_NewRef(out));
+    self->have_mprev = 0;
+    self->coriolis = 0; self->force_est = 1; self->mass_comp = 1;
+    for (int i = 0; i < 3; i++) { self->kp[i] = 0.0; self->kd[i] = 0.0; self->imd[i] = 1.0; }
+    return 0;
+}
+
+/* FrictionTable.torque_joint: bisect_right over the knots, then the segment or the ends */
+static double fric_joint(const TickObject *T, int j, double x)
+{
+    const double *v = T->fv[j];
+    long lo = 0, hi = T->fn[j];
+    while (lo < hi) {
+        long mid = (lo + hi) / 2;
+        if (x < v[mid]) hi = mid;
+        else lo = mid + 1;
+    }
+    long i = lo, n = T->fn[j];
+    if (i == 0) return T->ft[j][0] + T->flo[j] * (x - v[0]);
+    if (i == n) return T->ft[j][n - 1] + T->fhi[j] * (x - v[n - 1]);
+    return T->ft[j][i - 1] + T->fs[j][i - 1] * (x - v[i - 1]);
+}
+
+/* _inv_sym3; 1 where the reference divides by zero */
+static int inv_sym3(double a, double b, double c, double d, double e, double f, double r[3][3])
+{
+    double A = d * f - e * e;
+    double B = c * e - b * f;
+    double Cc = b * e - c * d;
+    double det = a * A + b * B + c * Cc;
+    double D = a * f - c * c;
+    double E = b * c - a * e;
+    double F = a * d - b * b;
+    if (det == 0.0) return 1;
+    double k = 1.0 / det;
+    r[0][0] = A * k; r[0][1] = B * k; r[0][2] = Cc * k;
+    r[1][0] = B * k; r[1][1] = D * k; r[1][2] = E * k;
+    r[2][0] = Cc * k; r[2][1] = E * k; r[2][2] = F * k;
+    return 0;
+}
+
+/* set_options(coriolis 0 complete / 1 thesis / 2 none, force_estimate, mass_compensation) */
+static PyObject *Tick_set_options(TickObject *self, PyObject *args)
+{
+    int c, f, m;
+    if (!PyArg_ParseTuple(args, "ipp", &c, &f, &m)) return NULL;
+    self->coriolis = c; self->force_est = f; self->mass_comp = m;
+    Py_RETURN_NONE;
+}
+
+/* set_gains(kp, kd, inv_md) */
+static PyObject *Tick_set_gains(TickObject *self, PyObject *args)
+{
+    PyObject *kp, *kd, *imd;
+    if (!PyArg_ParseTuple(args, "OOO", &kp, &kd, &imd)) return NULL;
+    double a[3], b[3], c[3];
+    if (seq_doubles(kp, a, 3) < 0 || seq_doubles(kd, b, 3) < 0 || seq_doubles(imd, c, 3) < 0) return NULL;
+    memcpy(self->kp, a, sizeof a); memcpy(self->kd, b, sizeof b); memcpy(self->imd, c, sizeof c);
+    Py_RETURN_NONE;
+}
+
+/* m_prev() -> 6-tuple or None; set_m_prev(6 numbers or None): the thesis Coriolis' last M */
+static PyObject *Tick_m_prev(TickObject *self, PyObject *unused)
+{
+    if (!self->have_mprev) Py_RETURN_NONE;
+    PyObject *t = PyTuple_New(6);
+    if (t == NULL) return NULL;
+    for (int i = 0; i < 6; i++) PyTuple_SET_ITEM(t, i, PyFloat_FromDouble(self->mprev[i]));
+    return t;
+}
+
+static PyObject *Tick_set_m_prev(TickObject *self, PyObject *m)
+{
+    if (m == Py_None) {
+        self->have_mprev = 0;
+        Py_RETURN_NONE;
+    }
+    double v[6];
+    if (seq_doubles(m, v, 6) < 0) return NULL;
+    memcpy(self->mprev, v, sizeof v);
+    self->have_mprev = 1;
+    Py_RETURN_NONE;
+}
+
+static PyObject *Tick_tick(TickObject *self, PyObject *p)
+{
+    double P[3];
+    if (seq_doubles(p, P, 3) < 0) {
+        PyErr_Clear();
+        Py_RETURN_NONE;
+    }
+    PyObject **L = self->lists;
+    double ph[3], v[3], ep[3], pr[3], vr[3], s1[3], s2[3], tf[4];
+    if (get_list3(L[S_PHAT], ph, 3) || get_list3(L[S_V], v, 3) || get_list3(L[S_EPREV], ep, 3) || get_list3(L[T_PREF], pr, 3)
+        || get_list3(L[T_VREF], vr, 3) || get_list3(L[O_TF], tf, 4))
+        return NULL;
+    for (int i = 0; i < 3; i++)
+        if (attr_double(self->filters[i], str_s1, &s1[i]) || attr_double(self->filters[i], str_s2, &s2[i])) return NULL;
+    double th = P[0], x = P[1], y = P[2];
+    if (!(isfinite(th) && isfinite(x) && isfinite(y))) Py_RETURN_NONE; /* the reference's math raises its own errors */
+    const double Ts = self->Ts;
+    /* observer phase 1 (Observer.estimate) */
+    double e[3], pdh[3], acc[3];
+    for (int i = 0; i < 3; i++) {
+        double ei = P[i] - ph[i];
+        e[i] = ei;
+        pdh[i] = v[i] + self->l1[i] * ei;
+        double d = self->l1[i] * (ei - ep[i]) / Ts;
+        double u = self->whole ? self->l2[i] * ei + d : d;
+        double yb = self->fb0 * u + s1[i];
+        s1[i] = self->fb1 * u - self->fa1 * yb + s2[i];
+        s2[i] = self->fb2 * u - self->fa2 * yb;
+        acc[i] = self->whole ? yb : self->l2[i] * ei + yb;
+    }
+    /* model */
+    double qs[4], rows[4][3], m[6], C[3] = {0.0, 0.0, 0.0};
+    const CoreC *cc = &((CoreObject *)self->core)->c;
+    int cor = self->coriolis;
+    if (core_eval(cc, th, x, y, cor == 0, pdh[0], pdh[1], pdh[2], qs, rows, m, C)) Py_RETURN_NONE;
+    if (cor != 0) {
+        if (cor == 1 && self->have_mprev) {
+            const double *mp = self->mprev;
+            double k = 1.0 / Ts;
+            double d[6];
+            for (int j = 0; j < 6; j++) d[j] = (m[j] - mp[j]) * k;
+            C[0] = d[0] * pdh[0] + d[1] * pdh[1] + d[2] * pdh[2];
+            C[1] = d[1] * pdh[0] + d[3] * pdh[1] + d[4] * pdh[2];
+            C[2] = d[2] * pdh[0] + d[4] * pdh[1] + d[5] * pdh[2];
+        } else {
+            C[0] = C[1] = C[2] = 0.0;
+        }
+    }
+    double m00 = m[0], m01 = m[1], m02 = m[2], m11 = m[3], m12 = m[4], m22 = m[5];
+    /* wrench estimate (Observer.wrench) */
+    double W[3];
+    W[0] = m00 * acc[0] + m01 * acc[1] + m02 * acc[2];
+    W[1] = m01 * acc[0] + m11 * acc[1] + m12 * acc[2];
+    W[2] = m02 * acc[0] + m12 * acc[1] + m22 * acc[2];
+    double w[3] = {0.0, 0.0, 0.0};
+    if (self->force_est) { w[0] = W[0]; w[1] = W[1]; w[2] = W[2]; }
+    /* _thesis_law */
+    const double *kp = self->kp, *kd = self->kd, *imd = self->imd;
+    double wd0 = w[0] + kp[0] * (pr[0] - th) + kd[0] * (vr[0] - pdh[0]);
+    double wd1 = w[1] + kp[1] * (pr[1] - x) + kd[1] * (vr[1] - pdh[1]);
+    double wd2 = w[2] + kp[2] * (pr[2] - y) + kd[2] * (vr[2] - pdh[2]);
+    double a[3] = {imd[0] * wd0, imd[1] * wd1, imd[2] * wd2};
+    double c0, c1, c2;
+    if (self->mass_comp) {
+        c0 = m00 * a[0] + m01 * a[1] + m02 * a[2] + C[0] - w[0];
+        c1 = m01 * a[0] + m11 * a[1] + m12 * a[2] + C[1] - w[1];
+        c2 = m02 * a[0] + m12 * a[1] + m22 * a[2] + C[2] - w[2];
+    } else {
+        c0 = wd0 + C[0] - w[0];
+        c1 = wd1 + C[1] - w[1];
+        c2 = wd2 + C[2] - w[2];
+    }
+    /* _apply: minimum-norm torques */
+    double g00 = 0.0, g01 = 0.0, g02 = 0.0, g11 = 0.0, g12 = 0.0, g22 = 0.0;
+    for (int i = 0; i < 4; i++) {
+        double r0 = rows[i][0], r1 = rows[i][1], r2 = rows[i][2];
+        g00 += r0 * r0; g01 += r0 * r1; g02 += r0 * r2;
+        g11 += r1 * r1; g12 += r1 * r2; g22 += r2 * r2;
+    }
+    double gi[3][3], Minv[3][3];
+    if (inv_sym3(g00, g01, g02, g11, g12, g22, gi) || inv_sym3(m00, m01, m02, m11, m12, m22, Minv) || self->tpa == 0.0)
+        Py_RETURN_NONE;
+    double y0 = gi[0][0] * c0 + gi[0][1] * c1 + gi[0][2] * c2;
+    double y1 = gi[1][0] * c0 + gi[1][1] * c1 + gi[1][2] * c2;
+    double y2 = gi[2][0] * c0 + gi[2][1] * c1 + gi[2][2] * c2;
+    double tau[4];
+    for (int i = 0; i < 4; i++) tau[i] = rows[i][0] * y0 + rows[i][1] * y1 + rows[i][2] * y2;
+    if (self->fric) {
+        for (int i = 0; i < 4; i++) {
+            double qd = rows[i][0] * pdh[0] + rows[i][1] * pdh[1] + rows[i][2] * pdh[2];
+            tf[i] = fric_joint(self, i, qd);
+            tau[i] += tf[i];
+        }
+    }
+    /* saturate_common */
+    double peak = fabs(tau[0]);
+    for (int i = 1; i < 4; i++)
+        if (fabs(tau[i]) > peak) peak = fabs(tau[i]);
+    double s = 1.0;
+    if (!(peak <= self->tlim || peak == 0.0)) {
+        s = self->tlim / peak;
+        for (int i = 0; i < 4; i++) tau[i] *= s;
+    }
+    if (s != 1.0)
+        for (int i = 0; i < 4; i++) tf[i] *= s;
+    double wc[3] = {s * c0, s * c1, s * c2};
+    double cur[4];
+    double kc = 1.0 / self->tpa;
+    for (int i = 0; i < 4; i++) cur[i] = tau[i] * kc;
+    /* observer phase 2 (Observer.update) */
+    double r0 = wc[0], r1 = wc[1], r2 = wc[2];
+    if (cor != 2) { r0 = wc[0] - C[0]; r1 = wc[1] - C[1]; r2 = wc[2] - C[2]; }
+    double pdd[3], vn[3], phn[3];
+    for (int i = 0; i < 3; i++) pdd[i] = Minv[i][0] * r0 + Minv[i][1] * r1 + Minv[i][2] * r2 + self->l2[i] * e[i];
+    for (int i = 0; i < 3; i++) {
+        vn[i] = v[i] + Ts * pdd[i];
+        phn[i] = ph[i] + Ts * pdh[i];
+    }
+    /* write the state back */
+    if (cor != 0) {
+        memcpy(self->mprev, m, sizeof(double) * 6);
+        self->have_mprev = 1;
+    }
+    if (set_list(L[O_P], P, 3) || set_list(L[O_PHAT], ph, 3) || set_list(L[S_E], e, 3) || set_list(L[S_PDH], pdh, 3)
+        || set_list(L[S_ACC], acc, 3) || set_list(L[S_EPREV], e, 3) || set_list(L[S_W], W, 3) || set_list(L[O_PDD], a, 3)
+        || set_list(L[O_TAU], tau, 4) || set_list(L[O_TF], tf, 4) || set_list(L[O_WC], wc, 3) || set_list(L[O_CUR], cur, 4)
+        || set_list(L[S_PDDH], pdd, 3) || set_list(L[S_V], vn, 3) || set_list(L[S_PHAT], phn, 3)
+        || set_attr_double(self->out, str_sat, s))
+        return NULL;
+    for (int i = 0; i < 3; i++)
+        if (set_attr_double(self->filters[i], str_s1, s1[i]) || set_attr_double(self->filters[i], str_s2, s2[i])) return NULL;
+    return Py_NewRef(L[O_CUR]);
+}
+
+/* log_values() -> AdmittanceSession.log_values' tuple (p_hat used, pdot_hat, w_ext_hat, p_ref,
+ * pdot_ref, pddot_d, w_c, tau_fric_comp, saturation_gain) from the same objects */
+static PyObject *Tick_log_values(TickObject *self, PyObject *unused)
+{
+    static const int order[8] = {O_PHAT, S_PDH, S_W, T_PREF, T_VREF, O_PDD, O_WC, O_TF};
+    PyObject *t = PyTuple_New(26);
+    if (t == NULL) return NULL;
+    Py_ssize_t k = 0;
+    for (int j = 0; j < 8; j++) {
+        PyObject *l = self->lists[order[j]];
+        Py_ssize_t n = PyList_GET_SIZE(l);
+        if (k + n > 25) { Py_DECREF(t); PyErr_SetString(PyExc_ValueError, "log lists changed size"); return NULL; }
+        for (Py_ssize_t i = 0; i < n; i++) PyTuple_SET_ITEM(t, k++, Py_NewRef(PyList_GET_ITEM(l, i)));
+    }
+    PyObject *s = PyObject_GetAttr(self->out, str_sat);
+    if (s == NULL) { Py_DECREF(t); return NULL; }
+    PyTuple_SET_ITEM(t, k++, s);
+    if (k != 26) { Py_DECREF(t); PyErr_SetString(PyExc_ValueError, "log lists changed size"); return NULL; }
+    return t;
+}
+
+static PyMethodDef Tick_methods[] = {
+    {"tick", (PyCFunction)Tick_tick, METH_O, "AdmittanceController.step_pose (thesis design), compiled; None: run the reference"},
+    {"log_values", (PyCFunction)Tick_log_values, METH_NOARGS, "AdmittanceSession.log_values"},
+    {"set_options", (PyCFunction)Tick_set_options, METH_VARARGS, "coriolis code, force_estimate, mass_compensation"},
+    {"set_gains", (PyCFunction)Tick_set_gains, METH_VARARGS, "kp, kd, inv_md"},
+    {"m_prev", (PyCFunction)Tick_m_prev, METH_NOARGS, "the thesis Coriolis' last mass matrix or None"},
+    {"set_m_prev", (PyCFunction)Tick_set_m_prev, METH_O, "set it (None: none yet)"},
+    {NULL, NULL, 0, NULL},
+};
+
+static PyTypeObject TickType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "munin_cli.fast._kernels.Tick",
+    .tp_basicsize = sizeof(TickObject),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_new = PyType_GenericNew,
+    .tp_init = (initproc)Tick_init,
+    .tp_dealloc = (destructor)Tick_dealloc,
+    .tp_methods = Tick_methods,
+};
+
 /* ------------------------------------------------------------------------- module */
 static PyObject *env_wrench_py(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
 {
@@ -1776,11 +2195,15 @@ static struct PyModuleDef kernels_module = {
 
 PyMODINIT_FUNC PyInit__kernels(void)
 {
-    if (PyType_Ready(&CoreType) < 0 || PyType_Ready(&FKType) < 0 || PyType_Ready(&PlantType) < 0) return NULL;
+    if (PyType_Ready(&CoreType) < 0 || PyType_Ready(&FKType) < 0 || PyType_Ready(&PlantType) < 0 || PyType_Ready(&TickType) < 0) return NULL;
+    str_s1 = PyUnicode_InternFromString("s1");
+    str_s2 = PyUnicode_InternFromString("s2");
+    str_sat = PyUnicode_InternFromString("saturation_gain");
+    if (str_s1 == NULL || str_s2 == NULL || str_sat == NULL) return NULL;
     PyObject *m = PyModule_Create(&kernels_module);
     if (m == NULL) return NULL;
     if (PyModule_AddObjectRef(m, "Core", (PyObject *)&CoreType) < 0 || PyModule_AddObjectRef(m, "FK", (PyObject *)&FKType) < 0
-        || PyModule_AddObjectRef(m, "Plant", (PyObject *)&PlantType) < 0
+        || PyModule_AddObjectRef(m, "Plant", (PyObject *)&PlantType) < 0 || PyModule_AddObjectRef(m, "Tick", (PyObject *)&TickType) < 0
         || PyModule_AddIntConstant(m, "VERSION", KERNELS_VERSION) < 0 || PyModule_AddIntConstant(m, "NOISE_BLOCK", NOISE_BLOCK) < 0) {
         Py_DECREF(m);
         return NULL;

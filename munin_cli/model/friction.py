@@ -132,6 +132,13 @@ class FrictionTable:
         out[3] = tj(3, qdot_rad_s[3])
         return out
 
+    def tick_knots(self, joint_index: int) -> tuple:
+        """What :meth:`torque_joint` reads for one joint, as plain floats (knots, torques,
+        segment slopes, low and high end slopes): the compiled controller tick
+        (:mod:`munin_cli.fast`) copies them once."""
+        j = joint_index
+        return (tuple(self._v[j]), tuple(self._t[j]), tuple(self._s[j]), float(self._lo_slope[j]), float(self._hi_slope[j]))
+
     def evaluate(self, joint_index: int, qdot_rad_s) -> np.ndarray:
         """Vectorised :meth:`torque_joint` over an array of velocities (plots, comparisons)."""
         x = np.asarray(qdot_rad_s, dtype=float)
