@@ -177,13 +177,21 @@ def _figure(table, mt, path: Path) -> Path:
         for axis, s in sub.groupby("axis"):
             axes[0].semilogx(s.md_kg, s.error_pct, "o-" if axis == "x" else "s--", label=f"{d} {axis}")
     axes[0].axhspan(-1, 1, color="g", alpha=0.1)
+    from matplotlib.ticker import FixedLocator, NullFormatter, NullLocator
+
+    mds = sorted(set(float(v) for v in mt.md_kg)) if len(mt) else []
+    axes[0].xaxis.set_major_locator(FixedLocator(mds))  # the tested masses only, not log-axis minor labels
+    axes[0].xaxis.set_minor_locator(NullLocator())
+    axes[0].xaxis.set_minor_formatter(NullFormatter())
+    axes[0].set_xticks(mds, [f"{v:g}" for v in mds])
     axes[0].set_xlabel("Md [kg]")
     axes[0].set_ylabel("rendered frequency - sqrt(k/Md) [%]")
     axes[0].legend(fontsize=6)
     x = range(len(table))
     axes[1].bar(x, table.get("bandwidth_x_hz", 0).replace([float("inf")], 200.0))
     axes[1].set_xticks(list(x), table.design, rotation=20, fontsize=7)
-    axes[1].set_ylabel("measured -3 dB bandwidth, x [Hz] (200 = none up to 50 Hz)")
+    axes[1].set_ylabel("-3 dB bandwidth, x [Hz]")
+    axes[1].set_title("measured (200: none up to 50 Hz)", fontsize=9)
     axes[2].bar(x, table.tick_median_us)
     axes[2].set_xticks(list(x), table.design, rotation=20, fontsize=7)
     axes[2].set_ylabel("controller tick median [us]")
