@@ -3,10 +3,13 @@ measured angles, model (M, inverse Jacobian, complete Coriolis), observer, force
 control law (eq 5-4), friction compensation lookup, common saturation gain.
 
 Targets (issue): median <= 100 us, p99 <= 250 us. Issue 16: both paths in one run, the compiled
-model core (munin_cli.fast: FK of the measured angles, Jinv, M, complete C) and the
-plain-Python reference (``MUNIN_NO_JIT=1``), the same ticks alternating in blocks, with their
-ratio (goals: median 3x cheaper, p99 2x); the observer, the law, the friction lookup, the
-saturation and log_values are munin_cli/control code and the same on both paths. Run:
+path (munin_cli.fast: FK of the measured angles, then for the thesis design the whole
+controller tick in one C call, ``Tick``: observer, model core, Coriolis, law, minimum-norm
+torques, friction lookup, saturation, observer update; and log_values from the same objects)
+and the plain-Python reference (``MUNIN_NO_JIT=1``), the same ticks alternating in blocks,
+with their ratio (goals: median 3x cheaper, p99 2x); the session adapter's reference schedule
+(AdmittanceSession.step) is Python on both paths. The two paths' currents, control wrench and
+logged values must be identical (checked at the end). Run:
     .venv/bin/python benchmarks/bench_controller_tick.py [--ticks 20000] [--path both|compiled|reference]
 """
 
@@ -94,6 +97,8 @@ def main() -> None:
             a = sessions["compiled"].controller.out
             b = sessions["reference"].controller.out
             assert a.currents == b.currents and a.w_c == b.w_c, "compiled and reference ticks differ"
+            assert sessions["compiled"].log_values() == sessions["reference"].log_values(), "compiled and reference logs differ"
+            assert sessions["compiled"].controller._tick is not None, "the compiled tick was not used"
     print(f"controller tick (AdmittanceSession.step + log_values), {n} ticks each, paths: {', '.join(paths)}")
     for (label, path), (med, p99, mx) in results.items():
         ok = "ok" if med <= 100 and p99 <= 250 else "ABOVE TARGET"

@@ -249,13 +249,49 @@ class Supervisor:
         self._vmax = self.limits.max_speed_m_s
         self._wmax = self.limits.max_angular_speed_rad_s
         self._qdmax = self.limits.max_joint_speed_rad_s
+        self._ck = None
         self.reset()
+        self._attach_compiled()
+
+    def _attach_compiled(self) -> None:
+        """Bind ``check`` to the compiled check (:mod:`munin_cli.fast`, ``Supervise``) when it
+        is available and not switched off: the usual tick (running status, plain finite floats,
+        no limit crossed) in C with the same comparisons; every other tick goes to the method
+        below with the same history, which gives the reason and the message."""
+        import weakref
+
+        from munin_cli import fast
+
+        self.__dict__.pop("check", None)
+        self._ck = None
+        k = fast.kernels()
+        if k is None or self._w > 64:
+            return
+        ck = k.Supervise(_RUNNING, _IDLE, self._lo, self._hi, self._w, self._span_s, self._vmax, self._wmax, self._qdmax,
+                         Supervisor.check, weakref.ref(self))
+        ck.import_()
+        self._ck = ck
+        self.check = ck.check
+
+    def __getstate__(self):  # (pickle, copy: the compiled check is rebuilt with the same history)
+        if self._ck is not None:
+            self._ck.export()
+        d = dict(self.__dict__)
+        d.pop("check", None)
+        d.pop("_ck", None)
+        return d
+
+    def __setstate__(self, d):
+        self.__dict__.update(d)
+        self._attach_compiled()
 
     def reset(self) -> None:
         w = self._w
         self._hist_p: list = [None] * w
         self._hist_q: list = [None] * w
         self._k = 0
+        if self._ck is not None:
+            self._ck.reset()
 
     def check(self, status, q: Sequence[float], p: Sequence[float] | None, enabled_expected: bool = True):
         """``q`` the 4 measured angles, ``p`` the measured pose (None in decoupled mode)."""
@@ -439,6 +475,7 @@ def run_session(
                 return SessionResult(end_reason, exit_code, 0, detail, t_s, time.perf_counter() - wall0, getattr(writer, "run_dir", None))
         t_start = read().t_s if n_act else 0.0
         pacer.start()
+        wait = None if type(pacer) is Lockstep else pacer.wait  # the lockstep simulator does not wait
         while k < n_total:
             if flag.hit:
                 end_reason, detail, exit_code = "interrupted", "SIGINT", EXIT_INTERRUPTED
@@ -518,7 +555,8 @@ def run_session(
             k += 1
             if progress is not None and k % progress_every == 0:
                 progress(k, n_total)
-            pacer.wait(k)
+            if wait is not None:
+                wait(k)
     except KeyboardInterrupt:
         end_reason, detail, exit_code = "interrupted", "KeyboardInterrupt", EXIT_INTERRUPTED
     except DiskError as exc:  # the log cannot be written (disk full, file-size limit, folder gone)

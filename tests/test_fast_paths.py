@@ -562,3 +562,54 @@ def test_controller_tick_falls_back_and_rebinds(monkeypatch, params):
         assert _outcome(pa.step_pose, p) == _outcome(pb.step_pose, p), k
     for p in [(0.0, 5.0, 5.0), (float("nan"), 0.0, 0.0)]:  # out of reach: the reference's error; NaN: its numbers
         assert _outcome(pa.step_pose, p) == _outcome(pb.step_pose, p)
+
+
+def test_supervisor_check_is_the_reference(monkeypatch, params):
+    """Supervisor.check compiled against the reference over a sequence that crosses every limit
+    (joint speed, workspace, handle speed and rotation, non-finite angles and pose, a status that
+    is not the running one, the idle status with the motors not expected on, not plain floats),
+    with resets, copies and pickles between: the same answers and messages tick by tick."""
+    import copy
+    import pickle
+
+    from munin_cli.session import _IDLE, _RUNNING, SafetyLimits, Supervisor, status_of
+
+    lim = SafetyLimits(max_speed_m_s=0.3, max_angular_speed_rad_s=5.0, max_joint_speed_rad_s=4.0, speed_window=3)
+    a, b = _both(monkeypatch, lambda: Supervisor(params, lim))
+    assert a._ck is not None and b._ck is None
+    rng = np.random.default_rng(4)
+    q, p = np.array([0.3, 0.6, 2.4, 2.7]), np.array([0.0, 0.0, 0.0])
+    fails = set()
+    for k in range(3000):
+        r = rng.random()
+        q = q + rng.normal(0.0, 0.004, 4) * (5.0 if r < 0.02 else 1.0)
+        p = p + rng.normal(0.0, [0.004, 0.0002, 0.0002]) * (5.0 if 0.02 <= r < 0.05 else 1.0)
+        if r > 0.995:
+            p = np.array([0.0, 0.0, 0.0])
+        ql, pl = q.tolist(), p.tolist()
+        status, en = _RUNNING, True
+        if 0.05 <= r < 0.06:
+            ql[1] = math.nan
+        elif 0.06 <= r < 0.07:
+            pl[2] = math.inf
+        elif 0.07 <= r < 0.08:
+            pl = (0.0, 0.5, 0.0)
+        elif 0.08 <= r < 0.09:
+            status = status_of(True, True, False, False)
+        elif 0.09 <= r < 0.11:
+            status, en = _IDLE, False
+        elif 0.11 <= r < 0.12:
+            ql = q  # an array, not a list
+        elif 0.12 <= r < 0.14:
+            pl = None  # decoupled
+        args = (status, ql, pl) if en and r < 0.5 else (status, ql, pl, en)
+        ra, rb = _outcome(a.check, *args), _outcome(b.check, *args)
+        assert ra == rb, k
+        if rb[0] == "ok" and rb[1] != _bits(None):
+            fails.add(rb[1][1][0][1])  # the reason
+        if k % 700 == 699:
+            a.reset(), b.reset()
+        if k % 1000 == 500:
+            a, b = copy.deepcopy(a), pickle.loads(pickle.dumps(b))
+            assert a._ck is not None
+    assert fails >= {"'overspeed'", "'workspace'", "'nan'", "'estop'"}, fails

@@ -23,7 +23,7 @@
 #include <string.h>
 #include <stdint.h>
 
-#define KERNELS_VERSION 4
+#define KERNELS_VERSION 5
 
 /* step() results */
 #define RC_OK 0
@@ -2163,6 +2163,247 @@ static PyTypeObject TickType = {
     .tp_methods = Tick_methods,
 };
 
+/* ------------------------------------------------------------------------- supervisor check */
+/* munin_cli/session.py Supervisor.check for the usual tick: the status is the running (or,
+ * motors not expected on, the idle) one, the angles and pose are plain finite floats and no
+ * limit is crossed; then the speed history advances as the reference advances it and the call
+ * returns None. Anything else (another status, a limit crossed, not plain numbers) goes to the
+ * reference with the same history (written into the Supervisor's lists first, read back after),
+ * which returns its reason and message. */
+#define SUP_MAXW 64
+typedef struct {
+    PyObject_HEAD
+    PyObject *running, *idle, *reference, *owner;
+    double lo[3], hi[3], span, vmax, wmax, qdmax;
+    long w;
+    long long k;
+    int hq[SUP_MAXW], hp[SUP_MAXW];
+    double q[SUP_MAXW][4], p[SUP_MAXW][3];
+} SupObject;
+
+static PyObject *str_hist_q, *str_hist_p, *str_k;
+
+static void Sup_dealloc(SupObject *self)
+{
+    Py_XDECREF(self->running); Py_XDECREF(self->idle); Py_XDECREF(self->reference); Py_XDECREF(self->owner);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+/* Supervise(running, idle, lo, hi, window, span_s, vmax, wmax, qdmax, reference, owner_weakref):
+ * reference(owner, status, q, p[, enabled_expected]) is the plain-Python check */
+static int Sup_init(SupObject *self, PyObject *args, PyObject *kwds)
+{
+    PyObject *running, *idle, *lo, *hi, *ref, *owner;
+    long w;
+    if (!PyArg_ParseTuple(args, "OOOOlddddOO", &running, &idle, &lo, &hi, &w, &self->span, &self->vmax, &self->wmax, &self->qdmax,
+                          &ref, &owner))
+        return -1;
+    if (w < 1 || w > SUP_MAXW) {
+        PyErr_SetString(PyExc_ValueError, "speed window out of range for the compiled check");
+        return -1;
+    }
+    if (seq_doubles(lo, self->lo, 3) < 0 || seq_doubles(hi, self->hi, 3) < 0) return -1;
+    self->w = w;
+    self->k = 0;
+    memset(self->hq, 0, sizeof self->hq);
+    memset(self->hp, 0, sizeof self->hp);
+    Py_XSETREF(self->running, Py_NewRef(running));
+    Py_XSETREF(self->idle, Py_NewRef(idle));
+    Py_XSETREF(self->reference, Py_NewRef(ref));
+    Py_XSETREF(self->owner, Py_NewRef(owner));
+    return 0;
+}
+
+static PyObject *Sup_reset(SupObject *self, PyObject *unused)
+{
+    self->k = 0;
+    memset(self->hq, 0, sizeof self->hq);
+    memset(self->hp, 0, sizeof self->hp);
+    Py_RETURN_NONE;
+}
+
+static PyObject *sup_owner(SupObject *self);
+
+/* the history into the owner's _hist_q, _hist_p (lists of tuples or None) and _k */
+static int sup_export(SupObject *self)
+{
+    PyObject *lq = PyList_New(self->w), *lp = PyList_New(self->w), *k = PyLong_FromLongLong(self->k);
+    if (lq == NULL || lp == NULL || k == NULL) goto fail;
+    for (long i = 0; i < self->w; i++) {
+        PyObject *a = Py_None, *b = Py_None;
+        if (self->hq[i]) {
+            a = PyTuple_New(4);
+            if (a == NULL) goto fail;
+            for (int j = 0; j < 4; j++) PyTuple_SET_ITEM(a, j, PyFloat_FromDouble(self->q[i][j]));
+        } else Py_INCREF(a);
+        PyList_SET_ITEM(lq, i, a);
+        if (self->hp[i]) {
+            b = tuple3(self->p[i][0], self->p[i][1], self->p[i][2]);
+            if (b == NULL) goto fail;
+        } else Py_INCREF(b);
+        PyList_SET_ITEM(lp, i, b);
+    }
+    PyObject *own = sup_owner(self);
+    if (own == NULL || PyObject_SetAttr(own, str_hist_q, lq) < 0 || PyObject_SetAttr(own, str_hist_p, lp) < 0
+        || PyObject_SetAttr(own, str_k, k) < 0)
+        goto fail;
+    Py_DECREF(lq); Py_DECREF(lp); Py_DECREF(k);
+    return 0;
+fail:
+    Py_XDECREF(lq); Py_XDECREF(lp); Py_XDECREF(k);
+    return -1;
+}
+
+static int sup_import(SupObject *self)
+{
+    PyObject *own = sup_owner(self);
+    if (own == NULL) return -1;
+    PyObject *lq = PyObject_GetAttr(own, str_hist_q), *lp = PyObject_GetAttr(own, str_hist_p);
+    PyObject *k = PyObject_GetAttr(own, str_k);
+    int rc = -1;
+    if (lq == NULL || lp == NULL || k == NULL) goto done;
+    if (!PyList_Check(lq) || !PyList_Check(lp) || PyList_GET_SIZE(lq) != self->w || PyList_GET_SIZE(lp) != self->w) {
+        PyErr_SetString(PyExc_ValueError, "supervisor history changed size");
+        goto done;
+    }
+    long long kv = PyLong_AsLongLong(k);
+    if (kv == -1 && PyErr_Occurred()) goto done;
+    for (long i = 0; i < self->w; i++) {
+        PyObject *a = PyList_GET_ITEM(lq, i), *b = PyList_GET_ITEM(lp, i);
+        self->hq[i] = a != Py_None;
+        if (self->hq[i] && seq_doubles(a, self->q[i], 4) < 0) goto done;
+        self->hp[i] = b != Py_None;
+        if (self->hp[i] && seq_doubles(b, self->p[i], 3) < 0) goto done;
+    }
+    self->k = kv;
+    rc = 0;
+done:
+    Py_XDECREF(lq); Py_XDECREF(lp); Py_XDECREF(k);
+    return rc;
+}
+
+static PyObject *sup_owner(SupObject *self)
+{
+    PyObject *o = PyWeakref_GetObject(self->owner); /* borrowed */
+    if (o == NULL) return NULL;
+    if (o == Py_None) {
+        PyErr_SetString(PyExc_RuntimeError, "the supervisor is gone");
+        return NULL;
+    }
+    return o;
+}
+
+static int sup_export(SupObject *self);
+static int sup_import(SupObject *self);
+
+static PyObject *sup_fallback(SupObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    PyObject *o = sup_owner(self);
+    if (o == NULL) return NULL;
+    Py_INCREF(o);
+    PyObject *a[5] = {o, NULL, NULL, NULL, NULL};
+    for (Py_ssize_t i = 0; i < nargs; i++) a[i + 1] = args[i];
+    PyObject *r = NULL;
+    if (sup_export(self) == 0) {
+        r = PyObject_Vectorcall(self->reference, a, nargs + 1, NULL);
+        if (sup_import(self) < 0) Py_CLEAR(r);
+    }
+    Py_DECREF(o);
+    return r;
+}
+
+static int list_floats(PyObject *o, double *out, Py_ssize_t n)
+{
+    /* 1: not a list / tuple of n exact floats */
+    if (!(PyList_CheckExact(o) || PyTuple_CheckExact(o)) || PySequence_Fast_GET_SIZE(o) != n) return 1;
+    PyObject **it = PySequence_Fast_ITEMS(o);
+    for (Py_ssize_t i = 0; i < n; i++) {
+        if (!PyFloat_CheckExact(it[i])) return 1;
+        out[i] = PyFloat_AS_DOUBLE(it[i]);
+    }
+    return 0;
+}
+
+/* check(status, q, p, enabled_expected=True) */
+static PyObject *Sup_check(SupObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs < 3 || nargs > 4) {
+        PyErr_SetString(PyExc_TypeError, "check(status, q, p, enabled_expected=True)");
+        return NULL;
+    }
+    int en = 1;
+    if (nargs == 4) {
+        en = PyObject_IsTrue(args[3]);
+        if (en < 0) return NULL;
+    }
+    if (args[0] != (en ? self->running : self->idle)) return sup_fallback(self, args, nargs);
+    double q[4], p[3];
+    int has_p = args[2] != Py_None;
+    if (list_floats(args[1], q, 4) || (has_p && list_floats(args[2], p, 3))) return sup_fallback(self, args, nargs);
+    if (!(isfinite(q[0]) && isfinite(q[1]) && isfinite(q[2]) && isfinite(q[3]))) return sup_fallback(self, args, nargs);
+    long i = (long)(self->k % self->w);
+    if (self->hq[i]) {
+        const double *o = self->q[i];
+        double dmax = fabs(q[0] - o[0]);
+        for (int j = 1; j < 4; j++) {
+            double d = fabs(q[j] - o[j]);
+            if (d > dmax) dmax = d;
+        }
+        if (dmax > self->qdmax * self->span) return sup_fallback(self, args, nargs);
+    }
+    if (has_p) {
+        double th = p[0], x = p[1], y = p[2];
+        if (!(isfinite(th) && isfinite(x) && isfinite(y))) return sup_fallback(self, args, nargs);
+        if (!(self->lo[0] <= th && th <= self->hi[0] && self->lo[1] <= x && x <= self->hi[1] && self->lo[2] <= y && y <= self->hi[2]))
+            return sup_fallback(self, args, nargs);
+        if (self->hp[i]) {
+            const double *o = self->p[i];
+            double dx = x - o[1], dy = y - o[2];
+            double v = sqrt(dx * dx + dy * dy) / self->span;
+            if (v > self->vmax) return sup_fallback(self, args, nargs);
+            double wv = fabs(th - o[0]) / self->span;
+            if (wv > self->wmax) return sup_fallback(self, args, nargs);
+        }
+        memcpy(self->p[i], p, sizeof p);
+        self->hp[i] = 1;
+    }
+    memcpy(self->q[i], q, sizeof q);
+    self->hq[i] = 1;
+    self->k++;
+    Py_RETURN_NONE;
+}
+
+static PyObject *Sup_export(SupObject *self, PyObject *unused)
+{
+    if (sup_export(self) < 0) return NULL;
+    Py_RETURN_NONE;
+}
+
+static PyObject *Sup_import(SupObject *self, PyObject *unused)
+{
+    if (sup_import(self) < 0) return NULL;
+    Py_RETURN_NONE;
+}
+
+static PyMethodDef Sup_methods[] = {
+    {"check", (PyCFunction)(void (*)(void))Sup_check, METH_FASTCALL, "Supervisor.check, compiled"},
+    {"reset", (PyCFunction)Sup_reset, METH_NOARGS, "empty history"},
+    {"export", (PyCFunction)Sup_export, METH_NOARGS, "history into the Supervisor's attributes"},
+    {"import_", (PyCFunction)Sup_import, METH_NOARGS, "history from the Supervisor's attributes"},
+    {NULL, NULL, 0, NULL},
+};
+
+static PyTypeObject SupType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "munin_cli.fast._kernels.Supervise",
+    .tp_basicsize = sizeof(SupObject),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_new = PyType_GenericNew,
+    .tp_init = (initproc)Sup_init,
+    .tp_dealloc = (destructor)Sup_dealloc,
+    .tp_methods = Sup_methods,
+};
+
 /* ------------------------------------------------------------------------- module */
 static PyObject *env_wrench_py(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
 {
@@ -2195,7 +2436,12 @@ static struct PyModuleDef kernels_module = {
 
 PyMODINIT_FUNC PyInit__kernels(void)
 {
-    if (PyType_Ready(&CoreType) < 0 || PyType_Ready(&FKType) < 0 || PyType_Ready(&PlantType) < 0 || PyType_Ready(&TickType) < 0) return NULL;
+    if (PyType_Ready(&CoreType) < 0 || PyType_Ready(&FKType) < 0 || PyType_Ready(&PlantType) < 0 || PyType_Ready(&TickType) < 0
+        || PyType_Ready(&SupType) < 0) return NULL;
+    str_hist_q = PyUnicode_InternFromString("_hist_q");
+    str_hist_p = PyUnicode_InternFromString("_hist_p");
+    str_k = PyUnicode_InternFromString("_k");
+    if (str_hist_q == NULL || str_hist_p == NULL || str_k == NULL) return NULL;
     str_s1 = PyUnicode_InternFromString("s1");
     str_s2 = PyUnicode_InternFromString("s2");
     str_sat = PyUnicode_InternFromString("saturation_gain");
@@ -2203,7 +2449,7 @@ PyMODINIT_FUNC PyInit__kernels(void)
     PyObject *m = PyModule_Create(&kernels_module);
     if (m == NULL) return NULL;
     if (PyModule_AddObjectRef(m, "Core", (PyObject *)&CoreType) < 0 || PyModule_AddObjectRef(m, "FK", (PyObject *)&FKType) < 0
-        || PyModule_AddObjectRef(m, "Plant", (PyObject *)&PlantType) < 0 || PyModule_AddObjectRef(m, "Tick", (PyObject *)&TickType) < 0
+        || PyModule_AddObjectRef(m, "Plant", (PyObject *)&PlantType) < 0 || PyModule_AddObjectRef(m, "Tick", (PyObject *)&TickType) < 0 || PyModule_AddObjectRef(m, "Supervise", (PyObject *)&SupType) < 0
         || PyModule_AddIntConstant(m, "VERSION", KERNELS_VERSION) < 0 || PyModule_AddIntConstant(m, "NOISE_BLOCK", NOISE_BLOCK) < 0) {
         Py_DECREF(m);
         return NULL;
