@@ -519,6 +519,9 @@ def test_controller_tick_is_the_reference_tick_by_tick(monkeypatch, params, case
     for s in (a, b):  # a lower current limit (rebinds the compiled tick): the push saturates
         s.controller.torque_limit = 0.25
     n, saturated, moving = 1200, 0, 0
+    ref_ticks = []
+    py_step = a.controller._step_pose
+    a.controller._step_pose = lambda p: ref_ticks.append(1) or py_step(p)  # (counts the compiled path's fallbacks)
     for k in range(n):
         sample = dev.read()
         cb = list(b.step(sample))
@@ -529,6 +532,7 @@ def test_controller_tick_is_the_reference_tick_by_tick(monkeypatch, params, case
         moving += any(abs(t) > 0.0 for t in b.controller.out.tau_fric_comp)
         dev.command(cb)
     dev.close()
+    assert not ref_ticks  # every tick ran in the kernel
     assert saturated >= 5, saturated  # the push saturates the motors
     if case != "no-friction":
         assert moving > n // 2  # the friction compensation is on
@@ -557,8 +561,11 @@ def test_controller_tick_falls_back_and_rebinds(monkeypatch, params):
             for c in (pa, pb):
                 c.set_gains(AdmittanceGains((1e-4, 0.3, 0.4), (0.002, 5.0, 6.0), (0.1, 100.0, 200.0)))
         if k == 25:
-            pa, pb = copy.deepcopy(pa), pickle.loads(pickle.dumps(pb))
-            assert pa._tick is not None
+            pa = pickle.loads(pickle.dumps(pa)) if k % 2 else copy.deepcopy(pa)
+            monkeypatch.setenv("MUNIN_NO_JIT", "1")  # (the reference's copy stays on the reference)
+            pb = copy.deepcopy(pb)
+            monkeypatch.delenv("MUNIN_NO_JIT")
+            assert pa._tick is not None and pb._tick is None
         assert _outcome(pa.step_pose, p) == _outcome(pb.step_pose, p), k
     for p in [(0.0, 5.0, 5.0), (float("nan"), 0.0, 0.0)]:  # out of reach: the reference's error; NaN: its numbers
         assert _outcome(pa.step_pose, p) == _outcome(pb.step_pose, p)
@@ -582,11 +589,15 @@ def test_supervisor_check_is_the_reference(monkeypatch, params):
     fails = set()
     for k in range(3000):
         r = rng.random()
-        q = q + rng.normal(0.0, 0.004, 4) * (5.0 if r < 0.02 else 1.0)
+        q = q + rng.normal(0.0, 0.0015, 4) * (8.0 if r < 0.02 else 1.0)
         p = p + rng.normal(0.0, [0.004, 0.0002, 0.0002]) * (5.0 if 0.02 <= r < 0.05 else 1.0)
         if r > 0.995:
             p = np.array([0.0, 0.0, 0.0])
         ql, pl = q.tolist(), p.tolist()
+        if 2000 <= k < 2400:  # slowly out of the workspace and back, in x, then in theta
+            pl = [pl[0], 0.05 + 0.0001 * (200 - abs(k - 2200)), pl[2]]
+        elif 2400 <= k < 2800:
+            pl = [0.7 + 0.0005 * (200 - abs(k - 2600)), pl[1], pl[2]]
         status, en = _RUNNING, True
         if 0.05 <= r < 0.06:
             ql[1] = math.nan
@@ -610,6 +621,9 @@ def test_supervisor_check_is_the_reference(monkeypatch, params):
         if k % 700 == 699:
             a.reset(), b.reset()
         if k % 1000 == 500:
-            a, b = copy.deepcopy(a), pickle.loads(pickle.dumps(b))
-            assert a._ck is not None
+            a = copy.deepcopy(a)
+            monkeypatch.setenv("MUNIN_NO_JIT", "1")  # (the reference's copy stays on the reference)
+            b = pickle.loads(pickle.dumps(b))
+            monkeypatch.delenv("MUNIN_NO_JIT")
+            assert a._ck is not None and b._ck is None
     assert fails >= {"'overspeed'", "'workspace'", "'nan'", "'estop'"}, fails
