@@ -457,6 +457,10 @@ def run_session(
     q_fk = p_fk = None  # the last angles given to fk and their pose
     isfinite = math.isfinite
     ndarray = np.ndarray
+    from munin_cli import fast
+
+    _k = fast.kernels()
+    row = None if _k is None else _k.row  # the compiled path's row builder (munin_cli.fast)
 
     end_reason, detail, exit_code = "completed", "", EXIT_OK
     k = 0
@@ -551,7 +555,10 @@ def run_session(
                 append((t_s, t_host, *counts, *q, c0, c1, c2, c3, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, *p, *truth, *ctl_log()))
                 k += 1
                 break
-            append((t_s, t_host, *counts, *q, c0, c1, c2, c3, *res.applied_A.tolist(), res.clipped, res.enabled, *p, *truth, *ctl_log()))
+            if row is None:
+                append((t_s, t_host, *counts, *q, c0, c1, c2, c3, *res.applied_A.tolist(), res.clipped, res.enabled, *p, *truth, *ctl_log()))
+            else:  # the same row, built in one call
+                append(row((t_s, t_host), counts, q, cmd, res.applied_A, (res.clipped, res.enabled), p, truth, ctl_log()))
             k += 1
             if progress is not None and k % progress_every == 0:
                 progress(k, n_total)

@@ -23,7 +23,7 @@
 #include <string.h>
 #include <stdint.h>
 
-#define KERNELS_VERSION 5
+#define KERNELS_VERSION 6
 
 /* step() results */
 #define RC_OK 0
@@ -2404,6 +2404,81 @@ static PyTypeObject SupType = {
     .tp_methods = Sup_methods,
 };
 
+/* ------------------------------------------------------------------------- session log row */
+/* row(parts...) -> tuple: the session loop's log row, the items of each part in order. Tuples
+ * and lists give their items as they are; float64 arrays of one dimension their values as
+ * floats (as ndarray.tolist() makes them); anything else what its tolist() gives (other
+ * arrays) or its items. The same row as the loop's (*a, *b, ...) with .tolist() on arrays. */
+static PyObject *row_py(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs > 16) {
+        PyErr_SetString(PyExc_TypeError, "row: at most 16 parts");
+        return NULL;
+    }
+    PyObject *seq[16] = {NULL};  /* converted parts (new references) */
+    const double *dv[16] = {NULL};
+    Py_ssize_t dn[16] = {0};
+    Py_buffer views[16];
+    int isbuf[16] = {0};
+    PyObject *t = NULL;
+    Py_ssize_t n = 0, i;
+    for (i = 0; i < nargs; i++) {
+        PyObject *a = args[i];
+        if (PyTuple_CheckExact(a) || PyList_CheckExact(a)) {
+            n += PySequence_Fast_GET_SIZE(a);
+            continue;
+        }
+        if (PyObject_CheckBuffer(a) && PyObject_GetBuffer(a, &views[i], PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) == 0) {
+            if (views[i].format != NULL && strcmp(views[i].format, "d") == 0 && views[i].ndim == 1) {
+                isbuf[i] = 1;
+                dv[i] = (const double *)views[i].buf;
+                dn[i] = views[i].shape[0];
+                n += dn[i];
+                continue;
+            }
+            PyBuffer_Release(&views[i]);
+        }
+        PyErr_Clear();
+        PyObject *tl = PyObject_GetAttrString(a, "tolist");
+        PyObject *o;
+        if (tl != NULL) {
+            o = PyObject_CallNoArgs(tl);
+            Py_DECREF(tl);
+        } else {
+            PyErr_Clear();
+            o = Py_NewRef(a);
+        }
+        if (o == NULL) goto done;
+        seq[i] = PySequence_Tuple(o);
+        Py_DECREF(o);
+        if (seq[i] == NULL) goto done;
+        n += PyTuple_GET_SIZE(seq[i]);
+    }
+    t = PyTuple_New(n);
+    if (t == NULL) goto done;
+    Py_ssize_t k = 0;
+    for (Py_ssize_t j = 0; j < nargs; j++) {
+        if (isbuf[j]) {
+            for (Py_ssize_t m = 0; m < dn[j]; m++) {
+                PyObject *f = PyFloat_FromDouble(dv[j][m]);
+                if (f == NULL) { Py_CLEAR(t); goto done; }
+                PyTuple_SET_ITEM(t, k++, f);
+            }
+        } else {
+            PyObject *src = seq[j] != NULL ? seq[j] : args[j];
+            PyObject **it = PySequence_Fast_ITEMS(src);
+            Py_ssize_t len = PySequence_Fast_GET_SIZE(src);
+            for (Py_ssize_t m = 0; m < len; m++) PyTuple_SET_ITEM(t, k++, Py_NewRef(it[m]));
+        }
+    }
+done:
+    for (Py_ssize_t j = 0; j < nargs; j++) {
+        if (isbuf[j]) PyBuffer_Release(&views[j]);
+        Py_XDECREF(seq[j]);
+    }
+    return t;
+}
+
 /* ------------------------------------------------------------------------- module */
 static PyObject *env_wrench_py(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
 {
@@ -2427,6 +2502,7 @@ static PyObject *env_wrench_py(PyObject *mod, PyObject *const *args, Py_ssize_t 
 
 static PyMethodDef module_methods[] = {
     {"env_wrench", (PyCFunction)(void (*)(void))env_wrench_py, METH_FASTCALL, "Environment.wrench on a packed environment"},
+    {"row", (PyCFunction)(void (*)(void))row_py, METH_FASTCALL, "the session's log row from its parts"},
     {NULL, NULL, 0, NULL},
 };
 
