@@ -480,7 +480,7 @@ def _controller_pair(monkeypatch, params, *, options, filter_mode="derivative", 
         ctl = AdmittanceController(MuninModel(params), design_observer(params.sample_time, filter_mode=filter_mode), gains, options,
                                    friction=_friction_table() if friction else None)
         return AdmittanceSession(ctl, p_ref=None, references=refs, dither=(0.005, 0.001, 0.0), dither_hz=7.0, lead_in=lead_in,
-                                 start_pose=(0.0, 0.0, 0.0) if lead_in else None)
+                                 start_pose=(0.0, 0.01, -0.005) if lead_in else None)
 
     return _both(monkeypatch, build)
 
@@ -509,7 +509,7 @@ def test_controller_tick_is_the_reference_tick_by_tick(monkeypatch, params, case
     if case == "lead-in":
         from munin_cli.control.admittance import AdmittanceGains
 
-        lead = (0.2, AdmittanceGains((1e-4, 0.5, 0.5), (0.01, 20.0, 20.0), (0.2, 300.0, 300.0)), ControllerOptions(coriolis="complete"))
+        lead = (0.2, AdmittanceGains((1e-4, 0.5, 0.5), (0.01, 20.0, 20.0), (0.2, 300.0, 300.0)), ControllerOptions(coriolis="thesis", force_estimate=False))
     a, b = _controller_pair(monkeypatch, params, options=opts, filter_mode="whole" if case == "whole-filter" else "derivative",
                             friction=case != "no-friction", lead_in=lead)
     assert a.controller._tick is not None and b.controller._tick is None
@@ -554,6 +554,9 @@ def test_controller_tick_falls_back_and_rebinds(monkeypatch, params):
     for k, p in enumerate(poses):
         if k == 10:
             p = np.array(p)  # not a plain sequence of floats
+        if k == 12:  # the thesis Coriolis' last M carries over the swap
+            for c in (pa, pb):
+                c.options = ControllerOptions(coriolis="thesis", force_estimate=False)
         if k == 15:
             for c in (pa, pb):
                 c.options = ControllerOptions(coriolis="none", mass_compensation=False)

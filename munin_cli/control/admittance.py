@@ -159,6 +159,9 @@ class AdmittanceController:
         table (if any) a :class:`FrictionTable`; otherwise every tick runs the Python below.
         The state stays in the Python objects the kernel reads and writes (observer state,
         filters, :attr:`out`, the references), so both paths can take turns."""
+        old = self.__dict__.get("_tick")
+        if old is not None:  # a rebind: the thesis Coriolis' last M carries over
+            self._m_prev = old.m_prev()
         self._tick = None
         self._k_key = None
         from munin_cli import fast

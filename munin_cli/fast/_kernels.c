@@ -1801,6 +1801,10 @@ static void Tick_dealloc(TickObject *self)
 
 static int get_list3(PyObject *l, double *out, Py_ssize_t n)
 {
+    if (PyList_GET_SIZE(l) != n) {
+        PyErr_SetString(PyExc_ValueError, "controller state list changed size");
+        return -1;
+    }
     for (Py_ssize_t i = 0; i < n; i++) {
         PyObject *it = PyList_GET_ITEM(l, i);
         double v = PyFloat_CheckExact(it) ? PyFloat_AS_DOUBLE(it) : PyFloat_AsDouble(it);
@@ -1812,6 +1816,10 @@ static int get_list3(PyObject *l, double *out, Py_ssize_t n)
 
 static int set_list(PyObject *l, const double *v, Py_ssize_t n)
 {
+    if (PyList_GET_SIZE(l) != n) {
+        PyErr_SetString(PyExc_ValueError, "controller state list changed size");
+        return -1;
+    }
     for (Py_ssize_t i = 0; i < n; i++) {
         PyObject *f = PyFloat_FromDouble(v[i]);
         if (f == NULL) return -1;
