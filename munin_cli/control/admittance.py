@@ -638,7 +638,9 @@ class AdmittanceSession:
         ctl = self.controller
         t = ctl._tick
         if t is not None:
-            return t.log_values()
+            k = ctl._k_key  # (the objects the compiled tick reads: none swapped since)
+            if k[3] is ctl.out and k[5] is ctl.observer.state and k[6] is ctl.p_ref and k[7] is ctl.pdot_ref:
+                return t.log_values()
         o = ctl.out
         s = ctl.observer.state
         return (
