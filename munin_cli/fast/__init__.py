@@ -10,7 +10,15 @@ simulator and of the model core:
   angles: the session and the admittance adapter at every tick);
 - ``Plant``: one control period of :class:`munin_cli.sim.plant.SimulatedMunin` (every physics
   substep with the friction active-set solve, the environment's wrench, the end-of-period
-  kinematics), and the simulator adapter's reading (encoder counts, angles, ground truth).
+  kinematics), and the simulator adapter's reading (encoder counts, angles, ground truth);
+- ``Tick``: :meth:`munin_cli.control.admittance.AdmittanceController.step_pose` of the thesis
+  design (estimator and law ``thesis``): observer, model core, Coriolis (complete, thesis,
+  none), wrench estimate, law, minimum-norm torques, friction table lookup, common saturation,
+  currents, observer update, in one call; the state stays in the controller's Python objects
+  (other designs run the Python code);
+- ``Supervise``: :meth:`munin_cli.session.Supervisor.check` for the usual tick (anything
+  else goes to the Python check with the same history);
+- ``row``: the session loop's log row of a normal tick.
 
 The plain-Python code stays the reference: each compiled function is a transcription of it,
 with the same operations in the same order, so both give the same numbers bit for bit
