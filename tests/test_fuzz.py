@@ -10,7 +10,7 @@ import re
 from pathlib import Path
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from munin_cli.errors import InputError
@@ -196,13 +196,16 @@ def test_run_admittance_options_exit_0_or_2(tmp_path, run_cli, opt, value):
         assert res.stderr.startswith("munin: error: ") and res.stderr.count("\n") == 1, res.stderr
 
 
-@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(
-    opt=st.sampled_from(["--theta-hz", "--xy-hz", "--zeta", "--filter-hz", "--filter-zeta", "--current-noise", "--kalman-q-w"]),
+    opt=st.sampled_from(["--theta-hz", "--xy-hz", "--zeta", "--filter-hz", "--filter-zeta", "--current-noise", "--kalman-q-w",
+                         "--inner-hz", "--inner-zeta", "--lead", "--lead-hz"]),
     value=st.one_of(numbers, st.text(min_size=1, max_size=20).filter(lambda s: not s.startswith("-"))),
+    design=st.sampled_from([(), ("--estimator", "kalman", "--law", "virtual"), ("--estimator", "momentum", "--law", "virtual")]),
 )
-def test_place_observer_options_exit_0_or_2(tmp_path, run_cli, opt, value):
-    res = run_cli("--data-dir", str(tmp_path), "place-observer", opt, value, "--no-activate")
+@example(opt="--filter-zeta", value="2.7078810371238704e+39", design=())  # once a scipy traceback
+def test_place_observer_options_exit_0_or_2(tmp_path, run_cli, opt, value, design):
+    res = run_cli("--data-dir", str(tmp_path), "place-observer", *design, opt, value, "--no-activate")
     assert res.exit_code in (0, 2), (opt, value, res.exit_code, res.stderr)
     assert "Traceback" not in res.stderr, res.stderr
 

@@ -74,10 +74,12 @@ def _check_design_options(sample_time_s: float, **values) -> None:
         if not (math.isfinite(v) and 0 < v < nyquist):
             raise InputError(f"{opt}: expected a frequency between 0 and the Nyquist frequency {nyquist:g} Hz "
                              f"(sample time {sample_time_s:g} s), got {v:g}")
+    from munin_cli.limits import PROTOCOL  # the damping ratios' physical range (docs/limits.md)
+
     for key, opt in (("zeta", "--zeta"), ("filter_zeta", "--filter-zeta")):
         v = values[key]
-        if not (math.isfinite(v) and v > 0):
-            raise InputError(f"{opt}: expected a damping ratio > 0, got {v:g}")
+        if not (math.isfinite(v) and v > 0 and PROTOCOL["filter_zeta"].ok(v)):
+            raise InputError(f"{opt}: expected a damping ratio in (0, {PROTOCOL['filter_zeta'].hi:g}], got {v:g}")
     if values["filter_mode"] not in FILTER_MODES:
         raise InputError(f"--filter-mode: expected one of {', '.join(FILTER_MODES)}, got {values['filter_mode']!r}")
 
