@@ -937,10 +937,17 @@ class DamagedFile(Exception):
     pass
 
 
+class IncompleteJournal(DamagedFile):
+    """A journal shorter than its own header: created by a writer killed before the header was
+    written (between ``open`` and the first write); it holds no rows, and is not damage."""
+
+
 def read_journal_header(path: str | Path) -> tuple[dict, int]:
     """``(header, offset of the first row)`` of a journal; :class:`DamagedFile` if it is not one."""
     with open(path, "rb") as fh:
         head = fh.read(12)
+        if len(head) < 12 and JOURNAL_MAGIC.startswith(head[:8]):
+            raise IncompleteJournal("the header was never completed")
         if len(head) < 12 or head[:8] != JOURNAL_MAGIC:
             raise DamagedFile("not a munin journal (bad magic)")
         (n,) = struct.unpack("<I", head[8:12])
@@ -948,7 +955,7 @@ def read_journal_header(path: str | Path) -> tuple[dict, int]:
             raise DamagedFile("header too long")
         raw = fh.read(n)
     if len(raw) < n:
-        raise DamagedFile("header cut short")
+        raise IncompleteJournal("the header was never completed")
     try:
         hdr = json.loads(raw.decode("utf-8"))
         cols, kinds = list(hdr["columns"]), list(hdr["kinds"])
@@ -1075,6 +1082,8 @@ def load_run(run: str | Path, *, runs_dir: str | Path | None = None, columns: Se
             else:
                 t = read_journal(path, cols)
                 plan.append((kind, path, t.num_rows, t))
+        except IncompleteJournal:  # a kill between creating the journal and writing its header: no rows
+            leftovers.append(f"{path}: journal begun when the writer was killed, before its header (no rows); ignored")
         except Exception as exc:  # a torn or foreign file: skip it, say which
             what = "sample part" if kind == "part" else "journal"
             problems.append(f"{path}: unreadable {what} skipped ({_short(exc)})")

@@ -157,8 +157,11 @@ def _interrupt_after_runs(cmd, runs_dir: Path, n_complete: int, timeout_s: float
     import time
     import tomllib
 
+    # SIGINT as at a terminal: a test run started in the background by a non-interactive shell
+    # has it ignored, and a child inherits that (Python then installs no KeyboardInterrupt)
     p = subprocess.Popen([sys.executable, "-m", "munin_cli", *map(str, cmd)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         text=True, start_new_session=True, cwd=REPO_ROOT)
+                         text=True, start_new_session=True, cwd=REPO_ROOT,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     t0 = time.time()
     try:
         while time.time() - t0 < timeout_s and p.poll() is None:

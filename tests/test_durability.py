@@ -244,3 +244,24 @@ def test_journal_of_a_killed_part_is_read_and_a_torn_row_dropped(tmp_path):
     assert df["counts1"].tolist() == [k - 5 for k in range(128)]
     assert df["saturated"].dtype == bool and df["counts1"].dtype == np.int64
     assert logs.count_samples(run_dir) == 128
+
+
+@pytest.mark.parametrize("stub", [b"", b"MUNIN", b"MUNINJL1\x40\x00\x00\x00{\"col"])
+def test_a_journal_killed_before_its_header_is_not_damage(tmp_path, stub):
+    """A SIGKILL between creating a part's journal and writing its header (seen once in the
+    random-kill test on a loaded machine) leaves an empty or cut-short header: no rows were in
+    it, so the run reads as the rows before it and is not ``damaged``; a foreign file at a
+    journal's name still is."""
+    _, run_dir = logs.new_run_dir(tmp_path, "test", "stub")
+    cols = [("t_s", "f8"), ("counts1", "i8")]
+    w = logs.RunWriter(run_dir, cols, {}, part_rows=100, journal_rows=7)
+    for k in range(100):
+        w.append((k * 1e-3, k))
+    w.wait_written()  # part 0 on disk; not closed (a kill)
+    (run_dir / "samples" / logs.journal_name(1)).write_bytes(stub)
+    r = logs.load_run(run_dir)
+    assert r.samples["counts1"].tolist() == list(range(100)) and not r.damaged and not r.problems, r.problems
+    assert any(logs.journal_name(1) in line for line in r.leftovers)
+    (run_dir / "samples" / logs.journal_name(1)).write_bytes(b"NOTAJOURNAL-" + bytes(40))
+    r = logs.load_run(run_dir)
+    assert r.damaged and any("bad magic" in p for p in r.problems)
