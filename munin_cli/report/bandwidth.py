@@ -27,6 +27,8 @@ def bode_figure(result, path: Path) -> Path:
     a1.set_ylabel("|W_ext_hat / W_ext| [dB]")
     a2.set_ylabel("phase [deg]")
     a3.set_ylabel("coherence")
+    a3.set_ylim(0.0, 1.05)  # coherence is in [0, 1]; near 1 everywhere the default axis had a 1e-12 offset
+    a3.ticklabel_format(axis="y", useOffset=False)
     a3.set_xlabel("frequency [Hz]")
     for a in (a1, a2, a3):
         a.grid(True, which="both", lw=0.3)
