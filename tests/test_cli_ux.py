@@ -92,9 +92,13 @@ def test_friction_table_mismatches_name_profile_device_file_and_device():
 
 
 # ----------------------------------------------------------------------------- progress
-def _short_mass_protocol(tmp_path) -> Path:
+def _short_mass_protocol(tmp_path, duration_s: float = 2.0) -> Path:
+    """4 runs (2 masses x 2 axes) of ``duration_s``; the Ctrl-C tests use longer runs, so that
+    the runs left after the first are not over before the interrupt lands when this test
+    process is starved on a loaded machine (a CI run beside real-time tests: once all four
+    completed and the validation ended 0)."""
     text = (REPO_ROOT / "protocols" / "mass.toml").read_text(encoding="utf-8")
-    text = text.replace("md_kg = [0.2, 1.0, 6.0]", "md_kg = [0.2, 1.0]").replace("duration_s = 8.0 ", "duration_s = 2.0 ")
+    text = text.replace("md_kg = [0.2, 1.0, 6.0]", "md_kg = [0.2, 1.0]").replace("duration_s = 8.0 ", f"duration_s = {duration_s:g} ")
     p = tmp_path / "mass_short.toml"
     p.write_text(text, encoding="utf-8")
     return p
@@ -187,7 +191,7 @@ def test_ctrl_c_in_validate_says_what_is_saved_and_resume_runs_only_the_rest(run
     import tomllib
 
     d, r = tmp_path / "d", tmp_path / "r"
-    proto = _short_mass_protocol(tmp_path)
+    proto = _short_mass_protocol(tmp_path, duration_s=8.0)
     rc, err = _interrupt_after_runs(["--data-dir", d, "--reports-dir", r, "validate", "--protocol", "mass", "--protocol-file", proto,
                                      "--workers", "1"], d / "runs", 1)
     assert rc == 130, err
@@ -235,7 +239,7 @@ def test_ctrl_c_in_a_campaign_marks_the_step_interrupted_and_resume_keeps_its_ru
     import tomllib
 
     d, r = tmp_path / "d", tmp_path / "r"
-    proto = _short_mass_protocol(tmp_path)
+    proto = _short_mass_protocol(tmp_path, duration_s=8.0)
     text = (REPO_ROOT / "protocols" / "campaign.toml").read_text()
     text = text.replace('steps = ["friction", "observer", "step", "spring", "mass"]', 'steps = ["observer", "mass"]')
     for sec in ("friction", "step", "spring"):  # no settings for steps that do not run
