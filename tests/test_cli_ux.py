@@ -108,8 +108,8 @@ def test_a_non_terminal_validate_shows_progress_lines(run_cli, tmp_path, monkeyp
     from munin_cli import progress
 
     monkeypatch.setattr(progress, "DELAY_S", 0.0)  # the test's validation is shorter than the 2 s of a real one
-    monkeypatch.setattr(progress, "EVERY_S", 0.3)
-    proto = _short_mass_protocol(tmp_path)
+    monkeypatch.setattr(progress, "EVERY_S", 0.1)
+    proto = _short_mass_protocol(tmp_path, duration_s=8.0)  # 2 s runs: with the compiled tick all 4 were over before a line was due
     r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "validate", "--protocol", "mass", "--protocol-file", proto,
                 "--workers", "1", "--json")
     assert r.exit_code == 0, r.stderr
