@@ -204,6 +204,8 @@ def test_run_admittance_options_exit_0_or_2(tmp_path, run_cli, opt, value):
     design=st.sampled_from([(), ("--estimator", "kalman", "--law", "virtual"), ("--estimator", "momentum", "--law", "virtual")]),
 )
 @example(opt="--filter-zeta", value="2.7078810371238704e+39", design=())  # once a scipy traceback
+@example(opt="--current-noise", value="134207663", design=("--estimator", "kalman", "--law", "virtual"))  # once a DARE traceback
+@example(opt="--kalman-q-w", value="1e30", design=("--estimator", "kalman", "--law", "virtual"))
 def test_place_observer_options_exit_0_or_2(tmp_path, run_cli, opt, value, design):
     res = run_cli("--data-dir", str(tmp_path), "place-observer", *design, opt, value, "--no-activate")
     assert res.exit_code in (0, 2), (opt, value, res.exit_code, res.stderr)

@@ -48,6 +48,8 @@ from __future__ import annotations
 import math
 from typing import Mapping
 
+import numpy as np
+
 from munin_cli.control.observer import ESTIMATORS, LAWS, ObserverDesign, design_observer
 from munin_cli.errors import InputError
 
@@ -147,11 +149,16 @@ def make_design(
         from munin_cli.control.estimators import force_noise_std, kalman_gain, measurement_std
 
         qw = _vec3(kalman_q_w, "kalman_q_w")
-        if not (math.isfinite(current_noise_A) and current_noise_A >= 0):
-            raise InputError(f"current noise: expected a current >= 0 A instead of {current_noise_A!r}")
+        i_max = float(params.actuation.current_limit)
+        if not (math.isfinite(current_noise_A) and 0 <= current_noise_A <= i_max):
+            raise InputError(f"current noise: expected a current in [0, {i_max:g}] A (the device's current limit) instead of {current_noise_A!r}")
         r_std = measurement_std(params)
         f_std = force_noise_std(params, current_noise_A)
-        gains = [kalman_gain(masses[i], Ts, r_std[i], f_std[i], qw[i]) for i in range(3)]
+        try:
+            gains = [kalman_gain(masses[i], Ts, r_std[i], f_std[i], qw[i]) for i in range(3)]
+        except (np.linalg.LinAlgError, ValueError) as exc:  # scipy's DARE: no stabilizing solution for these noises
+            raise InputError(f"kalman: no steady-state gain for q_w {qw} and current noise {current_noise_A:g} A ({exc}); "
+                             "choose a smaller noise or intensity") from None
         prm = {"kalman_q_w": qw, "kalman_r_std": r_std, "kalman_f_std": f_std, "kalman_m": tuple(masses),
                "kalman_k_p": tuple(g[0] for g in gains), "kalman_k_v": tuple(g[1] for g in gains),
                "kalman_k_w": tuple(g[2] for g in gains), "kalman_current_noise_A": float(current_noise_A)}
@@ -164,6 +171,15 @@ def make_design(
             lead = _vec3(lead_s, "lead_s")
         lp["lead_s"] = lead
         lp["lead_hz"] = _vec3(lead_hz, "lead_hz")
+        nyq = 0.5 / Ts
+        for key, lo_open, hi, what in (("inner_hz", True, nyq, f"a frequency in (0, {nyq:g}] Hz (below Nyquist)"),
+                                       ("inner_zeta", True, 10.0, "a damping ratio in (0, 10]"),
+                                       ("lead_hz", False, nyq, f"a frequency in [0, {nyq:g}] Hz (0: no filter)")):
+            for v in lp[key]:
+                if not (math.isfinite(v) and (v > 0 if lo_open else v >= 0) and v <= hi):
+                    raise InputError(f"{key}: expected {what} instead of {v!r}")
+        if any(not (0 <= v <= 1.0) for v in (lead if lead_s != "auto" else ())):
+            raise InputError(f"lead_s: expected a lead in [0, 1] s instead of {lead!r}")
         design = dataclasses.replace(design, law_params=lp)
         check_params(estimator, law, prm, lp)
     return design
