@@ -75,8 +75,10 @@ _EST_KEYS = {
 _LAW_KEYS = {"thesis": (), "virtual": ("inner_hz", "inner_zeta", "lead_s")}
 
 
-def check_params(estimator: str, law: str, params: Mapping, law_params: Mapping, where: str = "design") -> None:
-    """Every key the estimator and the law need is there (a 3-list where per axis)."""
+def check_params(estimator: str, law: str, params: Mapping, law_params: Mapping, where: str = "design",
+                 sample_time_s: float | None = None) -> None:
+    """Every key the estimator and the law need is there (a 3-list where per axis), the law's
+    within :func:`law_ranges`."""
     if estimator not in ESTIMATORS:
         raise InputError(f"{where}: estimator: expected one of {', '.join(ESTIMATORS)} instead of {estimator!r}")
     if law not in LAWS:
@@ -87,13 +89,24 @@ def check_params(estimator: str, law: str, params: Mapping, law_params: Mapping,
             if not (isinstance(v, tuple) and len(v) == 3 and all(math.isfinite(e) for e in v)):
                 raise InputError(f"{where}: [{table}] key '{k}': expected a list of 3 finite numbers, got {v!r}")
     if law == "virtual":
-        if any(v <= 0 for v in law_params["inner_hz"] + law_params["inner_zeta"]):
-            raise InputError(f"{where}: [law_params] inner_hz, inner_zeta: expected values > 0")
-        if any(v < 0 for v in law_params["lead_s"]):
-            raise InputError(f"{where}: [law_params] lead_s: expected values >= 0")
         fh = law_params.get("lead_hz", (0.0, 0.0, 0.0))
-        if not (isinstance(fh, tuple) and len(fh) == 3 and all(math.isfinite(e) and e >= 0 for e in fh)):
-            raise InputError(f"{where}: [law_params] key 'lead_hz': expected a list of 3 numbers >= 0 (0: no filter), got {fh!r}")
+        if not (isinstance(fh, tuple) and len(fh) == 3):
+            raise InputError(f"{where}: [law_params] key 'lead_hz': expected a list of 3 numbers (0: no filter), got {fh!r}")
+        for key, rng in law_ranges(sample_time_s).items():
+            for v in law_params.get(key, (0.0, 0.0, 0.0)):
+                if not rng.ok(v):
+                    raise InputError(f"{where}: [law_params] key '{key}': expected {rng.text()}, got {v!r}")
+
+
+def law_ranges(sample_time_s: float | None = None) -> dict:
+    """The virtual law's parameters' ranges (``lead_hz = 0``: no filter; frequencies below the
+    Nyquist frequency of ``sample_time_s`` when given); the damping ratio is the protocols'
+    (docs/limits.md)."""
+    from munin_cli.limits import PROTOCOL, Range
+
+    nyq = math.inf if sample_time_s is None else 0.5 / float(sample_time_s)
+    return {"inner_hz": Range(0.0, nyq, "Hz", lo_open=True), "inner_zeta": PROTOCOL["filter_zeta"],
+            "lead_s": Range(0.0, 1.0, "s"), "lead_hz": Range(0.0, nyq, "Hz")}
 
 
 def _vec3(v, what: str) -> tuple[float, float, float]:
@@ -171,17 +184,12 @@ def make_design(
             lead = _vec3(lead_s, "lead_s")
         lp["lead_s"] = lead
         lp["lead_hz"] = _vec3(lead_hz, "lead_hz")
-        nyq = 0.5 / Ts
-        for key, lo_open, hi, what in (("inner_hz", True, nyq, f"a frequency in (0, {nyq:g}] Hz (below Nyquist)"),
-                                       ("inner_zeta", True, 10.0, "a damping ratio in (0, 10]"),
-                                       ("lead_hz", False, nyq, f"a frequency in [0, {nyq:g}] Hz (0: no filter)")):
+        for key, rng in law_ranges(Ts).items():
             for v in lp[key]:
-                if not (math.isfinite(v) and (v > 0 if lo_open else v >= 0) and v <= hi):
-                    raise InputError(f"{key}: expected {what} instead of {v!r}")
-        if any(not (0 <= v <= 1.0) for v in (lead if lead_s != "auto" else ())):
-            raise InputError(f"lead_s: expected a lead in [0, 1] s instead of {lead!r}")
+                if not rng.ok(v):
+                    raise InputError(f"{key}: expected {rng.text()} instead of {v!r}")
         design = dataclasses.replace(design, law_params=lp)
-        check_params(estimator, law, prm, lp)
+        check_params(estimator, law, prm, lp, sample_time_s=Ts)
     return design
 
 

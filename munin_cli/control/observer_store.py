@@ -157,7 +157,7 @@ def load(path: Path) -> ObserverDesign:
     from munin_cli.logs import read_toml_file
 
     data = read_toml_file(path, "observer file")
-    from munin_cli.limits import DEVICE, Range
+    from munin_cli.limits import DEVICE, PROTOCOL, Range
 
     Ts = _num(data, "sample_time_s", path)
     _within(path, "sample_time_s", [Ts], DEVICE["sample_time"])
@@ -169,7 +169,7 @@ def load(path: Path) -> ObserverDesign:
     _within(path, "L_pdot", l1, Range(0.0, 1e9, "1/s", lo_open=True))
     _within(path, "L_pddot", l2, Range(0.0, 1e12, "1/s^2", lo_open=True))
     _within(path, "natural_frequency_hz", _vec(data, "natural_frequency_hz", 3, path), nyq)
-    _within(path, "damping_ratio", _vec(data, "damping_ratio", 3, path), Range(0.0, 10.0, ""))
+    _within(path, "damping_ratio", _vec(data, "damping_ratio", 3, path), PROTOCOL["zeta"])
     b = _vec(data, "filter_b", 3, path)
     a = _vec(data, "filter_a", 3, path)
     _within(path, "filter_b", b, Range(-1e6, 1e6, ""))
@@ -202,10 +202,10 @@ def load(path: Path) -> ObserverDesign:
         tables[table] = out
     from munin_cli.control.designs import check_params
 
-    check_params(estimator, law, tables["estimator_params"], tables["law_params"], str(path))
+    check_params(estimator, law, tables["estimator_params"], tables["law_params"], str(path), sample_time_s=Ts)
     if mode != "none":
         _within(path, "filter_hz", [_num(data, "filter_hz", path)], nyq)
-        _within(path, "filter_zeta", [_num(data, "filter_zeta", path)], Range(0.0, 10.0, "", lo_open=True))
+        _within(path, "filter_zeta", [_num(data, "filter_zeta", path)], PROTOCOL["filter_zeta"])
     return ObserverDesign(
         natural_frequency_hz=_vec(data, "natural_frequency_hz", 3, path),  # type: ignore[arg-type]
         damping_ratio=_vec(data, "damping_ratio", 3, path),  # type: ignore[arg-type]
