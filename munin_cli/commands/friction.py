@@ -17,7 +17,6 @@ from typing import Annotated, Optional
 import typer
 
 from munin_cli.commands.common import existing_file, DEFAULT_PROFILE, ProfileOption, DeviceFileOption, DeviceOption, JsonOption, ctx_obj, print_json, resolve_device, with_options, RUN_OPTIONS
-from munin_cli.jobs.friction import compare_tables, default_protocol_path, identify_friction
 def register(app: typer.Typer) -> None:
     @app.command("identify-friction")
     @with_options(**RUN_OPTIONS, protocol_file="--protocol")
@@ -41,6 +40,8 @@ def register(app: typer.Typer) -> None:
         hardware (--device udp://HOST:PORT) the operator is asked to remove them first."""
         context = ctx_obj(ctx)
         spec = resolve_device(device, device_file, context)
+        from munin_cli.jobs.friction import default_protocol_path, identify_friction  # here: pandas only when a command runs
+
         path = existing_file(protocol, "--protocol", "friction protocol file (TOML)") or default_protocol_path()
 
         def ask(text: str) -> bool:
@@ -106,6 +107,8 @@ def register(app: typer.Typer) -> None:
         """Per joint: did the friction change from A to B? Per velocity, Welch's t-test on the runs'
         window means, Holm-corrected over all compared velocities, and a difference above --floor."""
         context = ctx_obj(ctx)
+        from munin_cli.jobs.friction import compare_tables
+
         out = compare_tables(context, a, b, floor_Nm=floor)
         if json_out:
             slim = dict(out)

@@ -16,7 +16,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import signal
 
 from munin_cli.errors import InputError
 
@@ -55,6 +54,8 @@ def design_filter(natural_frequency_hz: float, damping_ratio: float, sample_time
             f"filter natural frequency: expected below the Nyquist frequency {nyquist:g} Hz instead of {natural_frequency_hz!r}"
         )
     w = 2.0 * math.pi * natural_frequency_hz
+    from scipy import signal  # here, not at import: loading an observer file needs no scipy.signal (~0.5 s)
+
     num, den, _ = signal.cont2discrete(([w * w], [1.0, 2.0 * damping_ratio * w, w * w]), sample_time_s, method="zoh")
     num = np.atleast_1d(np.squeeze(num))
     den = np.atleast_1d(np.squeeze(den))

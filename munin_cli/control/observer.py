@@ -49,7 +49,6 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import signal
 
 from munin_cli.control.filters import Biquad, FilterDesign, design_filter
 from munin_cli.errors import InputError
@@ -89,6 +88,8 @@ def place_axis(natural_frequency_hz: float, damping_ratio: float) -> tuple[float
         poles = np.array([-z * w + r, -z * w - r])
     A = np.array([[0.0, 1.0], [0.0, 0.0]])
     C = np.array([[1.0, 0.0]])
+    from scipy import signal  # here, not at import: running a stored design needs no scipy.signal (~0.5 s)
+
     K = signal.place_poles(A.T, C.T, poles).gain_matrix  # (1, 2)
     L = K.T[:, 0]
     return float(L[0]), float(L[1])
