@@ -44,6 +44,15 @@ A stop raises :class:`munin_cli.errors.ControllerStop` with reason ``oscillation
 logs the row, zeroes the currents and ends with exit 1. The checks are scalar float arithmetic
 on attributes and preallocated lists; no list, tuple or array is built per tick (the cost per
 tick: docs/zwidth.md).
+
+**Compiled path.** With the extension (:mod:`munin_cli.fast`, ``Watch``) and ``MUNIN_NO_JIT``
+not set when the watch is built, :meth:`OscillationWatch.step` is bound to the compiled step:
+the wrapped controller's step, then :meth:`_watch`'s checks in C with the same operations in
+the same order (the same state evolution, stop tick and message: the message is composed here,
+by :meth:`_stop`, from the numbers the C code hands over). The state then lives in the compiled
+object; :meth:`state_snapshot` (and a copy or pickle) writes it back into the attributes
+below first. Inputs that are not plain numbers (lists or tuples of floats, float64 vectors) run
+the methods below for that tick with the same state.
 """
 
 from __future__ import annotations
@@ -54,6 +63,12 @@ from munin_cli.errors import ControllerStop
 
 _AXIS_NAMES = ("theta", "x", "y")
 _AXIS_UNITS = ("rad/s", "m/s", "m/s")
+
+# the stop codes (also those of the compiled ``Watch``)
+STOP_HALF, STOP_HELD, STOP_BUZZ, STOP_GROWTH = 1, 2, 3, 4
+#: the attributes that make up the detector's state (what :meth:`OscillationWatch.state_snapshot` gives)
+STATE = ("_sign", "_peak", "_prev", "_prev_len", "_k0", "_tick", "_mean", "_ref_prev", "_k_step", "_k_free", "_k", "_alt",
+         "_has_i", "_has_d", "_pi", "_pd", "_pq", "_v2", "_hist", "_n_hist", "_sat", "_rev", "_vsign", "_held", "_v_prev")
 
 
 class OscillationWatch:
@@ -112,18 +127,95 @@ class OscillationWatch:
         self._vsign = 0.0
         self._held = 0
         self._v_prev = 0.0
+        self._kw = None
+        self._attach_compiled()
 
     def __getattr__(self, name):
+        if name == "controller":  # (not yet set: a copy being built)
+            raise AttributeError(name)
         return getattr(self.controller, name)
 
+    # ------------------------------------------------------------------ compiled step
+    def _attach_compiled(self) -> None:
+        """Bind ``step`` to the compiled step (:mod:`munin_cli.fast`, ``Watch``) when the
+        extension is there and not switched off (read now, at construction); it takes the
+        current state from the attributes."""
+        import weakref
+
+        from munin_cli import fast
+
+        self.__dict__.pop("step", None)
+        self._kw = None
+        k = fast.kernels()
+        if k is None or type(self) is not OscillationWatch or not all(-2**62 < v < 2**62 for v in (self.n, self.max_half, self._quiet)):
+            return  # (the kernel counts ticks in 64-bit integers)
+        import numpy as np
+
+        consts = (self.n, self.ts, self.di_max, self.growth, self.v_min, self.i_lim, self.half_growth, self.h[0], self.h[1], self.h[2],
+                  self.max_half, self._alpha, self._quiet)
+        kw = k.Watch(self._step, self._obs, self._ref, consts, OscillationWatch._watch, OscillationWatch._stop, weakref.ref(self),
+                     np.float64, np.ndarray)
+        kw.import_()
+        self._kw = kw
+        self.step = kw.step
+
+    def state_snapshot(self) -> dict:
+        """The detector's state (:data:`STATE`: name -> value, lists copied), on either path."""
+        if self._kw is not None:
+            self._kw.export()
+        d = self.__dict__
+        return {k: list(d[k]) if isinstance(d[k], list) else d[k] for k in STATE}
+
+    def __getstate__(self):  # (pickle, copy: the compiled step is rebuilt with the same state)
+        if self.__dict__.get("_kw") is not None:
+            self._kw.export()
+        d = dict(self.__dict__)
+        d.pop("step", None)
+        d["_kw"] = None
+        return d
+
+    def __setstate__(self, d):
+        self.__dict__.update(d)
+        self._attach_compiled()
+
+    # ------------------------------------------------------------------ reference
     def step(self, sample):
         cmd = self._step(sample)
+        self._watch(cmd, sample)
+        return cmd
+
+    def _watch(self, cmd, sample) -> None:
+        """The checks of one tick after the controller's step (the compiled step's reference)."""
         self._tick += 1
         obs = self._obs
         if obs is not None:
             self._half_periods(obs.state.pdot_hat, self._ref)
         self._windows(cmd, sample.q_rad)
-        return cmd
+
+    def _stop(self, code: int, i: int, x: float, y: float, n: int) -> None:
+        """Raise the stop ``code`` (``STOP_*``) with its numbers: the half-period test's axis
+        ``i``, previous and current peaks ``x``, ``y`` and previous half-period's length ``n``;
+        the saturated oscillation's speed rms ``x``; the buzz's count ``n``; the speed growth's
+        first and last window rms ``x``, ``y``."""
+        if code == STOP_HALF:
+            f = 1.0 / (2.0 * n * self.ts) if n > 0 else math.nan
+            msg = (f"oscillation: the velocity estimate in {_AXIS_NAMES[i]} grew from {x:.3g} to {y:.3g} "
+                   f"{_AXIS_UNITS[i]} from one half-period to the next ({n} ticks, about {f:.0f} Hz; limit "
+                   f"safety.oscillation_half_growth = {self.half_growth:g}): a growing oscillation, the gains are "
+                   "outside the stable range")
+        elif code == STOP_HELD:
+            msg = (f"oscillation: saturated current with the joints reversing over "
+                   f"{3 * self.n * self.ts * 1e3:.0f} ms at {x:.2f} rad/s rms (a sustained oscillation held up by "
+                   "saturation; the gains are outside the stable range)")
+        elif code == STOP_BUZZ:
+            msg = (f"oscillation: a commanded current alternated by more than {self.di_max:g} A "
+                   f"from tick to tick on {n} of {self.n} ticks (a buzz near the Nyquist frequency; "
+                   "safety.oscillation_current_step_A)")
+        else:
+            msg = (f"oscillation: the joint speed rms grew {y / x:.1f}x over "
+                   f"{3 * self.n * self.ts * 1e3:.0f} ms to {y:.2f} rad/s (limit safety.oscillation_growth = "
+                   f"{self.growth:g} per window)")
+        raise ControllerStop("oscillation", msg)
 
     # ------------------------------------------------------------------ half-period growth
     def _half_periods(self, v, ref) -> None:
@@ -162,15 +254,7 @@ class OscillationWatch:
                     peak[i] = a
                     p = prev[i]
                     if p > 0.0 and a >= self.half_growth * p and k - k0[i] <= self.max_half:
-                        self._stop_half(i, p, a)
-
-    def _stop_half(self, i: int, p: float, a: float) -> None:
-        n = self._prev_len[i]
-        f = 1.0 / (2.0 * n * self.ts) if n > 0 else math.nan
-        raise ControllerStop("oscillation", f"oscillation: the velocity estimate in {_AXIS_NAMES[i]} grew from {p:.3g} to {a:.3g} "
-                             f"{_AXIS_UNITS[i]} from one half-period to the next ({n} ticks, about {f:.0f} Hz; limit "
-                             f"safety.oscillation_half_growth = {self.half_growth:g}): a growing oscillation, the gains are "
-                             "outside the stable range")
+                        self._stop(STOP_HALF, i, p, a, self._prev_len[i])
 
     # ------------------------------------------------------------------ window checks
     def _windows(self, c, q) -> None:
@@ -219,18 +303,12 @@ class OscillationWatch:
         self._v_prev = v
         self._k, self._alt, self._v2, self._sat, self._rev = 0, 0, 0.0, 0, 0
         if self._held >= 3:
-            raise ControllerStop("oscillation", f"oscillation: saturated current with the joints reversing over "
-                                 f"{3 * self.n * self.ts * 1e3:.0f} ms at {v:.2f} rad/s rms (a sustained oscillation held up by "
-                                 "saturation; the gains are outside the stable range)")
+            self._stop(STOP_HELD, 0, v, 0.0, 0)
         if alt > self.n // 2:
-            raise ControllerStop("oscillation", f"oscillation: a commanded current alternated by more than {self.di_max:g} A "
-                                 f"from tick to tick on {alt} of {self.n} ticks (a buzz near the Nyquist frequency; "
-                                 "safety.oscillation_current_step_A)")
+            self._stop(STOP_BUZZ, 0, 0.0, 0.0, alt)
         h = self._hist
         h[0], h[1], h[2], h[3] = h[1], h[2], h[3], v
         self._n_hist = min(4, self._n_hist + 1)
         if (self._n_hist == 4 and h[3] > self.v_min and h[0] > 0 and h[1] >= self.growth * h[0] and h[2] >= self.growth * h[1]
                 and h[3] >= self.growth * h[2]):
-            raise ControllerStop("oscillation", f"oscillation: the joint speed rms grew {h[3] / h[0]:.1f}x over "
-                                 f"{3 * self.n * self.ts * 1e3:.0f} ms to {h[3]:.2f} rad/s (limit safety.oscillation_growth = "
-                                 f"{self.growth:g} per window)")
+            self._stop(STOP_GROWTH, 0, h[0], h[3], 0)

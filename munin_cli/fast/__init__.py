@@ -18,6 +18,11 @@ simulator and of the model core:
   (other designs run the Python code);
 - ``Supervise``: :meth:`munin_cli.session.Supervisor.check` for the usual tick (anything
   else goes to the Python check with the same history);
+- ``Watch``: :meth:`munin_cli.oscillation.OscillationWatch.step` (the oscillation detector of
+  every admittance session: the wrapped controller's step, then the half-period test on the
+  velocity estimate and the reference, and the window checks on the currents and angles); the
+  stop's message is composed in Python from the numbers the kernel hands over, and inputs that
+  are not plain numbers run the Python checks for that tick with the same state;
 - ``row``: the session loop's log row of a normal tick.
 
 The plain-Python code stays the reference: each compiled function is a transcription of it,
@@ -27,7 +32,8 @@ Wherever the reference raises (a leg out of reach, a diverged state, no friction
 the compiled code hands that input to the reference, which raises what it always raised.
 
 ``MUNIN_NO_JIT=1`` (any value but ``""`` and ``"0"``) forces the reference everywhere: it is
-read whenever a model, a measured pose or a plant is built, so a test can switch per object.
+read whenever a model, a measured pose, a plant, a controller, a supervisor or an oscillation
+watch is built, so a test can switch per object.
 Without the extension (no C compiler at install) everything runs on the reference.
 :func:`status` says which path this process uses.
 
@@ -40,7 +46,7 @@ from __future__ import annotations
 import os
 
 #: the extension's version this Python side speaks (``KERNELS_VERSION`` in _kernels.c)
-VERSION = 6
+VERSION = 7
 #: the environment variable that forces the plain-Python reference
 ENV_SWITCH = "MUNIN_NO_JIT"
 

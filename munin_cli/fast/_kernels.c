@@ -23,7 +23,7 @@
 #include <string.h>
 #include <stdint.h>
 
-#define KERNELS_VERSION 6
+#define KERNELS_VERSION 7
 
 /* step() results */
 #define RC_OK 0
@@ -2412,6 +2412,535 @@ static PyTypeObject SupType = {
     .tp_methods = Sup_methods,
 };
 
+/* ------------------------------------------------------------------------- oscillation detector */
+/* munin_cli/oscillation.py OscillationWatch.step: the wrapped controller's step, then
+ * _half_periods (velocity estimate, reference) and _windows / _close_window (commanded
+ * currents, measured angles), line by line with the same operations in the same order. The
+ * state lives here while the compiled step is bound; export() writes it into the
+ * OscillationWatch's attributes (the reference's layout, so the Python code can go on from
+ * it), import_() reads it back. A stop calls stop(owner, code, axis, x, y, n), the Python method
+ * that composes the message and raises ControllerStop, with the numbers the reference puts in
+ * its message. Inputs that are not plain (lists or tuples of floats, float64 vectors), or an
+ * observer without state.pdot_hat, go to the reference (reference(owner, cmd, sample): the
+ * rest of OscillationWatch.step after the controller's step) with the same state, which does
+ * and raises what it always did. */
+#define W_HALF 1
+#define W_HELD 2
+#define W_BUZZ 3
+#define W_GROWTH 4
+
+typedef struct {
+    PyObject_HEAD
+    PyObject *inner, *obs, *ref, *reference, *stop, *owner, *f64, *ndarray;
+    /* constants (OscillationWatch.__init__) */
+    long long n, max_half, quiet;
+    double ts, di_max, growth, v_min, i_lim, half_growth, h[3], alpha;
+    /* half-period state */
+    int sign[3];
+    double peak[3], prev[3], mean[3], ref_prev[3];
+    long long prev_len[3], k0[3], tick, k_step, k_free;
+    /* window state */
+    long long k, alt, sat, rev, held;
+    int has_i, has_d, n_hist;
+    double pi[4], pd[4], pq[4], v2, hist[4], vsign, v_prev;
+    int py;  /* 1: the state is in the attributes, not plain (see watch_import); the reference runs */
+    /* the Python type each float of the state has in the reference: 0 float, 1 numpy.float64 (a
+     * result is a float64 when an operand is; it matters to the reference's arithmetic when an
+     * input of another numpy type comes, which the reference then gets with these types) */
+    unsigned char tpeak[3], tprev[3], tmean[3], tref[3], tpi[4], tpd[4], tpq[4], tv2;
+} WatchObject;
+
+static PyObject *str_state, *str_pdot_hat, *str_q_rad;
+
+static void Watch_dealloc(WatchObject *self)
+{
+    Py_XDECREF(self->inner); Py_XDECREF(self->obs); Py_XDECREF(self->ref); Py_XDECREF(self->reference);
+    Py_XDECREF(self->stop); Py_XDECREF(self->owner); Py_XDECREF(self->f64); Py_XDECREF(self->ndarray);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+/* Watch(step, observer or None, p_ref or None, (n, ts, di_max, growth, v_min, i_lim, half_growth,
+ *       h0, h1, h2, max_half, alpha, quiet), reference, stop, owner_weakref, numpy.float64 or None,
+ *       numpy.ndarray or None) */
+static int Watch_init(WatchObject *self, PyObject *args, PyObject *kwds)
+{
+    PyObject *inner, *obs, *ref, *reference, *stop, *owner, *f64, *nda;
+    long long n, max_half, quiet;
+    double ts, di, gr, vm, il, hg, h0, h1, h2, al;
+    if (!PyArg_ParseTuple(args, "OOO(LdddddddddLdL)OOOOO", &inner, &obs, &ref, &n, &ts, &di, &gr, &vm, &il, &hg, &h0, &h1, &h2,
+                          &max_half, &al, &quiet, &reference, &stop, &owner, &f64, &nda))
+        return -1;
+    if (n < 2 || max_half < 1) {
+        PyErr_SetString(PyExc_ValueError, "window or half-period length out of range");
+        return -1;
+    }
+    self->n = n; self->max_half = max_half; self->quiet = quiet;
+    self->ts = ts; self->di_max = di; self->growth = gr; self->v_min = vm; self->i_lim = il; self->half_growth = hg;
+    self->h[0] = h0; self->h[1] = h1; self->h[2] = h2; self->alpha = al;
+    Py_XSETREF(self->inner, Py_NewRef(inner));
+    Py_XSETREF(self->obs, obs == Py_None ? NULL : Py_NewRef(obs));
+    Py_XSETREF(self->ref, ref == Py_None ? NULL : Py_NewRef(ref));
+    Py_XSETREF(self->reference, Py_NewRef(reference));
+    Py_XSETREF(self->stop, Py_NewRef(stop));
+    Py_XSETREF(self->owner, Py_NewRef(owner));
+    Py_XSETREF(self->f64, f64 == Py_None ? NULL : Py_NewRef(f64));
+    Py_XSETREF(self->ndarray, nda == Py_None || self->f64 == NULL ? NULL : Py_NewRef(nda));
+    self->py = 1;  /* (until import_) */
+    return 0;
+}
+
+/* n doubles from a list or tuple of floats (float or numpy.float64: the same arithmetic as the
+ * reference's) or a one-dimensional C-contiguous float64 numpy.ndarray (not a subclass: its
+ * items are numpy.float64); 1 (no exception set) for anything else */
+static int watch_plain(WatchObject *W, PyObject *o, double *out, unsigned char *t, Py_ssize_t n)
+{
+    if (PyList_CheckExact(o) || PyTuple_CheckExact(o)) {
+        if (PySequence_Fast_GET_SIZE(o) != n) return 1;
+        PyObject **it = PySequence_Fast_ITEMS(o);
+        for (Py_ssize_t i = 0; i < n; i++) {
+            PyObject *v = it[i];
+            if (PyFloat_CheckExact(v)) t[i] = 0;
+            else if (W->f64 != NULL && (PyObject *)Py_TYPE(v) == W->f64) t[i] = 1;
+            else return 1;
+            out[i] = PyFloat_AS_DOUBLE(v);
+        }
+        return 0;
+    }
+    if (W->ndarray == NULL || (PyObject *)Py_TYPE(o) != W->ndarray) return 1;
+    Py_buffer view;
+    if (PyObject_GetBuffer(o, &view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) {
+        PyErr_Clear();
+        return 1;
+    }
+    int ok = view.format != NULL && strcmp(view.format, "d") == 0 && view.ndim == 1 && view.shape[0] == n
+             && view.itemsize == (Py_ssize_t)sizeof(double);
+    if (ok) {
+        memcpy(out, view.buf, (size_t)n * sizeof(double));
+        memset(t, 1, (size_t)n);  /* (its items are numpy.float64) */
+    }
+    PyBuffer_Release(&view);
+    return ok ? 0 : 1;
+}
+
+static PyObject *watch_owner(WatchObject *self)
+{
+    PyObject *o = PyWeakref_GetObject(self->owner); /* borrowed */
+    if (o == NULL) return NULL;
+    if (o == Py_None) {
+        PyErr_SetString(PyExc_RuntimeError, "the oscillation watch is gone");
+        return NULL;
+    }
+    return o;
+}
+
+static PyObject *list_ll(const long long *v, int n)
+{
+    PyObject *l = PyList_New(n);
+    if (l == NULL) return NULL;
+    for (int i = 0; i < n; i++) {
+        PyObject *x = PyLong_FromLongLong(v[i]);
+        if (x == NULL) { Py_DECREF(l); return NULL; }
+        PyList_SET_ITEM(l, i, x);
+    }
+    return l;
+}
+
+/* a float of the state as the reference holds it (float or numpy.float64) */
+static PyObject *typed(WatchObject *W, double v, unsigned char t)
+{
+    PyObject *f = PyFloat_FromDouble(v);
+    if (f == NULL || !t || W->f64 == NULL) return f;
+    PyObject *r = PyObject_CallOneArg(W->f64, f);
+    Py_DECREF(f);
+    return r;
+}
+
+static PyObject *list_typed(WatchObject *W, const double *v, const unsigned char *t, int n)
+{
+    PyObject *l = PyList_New(n);
+    if (l == NULL) return NULL;
+    for (int i = 0; i < n; i++) {
+        PyObject *x = typed(W, v[i], t[i]);
+        if (x == NULL) { Py_DECREF(l); return NULL; }
+        PyList_SET_ITEM(l, i, x);
+    }
+    return l;
+}
+
+static int set_owned(PyObject *o, const char *name, PyObject *v) /* steals v */
+{
+    if (v == NULL) return -1;
+    int rc = PyObject_SetAttrString(o, name, v);
+    Py_DECREF(v);
+    return rc;
+}
+
+/* the state into the OscillationWatch's attributes */
+static int watch_export(WatchObject *self)
+{
+    if (self->py) return 0;  /* the attributes are the state */
+    PyObject *o = watch_owner(self);
+    if (o == NULL) return -1;
+    long long sg[3] = {self->sign[0], self->sign[1], self->sign[2]};
+    if (set_owned(o, "_sign", list_ll(sg, 3)) || set_owned(o, "_peak", list_typed(self, self->peak, self->tpeak, 3))
+        || set_owned(o, "_prev", list_typed(self, self->prev, self->tprev, 3)) || set_owned(o, "_prev_len", list_ll(self->prev_len, 3))
+        || set_owned(o, "_k0", list_ll(self->k0, 3)) || set_owned(o, "_tick", PyLong_FromLongLong(self->tick))
+        || set_owned(o, "_mean", list_typed(self, self->mean, self->tmean, 3))
+        || set_owned(o, "_ref_prev", list_typed(self, self->ref_prev, self->tref, 3))
+        || set_owned(o, "_k_step", PyLong_FromLongLong(self->k_step)) || set_owned(o, "_k_free", PyLong_FromLongLong(self->k_free))
+        || set_owned(o, "_k", PyLong_FromLongLong(self->k)) || set_owned(o, "_alt", PyLong_FromLongLong(self->alt))
+        || set_owned(o, "_has_i", PyBool_FromLong(self->has_i)) || set_owned(o, "_has_d", PyBool_FromLong(self->has_d))
+        || set_owned(o, "_pi", list_typed(self, self->pi, self->tpi, 4)) || set_owned(o, "_pd", list_typed(self, self->pd, self->tpd, 4))
+        || set_owned(o, "_pq", list_typed(self, self->pq, self->tpq, 4)) || set_owned(o, "_v2", typed(self, self->v2, self->tv2))
+        || set_owned(o, "_hist", list_of(self->hist, 4)) || set_owned(o, "_n_hist", PyLong_FromLong(self->n_hist))
+        || set_owned(o, "_sat", PyLong_FromLongLong(self->sat)) || set_owned(o, "_rev", PyLong_FromLongLong(self->rev))
+        || set_owned(o, "_vsign", PyFloat_FromDouble(self->vsign)) || set_owned(o, "_held", PyLong_FromLongLong(self->held))
+        || set_owned(o, "_v_prev", PyFloat_FromDouble(self->v_prev)))
+        return -1;
+    return 0;
+}
+
+/* Reading the state back: 0 read, 1 not plain (the reference's state holds values whose
+ * arithmetic is not the kernel's: a float32, an int beyond 2^53, a list of another size...; the
+ * reference then goes on with it), -1 an error (an attribute missing). */
+static int plain_num(WatchObject *W, PyObject *v, double *out, unsigned char *t)
+{
+    if (PyFloat_CheckExact(v)) *t = 0;
+    else if (W->f64 != NULL && (PyObject *)Py_TYPE(v) == W->f64) *t = 1;
+    else return 1;  /* (an int, a float32 ...: left by an input that was not plain) */
+    *out = PyFloat_AS_DOUBLE(v);
+    return 0;
+}
+
+static int get_attr(PyObject *o, const char *name, PyObject **out)
+{
+    *out = PyObject_GetAttrString(o, name);
+    return *out == NULL ? -1 : 0;
+}
+
+static int get_d(WatchObject *W, PyObject *o, const char *name, double *out, unsigned char *t)
+{
+    PyObject *v;
+    if (get_attr(o, name, &v)) return -1;
+    int rc = plain_num(W, v, out, t);
+    Py_DECREF(v);
+    return rc;
+}
+
+static int get_ll(PyObject *o, const char *name, long long *out)
+{
+    PyObject *v;
+    if (get_attr(o, name, &v)) return -1;
+    int rc = 1;
+    if (PyLong_CheckExact(v)) {
+        int ovf;
+        long long x = PyLong_AsLongLongAndOverflow(v, &ovf);
+        if (x == -1 && PyErr_Occurred()) rc = -1;
+        else if (!ovf && x > -(1LL << 62) && x < (1LL << 62)) { *out = x; rc = 0; }
+    }
+    Py_DECREF(v);
+    return rc;
+}
+
+static int get_truth(PyObject *o, const char *name, int *out)
+{
+    PyObject *v;
+    if (get_attr(o, name, &v)) return -1;
+    int x = PyBool_Check(v) ? v == Py_True : -2;
+    Py_DECREF(v);
+    if (x == -2) return 1;
+    *out = x;
+    return 0;
+}
+
+static int get_vd(WatchObject *W, PyObject *o, const char *name, double *out, unsigned char *t, Py_ssize_t n)
+{
+    PyObject *v;
+    if (get_attr(o, name, &v)) return -1;
+    int rc = 0;
+    if (!PyList_CheckExact(v) || PyList_GET_SIZE(v) != n) rc = 1;
+    for (Py_ssize_t i = 0; i < n && rc == 0; i++) rc = plain_num(W, PyList_GET_ITEM(v, i), &out[i], &t[i]);
+    Py_DECREF(v);
+    return rc;
+}
+
+static int get_vll(PyObject *o, const char *name, long long *out, Py_ssize_t n)
+{
+    PyObject *v;
+    if (get_attr(o, name, &v)) return -1;
+    int rc = 0;
+    if (!PyList_CheckExact(v) || PyList_GET_SIZE(v) != n) rc = 1;
+    for (Py_ssize_t i = 0; i < n && rc == 0; i++) {
+        PyObject *it = PyList_GET_ITEM(v, i);
+        rc = 1;
+        if (PyLong_CheckExact(it)) {
+            int ovf;
+            long long x = PyLong_AsLongLongAndOverflow(it, &ovf);
+            if (x == -1 && PyErr_Occurred()) rc = -1;
+            else if (!ovf && x > -(1LL << 62) && x < (1LL << 62)) { out[i] = x; rc = 0; }
+        }
+    }
+    Py_DECREF(v);
+    return rc;
+}
+
+/* the state from the OscillationWatch's attributes (all or nothing): 0 the kernel has it,
+ * 1 not plain (self->py: the reference runs every tick on the attributes until they are
+ * plain again), -1 an error */
+static int watch_import(WatchObject *self)
+{
+    PyObject *o = watch_owner(self);
+    if (o == NULL) return -1;
+    double peak[3], prev[3], mean[3], ref_prev[3], pi[4], pd[4], pq[4], hist[4], v2, vsign, v_prev;
+    unsigned char tpeak[3], tprev[3], tmean[3], tref[3], tpi[4], tpd[4], tpq[4], tv2, th[4], tvs, tvp;
+    long long sg[3], prev_len[3], k0[3], tick, k_step, k_free, k, alt, nh, sat, rev, held;
+    int has_i, has_d, rc;
+#define W_GET(call) do { if ((rc = (call)) != 0) goto out; } while (0)
+    W_GET(get_vll(o, "_sign", sg, 3)); W_GET(get_vd(self, o, "_peak", peak, tpeak, 3)); W_GET(get_vd(self, o, "_prev", prev, tprev, 3));
+    W_GET(get_vll(o, "_prev_len", prev_len, 3)); W_GET(get_vll(o, "_k0", k0, 3)); W_GET(get_ll(o, "_tick", &tick));
+    W_GET(get_vd(self, o, "_mean", mean, tmean, 3)); W_GET(get_vd(self, o, "_ref_prev", ref_prev, tref, 3));
+    W_GET(get_ll(o, "_k_step", &k_step)); W_GET(get_ll(o, "_k_free", &k_free)); W_GET(get_ll(o, "_k", &k)); W_GET(get_ll(o, "_alt", &alt));
+    W_GET(get_truth(o, "_has_i", &has_i)); W_GET(get_truth(o, "_has_d", &has_d)); W_GET(get_vd(self, o, "_pi", pi, tpi, 4));
+    W_GET(get_vd(self, o, "_pd", pd, tpd, 4)); W_GET(get_vd(self, o, "_pq", pq, tpq, 4)); W_GET(get_d(self, o, "_v2", &v2, &tv2));
+    W_GET(get_vd(self, o, "_hist", hist, th, 4)); W_GET(get_ll(o, "_n_hist", &nh)); W_GET(get_ll(o, "_sat", &sat));
+    W_GET(get_ll(o, "_rev", &rev)); W_GET(get_d(self, o, "_vsign", &vsign, &tvs)); W_GET(get_ll(o, "_held", &held));
+    W_GET(get_d(self, o, "_v_prev", &v_prev, &tvp));
+#undef W_GET
+    for (int i = 0; i < 3; i++)
+        if (sg[i] < -1 || sg[i] > 1) rc = 1;
+    if (nh < 0 || nh > 4) rc = 1;
+    for (int i = 0; i < 4; i++)
+        if (th[i]) rc = 1;  /* (the reference's hist, vsign and v_prev are always floats) */
+    if (tvs || tvp) rc = 1;
+    if (rc) goto out;
+    for (int i = 0; i < 3; i++) self->sign[i] = (int)sg[i];
+    memcpy(self->peak, peak, sizeof peak); memcpy(self->prev, prev, sizeof prev);
+    memcpy(self->mean, mean, sizeof mean); memcpy(self->ref_prev, ref_prev, sizeof ref_prev);
+    memcpy(self->prev_len, prev_len, sizeof prev_len); memcpy(self->k0, k0, sizeof k0);
+    self->tick = tick; self->k_step = k_step; self->k_free = k_free;
+    self->k = k; self->alt = alt; self->sat = sat; self->rev = rev; self->held = held;
+    self->has_i = has_i; self->has_d = has_d; self->n_hist = (int)nh;
+    memcpy(self->pi, pi, sizeof pi); memcpy(self->pd, pd, sizeof pd); memcpy(self->pq, pq, sizeof pq);
+    memcpy(self->hist, hist, sizeof hist);
+    self->v2 = v2; self->vsign = vsign; self->v_prev = v_prev;
+    memcpy(self->tpeak, tpeak, 3); memcpy(self->tprev, tprev, 3); memcpy(self->tmean, tmean, 3); memcpy(self->tref, tref, 3);
+    memcpy(self->tpi, tpi, 4); memcpy(self->tpd, tpd, 4); memcpy(self->tpq, tpq, 4);
+    self->tv2 = tv2;
+out:
+    if (rc >= 0) self->py = rc;
+    return rc;
+}
+
+/* the reference on this tick (after the controller's step), with the same state (exported
+ * first unless the reference has it already) */
+static PyObject *watch_fallback(WatchObject *self, PyObject *cmd, PyObject *sample)
+{
+    PyObject *o = watch_owner(self);
+    if (o == NULL || watch_export(self) < 0) { Py_DECREF(cmd); return NULL; }
+    Py_INCREF(o);
+    PyObject *r = PyObject_CallFunctionObjArgs(self->reference, o, cmd, sample, NULL);
+    Py_DECREF(o);
+    /* the state as the reference left it, also when it raised */
+    PyObject *et, *ev, *tb;
+    PyErr_Fetch(&et, &ev, &tb);
+    int rc = watch_import(self);
+    if (et != NULL) {
+        if (rc < 0) PyErr_Clear();
+        PyErr_Restore(et, ev, tb);
+    }
+    if (r == NULL || rc < 0) {
+        Py_XDECREF(r);
+        Py_DECREF(cmd);
+        return NULL;
+    }
+    Py_DECREF(r);
+    return cmd;
+}
+
+/* a stop: the owner's stop(code, axis, x, y, n) raises ControllerStop */
+static PyObject *watch_stop(WatchObject *self, PyObject *cmd, int code, int axis, double x, double y, long long n)
+{
+    Py_DECREF(cmd);
+    PyObject *o = watch_owner(self);
+    if (o == NULL) return NULL;
+    Py_INCREF(o);
+    PyObject *r = PyObject_CallFunction(self->stop, "OiiddL", o, code, axis, x, y, n);
+    Py_DECREF(o);
+    if (r != NULL) {
+        Py_DECREF(r);
+        PyErr_SetString(PyExc_RuntimeError, "the oscillation watch's stop did not raise");
+    }
+    return NULL;
+}
+
+/* step(sample) -> the wrapped controller's currents */
+static PyObject *Watch_step(WatchObject *self, PyObject *sample)
+{
+    PyObject *cmd = PyObject_CallOneArg(self->inner, sample);
+    if (cmd == NULL) return NULL;
+    if (self->py) return watch_fallback(self, cmd, sample);
+    double c[4], q[4], v[3], r[3];
+    unsigned char tc[4], tq[4], tv[3], tr[3];
+    /* the inputs first (reading them has no effect on the state): anything not plain goes to the reference */
+    if (watch_plain(self, cmd, c, tc, 4)) return watch_fallback(self, cmd, sample);
+    PyObject *qo = PyObject_GetAttr(sample, str_q_rad);
+    if (qo == NULL) { PyErr_Clear(); return watch_fallback(self, cmd, sample); }
+    int bad = watch_plain(self, qo, q, tq, 4);
+    Py_DECREF(qo);
+    if (bad) return watch_fallback(self, cmd, sample);
+    if (self->obs != NULL) {
+        PyObject *st = PyObject_GetAttr(self->obs, str_state);
+        PyObject *pv = st == NULL ? NULL : PyObject_GetAttr(st, str_pdot_hat);
+        Py_XDECREF(st);
+        if (pv == NULL) { PyErr_Clear(); return watch_fallback(self, cmd, sample); }
+        bad = watch_plain(self, pv, v, tv, 3);
+        Py_DECREF(pv);
+        if (bad || (self->ref != NULL && watch_plain(self, self->ref, r, tr, 3))) return watch_fallback(self, cmd, sample);
+    }
+    self->tick += 1;
+    /* _half_periods */
+    if (self->obs != NULL) {
+        long long k = self->tick;
+        const double ts = self->ts, a_m = self->alpha;
+        for (int i = 0; i < 3; i++) {
+            double m = self->mean[i] + a_m * (v[i] - self->mean[i]);
+            self->mean[i] = m;
+            unsigned char tm = self->tmean[i] | tv[i];
+            self->tmean[i] = tm;
+            double x = v[i] - m;
+            unsigned char tx = tv[i] | tm;
+            double hi = self->h[i];
+            if (self->ref != NULL) {
+                double ri = r[i];
+                if (fabs(ri - self->ref_prev[i]) > hi * ts && k > 1) {
+                    self->k_step = k;
+                    self->k_free = k + self->quiet;
+                }
+                self->ref_prev[i] = ri;
+                self->tref[i] = tr[i];
+            }
+            int s;
+            if (x > hi) s = 1;
+            else if (x < -hi) s = -1;
+            else s = 0;
+            if (s != 0 && s != self->sign[i]) {
+                long long n = k - self->k0[i];
+                if (self->sign[i] != 0 && n <= self->max_half && self->k0[i] > self->k_step && self->k0[i] >= self->k_free) {
+                    self->prev[i] = self->peak[i];
+                    self->tprev[i] = self->tpeak[i];
+                } else {
+                    self->prev[i] = 0.0;
+                    self->tprev[i] = 0;
+                }
+                self->prev_len[i] = n;
+                self->sign[i] = s;
+                self->peak[i] = 0.0;
+                self->tpeak[i] = 0;
+                self->k0[i] = k;
+            }
+            if (s != 0 && s == self->sign[i]) {
+                double a = x > 0 ? x : -x;
+                if (a > self->peak[i]) {
+                    self->peak[i] = a;
+                    self->tpeak[i] = tx;
+                    double p = self->prev[i];
+                    if (p > 0.0 && a >= self->half_growth * p && k - self->k0[i] <= self->max_half)
+                        return watch_stop(self, cmd, W_HALF, i, p, a, self->prev_len[i]);
+                }
+            }
+        }
+    }
+    /* _windows */
+    double *pi = self->pi, *pd = self->pd, *pq = self->pq;
+    if (self->has_i) {
+        double d0 = c[0] - pi[0], d1 = c[1] - pi[1], d2 = c[2] - pi[2], d3 = c[3] - pi[3];
+        if (self->has_d) {
+            double lim = self->di_max;
+            if ((d0 * pd[0] < 0 && fabs(d0) > lim) || (d1 * pd[1] < 0 && fabs(d1) > lim) || (d2 * pd[2] < 0 && fabs(d2) > lim)
+                || (d3 * pd[3] < 0 && fabs(d3) > lim))
+                self->alt += 1;
+        }
+        pd[0] = d0; pd[1] = d1; pd[2] = d2; pd[3] = d3;
+        for (int j = 0; j < 4; j++) self->tpd[j] = tc[j] | self->tpi[j];
+        self->has_d = 1;
+        double v0 = q[0] - pq[0], v1 = q[1] - pq[1], v2 = q[2] - pq[2], v3 = q[3] - pq[3];
+        double a0 = fabs(v0), a1 = fabs(v1), a2 = fabs(v2), a3 = fabs(v3);
+        double vm = v0, am = a0;
+        int jm = 0;
+        if (a1 > am) { vm = v1; am = a1; jm = 1; }
+        if (a2 > am) { vm = v2; am = a2; jm = 2; }
+        if (a3 > am) { vm = v3; am = a3; jm = 3; }
+        self->v2 += am * am;
+        self->tv2 |= tq[jm] | self->tpq[jm];
+        if (vm != 0.0) {
+            double sg = vm > 0 ? 1.0 : -1.0;
+            if (self->vsign != 0.0 && sg != self->vsign) self->rev += 1;
+            self->vsign = sg;
+        }
+    }
+    /* max(abs(c0), abs(c1), abs(c2), abs(c3)): the first of the largest (a NaN first stays) */
+    double mx = fabs(c[0]);
+    for (int j = 1; j < 4; j++)
+        if (fabs(c[j]) > mx) mx = fabs(c[j]);
+    if (mx >= self->i_lim) self->sat += 1;
+    memcpy(pi, c, sizeof c);
+    memcpy(pq, q, sizeof q);
+    memcpy(self->tpi, tc, 4);
+    memcpy(self->tpq, tq, 4);
+    self->has_i = 1;
+    self->k += 1;
+    if (self->k >= self->n) {
+        /* _close_window */
+        long long alt = self->alt, nw = self->n;
+        double vw = sqrt(self->v2 / (double)nw) / self->ts;
+        int held = self->sat > nw / 2 && self->rev >= 2 && vw > self->v_min && vw >= 0.8 * self->v_prev;
+        self->held = held ? self->held + 1 : 0;
+        self->v_prev = vw;
+        self->k = 0; self->alt = 0; self->v2 = 0.0; self->tv2 = 0; self->sat = 0; self->rev = 0;
+        if (self->held >= 3) return watch_stop(self, cmd, W_HELD, 0, vw, 0.0, 0);
+        if (alt > nw / 2) return watch_stop(self, cmd, W_BUZZ, 0, 0.0, 0.0, alt);
+        double *h = self->hist;
+        h[0] = h[1]; h[1] = h[2]; h[2] = h[3]; h[3] = vw;
+        self->n_hist = self->n_hist + 1 < 4 ? self->n_hist + 1 : 4;
+        if (self->n_hist == 4 && h[3] > self->v_min && h[0] > 0 && h[1] >= self->growth * h[0] && h[2] >= self->growth * h[1]
+            && h[3] >= self->growth * h[2])
+            return watch_stop(self, cmd, W_GROWTH, 0, h[0], h[3], 0);
+    }
+    return cmd;
+}
+
+static PyObject *Watch_export(WatchObject *self, PyObject *unused)
+{
+    if (watch_export(self) < 0) return NULL;
+    Py_RETURN_NONE;
+}
+
+static PyObject *Watch_import(WatchObject *self, PyObject *unused)
+{
+    int rc = watch_import(self);
+    if (rc < 0) return NULL;
+    return PyBool_FromLong(rc == 0);
+}
+
+static PyMethodDef Watch_methods[] = {
+    {"step", (PyCFunction)Watch_step, METH_O, "OscillationWatch.step, compiled"},
+    {"export", (PyCFunction)Watch_export, METH_NOARGS, "the state into the OscillationWatch's attributes"},
+    {"import_", (PyCFunction)Watch_import, METH_NOARGS,
+     "the state from the OscillationWatch's attributes (False: not plain numbers, the reference goes on with them)"},
+    {NULL, NULL, 0, NULL},
+};
+
+static PyTypeObject WatchType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "munin_cli.fast._kernels.Watch",
+    .tp_basicsize = sizeof(WatchObject),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_new = PyType_GenericNew,
+    .tp_init = (initproc)Watch_init,
+    .tp_dealloc = (destructor)Watch_dealloc,
+    .tp_methods = Watch_methods,
+};
+
 /* ------------------------------------------------------------------------- session log row */
 /* row(parts...) -> tuple: the session loop's log row, the items of each part in order. Tuples
  * and lists give their items as they are; float64 arrays of one dimension their values as
@@ -2521,7 +3050,7 @@ static struct PyModuleDef kernels_module = {
 PyMODINIT_FUNC PyInit__kernels(void)
 {
     if (PyType_Ready(&CoreType) < 0 || PyType_Ready(&FKType) < 0 || PyType_Ready(&PlantType) < 0 || PyType_Ready(&TickType) < 0
-        || PyType_Ready(&SupType) < 0) return NULL;
+        || PyType_Ready(&SupType) < 0 || PyType_Ready(&WatchType) < 0) return NULL;
     str_hist_q = PyUnicode_InternFromString("_hist_q");
     str_hist_p = PyUnicode_InternFromString("_hist_p");
     str_k = PyUnicode_InternFromString("_k");
@@ -2530,10 +3059,15 @@ PyMODINIT_FUNC PyInit__kernels(void)
     str_s2 = PyUnicode_InternFromString("s2");
     str_sat = PyUnicode_InternFromString("saturation_gain");
     if (str_s1 == NULL || str_s2 == NULL || str_sat == NULL) return NULL;
+    str_state = PyUnicode_InternFromString("state");
+    str_pdot_hat = PyUnicode_InternFromString("pdot_hat");
+    str_q_rad = PyUnicode_InternFromString("q_rad");
+    if (str_state == NULL || str_pdot_hat == NULL || str_q_rad == NULL) return NULL;
     PyObject *m = PyModule_Create(&kernels_module);
     if (m == NULL) return NULL;
     if (PyModule_AddObjectRef(m, "Core", (PyObject *)&CoreType) < 0 || PyModule_AddObjectRef(m, "FK", (PyObject *)&FKType) < 0
         || PyModule_AddObjectRef(m, "Plant", (PyObject *)&PlantType) < 0 || PyModule_AddObjectRef(m, "Tick", (PyObject *)&TickType) < 0 || PyModule_AddObjectRef(m, "Supervise", (PyObject *)&SupType) < 0
+        || PyModule_AddObjectRef(m, "Watch", (PyObject *)&WatchType) < 0
         || PyModule_AddIntConstant(m, "VERSION", KERNELS_VERSION) < 0 || PyModule_AddIntConstant(m, "NOISE_BLOCK", NOISE_BLOCK) < 0) {
         Py_DECREF(m);
         return NULL;
