@@ -143,3 +143,32 @@ def test_stepping_the_stable_range_on_the_emulator(munin_device, tmp_path):
     for rid in pts.run_id:
         meta = read_meta(tmp_path / "runs" / rid)
         assert meta["plan"]["controller"]["current_limit_A"] == 2.0 and meta["plan"]["device"]["backend"] == "udp"
+
+
+@pytest.mark.parametrize("estimator,law", [("thesis", "thesis"), ("kalman", "virtual"), ("momentum", "virtual")])
+def test_loop_is_affine_in_the_gains_and_the_fast_radius_equals_the_direct_one(munin_device, masses, estimator, law):
+    # predicted_radius evaluates A0 + KPd A_kp + KDd A_kd; it must be the loop built directly
+    # at those gains (any design: the prediction follows the design, not the thesis loop), and
+    # the boundary found with it the one found with the direct loops
+    from munin_cli.control.designs import make_design
+    from munin_cli.control.predict import design_loop
+
+    d = make_design(munin_device, estimator=estimator, law=law)
+    rng = np.random.default_rng(3)
+    for md in (0.2, 1.0, 6.0):
+        m = float(masses[0])
+        A0, A_kp, A_kd = zw.loop_parts(d, 1, md, m)
+        for _ in range(4):
+            r, phi = rng.uniform(0.0, zw.R_MAX), rng.uniform(0.0, math.pi / 2)
+            kp, kd = zw.gains(1, md, phi, r)
+            direct = design_loop(d, 1, m=m, md=md, kp=kp, kd=kd).A
+            assert np.max(np.abs(A0 + kp * A_kp + kd * A_kd - direct)) <= 1e-9 * max(1.0, np.max(np.abs(direct)))
+    phi = math.radians(60)
+    r = zw.predicted_radius(d, 1, 1.0, phi, masses, n_scan=80)
+
+    def direct_ok(rr):
+        kp, kd = zw.gains(1, 1.0, phi, rr)
+        return zw.predicted_stable(d, 1, 1.0, kp, kd, masses)
+
+    assert 0.0 < r < zw.R_MAX
+    assert direct_ok(r * (1 - 1e-4)) and not direct_ok(r * (1 + 1e-4))

@@ -6,9 +6,9 @@ eqs 6-1..6-4: the box is the square ``k <= 1, d <= 1``). Rays leave the origin a
 ``phi`` in [0, 90] degrees (``k = r cos phi``, ``d = r sin phi``); the boundary along a ray is
 the radius ``r`` where the loop stops being stable.
 
-**Predicted** (:func:`predicted_radius`): the discrete closed loop of one axis
-(:func:`munin_cli.control.predict.closed_loop`: plant mass, observer, force-estimate filter,
-the law of eq 5-4, ZOH, the controller's one-sample structure) at every pose of a workspace grid
+**Predicted** (:func:`predicted_radius`): the discrete closed loop of one axis for the design
+(:func:`munin_cli.control.predict.design_loop`: plant mass, observer or estimator, force-estimate
+filter, the law (eq 5-4 or the virtual model), ZOH, the controller's one-sample structure) at every pose of a workspace grid
 (the model's ``M(p)_ii`` from the lightest to the heaviest pose): stable when every closed-loop
 eigenvalue but the free mass's drift (a pole at ``z = 1`` when ``KPd = 0``, which renders a free
 mass and grows nothing) lies inside the unit circle (``|z| < 1``: every envelope decays), at
@@ -82,13 +82,34 @@ def axis_masses(params, axis: int, n: int = 5) -> np.ndarray:
     return np.array(sorted(set(np.round(out, 12))))
 
 
-def spectral_radius(design, axis: int, md: float, kp: float, kd: float, m: float) -> float:
-    """The largest ``|z|`` of the closed loop, the free mass's drift pole (``z = 1``) left out."""
-    from munin_cli.control.predict import closed_loop
-
-    z = np.linalg.eigvals(closed_loop(design, axis, m=m, md=md, kd=kd, kp=kp).A)
+def _radius_of(A: np.ndarray) -> float:
+    z = np.linalg.eigvals(A)
     z = z[np.abs(z - 1.0) > 1e-7]
     return float(np.max(np.abs(z))) if z.size else 0.0
+
+
+def spectral_radius(design, axis: int, md: float, kp: float, kd: float, m: float) -> float:
+    """The largest ``|z|`` of the design's closed loop (:func:`munin_cli.control.predict.design_loop`:
+    the thesis loop for the thesis design, the loop built from the controller code for any
+    other), the free mass's drift pole (``z = 1``) left out."""
+    from munin_cli.control.predict import design_loop
+
+    return _radius_of(design_loop(design, axis, m=m, md=md, kd=kd, kp=kp).A)
+
+
+def loop_parts(design, axis: int, md: float, m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(A0, A_kp, A_kd)`` with ``A(KPd, KDd) = A0 + KPd A_kp + KDd A_kd``: every law's
+    commanded wrench is linear in KPd and KDd for a given state (eq 5-4 and the virtual
+    model), so the loop matrix is affine in them. The parts come from three loops, the gains
+    at the scale of the map's far end (well-conditioned differences);
+    tests/test_zwidth.py checks the sum against the loop built directly."""
+    from munin_cli.control.predict import design_loop
+
+    kp_s, kd_s = 0.5 * R_MAX * md * KP_REF[axis], 0.5 * R_MAX * md * KD_REF[axis]
+    A0 = design_loop(design, axis, m=m, md=md).A
+    A_kp = (design_loop(design, axis, m=m, md=md, kp=kp_s).A - A0) / kp_s
+    A_kd = (design_loop(design, axis, m=m, md=md, kd=kd_s).A - A0) / kd_s
+    return A0, A_kp, A_kd
 
 
 def predicted_stable(design, axis: int, md: float, kp: float, kd: float, masses: Sequence[float]) -> bool:
@@ -101,10 +122,12 @@ def predicted_stable(design, axis: int, md: float, kp: float, kd: float, masses:
 def predicted_radius(design, axis: int, md: float, phi_rad: float, masses: Sequence[float], *, n_scan: int = 40,
                      n_bisect: int = 20) -> float:
     """The predicted boundary along a ray (``inf`` when stable up to ``R_MAX``, 0 when unstable
-    from the origin on)."""
+    from the origin on); the loops from :func:`loop_parts` (one eigenvalue problem per point)."""
+    parts = [loop_parts(design, axis, md, float(m)) for m in masses]
+
     def ok(r):
         kp, kd = gains(axis, md, phi_rad, r)
-        return predicted_stable(design, axis, md, kp, kd, masses)
+        return all(_radius_of(A0 + kp * A_kp + kd * A_kd) < 1.0 - 1e-12 for A0, A_kp, A_kd in parts)
 
     rs = np.linspace(0.0, R_MAX, n_scan + 1)[1:]
     if not ok(rs[0]):
