@@ -34,7 +34,10 @@ on purpose, on any axis) makes the half-periods that started before it no base f
   a window (a limit cycle near Nyquist that saturation holds at a constant amplitude);
 - the rms of the actuated joints' speed (from the measured angles) growing by at least
   ``oscillation_growth`` (1.5x) from each window to the next over three windows, above
-  ``oscillation_speed_rad_s`` (0.05 rad/s): growth slower than the half-period test sees;
+  ``oscillation_speed_rad_s`` (0.05 rad/s), the fastest joint's speed reversing at least twice
+  in those three windows: growth slower than the half-period test sees (a slow swing speeding
+  up from its turning point grows as fast but does not reverse: the 0.7 Hz swing of the mass
+  test at 6 kg on ``ideal`` was stopped so before);
 - a sustained oscillation held up by saturation: in three consecutive windows the commanded
   currents at the current limit for more than half the ticks while the fastest joint's speed
   reverses at least twice per window, stays above ``oscillation_speed_rad_s`` and does not
@@ -68,7 +71,7 @@ _AXIS_UNITS = ("rad/s", "m/s", "m/s")
 STOP_HALF, STOP_HELD, STOP_BUZZ, STOP_GROWTH = 1, 2, 3, 4
 #: the attributes that make up the detector's state (what :meth:`OscillationWatch.state_snapshot` gives)
 STATE = ("_sign", "_peak", "_prev", "_prev_len", "_k0", "_tick", "_mean", "_ref_prev", "_k_step", "_k_free", "_k", "_alt",
-         "_has_i", "_has_d", "_pi", "_pd", "_pq", "_v2", "_hist", "_n_hist", "_sat", "_rev", "_vsign", "_held", "_v_prev")
+         "_has_i", "_has_d", "_pi", "_pd", "_pq", "_v2", "_hist", "_rev_hist", "_n_hist", "_sat", "_rev", "_vsign", "_held", "_v_prev")
 
 
 class OscillationWatch:
@@ -121,6 +124,7 @@ class OscillationWatch:
         self._pq = [0.0, 0.0, 0.0, 0.0]  # previous measured angles
         self._v2 = 0.0
         self._hist = [0.0, 0.0, 0.0, 0.0]  # the last four windows' speed rms, oldest first
+        self._rev_hist = [0, 0, 0, 0]  # and their speed reversals
         self._n_hist = 0
         self._sat = 0
         self._rev = 0
@@ -296,7 +300,7 @@ class OscillationWatch:
             self._close_window()
 
     def _close_window(self) -> None:
-        alt = self._alt
+        alt, rev = self._alt, self._rev
         v = math.sqrt(self._v2 / self.n) / self.ts
         held = self._sat > self.n // 2 and self._rev >= 2 and v > self.v_min and v >= 0.8 * self._v_prev
         self._held = self._held + 1 if held else 0
@@ -306,9 +310,13 @@ class OscillationWatch:
             self._stop(STOP_HELD, 0, v, 0.0, 0)
         if alt > self.n // 2:
             self._stop(STOP_BUZZ, 0, 0.0, 0.0, alt)
-        h = self._hist
+        h, rh = self._hist, self._rev_hist
         h[0], h[1], h[2], h[3] = h[1], h[2], h[3], v
+        rh[0], rh[1], rh[2], rh[3] = rh[1], rh[2], rh[3], rev
         self._n_hist = min(4, self._n_hist + 1)
+        # growth of an oscillation: the speed reverses at least twice in the three windows that
+        # grew (a slow motion speeding up from a standstill, e.g. the 0.7 Hz swing of the mass
+        # test at 6 kg through zero speed, grows as fast but does not reverse)
         if (self._n_hist == 4 and h[3] > self.v_min and h[0] > 0 and h[1] >= self.growth * h[0] and h[2] >= self.growth * h[1]
-                and h[3] >= self.growth * h[2]):
+                and h[3] >= self.growth * h[2] and rh[1] + rh[2] + rh[3] >= 2):
             self._stop(STOP_GROWTH, 0, h[0], h[3], 0)

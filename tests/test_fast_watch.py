@@ -529,6 +529,24 @@ def test_speed_growth_over_windows(monkeypatch):
     assert k % 50 == 49 and k >= 199, (k, msg)
 
 
+def test_a_slow_swing_speeding_up_through_zero_speed_is_no_growth(monkeypatch):
+    # the mass test at Md = 6 kg on an ideal device: a slow swing, its turning point (zero
+    # speed) inside a window, then speeding up faster than 1.5x per 50 ms window for three windows
+    # (measured: a kalman + virtual design was stopped so, 5.8x over 150 ms) but never
+    # reverses in them: no stop. The same growth with the speed reversing is stopped
+    # (test_speed_growth_over_windows).
+    w = 2 * math.pi * 0.3
+    t0 = 0.035  # the turning point (zero speed), within the first window
+    amp = 0.3  # rad
+    samples = [_sample(QUIET_CMD, Q0 + amp * np.cos(w * (k * TS - t0)) * np.array([1.0, -0.8, 0.6, 0.5]),
+                       [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]) for k in range(200)]
+    a, b = _pair(monkeypatch)
+    assert not _replay(a, b, samples)
+    h, rh = a.state_snapshot()["_hist"], a.state_snapshot()["_rev_hist"]
+    assert h[3] > 0.05 and h[1] >= 1.5 * h[0] and h[2] >= 1.5 * h[1] and h[3] >= 1.5 * h[2], h  # grew as fast as a stop needs
+    assert rh[1] + rh[2] + rh[3] < 2, rh  # without reversing
+
+
 def test_a_reference_step_makes_the_half_periods_before_and_within_the_quiet_period_no_base(monkeypatch):
     # a 100 Hz oscillation growing 1.5x per half-period starts with a reference step at tick
     # 100 (as a step's transient): no stop within oscillation_step_quiet_s (0.2 s here), the same

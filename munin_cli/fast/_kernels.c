@@ -23,7 +23,7 @@
 #include <string.h>
 #include <stdint.h>
 
-#define KERNELS_VERSION 7
+#define KERNELS_VERSION 8
 
 /* step() results */
 #define RC_OK 0
@@ -2440,7 +2440,7 @@ typedef struct {
     double peak[3], prev[3], mean[3], ref_prev[3];
     long long prev_len[3], k0[3], tick, k_step, k_free;
     /* window state */
-    long long k, alt, sat, rev, held;
+    long long k, alt, sat, rev, held, rev_hist[4];
     int has_i, has_d, n_hist;
     double pi[4], pd[4], pq[4], v2, hist[4], vsign, v_prev;
     int py;  /* 1: the state is in the attributes, not plain (see watch_import); the reference runs */
@@ -2592,7 +2592,8 @@ static int watch_export(WatchObject *self)
         || set_owned(o, "_has_i", PyBool_FromLong(self->has_i)) || set_owned(o, "_has_d", PyBool_FromLong(self->has_d))
         || set_owned(o, "_pi", list_typed(self, self->pi, self->tpi, 4)) || set_owned(o, "_pd", list_typed(self, self->pd, self->tpd, 4))
         || set_owned(o, "_pq", list_typed(self, self->pq, self->tpq, 4)) || set_owned(o, "_v2", typed(self, self->v2, self->tv2))
-        || set_owned(o, "_hist", list_of(self->hist, 4)) || set_owned(o, "_n_hist", PyLong_FromLong(self->n_hist))
+        || set_owned(o, "_hist", list_of(self->hist, 4)) || set_owned(o, "_rev_hist", list_ll(self->rev_hist, 4))
+        || set_owned(o, "_n_hist", PyLong_FromLong(self->n_hist))
         || set_owned(o, "_sat", PyLong_FromLongLong(self->sat)) || set_owned(o, "_rev", PyLong_FromLongLong(self->rev))
         || set_owned(o, "_vsign", PyFloat_FromDouble(self->vsign)) || set_owned(o, "_held", PyLong_FromLongLong(self->held))
         || set_owned(o, "_v_prev", PyFloat_FromDouble(self->v_prev)))
@@ -2693,7 +2694,7 @@ static int watch_import(WatchObject *self)
     if (o == NULL) return -1;
     double peak[3], prev[3], mean[3], ref_prev[3], pi[4], pd[4], pq[4], hist[4], v2, vsign, v_prev;
     unsigned char tpeak[3], tprev[3], tmean[3], tref[3], tpi[4], tpd[4], tpq[4], tv2, th[4], tvs, tvp;
-    long long sg[3], prev_len[3], k0[3], tick, k_step, k_free, k, alt, nh, sat, rev, held;
+    long long sg[3], prev_len[3], k0[3], tick, k_step, k_free, k, alt, nh, sat, rev, held, rh[4];
     int has_i, has_d, rc;
 #define W_GET(call) do { if ((rc = (call)) != 0) goto out; } while (0)
     W_GET(get_vll(o, "_sign", sg, 3)); W_GET(get_vd(self, o, "_peak", peak, tpeak, 3)); W_GET(get_vd(self, o, "_prev", prev, tprev, 3));
@@ -2702,7 +2703,7 @@ static int watch_import(WatchObject *self)
     W_GET(get_ll(o, "_k_step", &k_step)); W_GET(get_ll(o, "_k_free", &k_free)); W_GET(get_ll(o, "_k", &k)); W_GET(get_ll(o, "_alt", &alt));
     W_GET(get_truth(o, "_has_i", &has_i)); W_GET(get_truth(o, "_has_d", &has_d)); W_GET(get_vd(self, o, "_pi", pi, tpi, 4));
     W_GET(get_vd(self, o, "_pd", pd, tpd, 4)); W_GET(get_vd(self, o, "_pq", pq, tpq, 4)); W_GET(get_d(self, o, "_v2", &v2, &tv2));
-    W_GET(get_vd(self, o, "_hist", hist, th, 4)); W_GET(get_ll(o, "_n_hist", &nh)); W_GET(get_ll(o, "_sat", &sat));
+    W_GET(get_vd(self, o, "_hist", hist, th, 4)); W_GET(get_vll(o, "_rev_hist", rh, 4)); W_GET(get_ll(o, "_n_hist", &nh)); W_GET(get_ll(o, "_sat", &sat));
     W_GET(get_ll(o, "_rev", &rev)); W_GET(get_d(self, o, "_vsign", &vsign, &tvs)); W_GET(get_ll(o, "_held", &held));
     W_GET(get_d(self, o, "_v_prev", &v_prev, &tvp));
 #undef W_GET
@@ -2722,6 +2723,7 @@ static int watch_import(WatchObject *self)
     self->has_i = has_i; self->has_d = has_d; self->n_hist = (int)nh;
     memcpy(self->pi, pi, sizeof pi); memcpy(self->pd, pd, sizeof pd); memcpy(self->pq, pq, sizeof pq);
     memcpy(self->hist, hist, sizeof hist);
+    memcpy(self->rev_hist, rh, sizeof rh);
     self->v2 = v2; self->vsign = vsign; self->v_prev = v_prev;
     memcpy(self->tpeak, tpeak, 3); memcpy(self->tprev, tprev, 3); memcpy(self->tmean, tmean, 3); memcpy(self->tref, tref, 3);
     memcpy(self->tpi, tpi, 4); memcpy(self->tpd, tpd, 4); memcpy(self->tpq, tpq, 4);
@@ -2891,7 +2893,7 @@ static PyObject *Watch_step(WatchObject *self, PyObject *sample)
     self->k += 1;
     if (self->k >= self->n) {
         /* _close_window */
-        long long alt = self->alt, nw = self->n;
+        long long alt = self->alt, rev = self->rev, nw = self->n;
         double vw = sqrt(self->v2 / (double)nw) / self->ts;
         int held = self->sat > nw / 2 && self->rev >= 2 && vw > self->v_min && vw >= 0.8 * self->v_prev;
         self->held = held ? self->held + 1 : 0;
@@ -2901,9 +2903,11 @@ static PyObject *Watch_step(WatchObject *self, PyObject *sample)
         if (alt > nw / 2) return watch_stop(self, cmd, W_BUZZ, 0, 0.0, 0.0, alt);
         double *h = self->hist;
         h[0] = h[1]; h[1] = h[2]; h[2] = h[3]; h[3] = vw;
+        long long *rh = self->rev_hist;
+        rh[0] = rh[1]; rh[1] = rh[2]; rh[2] = rh[3]; rh[3] = rev;
         self->n_hist = self->n_hist + 1 < 4 ? self->n_hist + 1 : 4;
         if (self->n_hist == 4 && h[3] > self->v_min && h[0] > 0 && h[1] >= self->growth * h[0] && h[2] >= self->growth * h[1]
-            && h[3] >= self->growth * h[2])
+            && h[3] >= self->growth * h[2] && rh[1] + rh[2] + rh[3] >= 2)
             return watch_stop(self, cmd, W_GROWTH, 0, h[0], h[3], 0);
     }
     return cmd;
