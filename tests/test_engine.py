@@ -235,3 +235,29 @@ def test_a_process_pool_gives_the_same_samples_as_inline_execution(tmp_path):
         assert ma["plan"] == mb["plan"] and ma["n_samples"] == mb["n_samples"] == 400
         assert ma["protocol_file"] == mb["protocol_file"] and mb["observer_gains"] == ma["observer_gains"]
         assert mb["run_id"] == Path(b.run_dir).name and mb["end_reason"] == "completed"
+
+
+def test_a_device_files_own_profiles_are_accepted_everywhere(run_cli, tmp_path):
+    # the truth profiles come from the device file given, not from the Munin's file: a lab's
+    # own [profiles.<name>] runs, and an unknown name lists that file's profiles
+    from munin_cli.model.params import load_device
+    from munin_cli.sim.profiles import check_profile, profile_names
+
+    src = (Path(__file__).resolve().parents[1] / "data" / "devices" / "munin.toml").read_text()
+    dev = tmp_path / "lab.toml"
+    dev.write_text(src + '\n[profiles.dry]\ndescription = "realistic without friction"\nbase = "realistic"\n'
+                   'coulomb_scale = [0.0, 0.0, 0.0, 0.0]\nviscous_scale = [0.0, 0.0, 0.0, 0.0]\n')
+    params = load_device(dev)
+    assert profile_names(params) == ("ideal", "realistic", "cable-replaced", "dry")
+    check_profile(params, "dry")
+    r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "simulate", "--device", str(dev), "--profile", "dry",
+                "--pose", "0,0,0", "--currents", "0,0,0,0", "--duration", "0.05")
+    assert r.exit_code == 0, r.stderr
+    r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "simulate", "--device", str(dev), "--profile", "wet",
+                "--pose", "0,0,0", "--currents", "0,0,0,0", "--duration", "0.05")
+    assert r.exit_code == 2
+    assert r.stderr.strip().splitlines()[-1] == "munin: error: --profile: expected one of ideal, realistic, cable-replaced, dry, got 'wet'"
+    for cmd in (("validate", "--protocol", "mass"), ("identify-friction",), ("campaign",)):
+        r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", *cmd, "--device", str(dev), "--profile", "wet")
+        assert r.exit_code == 2, (cmd, r.stderr)
+        assert r.stderr.strip().splitlines()[-1].endswith("expected one of ideal, realistic, cable-replaced, dry, got 'wet'"), (cmd, r.stderr)

@@ -17,7 +17,7 @@ from munin_cli.jobs.hardware import home_device, hold_session
 from munin_cli.commands.common import DEFAULT_PROFILE, ProfileOption, RUN_OPTIONS, DeviceFileOption, JsonOption, ctx_obj, print_json, resolve_device, with_options
 from munin_cli.errors import InputError
 
-from munin_cli.sim.profiles import PROFILE_NAMES as PROFILES  # noqa: E402
+from munin_cli.sim.profiles import check_profile  # noqa: E402
 
 
 def _emulator_key(key_file, context, params) -> bytes | None:
@@ -59,8 +59,7 @@ def emulate(
     then those fields are the report's ``started``, stdout has that one object only)."""
     from munin_cli.device.emulator import DeviceEmulator, parse_bind
 
-    if profile not in PROFILES:
-        raise InputError(f"--profile: expected one of {', '.join(PROFILES)}, got {profile!r}")
+    check_profile(params, profile, "--profile")
     if seed < 0:
         raise InputError(f"--seed: expected an integer >= 0, got {seed}")
     if duration_s is not None and not duration_s > 0:

@@ -13,13 +13,12 @@ from munin_cli.engine import execute
 from munin_cli.errors import InputError, SafetyStop
 from munin_cli.jobs.interrupts import Interrupted
 from munin_cli.plan import ConstantPlan, DevicePlan, RunPlan, device_plan_fields
-from munin_cli.sim.profiles import PROFILE_NAMES as PROFILES
+from munin_cli.sim.profiles import check_profile
 
 
 def simulate_plan(params, *, profile: str, pose, pdot, currents, duration_s: float, seed: int = 0, tag: str | None = None) -> RunPlan:
     """The plan of an open-loop run with constant currents (checked against the device)."""
-    if profile not in PROFILES:
-        raise InputError(f"--profile: expected one of {', '.join(PROFILES)}, got {profile!r}")
+    check_profile(params, profile, "--profile")
     if not (math.isfinite(duration_s) and duration_s > 0):
         raise InputError(f"--duration: expected a duration > 0 in s, got {duration_s!r}")
     if duration_s < params.sample_time:

@@ -379,7 +379,7 @@ class SimDevice(HapticDevice):
 
 
 # ----------------------------------------------------------------------------- factory
-from munin_cli.sim.profiles import PROFILE_NAMES as PROFILES  # noqa: E402
+from munin_cli.sim.profiles import check_profile  # noqa: E402
 
 
 def open_sim_device(
@@ -404,8 +404,7 @@ def open_sim_device(
     Without a seed (``None``, the default) nothing is drawn: the nominal device, the profile's
     values exactly (randomness only through an explicit seed). The engine, the device factory
     and the emulator always pass the run's seed."""
-    if profile not in PROFILES:
-        raise InputError(f"profile: expected one of {', '.join(PROFILES)}, got {profile!r}")
+    check_profile(params, profile)
     from munin_cli.sim.plant import SimulatedMunin
     from munin_cli.sim.profiles import load_profile
 

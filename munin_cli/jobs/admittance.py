@@ -10,7 +10,7 @@ from typing import Any
 
 from munin_cli.errors import InputError
 from munin_cli.jobs.checks import DEFAULT_PROFILE, warn_friction_table
-from munin_cli.sim.profiles import PROFILE_NAMES as PROFILES
+from munin_cli.sim.profiles import check_profile
 
 
 # ----------------------------------------------------------------------------- the run
@@ -71,8 +71,7 @@ def admittance_plan(
     if any(not (math.isfinite(m) and m > 0) for m in md):
         raise InputError(f"md: expected desired masses > 0, got {[float(m) for m in md]}")
     if not spec.is_hardware:
-        if profile not in PROFILES:
-            raise InputError(f"profile: expected one of {', '.join(PROFILES)}, got {profile!r}")
+        check_profile(params, profile)
         if not params.workspace.contains(base.device.start_pose):
             raise InputError(f"start pose {list(base.device.start_pose)} outside the workspace of {params.source}")
     if seed < 0:

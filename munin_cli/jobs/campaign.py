@@ -174,10 +174,10 @@ def run_campaign(
             if isinstance(repeats, bool) or not isinstance(repeats, int) or not 1 <= repeats <= 1000:
                 raise InputError(f"repeats: expected an integer in 1..1000, got {repeats!r}")
             cfg = replace(cfg, repeats=repeats)
-    from munin_cli.sim.profiles import PROFILE_NAMES
+    from munin_cli.sim.profiles import check_profile
 
-    if not spec.is_hardware and cfg.profile not in PROFILE_NAMES:
-        raise InputError(f"profile: expected one of {', '.join(PROFILE_NAMES)}, got {cfg.profile!r}")
+    if not spec.is_hardware:
+        check_profile(spec.params, cfg.profile)
     weights = check_steps(cfg, spec.params)
     if found is None:
         stores = {"observer": active_observer(context.data_dir), "friction_table": active_friction_table(context.data_dir)}

@@ -20,7 +20,7 @@ from munin_cli.errors import Declined, InputError
 from munin_cli.jobs.checks import DEFAULT_PROFILE
 from munin_cli.jobs.interrupts import Interrupted
 from munin_cli.protocols.common import default_protocol_file
-from munin_cli.sim.profiles import PROFILE_NAMES as PROFILES
+from munin_cli.sim.profiles import check_profile
 
 _LOG_COLUMNS = ("t_s",) + tuple(
     f"{c}{j}{u}" for j in range(1, 5) for c, u in (("q", "_rad"), ("i", "_A"), ("tau_fric_true", "_Nm"))
@@ -97,8 +97,8 @@ def identify_friction(
     from munin_cli.plan import device_plan_fields
     from munin_cli.protocols import friction as pf
 
-    if profile not in PROFILES:
-        raise InputError(f"profile: expected one of {', '.join(PROFILES)}, got {profile!r}")
+    if not spec.is_hardware:
+        check_profile(spec.params, profile)
     if seed < 0:
         raise InputError(f"seed: expected an integer >= 0, got {seed}")
     friction_store._check_tag(tag)

@@ -26,12 +26,11 @@ def explore_limits(context, spec, *, md_kg: Sequence[float], axis: str = "x", de
     from munin_cli.engine import Stores, active_friction_table, active_observer, execute, summarize_plans
     from munin_cli.plan import AdmittancePlan, DevicePlan, RunPlan, device_plan_fields
     from munin_cli.protocols import zwidth as zw
-    from munin_cli.sim.profiles import PROFILE_NAMES
+    from munin_cli.sim.profiles import check_profile
 
     if axis not in ("x", "y"):
         raise InputError(f"axis: expected x or y, got {axis!r}")
-    if profile not in PROFILE_NAMES:
-        raise InputError(f"profile: expected one of {', '.join(PROFILE_NAMES)}, got {profile!r}")
+    check_profile(spec.params, profile)
     md_kg = [float(m) for m in md_kg]
     if not md_kg or any(not (math.isfinite(m) and 0.01 <= m <= 100.0) for m in md_kg):
         raise InputError(f"md_kg: expected desired masses in 0.01..100 kg, got {md_kg}")

@@ -137,7 +137,7 @@ def run_validation(
     from munin_cli.engine import active_friction_table, active_observer
     from munin_cli.protocols.common import bind, default_protocol_file
     from munin_cli.report import validation as rv
-    from munin_cli.sim.profiles import PROFILE_NAMES
+    from munin_cli.sim.profiles import check_profile
 
     if protocol not in PROTOCOL_NAMES:
         raise InputError(f"protocol: expected one of {', '.join(PROTOCOL_NAMES)}, got {protocol!r}")
@@ -154,8 +154,8 @@ def run_validation(
         profile, seed, repeats = state["profile"], int(state["seed"]), int(state["repeats"])
         tag = state.get("tag") or None
         protocol_file, observer, friction_table = Path(state["protocol_file"]), state["observer"], state["friction_table"]
-    if backend == "sim" and profile not in PROFILE_NAMES:
-        raise InputError(f"profile: expected one of {', '.join(PROFILE_NAMES)}, got {profile!r}")
+    if backend == "sim":
+        check_profile(params, profile)
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise InputError(f"seed: expected an integer >= 0, got {seed!r}")
     mod = rv.PROTOCOLS[protocol]

@@ -58,7 +58,22 @@ import numpy as np
 from munin_cli.errors import InputError
 from munin_cli.model.params import Actuation, Body, Device, Inertia
 
-PROFILE_NAMES = ("ideal", "realistic", "cable-replaced")
+PROFILE_NAMES = ("ideal", "realistic", "cable-replaced")  # the Munin device file's (data/devices/munin.toml)
+
+
+def profile_names(device: Device) -> tuple[str, ...]:
+    """The truth profiles a device file offers: ``ideal`` (always) and its ``[profiles.<name>]``."""
+    profiles = device.extra.get("profiles", {})
+    names = list(profiles) if isinstance(profiles, Mapping) else []
+    return tuple(["ideal"] + [n for n in names if n != "ideal"])
+
+
+def check_profile(device: Device, name: str, what: str = "profile") -> None:
+    """:class:`InputError` naming ``what`` unless ``name`` is one of the device file's
+    profiles (:func:`profile_names`)."""
+    names = profile_names(device)
+    if name not in names:
+        raise InputError(f"{what}: expected one of {', '.join(names)}, got {name!r}")
 
 _JOINT_KEYS = (
     "coulomb_pos_Nm",
