@@ -34,8 +34,8 @@ on purpose, on any axis) makes the half-periods that started before it no base f
   a window (a limit cycle near Nyquist that saturation holds at a constant amplitude);
 - the rms of the actuated joints' speed (from the measured angles) growing by at least
   ``oscillation_growth`` (1.5x) from each window to the next over three windows, above
-  ``oscillation_speed_rad_s`` (0.05 rad/s), the fastest joint's speed reversing at least twice
-  in those three windows: growth slower than the half-period test sees (a slow swing speeding
+  ``oscillation_speed_rad_s`` (0.05 rad/s), a joint's speed reversing at least twice in those
+  three windows: growth slower than the half-period test sees (a slow swing speeding
   up from its turning point grows as fast but does not reverse: the 0.7 Hz swing of the mass
   test at 6 kg on ``ideal`` was stopped so before);
 - a sustained oscillation held up by saturation: in three consecutive windows the commanded
@@ -71,7 +71,7 @@ _AXIS_UNITS = ("rad/s", "m/s", "m/s")
 STOP_HALF, STOP_HELD, STOP_BUZZ, STOP_GROWTH = 1, 2, 3, 4
 #: the attributes that make up the detector's state (what :meth:`OscillationWatch.state_snapshot` gives)
 STATE = ("_sign", "_peak", "_prev", "_prev_len", "_k0", "_tick", "_mean", "_ref_prev", "_k_step", "_k_free", "_k", "_alt",
-         "_has_i", "_has_d", "_pi", "_pd", "_pq", "_v2", "_hist", "_rev_hist", "_n_hist", "_sat", "_rev", "_vsign", "_held", "_v_prev")
+         "_has_i", "_has_d", "_pi", "_pd", "_pq", "_v2", "_hist", "_rev_hist", "_jsign", "_jrev", "_n_hist", "_sat", "_rev", "_vsign", "_held", "_v_prev")
 
 
 class OscillationWatch:
@@ -124,7 +124,9 @@ class OscillationWatch:
         self._pq = [0.0, 0.0, 0.0, 0.0]  # previous measured angles
         self._v2 = 0.0
         self._hist = [0.0, 0.0, 0.0, 0.0]  # the last four windows' speed rms, oldest first
-        self._rev_hist = [0, 0, 0, 0]  # and their speed reversals
+        self._rev_hist = [0, 0, 0, 0]  # and their reversals (the most of one joint's)
+        self._jsign = [0.0, 0.0, 0.0, 0.0]  # each joint's last speed sign (0: none yet)
+        self._jrev = [0, 0, 0, 0]  # each joint's reversals in the window in progress
         self._n_hist = 0
         self._sat = 0
         self._rev = 0
@@ -290,6 +292,29 @@ class OscillationWatch:
                 if self._vsign and sg != self._vsign:
                     self._rev += 1
                 self._vsign = sg
+            # each joint's own reversals (the fastest joint changes from one joint to another
+            # that moves the other way: a y motion alternates between joints 2 and 4)
+            js, jr = self._jsign, self._jrev
+            if v0 != 0.0:
+                sg = 1.0 if v0 > 0 else -1.0
+                if js[0] and sg != js[0]:
+                    jr[0] += 1
+                js[0] = sg
+            if v1 != 0.0:
+                sg = 1.0 if v1 > 0 else -1.0
+                if js[1] and sg != js[1]:
+                    jr[1] += 1
+                js[1] = sg
+            if v2 != 0.0:
+                sg = 1.0 if v2 > 0 else -1.0
+                if js[2] and sg != js[2]:
+                    jr[2] += 1
+                js[2] = sg
+            if v3 != 0.0:
+                sg = 1.0 if v3 > 0 else -1.0
+                if js[3] and sg != js[3]:
+                    jr[3] += 1
+                js[3] = sg
         if max(abs(c0), abs(c1), abs(c2), abs(c3)) >= self.i_lim:
             self._sat += 1
         pi[0], pi[1], pi[2], pi[3] = c0, c1, c2, c3
@@ -300,7 +325,9 @@ class OscillationWatch:
             self._close_window()
 
     def _close_window(self) -> None:
-        alt, rev = self._alt, self._rev
+        jr = self._jrev
+        alt, rev = self._alt, max(jr[0], jr[1], jr[2], jr[3])
+        jr[0], jr[1], jr[2], jr[3] = 0, 0, 0, 0
         v = math.sqrt(self._v2 / self.n) / self.ts
         held = self._sat > self.n // 2 and self._rev >= 2 and v > self.v_min and v >= 0.8 * self._v_prev
         self._held = self._held + 1 if held else 0

@@ -529,7 +529,8 @@ def test_speed_growth_over_windows(monkeypatch):
     assert k % 50 == 49 and k >= 199, (k, msg)
 
 
-def test_a_slow_swing_speeding_up_through_zero_speed_is_no_growth(monkeypatch):
+@pytest.mark.parametrize("joints", [(1.0, -0.8, 0.6, 0.5), (0.3, 1.0, 0.2, -1.0)])
+def test_a_slow_swing_speeding_up_through_zero_speed_is_no_growth(monkeypatch, joints):
     # the mass test at Md = 6 kg on an ideal device: a slow swing, its turning point (zero
     # speed) inside a window, then speeding up faster than 1.5x per 50 ms window for three windows
     # (measured: a kalman + virtual design was stopped so, 5.8x over 150 ms) but never
@@ -538,13 +539,16 @@ def test_a_slow_swing_speeding_up_through_zero_speed_is_no_growth(monkeypatch):
     w = 2 * math.pi * 0.3
     t0 = 0.035  # the turning point (zero speed), within the first window
     amp = 0.3  # rad
-    samples = [_sample(QUIET_CMD, Q0 + amp * np.cos(w * (k * TS - t0)) * np.array([1.0, -0.8, 0.6, 0.5]),
+    samples = [_sample(QUIET_CMD, Q0 + amp * np.cos(w * (k * TS - t0)) * np.array(joints),
                        [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]) for k in range(200)]
     a, b = _pair(monkeypatch)
     assert not _replay(a, b, samples)
     h, rh = a.state_snapshot()["_hist"], a.state_snapshot()["_rev_hist"]
     assert h[3] > 0.05 and h[1] >= 1.5 * h[0] and h[2] >= 1.5 * h[1] and h[3] >= 1.5 * h[2], h  # grew as fast as a stop needs
     assert rh[1] + rh[2] + rh[3] < 2, rh  # without reversing
+    # (the second case: joints 2 and 4 move the other way at the same speed, as in a y motion,
+    # and the fastest of them changes from tick to tick: counted across joints, that looked like
+    # many reversals per window; each joint's own do not reverse)
 
 
 def test_a_reference_step_makes_the_half_periods_before_and_within_the_quiet_period_no_base(monkeypatch):

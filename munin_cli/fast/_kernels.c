@@ -23,7 +23,7 @@
 #include <string.h>
 #include <stdint.h>
 
-#define KERNELS_VERSION 8
+#define KERNELS_VERSION 9
 
 /* step() results */
 #define RC_OK 0
@@ -2440,9 +2440,9 @@ typedef struct {
     double peak[3], prev[3], mean[3], ref_prev[3];
     long long prev_len[3], k0[3], tick, k_step, k_free;
     /* window state */
-    long long k, alt, sat, rev, held, rev_hist[4];
+    long long k, alt, sat, rev, held, rev_hist[4], jrev[4];
     int has_i, has_d, n_hist;
-    double pi[4], pd[4], pq[4], v2, hist[4], vsign, v_prev;
+    double pi[4], pd[4], pq[4], v2, hist[4], vsign, v_prev, jsign[4];
     int py;  /* 1: the state is in the attributes, not plain (see watch_import); the reference runs */
     /* the Python type each float of the state has in the reference: 0 float, 1 numpy.float64 (a
      * result is a float64 when an operand is; it matters to the reference's arithmetic when an
@@ -2593,6 +2593,7 @@ static int watch_export(WatchObject *self)
         || set_owned(o, "_pi", list_typed(self, self->pi, self->tpi, 4)) || set_owned(o, "_pd", list_typed(self, self->pd, self->tpd, 4))
         || set_owned(o, "_pq", list_typed(self, self->pq, self->tpq, 4)) || set_owned(o, "_v2", typed(self, self->v2, self->tv2))
         || set_owned(o, "_hist", list_of(self->hist, 4)) || set_owned(o, "_rev_hist", list_ll(self->rev_hist, 4))
+        || set_owned(o, "_jsign", list_of(self->jsign, 4)) || set_owned(o, "_jrev", list_ll(self->jrev, 4))
         || set_owned(o, "_n_hist", PyLong_FromLong(self->n_hist))
         || set_owned(o, "_sat", PyLong_FromLongLong(self->sat)) || set_owned(o, "_rev", PyLong_FromLongLong(self->rev))
         || set_owned(o, "_vsign", PyFloat_FromDouble(self->vsign)) || set_owned(o, "_held", PyLong_FromLongLong(self->held))
@@ -2692,9 +2693,9 @@ static int watch_import(WatchObject *self)
 {
     PyObject *o = watch_owner(self);
     if (o == NULL) return -1;
-    double peak[3], prev[3], mean[3], ref_prev[3], pi[4], pd[4], pq[4], hist[4], v2, vsign, v_prev;
-    unsigned char tpeak[3], tprev[3], tmean[3], tref[3], tpi[4], tpd[4], tpq[4], tv2, th[4], tvs, tvp;
-    long long sg[3], prev_len[3], k0[3], tick, k_step, k_free, k, alt, nh, sat, rev, held, rh[4];
+    double peak[3], prev[3], mean[3], ref_prev[3], pi[4], pd[4], pq[4], hist[4], v2, vsign, v_prev, js[4];
+    unsigned char tpeak[3], tprev[3], tmean[3], tref[3], tpi[4], tpd[4], tpq[4], tv2, th[4], tvs, tvp, tjs[4];
+    long long sg[3], prev_len[3], k0[3], tick, k_step, k_free, k, alt, nh, sat, rev, held, rh[4], jr[4];
     int has_i, has_d, rc;
 #define W_GET(call) do { if ((rc = (call)) != 0) goto out; } while (0)
     W_GET(get_vll(o, "_sign", sg, 3)); W_GET(get_vd(self, o, "_peak", peak, tpeak, 3)); W_GET(get_vd(self, o, "_prev", prev, tprev, 3));
@@ -2703,7 +2704,8 @@ static int watch_import(WatchObject *self)
     W_GET(get_ll(o, "_k_step", &k_step)); W_GET(get_ll(o, "_k_free", &k_free)); W_GET(get_ll(o, "_k", &k)); W_GET(get_ll(o, "_alt", &alt));
     W_GET(get_truth(o, "_has_i", &has_i)); W_GET(get_truth(o, "_has_d", &has_d)); W_GET(get_vd(self, o, "_pi", pi, tpi, 4));
     W_GET(get_vd(self, o, "_pd", pd, tpd, 4)); W_GET(get_vd(self, o, "_pq", pq, tpq, 4)); W_GET(get_d(self, o, "_v2", &v2, &tv2));
-    W_GET(get_vd(self, o, "_hist", hist, th, 4)); W_GET(get_vll(o, "_rev_hist", rh, 4)); W_GET(get_ll(o, "_n_hist", &nh)); W_GET(get_ll(o, "_sat", &sat));
+    W_GET(get_vd(self, o, "_hist", hist, th, 4)); W_GET(get_vll(o, "_rev_hist", rh, 4));
+    W_GET(get_vd(self, o, "_jsign", js, tjs, 4)); W_GET(get_vll(o, "_jrev", jr, 4)); W_GET(get_ll(o, "_n_hist", &nh)); W_GET(get_ll(o, "_sat", &sat));
     W_GET(get_ll(o, "_rev", &rev)); W_GET(get_d(self, o, "_vsign", &vsign, &tvs)); W_GET(get_ll(o, "_held", &held));
     W_GET(get_d(self, o, "_v_prev", &v_prev, &tvp));
 #undef W_GET
@@ -2711,7 +2713,7 @@ static int watch_import(WatchObject *self)
         if (sg[i] < -1 || sg[i] > 1) rc = 1;
     if (nh < 0 || nh > 4) rc = 1;
     for (int i = 0; i < 4; i++)
-        if (th[i]) rc = 1;  /* (the reference's hist, vsign and v_prev are always floats) */
+        if (th[i] || tjs[i]) rc = 1;  /* (the reference's hist, jsign, vsign and v_prev are always floats) */
     if (tvs || tvp) rc = 1;
     if (rc) goto out;
     for (int i = 0; i < 3; i++) self->sign[i] = (int)sg[i];
@@ -2724,6 +2726,8 @@ static int watch_import(WatchObject *self)
     memcpy(self->pi, pi, sizeof pi); memcpy(self->pd, pd, sizeof pd); memcpy(self->pq, pq, sizeof pq);
     memcpy(self->hist, hist, sizeof hist);
     memcpy(self->rev_hist, rh, sizeof rh);
+    memcpy(self->jsign, js, sizeof js);
+    memcpy(self->jrev, jr, sizeof jr);
     self->v2 = v2; self->vsign = vsign; self->v_prev = v_prev;
     memcpy(self->tpeak, tpeak, 3); memcpy(self->tprev, tprev, 3); memcpy(self->tmean, tmean, 3); memcpy(self->tref, tref, 3);
     memcpy(self->tpi, tpi, 4); memcpy(self->tpd, tpd, 4); memcpy(self->tpq, tpq, 4);
@@ -2879,6 +2883,14 @@ static PyObject *Watch_step(WatchObject *self, PyObject *sample)
             if (self->vsign != 0.0 && sg != self->vsign) self->rev += 1;
             self->vsign = sg;
         }
+        double vj[4] = {v0, v1, v2, v3};
+        for (int j = 0; j < 4; j++) {  /* each joint's own reversals */
+            if (vj[j] != 0.0) {
+                double sj = vj[j] > 0 ? 1.0 : -1.0;
+                if (self->jsign[j] != 0.0 && sj != self->jsign[j]) self->jrev[j] += 1;
+                self->jsign[j] = sj;
+            }
+        }
     }
     /* max(abs(c0), abs(c1), abs(c2), abs(c3)): the first of the largest (a NaN first stays) */
     double mx = fabs(c[0]);
@@ -2893,7 +2905,11 @@ static PyObject *Watch_step(WatchObject *self, PyObject *sample)
     self->k += 1;
     if (self->k >= self->n) {
         /* _close_window */
-        long long alt = self->alt, rev = self->rev, nw = self->n;
+        long long alt = self->alt, nw = self->n, *jr = self->jrev;
+        long long rev = jr[0];
+        for (int j = 1; j < 4; j++)
+            if (jr[j] > rev) rev = jr[j];
+        jr[0] = jr[1] = jr[2] = jr[3] = 0;
         double vw = sqrt(self->v2 / (double)nw) / self->ts;
         int held = self->sat > nw / 2 && self->rev >= 2 && vw > self->v_min && vw >= 0.8 * self->v_prev;
         self->held = held ? self->held + 1 : 0;
