@@ -150,7 +150,7 @@ def _friction_side_by_side(friction_dir: Path, ours_id: str, base_id: str) -> pd
 
 
 def _friction_figure(side: pd.DataFrame, ours_id: str, base_id: str):
-    from munin_cli.report.common import matplotlib_agg
+    from munin_cli.report.common import grid_layout, matplotlib_agg
 
     plt = matplotlib_agg()
     fig, axs = plt.subplots(2, 2, figsize=(11, 8))
@@ -165,7 +165,7 @@ def _friction_figure(side: pd.DataFrame, ours_id: str, base_id: str):
         ax.grid(alpha=0.3)
     h, lab = axs[0, 0].get_legend_handles_labels()
     fig.legend(h, lab, loc="upper center", ncol=2, frameon=False)  # above the panels, not over a curve
-    fig.tight_layout(rect=(0, 0, 1, 0.94))
+    grid_layout(fig)  # leaves the legend's height above the panels
     return fig
 
 

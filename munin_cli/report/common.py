@@ -174,6 +174,157 @@ def saturated_segments(ax, x: np.ndarray, y: np.ndarray, mask: np.ndarray, label
     return True
 
 
+def _tick_labels(axis) -> tuple[list[str], list[float], str]:
+    """The major tick labels ``axis`` will draw (those inside the view interval), their
+    positions as fractions of the axis, and the offset text: what ``Axis._update_ticks``
+    does, without making the Tick artists."""
+    from matplotlib.ticker import NullFormatter
+
+    fmt = axis.get_major_formatter()
+    if isinstance(fmt, NullFormatter):
+        return [], [], ""
+    lo, hi = sorted(axis.get_view_interval())
+    locs = np.asarray(axis.get_major_locator()(), dtype=float)
+    labels = fmt.format_ticks(locs)
+    span = (hi - lo) or 1.0
+    tol = 1e-10 * span
+    keep = [(s, (x - lo) / span) for x, s in zip(locs, labels) if lo - tol <= x <= hi + tol and s]
+    return [s for s, _ in keep], [f for _, f in keep], fmt.get_offset() if hasattr(fmt, "get_offset") else ""
+
+
+def fewer_ticks(axes, nbins: int = 6, x: bool = True, y: bool = True) -> None:
+    """At most ``nbins`` + 1 major ticks on the x and/or y axis of each of ``axes``, at
+    matplotlib's default steps (1, 2, 2.5, 5 x 10^n), instead of up to 10 on a large panel:
+    enough to read a value, and each tick (label, mark, grid line) costs drawing time."""
+    from matplotlib.ticker import MaxNLocator
+
+    for ax in axes:
+        for axis in (ax.xaxis,) * x + (ax.yaxis,) * y:
+            axis.set_major_locator(MaxNLocator(nbins=nbins, steps=[1, 2, 2.5, 5, 10]))
+
+
+def grid_layout(fig, pad: float = 1.08, suptitle_pad: float = 1.5) -> None:
+    """Lay out a figure made by ``plt.subplots`` (one uniform grid) as ``tight_layout`` would,
+    computed from the sizes of its texts instead of from the drawn artists' extents.
+
+    ``tight_layout`` measures every artist of every axes (ticks, spines, lines, quivers) and
+    then savefig draws it all again: on the step report's figures (66 panels) that took 2.3 s
+    of 6.5 s, this takes 0.3 s. The margins come from what lies outside the axes in these
+    figures: the tick labels (from the locators and formatters, incl. an offset text), the axis
+    labels, the titles' heights (their widths do not count, as in tight_layout), a legend
+    placed outside (``bbox_to_anchor`` x > 1), a figure legend above and the suptitle. Plotted
+    artists are clipped to the axes and not looked at. ``pad`` (in font sizes) is the space
+    at the figure edges and between neighbouring panels' labels, as ``tight_layout``'s pad
+    and w_pad/h_pad; the suptitle keeps ``suptitle_pad`` font sizes below it."""
+    import matplotlib as mpl
+    from matplotlib import cbook
+
+    try:  # matplotlib's own cache of text sizes (the draw finds the tick labels measured)
+        from matplotlib.text import _get_text_metrics_with_cache as metrics
+    except ImportError:  # pragma: no cover - older or newer matplotlib
+        def metrics(renderer, text, fp, ismath, dpi):
+            return renderer.get_text_width_height_descent(text, fp, ismath=ismath)
+
+    axs = [ax for ax in fig.axes if ax.get_subplotspec() is not None and ax.get_visible()]
+    if not axs:
+        return
+    rc = mpl.rcParams
+    renderer = fig.canvas.get_renderer()
+    px_pt = 72.0 / fig.dpi
+    fsize = mpl.font_manager.FontProperties(size=rc["font.size"]).get_size_in_points()
+    pad_pt = pad * fsize
+
+    def size(text: str, fp) -> tuple[float, float]:
+        """Width and height [pt] of a label as a Text lays it out: each line at least as high
+        as "lp", lines 1.2 apart."""
+        if not text:
+            return 0.0, 0.0
+        usetex = rc["text.usetex"]
+        lp_h = metrics(renderer, "lp", fp, "TeX" if usetex else False, fig.dpi)[1]
+        w, h = 0.0, 0.0
+        for k, line in enumerate(text.split("\n")):
+            lw, lh, _ = metrics(renderer, line, fp, "TeX" if usetex else cbook.is_math_text(line), fig.dpi)
+            w = max(w, lw)
+            h += max(lh, lp_h) if k == 0 else 1.2 * max(lh, lp_h)
+        return w * px_pt, h * px_pt
+
+    gs = axs[0].get_subplotspec().get_gridspec()
+    nrows, ncols = gs.get_geometry()
+    W, H = fig.get_size_inches() * 72.0
+    yfp = mpl.font_manager.FontProperties(size=rc["ytick.labelsize"])
+    xfp = mpl.font_manager.FontProperties(size=rc["xtick.labelsize"])
+    tick_out = lambda ax_: rc[f"{ax_}tick.major.size"] * (rc[f"{ax_}tick.direction"] in ("out", "inout")) + rc[f"{ax_}tick.major.pad"]
+    for _ in range(2):  # a second pass with the axes' new sizes (locators with nbins="auto", overhanging labels)
+        left = [0.0] * ncols
+        right = [0.0] * ncols
+        top = [0.0] * nrows
+        bottom = [0.0] * nrows
+        for ax in axs:
+            ss = ax.get_subplotspec()
+            r0, r1, c0, c1 = ss.rowspan.start, ss.rowspan.stop - 1, ss.colspan.start, ss.colspan.stop - 1
+            pos = ax.get_position()
+            aw, ah = pos.width * W, pos.height * H
+            ylabs, _yf, yoff = _tick_labels(ax.yaxis)
+            xlabs, xf, xoff = _tick_labels(ax.xaxis)
+            wy = max((size(s, yfp)[0] for s in ylabs), default=0.0)
+            hx = max((size(s, xfp)[1] for s in xlabs), default=0.0)
+            L = (tick_out("y") + wy if ylabs else 0.0)
+            yl = ax.yaxis.label
+            if yl.get_text() and yl.get_visible():
+                L += rc["axes.labelpad"] + size(yl.get_text(), yl.get_fontproperties())[1]
+            B = (tick_out("x") + hx if xlabs else 0.0)
+            xl = ax.xaxis.label
+            B_lab = B + (rc["axes.labelpad"] + size(xl.get_text(), xl.get_fontproperties())[1] if xl.get_text() and xl.get_visible() else 0.0)
+            if xoff:
+                B_lab = max(B_lab, B + ax.xaxis.OFFSETTEXTPAD + size(xoff, ax.xaxis.offsetText.get_fontproperties())[1])
+            T = 0.0  # above the axes: the offset text of y (if any), then the title above it
+            if yoff:
+                T = ax.yaxis.OFFSETTEXTPAD + size(yoff, ax.yaxis.offsetText.get_fontproperties())[1]
+            titles = [t for t in (ax.title, ax._left_title, ax._right_title) if t.get_text() and t.get_visible()]
+            if titles:
+                T += rc["axes.titlepad"] + max(size(t.get_text(), t.get_fontproperties())[1] for t in titles)
+            # x tick labels are centred on their ticks: the outer ones may reach past the axes' sides
+            # (the widths of the title and the x label do not count, as in tight_layout)
+            R = 0.0
+            for s, f in zip(xlabs, xf):
+                half = size(s, xfp)[0] / 2
+                R = max(R, half - (1.0 - f) * aw)
+                L = max(L, half - f * aw)
+            leg = ax.get_legend()
+            if leg is not None and leg.get_visible():
+                anchor = leg.get_bbox_to_anchor().transformed(ax.transAxes.inverted())
+                if anchor.x0 > 1.0:
+                    R = max(R, (anchor.x0 - 1.0) * aw + leg.get_window_extent(renderer).width * px_pt)
+            left[c0] = max(left[c0], L)
+            right[c1] = max(right[c1], R)
+            top[r0] = max(top[r0], T)
+            bottom[r1] = max(bottom[r1], B_lab)
+        sup = getattr(fig, "_suptitle", None)
+        top_edge = pad_pt
+        if sup is not None and sup.get_text():
+            sup_y = sup.get_position()[1]
+            top_edge = (1.0 - sup_y) * H + size(sup.get_text(), sup.get_fontproperties())[1] + suptitle_pad * fsize
+        for leg in fig.legends:  # a figure legend above the panels (loc "upper ...")
+            if leg.get_visible() and getattr(leg, "_loc", None) in (1, 2, 9):
+                top_edge = max(top_edge, leg.get_window_extent(renderer).height * px_pt + pad_pt)
+        gap_w = max((right[c] + left[c + 1] for c in range(ncols - 1)), default=0.0) + pad_pt
+        gap_h = max((bottom[r] + top[r + 1] for r in range(nrows - 1)), default=0.0) + pad_pt
+        l_, r_ = (pad_pt + left[0]) / W, 1.0 - (pad_pt + right[-1]) / W
+        b_, t_ = (pad_pt + bottom[-1]) / H, 1.0 - (top_edge + top[0]) / H
+        aw = (W * (r_ - l_) - (ncols - 1) * gap_w) / ncols
+        ah = (H * (t_ - b_) - (nrows - 1) * gap_h) / nrows
+        if aw <= 0 or ah <= 0:  # labels larger than the figure: leave it as it is
+            return
+        fig.subplots_adjust(left=l_, right=r_, bottom=b_, top=t_, wspace=gap_w / aw, hspace=gap_h / ah)
+    # The title stays where matplotlib would put it (titlepad above the axes) when nothing is
+    # above the axes: no y offset text, x ticks and label at the bottom. Saying so spares
+    # every draw the y axis' tick layout that the title placement repeats (Axes.draw).
+    for ax in axs:
+        if (hasattr(ax, "_autotitlepos") and not _tick_labels(ax.yaxis)[2] and ax.xaxis.get_label_position() == "bottom"
+                and ax.xaxis.get_ticks_position() == "bottom"):
+            ax._autotitlepos = False
+
+
 def dedupe_legend(ax, **kw) -> None:
     h, lab = ax.get_legend_handles_labels()
     seen = {}

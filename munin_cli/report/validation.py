@@ -25,6 +25,8 @@ from munin_cli.protocols.common import AXES, UNITS, W_HAT_COLUMNS, W_TRUE_COLUMN
 from munin_cli.report.common import (
     MARKDOWN_FILE,
     dedupe_legend,
+    fewer_ticks,
+    grid_layout,
     markdown_table,
     matplotlib_agg,
     save_figure,
@@ -131,7 +133,9 @@ def step_comparison_figure(runs, axes_present: Sequence[str]):
             ax_.grid(alpha=0.3)
         dedupe_legend(a_t)
     fig.suptitle("Step responses: total controller and ablations (thesis fig 6-1)")
-    fig.tight_layout(rect=(0, 0, 1, 0.975))
+    fewer_ticks(fig.axes, x=False)  # time axes keep matplotlib's density (the step is in the first 0.3 s)
+    fewer_ticks(axs[1, :])  # the phase planes' position axes
+    grid_layout(fig)  # tight_layout's margins without measuring every artist (it took 2.3 s of the 6.5 s)
     return fig
 
 
@@ -173,7 +177,9 @@ def step_grid_figure(runs, scale: float, axes_present: Sequence[str]):
             if r == 0 and c == 0:
                 dedupe_legend(a_t)
     fig.suptitle(f"Step responses for KPd = {scale:g} x KPd,max (thesis appendix B); red: a motor saturated")
-    fig.tight_layout(rect=(0, 0, 1, 0.97))
+    fewer_ticks(fig.axes, x=False)  # time axes keep matplotlib's density (the step is in the first 0.3 s)
+    fewer_ticks(axs[:, 1::2].ravel())  # the phase planes' position axes
+    grid_layout(fig)
     return fig
 
 
@@ -231,7 +237,7 @@ def spring_figure(runs, result: ProtocolResult):
     ax.set_ylabel("error [%] (< 0: too small)")
     ax.grid(alpha=0.3, axis="y")
     ax.legend()
-    fig.tight_layout()
+    grid_layout(fig)
     return {"spring_static_force": fig}
 
 
@@ -297,7 +303,7 @@ def mass_figure(runs, result: ProtocolResult):
         r.grid(alpha=0.3)
         dedupe_legend(r, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     fig.suptitle("Rendered desired mass on springs (thesis fig 6-3)")
-    fig.tight_layout(rect=(0, 0, 1, 0.975))
+    grid_layout(fig)  # with the legends outside, right of the axes
     return {"mass_responses": fig}
 
 
