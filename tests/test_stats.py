@@ -70,3 +70,21 @@ def test_identical_conditions_flag_nothing_over_many_comparisons():
 def test_single_runs_are_not_tested():
     out = stats.compare(_runs(shift_b=1.0, n=1), _runs(n=1), ["cond"], {"q": stats.MinDifference(abs=0.0)})
     assert not out.changed.any() and not out.tested.any()
+
+
+def test_t_quantile_and_welch_p_are_scipy_stats_numbers():
+    # computed through scipy.special (a light import); the same numbers as scipy.stats' t
+    from scipy import stats as sst
+
+    from munin_cli.protocols.stats import t_quantile, welch
+
+    rng = np.random.default_rng(5)
+    for df in [1, 2, 3.5, 7, 19.25, 100, 1e6]:
+        assert t_quantile(df) == float(sst.t.ppf(0.975, df))
+        assert t_quantile(df, 0.9) == float(sst.t.ppf(0.95, df))
+    for _ in range(20):
+        a, b = rng.normal(0, 1, 5), rng.normal(0.5, 2, 7)
+        w = welch(a, b)
+        assert w["p"] == float(2 * sst.t.sf(abs(w["t"]), w["df"]))
+        ref = sst.ttest_ind(b, a, equal_var=False)
+        assert abs(w["t"] - ref.statistic) < 1e-12 and abs(w["p"] - ref.pvalue) < 1e-12

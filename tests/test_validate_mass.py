@@ -45,6 +45,8 @@ def test_dominant_frequency_of_a_damped_sine(w, decay):
     fit = mass.fit_damped_sine(t, x, est)
     assert abs(fit["w_rad_s"] - w) / w < 1e-3
     assert abs(fit["decay_1_s"] - decay) < 1e-3
+    assert -math.pi <= fit["phase"] <= math.pi and abs(math.remainder(fit["phase"] - 0.3, 2 * math.pi)) < 1e-3
+    assert abs(fit["amplitude"] - 0.02) < 1e-5 and abs(fit["offset"] - 1e-4) < 1e-6
 
 
 def test_quantized_sine_still_sub_bin():

@@ -581,7 +581,9 @@ def window_means(session: SessionPlan, log: pd.DataFrame, protocol: FrictionProt
 def fit_direction(speeds: np.ndarray, torques: np.ndarray) -> dict[str, Any]:
     """Fit ``stribeck_magnitude`` to (|v|, |tau|) points with scipy's curve_fit; parameters
     with 95 % confidence intervals from the covariance and Student's t (n - 4 dof)."""
-    from scipy import optimize, stats
+    from scipy import optimize
+
+    from munin_cli.protocols.stats import t_quantile
 
     s = np.abs(np.asarray(speeds, dtype=float))
     y = np.abs(np.asarray(torques, dtype=float))
@@ -609,7 +611,7 @@ def fit_direction(speeds: np.ndarray, torques: np.ndarray) -> dict[str, Any]:
         return res
     resid = y - stribeck_magnitude(s, *popt)
     dof = n - 4
-    tq = float(stats.t.ppf(0.975, dof)) if dof > 0 else math.inf
+    tq = t_quantile(dof, 0.95) if dof > 0 else math.inf
     se = np.sqrt(np.clip(np.diag(pcov), 0, np.inf)) if np.all(np.isfinite(pcov)) else np.full(4, math.inf)
     res.update(ok=True, message="", rms_residual_Nm=float(np.sqrt(np.mean(resid**2))), dof=int(dof))
     for name, val, e in zip(FIT_PARAMS, popt, se):

@@ -180,8 +180,15 @@ def fit_damped_sine(t: np.ndarray, x: np.ndarray, w0: float) -> dict:
             A, s, w, phi, c = q
             return A * np.exp(-s * t) * np.cos(w * t + phi) + c - x
 
+        def jac(q):  # the analytic Jacobian (finite differences cost five more residuals per step)
+            A, s, w, phi, c = q
+            e = np.exp(-s * t)
+            co, si = np.cos(w * t + phi), np.sin(w * t + phi)
+            return np.column_stack([e * co, -A * t * e * co, -A * t * e * si, -A * e * si, np.ones_like(t)])
+
         try:
-            sol = least_squares(res, [amp, 0.1, w0, phi0, c0], x_scale=[max(amp, 1e-9), 1.0, max(w0, 1e-3), 1.0, max(amp, 1e-9)])
+            sol = least_squares(res, [amp, 0.1, w0, phi0, c0], jac=jac,
+                                x_scale=[max(amp, 1e-9), 1.0, max(w0, 1e-3), 1.0, max(amp, 1e-9)])
         except (ValueError, np.linalg.LinAlgError):
             continue
         if best is None or sol.cost < best.cost:
@@ -191,6 +198,7 @@ def fit_damped_sine(t: np.ndarray, x: np.ndarray, w0: float) -> dict:
     A, s, w, phi, c = best.x
     if A < 0:
         A, phi = -A, phi + math.pi
+    phi = math.remainder(phi, 2.0 * math.pi)  # in [-pi, pi] (the starts differ by multiples of 2 pi)
     return {"w_rad_s": float(abs(w)), "decay_1_s": float(s), "amplitude": float(A), "phase": float(phi), "offset": float(c),
             "rms": float(np.sqrt(np.mean(best.fun**2)))}
 

@@ -77,10 +77,12 @@ def parse_min_differences(tbl: Mapping[str, Any], reader, prefix: str, allowed: 
     return out
 
 
-def t_quantile(df: float) -> float:
-    from scipy import stats
+def t_quantile(df: float, level: float = CI_LEVEL) -> float:
+    """Student's t two-sided quantile (``scipy.stats.t.ppf(0.5 + level / 2, df)``, the same
+    numbers through ``scipy.special``, whose import costs a tenth of ``scipy.stats``')."""
+    from scipy import special
 
-    return float(stats.t.ppf(0.5 + CI_LEVEL / 2, df))
+    return float(special.stdtrit(df, 0.5 + level / 2))
 
 
 def summarize(runs: pd.DataFrame, keys: Sequence[str], quantities: Sequence[str]) -> pd.DataFrame:
@@ -105,7 +107,7 @@ def summarize(runs: pd.DataFrame, keys: Sequence[str], quantities: Sequence[str]
 
 def welch(a: np.ndarray, b: np.ndarray) -> dict[str, float]:
     """Difference ``mean(b) - mean(a)``, its 95 % CI, Welch's t and two-sided p-value."""
-    from scipy import stats
+    from scipy import special
 
     a = a[np.isfinite(a)]
     b = b[np.isfinite(b)]
@@ -121,7 +123,7 @@ def welch(a: np.ndarray, b: np.ndarray) -> dict[str, float]:
     se = math.sqrt(se2)
     df = se2 * se2 / (va * va / (na - 1) + vb * vb / (nb - 1)) if va * va / (na - 1) + vb * vb / (nb - 1) > 0 else float(na + nb - 2)
     t = d / se
-    p = float(2.0 * stats.t.sf(abs(t), df))
+    p = float(2.0 * special.stdtr(df, -abs(t)))  # = 2 scipy.stats.t.sf(|t|, df)
     half = t_quantile(df) * se
     out.update({"ci95_lo": d - half, "ci95_hi": d + half, "t": t, "df": df, "p": p})
     return out
