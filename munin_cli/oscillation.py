@@ -295,26 +295,13 @@ class OscillationWatch:
             # each joint's own reversals (the fastest joint changes from one joint to another
             # that moves the other way: a y motion alternates between joints 2 and 4)
             js, jr = self._jsign, self._jrev
-            if v0 != 0.0:
-                sg = 1.0 if v0 > 0 else -1.0
-                if js[0] and sg != js[0]:
-                    jr[0] += 1
-                js[0] = sg
-            if v1 != 0.0:
-                sg = 1.0 if v1 > 0 else -1.0
-                if js[1] and sg != js[1]:
-                    jr[1] += 1
-                js[1] = sg
-            if v2 != 0.0:
-                sg = 1.0 if v2 > 0 else -1.0
-                if js[2] and sg != js[2]:
-                    jr[2] += 1
-                js[2] = sg
-            if v3 != 0.0:
-                sg = 1.0 if v3 > 0 else -1.0
-                if js[3] and sg != js[3]:
-                    jr[3] += 1
-                js[3] = sg
+            for j in (0, 1, 2, 3):
+                vj = q[j] - pq[j]  # (v0..v3 above, the same operation)
+                if vj != 0.0:
+                    sg = 1.0 if vj > 0 else -1.0
+                    if js[j] and sg != js[j]:
+                        jr[j] += 1
+                    js[j] = sg
         if max(abs(c0), abs(c1), abs(c2), abs(c3)) >= self.i_lim:
             self._sat += 1
         pi[0], pi[1], pi[2], pi[3] = c0, c1, c2, c3
