@@ -277,7 +277,7 @@ def test_ctrl_c_in_a_campaign_marks_the_step_interrupted_and_resume_keeps_its_ru
          "munin: error: --device: expected sim, a device file PATH or udp://HOST:PORT, got 'tcp://127.0.0.1:1'"),
         (("validate", "--protocol", "mass", "--protocol-file", "nope.toml"), "munin: error: --protocol-file: 'nope.toml': no such file"),
         (("identify-friction", "--protocol", "nope.toml"), "munin: error: --protocol: 'nope.toml': no such file"),
-        (("place-observer", "--xy-hz", "900"), "munin: error: --xy-hz: expected a frequency between 0 and the Nyquist frequency 500 Hz"),
+        (("place-observer", "--xy-hz", "900"), "munin: error: --xy-hz: expected a frequency between 0.01 Hz and the Nyquist frequency 500 Hz"),
         (("place-observer", "--filter-zeta", "0"), "munin: error: --filter-zeta: expected a damping ratio in (0, 10], got 0"),
         (("friction", "compare", "a", "b", "--floor", "-1"), "munin: error: --floor: expected a torque >= 0 in N m, got -1.0"),
         (("simulate", "--pose", "0,0,0", "--currents", "0,0,0,0", "--duration", "0.01", "--tag", "a b"),

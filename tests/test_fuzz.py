@@ -204,6 +204,8 @@ def test_run_admittance_options_exit_0_or_2(tmp_path, run_cli, opt, value):
     design=st.sampled_from([(), ("--estimator", "kalman", "--law", "virtual"), ("--estimator", "momentum", "--law", "virtual")]),
 )
 @example(opt="--filter-zeta", value="2.7078810371238704e+39", design=())  # once a scipy traceback
+@example(opt="--theta-hz", value="2.225073858507e-311", design=())  # once NaN gains from place_poles (a traceback)
+@example(opt="--filter-hz", value="1e-300", design=())
 @example(opt="--current-noise", value="134207663", design=("--estimator", "kalman", "--law", "virtual"))  # once a DARE traceback
 @example(opt="--kalman-q-w", value="1e30", design=("--estimator", "kalman", "--law", "virtual"))
 def test_place_observer_options_exit_0_or_2(tmp_path, run_cli, opt, value, design):

@@ -68,11 +68,13 @@ def _check_design_options(sample_time_s: float, **values) -> None:
     from munin_cli.control.observer import FILTER_MODES
     from munin_cli.errors import InputError
 
+    from munin_cli.control.filters import MIN_FREQUENCY_HZ
+
     nyquist = 0.5 / float(sample_time_s)
     for key, opt in (("theta_hz", "--theta-hz"), ("xy_hz", "--xy-hz"), ("filter_hz", "--filter-hz")):
         v = values[key]
-        if not (math.isfinite(v) and 0 < v < nyquist):
-            raise InputError(f"{opt}: expected a frequency between 0 and the Nyquist frequency {nyquist:g} Hz "
+        if not (math.isfinite(v) and MIN_FREQUENCY_HZ <= v < nyquist):
+            raise InputError(f"{opt}: expected a frequency between {MIN_FREQUENCY_HZ:g} Hz and the Nyquist frequency {nyquist:g} Hz "
                              f"(sample time {sample_time_s:g} s), got {v:g}")
     from munin_cli.limits import PROTOCOL  # the damping ratios' physical range (docs/limits.md)
 

@@ -102,10 +102,11 @@ def law_ranges(sample_time_s: float | None = None) -> dict:
     """The virtual law's parameters' ranges (``lead_hz = 0``: no filter; frequencies below the
     Nyquist frequency of ``sample_time_s`` when given); the damping ratio is the protocols'
     (docs/limits.md)."""
+    from munin_cli.control.filters import MIN_FREQUENCY_HZ
     from munin_cli.limits import PROTOCOL, Range
 
     nyq = math.inf if sample_time_s is None else 0.5 / float(sample_time_s)
-    return {"inner_hz": Range(0.0, nyq, "Hz", lo_open=True), "inner_zeta": PROTOCOL["filter_zeta"],
+    return {"inner_hz": Range(MIN_FREQUENCY_HZ, nyq, "Hz"), "inner_zeta": PROTOCOL["filter_zeta"],
             "lead_s": Range(0.0, 1.0, "s"), "lead_hz": Range(0.0, nyq, "Hz")}
 
 

@@ -40,10 +40,15 @@ class FilterDesign:
         return float(sum(self.b) / sum(self.a))
 
 
+#: the slowest observer or filter a design may ask for (a 16 s time constant; below it the pole
+#: placement and the discretization lose every digit, down to NaN gains at 1e-311 Hz)
+MIN_FREQUENCY_HZ = 0.01
+
+
 def design_filter(natural_frequency_hz: float, damping_ratio: float, sample_time_s: float) -> FilterDesign:
     """Second-order low-pass of unit DC gain, discretized with a zero-order hold (eq 5-3)."""
-    if not (math.isfinite(natural_frequency_hz) and natural_frequency_hz > 0):
-        raise InputError(f"filter natural frequency: expected a frequency > 0 Hz instead of {natural_frequency_hz!r}")
+    if not (math.isfinite(natural_frequency_hz) and natural_frequency_hz >= MIN_FREQUENCY_HZ):
+        raise InputError(f"filter natural frequency: expected a frequency >= {MIN_FREQUENCY_HZ:g} Hz instead of {natural_frequency_hz!r}")
     if not (math.isfinite(damping_ratio) and damping_ratio > 0):
         raise InputError(f"filter damping ratio: expected a damping ratio > 0 instead of {damping_ratio!r}")
     if not (math.isfinite(sample_time_s) and sample_time_s > 0):

@@ -50,7 +50,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from munin_cli.control.filters import Biquad, FilterDesign, design_filter
+from munin_cli.control.filters import MIN_FREQUENCY_HZ, Biquad, FilterDesign, design_filter
 from munin_cli.errors import InputError
 
 AXES = ("theta", "x", "y")
@@ -72,8 +72,8 @@ def place_axis(natural_frequency_hz: float, damping_ratio: float) -> tuple[float
 
     scipy's ``place_poles`` refuses a repeated pole on a single-input system (zeta = 1);
     there the unique solution (Ackermann's formula, ``[2 zeta w, w^2]``) is used."""
-    if not (math.isfinite(natural_frequency_hz) and natural_frequency_hz > 0):
-        raise InputError(f"observer natural frequency: expected a frequency > 0 Hz instead of {natural_frequency_hz!r}")
+    if not (math.isfinite(natural_frequency_hz) and natural_frequency_hz >= MIN_FREQUENCY_HZ):
+        raise InputError(f"observer natural frequency: expected a frequency >= {MIN_FREQUENCY_HZ:g} Hz instead of {natural_frequency_hz!r}")
     if not (math.isfinite(damping_ratio) and damping_ratio > 0):
         raise InputError(f"observer damping ratio: expected a damping ratio > 0 instead of {damping_ratio!r}")
     w = 2.0 * math.pi * natural_frequency_hz
