@@ -228,6 +228,7 @@ PROTOCOL: dict[str, Range | tuple[Range, Range, Range]] = {
     "spring_N_m": Range(0.0, 1e5, "N/m"),
     "stiffness_N_m": Range(0.0, 1e5, "N/m"),
     "anchor_distance_m": Range(0.0, 2.0, "m"),
+    "springs_per_axis": Range(1, 10, "springs in parallel"),
     "release_m": Range(0.0, 0.5, "m"),
     "rest_length_m": Range(0.0, 2.0, "m"),
     "anchor_m": Range(-2.0, 2.0, "m"),

@@ -2,12 +2,22 @@
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
+
+# The property-based tests (tests/test_fuzz.py) draw the same inputs on every run by default, so
+# that a run of the suite does not depend on a random draw (CI must not fail one run in N on a
+# new input). MUNIN_FUZZ=explore draws new inputs every run, to look for new failures; a failure
+# found so is kept as an @example in the test, where every run then checks it.
+settings.register_profile("fixed", derandomize=True, database=None)
+settings.register_profile("explore", derandomize=False, database=None)
+settings.load_profile("explore" if os.environ.get("MUNIN_FUZZ") == "explore" else "fixed")
 DEVICE_FILE = REPO_ROOT / "data" / "devices" / "munin.toml"
 
 

@@ -104,3 +104,18 @@ def test_estimates_within_10pct_of_true_force_with_dither(setup_dir, munin_devic
     assert len(t) == 12
     rel = (t.estimate_N - t.true_force_N).abs() / t.true_force_N.abs()
     assert (rel < 0.10).all(), rel.round(4).tolist()
+
+
+@pytest.mark.parametrize("value", ["[33335481, 1]", "[0, 1]", "[2, 11]", "[2]", "[2.0, 1]"])
+def test_springs_per_axis_outside_its_range_is_one_line(tmp_path, value):
+    # a fuzzed file with 33335481 springs in x once filled the memory while its plan was made
+    from munin_cli.errors import InputError
+
+    src = (Path(__file__).resolve().parents[1] / "protocols" / "spring.toml").read_text()
+    bad = tmp_path / "spring.toml"
+    lines = [ln if not ln.startswith("springs_per_axis") else f"springs_per_axis = {value}" for ln in src.splitlines()]
+    assert any(ln.startswith("springs_per_axis") for ln in src.splitlines())
+    bad.write_text("\n".join(lines) + "\n")
+    with pytest.raises(InputError) as e:
+        spring.load_config(bad)
+    assert "springs_per_axis" in str(e.value) and "[1, 10]" in str(e.value), str(e.value)

@@ -82,9 +82,12 @@ def parse(data: Mapping, source: str = "<memory>", text: str = "") -> SpringConf
     r = Reader(source)
     r.no_unknown(data, _KEYS)
     axes = r.strings(data, "axes", ("x", "y"), default=("x", "y"))
+    from munin_cli.limits import PROTOCOL
+
     spa = data.get("springs_per_axis", [2, 1])
-    if not isinstance(spa, list) or len(spa) != 2 or any(isinstance(n, bool) or not isinstance(n, int) or n < 1 for n in spa):
-        raise r.fail("springs_per_axis", "2 integers >= 1 (x, y)", spa)
+    rng = PROTOCOL["springs_per_axis"]  # (a fuzzed file with 33335481 springs filled the memory planning them)
+    if not isinstance(spa, list) or len(spa) != 2 or any(isinstance(n, bool) or not isinstance(n, int) or not rng.ok(n) for n in spa):
+        raise r.fail("springs_per_axis", f"2 integers in [{rng.lo:g}, {rng.hi:g}] (x, y)", spa)
     offs = data.get("anchor_offsets_m", {})
     if not isinstance(offs, Mapping):
         raise r.fail("anchor_offsets_m", "a table with lists x and y")
