@@ -92,10 +92,15 @@ def check_params(estimator: str, law: str, params: Mapping, law_params: Mapping,
         fh = law_params.get("lead_hz", (0.0, 0.0, 0.0))
         if not (isinstance(fh, tuple) and len(fh) == 3):
             raise InputError(f"{where}: [law_params] key 'lead_hz': expected a list of 3 numbers (0: no filter), got {fh!r}")
-        for key, rng in law_ranges(sample_time_s).items():
-            for v in law_params.get(key, (0.0, 0.0, 0.0)):
-                if not rng.ok(v):
-                    raise InputError(f"{where}: [law_params] key '{key}': expected {rng.text()}, got {v!r}")
+        check_law_ranges(law_params, sample_time_s, lambda key: f"{where}: [law_params] key '{key}'")
+
+
+def check_law_ranges(law_params: Mapping, sample_time_s: float | None, name) -> None:
+    """:class:`InputError` for the first value outside :func:`law_ranges`, named ``name(key)``."""
+    for key, rng in law_ranges(sample_time_s).items():
+        for v in law_params.get(key, (0.0, 0.0, 0.0)):
+            if not rng.ok(v):
+                raise InputError(f"{name(key)}: expected {rng.text()}, got {v!r}")
 
 
 def law_ranges(sample_time_s: float | None = None) -> dict:
@@ -185,10 +190,7 @@ def make_design(
             lead = _vec3(lead_s, "lead_s")
         lp["lead_s"] = lead
         lp["lead_hz"] = _vec3(lead_hz, "lead_hz")
-        for key, rng in law_ranges(Ts).items():
-            for v in lp[key]:
-                if not rng.ok(v):
-                    raise InputError(f"{key}: expected {rng.text()} instead of {v!r}")
+        check_law_ranges(lp, Ts, str)  # (named by the key alone: the CLI names its option)
         design = dataclasses.replace(design, law_params=lp)
         check_params(estimator, law, prm, lp, sample_time_s=Ts)
     return design
