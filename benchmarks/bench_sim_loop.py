@@ -16,9 +16,18 @@ it prints each path's real-time factor (wall and CPU), their ratio (goal >= 5x),
 stepping the same plant (the referee's model, RK4 at 0.1 ms, the accuracy the MuJoCo tests
 match) without controller or log, as a yardstick for the physics alone.
 
+The joint PD above is this benchmark's own stand-in (plain float arithmetic, the same Python
+on both paths), kept so the figures stay comparable with earlier runs. ``--loop admittance``
+(also part of the default ``--loop both``) times the closed loop the lab runs by the thousand
+(validations, Z-width maps, campaigns): ``munin run-admittance --scenario push-x`` as a plan
+through the engine (``engine.execute``: device, thesis-design admittance controller with the
+friction lookup of a stored table, oscillation detector, supervisor, Parquet log, run.toml),
+timed around ``execute`` (so opening the device, building the controller and closing the log
+count), the two paths alternating after one warm-up run each.
+
     python benchmarks/bench_sim_loop.py [--duration 30] [--profile realistic] [--motion circle|hold]
                                         [--substep S] [--runs N] [--path both|compiled|reference]
-                                        [--no-mujoco] [--cprofile]
+                                        [--loop both|pd|admittance] [--no-mujoco] [--cprofile]
 """
 
 from __future__ import annotations
@@ -99,6 +108,8 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=3, help="uninstrumented runs per path for the real-time factor (median)")
     ap.add_argument("--path", choices=("both", "compiled", "reference"), default="both", help="which implementation(s) to run")
     ap.add_argument("--no-mujoco", action="store_true", help="skip MuJoCo stepping the same plant")
+    ap.add_argument("--loop", choices=("both", "pd", "admittance"), default="both",
+                    help="the benchmark's joint PD, the admittance session through the engine, or both")
     args = ap.parse_args()
 
     from munin_cli import fast
@@ -111,6 +122,10 @@ def main() -> None:
     # the real-time factor from plain runs (no timing wrapper around the simulator's step),
     # the paths alternating (which goes first changes every round: the shared machine's load
     # drifts)
+    if args.loop in ("both", "admittance"):
+        admittance_loop(args, paths)
+    if args.loop == "admittance":
+        return
     rtfs = {p: [] for p in paths}
     cpus = {p: [] for p in paths}
     for k in range(max(1, args.runs)):
@@ -163,6 +178,53 @@ class use_path:
         else:
             os.environ["MUNIN_NO_JIT"] = self.old
         return False
+
+
+def admittance_loop(args, paths) -> None:
+    """The admittance closed loop through the engine on both paths (see the module docstring):
+    real-time factor (wall and CPU) of ``engine.execute`` per path, median of ``--runs``."""
+    import pandas as pd
+
+    from munin_cli import friction_store
+    from munin_cli.commands.common import resolve_device
+    from munin_cli.context import Context
+    from munin_cli.engine import execute
+    from munin_cli.jobs.admittance import admittance_plan
+
+    with tempfile.TemporaryDirectory() as td:
+        ctx = Context(data_dir=Path(td) / "data", reports_dir=Path(td) / "reports")
+        spec = resolve_device("sim", None, ctx)
+        # a stored table, so the friction lookup runs every tick as in a lab's session (the
+        # shape of the realistic profile's friction; its values do not change the cost)
+        v = np.array([-1.8, -1.05, -0.6, -0.35, -0.22, -0.13, -0.075, 0.075, 0.13, 0.22, 0.35, 0.6, 1.05, 1.8])
+        t = np.sign(v) * (0.015 + 0.0075 * np.exp(-((v / 0.15) ** 2))) + 0.004 * v
+        rows = pd.DataFrame([{"joint": j, "velocity_rad_s": a, "torque_Nm": b, "spread_Nm": 1e-4, "kept": True}
+                             for j in (1, 2, 3, 4) for a, b in zip(v, t)])
+        st = friction_store.save_table(ctx.friction_dir, rows, {"device": {"name": spec.params.name}}, tag="bench")
+        friction_store.activate(ctx.friction_dir, st.id)
+        plan = admittance_plan(spec, ctx, scenario="push-x", duration_s=args.duration, profile=args.profile, seed=1)
+        rtfs = {p: [] for p in paths}
+        cpus = {p: [] for p in paths}
+        ends = set()
+        for k in range(max(1, args.runs) + 1):  # round 0: one warm-up run per path (imports, first design)
+            for path in paths if k % 2 == 0 else paths[::-1]:
+                with use_path(path):
+                    wall0, cpu0 = time.perf_counter(), time.process_time()
+                    res = execute(plan if k else plan.replace(duration_s=1.0), ctx.data_dir)
+                    wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
+                ends.add(res.end_reason)
+                if k:
+                    rtfs[path].append(res.t_end_s / wall)
+                    cpus[path].append(res.t_end_s / cpu)
+    print(f"admittance closed loop through the engine: push-x scenario, {args.profile} profile, thesis design, friction table, "
+          f"{args.duration:.0f} s per run, {len(rtfs[paths[0]])} runs per path (end reasons: {', '.join(sorted(ends))})")
+    for path in paths:
+        print(f"  {path:9s} real-time factor median {np.median(rtfs[path]):6.1f}x (runs {', '.join(f'{r:.1f}' for r in rtfs[path])}); "
+              f"CPU median {np.median(cpus[path]):6.1f}x")
+    if len(paths) == 2:
+        wall = np.median(rtfs["compiled"]) / np.median(rtfs["reference"])
+        cpu = np.median(cpus["compiled"]) / np.median(cpus["reference"])
+        print(f"  compiled / reference: {wall:.2f}x wall, {cpu:.2f}x CPU (goal >= 5x: {'met' if min(wall, cpu) >= 5 else 'MISSED'})")
 
 
 def mujoco_rtf(params, args, sim_s: float = 3.0):
