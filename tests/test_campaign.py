@@ -131,7 +131,10 @@ def test_second_campaign_compares_with_the_first(campaigns):
 
 
 def test_munin_report_rebuilds_the_campaign_report(campaigns, tmp_path):
+    from munin_cli.report import validation as rv
+
     rep = Path(campaigns["second"]["report"])
+    rv._MEMO.clear()  # recomputed from the logs, not from the analyses kept in this process
     code, out, err = campaigns["cli"]("report", rep, "--out", tmp_path / "again")
     assert code == 0, err
     for p in sorted(rep.glob("*.csv")):

@@ -70,6 +70,42 @@ def test_every_table_csv_is_the_analysis_of_the_logs(built, protocol):
         assert p.is_file() and p.stat().st_size > 10_000
 
 
+def test_analysis_memo_gives_the_analysis_of_unchanged_folders_only(built):
+    """A validation's analysis is kept in the process for the campaign report (which asked for
+    the same folders again): the same tables as a fresh analysis of the logs, a copy per
+    caller, and never for folders that changed since or under another include-unfinished
+    setting."""
+    import os
+
+    from munin_cli.protocols.common import including_unfinished, load_runs
+    from munin_cli.report.validation import analysis_key, analyze, recall_analysis
+
+    _, out = built
+    dirs = out["mass"]["run_dirs"]
+    hit = recall_analysis(analysis_key("mass", dirs))
+    assert hit is not None
+    res, left_out, unfinished = hit
+    assert left_out == [] and unfinished == []
+    fresh = analyze("mass", load_runs(dirs))
+    assert res.tables.keys() == fresh.tables.keys() and res.main == fresh.main and res.runs_table == fresh.runs_table
+    for name in fresh.tables:
+        pd.testing.assert_frame_equal(res.tables[name], fresh.tables[name])
+    # a copy per caller: changing one does not change the next
+    res.tables[res.main].drop(res.tables[res.main].index, inplace=True)
+    again = recall_analysis(analysis_key("mass", dirs))[0]
+    pd.testing.assert_frame_equal(again.tables[again.main], fresh.tables[fresh.main])
+    # another setting, other folders, a changed folder: not recalled
+    with including_unfinished(True):
+        assert recall_analysis(analysis_key("mass", dirs)) is None
+    assert recall_analysis(analysis_key("mass", dirs[:-1])) is None
+    assert recall_analysis(analysis_key("step", dirs)) is None
+    toml = Path(dirs[0]) / "run.toml"
+    st = toml.stat()
+    os.utime(toml, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000))
+    assert recall_analysis(analysis_key("mass", dirs)) is None
+    assert analysis_key("mass", [*dirs, Path(dirs[0]).parent / "no-such-run"]) is None
+
+
 def _titles(fig):
     return [ax.get_title() for ax in fig.axes]
 

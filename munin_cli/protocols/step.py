@@ -217,19 +217,26 @@ def ideal_response(t: np.ndarray, ref: np.ndarray, p0: float, md: float, kp: flo
     big = np.zeros((3, 3))
     big[:2, :2] = A
     big[:2, 2] = B
-    steps: dict[float, tuple[np.ndarray, np.ndarray]] = {}
-    dts = np.diff(np.asarray(t, dtype=float))
-    x = np.array([p0, 0.0])
+    steps: dict[float, tuple[float, ...]] = {}
+    keys = [round(d, 12) for d in np.diff(np.asarray(t, dtype=float)).tolist()]
+    r = np.asarray(ref, dtype=float).tolist()
+    # plain floats (a 2x2 product per sample; numpy's per-call cost was 8 ms per run)
+    x0, x1 = float(p0), 0.0
+    P, V = [0.0] * n, [0.0] * n
     for k in range(n):
-        pos[k], vel[k] = x
+        P[k], V[k] = x0, x1
         if k == n - 1:
             break
-        key = round(float(dts[k]), 12)
-        if key not in steps:
+        key = keys[k]
+        c = steps.get(key)
+        if c is None:
             E = expm(big * key)
-            steps[key] = (E[:2, :2], E[:2, 2])
-        Ad, Bd = steps[key]
-        x = Ad @ x + Bd * ref[k]
+            c = steps[key] = (float(E[0, 0]), float(E[0, 1]), float(E[1, 0]), float(E[1, 1]), float(E[0, 2]), float(E[1, 2]))
+        a00, a01, a10, a11, b0, b1 = c
+        rk = r[k]
+        x0, x1 = a00 * x0 + a01 * x1 + b0 * rk, a10 * x0 + a11 * x1 + b1 * rk
+    pos[:] = P
+    vel[:] = V
     return pos, vel
 
 

@@ -33,7 +33,7 @@ def _analyze_step_output(kind: str, outputs: Mapping, runs_dir: Path | None, lef
     from munin_cli.errors import InputError, warn
     from munin_cli.logs import _resolve_run_dir
     from munin_cli.protocols.common import left_out_entry, load_runs
-    from munin_cli.report.validation import analyze
+    from munin_cli.report.validation import analysis_key, analyze, recall_analysis, remember_analysis
 
     left_out = [] if left_out is None else left_out
     dirs = []
@@ -49,11 +49,19 @@ def _analyze_step_output(kind: str, outputs: Mapping, runs_dir: Path | None, lef
             left_out.append(left_out_entry(rid, d or "", "missing", "", why))
     if not dirs:
         return None
+    key = analysis_key(kind, dirs)
+    hit = recall_analysis(key)  # the validation step's own analysis, when it ran in this process
+    if hit is not None:
+        result, lo, _unfinished = hit
+        left_out.extend(lo)
+        return result
     runs = load_runs(dirs)
     left_out.extend(runs.left_out)
     if not runs:
         return None
-    return analyze(kind, runs)
+    result = analyze(kind, runs)
+    remember_analysis(key, result, runs.left_out, runs.unfinished)
+    return result
 
 
 def _results(state: Mapping | None, runs_dir: Path | None, left_out: list | None = None) -> dict:

@@ -59,6 +59,73 @@ def analyze(protocol: str, runs) -> ProtocolResult:
     return PROTOCOLS[protocol].analyze(runs, config_from_runs(protocol, runs))
 
 
+# ----------------------------------------------------------------------------- analysis memo
+# The analysis of a validation's run folders, kept in this process for the next caller that
+# asks for the same folders unchanged: a campaign analyses each validation once to write its
+# report and then again for the campaign report; with 5 repeats that second pass (reading 220
+# logs back and fitting them again) took a third of the campaign's time. Keyed by the protocol,
+# the include-unfinished setting and each folder's fingerprint (resolved path; size and mtime
+# of run.toml and of every file under samples/), so a folder that changed since (a rewritten
+# run.toml, a part added, removed or replaced) is analysed again. Nothing is kept on disk:
+# another process recomputes from the logs.
+_MEMO: dict = {}
+_MEMO_MAX = 8
+
+
+def _fingerprint(run_dirs) -> tuple | None:
+    import os
+
+    fp = []
+    for d in run_dirs:
+        d = Path(d)
+        try:
+            st = (d / "run.toml").stat()
+            with os.scandir(d / "samples") as it:
+                files = sorted((e.name, e.stat().st_size, e.stat().st_mtime_ns) for e in it)
+            fp.append((str(d.resolve()), st.st_size, st.st_mtime_ns, tuple(files)))
+        except OSError:
+            return None  # not readable as a run folder: never memoised
+    return tuple(fp)
+
+
+def analysis_key(protocol: str, run_dirs):
+    """The memo's key of an analysis of ``run_dirs`` now (None: a folder is not readable as a
+    run folder, never memoised); take it before reading the folders."""
+    from munin_cli.protocols.common import _INCLUDE_UNFINISHED
+
+    fp = _fingerprint(run_dirs)
+    return None if fp is None else (protocol, bool(_INCLUDE_UNFINISHED.get()), fp)
+
+
+def _copy_result(res: ProtocolResult) -> ProtocolResult:
+    import copy
+
+    return ProtocolResult(res.protocol, {k: v.copy() for k, v in res.tables.items()}, res.main, copy.deepcopy(res.notes), res.runs_table)
+
+
+def remember_analysis(key, result: ProtocolResult, left_out=(), unfinished=()) -> None:
+    """Keep ``result`` (the analysis of the folders of ``key``, :func:`analysis_key` taken
+    before they were read, with the runs left out and the unfinished ones included) for
+    :func:`recall_analysis`."""
+    if key is None:
+        return
+    _MEMO.pop(key, None)
+    _MEMO[key] = (_copy_result(result), [dict(e) for e in left_out], [dict(e) for e in unfinished])
+    while len(_MEMO) > _MEMO_MAX:
+        _MEMO.pop(next(iter(_MEMO)))
+
+
+def recall_analysis(key):
+    """``(result, left_out, unfinished)`` of an earlier analysis with this :func:`analysis_key`
+    (the same protocol and folders, unchanged since, the same include-unfinished setting); else
+    None. The result is a copy (the caller may change its tables)."""
+    hit = _MEMO.get(key) if key is not None else None
+    if hit is None:
+        return None
+    res, left_out, unfinished = hit
+    return _copy_result(res), [dict(e) for e in left_out], [dict(e) for e in unfinished]
+
+
 # ----------------------------------------------------------------------------- step figures
 def _desired_field(ax, md, kp, kd, ref, xlim, ylim, n=15):
     """Quiver of the desired dynamics ``(pdot, pddot)`` in the phase plane (position, velocity)."""
@@ -683,6 +750,7 @@ def _build(protocol, run_dirs, out_dir, *, info, keep_figures, prog) -> dict:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     _phase(prog, f"building the report: reading {len(run_dirs)} runs")
+    memo_key = analysis_key(protocol, run_dirs)
     runs = load_runs(run_dirs)
     if not runs and runs.left_out:
         raise InputError(f"{protocol}: no run left to analyse: all {len(runs.left_out)} did not complete or are damaged "
@@ -693,6 +761,7 @@ def _build(protocol, run_dirs, out_dir, *, info, keep_figures, prog) -> dict:
     cfg = config_from_runs(protocol, runs)
     _phase(prog, "building the report: analysing", at=0.3)
     result = PROTOCOLS[protocol].analyze(runs, cfg)
+    remember_analysis(memo_key, result, runs.left_out, runs.unfinished)
     _phase(prog, "building the report: drawing the figures", at=0.5)
     fig_runs = [r for r in runs if int(r[2].labels.get("repeat", 0)) == 0]  # one repeat in the figures
     if protocol == "step":
