@@ -49,6 +49,29 @@ def test_dominant_frequency_of_a_damped_sine(w, decay):
     assert abs(fit["amplitude"] - 0.02) < 1e-5 and abs(fit["offset"] - 1e-4) < 1e-6
 
 
+def test_damped_sine_fit_is_the_least_squares_optimum():
+    """The fit's reported parameters reproduce its own RMS residual (the phase belongs to the
+    reported w >= 0, also from a start at -w0), and no nearby parameter set fits better (a
+    cross-check of the variable projection against the full five-parameter problem, scipy's
+    least_squares on all of A, s, w, phi, c started from the fit)."""
+    from scipy.optimize import least_squares
+
+    rng = np.random.default_rng(3)
+    t = np.arange(0, 6.0, 0.001)
+    x = 0.013 * np.exp(-0.2 * t) * np.cos(7.3 * t - 2.4) + 3e-4 + rng.normal(0.0, 2e-4, t.size)
+    x = np.round(x / 32e-6) * 32e-6  # encoder steps
+    for w0 in (7.0, -7.0):
+        fit = mass.fit_damped_sine(t, x, w0)
+        A, s, w, phi, c = (fit[k] for k in ("amplitude", "decay_1_s", "w_rad_s", "phase", "offset"))
+        assert w > 0 and A > 0 and -math.pi <= phi <= math.pi
+        model = A * np.exp(-s * t) * np.cos(w * t + phi) + c
+        assert abs(np.sqrt(np.mean((model - x) ** 2)) - fit["rms"]) < 1e-12
+        full = least_squares(lambda q: q[0] * np.exp(-q[1] * t) * np.cos(q[2] * t + q[3]) + q[4] - x, [A, s, w, phi, c],
+                             x_scale=[A, 1.0, w, 1.0, A])
+        assert np.sqrt(np.mean(full.fun**2)) >= fit["rms"] * (1 - 1e-9)
+        assert abs(full.x[2] - w) / w < 1e-6 and abs(w - 7.3) / 7.3 < 2e-3 and abs(s - 0.2) < 0.02
+
+
 def test_quantized_sine_still_sub_bin():
     dt = 0.001
     t = np.arange(0, 8.0, dt)

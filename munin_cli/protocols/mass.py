@@ -13,7 +13,7 @@ for a Hann-windowed sinusoid, far less after zero padding). The thesis reports t
 FFT frequency without saying how it was read; its resolution with 30 s of data is 0.2 rad/s.
 
 Decay (:func:`fit_damped_sine`): least-squares fit of ``A exp(-s t) cos(w t + phi) + c``
-started from the FFT frequency; ``decay_1_s = s`` (envelope ``exp(-s t)``), and the fitted
+(variable projection: only ``s`` and ``w`` iterated) started from the FFT frequency; ``decay_1_s = s`` (envelope ``exp(-s t)``), and the fitted
 ``w`` as a second frequency estimate.
 
 Predicted (:func:`predicted`): the dominant mode of the discrete closed loop of one axis
@@ -167,40 +167,45 @@ def dominant_frequency(x: np.ndarray, dt: float, zero_pad: int = 8) -> float:
 
 def fit_damped_sine(t: np.ndarray, x: np.ndarray, w0: float) -> dict:
     """Least-squares ``A exp(-s t) cos(w t + phi) + c``; returns w, decay (s), A, phi, c and the
-    RMS residual (NaN values if the fit fails)."""
+    RMS residual (NaN values if the fit fails).
+
+    Variable projection (Golub and Pereyra): the model is ``exp(-s t) (a cos w t + b sin w t)
+    + c``, linear in ``(a, b, c)``; for each ``(s, w)`` those come from a linear least-squares
+    solve, and only ``(s, w)`` are iterated (from ``(0.1, w0)``, the FFT frequency). The phase
+    is no longer a nonlinear unknown, so no set of phase starts is needed: the four starts of
+    the former full five-parameter fit reached the same optimum (frequency within 2e-9, RMS
+    within 2e-12 on a campaign's 30 mass runs) in 10x the time. ``A = hypot(a, b)``, ``phi =
+    atan2(-b, a)`` in [-pi, pi], always for the reported ``w >= 0``."""
     from scipy.optimize import least_squares
 
     t = np.asarray(t, dtype=float) - float(t[0])
     x = np.asarray(x, dtype=float)
-    c0 = float(x.mean())
-    amp = float(np.max(np.abs(x - c0)))
-    best = None
-    for phi0 in (0.0, math.pi / 2, math.pi, -math.pi / 2):
-        def res(q):
-            A, s, w, phi, c = q
-            return A * np.exp(-s * t) * np.cos(w * t + phi) + c - x
+    ones = np.ones_like(t)
 
-        def jac(q):  # the analytic Jacobian (finite differences cost five more residuals per step)
-            A, s, w, phi, c = q
-            e = np.exp(-s * t)
-            co, si = np.cos(w * t + phi), np.sin(w * t + phi)
-            return np.column_stack([e * co, -A * t * e * co, -A * t * e * si, -A * e * si, np.ones_like(t)])
+    def basis(q):
+        s, w = q
+        e = np.exp(-s * t)
+        wt = w * t
+        return np.column_stack([e * np.cos(wt), e * np.sin(wt), ones])
 
-        try:
-            sol = least_squares(res, [amp, 0.1, w0, phi0, c0], jac=jac,
-                                x_scale=[max(amp, 1e-9), 1.0, max(w0, 1e-3), 1.0, max(amp, 1e-9)])
-        except (ValueError, np.linalg.LinAlgError):
-            continue
-        if best is None or sol.cost < best.cost:
-            best = sol
-    if best is None:
-        return {"w_rad_s": math.nan, "decay_1_s": math.nan, "amplitude": math.nan, "phase": math.nan, "offset": math.nan, "rms": math.nan}
-    A, s, w, phi, c = best.x
-    if A < 0:
-        A, phi = -A, phi + math.pi
-    phi = math.remainder(phi, 2.0 * math.pi)  # in [-pi, pi] (the starts differ by multiples of 2 pi)
-    return {"w_rad_s": float(abs(w)), "decay_1_s": float(s), "amplitude": float(A), "phase": float(phi), "offset": float(c),
-            "rms": float(np.sqrt(np.mean(best.fun**2)))}
+    def res(q):
+        B = basis(q)
+        beta = np.linalg.lstsq(B, x, rcond=None)[0]
+        return B @ beta - x
+
+    nan = {"w_rad_s": math.nan, "decay_1_s": math.nan, "amplitude": math.nan, "phase": math.nan, "offset": math.nan, "rms": math.nan}
+    try:
+        sol = least_squares(res, [0.1, w0], x_scale=[1.0, max(abs(w0), 1e-3)])
+        s, w = float(sol.x[0]), abs(float(sol.x[1]))  # cos and sin of -w t: the same fit, b's sign flipped
+        B = basis((s, w))
+        a, b, c = np.linalg.lstsq(B, x, rcond=None)[0]
+    except (ValueError, np.linalg.LinAlgError):
+        return nan
+    if not (math.isfinite(s) and math.isfinite(w) and np.isfinite([a, b, c]).all()):
+        return nan
+    r = B @ np.array([a, b, c]) - x
+    return {"w_rad_s": w, "decay_1_s": s, "amplitude": float(math.hypot(a, b)), "phase": float(math.atan2(-b, a)), "offset": float(c),
+            "rms": float(np.sqrt(np.mean(r**2)))}
 
 
 def observer_from_meta(meta: Mapping):
