@@ -305,8 +305,20 @@ def package_version() -> str:
         return "unknown"
 
 
+_REVISION: list[str] = []
+
+
 def git_revision() -> str:
-    """``git rev-parse HEAD`` of the package's checkout, or "" (quietly) if there is none."""
+    """``git rev-parse HEAD`` of the package's checkout, or "" (quietly) if there is none.
+    Asked once per process (a subprocess per run cost 2.4 ms, 180 times in a campaign's step
+    validation): the code this process runs is the one it imported, whatever the checkout
+    moves to meanwhile."""
+    if not _REVISION:
+        _REVISION.append(_git_revision())
+    return _REVISION[0]
+
+
+def _git_revision() -> str:
     try:
         out = subprocess.run(
             ["git", "rev-parse", "HEAD"],
@@ -421,6 +433,9 @@ def journal_header(columns: Sequence[str], kinds: Sequence[str], index: int) -> 
     pad = (-(len(JOURNAL_MAGIC) + 4 + len(head))) % 8
     head += b" " * pad
     return JOURNAL_MAGIC + struct.pack("<I", len(head)) + head
+
+
+_WARM: set = set()  # the (columns, kinds) of the schemas written once in this process (RunWriter._warm_up)
 
 
 class RunWriter:
@@ -560,12 +575,17 @@ class RunWriter:
         return buf, memoryview(buf).cast("B")
 
     def _warm_up(self) -> None:
-        """Write one row of this schema to memory once: pyarrow imports pandas and more on the
-        first Parquet write (~0.3 s), which must not happen inside the control loop."""
+        """Write one row of this schema to memory, once per process and schema: pyarrow imports
+        pandas and more on the first Parquet write (~0.3 s), which must not happen inside the
+        control loop."""
+        key = (self.columns, self.kinds)
+        if key in _WARM:
+            return
         import pyarrow as pa
         import pyarrow.parquet as pq
 
         pq.write_table(self._table(np.zeros((1, len(self.columns)))), pa.BufferOutputStream(), use_dictionary=False)
+        _WARM.add(key)
 
     def _table(self, buf):
         return rows_table(buf, self.columns, self.kinds)

@@ -196,6 +196,7 @@ def _figure(table, mt, path: Path) -> Path:
     axes[2].set_xticks(list(x), table.design, rotation=20, fontsize=7)
     axes[2].set_ylabel("controller tick median [us]")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    from munin_cli.report.common import save_figure
+
+    save_figure(fig, path, dpi=120)
     return path

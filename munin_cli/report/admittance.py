@@ -121,7 +121,7 @@ def write_report(run_dir, reports_dir) -> Path:
     """Figures and ``report.md`` under ``<reports_dir>/<run-id>/``; returns the folder."""
     from matplotlib.ticker import MaxNLocator
 
-    from munin_cli.report.common import matplotlib_agg
+    from munin_cli.report.common import matplotlib_agg, save_figure
 
     plt = matplotlib_agg()
 
@@ -146,8 +146,7 @@ def write_report(run_dir, reports_dir) -> Path:
     axes[-1].set_xlabel("t [s]")
     axes[0].set_title(f"trajectory, {run_id}")
     fig.tight_layout()
-    fig.savefig(out / "trajectory.png", dpi=110)
-    plt.close(fig)
+    save_figure(fig, out / "trajectory.png", dpi=110)
     del df, t
     df, _ = _load(run_dir, ("t_s", *W_HAT, *W_TRUE))
     t = df["t_s"].to_numpy() if len(df) else np.zeros(0)
@@ -163,8 +162,7 @@ def write_report(run_dir, reports_dir) -> Path:
     axes[-1].set_xlabel("t [s]")
     axes[0].set_title("external wrench: estimate vs truth")
     fig.tight_layout()
-    fig.savefig(out / "wrench.png", dpi=110)
-    plt.close(fig)
+    save_figure(fig, out / "wrench.png", dpi=110)
     del df, t
     df, _ = _load(run_dir, (*P_COLS, *PDOT_HAT))
 
@@ -179,8 +177,7 @@ def write_report(run_dir, reports_dir) -> Path:
         ax.xaxis.set_major_locator(MaxNLocator(5))
     axes[1].set_title("phase plot")
     fig.tight_layout()
-    fig.savefig(out / "phase.png", dpi=110)
-    plt.close(fig)
+    save_figure(fig, out / "phase.png", dpi=110)
 
     del df
     s = summarize(run_dir)

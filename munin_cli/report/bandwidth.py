@@ -37,8 +37,9 @@ def bode_figure(result, path: Path) -> Path:
     a1.set_title(f"force estimate vs true wrench: estimator {t.estimator.iloc[0]}, law {t.law.iloc[0]}" if len(t) else "")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    from munin_cli.report.common import save_figure
+
+    save_figure(fig, path, dpi=120)
     return path
 
 

@@ -91,14 +91,27 @@ def read_csv(out_dir: Path, name: str) -> pd.DataFrame:
     return pd.read_csv(Path(out_dir) / f"{name}.csv")
 
 
-def save_figure(fig, path: Path, dpi: int = 110) -> Path:
+#: zlib level of the PNGs (matplotlib's default 6 took 0.35 s more on the step report's four
+#: figures, for files 6 % smaller)
+PNG_COMPRESS_LEVEL = 3
+
+
+def save_figure(fig, path: Path, dpi: int | None = 110, *, close: bool = True) -> Path:
+    """The one way a figure is written: under a temporary name, fsynced and renamed (a kill
+    leaves the old file or the new one, never half a PNG), PNGs at :data:`PNG_COMPRESS_LEVEL`;
+    ``dpi`` None: matplotlib's ``savefig.dpi``; ``close``: close the figure afterwards."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     from munin_cli.logs import write_file_atomic
 
-    write_file_atomic(path, lambda fh: fig.savefig(fh, dpi=dpi, format=path.suffix.lstrip(".") or "png"), what="writing the report")
-    plt = matplotlib_agg()
-    plt.close(fig)
+    fmt = path.suffix.lstrip(".").lower() or "png"
+    kw = {"pil_kwargs": {"compress_level": PNG_COMPRESS_LEVEL}} if fmt == "png" else {}
+    if dpi is not None:
+        kw["dpi"] = dpi
+    write_file_atomic(path, lambda fh: fig.savefig(fh, format=fmt, **kw), what="writing the report")
+    if close:
+        plt = matplotlib_agg()
+        plt.close(fig)
     return path
 
 

@@ -177,10 +177,12 @@ def write_table_report(st: StoredTable, reports_dir: str | Path) -> dict[str, An
     out = Path(reports_dir) / "friction" / st.id
     out.mkdir(parents=True, exist_ok=True)
     pngs = []
+    from munin_cli.report.common import save_figure
+
     for j in st.joints:
         fig = joint_figure(st, j)
         p = out / f"joint{j}.png"
-        fig.savefig(p, dpi=110)
+        save_figure(fig, p, dpi=110, close=False)
         pngs.append(p)
     csv = out / "table.csv"
     st.rows.sort_values(["joint", "velocity_rad_s"]).to_csv(csv, index=False)
@@ -269,7 +271,9 @@ def write_compare_report(a: StoredTable, b: StoredTable, comparison: Mapping[str
     out.mkdir(parents=True, exist_ok=True)
     fig = compare_figure(a, b, comparison)
     png = out / "compare.png"
-    fig.savefig(png, dpi=100)
+    from munin_cli.report.common import save_figure
+
+    save_figure(fig, png, dpi=100, close=False)
     md = out / "compare.md"
     md.write_text(compare_markdown(a, b, comparison), encoding="utf-8")
     return {"dir": out, "markdown": md, "figure": png}

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from munin_cli.report.common import MARKDOWN_FILE, markdown_table, matplotlib_agg, write_csv, write_report_toml, write_text
+from munin_cli.report.common import MARKDOWN_FILE, markdown_table, matplotlib_agg, save_figure, write_csv, write_report_toml, write_text
 
 _COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple")
 
@@ -47,8 +47,7 @@ def write_report(out: Path, info: dict, pts, bnd, box, pred_dense, dense_angles,
     write_csv(bnd, out, "boundary")
     write_csv(box, out, "thesis_box")
     fig = figure(pts, pred_dense, dense_angles, axis)
-    fig.savefig(out / "zwidth.png", dpi=110)
-    matplotlib_agg().close(fig)
+    save_figure(fig, out / "zwidth.png", dpi=110)
     n_judged = int(pts.judged.sum())
     L = [f"# Z-width map, axis {info['axis']}", ""]
     L.append(f"Observer/design: {info['observer']}; simulator profile {info['profile']}; {info['rays']} rays x {info['steps']} "

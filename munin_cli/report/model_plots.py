@@ -98,9 +98,11 @@ def save_figures(figures: dict[float, Figure], out_dir: Path) -> list[Path]:
     """Write each figure as ``out_dir/mass_matrix_theta_<theta>.png``; returns the paths."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    from munin_cli.report.common import save_figure
+
     paths = []
     for th, fig in figures.items():
         path = out_dir / figure_filename(th)
-        fig.savefig(path)
+        save_figure(fig, path, dpi=None, close=False)
         paths.append(path)
     return paths

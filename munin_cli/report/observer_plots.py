@@ -16,6 +16,12 @@ def _plt():
     return matplotlib_agg()
 
 
+def _save(fig, path, dpi):
+    from munin_cli.report.common import save_figure as save
+
+    return save(fig, path, dpi=dpi)
+
+
 def plot_pole_map(design: ObserverDesign, masses, path: Path, *, md_values=(0.2, 1.0, 6.0), k_spring: float = 118.0) -> Path:
     """z-plane: observer error poles per axis, filter B poles, and the closed-loop poles of
     the mass test (x axis) for each filter variant."""
@@ -50,9 +56,7 @@ def plot_pole_map(design: ObserverDesign, masses, path: Path, *, md_values=(0.2,
     fig.legend(h, lab, loc="lower center", ncol=3, frameon=False)  # below the panels: no pole or circle covered
     fig.set_size_inches(11, 6.6)
     fig.tight_layout(rect=(0, 0.2, 1, 1))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _save(fig, path, dpi=120)
     return path
 
 
@@ -76,9 +80,7 @@ def plot_force_response(design: ObserverDesign, path: Path) -> Path:
     a1.legend()
     a1.set_title("force estimate response, model-perfect case")
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _save(fig, path, dpi=120)
     return path
 
 
@@ -101,9 +103,7 @@ def plot_rendered(design: ObserverDesign, masses, path: Path, *, md_values=(0.2,
     fig.set_size_inches(12, 6.5)
     a1.set_title(f"rendered dynamics, x axis (m = {masses[1]:.4f} kg), from X(z)/F(z)")
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _save(fig, path, dpi=120)
     return path
 
 
@@ -123,7 +123,5 @@ def plot_design_response(design: ObserverDesign, predicted: dict, path: Path) ->
     a1.legend()
     a1.set_title(f"predicted force estimate response: estimator {design.estimator}, law {design.law}")
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _save(fig, path, dpi=120)
     return path

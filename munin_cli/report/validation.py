@@ -781,7 +781,7 @@ def _build(protocol, run_dirs, out_dir, *, info, keep_figures, prog) -> dict:
     for k, (name, fig) in enumerate(figs.items()):
         _phase(prog, f"building the report: writing figure {k + 1}/{len(figs)}", at=0.7 + 0.3 * k / max(1, len(figs)))
         files.append(out_dir / f"{name}.png")
-        fig.savefig(out_dir / f"{name}.png", dpi=100)
+        save_figure(fig, out_dir / f"{name}.png", dpi=100, close=False)
     if not keep_figures:
         plt = matplotlib_agg()
         for fig in figs.values():
