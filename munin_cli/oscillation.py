@@ -39,8 +39,9 @@ on purpose, on any axis) makes the half-periods that started before it no base f
   up from its turning point grows as fast but does not reverse: the 0.7 Hz swing of the mass
   test at 6 kg on ``ideal`` was stopped so before);
 - a sustained oscillation held up by saturation: in three consecutive windows the commanded
-  currents at the current limit for more than half the ticks while the fastest joint's speed
-  reverses at least twice per window, stays above ``oscillation_speed_rad_s`` and does not
+  currents at the current limit for more than half the ticks while a joint's speed reverses
+  at least twice per window (each joint's own sign: the fastest joint's sign, followed before,
+  flipped whenever another joint moving the other way became the fastest), stays above ``oscillation_speed_rad_s`` and does not
   decay (each window's rms at least 0.8 of the one before).
 
 A stop raises :class:`munin_cli.errors.ControllerStop` with reason ``oscillation``: the session
@@ -71,7 +72,7 @@ _AXIS_UNITS = ("rad/s", "m/s", "m/s")
 STOP_HALF, STOP_HELD, STOP_BUZZ, STOP_GROWTH = 1, 2, 3, 4
 #: the attributes that make up the detector's state (what :meth:`OscillationWatch.state_snapshot` gives)
 STATE = ("_sign", "_peak", "_prev", "_prev_len", "_k0", "_tick", "_mean", "_ref_prev", "_k_step", "_k_free", "_k", "_alt",
-         "_has_i", "_has_d", "_pi", "_pd", "_pq", "_v2", "_hist", "_rev_hist", "_jsign", "_jrev", "_n_hist", "_sat", "_rev", "_vsign", "_held", "_v_prev")
+         "_has_i", "_has_d", "_pi", "_pd", "_pq", "_v2", "_hist", "_rev_hist", "_jsign", "_jrev", "_n_hist", "_sat", "_held", "_v_prev")
 
 
 class OscillationWatch:
@@ -129,8 +130,6 @@ class OscillationWatch:
         self._jrev = [0, 0, 0, 0]  # each joint's reversals in the window in progress
         self._n_hist = 0
         self._sat = 0
-        self._rev = 0
-        self._vsign = 0.0
         self._held = 0
         self._v_prev = 0.0
         self._kw = None
@@ -278,22 +277,17 @@ class OscillationWatch:
             self._has_d = True
             v0, v1, v2, v3 = q0 - pq[0], q1 - pq[1], q2 - pq[2], q3 - pq[3]
             a0, a1, a2, a3 = abs(v0), abs(v1), abs(v2), abs(v3)
-            vm = v0
             am = a0
             if a1 > am:
-                vm, am = v1, a1
+                am = a1
             if a2 > am:
-                vm, am = v2, a2
+                am = a2
             if a3 > am:
-                vm, am = v3, a3
+                am = a3
             self._v2 += am * am
-            if vm != 0.0:
-                sg = 1.0 if vm > 0 else -1.0
-                if self._vsign and sg != self._vsign:
-                    self._rev += 1
-                self._vsign = sg
             # each joint's own reversals (the fastest joint changes from one joint to another
-            # that moves the other way: a y motion alternates between joints 2 and 4)
+            # that moves the other way: a y motion alternates between joints 2 and 4, which
+            # counted as reversals of "the" speed when its sign was followed)
             js, jr = self._jsign, self._jrev
             for j in (0, 1, 2, 3):
                 vj = q[j] - pq[j]  # (v0..v3 above, the same operation)
@@ -316,10 +310,10 @@ class OscillationWatch:
         alt, rev = self._alt, max(jr[0], jr[1], jr[2], jr[3])
         jr[0], jr[1], jr[2], jr[3] = 0, 0, 0, 0
         v = math.sqrt(self._v2 / self.n) / self.ts
-        held = self._sat > self.n // 2 and self._rev >= 2 and v > self.v_min and v >= 0.8 * self._v_prev
+        held = self._sat > self.n // 2 and rev >= 2 and v > self.v_min and v >= 0.8 * self._v_prev
         self._held = self._held + 1 if held else 0
         self._v_prev = v
-        self._k, self._alt, self._v2, self._sat, self._rev = 0, 0, 0.0, 0, 0
+        self._k, self._alt, self._v2, self._sat = 0, 0, 0.0, 0
         if self._held >= 3:
             self._stop(STOP_HELD, 0, v, 0.0, 0)
         if alt > self.n // 2:

@@ -515,6 +515,37 @@ def test_saturated_sustained_oscillation(monkeypatch):
     assert k == 249, (k, msg)  # (windows 100-149, 150-199, 200-249)
 
 
+def _crossing_joints(n: int, cmd):
+    """Joints 2 and 4 moving the other way from each other (a y motion), neither reversing,
+    the faster of the two changing every 10 ticks (0.4 and 0.3 rad/s in turns), ``cmd`` the
+    currents of every tick."""
+    q, out = Q0.copy(), []
+    for k in range(n):
+        fast_2 = (k // 10) % 2 == 0
+        q = q + TS * np.array([0.0, 0.4 if fast_2 else 0.3, 0.0, -(0.3 if fast_2 else 0.4)])
+        out.append(_sample(cmd, q.copy(), [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]))
+    return out
+
+
+def test_a_saturated_motion_whose_fastest_joint_changes_is_not_held(monkeypatch):
+    """The held check counts each joint's own reversals: in a saturated y push the fastest joint
+    changes between joints 2 and 4, which move the other way from each other; following the
+    fastest joint's sign counted every change as a reversal (5 per 50 ms window) and stopped
+    such a run after three windows. The same motion with joint 2 reversing twice per window is
+    still stopped."""
+    a, b = _pair(monkeypatch)
+    assert not _replay(a, b, _crossing_joints(500, [I_LIM, -I_LIM, 0.3, 0.0]))
+    assert a.state_snapshot()["_held"] == 0
+    # joint 2 reverses at ticks 0, 20, 40, ... (twice per window): held from the first window on
+    q, samples = Q0.copy(), []
+    for k in range(500):
+        q = q + TS * np.array([0.0, 0.4 if (k // 20) % 2 == 0 else -0.4, 0.0, -0.3])
+        samples.append(_sample([I_LIM, -I_LIM, 0.3, 0.0], q.copy(), [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]))
+    a, b = _pair(monkeypatch)
+    k, msg = _first_stop(a, b, samples)
+    assert PHRASE["held"] in msg and k == 149, (k, msg)
+
+
 def test_speed_growth_over_windows(monkeypatch):
     # the joints oscillating at 30 Hz with an amplitude growing 1.8x per 50 ms window, currents
     # small: stopped when the fourth window in a row closes (each 1.5x the one before)

@@ -23,7 +23,7 @@
 #include <string.h>
 #include <stdint.h>
 
-#define KERNELS_VERSION 9
+#define KERNELS_VERSION 10
 
 /* step() results */
 #define RC_OK 0
@@ -2440,9 +2440,9 @@ typedef struct {
     double peak[3], prev[3], mean[3], ref_prev[3];
     long long prev_len[3], k0[3], tick, k_step, k_free;
     /* window state */
-    long long k, alt, sat, rev, held, rev_hist[4], jrev[4];
+    long long k, alt, sat, held, rev_hist[4], jrev[4];
     int has_i, has_d, n_hist;
-    double pi[4], pd[4], pq[4], v2, hist[4], vsign, v_prev, jsign[4];
+    double pi[4], pd[4], pq[4], v2, hist[4], v_prev, jsign[4];
     int py;  /* 1: the state is in the attributes, not plain (see watch_import); the reference runs */
     /* the Python type each float of the state has in the reference: 0 float, 1 numpy.float64 (a
      * result is a float64 when an operand is; it matters to the reference's arithmetic when an
@@ -2595,8 +2595,7 @@ static int watch_export(WatchObject *self)
         || set_owned(o, "_hist", list_of(self->hist, 4)) || set_owned(o, "_rev_hist", list_ll(self->rev_hist, 4))
         || set_owned(o, "_jsign", list_of(self->jsign, 4)) || set_owned(o, "_jrev", list_ll(self->jrev, 4))
         || set_owned(o, "_n_hist", PyLong_FromLong(self->n_hist))
-        || set_owned(o, "_sat", PyLong_FromLongLong(self->sat)) || set_owned(o, "_rev", PyLong_FromLongLong(self->rev))
-        || set_owned(o, "_vsign", PyFloat_FromDouble(self->vsign)) || set_owned(o, "_held", PyLong_FromLongLong(self->held))
+        || set_owned(o, "_sat", PyLong_FromLongLong(self->sat)) || set_owned(o, "_held", PyLong_FromLongLong(self->held))
         || set_owned(o, "_v_prev", PyFloat_FromDouble(self->v_prev)))
         return -1;
     return 0;
@@ -2693,9 +2692,9 @@ static int watch_import(WatchObject *self)
 {
     PyObject *o = watch_owner(self);
     if (o == NULL) return -1;
-    double peak[3], prev[3], mean[3], ref_prev[3], pi[4], pd[4], pq[4], hist[4], v2, vsign, v_prev, js[4];
-    unsigned char tpeak[3], tprev[3], tmean[3], tref[3], tpi[4], tpd[4], tpq[4], tv2, th[4], tvs, tvp, tjs[4];
-    long long sg[3], prev_len[3], k0[3], tick, k_step, k_free, k, alt, nh, sat, rev, held, rh[4], jr[4];
+    double peak[3], prev[3], mean[3], ref_prev[3], pi[4], pd[4], pq[4], hist[4], v2, v_prev, js[4];
+    unsigned char tpeak[3], tprev[3], tmean[3], tref[3], tpi[4], tpd[4], tpq[4], tv2, th[4], tvp, tjs[4];
+    long long sg[3], prev_len[3], k0[3], tick, k_step, k_free, k, alt, nh, sat, held, rh[4], jr[4];
     int has_i, has_d, rc;
 #define W_GET(call) do { if ((rc = (call)) != 0) goto out; } while (0)
     W_GET(get_vll(o, "_sign", sg, 3)); W_GET(get_vd(self, o, "_peak", peak, tpeak, 3)); W_GET(get_vd(self, o, "_prev", prev, tprev, 3));
@@ -2706,29 +2705,29 @@ static int watch_import(WatchObject *self)
     W_GET(get_vd(self, o, "_pd", pd, tpd, 4)); W_GET(get_vd(self, o, "_pq", pq, tpq, 4)); W_GET(get_d(self, o, "_v2", &v2, &tv2));
     W_GET(get_vd(self, o, "_hist", hist, th, 4)); W_GET(get_vll(o, "_rev_hist", rh, 4));
     W_GET(get_vd(self, o, "_jsign", js, tjs, 4)); W_GET(get_vll(o, "_jrev", jr, 4)); W_GET(get_ll(o, "_n_hist", &nh)); W_GET(get_ll(o, "_sat", &sat));
-    W_GET(get_ll(o, "_rev", &rev)); W_GET(get_d(self, o, "_vsign", &vsign, &tvs)); W_GET(get_ll(o, "_held", &held));
+    W_GET(get_ll(o, "_held", &held));
     W_GET(get_d(self, o, "_v_prev", &v_prev, &tvp));
 #undef W_GET
     for (int i = 0; i < 3; i++)
         if (sg[i] < -1 || sg[i] > 1) rc = 1;
     if (nh < 0 || nh > 4) rc = 1;
     for (int i = 0; i < 4; i++)
-        if (th[i] || tjs[i]) rc = 1;  /* (the reference's hist, jsign, vsign and v_prev are always floats) */
-    if (tvs || tvp) rc = 1;
+        if (th[i] || tjs[i]) rc = 1;  /* (the reference's hist, jsign and v_prev are always floats) */
+    if (tvp) rc = 1;
     if (rc) goto out;
     for (int i = 0; i < 3; i++) self->sign[i] = (int)sg[i];
     memcpy(self->peak, peak, sizeof peak); memcpy(self->prev, prev, sizeof prev);
     memcpy(self->mean, mean, sizeof mean); memcpy(self->ref_prev, ref_prev, sizeof ref_prev);
     memcpy(self->prev_len, prev_len, sizeof prev_len); memcpy(self->k0, k0, sizeof k0);
     self->tick = tick; self->k_step = k_step; self->k_free = k_free;
-    self->k = k; self->alt = alt; self->sat = sat; self->rev = rev; self->held = held;
+    self->k = k; self->alt = alt; self->sat = sat; self->held = held;
     self->has_i = has_i; self->has_d = has_d; self->n_hist = (int)nh;
     memcpy(self->pi, pi, sizeof pi); memcpy(self->pd, pd, sizeof pd); memcpy(self->pq, pq, sizeof pq);
     memcpy(self->hist, hist, sizeof hist);
     memcpy(self->rev_hist, rh, sizeof rh);
     memcpy(self->jsign, js, sizeof js);
     memcpy(self->jrev, jr, sizeof jr);
-    self->v2 = v2; self->vsign = vsign; self->v_prev = v_prev;
+    self->v2 = v2; self->v_prev = v_prev;
     memcpy(self->tpeak, tpeak, 3); memcpy(self->tprev, tprev, 3); memcpy(self->tmean, tmean, 3); memcpy(self->tref, tref, 3);
     memcpy(self->tpi, tpi, 4); memcpy(self->tpd, tpd, 4); memcpy(self->tpq, tpq, 4);
     self->tv2 = tv2;
@@ -2871,18 +2870,13 @@ static PyObject *Watch_step(WatchObject *self, PyObject *sample)
         self->has_d = 1;
         double v0 = q[0] - pq[0], v1 = q[1] - pq[1], v2 = q[2] - pq[2], v3 = q[3] - pq[3];
         double a0 = fabs(v0), a1 = fabs(v1), a2 = fabs(v2), a3 = fabs(v3);
-        double vm = v0, am = a0;
+        double am = a0;
         int jm = 0;
-        if (a1 > am) { vm = v1; am = a1; jm = 1; }
-        if (a2 > am) { vm = v2; am = a2; jm = 2; }
-        if (a3 > am) { vm = v3; am = a3; jm = 3; }
+        if (a1 > am) { am = a1; jm = 1; }
+        if (a2 > am) { am = a2; jm = 2; }
+        if (a3 > am) { am = a3; jm = 3; }
         self->v2 += am * am;
         self->tv2 |= tq[jm] | self->tpq[jm];
-        if (vm != 0.0) {
-            double sg = vm > 0 ? 1.0 : -1.0;
-            if (self->vsign != 0.0 && sg != self->vsign) self->rev += 1;
-            self->vsign = sg;
-        }
         double vj[4] = {v0, v1, v2, v3};
         for (int j = 0; j < 4; j++) {  /* each joint's own reversals */
             if (vj[j] != 0.0) {
@@ -2911,10 +2905,10 @@ static PyObject *Watch_step(WatchObject *self, PyObject *sample)
             if (jr[j] > rev) rev = jr[j];
         jr[0] = jr[1] = jr[2] = jr[3] = 0;
         double vw = sqrt(self->v2 / (double)nw) / self->ts;
-        int held = self->sat > nw / 2 && self->rev >= 2 && vw > self->v_min && vw >= 0.8 * self->v_prev;
+        int held = self->sat > nw / 2 && rev >= 2 && vw > self->v_min && vw >= 0.8 * self->v_prev;
         self->held = held ? self->held + 1 : 0;
         self->v_prev = vw;
-        self->k = 0; self->alt = 0; self->v2 = 0.0; self->tv2 = 0; self->sat = 0; self->rev = 0;
+        self->k = 0; self->alt = 0; self->v2 = 0.0; self->tv2 = 0; self->sat = 0;
         if (self->held >= 3) return watch_stop(self, cmd, W_HELD, 0, vw, 0.0, 0);
         if (alt > nw / 2) return watch_stop(self, cmd, W_BUZZ, 0, 0.0, 0.0, alt);
         double *h = self->hist;
