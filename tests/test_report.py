@@ -106,6 +106,24 @@ def test_analysis_memo_gives_the_analysis_of_unchanged_folders_only(built):
     assert analysis_key("mass", [*dirs, Path(dirs[0]).parent / "no-such-run"]) is None
 
 
+def test_figures_drawn_by_worker_processes_are_the_same_files(built, tmp_path):
+    """With an executor (the batch's process pool) the workers draw all figures but the first
+    and send the PNG bytes back: the report's files are byte for byte the ones drawn here."""
+    from munin_cli.engine import make_executor
+    from munin_cli.report.validation import build
+
+    _, out = built
+    dirs = out["step"]["run_dirs"]
+    here = build("step", dirs, tmp_path / "here", progress=False)
+    with make_executor(2) as ex:
+        there = build("step", dirs, tmp_path / "there", progress=False, executor=ex)
+    assert there["figures"] == here["figures"] and len(here["figures"]) >= 2
+    for name in here["figures"]:
+        a, b = (tmp_path / "here" / f"{name}.png").read_bytes(), (tmp_path / "there" / f"{name}.png").read_bytes()
+        assert a == b and len(a) > 10_000, name
+    assert (tmp_path / "there" / "report.md").read_text() == (tmp_path / "here" / "report.md").read_text()
+
+
 def _titles(fig):
     return [ax.get_title() for ax in fig.axes]
 

@@ -298,7 +298,7 @@ def _run_and_report(protocol, mod, plans, kept, params, data_dir, reports_dir, p
     info.update(report_info or {})
     with prog.part(RUN_SHARE, 1.0 - RUN_SHARE) if prog is not None else _nothing():
         with including_unfinished(include_unfinished):
-            built = rv.build(protocol, run_dirs, out, info=info, keep_figures=keep_figures, progress=prog or False)
+            built = rv.build(protocol, run_dirs, out, info=info, keep_figures=keep_figures, progress=prog or False, executor=executor)
     res = built["result"]
     fields = mod.JSON_FIELDS
     rows = [{k: r.get(k) for k in fields} for r in res.rows()]

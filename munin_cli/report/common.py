@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import tomllib
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
@@ -96,6 +96,15 @@ def read_csv(out_dir: Path, name: str) -> pd.DataFrame:
 PNG_COMPRESS_LEVEL = 3
 
 
+def _savefig_kwargs(fmt: str, dpi: int | None) -> dict:
+    kw: dict = {"format": fmt}
+    if fmt == "png":
+        kw["pil_kwargs"] = {"compress_level": PNG_COMPRESS_LEVEL}
+    if dpi is not None:
+        kw["dpi"] = dpi
+    return kw
+
+
 def save_figure(fig, path: Path, dpi: int | None = 110, *, close: bool = True) -> Path:
     """The one way a figure is written: under a temporary name, fsynced and renamed (a kill
     leaves the old file or the new one, never half a PNG), PNGs at :data:`PNG_COMPRESS_LEVEL`;
@@ -104,15 +113,33 @@ def save_figure(fig, path: Path, dpi: int | None = 110, *, close: bool = True) -
     path.parent.mkdir(parents=True, exist_ok=True)
     from munin_cli.logs import write_file_atomic
 
-    fmt = path.suffix.lstrip(".").lower() or "png"
-    kw = {"pil_kwargs": {"compress_level": PNG_COMPRESS_LEVEL}} if fmt == "png" else {}
-    if dpi is not None:
-        kw["dpi"] = dpi
-    write_file_atomic(path, lambda fh: fig.savefig(fh, format=fmt, **kw), what="writing the report")
+    kw = _savefig_kwargs(path.suffix.lstrip(".").lower() or "png", dpi)
+    write_file_atomic(path, lambda fh: fig.savefig(fh, **kw), what="writing the report")
     if close:
         plt = matplotlib_agg()
         plt.close(fig)
     return path
+
+
+def warm_plots() -> None:
+    """Import matplotlib with the report style (what a worker process pays before its first
+    figure, about 0.5 s): submitted to a pool's workers while the runs are read and analysed."""
+    matplotlib_agg()
+
+
+def draw_png(draw: Callable, args: tuple, dpi: int | None = 110) -> bytes:
+    """``draw(*args)`` (a function returning a Figure) drawn to PNG bytes, the way
+    :func:`save_figure` writes them; the figure is closed. What a worker process runs to draw
+    a report's figure (the caller writes the bytes with :func:`munin_cli.logs.write_atomic`)."""
+    import io
+
+    fig = draw(*args)
+    try:
+        buf = io.BytesIO()
+        fig.savefig(buf, **_savefig_kwargs("png", dpi))
+        return buf.getvalue()
+    finally:
+        matplotlib_agg().close(fig)
 
 
 def _fmt(v: Any, digits: int) -> str:

@@ -250,14 +250,26 @@ def step_grid_figure(runs, scale: float, axes_present: Sequence[str]):
     return fig
 
 
+def figure_tasks(protocol: str, runs, result: ProtocolResult, cfg) -> list[tuple[str, Any, tuple]]:
+    """The report's figures as ``(name, draw, args)``: ``draw(*args)`` returns the Figure. Each
+    task holds only the runs its figure shows (what is sent when a worker process draws it)."""
+    if protocol == "spring":
+        return [("spring_static_force", spring_figure, (runs, result))]
+    if protocol == "mass":
+        return [("mass_responses", mass_figure, (runs, result))]
+    tasks = []
+    grid = [r for r in runs if r[2].labels.get("group") == "grid"]
+    for sc in sorted({float(s.labels["kpd_scale"]) for _, _, s in grid}, reverse=True):
+        sel = [r for r in grid if abs(float(r[2].labels["kpd_scale"]) - sc) < 1e-12]
+        tasks.append((f"step_grid_k{sc:g}".replace(".", "p"), step_grid_figure, (sel, sc, cfg.axes)))
+    cmp_runs = [r for r in runs if r[2].labels.get("group") == "comparison"]
+    if cmp_runs:
+        tasks.append(("step_comparison", step_comparison_figure, (cmp_runs, cfg.axes)))
+    return tasks
+
+
 def step_figures(runs, result: ProtocolResult, cfg) -> dict:
-    figs = {}
-    scales = sorted({float(s.labels["kpd_scale"]) for _, _, s in runs if s.labels.get("group") == "grid"}, reverse=True)
-    for sc in scales:
-        figs[f"step_grid_k{sc:g}".replace(".", "p")] = step_grid_figure(runs, sc, cfg.axes)
-    if any(s.labels.get("group") == "comparison" for _, _, s in runs):
-        figs["step_comparison"] = step_comparison_figure(runs, cfg.axes)
-    return figs
+    return {name: draw(*args) for name, draw, args in figure_tasks("step", runs, result, cfg)}
 
 
 # ----------------------------------------------------------------------------- spring figure
@@ -305,7 +317,7 @@ def spring_figure(runs, result: ProtocolResult):
     ax.grid(alpha=0.3, axis="y")
     ax.legend()
     grid_layout(fig)
-    return {"spring_static_force": fig}
+    return fig
 
 
 # ----------------------------------------------------------------------------- mass figure
@@ -371,7 +383,7 @@ def mass_figure(runs, result: ProtocolResult):
         dedupe_legend(r, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     fig.suptitle("Rendered desired mass on springs (thesis fig 6-3)")
     grid_layout(fig)  # with the legends outside, right of the axes
-    return {"mass_responses": fig}
+    return fig
 
 
 # ----------------------------------------------------------------------------- markdown
@@ -720,9 +732,10 @@ def markdown(protocol: str, runs, result: ProtocolResult, cfg, figures: Mapping[
 
 # ----------------------------------------------------------------------------- build
 def build(protocol: str, run_dirs: Sequence[str | Path], out_dir: str | Path, *, info: Mapping[str, Any] | None = None,
-          keep_figures: bool = False, progress=None) -> dict:
+          keep_figures: bool = False, progress=None, executor=None) -> dict:
     """Analyse the runs and write the report folder; returns ``{"dir", "result", "tables",
-    "figures" (Figure objects if ``keep_figures``, else names), "files"}``.
+    "figures" (Figure objects if ``keep_figures``, else names), "files"}``. ``executor``: a
+    process pool or Dask client whose workers draw all figures but the first (none: all here).
 
     ``progress``: a :class:`munin_cli.progress.Progress` to feed (phases "building the
     report: ..."), None for its own (shown when the build takes over 2 s), False for none."""
@@ -731,7 +744,7 @@ def build(protocol: str, run_dirs: Sequence[str | Path], out_dir: str | Path, *,
     own = progress is None
     prog = Progress(f"report {protocol}") if own else (progress or None)
     try:
-        out = _build(protocol, run_dirs, out_dir, info=info, keep_figures=keep_figures, prog=prog)
+        out = _build(protocol, run_dirs, out_dir, info=info, keep_figures=keep_figures, prog=prog, executor=executor)
     except BaseException:
         if own:
             prog.close()
@@ -741,15 +754,51 @@ def build(protocol: str, run_dirs: Sequence[str | Path], out_dir: str | Path, *,
     return out
 
 
+FIGURE_DPI = 100
+
+
+def _draw_figures(tasks, out_dir: Path, prog, *, keep: bool, executor=None) -> dict:
+    """Draw and write the figures of ``tasks`` (:func:`figure_tasks`) as ``<name>.png``;
+    returns ``{name: Figure}`` when ``keep`` (drawn here), else ``{name: None}``. With an
+    ``executor`` (the batch's process pool or Dask client) all figures but the first are drawn
+    by its workers (:func:`munin_cli.report.common.draw_png`, PNG bytes back) while this
+    process draws the first: the same bytes, a third to a half of the time on 2 cores (the step
+    report's four figures took 5.5 s one after the other)."""
+    from munin_cli.logs import write_atomic
+    from munin_cli.report.common import draw_png
+
+    n = len(tasks)
+    if keep or executor is None or n < 2:
+        out = {}
+        for k, (name, draw, args) in enumerate(tasks):
+            _phase(prog, f"building the report: drawing figure {k + 1}/{n}", at=0.7 + 0.3 * k / max(1, n))
+            fig = draw(*args)
+            save_figure(fig, out_dir / f"{name}.png", dpi=FIGURE_DPI, close=not keep)
+            out[name] = fig if keep else None
+        return out
+    _phase(prog, f"building the report: drawing {n} figures", at=0.7)
+    futures = [(name, executor.submit(draw_png, draw, args, FIGURE_DPI)) for name, draw, args in tasks[1:]]
+    name0, draw0, args0 = tasks[0]
+    save_figure(draw0(*args0), out_dir / f"{name0}.png", dpi=FIGURE_DPI)
+    for name, fut in futures:
+        write_atomic(out_dir / f"{name}.png", fut.result(), what="writing the report")
+    return {name: None for name, _, _ in tasks}
+
+
 def _phase(prog, name: str, total=None, unit=None, at: float = 0.0):
     if prog is not None:
         prog.phase(name, total=total, unit=unit, fraction=at)
 
 
-def _build(protocol, run_dirs, out_dir, *, info, keep_figures, prog) -> dict:
+def _build(protocol, run_dirs, out_dir, *, info, keep_figures, prog, executor=None) -> dict:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     _phase(prog, f"building the report: reading {len(run_dirs)} runs")
+    if executor is not None and not keep_figures:  # the workers import matplotlib meanwhile
+        from munin_cli.report.common import warm_plots
+
+        for _ in range(2):
+            executor.submit(warm_plots)
     memo_key = analysis_key(protocol, run_dirs)
     runs = load_runs(run_dirs)
     if not runs and runs.left_out:
@@ -764,28 +813,17 @@ def _build(protocol, run_dirs, out_dir, *, info, keep_figures, prog) -> dict:
     remember_analysis(memo_key, result, runs.left_out, runs.unfinished)
     _phase(prog, "building the report: drawing the figures", at=0.5)
     fig_runs = [r for r in runs if int(r[2].labels.get("repeat", 0)) == 0]  # one repeat in the figures
-    if protocol == "step":
-        figs = step_figures(fig_runs, result, cfg)
-    elif protocol == "spring":
-        figs = spring_figure(fig_runs, result)
-    else:
-        figs = mass_figure(fig_runs, result)
+    tasks = figure_tasks(protocol, fig_runs, result, cfg)
     extra = _thesis_tables(protocol, result)
     tables = dict(result.tables)
     tables.update(extra)
     files = []
     for name, df in tables.items():
         files.append(write_csv(df, out_dir, name))
-    md = markdown(protocol, runs, result, cfg, figs, extra)
+    md = markdown(protocol, runs, result, cfg, [name for name, _, _ in tasks], extra)
     stability = stability_lines(protocol, runs, result, cfg)
-    for k, (name, fig) in enumerate(figs.items()):
-        _phase(prog, f"building the report: writing figure {k + 1}/{len(figs)}", at=0.7 + 0.3 * k / max(1, len(figs)))
-        files.append(out_dir / f"{name}.png")
-        save_figure(fig, out_dir / f"{name}.png", dpi=100, close=False)
-    if not keep_figures:
-        plt = matplotlib_agg()
-        for fig in figs.values():
-            plt.close(fig)
+    figs = _draw_figures(tasks, out_dir, prog, keep=keep_figures, executor=executor)
+    files += [out_dir / f"{name}.png" for name, _, _ in tasks]
     files.append(write_text(out_dir / MARKDOWN_FILE, md))
     rinfo = {
         "kind": "validation",
