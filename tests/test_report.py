@@ -91,7 +91,9 @@ def test_analysis_memo_gives_the_analysis_of_unchanged_folders_only(built):
     for name in fresh.tables:
         pd.testing.assert_frame_equal(res.tables[name], fresh.tables[name])
     # a copy per caller: changing one does not change the next
-    res.tables[res.main].drop(res.tables[res.main].index, inplace=True)
+    t = res.tables[res.main]
+    t.loc[t.index[0], t.select_dtypes("float").columns[0]] = 1e9
+    res.tables.clear()
     again = recall_analysis(analysis_key("mass", dirs))[0]
     pd.testing.assert_frame_equal(again.tables[again.main], fresh.tables[fresh.main])
     # another setting, other folders, a changed folder: not recalled
