@@ -120,6 +120,37 @@ def test_an_authenticated_session_with_the_emulator(params, tmp_path):
         emu.stop()
 
 
+@pytest.mark.parametrize("key", [KEY, None], ids=["v2", "v1"])
+def test_enable_after_the_device_released_the_idle_session(params, tmp_path, key):
+    """A device releases a session that sends no command for ``release_timeout_s`` (the
+    emulator: 0.5 s; here 50 ms). A host that connected and then prepared its run for longer
+    (imports, the log writer's first Parquet write: on a loaded machine over 0.5 s) used to
+    send its enable commands in the released session, whose epoch the device then refused as
+    replayed: ``munin hold`` failed with "did not report enabled" about one run in ten (CI).
+    The host now starts a new session (a new epoch) when the device reports none bound."""
+    emu = DeviceEmulator(params, seed=12, watchdog_s=0.2, key=key, release_timeout_s=0.05).start()
+    try:
+        if key is not None:
+            keyfile = wire.key_path(tmp_path, params.name)
+            keyfile.parent.mkdir()
+            keyfile.write_text(key.hex() + "\n")
+            os.chmod(keyfile, 0o600)
+        dev = UdpDevice(params, *emu.address, timeout_s=0.2, data_dir=tmp_path, require_homing=False, realtime=False)
+        epoch0 = dev.epoch
+        t0 = time.monotonic()
+        while emu.report()["releases"] < 1 and time.monotonic() - t0 < 5:
+            time.sleep(0.01)
+        assert emu.report()["releases"] == 1 and emu.bound is None  # the idle session was released
+        _session(dev)
+        dev.close()
+        rep = emu.report()
+        assert rep["counters"]["accepted"] >= 50 and emu.t_first_enable_s < float("inf")
+        if key is not None:
+            assert dev.epoch > epoch0  # a new session, newer than the released one
+    finally:
+        emu.stop()
+
+
 def test_the_host_drops_forged_and_replayed_states(params):
     emu = DeviceEmulator(params, seed=4, watchdog_s=0.2, key=KEY).start()
     try:

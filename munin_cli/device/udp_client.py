@@ -257,6 +257,20 @@ class UdpDevice(HapticDevice):
             sock.setblocking(True)
         return got
 
+    def _answered(self, seq: int, deadline: float) -> bool:
+        """Whether a state that has applied command ``seq`` (a disabled command just sent) or a
+        later one arrives before ``deadline``, the disabled command repeated every 5 ms without
+        one (a lost datagram is not taken for a released session); the states read are noted."""
+        while perf() < deadline:
+            st = self._wait_state(min(deadline, perf() + 0.005))
+            if st is None:
+                self._send(0)
+                continue
+            self._note_state(st)
+            if st.last_cmd_seq >= seq:
+                return True
+        return False
+
     def _note_state(self, st: wire.State) -> None:
         self._state = st
         self._t_state = perf()
@@ -481,6 +495,19 @@ class UdpDevice(HapticDevice):
         self._send(0)
         # the device answers within a tick or two; allow the reply timeout if it is longer
         window_s = max(0.05, self.timeout_s)
+        if self.key is not None and not self._answered(self._cmd_seq, perf() + window_s):
+            # no state answers that command: an unbound device sends nothing (what waited in the
+            # socket is older). It released this session, idle for its release timeout (0.5 s)
+            # while this host prepared the run (on a loaded machine the imports and the log
+            # writer's first Parquet write can take that long), and refuses that session's
+            # epoch from now on as replayed: begin a new session (a DeviceTimeout if the device
+            # is really gone)
+            self.epoch = _next_epoch()
+            try:
+                self._connect()
+            except BaseException:
+                self._leave_realtime()
+                raise
         deadline = perf() + window_s
         while perf() < deadline:
             self._send(wire.FLAG_ENABLE, _ZERO4)
