@@ -13,8 +13,9 @@ for a Hann-windowed sinusoid, far less after zero padding). The thesis reports t
 FFT frequency without saying how it was read; its resolution with 30 s of data is 0.2 rad/s.
 
 Decay (:func:`fit_damped_sine`): least-squares fit of ``A exp(-s t) cos(w t + phi) + c``
-(variable projection: only ``s`` and ``w`` iterated) started from the FFT frequency; ``decay_1_s = s`` (envelope ``exp(-s t)``), and the fitted
-``w`` as a second frequency estimate.
+(variable projection: only ``s`` and ``w`` iterated) started from the FFT frequency;
+``decay_1_s = s`` (envelope ``exp(-s t)``), and the fitted ``w`` as a second frequency
+estimate.
 
 Predicted (:func:`predicted`): the dominant mode of the discrete closed loop of one axis
 (:func:`munin_cli.control.predict.spring_mode`) with the run's observer gains and filter,

@@ -268,9 +268,6 @@ def figure_tasks(protocol: str, runs, result: ProtocolResult, cfg) -> list[tuple
     return tasks
 
 
-def step_figures(runs, result: ProtocolResult, cfg) -> dict:
-    return {name: draw(*args) for name, draw, args in figure_tasks("step", runs, result, cfg)}
-
 
 # ----------------------------------------------------------------------------- spring figure
 def spring_figure(runs, result: ProtocolResult):
@@ -794,7 +791,9 @@ def _build(protocol, run_dirs, out_dir, *, info, keep_figures, prog, executor=No
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     _phase(prog, f"building the report: reading {len(run_dirs)} runs")
-    if executor is not None and not keep_figures:  # the workers import matplotlib meanwhile
+    if executor is not None and not keep_figures and protocol == "step":
+        # the workers import matplotlib meanwhile (step is the one report of several figures:
+        # spring and mass draw their one figure here, see _draw_figures)
         from munin_cli.report.common import warm_plots
 
         for _ in range(2):
