@@ -3,7 +3,10 @@
 1. The default protocol (protocols/friction.toml: 4 joints, 3 runs) on the simulator,
    realistic profile, end to end (sessions, Parquet logs, analysis, fit, table, report) in a
    temporary data folder. Goal: under 60 s on the 2-core lab machine. Prints the wall time,
-   the simulated motion time and their ratio, and the largest error against the logged truth.
+   the simulated motion time and their ratio, and the largest error against the logged truth;
+   then (issue 16: the same speed on every run path, the sweeps included) the compiled path
+   against the plain-Python reference (``MUNIN_NO_JIT=1``), alternating, after one warm-up
+   each: wall time of the whole identification and of its sessions (``engine.execute``).
 2. ``FrictionTable.torque(qdot)`` for 4 joints, the per-tick cost in a 1 kHz controller:
    median and p99 over N calls (default 100,000), with and without a reused output array.
 
@@ -76,9 +79,62 @@ def bench_lookup(n: int) -> None:
               f"p99 {np.percentile(us, 99):5.2f} us  (over {n} calls)")
 
 
+def bench_paths(rounds: int = 3) -> None:
+    """The identification on both paths: median wall time of the whole job and of its
+    sessions (the time inside ``engine.execute``), and the ratios."""
+    import os
+
+    import munin_cli.engine as engine
+    from munin_cli.commands.common import resolve_device
+    from munin_cli.context import Context
+    from munin_cli.jobs.friction import identify_friction
+
+    spec = resolve_device("sim", ROOT / "data" / "devices" / "munin.toml")
+    in_execute = [0.0]
+    execute = engine.execute
+
+    def timed_execute(*a, **k):
+        t0 = time.perf_counter()
+        try:
+            return execute(*a, **k)
+        finally:
+            in_execute[0] += time.perf_counter() - t0
+
+    engine.execute = timed_execute  # (the job imports it from the engine when it runs)
+    out = {"compiled": [], "reference": []}
+    try:
+        for r in range(rounds + 1):  # round 0: a warm-up run per path
+            for path in ("compiled", "reference") if r % 2 == 0 else ("reference", "compiled"):
+                old = os.environ.pop("MUNIN_NO_JIT", None)
+                if path == "reference":
+                    os.environ["MUNIN_NO_JIT"] = "1"
+                try:
+                    with tempfile.TemporaryDirectory() as tmp:
+                        ctx = Context(data_dir=Path(tmp) / "data", reports_dir=Path(tmp) / "reports")
+                        in_execute[0] = 0.0
+                        t0 = time.perf_counter()
+                        identify_friction(ctx, spec, ROOT / "protocols" / "friction.toml", profile="realistic", tag="bench", progress=False)
+                        wall = time.perf_counter() - t0
+                finally:
+                    os.environ.pop("MUNIN_NO_JIT", None)
+                    if old is not None:
+                        os.environ["MUNIN_NO_JIT"] = old
+                if r:
+                    out[path].append((wall, in_execute[0]))
+    finally:
+        engine.execute = execute
+    med = {p: (float(np.median([w for w, _ in v])), float(np.median([s for _, s in v]))) for p, v in out.items()}
+    print(f"identify-friction on both paths ({rounds} runs each, medians):")
+    for p, (w, s) in med.items():
+        print(f"  {p:9s} whole job {w:6.2f} s, sessions {s:6.2f} s")
+    print(f"  reference / compiled: whole job {med['reference'][0] / med['compiled'][0]:.2f}x, "
+          f"sessions {med['reference'][1] / med['compiled'][1]:.2f}x")
+
+
 def main(n: int = 100_000) -> None:
     bench_lookup(n)
     bench_identification()
+    bench_paths()
 
 
 if __name__ == "__main__":

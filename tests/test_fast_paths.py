@@ -630,3 +630,62 @@ def test_supervisor_check_is_the_reference(monkeypatch, params):
             monkeypatch.delenv("MUNIN_NO_JIT")
             assert a._ck is not None and b._ck is None
     assert fails >= {"'overspeed'", "'workspace'", "'nan'", "'estop'"}, fails
+
+
+# ----------------------------------------------------------------------------- joint PD
+@pytest.mark.parametrize("lead_in_s", [0.0, 0.05])
+def test_joint_pd_kernel_equals_the_reference_tick_by_tick(monkeypatch, lead_in_s):
+    """The friction sweeps' joint PD (munin_cli.fast JointPD against JointPD._step_k): the same
+    currents and logged values bit for bit, over a lead-in from a start away from the
+    reference, quantized angles, saturation (both signs), NaN and inf angles, ticks past the
+    end of the reference table, and after reset()."""
+    from munin_cli.control.joint_pd import JointPD, JointReference
+
+    ref = JointReference(
+        times_s=((0.0, 0.1, 0.6, 0.7, 1.2), (0.0, 0.2, 0.5), (0.0, 0.3), (0.0,)),
+        positions_rad=((1.0, 1.0, 1.5, 1.5, 1.0), (0.2, -0.4, -0.4), (0.0, 0.7), (0.3,)),
+    )
+    kw = dict(kp=[6.0, 5.0, 4.0, 3.0], kd=[0.075, 0.06, 0.05, 0.0], torque_per_amp=5.89 * 0.0389, current_limit=2.5,
+              sample_time_s=1e-3, velocity_filter_hz=40.0, n_samples=300, lead_in_s=lead_in_s)
+    rng = np.random.default_rng(7)
+    cpr = 11780 / (2 * math.pi)
+    qs = [np.round((np.array([1.02, 0.25, -0.01, 0.3]) + 0.01 * rng.standard_normal(4)) * cpr) / cpr for _ in range(400)]
+    qs[37] = np.array([1.0, math.nan, 0.0, 0.3])
+    qs[38] = np.array([5.0, -5.0, math.inf, 0.3])  # saturates both ways
+    qs[39] = np.array([-math.inf, 0.2, 0.0, 0.3])
+
+    def run():
+        pd_ = JointPD(ref, **kw)
+        out = []
+        for rep in range(2):
+            for k, q in enumerate(qs):
+                if k % 2:
+                    cur = pd_.step(type("S", (), {"q_rad": q})())
+                else:
+                    cur = pd_.step_k(k, q)
+                    pd_._tick += 1
+                out.append(_bits([float(v) for v in cur]))
+                out.append(_bits(list(pd_.log_values())))
+                out.append(_bits([float(v) for a in (pd_.q_ref, pd_.qdot_ref, pd_.qdot_hat, pd_.tau_cmd, pd_.current) for v in a]))
+            pd_.reset()
+        return pd_, out
+
+    with np.errstate(invalid="ignore"):  # the reference's inf - inf
+        (a, ra), (b, rb) = _both(monkeypatch, run)
+    assert a._fast is not None and b._fast is None
+    assert len(ra) == len(rb) == 2 * 3 * len(qs)
+    assert ra == rb
+    # the cases are really in the run: both current limits and NaN currents
+    currents = {v for row in ra[0::3] for v in row[1]}
+    bits = lambda x: ("f", np.float64(x).view(np.int64).item())  # noqa: E731
+    assert bits(2.5) in currents and bits(-2.5) in currents and bits(math.nan) in currents
+
+
+def test_joint_pd_kernel_refuses_a_bad_table():
+    from munin_cli import fast
+
+    k = fast.kernels()
+    if k is None:
+        pytest.skip(fast.status())
+    with pytest.raises(ValueError, match=r"shape \(n, 4\)"):
+        k.JointPD(np.zeros((5, 3)), np.zeros((5, 3)), [1.0] * 4, [0.0] * 4, [0.0] * 4, 0.1, 1e-3, 0.2, 2.5, 0)

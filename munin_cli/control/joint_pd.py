@@ -127,17 +127,45 @@ class JointPD:
         self._q_ref_tab, self._qd_ref_tab = reference.sample(self.ts, self.n_samples)
         self.q_start = reference.start_rad
         self.lead_in_ticks = max(0, int(round(lead_in_s / self.ts)))
+        self._fast = self._compiled()
         self.reset()
+
+    def _compiled(self):
+        """The compiled :meth:`step_k` (``munin_cli.fast``, ``JointPD``: the same operations
+        in the same order on the same tables), or None for the plain-Python reference
+        (``MUNIN_NO_JIT``, or no extension). The kernel then holds the tick's state."""
+        from munin_cli import fast
+
+        k = fast.kernels()
+        if k is None:
+            return None
+        return k.JointPD(self._q_ref_tab, self._qd_ref_tab, self.kp.tolist(), self.kd.tolist(),
+                         np.asarray(self.q_start, dtype=float).tolist(), self.alpha, self.ts, self.torque_per_amp,
+                         self.current_limit, self.lead_in_ticks)
 
     def reset(self) -> None:
         self._tick = 0
+        if self._fast is not None:
+            self._fast.reset()
         self._q_prev = None
         self._offset = np.zeros(N_JOINTS)
-        self.q_ref = np.zeros(N_JOINTS)
-        self.qdot_ref = np.zeros(N_JOINTS)
-        self.qdot_hat = np.zeros(N_JOINTS)
-        self.tau_cmd = np.zeros(N_JOINTS)
-        self.current = np.zeros(N_JOINTS)
+        self._q_ref = np.zeros(N_JOINTS)
+        self._qdot_ref = np.zeros(N_JOINTS)
+        self._qdot_hat = np.zeros(N_JOINTS)
+        self._tau_cmd = np.zeros(N_JOINTS)
+        self._current = np.zeros(N_JOINTS)
+
+    # the last tick's values (arrays of shape (4,)): the reference's, or the kernel's
+    def _value(self, i: int, name: str) -> np.ndarray:
+        if self._fast is not None:
+            return np.array(self._fast.values()[i])
+        return getattr(self, name)
+
+    q_ref = property(lambda self: self._value(0, "_q_ref"))
+    qdot_ref = property(lambda self: self._value(1, "_qdot_ref"))
+    qdot_hat = property(lambda self: self._value(2, "_qdot_hat"))
+    tau_cmd = property(lambda self: self._value(3, "_tau_cmd"))
+    current = property(lambda self: self._value(4, "_current"))
 
     def reference_at(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """(q_ref, qdot_ref) at tick k without the lead-in; holds after the last tick."""
@@ -157,14 +185,27 @@ class JointPD:
         :meth:`reset`; reads only ``sample.q_rad``."""
         k = self._tick
         self._tick = k + 1
-        return self.step_k(k, sample.q_rad)
+        f = self._fast
+        if f is not None:
+            return f.step_k(k, sample.q_rad)  # a list of 4 floats (the session takes either)
+        return self._step_k(k, sample.q_rad)
 
     def log_values(self) -> tuple:
-        return (*self.q_ref.tolist(), *self.qdot_ref.tolist(), *self.qdot_hat.tolist(), *self.tau_cmd.tolist())
+        f = self._fast
+        if f is not None:
+            return f.log_values()
+        return (*self._q_ref.tolist(), *self._qdot_ref.tolist(), *self._qdot_hat.tolist(), *self._tau_cmd.tolist())
 
     # -- pure step ----------------------------------------------------------------------------
     def step_k(self, k: int, q_rad) -> np.ndarray:
         """Currents [A] (4,) at tick ``k`` for measured positions ``q_rad`` (4,)."""
+        f = self._fast
+        if f is not None:
+            return np.array(f.step_k(k, q_rad))
+        return self._step_k(k, q_rad)
+
+    def _step_k(self, k: int, q_rad) -> np.ndarray:
+        """The reference of :meth:`step_k` (numpy on the 4 joints)."""
         q = np.asarray(q_rad, dtype=float)
         if self._q_prev is None:
             self._q_prev = q.copy()
@@ -178,11 +219,11 @@ class JointPD:
             q_ref = q_ref + w * self._offset
             qd_ref = qd_ref - self._offset / (self.lead_in_ticks * self.ts)
         qd_raw = (q - self._q_prev) / self.ts
-        self.qdot_hat += self.alpha * (qd_raw - self.qdot_hat)
+        self._qdot_hat += self.alpha * (qd_raw - self._qdot_hat)
         self._q_prev[:] = q
-        tau = self.kp * (q_ref - q) + self.kd * (qd_ref - self.qdot_hat)
-        self.q_ref = np.array(q_ref)
-        self.qdot_ref = np.array(qd_ref)
-        self.tau_cmd = tau
-        self.current = np.clip(tau / self.torque_per_amp, -self.current_limit, self.current_limit)
-        return self.current
+        tau = self.kp * (q_ref - q) + self.kd * (qd_ref - self._qdot_hat)
+        self._q_ref = np.array(q_ref)
+        self._qdot_ref = np.array(qd_ref)
+        self._tau_cmd = tau
+        self._current = np.clip(tau / self.torque_per_amp, -self.current_limit, self.current_limit)
+        return self._current

@@ -24,6 +24,8 @@ simulator and of the model core:
   stop's message is composed in Python from the numbers the kernel hands over, and inputs that
   are not plain numbers run the Python checks for that tick with the same state;
 - ``row``: the session loop's log row of a normal tick.
+- ``JointPD``: :meth:`munin_cli.control.joint_pd.JointPD.step_k` (the friction sweeps' joint
+  PD: lead-in, filtered backward-difference velocity, PD, clipping), holding the tick's state.
 
 The plain-Python code stays the reference: each compiled function is a transcription of it,
 with the same operations in the same order, so both give the same numbers bit for bit
@@ -46,7 +48,7 @@ from __future__ import annotations
 import os
 
 #: the extension's version this Python side speaks (``KERNELS_VERSION`` in _kernels.c)
-VERSION = 10
+VERSION = 11
 #: the environment variable that forces the plain-Python reference
 ENV_SWITCH = "MUNIN_NO_JIT"
 

@@ -23,7 +23,7 @@
 #include <string.h>
 #include <stdint.h>
 
-#define KERNELS_VERSION 10
+#define KERNELS_VERSION 11
 
 /* step() results */
 #define RC_OK 0
@@ -2955,6 +2955,210 @@ static PyTypeObject WatchType = {
     .tp_methods = Watch_methods,
 };
 
+/* ------------------------------------------------------------------------- joint PD (control/joint_pd.py) */
+/* JointPD.step_k of munin_cli/control/joint_pd.py (the friction sweeps' per-joint PD), the
+ * same operations in the same order: the reference tables (n x 4 float64, C order) are the
+ * Python object's own, held by buffer views for the kernel's life. */
+typedef struct {
+    PyObject_HEAD
+    Py_buffer qtab, qdtab;
+    int have_q, have_qd;
+    Py_ssize_t n;
+    double kp[4], kd[4], q_start[4];
+    double alpha, ts, tpa, lim;
+    long long lead;
+    int has_prev;
+    double q_prev[4], offset[4], qdot_hat[4], q_ref[4], qd_ref[4], tau[4], cur[4];
+} JPDObject;
+
+static void jpd_reset(JPDObject *self)
+{
+    self->has_prev = 0;
+    for (int j = 0; j < 4; j++) {
+        self->q_prev[j] = 0.0;
+        self->offset[j] = 0.0;
+        self->qdot_hat[j] = 0.0;
+        self->q_ref[j] = 0.0;
+        self->qd_ref[j] = 0.0;
+        self->tau[j] = 0.0;
+        self->cur[j] = 0.0;
+    }
+}
+
+static int jpd_table(PyObject *o, Py_buffer *view, Py_ssize_t *n)
+{
+    if (PyObject_GetBuffer(o, view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) return -1;
+    if (view->format == NULL || strcmp(view->format, "d") != 0 || view->ndim != 2 || view->shape[1] != 4 || view->shape[0] < 1) {
+        PyBuffer_Release(view);
+        PyErr_SetString(PyExc_ValueError, "expected a C-ordered float64 table of shape (n, 4), n >= 1");
+        return -1;
+    }
+    *n = view->shape[0];
+    return 0;
+}
+
+static int JPD_init(JPDObject *self, PyObject *args, PyObject *kwds)
+{
+    PyObject *qt, *qdt, *kp, *kd, *q0;
+    double alpha, ts, tpa, lim;
+    long long lead;
+    if (!PyArg_ParseTuple(args, "OOOOOddddL", &qt, &qdt, &kp, &kd, &q0, &alpha, &ts, &tpa, &lim, &lead)) return -1;
+    if (self->have_q) { PyBuffer_Release(&self->qtab); self->have_q = 0; }
+    if (self->have_qd) { PyBuffer_Release(&self->qdtab); self->have_qd = 0; }
+    Py_ssize_t n1, n2;
+    if (jpd_table(qt, &self->qtab, &n1) < 0) return -1;
+    self->have_q = 1;
+    if (jpd_table(qdt, &self->qdtab, &n2) < 0) return -1;
+    self->have_qd = 1;
+    if (n1 != n2) {
+        PyErr_SetString(PyExc_ValueError, "expected position and velocity tables of the same length");
+        return -1;
+    }
+    if (seq_doubles(kp, self->kp, 4) < 0 || seq_doubles(kd, self->kd, 4) < 0 || seq_doubles(q0, self->q_start, 4) < 0) return -1;
+    self->n = n1;
+    self->alpha = alpha;
+    self->ts = ts;
+    self->tpa = tpa;
+    self->lim = lim;
+    self->lead = lead;
+    jpd_reset(self);
+    return 0;
+}
+
+static void JPD_dealloc(JPDObject *self)
+{
+    if (self->have_q) PyBuffer_Release(&self->qtab);
+    if (self->have_qd) PyBuffer_Release(&self->qdtab);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+static PyObject *list4(const double v[4])
+{
+    PyObject *l = PyList_New(4);
+    if (l == NULL) return NULL;
+    for (int j = 0; j < 4; j++) {
+        PyObject *f = PyFloat_FromDouble(v[j]);
+        if (f == NULL) {
+            Py_DECREF(l);
+            return NULL;
+        }
+        PyList_SET_ITEM(l, j, f);
+    }
+    return l;
+}
+
+/* step_k(k, q_rad) -> the currents [A] as a list of 4 floats */
+static PyObject *JPD_step_k(JPDObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "step_k(k, q_rad)");
+        return NULL;
+    }
+    if (!self->have_q || !self->have_qd) {
+        PyErr_SetString(PyExc_RuntimeError, "JointPD kernel not initialised");
+        return NULL;
+    }
+    long long k = PyLong_AsLongLong(args[0]);
+    if (k == -1 && PyErr_Occurred()) return NULL;
+    double q[4];
+    if (seq_doubles(args[1], q, 4) < 0) return NULL;
+    if (!self->has_prev) {
+        memcpy(self->q_prev, q, sizeof q);
+        self->has_prev = 1;
+        if (self->lead > 0)
+            for (int j = 0; j < 4; j++) self->offset[j] = q[j] - self->q_start[j];
+    }
+    Py_ssize_t kk = k < (long long)self->n ? (Py_ssize_t)k : self->n - 1;
+    if (kk < 0) kk += self->n; /* numpy's negative index, as the reference's table[kk] */
+    if (kk < 0) {
+        PyErr_SetString(PyExc_IndexError, "tick index out of the reference table");
+        return NULL;
+    }
+    const double *qr = (const double *)self->qtab.buf + 4 * kk;
+    const double *qdr = (const double *)self->qdtab.buf + 4 * kk;
+    double r[4], rd[4];
+    if (self->lead > 0 && k < self->lead) {
+        double w = 1.0 - (double)k / (double)self->lead;
+        double den = (double)self->lead * self->ts;
+        for (int j = 0; j < 4; j++) {
+            r[j] = qr[j] + w * self->offset[j];
+            rd[j] = qdr[j] - self->offset[j] / den;
+        }
+    } else {
+        for (int j = 0; j < 4; j++) {
+            r[j] = qr[j];
+            rd[j] = qdr[j];
+        }
+    }
+    double lim = self->lim;
+    for (int j = 0; j < 4; j++) {
+        double raw = (q[j] - self->q_prev[j]) / self->ts;
+        self->qdot_hat[j] = self->qdot_hat[j] + self->alpha * (raw - self->qdot_hat[j]);
+        self->q_prev[j] = q[j];
+        double t = self->kp[j] * (r[j] - q[j]) + self->kd[j] * (rd[j] - self->qdot_hat[j]);
+        self->tau[j] = t;
+        self->q_ref[j] = r[j];
+        self->qd_ref[j] = rd[j];
+        double c = t / self->tpa;
+        /* np.clip: max with the lower bound, then min with the upper; NaN stays NaN */
+        if (!isnan(c)) {
+            c = c > -lim ? c : -lim;
+            c = c < lim ? c : lim;
+        }
+        self->cur[j] = c;
+    }
+    return list4(self->cur);
+}
+
+/* log_values() -> (q_ref x4, qdot_ref x4, qdot_hat x4, tau_cmd x4) */
+static PyObject *JPD_log_values(JPDObject *self, PyObject *unused)
+{
+    PyObject *t = PyTuple_New(16);
+    if (t == NULL) return NULL;
+    const double *parts[4] = {self->q_ref, self->qd_ref, self->qdot_hat, self->tau};
+    for (int i = 0; i < 4; i++)
+        for (int j = 0; j < 4; j++) {
+            PyObject *f = PyFloat_FromDouble(parts[i][j]);
+            if (f == NULL) {
+                Py_DECREF(t);
+                return NULL;
+            }
+            PyTuple_SET_ITEM(t, 4 * i + j, f);
+        }
+    return t;
+}
+
+/* values() -> (q_ref, qdot_ref, qdot_hat, tau_cmd, current): five lists of 4 */
+static PyObject *JPD_values(JPDObject *self, PyObject *unused)
+{
+    return Py_BuildValue("(NNNNN)", list4(self->q_ref), list4(self->qd_ref), list4(self->qdot_hat), list4(self->tau), list4(self->cur));
+}
+
+static PyObject *JPD_reset_py(JPDObject *self, PyObject *unused)
+{
+    jpd_reset(self);
+    Py_RETURN_NONE;
+}
+
+static PyMethodDef JPD_methods[] = {
+    {"step_k", (PyCFunction)(void (*)(void))JPD_step_k, METH_FASTCALL, "JointPD.step_k, compiled (currents as a list)"},
+    {"log_values", (PyCFunction)JPD_log_values, METH_NOARGS, "JointPD.log_values"},
+    {"values", (PyCFunction)JPD_values, METH_NOARGS, "the last tick's q_ref, qdot_ref, qdot_hat, tau_cmd, current"},
+    {"reset", (PyCFunction)JPD_reset_py, METH_NOARGS, "JointPD.reset's state"},
+    {NULL, NULL, 0, NULL},
+};
+
+static PyTypeObject JPDType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "munin_cli.fast._kernels.JointPD",
+    .tp_basicsize = sizeof(JPDObject),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_new = PyType_GenericNew,
+    .tp_init = (initproc)JPD_init,
+    .tp_dealloc = (destructor)JPD_dealloc,
+    .tp_methods = JPD_methods,
+};
+
 /* ------------------------------------------------------------------------- session log row */
 /* row(parts...) -> tuple: the session loop's log row, the items of each part in order. Tuples
  * and lists give their items as they are; float64 arrays of one dimension their values as
@@ -3064,7 +3268,7 @@ static struct PyModuleDef kernels_module = {
 PyMODINIT_FUNC PyInit__kernels(void)
 {
     if (PyType_Ready(&CoreType) < 0 || PyType_Ready(&FKType) < 0 || PyType_Ready(&PlantType) < 0 || PyType_Ready(&TickType) < 0
-        || PyType_Ready(&SupType) < 0 || PyType_Ready(&WatchType) < 0) return NULL;
+        || PyType_Ready(&SupType) < 0 || PyType_Ready(&WatchType) < 0 || PyType_Ready(&JPDType) < 0) return NULL;
     str_hist_q = PyUnicode_InternFromString("_hist_q");
     str_hist_p = PyUnicode_InternFromString("_hist_p");
     str_k = PyUnicode_InternFromString("_k");
@@ -3082,6 +3286,7 @@ PyMODINIT_FUNC PyInit__kernels(void)
     if (PyModule_AddObjectRef(m, "Core", (PyObject *)&CoreType) < 0 || PyModule_AddObjectRef(m, "FK", (PyObject *)&FKType) < 0
         || PyModule_AddObjectRef(m, "Plant", (PyObject *)&PlantType) < 0 || PyModule_AddObjectRef(m, "Tick", (PyObject *)&TickType) < 0 || PyModule_AddObjectRef(m, "Supervise", (PyObject *)&SupType) < 0
         || PyModule_AddObjectRef(m, "Watch", (PyObject *)&WatchType) < 0
+        || PyModule_AddObjectRef(m, "JointPD", (PyObject *)&JPDType) < 0
         || PyModule_AddIntConstant(m, "VERSION", KERNELS_VERSION) < 0 || PyModule_AddIntConstant(m, "NOISE_BLOCK", NOISE_BLOCK) < 0) {
         Py_DECREF(m);
         return NULL;

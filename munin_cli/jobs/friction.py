@@ -137,7 +137,8 @@ def identify_friction(
                 raise_for(res, f"friction run {session.tag}")
                 completed += 1
                 fprog.finish_session(res.n_samples)
-                _, df = logs.read_run(res.run_dir, columns=[c for c in _LOG_COLUMNS if c in logs.read_meta(res.run_dir)["columns"]])
+                logged = set(logs.read_meta(res.run_dir)["columns"])  # (once: run.toml holds the plan's knots)
+                _, df = logs.read_run(res.run_dir, columns=[c for c in _LOG_COLUMNS if c in logged])
                 logs_in.append((session, df))
         except Interrupted:
             raise

@@ -27,7 +27,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from munin_cli.friction_store import StoredTable
-from munin_cli.report.common import use_report_style
+from munin_cli.report.common import grid_layout, use_report_style
 from munin_cli.protocols.friction import FIT_PARAMS, fit_torque
 
 _DIRS = (("pos", "+", 1.0), ("neg", "-", -1.0))
@@ -76,7 +76,7 @@ def joint_figure(st: StoredTable, j: int) -> Figure:
     ax.set_title(f"Joint {j} friction ({st.id})")
     ax.grid(True, alpha=0.3)
     ax.legend(loc="lower right")  # the lower right quadrant is empty (friction opposes the motion)
-    fig.tight_layout()
+    grid_layout(fig)  # tight_layout's margins from the label sizes (it measured every artist: 85 ms of 120 per figure)
     return fig
 
 
