@@ -73,3 +73,49 @@ def test_each_write_uses_a_unique_temporary_name_fsynced_before_the_rename(tmp_p
         assert ("fsync", "validations") in events[j:]
     assert not [f for f in jv.validations_dir(tmp_path).iterdir() if f.name.startswith(".")]
     assert jv._read_states(tmp_path)[0]["status"] == "done"
+
+
+def _resume_after_losing_one_run(tmp_path, monkeypatch, relative_plans: bool):
+    """A complete 4-run mass validation from a relative protocol file path, its state set back
+    to interrupted and one run folder removed: the resume runs that one run only."""
+    import shutil
+    import tomllib
+
+    from conftest import REPO_ROOT
+    from munin_cli.model.params import load_device
+
+    text = (REPO_ROOT / "protocols" / "mass.toml").read_text(encoding="utf-8")
+    text = text.replace("md_kg = [0.2, 1.0, 6.0]", "md_kg = [0.2, 1.0]").replace("duration_s = 8.0 ", "duration_s = 1.0 ")
+    (tmp_path / "mass_short.toml").write_text(text, encoding="utf-8")
+    monkeypatch.chdir(tmp_path)
+    params = load_device(REPO_ROOT / "data" / "devices" / "munin.toml")
+    d, r = tmp_path / "d", tmp_path / "r"
+    first = jv.run_validation("mass", params, d, r, protocol_file=Path("mass_short.toml"), progress=False)
+    assert len(first["runs"]) == 4
+    vid = first["validation"]
+    if relative_plans:  # as recorded before the path was resolved: the plans say mass_short.toml
+        for rd in first["run_dirs"]:
+            f = Path(rd) / "run.toml"
+            f.write_text(f.read_text().replace(str(tmp_path / "mass_short.toml"), "mass_short.toml"))
+        assert 'protocol_file = "mass_short.toml"' in (Path(first["run_dirs"][0]) / "run.toml").read_text()
+    state_file = jv.validations_dir(d) / f"{vid}.toml"
+    state = tomllib.loads(state_file.read_text())
+    jv._write_state(d, {**state, "status": "interrupted"})
+    shutil.rmtree(first["run_dirs"][2])
+    # the kept runs by their run.toml's inode and mtime (a rerun in the same second gets the
+    # removed run's id again)
+    stamp = lambda: {(f.stat().st_ino, f.stat().st_mtime_ns) for f in (d / "runs").glob("*/run.toml")}  # noqa: E731
+    before = stamp()
+    again = jv.run_validation("mass", params, d, r, resume=vid, progress=False)
+    after = stamp()
+    assert len(again["runs"]) == 4 and len(before) == 3 and len(after) == 4
+    assert before <= after, "a complete run was run again"
+    return again
+
+
+def test_resume_from_a_relative_protocol_file_keeps_the_complete_runs(tmp_path, monkeypatch):
+    _resume_after_losing_one_run(tmp_path, monkeypatch, relative_plans=False)
+
+
+def test_resume_keeps_runs_whose_plans_recorded_a_relative_path(tmp_path, monkeypatch):
+    _resume_after_losing_one_run(tmp_path, monkeypatch, relative_plans=True)

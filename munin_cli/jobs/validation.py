@@ -159,7 +159,10 @@ def run_validation(
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise InputError(f"seed: expected an integer >= 0, got {seed!r}")
     mod = rv.PROTOCOLS[protocol]
-    pf = Path(protocol_file) if protocol_file is not None else default_protocol_file(protocol)
+    # one spelling of the file in the state and in every plan (a relative default such as
+    # protocols/step.toml in the plans against the absolute path in the state made a resume
+    # find none of the complete runs, and run them all again)
+    pf = (Path(protocol_file) if protocol_file is not None else default_protocol_file(protocol)).resolve()
     cfg = mod.load_config(pf)
     group = state["validation"] if state else logs.make_run_id(protocol, tag, logs.utc_now())
     if repeats is None:
@@ -252,6 +255,8 @@ def _complete_runs(data_dir, group: str, plans, *, include_unfinished: bool = Fa
         except Exception:  # a damaged or half-written folder is not a complete run
             continue
         i = int(plan.labels.get("validation_index", -1))
+        if plan.protocol_file and not Path(plan.protocol_file).is_absolute():  # (runs recorded before the path was resolved)
+            plan = plan.replace(protocol_file=str(Path(plan.protocol_file).resolve()))
         if 0 <= i < len(plans) and plan == plans[i]:
             (out if meta.get("end_reason") == "completed" else unfinished)[i] = Path(d)
     if include_unfinished:
