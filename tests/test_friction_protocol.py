@@ -286,7 +286,9 @@ def test_compare_flags_exactly_the_changed_joint():
     cmp = pf.compare(*a, *b)
     assert [c["changed"] for c in cmp["joints"]] == [False, False, True, False]
     c3 = cmp["joints"][2]
-    assert c3["max_difference_Nm"] == pytest.approx(0.004, abs=5e-4)
+    assert abs(c3["max_difference_Nm"]) == pytest.approx(0.004, abs=5e-4)
+    lo, hi = c3["ci95_at_max_Nm"]
+    assert lo <= c3["max_difference_Nm"] <= hi  # signed like its confidence interval
     assert c3["n_flagged"] == c3["n_velocities"] == 8  # the dropped near-zero rows are not compared
 
 

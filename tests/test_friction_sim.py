@@ -106,13 +106,14 @@ def test_cable_replaced_flags_exactly_joint_2(ident, run_cli):
     j2 = out["joints"][1]
     # Coulomb +50% on 12.5-13.2 mN m: several mN m, its whole 95 % CI far above the 2 mN m
     # floor, and significant after the Holm correction
-    assert j2["max_difference_Nm"] > 0.005
+    assert abs(j2["max_difference_Nm"]) > 0.005
     lo, hi = j2["ci95_at_max_Nm"]
     assert min(abs(lo), abs(hi)) > 0.002 and (lo > 0) == (hi > 0)
+    assert lo <= j2["max_difference_Nm"] <= hi  # the difference and its CI have the same sign (it was reported as |B - A|)
     assert j2["p_holm_at_max"] < 1e-3
     for c in out["joints"]:
         if c["joint"] != 2:
-            assert c["max_difference_Nm"] < 0.5e-3
+            assert abs(c["max_difference_Nm"]) < 0.5e-3
 
 
 def test_repeat_identifications_agree_within_the_spread(ident, run_cli):

@@ -125,7 +125,7 @@ def register(app: typer.Typer) -> None:
             lo, hi = c["ci95_at_max_Nm"]
             typer.echo(
                 f"  joint {c['joint']}: {'CHANGED' if c['changed'] else 'unchanged'}  largest B-A "
-                f"{c['max_difference_Nm'] * 1e3:.3f} mN m at {c['max_difference_at_rad_s']:+g} rad/s "
+                f"{c['max_difference_Nm'] * 1e3:+.3f} mN m at {c['max_difference_at_rad_s']:+g} rad/s "
                 f"(95 % CI [{lo * 1e3:+.3f}, {hi * 1e3:+.3f}] mN m, Holm p {c['p_holm_at_max']:.2g}); "
                 f"{c['n_flagged']}/{c['n_velocities']} velocities flagged"
             )

@@ -774,7 +774,7 @@ def compare(
             {
                 "joint": j,
                 "changed": any(r["flagged"] for r in rj),
-                "max_difference_Nm": float(abs(d[imax])) if imax >= 0 else math.nan,
+                "max_difference_Nm": float(d[imax]) if imax >= 0 else math.nan,  # B - A where |B - A| is largest (signed, as its CI)
                 "max_difference_at_rad_s": float(rj[imax]["velocity_rad_s"]) if imax >= 0 else math.nan,
                 "ci95_at_max_Nm": [float(rj[imax]["ci95_lo"]), float(rj[imax]["ci95_hi"])] if imax >= 0 else [math.nan, math.nan],
                 "p_holm_at_max": float(rj[imax]["p_holm"]) if imax >= 0 else math.nan,

@@ -252,7 +252,7 @@ def compare_markdown(a: StoredTable, b: StoredTable, comparison: Mapping[str, An
     for c in comparison["joints"]:
         lo, hi = c["ci95_at_max_Nm"]
         lines.append(
-            f"| {c['joint']} | {'yes' if c['changed'] else 'no'} | {c['max_difference_Nm'] * 1e3:.3f} | "
+            f"| {c['joint']} | {'yes' if c['changed'] else 'no'} | {c['max_difference_Nm'] * 1e3:+.3f} | "
             f"{c['max_difference_at_rad_s']:+g} | [{lo * 1e3:+.3f}, {hi * 1e3:+.3f}] | {c['p_holm_at_max']:.2g} | "
             f"{c['n_flagged']} of {c['n_velocities']} |"
         )
