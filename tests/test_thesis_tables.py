@@ -126,9 +126,21 @@ def _fake_result(tables):
 
 
 class _Spec:
-    def __init__(self, name, duration_s=8.0):
+    def __init__(self, name, duration_s=8.0, labels=None):
         self.name = name
         self.duration_s = duration_s
+        self.labels = labels or {}
+
+
+def test_the_saturation_note_says_which_share_and_which_repeat():
+    from munin_cli.report.validation import stability_lines
+
+    sat = pd.DataFrame({"t_s": np.arange(10) * 1e-3, "saturation_gain": [1.0] * 6 + [0.8] * 4})
+    runs = [({"run_id": f"r{k}", "end_reason": "completed"}, sat, _Spec("grid-k1-z0.2-x", 1.0, {"repeat": k})) for k in range(2)]
+    st = pd.DataFrame({"settling_s": [0.1, 0.1]})
+    text = "\n".join(stability_lines("step", runs, _fake_result({"steps": st})))
+    assert "grid-k1-z0.2-x (repeat 1) 40.0 %" in text and "grid-k1-z0.2-x (repeat 2) 40.0 %" in text
+    assert "share of the whole run's ticks (the table's saturated_pct: of the ticks after the step)" in text
 
 
 def test_report_text_names_a_growing_oscillation_and_saturation():

@@ -529,16 +529,21 @@ def stability_lines(protocol: str, runs, result: ProtocolResult, cfg=None) -> li
             if osc:
                 L.append(f"- **Not settled at the end** (inside the band on average, still moving through it): {'; '.join(osc)}.")
     sat_rows = []
+    rep = lambda spec: int((getattr(spec, "labels", None) or {}).get("repeat", 0) or 0)  # noqa: E731
+    repeated = any(rep(spec) > 0 for _, _, spec in runs)
     for meta, df, spec in runs:
         m = saturated_mask(df)
         if m.size and m.any():
-            sat_rows.append((100.0 * float(m.mean()), spec.name, meta.get("run_id", "")))
+            name = spec.name + (f" (repeat {rep(spec) + 1})" if repeated else "")
+            sat_rows.append((100.0 * float(m.mean()), name, meta.get("run_id", "")))
     if sat_rows:
         sat_rows.sort(reverse=True)
         worst = ", ".join(f"{name} {pct:.1f} %" for pct, name, _ in sat_rows[:6])
         more = f" and {len(sat_rows) - 6} more" if len(sat_rows) > 6 else ""
+        # (the step table's saturated_pct counts the ticks after the jump only)
+        whole = "share of the whole run's ticks" + (" (the table's saturated_pct: of the ticks after the step)" if protocol == "step" else "")
         L.append(f"- **Saturation**: the motor currents were limited (saturation gain < 1) in {len(sat_rows)} of {len(runs)} runs: "
-                 f"share of ticks {worst}{more}. While saturated the handle does not render the desired dynamics "
+                 f"{whole} {worst}{more}. While saturated the handle does not render the desired dynamics "
                  "(red segments in the figures).")
     unfinished = {e["run_id"]: e for e in getattr(runs, "unfinished", [])}
     for meta, _df, spec in runs:
