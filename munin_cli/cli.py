@@ -168,11 +168,50 @@ def _plain_flags(cmd) -> None:
             params.append(ho)
     except Exception:  # pragma: no cover - another click: --help keeps its look
         pass
+    rich = _rich_help()
+    if rich:
+        cmd.help = _help_text(cmd.help)
     for p in params:
         if getattr(p, "is_flag", False) and getattr(p, "metavar", None) is None:
             p.metavar = ""
+        if rich and isinstance(getattr(p, "help", None), str):
+            p.help = _escape_markup(p.help)
     for sub in getattr(cmd, "commands", {}).values():
         _plain_flags(sub)
+
+
+def _rich_help() -> bool:
+    """Whether typer renders the help with rich markup (its default when rich is there)."""
+    try:
+        import typer.core as tc
+
+        return bool(getattr(tc, "HAS_RICH", False)) and getattr(tc, "DEFAULT_MARKUP_MODE", None) == "rich"
+    except Exception:  # pragma: no cover - another typer
+        return False
+
+
+_MARKUP_TAG = re.compile(r"(\\*)(\[[a-z#/@][^[]*?])")
+
+
+def _escape_markup(text: str) -> str:
+    """The help texts are plain text: a bracketed word such as ``[kg]``, ``[plan]`` or
+    ``.[cluster]`` would be read as rich markup and vanish (rich.markup.escape's rule)."""
+    out = _MARKUP_TAG.sub(lambda m: f"{m.group(1)}{m.group(1)}\\{m.group(2)}", text)
+    return out + "\\" if out.endswith("\\") and not out.endswith("\\\\") else out
+
+
+def _help_text(text):
+    """A command's help as typer's rich mode shows it: markup escaped, and the first
+    paragraph (the line in a group's command list) one line, as plain click would wrap it
+    (rich mode keeps the docstring's line breaks: "store them as the active / observer")."""
+    if not isinstance(text, str) or not text:
+        return text
+    import inspect
+
+    first, sep, rest = inspect.cleandoc(text).partition("\n\n")
+    if not first.startswith("\b"):
+        first = " ".join(first.split("\n"))
+    return _escape_markup(first + sep + rest)
 
 
 _TYPE_WORDS = {"float": "a number", "integer": "an integer", "int": "an integer", "boolean": "true or false",

@@ -407,3 +407,33 @@ def test_a_reply_timeout_stop_says_what_to_check(run_cli, tmp_path):
     assert r.exit_code == 1, r.stderr
     text = r.stderr
     assert "device_fault" in text and "safety.reply_timeout_s" in text and "munin hold" in text, text
+
+
+def test_bracketed_words_in_help_are_shown(run_cli):
+    """Help texts are plain text: a lowercase bracketed word (``[kg]``, ``[plan]``,
+    ``'.[cluster]'``) was read as rich markup and vanished from --help; and a command's first
+    paragraph shows as one line in its group's list (not broken where the docstring wraps)."""
+    import re
+
+    import typer
+
+    from munin_cli.cli import app
+
+    def walk(cmd, path=()):
+        yield path, cmd
+        for name, sub in sorted(getattr(cmd, "commands", {}).items()):
+            yield from walk(sub, path + (name,))
+
+    seen = 0
+    for path, cmd in walk(typer.main.get_command(app)):
+        texts = [p.help for p in cmd.params if isinstance(getattr(p, "help", None), str)] + [cmd.help or ""]
+        words = {w for t in texts for w in re.findall(r"\[[a-z#/@][^\[\]\s]*\]", t)}
+        if not words:
+            continue
+        out = " ".join(run_cli(*path, "--help").stdout.split())
+        for w in words:
+            seen += 1
+            assert w in out, (path, w)
+    assert seen >= 4  # [kg], [s], [plan], [cluster], ...
+    top = " ".join(run_cli("--help").stdout.replace("│", " ").split())
+    assert "store them as the active observer, and print" in top
