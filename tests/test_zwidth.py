@@ -69,18 +69,24 @@ def test_simulated_verdicts_far_inside_and_outside_for_two_designs(munin_device,
     assert got == expect
 
 
-def test_explorer_map_limits_file_and_guard(run_cli, tmp_path):
+def test_explorer_map_limits_file_and_guard(run_cli, tmp_path, monkeypatch):
     """A small map from the command line; the active limits file then refuses on hardware a
     point the thesis box allows (no damping: KDd = 0 at half the box's stiffness), and lets a
-    damped point through."""
+    damped point through. Its progress goes to stderr as plain lines when stderr is not a
+    terminal (it said nothing there before)."""
     import json
 
+    from munin_cli import progress
+
+    monkeypatch.setattr(progress, "DELAY_S", 0.0)  # a small map is over before the 2 s of a real one
     d = tmp_path / "d"
     r = run_cli("--data-dir", d, "--reports-dir", tmp_path / "r", "explore-limits", "--md", "0.2,1", "--rays", "4", "--steps", "3",
                 "--workers", "1", "--json")
     assert r.exit_code == 0, r.stderr
     out = json.loads(r.stdout.strip().splitlines()[-1])
     assert out["runs"] == 2 * 4 * 3 and (tmp_path / "r").exists()
+    lines = [ln for ln in r.stderr.splitlines() if ln.startswith("munin: explore-limits:")]
+    assert any("simulating:" in ln and "/24 runs" in ln for ln in lines) and lines[-1].startswith("munin: explore-limits: done in"), r.stderr
     from munin_cli import limits_store
 
     lim = limits_store.load_active(d / "limits")

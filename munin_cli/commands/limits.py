@@ -44,12 +44,25 @@ def register(app: typer.Typer) -> None:
         c = ctx_obj(ctx)
         spec = resolve_device(device, device_file, c)
         mds = [float(v) for v in parse_vector(md, len(md.split(",")), "--md", names="desired masses [kg], comma-separated")]
-        with make_executor(workers, scheduler) as ex:
-            out = explore_limits(c, spec, md_kg=mds, axis=axis, design=design, profile=profile, rays=rays, steps=steps, seed=seed,
-                                 executor=ex if not spec.is_hardware else None, keep_runs=keep_runs, activate=not no_activate,
-                                 progress=None if json_out or not sys.stderr.isatty() else _bar(),
-                                 hardware={"yes": yes, "hold_s": hold_s, "current_limit_A": current_limit,
-                                           "command_line": ["munin", *sys.argv[1:]]})
+        from munin_cli.progress import Progress
+
+        # the project's progress (a bar on a terminal, plain lines otherwise or with --quiet);
+        # on hardware plain lines, which do not fight the operator's prompts
+        with Progress("explore-limits", phase="predicting the boundary", mode_="plain" if spec.is_hardware else None) as prog:
+            seen = {"total": None}
+
+            def feed(done, total):
+                if seen["total"] != total:
+                    seen["total"] = total
+                    prog.phase("stepping the points" if spec.is_hardware else "simulating", total=total,
+                               unit="points" if spec.is_hardware else "runs")
+                prog.update(done, fraction=done / total if total else None)
+
+            with make_executor(workers, scheduler) as ex:
+                out = explore_limits(c, spec, md_kg=mds, axis=axis, design=design, profile=profile, rays=rays, steps=steps, seed=seed,
+                                     executor=ex if not spec.is_hardware else None, keep_runs=keep_runs, activate=not no_activate,
+                                     progress=feed, hardware={"yes": yes, "hold_s": hold_s, "current_limit_A": current_limit,
+                                                              "command_line": ["munin", *sys.argv[1:]]})
         if json_out:
             print_json({k: v for k, v in out.items() if k not in ("points", "boundary", "box")})
             return
@@ -63,13 +76,3 @@ def register(app: typer.Typer) -> None:
                   + ", ".join(f"{p:.0f} deg {r:.2f}" for p, r in zip(sel.phi_deg, sel.r_sim_stable)))
         print(f"{out['runs']} runs ({out['runs_per_s']:.1f} runs/s); {out['disagreements']} of {out['judged']} judged points disagree "
               f"with the prediction; report {out['report']}; limits {out['limits']}")
-
-
-def _bar():
-    def show(done, total):
-        sys.stderr.write(f"\rexplore-limits {done}/{total} runs")
-        if done >= total:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
-
-    return show
