@@ -128,6 +128,9 @@ def test_second_campaign_compares_with_the_first(campaigns):
     assert mass.baseline_dominant_rad_s.notna().all()
     md = (rep / "report.md").read_text()
     assert first["campaign_id"] in md
+    # the summary counts the rows not tested (2 repeats on each side: every row is tested)
+    assert {"step_compare", "spring_compare", "mass_compare"} <= set(second["untested"]) <= set(second["changed"])
+    assert not any(second["untested"].values())
 
 
 def test_munin_report_rebuilds_the_campaign_report(campaigns, tmp_path):

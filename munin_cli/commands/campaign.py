@@ -90,8 +90,13 @@ def register(app: typer.Typer) -> None:
         if out.get("stopped"):
             print(f"campaign {out['campaign_id']}: {out['stopped']}")
             return
-        changed = ", ".join(f"{k}: {n} of {out.get('compared', {}).get(k, '?')} rows changed" for k, n in out["changed"].items()) or "nothing compared"
-        print(f"campaign {out['campaign_id']} in {out['wall_s']:.1f} s ({out['repeats']} repeats); baseline {out['baseline'] or 'none'}; "
+        def said(k, n):
+            untested = out.get("untested", {}).get(k, 0)
+            return f"{k}: {n} of {out.get('compared', {}).get(k, '?')} rows changed" + (f" ({untested} not tested)" if untested else "")
+
+        changed = ", ".join(said(k, n) for k, n in out["changed"].items()) or "nothing compared"
+        reps = out["repeats"]
+        print(f"campaign {out['campaign_id']} in {out['wall_s']:.1f} s ({reps} repeat{'' if reps == 1 else 's'}); baseline {out['baseline'] or 'none'}; "
               f"{changed}; report {out['report']}")
 
     @camp.command("list")

@@ -87,9 +87,13 @@ def _regenerate(p: Path, target: str, runs_dir: Path, reports_dir: Path, out: Pa
         kind = info.get("kind", "validation")
         dest = Path(out) if out is not None else p
         if kind == "campaign":
+            from munin_cli.progress import Progress
             from munin_cli.report.campaign import rebuild
 
-            return rebuild(p, dest, runs_dir=runs_dir)
+            # (one phase: the validations' logs read and analysed again, then the report; it
+            # said nothing for the 9 s this takes after a default campaign)
+            with Progress("report campaign", phase="reading and analysing the campaign's runs"):
+                return rebuild(p, dest, runs_dir=runs_dir)
         runs, dirs = info.get("runs", []), info.get("run_dirs", [])
         if not isinstance(runs, list) or not isinstance(dirs, list):
             raise InputError(f"{p / REPORT_FILE}: key 'runs': expected a list of run ids")

@@ -303,4 +303,5 @@ def _report(context, cfg, state, cdir) -> dict:
     b = build(state, baseline, rdir, data_dir=context.data_dir)
     state["report"] = str(rdir)
     pc.write_state(cdir, state)
-    return {"report": str(rdir), "baseline": b["baseline"], "changed": b["changed"], "compared": b.get("compared", {})}
+    return {"report": str(rdir), "baseline": b["baseline"], "changed": b["changed"], "compared": b.get("compared", {}),
+            "untested": b.get("untested", {})}

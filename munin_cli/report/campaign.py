@@ -268,7 +268,8 @@ def build(state: Mapping, baseline: Mapping | None, out_dir: Path, *, data_dir: 
     info = {"kind": "campaign", "campaign_id": state.get("campaign_id", ""), "baseline_id": bid,
             "data_dir": str(Path(data_dir).resolve()), "tables": list(tables), "left_out_runs": left_all}
     write_report_toml(out_dir, info)
-    return {"dir": out_dir, "tables": tables, "changed": changed, "compared": compared, "baseline": bid, "left_out": left_all}
+    return {"dir": out_dir, "tables": tables, "changed": changed, "compared": compared, "untested": untested, "baseline": bid,
+            "left_out": left_all}
 
 
 def _left_out_lines(ours: list, base: list, bid: str) -> list[str]:
