@@ -37,7 +37,9 @@ def _print_human(out: dict) -> None:
     for e in out.get("unfinished", []):
         print(f"unfinished, analysed as asked: run {e['run_id']} ({e['state']}): {e['why']}")
     if not out["friction_table"]:
-        print("note: no active friction table; the runs had no friction compensation (munin identify-friction)")
+        from munin_cli.errors import warn
+
+        warn("no active friction table: the runs had no friction compensation (munin identify-friction makes one)")
     print(f"{len(out['runs'])} runs, {out['simulated_s']:.1f} s simulated in {out['wall_s']:.1f} s; report in {out['report']}")
 
 

@@ -9,6 +9,7 @@ by the engine and logged (``<data-dir>/runs/<run-id>/``); the analysis gives a t
 
 from __future__ import annotations
 
+import contextlib
 import math
 import sys
 import time
@@ -21,6 +22,10 @@ from munin_cli.jobs.checks import DEFAULT_PROFILE
 from munin_cli.jobs.interrupts import Interrupted
 from munin_cli.protocols.common import default_protocol_file
 from munin_cli.sim.profiles import check_profile
+
+#: the runs' share of the job in its progress (the rest: table, fit and report; about half each
+#: on the compiled path, the runs more on the reference)
+RUN_SHARE = 0.6
 
 _LOG_COLUMNS = ("t_s",) + tuple(
     f"{c}{j}{u}" for j in range(1, 5) for c, u in (("q", "_rad"), ("i", "_A"), ("tau_fric_true", "_Nm"))
@@ -124,29 +129,30 @@ def identify_friction(
     try:
         session, completed = None, 0
         try:
-            for session, plan in zip(fplan.sessions, plans):
-                fprog.start(session)
-                res = None
-                res = execute(plan, context.data_dir, command_line=command_line, stores=stores, part_rows=5000,
-                              progress=lambda _i, k, n, _c: fprog.update(k, n), progress_every=200,
-                              confirm=require_homed if spec.is_hardware else None)
-                run_dirs.append(str(res.run_dir))
-                run_ids.append(res.run_id)
-                if res.exit_code == 130:
-                    raise Interrupted(_interrupted_text(len(run_dirs) - 1, len(plans), session, res, context))
-                raise_for(res, f"friction run {session.tag}")
-                completed += 1
-                fprog.finish_session(res.n_samples)
-                logged = set(logs.read_meta(res.run_dir)["columns"])  # (once: run.toml holds the plan's knots)
-                _, df = logs.read_run(res.run_dir, columns=[c for c in _LOG_COLUMNS if c in logged])
-                logs_in.append((session, df))
+            with prog.part(0.0, RUN_SHARE) if prog is not None else contextlib.nullcontext():
+                for session, plan in zip(fplan.sessions, plans):
+                    fprog.start(session)
+                    res = None
+                    res = execute(plan, context.data_dir, command_line=command_line, stores=stores, part_rows=5000,
+                                  progress=lambda _i, k, n, _c: fprog.update(k, n), progress_every=200,
+                                  confirm=require_homed if spec.is_hardware else None)
+                    run_dirs.append(str(res.run_dir))
+                    run_ids.append(res.run_id)
+                    if res.exit_code == 130:
+                        raise Interrupted(_interrupted_text(len(run_dirs) - 1, len(plans), session, res, context))
+                    raise_for(res, f"friction run {session.tag}")
+                    completed += 1
+                    fprog.finish_session(res.n_samples)
+                    logged = set(logs.read_meta(res.run_dir)["columns"])  # (once: run.toml holds the plan's knots)
+                    _, df = logs.read_run(res.run_dir, columns=[c for c in _LOG_COLUMNS if c in logged])
+                    logs_in.append((session, df))
         except Interrupted:
             raise
         except KeyboardInterrupt:  # between two runs, or while a finished one was read
             cur = None if session is None or completed >= session.run else session
             raise Interrupted(_interrupted_text(completed, len(plans), cur, None, context)) from None
         if prog is not None:
-            prog.phase("table and report")
+            prog.phase("table and report", fraction=RUN_SHARE)  # (not 0: the runs' share is done)
         try:
             out = _store_and_report(context, spec, protocol, protocol_path, fplan, logs_in, run_dirs, run_ids, profile=profile, seed=seed,
                                     tag=tag, activate=activate, write_report=write_report, wall0=wall0)
