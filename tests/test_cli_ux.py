@@ -437,3 +437,39 @@ def test_bracketed_words_in_help_are_shown(run_cli):
     assert seen >= 4  # [kg], [s], [plan], [cluster], ...
     top = " ".join(run_cli("--help").stdout.replace("│", " ").split())
     assert "store them as the active observer, and print" in top
+
+
+def test_validate_friction_table_none_runs_without_compensation(run_cli, tmp_path):
+    """`validate --friction-table none` (e.g. on the ideal profile, which has no friction):
+    the runs' plans name no table and no warning says one is missing; an unknown id is exit 2;
+    without the option the active table compensates."""
+    import tomllib
+
+    import numpy as np
+    import pandas as pd
+
+    from munin_cli import friction_store
+
+    d, r = tmp_path / "d", tmp_path / "r"
+    v = np.array([-1.0, -0.5, -0.1, 0.1, 0.5, 1.0])
+    rows = pd.DataFrame([{"joint": j, "velocity_rad_s": a, "torque_Nm": 0.015 * np.sign(a), "spread_Nm": 1e-4, "kept": True}
+                         for j in (1, 2, 3, 4) for a in v])
+    st = friction_store.save_table(d / "friction", rows, {"device": {"name": "Munin"}}, tag="t")
+    friction_store.activate(d / "friction", st.id)
+    proto = _short_mass_protocol(tmp_path, duration_s=1.0)
+
+    def plans_tables(res):
+        return {tomllib.loads((d / "runs" / rid / "run.toml").read_text())["plan"].get("friction_table", "") for rid in res["runs"]}
+
+    base = ("--data-dir", d, "--reports-dir", r, "validate", "--protocol", "mass", "--protocol-file", proto, "--workers", "1")
+    res = run_cli(*base, "--friction-table", "none", "--json")
+    assert res.exit_code == 0, res.stderr
+    out = _json(res)
+    assert out["friction_table"] in ("", None) and plans_tables(out) == {""}
+    human = run_cli(*base, "--friction-table", "none")
+    assert human.exit_code == 0 and "no active friction table" not in human.stderr + human.stdout, human.stderr
+    res = run_cli(*base, "--json")
+    assert res.exit_code == 0, res.stderr
+    assert plans_tables(_json(res)) == {st.id}
+    bad = run_cli(*base, "--friction-table", "nosuch")
+    assert bad.exit_code == 2 and "nosuch" in bad.stderr and "Traceback" not in bad.stderr, bad.stderr

@@ -12,7 +12,7 @@ from munin_cli.commands.common import check_tag, existing_file, cancel_on_interr
 from munin_cli.errors import InputError
 from munin_cli.jobs.validation import PROTOCOL_NAMES, run_validation
 
-def _print_human(out: dict) -> None:
+def _print_human(out: dict, *, no_compensation_asked: bool = False) -> None:
     from munin_cli.report.common import markdown_table
     from munin_cli.report.validation import TABLE_6_1_CONVENTION, TABLE_6_2_CONVENTION
 
@@ -36,7 +36,7 @@ def _print_human(out: dict) -> None:
         print(f"left out: run {e['run_id']} ({e['state']}): {e['why']}")
     for e in out.get("unfinished", []):
         print(f"unfinished, analysed as asked: run {e['run_id']} ({e['state']}): {e['why']}")
-    if not out["friction_table"]:
+    if not out["friction_table"] and not no_compensation_asked:
         from munin_cli.errors import warn
 
         warn("no active friction table: the runs had no friction compensation (munin identify-friction makes one)")
@@ -46,7 +46,7 @@ def _print_human(out: dict) -> None:
 def register(app: typer.Typer) -> None:
     @app.command("validate")
     @with_options(**RUN_OPTIONS, protocol="--protocol", protocol_file="--protocol-file", resume="--resume", resume_id="--id",
-                  include_unfinished="--include-unfinished")
+                  include_unfinished="--include-unfinished", friction_table="--friction-table")
     def validate_cmd(
         ctx: typer.Context,
         protocol: Annotated[str, typer.Option("--protocol", help="step (ch 6-1, app. B), spring (ch 6-2), mass (ch 6-3) or bandwidth (the force estimate against the simulator's truth).")],
@@ -67,6 +67,9 @@ def register(app: typer.Typer) -> None:
             "instead of stopping the validation (exit 1), and with --resume a run an earlier session left unfinished "
             "(Ctrl-C, killed, stopped) is kept instead of run again. The report names every such run as unfinished. "
             "Default: they are not analysed (runs with damaged logs are left out and listed in the report)."))] = False,
+        friction_table: Annotated[Optional[str], typer.Option("--friction-table", help=(
+            "Friction table id (or unique prefix) to compensate with, or 'none' for no friction compensation "
+            "(e.g. on the ideal profile, which has no friction). Default: the active table."))] = None,
         json_out: JsonOption = False,
     ) -> None:
         """Run a validation protocol of the thesis and write its report (report.md, CSV tables,
@@ -97,16 +100,23 @@ def register(app: typer.Typer) -> None:
 
         if resume_id and not resume:
             raise InputError("--id: goes with --resume (the validation to continue)")
+        if friction_table is not None and resume:
+            raise InputError("--friction-table: a resumed validation keeps its friction table (leave the option out)")
+        fric = None
+        if friction_table is not None:
+            from munin_cli import friction_store
+
+            fric = "" if friction_table.strip().lower() == "none" else friction_store.load(c.friction_dir, friction_table).id
         with make_executor(workers, scheduler) as ex:
             with cancel_on_interrupt(ex):
                 out = run_validation(
                     protocol, spec.params, c.data_dir, c.reports_dir, profile=profile, protocol_file=protocol_file, seed=seed,
                     backend=spec.backend, tag=tag, command_line=["munin", *sys.argv[1:]],
                     device_spec=spec, yes=yes, repeats=repeats, executor=ex if not spec.is_hardware else None,
-                    resume=(resume_id or True) if resume else False, include_unfinished=include_unfinished,
+                    resume=(resume_id or True) if resume else False, include_unfinished=include_unfinished, friction_table=fric,
                 )
         if json_out:
             print_json({k: out[k] for k in ("protocol", "validation", "report", "report_id", "runs", "results", "friction_table", "repeats",
                                             "simulated_s", "wall_s", "left_out", "unfinished")})
         else:
-            _print_human(out)
+            _print_human(out, no_compensation_asked=fric == "")

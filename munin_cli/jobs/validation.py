@@ -183,7 +183,9 @@ def run_validation(
     if state and state.get("backend", "sim") != backend:
         raise InputError(f"device: validation {group} ran on {state.get('backend')}, not {backend}")
     if plans and friction_id:
-        warn_friction_table(data_dir, friction_id, plans[0].device, device_name=params.name)
+        warn_friction_table(data_dir, friction_id, plans[0].device, device_name=params.name,
+                            alternatives="activate another table (munin friction activate ID), or validate without friction "
+                                         "compensation (--friction-table none)")
     if state is None:
         state = {"validation": group, "protocol": protocol, "status": "running", "protocol_file": str(pf.resolve()),
                  "profile": profile, "seed": seed, "repeats": repeats, "tag": tag or "", "observer": observer,
