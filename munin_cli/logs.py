@@ -518,6 +518,10 @@ class RunWriter:
         # rows are packed straight into the buffer's bytes (half the cost of buf[k] = row)
         self._pack = struct.Struct(f"={len(names)}d").pack_into
         self._row_bytes = 8 * len(names)
+        from munin_cli import fast
+
+        _k = fast.kernels()
+        self._row_into = None if _k is None else _k.row_into  # append_parts' packer (compiled path)
         self._buf, self._mem = self._new_buffer()
         self._k = 0
         self._j0 = 0  # rows of the buffer already journaled
@@ -677,6 +681,25 @@ class RunWriter:
             self._pack(self._mem, k * self._row_bytes, *row)
         except struct.error as exc:
             raise ValueError(f"log row: expected {len(self.columns)} numbers in column order ({exc})") from None
+        k += 1
+        self._k = k
+        if k >= self._jnext:
+            self._due(k)
+
+    def append_parts(self, *parts) -> None:
+        """:meth:`append` of the row made of ``parts`` (tuples, lists, float64 arrays, in
+        column order: the session's row), packed straight into the buffer by the compiled
+        ``row_into`` (the same bytes as ``append(row(*parts))``, without the row's tuple)."""
+        ri = self._row_into
+        if ri is None:
+            self.append(tuple(v for part in parts for v in (part.tolist() if hasattr(part, "tolist") else part)))
+            return
+        k = self._k
+        try:
+            ri(self._mem, k * self._row_bytes, len(self.columns), *parts)
+        except (ValueError, TypeError):  # not the columns' count of numbers: append says so in its words
+            self.append(tuple(v for part in parts for v in (part.tolist() if hasattr(part, "tolist") else part)))
+            return
         k += 1
         self._k = k
         if k >= self._jnext:

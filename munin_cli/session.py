@@ -461,6 +461,7 @@ def run_session(
 
     _k = fast.kernels()
     row = None if _k is None else _k.row  # the compiled path's row builder (munin_cli.fast)
+    fill = None if _k is None else getattr(writer, "append_parts", None)  # ... or packer into the writer's buffer
 
     end_reason, detail, exit_code = "completed", "", EXIT_OK
     k = 0
@@ -557,6 +558,8 @@ def run_session(
                 break
             if row is None:
                 append((t_s, t_host, *counts, *q, c0, c1, c2, c3, *res.applied_A.tolist(), res.clipped, res.enabled, *p, *truth, *ctl_log()))
+            elif fill is not None:  # the same row, packed into the writer's buffer in one call
+                fill((t_s, t_host), counts, q, cmd, res.applied_A, (res.clipped, res.enabled), p, truth, ctl_log())
             else:  # the same row, built in one call
                 append(row((t_s, t_host), counts, q, cmd, res.applied_A, (res.clipped, res.enabled), p, truth, ctl_log()))
             k += 1

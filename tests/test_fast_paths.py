@@ -689,3 +689,44 @@ def test_joint_pd_kernel_refuses_a_bad_table():
         pytest.skip(fast.status())
     with pytest.raises(ValueError, match=r"shape \(n, 4\)"):
         k.JointPD(np.zeros((5, 3)), np.zeros((5, 3)), [1.0] * 4, [0.0] * 4, [0.0] * 4, 0.1, 1e-3, 0.2, 2.5, 0)
+
+
+def test_row_into_packs_the_bytes_append_of_row_packs():
+    """The session's log row packed straight into the writer's buffer (fast.row_into,
+    RunWriter.append_parts) gives the bytes RunWriter.append(row(...)) gives, for every kind
+    of part the session hands over; a wrong count of numbers is the writer's own error."""
+    import struct
+
+    from munin_cli.logs import RunWriter
+
+    k = fast.kernels()
+    if k is None:
+        pytest.skip(fast.status())
+    parts = ((1.25, 1.7e9), [3, -7, 2**40, 0], [0.1, -0.0, math.nan, math.inf], np.array([1.5, -2.5, 1e-300, -math.inf]),
+             (True, False), (np.float64(0.25), np.int64(-3), 7), np.array([5, 6], dtype=np.int64), ())
+    n = sum(len(p) for p in parts)
+    a, b = bytearray(8 * (n + 2)), bytearray(8 * (n + 2))
+    struct.Struct(f"={n}d").pack_into(memoryview(a), 8, *k.row(*parts))
+    assert k.row_into(memoryview(b), 8, n, *parts) is None
+    assert a == b
+    with pytest.raises(ValueError, match="expected"):
+        k.row_into(memoryview(b), 8, n + 1, *parts)
+    with pytest.raises(ValueError, match="does not fit"):
+        k.row_into(memoryview(b), 24, n, *parts)
+    cols = [(f"c{i}", "f8") for i in range(n)]
+    w1, w2 = RunWriter(None, cols, {}, part_rows=4), RunWriter(None, cols, {}, part_rows=4)
+    for _ in range(6):  # past a part boundary
+        w1.append(k.row(*parts))
+        w2.append_parts(*parts)
+    w1.close("completed")
+    w2.close("completed")
+    import pyarrow as pa
+
+    t1, t2 = pa.concat_tables(w1.parts), pa.concat_tables(w2.parts)
+    assert t1.num_rows == t2.num_rows == 6
+    for c in t1.column_names:
+        x, y = t1[c].to_numpy(), t2[c].to_numpy()
+        assert np.array_equal(x.view(np.int64), y.view(np.int64)), c
+    with pytest.raises(ValueError, match="log row: expected"):
+        w3 = RunWriter(None, cols, {}, part_rows=4)
+        w3.append_parts(*parts, (1.0,))

@@ -574,6 +574,7 @@ class AdmittanceSession:
         self._t_lead = float(lead_in[0]) if lead_in else 0.0
         self._prompts = sorted(((float(t), str(m)) for t, m in prompts), key=lambda e: e[0])
         self._pi = 0
+        self._t_next = self._next_event()  # the earliest reference change or prompt still due
         self._prompt = prompt
         self._t_first: float | None = None
         self._leading = bool(lead_in)
@@ -581,6 +582,11 @@ class AdmittanceSession:
         self._base_v = [0.0, 0.0, 0.0]
         self.n_saturated = 0
         self.n_ticks = 0
+
+    def _next_event(self) -> float:
+        r = self._refs[self._ri][0] if self._ri < len(self._refs) else math.inf
+        m = self._prompts[self._pi][0] if self._pi < len(self._prompts) else math.inf
+        return min(r, m)
 
     def _first(self, p, t_s: float) -> None:
         ctl = self.controller
@@ -614,15 +620,17 @@ class AdmittanceSession:
                 ctl.set_reference(self._base)
         if not self._leading:
             ts = t - self._t_lead
-            refs = self._refs
-            while self._ri < len(refs) and refs[self._ri][0] <= ts + 1e-9:
-                _, self._base, self._base_v = refs[self._ri]
-                ctl.set_reference(self._base, self._base_v)
-                self._ri += 1
-            while self._pi < len(self._prompts) and self._prompts[self._pi][0] <= ts + 1e-9:
-                if self._prompt is not None:
-                    self._prompt(self._prompts[self._pi][1])
-                self._pi += 1
+            if self._t_next <= ts + 1e-9:  # (one comparison on the ticks between events)
+                refs = self._refs
+                while self._ri < len(refs) and refs[self._ri][0] <= ts + 1e-9:
+                    _, self._base, self._base_v = refs[self._ri]
+                    ctl.set_reference(self._base, self._base_v)
+                    self._ri += 1
+                while self._pi < len(self._prompts) and self._prompts[self._pi][0] <= ts + 1e-9:
+                    if self._prompt is not None:
+                        self._prompt(self._prompts[self._pi][1])
+                    self._pi += 1
+                self._t_next = self._next_event()
             if self._dither is not None:
                 sn, c = math.sin(self._w * ts), math.cos(self._w * ts)
                 b, a, bv = self._base, self._dither, self._base_v

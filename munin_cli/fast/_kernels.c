@@ -23,7 +23,7 @@
 #include <string.h>
 #include <stdint.h>
 
-#define KERNELS_VERSION 11
+#define KERNELS_VERSION 12
 
 /* step() results */
 #define RC_OK 0
@@ -3234,6 +3234,98 @@ done:
     return t;
 }
 
+/* row_into(mem, offset, n, parts...) -> None: the session's log row packed straight into the
+ * writer's buffer, as RunWriter.append(row(parts...)) packs it (struct "=nd": each item as
+ * PyFloat_AsDouble gives it, float64 arrays as they are), without the tuple of n numbers.
+ * ValueError (nothing counted) when the parts do not hold n numbers. */
+static PyObject *row_into_py(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs < 3 || nargs - 3 > 16) {
+        PyErr_SetString(PyExc_TypeError, "row_into(mem, offset, n, parts...): at most 16 parts");
+        return NULL;
+    }
+    Py_ssize_t off = PyLong_AsSsize_t(args[1]);
+    if (off == -1 && PyErr_Occurred()) return NULL;
+    Py_ssize_t want = PyLong_AsSsize_t(args[2]);
+    if (want == -1 && PyErr_Occurred()) return NULL;
+    Py_ssize_t np_ = nargs - 3;
+    PyObject *const *parts = args + 3;
+    PyObject *seq[16] = {NULL};
+    Py_buffer views[16];
+    int isbuf[16] = {0};
+    Py_buffer out;
+    int have_out = 0;
+    PyObject *res = NULL;
+    Py_ssize_t n = 0, i;
+    for (i = 0; i < np_; i++) {
+        PyObject *a = parts[i];
+        if (PyTuple_CheckExact(a) || PyList_CheckExact(a)) {
+            n += PySequence_Fast_GET_SIZE(a);
+            continue;
+        }
+        if (PyObject_CheckBuffer(a) && PyObject_GetBuffer(a, &views[i], PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) == 0) {
+            if (views[i].format != NULL && strcmp(views[i].format, "d") == 0 && views[i].ndim == 1) {
+                isbuf[i] = 1;
+                n += views[i].shape[0];
+                continue;
+            }
+            PyBuffer_Release(&views[i]);
+        }
+        PyErr_Clear();
+        PyObject *tl = PyObject_GetAttrString(a, "tolist");
+        PyObject *o;
+        if (tl != NULL) {
+            o = PyObject_CallNoArgs(tl);
+            Py_DECREF(tl);
+        } else {
+            PyErr_Clear();
+            o = Py_NewRef(a);
+        }
+        if (o == NULL) goto done;
+        seq[i] = PySequence_Tuple(o);
+        Py_DECREF(o);
+        if (seq[i] == NULL) goto done;
+        n += PyTuple_GET_SIZE(seq[i]);
+    }
+    if (n != want) {
+        PyErr_Format(PyExc_ValueError, "row_into: the parts hold %zd numbers, expected %zd", n, want);
+        goto done;
+    }
+    if (PyObject_GetBuffer(args[0], &out, PyBUF_WRITABLE | PyBUF_C_CONTIGUOUS) < 0) goto done;
+    have_out = 1;
+    if (off < 0 || off + 8 * n > out.len) {
+        PyErr_SetString(PyExc_ValueError, "row_into: the row does not fit the buffer");
+        goto done;
+    }
+    char *dst = (char *)out.buf + off;
+    for (Py_ssize_t j = 0; j < np_; j++) {
+        if (isbuf[j]) {
+            size_t len = (size_t)views[j].shape[0] * sizeof(double);
+            memcpy(dst, views[j].buf, len);
+            dst += len;
+        } else {
+            PyObject *src = seq[j] != NULL ? seq[j] : parts[j];
+            PyObject **it = PySequence_Fast_ITEMS(src);
+            Py_ssize_t len = PySequence_Fast_GET_SIZE(src);
+            for (Py_ssize_t m = 0; m < len; m++) {
+                PyObject *o = it[m];
+                double v = PyFloat_CheckExact(o) ? PyFloat_AS_DOUBLE(o) : PyFloat_AsDouble(o);
+                if (v == -1.0 && PyErr_Occurred()) goto done;
+                memcpy(dst, &v, sizeof v);
+                dst += sizeof v;
+            }
+        }
+    }
+    res = Py_NewRef(Py_None);
+done:
+    if (have_out) PyBuffer_Release(&out);
+    for (Py_ssize_t j = 0; j < np_; j++) {
+        if (isbuf[j]) PyBuffer_Release(&views[j]);
+        Py_XDECREF(seq[j]);
+    }
+    return res;
+}
+
 /* ------------------------------------------------------------------------- module */
 static PyObject *env_wrench_py(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
 {
@@ -3258,6 +3350,7 @@ static PyObject *env_wrench_py(PyObject *mod, PyObject *const *args, Py_ssize_t 
 static PyMethodDef module_methods[] = {
     {"env_wrench", (PyCFunction)(void (*)(void))env_wrench_py, METH_FASTCALL, "Environment.wrench on a packed environment"},
     {"row", (PyCFunction)(void (*)(void))row_py, METH_FASTCALL, "the session's log row from its parts"},
+    {"row_into", (PyCFunction)(void (*)(void))row_into_py, METH_FASTCALL, "the session's log row packed into a writer's buffer"},
     {NULL, NULL, 0, NULL},
 };
 
