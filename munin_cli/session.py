@@ -516,6 +516,7 @@ def run_session(
                         p_fk = fk(q)
                         q_fk = q
                     p = p_fk
+                    sample.pose, sample.pose_geometry = p, geom  # (the controller's own FK of these angles gives the same)
                     stop = check(sample.status, q, p, enable)
                 except AssemblyError as exc:
                     p = _NAN3

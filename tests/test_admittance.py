@@ -319,3 +319,31 @@ def test_stable_range_guard_on_the_command_line(run_cli, tmp_path):
     assert "warning" in r.stderr and "Md^-1 KDd = 300" in r.stderr
     r = run_cli(*args[:4], "run-admittance", "--md", "0,0.2,0.2", "--duration", "0.05")
     assert r.exit_code == 2 and "--md" in r.stderr
+
+
+def test_the_adapter_takes_the_sessions_pose_only_for_its_own_geometry(munin_device, model, design):
+    """AdmittanceSession uses the pose the session computed for its supervisor (Sample.pose)
+    instead of a second FK, but only when it was computed with the controller's geometry (the
+    same object, or an equal one): a pose of another geometry is ignored."""
+    import dataclasses
+
+    from munin_cli.device.base import Sample
+    from munin_cli.model.kinematics import ik
+
+    q = np.asarray(ik(munin_device.geometry, (0.0, 0.01, 0.0)), dtype=float)
+
+    def first_pose(pose, geometry):
+        ctl = AdmittanceController(model, design, AdmittanceGains(THESIS_MD, THESIS_KD, THESIS_KP), ControllerOptions())
+        sa = AdmittanceSession(ctl, p_ref=(0.0, 0.0, 0.0))
+        s = Sample(0.0, np.zeros(4, dtype=np.int64), q, (False,) * 4, None, None, None, pose, geometry)
+        sa.step(s)
+        return tuple(ctl.out.p)
+
+    marker = (0.001, 0.0123, -0.0045)  # not the FK of q: shows which pose was used
+    own = first_pose(None, None)
+    assert own[1] == pytest.approx(0.01, abs=1e-9)
+    assert first_pose(marker, munin_device.geometry) == marker
+    same_values = dataclasses.replace(munin_device.geometry)
+    assert same_values is not munin_device.geometry and first_pose(marker, same_values) == marker
+    other = dataclasses.replace(munin_device.geometry, ee_half_length=munin_device.geometry.ee_half_length * 1.01)
+    assert first_pose(marker, other) == own

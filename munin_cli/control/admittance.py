@@ -560,7 +560,8 @@ class AdmittanceSession:
         from munin_cli.model.kinematics import MeasuredPose
 
         self.controller = controller
-        self._pose = MeasuredPose(controller.device.geometry)
+        self._geom = controller.device.geometry
+        self._pose = MeasuredPose(self._geom)
         self._p_ref = None if p_ref is None else [float(v) for v in p_ref]
         self._refs = sorted(
             ((float(r[0]), [float(v) for v in r[1]], [float(v) for v in (r[2] if len(r) > 2 else (0.0, 0.0, 0.0))]) for r in references),
@@ -603,7 +604,14 @@ class AdmittanceSession:
 
     def step(self, sample):
         ctl = self.controller
-        p = self._pose(sample.q_rad)
+        p = sample.pose  # the session's FK of these angles (a MeasuredPose of the same geometry), else our own
+        if p is not None and sample.pose_geometry is not self._geom:
+            if sample.pose_geometry == self._geom:
+                self._geom = sample.pose_geometry  # the same values: the next ticks compare the object only
+            else:
+                p = None
+        if p is None:
+            p = self._pose(sample.q_rad)
         if self._t_first is None:
             self._first(p, sample.t_s)
         t = sample.t_s - self._t_first

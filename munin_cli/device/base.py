@@ -96,6 +96,12 @@ class Sample:
     - ``currents_A`` (4,) the currents the device is applying [A] (None if unknown);
     - ``truth``: simulator ground truth (:class:`munin_cli.device.sim_device.SimTruth`), None on
       hardware. For logging and tests only: a controller must never read it.
+    - ``pose``: the measured pose ``(theta, x, y)`` of ``q_rad`` as the session computed it for
+      its supervisor (:class:`munin_cli.model.kinematics.MeasuredPose`), for the controller to
+      use instead of computing it again; None where the session has none (decoupled joints,
+      angles that do not assemble, a sample not read by a session); ``pose_geometry``: the
+      :class:`munin_cli.model.params.Geometry` it was computed with (a controller uses the pose
+      only for its own geometry).
     """
 
     t_s: float
@@ -105,6 +111,8 @@ class Sample:
     status: Status
     currents_A: np.ndarray | None = None
     truth: Any = None
+    pose: Any = None
+    pose_geometry: Any = None
 
 
 @dataclass(slots=True)
