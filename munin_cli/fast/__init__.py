@@ -23,7 +23,8 @@ simulator and of the model core:
   velocity estimate and the reference, and the window checks on the currents and angles); the
   stop's message is composed in Python from the numbers the kernel hands over, and inputs that
   are not plain numbers run the Python checks for that tick with the same state;
-- ``row``: the session loop's log row of a normal tick.
+- ``row``: the session loop's log row of a normal tick; ``row_into`` packs it straight into the
+  log writer's buffer (:meth:`munin_cli.logs.RunWriter.append_parts`).
 - ``JointPD``: :meth:`munin_cli.control.joint_pd.JointPD.step_k` (the friction sweeps' joint
   PD: lead-in, filtered backward-difference velocity, PD, clipping), holding the tick's state.
 
