@@ -604,7 +604,7 @@ class AdmittanceSession:
 
     def step(self, sample):
         ctl = self.controller
-        p = sample.pose  # the session's FK of these angles (a MeasuredPose of the same geometry), else our own
+        p = getattr(sample, "pose", None)  # the session's FK of these angles (a MeasuredPose of the same geometry), else our own
         if p is not None and sample.pose_geometry is not self._geom:
             if sample.pose_geometry == self._geom:
                 self._geom = sample.pose_geometry  # the same values: the next ticks compare the object only
