@@ -23,7 +23,7 @@
 #include <string.h>
 #include <stdint.h>
 
-#define KERNELS_VERSION 12
+#define KERNELS_VERSION 13
 
 /* step() results */
 #define RC_OK 0
@@ -3160,38 +3160,39 @@ static PyTypeObject JPDType = {
 };
 
 /* ------------------------------------------------------------------------- session log row */
-/* row(parts...) -> tuple: the session loop's log row, the items of each part in order. Tuples
- * and lists give their items as they are; float64 arrays of one dimension their values as
- * floats (as ndarray.tolist() makes them); anything else what its tolist() gives (other
- * arrays) or its items. The same row as the loop's (*a, *b, ...) with .tolist() on arrays. */
-static PyObject *row_py(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
-{
-    if (nargs > 16) {
-        PyErr_SetString(PyExc_TypeError, "row: at most 16 parts");
-        return NULL;
-    }
-    PyObject *seq[16] = {NULL};  /* converted parts (new references) */
-    const double *dv[16] = {NULL};
-    Py_ssize_t dn[16] = {0};
+/* The parts of a log row (at most 16): tuples and lists as they are; float64 arrays of one
+ * dimension by a buffer view (their values as floats, as ndarray.tolist() makes them); anything
+ * else what its tolist() gives (other arrays) or its items, as a tuple. Sets the count of
+ * numbers; 0, or -1 with an exception (release with row_parts_release either way). */
+typedef struct {
+    PyObject *seq[16]; /* converted parts (new references) */
     Py_buffer views[16];
-    int isbuf[16] = {0};
-    PyObject *t = NULL;
-    Py_ssize_t n = 0, i;
-    for (i = 0; i < nargs; i++) {
-        PyObject *a = args[i];
+    int isbuf[16];
+    Py_ssize_t np;
+    Py_ssize_t n;
+} RowParts;
+
+static int row_parts(RowParts *rp, PyObject *const *parts, Py_ssize_t np_)
+{
+    memset(rp, 0, sizeof *rp);
+    if (np_ > 16) {
+        PyErr_SetString(PyExc_TypeError, "row: at most 16 parts");
+        return -1;
+    }
+    rp->np = np_;
+    for (Py_ssize_t i = 0; i < np_; i++) {
+        PyObject *a = parts[i];
         if (PyTuple_CheckExact(a) || PyList_CheckExact(a)) {
-            n += PySequence_Fast_GET_SIZE(a);
+            rp->n += PySequence_Fast_GET_SIZE(a);
             continue;
         }
-        if (PyObject_CheckBuffer(a) && PyObject_GetBuffer(a, &views[i], PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) == 0) {
-            if (views[i].format != NULL && strcmp(views[i].format, "d") == 0 && views[i].ndim == 1) {
-                isbuf[i] = 1;
-                dv[i] = (const double *)views[i].buf;
-                dn[i] = views[i].shape[0];
-                n += dn[i];
+        if (PyObject_CheckBuffer(a) && PyObject_GetBuffer(a, &rp->views[i], PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) == 0) {
+            if (rp->views[i].format != NULL && strcmp(rp->views[i].format, "d") == 0 && rp->views[i].ndim == 1) {
+                rp->isbuf[i] = 1;
+                rp->n += rp->views[i].shape[0];
                 continue;
             }
-            PyBuffer_Release(&views[i]);
+            PyBuffer_Release(&rp->views[i]);
         }
         PyErr_Clear();
         PyObject *tl = PyObject_GetAttrString(a, "tolist");
@@ -3203,34 +3204,50 @@ static PyObject *row_py(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
             PyErr_Clear();
             o = Py_NewRef(a);
         }
-        if (o == NULL) goto done;
-        seq[i] = PySequence_Tuple(o);
+        if (o == NULL) return -1;
+        rp->seq[i] = PySequence_Tuple(o);
         Py_DECREF(o);
-        if (seq[i] == NULL) goto done;
-        n += PyTuple_GET_SIZE(seq[i]);
+        if (rp->seq[i] == NULL) return -1;
+        rp->n += PyTuple_GET_SIZE(rp->seq[i]);
     }
-    t = PyTuple_New(n);
+    return 0;
+}
+
+static void row_parts_release(RowParts *rp)
+{
+    for (Py_ssize_t j = 0; j < rp->np; j++) {
+        if (rp->isbuf[j]) PyBuffer_Release(&rp->views[j]);
+        Py_XDECREF(rp->seq[j]);
+    }
+}
+
+/* row(parts...) -> tuple: the session loop's log row, the items of each part in order (see
+ * row_parts). The same row as the loop's (*a, *b, ...) with .tolist() on arrays. */
+static PyObject *row_py(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
+{
+    RowParts rp;
+    PyObject *t = NULL;
+    if (row_parts(&rp, args, nargs) < 0) goto done;
+    t = PyTuple_New(rp.n);
     if (t == NULL) goto done;
     Py_ssize_t k = 0;
     for (Py_ssize_t j = 0; j < nargs; j++) {
-        if (isbuf[j]) {
-            for (Py_ssize_t m = 0; m < dn[j]; m++) {
-                PyObject *f = PyFloat_FromDouble(dv[j][m]);
+        if (rp.isbuf[j]) {
+            const double *dv = (const double *)rp.views[j].buf;
+            for (Py_ssize_t m = 0; m < rp.views[j].shape[0]; m++) {
+                PyObject *f = PyFloat_FromDouble(dv[m]);
                 if (f == NULL) { Py_CLEAR(t); goto done; }
                 PyTuple_SET_ITEM(t, k++, f);
             }
         } else {
-            PyObject *src = seq[j] != NULL ? seq[j] : args[j];
+            PyObject *src = rp.seq[j] != NULL ? rp.seq[j] : args[j];
             PyObject **it = PySequence_Fast_ITEMS(src);
             Py_ssize_t len = PySequence_Fast_GET_SIZE(src);
             for (Py_ssize_t m = 0; m < len; m++) PyTuple_SET_ITEM(t, k++, Py_NewRef(it[m]));
         }
     }
 done:
-    for (Py_ssize_t j = 0; j < nargs; j++) {
-        if (isbuf[j]) PyBuffer_Release(&views[j]);
-        Py_XDECREF(seq[j]);
-    }
+    row_parts_release(&rp);
     return t;
 }
 
@@ -3240,71 +3257,38 @@ done:
  * ValueError (nothing counted) when the parts do not hold n numbers. */
 static PyObject *row_into_py(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
 {
-    if (nargs < 3 || nargs - 3 > 16) {
-        PyErr_SetString(PyExc_TypeError, "row_into(mem, offset, n, parts...): at most 16 parts");
+    if (nargs < 3) {
+        PyErr_SetString(PyExc_TypeError, "row_into(mem, offset, n, parts...)");
         return NULL;
     }
     Py_ssize_t off = PyLong_AsSsize_t(args[1]);
     if (off == -1 && PyErr_Occurred()) return NULL;
     Py_ssize_t want = PyLong_AsSsize_t(args[2]);
     if (want == -1 && PyErr_Occurred()) return NULL;
-    Py_ssize_t np_ = nargs - 3;
     PyObject *const *parts = args + 3;
-    PyObject *seq[16] = {NULL};
-    Py_buffer views[16];
-    int isbuf[16] = {0};
+    RowParts rp;
     Py_buffer out;
     int have_out = 0;
     PyObject *res = NULL;
-    Py_ssize_t n = 0, i;
-    for (i = 0; i < np_; i++) {
-        PyObject *a = parts[i];
-        if (PyTuple_CheckExact(a) || PyList_CheckExact(a)) {
-            n += PySequence_Fast_GET_SIZE(a);
-            continue;
-        }
-        if (PyObject_CheckBuffer(a) && PyObject_GetBuffer(a, &views[i], PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) == 0) {
-            if (views[i].format != NULL && strcmp(views[i].format, "d") == 0 && views[i].ndim == 1) {
-                isbuf[i] = 1;
-                n += views[i].shape[0];
-                continue;
-            }
-            PyBuffer_Release(&views[i]);
-        }
-        PyErr_Clear();
-        PyObject *tl = PyObject_GetAttrString(a, "tolist");
-        PyObject *o;
-        if (tl != NULL) {
-            o = PyObject_CallNoArgs(tl);
-            Py_DECREF(tl);
-        } else {
-            PyErr_Clear();
-            o = Py_NewRef(a);
-        }
-        if (o == NULL) goto done;
-        seq[i] = PySequence_Tuple(o);
-        Py_DECREF(o);
-        if (seq[i] == NULL) goto done;
-        n += PyTuple_GET_SIZE(seq[i]);
-    }
-    if (n != want) {
-        PyErr_Format(PyExc_ValueError, "row_into: the parts hold %zd numbers, expected %zd", n, want);
+    if (row_parts(&rp, parts, nargs - 3) < 0) goto done;
+    if (rp.n != want) {
+        PyErr_Format(PyExc_ValueError, "row_into: the parts hold %zd numbers, expected %zd", rp.n, want);
         goto done;
     }
     if (PyObject_GetBuffer(args[0], &out, PyBUF_WRITABLE | PyBUF_C_CONTIGUOUS) < 0) goto done;
     have_out = 1;
-    if (off < 0 || off + 8 * n > out.len) {
+    if (off < 0 || off + 8 * rp.n > out.len) {
         PyErr_SetString(PyExc_ValueError, "row_into: the row does not fit the buffer");
         goto done;
     }
     char *dst = (char *)out.buf + off;
-    for (Py_ssize_t j = 0; j < np_; j++) {
-        if (isbuf[j]) {
-            size_t len = (size_t)views[j].shape[0] * sizeof(double);
-            memcpy(dst, views[j].buf, len);
+    for (Py_ssize_t j = 0; j < rp.np; j++) {
+        if (rp.isbuf[j]) {
+            size_t len = (size_t)rp.views[j].shape[0] * sizeof(double);
+            memcpy(dst, rp.views[j].buf, len);
             dst += len;
         } else {
-            PyObject *src = seq[j] != NULL ? seq[j] : parts[j];
+            PyObject *src = rp.seq[j] != NULL ? rp.seq[j] : parts[j];
             PyObject **it = PySequence_Fast_ITEMS(src);
             Py_ssize_t len = PySequence_Fast_GET_SIZE(src);
             for (Py_ssize_t m = 0; m < len; m++) {
@@ -3319,10 +3303,7 @@ static PyObject *row_into_py(PyObject *mod, PyObject *const *args, Py_ssize_t na
     res = Py_NewRef(Py_None);
 done:
     if (have_out) PyBuffer_Release(&out);
-    for (Py_ssize_t j = 0; j < np_; j++) {
-        if (isbuf[j]) PyBuffer_Release(&views[j]);
-        Py_XDECREF(seq[j]);
-    }
+    row_parts_release(&rp);
     return res;
 }
 
