@@ -120,7 +120,7 @@ class Progress:
             self.done = 0.0
             self.fraction = fraction
             self.detail = ""
-            if self.kind == "plain" and self.shown:
+            if self.kind == "plain" and (self.shown or self.elapsed() >= self.delay_s):  # (past the delay: at once)
                 self._plain_line()
             self._refresh_rich(new_phase=True)
 

@@ -35,7 +35,10 @@ def _short(tmp: Path) -> dict:
     return out
 
 
-def test_compare_designs_from_the_command_line(run_cli, tmp_path, munin_device):
+def test_compare_designs_from_the_command_line(run_cli, tmp_path, munin_device, monkeypatch):
+    from munin_cli import progress
+
+    monkeypatch.setattr(progress, "DELAY_S", 0.0)  # every phase a line (a real comparison takes over the 2 s)
     d = tmp_path / "d"
     observer_store.save(d / "observers", make_design(munin_device, estimator="kalman", law="virtual", name="kv"), activate=False)
     f = _short(tmp_path)
@@ -59,7 +62,10 @@ def test_compare_designs_from_the_command_line(run_cli, tmp_path, munin_device):
         assert row["tick_median_us"] > 0
     rep = Path(out["report"])
     assert (rep / "designs.csv").is_file() and (rep / "designs.png").is_file() and "kv" in (rep / "report.md").read_text()
-    assert r.stderr.count("munin compare-designs: design") == 8  # 2 designs x 4 protocols
+    for i, name in enumerate(("thesis-default", "kv")):  # progress: 2 designs x 4 protocols, as munin: lines
+        for protocol in ("mass", "bandwidth", "step", "spring"):
+            assert f"munin: compare-designs: design {i + 1}/2 {name}: {protocol}" in r.stderr, r.stderr
+    assert "munin: compare-designs: done in" in r.stderr
 
 
 def test_compare_designs_names_a_missing_observer(run_cli, tmp_path):

@@ -44,13 +44,18 @@ def register(app: typer.Typer) -> None:
                        ("--spring-file", spring_file)):
             existing_file(f, opt, "protocol file (TOML)")
 
-        def show(i, n, name, protocol):
-            print(f"munin compare-designs: design {i + 1}/{n} {name}: {protocol}", file=sys.stderr, flush=True)
+        from munin_cli.progress import Progress
 
-        with make_executor(workers, scheduler) as ex:
-            out = compare_designs(spec.params, c.data_dir, c.reports_dir, designs, profile=profile, seed=seed, mass_file=mass_file,
-                                  bandwidth_file=bandwidth_file, step_file=step_file, spring_file=spring_file,
-                                  friction_table=friction_table, tag=tag, executor=ex, progress=show)
+        protocols = ("mass", "bandwidth", "step", "spring")  # the order compare_designs runs them in
+        with Progress("compare-designs", phase="starting") as prog:  # (elapsed, ETA; a bar on a terminal)
+            def show(i, n, name, protocol):
+                j = protocols.index(protocol) if protocol in protocols else 0
+                prog.phase(f"design {i + 1}/{n} {name}: {protocol}", fraction=(i * len(protocols) + j) / (n * len(protocols)))
+
+            with make_executor(workers, scheduler) as ex:
+                out = compare_designs(spec.params, c.data_dir, c.reports_dir, designs, profile=profile, seed=seed, mass_file=mass_file,
+                                      bandwidth_file=bandwidth_file, step_file=step_file, spring_file=spring_file,
+                                      friction_table=friction_table, tag=tag, executor=ex, progress=show)
         t = out["table"]
         if json_out:
             print_json({"report": out["report"], "report_id": out["report_id"], "designs": t.to_dict(orient="records"),
