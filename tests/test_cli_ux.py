@@ -473,3 +473,22 @@ def test_validate_friction_table_none_runs_without_compensation(run_cli, tmp_pat
     assert plans_tables(_json(res)) == {st.id}
     bad = run_cli(*base, "--friction-table", "nosuch")
     assert bad.exit_code == 2 and "nosuch" in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
+
+
+def test_friction_list_columns_line_up(run_cli, tmp_path):
+    import numpy as np
+    import pandas as pd
+
+    from munin_cli import friction_store
+
+    v = np.array([-1.0, -0.5, -0.1, 0.1, 0.5, 1.0])
+    rows = pd.DataFrame([{"joint": j, "velocity_rad_s": a, "torque_Nm": 0.015 * np.sign(a), "spread_Nm": 1e-4, "kept": True}
+                         for j in (1, 2, 3, 4) for a in v])
+    fdir = tmp_path / "d" / "friction"
+    friction_store.save_table(fdir, rows, {"device": {"name": "Munin"}, "profile": "cable-replaced"}, tag="long-tag")
+    friction_store.save_table(fdir, rows[rows.joint <= 2], {"device": {"name": "Munin"}}, tag="t")
+    r = run_cli("--data-dir", tmp_path / "d", "friction", "list")
+    assert r.exit_code == 0, r.stderr
+    lines = [ln for ln in r.stdout.splitlines() if ln.strip()]
+    assert len(lines) == 2
+    assert len({ln.index("joints") for ln in lines}) == 1 and len({ln.index("device ") for ln in lines}) == 1, lines

@@ -88,12 +88,12 @@ def register(app: typer.Typer) -> None:
         if not rows:
             typer.echo(f"no friction tables in {context.friction_dir}")
             return
-        for r in rows:
-            typer.echo(
-                f"{'*' if r['active'] else ' '} {r['id']}  {r['created_utc']}  device {r['device']}"
-                f"{'  profile ' + r['profile'] if r['profile'] else ''}  joints {','.join(map(str, r['joints']))}"
-                f"  runs {r['n_runs']}"
-            )
+        cells = [(f"{'*' if r['active'] else ' '} {r['id']}", str(r["created_utc"]), f"device {r['device']}",
+                  f"profile {r['profile']}" if r["profile"] else "", f"joints {','.join(map(str, r['joints']))}", f"runs {r['n_runs']}")
+                 for r in rows]
+        widths = [max(len(c[i]) for c in cells) for i in range(len(cells[0]))]  # aligned columns
+        for c in cells:
+            typer.echo("  ".join(v.ljust(w) for v, w in zip(c, widths)).rstrip())
 
     @fr.command("compare")
     @with_options(floor_Nm="--floor")

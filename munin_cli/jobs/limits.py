@@ -102,7 +102,9 @@ def explore_limits(context, spec, *, md_kg: Sequence[float], axis: str = "x", de
     bnd = pd.DataFrame([{
         "axis": axis, "md_kg": st.md, "ray": st.ray, "phi_deg": math.degrees(st.phi_rad), "r_predicted": st.r_pred,
         "r_sim_stable": st.lo, "r_sim_unstable": st.hi,
-        "kpd_over_md_sim": st.lo * math.cos(st.phi_rad) * zw.KP_REF[i], "kdd_over_md_sim": st.lo * math.sin(st.phi_rad) * zw.KD_REF[i],
+        # (round off the 6e-17 of cos(pi/2): the damping-only ray has no stiffness, not 6e-12 1/s^2)
+        "kpd_over_md_sim": round(st.lo * math.cos(st.phi_rad) * zw.KP_REF[i], 9),
+        "kdd_over_md_sim": round(st.lo * math.sin(st.phi_rad) * zw.KD_REF[i], 9),
     } for st in states])
     n_disagree = int((~pts.agrees).sum())
     # the thesis' box (r <= 1 along every ray, corners at r = sqrt 2) against the simulated map

@@ -16,7 +16,7 @@ def figure(pts, pred_dense, dense_angles, axis: int):
     from munin_cli.protocols import zwidth as zw
 
     plt = matplotlib_agg()
-    fig, ax = plt.subplots(figsize=(8.0, 6.0))
+    fig, ax = plt.subplots(figsize=(10.5, 6.0))
     kp_ref, kd_ref = zw.KP_REF[axis], zw.KD_REF[axis]
     for c, (md, radii) in zip(_COLORS, pred_dense.items()):
         r = np.array([min(x, zw.R_MAX) for x in radii])
@@ -34,7 +34,7 @@ def figure(pts, pred_dense, dense_angles, axis: int):
     ax.set_xlim(0, None)
     ax.set_ylim(0, None)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="upper right", ncol=1)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), ncol=1)  # outside: inside it covered the points
     fig.tight_layout()
     return fig
 
