@@ -108,8 +108,10 @@ def register(app: typer.Typer) -> None:
         window means, Holm-corrected over all compared velocities, and a difference above --floor."""
         context = ctx_obj(ctx)
         from munin_cli.jobs.friction import compare_tables
+        from munin_cli.progress import Progress
 
-        out = compare_tables(context, a, b, floor_Nm=floor)
+        with Progress("friction compare", phase="comparing the tables and writing the report"):
+            out = compare_tables(context, a, b, floor_Nm=floor)
         if json_out:
             slim = dict(out)
             slim["joints"] = [

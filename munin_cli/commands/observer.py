@@ -120,28 +120,31 @@ def register(app: typer.Typer) -> None:
         spec = resolve_device("sim", device_file, c)
         _check_design_options(spec.params.sample_time, theta_hz=theta_hz, xy_hz=xy_hz, zeta=zeta, filter_hz=filter_hz,
                               filter_zeta=filter_zeta, filter_mode=filter_mode)
-        r = place_observer(
-            spec.params,
-            c.observers_dir,
-            c.reports_dir,
-            theta_hz=theta_hz,
-            xy_hz=xy_hz,
-            zeta=zeta,
-            filter_hz=filter_hz,
-            filter_zeta=filter_zeta,
-            filter_mode=filter_mode,
-            name=name,
-            activate=not no_activate,
-            plot=plot,
-            estimator=estimator,
-            law=law,
-            kalman_q_w=None if kalman_q_w is None else (0.0025 * kalman_q_w, kalman_q_w, kalman_q_w),
-            current_noise_A=current_noise,
-            inner_hz=None if inner_hz is None else (0.5 * inner_hz, inner_hz, inner_hz),
-            inner_zeta=inner_zeta,
-            lead_s="auto" if lead is None else lead,
-            lead_hz=lead_hz,
-        )
+        from munin_cli.progress import Progress
+
+        with Progress("place-observer", phase="placing the poles and predicting" + (", then the plots" if plot else "")):
+            r = place_observer(
+                spec.params,
+                c.observers_dir,
+                c.reports_dir,
+                theta_hz=theta_hz,
+                xy_hz=xy_hz,
+                zeta=zeta,
+                filter_hz=filter_hz,
+                filter_zeta=filter_zeta,
+                filter_mode=filter_mode,
+                name=name,
+                activate=not no_activate,
+                plot=plot,
+                estimator=estimator,
+                law=law,
+                kalman_q_w=None if kalman_q_w is None else (0.0025 * kalman_q_w, kalman_q_w, kalman_q_w),
+                current_noise_A=current_noise,
+                inner_hz=None if inner_hz is None else (0.5 * inner_hz, inner_hz, inner_hz),
+                inner_zeta=inner_zeta,
+                lead_s="auto" if lead is None else lead,
+                lead_hz=lead_hz,
+            )
         if json_out:
             print_json(r)
         else:
