@@ -372,32 +372,46 @@ class SessionResult:
         return self.exit_code == 0
 
 
+#: the signals a session turns into an orderly stop: Ctrl-C, ``kill`` (SIGTERM) and a closed
+#: terminal or dropped SSH session (SIGHUP); with their default action a SIGTERM or SIGHUP
+#: ended the process with the motors on (until the device's watchdog) and the log open
+STOP_SIGNALS = tuple(s for s in (signal.SIGINT, getattr(signal, "SIGTERM", None), getattr(signal, "SIGHUP", None)) if s is not None)
+
+
 class _SigintFlag:
-    """Turns the first SIGINT into a flag the loop checks each tick (so no part is cut in
-    half); a second SIGINT raises KeyboardInterrupt as usual."""
+    """Turns the first stop signal (:data:`STOP_SIGNALS`) into a flag the loop checks each tick
+    (so no part is cut in half; the run ends ``interrupted``, motors disabled, log closed); a
+    second one raises KeyboardInterrupt (the same orderly shutdown, at once). ``name``: the
+    signal that came (``SIGINT``, ``SIGTERM``, ``SIGHUP``)."""
 
     def __init__(self):
         self.hit = False
-        self._old = None
-        self._installed = False
+        self.name = "SIGINT"
+        self._old: dict = {}
 
     def __enter__(self):
         if threading.current_thread() is threading.main_thread():
-            try:
-                self._old = signal.signal(signal.SIGINT, self._handler)
-                self._installed = True
-            except (ValueError, OSError):  # pragma: no cover
-                self._installed = False
+            for s in STOP_SIGNALS:
+                try:
+                    self._old[s] = signal.signal(s, self._handler)
+                except (ValueError, OSError):  # pragma: no cover
+                    pass
         return self
 
     def _handler(self, signum, frame):
         if self.hit:
             raise KeyboardInterrupt
         self.hit = True
+        try:
+            self.name = signal.Signals(signum).name
+        except ValueError:  # pragma: no cover
+            self.name = f"signal {signum}"
 
     def __exit__(self, *exc):
-        if self._installed:
-            signal.signal(signal.SIGINT, self._old if self._old is not None else signal.default_int_handler)
+        for s, old in self._old.items():
+            default = signal.default_int_handler if s == signal.SIGINT else signal.SIG_DFL
+            signal.signal(s, old if old is not None else default)
+        self._old = {}
         return False
 
 
@@ -483,7 +497,7 @@ def run_session(
         wait = None if type(pacer) is Lockstep else pacer.wait  # the lockstep simulator does not wait
         while k < n_total:
             if flag.hit:
-                end_reason, detail, exit_code = "interrupted", "SIGINT", EXIT_INTERRUPTED
+                end_reason, detail, exit_code = "interrupted", flag.name, EXIT_INTERRUPTED
                 if k:  # the last row: the currents commanded from here on (zero: the shutdown disables)
                     t_s += ts
                     append((t_s, host_clock(), *counts, *q, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, *p, *truth, *_nan_tuple(controller)))

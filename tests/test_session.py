@@ -64,6 +64,8 @@ class Scripted:
                 raise KeyboardInterrupt
             if self.what == "sigint":
                 os.kill(os.getpid(), signal.SIGINT)
+            if self.what in ("sigterm", "sighup"):
+                os.kill(os.getpid(), getattr(signal, self.what.upper()))
             if self.what == "error":
                 raise RuntimeError("controller bug")
         return self.c
@@ -199,6 +201,22 @@ def test_sigint_is_turned_into_a_clean_stop(tmp_path, munin_device):
     assert [last[f"i{j}_cmd_A"] for j in range(1, 5)] == [0.0] * 4 and [last[f"i{j}_A"] for j in range(1, 5)] == [0.0] * 4
     assert not last["enabled"]
     assert not dev.enabled
+
+
+@pytest.mark.parametrize("sig", ["sigterm", "sighup"])
+def test_sigterm_and_sighup_stop_the_run_like_ctrl_c(tmp_path, munin_device, sig):
+    """kill (SIGTERM) and a closed terminal (SIGHUP) are orderly stops too: the run ends
+    interrupted with the signal's name, a zero-current disabled last row, the log closed, the
+    motors off, and the handlers restored (their default action ended the process with the
+    motors on until the device's watchdog and the log unfinished)."""
+    num = getattr(signal, sig.upper())
+    old = signal.getsignal(num)
+    ctl = Scripted([0.0, 0.0, 0.0, 0.0], at=100, what=sig)
+    dev, res, meta, df = _run(tmp_path, munin_device, ctl, 1.0)
+    assert signal.getsignal(num) is old
+    assert (res.end_reason, res.exit_code, res.detail) == ("interrupted", 130, sig.upper())
+    assert meta["end_reason"] == "interrupted" and meta["n_samples"] == len(df) == 102
+    assert not df.iloc[-1]["enabled"] and not dev.enabled
 
 
 def test_unexpected_error_is_recorded_and_reraised(tmp_path, munin_device):

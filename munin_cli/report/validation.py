@@ -778,11 +778,12 @@ def _draw_figures(tasks, out_dir: Path, prog, *, keep: bool, executor=None) -> d
             save_figure(fig, out_dir / f"{name}.png", dpi=FIGURE_DPI, close=not keep)
             out[name] = fig if keep else None
         return out
-    _phase(prog, f"building the report: drawing {n} figures", at=0.7)
+    _phase(prog, f"building the report: drawing {n} figures (1 here, {n - 1} in the workers)", at=0.7)
     futures = [(name, executor.submit(draw_png, draw, args, FIGURE_DPI)) for name, draw, args in tasks[1:]]
     name0, draw0, args0 = tasks[0]
     save_figure(draw0(*args0), out_dir / f"{name0}.png", dpi=FIGURE_DPI)
-    for name, fut in futures:
+    for k, (name, fut) in enumerate(futures):
+        _phase(prog, f"building the report: figure {k + 1}/{n} written, waiting for figure {k + 2}", at=0.7 + 0.3 * (k + 1) / n)
         write_atomic(out_dir / f"{name}.png", fut.result(), what="writing the report")
     return {name: None for name, _, _ in tasks}
 
