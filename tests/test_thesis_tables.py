@@ -172,3 +172,19 @@ def test_one_unit_per_quantity_torques_in_mN_m():
     assert 'set_ylabel("friction torque [mN m]")' in inspect.getsource(campaign._friction_figure)
     assert 'UNITS_W = ("mN m", "N", "N")' in inspect.getsource(admittance)
     assert "[Hz]" not in inspect.getsource(observer_plots)
+
+
+def test_table_6_2_of_an_x_only_mass_test_has_no_y_of_ours():
+    """A mass protocol run on x only: the thesis' y columns are not reported as ours (the merge
+    marked only the column names both tables had, so the thesis' dominant_y_rad_s stood as ours)."""
+    from munin_cli.protocols.common import ProtocolResult, reference_csv
+    from munin_cli.report.validation import _thesis_tables
+
+    ref = reference_csv("table_6_2_desired_mass.csv")
+    ours = pd.DataFrame({"md_kg": ref.md_kg, "expected_rad_s": ref.expected_rad_s, "dominant_x_rad_s": ref.expected_rad_s * 0.99,
+                         "error_x_pct": -1.0})
+    t = _thesis_tables("mass", ProtocolResult("mass", {"table_6_2": ours}, "table_6_2"))["table_6_2_vs_thesis"]
+    assert not [c for c in t.columns if c.startswith("ours_") and "_y_" in c], list(t.columns)
+    np.testing.assert_allclose(t.ours_dominant_x_rad_s, ours.dominant_x_rad_s)
+    np.testing.assert_allclose(t.thesis_dominant_x_rad_s, ref.dominant_x_rad_s)
+    np.testing.assert_allclose(t.thesis_expected_rad_s, ref.expected_rad_s)

@@ -420,9 +420,13 @@ def _thesis_tables(protocol: str, result: ProtocolResult) -> dict[str, pd.DataFr
     values are kept beside them (``..._signed``) and in the protocol's own tables."""
     out = {}
     if protocol == "mass":
+        # the thesis' columns all get _ref: merge's suffixes mark only the names both tables
+        # have, so a thesis column that ours lacks (dominant_y_rad_s when only x was run) was
+        # read below as ours
         ref = reference_csv("table_6_2_desired_mass.csv")
+        ref = ref.rename(columns={c: f"{c}_ref" for c in ref.columns if c != "md_kg"})
         ours = result.tables["table_6_2"]
-        m = ours.merge(ref, on="md_kg", how="left", suffixes=("", "_ref"))
+        m = ours.merge(ref, on="md_kg", how="left")
         t = pd.DataFrame({"md_kg": m.md_kg, "expected_rad_s": m.expected_rad_s})
         for a in ("x", "y"):
             if f"dominant_{a}_rad_s" not in m:
