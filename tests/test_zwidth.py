@@ -151,6 +151,40 @@ def test_stepping_the_stable_range_on_the_emulator(munin_device, tmp_path):
         assert meta["plan"]["controller"]["current_limit_A"] == 2.0 and meta["plan"]["device"]["backend"] == "udp"
 
 
+def test_hardware_stepping_stops_at_an_estop_and_does_not_judge_that_point(tmp_path, munin_device):
+    """An e-stop (or a link fault, the watchdog) while a point is stepped says nothing about its
+    gains: the stepping ends there (exit 1, one line naming the stop and where the points are),
+    the point is not judged (stable empty), no later point is enabled. (It went on to the next
+    rays, each refused, exited 0 and reported every such point as unstable.)"""
+    import subprocess
+    import sys
+
+    import pandas as pd
+
+    from munin_cli import limits_store
+    from munin_cli.device.emulator import Faults
+    from test_udp_emulator import _emulator, _home_record, relaxed_device_file
+
+    ldir = tmp_path / "limits"
+    limits_store.save(ldir, {"axis": "x", "md_kg": [1.0], "phi_deg": [45.0, 90.0], "r_allowed": [[4.0, 4.0]], "kp_ref": 15790.0,
+                             "kd_ref": 250.0})
+    relaxed_device_file(tmp_path)
+    emu = _emulator(munin_device, seed=32, faults=Faults(estop_at_s=0.4))
+    try:
+        _home_record(tmp_path, emu)
+        cmd = [sys.executable, "-m", "munin_cli", "--data-dir", str(tmp_path), "--reports-dir", str(tmp_path / "r"), "explore-limits",
+               "--device", emu.url, "--md", "1", "--yes", "--hold-s", "1.0"]
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    finally:
+        emu.stop()
+    assert p.returncode == 1, (p.returncode, p.stderr)
+    last = p.stderr.strip().splitlines()[-1]
+    assert last.startswith("munin: error: explore-limits on hardware stopped: estop at Md 1 kg, ray 45 deg"), p.stderr
+    (csv,) = (tmp_path / "r").glob("*/hardware_points.csv")
+    pts = pd.read_csv(csv)
+    assert len(pts) == 1 and pts.end_reason.iloc[0] == "estop" and pd.isna(pts.stable.iloc[0]), pts
+
+
 @pytest.mark.parametrize("estimator,law", [("thesis", "thesis"), ("kalman", "virtual"), ("momentum", "virtual")])
 def test_loop_is_affine_in_the_gains_and_the_fast_radius_equals_the_direct_one(munin_device, masses, estimator, law):
     # predicted_radius evaluates A0 + KPd A_kp + KDd A_kd; it must be the loop built directly

@@ -13,7 +13,7 @@ from typing import Any, Sequence
 import numpy as np
 import pandas as pd
 
-from munin_cli.errors import InputError
+from munin_cli.errors import InputError, SafetyStop
 
 
 def explore_limits(context, spec, *, md_kg: Sequence[float], axis: str = "x", design: str | None = None, profile: str = "realistic",
@@ -136,6 +136,10 @@ def explore_limits(context, spec, *, md_kg: Sequence[float], axis: str = "x", de
 
 FRACTIONS = (0.25, 0.5, 0.75, 1.0)
 DITHER_M, DITHER_HZ = 20e-6, 5.0  # a small reference dither on the axis: excites the loop, so an unstable point shows itself
+#: how a stepped point can end that says something about its gains (unstable: growth, motion out
+#: of bounds); any other stop (an e-stop, a link or device fault, the watchdog) says nothing
+#: about them and ends the stepping, the point not judged
+GAIN_STOPS = ("oscillation", "overspeed", "workspace", "nan")
 
 
 def step_hardware(context, spec, *, md_kg, axis: str, design: str | None = None, yes: bool = False, hold_s: float = 3.0,
@@ -172,11 +176,16 @@ def step_hardware(context, spec, *, md_kg, axis: str, design: str | None = None,
 
     dither = [0.0, 0.0, 0.0]
     dither[i] = DITHER_M if i else DITHER_M / 0.05
+    aborted = None
     for md in md_kg:
+        if aborted:
+            break
         if md not in mds:
             raise InputError(f"md_kg: {md:g} kg is not a mass of the active map ({', '.join(f'{m:g}' for m in mds)} kg)")
         k_md = mds.index(md)
         for ray, phi_deg in enumerate(zmap["phi_deg"]):
+            if aborted:
+                break
             phi = math.radians(float(phi_deg))
             for f in fractions:
                 r = f * float(zmap["r_allowed"][k_md][ray])
@@ -190,12 +199,16 @@ def step_hardware(context, spec, *, md_kg, axis: str, design: str | None = None,
                                f"handle holds, give it a light push along {axis} and let go", labels={"axis": axis, "md_kg": md, "ray": ray,
                                                                                                        "fraction": f, "r": r})
                 res = execute(plan, context.data_dir, command_line=command_line, stores=stores, confirm=confirm, prompt=say)
+                judged = res.ok or res.end_reason in GAIN_STOPS
                 rows.append({"md_kg": md, "ray": ray, "phi_deg": float(phi_deg), "fraction": f, "r": r, "kpd": kp, "kdd": kd,
-                             "end_reason": res.end_reason, "stable": res.ok, "run_id": res.run_id})
+                             "end_reason": res.end_reason, "stable": res.ok if judged else None, "run_id": res.run_id})
                 if progress is not None:
                     progress(len(rows), len(md_kg) * len(zmap["phi_deg"]) * len(fractions))
                 if res.exit_code == 130:
                     raise KeyboardInterrupt
+                if not judged:  # the device stopped for a reason of its own: nothing more is stepped
+                    aborted = f"{res.end_reason} at Md {md:g} kg, ray {phi_deg:.0f} deg, {f:g} of the allowed radius (run {res.run_id})"
+                    break
                 if not res.ok:
                     break  # never past the first unstable point of a ray
     pts = pd.DataFrame(rows)
@@ -206,7 +219,13 @@ def step_hardware(context, spec, *, md_kg, axis: str, design: str | None = None,
     write_text(rdir / MARKDOWN_FILE, "\n".join([
         f"# Stable range stepped on the hardware, axis {axis}", "",
         f"Map {zmap.get('limits_id', '')}; current limit {current_limit_A:g} A; {hold_s:g} s per point; a ray stops at its first "
-        "point that did not complete (the oscillation detector or the supervisor ended it).", "", markdown_table(pts), ""]))
-    return {"report": str(rdir), "report_id": rid, "points": pts, "runs": len(pts), "unstable": int((~pts.stable).sum()) if len(pts) else 0,
+        "point that did not complete (the oscillation detector or the supervisor ended it).", "",
+        *([f"**Stepping stopped: {aborted}.** That point is not judged (stable empty): the stop says nothing about its gains; "
+           "the points after it were not stepped.", ""] if aborted else []),
+        markdown_table(pts), ""]))
+    if aborted:
+        raise SafetyStop(f"explore-limits on hardware stopped: {aborted}; the points stepped before it are in {rdir}")
+    unstable = int((pts.stable == False).sum()) if len(pts) else 0  # noqa: E712 (None: not judged)
+    return {"report": str(rdir), "report_id": rid, "points": pts, "runs": len(pts), "unstable": unstable,
             "limits": zmap.get("limits_id", ""), "axis": axis, "md_kg": list(md_kg), "runs_per_s": math.nan, "disagreements": 0,
             "judged": 0, "boundary": pd.DataFrame(), "box": pd.DataFrame()}
