@@ -235,7 +235,7 @@ def build_controller(plan: RunPlan, params, observer=None, friction=None, *, pro
         ctl = JointPD(
             JointReference(c.times_s, c.positions_rad), kp=c.kp, kd=c.kd, torque_per_amp=c.torque_per_amp,
             current_limit=c.current_limit_A, sample_time_s=ts, velocity_filter_hz=c.velocity_filter_hz,
-            n_samples=int(round(plan.duration_s / ts)), lead_in_s=c.lead_in_s,
+            n_samples=int(round(plan.duration_s / ts)), lead_in_s=c.lead_in_s, max_lag_rad=c.max_lag_rad, max_lag_s=c.max_lag_s,
         )
         return ctl, {}
     if isinstance(c, HomingPlan):

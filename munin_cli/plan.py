@@ -159,7 +159,10 @@ class AdmittancePlan:
 @dataclass(frozen=True)
 class JointPDPlan:
     """Joint PD tracking piecewise-linear references (friction identification, ch 4-2-2):
-    knots ``times_s[j]``, ``positions_rad[j]`` per joint; gains and limits of the protocol."""
+    knots ``times_s[j]``, ``positions_rad[j]`` per joint; gains and limits of the protocol.
+    ``max_lag_rad``, ``max_lag_s``: a joint lagging its reference by more than that for that
+    long stops the run (end reason ``tracking``): the sweeps normally lag under 0.01 rad, a
+    joint that cannot follow (the second links still on, a blocked joint) by tenths."""
 
     kind = "joint_pd"
     times_s: tuple[tuple[float, ...], ...]
@@ -170,6 +173,8 @@ class JointPDPlan:
     current_limit_A: float
     velocity_filter_hz: float
     lead_in_s: float = 0.0
+    max_lag_rad: float = 0.1
+    max_lag_s: float = 0.2
 
 
 @dataclass(frozen=True)

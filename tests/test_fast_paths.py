@@ -688,7 +688,7 @@ def test_joint_pd_kernel_refuses_a_bad_table():
     if k is None:
         pytest.skip(fast.status())
     with pytest.raises(ValueError, match=r"shape \(n, 4\)"):
-        k.JointPD(np.zeros((5, 3)), np.zeros((5, 3)), [1.0] * 4, [0.0] * 4, [0.0] * 4, 0.1, 1e-3, 0.2, 2.5, 0)
+        k.JointPD(np.zeros((5, 3)), np.zeros((5, 3)), [1.0] * 4, [0.0] * 4, [0.0] * 4, 0.1, 1e-3, 0.2, 2.5, 0, 0.0, 0)
 
 
 def test_row_into_packs_the_bytes_append_of_row_packs():
@@ -730,3 +730,45 @@ def test_row_into_packs_the_bytes_append_of_row_packs():
     with pytest.raises(ValueError, match="log row: expected"):
         w3 = RunWriter(None, cols, {}, part_rows=4)
         w3.append_parts(*parts, (1.0,))
+
+
+@pytest.mark.parametrize("lag_at", [60, None])
+def test_joint_pd_tracking_check_trips_on_the_same_tick_on_both_paths(monkeypatch, lag_at):
+    """The tracking check (a joint lagging its reference by more than max_lag_rad for
+    max_lag_s): kernel and reference trip on the same tick with the same message and leave the
+    same logged values; NaN angles reset its count, as numpy's max makes them."""
+    from munin_cli.control.joint_pd import JointPD, JointReference
+    from munin_cli.errors import ControllerStop
+
+    ref = JointReference(times_s=((0.0, 1.0),) * 4, positions_rad=((0.0, 1.0),) * 4)
+    kw = dict(kp=5.0, kd=0.05, torque_per_amp=0.23, current_limit=2.5, sample_time_s=1e-3, velocity_filter_hz=40.0, n_samples=400,
+              max_lag_rad=0.05, max_lag_s=0.02)
+
+    def run():
+        pd_ = JointPD(ref, **kw)
+        out = []
+        for k in range(400):
+            q = np.array([k * 1e-3, k * 1e-3, k * 1e-3, k * 1e-3])
+            if lag_at is not None and k >= lag_at:
+                q[2] = 0.0  # joint 3 stops: its lag grows 1 mrad a tick
+            if k == 75:
+                q[1] = math.nan  # a NaN angle: the check counts nothing on that tick
+            try:
+                cur = pd_.step(type("S", (), {"q_rad": q})())
+            except ControllerStop as exc:
+                out.append(("stop", k, exc.reason, str(exc), _bits(list(pd_.log_values()))))
+                break
+            out.append(_bits([float(v) for v in cur]))
+        return out
+
+    with np.errstate(invalid="ignore"):
+        a, b = _both(monkeypatch, run)
+    assert a == b
+    if lag_at is None:
+        assert all(r[0] != "stop" for r in a)
+    else:
+        stop = a[-1]
+        # joint 3 lags k mrad from tick 60 on (> 0.05 rad at once); 20 ticks in a row are needed,
+        # and the NaN tick at 75 starts the count again: ticks 76..95
+        assert stop[0] == "stop" and stop[2] == "tracking" and "joint 3 lagged its reference" in stop[3], stop
+        assert stop[1] == 95, stop[1]

@@ -299,3 +299,4 @@ def test_compare_needs_both_significance_and_the_floor():
     assert not any(c["changed"] for c in pf.compare(*_stored({}, 4e-3, seed=1), *_stored({2: 0.003}, 4e-3, seed=2))["joints"])
     # the same 3 mN m with a small spread is a change
     assert [c["changed"] for c in pf.compare(*_stored({}, seed=1), *_stored({2: 0.003}, seed=2))["joints"]] == [False, True, False, False]
+

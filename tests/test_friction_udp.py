@@ -72,3 +72,35 @@ def test_identify_friction_over_udp_matches_the_emulated_truth(munin_device, tmp
         assert "hardware" in meta and meta["hardware"]["timing"]["ticks"] > 0
         print_rt_figures("identify-friction runs (host loop)", meta["hardware"]["timing"], meta["hardware"]["link"])
     print_rt_figures("emulator loop (identify-friction)", rep["timing"])
+
+
+def test_a_sweep_of_the_assembled_mechanism_stops_on_the_tracking_check(munin_device, tmp_path):
+    """identify-friction on a device whose second links are still on (the emulator assembled,
+    not --decoupled): only the operator's confirmation said they were removed, and the
+    supervisor of a decoupled run checks no pose. The joints cannot follow their references;
+    the tracking check stops the first run (end reason tracking, exit 1, one line saying what
+    to check, motors off) instead of driving the closed chain at full current out of the
+    workspace until the protocol's end."""
+    import tomllib
+
+    proto = tmp_path / "friction-udp.toml"
+    proto.write_text(PROTOCOL, encoding="utf-8")
+    data = tmp_path / "data"
+    relaxed_device_file(data)
+    emu = DeviceEmulator(munin_device, profile="realistic", seed=12, watchdog_s=RELAXED_S, decoupled=False).start()
+    try:
+        _home_record(data, emu)
+        url = f"udp://{emu.address[0]}:{emu.address[1]}"
+        cmd = [sys.executable, "-m", "munin_cli", "--data-dir", str(data), "--reports-dir", str(tmp_path / "reports"),
+               "identify-friction", "--device", url, "--yes", "--protocol", str(proto)]
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=300, stdin=subprocess.DEVNULL)
+    finally:
+        emu.stop()
+    assert p.returncode == 1, p.stderr
+    last = p.stderr.strip().splitlines()[-1]
+    assert last.startswith("munin: error:") and "lagged its reference by more than 0.1 rad" in last and "second links" in last, p.stderr
+    runs = sorted((data / "runs").iterdir())
+    assert len(runs) == 1  # the first run stopped; no second one started
+    meta = tomllib.loads((runs[0] / "run.toml").read_text())
+    assert meta["end_reason"] == "tracking" and meta["n_samples"] < 3000, (meta["end_reason"], meta["n_samples"])
+    assert not list((data / "friction").glob("*/table.parquet")) if (data / "friction").exists() else True

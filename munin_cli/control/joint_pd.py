@@ -110,6 +110,8 @@ class JointPD:
         velocity_filter_hz: float,
         n_samples: int | None = None,
         lead_in_s: float = 0.0,
+        max_lag_rad: float | None = None,
+        max_lag_s: float = 0.2,
     ):
         if sample_time_s <= 0 or torque_per_amp <= 0 or current_limit <= 0 or velocity_filter_hz <= 0:
             raise ValueError("expected positive sample time, torque per amp, current limit and filter frequency")
@@ -127,6 +129,14 @@ class JointPD:
         self._q_ref_tab, self._qd_ref_tab = reference.sample(self.ts, self.n_samples)
         self.q_start = reference.start_rad
         self.lead_in_ticks = max(0, int(round(lead_in_s / self.ts)))
+        # the tracking check: a joint that lags its reference by more than max_lag_rad for
+        # max_lag_s stops the run (ControllerStop "tracking"): a joint that cannot follow
+        # (the second links still on, a blocked joint) is driven at full current otherwise
+        self.max_lag_rad = None if max_lag_rad is None else float(max_lag_rad)
+        self.max_lag_s = float(max_lag_s)
+        if self.max_lag_rad is not None and not (self.max_lag_rad > 0 and self.max_lag_s > 0):
+            raise ValueError(f"expected max_lag_rad > 0 and max_lag_s > 0 instead of {max_lag_rad}, {max_lag_s}")
+        self._lag_ticks = 0 if self.max_lag_rad is None else max(1, int(round(self.max_lag_s / self.ts)))
         self._fast = self._compiled()
         self.reset()
 
@@ -141,10 +151,11 @@ class JointPD:
             return None
         return k.JointPD(self._q_ref_tab, self._qd_ref_tab, self.kp.tolist(), self.kd.tolist(),
                          np.asarray(self.q_start, dtype=float).tolist(), self.alpha, self.ts, self.torque_per_amp,
-                         self.current_limit, self.lead_in_ticks)
+                         self.current_limit, self.lead_in_ticks, self.max_lag_rad if self._lag_ticks else 0.0, self._lag_ticks)
 
     def reset(self) -> None:
         self._tick = 0
+        self._lag_n = 0
         if self._fast is not None:
             self._fast.reset()
         self._q_prev = None
@@ -187,7 +198,10 @@ class JointPD:
         self._tick = k + 1
         f = self._fast
         if f is not None:
-            return f.step_k(k, sample.q_rad)  # a list of 4 floats (the session takes either)
+            cur = f.step_k(k, sample.q_rad)  # a list of 4 floats (the session takes either)
+            if cur is None:  # the tracking check tripped (the state is the reference's)
+                raise self._lag_stop(*f.lag())
+            return cur
         return self._step_k(k, sample.q_rad)
 
     def log_values(self) -> tuple:
@@ -201,8 +215,19 @@ class JointPD:
         """Currents [A] (4,) at tick ``k`` for measured positions ``q_rad`` (4,)."""
         f = self._fast
         if f is not None:
-            return np.array(f.step_k(k, q_rad))
+            cur = f.step_k(k, q_rad)
+            if cur is None:
+                raise self._lag_stop(*f.lag())
+            return np.array(cur)
         return self._step_k(k, q_rad)
+
+    def _lag_stop(self, joint: int, lag_rad: float):
+        from munin_cli.errors import ControllerStop
+
+        return ControllerStop("tracking", (
+            f"joint {joint + 1} lagged its reference by more than {self.max_lag_rad:g} rad for {self.max_lag_s:g} s "
+            f"({lag_rad:.3f} rad now): it cannot follow; on the device, check that the second links are removed and nothing "
+            "blocks the joint"))
 
     def _step_k(self, k: int, q_rad) -> np.ndarray:
         """The reference of :meth:`step_k` (numpy on the 4 joints)."""
@@ -226,4 +251,13 @@ class JointPD:
         self._qdot_ref = np.array(qd_ref)
         self._tau_cmd = tau
         self._current = np.clip(tau / self.torque_per_amp, -self.current_limit, self.current_limit)
+        if self._lag_ticks:
+            lag = np.abs(q_ref - q)
+            worst = lag.max()
+            if worst > self.max_lag_rad:
+                self._lag_n += 1
+                if self._lag_n >= self._lag_ticks:
+                    raise self._lag_stop(int(np.argmax(lag)), float(worst))
+            else:
+                self._lag_n = 0
         return self._current

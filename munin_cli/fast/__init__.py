@@ -49,7 +49,7 @@ from __future__ import annotations
 import os
 
 #: the extension's version this Python side speaks (``KERNELS_VERSION`` in _kernels.c)
-VERSION = 13
+VERSION = 14
 #: the environment variable that forces the plain-Python reference
 ENV_SWITCH = "MUNIN_NO_JIT"
 

@@ -23,7 +23,7 @@
 #include <string.h>
 #include <stdint.h>
 
-#define KERNELS_VERSION 13
+#define KERNELS_VERSION 14
 
 /* step() results */
 #define RC_OK 0
@@ -2969,11 +2969,18 @@ typedef struct {
     long long lead;
     int has_prev;
     double q_prev[4], offset[4], qdot_hat[4], q_ref[4], qd_ref[4], tau[4], cur[4];
+    double max_lag;          /* the tracking check (0 ticks: off) */
+    long long lag_ticks, lag_n;
+    int lag_joint;
+    double lag_val;
 } JPDObject;
 
 static void jpd_reset(JPDObject *self)
 {
     self->has_prev = 0;
+    self->lag_n = 0;
+    self->lag_joint = 0;
+    self->lag_val = 0.0;
     for (int j = 0; j < 4; j++) {
         self->q_prev[j] = 0.0;
         self->offset[j] = 0.0;
@@ -3000,9 +3007,10 @@ static int jpd_table(PyObject *o, Py_buffer *view, Py_ssize_t *n)
 static int JPD_init(JPDObject *self, PyObject *args, PyObject *kwds)
 {
     PyObject *qt, *qdt, *kp, *kd, *q0;
-    double alpha, ts, tpa, lim;
-    long long lead;
-    if (!PyArg_ParseTuple(args, "OOOOOddddL", &qt, &qdt, &kp, &kd, &q0, &alpha, &ts, &tpa, &lim, &lead)) return -1;
+    double alpha, ts, tpa, lim, max_lag;
+    long long lead, lag_ticks;
+    if (!PyArg_ParseTuple(args, "OOOOOddddLdL", &qt, &qdt, &kp, &kd, &q0, &alpha, &ts, &tpa, &lim, &lead, &max_lag, &lag_ticks))
+        return -1;
     if (self->have_q) { PyBuffer_Release(&self->qtab); self->have_q = 0; }
     if (self->have_qd) { PyBuffer_Release(&self->qdtab); self->have_qd = 0; }
     Py_ssize_t n1, n2;
@@ -3021,6 +3029,8 @@ static int JPD_init(JPDObject *self, PyObject *args, PyObject *kwds)
     self->tpa = tpa;
     self->lim = lim;
     self->lead = lead;
+    self->max_lag = max_lag;
+    self->lag_ticks = lag_ticks;
     jpd_reset(self);
     return 0;
 }
@@ -3107,7 +3117,40 @@ static PyObject *JPD_step_k(JPDObject *self, PyObject *const *args, Py_ssize_t n
         }
         self->cur[j] = c;
     }
+    if (self->lag_ticks > 0) {
+        /* JointPD._step_k: lag = |q_ref - q|, its max (NaN if any is NaN, as numpy's), argmax */
+        double worst = 0.0;
+        int jw = 0;
+        for (int j = 0; j < 4; j++) {
+            double a = fabs(r[j] - q[j]);
+            if (isnan(a)) {
+                worst = a;
+                jw = j;
+                break;
+            }
+            if (j == 0 || a > worst) {
+                worst = a;
+                jw = j;
+            }
+        }
+        if (worst > self->max_lag) {
+            self->lag_n += 1;
+            if (self->lag_n >= self->lag_ticks) {
+                self->lag_joint = jw;
+                self->lag_val = worst;
+                Py_RETURN_NONE; /* the caller raises the reference's ControllerStop */
+            }
+        } else {
+            self->lag_n = 0;
+        }
+    }
     return list4(self->cur);
+}
+
+/* lag() -> (joint index, lag [rad]) of the tick the tracking check tripped */
+static PyObject *JPD_lag(JPDObject *self, PyObject *unused)
+{
+    return Py_BuildValue("(id)", self->lag_joint, self->lag_val);
 }
 
 /* log_values() -> (q_ref x4, qdot_ref x4, qdot_hat x4, tau_cmd x4) */
@@ -3145,6 +3188,7 @@ static PyMethodDef JPD_methods[] = {
     {"log_values", (PyCFunction)JPD_log_values, METH_NOARGS, "JointPD.log_values"},
     {"values", (PyCFunction)JPD_values, METH_NOARGS, "the last tick's q_ref, qdot_ref, qdot_hat, tau_cmd, current"},
     {"reset", (PyCFunction)JPD_reset_py, METH_NOARGS, "JointPD.reset's state"},
+    {"lag", (PyCFunction)JPD_lag, METH_NOARGS, "(joint, lag) where the tracking check tripped"},
     {NULL, NULL, 0, NULL},
 };
 
