@@ -99,15 +99,15 @@ def test_explorer_map_limits_file_and_guard(run_cli, tmp_path, monkeypatch):
     args = ("--data-dir", d, "--reports-dir", tmp_path / "r", "run-admittance", "--md", ",".join(map(str, md)), "--kd",
             ",".join(map(str, kd)), "--kp", ",".join(map(str, kp)), "--duration", "0.05", "--no-report")
     r = run_cli(*args, "--device", "udp://127.0.0.1:9")
-    assert r.exit_code == 2 and "outside the measured stable region" in r.stderr and "--force" in r.stderr, r.stderr
+    assert r.exit_code == 2 and "outside the simulated stable region" in r.stderr and "--force" in r.stderr, r.stderr
     damped = ("--data-dir", d, "--reports-dir", tmp_path / "r", "run-admittance", "--md", "6.39e-5,0.5,0.5", "--kd", "0.0023,60,11.3",
               "--kp", "0.085,2000,640", "--duration", "0.05", "--no-report")
     r = run_cli(*damped)
-    assert r.exit_code == 0 and "outside the measured" not in r.stderr, r.stderr
+    assert r.exit_code == 0 and "outside the simulated" not in r.stderr, r.stderr
     # Md outside the measured masses: refused on hardware
     r = run_cli("--data-dir", d, "run-admittance", "--md", "6.39e-5,3,0.5", "--kd", "0.0023,60,11.3", "--kp", "0.085,2000,640",
                 "--duration", "0.05", "--no-report", "--device", "udp://127.0.0.1:9")
-    assert r.exit_code == 2 and "outside the measured range" in r.stderr
+    assert r.exit_code == 2 and "outside the mapped range" in r.stderr
 
 
 def test_stepping_the_stable_range_on_the_emulator(munin_device, tmp_path):
@@ -212,3 +212,19 @@ def test_loop_is_affine_in_the_gains_and_the_fast_radius_equals_the_direct_one(m
 
     assert 0.0 < r < zw.R_MAX
     assert direct_ok(r * (1 - 1e-4)) and not direct_ok(r * (1 + 1e-4))
+
+
+def test_hardware_gains_beyond_the_box_but_inside_the_map_are_warned_about():
+    """The map is a simulation: on hardware, gains it allows beyond the device file's box (the
+    thesis' measured limits) run, with a warning saying so (they ran silently)."""
+    from munin_cli.control.limits import THESIS_LIMITS, ControlLimits, enforce
+
+    box = ControlLimits(**THESIS_LIMITS)
+    zmap = {"axis": "x", "limits_id": "L1", "md_kg": [1.0, 6.0], "phi_deg": [0.0, 45.0, 90.0], "r_allowed": [[10.0] * 3, [10.0] * 3],
+            "kp_ref": 15790.0, "kd_ref": 250.0}
+    md, kd, kp = (6.39e-5, 1.0, 0.2), (0.0023, 400.0, 11.3), (0.085, 3 * 15790.0, 640.0)  # x: 3x the box's stiffness
+    notes = enforce(box, md, kd, kp, hardware=True, force=False, zmap=zmap)
+    assert len(notes) == 1 and "allowed by the simulated Z-width map L1" in notes[0] and "explore-limits --device" in notes[0], notes
+    assert enforce(box, md, kd, kp, hardware=False, force=False, zmap=zmap) == []
+    inside = (6.39e-5, 1.0, 0.2), (0.0023, 100.0, 11.3), (0.085, 10000.0, 640.0)
+    assert enforce(box, *inside, hardware=True, force=False, zmap=zmap) == []

@@ -107,7 +107,7 @@ def zwidth_violations(zmap: Mapping, md, kd, kp) -> list[str]:
     r_allowed = np.asarray(zmap["r_allowed"], dtype=float)[order]
     m, where = float(md[i]), f"{AXES[i]}"
     if not mds[0] - 1e-12 <= m <= mds[-1] + 1e-12:
-        return [f"{where}: Md = {m:g} kg outside the measured range {mds[0]:g}..{mds[-1]:g} kg of the Z-width map"]
+        return [f"{where}: Md = {m:g} kg outside the mapped range {mds[0]:g}..{mds[-1]:g} kg of the Z-width map"]
     k = kp[i] / (m * float(zmap["kp_ref"]))
     d = kd[i] / (m * float(zmap["kd_ref"]))
     r = math.hypot(k, d)
@@ -118,7 +118,7 @@ def zwidth_violations(zmap: Mapping, md, kd, kp) -> list[str]:
     per_ray = np.array([np.interp(math.log(m), lm, r_allowed[:, j]) for j in range(len(phis))])
     allowed = float(np.interp(phi, phis, per_ray))
     if r > allowed:
-        return [f"{where}: (Md^-1 KPd, Md^-1 KDd) = ({kp[i] / m:g}, {kd[i] / m:g}) outside the measured stable region "
+        return [f"{where}: (Md^-1 KPd, Md^-1 KDd) = ({kp[i] / m:g}, {kd[i] / m:g}) outside the simulated stable region "
                 f"(radius {r:.3g} > {allowed:.3g} x the thesis box along {math.degrees(phi):.0f} deg)"]
     return []
 
@@ -141,4 +141,12 @@ def enforce(limits: ControlLimits, md, kd, kp, *, hardware: bool, force: bool, z
             + "; ".join(bad)
             + " (refused on hardware unless forced)"
         )
+    if zmap is not None and hardware:
+        # allowed by the map but outside the box the thesis found on the device: the map is a
+        # simulation of this device (a coarse one allows what a finer one would not), so say so
+        beyond = [v for v in violations(limits, md, kd, kp) if v.startswith(f"{AXES[i]}:")]
+        if beyond and not zwidth_violations(zmap, md, kd, kp):
+            bad = bad + [f"{'; '.join(beyond)} ({limits.source} [control_limits]), allowed by the simulated Z-width map "
+                         f"{zmap.get('limits_id', '')}: a simulation of this device, not a measurement on it (step the range on "
+                         "the device first: munin explore-limits --device udp://...)"]
     return bad

@@ -115,7 +115,7 @@ def run_admittance(spec, context, *, force: bool = False, yes: bool = False, rep
                        zmap=limits_store.load_active(context.data_dir / "limits"))
     for w in warnings:
         print(f"munin: warning: gains outside the stable range: {w}", file=warn_stream or sys.stderr)
-    plan = plan.replace(labels={**plan.labels, "gain_warnings": tuple(warnings)})
+    plan = plan.replace(labels={**plan.labels, "gain_warnings": tuple(warnings), **({"forced": True} if force and warnings else {})})
     friction_warnings = []
     if c.friction_compensation:
         friction_warnings = warn_friction_table(
