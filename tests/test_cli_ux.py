@@ -492,3 +492,13 @@ def test_friction_list_columns_line_up(run_cli, tmp_path):
     lines = [ln for ln in r.stdout.splitlines() if ln.strip()]
     assert len(lines) == 2
     assert len({ln.index("joints") for ln in lines}) == 1 and len({ln.index("device ") for ln in lines}) == 1, lines
+
+
+def test_hardware_friction_without_a_terminal_or_yes_is_exit_2(run_cli, tmp_path):
+    """identify-friction on hardware with no terminal to confirm on and no --yes: exit 2 and one
+    line saying to give --yes, as every other hardware confirmation (it read an empty stdin as
+    an interruption: exit 130)."""
+    r = run_cli("--data-dir", tmp_path / "d", "identify-friction", "--device", "udp://127.0.0.1:9")
+    assert r.exit_code == 2, (r.exit_code, r.stderr)
+    line = r.stderr.strip().splitlines()[-1]
+    assert line.startswith("munin: error: --yes:") and "give --yes" in line and "second links" in line, r.stderr

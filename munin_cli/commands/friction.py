@@ -45,7 +45,14 @@ def register(app: typer.Typer) -> None:
         path = existing_file(protocol, "--protocol", "friction protocol file (TOML)") or default_protocol_path()
 
         def ask(text: str) -> bool:
-            return yes or typer.confirm(text, default=False, err=True)
+            if yes:
+                return True
+            if not sys.stdin.isatty():  # as every hardware confirmation: exit 2, not a prompt that reads an empty stdin
+                from munin_cli.errors import InputError
+
+                raise InputError("yes: friction identification on hardware asks the operator to confirm that the second links "
+                                 "are removed, and there is no terminal to confirm on; give --yes to proceed without the question")
+            return typer.confirm(text, default=False, err=True)
 
         out = identify_friction(
             context,
