@@ -538,6 +538,8 @@ def run_session(
             truth = sample.truth.values if has_truth else ()
             if stop is not None:
                 end_reason, detail = stop
+                if end_reason == "watchdog" and getattr(device, "end_detail", ""):  # the hardware client's: what to check
+                    detail = device.end_detail
                 exit_code = EXIT_SAFETY
                 append((t_s, t_host, *counts, *q, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, *p, *truth, *_nan_tuple(controller)))
                 k += 1

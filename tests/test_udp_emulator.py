@@ -818,6 +818,25 @@ def test_watchdog_stop_of_a_session_says_what_to_check(params, tmp_path):
     print(f"\nwatchdog events: {emu.report()['watchdog_events']}")
 
 
+def test_watchdog_stop_of_run_admittance_says_what_to_check_too(params, tmp_path):
+    """The advice after a watchdog stop is the session's (every hardware run), not only hold's
+    and home's: run-admittance said 'device watchdog expired' and nothing else."""
+    emu = _emulator(params, watchdog_s=0.05, faults=Faults(command_gap=(1.0, 0.2)), seed=25)
+    try:
+        _home_record(tmp_path, emu)
+        relaxed_device_file(tmp_path, RELAXED_S)
+        cmd = [sys.executable, "-m", "munin_cli", "--data-dir", str(tmp_path), "run-admittance", "--device", emu.url, "--md",
+               "6.39e-5,0.2,0.2", "--kd", "0.0023,11.3,11.3", "--kp", "0.085,640,640", "--duration", "5", "--yes", "--no-report"]
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=60, cwd=REPO)
+    finally:
+        emu.stop()
+    assert p.returncode == 1, p.stderr + emulator_info(emu)
+    last = p.stderr.strip().splitlines()[-1]
+    assert last.startswith("munin: error:") and "watchdog" in last and "real-time setup" in last and "--watchdog-ms" in last, p.stderr
+    meta, _ = _run_meta(tmp_path)
+    assert meta["end_reason"] == "watchdog" and "real-time setup" in meta["end_detail"]
+
+
 def test_reply_timeout_message_tells_a_host_stall_from_a_silent_device(params):
     from munin_cli.device.udp_client import DeviceTimeout
 
