@@ -76,9 +76,12 @@ def register(app: typer.Typer) -> None:
         )
         if not json_out:
             s = out["summary"]
+            # the run's length from its samples: on hardware t_end_s is the device's clock since power-on
+            run_s = out["n_samples"] * float(spec.params.sample_time)
             typer.echo(
                 f"run {out['run_id']}: {out['end_reason']}, {out['n_samples']} samples "
-                f"({out['t_end_s']:.3f} s simulated in {out['wall_s']:.2f} s), saturated {100 * out['saturated_fraction']:.1f} % of ticks"
+                f"({run_s:.3f} s {'on the device' if spec.is_hardware else 'simulated'} in {out['wall_s']:.2f} s), "
+                f"saturated {100 * out['saturated_fraction']:.1f} % of ticks"
             )
             for line in s.get("lines", []):
                 typer.echo("  " + line)
@@ -88,7 +91,8 @@ def register(app: typer.Typer) -> None:
         else:
             print_json(out)
         if out["exit_code"] == 130:
-            raise Interrupted(f"run-admittance: stopped at {out['t_end_s']:.3f} s; the {out['n_samples']} samples so far are saved in "
+            raise Interrupted(f"run-admittance: stopped after {out['n_samples'] * float(spec.params.sample_time):.3f} s; the "
+                              f"{out['n_samples']} samples so far are saved in "
                               f"{out['run_dir']} (end reason interrupted){'; report ' + out['report'] if 'report' in out else ''}")
         if out["exit_code"] != 0:
             raise SafetyStop(f"run stopped: {out['end_reason']}: {out['detail']} (log in {out['run_dir']})")
