@@ -347,3 +347,20 @@ def test_the_adapter_takes_the_sessions_pose_only_for_its_own_geometry(munin_dev
     assert same_values is not munin_device.geometry and first_pose(marker, same_values) == marker
     other = dataclasses.replace(munin_device.geometry, ee_half_length=munin_device.geometry.ee_half_length * 1.01)
     assert first_pose(marker, other) == own
+
+
+def test_the_summary_of_a_run_stopped_before_any_estimate_warns_nothing():
+    """A hardware run stopped on its first tick (pose_invalid): every force estimate is NaN; the
+    summary says NaN without numpy's 'All-NaN slice' RuntimeWarning on the user's terminal."""
+    import warnings
+
+    import pandas as pd
+
+    from munin_cli.report import admittance as ra
+
+    nan = float("nan")
+    df = pd.DataFrame({"t_s": [0.0], "saturation_gain": [1.0], **{c: [nan] for c in ra.P_COLS}, **{c: [nan] for c in ra.W_HAT}})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        out = ra.summarize(None, loaded=(df, {}))
+    assert all(v != v for v in out["max_abs_w_ext_hat"])

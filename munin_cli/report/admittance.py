@@ -92,7 +92,11 @@ def summarize(run_dir, loaded=None) -> dict:
         return out
     last = df.iloc[-1]
     out["final_pose"] = [float(last[c]) for c in P_COLS]
-    out["max_abs_w_ext_hat"] = [float(np.nanmax(np.abs(df[c].to_numpy()))) for c in W_HAT]
+    def _max_abs(x):  # NaN when every value is (a run stopped before the controller ran: no warning)
+        x = np.abs(np.asarray(x, dtype=float))
+        return float(np.nanmax(x)) if (~np.isnan(x)).any() else math.nan
+
+    out["max_abs_w_ext_hat"] = [_max_abs(df[c].to_numpy()) for c in W_HAT]
     lines.append(
         "final pose ({:.4f} rad, {:.4f} m, {:.4f} m); max |W_ext_hat| ({:.2f} mN m, {:.3f} N, {:.3f} N)".format(
             *out["final_pose"], out["max_abs_w_ext_hat"][0] * 1e3, *out["max_abs_w_ext_hat"][1:]
