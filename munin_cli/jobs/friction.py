@@ -133,7 +133,7 @@ def identify_friction(
                 for session, plan in zip(fplan.sessions, plans):
                     fprog.start(session)
                     res = None
-                    res = execute(plan, context.data_dir, command_line=command_line, stores=stores, part_rows=5000,
+                    res = execute(plan, context.data_dir, command_line=command_line, stores=stores,
                                   progress=lambda _i, k, n, _c: fprog.update(k, n), progress_every=200,
                                   confirm=require_homed if spec.is_hardware else None)
                     run_dirs.append(str(res.run_dir))
