@@ -194,7 +194,11 @@ def test_cli_identify_json_and_no_activate(ident, run_cli, tmp_path):
 
 
 def test_hardware_asks_before_moving(tmp_path, run_cli, monkeypatch):
-    monkeypatch.setattr(sys, "stdin", io.StringIO("n\n"))
+    class Terminal(io.StringIO):  # an operator at a terminal answering no
+        def isatty(self):
+            return True
+
+    monkeypatch.setattr(sys, "stdin", Terminal("n\n"))
     res = run_cli("--data-dir", tmp_path, "identify-friction", "--device", "udp://127.0.0.1:9")
     assert res.exit_code == 130
     assert "remove the second link" in res.stderr
