@@ -40,7 +40,8 @@ def confirm_enable(device, yes: bool, *, what: str = "enable the motors", stream
     url = getattr(device, "url", "the device")
     stdin = sys.stdin if stream is None else stream
     if not stdin.isatty():
-        raise InputError(f"yes: about to {what} on {url} and there is no terminal to confirm on; give --yes to proceed without the question")
+        # (the CLI puts the option's name before the message: "--yes: ...; set it to proceed")
+        raise InputError(f"yes: about to {what} on {url} and there is no terminal to confirm on; set it to proceed without the question")
     sys.stderr.write(f"About to {what} on {url}. Keep clear of the handle; e-stop within reach. Proceed? [y/N] ")
     sys.stderr.flush()
     answer = stdin.readline().strip().lower()
