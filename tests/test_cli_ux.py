@@ -502,3 +502,15 @@ def test_hardware_friction_without_a_terminal_or_yes_is_exit_2(run_cli, tmp_path
     assert r.exit_code == 2, (r.exit_code, r.stderr)
     line = r.stderr.strip().splitlines()[-1]
     assert line.startswith("munin: error: --yes:") and "give --yes" in line and "second links" in line, r.stderr
+
+
+def test_run_admittance_says_when_compensation_has_no_table(run_cli, tmp_path):
+    """Friction compensation on (the default) with no active table: run-admittance warns, as
+    validate does (its report said 'friction compensation True ... friction table: (none)')."""
+    r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "run-admittance", "--scenario", "push-x",
+                "--duration", "0.2", "--no-report")
+    assert r.exit_code == 0, r.stderr
+    assert "munin: warning: no active friction table: the run has no friction compensation" in r.stderr, r.stderr
+    r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "run-admittance", "--scenario", "push-x",
+                "--duration", "0.2", "--no-report", "--no-friction-compensation")
+    assert r.exit_code == 0 and "no active friction table" not in r.stderr, r.stderr

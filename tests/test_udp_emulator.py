@@ -837,6 +837,25 @@ def test_watchdog_stop_of_run_admittance_says_what_to_check_too(params, tmp_path
     assert meta["end_reason"] == "watchdog" and "real-time setup" in meta["end_detail"]
 
 
+def test_hold_stopped_by_an_estop_ends_in_the_error_format_without_a_nan_verdict(params, tmp_path):
+    """hold on a device whose e-stop is pressed as the motors come on: exit 1, the last line in
+    the CLI's error format, and no fitness verdict computed from too few ticks to time (it
+    printed 'nan/nan/nan us' and a verdict NO with real-time advice)."""
+    emu = _emulator(params, faults=Faults(estop_at_s=0.0), seed=26)
+    try:
+        _home_record(tmp_path, emu)
+        p = _hold(tmp_path, emu.url, 5.0, "--yes")
+        out, err = p.communicate(timeout=60)
+    finally:
+        emu.stop()
+    assert p.returncode == 1, err + emulator_info(emu)
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("munin: error: hold: device_fault after 0 samples") and "e-stop pressed" in last, err
+    assert "nan" not in err.lower() and "fit for hardware sessions" not in err and "no tick ran" in err, err
+    meta, _ = _run_meta(tmp_path)
+    assert meta["end_reason"] == "device_fault"
+
+
 def test_reply_timeout_message_tells_a_host_stall_from_a_silent_device(params):
     from munin_cli.device.udp_client import DeviceTimeout
 

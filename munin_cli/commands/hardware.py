@@ -231,10 +231,16 @@ def register(app: typer.Typer) -> None:
         context = ctx_obj(ctx)
         spec = resolve_device(device, device_file, context)
         out = hold_session(spec, context, duration_s=duration, yes=yes, tag=tag, command_line=["munin", *sys.argv[1:]])
-        for line in hold_report_lines(out):
+        lines = hold_report_lines(out)
+        stopped = out["exit_code"] not in (0, 130)
+        for line in lines[:-1] if stopped else lines:
             _say(line)
         if json_out:
             print_json(out)
+        if stopped:  # the end of the run in the CLI's one error format
+            from munin_cli.errors import SafetyStop
+
+            raise SafetyStop(lines[-1])
         if out["exit_code"]:
             raise typer.Exit(out["exit_code"])
 
@@ -271,12 +277,15 @@ def hold_report_lines(out: dict) -> list[str]:
 
     lines = []
     t = out.get("timing")
-    if t:
+    ran = bool(t) and int(t.get("ticks", 0) or 0) > 0  # (no tick ran: no timing to judge the machine by)
+    if ran:
         link = out["link"]
         lines.append(f"hold: {format_summary(t)}; {link['lost']} lost, {link['late']} late, {link['stale']} stale packets")
     v = out.get("fitness")
-    if v:
+    if v and ran:
         lines += fitness_lines(v, "hold: ")
+    elif v:
+        lines.append("hold: no tick ran, so there is no timing to judge this machine by (run munin hold again once the device runs)")
     detail = out.get("detail") or ""
     if out.get("end_reason") == "watchdog" and "watchdog time" not in detail:  # the device's detail may have it already
         from munin_cli.device.udp_client import watchdog_advice

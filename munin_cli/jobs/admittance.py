@@ -117,7 +117,11 @@ def run_admittance(spec, context, *, force: bool = False, yes: bool = False, rep
         print(f"munin: warning: gains outside the stable range: {w}", file=warn_stream or sys.stderr)
     plan = plan.replace(labels={**plan.labels, "gain_warnings": tuple(warnings), **({"forced": True} if force and warnings else {})})
     friction_warnings = []
-    if c.friction_compensation:
+    if c.friction_compensation and not plan.friction_table:  # as validate says it: compensation on, nothing to compensate with
+        line = "no active friction table: the run has no friction compensation (munin identify-friction makes one)"
+        print(f"munin: warning: {line}", file=warn_stream or sys.stderr)
+        friction_warnings = [line]
+    elif c.friction_compensation:
         friction_warnings = warn_friction_table(
             context.data_dir, plan.friction_table, plan.device, device_name=spec.params.name, stream=warn_stream,
             alternatives="pick another table (--friction-table ID), or run without it (--no-friction-compensation)")
