@@ -117,10 +117,10 @@ def run_admittance(spec, context, *, force: bool = False, yes: bool = False, rep
         print(f"munin: warning: gains outside the stable range: {w}", file=warn_stream or sys.stderr)
     plan = plan.replace(labels={**plan.labels, "gain_warnings": tuple(warnings), **({"forced": True} if force and warnings else {})})
     friction_warnings = []
-    if c.friction_compensation and not plan.friction_table:  # as validate says it: compensation on, nothing to compensate with
-        line = "no active friction table: the run has no friction compensation (munin identify-friction makes one)"
-        print(f"munin: warning: {line}", file=warn_stream or sys.stderr)
-        friction_warnings = [line]
+    no_table = None
+    if c.friction_compensation and not plan.friction_table:  # as validate says it, after the run: nothing to compensate with
+        no_table = "no active friction table: the run has no friction compensation (munin identify-friction makes one)"
+        friction_warnings = [no_table]
     elif c.friction_compensation:
         friction_warnings = warn_friction_table(
             context.data_dir, plan.friction_table, plan.device, device_name=spec.params.name, stream=warn_stream,
@@ -140,6 +140,8 @@ def run_admittance(spec, context, *, force: bool = False, yes: bool = False, rep
     try:
         res = execute(plan, context.data_dir, command_line=command_line, progress=tick if prog is not None else None, progress_every=250,
                       confirm=hardware_confirm(yes, what="run an admittance session (motors enabled)"))
+        if no_table is not None:  # (after the run: a refused command says only why)
+            print(f"munin: warning: {no_table}", file=warn_stream or sys.stderr)
         out = _summary(res, plan, c, warnings + friction_warnings, context, report, prog)
     finally:
         if prog is not None:
