@@ -600,9 +600,23 @@ class RunWriter:
         fd = self._jfds.get(index)
         try:
             if fd is None:
-                fd = os.open(self.samples_dir / journal_name(index), os.O_WRONLY | os.O_CREAT | os.O_EXCL | _O_NOFOLLOW | _O_CLOEXEC, 0o644)
+                # begun under a temporary name and renamed once its header is in: a kill never
+                # leaves a journal without one under the journal's name (it leaves a temporary
+                # file, which every reader ignores and removes once this writer is gone)
+                final = self.samples_dir / journal_name(index)
+                tmp = temp_name(final)
+                fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | _O_NOFOLLOW | _O_CLOEXEC, 0o644)
+                try:
+                    _write_all(fd, journal_header(self.columns, self.kinds, index))
+                    os.rename(tmp, final)
+                except BaseException:
+                    os.close(fd)
+                    try:
+                        os.unlink(tmp)
+                    except OSError:
+                        pass
+                    raise
                 self._jfds[index] = fd
-                _write_all(fd, journal_header(self.columns, self.kinds, index))
             _write_all(fd, mem[a:b])
         except OSError as exc:
             self._failed = True

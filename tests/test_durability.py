@@ -265,3 +265,30 @@ def test_a_journal_killed_before_its_header_is_not_damage(tmp_path, stub):
     (run_dir / "samples" / logs.journal_name(1)).write_bytes(b"NOTAJOURNAL-" + bytes(40))
     r = logs.load_run(run_dir)
     assert r.damaged and any("bad magic" in p for p in r.problems)
+
+
+def test_a_journal_has_its_header_before_it_has_its_name(tmp_path, monkeypatch):
+    """A journal is begun under a temporary name and renamed once its header is in: a kill at
+    any moment leaves either a temporary file (ignored, removed once the writer is gone) or a
+    journal with its header, never an empty journal under the journal's name (a random SIGKILL
+    landed between the two once and left one)."""
+    renames = []
+    real_rename = os.rename
+
+    def spy(a, b):
+        if Path(b).name.startswith("_journal-"):
+            renames.append((Path(a).name, Path(b).name, Path(a).read_bytes()))
+        return real_rename(a, b)
+
+    monkeypatch.setattr(os, "rename", spy)
+    _, run_dir = logs.new_run_dir(tmp_path, "test", "jhead")
+    cols = [("t_s", "f8"), ("x", "f8")]
+    w = logs.RunWriter(run_dir, cols, {"protocol": "test"}, part_rows=100, journal_rows=10, background=False)
+    for k in range(35):
+        w.append((k * 1e-3, float(k)))
+    assert renames, "no journal was begun"
+    for tmp, final, data in renames:
+        assert tmp.startswith(".") and tmp.endswith(".tmp") and final == logs.journal_name(0)
+        assert data == logs.journal_header([c for c, _ in cols], [k for _, k in cols], 0)
+    assert logs.temp_files(run_dir) == []
+    w.close("completed")
