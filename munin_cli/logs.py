@@ -518,6 +518,7 @@ class RunWriter:
         # rows are packed straight into the buffer's bytes (half the cost of buf[k] = row)
         self._pack = struct.Struct(f"={len(names)}d").pack_into
         self._row_bytes = 8 * len(names)
+        self._n_cols = len(names)
         from munin_cli import fast
 
         _k = fast.kernels()
@@ -705,13 +706,12 @@ class RunWriter:
         column order: the session's row), packed straight into the buffer by the compiled
         ``row_into`` (the same bytes as ``append(row(*parts))``, without the row's tuple)."""
         ri = self._row_into
-        if ri is None:
-            self.append(tuple(v for part in parts for v in (part.tolist() if hasattr(part, "tolist") else part)))
-            return
         k = self._k
         try:
-            ri(self._mem, k * self._row_bytes, len(self.columns), *parts)
-        except (ValueError, TypeError):  # not the columns' count of numbers: append says so in its words
+            if ri is None:
+                raise TypeError
+            ri(self._mem, k * self._row_bytes, self._n_cols, *parts)
+        except (ValueError, TypeError):  # no kernel, or not the columns' count of numbers: append (in its words)
             self.append(tuple(v for part in parts for v in (part.tolist() if hasattr(part, "tolist") else part)))
             return
         k += 1

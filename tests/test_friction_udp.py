@@ -103,4 +103,4 @@ def test_a_sweep_of_the_assembled_mechanism_stops_on_the_tracking_check(munin_de
     assert len(runs) == 1  # the first run stopped; no second one started
     meta = tomllib.loads((runs[0] / "run.toml").read_text())
     assert meta["end_reason"] == "tracking" and meta["n_samples"] < 3000, (meta["end_reason"], meta["n_samples"])
-    assert not list((data / "friction").glob("*/table.parquet")) if (data / "friction").exists() else True
+    assert not list((data / "friction").glob("*/table.parquet"))  # no table stored
