@@ -9,7 +9,8 @@ For each plan, :func:`execute` does what every run needs, in one way:
    friction, as for the joints a table does not cover);
 3. opens the device: the simulator with the plan's profile, seed, start pose or joint angles
    and environment, or the UDP hardware client (asking once per batch before the motors are
-   enabled, and showing the operator the plan's instructions before each run);
+   enabled, and then showing the operator the plan's instructions before each run: a refused
+   run prints its refusal alone, never an instruction for a run that does not happen);
 4. builds the controller of the plan (admittance, joint PD, constant currents) and the
    session's supervisor with the plan's safety overrides;
 5. creates the run folder, whose ``run.toml`` records the plan (``[plan]``), starts the log
@@ -294,7 +295,7 @@ def execute(
 
     ``confirm(device)``: asked once before the first hardware run enables the motors (it raises
     to refuse). ``prompt(text)``: tells the hardware operator what to do (the plan's
-    ``instructions`` before a run, spring-anchor moves during it). ``progress(index, k, n,
+    ``instructions`` before a run, after ``confirm``; spring-anchor moves during it). ``progress(index, k, n,
     controller)``: every ``progress_every`` ticks of run ``index`` (``controller`` None when
     the run went to a worker; ``k == n`` when it is done).
 
@@ -346,8 +347,6 @@ def _session(plan: RunPlan, params, observer, friction, *, runs_dir, data_dir, c
     from munin_cli.device.factory import session_extras
     from munin_cli.session import SafetyLimits, Supervisor, run_session, start_run
 
-    if plan.device.is_hardware and plan.instructions and prompt is not None:
-        prompt(plan.instructions)
     controller, prov = build_controller(plan, params, observer, friction, prompt=prompt)
     limits = SafetyLimits.from_device(params, **dict(plan.safety))
     device, actions = open_device(plan, params, data_dir)
@@ -356,7 +355,9 @@ def _session(plan: RunPlan, params, observer, friction, *, runs_dir, data_dir, c
     writer = None
     try:
         if plan.device.is_hardware and confirm is not None:
-            confirm(device)
+            confirm(device)  # every refusal (not homed, no terminal to ask on, declined) before anything is announced
+        if plan.device.is_hardware and plan.instructions and prompt is not None:
+            prompt(plan.instructions)  # right before its run, as for every later run of the batch
         extras = session_extras(device)
         watched = controller
         if isinstance(plan.controller, AdmittancePlan):  # every rendering session: the oscillation detector

@@ -389,6 +389,94 @@ def test_a_session_that_needs_homing_refuses_before_logging_anything(run_cli, tm
     assert not runs.exists() or not any(runs.iterdir())  # no empty run with jitter nan/nan/nan
 
 
+def _short_step_protocol(tmp_path) -> Path:
+    """The step protocol cut to the x axis' grid of full-controller runs (a few short runs)."""
+    text = (REPO_ROOT / "protocols" / "step.toml").read_text(encoding="utf-8")
+    text = text.replace('axes = ["theta", "x", "y"]', 'axes = ["x"]').replace("duration_s = 1.5 ", "duration_s = 0.6 ")
+    text = text.replace("kpd_scales = [1.0, 0.2, 0.01]", "kpd_scales = []").replace(
+        'variants = ["full", "no_mass", "no_mass_no_friction"]', 'variants = ["full"]')
+    p = tmp_path / "step_hw.toml"
+    p.write_text(text, encoding="utf-8")
+    return p
+
+
+class _Stdin:
+    """A stdin with an answer typed at a terminal (``tty``) or piped in."""
+
+    def __init__(self, text: str, tty: bool):
+        import io
+
+        self._io, self._tty = io.StringIO(text), tty
+
+    def isatty(self) -> bool:
+        return self._tty
+
+    def readline(self) -> str:
+        return self._io.readline()
+
+
+def test_a_hardware_validation_refused_before_its_first_run_leaves_no_state(run_cli, tmp_path, emulator, monkeypatch):
+    """A validation that is refused before any motion (not homed; no terminal to ask on and no
+    --yes; the operator answers no) ends with its one refusal line, shows no operator
+    instruction for a run that never happens, and leaves no validation state behind: it used
+    to leave one marked failed, which a later --resume picked up as the newest unfinished
+    validation. A resumed validation refused so keeps its state as it was."""
+    import sys
+    import tomllib
+
+    from test_udp_emulator import _home_record
+
+    d, url = tmp_path / "d", emulator.url
+    base = ("--data-dir", d, "--reports-dir", tmp_path / "r", "validate", "--protocol", "step", "--protocol-file",
+            _short_step_protocol(tmp_path), "--device", url)
+
+    def last_line(res):  # (at a terminal the typed answer ends the question's line)
+        return res.stderr.split("[y/N] ")[-1].strip().splitlines()[-1]
+
+    def nothing_left(res):
+        states = sorted((d / "validations").glob("*.toml")) if (d / "validations").exists() else []
+        assert states == [], [s.read_text() for s in states]
+        assert not (d / "runs").exists() or not any((d / "runs").iterdir())
+        assert "operator:" not in res.stderr, res.stderr  # no instruction for a run that does not happen
+        assert last_line(res).startswith("munin: error: "), res.stderr
+
+    r = run_cli(*base, "--yes")  # not homed
+    assert r.exit_code == 1, r.stderr
+    assert r.stderr.strip().splitlines()[-1].startswith(f"munin: error: {url} is not homed: no homing record"), r.stderr
+    nothing_left(r)
+
+    _home_record(d, emulator)
+    monkeypatch.setattr(sys, "stdin", _Stdin("", tty=False))  # no terminal, no --yes: a usage refusal
+    r = run_cli(*base)
+    assert r.exit_code == 2, r.stderr
+    assert r.stderr.strip().splitlines()[-1].startswith("munin: error: --yes: about to run the step validation"), r.stderr
+    nothing_left(r)
+
+    monkeypatch.setattr(sys, "stdin", _Stdin("n\n", tty=True))  # the operator declines
+    r = run_cli(*base)
+    assert r.exit_code == 1, r.stderr
+    assert "Proceed? [y/N]" in r.stderr
+    assert last_line(r) == f"munin: error: motors not enabled on {url}: not confirmed; nothing was run or logged", r.stderr
+    nothing_left(r)
+
+    r = run_cli(*base, "--resume")  # nothing for --resume to trip over
+    assert r.exit_code == 2 and "no unfinished step validation" in r.stderr, r.stderr
+
+    # a resumed validation refused before its first run: its state as it was, not 'failed'
+    from munin_cli.jobs.validation import _write_state
+
+    old = {"validation": "20260101T000000Z-step-ab12", "protocol": "step", "status": "interrupted",
+           "protocol_file": str((tmp_path / "step_hw.toml").resolve()), "profile": "realistic", "seed": 0, "repeats": 1, "tag": "",
+           "observer": "", "friction_table": "", "backend": "udp", "device_file": "munin.toml", "n_runs": 3, "n_complete": 0,
+           "started_utc": "2026-01-01T00:00:00Z", "interrupted_utc": "2026-01-01T00:01:00Z"}
+    path = _write_state(d, old)
+    text = path.read_text()
+    monkeypatch.setattr(sys, "stdin", _Stdin("n\n", tty=True))
+    r = run_cli(*base[:-4], "--device", url, "--resume")
+    assert r.exit_code == 1 and "not confirmed" in r.stderr, r.stderr
+    assert path.read_text() == text and tomllib.loads(text)["status"] == "interrupted"
+
+
 def test_a_reply_timeout_stop_says_what_to_check(run_cli, tmp_path):
     from test_udp_emulator import _home_record, relaxed_device_file
 

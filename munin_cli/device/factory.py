@@ -46,7 +46,7 @@ def confirm_enable(device, yes: bool, *, what: str = "enable the motors", stream
     sys.stderr.flush()
     answer = stdin.readline().strip().lower()
     if answer not in ("y", "yes"):
-        raise SafetyStop(f"motors not enabled on {url}: not confirmed")
+        raise SafetyStop(f"motors not enabled on {url}: not confirmed; nothing was run or logged")
 
 
 def session_extras(device) -> dict:

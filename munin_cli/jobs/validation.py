@@ -4,7 +4,12 @@ and the stores, execute, and write the report.
 Every validation has a state file ``<data-dir>/validations/<validation-id>.toml`` (its
 settings, status ``running``, ``interrupted``, ``failed`` or ``done``, its report), so an
 interrupted validation can be resumed: ``munin validate --protocol P --resume`` runs only the
-runs still missing (the complete ones are kept) and writes the report from all of them."""
+runs still missing (the complete ones are kept) and writes the report from all of them.
+
+A validation refused before its first run started (hardware not homed, the operator declined,
+no terminal to ask on, a plan outside its limits) leaves no state of its own: a new one none
+at all, a resumed one its state as it was. Nothing ran, so there is nothing to resume, and a
+later ``--resume`` finds the validation it means instead of an empty failed one."""
 
 from __future__ import annotations
 
@@ -186,6 +191,8 @@ def run_validation(
         warn_friction_table(data_dir, friction_id, plans[0].device, device_name=params.name,
                             alternatives="activate another table (munin friction activate ID), or validate without friction "
                                          "compensation (--friction-table none)")
+    before = None if state is None else dict(state)  # a resumed validation's state as it was (put back if nothing runs)
+    runs_before = _run_names(data_dir)
     if state is None:
         state = {"validation": group, "protocol": protocol, "status": "running", "protocol_file": str(pf.resolve()),
                  "profile": profile, "seed": seed, "repeats": repeats, "tag": tag or "", "observer": observer,
@@ -221,6 +228,10 @@ def run_validation(
     except BaseException as exc:
         if own:
             prog.close()
+        if not _ran_any(data_dir, group, runs_before) and _forget_state(data_dir, group, before):
+            # refused before its first run (not homed, not confirmed, no terminal to ask on, a plan
+            # outside its limits): nothing ran, so there is nothing to resume or to call failed
+            raise
         state.update(status="failed", error=f"{type(exc).__name__}: {exc}"[:300])
         _write_state(data_dir, state)
         raise
@@ -231,6 +242,45 @@ def run_validation(
         prog.close(f"{len(plans) - len(kept)} runs{f' ({len(kept)} kept from before)' if kept else ''} and the report in "
                    f"{fmt_duration(prog.elapsed())}")
     return out
+
+
+def _run_names(data_dir) -> set[str]:
+    """The names under ``<data-dir>/runs`` now (to tell afterwards whether a run was started)."""
+    try:
+        return {d.name for d in (Path(data_dir) / "runs").iterdir()}
+    except OSError:
+        return set()
+
+
+def _ran_any(data_dir, group: str, runs_before: set[str]) -> bool:
+    """Whether a run of validation ``group`` was started since ``runs_before`` was taken: a new
+    run folder that names the group, or one whose ``run.toml`` cannot be read (counted, so
+    that a half-made run of this validation is never forgotten)."""
+    from munin_cli.logs import read_meta
+
+    for name in sorted(_run_names(data_dir) - runs_before):
+        try:
+            meta = read_meta(Path(data_dir) / "runs" / name)
+        except Exception:
+            return True
+        if meta.get("plan", {}).get("labels", {}).get("validation") == group:
+            return True
+    return False
+
+
+def _forget_state(data_dir, group: str, before: dict | None) -> bool:
+    """Undo this call's state write after a refusal before the first run: a new validation's
+    state file is removed (``--resume`` then finds the validations that did run), a resumed
+    one gets its state back as it was (status, counts and error of its last session). False
+    when the OS refuses the removal (the caller then marks the state ``failed``, as any)."""
+    if before is not None:
+        _write_state(data_dir, before)
+        return True
+    try:
+        (validations_dir(data_dir) / f"{group}.toml").unlink(missing_ok=True)
+    except OSError:
+        return False
+    return True
 
 
 def _complete_runs(data_dir, group: str, plans, *, include_unfinished: bool = False) -> dict[int, Path]:
