@@ -917,3 +917,60 @@ def test_emulator_waits_for_a_stalled_host_only_when_asked(params, wait_for_host
     finally:
         dev.close()
         emu.stop()
+
+
+def test_rerun_of_a_hardware_run_at_another_address(params, tmp_path, run_cli, monkeypatch):
+    """`munin runs rerun RUN --device udp://HOST:PORT`: a hardware run recorded against one
+    emulator reruns against another one on another port (the device got a new address; same
+    seed: the same device, so its homing record still holds), and the new run's plan records
+    the new address. Without --yes and a terminal it is refused like any hardware run; a
+    rerun never moves a plan between the simulator and hardware (one line, exit 2)."""
+    old = _emulator(params, seed=27)
+    try:
+        _home_record(tmp_path, old)
+        p = _hold(tmp_path, old.url, 0.3, "--yes", "--json")
+        out, err = p.communicate(timeout=60)
+        assert p.returncode == 0, err + emulator_info(old)
+        new = _emulator(params, seed=27)  # started while the old one still holds its port
+    finally:
+        old.stop()
+    try:
+        assert new.address != old.address and new.boot_id == old.boot_id
+        first = json.loads(out.strip().splitlines()[-1])
+        run_id = first["run_id"]
+        base = ("--data-dir", tmp_path, "runs", "rerun", run_id)
+        import io
+
+        monkeypatch.setattr(sys, "stdin", io.StringIO(""))
+        r = run_cli(*base, "--device", new.url)  # no terminal, no --yes: refused as any hardware run
+        assert r.exit_code == 2 and r.stderr.strip().splitlines()[-1].startswith("munin: error: --yes: about to rerun"), r.stderr
+        for bad in ("sim", "udp://127.0.0.1", "tcp://127.0.0.1:1"):
+            r = run_cli(*base, "--device", bad)
+            assert r.exit_code == 2, (bad, r.stderr)
+            (line,) = r.stderr.strip().splitlines()
+            assert line.startswith("munin: error: --device: ") and "Traceback" not in r.stderr, (bad, r.stderr)
+        assert "reruns on hardware" in run_cli(*base, "--device", "sim").stderr
+        assert len(list((tmp_path / "runs").iterdir())) == 1  # nothing was run or logged
+        cmd = [sys.executable, "-m", "munin_cli", "--data-dir", str(tmp_path), "runs", "rerun", run_id, "--device", new.url, "--yes",
+               "--json"]
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=60, cwd=REPO)
+        assert p.returncode == 0, p.stderr + emulator_info(new)
+        assert new.counters.accepted >= 300, emulator_info(new)  # the commands went to the new address
+    finally:
+        new.stop()
+    again = json.loads(p.stdout.strip().splitlines()[-1])
+    assert again["rerun_of"] == run_id and again["end_reason"] == "completed"
+    meta = tomllib.loads((Path(again["run_dir"]) / "run.toml").read_text())
+    assert meta["plan"]["device"]["address"] == f"{new.address[0]}:{new.address[1]}"
+    first_meta = tomllib.loads((Path(first["run_dir"]) / "run.toml").read_text())
+    assert first_meta["plan"]["device"]["address"] == f"{old.address[0]}:{old.address[1]}"
+    # everything but the address is the recorded plan
+    strip = lambda plan: {**plan, "device": {k: v for k, v in plan["device"].items() if k != "address"}}  # noqa: E731
+    assert strip(meta["plan"]) == strip(first_meta["plan"])
+    # a simulator run does not rerun on hardware
+    r = run_cli("--data-dir", tmp_path, "simulate", "--pose", "0,0.01,0", "--currents", "0,0,0,0", "--duration", "0.05", "--json")
+    assert r.exit_code == 0, r.stderr
+    sim_id = json.loads(r.stdout.strip().splitlines()[-1])["run_id"]
+    r = run_cli("--data-dir", tmp_path, "runs", "rerun", sim_id, "--device", new.url)
+    assert r.exit_code == 2 and r.stderr.strip().splitlines() == [r.stderr.strip()], r.stderr
+    assert r.stderr.startswith(f"munin: error: --device: run {sim_id} ran on the simulator"), r.stderr

@@ -151,6 +151,14 @@ def check_tag(tag: str | None, option: str = "--tag") -> str | None:
     return tag
 
 
+def parse_udp_url(device: str, option: str = "--device") -> tuple[str, int]:
+    """``udp://HOST:PORT`` -> ``(HOST, PORT)``, or the one-line InputError naming ``option``."""
+    host, sep, port_text = device[len("udp://"):].rpartition(":") if device.startswith("udp://") else ("", "", "")
+    if not sep or not host or not port_text.isdigit() or not 0 < int(port_text) < 65536:
+        raise InputError(f"{option}: expected udp://HOST:PORT with a port 1..65535, got {device!r}")
+    return host, int(port_text)
+
+
 def resolve_device(device: str, device_file: Path | None = None, context: Context | None = None) -> DeviceSpec:
     """Parse ``--device`` (sim | PATH | udp://HOST:PORT) and load the device file."""
     expected = "sim, a device file PATH or udp://HOST:PORT"
@@ -160,12 +168,9 @@ def resolve_device(device: str, device_file: Path | None = None, context: Contex
     if device not in ("sim",) and not device.startswith("udp://"):
         existing_file(Path(device), "--device", f"device file (TOML); or {expected}")
     if device.startswith("udp://"):
-        hostport = device[len("udp://") :]
-        host, sep, port_text = hostport.rpartition(":")
-        if not sep or not host or not port_text.isdigit() or not 0 < int(port_text) < 65536:
-            raise InputError(f"--device: expected udp://HOST:PORT with a port 1..65535, got {device!r}")
+        host, port = parse_udp_url(device)
         params = load_device(device_file or default_device_file(context))
-        return DeviceSpec(backend="udp", params=params, host=host, port=int(port_text))
+        return DeviceSpec(backend="udp", params=params, host=host, port=port)
     if device_file is not None and device != "sim":
         raise InputError("--device-file: give either --device PATH or --device-file PATH, not both")
     path = device_file if device == "sim" and device_file else (default_device_file(context) if device == "sim" else Path(device))

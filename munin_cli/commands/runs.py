@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Optional
 
 import typer
 
-from munin_cli.commands.common import JsonOption, ctx_obj, print_json, with_options
+from munin_cli.commands.common import JsonOption, ctx_obj, parse_udp_url, print_json, with_options
+from munin_cli.errors import InputError
 
 
 def _table(rows: list[list[str]], header: list[str]) -> str:
@@ -29,6 +30,22 @@ def show_run(run: str, runs_dir) -> dict:
     summary = logs.summarize_samples(r.samples, st if isinstance(st, (int, float)) and not isinstance(st, bool) and st > 0 else None)
     return {"run_dir": str(r.run_dir), "meta": meta, "columns": columns, "summary": summary, "state": r.state,
             "problems": list(r.problems), "journal_rows": r.journal_rows}
+
+
+def rerun_plan(plan, device: str | None, run_id: str):
+    """The plan a rerun executes: the recorded one, or a hardware plan with the device address
+    of ``device`` (``udp://HOST:PORT``: the device got another address, the emulator serves
+    on another port). A rerun never moves a plan between the simulator and hardware."""
+    if device is None:
+        return plan
+    if not plan.device.is_hardware:
+        raise InputError(f"--device: run {run_id} ran on the simulator and reruns there as recorded; --device gives a "
+                         f"hardware run another address (to run it on hardware, run the command that made it with --device {device})")
+    if not device.startswith("udp://"):
+        raise InputError(f"--device: run {run_id} ran on hardware (udp://{plan.device.address}) and reruns on hardware: "
+                         f"expected udp://HOST:PORT, got {device!r}")
+    host, port = parse_udp_url(device)
+    return plan.with_device(address=f"{host}:{port}")
 
 
 def _fmt(v) -> str:
@@ -112,25 +129,30 @@ def register(app: typer.Typer) -> None:
         ctx: typer.Context,
         run: Annotated[str, typer.Argument(help="Run id (or a unique prefix of it) or run folder.")],
         yes: Annotated[bool, typer.Option("--yes", help="Hardware: enable the motors without asking.")] = False,
+        device: Annotated[Optional[str], typer.Option("--device", help=(
+            "Hardware runs: the device's address now, udp://HOST:PORT (default: the address the run recorded). A simulator "
+            "run reruns on the simulator; a hardware run on hardware."))] = None,
         json_out: JsonOption = False,
     ) -> None:
         """Execute the plan a run recorded (run.toml [plan]) again, as a new run. On the
         simulator with the same seed the new samples are bit-identical to the old ones; a
-        hardware plan asks for confirmation like any hardware run."""
+        hardware plan (at its recorded address, or at --device udp://HOST:PORT) checks the
+        homing and asks for confirmation like any hardware run."""
         import sys
 
         from munin_cli import logs
-        from munin_cli.device.factory import confirm_enable
         from munin_cli.engine import execute, raise_for
+        from munin_cli.jobs.hardware import hardware_confirm
         from munin_cli.plan import plan_of
 
         context = ctx_obj(ctx)
         run_dir = logs._resolve_run_dir(run, context.runs_dir)
         meta = logs.read_meta(run_dir)
-        plan = plan_of(meta)
+        plan = rerun_plan(plan_of(meta), device, str(meta.get("run_id", run)))
+        # hardware: the homing check (none for a homing run's own plan), then the question
         res = execute(plan, context.data_dir, command_line=["munin", *sys.argv[1:]],
-                      confirm=lambda dev: confirm_enable(dev, yes, what=f"rerun {meta.get('run_id')} (motors enabled)"),
-                      prompt=lambda text: print(text, file=sys.stderr, flush=True))
+                      confirm=hardware_confirm(yes, what=f"rerun {meta.get('run_id')} (motors enabled)"),
+                      prompt=lambda text: print(f"munin: operator: {text}", file=sys.stderr, flush=True))
         out = {**res.summary(), "rerun_of": str(meta.get("run_id", ""))}
         if json_out:
             print_json(out)
