@@ -271,3 +271,44 @@ def test_munin_home_against_the_emulator_and_sessions_refused_without_it(tmp_pat
     finally:
         emu.terminate()
         emu.wait(10)
+
+
+def test_munin_home_interrupted_ends_in_the_interrupt_format_with_the_motors_disabled(tmp_path):
+    """Ctrl-C (SIGINT) during `munin home`: exit 130 and one last line in the CLI's interrupt
+    format saying what was saved and how to go on (it printed a bare `munin: interrupted`);
+    the motors disabled, zero current, no homing record stored, the run logged as interrupted."""
+    import signal
+    import time
+
+    from munin_cli.device.emulator import DeviceEmulator
+    from test_udp_emulator import wait_until
+
+    dfile = _fast_device_file(tmp_path)
+    data = tmp_path / "data"
+    # a 1 s watchdog and waiting for the host: see _start_emulator; in a thread, to see the motors
+    emu = DeviceEmulator(load_device(dfile), seed=23, watchdog_s=1.0).start()
+    try:
+        p = subprocess.Popen([sys.executable, "-m", "munin_cli", "--data-dir", str(data), "home", "--device", emu.url, "--device-file",
+                              str(dfile), "--yes"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+        try:
+            assert wait_until(lambda: emu.enabled and emu.ticks > 200, 60.0), "homing did not enable the motors"
+            time.sleep(0.3)
+            p.send_signal(signal.SIGINT)
+            _, err = p.communicate(timeout=60)
+        finally:
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
+        assert wait_until(lambda: not emu.enabled and emu.bound is None, 2.0)  # the host's disable and release arrived
+        assert not emu.enabled and np.all(emu.applied_A == 0.0) and emu.watchdog_trips == 0
+    finally:
+        emu.stop()
+    assert p.returncode == 130, err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("munin: interrupted: homing (") and "(end reason interrupted)" in last, err
+    assert "the motors are disabled and no homing offsets were stored" in last and "run `munin home` again" in last, last
+    assert "Traceback" not in err
+    assert load_homing(data, "munin") is None
+    metas = [tomllib.loads(f.read_text()) for f in sorted((data / "runs").glob("*/run.toml"))]
+    assert metas and metas[-1]["end_reason"] == "interrupted" and metas[-1]["exit_code"] == 130
+    assert str(data / "runs") in last

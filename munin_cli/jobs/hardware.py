@@ -12,6 +12,7 @@ from typing import Callable
 import numpy as np
 
 from munin_cli.errors import InputError, SafetyStop
+from munin_cli.jobs.interrupts import Interrupted
 
 HOLD_GAINS = {"md": (1e-4, 0.3, 0.3), "kd": (0.005, 20.0, 20.0), "kp": (0.1, 200.0, 200.0)}
 
@@ -169,8 +170,13 @@ def home_device(spec, data_dir: Path, *, yes: bool, progress: Callable[[str], No
     cfg, fields = homing_plans_base(spec)
     dev = DevicePlan(**device_plan_fields(params, backend="udp", address=_address(spec)), profile="", homed=False)
     what = f"home (motors on, at most {cfg.current_limit_A:g} A per motor)"
-    res = homing_runs(params, dev, data_dir, fields, confirm=lambda d: confirm_enable(d, yes, what=what), say=progress,
-                      command_line=command_line, park_pose=park_pose)
+    try:
+        res = homing_runs(params, dev, data_dir, fields, confirm=lambda d: confirm_enable(d, yes, what=what), say=progress,
+                          command_line=command_line, park_pose=park_pose)
+    except Interrupted:
+        raise
+    except KeyboardInterrupt:  # Ctrl-C outside a run's loop (connecting, between the two runs)
+        raise Interrupted(f"home: stopped outside a run (connecting, or between locating and the legs); {_HOMING_NOT_STORED}") from None
     hw = res["hardware"]
     rec = HomingRecord(
         device=params.name, address=_address(spec), boot_id=int(hw.get("boot_id") or 0),
@@ -185,9 +191,17 @@ def home_device(spec, data_dir: Path, *, yes: bool, progress: Callable[[str], No
     return out
 
 
+#: the end of the line of an interrupted homing: what holds and how to go on
+_HOMING_NOT_STORED = ("the motors are disabled and no homing offsets were stored (a homing record from before is unchanged); "
+                      "run `munin home` again to home the device")
+
+
 def _raise_for(res, what: str) -> None:
     from munin_cli.engine import raise_for
 
+    if res.exit_code == 130:  # Ctrl-C in the run: its log is kept (end reason interrupted), nothing stored
+        raise Interrupted(f"{what} stopped after {res.n_samples} samples, saved in {res.run_dir} (end reason interrupted); "
+                          f"{_HOMING_NOT_STORED}")
     if res.end_reason == "watchdog":
         from munin_cli.device.udp_client import watchdog_advice
 
