@@ -45,7 +45,7 @@ from typing import Any, Callable, Mapping, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
-from munin_cli.device.base import DeviceError, status_of
+from munin_cli.device.base import ESTOP_NEXT_STEP, DeviceError, status_of
 from munin_cli.errors import ControllerStop, DiskError, InputError, MuninError, RunComplete
 from munin_cli.model.kinematics import AssemblyError, MeasuredPose
 
@@ -89,6 +89,7 @@ SAFETY_REASONS = (
     "device_disabled",
 )
 _NAN3 = (math.nan, math.nan, math.nan)
+_ESTOP_DETAIL = f"e-stop pressed: {ESTOP_NEXT_STEP}"
 _RUNNING = status_of(True, False, False, False)
 _IDLE = status_of(False, False, False, False)
 
@@ -298,7 +299,7 @@ class Supervisor:
         if status is _RUNNING if enabled_expected else status is _IDLE:
             pass  # the usual case: one identity test instead of five flag tests
         elif status.estop:
-            return "estop", "e-stop pressed"
+            return "estop", _ESTOP_DETAIL
         elif status.fault:
             return "device_fault", "device fault latched"
         elif status.watchdog:

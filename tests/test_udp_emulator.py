@@ -851,6 +851,7 @@ def test_hold_stopped_by_an_estop_ends_in_the_error_format_without_a_nan_verdict
     assert p.returncode == 1, err + emulator_info(emu)
     last = err.strip().splitlines()[-1]
     assert last.startswith("munin: error: hold: device_fault after 0 samples") and "e-stop pressed" in last, err
+    assert "release the e-stop, then run again" in last, last  # the next step, as after a stop by the e-stop
     assert "nan" not in err.lower() and "fit for hardware sessions" not in err and "no tick ran" in err, err
     meta, _ = _run_meta(tmp_path)
     assert meta["end_reason"] == "device_fault"
@@ -974,3 +975,26 @@ def test_rerun_of_a_hardware_run_at_another_address(params, tmp_path, run_cli, m
     r = run_cli("--data-dir", tmp_path, "runs", "rerun", sim_id, "--device", new.url)
     assert r.exit_code == 2 and r.stderr.strip().splitlines() == [r.stderr.strip()], r.stderr
     assert r.stderr.startswith(f"munin: error: --device: run {sim_id} ran on the simulator"), r.stderr
+
+
+def test_a_stop_by_the_estop_says_what_to_do_next(params, tmp_path):
+    """A session the e-stop stopped (end reason estop) says what the operator does next (find
+    out why, check the device, release the e-stop, run again; home first after a power cycle),
+    in the last line and in run.toml's end detail (it said only 'e-stop pressed')."""
+    emu = _emulator(params, faults=Faults(estop_at_s=0.3), seed=28)
+    try:
+        _home_record(tmp_path, emu)
+        p = _hold(tmp_path, emu.url, 20.0, "--yes")
+        out, err = p.communicate(timeout=60)
+    finally:
+        emu.stop()
+    assert p.returncode == 1, err + emulator_info(emu)
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("munin: error: hold: estop after ") and "e-stop pressed: " in last, last
+    assert "release the e-stop, then run again" in last and "homed first (`munin home`)" in last, last
+    from munin_cli.device.base import ESTOP_NEXT_STEP
+
+    assert f"e-stop pressed: {ESTOP_NEXT_STEP}" in last
+    assert "release the e-stop" in ESTOP_NEXT_STEP and "`munin home`" in ESTOP_NEXT_STEP and "--" not in ESTOP_NEXT_STEP
+    meta, _ = _run_meta(tmp_path)
+    assert meta["end_reason"] == "estop" and meta["end_detail"] == f"e-stop pressed: {ESTOP_NEXT_STEP}", meta["end_detail"]

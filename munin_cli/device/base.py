@@ -38,6 +38,12 @@ from munin_cli.errors import MuninError
 from munin_cli.model.params import Device as DeviceParams
 
 
+#: what the operator does after an e-stop: the detail of a session it stopped (end reason
+#: ``estop``) and of an enable refused while it is pressed end with it
+ESTOP_NEXT_STEP = ("find out why it was pressed and check the device (handle and links free, nothing loose or caught), release the "
+                   "e-stop, then run again; a device that was power cycled must be homed first (`munin home`)")
+
+
 class DeviceError(MuninError):
     """A device refused a call or failed (exit 1)."""
 

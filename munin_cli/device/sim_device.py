@@ -36,6 +36,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from munin_cli.device.base import (
+    ESTOP_NEXT_STEP,
     CommandResult,
     DeviceClosed,
     DeviceFault,
@@ -363,7 +364,7 @@ class SimDevice(HapticDevice):
         if self._closed:
             raise DeviceClosed("enable() on a closed device")
         if self._estop:
-            raise DeviceFault("enable() refused: e-stop pressed")
+            raise DeviceFault(f"enable() refused: e-stop pressed: {ESTOP_NEXT_STEP}")
         if self._fault:
             raise DeviceFault("enable() refused: device fault latched")
         self._enabled = True

@@ -52,7 +52,7 @@ from pathlib import Path
 import numpy as np
 
 from munin_cli.device import wire
-from munin_cli.device.base import CommandResult, DeviceClosed, DeviceError, DeviceFault, HapticDevice, Sample, status_of
+from munin_cli.device.base import ESTOP_NEXT_STEP, CommandResult, DeviceClosed, DeviceError, DeviceFault, HapticDevice, Sample, status_of
 from munin_cli.device.realtime import TickTimer, format_summary
 from munin_cli.errors import InputError
 
@@ -479,7 +479,7 @@ class UdpDevice(HapticDevice):
             raise NotHomed(f"motors not enabled: {self.url} is not homed ({self.homing_problem})")
         st = self._state
         if st is not None and st.estop:
-            raise DeviceFault(f"enable() refused: e-stop pressed on {self.url}")
+            raise DeviceFault(f"enable() refused: e-stop pressed on {self.url}: {ESTOP_NEXT_STEP}")
         if st is not None and st.fault:
             raise DeviceFault(f"enable() refused: device fault {st.fault_code} latched on {self.url}")
         if st is not None and self.require_homing:
@@ -517,7 +517,7 @@ class UdpDevice(HapticDevice):
             self._note_state(st2)
             if st2.estop:
                 self._leave_realtime()
-                raise DeviceFault(f"enable() refused: e-stop pressed on {self.url}")
+                raise DeviceFault(f"enable() refused: e-stop pressed on {self.url}: {ESTOP_NEXT_STEP}")
             if st2.enabled:
                 self._enabled = True
                 self._n_since_enable = 0
