@@ -998,3 +998,74 @@ def test_a_stop_by_the_estop_says_what_to_do_next(params, tmp_path):
     assert "release the e-stop" in ESTOP_NEXT_STEP and "`munin home`" in ESTOP_NEXT_STEP and "--" not in ESTOP_NEXT_STEP
     meta, _ = _run_meta(tmp_path)
     assert meta["end_reason"] == "estop" and meta["end_detail"] == f"e-stop pressed: {ESTOP_NEXT_STEP}", meta["end_detail"]
+
+
+def _command_until_gone(dev: UdpDevice, currents, max_s: float = 30.0) -> int:
+    """Enable and command ``currents`` every state until the device stops answering; returns
+    the number of commands sent."""
+    from munin_cli.device.base import DeviceError
+
+    dev.enable()
+    n, t_end = 0, time.monotonic() + max_s
+    try:
+        while time.monotonic() < t_end:
+            dev.read()
+            dev.command(currents)
+            n += 1
+    except DeviceError:
+        pass
+    return n
+
+
+def test_the_emulator_report_says_whether_the_motors_were_enabled_when_it_stopped(params, tmp_path):
+    """The emulator's report (DeviceEmulator.report(), and what `munin emulate-device` prints
+    when it stops) says whether the motors were enabled at the moment it stopped and with which
+    currents: a host still commanding them, or an idle device. (The command's
+    applied_A_at_stop was read after the shutdown had zeroed it: always zeros.)"""
+    import threading
+
+    idle = _emulator(params, seed=29)
+    assert idle.report()["enabled_at_stop"] is None  # still running
+    idle.stop()
+    assert idle.report()["enabled_at_stop"] is False and idle.report()["applied_A_at_stop"] == [0.0] * 4
+
+    emu = _emulator(params, seed=30)
+    dev = UdpDevice(params, *emu.address, offsets_rad=emu.expected_offsets_rad, realtime=False, timeout_s=0.3, ramp_s=0.0)
+    cur = [0.02, -0.02, 0.02, -0.02]
+    t = threading.Thread(target=_command_until_gone, args=(dev, cur), daemon=True)
+    try:
+        t.start()
+        assert wait_until(lambda: emu.enabled and emu.ticks > 200, 10.0), emulator_info(emu)
+    finally:
+        emu.stop()
+        t.join(10.0)
+        dev.close()
+    rep = emu.report()
+    assert rep["enabled_at_stop"] is True and rep["applied_A_at_stop"] == pytest.approx(cur), rep["applied_A_at_stop"]
+    assert not emu.enabled and np.all(emu.applied_A == 0.0)  # and the stop itself disabled them
+
+    # `munin emulate-device`: its stop line and its --json report say so
+    p = subprocess.Popen([sys.executable, "-m", "munin_cli", "emulate-device", "--bind", "127.0.0.1:0", "--seed", "31", "--watchdog-ms",
+                          "1000", "--duration", "1.5"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+    try:
+        info = json.loads(p.stdout.readline())
+        host, port = info["address"].rsplit(":", 1)
+        dev = UdpDevice(params, host, int(port), offsets_rad=info["expected_offsets_rad"], realtime=False, timeout_s=0.3, ramp_s=0.0)
+        try:
+            assert _command_until_gone(dev, cur) > 100
+        finally:
+            dev.close()
+        _, err = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.communicate()
+    assert p.returncode == 0, err
+    line = next(ln for ln in err.splitlines() if ln.startswith("emulate-device: stopped ("))
+    assert "with the motors enabled (a host was commanding them, last currents [+0.020, -0.020, +0.020, -0.020] A" in line, line
+    p = subprocess.run([sys.executable, "-m", "munin_cli", "emulate-device", "--bind", "127.0.0.1:0", "--duration", "0.2", "--json"],
+                       capture_output=True, text=True, timeout=30, cwd=REPO)
+    assert p.returncode == 0, p.stderr
+    rep = json.loads(p.stdout.strip().splitlines()[-1])
+    assert rep["enabled_at_stop"] is False and rep["applied_A_at_stop"] == [0.0] * 4
+    assert "with the motors disabled;" in p.stderr, p.stderr

@@ -122,7 +122,6 @@ def emulate(
             signal.signal(signal.SIGTERM, old_term)
     rep = emu.report()
     rep["stopped"] = emu.stopped_reason or "signal"
-    rep["applied_A_at_stop"] = [float(v) for v in emu.applied_A]
     rep["realtime"] = emu.realtime_report.as_dict() if emu.realtime_report is not None else {}
     rep["started"] = started
     return rep
@@ -195,8 +194,11 @@ def register(app: typer.Typer) -> None:
             key=_emulator_key(key_file, context, params),
         )
         t = rep["timing"]
+        motors = ("with the motors enabled (a host was commanding them, last currents "
+                  f"[{', '.join(f'{v:+.3f}' for v in rep['applied_A_at_stop'])}] A; now disabled, zero current)"
+                  if rep["enabled_at_stop"] else "with the motors disabled")
         _say(
-            f"emulate-device: stopped ({rep['stopped']}) after {rep['ticks']} ticks; period jitter p50/p99/max "
+            f"emulate-device: stopped ({rep['stopped']}) after {rep['ticks']} ticks {motors}; period jitter p50/p99/max "
             f"{t['jitter_p50_s'] * 1e6:.0f}/{t['jitter_p99_s'] * 1e6:.0f}/{t['jitter_max_s'] * 1e6:.0f} us; "
             f"{rep['counters']['dropped']} datagrams dropped, {rep['watchdog_trips']} watchdog trips "
             f"(watchdog {rep['watchdog_s'] * 1e3:g} ms; longest gap between commands {rep['max_command_gap_s'] * 1e3:.1f} ms)"

@@ -276,6 +276,10 @@ class DeviceEmulator:
         self.trace_imax = np.zeros(n)
         self.n_trace = 0
         self.stopped_reason = ""
+        #: whether the motors were enabled, and the currents applied, in the last tick before the
+        #: loop stopped (None / () while it runs; the stop itself disables them, zero current)
+        self.enabled_at_stop: bool | None = None
+        self.applied_A_at_stop: tuple[float, ...] = ()
 
     # ----------------------------------------------------------------- control
     def start(self, timeout_s: float = 30.0) -> "DeviceEmulator":
@@ -313,7 +317,14 @@ class DeviceEmulator:
             self.error = exc
             self._serving.set()
 
+    def _note_stop(self) -> None:
+        """Keep the motors' state of the moment the loop stops (once), before it disables them."""
+        if self.enabled_at_stop is None:
+            self.enabled_at_stop = bool(self.enabled)
+            self.applied_A_at_stop = tuple(float(v) for v in self.applied_A)
+
     def _shutdown(self) -> None:
+        self._note_stop()
         self.enabled = False
         self.applied_A = np.zeros(4)
         try:
@@ -359,6 +370,7 @@ class DeviceEmulator:
                     self._tick(ts)
                     self.timer.end()
             finally:
+                self._note_stop()
                 self.enabled = False
                 self.applied_A = np.zeros(4)
                 self.sim.disable()
@@ -602,7 +614,9 @@ class DeviceEmulator:
 
     # ----------------------------------------------------------------- report
     def report(self) -> dict:
-        """Counters and timing of the device loop so far."""
+        """Counters and timing of the device loop so far; once it stopped, ``enabled_at_stop``
+        (were the motors on in its last tick: a host was commanding them) and
+        ``applied_A_at_stop`` (the currents of that tick); ``None`` / ``[]`` while it runs."""
         return {
             "address": f"{self.address[0]}:{self.address[1]}",
             "boot_id": self.boot_id,
@@ -624,6 +638,8 @@ class DeviceEmulator:
                 for t, g, w, n in self.watchdog_events[:100]
             ],
             "releases": self.releases,
+            "enabled_at_stop": self.enabled_at_stop,
+            "applied_A_at_stop": list(self.applied_A_at_stop),
             "wire_version": wire.VERSION if self.key is None else wire.VERSION_AUTH,
             "counters": self.counters.as_dict(),
             "timing": self.timer.summary(),
