@@ -851,6 +851,7 @@ def test_hold_stopped_by_an_estop_ends_in_the_error_format_without_a_nan_verdict
     assert p.returncode == 1, err + emulator_info(emu)
     last = err.strip().splitlines()[-1]
     assert last.startswith("munin: error: hold: device_fault after 0 samples") and "e-stop pressed" in last, err
+    assert "release the e-stop, then run again" in last, last  # the next step, as after a stop by the e-stop
     assert "nan" not in err.lower() and "fit for hardware sessions" not in err and "no tick ran" in err, err
     meta, _ = _run_meta(tmp_path)
     assert meta["end_reason"] == "device_fault"
@@ -917,3 +918,154 @@ def test_emulator_waits_for_a_stalled_host_only_when_asked(params, wait_for_host
     finally:
         dev.close()
         emu.stop()
+
+
+def test_rerun_of_a_hardware_run_at_another_address(params, tmp_path, run_cli, monkeypatch):
+    """`munin runs rerun RUN --device udp://HOST:PORT`: a hardware run recorded against one
+    emulator reruns against another one on another port (the device got a new address; same
+    seed: the same device, so its homing record still holds), and the new run's plan records
+    the new address. Without --yes and a terminal it is refused like any hardware run; a
+    rerun never moves a plan between the simulator and hardware (one line, exit 2)."""
+    old = _emulator(params, seed=27)
+    try:
+        _home_record(tmp_path, old)
+        p = _hold(tmp_path, old.url, 0.3, "--yes", "--json")
+        out, err = p.communicate(timeout=60)
+        assert p.returncode == 0, err + emulator_info(old)
+        new = _emulator(params, seed=27)  # started while the old one still holds its port
+    finally:
+        old.stop()
+    try:
+        assert new.address != old.address and new.boot_id == old.boot_id
+        first = json.loads(out.strip().splitlines()[-1])
+        run_id = first["run_id"]
+        base = ("--data-dir", tmp_path, "runs", "rerun", run_id)
+        import io
+
+        monkeypatch.setattr(sys, "stdin", io.StringIO(""))
+        r = run_cli(*base, "--device", new.url)  # no terminal, no --yes: refused as any hardware run
+        assert r.exit_code == 2 and r.stderr.strip().splitlines()[-1].startswith("munin: error: --yes: about to rerun"), r.stderr
+        for bad in ("sim", "udp://127.0.0.1", "tcp://127.0.0.1:1"):
+            r = run_cli(*base, "--device", bad)
+            assert r.exit_code == 2, (bad, r.stderr)
+            (line,) = r.stderr.strip().splitlines()
+            assert line.startswith("munin: error: --device: ") and "Traceback" not in r.stderr, (bad, r.stderr)
+        assert "reruns on hardware" in run_cli(*base, "--device", "sim").stderr
+        assert len(list((tmp_path / "runs").iterdir())) == 1  # nothing was run or logged
+        cmd = [sys.executable, "-m", "munin_cli", "--data-dir", str(tmp_path), "runs", "rerun", run_id, "--device", new.url, "--yes",
+               "--json"]
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=60, cwd=REPO)
+        assert p.returncode == 0, p.stderr + emulator_info(new)
+        assert new.counters.accepted >= 300, emulator_info(new)  # the commands went to the new address
+    finally:
+        new.stop()
+    again = json.loads(p.stdout.strip().splitlines()[-1])
+    assert again["rerun_of"] == run_id and again["end_reason"] == "completed"
+    meta = tomllib.loads((Path(again["run_dir"]) / "run.toml").read_text())
+    assert meta["plan"]["device"]["address"] == f"{new.address[0]}:{new.address[1]}"
+    first_meta = tomllib.loads((Path(first["run_dir"]) / "run.toml").read_text())
+    assert first_meta["plan"]["device"]["address"] == f"{old.address[0]}:{old.address[1]}"
+    # everything but the address is the recorded plan
+    strip = lambda plan: {**plan, "device": {k: v for k, v in plan["device"].items() if k != "address"}}  # noqa: E731
+    assert strip(meta["plan"]) == strip(first_meta["plan"])
+    # a simulator run does not rerun on hardware
+    r = run_cli("--data-dir", tmp_path, "simulate", "--pose", "0,0.01,0", "--currents", "0,0,0,0", "--duration", "0.05", "--json")
+    assert r.exit_code == 0, r.stderr
+    sim_id = json.loads(r.stdout.strip().splitlines()[-1])["run_id"]
+    r = run_cli("--data-dir", tmp_path, "runs", "rerun", sim_id, "--device", new.url)
+    assert r.exit_code == 2 and r.stderr.strip().splitlines() == [r.stderr.strip()], r.stderr
+    assert r.stderr.startswith(f"munin: error: --device: run {sim_id} ran on the simulator"), r.stderr
+
+
+def test_a_stop_by_the_estop_says_what_to_do_next(params, tmp_path):
+    """A session the e-stop stopped (end reason estop) says what the operator does next (find
+    out why, check the device, release the e-stop, run again; home first after a power cycle),
+    in the last line and in run.toml's end detail (it said only 'e-stop pressed')."""
+    emu = _emulator(params, faults=Faults(estop_at_s=0.3), seed=28)
+    try:
+        _home_record(tmp_path, emu)
+        p = _hold(tmp_path, emu.url, 20.0, "--yes")
+        out, err = p.communicate(timeout=60)
+    finally:
+        emu.stop()
+    assert p.returncode == 1, err + emulator_info(emu)
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("munin: error: hold: estop after ") and "e-stop pressed: " in last, last
+    assert "release the e-stop, then run again" in last and "homed first (`munin home`)" in last, last
+    from munin_cli.device.base import ESTOP_NEXT_STEP
+
+    assert f"e-stop pressed: {ESTOP_NEXT_STEP}" in last
+    assert "release the e-stop" in ESTOP_NEXT_STEP and "`munin home`" in ESTOP_NEXT_STEP and "--" not in ESTOP_NEXT_STEP
+    meta, _ = _run_meta(tmp_path)
+    assert meta["end_reason"] == "estop" and meta["end_detail"] == f"e-stop pressed: {ESTOP_NEXT_STEP}", meta["end_detail"]
+
+
+def _command_until_gone(dev: UdpDevice, currents, max_s: float = 30.0) -> int:
+    """Enable and command ``currents`` every state until the device stops answering; returns
+    the number of commands sent."""
+    from munin_cli.device.base import DeviceError
+
+    dev.enable()
+    n, t_end = 0, time.monotonic() + max_s
+    try:
+        while time.monotonic() < t_end:
+            dev.read()
+            dev.command(currents)
+            n += 1
+    except DeviceError:
+        pass
+    return n
+
+
+def test_the_emulator_report_says_whether_the_motors_were_enabled_when_it_stopped(params, tmp_path):
+    """The emulator's report (DeviceEmulator.report(), and what `munin emulate-device` prints
+    when it stops) says whether the motors were enabled at the moment it stopped and with which
+    currents: a host still commanding them, or an idle device. (The command's
+    applied_A_at_stop was read after the shutdown had zeroed it: always zeros.)"""
+    import threading
+
+    idle = _emulator(params, seed=29)
+    assert idle.report()["enabled_at_stop"] is None  # still running
+    idle.stop()
+    assert idle.report()["enabled_at_stop"] is False and idle.report()["applied_A_at_stop"] == [0.0] * 4
+
+    emu = _emulator(params, seed=30)
+    dev = UdpDevice(params, *emu.address, offsets_rad=emu.expected_offsets_rad, realtime=False, timeout_s=0.3, ramp_s=0.0)
+    cur = [0.02, -0.02, 0.02, -0.02]
+    t = threading.Thread(target=_command_until_gone, args=(dev, cur), daemon=True)
+    try:
+        t.start()
+        assert wait_until(lambda: emu.enabled and emu.ticks > 200, 10.0), emulator_info(emu)
+    finally:
+        emu.stop()
+        t.join(10.0)
+        dev.close()
+    rep = emu.report()
+    assert rep["enabled_at_stop"] is True and rep["applied_A_at_stop"] == pytest.approx(cur), rep["applied_A_at_stop"]
+    assert not emu.enabled and np.all(emu.applied_A == 0.0)  # and the stop itself disabled them
+
+    # `munin emulate-device`: its stop line and its --json report say so
+    p = subprocess.Popen([sys.executable, "-m", "munin_cli", "emulate-device", "--bind", "127.0.0.1:0", "--seed", "31", "--watchdog-ms",
+                          "1000", "--duration", "1.5"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+    try:
+        info = json.loads(p.stdout.readline())
+        host, port = info["address"].rsplit(":", 1)
+        dev = UdpDevice(params, host, int(port), offsets_rad=info["expected_offsets_rad"], realtime=False, timeout_s=0.3, ramp_s=0.0)
+        try:
+            assert _command_until_gone(dev, cur) > 100
+        finally:
+            dev.close()
+        _, err = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.communicate()
+    assert p.returncode == 0, err
+    line = next(ln for ln in err.splitlines() if ln.startswith("emulate-device: stopped ("))
+    assert "with the motors enabled (a host was commanding them, last currents [+0.020, -0.020, +0.020, -0.020] A" in line, line
+    p = subprocess.run([sys.executable, "-m", "munin_cli", "emulate-device", "--bind", "127.0.0.1:0", "--duration", "0.2", "--json"],
+                       capture_output=True, text=True, timeout=30, cwd=REPO)
+    assert p.returncode == 0, p.stderr
+    rep = json.loads(p.stdout.strip().splitlines()[-1])
+    assert rep["enabled_at_stop"] is False and rep["applied_A_at_stop"] == [0.0] * 4
+    assert "with the motors disabled;" in p.stderr, p.stderr
