@@ -8,9 +8,10 @@ For each plan, :func:`execute` does what every run needs, in one way:
    thesis' default design) and the friction table (``""``: none; compensation then uses zero
    friction, as for the joints a table does not cover);
 3. opens the device: the simulator with the plan's profile, seed, start pose or joint angles
-   and environment, or the UDP hardware client (asking once per batch before the motors are
-   enabled, and then showing the operator the plan's instructions before each run: a refused
-   run prints its refusal alone, never an instruction for a run that does not happen);
+   and environment, or the UDP hardware client (showing the operator the plan's instructions
+   before each run, and asking once per batch before the motors are enabled, after the first
+   run's instructions; the refusals that need no answer, not homed or no terminal to ask on,
+   come first and alone, never after an instruction for a run that does not happen);
 4. builds the controller of the plan (admittance, joint PD, constant currents) and the
    session's supervisor with the plan's safety overrides;
 5. creates the run folder, whose ``run.toml`` records the plan (``[plan]``), starts the log
@@ -295,7 +296,7 @@ def execute(
 
     ``confirm(device)``: asked once before the first hardware run enables the motors (it raises
     to refuse). ``prompt(text)``: tells the hardware operator what to do (the plan's
-    ``instructions`` before a run, after ``confirm``; spring-anchor moves during it). ``progress(index, k, n,
+    ``instructions`` before a run, after ``confirm.check`` and before ``confirm`` when it has them; spring-anchor moves during it). ``progress(index, k, n,
     controller)``: every ``progress_every`` ticks of run ``index`` (``controller`` None when
     the run went to a worker; ``k == n`` when it is done).
 
@@ -354,10 +355,14 @@ def _session(plan: RunPlan, params, observer, friction, *, runs_dir, data_dir, c
         device.limit_current(plan.controller.current_limit_A)
     writer = None
     try:
-        if plan.device.is_hardware and confirm is not None:
-            confirm(device)  # every refusal (not homed, no terminal to ask on, declined) before anything is announced
-        if plan.device.is_hardware and plan.instructions and prompt is not None:
-            prompt(plan.instructions)  # right before its run, as for every later run of the batch
+        if plan.device.is_hardware:
+            check = getattr(confirm, "check", None)
+            if check is not None:
+                check(device)  # the refusals that need no answer (not homed, no terminal) before anything is announced
+            if plan.instructions and prompt is not None:
+                prompt(plan.instructions)  # what to set up: before the question, which is then the operator's pause
+            if confirm is not None:
+                confirm(device)
         extras = session_extras(device)
         watched = controller
         if isinstance(plan.controller, AdmittancePlan):  # every rendering session: the oscillation detector

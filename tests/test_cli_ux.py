@@ -418,7 +418,8 @@ class _Stdin:
 def test_a_hardware_validation_refused_before_its_first_run_leaves_no_state(run_cli, tmp_path, emulator, monkeypatch):
     """A validation that is refused before any motion (not homed; no terminal to ask on and no
     --yes; the operator answers no) ends with its one refusal line, shows no operator
-    instruction for a run that never happens, and leaves no validation state behind: it used
+    instruction for a run that never happens (a question is asked after the first run's
+    instruction: what to set up is what the answer rests on), and leaves no validation state behind: it used
     to leave one marked failed, which a later --resume picked up as the newest unfinished
     validation. A resumed validation refused so keeps its state as it was."""
     import sys
@@ -433,11 +434,15 @@ def test_a_hardware_validation_refused_before_its_first_run_leaves_no_state(run_
     def last_line(res):  # (at a terminal the typed answer ends the question's line)
         return res.stderr.split("[y/N] ")[-1].strip().splitlines()[-1]
 
-    def nothing_left(res):
+    def nothing_left(res, asked: bool = False):
         states = sorted((d / "validations").glob("*.toml")) if (d / "validations").exists() else []
         assert states == [], [s.read_text() for s in states]
         assert not (d / "runs").exists() or not any((d / "runs").iterdir())
-        assert "operator:" not in res.stderr, res.stderr  # no instruction for a run that does not happen
+        if asked:  # the first run's instruction (what to set up) comes before the question it is the basis of
+            assert 0 <= res.stderr.find("munin: operator: segment ") < res.stderr.find("Proceed? [y/N]"), res.stderr
+            assert res.stderr.count("munin: operator:") == 1, res.stderr
+        else:  # a refusal that needs no answer: no instruction for a run that does not happen
+            assert "operator:" not in res.stderr, res.stderr
         assert last_line(res).startswith("munin: error: "), res.stderr
 
     r = run_cli(*base, "--yes")  # not homed
@@ -457,7 +462,7 @@ def test_a_hardware_validation_refused_before_its_first_run_leaves_no_state(run_
     assert r.exit_code == 1, r.stderr
     assert "Proceed? [y/N]" in r.stderr
     assert last_line(r) == f"munin: error: motors not enabled on {url}: not confirmed; nothing was run or logged", r.stderr
-    nothing_left(r)
+    nothing_left(r, asked=True)
 
     r = run_cli(*base, "--resume")  # nothing for --resume to trip over
     assert r.exit_code == 2 and "no unfinished step validation" in r.stderr, r.stderr

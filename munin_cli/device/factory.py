@@ -33,15 +33,26 @@ def is_hardware(device) -> bool:
     return not getattr(device, "lockstep", False)
 
 
+def refuse_unconfirmable(device, yes: bool, *, what: str = "enable the motors", stream=None) -> None:
+    """The refusal of :func:`confirm_enable` that needs no answer: a hardware device, no
+    ``yes`` and no terminal to ask on (exit 2). For callers that announce something between
+    this check and the question (the engine shows a run's instructions before asking)."""
+    if yes or not is_hardware(device):
+        return
+    stdin = sys.stdin if stream is None else stream
+    if not stdin.isatty():
+        url = getattr(device, "url", "the device")
+        # (the CLI puts the option's name before the message: "--yes: ...; set it to proceed")
+        raise InputError(f"yes: about to {what} on {url} and there is no terminal to confirm on; set it to proceed without the question")
+
+
 def confirm_enable(device, yes: bool, *, what: str = "enable the motors", stream=None) -> None:
     """Ask before enabling the motors of a hardware device (see the module docstring)."""
     if yes or not is_hardware(device):
         return
     url = getattr(device, "url", "the device")
     stdin = sys.stdin if stream is None else stream
-    if not stdin.isatty():
-        # (the CLI puts the option's name before the message: "--yes: ...; set it to proceed")
-        raise InputError(f"yes: about to {what} on {url} and there is no terminal to confirm on; set it to proceed without the question")
+    refuse_unconfirmable(device, yes, what=what, stream=stdin)
     sys.stderr.write(f"About to {what} on {url}. Keep clear of the handle; e-stop within reach. Proceed? [y/N] ")
     sys.stderr.flush()
     answer = stdin.readline().strip().lower()

@@ -43,13 +43,20 @@ def require_homed(device) -> None:
 
 def hardware_confirm(yes: bool, what: str = "enable the motors"):
     """The engine's ``confirm(device)`` of a hardware session: :func:`require_homed`, then ask
-    before the motors are enabled (unless ``yes``)."""
-    from munin_cli.device.factory import confirm_enable
+    before the motors are enabled (unless ``yes``). Its ``check(device)`` makes the refusals
+    that need no answer (not homed, no terminal to ask on): the engine calls it first, then
+    shows the run's instructions (what to set up), then asks."""
+    from munin_cli.device.factory import confirm_enable, refuse_unconfirmable
+
+    def check(device) -> None:
+        require_homed(device)
+        refuse_unconfirmable(device, yes, what=what)
 
     def confirm(device) -> None:
         require_homed(device)
         confirm_enable(device, yes, what=what)
 
+    confirm.check = check
     return confirm
 
 
