@@ -459,7 +459,7 @@ def test_a_hardware_validation_refused_before_its_first_run_leaves_no_state(run_
 
     monkeypatch.setattr(sys, "stdin", _Stdin("n\n", tty=True))  # the operator declines
     r = run_cli(*base)
-    assert r.exit_code == 1, r.stderr
+    assert r.exit_code == 130, r.stderr  # the operator's no, as every decline (errors.Declined)
     assert "Proceed? [y/N]" in r.stderr
     assert last_line(r) == f"munin: error: motors not enabled on {url}: not confirmed; nothing was run or logged", r.stderr
     nothing_left(r, asked=True)
@@ -478,7 +478,7 @@ def test_a_hardware_validation_refused_before_its_first_run_leaves_no_state(run_
     text = path.read_text()
     monkeypatch.setattr(sys, "stdin", _Stdin("n\n", tty=True))
     r = run_cli(*base[:-4], "--device", url, "--resume")
-    assert r.exit_code == 1 and "not confirmed" in r.stderr, r.stderr
+    assert r.exit_code == 130 and "not confirmed" in r.stderr, r.stderr
     assert path.read_text() == text and tomllib.loads(text)["status"] == "interrupted"
 
 

@@ -594,7 +594,7 @@ def test_confirmation_before_enabling_hardware(params):
 
     from munin_cli.device.factory import confirm_enable, session_extras
     from munin_cli.engine import open_device
-    from munin_cli.errors import SafetyStop
+    from munin_cli.errors import Declined
     from munin_cli.plan import ConstantPlan, DevicePlan, RunPlan, device_plan_fields
 
     def plan(**dev):
@@ -612,7 +612,7 @@ def test_confirmation_before_enabling_hardware(params):
     confirm_enable(Hw(), yes=True)  # --yes: no question
     with pytest.raises(InputError, match="^yes: about to"):
         confirm_enable(Hw(), yes=False, stream=io.StringIO("y\n"))  # no terminal
-    with pytest.raises(SafetyStop, match="not confirmed"):
+    with pytest.raises(Declined, match="not confirmed"):  # the operator's no: exit 130, as friction's
         confirm_enable(Hw(), yes=False, stream=Tty("n\n"))
     confirm_enable(Hw(), yes=False, stream=Tty("yes\n"))
     sim, _ = open_device(plan(profile="ideal"), params, None)

@@ -3,7 +3,8 @@ from a plan).
 
 ``confirm_enable(device, yes)`` asks on the terminal before the motors of a hardware device
 are enabled (``--yes`` skips it; without a terminal and without ``--yes`` it refuses with
-exit 2); it does nothing for the simulator.
+exit 2; an answer other than yes is :class:`munin_cli.errors.Declined`, exit 130 like every
+operator's no); it does nothing for the simulator.
 
 ``session_extras(device)`` gives what a session against this device should pass to
 :func:`munin_cli.session.run_session` and :func:`munin_cli.session.start_run`:
@@ -16,7 +17,7 @@ from __future__ import annotations
 
 import sys
 
-from munin_cli.errors import InputError, SafetyStop
+from munin_cli.errors import Declined, InputError
 
 
 def reply_timeout_s(params) -> float:
@@ -57,7 +58,7 @@ def confirm_enable(device, yes: bool, *, what: str = "enable the motors", stream
     sys.stderr.flush()
     answer = stdin.readline().strip().lower()
     if answer not in ("y", "yes"):
-        raise SafetyStop(f"motors not enabled on {url}: not confirmed; nothing was run or logged")
+        raise Declined(f"motors not enabled on {url}: not confirmed; nothing was run or logged")
 
 
 def session_extras(device) -> dict:
