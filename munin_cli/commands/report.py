@@ -97,15 +97,27 @@ def _regenerate(p: Path, target: str, runs_dir: Path, reports_dir: Path, out: Pa
         runs, dirs = info.get("runs", []), info.get("run_dirs", [])
         if not isinstance(runs, list) or not isinstance(dirs, list):
             raise InputError(f"{p / REPORT_FILE}: key 'runs': expected a list of run ids")
-        dirs = dirs + [None] * (len(runs) - len(dirs))
-        run_dirs = []
-        for rid, d in zip(runs, dirs):
-            if d and Path(str(d)).is_dir():
-                run_dirs.append(Path(str(d)))
-            else:
-                run_dirs.append(_resolve_run_dir(str(rid), runs_dir))
+        # ``run_dirs`` holds every run of the report, ``runs`` only those analysed (a report that
+        # left runs out has fewer ids than folders): the folders are the list, each found by its
+        # name (the run id) under the runs folder when it is not where it was. (Paired with the
+        # ids one by one, a regeneration after a run was left out dropped the last runs, one
+        # more each time, and listed the left-out run twice.)
+        wanted = [(Path(str(d)).name, str(d)) for d in dirs if d] if dirs else [(str(r), "") for r in runs]
         left = info.get("left_out", [])  # left out last time: judged again
-        run_dirs += [Path(str(d)) for d in (left if isinstance(left, list) else []) if Path(str(d)).is_dir()]
+        wanted += [(Path(str(d)).name, str(d)) for d in (left if isinstance(left, list) else []) if d]
+        run_dirs, seen = [], set()
+        for rid, d in wanted:
+            if rid in seen:
+                continue
+            seen.add(rid)
+            if d and Path(d).is_dir():
+                run_dirs.append(Path(d))
+                continue
+            try:
+                run_dirs.append(_resolve_run_dir(rid, runs_dir))
+            except InputError:
+                raise InputError(f"{p / REPORT_FILE}: run {rid} of the report: no run folder at {d or rid!r} nor in {runs_dir} "
+                                 "(moved or deleted; give the data folder that holds it with --data-dir)") from None
         keep = {k: v for k, v in info.items() if k not in ("kind", "protocol", "report_id", "runs", "run_dirs", "main_table", "tables", "figures", "left_out")}
         if out is not None:
             check_writable_dir(dest, "report folder")

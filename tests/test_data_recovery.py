@@ -1,0 +1,75 @@
+"""Recovery after kills and damaged files, as a lab user meets them: a report regenerated from a
+validation that left a run out keeps every other run; ``validate --resume`` runs a damaged run
+again; state files that cannot be read are named, never skipped in silence or a traceback."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from munin_cli import logs
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _short_mass(tmp: Path) -> Path:
+    m = (REPO / "protocols" / "mass.toml").read_text()
+    m = m.replace("md_kg = [0.2, 1.0, 6.0]", "md_kg = [0.5, 1.0]").replace("duration_s = 8.0 ", "duration_s = 2.0 ")
+    p = tmp / "mass_short.toml"
+    p.write_text(m)
+    return p
+
+
+@pytest.fixture(scope="module")
+def validation(tmp_path_factory, munin_device):
+    from munin_cli.jobs.validation import run_validation
+
+    d = tmp_path_factory.mktemp("val")
+    pf = _short_mass(d)
+    out = run_validation("mass", munin_device, d, d / "reports", profile="ideal", protocol_file=pf, friction_table="")
+    return d, out
+
+
+def _copy(validation, tmp_path) -> tuple[Path, str, list[Path]]:
+    src, out = validation
+    data = tmp_path / "data"
+    shutil.copytree(src / "runs", data / "runs")
+    shutil.copytree(src / "validations", data / "validations")
+    return data, out["validation"], sorted((data / "runs").iterdir())
+
+
+def test_a_regenerated_report_keeps_every_run_after_one_was_left_out(validation, run_cli, tmp_path):
+    """report.toml lists the analysed ids (``runs``) and every run's folder (``run_dirs``);
+    pairing them one by one made each regeneration after a left-out run drop the last run of
+    the validation and list the left-out one twice."""
+    from munin_cli.report import validation as rv
+
+    data, _, runs = _copy(validation, tmp_path)
+    assert len(runs) >= 3
+    logs.part_files(runs[0])[0].write_bytes(b"not parquet")
+    rep = tmp_path / "rep"
+    built = rv.build("mass", runs, rep, progress=False)
+    assert built["runs"] == [d.name for d in runs[1:]]
+    for _ in range(2):  # each regeneration judges the same runs again
+        res = run_cli("--data-dir", data, "--reports-dir", tmp_path / "reports", "report", rep, "--json")
+        assert res.exit_code == 0, res.stderr
+        out = json.loads(res.stdout.strip().splitlines()[-1])
+        assert out["runs"] == [d.name for d in runs[1:]]
+        info = tomllib.loads((rep / "report.toml").read_text())
+        assert info["left_out"] == [str(runs[0])] and [e["run_id"] for e in info["left_out_runs"]] == [runs[0].name]
+
+
+def test_a_regenerated_report_whose_run_is_gone_names_the_report_and_the_run(validation, run_cli, tmp_path):
+    from munin_cli.report import validation as rv
+
+    data, _, runs = _copy(validation, tmp_path)
+    rep = tmp_path / "rep"
+    rv.build("mass", runs, rep, progress=False)
+    shutil.rmtree(runs[1])
+    res = run_cli("--data-dir", data, "report", rep)
+    assert res.exit_code == 2 and "Traceback" not in res.stderr and res.stderr.count("\n") == 1, res.stderr
+    assert res.stderr.startswith(f"munin: error: {rep / 'report.toml'}: run {runs[1].name} of the report: no run folder")
