@@ -73,3 +73,31 @@ def test_a_regenerated_report_whose_run_is_gone_names_the_report_and_the_run(val
     res = run_cli("--data-dir", data, "report", rep)
     assert res.exit_code == 2 and "Traceback" not in res.stderr and res.stderr.count("\n") == 1, res.stderr
     assert res.stderr.startswith(f"munin: error: {rep / 'report.toml'}: run {runs[1].name} of the report: no run folder")
+
+
+def _interrupt(data: Path, vid: str) -> None:
+    state_file = data / "validations" / f"{vid}.toml"
+    st = tomllib.loads(state_file.read_text())
+    st["status"] = "interrupted"
+    logs.write_atomic(state_file, logs.dumps_toml(st).encode())
+
+
+@pytest.mark.parametrize("damage", ["truncated part", "deleted part"])
+def test_resume_runs_a_completed_but_damaged_run_again(validation, run_cli, tmp_path, damage):
+    """A run that completed but whose log was damaged since (a part cut short, a part deleted)
+    is not one of the complete runs a resume keeps: it is run again, and the report has every
+    condition (it was kept, then left out of the resumed validation's report)."""
+    data, vid, runs = _copy(validation, tmp_path)
+    part = logs.part_files(runs[0])[0]
+    if damage == "truncated part":
+        part.write_bytes(part.read_bytes()[:2000])
+    else:
+        part.unlink()
+    _interrupt(data, vid)
+    res = run_cli("--data-dir", data, "--reports-dir", tmp_path / "reports", "validate", "--protocol", "mass", "--resume",
+                  "--id", vid, "--json")
+    assert res.exit_code == 0, res.stderr
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    assert len(out["runs"]) == len(runs) and runs[0].name not in out["runs"] and out["left_out"] == []
+    assert len(list((data / "runs").iterdir())) == len(runs) + 1
+    assert all(r in out["runs"] for r in (d.name for d in runs[1:]))  # the whole runs are kept

@@ -235,8 +235,9 @@ def run_validation(
 
 def _complete_runs(data_dir, group: str, plans, *, include_unfinished: bool = False) -> dict[int, Path]:
     """``{index: run folder}`` of the validation's runs that completed with the plan they have
-    now (a run of a changed plan does not count). ``include_unfinished``: for an index without
-    a completed run, the newest run that did not complete (killed, interrupted, stopped early)."""
+    now and whose log reads whole by the cheap checks (a run of a changed plan, or a damaged
+    one, does not count). ``include_unfinished``: for an index without such a run, the newest
+    run that did not complete (killed, interrupted, stopped early) or is damaged."""
     from munin_cli.logs import read_meta
     from munin_cli.plan import plan_of
 
@@ -260,10 +261,22 @@ def _complete_runs(data_dir, group: str, plans, *, include_unfinished: bool = Fa
         if plan.protocol_file and not Path(plan.protocol_file).is_absolute():  # (runs recorded before the path was resolved)
             plan = plan.replace(protocol_file=str(Path(plan.protocol_file).resolve()))
         if 0 <= i < len(plans) and plan == plans[i]:
-            (out if meta.get("end_reason") == "completed" else unfinished)[i] = Path(d)
+            whole = meta.get("end_reason") == "completed" and not _damaged(d, meta)
+            (out if whole else unfinished)[i] = Path(d)
     if include_unfinished:
         return {**unfinished, **out}
     return out
+
+
+def _damaged(run_dir: Path, meta: dict) -> bool:
+    """A completed run whose log does not read whole by the cheap checks (no data read): a part
+    it counts missing or not Parquet, or fewer rows in the parts' footers (and journals) than
+    ``n_samples``. The report would leave it out, so a resume runs it again (it kept it, and
+    the resumed validation's report lacked the run)."""
+    from munin_cli.logs import _quick_problems, count_samples
+
+    n = meta.get("n_samples")
+    return bool(_quick_problems(run_dir, meta)) or (isinstance(n, int) and count_samples(run_dir) != n)
 
 
 def _run_and_report(protocol, mod, plans, kept, params, data_dir, reports_dir, prog, *, group, profile, seed, repeats, pf, friction_id,
