@@ -101,3 +101,67 @@ def test_resume_runs_a_completed_but_damaged_run_again(validation, run_cli, tmp_
     assert len(out["runs"]) == len(runs) and runs[0].name not in out["runs"] and out["left_out"] == []
     assert len(list((data / "runs").iterdir())) == len(runs) + 1
     assert all(r in out["runs"] for r in (d.name for d in runs[1:]))  # the whole runs are kept
+
+
+@pytest.mark.parametrize("garbage", [b"garbage = = =\n", b"\xff\xfe\x00\x01"])
+def test_an_unreadable_validation_state_is_named_not_skipped_in_silence(validation, run_cli, tmp_path, garbage):
+    """A validation's state file damaged after a kill: --resume warns naming it (it said only
+    'no unfinished validation'), --resume --id ID is one line naming the file (it said there
+    was no such validation)."""
+    data, vid, _ = _copy(validation, tmp_path)
+    f = data / "validations" / f"{vid}.toml"
+    f.write_bytes(f.read_bytes() + garbage)
+    base = ["--data-dir", data, "--reports-dir", tmp_path / "reports", "validate", "--protocol", "mass", "--resume"]
+    res = run_cli(*base)
+    assert res.exit_code == 2 and "Traceback" not in res.stderr, res.stderr
+    assert res.stderr.startswith(f"munin: warning: {f}: ") and "skipped" in res.stderr
+    res = run_cli(*base, "--id", vid)
+    assert res.exit_code == 2 and res.stderr.count("\n") == 1 and res.stderr.startswith(f"munin: error: {f}: "), res.stderr
+    assert f"cannot resume validation {vid}" in res.stderr
+
+
+def test_a_validation_state_without_its_settings_is_one_line_naming_the_key(validation, run_cli, tmp_path):
+    data, vid, _ = _copy(validation, tmp_path)
+    f = data / "validations" / f"{vid}.toml"
+    f.write_text(f'validation = "{vid}"\nprotocol = "mass"\nstatus = "running"\n')  # it raised KeyError: 'profile'
+    res = run_cli("--data-dir", data, "--reports-dir", tmp_path / "reports", "validate", "--protocol", "mass", "--resume")
+    assert res.exit_code == 2 and "Traceback" not in res.stderr and res.stderr.count("\n") == 1, res.stderr
+    assert res.stderr.startswith(f"munin: error: {f}: key 'profile': expected a string, got nothing")
+
+
+def _campaign(data: Path, cid: str = "20261215T030000Z-campaign-t", **extra) -> Path:
+    from munin_cli.protocols import campaign as pc
+
+    cdir = pc.campaigns_dir(data) / cid
+    cdir.mkdir(parents=True)
+    state = {"campaign_id": cid, "file": "c.toml", "file_contents": "", "profile": "ideal", "seed": 0, "baseline": "none",
+             "order": ["observer"], "steps": {"observer": {"status": "running"}}, **extra}
+    pc.write_state(cdir, state)
+    return cdir
+
+
+def test_an_unreadable_campaign_state_is_named_and_can_be_discarded(run_cli, tmp_path):
+    """A campaign whose state.toml is damaged: list and --resume warn naming it (they said
+    'no campaigns' / 'no unfinished campaign'), --resume --id and show are one line naming the
+    file (they said there was no such campaign), discard by its id removes it."""
+    cdir = _campaign(tmp_path)
+    f = cdir / "state.toml"
+    f.write_bytes(b"x = = \n")
+    base = ("--data-dir", tmp_path, "campaign")
+    res = run_cli(*base, "list")
+    assert res.exit_code == 0 and res.stderr.startswith(f"munin: warning: {f}: not valid TOML") and "skipped" in res.stderr
+    res = run_cli(*base, "--resume")
+    assert res.exit_code == 2 and f"munin: warning: {f}: not valid TOML" in res.stderr, res.stderr
+    for args in (("--resume", "--id", cdir.name), ("show", cdir.name)):
+        res = run_cli(*base, *args)
+        assert res.exit_code == 2 and res.stderr.count("\n") == 1 and res.stderr.startswith(f"munin: error: {f}: not valid TOML")
+    res = run_cli(*base, "discard", cdir.name)
+    assert res.exit_code == 0 and not cdir.exists(), res.stderr
+
+
+def test_a_campaign_state_without_its_file_is_one_line_naming_the_key(run_cli, tmp_path):
+    cdir = _campaign(tmp_path)
+    (cdir / "state.toml").write_text(f'campaign_id = "{cdir.name}"\norder = ["observer"]\n')  # it raised KeyError
+    res = run_cli("--data-dir", tmp_path, "campaign", "--resume")
+    assert res.exit_code == 2 and "Traceback" not in res.stderr and res.stderr.count("\n") == 1, res.stderr
+    assert res.stderr.startswith(f"munin: error: {cdir / 'state.toml'}: key 'file': expected a string, got nothing")

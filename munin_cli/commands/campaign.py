@@ -104,7 +104,7 @@ def register(app: typer.Typer) -> None:
         """The campaigns under <data-dir>/campaigns, oldest first."""
         from munin_cli.protocols import campaign as pc
 
-        rows = pc.list_campaigns(ctx_obj(ctx).data_dir)
+        rows = pc.list_campaigns(ctx_obj(ctx).data_dir, warn_unreadable=True)
         if json_out:
             print_json({"campaigns": [{"campaign_id": r.get("campaign_id"), "complete": pc.is_complete(r), "profile": r.get("profile"),
                                        "repeats": r.get("repeats", 1), "started_utc": r.get("started_utc", ""),

@@ -51,42 +51,79 @@ def _write_state(data_dir, state: dict) -> Path:
     return path
 
 
-def _read_states(data_dir) -> list[dict]:
-    import tomllib
+def _scan_states(data_dir) -> tuple[list[tuple[Path, dict]], list[tuple[Path, str]]]:
+    """``([(file, state)], [(file, why)])``: the readable state files (sorted by name, oldest
+    first) and the ones that cannot be read (not UTF-8, not TOML, a folder), with the reason.
+    Hidden names are temporary files (being written, or left by a kill) and not looked at."""
+    from munin_cli.logs import read_toml_file
 
     d = validations_dir(data_dir)
-    out = []
+    good, bad = [], []
     if d.is_dir():
         for f in sorted(d.glob("*.toml")):
-            if f.name.startswith("."):  # a temporary file (being written, or left by a kill)
+            if f.name.startswith("."):
                 continue
             try:
-                out.append(tomllib.loads(f.read_text(encoding="utf-8")))
-            except (OSError, ValueError):  # unreadable, not UTF-8, not TOML: not a state to resume
-                continue
-    return out
+                good.append((f, read_toml_file(f, "validation state file")))
+            except InputError as exc:
+                bad.append((f, str(exc)))
+    return good, bad
+
+
+def _read_states(data_dir) -> list[dict]:
+    return [st for _, st in _scan_states(data_dir)[0]]
+
+
+#: state keys a resume needs, with their types
+_STATE_KEYS = {"validation": str, "protocol": str, "profile": str, "seed": int, "repeats": int, "protocol_file": str,
+               "observer": str, "friction_table": str}
+
+
+def _check_state(path: Path, st: dict) -> dict:
+    for key, kind in _STATE_KEYS.items():
+        v = st.get(key)
+        if isinstance(v, bool) or not isinstance(v, kind):
+            what = "an integer" if kind is int else "a string"
+            got = "nothing" if key not in st else repr(v)[:80]
+            raise InputError(f"{path}: key '{key}': expected {what}, got {got} (a damaged validation state; "
+                             "start the validation again without --resume)")
+    return st
 
 
 def find_resumable(data_dir, protocol: str, ref: str | None = None) -> dict:
     """The state of the validation to resume: ``ref`` (an id or unique prefix), else the newest
-    of ``protocol`` that is not done. InputError naming what exists when there is none."""
-    states = [s for s in _read_states(data_dir) if s.get("protocol") == protocol]
+    of ``protocol`` that is not done. InputError naming what exists when there is none, and
+    naming the file when the one asked for cannot be read; a state file that
+    cannot be read is one warning naming it (never skipped in silence: the resume may then
+    pick another validation)."""
+    from munin_cli.errors import warn
+
+    good, bad = _scan_states(data_dir)
     if ref:
-        hits = [s for s in states if str(s.get("validation", "")).startswith(ref)]
-        exact = [s for s in hits if s.get("validation") == ref]
+        asked = [(f, why) for f, why in bad if f.stem == ref] or [(f, why) for f, why in bad if f.stem.startswith(ref)]
+        hits = [(f, s) for f, s in good if s.get("protocol") == protocol and str(s.get("validation", "")).startswith(ref)]
+        if asked and not [h for h in hits if h[1].get("validation") == ref]:
+            raise InputError(f"{asked[0][1]}; cannot resume validation {asked[0][0].stem}")
+        exact = [h for h in hits if h[1].get("validation") == ref]
         hits = exact or hits
         if len(hits) > 1:
             raise InputError(f"resume_id: {ref!r} matches {len(hits)} {protocol} validations; give more of the id")
         if not hits:
             raise InputError(f"resume_id: no {protocol} validation {ref!r} under {validations_dir(data_dir)}")
-        st = hits[0]
+        f, st = hits[0]
         if st.get("status") == "done":
             raise InputError(f"resume_id: validation {st['validation']} is done (report {st.get('report', '?')})")
         return st
-    open_ = [s for s in states if s.get("status") != "done"]
+    for f, why in bad:
+        warn(f"{why}: skipped (not read as a validation state)")
+    open_ = [(f, s) for f, s in good if s.get("protocol") == protocol and s.get("status") != "done"]
     if not open_:
         raise InputError(f"resume: no unfinished {protocol} validation under {validations_dir(data_dir)}")
-    return open_[-1]
+    f, st = open_[-1]
+    if not isinstance(st.get("validation"), str) or f.stem != st["validation"]:
+        raise InputError(f"{f}: key 'validation': expected {f.stem!r}, got {st.get('validation', 'nothing')!r} "
+                         "(a damaged validation state; start the validation again without --resume)")
+    return st
 
 
 def run_validation(
@@ -145,6 +182,7 @@ def run_validation(
     state = None
     if resume:
         state = find_resumable(data_dir, protocol, resume if isinstance(resume, str) else None)
+        _check_state(validations_dir(data_dir) / f"{state.get('validation')}.toml", state)
         given = {"profile": (profile, DEFAULT_PROFILE), "seed": (seed, 0), "repeats": (repeats, None), "tag": (tag, None),
                  "protocol_file": (None if protocol_file is None else str(Path(protocol_file).resolve()), None)}
         for key, (val, default) in given.items():

@@ -144,18 +144,39 @@ def write_state(cdir: Path, state: Mapping) -> None:
     write_atomic(Path(cdir) / STATE_FILE, dumps_toml(state).encode("utf-8"), what="writing the campaign state")
 
 
-def list_campaigns(data_dir: str | Path) -> list[dict]:
-    """Every campaign's state (sorted by id, oldest first)."""
+def _scan(data_dir: str | Path) -> tuple[list[dict], list[tuple[Path, str]]]:
+    """``(states, unreadable)``: every readable campaign state (sorted by id, oldest first) and
+    the campaign folders whose state file cannot be read (binary, not UTF-8, not TOML, no
+    ``campaign_id`` of its folder's name), with the reason."""
     d = campaigns_dir(data_dir)
     if not d.is_dir():
-        return []
-    out = []
+        return [], []
+    out, bad = [], []
     for c in sorted(d.iterdir()):
-        if (c / STATE_FILE).is_file():
-            try:
-                out.append(read_state(c))
-            except InputError:
-                continue
+        f = c / STATE_FILE
+        if not (f.is_file() or f.is_dir()):
+            continue
+        try:
+            st = read_state(c)
+        except InputError as exc:
+            bad.append((c, str(exc)))
+            continue
+        if st.get("campaign_id") != c.name:
+            bad.append((c, f"{f}: key 'campaign_id': expected {c.name!r}, got {st.get('campaign_id', 'nothing')!r}"))
+            continue
+        out.append(st)
+    return out, bad
+
+
+def list_campaigns(data_dir: str | Path, *, warn_unreadable: bool = False) -> list[dict]:
+    """Every campaign's state (sorted by id, oldest first). A state file that cannot be read is
+    left out, with one warning naming it when ``warn_unreadable``."""
+    from munin_cli.errors import warn
+
+    out, bad = _scan(data_dir)
+    if warn_unreadable:
+        for _, why in bad:
+            warn(f"{why}: campaign skipped (its state cannot be read)")
     return out
 
 
@@ -201,7 +222,7 @@ def new_campaign(data_dir: str | Path, cfg: CampaignConfig, *, stores: Mapping[s
 
 def find_resumable(data_dir: str | Path, source: str | None = None) -> tuple[Path, dict] | None:
     """The newest campaign that is not complete (from the same file if given)."""
-    for st in reversed(list_campaigns(data_dir)):
+    for st in reversed(list_campaigns(data_dir, warn_unreadable=True)):
         if is_complete(st):
             continue
         if source is not None and Path(st.get("file", "")).resolve() != Path(source).resolve():
@@ -211,9 +232,14 @@ def find_resumable(data_dir: str | Path, source: str | None = None) -> tuple[Pat
 
 
 def find_campaign(data_dir: str | Path, ref: str) -> tuple[Path, dict] | None:
-    """A campaign by id or unique id prefix (InputError when ambiguous)."""
-    matches = [st for st in list_campaigns(data_dir) if str(st.get("campaign_id", "")).startswith(ref)]
+    """A campaign by id or unique id prefix (InputError when ambiguous, or naming the state
+    file when the campaign asked for cannot be read)."""
+    states, bad = _scan(data_dir)
+    matches = [st for st in states if str(st.get("campaign_id", "")).startswith(ref)]
     exact = [st for st in matches if st.get("campaign_id") == ref]
+    asked = [why for c, why in bad if c.name == ref] or [why for c, why in bad if c.name.startswith(ref)]
+    if asked and not exact:
+        raise InputError(f"{asked[0]}; cannot use campaign {ref!r}")
     if exact:
         matches = exact
     if len(matches) > 1:
@@ -245,6 +271,10 @@ def discard(data_dir: str | Path, ref: str) -> str:
     """Delete a campaign's folder (its state; the runs, tables and reports it made stay)."""
     import shutil
 
+    named = campaigns_dir(data_dir) / ref
+    if ref not in ("", ".", "..") and "/" not in ref and (named / STATE_FILE).exists():  # by its id: also one whose state is damaged
+        shutil.rmtree(named)
+        return ref
     found = find_campaign(data_dir, ref)
     if found is None:
         raise InputError(f"campaign {ref!r}: no such campaign under {campaigns_dir(data_dir)}")
