@@ -165,3 +165,28 @@ def test_a_campaign_state_without_its_file_is_one_line_naming_the_key(run_cli, t
     res = run_cli("--data-dir", tmp_path, "campaign", "--resume")
     assert res.exit_code == 2 and "Traceback" not in res.stderr and res.stderr.count("\n") == 1, res.stderr
     assert res.stderr.startswith(f"munin: error: {cdir / 'state.toml'}: key 'file': expected a string, got nothing")
+
+
+def test_a_campaign_killed_after_placing_its_observer_resumes(run_cli, tmp_path):
+    """A kill after the observer step wrote obs-<campaign> but before state.toml said the step
+    was done: the resume places it again (it refused, 'an observer ... exists already', and
+    the campaign could never be resumed)."""
+    from munin_cli.protocols import campaign as pc
+
+    camp = tmp_path / "c.toml"
+    camp.write_text('name = "campaign"\nprofile = "ideal"\nseed = 0\nbaseline = "none"\nsteps = ["observer"]\n\n[observer]\n'
+                    'theta_hz = 10.0\nxy_hz = 20.0\nzeta = 0.5\n')
+    base = ("--data-dir", tmp_path / "data", "--reports-dir", tmp_path / "reports", "campaign")
+    res = run_cli(*base, camp, "--json")
+    assert res.exit_code == 0, res.stderr
+    (cdir,) = pc.campaigns_dir(tmp_path / "data").iterdir()
+    state = pc.read_state(cdir)
+    obs = Path(state["steps"]["observer"]["outputs"]["file"])
+    assert obs.is_file()
+    state["steps"]["observer"] = {"status": "running", "started_utc": state["steps"]["observer"]["started_utc"]}
+    state.pop("finished_utc", None)
+    state.pop("report", None)
+    pc.write_state(cdir, state)
+    res = run_cli(*base, "--resume", "--id", cdir.name, "--json")
+    assert res.exit_code == 0, res.stderr
+    assert pc.read_state(cdir)["steps"]["observer"]["status"] == "done" and obs.is_file()

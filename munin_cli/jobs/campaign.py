@@ -84,11 +84,15 @@ def step_functions(context, spec, cfg, *, progress=None, command_line=None, exec
         from munin_cli.jobs.observer import place_observer
 
         s = step.settings
-        name = "obs-" + state["campaign_id"]  # the campaign's own: never another's, never overwritten
+        # the campaign's own name: never another's. A file of that name is this step's own,
+        # written by an earlier session killed before it recorded the step done (no later
+        # step used it): placed again with the same settings (it refused, and the campaign
+        # could not be resumed)
+        name = "obs-" + state["campaign_id"]
         r = place_observer(params, context.observers_dir, context.reports_dir, theta_hz=float(s.get("theta_hz", 10.0)),
                            xy_hz=float(s.get("xy_hz", 20.0)), zeta=float(s.get("zeta", 0.5)), filter_hz=float(s.get("filter_hz", 10.0)),
                            filter_zeta=float(s.get("filter_zeta", 0.8)), filter_mode=str(s.get("filter_mode", "derivative")),
-                           name=name, activate=True, plot=False, estimator=s.get("estimator"), law=s.get("law"))
+                           name=name, activate=True, plot=False, estimator=s.get("estimator"), law=s.get("law"), replace=True)
         return {"observer": r["name"], "file": r["file"], "estimator": r["estimator"], "law": r["law"]}
 
     def validation(kind):

@@ -84,8 +84,11 @@ def place_observer(
     inner_zeta=None,
     lead_s="auto",
     lead_hz=None,
+    replace: bool = False,
 ) -> dict:
-    """Design, store and analyse an observer; returns everything the command prints."""
+    """Design, store and analyse an observer; returns everything the command prints.
+    ``replace``: overwrite an observer file of that name (a campaign's own, left by a kill
+    before its step was recorded done)."""
     from munin_cli.control import designs, observer_store
 
     if name:
@@ -106,7 +109,7 @@ def place_observer(
         inner_zeta=designs.DEFAULT_INNER_ZETA if inner_zeta is None else inner_zeta, lead_s=lead_s,
         lead_hz=designs.DEFAULT_LEAD_HZ if lead_hz is None else lead_hz,
     )
-    path = observer_store.save(observers_dir, design, activate=activate, device=device)
+    path = observer_store.save(observers_dir, design, activate=activate, device=device, replace=replace)
     predicted = predictions(design, device)
     result = design.to_dict()
     result.update({"file": str(path), "active": activate, "predicted": predicted})
