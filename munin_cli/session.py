@@ -608,7 +608,17 @@ def run_session(
                         _warn_missed_deadlines(end_fields["hardware"], getattr(device, "url", "the device"))
                     except Exception:  # pragma: no cover - metadata must not hide the end reason
                         pass
-                writer.close(end_reason, end_detail=detail, exit_code=exit_code, n_ticks=k, t_end_s=t_s + ts if k else 0.0, wall_s=wall, **end_fields)
+                try:
+                    writer.close(end_reason, end_detail=detail, exit_code=exit_code, n_ticks=k, t_end_s=t_s + ts if k else 0.0,
+                                 wall_s=wall, **end_fields)
+                except DiskError as exc:
+                    if not isinstance(pending_exc, DiskError):
+                        raise
+                    # the disk that refused the samples refuses run.toml too (a full disk): the
+                    # first error is what to say, with what it left (it said only run.toml)
+                    pending_exc = DiskError(pending_exc.what, pending_exc.filename, OSError(
+                        pending_exc.errno, f"{pending_exc.strerror}; {exc.what} {exc.filename} failed too ({exc.strerror}): "
+                                           "run.toml still says running, `munin runs list` shows the run as unfinished"))
         finally:
             flag.__exit__(None, None, None)
     if progress is not None:

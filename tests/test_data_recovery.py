@@ -190,3 +190,36 @@ def test_a_campaign_killed_after_placing_its_observer_resumes(run_cli, tmp_path)
     res = run_cli(*base, "--resume", "--id", cdir.name, "--json")
     assert res.exit_code == 0, res.stderr
     assert pc.read_state(cdir)["steps"]["observer"]["status"] == "done" and obs.is_file()
+
+
+def test_a_full_disk_that_refuses_run_toml_too_names_the_first_failure(run_cli, tmp_path, monkeypatch):
+    """A disk that fills up during a run refuses the journal, then the rewrite of run.toml at
+    close: the one line names the journal write that failed first and says run.toml still says
+    running (it named only run.toml, as if that were the problem), exit 1."""
+    import errno
+
+    real = logs._write_all
+    calls = {"n": 0}
+
+    def filling(fd, data):
+        calls["n"] += 1
+        if calls["n"] > 6:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(fd, data)
+
+    real_toml = logs.write_run_toml
+
+    def full_at_close(run_dir, meta):
+        if meta.get("end_reason") != logs.RUNNING:
+            raise logs.DiskError("writing the run file", Path(run_dir) / "run.toml", OSError(errno.ENOSPC, "No space left on device"))
+        return real_toml(run_dir, meta)
+
+    monkeypatch.setattr(logs, "_write_all", filling)
+    monkeypatch.setattr(logs, "write_run_toml", full_at_close)
+    res = run_cli("--data-dir", tmp_path, "simulate", "--profile", "ideal", "--pose", "0,0,0", "--currents", "0,0,0,0",
+                  "--duration", "3")
+    assert res.exit_code == 1 and "Traceback" not in res.stderr and res.stderr.count("\n") == 1, res.stderr
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    assert res.stderr.startswith(f"munin: error: writing the run log journal: {run_dir / 'samples'}/_journal-"), res.stderr
+    assert f"writing the run file {run_dir / 'run.toml'} failed too (No space left on device)" in res.stderr
+    assert "still says running" in res.stderr
