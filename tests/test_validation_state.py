@@ -88,11 +88,13 @@ def _resume_after_losing_one_run(tmp_path, monkeypatch, relative_plans: bool):
     text = text.replace("md_kg = [0.2, 1.0, 6.0]", "md_kg = [0.2, 1.0]").replace("duration_s = 8.0 ", "duration_s = 1.0 ")
     (tmp_path / "mass_short.toml").write_text(text, encoding="utf-8")
     monkeypatch.chdir(tmp_path)
-    params = load_device(REPO_ROOT / "data" / "devices" / "munin.toml")
+    shutil.copy(REPO_ROOT / "data" / "devices" / "munin.toml", tmp_path / "munin.toml")
+    params = load_device(Path("munin.toml"))  # a relative device file: the state records where it is
     d, r = tmp_path / "d", tmp_path / "r"
     first = jv.run_validation("mass", params, d, r, protocol_file=Path("mass_short.toml"), progress=False)
     assert len(first["runs"]) == 4
     vid = first["validation"]
+    assert tomllib.loads((jv.validations_dir(d) / f"{vid}.toml").read_text())["device_file"] == str(tmp_path / "munin.toml")
     if relative_plans:  # as recorded before the path was resolved: the plans say mass_short.toml
         for rd in first["run_dirs"]:
             f = Path(rd) / "run.toml"

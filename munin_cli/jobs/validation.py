@@ -234,7 +234,7 @@ def run_validation(
     if state is None:
         state = {"validation": group, "protocol": protocol, "status": "running", "protocol_file": str(pf.resolve()),
                  "profile": profile, "seed": seed, "repeats": repeats, "tag": tag or "", "observer": observer,
-                 "friction_table": friction_id, "backend": backend, "device_file": str(params.source), "n_runs": len(plans),
+                 "friction_table": friction_id, "backend": backend, "device_file": str(Path(params.source).resolve()), "n_runs": len(plans),
                  "started_utc": logs.utc_text(logs.utc_now())}
     state.update(status="running", n_runs=len(plans))
     state.pop("error", None)
