@@ -242,6 +242,19 @@ def activate(friction_dir: str | Path, ref: str | Path) -> StoredTable:
     return st
 
 
+def deactivate(friction_dir: str | Path) -> None:
+    """Make no table the active one (remove the ``active`` marker; the tables stay)."""
+    from munin_cli.errors import DiskError
+    from munin_cli.logs import fsync_dir
+
+    friction_dir = Path(friction_dir)
+    try:
+        (friction_dir / ACTIVE_FILE).unlink(missing_ok=True)
+    except OSError as exc:
+        raise DiskError("removing the active friction table marker", friction_dir / ACTIVE_FILE, exc) from None
+    fsync_dir(friction_dir)
+
+
 def list_tables(friction_dir: str | Path) -> list[dict[str, Any]]:
     """One dict per table folder (sorted by id): id, path, created_utc, device, tag, profile,
     joints, n_runs, active."""

@@ -142,9 +142,17 @@ def register(app: typer.Typer) -> None:
             print(f"  report {st['report']}")
 
     @camp.command("discard")
-    def discard_cmd(ctx: typer.Context, campaign: Annotated[str, typer.Argument(metavar="ID", help="Campaign id or unique prefix.")]) -> None:
-        """Delete a campaign's state folder (its runs, friction table, observer and reports stay)."""
-        from munin_cli.protocols import campaign as pc
+    def discard_cmd(ctx: typer.Context, campaign: Annotated[str, typer.Argument(metavar="ID", help="Campaign id or unique prefix.")],
+                    json_out: JsonOption = False) -> None:
+        """Delete a campaign's state folder (its runs, friction table, observer and reports stay). Where the
+        friction table or observer it made active is still the active one, the one active before it is made
+        active again (none if there was none or it is gone); one line per store says what is active now."""
+        from munin_cli.jobs.campaign import discard_campaign
 
-        cid = pc.discard(ctx_obj(ctx).data_dir, campaign)
-        print(f"campaign {cid} discarded")
+        out = discard_campaign(ctx_obj(ctx), campaign)
+        if json_out:
+            print_json(out)
+            return
+        print(f"campaign {out['campaign_id']} discarded")
+        for v in out["stores"].values():
+            print(v["line"])

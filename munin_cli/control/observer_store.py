@@ -108,6 +108,19 @@ def set_active(observers_dir: Path, name: str) -> None:
     write_atomic(observers_dir / ACTIVE_FILE, (name + "\n").encode("utf-8"), what="writing the active observer marker")
 
 
+def clear_active(observers_dir: Path) -> None:
+    """Make no observer the active one (controllers then use the thesis defaults); the files stay."""
+    from munin_cli.errors import DiskError
+    from munin_cli.logs import fsync_dir
+
+    f = Path(observers_dir) / ACTIVE_FILE
+    try:
+        f.unlink(missing_ok=True)
+    except OSError as exc:
+        raise DiskError("removing the active observer marker", f, exc) from None
+    fsync_dir(Path(observers_dir))
+
+
 def active_name(observers_dir: Path) -> str | None:
     from munin_cli.logs import read_text_file
 

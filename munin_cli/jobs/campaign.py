@@ -77,19 +77,31 @@ def step_functions(context, spec, cfg, *, progress=None, command_line=None, exec
         pfile = Path(step.settings.get("protocol_file") or "protocols/friction.toml")
         r = identify_friction(context, spec, pfile, profile=cfg.profile, tag=state["campaign_id"].split("-", 2)[-1] + "-fr",
                               activate=True, seed=cfg.seed, progress=progress or False, command_line=command_line, write_report=True)
-        return {"table_id": r["table_id"], "table": r["table"], "report": r["report"], "runs": [Path(d).name for d in r["runs"]],
-                "run_dirs": list(r["runs"]), "simulated_s": r.get("simulated_s", 0.0)}
+        out = {"table_id": r["table_id"], "table": r["table"], "report": r["report"], "runs": [Path(d).name for d in r["runs"]],
+               "run_dirs": list(r["runs"]), "simulated_s": r.get("simulated_s", 0.0)}
+        if "active_before" in r:  # what `campaign discard` makes active again
+            out["active_before"] = r["active_before"]
+        return out
 
     def observer(step, state):
         from munin_cli.jobs.observer import place_observer
 
         s = step.settings
+        from munin_cli.control import observer_store
+
         name = "obs-" + state["campaign_id"]  # the campaign's own: never another's, never overwritten
+        try:
+            before = observer_store.active_name(context.observers_dir) or ""
+        except InputError:
+            before = None  # an unreadable marker: not known
         r = place_observer(params, context.observers_dir, context.reports_dir, theta_hz=float(s.get("theta_hz", 10.0)),
                            xy_hz=float(s.get("xy_hz", 20.0)), zeta=float(s.get("zeta", 0.5)), filter_hz=float(s.get("filter_hz", 10.0)),
                            filter_zeta=float(s.get("filter_zeta", 0.8)), filter_mode=str(s.get("filter_mode", "derivative")),
                            name=name, activate=True, plot=False, estimator=s.get("estimator"), law=s.get("law"))
-        return {"observer": r["name"], "file": r["file"], "estimator": r["estimator"], "law": r["law"]}
+        out = {"observer": r["name"], "file": r["file"], "estimator": r["estimator"], "law": r["law"]}
+        if before is not None:  # what `campaign discard` makes active again
+            out["active_before"] = before
+        return out
 
     def validation(kind):
         def fn(step, state):
@@ -305,3 +317,83 @@ def _report(context, cfg, state, cdir) -> dict:
     pc.write_state(cdir, state)
     return {"report": str(rdir), "baseline": b["baseline"], "changed": b["changed"], "compared": b.get("compared", {}),
             "untested": b.get("untested", {})}
+
+
+# ----------------------------------------------------------------------------- discard
+#: the stores a campaign makes active: (key in ``stores``, step, output naming what it made, words)
+_STORES = (("friction_table", "friction", "table_id", "friction table"), ("observer", "observer", "observer", "observer"))
+
+
+def discard_campaign(context, ref: str) -> dict[str, Any]:
+    """Delete a campaign's state folder (:func:`munin_cli.protocols.campaign.discard`) and
+    give up the friction table and observer it made active: where one of them is still the
+    active one, the one that was active before the campaign made its own active is made active
+    again (none if there was none, or if that one is gone since). The tables, observer files,
+    runs and reports stay. Returns the campaign id and, per store, what is active now and a
+    line saying so."""
+    from munin_cli.protocols import campaign as pc
+
+    found = pc.find_campaign(context.data_dir, ref)
+    if found is None:
+        raise InputError(f"ID: no campaign {ref!r} under {pc.campaigns_dir(context.data_dir)}")
+    _, st = found
+    cid = str(st.get("campaign_id", ""))
+    stores = {key: _give_up_store(context, st, key, step, output, words) for key, step, output, words in _STORES}
+    pc.discard(context.data_dir, cid)  # after the stores: a failure above leaves the state that says what to restore
+    return {"campaign_id": cid, "stores": stores}
+
+
+def _give_up_store(context, st, key: str, step: str, output: str, words: str) -> dict[str, Any]:
+    """One store of a discarded campaign: ``made`` (what the campaign made active, "" none),
+    ``active`` (the id active now, "" none, None unreadable), ``changed``, ``line``."""
+    from munin_cli import friction_store
+    from munin_cli.control import observer_store
+
+    if key == "friction_table":
+        folder = context.friction_dir
+        read, clear = friction_store.active_id, lambda: friction_store.deactivate(folder)
+        exists = lambda i: (folder / i / friction_store.TABLE_FILE).is_file()  # noqa: E731
+        put = lambda i: friction_store.activate(folder, folder / i)  # noqa: E731
+        none, how = "no friction table is active now", "make one active with `munin friction activate ID`"
+    else:
+        folder = context.observers_dir
+        read, clear = observer_store.active_name, lambda: observer_store.clear_active(folder)
+        exists = lambda i: (folder / f"{i}.toml").is_file()  # noqa: E731
+        put = lambda i: observer_store.set_active(folder, i)  # noqa: E731
+        none, how = "no observer is active now (controllers use the thesis defaults)", "place one with `munin place-observer`"
+    rec = st.get("steps", {}).get(step, {})
+    outputs = rec.get("outputs", {}) if rec.get("status") == "done" else {}
+    made = str(outputs.get(output, "") or "")
+    try:
+        now = read(folder) or ""
+    except InputError as exc:
+        return {"made": made, "active": None, "changed": False, "line": f"{words}: {exc}; left as it is"}
+    if not made or now != made:
+        why = ("the campaign made none active" if not made else f"not the campaign's {made}" if now
+               else f"the campaign's {made} is not active")
+        line = f"{words}: {now} stays active ({why})" if now else f"{words}: none active, left so ({why})"
+        return {"made": made, "active": now, "changed": False, "line": line}
+    if "active_before" in outputs:  # recorded when the campaign made its own active
+        before = str(outputs["active_before"])
+    elif key in st.get("stores", {}):  # recorded when the campaign started
+        before = str(st["stores"][key])
+    else:
+        before = None
+    if before:
+        if exists(before):
+            try:
+                put(before)
+                return {"made": made, "active": before, "changed": True,
+                        "line": f"{words}: {before} is active again, as before the campaign (its {made} was active)"}
+            except InputError as exc:
+                gone = f"{before}, active before the campaign, cannot be made active again ({exc})"
+        else:
+            gone = f"{before}, active before the campaign, is gone from {folder}"
+    clear()
+    if before is None:
+        line = f"{words}: {none}: the campaign's state does not say which was active before its {made}; {how}"
+    elif not before:
+        line = f"{words}: {none}, as before the campaign (its {made} was active)"
+    else:
+        line = f"{words}: {none}: {gone}; {how}"
+    return {"made": made, "active": "", "changed": True, "line": line}

@@ -202,7 +202,12 @@ def _store_and_report(context, spec, protocol, protocol_path, fplan, logs_in, ru
         **result.meta(),
     }
     stored = friction_store.save_table(context.friction_dir, result.table, meta, points=result.points, tag=tag)
+    before = None  # the table this one replaces as the active one ("" none; None not known: an unreadable marker)
     if activate:
+        try:
+            before = friction_store.active_id(context.friction_dir) or ""
+        except InputError:
+            before = None
         stored = friction_store.activate(context.friction_dir, stored.path)
     report = None
     if write_report:
@@ -213,6 +218,7 @@ def _store_and_report(context, spec, protocol, protocol_path, fplan, logs_in, ru
         "table": str(stored.path),
         "table_id": stored.id,
         "active": bool(activate),
+        **({"active_before": before} if before is not None else {}),
         "runs": run_dirs,
         "report": str(report["markdown"]) if report else "",
         "dropped_rad_s": {str(j): v for j, v in result.dropped().items()},
