@@ -20,12 +20,17 @@ from __future__ import annotations
 import sys
 import threading
 import time
-from typing import TextIO
+from typing import Callable, TextIO
 
 #: nothing is shown for work that ends within this many seconds
 DELAY_S = 2.0
-#: plain mode: at most one line per this many seconds (plus one per phase change)
+#: plain mode: at most one line per this many seconds (plus one per phase change): often enough
+#: that a log or a pipe shows the job alive and its ETA current, at most 720 lines an hour
 EVERY_S = 5.0
+#: no ETA until this fraction of the whole work is done in this process: before, it would
+#: extrapolate from one phase's first updates (a campaign's friction runs, before its table is
+#: drawn: twice the true time left)
+ETA_BASIS = 0.05
 
 _MODE = {"mode": "auto"}  # auto: rich on a terminal, plain otherwise; plain; off
 
@@ -63,11 +68,16 @@ class Progress:
     ``label``: what the job is (``validate step``); ``total``: how many ``unit`` s (runs,
     figures, s simulated) the first phase has (None: unknown). :meth:`update` sets how many
     are done and optionally the fraction of the work (when the units are unequal: a run of
-    10 s and one of 1 s); :meth:`phase` starts the next phase (``building the report``)."""
+    10 s and one of 1 s); :meth:`phase` starts the next phase (``building the report``).
+
+    The ETA extrapolates the work done since this object was made: elapsed x left / done,
+    shown once :data:`ETA_BASIS` of the work is done. ``done_before``: the fraction of the job
+    done before (a resumed campaign's steps): counted as done, not as done at this speed.
+    ``clock``: seconds, monotonic (tests give a fake one)."""
 
     def __init__(self, label: str, total: float | None = None, unit: str = "runs", *, phase: str = "",
                  stream: TextIO | None = None, mode_: str | None = None, delay_s: float | None = None,
-                 every_s: float | None = None):
+                 every_s: float | None = None, done_before: float = 0.0, clock: Callable[[], float] | None = None):
         self.label = label
         self.stream = stream or sys.stderr
         m = mode_ or _MODE["mode"]
@@ -77,7 +87,9 @@ class Progress:
         self.kind = m  # rich | plain | off
         self.delay_s = DELAY_S if delay_s is None else delay_s
         self.every_s = EVERY_S if every_s is None else every_s
-        self.t0 = time.perf_counter()
+        self.clock = clock or time.perf_counter
+        self.t0 = self.clock()
+        self.done_before = min(1.0, max(0.0, float(done_before)))
         self.phase_name = phase
         self.total = total
         self.unit = unit
@@ -155,7 +167,7 @@ class Progress:
                 self.stream.flush()
 
     def elapsed(self) -> float:
-        return time.perf_counter() - self.t0
+        return self.clock() - self.t0
 
     # --------------------------------------------------------------------- text
     def _inner(self) -> float | None:
@@ -190,9 +202,22 @@ class Progress:
         elif f is not None:
             tail.append(f"{100 * f:.0f} %{whole}")
         tail.append(f"{fmt_duration(el)} elapsed")
-        if f is not None and 0.02 <= f < 1.0:
-            tail.append(f"ETA {fmt_duration(el * (1 - f) / f)}")
+        eta = self.eta(f, el)
+        if eta is not None:
+            tail.append(f"ETA {fmt_duration(eta)}")
         return what, tail
+
+    def eta(self, f: float | None = None, el: float | None = None) -> float | None:
+        """Seconds left: the work left at the speed of the work done since the start (None
+        until :data:`ETA_BASIS` of the whole is done here, and once it is all done)."""
+        f = self._frac() if f is None else f
+        el = self.elapsed() if el is None else el
+        if f is None or f >= 1.0:
+            return None
+        here = f - self.done_before
+        if here < ETA_BASIS:
+            return None
+        return el * (1.0 - f) / here
 
     def status(self) -> str:
         """``validate step: running: 12/36 runs (33 %), 10.2 s elapsed, ETA 20 s``"""

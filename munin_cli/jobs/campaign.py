@@ -12,10 +12,11 @@ from munin_cli.errors import InputError
 from munin_cli.jobs.interrupts import Interrupted
 
 
-def check_steps(cfg, params) -> dict[str, float]:
+def check_steps(cfg, params, *, hardware: bool = False, workers: int = 1) -> dict[str, float]:
     """Load every step's protocol file against the device before anything is created (a
-    campaign rejected for bad input leaves nothing behind); returns the simulated seconds per
-    step (for the batch progress)."""
+    campaign rejected for bad input leaves nothing behind); returns each step's expected wall
+    seconds (:mod:`munin_cli.jobs.costs`: runs and report; the shares of the batch progress)."""
+    from munin_cli.jobs import costs
     from munin_cli.protocols import friction as pf
     from munin_cli.protocols.common import default_protocol_file
     from munin_cli.report.validation import PROTOCOLS
@@ -24,14 +25,33 @@ def check_steps(cfg, params) -> dict[str, float]:
     for s in cfg.steps:
         if s.kind == "friction":
             proto = pf.load_protocol(s.settings.get("protocol_file") or default_protocol_file("friction"), params)
-            w[s.kind] = pf.plan(proto).duration_s * 0.3  # decoupled joints simulate faster
+            w[s.kind] = sum(costs.friction_s(pf.plan(proto).duration_s, hardware=hardware))
         elif s.kind == "observer":
-            w[s.kind] = 0.5
+            w[s.kind] = costs.OBSERVER_S
         else:
             mod = PROTOCOLS[s.kind]
-            cfgp = mod.load_config(s.settings.get("protocol_file") or default_protocol_file(s.kind))
-            w[s.kind] = sum(x.duration_s for x in mod.plan(cfgp)) * cfg.repeats
+            plans = mod.plan(mod.load_config(s.settings.get("protocol_file") or default_protocol_file(s.kind)))
+            w[s.kind] = sum(costs.validation_s(len(plans) * cfg.repeats, sum(x.duration_s for x in plans) * cfg.repeats,
+                                               hardware=hardware, workers=workers))
     return w
+
+
+def report_cost(baseline) -> float:
+    """The campaign report's expected wall seconds: its own analyses are kept from its steps,
+    the baseline campaign's (if any) are made again from its logs."""
+    from munin_cli.jobs import costs
+
+    if not baseline:
+        return costs.CAMPAIGN_REPORT_S
+    again = 0.0
+    for rec in baseline.get("steps", {}).values():
+        o = rec.get("outputs", {}) if isinstance(rec, dict) else {}
+        if o.get("report_id"):  # a validation step
+            try:
+                again += costs.analysis_s(len(o.get("runs", [])), float(o.get("simulated_s", 0.0)))
+            except (TypeError, ValueError):
+                continue
+    return costs.CAMPAIGN_REPORT_S + costs.BASELINE_S + again
 
 
 def store_ids(state) -> dict[str, str]:
@@ -190,16 +210,23 @@ def run_campaign(
 
     if not spec.is_hardware:
         check_profile(spec.params, cfg.profile)
-    weights = check_steps(cfg, spec.params)
+    from munin_cli.jobs.costs import workers_of
+
+    weights = check_steps(cfg, spec.params, hardware=spec.is_hardware, workers=workers_of(executor))
     if found is None:
         stores = {"observer": active_observer(context.data_dir), "friction_table": active_friction_table(context.data_dir)}
         cdir, state = pc.new_campaign(context.data_dir, cfg, stores=stores)
     from munin_cli.progress import Progress, fmt_duration
 
-    report_w = 0.1 * sum(weights.values())  # the campaign report, as a share of the batch
+    try:  # (for the progress only: a baseline that is not found is the report's error, said there)
+        report_w = report_cost(pc.find_baseline(context.data_dir, cfg.baseline, state))
+    except InputError:
+        report_w = report_cost(None)
     total_w = (sum(weights.values()) + report_w) or 1.0
     n = len(cfg.steps)
-    prog = Progress(f"campaign {state['campaign_id']}", total=n, unit="steps") if show_progress else None
+    done_before = sum(weights.get(k, 0.0) for k in state.get("order", [])
+                      if state.get("steps", {}).get(k, {}).get("status") == "done") / total_w  # a resumed campaign's
+    prog = Progress(f"campaign {state['campaign_id']}", total=n, unit="steps", done_before=done_before) if show_progress else None
     fns = functions or step_functions(context, spec, cfg, progress=prog, command_line=command_line, executor=executor)
     starts, acc = {}, 0.0
     for st_ in cfg.steps:

@@ -23,10 +23,6 @@ from munin_cli.jobs.interrupts import Interrupted
 from munin_cli.protocols.common import default_protocol_file
 from munin_cli.sim.profiles import check_profile
 
-#: the runs' share of the job in its progress (the rest: table, fit and report; about half each
-#: on the compiled path, the runs more on the reference)
-RUN_SHARE = 0.6
-
 _LOG_COLUMNS = ("t_s",) + tuple(
     f"{c}{j}{u}" for j in range(1, 5) for c, u in (("q", "_rad"), ("i", "_A"), ("tau_fric_true", "_Nm"))
 )
@@ -122,6 +118,9 @@ def identify_friction(
     if prog is not None and not own:
         prog.phase("running", total=len(plans), unit="runs")
     fprog = _FrictionProgress(fplan, prog)
+    from munin_cli.jobs import costs
+
+    run_share = costs.run_share(*costs.friction_s(fplan.duration_s, hardware=spec.is_hardware))  # (the rest: table, fit, report)
     logs_in: list = []
     run_dirs: list[str] = []
     run_ids: list[str] = []
@@ -129,7 +128,7 @@ def identify_friction(
     try:
         session, completed = None, 0
         try:
-            with prog.part(0.0, RUN_SHARE) if prog is not None else contextlib.nullcontext():
+            with prog.part(0.0, run_share) if prog is not None else contextlib.nullcontext():
                 for session, plan in zip(fplan.sessions, plans):
                     fprog.start(session)
                     res = None
@@ -152,7 +151,7 @@ def identify_friction(
             cur = None if session is None or completed >= session.run else session
             raise Interrupted(_interrupted_text(completed, len(plans), cur, None, context)) from None
         if prog is not None:
-            prog.phase("table and report", fraction=RUN_SHARE)  # (not 0: the runs' share is done)
+            prog.phase("table and report", fraction=run_share)  # (not 0: the runs' share is done)
         try:
             out = _store_and_report(context, spec, protocol, protocol_path, fplan, logs_in, run_dirs, run_ids, profile=profile, seed=seed,
                                     tag=tag, activate=activate, write_report=write_report, wall0=wall0)

@@ -18,8 +18,6 @@ from munin_cli.jobs.checks import DEFAULT_PROFILE, warn_friction_table
 from munin_cli.jobs.interrupts import Interrupted
 
 PROTOCOL_NAMES = ("step", "spring", "mass")
-#: the share of a validation's wall time its runs take (the rest: the report), for the ETA
-RUN_SHARE = 0.55
 
 
 def _nothing():
@@ -283,9 +281,14 @@ def _run_and_report(protocol, mod, plans, kept, params, data_dir, reports_dir, p
         confirm = hardware_confirm(yes, what=f"run the {protocol} validation (motors enabled)")
     t0 = time.perf_counter()
     todo = [p for i, p in enumerate(plans) if i not in kept]
+    from munin_cli.jobs import costs
+
+    share = costs.run_share(*costs.validation_s(len(todo), sum(p.duration_s for p in todo), hardware=backend != "sim",
+                                                workers=costs.workers_of(executor), n_report=len(plans),
+                                                report_sim_s=sum(p.duration_s for p in plans)))
     if prog is not None:
         prog.phase("running", total=len(todo), unit="runs" + (f" ({len(kept)} kept)" if kept else ""))
-    with prog.part(0.0, RUN_SHARE) if prog is not None else _nothing():
+    with prog.part(0.0, share) if prog is not None else _nothing():
         results = execute(todo, data_dir, command_line=command_line, confirm=confirm, prompt=prompt,
                           progress=ticks(prog, [p.duration_s for p in todo]), executor=executor,
                           stop_on_failure=not include_unfinished) if todo else []
@@ -303,7 +306,7 @@ def _run_and_report(protocol, mod, plans, kept, params, data_dir, reports_dir, p
     info = {"validation": group, "profile": profile, "seed": seed, "repeats": repeats, "protocol_file": str(pf), "friction_table": friction_id,
             "observer": observer or "thesis-default", "device": params.name}
     info.update(report_info or {})
-    with prog.part(RUN_SHARE, 1.0 - RUN_SHARE) if prog is not None else _nothing():
+    with prog.part(share, 1.0 - share) if prog is not None else _nothing():
         with including_unfinished(include_unfinished):
             built = rv.build(protocol, run_dirs, out, info=info, keep_figures=keep_figures, progress=prog or False, executor=executor)
     res = built["result"]
