@@ -157,6 +157,8 @@ def test_an_unreadable_campaign_state_is_named_and_can_be_discarded(run_cli, tmp
         assert res.exit_code == 2 and res.stderr.count("\n") == 1 and res.stderr.startswith(f"munin: error: {f}: not valid TOML")
     res = run_cli(*base, "discard", cdir.name)
     assert res.exit_code == 0 and not cdir.exists(), res.stderr
+    # what it made active cannot be known from a damaged state: said, per store
+    assert res.stdout.count("not checked: the campaign's state could not be read") == 2, res.stdout
 
 
 def test_a_campaign_state_without_its_file_is_one_line_naming_the_key(run_cli, tmp_path):

@@ -12,10 +12,11 @@ from munin_cli.errors import InputError
 from munin_cli.jobs.interrupts import Interrupted
 
 
-def check_steps(cfg, params) -> dict[str, float]:
+def check_steps(cfg, params, *, hardware: bool = False, workers: int = 1) -> dict[str, float]:
     """Load every step's protocol file against the device before anything is created (a
-    campaign rejected for bad input leaves nothing behind); returns the simulated seconds per
-    step (for the batch progress)."""
+    campaign rejected for bad input leaves nothing behind); returns each step's expected wall
+    seconds (:mod:`munin_cli.jobs.costs`: runs and report; the shares of the batch progress)."""
+    from munin_cli.jobs import costs
     from munin_cli.protocols import friction as pf
     from munin_cli.protocols.common import default_protocol_file
     from munin_cli.report.validation import PROTOCOLS
@@ -24,14 +25,33 @@ def check_steps(cfg, params) -> dict[str, float]:
     for s in cfg.steps:
         if s.kind == "friction":
             proto = pf.load_protocol(s.settings.get("protocol_file") or default_protocol_file("friction"), params)
-            w[s.kind] = pf.plan(proto).duration_s * 0.3  # decoupled joints simulate faster
+            w[s.kind] = sum(costs.friction_s(pf.plan(proto).duration_s, hardware=hardware))
         elif s.kind == "observer":
-            w[s.kind] = 0.5
+            w[s.kind] = costs.OBSERVER_S
         else:
             mod = PROTOCOLS[s.kind]
-            cfgp = mod.load_config(s.settings.get("protocol_file") or default_protocol_file(s.kind))
-            w[s.kind] = sum(x.duration_s for x in mod.plan(cfgp)) * cfg.repeats
+            plans = mod.plan(mod.load_config(s.settings.get("protocol_file") or default_protocol_file(s.kind)))
+            w[s.kind] = sum(costs.validation_s(len(plans) * cfg.repeats, sum(x.duration_s for x in plans) * cfg.repeats,
+                                               hardware=hardware, workers=workers))
     return w
+
+
+def report_cost(baseline) -> float:
+    """The campaign report's expected wall seconds: its own analyses are kept from its steps,
+    the baseline campaign's (if any) are made again from its logs."""
+    from munin_cli.jobs import costs
+
+    if not baseline:
+        return costs.CAMPAIGN_REPORT_S
+    again = 0.0
+    for rec in baseline.get("steps", {}).values():
+        o = rec.get("outputs", {}) if isinstance(rec, dict) else {}
+        if o.get("report_id"):  # a validation step
+            try:
+                again += costs.analysis_s(len(o.get("runs", [])), float(o.get("simulated_s", 0.0)))
+            except (TypeError, ValueError):
+                continue
+    return costs.CAMPAIGN_REPORT_S + costs.BASELINE_S + again
 
 
 def store_ids(state) -> dict[str, str]:
@@ -77,23 +97,37 @@ def step_functions(context, spec, cfg, *, progress=None, command_line=None, exec
         pfile = Path(step.settings.get("protocol_file") or "protocols/friction.toml")
         r = identify_friction(context, spec, pfile, profile=cfg.profile, tag=state["campaign_id"].split("-", 2)[-1] + "-fr",
                               activate=True, seed=cfg.seed, progress=progress or False, command_line=command_line, write_report=True)
-        return {"table_id": r["table_id"], "table": r["table"], "report": r["report"], "runs": [Path(d).name for d in r["runs"]],
-                "run_dirs": list(r["runs"]), "simulated_s": r.get("simulated_s", 0.0)}
+        out = {"table_id": r["table_id"], "table": r["table"], "report": r["report"], "runs": [Path(d).name for d in r["runs"]],
+               "run_dirs": list(r["runs"]), "simulated_s": r.get("simulated_s", 0.0)}
+        if "active_before" in r:  # what `campaign discard` makes active again
+            out["active_before"] = r["active_before"]
+        return out
 
     def observer(step, state):
         from munin_cli.jobs.observer import place_observer
 
         s = step.settings
+        from munin_cli.control import observer_store
+
         # the campaign's own name: never another's. A file of that name is this step's own,
         # written by an earlier session killed before it recorded the step done (no later
         # step used it): placed again with the same settings (it refused, and the campaign
         # could not be resumed)
         name = "obs-" + state["campaign_id"]
+        try:
+            before = observer_store.active_name(context.observers_dir) or ""
+        except InputError:
+            before = None  # an unreadable marker: not known
+        if before == name:  # the killed session had made its own active: what was before is not known
+            before = None
         r = place_observer(params, context.observers_dir, context.reports_dir, theta_hz=float(s.get("theta_hz", 10.0)),
                            xy_hz=float(s.get("xy_hz", 20.0)), zeta=float(s.get("zeta", 0.5)), filter_hz=float(s.get("filter_hz", 10.0)),
                            filter_zeta=float(s.get("filter_zeta", 0.8)), filter_mode=str(s.get("filter_mode", "derivative")),
                            name=name, activate=True, plot=False, estimator=s.get("estimator"), law=s.get("law"), replace=True)
-        return {"observer": r["name"], "file": r["file"], "estimator": r["estimator"], "law": r["law"]}
+        out = {"observer": r["name"], "file": r["file"], "estimator": r["estimator"], "law": r["law"]}
+        if before is not None:  # what `campaign discard` makes active again
+            out["active_before"] = before
+        return out
 
     def validation(kind):
         def fn(step, state):
@@ -187,16 +221,23 @@ def run_campaign(
 
     if not spec.is_hardware:
         check_profile(spec.params, cfg.profile)
-    weights = check_steps(cfg, spec.params)
+    from munin_cli.jobs.costs import workers_of
+
+    weights = check_steps(cfg, spec.params, hardware=spec.is_hardware, workers=workers_of(executor))
     if found is None:
         stores = {"observer": active_observer(context.data_dir), "friction_table": active_friction_table(context.data_dir)}
         cdir, state = pc.new_campaign(context.data_dir, cfg, stores=stores)
     from munin_cli.progress import Progress, fmt_duration
 
-    report_w = 0.1 * sum(weights.values())  # the campaign report, as a share of the batch
+    try:  # (for the progress only: a baseline that is not found is the report's error, said there)
+        report_w = report_cost(pc.find_baseline(context.data_dir, cfg.baseline, state))
+    except InputError:
+        report_w = report_cost(None)
     total_w = (sum(weights.values()) + report_w) or 1.0
     n = len(cfg.steps)
-    prog = Progress(f"campaign {state['campaign_id']}", total=n, unit="steps") if show_progress else None
+    done_before = sum(weights.get(k, 0.0) for k in state.get("order", [])
+                      if state.get("steps", {}).get(k, {}).get("status") == "done") / total_w  # a resumed campaign's
+    prog = Progress(f"campaign {state['campaign_id']}", total=n, unit="steps", done_before=done_before) if show_progress else None
     fns = functions or step_functions(context, spec, cfg, progress=prog, command_line=command_line, executor=executor)
     starts, acc = {}, 0.0
     for st_ in cfg.steps:
@@ -314,3 +355,94 @@ def _report(context, cfg, state, cdir) -> dict:
     pc.write_state(cdir, state)
     return {"report": str(rdir), "baseline": b["baseline"], "changed": b["changed"], "compared": b.get("compared", {}),
             "untested": b.get("untested", {})}
+
+
+# ----------------------------------------------------------------------------- discard
+#: the stores a campaign makes active: (key in ``stores``, step, output naming what it made, words)
+_STORES = (("friction_table", "friction", "table_id", "friction table"), ("observer", "observer", "observer", "observer"))
+
+
+def discard_campaign(context, ref: str) -> dict[str, Any]:
+    """Delete a campaign's state folder (:func:`munin_cli.protocols.campaign.discard`) and
+    give up the friction table and observer it made active: where one of them is still the
+    active one, the one that was active before the campaign made its own active is made active
+    again (none if there was none, or if that one is gone since). The tables, observer files,
+    runs and reports stay. Returns the campaign id and, per store, what is active now and a
+    line saying so."""
+    from munin_cli.protocols import campaign as pc
+
+    try:
+        found = pc.find_campaign(context.data_dir, ref)
+    except InputError as exc:
+        named = pc.campaigns_dir(context.data_dir) / ref
+        if ref in ("", ".", "..") or "/" in ref or not (named / pc.STATE_FILE).exists():
+            raise
+        # its state cannot be read (damaged): removed by its id, and what it made active is not known
+        pc.discard(context.data_dir, ref)
+        line = (f"{{}}: not checked: the campaign's state could not be read ({exc}), so what it made active is not known; "
+                "see `munin friction list` and <data-dir>/observers/ACTIVE")
+        return {"campaign_id": ref, "stores": {key: {"made": None, "active": None, "changed": False, "line": line.format(words)}
+                                               for key, _, _, words in _STORES}}
+    if found is None:
+        raise InputError(f"ID: no campaign {ref!r} under {pc.campaigns_dir(context.data_dir)}")
+    _, st = found
+    cid = str(st.get("campaign_id", ""))
+    stores = {key: _give_up_store(context, st, key, step, output, words) for key, step, output, words in _STORES}
+    pc.discard(context.data_dir, cid)  # after the stores: a failure above leaves the state that says what to restore
+    return {"campaign_id": cid, "stores": stores}
+
+
+def _give_up_store(context, st, key: str, step: str, output: str, words: str) -> dict[str, Any]:
+    """One store of a discarded campaign: ``made`` (what the campaign made active, "" none),
+    ``active`` (the id active now, "" none, None unreadable), ``changed``, ``line``."""
+    from munin_cli import friction_store
+    from munin_cli.control import observer_store
+
+    if key == "friction_table":
+        folder = context.friction_dir
+        read, clear = friction_store.active_id, lambda: friction_store.deactivate(folder)
+        exists = lambda i: (folder / i / friction_store.TABLE_FILE).is_file()  # noqa: E731
+        put = lambda i: friction_store.activate(folder, folder / i)  # noqa: E731
+        none, how = "no friction table is active now", "make one active with `munin friction activate ID`"
+    else:
+        folder = context.observers_dir
+        read, clear = observer_store.active_name, lambda: observer_store.clear_active(folder)
+        exists = lambda i: (folder / f"{i}.toml").is_file()  # noqa: E731
+        put = lambda i: observer_store.set_active(folder, i)  # noqa: E731
+        none, how = "no observer is active now (controllers use the thesis defaults)", "place one with `munin place-observer`"
+    rec = st.get("steps", {}).get(step, {})
+    outputs = rec.get("outputs", {}) if rec.get("status") == "done" else {}
+    made = str(outputs.get(output, "") or "")
+    try:
+        now = read(folder) or ""
+    except InputError as exc:
+        return {"made": made, "active": None, "changed": False, "line": f"{words}: {exc}; left as it is"}
+    if not made or now != made:
+        why = ("the campaign made none active" if not made else f"not the campaign's {made}" if now
+               else f"the campaign's {made} is not active")
+        line = f"{words}: {now} stays active ({why})" if now else f"{words}: none active, left so ({why})"
+        return {"made": made, "active": now, "changed": False, "line": line}
+    if "active_before" in outputs:  # recorded when the campaign made its own active
+        before = str(outputs["active_before"])
+    elif key in st.get("stores", {}):  # recorded when the campaign started
+        before = str(st["stores"][key])
+    else:
+        before = None
+    if before:
+        if exists(before):
+            try:
+                put(before)
+                return {"made": made, "active": before, "changed": True,
+                        "line": f"{words}: {before} is active again, as before the campaign (its {made} was active)"}
+            except InputError as exc:
+                gone = f"{before}, active before the campaign, cannot be made active again ({exc})"
+        else:
+            gone = f"{before}, active before the campaign, is gone from {folder}"
+    clear()
+    if before is None:
+        line = f"{words}: {none}: the campaign's state does not say which was active before its {made}; {how}"
+    elif not before:
+        line = f"{words}: {none}, as before the campaign (its {made} was active)"
+    else:
+        line = f"{words}: {none}: {gone}; {how}"
+    return {"made": made, "active": "", "changed": True, "line": line}
