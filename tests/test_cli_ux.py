@@ -151,6 +151,14 @@ def test_short_work_shows_no_progress():
 
 
 # ----------------------------------------------------------------------------- Ctrl-C
+#: the Ctrl-C tests' run length [s of device time]: the interrupt must land while the runs
+#: after the first still go. With 8 s runs (0.15-0.3 s of wall time each, compiled) the three
+#: left were over within about a second, and a test process starved that long on a loaded
+#: machine sent its Ctrl-C into the report (the campaign test failed once so); see also
+#: :func:`_interrupt_mid_runs`
+CTRL_C_RUN_S = 30.0
+
+
 def _interrupt_after_runs(cmd, runs_dir: Path, n_complete: int, timeout_s: float = 240.0):
     """Start ``cmd`` in its own process group, send SIGINT to the group (as a terminal's
     Ctrl-C does, workers included) once ``n_complete`` runs completed; return (rc, stderr)."""
@@ -187,13 +195,29 @@ def _interrupt_after_runs(cmd, runs_dir: Path, n_complete: int, timeout_s: float
     return p.returncode, err
 
 
+def _interrupt_mid_runs(make_cmd, base: Path, n_runs: int, attempts: int = 3):
+    """:func:`_interrupt_after_runs` after the first of ``n_runs`` runs, in fresh data and
+    reports folders ``make_cmd(d, r)``, until the Ctrl-C lands with runs still to go (a test
+    process starved on a loaded machine may send it only after the last run, into the report:
+    not the scenario; at most ``attempts`` times). Returns ``(rc, stderr, d, r)``."""
+    import tomllib
+
+    for attempt in range(attempts):
+        d, r = base / f"try{attempt}" / "d", base / f"try{attempt}" / "r"
+        rc, err = _interrupt_after_runs(make_cmd(d, r), d / "runs", 1)
+        done = sum(tomllib.loads(f.read_text()).get("end_reason") == "completed" for f in (d / "runs").glob("*/run.toml"))
+        if done < n_runs:
+            return rc, err, d, r
+        print(f"\nattempt {attempt + 1}: the Ctrl-C came after all {n_runs} runs (this machine starved the test): again")
+    pytest.fail(f"the Ctrl-C came after all {n_runs} runs in {attempts} attempts")
+
+
 def test_ctrl_c_in_validate_says_what_is_saved_and_resume_runs_only_the_rest(run_cli, tmp_path):
     import tomllib
 
-    d, r = tmp_path / "d", tmp_path / "r"
-    proto = _short_mass_protocol(tmp_path, duration_s=8.0)
-    rc, err = _interrupt_after_runs(["--data-dir", d, "--reports-dir", r, "validate", "--protocol", "mass", "--protocol-file", proto,
-                                     "--workers", "1"], d / "runs", 1)
+    proto = _short_mass_protocol(tmp_path, duration_s=CTRL_C_RUN_S)
+    rc, err, d, r = _interrupt_mid_runs(lambda d, r: ["--data-dir", d, "--reports-dir", r, "validate", "--protocol", "mass",
+                                                      "--protocol-file", proto, "--workers", "1"], tmp_path, 4)
     assert rc == 130, err
     last = err.strip().splitlines()[-1]
     assert last.startswith("munin: interrupted: validate mass "), err
@@ -238,8 +262,7 @@ def test_ctrl_c_in_a_campaign_marks_the_step_interrupted_and_resume_keeps_its_ru
     import json as _j
     import tomllib
 
-    d, r = tmp_path / "d", tmp_path / "r"
-    proto = _short_mass_protocol(tmp_path, duration_s=8.0)
+    proto = _short_mass_protocol(tmp_path, duration_s=CTRL_C_RUN_S)
     text = (REPO_ROOT / "protocols" / "campaign.toml").read_text()
     text = text.replace('steps = ["friction", "observer", "step", "spring", "mass"]', 'steps = ["observer", "mass"]')
     for sec in ("friction", "step", "spring"):  # no settings for steps that do not run
@@ -247,7 +270,8 @@ def test_ctrl_c_in_a_campaign_marks_the_step_interrupted_and_resume_keeps_its_ru
     text = text.replace('"protocols/mass.toml"', _j.dumps(str(proto))).replace("seed = 0\n", "seed = 0\nrepeats = 1\n", 1)
     cfile = tmp_path / "campaign.toml"
     cfile.write_text(text)
-    rc, err = _interrupt_after_runs(["--data-dir", d, "--reports-dir", r, "campaign", cfile, "--workers", "1"], d / "runs", 1)
+    rc, err, d, r = _interrupt_mid_runs(lambda d, r: ["--data-dir", d, "--reports-dir", r, "campaign", cfile, "--workers", "1"],
+                                        tmp_path, 4)
     assert rc == 130, err
     last = err.strip().splitlines()[-1]
     assert last.startswith("munin: interrupted: campaign ") and "steps done: observer" in last and "the mass step was interrupted" in last
