@@ -204,9 +204,14 @@ def _interrupt_mid_runs(make_cmd, base: Path, n_runs: int, attempts: int = 3):
 
     for attempt in range(attempts):
         d, r = base / f"try{attempt}" / "d", base / f"try{attempt}" / "r"
-        rc, err = _interrupt_after_runs(make_cmd(d, r), d / "runs", 1)
+        try:
+            rc, err = _interrupt_after_runs(make_cmd(d, r), d / "runs", 1)
+        except AssertionError as exc:  # it finished before the Ctrl-C was sent: starved too
+            if "finished before it could be interrupted" not in str(exc):
+                raise
+            rc, err = None, ""
         done = sum(tomllib.loads(f.read_text()).get("end_reason") == "completed" for f in (d / "runs").glob("*/run.toml"))
-        if done < n_runs:
+        if rc is not None and done < n_runs:
             return rc, err, d, r
         print(f"\nattempt {attempt + 1}: the Ctrl-C came after all {n_runs} runs (this machine starved the test): again")
     pytest.fail(f"the Ctrl-C came after all {n_runs} runs in {attempts} attempts")
@@ -244,11 +249,11 @@ def test_ctrl_c_in_validate_says_what_is_saved_and_resume_runs_only_the_rest(run
 def test_ctrl_c_in_identify_friction_counts_true_samples(tmp_path):
     import tomllib
 
-    d = tmp_path / "d"
-    rc, err = _interrupt_after_runs(["--data-dir", d, "--reports-dir", tmp_path / "r", "identify-friction"], d / "runs", 1)
+    rc, err, d, _ = _interrupt_mid_runs(lambda d, r: ["--data-dir", d, "--reports-dir", r, "identify-friction"], tmp_path, 3)
     assert rc == 130, err
     last = err.strip().splitlines()[-1]
-    assert last.startswith("munin: interrupted: identify-friction: 1 of 3 runs complete"), err
+    done = sum(tomllib.loads(f.read_text())["end_reason"] == "completed" for f in (d / "runs").glob("*/run.toml"))
+    assert done in (1, 2) and last.startswith(f"munin: interrupted: identify-friction: {done} of 3 runs complete"), err
     assert "no friction table was stored" in last and "done (" not in err
     if " samples (log " in last:  # the second run was cut in its loop (not between two runs): its true count
         cut = [p for p in (d / "runs").iterdir() if tomllib.loads((p / "run.toml").read_text())["end_reason"] == "interrupted"]
