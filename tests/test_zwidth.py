@@ -151,6 +151,32 @@ def test_stepping_the_stable_range_on_the_emulator(munin_device, tmp_path):
         assert meta["plan"]["controller"]["current_limit_A"] == 2.0 and meta["plan"]["device"]["backend"] == "udp"
 
 
+def test_hardware_stepping_refuses_a_device_not_homed_before_any_run(tmp_path, munin_device):
+    """explore-limits on hardware checks the homing first, as every hardware run: it asked
+    only for the confirmation, and the device client refused the enable inside the first
+    point's run, after its run folder was made."""
+    import subprocess
+    import sys
+
+    from munin_cli import limits_store
+    from test_udp_emulator import _emulator, relaxed_device_file
+
+    limits_store.save(tmp_path / "limits", {"axis": "x", "md_kg": [1.0], "phi_deg": [90.0], "r_allowed": [[8.0]],
+                                            "kp_ref": 15790.0, "kd_ref": 250.0})
+    relaxed_device_file(tmp_path)
+    emu = _emulator(munin_device, seed=32)
+    try:  # no homing record
+        cmd = [sys.executable, "-m", "munin_cli", "--data-dir", str(tmp_path), "--reports-dir", str(tmp_path / "r"), "explore-limits",
+               "--device", emu.url, "--md", "1", "--yes", "--hold-s", "0.5"]
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    finally:
+        emu.stop()
+    last = p.stderr.strip().splitlines()[-1]
+    assert p.returncode == 1 and last.startswith(f"munin: error: {emu.url} is not homed"), p.stderr
+    assert "nothing was run or logged" in last and "operator:" not in p.stderr, p.stderr
+    assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").iterdir())
+
+
 def test_hardware_stepping_stops_at_an_estop_and_does_not_judge_that_point(tmp_path, munin_device):
     """An e-stop (or a link fault, the watchdog) while a point is stepped says nothing about its
     gains: the stepping ends there (exit 1, one line naming the stop and where the points are),

@@ -150,8 +150,8 @@ def step_hardware(context, spec, *, md_kg, axis: str, design: str | None = None,
     operator may give the handle a light push when told) at a reduced current limit, ended by the oscillation detector at the first sign of growth;
     a ray stops at its first point that did not complete. Asks once before enabling."""
     from munin_cli import limits_store
-    from munin_cli.device.factory import confirm_enable
     from munin_cli.engine import Stores, active_observer, execute
+    from munin_cli.jobs.hardware import hardware_confirm
     from munin_cli.plan import AdmittancePlan, DevicePlan, RunPlan, device_plan_fields
     from munin_cli.protocols import zwidth as zw
 
@@ -168,11 +168,14 @@ def step_hardware(context, spec, *, md_kg, axis: str, design: str | None = None,
     say = prompt or (lambda m: print(f"munin: operator: {m}", file=sys.stderr, flush=True))
     rows = []
     confirmed = {"done": False}
+    ask = hardware_confirm(yes, what=f"step the stable range of {axis} (motors on, at most {current_limit_A:g} A)")
 
-    def confirm(d):
+    def confirm(d):  # once (the engine asks per plan: each point is a plan)
         if not confirmed["done"]:
-            confirm_enable(d, yes, what=f"step the stable range of {axis} (motors on, at most {current_limit_A:g} A)")
+            ask(d)
             confirmed["done"] = True
+
+    confirm.check = ask.check  # not homed, no terminal: refused before any point's run folder
 
     dither = [0.0, 0.0, 0.0]
     dither[i] = DITHER_M if i else DITHER_M / 0.05
