@@ -199,7 +199,7 @@ def run_campaign(
             if not isinstance(state.get(key), kind):
                 raise InputError(f"{cdir / pc.STATE_FILE}: key '{key}': expected {'a string' if kind is str else 'a ' + kind.__name__}, "
                                  f"got {repr(state[key])[:80] if key in state else 'nothing'} (a damaged campaign state; start a new campaign "
-                                 "without --resume)")
+                                 "instead of resuming this one)")
         if pc.is_complete(state) and state.get("report"):
             raise InputError(f"resume: campaign {state['campaign_id']} is complete (report {state['report']})")
         cfg = pc.parse_text(state["file_contents"], state["file"])

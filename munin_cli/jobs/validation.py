@@ -89,7 +89,7 @@ def _check_state(path: Path, st: dict) -> dict:
             what = "an integer" if kind is int else "a string"
             got = "nothing" if key not in st else repr(v)[:80]
             raise InputError(f"{path}: key '{key}': expected {what}, got {got} (a damaged validation state; "
-                             "start the validation again without --resume)")
+                             "start the validation again instead of resuming it)")
     return st
 
 
@@ -125,7 +125,7 @@ def find_resumable(data_dir, protocol: str, ref: str | None = None) -> dict:
     f, st = open_[-1]
     if not isinstance(st.get("validation"), str) or f.stem != st["validation"]:
         raise InputError(f"{f}: key 'validation': expected {f.stem!r}, got {st.get('validation', 'nothing')!r} "
-                         "(a damaged validation state; start the validation again without --resume)")
+                         "(a damaged validation state; start the validation again instead of resuming it)")
     return st
 
 
