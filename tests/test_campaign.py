@@ -4,6 +4,7 @@ against the baseline campaign."""
 from __future__ import annotations
 
 import json
+import re
 import tomllib
 from pathlib import Path
 
@@ -18,9 +19,11 @@ def short_campaign(tmp: Path) -> Path:
 
     files = short_files(tmp)
     fr = (REPO / "protocols" / "friction.toml").read_text()
-    fr = fr.replace("runs = 3 ", "runs = 2 ").replace(
-        "speeds_rad_s = [0.02, 0.04, 0.09, 0.12, 0.16, 0.21, 0.27, 0.35, 0.45, 0.6, 0.8, 1.05, 1.4, 1.8]",
-        "speeds_rad_s = [0.02, 0.04, 0.09, 0.16, 0.27, 0.45, 0.8, 1.4]")
+    # 2 runs of 8 of the protocol's speeds (the substitution of a literal list had stopped
+    # matching the protocol file, so the "short" campaign ran all of them): checked to apply
+    fr, n = re.subn(r"^runs = 3 ", "runs = 2 ", fr, flags=re.M)
+    fr, m = re.subn(r"^speeds_rad_s = \[[^\]]*\]", "speeds_rad_s = [0.03, 0.075, 0.13, 0.22, 0.35, 0.6, 1.05, 1.8]", fr, flags=re.M)
+    assert n == 1 and m == 1, "protocols/friction.toml: no 'runs = 3' or 'speeds_rad_s = [...]' line to shorten"
     (tmp / "friction_short.toml").write_text(fr)
     text = (REPO / "protocols" / "campaign.toml").read_text()
     text = text.replace('"protocols/friction.toml"', json.dumps(str(tmp / "friction_short.toml")))
