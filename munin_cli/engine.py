@@ -532,10 +532,12 @@ def rerun(run_dir: str | Path, data_dir: str | Path, **kwargs) -> RunResult:
 
 def raise_for(result: RunResult, what: str) -> None:
     """Turn a run that did not complete into the CLI's exception: KeyboardInterrupt for an
-    interrupted run, :class:`munin_cli.errors.SafetyStop` naming the run otherwise."""
+    interrupted run (its text says what was saved: the CLI's ``munin: interrupted: ...``
+    line), :class:`munin_cli.errors.SafetyStop` naming the run otherwise."""
     from munin_cli.errors import SafetyStop
 
     if result.exit_code == 130:
-        raise KeyboardInterrupt
+        raise KeyboardInterrupt(f"{what} stopped after {result.n_samples} samples ({result.detail or 'Ctrl-C'}), saved in "
+                                f"{result.run_dir} (end reason interrupted); the motors are disabled")
     if result.exit_code != 0:
         raise SafetyStop(f"{what}: run stopped: {result.end_reason}: {result.detail} (log in {result.run_dir})")

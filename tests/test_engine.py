@@ -108,6 +108,40 @@ def _rerun(run_cli, data_dir, run_dir):
     return out
 
 
+def test_a_rerun_stopped_by_ctrl_c_ends_in_the_interrupt_line(run_cli, tmp_path):
+    """Ctrl-C in the loop of `munin runs rerun`: one `munin: interrupted: ...` line saying
+    what was saved (it printed a bare `munin: interrupted`), exit 130."""
+    import os
+    import signal
+    import threading
+    import time
+
+    d = tmp_path / "d"
+    r = run_cli("--data-dir", d, "--reports-dir", tmp_path / "r", "run-admittance", "--scenario", "push-x", "--duration", "120",
+                "--no-report", "--json")  # long: about 2 s of wall time (compiled), 10 s reference
+    assert r.exit_code == 0, r.stderr
+    first = Path(json.loads(r.stdout.strip().splitlines()[-1])["run_dir"])
+
+    def interrupt_once_logging():  # SIGINT once the rerun's session is logging rows (its Ctrl-C flag is set then)
+        t0 = time.time()
+        while time.time() - t0 < 60:
+            new = [p for p in (d / "runs").iterdir() if p != first]
+            if new and any(new[0].glob("samples/*")):
+                os.kill(os.getpid(), signal.SIGINT)
+                return
+            time.sleep(0.01)
+
+    th = threading.Thread(target=interrupt_once_logging, daemon=True)
+    th.start()
+    r = run_cli("--data-dir", d, "runs", "rerun", first.name)
+    th.join(5)
+    new = [p for p in (d / "runs").iterdir() if p != first]
+    assert r.exit_code == 130, r.stderr
+    last = r.stderr.strip().splitlines()[-1]
+    assert last.startswith(f"munin: interrupted: rerun of {first.name} stopped after "), r.stderr
+    assert f"saved in {new[0]} (end reason interrupted)" in last and logs.read_meta(new[0])["end_reason"] == "interrupted", last
+
+
 def test_admittance_run_reruns_bit_identical(run_cli, tmp_path):
     d = tmp_path / "d"
     r = run_cli("--data-dir", d, "--reports-dir", tmp_path / "r", "run-admittance", "--scenario", "push-x", "--profile", "realistic",
