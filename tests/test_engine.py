@@ -117,8 +117,8 @@ def test_a_rerun_stopped_by_ctrl_c_ends_in_the_interrupt_line(run_cli, tmp_path)
     import time
 
     d = tmp_path / "d"
-    r = run_cli("--data-dir", d, "--reports-dir", tmp_path / "r", "run-admittance", "--scenario", "push-x", "--duration", "120",
-                "--no-report", "--json")  # long: about 2 s of wall time (compiled), 10 s reference
+    r = run_cli("--data-dir", d, "--reports-dir", tmp_path / "r", "run-admittance", "--scenario", "push-x", "--duration", "240",
+                "--no-report", "--json")  # long: about 4 s of wall time compiled (a starved signal thread still lands in the loop)
     assert r.exit_code == 0, r.stderr
     first = Path(json.loads(r.stdout.strip().splitlines()[-1])["run_dir"])
 
