@@ -511,6 +511,9 @@ def test_sigint_during_a_hardware_session(params, tmp_path):
         emu.stop()
     meta, run_dir = _run_meta(tmp_path)
     assert meta["end_reason"] == "interrupted" and meta["exit_code"] == 130
+    # the timing report, then the one interrupt line of every command (it ended on the report)
+    assert err.strip().splitlines()[-1] == (f"munin: interrupted: hold stopped after {meta['n_samples']} samples, saved in {run_dir} "
+                                            "(end reason interrupted); the motors are disabled"), err
     import pandas as pd
 
     df = pd.read_parquet(run_dir / "samples")

@@ -243,6 +243,11 @@ def register(app: typer.Typer) -> None:
             from munin_cli.errors import SafetyStop
 
             raise SafetyStop(lines[-1])
+        if out["exit_code"] == 130:  # Ctrl-C: the report above, then the one interrupt line
+            from munin_cli.jobs.interrupts import Interrupted
+
+            raise Interrupted(f"hold stopped after {out['n_samples']} samples, saved in {out['run_dir']} (end reason interrupted); "
+                              "the motors are disabled")
         if out["exit_code"]:
             raise typer.Exit(out["exit_code"])
 
