@@ -243,3 +243,8 @@ def test_bad_protocol_is_exit_2(run_cli, tmp_path):
     assert r.exit_code == 2 and "md_kg" in r.stderr and "bad.toml" in r.stderr
     r = run_cli("--data-dir", tmp_path, "report", tmp_path / "nothing-here")
     assert r.exit_code == 2
+    assert r.stderr.startswith("munin: error: RUN_OR_REPORT: no run folder with a run.toml at "), r.stderr  # the argument's name
+    (tmp_path / "killed-report").mkdir()  # a report folder whose build was killed: no report.toml
+    r = run_cli("--data-dir", tmp_path, "report", tmp_path / "killed-report")
+    assert r.exit_code == 2 and r.stderr.count("\n") == 1, r.stderr
+    assert r.stderr.startswith("munin: error: RUN_OR_REPORT: ") and "neither a report folder (no report.toml" in r.stderr, r.stderr

@@ -124,7 +124,14 @@ def _regenerate(p: Path, target: str, runs_dir: Path, reports_dir: Path, out: Pa
         built = _build(rv, str(info.get("protocol", "")), run_dirs, dest, keep, created=False)
         return {"report": str(dest), "protocol": info["protocol"], "runs": built["runs"], "tables": list(built["tables"]),
                 "left_out": built.get("left_out", [])}
-    run_dir = _resolve_run_dir(target, runs_dir)
+    try:
+        run_dir = _resolve_run_dir(target, runs_dir)
+    except InputError as exc:
+        if p.is_dir():  # e.g. a report folder whose build was killed before its report.toml
+            raise InputError(f"RUN_OR_REPORT: {str(p)!r} is neither a report folder (no {REPORT_FILE}: a build that did not "
+                             f"finish leaves none; build the report again from one of its runs, `munin report RUN_ID`) nor a "
+                             f"run folder") from None
+        raise InputError(f"RUN_OR_REPORT: {str(exc).removeprefix('RUN: ')}") from None
     meta = read_meta(run_dir)
     protocol = meta.get("protocol", "")
     if protocol not in rv.PROTOCOLS:
