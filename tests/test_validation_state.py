@@ -6,6 +6,7 @@ and foreign files in the folder do not break ``--resume``."""
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
@@ -121,3 +122,41 @@ def test_resume_from_a_relative_protocol_file_keeps_the_complete_runs(tmp_path, 
 
 def test_resume_keeps_runs_whose_plans_recorded_a_relative_path(tmp_path, monkeypatch):
     _resume_after_losing_one_run(tmp_path, monkeypatch, relative_plans=True)
+
+
+def test_a_resume_takes_the_friction_table_it_started_with_and_refuses_another(tmp_path, run_cli):
+    """`validate --resume --friction-table none` of a validation started without compensation is
+    accepted (it was refused whatever the value), a table other than the one it started with is
+    refused naming the option, and the resumed one, asked for none at its start, warns of no
+    missing table."""
+    import tomllib
+
+    from conftest import REPO_ROOT
+
+    text = (REPO_ROOT / "protocols" / "mass.toml").read_text(encoding="utf-8")
+    text = text.replace("md_kg = [0.2, 1.0, 6.0]", "md_kg = [0.2]").replace("duration_s = 8.0 ", "duration_s = 1.0 ")
+    pf = tmp_path / "mass_short.toml"
+    pf.write_text(text, encoding="utf-8")
+    d = tmp_path / "d"
+    base = ("--data-dir", d, "--reports-dir", tmp_path / "r", "validate", "--protocol", "mass", "--protocol-file", pf)
+    r = run_cli(*base, "--friction-table", "none", "--workers", "1", "--json")
+    assert r.exit_code == 0, r.stderr
+    vid = json.loads(r.stdout.strip().splitlines()[-1])["validation"]
+    state_file = jv.validations_dir(d) / f"{vid}.toml"
+    state = tomllib.loads(state_file.read_text())
+    assert state["friction_table"] == "" and state["no_compensation_asked"] is True
+    jv._write_state(d, {**state, "status": "interrupted"})
+    import pandas as pd
+
+    from munin_cli import friction_store
+
+    rows = pd.DataFrame([{"joint": j, "velocity_rad_s": v, "torque_Nm": 0.01 * v, "spread_Nm": 1e-4, "kept": True}
+                         for j in (1, 2, 3, 4) for v in (-1.0, -0.1, 0.1, 1.0)])
+    other = friction_store.save_table(d / "friction", rows, {"device": {"name": "munin"}}, tag="other").id
+    r = run_cli(*base, "--resume", "--id", vid, "--friction-table", other)
+    assert r.exit_code == 2 and r.stderr.startswith(f"munin: error: --friction-table: validation {vid} runs with friction_table ''"), r.stderr
+    for extra in (("--friction-table", "none"), ()):  # the same value, or none given
+        jv._write_state(d, {**state, "status": "interrupted"})
+        r = run_cli(*base, "--resume", "--id", vid, *extra, "--workers", "1")
+        assert r.exit_code == 0, r.stderr
+        assert "no active friction table" not in r.stderr, r.stderr  # none was asked for at the start

@@ -100,8 +100,6 @@ def register(app: typer.Typer) -> None:
 
         if resume_id and not resume:
             raise InputError("--id: goes with --resume (the validation to continue)")
-        if friction_table is not None and resume:
-            raise InputError("--friction-table: a resumed validation keeps its friction table (leave the option out)")
         fric = None
         if friction_table is not None:
             from munin_cli import friction_store
@@ -119,4 +117,4 @@ def register(app: typer.Typer) -> None:
             print_json({k: out[k] for k in ("protocol", "validation", "report", "report_id", "runs", "results", "friction_table", "repeats",
                                             "simulated_s", "wall_s", "left_out", "unfinished")})
         else:
-            _print_human(out, no_compensation_asked=fric == "")
+            _print_human(out, no_compensation_asked=fric == "" or out.get("no_compensation_asked", False))

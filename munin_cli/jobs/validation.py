@@ -187,7 +187,8 @@ def run_validation(
         state = find_resumable(data_dir, protocol, resume if isinstance(resume, str) else None)
         _check_state(validations_dir(data_dir) / f"{state.get('validation')}.toml", state)
         given = {"profile": (profile, DEFAULT_PROFILE), "seed": (seed, 0), "repeats": (repeats, None), "tag": (tag, None),
-                 "protocol_file": (None if protocol_file is None else str(Path(protocol_file).resolve()), None)}
+                 "protocol_file": (None if protocol_file is None else str(Path(protocol_file).resolve()), None),
+                 "friction_table": (friction_table, None)}
         for key, (val, default) in given.items():
             if val is not None and val != default and val != state.get(key):
                 raise InputError(f"{key}: validation {state['validation']} runs with {key} {state.get(key)!r}, not {val!r} "
@@ -232,7 +233,7 @@ def run_validation(
     if state is None:
         state = {"validation": group, "protocol": protocol, "status": "running", "protocol_file": str(pf.resolve()),
                  "profile": profile, "seed": seed, "repeats": repeats, "tag": tag or "", "observer": observer,
-                 "friction_table": friction_id, "backend": backend, "device_file": str(Path(params.source).resolve()), "n_runs": len(plans),
+                 "friction_table": friction_id, "no_compensation_asked": friction_table == "", "backend": backend, "device_file": str(Path(params.source).resolve()), "n_runs": len(plans),
                  "started_utc": logs.utc_text(logs.utc_now())}
     state.update(status="running", n_runs=len(plans))
     state.pop("error", None)
@@ -274,6 +275,7 @@ def run_validation(
     state.update(status="done", report=out["report"], n_complete=len(plans), finished_utc=logs.utc_text(logs.utc_now()))
     _write_state(data_dir, state)
     out["validation"] = group
+    out["no_compensation_asked"] = bool(state.get("no_compensation_asked", False))  # (a resumed one: as first asked)
     if own:
         prog.close(f"{len(plans) - len(kept)} runs{f' ({len(kept)} kept from before)' if kept else ''} and the report in "
                    f"{fmt_duration(prog.elapsed())}")
