@@ -18,6 +18,13 @@ def _is_file(p: Path) -> bool:
         return False
 
 
+def _is_dir(p: Path) -> bool:
+    try:
+        return p.is_dir()
+    except (OSError, ValueError):  # a name too long, a NUL: no folder
+        return False
+
+
 def _check_out(out: Path | None) -> None:
     if out is not None and Path(out).exists() and not Path(out).is_dir():
         raise InputError(f"out: {out} exists and is not a folder; give a folder for the report")
@@ -127,7 +134,7 @@ def _regenerate(p: Path, target: str, runs_dir: Path, reports_dir: Path, out: Pa
     try:
         run_dir = _resolve_run_dir(target, runs_dir)
     except InputError as exc:
-        if p.is_dir():  # e.g. a report folder whose build was killed before its report.toml
+        if _is_dir(p):  # e.g. a report folder whose build was killed before its report.toml
             raise InputError(f"RUN_OR_REPORT: {str(p)!r} is neither a report folder (no {REPORT_FILE}: a build that did not "
                              f"finish leaves none; build the report again from one of its runs, `munin report RUN_ID`) nor a "
                              f"run folder") from None
