@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+import re
 from pathlib import Path
 
 import pytest
@@ -63,6 +64,20 @@ def run_cli(capsys):
         return CliResult(exit_code=0 if code is None else int(code), stdout=out, stderr=err)
 
     return _run
+
+
+def short_mass_protocol(tmp: Path, md_kg=(0.5, 1.0), duration_s: float = 2.0, name: str = "mass_short.toml") -> Path:
+    """protocols/mass.toml with fewer masses (``md_kg``) and shorter runs (``duration_s`` of
+    each run), written to ``tmp / name``: the tests' short mass protocol. Both changes are
+    checked to apply (a substitution that stops matching the protocol file would leave the
+    test running the whole protocol without a word)."""
+    text = (REPO_ROOT / "protocols" / "mass.toml").read_text(encoding="utf-8")
+    text, n = re.subn(r"^md_kg = \[[^\]]*\]", f"md_kg = [{', '.join(f'{m:g}' for m in md_kg)}]", text, count=1, flags=re.M)
+    text, k = re.subn(r"^duration_s = [0-9.]+ ", f"duration_s = {duration_s:g} ", text, count=1, flags=re.M)
+    assert n == 1 and k == 1, "protocols/mass.toml: no 'md_kg = [...]' or 'duration_s = ...' line to shorten"
+    p = Path(tmp) / name
+    p.write_text(text, encoding="utf-8")
+    return p
 
 
 def run_protocol_plans(plans, params, data_dir, *, profile: str = "realistic", protocol_file="", safety=None, seed: int = 0):

@@ -97,11 +97,9 @@ def _short_mass_protocol(tmp_path, duration_s: float = 2.0) -> Path:
     the runs left after the first are not over before the interrupt lands when this test
     process is starved on a loaded machine (a CI run beside real-time tests: once all four
     completed and the validation ended 0)."""
-    text = (REPO_ROOT / "protocols" / "mass.toml").read_text(encoding="utf-8")
-    text = text.replace("md_kg = [0.2, 1.0, 6.0]", "md_kg = [0.2, 1.0]").replace("duration_s = 8.0 ", f"duration_s = {duration_s:g} ")
-    p = tmp_path / "mass_short.toml"
-    p.write_text(text, encoding="utf-8")
-    return p
+    from conftest import short_mass_protocol
+
+    return short_mass_protocol(tmp_path, md_kg=(0.2, 1.0), duration_s=duration_s)
 
 
 def test_a_non_terminal_validate_shows_progress_lines(run_cli, tmp_path, monkeypatch):

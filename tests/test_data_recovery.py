@@ -13,15 +13,12 @@ import pytest
 
 from munin_cli import logs
 
-REPO = Path(__file__).resolve().parents[1]
 
 
 def _short_mass(tmp: Path) -> Path:
-    m = (REPO / "protocols" / "mass.toml").read_text()
-    m = m.replace("md_kg = [0.2, 1.0, 6.0]", "md_kg = [0.5, 1.0]").replace("duration_s = 8.0 ", "duration_s = 2.0 ")
-    p = tmp / "mass_short.toml"
-    p.write_text(m)
-    return p
+    from conftest import short_mass_protocol
+
+    return short_mass_protocol(tmp)
 
 
 @pytest.fixture(scope="module")

@@ -138,11 +138,9 @@ def test_odd_run_arguments_are_exit_2(tmp_path, run_cli, target):
 
 
 def _short_mass(tmp: Path) -> Path:
-    m = (REPO / "protocols" / "mass.toml").read_text()
-    m = m.replace("md_kg = [0.2, 1.0, 6.0]", "md_kg = [0.5, 1.0]").replace("duration_s = 8.0 ", "duration_s = 2.0 ")
-    p = tmp / "mass_short.toml"
-    p.write_text(m)
-    return p
+    from conftest import short_mass_protocol
+
+    return short_mass_protocol(tmp)
 
 
 @pytest.fixture(scope="module")

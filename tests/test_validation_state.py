@@ -85,9 +85,9 @@ def _resume_after_losing_one_run(tmp_path, monkeypatch, relative_plans: bool):
     from conftest import REPO_ROOT
     from munin_cli.model.params import load_device
 
-    text = (REPO_ROOT / "protocols" / "mass.toml").read_text(encoding="utf-8")
-    text = text.replace("md_kg = [0.2, 1.0, 6.0]", "md_kg = [0.2, 1.0]").replace("duration_s = 8.0 ", "duration_s = 1.0 ")
-    (tmp_path / "mass_short.toml").write_text(text, encoding="utf-8")
+    from conftest import short_mass_protocol
+
+    short_mass_protocol(tmp_path, md_kg=(0.2, 1.0), duration_s=1.0)
     monkeypatch.chdir(tmp_path)
     shutil.copy(REPO_ROOT / "data" / "devices" / "munin.toml", tmp_path / "munin.toml")
     params = load_device(Path("munin.toml"))  # a relative device file: the state records where it is
@@ -131,12 +131,9 @@ def test_a_resume_takes_the_friction_table_it_started_with_and_refuses_another(t
     missing table."""
     import tomllib
 
-    from conftest import REPO_ROOT
+    from conftest import short_mass_protocol
 
-    text = (REPO_ROOT / "protocols" / "mass.toml").read_text(encoding="utf-8")
-    text = text.replace("md_kg = [0.2, 1.0, 6.0]", "md_kg = [0.2]").replace("duration_s = 8.0 ", "duration_s = 1.0 ")
-    pf = tmp_path / "mass_short.toml"
-    pf.write_text(text, encoding="utf-8")
+    pf = short_mass_protocol(tmp_path, md_kg=(0.2,), duration_s=1.0)
     d = tmp_path / "d"
     base = ("--data-dir", d, "--reports-dir", tmp_path / "r", "validate", "--protocol", "mass", "--protocol-file", pf)
     r = run_cli(*base, "--friction-table", "none", "--workers", "1", "--json")
