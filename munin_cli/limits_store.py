@@ -9,6 +9,7 @@ share); ``<data-dir>/limits/active`` names the file the gain guard uses
 
 from __future__ import annotations
 
+import math
 import os
 import tomllib
 from pathlib import Path
@@ -50,8 +51,41 @@ def load_active(limits_dir: Path) -> dict | None:
         return None
     path = limits_dir / f"{lid}.toml"
     try:
-        return tomllib.loads(path.read_text(encoding="utf-8"))
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise InputError(f"{limits_dir / ACTIVE}: names {lid!r}, which is not a limits file in {limits_dir}") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise InputError(f"{path}: not a valid limits file ({exc})") from None
+    check(data, path)
+    return data
+
+
+def _numbers(v) -> bool:
+    return isinstance(v, list) and all(isinstance(e, (int, float)) and not isinstance(e, bool) and math.isfinite(e) for e in v)
+
+
+def check(data: Mapping[str, Any], path) -> None:
+    """The keys the gain guard reads, with their shapes and ranges: :class:`InputError` naming
+    the file and the key (a hand-edited or damaged limits file is one line, not a traceback)."""
+    def bad(key: str, expected: str) -> InputError:
+        return InputError(f"{path}: key '{key}': expected {expected}, got {data.get(key)!r}")
+
+    for key in ("axis", "md_kg", "phi_deg", "r_allowed", "kp_ref", "kd_ref"):
+        if key not in data:
+            raise InputError(f"{path}: key '{key}': missing (not a limits file of the Z-width map)")
+    if data["axis"] not in ("x", "y"):
+        raise bad("axis", "x or y")
+    md, phi, r = data["md_kg"], data["phi_deg"], data["r_allowed"]
+    if not (_numbers(md) and md and all(m > 0 for m in md) and len(set(md)) == len(md)):
+        raise bad("md_kg", "a list of distinct desired masses > 0 kg")
+    if not (_numbers(phi) and phi and all(0.0 <= a <= 90.0 for a in phi) and all(a < b for a, b in zip(phi, phi[1:]))):
+        raise bad("phi_deg", "a list of increasing ray angles in [0, 90] deg")
+    if not (isinstance(r, list) and len(r) == len(md) and all(_numbers(row) and len(row) == len(phi) and all(e >= 0 for e in row)
+                                                              for row in r)):
+        raise bad("r_allowed", f"{len(md)} lists (one per md_kg) of {len(phi)} radii >= 0 (one per phi_deg)")
+    for key in ("kp_ref", "kd_ref"):
+        v = data[key]
+        if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
+            raise bad(key, "a number > 0")
+    if "observer" in data and not isinstance(data["observer"], str):
+        raise bad("observer", "an observer name")

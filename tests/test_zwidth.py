@@ -254,3 +254,26 @@ def test_hardware_gains_beyond_the_box_but_inside_the_map_are_warned_about():
     assert enforce(box, md, kd, kp, hardware=False, force=False, zmap=zmap) == []
     inside = (6.39e-5, 1.0, 0.2), (0.0023, 100.0, 11.3), (0.085, 10000.0, 640.0)
     assert enforce(box, *inside, hardware=True, force=False, zmap=zmap) == []
+
+
+@pytest.mark.parametrize("edit, key", [
+    (lambda t: t.replace('axis = "x"\n', ""), "axis"),
+    (lambda t: t.replace("r_allowed = [[0.1, 5.0]]", "r_allowed = [[0.1]]"), "r_allowed"),
+    (lambda t: t.replace("md_kg = [1.0]", "md_kg = [-1.0]"), "md_kg"),
+    (lambda t: t.replace("phi_deg = [0.0, 90.0]", "phi_deg = [90.0, 0.0]"), "phi_deg"),
+    (lambda t: t.replace("kd_ref = 250.0", 'kd_ref = "x"'), "kd_ref"),
+])
+def test_a_damaged_limits_file_is_one_line_naming_the_file_and_key(run_cli, tmp_path, edit, key):
+    """The guard read the active limits file unchecked: a missing key was a KeyError traceback,
+    a short r_allowed row an IndexError."""
+    from munin_cli import limits_store
+
+    d = tmp_path / "d"
+    path = limits_store.save(d / "limits", {"axis": "x", "md_kg": [1.0], "phi_deg": [0.0, 90.0], "r_allowed": [[0.1, 5.0]],
+                                            "kp_ref": 15790.0, "kd_ref": 250.0})
+    path.write_text(edit(path.read_text()))
+    r = run_cli("--data-dir", d, "run-admittance", "--md", "6.389e-5,1,1", "--kd", "0.0023,100,10", "--kp", "0.085,0,100",
+                "--duration", "0.05", "--no-report")
+    assert r.exit_code == 2, r.stderr
+    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert r.stderr.startswith(f"munin: error: {path}: key '{key}':"), r.stderr
