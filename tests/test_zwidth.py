@@ -256,6 +256,40 @@ def test_hardware_gains_beyond_the_box_but_inside_the_map_are_warned_about():
     assert enforce(box, *inside, hardware=True, force=False, zmap=zmap) == []
 
 
+def test_the_guard_does_not_use_a_map_made_with_another_design(run_cli, tmp_path, munin_device):
+    """A Z-width map holds for the design it was made with. The guard used the active map
+    whatever the session's observer: a thesis-design map let a kalman + virtual session on
+    hardware run with Md^-1 KDd = 1200 1/s (4.8 x the box), unforced. Now the map is not used for
+    another design (one warning naming both), the device file's box is, and the hardware run is
+    refused; the same design under another name keeps the map; stepping another design's map on
+    hardware is refused before any point."""
+    from munin_cli import limits_store
+    from munin_cli.control import designs, observer_store
+    from munin_cli.jobs.limits import map_design_mismatch
+
+    d = tmp_path / "d"
+    limits_store.save(d / "limits", {"axis": "x", "observer": "thesis-default", "md_kg": [1.0], "phi_deg": [0.0, 90.0],
+                                     "r_allowed": [[0.1, 5.0]], "kp_ref": 15790.0, "kd_ref": 250.0})
+    observer_store.save(d / "observers", designs.make_design(munin_device, estimator="kalman", law="virtual", name="kv"),
+                        device=munin_device)
+    gains = ("--md", "6.389e-5,1,1", "--kd", "0.0023,1200,10", "--kp", "0.085,0,100", "--duration", "0.1", "--no-report")
+    r = run_cli("--data-dir", d, "run-admittance", *gains, "--device", "udp://127.0.0.1:9")
+    assert r.exit_code == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert any(ln.startswith("munin: warning: the active Z-width map") and "'thesis-default'" in ln and "'kv'" in ln
+               and "kalman" in ln and "the map is not used" in ln for ln in lines), r.stderr
+    assert lines[-1].startswith("munin: error: --force:") and "Md^-1 KDd = 1200 above the maximum 250" in lines[-1], r.stderr
+    # the thesis design under another name is the map's design
+    observer_store.save(d / "observers", designs.make_design(munin_device, name="plain"), device=munin_device, activate=False)
+    zmap = limits_store.load_active(d / "limits")
+    assert map_design_mismatch(zmap, "plain", d, munin_device.sample_time) is None
+    assert map_design_mismatch(zmap, "", d, munin_device.sample_time) is None
+    assert "another design" in map_design_mismatch(zmap, "kv", d, munin_device.sample_time)
+    r = run_cli("--data-dir", d, "explore-limits", "--md", "1", "--device", "udp://127.0.0.1:9", "--yes")
+    assert r.exit_code == 2 and r.stderr.strip().splitlines()[-1].startswith("munin: error: --design: the active Z-width map"), r.stderr
+    assert not (d / "runs").exists()
+
+
 @pytest.mark.parametrize("edit, key", [
     (lambda t: t.replace('axis = "x"\n', ""), "axis"),
     (lambda t: t.replace("r_allowed = [[0.1, 5.0]]", "r_allowed = [[0.1]]"), "r_allowed"),

@@ -111,8 +111,18 @@ def run_admittance(spec, context, *, force: bool = False, yes: bool = False, rep
     c = plan.controller
     from munin_cli import limits_store
 
-    warnings = enforce(limits_of_device(spec.params), c.md, c.kd, c.kp, hardware=spec.is_hardware, force=force,
-                       zmap=limits_store.load_active(context.data_dir / "limits"))
+    from munin_cli.jobs.limits import map_design_mismatch
+
+    zmap = limits_store.load_active(context.data_dir / "limits")
+    map_notes = []
+    if zmap is not None:  # a map holds for the design it was made with: another design's gains go by the box
+        mismatch = map_design_mismatch(zmap, plan.observer, context.data_dir, float(spec.params.sample_time))
+        if mismatch:
+            zmap = None
+            map_notes = [f"{mismatch}: the map is not used, the gains are checked against the box of {spec.params.source} "
+                         "([control_limits]); a map of this design: munin explore-limits with this observer"]
+            print(f"munin: warning: {map_notes[0]}", file=warn_stream or sys.stderr)
+    warnings = enforce(limits_of_device(spec.params), c.md, c.kd, c.kp, hardware=spec.is_hardware, force=force, zmap=zmap)
     for w in warnings:
         print(f"munin: warning: gains outside the stable range: {w}", file=warn_stream or sys.stderr)
     plan = plan.replace(labels={**plan.labels, "gain_warnings": tuple(warnings), **({"forced": True} if force and warnings else {})})
@@ -142,7 +152,7 @@ def run_admittance(spec, context, *, force: bool = False, yes: bool = False, rep
                       confirm=hardware_confirm(yes, what="run an admittance session (motors enabled)"))
         if no_table is not None:  # (after the run: a refused command says only why)
             print(f"munin: warning: {no_table}", file=warn_stream or sys.stderr)
-        out = _summary(res, plan, c, warnings + friction_warnings, context, report, prog)
+        out = _summary(res, plan, c, map_notes + warnings + friction_warnings, context, report, prog)
     finally:
         if prog is not None:
             prog.close()

@@ -134,6 +134,47 @@ def explore_limits(context, spec, *, md_kg: Sequence[float], axis: str = "x", de
 
 
 
+def _same_design(a: dict, b: dict) -> bool:
+    """Two designs' ``to_dict()`` equal but for the name (floats within 1e-9 relative)."""
+    def same(x, y) -> bool:
+        if isinstance(x, dict) and isinstance(y, dict):
+            return x.keys() == y.keys() and all(same(x[k], y[k]) for k in x)
+        if isinstance(x, (list, tuple)) and isinstance(y, (list, tuple)):
+            return len(x) == len(y) and all(same(u, v) for u, v in zip(x, y))
+        if isinstance(x, (int, float)) and isinstance(y, (int, float)) and not isinstance(x, bool) and not isinstance(y, bool):
+            return math.isclose(float(x), float(y), rel_tol=1e-9, abs_tol=1e-300)
+        return x == y
+
+    return same({k: v for k, v in a.items() if k != "name"}, {k: v for k, v in b.items() if k != "name"})
+
+
+def map_design_mismatch(zmap, observer: str, data_dir, sample_time_s: float) -> str | None:
+    """None when the limits file ``zmap`` was mapped with the design of ``observer`` (a name,
+    ``""``: the thesis' default design), or does not say which design it was mapped with; else
+    what differs, in one sentence. A Z-width map holds for the design it was made with (the
+    stable set depends on the estimator and the law, docs/zwidth.md): the same design under
+    another name is the same map, another design is not."""
+    from munin_cli.engine import Stores
+
+    recorded = zmap.get("observer")
+    if recorded is None:
+        return None
+    name = observer or "thesis-default"
+    if recorded == name:
+        return None
+    stores = Stores(Path(data_dir))
+    mine, _ = stores.observer(observer, float(sample_time_s))
+    try:
+        theirs, _ = stores.observer("" if recorded == "thesis-default" else recorded, float(sample_time_s))
+    except InputError:
+        theirs = None
+    if theirs is not None and _same_design(theirs.to_dict(), mine.to_dict()):
+        return None
+    what = "its file is gone" if theirs is None else f"estimator {theirs.estimator}, law {theirs.law}"
+    return (f"the active Z-width map {zmap.get('limits_id', '')} was made with the observer {recorded!r} ({what}), "
+            f"and this session uses {name!r} (estimator {mine.estimator}, law {mine.law}), another design")
+
+
 FRACTIONS = (0.25, 0.5, 0.75, 1.0)
 DITHER_M, DITHER_HZ = 20e-6, 5.0  # a small reference dither on the axis: excites the loop, so an unstable point shows itself
 #: how a stepped point can end that says something about its gains (unstable: growth, motion out
@@ -163,6 +204,9 @@ def step_hardware(context, spec, *, md_kg, axis: str, design: str | None = None,
     mds = [float(m) for m in zmap["md_kg"]]
     params = spec.params
     obs = design if design is not None else active_observer(context.data_dir)
+    mismatch = map_design_mismatch(zmap, obs, context.data_dir, float(params.sample_time))
+    if mismatch:  # its radii are another design's: stepping them would judge gains this design was never mapped for
+        raise InputError(f"design: {mismatch}: the map's radii do not hold for it (map this design on the simulator first)")
     dev = DevicePlan(**device_plan_fields(params, backend="udp", address=f"{spec.host}:{spec.port}"), profile="")
     stores = Stores(Path(context.data_dir))
     say = prompt or (lambda m: print(f"munin: operator: {m}", file=sys.stderr, flush=True))
