@@ -311,3 +311,19 @@ def test_a_damaged_limits_file_is_one_line_naming_the_file_and_key(run_cli, tmp_
     assert r.exit_code == 2, r.stderr
     assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert r.stderr.startswith(f"munin: error: {path}: key '{key}':"), r.stderr
+
+
+@pytest.mark.parametrize("args, expected", [
+    (("--steps", "0"), "munin: error: --steps: expected 1..20 bisection steps per ray, got 0"),
+    (("--rays", "1"), "munin: error: --rays: expected 2..360 rays, got 1"),
+    (("--seed", "-1"), "munin: error: --seed: expected an integer >= 0, got -1"),
+    (("--md", "1,1"), "munin: error: --md: expected distinct desired masses, got [1.0, 1.0]"),
+])
+def test_explore_limits_names_the_option_that_is_wrong(run_cli, tmp_path, args, expected):
+    """--steps 0 was reported as '--rays: ... got 2 and 0'; --seed -1 as 'seed: ...' after the
+    whole prediction; --md 1,1 mapped the mass twice and wrote a limits file with it twice."""
+    d = tmp_path / "d"
+    r = run_cli("--data-dir", d, "--reports-dir", tmp_path / "r", "explore-limits", "--md", "1", "--rays", "2", "--steps", "1",
+                "--workers", "1", *args)
+    assert r.exit_code == 2 and r.stderr.strip().splitlines()[-1] == expected, r.stderr
+    assert not (d / "limits").exists() and not (tmp_path / "r").exists()

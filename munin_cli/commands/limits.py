@@ -14,7 +14,7 @@ from munin_cli.commands.common import print_json, resolve_device, with_options
 def register(app: typer.Typer) -> None:
     @app.command("explore-limits")
     @with_options(md_kg="--md", axis="--axis", profile="--profile", rays="--rays", design="--design", device="--device",
-                  workers="--workers", scheduler="--scheduler", name="--design", yes="--yes")
+                  workers="--workers", scheduler="--scheduler", name="--design", yes="--yes", steps="--steps", seed="--seed")
     def explore_cmd(
         ctx: typer.Context,
         md: Annotated[str, typer.Option("--md", help="Desired masses [kg], comma-separated.")] = "0.2,1,6",

@@ -34,8 +34,14 @@ def explore_limits(context, spec, *, md_kg: Sequence[float], axis: str = "x", de
     md_kg = [float(m) for m in md_kg]
     if not md_kg or any(not (math.isfinite(m) and 0.01 <= m <= 100.0) for m in md_kg):
         raise InputError(f"md_kg: expected desired masses in 0.01..100 kg, got {md_kg}")
-    if not (2 <= rays <= 360) or not (1 <= steps <= 20):
-        raise InputError(f"rays: expected 2..360 rays and 1..20 bisection steps, got {rays} and {steps}")
+    if len(set(md_kg)) != len(md_kg):  # (a mass twice: its rays twice, and a limits file the guard cannot interpolate in)
+        raise InputError(f"md_kg: expected distinct desired masses, got {md_kg}")
+    if not 2 <= rays <= 360:
+        raise InputError(f"rays: expected 2..360 rays, got {rays}")
+    if not 1 <= steps <= 20:
+        raise InputError(f"steps: expected 1..20 bisection steps per ray, got {steps}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:  # (before the prediction, not after it)
+        raise InputError(f"seed: expected an integer >= 0, got {seed!r}")
     i = ("theta", "x", "y").index(axis)
     if spec.is_hardware:
         return step_hardware(context, spec, md_kg=md_kg, axis=axis, design=design, progress=progress, **(hardware or {}))
