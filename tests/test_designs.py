@@ -171,3 +171,50 @@ def test_the_virtual_model_does_not_wind_up_when_the_motors_saturate(munin_devic
     x = df.p_x_m.to_numpy()
     ideal_peak = 0.025 + 0.05 * math.exp(-math.pi * 0.2 / math.sqrt(1 - 0.2**2))  # 5 cm step from -2.5 cm, zeta 0.2
     assert x.max() < ideal_peak + 0.005, (x.max(), ideal_peak)
+
+
+@pytest.mark.parametrize("args, expected", [
+    (("--kalman-q-w", "3"), "--kalman-q-w: not used by --estimator thesis (only by --estimator kalman)"),
+    (("--law", "virtual", "--current-noise", "0.01"), "--current-noise: not used by --estimator thesis (only by --estimator kalman)"),
+    (("--lead", "0.01"), "--lead: not used by --law thesis (only by --law virtual)"),
+    (("--estimator", "kalman", "--inner-hz", "15"), "--inner-hz: not used by --law thesis (only by --law virtual)"),
+    (("--estimator", "kalman", "--law", "virtual", "--xy-hz", "30"), "--xy-hz: not used by --estimator kalman (only by --estimator thesis or momentum)"),
+    (("--estimator", "momentum", "--filter-hz", "5"), "--filter-hz: not used by --estimator momentum (only by --estimator thesis)"),
+    (("--estimator", "kalman", "--kalman-q-w", "-1"), "--kalman-q-w: expected a random-walk intensity > 0 N/sqrt(s), got -1"),
+    (("--estimator", "kalman", "--current-noise", "100"), "--current-noise: expected a current in [0, 2.5] A (the device's current limit)"),
+])
+def test_place_observer_refuses_options_its_design_does_not_use(run_cli, tmp_path, args, expected):
+    """An option of another design was stored and silently ignored (--lead with the thesis law,
+    --kalman-q-w with the thesis estimator, the poles and filter B with the Kalman filter); a
+    negative --kalman-q-w said 'kalman: no steady-state gain ... choose a smaller noise or
+    intensity', and a bad --current-noise 'current noise: ...', neither naming the option."""
+    d = tmp_path / "d"
+    r = run_cli("--data-dir", d, "place-observer", "--no-activate", *args)
+    assert r.exit_code == 2, r.stderr
+    assert r.stderr.strip().splitlines()[-1].startswith("munin: error: " + expected), r.stderr
+    assert not (d / "observers").exists() or not list((d / "observers").glob("*.toml"))
+
+
+def test_place_observer_accepts_the_options_of_its_design(run_cli, tmp_path):
+    r = run_cli("--data-dir", tmp_path / "d", "place-observer", "--no-activate", "--estimator", "kalman", "--law", "virtual",
+                "--kalman-q-w", "4", "--current-noise", "0.002", "--lead-hz", "80", "--json")
+    assert r.exit_code == 0, r.stderr
+    import json
+
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["estimator_params"]["kalman_q_w"][1] == 4.0 and out["law_params"]["lead_hz"] == [80.0, 80.0, 80.0]
+
+
+def test_place_observer_prints_what_its_estimator_uses(run_cli, tmp_path):
+    """The Kalman design's printout showed the thesis observer's L matrix and filter B (which it
+    does not use) and not its own q_w and gains; a mode that does not oscillate (thesis, filter
+    on the whole estimate, 6 kg) printed a frequency error of -100.00 %."""
+    d = tmp_path / "d"
+    r = run_cli("--data-dir", d, "place-observer", "--no-activate", "--estimator", "kalman", "--law", "virtual")
+    assert r.exit_code == 0, r.stderr
+    assert "L_pdot" not in r.stdout and "filter B" not in r.stdout and "poles:" not in r.stdout, r.stdout
+    assert "q_w [N m/sqrt(s), N/sqrt(s)]: 0.0125, 5, 5" in r.stdout and "gain k_w" in r.stdout and "current noise: 0.003 A" in r.stdout
+    r = run_cli("--data-dir", d, "place-observer", "--no-activate")
+    assert r.exit_code == 0 and "L_pdot [1/s]" in r.stdout and "filter B (10 Hz" in r.stdout, r.stdout
+    row = next(ln for ln in r.stdout.splitlines() if ln.split()[:3] == ["whole", "x", "6"])
+    assert row.split()[4:6] == ["none", "-"] and "-100" not in row, row

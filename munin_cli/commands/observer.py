@@ -15,25 +15,38 @@ from munin_cli.commands.common import DeviceFileOption, JsonOption, ctx_obj, pri
 def _print_human(r: dict) -> None:
     l1, l2 = r["L_pdot"], r["L_pddot"]
     print(f"observer {r['name']}  ->  {r['file']}{'  (active)' if r['active'] else ''}")
-    print(
-        "poles: theta {:g} Hz, x {:g} Hz, y {:g} Hz; zeta {:g}, {:g}, {:g}; Ts = {:g} s".format(
-            *r["natural_frequency_hz"], *r["damping_ratio"], r["sample_time_s"]
+    est = r["estimator"]
+    if est in ("thesis", "momentum"):  # (the Kalman filter has no poles of its own to place: its gain is the DARE's)
+        print(
+            "poles: theta {:g} Hz, x {:g} Hz, y {:g} Hz; zeta {:g}, {:g}, {:g}; Ts = {:g} s".format(
+                *r["natural_frequency_hz"], *r["damping_ratio"], r["sample_time_s"]
+            )
         )
-    )
-    print("L = [L_pdot; L_pddot]  (eq 5-1 layout; the thesis prints the two blocks in the other order)")
-    for i in range(3):
-        row = [0.0, 0.0, 0.0]
-        row[i] = l1[i]
-        print("  " + "  ".join(f"{v:12.4f}" for v in row) + ("   L_pdot [1/s]" if i == 0 else ""))
-    for i in range(3):
-        row = [0.0, 0.0, 0.0]
-        row[i] = l2[i]
-        print("  " + "  ".join(f"{v:12.4f}" for v in row) + ("   L_pddot [1/s^2]" if i == 0 else ""))
-    b, a = r["filter_b"], r["filter_a"]
-    print(
-        f"filter B ({r['filter_hz']:g} Hz, zeta {r['filter_zeta']:g}, ZOH): "
-        f"({b[1]:.6g} z + {b[2]:.6g}) / (z^2 {a[1]:+.6g} z {a[2]:+.6g})   applied to the {r['filter_mode']} term"
-    )
+    if est == "thesis":  # L and filter B are the thesis observer's; the other estimators do not use them
+        print("L = [L_pdot; L_pddot]  (eq 5-1 layout; the thesis prints the two blocks in the other order)")
+        for i in range(3):
+            row = [0.0, 0.0, 0.0]
+            row[i] = l1[i]
+            print("  " + "  ".join(f"{v:12.4f}" for v in row) + ("   L_pdot [1/s]" if i == 0 else ""))
+        for i in range(3):
+            row = [0.0, 0.0, 0.0]
+            row[i] = l2[i]
+            print("  " + "  ".join(f"{v:12.4f}" for v in row) + ("   L_pddot [1/s^2]" if i == 0 else ""))
+        b, a = r["filter_b"], r["filter_a"]
+        print(
+            f"filter B ({r['filter_hz']:g} Hz, zeta {r['filter_zeta']:g}, ZOH): "
+            f"({b[1]:.6g} z + {b[2]:.6g}) / (z^2 {a[1]:+.6g} z {a[2]:+.6g})   applied to the {r['filter_mode']} term"
+        )
+    else:
+        ep = r["estimator_params"]
+        keys = {"momentum": (("momentum_K1", "K1 [1/s]"), ("momentum_K2", "K2 [1/s]")),
+                "kalman": (("kalman_q_w", "q_w [N m/sqrt(s), N/sqrt(s)]"), ("kalman_k_p", "gain k_p"), ("kalman_k_v", "gain k_v [1/s]"),
+                           ("kalman_k_w", "gain k_w [N m/rad, N/m]"))}.get(est, ())
+        for k, label in keys:
+            if k in ep:
+                print(f"{label}: " + ", ".join(f"{e:.6g}" for e in ep[k]) + "  (theta, x, y)")
+        if "kalman_current_noise_A" in ep:
+            print(f"current noise: {ep['kalman_current_noise_A']:g} A per motor per period")
     print(f"estimator {r['estimator']}, law {r['law']}" + "".join(
         f"; {k} = {', '.join(f'{e:.6g}' for e in v) if isinstance(v, list) else f'{v:.6g}'}" for k, v in r["law_params"].items()))
     pr = r["predicted"]
@@ -46,10 +59,13 @@ def _print_human(r: dict) -> None:
     rows = pr.get("mass_test") or pr["design_mass_test"]
     for row in rows:
         f = f"{row['frequency_rad_s']:10.3f}" if row["oscillates"] else f"{'none':>10s}"
+        # no oscillation (real poles: the handle creeps): no frequency, so no frequency error (not -100 %)
+        err = f"{row['frequency_error_pct']:7.2f}" if row["oscillates"] else f"{'-':>7s}"
         added = 2.0 * row["md_kg"] * row["decay_rate_1_s"]
+        mode = row["filter_mode"] if est == "thesis" else "-"
         print(
-            f"  {row['filter_mode']:10s} {row['axis']:4s} {row['md_kg']:6g} {row['expected_rad_s']:10.3f} {f} "
-            f"{row['frequency_error_pct']:7.2f} {row['damping_ratio']:7.4f} {row['decay_rate_1_s']:9.4f} {added:11.4f}"
+            f"  {mode:10s} {row['axis']:4s} {row['md_kg']:6g} {row['expected_rad_s']:10.3f} {f} "
+            f"{err} {row['damping_ratio']:7.4f} {row['decay_rate_1_s']:9.4f} {added:11.4f}"
             + ("" if row["decay_rate_1_s"] > 0 else "  GROWS")
         )
     print("predicted force-estimate response G(jw) (model-perfect):")
@@ -86,6 +102,32 @@ def _check_design_options(sample_time_s: float, **values) -> None:
         raise InputError(f"--filter-mode: expected one of {', '.join(FILTER_MODES)}, got {values['filter_mode']!r}")
 
 
+#: which design uses which option (the others' values would be stored and ignored): the thesis
+#: observer uses the poles and filter B, the momentum observer the poles only, the Kalman filter
+#: neither (its own q_w and current noise); only the virtual law has an inner loop and a lead
+_USED_BY = {
+    "theta_hz": ("--theta-hz", "estimator", ("thesis", "momentum")), "xy_hz": ("--xy-hz", "estimator", ("thesis", "momentum")),
+    "zeta": ("--zeta", "estimator", ("thesis", "momentum")),
+    "filter_hz": ("--filter-hz", "estimator", ("thesis",)), "filter_zeta": ("--filter-zeta", "estimator", ("thesis",)),
+    "filter_mode": ("--filter-mode", "estimator", ("thesis",)),
+    "kalman_q_w": ("--kalman-q-w", "estimator", ("kalman",)), "current_noise": ("--current-noise", "estimator", ("kalman",)),
+    "inner_hz": ("--inner-hz", "law", ("virtual",)), "inner_zeta": ("--inner-zeta", "law", ("virtual",)),
+    "lead": ("--lead", "law", ("virtual",)), "lead_hz": ("--lead-hz", "law", ("virtual",)),
+}
+
+
+def _check_options_used(ctx: typer.Context, estimator: str, law: str) -> None:
+    """An option typed for a design that does not use it is refused (it was silently ignored)."""
+    from munin_cli.errors import InputError
+
+    chosen = {"estimator": estimator, "law": law}
+    for param, (opt, what, users) in _USED_BY.items():
+        src = ctx.get_parameter_source(param)  # (click's enum; typer vendors click, so compared by name)
+        if chosen[what] not in users and getattr(src, "name", "") in ("COMMANDLINE", "ENVIRONMENT"):
+            raise InputError(f"{opt}: not used by --{what} {chosen[what]} (only by --{what} {' or '.join(users)}); "
+                             f"leave it out or choose that --{what}")
+
+
 def register(app: typer.Typer) -> None:
     @app.command("place-observer")
     @with_options(name="--name", estimator="--estimator", law="--law", kalman_q_w="--kalman-q-w", current_noise_A="--current-noise",
@@ -117,9 +159,17 @@ def register(app: typer.Typer) -> None:
         """Place the observer poles (ch 5-1), design filter B (eq 5-3), store them as the active
         observer, and print the predicted rendered dynamics of the thesis' mass test."""
         c = ctx_obj(ctx)
+        if estimator in ("thesis", "momentum", "kalman") and law in ("thesis", "virtual"):  # (others: named below)
+            _check_options_used(ctx, estimator, law)
         spec = resolve_device("sim", device_file, c)
         _check_design_options(spec.params.sample_time, theta_hz=theta_hz, xy_hz=xy_hz, zeta=zeta, filter_hz=filter_hz,
                               filter_zeta=filter_zeta, filter_mode=filter_mode)
+        import math
+
+        from munin_cli.errors import InputError
+
+        if kalman_q_w is not None and not (math.isfinite(kalman_q_w) and kalman_q_w > 0):
+            raise InputError(f"--kalman-q-w: expected a random-walk intensity > 0 N/sqrt(s), got {kalman_q_w:g}")
         from munin_cli.progress import Progress
 
         with Progress("place-observer", phase="placing the poles and predicting" + (", then the plots" if plot else "")):

@@ -168,9 +168,11 @@ def make_design(
         from munin_cli.control.estimators import force_noise_std, kalman_gain, measurement_std
 
         qw = _vec3(kalman_q_w, "kalman_q_w")
+        if not all(q > 0 for q in qw):  # (named by the field: the CLI names its option)
+            raise InputError(f"kalman_q_w: expected random-walk intensities > 0 (N m/sqrt(s), N/sqrt(s), N/sqrt(s)) instead of {list(qw)}")
         i_max = float(params.actuation.current_limit)
         if not (math.isfinite(current_noise_A) and 0 <= current_noise_A <= i_max):
-            raise InputError(f"current noise: expected a current in [0, {i_max:g}] A (the device's current limit) instead of {current_noise_A!r}")
+            raise InputError(f"current_noise_A: expected a current in [0, {i_max:g}] A (the device's current limit) instead of {current_noise_A!r}")
         r_std = measurement_std(params)
         f_std = force_noise_std(params, current_noise_A)
         try:
