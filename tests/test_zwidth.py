@@ -254,3 +254,76 @@ def test_hardware_gains_beyond_the_box_but_inside_the_map_are_warned_about():
     assert enforce(box, md, kd, kp, hardware=False, force=False, zmap=zmap) == []
     inside = (6.39e-5, 1.0, 0.2), (0.0023, 100.0, 11.3), (0.085, 10000.0, 640.0)
     assert enforce(box, *inside, hardware=True, force=False, zmap=zmap) == []
+
+
+def test_the_guard_does_not_use_a_map_made_with_another_design(run_cli, tmp_path, munin_device):
+    """A Z-width map holds for the design it was made with. The guard used the active map
+    whatever the session's observer: a thesis-design map let a kalman + virtual session on
+    hardware run with Md^-1 KDd = 1200 1/s (4.8 x the box), unforced. Now the map is not used for
+    another design (one warning naming both), the device file's box is, and the hardware run is
+    refused; the same design under another name keeps the map; stepping another design's map on
+    hardware is refused before any point."""
+    from munin_cli import limits_store
+    from munin_cli.control import designs, observer_store
+    from munin_cli.jobs.limits import map_design_mismatch
+
+    d = tmp_path / "d"
+    limits_store.save(d / "limits", {"axis": "x", "observer": "thesis-default", "md_kg": [1.0], "phi_deg": [0.0, 90.0],
+                                     "r_allowed": [[0.1, 5.0]], "kp_ref": 15790.0, "kd_ref": 250.0})
+    observer_store.save(d / "observers", designs.make_design(munin_device, estimator="kalman", law="virtual", name="kv"),
+                        device=munin_device)
+    gains = ("--md", "6.389e-5,1,1", "--kd", "0.0023,1200,10", "--kp", "0.085,0,100", "--duration", "0.1", "--no-report")
+    r = run_cli("--data-dir", d, "run-admittance", *gains, "--device", "udp://127.0.0.1:9")
+    assert r.exit_code == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert any(ln.startswith("munin: warning: the active Z-width map") and "'thesis-default'" in ln and "'kv'" in ln
+               and "kalman" in ln and "the map is not used" in ln for ln in lines), r.stderr
+    assert lines[-1].startswith("munin: error: --force:") and "Md^-1 KDd = 1200 above the maximum 250" in lines[-1], r.stderr
+    # the thesis design under another name is the map's design
+    observer_store.save(d / "observers", designs.make_design(munin_device, name="plain"), device=munin_device, activate=False)
+    zmap = limits_store.load_active(d / "limits")
+    assert map_design_mismatch(zmap, "plain", d, munin_device.sample_time) is None
+    assert map_design_mismatch(zmap, "", d, munin_device.sample_time) is None
+    assert "another design" in map_design_mismatch(zmap, "kv", d, munin_device.sample_time)
+    r = run_cli("--data-dir", d, "explore-limits", "--md", "1", "--device", "udp://127.0.0.1:9", "--yes")
+    assert r.exit_code == 2 and r.stderr.strip().splitlines()[-1].startswith("munin: error: --design: the active Z-width map"), r.stderr
+    assert not (d / "runs").exists()
+
+
+@pytest.mark.parametrize("edit, key", [
+    (lambda t: t.replace('axis = "x"\n', ""), "axis"),
+    (lambda t: t.replace("r_allowed = [[0.1, 5.0]]", "r_allowed = [[0.1]]"), "r_allowed"),
+    (lambda t: t.replace("md_kg = [1.0]", "md_kg = [-1.0]"), "md_kg"),
+    (lambda t: t.replace("phi_deg = [0.0, 90.0]", "phi_deg = [90.0, 0.0]"), "phi_deg"),
+    (lambda t: t.replace("kd_ref = 250.0", 'kd_ref = "x"'), "kd_ref"),
+])
+def test_a_damaged_limits_file_is_one_line_naming_the_file_and_key(run_cli, tmp_path, edit, key):
+    """The guard read the active limits file unchecked: a missing key was a KeyError traceback,
+    a short r_allowed row an IndexError."""
+    from munin_cli import limits_store
+
+    d = tmp_path / "d"
+    path = limits_store.save(d / "limits", {"axis": "x", "md_kg": [1.0], "phi_deg": [0.0, 90.0], "r_allowed": [[0.1, 5.0]],
+                                            "kp_ref": 15790.0, "kd_ref": 250.0})
+    path.write_text(edit(path.read_text()))
+    r = run_cli("--data-dir", d, "run-admittance", "--md", "6.389e-5,1,1", "--kd", "0.0023,100,10", "--kp", "0.085,0,100",
+                "--duration", "0.05", "--no-report")
+    assert r.exit_code == 2, r.stderr
+    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert r.stderr.startswith(f"munin: error: {path}: key '{key}':"), r.stderr
+
+
+@pytest.mark.parametrize("args, expected", [
+    (("--steps", "0"), "munin: error: --steps: expected 1..20 bisection steps per ray, got 0"),
+    (("--rays", "1"), "munin: error: --rays: expected 2..360 rays, got 1"),
+    (("--seed", "-1"), "munin: error: --seed: expected an integer >= 0, got -1"),
+    (("--md", "1,1"), "munin: error: --md: expected distinct desired masses, got [1.0, 1.0]"),
+])
+def test_explore_limits_names_the_option_that_is_wrong(run_cli, tmp_path, args, expected):
+    """--steps 0 was reported as '--rays: ... got 2 and 0'; --seed -1 as 'seed: ...' after the
+    whole prediction; --md 1,1 mapped the mass twice and wrote a limits file with it twice."""
+    d = tmp_path / "d"
+    r = run_cli("--data-dir", d, "--reports-dir", tmp_path / "r", "explore-limits", "--md", "1", "--rays", "2", "--steps", "1",
+                "--workers", "1", *args)
+    assert r.exit_code == 2 and r.stderr.strip().splitlines()[-1] == expected, r.stderr
+    assert not (d / "limits").exists() and not (tmp_path / "r").exists()
