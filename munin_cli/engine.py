@@ -530,6 +530,14 @@ def rerun(run_dir: str | Path, data_dir: str | Path, **kwargs) -> RunResult:
     return execute(plan_of(read_meta(run_dir)), data_dir, **kwargs)
 
 
+def stopped_text(end_reason: str, detail: str, run_dir) -> str:
+    """``run stopped: <end reason>: <detail> (log in <run>)``, the one wording of a run that
+    did not complete; a detail that begins with its end reason (the oscillation detector's
+    do) is not preceded by it a second time."""
+    head = detail if detail.startswith(f"{end_reason}:") else f"{end_reason}: {detail}"
+    return f"run stopped: {head} (log in {run_dir})"
+
+
 def raise_for(result: RunResult, what: str) -> None:
     """Turn a run that did not complete into the CLI's exception: KeyboardInterrupt for an
     interrupted run (its text says what was saved: the CLI's ``munin: interrupted: ...``
@@ -540,4 +548,4 @@ def raise_for(result: RunResult, what: str) -> None:
         raise KeyboardInterrupt(f"{what} stopped after {result.n_samples} samples ({result.detail or 'Ctrl-C'}), saved in "
                                 f"{result.run_dir} (end reason interrupted); the motors are disabled")
     if result.exit_code != 0:
-        raise SafetyStop(f"{what}: run stopped: {result.end_reason}: {result.detail} (log in {result.run_dir})")
+        raise SafetyStop(f"{what}: {stopped_text(result.end_reason, result.detail, result.run_dir)}")

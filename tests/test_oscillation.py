@@ -117,6 +117,8 @@ def test_a_buzz_is_stopped(run_cli, tmp_path):
     r, out = _run(run_cli, tmp_path, "6.39e-5,1,1", "0.0023,5000,11.3", "0.085,0,640")
     assert r.exit_code == 1, r.stderr
     assert out["end_reason"] == "oscillation", out
+    last = r.stderr.strip().splitlines()[-1]  # the end reason once (it read "run stopped: oscillation: oscillation: ...")
+    assert last.startswith("munin: error: run stopped: oscillation: ") and "oscillation: oscillation" not in last, r.stderr
     from munin_cli import logs
 
     meta, df = logs.read_run(out["run_dir"])

@@ -95,4 +95,6 @@ def register(app: typer.Typer) -> None:
                               f"{out['n_samples']} samples so far are saved in "
                               f"{out['run_dir']} (end reason interrupted){'; report ' + out['report'] if 'report' in out else ''}")
         if out["exit_code"] != 0:
-            raise SafetyStop(f"run stopped: {out['end_reason']}: {out['detail']} (log in {out['run_dir']})")
+            from munin_cli.engine import stopped_text
+
+            raise SafetyStop(stopped_text(out["end_reason"], out["detail"], out["run_dir"]))

@@ -92,4 +92,6 @@ def register(app: typer.Typer) -> None:
             raise Interrupted(f"simulate: stopped at {out['t_end_s']:.3f} of {duration:g} s; the {out['n_samples']} samples so far are "
                               f"saved in {out['run_dir']} (end reason interrupted)")
         if out["exit_code"] != 0:
-            raise SafetyStop(f"run stopped: {out['end_reason']}: {out['detail']} (log in {out['run_dir']})")
+            from munin_cli.engine import stopped_text
+
+            raise SafetyStop(stopped_text(out["end_reason"], out["detail"], out["run_dir"]))

@@ -369,7 +369,7 @@ def _damaged(run_dir: Path, meta: dict) -> bool:
 
 def _run_and_report(protocol, mod, plans, kept, params, data_dir, reports_dir, prog, *, group, profile, seed, repeats, pf, friction_id,
                     observer, backend, tag, command_line, keep_figures, report_info, yes, executor, total, include_unfinished=False):
-    from munin_cli.engine import execute, raise_for
+    from munin_cli.engine import execute, raise_for, stopped_text
     from munin_cli.errors import warn
     from munin_cli.progress import ticks
     from munin_cli.protocols.common import including_unfinished
@@ -397,7 +397,7 @@ def _run_and_report(protocol, mod, plans, kept, params, data_dir, reports_dir, p
                           stop_on_failure=not include_unfinished) if todo else []
     for r in results:
         if include_unfinished and r.exit_code not in (0, 130):  # a safety stop: analysed as it is
-            warn(f"{protocol} segment {r.plan.name}: run stopped: {r.end_reason}: {r.detail} (log in {r.run_dir}); "
+            warn(f"{protocol} segment {r.plan.name}: {stopped_text(r.end_reason, r.detail, r.run_dir)}; "
                  "analysed as it is (--include-unfinished)")
             continue
         raise_for(r, f"{protocol} segment {r.plan.name}")
