@@ -92,3 +92,27 @@ def test_validate_bandwidth_from_the_command_line(run_cli, tmp_path):
     assert {row["axis"] for row in out["results"]} >= {"x", "y"}
     for row in out["results"]:  # ideal profile: the measured response is the predicted one
         assert abs(row["bandwidth_hz"] - row["predicted_bandwidth_hz"]) < 0.05 * row["predicted_bandwidth_hz"], row
+    assert "munin: warning: no active friction table" in r.stderr, r.stderr  # said before the runs, as it may stop them
+
+
+def test_validate_bandwidth_takes_the_friction_table_option(run_cli, tmp_path, short_file):
+    """--friction-table goes to the bandwidth runs too: it was silently ignored (the runs took
+    the active table, or none) and the no-table warning never came."""
+    import json
+
+    import pandas as pd
+
+    from munin_cli import friction_store
+
+    d = tmp_path / "d"
+    rows = pd.DataFrame([{"joint": j, "velocity_rad_s": v, "torque_Nm": 0.01 * v, "spread_Nm": 1e-4, "kept": True}
+                         for j in (1, 2, 3, 4) for v in (-1.0, -0.1, 0.1, 1.0)])
+    tid = friction_store.save_table(d / "friction", rows, {"device": {"name": "munin"}}, tag="bw").id  # stored, not active
+    base = ("--data-dir", d, "--reports-dir", tmp_path / "r", "validate", "--protocol", "bandwidth", "--profile", "ideal",
+            "--protocol-file", short_file, "--workers", "1", "--json")
+    r = run_cli(*base, "--friction-table", tid)
+    assert r.exit_code == 0, r.stderr
+    assert json.loads(r.stdout.strip().splitlines()[-1])["friction_table"] == tid and "no active friction table" not in r.stderr
+    r = run_cli(*base, "--friction-table", "none")
+    assert r.exit_code == 0, r.stderr
+    assert json.loads(r.stdout.strip().splitlines()[-1])["friction_table"] == "" and "no active friction table" not in r.stderr
