@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -300,3 +301,83 @@ def test_compare_needs_both_significance_and_the_floor():
     # the same 3 mN m with a small spread is a change
     assert [c["changed"] for c in pf.compare(*_stored({}, seed=1), *_stored({2: 0.003}, seed=2))["joints"]] == [False, True, False, False]
 
+
+
+def test_compare_says_which_way_the_friction_changed():
+    # joint 3 gets 4 mN m MORE friction in both directions: at the negative velocities the signed
+    # B - A is negative, which read as a decrease where the summary printed only B - A
+    cmp = pf.compare(*_stored({}, seed=1), *_stored({3: 0.004}, seed=2))
+    for c in cmp["joints"]:
+        assert c["compared"]
+        d, v, mag = c["max_difference_Nm"], c["max_difference_at_rad_s"], c["magnitude_change_at_max_Nm"]
+        assert mag == pytest.approx(d if v > 0 else -d)
+    c3 = cmp["joints"][2]
+    assert c3["magnitude_change_at_max_Nm"] == pytest.approx(0.004, abs=5e-4)
+    # less friction in B: negative, whatever the velocity's sign
+    c3 = pf.compare(*_stored({3: 0.004}, seed=1), *_stored({}, seed=2))["joints"][2]
+    assert c3["magnitude_change_at_max_Nm"] == pytest.approx(-0.004, abs=5e-4)
+
+
+def _save(friction_dir, offsets_Nm, seed, tag, joints=(1, 2, 3, 4), speed_scale=1.0, negative_extra_Nm=None):
+    from munin_cli import friction_store
+
+    rows, pts = _stored(offsets_Nm, seed=seed)
+    for j, extra in (negative_extra_Nm or {}).items():  # more friction at the negative velocities: a more negative torque
+        for df in (rows, pts):
+            df.loc[(df.joint == j) & (df.velocity_rad_s < 0), "torque_Nm"] -= extra
+    rows, pts = rows[rows.joint.isin(joints)].copy(), pts[pts.joint.isin(joints)].copy()
+    rows["velocity_rad_s"] *= speed_scale
+    pts["velocity_rad_s"] *= speed_scale
+    return friction_store.save_table(friction_dir, rows, {"joints": list(joints), "n_runs": 3}, points=pts, tag=tag)
+
+
+def test_compare_cli_says_more_friction_at_negative_velocities(tmp_path, run_cli):
+    a = _save(tmp_path / "d" / "friction", {}, 1, "a")
+    # joint 3: 4 mN m more friction, 7 mN m at the negative velocities, where B - A is -7 mN m
+    b = _save(tmp_path / "d" / "friction", {3: 0.004}, 2, "b", negative_extra_Nm={3: 0.003})
+    base = ("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r")
+    r = run_cli(*base, "friction", "compare", a.id, b.id)
+    assert r.exit_code == 0, r.stderr
+    line = next(ln for ln in r.stdout.splitlines() if ln.strip().startswith("joint 3:"))
+    assert "CHANGED" in line and "largest B-A -7." in line and "friction 7." in line and "mN m higher in B" in line, line
+    assert "lower in B" not in r.stdout  # (said of changed joints only)
+    report = Path(next(ln for ln in r.stdout.splitlines() if ln.startswith("report: "))[len("report: "):]).read_text()
+    assert "| friction in B |" in report and "(higher)" in report
+    r = run_cli(*base, "friction", "compare", a.id, b.id, "--json")
+    j3 = json.loads(r.stdout)["joints"][2]
+    assert j3["compared"] and j3["max_difference_Nm"] == pytest.approx(-0.007, abs=5e-4)
+    assert j3["magnitude_change_at_max_Nm"] == pytest.approx(0.007, abs=5e-4)
+
+
+def test_compare_refuses_tables_without_a_common_velocity(tmp_path, run_cli):
+    # other speeds in B: no velocity both kept; this printed 'unchanged' with nan for every joint, exit 0
+    a = _save(tmp_path / "d" / "friction", {}, 1, "a")
+    b = _save(tmp_path / "d" / "friction", {}, 2, "b", speed_scale=1.1)
+    r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "friction", "compare", a.id, b.id)
+    assert r.exit_code == 2, r.stdout
+    assert r.stderr.startswith("munin: error: ") and len(r.stderr.strip().splitlines()) == 1
+    assert a.id in r.stderr and b.id in r.stderr and "speeds_rad_s" in r.stderr
+    assert "unchanged" not in r.stdout and "Traceback" not in r.stderr
+
+
+
+
+def test_docs_describe_the_compare_rule_the_code_uses():
+    # docs/friction.md described a 3-sigma rule, |B - A| > 3 sqrt(sA^2 + sB^2); the code uses
+    # Welch's t-test with Holm's correction and the floor
+    text = (REPO_ROOT / "docs" / "friction.md").read_text(encoding="utf-8")
+    assert "3 sqrt" not in text
+    assert "Welch" in text and "Holm" in text and f"{pf.COMPARE_FLOOR_NM * 1e3:g} mN m" in text
+
+
+def test_campaign_report_does_not_count_a_joint_without_common_velocities_as_unchanged(tmp_path):
+    from munin_cli.report.campaign import _friction_compare
+
+    fdir = tmp_path / "friction"
+    a = _save(fdir, {}, 1, "a")
+    b = _save(fdir, {}, 2, "b", speed_scale=1.1)
+    df, note = _friction_compare(fdir, b.id, a.id)
+    assert df.empty and "not compared" in note  # (it gave four 'changed = False' rows: counted as compared, unchanged)
+    c = _save(fdir, {}, 2, "c")
+    df, _ = _friction_compare(fdir, c.id, a.id)
+    assert list(df.joint) == [1, 2, 3, 4] and not df.changed.any()

@@ -122,20 +122,27 @@ def register(app: typer.Typer) -> None:
         if json_out:
             slim = dict(out)
             slim["joints"] = [
-                {kk: c[kk] for kk in ("joint", "changed", "max_difference_Nm", "max_difference_at_rad_s", "ci95_at_max_Nm", "p_holm_at_max",
-                                      "min_p_holm", "n_flagged", "n_velocities", "n_tested")}
+                {kk: c[kk] for kk in ("joint", "compared", "changed", "max_difference_Nm", "max_difference_at_rad_s",
+                                      "magnitude_change_at_max_Nm", "ci95_at_max_Nm", "p_holm_at_max", "min_p_holm", "n_flagged",
+                                      "n_velocities", "n_tested")}
                 for c in out["joints"]
             ]
             print_json(slim)
             return
         typer.echo(f"A {out['a']}  vs  B {out['b']}")
         typer.echo(f"test: {out['test']}")
+        typer.echo("(B - A of the signed torques: at a negative velocity B - A < 0 means more friction in B)")
         for c in out["joints"]:
+            if not c["compared"]:
+                typer.echo(f"  joint {c['joint']}: not compared (no velocity kept in both tables)")
+                continue
             lo, hi = c["ci95_at_max_Nm"]
+            mag = c["magnitude_change_at_max_Nm"]
             typer.echo(
                 f"  joint {c['joint']}: {'CHANGED' if c['changed'] else 'unchanged'}  largest B-A "
-                f"{c['max_difference_Nm'] * 1e3:+.3f} mN m at {c['max_difference_at_rad_s']:+g} rad/s "
-                f"(95 % CI [{lo * 1e3:+.3f}, {hi * 1e3:+.3f}] mN m, Holm p {c['p_holm_at_max']:.2g}); "
+                f"{c['max_difference_Nm'] * 1e3:+.3f} mN m at {c['max_difference_at_rad_s']:+g} rad/s"
+                + (f", friction {abs(mag) * 1e3:.3f} mN m {'higher' if mag > 0 else 'lower'} in B" if c["changed"] and mag != 0 else "")
+                + f" (95 % CI [{lo * 1e3:+.3f}, {hi * 1e3:+.3f}] mN m, Holm p {c['p_holm_at_max']:.2g}); "
                 f"{c['n_flagged']}/{c['n_velocities']} velocities flagged"
             )
         typer.echo(f"report: {out['report']}")

@@ -243,6 +243,13 @@ def compare_tables(context: Context, ref_a: str, ref_b: str, *, floor_Nm: float,
     cmp = pf.compare(a.rows, a.points, b.rows, b.points, floor_Nm=floor_Nm)
     if not cmp["joints"]:
         raise InputError(f"friction compare: tables {a.id} and {b.id} have no joint in common")
+    if not any(c["compared"] for c in cmp["joints"]):  # (each joint would read 'unchanged', with nan everywhere)
+        def kept(st):
+            return ", ".join(f"{v:g}" for v in sorted({abs(float(x)) for x in st.rows.velocity_rad_s[st.rows.kept.astype(bool)]}))
+
+        raise InputError(f"friction compare: tables {a.id} and {b.id} have no velocity that both kept (speeds [rad/s] of "
+                         f"{a.id}: {kept(a)}; of {b.id}: {kept(b)}), so nothing can be compared; identify both with the same "
+                         "protocol speeds (speeds_rad_s)")
     out = {"a": a.id, "b": b.id, "test": cmp["test"], "floor_Nm": floor_Nm, "joints": cmp["joints"]}
     if write_report:
         from munin_cli.report.friction import write_compare_report

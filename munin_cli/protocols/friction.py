@@ -773,8 +773,12 @@ def compare(
         out.append(
             {
                 "joint": j,
+                "compared": bool(rj),  # False: no velocity kept in both tables, nothing to say about this joint
                 "changed": any(r["flagged"] for r in rj),
                 "max_difference_Nm": float(d[imax]) if imax >= 0 else math.nan,  # B - A where |B - A| is largest (signed, as its CI)
+                # the same difference as a change of the friction's magnitude |B| - |A| (> 0: more friction in B): the
+                # torques carry the velocity's sign, so at a negative velocity B - A < 0 is an increase
+                "magnitude_change_at_max_Nm": float(math.copysign(1.0, rj[imax]["velocity_rad_s"]) * d[imax]) if imax >= 0 else math.nan,
                 "max_difference_at_rad_s": float(rj[imax]["velocity_rad_s"]) if imax >= 0 else math.nan,
                 "ci95_at_max_Nm": [float(rj[imax]["ci95_lo"]), float(rj[imax]["ci95_hi"])] if imax >= 0 else [math.nan, math.nan],
                 "p_holm_at_max": float(rj[imax]["p_holm"]) if imax >= 0 else math.nan,

@@ -130,8 +130,12 @@ def _friction_compare(friction_dir: Path, ours_id: str, base_id: str) -> tuple[p
     if ours.points is None or base.points is None:
         return pd.DataFrame(), "a table has no per-run points: not compared"
     cmp = pf.compare(base.rows, base.points, ours.rows, ours.points)
+    if not any(j["compared"] for j in cmp["joints"]):
+        return pd.DataFrame(), "no velocity kept in both friction tables: not compared"
     rows = []
     for j in cmp["joints"]:
+        if not j["compared"]:  # (a joint without a velocity both kept is not 'unchanged')
+            continue
         lo, hi = j["ci95_at_max_Nm"]
         rows.append({"joint": j["joint"], "changed": j["changed"], "max_difference_Nm": j["max_difference_Nm"],
                      "max_difference_at_rad_s": j["max_difference_at_rad_s"], "difference_ci95_lo_Nm": lo, "difference_ci95_hi_Nm": hi,

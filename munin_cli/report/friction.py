@@ -206,7 +206,7 @@ def compare_figure(a: StoredTable, b: StoredTable, comparison: Mapping[str, Any]
             vv = np.linspace(-vmax, vmax, 401)
             ax.plot(vv, st.table.evaluate(j - 1, vv) * 1e3, "-", color=color, lw=1.2, label=f"{name}: {st.id}")
             ax.errorbar(r.velocity_rad_s, r.torque_Nm * 1e3, yerr=r.spread_Nm.fillna(0) * 1e3, fmt="o", ms=2.5, color=color, capsize=2)
-        ax.set_title(f"joint {j}: {'CHANGED' if c['changed'] else 'unchanged'}")
+        ax.set_title(f"joint {j}: {'CHANGED' if c['changed'] else 'unchanged' if c.get('compared', True) else 'not compared'}")
         ax.set_xlabel("velocity [rad/s]")
         ax.set_ylabel("torque [mN m]")
         ax.grid(True, alpha=0.3)
@@ -246,14 +246,23 @@ def compare_markdown(a: StoredTable, b: StoredTable, comparison: Mapping[str, An
         "",
         "![overlay](compare.png)",
         "",
-        "| joint | changed | largest B - A [mN m] | at [rad/s] | 95 % CI [mN m] | Holm p there | velocities flagged |",
-        "|---|---|---|---|---|---|---|",
+        "B - A is the difference of the signed torques (the torque to overcome friction carries the velocity's sign): "
+        "at a negative velocity, B - A < 0 is more friction in B. The column 'friction in B' says it as a change of "
+        "the magnitude, |B| - |A|.",
+        "",
+        "| joint | changed | largest B - A [mN m] | at [rad/s] | friction in B | 95 % CI [mN m] | Holm p there | velocities flagged |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for c in comparison["joints"]:
+        if not c.get("compared", True):
+            lines.append(f"| {c['joint']} | not compared (no velocity kept in both tables) | | | | | | |")
+            continue
         lo, hi = c["ci95_at_max_Nm"]
+        mag = c.get("magnitude_change_at_max_Nm", math.nan)
+        in_b = f"{mag * 1e3:+.3f} mN m ({'higher' if mag > 0 else 'lower' if mag < 0 else 'same'})" if math.isfinite(mag) else "-"
         lines.append(
             f"| {c['joint']} | {'yes' if c['changed'] else 'no'} | {c['max_difference_Nm'] * 1e3:+.3f} | "
-            f"{c['max_difference_at_rad_s']:+g} | [{lo * 1e3:+.3f}, {hi * 1e3:+.3f}] | {c['p_holm_at_max']:.2g} | "
+            f"{c['max_difference_at_rad_s']:+g} | {in_b} | [{lo * 1e3:+.3f}, {hi * 1e3:+.3f}] | {c['p_holm_at_max']:.2g} | "
             f"{c['n_flagged']} of {c['n_velocities']} |"
         )
     lines += ["", "Per velocity:", "", "| joint | velocity [rad/s] | B - A [mN m] | 95 % CI [mN m] | p | Holm p | flagged |",
