@@ -360,6 +360,17 @@ def test_compare_refuses_tables_without_a_common_velocity(tmp_path, run_cli):
     assert "unchanged" not in r.stdout and "Traceback" not in r.stderr
 
 
+def test_activating_a_table_of_some_joints_warns_which_lose_compensation(tmp_path, run_cli):
+    fdir = tmp_path / "d" / "friction"
+    part = _save(fdir, {}, 1, "j2", joints=(2,))
+    full = _save(fdir, {}, 1, "all")
+    r = run_cli("--data-dir", tmp_path / "d", "friction", "activate", part.id)
+    assert r.exit_code == 0
+    assert r.stderr.startswith("munin: warning: ") and len(r.stderr.strip().splitlines()) == 1
+    assert "joints 1, 3, 4 no friction compensation" in r.stderr, r.stderr
+    r = run_cli("--data-dir", tmp_path / "d", "friction", "activate", full.id)
+    assert r.exit_code == 0 and r.stderr == ""
+
 
 
 def test_docs_describe_the_compare_rule_the_code_uses():

@@ -236,6 +236,8 @@ def test_a_subset_of_joints_is_identified_and_the_rest_get_zero_friction(tmp_pat
     tau = st.table.torque(np.array([0.5, -0.5, 0.5, -0.5]))
     assert tau[0] > 0 and tau[1] < 0 and tau[2] == 0.0 and tau[3] == 0.0
     assert "joints without a table: 3, 4" in Path(out["report"]).read_text(encoding="utf-8")
+    # activated (the default): said on stderr too, not only in the report
+    assert "munin: warning: friction table" in r.stderr and "gives joints 3, 4 no friction compensation" in r.stderr, r.stderr
     # an admittance run with that table active runs and records it
     r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "run-admittance", "--scenario", "push-x",
                 "--profile", "realistic", "--duration", "0.3", "--no-report", "--json")

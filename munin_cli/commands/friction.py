@@ -17,6 +17,20 @@ from typing import Annotated, Optional
 import typer
 
 from munin_cli.commands.common import existing_file, DEFAULT_PROFILE, ProfileOption, DeviceFileOption, DeviceOption, JsonOption, ctx_obj, print_json, resolve_device, with_options, RUN_OPTIONS
+
+
+def _warn_partial(table_id: str, joints, how: str) -> None:
+    """A warning when the active table leaves joints without compensation (a table of a subset
+    of the joints gives the others zero friction)."""
+    missing = [j for j in range(1, 5) if j not in set(int(x) for x in joints)]
+    if missing:
+        from munin_cli.errors import warn
+
+        warn(f"friction table {table_id} has joint{'s' if len(joints) > 1 else ''} {', '.join(map(str, joints))} only: as the active "
+             f"table it gives joint{'s' if len(missing) > 1 else ''} {', '.join(map(str, missing))} no friction compensation "
+             f"(zero friction); {how}")
+
+
 def register(app: typer.Typer) -> None:
     @app.command("identify-friction")
     @with_options(**RUN_OPTIONS, protocol_file="--protocol")
@@ -66,6 +80,9 @@ def register(app: typer.Typer) -> None:
             progress=True,
             command_line=["munin", *sys.argv[1:]],
         )
+        if out["active"]:
+            _warn_partial(out["table_id"], out["joints"], "identify all four joints for a table to use, or store a "
+                          "subset with --no-activate")
         if json_out:
             print_json(out)
             return
@@ -157,4 +174,5 @@ def register(app: typer.Typer) -> None:
 
         context = ctx_obj(ctx)
         st = friction_store.activate(context.friction_dir, table)
+        _warn_partial(st.id, st.joints, "activate a table of all four joints for full compensation")
         typer.echo(f"active friction table: {st.id}")

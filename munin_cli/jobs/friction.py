@@ -216,6 +216,7 @@ def _store_and_report(context, spec, protocol, protocol_path, fplan, logs_in, ru
     return {
         "table": str(stored.path),
         "table_id": stored.id,
+        "joints": list(result.joints),
         "active": bool(activate),
         **({"active_before": before} if before is not None else {}),
         "runs": run_dirs,
