@@ -372,6 +372,18 @@ def test_activating_a_table_of_some_joints_warns_which_lose_compensation(tmp_pat
     assert r.exit_code == 0 and r.stderr == ""
 
 
+def test_too_slow_speeds_name_the_protocol_file_and_key(tmp_path, munin_device):
+    # every speed below the near-zero threshold (about 0.04 rad/s): the error said only 'the
+    # protocol needs faster speeds', naming neither the file nor the key
+    path = _write(tmp_path, SHORT.replace("speeds_rad_s = [0.015, 0.03, 0.075, 0.13, 0.22, 0.35, 0.6, 1.0, 1.6]",
+                                          "speeds_rad_s = [0.01, 0.02, 0.03]"))
+    proto = pf.load_protocol(path, munin_device)
+    plan = pf.plan(proto, seed=0)
+    with pytest.raises(InputError) as exc:
+        pf.analyze(_synthetic_logs(proto, plan), proto)
+    msg = str(exc.value)
+    assert msg.startswith(f"{path}: key 'speeds_rad_s': joint 1 ") and "threshold" in msg and "[0.01, 0.02, 0.03]" in msg
+
 
 def test_docs_describe_the_compare_rule_the_code_uses():
     # docs/friction.md described a 3-sigma rule, |B - A| > 3 sqrt(sA^2 + sB^2); the code uses

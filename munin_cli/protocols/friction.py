@@ -666,9 +666,11 @@ def analyze(logs: Sequence[tuple[SessionPlan, pd.DataFrame]], protocol: Friction
         rows_j = table[(table.joint == j) & table.kept]
         if j in joints:
             if (rows_j.velocity_rad_s > 0).sum() < 2 or (rows_j.velocity_rad_s < 0).sum() < 2:
+                thr = float(table.drop_threshold_rad_s[table.joint == j].max())
                 raise InputError(
-                    f"friction analysis: joint {j} keeps fewer than two velocities per direction after "
-                    f"dropping |v| < tau_level Ts / J; the protocol needs faster speeds"
+                    f"{protocol.source}: key 'speeds_rad_s': joint {j} keeps fewer than two velocities per direction after "
+                    f"dropping |v| < tau_level Ts / J (its threshold: {thr:.3g} rad/s); expected at least two speeds "
+                    f"above it, got {list(protocol.speeds_rad_s)}"
                 )
             vel.append(rows_j.velocity_rad_s.to_numpy())
             tor.append(rows_j.torque_Nm.to_numpy())
