@@ -366,6 +366,18 @@ def test_flags_show_no_value_in_help(run_cli):
         assert "<bool>" not in r.stdout, (path, r.stdout)
 
 
+def test_simulate_help_does_not_offer_the_hardware(run_cli):
+    # simulate refuses udp:// (exit 2), but its --help offered 'udp://HOST:PORT (hardware; device
+    # file from --device-file)' and '--device-file: Device file to use with a udp:// device'
+    r = run_cli("simulate", "--help")
+    assert r.exit_code == 0
+    text = " ".join(r.stdout.replace("│", " ").split())
+    assert "hardware; device file from --device-file" not in text and "to use with a udp:// device" not in text
+    assert "udp:// address is refused" in text
+    r = run_cli("simulate", "--pose", "0,0,0", "--currents", "0,0,0,0", "--duration", "0.01", "--device", "udp://127.0.0.1:9")
+    assert r.exit_code == 2 and "--device: simulate runs the simulator only" in r.stderr
+
+
 def test_json_prints_exactly_one_object_on_stdout(run_cli, fresh_lab, tmp_path):
     d, base = fresh_lab
     table = _json(run_cli(*base, "friction", "list", "--json"))["tables"][0]["id"]

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import math
 import sys
+from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
 
-from munin_cli.commands.common import check_tag, DEFAULT_PROFILE, ProfileOption, DeviceFileOption, DeviceOption, JsonOption, ctx_obj, parse_vector, print_json, resolve_device, with_options, RUN_OPTIONS
+from munin_cli.commands.common import check_tag, DEFAULT_PROFILE, ProfileOption, JsonOption, ctx_obj, parse_vector, print_json, resolve_device, with_options, RUN_OPTIONS
 from munin_cli.engine import execute
 from munin_cli.errors import InputError, SafetyStop
 from munin_cli.jobs.interrupts import Interrupted
@@ -56,8 +57,11 @@ def register(app: typer.Typer) -> None:
         profile: ProfileOption = DEFAULT_PROFILE,
         pdot: Annotated[str, typer.Option("--pdot", help="Start velocity A,B,C (rad/s, m/s, m/s).")] = "0,0,0",
         seed: Annotated[int, typer.Option("--seed", help="Seed of the simulator's randomness.")] = 0,
-        device: DeviceOption = "sim",
-        device_file: DeviceFileOption = None,
+        device: Annotated[str, typer.Option("--device", help=(
+            "Which simulated device: 'sim' (the Munin of the default device file) or a device file PATH; "
+            "simulate never runs the hardware (a udp:// address is refused)."))] = "sim",
+        device_file: Annotated[Optional[Path], typer.Option("--device-file", help=(
+            "Device file of the simulated device (the same as --device PATH).") )] = None,
         tag: Annotated[Optional[str], typer.Option("--tag", help="Short tag at the end of the run id.")] = None,
         json_out: JsonOption = False,
     ) -> None:
