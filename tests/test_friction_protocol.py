@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -300,3 +301,106 @@ def test_compare_needs_both_significance_and_the_floor():
     # the same 3 mN m with a small spread is a change
     assert [c["changed"] for c in pf.compare(*_stored({}, seed=1), *_stored({2: 0.003}, seed=2))["joints"]] == [False, True, False, False]
 
+
+
+def test_compare_says_which_way_the_friction_changed():
+    # joint 3 gets 4 mN m MORE friction in both directions: at the negative velocities the signed
+    # B - A is negative, which read as a decrease where the summary printed only B - A
+    cmp = pf.compare(*_stored({}, seed=1), *_stored({3: 0.004}, seed=2))
+    for c in cmp["joints"]:
+        assert c["compared"]
+        d, v, mag = c["max_difference_Nm"], c["max_difference_at_rad_s"], c["magnitude_change_at_max_Nm"]
+        assert mag == pytest.approx(d if v > 0 else -d)
+    c3 = cmp["joints"][2]
+    assert c3["magnitude_change_at_max_Nm"] == pytest.approx(0.004, abs=5e-4)
+    # less friction in B: negative, whatever the velocity's sign
+    c3 = pf.compare(*_stored({3: 0.004}, seed=1), *_stored({}, seed=2))["joints"][2]
+    assert c3["magnitude_change_at_max_Nm"] == pytest.approx(-0.004, abs=5e-4)
+
+
+def _save(friction_dir, offsets_Nm, seed, tag, joints=(1, 2, 3, 4), speed_scale=1.0, negative_extra_Nm=None):
+    from munin_cli import friction_store
+
+    rows, pts = _stored(offsets_Nm, seed=seed)
+    for j, extra in (negative_extra_Nm or {}).items():  # more friction at the negative velocities: a more negative torque
+        for df in (rows, pts):
+            df.loc[(df.joint == j) & (df.velocity_rad_s < 0), "torque_Nm"] -= extra
+    rows, pts = rows[rows.joint.isin(joints)].copy(), pts[pts.joint.isin(joints)].copy()
+    rows["velocity_rad_s"] *= speed_scale
+    pts["velocity_rad_s"] *= speed_scale
+    return friction_store.save_table(friction_dir, rows, {"joints": list(joints), "n_runs": 3}, points=pts, tag=tag)
+
+
+def test_compare_cli_says_more_friction_at_negative_velocities(tmp_path, run_cli):
+    a = _save(tmp_path / "d" / "friction", {}, 1, "a")
+    # joint 3: 4 mN m more friction, 7 mN m at the negative velocities, where B - A is -7 mN m
+    b = _save(tmp_path / "d" / "friction", {3: 0.004}, 2, "b", negative_extra_Nm={3: 0.003})
+    base = ("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r")
+    r = run_cli(*base, "friction", "compare", a.id, b.id)
+    assert r.exit_code == 0, r.stderr
+    line = next(ln for ln in r.stdout.splitlines() if ln.strip().startswith("joint 3:"))
+    assert "CHANGED" in line and "largest B-A -7." in line and "friction 7." in line and "mN m higher in B" in line, line
+    assert "lower in B" not in r.stdout  # (said of changed joints only)
+    report = Path(next(ln for ln in r.stdout.splitlines() if ln.startswith("report: "))[len("report: "):]).read_text()
+    assert "| friction in B |" in report and "(higher)" in report
+    r = run_cli(*base, "friction", "compare", a.id, b.id, "--json")
+    j3 = json.loads(r.stdout)["joints"][2]
+    assert j3["compared"] and j3["max_difference_Nm"] == pytest.approx(-0.007, abs=5e-4)
+    assert j3["magnitude_change_at_max_Nm"] == pytest.approx(0.007, abs=5e-4)
+
+
+def test_compare_refuses_tables_without_a_common_velocity(tmp_path, run_cli):
+    # other speeds in B: no velocity both kept; this printed 'unchanged' with nan for every joint, exit 0
+    a = _save(tmp_path / "d" / "friction", {}, 1, "a")
+    b = _save(tmp_path / "d" / "friction", {}, 2, "b", speed_scale=1.1)
+    r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "friction", "compare", a.id, b.id)
+    assert r.exit_code == 2, r.stdout
+    assert r.stderr.startswith("munin: error: ") and len(r.stderr.strip().splitlines()) == 1
+    assert a.id in r.stderr and b.id in r.stderr and "speeds_rad_s" in r.stderr
+    assert "unchanged" not in r.stdout and "Traceback" not in r.stderr
+
+
+def test_activating_a_table_of_some_joints_warns_which_lose_compensation(tmp_path, run_cli):
+    fdir = tmp_path / "d" / "friction"
+    part = _save(fdir, {}, 1, "j2", joints=(2,))
+    full = _save(fdir, {}, 1, "all")
+    r = run_cli("--data-dir", tmp_path / "d", "friction", "activate", part.id)
+    assert r.exit_code == 0
+    assert r.stderr.startswith("munin: warning: ") and len(r.stderr.strip().splitlines()) == 1
+    assert "joints 1, 3, 4 no friction compensation" in r.stderr, r.stderr
+    r = run_cli("--data-dir", tmp_path / "d", "friction", "activate", full.id)
+    assert r.exit_code == 0 and r.stderr == ""
+
+
+def test_too_slow_speeds_name_the_protocol_file_and_key(tmp_path, munin_device):
+    # every speed below the near-zero threshold (about 0.04 rad/s): the error said only 'the
+    # protocol needs faster speeds', naming neither the file nor the key
+    path = _write(tmp_path, SHORT.replace("speeds_rad_s = [0.015, 0.03, 0.075, 0.13, 0.22, 0.35, 0.6, 1.0, 1.6]",
+                                          "speeds_rad_s = [0.01, 0.02, 0.03]"))
+    proto = pf.load_protocol(path, munin_device)
+    plan = pf.plan(proto, seed=0)
+    with pytest.raises(InputError) as exc:
+        pf.analyze(_synthetic_logs(proto, plan), proto)
+    msg = str(exc.value)
+    assert msg.startswith(f"{path}: key 'speeds_rad_s': joint 1 ") and "threshold" in msg and "[0.01, 0.02, 0.03]" in msg
+
+
+def test_docs_describe_the_compare_rule_the_code_uses():
+    # docs/friction.md described a 3-sigma rule, |B - A| > 3 sqrt(sA^2 + sB^2); the code uses
+    # Welch's t-test with Holm's correction and the floor
+    text = (REPO_ROOT / "docs" / "friction.md").read_text(encoding="utf-8")
+    assert "3 sqrt" not in text
+    assert "Welch" in text and "Holm" in text and f"{pf.COMPARE_FLOOR_NM * 1e3:g} mN m" in text
+
+
+def test_campaign_report_does_not_count_a_joint_without_common_velocities_as_unchanged(tmp_path):
+    from munin_cli.report.campaign import _friction_compare
+
+    fdir = tmp_path / "friction"
+    a = _save(fdir, {}, 1, "a")
+    b = _save(fdir, {}, 2, "b", speed_scale=1.1)
+    df, note = _friction_compare(fdir, b.id, a.id)
+    assert df.empty and "not compared" in note  # (it gave four 'changed = False' rows: counted as compared, unchanged)
+    c = _save(fdir, {}, 2, "c")
+    df, _ = _friction_compare(fdir, c.id, a.id)
+    assert list(df.joint) == [1, 2, 3, 4] and not df.changed.any()

@@ -17,6 +17,20 @@ from typing import Annotated, Optional
 import typer
 
 from munin_cli.commands.common import existing_file, DEFAULT_PROFILE, ProfileOption, DeviceFileOption, DeviceOption, JsonOption, ctx_obj, print_json, resolve_device, with_options, RUN_OPTIONS
+
+
+def _warn_partial(table_id: str, joints, how: str) -> None:
+    """A warning when the active table leaves joints without compensation (a table of a subset
+    of the joints gives the others zero friction)."""
+    missing = [j for j in range(1, 5) if j not in set(int(x) for x in joints)]
+    if missing:
+        from munin_cli.errors import warn
+
+        warn(f"friction table {table_id} has joint{'s' if len(joints) > 1 else ''} {', '.join(map(str, joints))} only: as the active "
+             f"table it gives joint{'s' if len(missing) > 1 else ''} {', '.join(map(str, missing))} no friction compensation "
+             f"(zero friction); {how}")
+
+
 def register(app: typer.Typer) -> None:
     @app.command("identify-friction")
     @with_options(**RUN_OPTIONS, protocol_file="--protocol")
@@ -66,6 +80,9 @@ def register(app: typer.Typer) -> None:
             progress=True,
             command_line=["munin", *sys.argv[1:]],
         )
+        if out["active"]:
+            _warn_partial(out["table_id"], out["joints"], "identify all four joints for a table to use, or store a "
+                          "subset with --no-activate")
         if json_out:
             print_json(out)
             return
@@ -122,20 +139,27 @@ def register(app: typer.Typer) -> None:
         if json_out:
             slim = dict(out)
             slim["joints"] = [
-                {kk: c[kk] for kk in ("joint", "changed", "max_difference_Nm", "max_difference_at_rad_s", "ci95_at_max_Nm", "p_holm_at_max",
-                                      "min_p_holm", "n_flagged", "n_velocities", "n_tested")}
+                {kk: c[kk] for kk in ("joint", "compared", "changed", "max_difference_Nm", "max_difference_at_rad_s",
+                                      "magnitude_change_at_max_Nm", "ci95_at_max_Nm", "p_holm_at_max", "min_p_holm", "n_flagged",
+                                      "n_velocities", "n_tested")}
                 for c in out["joints"]
             ]
             print_json(slim)
             return
         typer.echo(f"A {out['a']}  vs  B {out['b']}")
         typer.echo(f"test: {out['test']}")
+        typer.echo("(B - A of the signed torques: at a negative velocity B - A < 0 means more friction in B)")
         for c in out["joints"]:
+            if not c["compared"]:
+                typer.echo(f"  joint {c['joint']}: not compared (no velocity kept in both tables)")
+                continue
             lo, hi = c["ci95_at_max_Nm"]
+            mag = c["magnitude_change_at_max_Nm"]
             typer.echo(
                 f"  joint {c['joint']}: {'CHANGED' if c['changed'] else 'unchanged'}  largest B-A "
-                f"{c['max_difference_Nm'] * 1e3:+.3f} mN m at {c['max_difference_at_rad_s']:+g} rad/s "
-                f"(95 % CI [{lo * 1e3:+.3f}, {hi * 1e3:+.3f}] mN m, Holm p {c['p_holm_at_max']:.2g}); "
+                f"{c['max_difference_Nm'] * 1e3:+.3f} mN m at {c['max_difference_at_rad_s']:+g} rad/s"
+                + (f", friction {abs(mag) * 1e3:.3f} mN m {'higher' if mag > 0 else 'lower'} in B" if c["changed"] and mag != 0 else "")
+                + f" (95 % CI [{lo * 1e3:+.3f}, {hi * 1e3:+.3f}] mN m, Holm p {c['p_holm_at_max']:.2g}); "
                 f"{c['n_flagged']}/{c['n_velocities']} velocities flagged"
             )
         typer.echo(f"report: {out['report']}")
@@ -150,4 +174,5 @@ def register(app: typer.Typer) -> None:
 
         context = ctx_obj(ctx)
         st = friction_store.activate(context.friction_dir, table)
+        _warn_partial(st.id, st.joints, "activate a table of all four joints for full compensation")
         typer.echo(f"active friction table: {st.id}")

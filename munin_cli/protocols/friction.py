@@ -666,9 +666,11 @@ def analyze(logs: Sequence[tuple[SessionPlan, pd.DataFrame]], protocol: Friction
         rows_j = table[(table.joint == j) & table.kept]
         if j in joints:
             if (rows_j.velocity_rad_s > 0).sum() < 2 or (rows_j.velocity_rad_s < 0).sum() < 2:
+                thr = float(table.drop_threshold_rad_s[table.joint == j].max())
                 raise InputError(
-                    f"friction analysis: joint {j} keeps fewer than two velocities per direction after "
-                    f"dropping |v| < tau_level Ts / J; the protocol needs faster speeds"
+                    f"{protocol.source}: key 'speeds_rad_s': joint {j} keeps fewer than two velocities per direction after "
+                    f"dropping |v| < tau_level Ts / J (its threshold: {thr:.3g} rad/s); expected at least two speeds "
+                    f"above it, got {list(protocol.speeds_rad_s)}"
                 )
             vel.append(rows_j.velocity_rad_s.to_numpy())
             tor.append(rows_j.torque_Nm.to_numpy())
@@ -773,8 +775,12 @@ def compare(
         out.append(
             {
                 "joint": j,
+                "compared": bool(rj),  # False: no velocity kept in both tables, nothing to say about this joint
                 "changed": any(r["flagged"] for r in rj),
                 "max_difference_Nm": float(d[imax]) if imax >= 0 else math.nan,  # B - A where |B - A| is largest (signed, as its CI)
+                # the same difference as a change of the friction's magnitude |B| - |A| (> 0: more friction in B): the
+                # torques carry the velocity's sign, so at a negative velocity B - A < 0 is an increase
+                "magnitude_change_at_max_Nm": float(math.copysign(1.0, rj[imax]["velocity_rad_s"]) * d[imax]) if imax >= 0 else math.nan,
                 "max_difference_at_rad_s": float(rj[imax]["velocity_rad_s"]) if imax >= 0 else math.nan,
                 "ci95_at_max_Nm": [float(rj[imax]["ci95_lo"]), float(rj[imax]["ci95_hi"])] if imax >= 0 else [math.nan, math.nan],
                 "p_holm_at_max": float(rj[imax]["p_holm"]) if imax >= 0 else math.nan,
