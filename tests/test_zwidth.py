@@ -327,3 +327,17 @@ def test_explore_limits_names_the_option_that_is_wrong(run_cli, tmp_path, args, 
                 "--workers", "1", *args)
     assert r.exit_code == 2 and r.stderr.strip().splitlines()[-1] == expected, r.stderr
     assert not (d / "limits").exists() and not (tmp_path / "r").exists()
+
+
+def test_explore_limits_design_by_name(run_cli, tmp_path):
+    """--design names an observer: a missing one is one line naming the option (it named only
+    the file, from the store); thesis-default is the thesis' design, as compare-designs takes it."""
+    import json
+
+    base = ("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "explore-limits", "--md", "1", "--rays", "2", "--steps", "1")
+    r = run_cli(*base, "--design", "nope")
+    assert r.exit_code == 2 and r.stderr.startswith("munin: error: --design: no observer 'nope' in "), r.stderr
+    r = run_cli(*base, "--design", "thesis-default", "--json")
+    assert r.exit_code == 0, r.stderr
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["observer"].startswith("thesis defaults") and out["runs"] >= 2, out

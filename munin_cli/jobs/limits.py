@@ -48,9 +48,14 @@ def explore_limits(context, spec, *, md_kg: Sequence[float], axis: str = "x", de
     params = spec.params
     obs = design if design is not None else active_observer(context.data_dir)
     stores = Stores(Path(context.data_dir))
-    des, des_source = stores.observer(obs, float(params.sample_time))
     if design:
         observer_store.check_name(design)
+        if not (Path(context.observers_dir) / f"{design}.toml").is_file():
+            if design != "thesis-default":  # (the store's own error names the file only; the caller gave a design's name)
+                raise InputError(f"design: no observer {design!r} in {context.observers_dir} (munin place-observer --name makes "
+                                 "one; thesis-default: the thesis' design)")
+            obs = ""  # the thesis' design by its name, as compare-designs takes it
+    des, des_source = stores.observer(obs, float(params.sample_time))
     fric = active_friction_table(context.data_dir)
     t0 = time.perf_counter()
     masses = zw.axis_masses(params, i)
@@ -210,6 +215,8 @@ def step_hardware(context, spec, *, md_kg, axis: str, design: str | None = None,
     mds = [float(m) for m in zmap["md_kg"]]
     params = spec.params
     obs = design if design is not None else active_observer(context.data_dir)
+    if obs == "thesis-default" and not (Path(context.observers_dir) / "thesis-default.toml").is_file():
+        obs = ""  # the thesis' design by its name
     mismatch = map_design_mismatch(zmap, obs, context.data_dir, float(params.sample_time))
     if mismatch:  # its radii are another design's: stepping them would judge gains this design was never mapped for
         raise InputError(f"design: {mismatch}: the map's radii do not hold for it (map this design on the simulator first)")
