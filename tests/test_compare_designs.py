@@ -71,3 +71,16 @@ def test_compare_designs_from_the_command_line(run_cli, tmp_path, munin_device, 
 def test_compare_designs_names_a_missing_observer(run_cli, tmp_path):
     r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "compare-designs", "nope")
     assert r.exit_code == 2 and r.stderr.startswith("munin: error:") and "nope" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_the_printed_table_says_none_for_no_bandwidth_point():
+    """A design whose estimate stays above -3 dB over the whole band printed 'inf' Hz."""
+    import pandas as pd
+
+    from munin_cli.commands.designs import table_text
+
+    t = pd.DataFrame([{"design": "a", "bandwidth_x_hz": 26.1, "tick_median_us": 2.8},
+                      {"design": "b", "bandwidth_x_hz": float("inf"), "tick_median_us": 10.9}])
+    text = table_text(t)
+    assert "inf" not in text and "none" in text.splitlines()[2] and "26.1" in text, text
+    assert text.splitlines()[-1].startswith("bandwidth_x_hz none: "), text

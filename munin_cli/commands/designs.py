@@ -12,6 +12,20 @@ from munin_cli.commands.common import JsonOption, SchedulerOption, WorkersOption
 from munin_cli.commands.common import with_options
 
 
+def table_text(t) -> str:
+    """The comparison table as the command prints it: a bandwidth of ``inf`` (no -3 dB point
+    in the protocol's band) is ``none``, with a line saying so."""
+    import math
+
+    cols = [k for k in ("design", "estimator", "law", "max_abs_freq_err_pct", "max_abs_vs_predicted_pct", "min_decay_1_s",
+                        "bandwidth_x_hz", "rest_noise_x_N", "step_max_rms_from_ideal", "spring_max_abs_error_pct",
+                        "tick_median_us") if k in t]
+    text = t[cols].to_string(index=False, float_format=lambda v: "none" if v == math.inf else f"{v:.4g}")
+    if "bandwidth_x_hz" in t and (t["bandwidth_x_hz"] == math.inf).any():
+        text += "\nbandwidth_x_hz none: the estimate stays above -3 dB over the whole band of the bandwidth protocol"
+    return text
+
+
 def register(app: typer.Typer) -> None:
     @app.command("compare-designs")
     @with_options(profile="--profile", seed="--seed", workers="--workers", scheduler="--scheduler", tag="--tag",
@@ -61,8 +75,5 @@ def register(app: typer.Typer) -> None:
             print_json({"report": out["report"], "report_id": out["report_id"], "designs": t.to_dict(orient="records"),
                         "mass": out["mass"].to_dict(orient="records")})
             return
-        cols = [k for k in ("design", "estimator", "law", "max_abs_freq_err_pct", "max_abs_vs_predicted_pct", "min_decay_1_s",
-                            "bandwidth_x_hz", "rest_noise_x_N", "step_max_rms_from_ideal", "spring_max_abs_error_pct",
-                            "tick_median_us") if k in t]
-        print(t[cols].to_string(index=False, float_format=lambda v: f"{v:.4g}"))
+        print(table_text(t))
         print(f"report {out['report']}")
