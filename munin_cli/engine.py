@@ -511,6 +511,8 @@ def make_executor(workers: int | None = None, scheduler: str | None = None):
             return Client(scheduler, timeout=10)
         except (OSError, TimeoutError) as exc:
             raise InputError(f"scheduler: cannot reach the Dask scheduler at {scheduler} ({exc})") from None
+        except ValueError as exc:  # dask's parse of the address: no port, a port that is no number, an unknown scheme
+            raise InputError(f"scheduler: expected an address tcp://HOST:PORT, got {scheduler!r} ({exc})") from None
     n = workers if workers is not None else (os.cpu_count() or 1)
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise InputError(f"workers: expected an integer >= 1, got {workers!r}")

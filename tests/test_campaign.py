@@ -212,3 +212,21 @@ def test_two_campaigns_at_the_same_time_use_only_their_own_stores(tmp_path):
             meta = logs.read_meta(d)
             assert meta["friction_table"] == out["stores"]["friction_table"]
             assert meta["plan"]["observer"] == out["stores"]["observer"]
+
+
+@pytest.mark.parametrize("args, expected", [
+    # --id without --resume ran a whole new campaign and ignored the id
+    (("--id", "nope"), "munin: error: --id: goes with --resume (the campaign to continue)"),
+    # an id that names no campaign was 'no unfinished campaign', as if there were nothing to resume
+    (("--resume", "--id", "nope"), "munin: error: --id: no campaign 'nope' under "),
+    # dask's ValueError for an address it cannot parse was a traceback (exit 1)
+    (("--scheduler", "foo"), "munin: error: --scheduler: expected an address tcp://HOST:PORT, got 'foo'"),
+    (("--scheduler", "tcp://127.0.0.1:x"), "munin: error: --scheduler: expected an address tcp://HOST:PORT, got 'tcp://127.0.0.1:x'"),
+])
+def test_campaign_option_errors_are_one_line_and_run_nothing(tmp_path, run_cli, args, expected):
+    pytest.importorskip("dask.distributed") if "--scheduler" in args else None
+    r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "campaign", *args)
+    assert r.exit_code == 2, r.stderr
+    assert r.stderr.strip().splitlines()[-1].startswith(expected), r.stderr
+    assert "Traceback" not in r.stderr
+    assert not (tmp_path / "d" / "runs").exists()

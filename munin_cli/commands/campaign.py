@@ -56,7 +56,7 @@ def register(app: typer.Typer) -> None:
 
     @camp.command("run")
     @with_options(profile="--profile", device="--device", max_steps="--max-steps", resume="--resume", repeats="--repeats",
-                  workers="--workers", scheduler="--scheduler", protocol_file="FILE")
+                  workers="--workers", scheduler="--scheduler", protocol_file="FILE", resume_id="--id")
     def campaign_cmd(
         ctx: typer.Context,
         campaign_file: Annotated[Optional[Path], typer.Argument(metavar="FILE", help="Campaign file (default protocols/campaign.toml).")] = None,
@@ -75,6 +75,10 @@ def register(app: typer.Typer) -> None:
         `munin campaign [FILE]` is `munin campaign run [FILE]`)."""
         from munin_cli.engine import make_executor
 
+        from munin_cli.errors import InputError
+
+        if resume_id is not None and not resume:  # else a whole new campaign ran, the id unused
+            raise InputError("--id: goes with --resume (the campaign to continue)")
         c = ctx_obj(ctx)
         spec = resolve_device(device, device_file, c)
         with make_executor(workers, scheduler) as ex, cancel_on_interrupt(ex):

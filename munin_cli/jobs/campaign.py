@@ -191,6 +191,8 @@ def run_campaign(
     if resume:
         found = pc.find_campaign(context.data_dir, resume) if isinstance(resume, str) else pc.find_resumable(
             context.data_dir, str(campaign_file) if campaign_file is not None else None)
+        if found is None and isinstance(resume, str):
+            raise InputError(f"resume_id: no campaign {resume!r} under {pc.campaigns_dir(context.data_dir)}")
         if found is None:
             raise InputError(f"resume: no unfinished campaign{' from ' + str(campaign_file) if campaign_file else ''} under "
                              f"{pc.campaigns_dir(context.data_dir)}")
