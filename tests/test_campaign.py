@@ -230,3 +230,58 @@ def test_campaign_option_errors_are_one_line_and_run_nothing(tmp_path, run_cli, 
     assert r.stderr.strip().splitlines()[-1].startswith(expected), r.stderr
     assert "Traceback" not in r.stderr
     assert not (tmp_path / "d" / "runs").exists()
+
+
+def _step_compare_rows() -> pd.DataFrame:
+    # 4 grid rows (one changed) and 2 comparison rows (one changed), as report.campaign builds them
+    return pd.DataFrame({"axis": ["x"] * 6, "group": ["grid"] * 4 + ["comparison"] * 2, "zeta": [1.0, 0.5, 0.2, 0.2, 0.5, 0.5],
+                         "changed": [False, True, False, False, False, True], "tested": [True] * 6})
+
+
+def test_the_step_table_of_the_report_shows_every_changed_row():
+    # the summary counted the grid's changed rows ("8 of 36 rows changed") but the markdown
+    # table showed only the comparison group, so 6 of the 8 were on no page of report.md
+    from munin_cli.report.campaign import shown_rows
+
+    df = _step_compare_rows()
+    shown = shown_rows("step_compare", df)
+    assert int(shown.changed.sum()) == int(df.changed.sum()) == 2
+    assert (shown.group == "comparison").sum() == 2 and len(shown) == 3
+    assert len(shown_rows("mass_compare", df)) == len(df)
+
+
+def _state(cid: str, seed: int, **kw) -> dict:
+    return {"campaign_id": cid, "file": "c.toml", "profile": "realistic", "seed": seed, "baseline": "previous",
+            "order": ["observer"], "steps": {"observer": {"status": "done", "wall_s": 0.1, "outputs": {"observer": "o"}}}, **kw}
+
+
+def test_the_report_says_when_the_baseline_drew_the_same_noise(tmp_path):
+    # two simulator campaigns with the same seed draw the same noise in every repeat: on
+    # identical conditions every difference is exactly 0 and p = 1, which the report
+    # presented as a test result with nothing to say that the samples were one and the same
+    from munin_cli.report.campaign import build, shared_seed_note
+
+    base = _state("20260101T000000Z-campaign-a", 0)
+    assert "same seed (0)" in shared_seed_note(_state("20260102T000000Z-campaign-b", 0), base)
+    assert shared_seed_note(_state("20260102T000000Z-campaign-b", 1), base) == ""
+    assert shared_seed_note(_state("20260102T000000Z-campaign-b", 0, backend="udp"), base) == ""  # the seed drives no noise on hardware
+    assert shared_seed_note(_state("20260102T000000Z-campaign-b", 0), None) == ""
+    build(_state("20260102T000000Z-campaign-b", 0), base, tmp_path / "same", data_dir=tmp_path / "d")
+    assert "same seed (0)" in (tmp_path / "same" / "report.md").read_text()
+    build(_state("20260102T000000Z-campaign-b", 1), base, tmp_path / "other", data_dir=tmp_path / "d")
+    assert "same seed" not in (tmp_path / "other" / "report.md").read_text()
+
+
+def test_the_friction_comparison_states_its_own_family():
+    # it said "Holm-corrected over the rows and quantities of the comparison" (the validations'
+    # words); the family is every compared velocity of every joint
+    import numpy as np
+
+    from munin_cli.protocols import friction as pf
+
+    v = [0.1, 0.5]
+    rows = pd.DataFrame({"joint": [1, 1, 2, 2], "velocity_rad_s": v * 2, "torque_Nm": [0.01] * 4, "kept": [True] * 4})
+    pts = pd.DataFrame({"joint": np.repeat([1, 1, 2, 2], 3), "velocity_rad_s": np.repeat(v * 2, 3),
+                        "torque_Nm": 0.01 + 1e-4 * np.tile([0.0, 1.0, 2.0], 4)})
+    test = pf.compare(rows, pts, rows, pts)["test"]
+    assert "every compared velocity of every joint (4)" in test and "rows and quantities" not in test

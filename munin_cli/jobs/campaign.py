@@ -228,7 +228,7 @@ def run_campaign(
     weights = check_steps(cfg, spec.params, hardware=spec.is_hardware, workers=workers_of(executor))
     if found is None:
         stores = {"observer": active_observer(context.data_dir), "friction_table": active_friction_table(context.data_dir)}
-        cdir, state = pc.new_campaign(context.data_dir, cfg, stores=stores)
+        cdir, state = pc.new_campaign(context.data_dir, cfg, stores=stores, backend=spec.backend)
     from munin_cli.progress import Progress, fmt_duration
 
     try:  # (for the progress only: a baseline that is not found is the report's error, said there)

@@ -186,9 +186,11 @@ def is_complete(state: Mapping) -> bool:
     return bool(order) and all(steps.get(k, {}).get("status") == "done" for k in order)
 
 
-def new_campaign(data_dir: str | Path, cfg: CampaignConfig, *, stores: Mapping[str, str] | None = None) -> tuple[Path, dict]:
+def new_campaign(data_dir: str | Path, cfg: CampaignConfig, *, stores: Mapping[str, str] | None = None,
+                 backend: str = "sim") -> tuple[Path, dict]:
     """Create the campaign's folder (a unique id, claimed by an exclusive mkdir) and its state;
-    ``stores``: the observer and friction table ids active now, pinned for its steps."""
+    ``stores``: the observer and friction table ids active now, pinned for its steps;
+    ``backend``: "sim" or "udp" (the seed drives the runs' noise only on the simulator)."""
     from munin_cli import logs
 
     when = logs.utc_now()
@@ -209,6 +211,7 @@ def new_campaign(data_dir: str | Path, cfg: CampaignConfig, *, stores: Mapping[s
         "file_contents": cfg.text,
         "profile": cfg.profile,
         "seed": cfg.seed,
+        "backend": backend,
         "repeats": cfg.repeats,
         "baseline": cfg.baseline,
         "stores": dict(stores or {}),

@@ -748,7 +748,7 @@ def compare(
     when the corrected p < 0.05 **and** |d| > ``floor_Nm``; a joint changed when any of its
     velocities is flagged. Why: :data:`COMPARE_RATIONALE`.
     """
-    from munin_cli.protocols.stats import ALPHA, TEST, holm, welch
+    from munin_cli.protocols.stats import ALPHA, holm, welch
 
     joints = sorted(set(int(j) for j in rows_a.joint.unique()) & set(int(j) for j in rows_b.joint.unique()))
     per = []
@@ -792,7 +792,9 @@ def compare(
             }
         )
     return {
-        "test": f"changed at a velocity if {TEST} gives p < {ALPHA:g} and |B - A| > {floor_Nm * 1000:g} mN m",
+        "test": (f"changed at a velocity if Welch's t-test on the runs' window means, Holm-corrected over every compared velocity of "
+                 f"every joint ({len(per)}), gives p < {ALPHA:g} and |B - A| > {floor_Nm * 1000:g} mN m; a joint changed when any of "
+                 "its velocities did"),
         "floor_Nm": floor_Nm,
         "alpha": ALPHA,
         "rationale": COMPARE_RATIONALE,

@@ -177,6 +177,32 @@ def _friction_figure(side: pd.DataFrame, ours_id: str, base_id: str):
     return fig
 
 
+def shown_rows(name: str, df: pd.DataFrame) -> pd.DataFrame:
+    """The rows of a comparison the markdown shows: all of them, but for the step comparison
+    (the KPd x damping grid and the comparison group, 36 rows) the comparison group and every
+    row that changed, so that each changed row counted in the summary is on the page."""
+    if name != "step_compare" or "group" not in df or not (df.group == "comparison").any():
+        return df
+    return df[(df.group == "comparison") | df["changed"].astype(bool)]
+
+
+def shared_seed_note(state: Mapping, baseline: Mapping | None) -> str:
+    """A note when this campaign and its baseline ran on the simulator with the same seed:
+    repeat i of every condition drew the same noise in both, so where nothing changed the runs
+    are the same (difference exactly 0, p = 1) and the comparison says nothing of how much a
+    rerun varies. "" otherwise (or when a side has no seed recorded)."""
+    if not baseline or "seed" not in state or "seed" not in baseline:
+        return ""
+    if str(state.get("seed")) != str(baseline.get("seed")):
+        return ""
+    if any(st.get("backend", "sim") != "sim" for st in (state, baseline)):  # (older states: the simulator, the only backend that ran)
+        return ""
+    return (f"Note: this campaign and the baseline ran on the simulator with the same seed ({state.get('seed')}): repeat i of every "
+            "condition drew the same noise in both (the friction identification too). Where the change did not reach, the runs are "
+            "identical (difference exactly 0, p = 1): that is no measure of reproducibility, and the tests, which assume "
+            "independent samples, are conservative. For an independent rerun give the campaign file another `seed`.")
+
+
 def build(state: Mapping, baseline: Mapping | None, out_dir: Path, *, data_dir: Path) -> dict:
     """Write the campaign report folder; returns its tables and path."""
     out_dir = Path(out_dir)
@@ -219,6 +245,10 @@ def build(state: Mapping, baseline: Mapping | None, out_dir: Path, *, data_dir: 
     if not bid:
         L.append("No baseline campaign: the tables below show this campaign only.")
     else:
+        note = shared_seed_note(state, baseline)
+        if note:
+            L.append(note)
+            L.append("")
         for name, n in changed.items():
             extra = f" ({untested[name]} not tested: fewer than two repeats on a side)" if untested.get(name) else ""
             L.append(f"- {name}: {n} of {len(tables[name])} rows changed{extra}")
@@ -248,9 +278,12 @@ def build(state: Mapping, baseline: Mapping | None, out_dir: Path, *, data_dir: 
             L.append("")
             L.append(rules[name] + ".")
             L.append("")
-            df = tables[name]
-            if name == "step_compare" and (df.group == "comparison").any():
-                df = df[df.group == "comparison"]
+            df = shown_rows(name, tables[name])
+            if len(df) < len(tables[name]):
+                L.append(f"Shown: the {int((df.group == 'comparison').sum())} rows of the comparison group and every other row that "
+                         f"changed ({int(df.changed.astype(bool).sum())} changed of the {len(df)} shown); all {len(tables[name])} "
+                         f"rows in `{name}.csv`.")
+                L.append("")
             qs = [c[: -len("_p_holm")] for c in df.columns if c.endswith("_p_holm")]
             cols = [c for c in df.columns if not any(c.startswith(q) or c.startswith("baseline_" + q) for q in qs)] + [
                 c for q in qs for c in (q, f"baseline_{q}", f"{q}_difference", f"{q}_difference_ci95_lo", f"{q}_difference_ci95_hi",
