@@ -285,3 +285,16 @@ def test_the_friction_comparison_states_its_own_family():
                         "torque_Nm": 0.01 + 1e-4 * np.tile([0.0, 1.0, 2.0], 4)})
     test = pf.compare(rows, pts, rows, pts)["test"]
     assert "every compared velocity of every joint (4)" in test and "rows and quantities" not in test
+
+
+def test_the_campaign_docs_name_every_option_and_no_single_run_claim(run_cli):
+    # docs/validation.md's campaign section said the validations had one run per condition with
+    # a floor standing in for the spread (they run 5 repeats, Welch + Holm) and left out
+    # --repeats, --workers, --scheduler and --id
+    text = (REPO / "docs" / "validation.md").read_text(encoding="utf-8")
+    section = text[text.index("## Campaign"):]
+    r = run_cli("campaign", "run", "--help")
+    opts = set(re.findall(r"(--[a-z][a-z-]+)", r.stdout)) - {"--help", "--device", "--device-file", "--json"}
+    assert {"--repeats", "--workers", "--scheduler", "--id", "--resume"} <= opts
+    assert [o for o in sorted(opts) if o not in section] == []
+    assert "one run per condition" not in section and "3 x the combined" not in section
