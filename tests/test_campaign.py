@@ -298,3 +298,19 @@ def test_the_campaign_docs_name_every_option_and_no_single_run_claim(run_cli):
     assert {"--repeats", "--workers", "--scheduler", "--id", "--resume"} <= opts
     assert [o for o in sorted(opts) if o not in section] == []
     assert "one run per condition" not in section and "3 x the combined" not in section
+
+
+def test_the_summary_of_a_campaign_without_baseline_gives_no_verdict(tmp_path, run_cli, monkeypatch):
+    # it printed "mass_compare: 0 of 6 rows changed (6 not tested)": a count of changes when
+    # nothing was compared
+    from munin_cli.commands import campaign as cmd
+
+    out = {"campaign_id": "c", "steps": {"mass": {"status": "done", "wall_s": 1.0}}, "wall_s": 1.0, "repeats": 5, "baseline": "",
+           "changed": {"mass_compare": 0}, "compared": {"mass_compare": 6}, "untested": {"mass_compare": 6}, "report": "r"}
+    monkeypatch.setattr(cmd, "run_campaign", lambda *a, **k: out)
+    r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "campaign", "--workers", "1")
+    assert r.exit_code == 0, r.stderr
+    assert "nothing compared (no baseline campaign)" in r.stdout and "rows changed" not in r.stdout
+    out.update(baseline="b", untested={"mass_compare": 0})
+    r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "campaign", "--workers", "1")
+    assert "baseline b; mass_compare: 0 of 6 rows changed;" in r.stdout

@@ -98,7 +98,10 @@ def register(app: typer.Typer) -> None:
             untested = out.get("untested", {}).get(k, 0)
             return f"{k}: {n} of {out.get('compared', {}).get(k, '?')} rows changed" + (f" ({untested} not tested)" if untested else "")
 
-        changed = ", ".join(said(k, n) for k, n in out["changed"].items()) or "nothing compared"
+        if out.get("baseline"):
+            changed = ", ".join(said(k, n) for k, n in out["changed"].items()) or "nothing compared"
+        else:  # no baseline: no row was compared ("0 of 6 rows changed (6 not tested)" read as a verdict)
+            changed = "nothing compared (no baseline campaign)"
         reps = out["repeats"]
         print(f"campaign {out['campaign_id']} in {out['wall_s']:.1f} s ({reps} repeat{'' if reps == 1 else 's'}); baseline {out['baseline'] or 'none'}; "
               f"{changed}; report {out['report']}")
