@@ -212,3 +212,105 @@ def test_two_campaigns_at_the_same_time_use_only_their_own_stores(tmp_path):
             meta = logs.read_meta(d)
             assert meta["friction_table"] == out["stores"]["friction_table"]
             assert meta["plan"]["observer"] == out["stores"]["observer"]
+
+
+@pytest.mark.parametrize("args, expected", [
+    # --id without --resume ran a whole new campaign and ignored the id
+    (("--id", "nope"), "munin: error: --id: goes with --resume (the campaign to continue)"),
+    # an id that names no campaign was 'no unfinished campaign', as if there were nothing to resume
+    (("--resume", "--id", "nope"), "munin: error: --id: no campaign 'nope' under "),
+    # dask's ValueError for an address it cannot parse was a traceback (exit 1)
+    (("--scheduler", "foo"), "munin: error: --scheduler: expected an address tcp://HOST:PORT, got 'foo'"),
+    (("--scheduler", "tcp://127.0.0.1:x"), "munin: error: --scheduler: expected an address tcp://HOST:PORT, got 'tcp://127.0.0.1:x'"),
+])
+def test_campaign_option_errors_are_one_line_and_run_nothing(tmp_path, run_cli, args, expected):
+    pytest.importorskip("dask.distributed") if "--scheduler" in args else None
+    r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "campaign", *args)
+    assert r.exit_code == 2, r.stderr
+    assert r.stderr.strip().splitlines()[-1].startswith(expected), r.stderr
+    assert "Traceback" not in r.stderr
+    assert not (tmp_path / "d" / "runs").exists()
+
+
+def _step_compare_rows() -> pd.DataFrame:
+    # 4 grid rows (one changed) and 2 comparison rows (one changed), as report.campaign builds them
+    return pd.DataFrame({"axis": ["x"] * 6, "group": ["grid"] * 4 + ["comparison"] * 2, "zeta": [1.0, 0.5, 0.2, 0.2, 0.5, 0.5],
+                         "changed": [False, True, False, False, False, True], "tested": [True] * 6})
+
+
+def test_the_step_table_of_the_report_shows_every_changed_row():
+    # the summary counted the grid's changed rows ("8 of 36 rows changed") but the markdown
+    # table showed only the comparison group, so 6 of the 8 were on no page of report.md
+    from munin_cli.report.campaign import shown_rows
+
+    df = _step_compare_rows()
+    shown = shown_rows("step_compare", df)
+    assert int(shown.changed.sum()) == int(df.changed.sum()) == 2
+    assert (shown.group == "comparison").sum() == 2 and len(shown) == 3
+    assert len(shown_rows("mass_compare", df)) == len(df)
+
+
+def _state(cid: str, seed: int, **kw) -> dict:
+    return {"campaign_id": cid, "file": "c.toml", "profile": "realistic", "seed": seed, "baseline": "previous",
+            "order": ["observer"], "steps": {"observer": {"status": "done", "wall_s": 0.1, "outputs": {"observer": "o"}}}, **kw}
+
+
+def test_the_report_says_when_the_baseline_drew_the_same_noise(tmp_path):
+    # two simulator campaigns with the same seed draw the same noise in every repeat: on
+    # identical conditions every difference is exactly 0 and p = 1, which the report
+    # presented as a test result with nothing to say that the samples were one and the same
+    from munin_cli.report.campaign import build, shared_seed_note
+
+    base = _state("20260101T000000Z-campaign-a", 0)
+    assert "same seed (0)" in shared_seed_note(_state("20260102T000000Z-campaign-b", 0), base)
+    assert shared_seed_note(_state("20260102T000000Z-campaign-b", 1), base) == ""
+    assert shared_seed_note(_state("20260102T000000Z-campaign-b", 0, backend="udp"), base) == ""  # the seed drives no noise on hardware
+    assert shared_seed_note(_state("20260102T000000Z-campaign-b", 0), None) == ""
+    build(_state("20260102T000000Z-campaign-b", 0), base, tmp_path / "same", data_dir=tmp_path / "d")
+    assert "same seed (0)" in (tmp_path / "same" / "report.md").read_text()
+    build(_state("20260102T000000Z-campaign-b", 1), base, tmp_path / "other", data_dir=tmp_path / "d")
+    assert "same seed" not in (tmp_path / "other" / "report.md").read_text()
+
+
+def test_the_friction_comparison_states_its_own_family():
+    # it said "Holm-corrected over the rows and quantities of the comparison" (the validations'
+    # words); the family is every compared velocity of every joint
+    import numpy as np
+
+    from munin_cli.protocols import friction as pf
+
+    v = [0.1, 0.5]
+    rows = pd.DataFrame({"joint": [1, 1, 2, 2], "velocity_rad_s": v * 2, "torque_Nm": [0.01] * 4, "kept": [True] * 4})
+    pts = pd.DataFrame({"joint": np.repeat([1, 1, 2, 2], 3), "velocity_rad_s": np.repeat(v * 2, 3),
+                        "torque_Nm": 0.01 + 1e-4 * np.tile([0.0, 1.0, 2.0], 4)})
+    test = pf.compare(rows, pts, rows, pts)["test"]
+    assert "every compared velocity of every joint (4)" in test and "rows and quantities" not in test
+
+
+def test_the_campaign_docs_name_every_option_and_no_single_run_claim(run_cli):
+    # docs/validation.md's campaign section said the validations had one run per condition with
+    # a floor standing in for the spread (they run 5 repeats, Welch + Holm) and left out
+    # --repeats, --workers, --scheduler and --id
+    text = (REPO / "docs" / "validation.md").read_text(encoding="utf-8")
+    section = text[text.index("## Campaign"):]
+    r = run_cli("campaign", "run", "--help")
+    opts = set(re.findall(r"(--[a-z][a-z-]+)", r.stdout)) - {"--help", "--device", "--device-file", "--json"}
+    assert {"--repeats", "--workers", "--scheduler", "--id", "--resume"} <= opts
+    assert [o for o in sorted(opts) if o not in section] == []
+    assert "one run per condition" not in section and "3 x the combined" not in section
+
+
+def test_the_summary_of_a_campaign_without_baseline_gives_no_verdict(tmp_path, run_cli, monkeypatch):
+    # it printed "mass_compare: 0 of 6 rows changed (6 not tested)": a count of changes when
+    # nothing was compared
+    from munin_cli.commands import campaign as cmd
+
+    out = {"campaign_id": "c", "steps": {"mass": {"status": "done", "wall_s": 1.0}}, "wall_s": 1.0, "repeats": 5, "baseline": "",
+           "changed": {"mass_compare": 0}, "compared": {"mass_compare": 6}, "untested": {"mass_compare": 6}, "report": "r"}
+    monkeypatch.setattr(cmd, "run_campaign", lambda *a, **k: out)
+    r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "campaign", "--workers", "1")
+    assert r.exit_code == 0, r.stderr
+    assert "nothing compared (no baseline campaign)" in r.stdout and "rows changed" not in r.stdout
+    out.update(baseline="b", untested={"mass_compare": 0})
+    r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "campaign", "--workers", "1")
+    assert "baseline b; mass_compare: 0 of 6 rows changed;" in r.stdout

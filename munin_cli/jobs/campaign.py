@@ -191,6 +191,8 @@ def run_campaign(
     if resume:
         found = pc.find_campaign(context.data_dir, resume) if isinstance(resume, str) else pc.find_resumable(
             context.data_dir, str(campaign_file) if campaign_file is not None else None)
+        if found is None and isinstance(resume, str):
+            raise InputError(f"resume_id: no campaign {resume!r} under {pc.campaigns_dir(context.data_dir)}")
         if found is None:
             raise InputError(f"resume: no unfinished campaign{' from ' + str(campaign_file) if campaign_file else ''} under "
                              f"{pc.campaigns_dir(context.data_dir)}")
@@ -226,7 +228,7 @@ def run_campaign(
     weights = check_steps(cfg, spec.params, hardware=spec.is_hardware, workers=workers_of(executor))
     if found is None:
         stores = {"observer": active_observer(context.data_dir), "friction_table": active_friction_table(context.data_dir)}
-        cdir, state = pc.new_campaign(context.data_dir, cfg, stores=stores)
+        cdir, state = pc.new_campaign(context.data_dir, cfg, stores=stores, backend=spec.backend)
     from munin_cli.progress import Progress, fmt_duration
 
     try:  # (for the progress only: a baseline that is not found is the report's error, said there)
