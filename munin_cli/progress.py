@@ -17,6 +17,7 @@ Nothing here goes to stdout (that is the commands' results, or one JSON object w
 
 from __future__ import annotations
 
+import contextlib
 import sys
 import threading
 import time
@@ -106,6 +107,7 @@ class Progress:
         self._task = None
         self._stop = threading.Event()
         self._thread = None
+        self._paused = False  # (see paused)
         if self.kind != "off":
             self._thread = threading.Thread(target=self._tick, name="munin-progress", daemon=True)
             self._thread.start()
@@ -154,6 +156,23 @@ class Progress:
                     self._parts.pop()
 
         return cm()
+
+    @contextlib.contextmanager
+    def paused(self):
+        """Nothing drawn while the operator answers a question on the terminal (a live bar
+        redrawn over the question and the typed answer garbles both); then on as before."""
+        with self._lock:
+            rich = self._rich
+            if rich is not None:
+                rich.stop()
+            self._paused = True
+        try:
+            yield
+        finally:
+            with self._lock:
+                self._paused = False
+                if rich is not None and self._rich is rich and not self._closed:
+                    rich.start()
 
     def line(self, text: str) -> None:
         """A permanent line (not redrawn), e.g. a campaign step done: printed at once."""
@@ -239,6 +258,8 @@ class Progress:
             with self._lock:
                 if self._closed:
                     return
+                if self._paused:
+                    continue
                 el = self.elapsed()
                 if el < self.delay_s:
                     continue

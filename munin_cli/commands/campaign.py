@@ -56,7 +56,7 @@ def register(app: typer.Typer) -> None:
 
     @camp.command("run")
     @with_options(profile="--profile", device="--device", max_steps="--max-steps", resume="--resume", repeats="--repeats",
-                  workers="--workers", scheduler="--scheduler", protocol_file="FILE", resume_id="--id")
+                  workers="--workers", scheduler="--scheduler", protocol_file="FILE", resume_id="--id", yes="--yes")
     def campaign_cmd(
         ctx: typer.Context,
         campaign_file: Annotated[Optional[Path], typer.Argument(metavar="FILE", help="Campaign file (default protocols/campaign.toml).")] = None,
@@ -69,10 +69,13 @@ def register(app: typer.Typer) -> None:
         scheduler: SchedulerOption = None,
         device: DeviceOption = "sim",
         device_file: DeviceFileOption = None,
+        yes: Annotated[bool, typer.Option("--yes", help="Hardware: do not ask (links off for friction, back on for the validations, motors on).")] = False,
         json_out: JsonOption = False,
     ) -> None:
         """Run (or --resume) a campaign and write its report against the baseline campaign (the default:
-        `munin campaign [FILE]` is `munin campaign run [FILE]`)."""
+        `munin campaign [FILE]` is `munin campaign run [FILE]`). On hardware the operator is asked
+        to take the second links off for the friction step and to put them back on before the
+        validations, and before the motors are enabled (--yes: no questions)."""
         from munin_cli.engine import make_executor
 
         from munin_cli.errors import InputError
@@ -81,10 +84,19 @@ def register(app: typer.Typer) -> None:
             raise InputError("--id: goes with --resume (the campaign to continue)")
         c = ctx_obj(ctx)
         spec = resolve_device(device, device_file, c)
+
+        def ask(text: str) -> bool:  # the operator's questions of a hardware campaign
+            if yes:
+                return True
+            return typer.confirm(text, default=False, err=True)
+
+        if spec.is_hardware and not yes and not sys.stdin.isatty():  # before anything: a campaign of questions, none to ask
+            raise InputError("--yes: a campaign on hardware asks the operator (links off, links on, motors on) and there is no "
+                             "terminal to ask on; set it to proceed without the questions")
         with make_executor(workers, scheduler) as ex, cancel_on_interrupt(ex):
             out = run_campaign(c, spec, campaign_file, resume=(resume_id or True) if resume else False, profile=profile, repeats=repeats,
                                max_steps=max_steps, show_progress=True, command_line=["munin", *sys.argv[1:]],
-                               executor=ex if not spec.is_hardware else None)
+                               executor=ex if not spec.is_hardware else None, yes=yes, confirm=ask)
         if json_out:
             print_json(out)
             return

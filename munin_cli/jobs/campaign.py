@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-from munin_cli.errors import InputError
+from munin_cli.errors import Declined, InputError
 from munin_cli.jobs.interrupts import Interrupted
 
 
@@ -85,8 +85,10 @@ def _resumable_validation(context, kind: str, group: str) -> str | bool:
     return group if st.get("status") != "done" and st.get("protocol") == kind else False
 
 
-def step_functions(context, spec, cfg, *, progress=None, command_line=None, executor=None) -> dict[str, Callable]:
-    """The campaign's step functions ``(step, state) -> outputs``."""
+def step_functions(context, spec, cfg, *, progress=None, command_line=None, executor=None, yes: bool = False,
+                   confirm: Callable[[str], bool] | None = None) -> dict[str, Callable]:
+    """The campaign's step functions ``(step, state) -> outputs`` (on hardware: ``confirm``
+    asks the friction step's question, ``yes`` skips the validations' motor-enable one)."""
     from munin_cli.jobs.validation import run_validation
 
     params = spec.params
@@ -96,7 +98,8 @@ def step_functions(context, spec, cfg, *, progress=None, command_line=None, exec
 
         pfile = Path(step.settings.get("protocol_file") or "protocols/friction.toml")
         r = identify_friction(context, spec, pfile, profile=cfg.profile, tag=state["campaign_id"].split("-", 2)[-1] + "-fr",
-                              activate=True, seed=cfg.seed, progress=progress or False, command_line=command_line, write_report=True)
+                              activate=True, seed=cfg.seed, progress=progress or False, command_line=command_line, write_report=True,
+                              confirm=confirm)
         out = {"table_id": r["table_id"], "table": r["table"], "report": r["report"], "runs": [Path(d).name for d in r["runs"]],
                "run_dirs": list(r["runs"]), "simulated_s": r.get("simulated_s", 0.0)}
         if "active_before" in r:  # what `campaign discard` makes active again
@@ -146,7 +149,7 @@ def step_functions(context, spec, cfg, *, progress=None, command_line=None, exec
                                protocol_file=Path(pfile) if pfile else None, seed=cfg.seed, backend=spec.backend,
                                tag=state["campaign_id"].split("-", 2)[-1], command_line=command_line,
                                progress=progress or False,
-                               report_info={"campaign": state["campaign_id"]}, device_spec=spec, repeats=cfg.repeats,
+                               report_info={"campaign": state["campaign_id"]}, device_spec=spec, repeats=cfg.repeats, yes=yes,
                                executor=executor if not spec.is_hardware else None, observer=ids["observer"],
                                friction_table=ids["friction_table"], resume=resume, on_start=started)
             return {"report": r["report"], "report_id": r["report_id"], "runs": r["runs"], "run_dirs": r["run_dirs"],
@@ -157,6 +160,21 @@ def step_functions(context, spec, cfg, *, progress=None, command_line=None, exec
 
     return {"friction": friction, "observer": observer, "step": validation("step"), "spring": validation("spring"),
             "mass": validation("mass")}
+
+
+#: asked before the first validation step of a hardware campaign whose friction step had the links off
+REATTACH_PROMPT = ("The validations need the closed chain: put the second link of every leg and the end effector back on, "
+                   "as before the friction identification. Done?")
+
+
+def _campaign_runs(context, state) -> bool:
+    """Did any run of this campaign start (a run folder tagged with its id)?"""
+    tag = str(state.get("campaign_id", "")).split("-", 2)[-1]
+    runs = Path(context.data_dir) / "runs"
+    try:
+        return bool(tag) and runs.is_dir() and any(d.name.endswith(tag) or f"-{tag}" in d.name for d in runs.iterdir())
+    except OSError:
+        return True
 
 
 def run_campaign(
@@ -172,13 +190,21 @@ def run_campaign(
     command_line=None,
     functions: dict[str, Callable] | None = None,
     executor=None,
+    yes: bool = False,
+    confirm: Callable[[str], bool] | None = None,
 ) -> dict[str, Any]:
     """Run (or resume) a campaign and write its report; returns the campaign id, its folder,
     the report, per-step wall times and the changes against the baseline.
 
     ``resume``: True for the newest unfinished campaign (of ``campaign_file`` if given), or a
     campaign id (prefix). ``repeats``: runs per validation condition (default: the file's,
-    5). Every input is checked before a campaign folder is created."""
+    5). Every input is checked before a campaign folder is created.
+
+    On hardware ``confirm(question) -> bool`` asks the operator (``yes``: the motor-enable
+    questions of the validations are not asked): the friction step asks that the second links
+    are off, and before the first validation step of a campaign with a friction step it asks
+    that they are back on (:data:`REATTACH_PROMPT`). A new campaign refused at its first
+    question leaves no campaign behind (nothing ran)."""
     from dataclasses import replace
 
     from munin_cli.engine import active_friction_table, active_observer
@@ -240,7 +266,17 @@ def run_campaign(
     done_before = sum(weights.get(k, 0.0) for k in state.get("order", [])
                       if state.get("steps", {}).get(k, {}).get("status") == "done") / total_w  # a resumed campaign's
     prog = Progress(f"campaign {state['campaign_id']}", total=n, unit="steps", done_before=done_before) if show_progress else None
-    fns = functions or step_functions(context, spec, cfg, progress=prog, command_line=command_line, executor=executor)
+    if spec.is_hardware and confirm is None:
+        raise InputError("confirm: a campaign on hardware asks the operator at its steps (links off, links on); give it a way to ask")
+    if confirm is not None and prog is not None:  # the questions on a terminal without the live bar redrawn over them
+        ask_plain = confirm
+
+        def confirm(text: str) -> bool:
+            with prog.paused():
+                return ask_plain(text)
+    fns = functions or step_functions(context, spec, cfg, progress=prog, command_line=command_line, executor=executor, yes=yes,
+                                      confirm=confirm)
+    reattach = {"asked": not (spec.is_hardware and any(s.kind == "friction" for s in cfg.steps))}
     starts, acc = {}, 0.0
     for st_ in cfg.steps:
         starts[st_.kind] = acc / total_w
@@ -249,6 +285,11 @@ def run_campaign(
 
     def in_part(kind, fn):
         def run_step(step, state_):
+            if kind in ("step", "spring", "mass") and not reattach["asked"]:  # the friction step had the links off
+                reattach["asked"] = True
+                if not confirm(REATTACH_PROMPT):
+                    raise Declined("campaign on hardware: not confirmed that the second links are back on; the validations "
+                                   "need the closed chain")
             if prog is None:
                 return fn(step, state_)
             prog.prefix = f"[{step.index + 1}/{n}] {kind}: "
@@ -282,9 +323,14 @@ def run_campaign(
         if prog is not None:
             prog.close()
         raise Interrupted(_interrupted_text(cdir, state, exc)) from None
-    except BaseException:
+    except BaseException as exc:
         if prog is not None:
             prog.close()
+        if found is None and isinstance(exc, Declined) and not any(
+                v.get("status") == "done" or v.get("outputs") for v in state.get("steps", {}).values()) and not _campaign_runs(context, state):
+            import shutil
+
+            shutil.rmtree(cdir, ignore_errors=True)  # refused before anything ran: no campaign to resume or discard
         raise
     out: dict[str, Any] = {
         "campaign_id": state["campaign_id"],

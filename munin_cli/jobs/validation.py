@@ -382,6 +382,14 @@ def _run_and_report(protocol, mod, plans, kept, params, data_dir, reports_dir, p
 
         prompt = lambda msg: print(f"munin: operator: {msg}", file=sys.stderr, flush=True)  # noqa: E731
         confirm = hardware_confirm(yes, what=f"run the {protocol} validation (motors enabled)")
+        if prog is not None:  # the question on a terminal without the live bar redrawn over it
+            asked = confirm
+
+            def confirm(device):
+                with prog.paused():
+                    asked(device)
+
+            confirm.check = asked.check
     t0 = time.perf_counter()
     todo = [p for i, p in enumerate(plans) if i not in kept]
     from munin_cli.jobs import costs
