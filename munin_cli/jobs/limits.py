@@ -52,7 +52,7 @@ def explore_limits(context, spec, *, md_kg: Sequence[float], axis: str = "x", de
         observer_store.check_name(design)
         if not (Path(context.observers_dir) / f"{design}.toml").is_file():
             if design != "thesis-default":  # (the store's own error names the file only; the caller gave a design's name)
-                raise InputError(f"design: no observer {design!r} in {context.observers_dir} (munin place-observer --name makes "
+                raise InputError(f"design: no observer {design!r} in {context.observers_dir} (munin place-observer makes "
                                  "one; thesis-default: the thesis' design)")
             obs = ""  # the thesis' design by its name, as compare-designs takes it
     des, des_source = stores.observer(obs, float(params.sample_time))
