@@ -211,6 +211,22 @@ def test_fit_confidence_intervals_cover_the_truth_about_95_percent():
         assert 0.90 <= h / n <= 0.99, (k, h / n)
 
 
+def test_a_fit_without_a_stribeck_peak_does_not_claim_its_speed():
+    """Coulomb + viscous only (static = Coulomb, as on a profile without a Stribeck peak): the
+    Stribeck speed moves nothing, so it has no interval (it was [-13.2, 13.4] rad/s on the
+    ideal profile's fit), and every interval stays inside the parameters' bounds."""
+    rng = np.random.default_rng(3)
+    speeds = np.repeat([0.075, 0.1, 0.13, 0.17, 0.22, 0.28, 0.35, 0.45, 0.6, 0.8, 1.05, 1.4, 1.8], 3)
+    f = pf.fit_direction(speeds, 0.015 + 0.004 * speeds + rng.normal(0, 1e-4, speeds.size))
+    assert f["ok"] and "not identified" in f["note"], f
+    assert all(math.isnan(v) for v in f["stribeck_speed_rad_s_ci95"]), f
+    for name, lo_b, hi_b in zip(pf.FIT_PARAMS, pf.FIT_LOWER, pf.FIT_UPPER):
+        lo, hi = f[name + "_ci95"]
+        assert math.isnan(lo) or lo_b <= lo <= f[name] <= hi <= hi_b, (name, lo, f[name], hi)
+    lo, hi = f["coulomb_Nm_ci95"]
+    assert lo <= 0.015 <= hi + 1e-4  # the Coulomb level is still measured
+
+
 def test_analysis_refuses_a_short_log(tmp_path, munin_device):
     proto = pf.load_protocol(_write(tmp_path, SHORT), munin_device)
     plan = pf.plan(proto)

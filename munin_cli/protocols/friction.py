@@ -479,6 +479,8 @@ def stribeck_magnitude(speed, Fc, Fs, vs, b):
 
 
 FIT_PARAMS = ("coulomb_Nm", "static_Nm", "stribeck_speed_rad_s", "viscous_Nm_s_per_rad")
+#: the fit's bounds per parameter (its confidence intervals stay inside them)
+FIT_LOWER, FIT_UPPER = (0.0, 0.0, 1e-3, 0.0), (math.inf, math.inf, 10.0, math.inf)
 
 
 @dataclass
@@ -603,7 +605,7 @@ def fit_direction(speeds: np.ndarray, torques: np.ndarray) -> dict[str, Any]:
             s,
             y,
             p0=p0,
-            bounds=([0.0, 0.0, 1e-3, 0.0], [np.inf, np.inf, 10.0, np.inf]),
+            bounds=(list(FIT_LOWER), list(FIT_UPPER)),
             maxfev=20000,
         )
     except (RuntimeError, ValueError) as exc:
@@ -614,9 +616,17 @@ def fit_direction(speeds: np.ndarray, torques: np.ndarray) -> dict[str, Any]:
     tq = t_quantile(dof, 0.95) if dof > 0 else math.inf
     se = np.sqrt(np.clip(np.diag(pcov), 0, np.inf)) if np.all(np.isfinite(pcov)) else np.full(4, math.inf)
     res.update(ok=True, message="", rms_residual_Nm=float(np.sqrt(np.mean(resid**2))), dof=int(dof))
-    for name, val, e in zip(FIT_PARAMS, popt, se):
+    for name, val, e, lo_b, hi_b in zip(FIT_PARAMS, popt, se, FIT_LOWER, FIT_UPPER):
         res[name] = float(val)
-        res[name + "_ci95"] = [float(val - tq * e), float(val + tq * e)]
+        # (within the parameters' bounds: a torque or a speed below 0 is not a value the model has)
+        res[name + "_ci95"] = [float(max(lo_b, val - tq * e)), float(min(hi_b, val + tq * e))]
+    # the Stribeck speed means something only where there is a Stribeck peak: with static and
+    # Coulomb friction alike it moves nothing, and its interval was e.g. [-13.2, 13.4] rad/s
+    excess = float(popt[1] - popt[0])
+    var = float(pcov[1, 1] + pcov[0, 0] - 2 * pcov[0, 1]) if np.all(np.isfinite(pcov)) else math.inf
+    if not excess - tq * math.sqrt(max(var, 0.0)) > 0.0:
+        res["stribeck_speed_rad_s_ci95"] = [math.nan, math.nan]
+        res["note"] = "no Stribeck peak resolved (static - Coulomb not above 0 at 95 %): its speed is not identified"
     return res
 
 

@@ -82,6 +82,8 @@ def joint_figure(st: StoredTable, j: int) -> Figure:
 
 def _fmt_ci(f: Mapping[str, Any], name: str, scale: float, digits: int) -> str:
     lo, hi = f.get(name + "_ci95", [math.nan, math.nan])
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        return f"{f[name] * scale:.{digits}f} (not identified)"
     return f"{f[name] * scale:.{digits}f} [{lo * scale:.{digits}f}, {hi * scale:.{digits}f}]"
 
 
