@@ -341,3 +341,17 @@ def test_explore_limits_design_by_name(run_cli, tmp_path):
     assert r.exit_code == 0, r.stderr
     out = json.loads(r.stdout.strip().splitlines()[-1])
     assert out["observer"].startswith("thesis defaults") and out["runs"] >= 2, out
+
+
+def test_explore_limits_hardware_options_on_the_simulator(run_cli, tmp_path):
+    """--hold-s, --current-limit and --yes step the map on hardware: given on the simulator they
+    were ignored in silence (now a warning naming them), and a value no device could use is
+    refused wherever it is given."""
+    base = ("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "explore-limits", "--md", "1", "--rays", "2", "--steps", "1")
+    for args, start in ((("--hold-s", "-1"), "munin: error: --hold-s: expected seconds per point"),
+                        (("--current-limit", "0"), "munin: error: --current-limit: expected a current > 0 A")):
+        r = run_cli(*base, *args)
+        assert r.exit_code == 2 and r.stderr.startswith(start), r.stderr
+    r = run_cli(*base, "--hold-s", "1", "--yes")
+    assert r.exit_code == 0, r.stderr
+    assert "munin: warning: --hold-s, --yes: go with --device udp://HOST:PORT" in r.stderr, r.stderr

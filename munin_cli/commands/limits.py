@@ -9,6 +9,7 @@ import typer
 
 from munin_cli.commands.common import DeviceFileOption, DeviceOption, JsonOption, SchedulerOption, WorkersOption, ctx_obj, parse_vector
 from munin_cli.commands.common import print_json, resolve_device, with_options
+from munin_cli.errors import InputError
 
 
 def register(app: typer.Typer) -> None:
@@ -44,6 +45,18 @@ def register(app: typer.Typer) -> None:
         c = ctx_obj(ctx)
         spec = resolve_device(device, device_file, c)
         mds = [float(v) for v in parse_vector(md, len(md.split(",")), "--md", names="desired masses [kg], comma-separated")]
+        import math
+
+        if not (math.isfinite(hold_s) and 0 < hold_s <= 600):
+            raise InputError(f"--hold-s: expected seconds per point in (0, 600], got {hold_s!r}")
+        if not (math.isfinite(current_limit) and current_limit > 0):
+            raise InputError(f"--current-limit: expected a current > 0 A, got {current_limit!r}")
+        given = [o for o, v, d in (("--hold-s", hold_s, 3.0), ("--current-limit", current_limit, 1.0), ("--yes", yes, False)) if v != d]
+        if given and not spec.is_hardware:  # (they were ignored in silence)
+            from munin_cli.errors import warn
+
+            warn(f"{', '.join(given)}: {'go' if len(given) > 1 else 'goes'} with --device udp://HOST:PORT (stepping the map on the "
+                 "hardware); ignored on the simulator")
         from munin_cli.progress import Progress
 
         # the project's progress (a bar on a terminal, plain lines otherwise or with --quiet);
