@@ -80,6 +80,21 @@ def short_mass_protocol(tmp: Path, md_kg=(0.5, 1.0), duration_s: float = 2.0, na
     return p
 
 
+def stored_friction_table(friction_dir: Path, tag: str = "test", *, activate: bool = False) -> str:
+    """A small friction table (4 joints, 4 velocities, 10 mN m s/rad) stored in
+    ``friction_dir`` (made active if ``activate``); returns its id."""
+    import pandas as pd
+
+    from munin_cli import friction_store
+
+    rows = pd.DataFrame([{"joint": j, "velocity_rad_s": v, "torque_Nm": 0.01 * v, "spread_Nm": 1e-4, "kept": True}
+                         for j in (1, 2, 3, 4) for v in (-1.0, -0.1, 0.1, 1.0)])
+    tid = friction_store.save_table(friction_dir, rows, {"device": {"name": "munin"}}, tag=tag).id
+    if activate:
+        friction_store.activate(friction_dir, tid)
+    return tid
+
+
 def run_protocol_plans(plans, params, data_dir, *, profile: str = "realistic", protocol_file="", safety=None, seed: int = 0):
     """Bind a protocol's plans to the simulator and the active stores of ``data_dir`` (as
     ``munin validate`` does), execute them, and return the run folders (a run that does not

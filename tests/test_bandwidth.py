@@ -100,14 +100,10 @@ def test_validate_bandwidth_takes_the_friction_table_option(run_cli, tmp_path, s
     the active table, or none) and the no-table warning never came."""
     import json
 
-    import pandas as pd
-
-    from munin_cli import friction_store
+    from conftest import stored_friction_table
 
     d = tmp_path / "d"
-    rows = pd.DataFrame([{"joint": j, "velocity_rad_s": v, "torque_Nm": 0.01 * v, "spread_Nm": 1e-4, "kept": True}
-                         for j in (1, 2, 3, 4) for v in (-1.0, -0.1, 0.1, 1.0)])
-    tid = friction_store.save_table(d / "friction", rows, {"device": {"name": "munin"}}, tag="bw").id  # stored, not active
+    tid = stored_friction_table(d / "friction", "bw")  # stored, not active
     base = ("--data-dir", d, "--reports-dir", tmp_path / "r", "validate", "--protocol", "bandwidth", "--profile", "ideal",
             "--protocol-file", short_file, "--workers", "1", "--json")
     r = run_cli(*base, "--friction-table", tid)

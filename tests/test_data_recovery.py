@@ -10,15 +10,10 @@ import tomllib
 from pathlib import Path
 
 import pytest
+from conftest import short_mass_protocol
 
 from munin_cli import logs
 
-
-
-def _short_mass(tmp: Path) -> Path:
-    from conftest import short_mass_protocol
-
-    return short_mass_protocol(tmp)
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +21,7 @@ def validation(tmp_path_factory, munin_device):
     from munin_cli.jobs.validation import run_validation
 
     d = tmp_path_factory.mktemp("val")
-    pf = _short_mass(d)
+    pf = short_mass_protocol(d)
     out = run_validation("mass", munin_device, d, d / "reports", profile="ideal", protocol_file=pf, friction_table="")
     return d, out
 

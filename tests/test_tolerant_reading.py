@@ -12,6 +12,7 @@ import shutil
 from pathlib import Path
 
 import pytest
+from conftest import short_mass_protocol
 
 from munin_cli import friction_store, logs
 from munin_cli.control import observer_store
@@ -137,18 +138,12 @@ def test_odd_run_arguments_are_exit_2(tmp_path, run_cli, target):
         assert "Traceback" not in res.stderr and res.stderr.startswith("munin: error: ")
 
 
-def _short_mass(tmp: Path) -> Path:
-    from conftest import short_mass_protocol
-
-    return short_mass_protocol(tmp)
-
-
 @pytest.fixture(scope="module")
 def validation(tmp_path_factory, munin_device):
     from munin_cli.jobs.validation import run_validation
 
     d = tmp_path_factory.mktemp("val")
-    pf = _short_mass(d)
+    pf = short_mass_protocol(d)
     out = run_validation("mass", munin_device, d, d / "reports", profile="ideal", protocol_file=pf)
     return d, out
 

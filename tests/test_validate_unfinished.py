@@ -12,15 +12,10 @@ import tomllib
 from pathlib import Path
 
 import pytest
+from conftest import short_mass_protocol
 
 from munin_cli import logs
 
-
-
-def _short_mass(tmp: Path) -> Path:
-    from conftest import short_mass_protocol
-
-    return short_mass_protocol(tmp)
 
 
 @pytest.fixture(scope="module")
@@ -28,7 +23,7 @@ def validation(tmp_path_factory, munin_device):
     from munin_cli.jobs.validation import run_validation
 
     d = tmp_path_factory.mktemp("val")
-    pf = _short_mass(d)
+    pf = short_mass_protocol(d)
     out = run_validation("mass", munin_device, d, d / "reports", profile="ideal", protocol_file=pf)
     return d, out
 
@@ -127,7 +122,7 @@ def test_a_run_stopped_early_stops_the_validation_unless_include_unfinished(run_
     written and names both stopped runs as unfinished."""
     dev = tmp_path / "dev.toml"
     dev.write_text(device_text + "\n[safety]\nmax_speed_m_s = 0.26\n")
-    pf = _short_mass(tmp_path)
+    pf = short_mass_protocol(tmp_path)
     args = ["--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "validate", "--protocol", "mass", "--protocol-file", pf,
             "--device-file", dev, "--profile", "ideal"]
     res = run_cli(*args)

@@ -143,13 +143,9 @@ def test_a_resume_takes_the_friction_table_it_started_with_and_refuses_another(t
     state = tomllib.loads(state_file.read_text())
     assert state["friction_table"] == "" and state["no_compensation_asked"] is True
     jv._write_state(d, {**state, "status": "interrupted"})
-    import pandas as pd
+    from conftest import stored_friction_table
 
-    from munin_cli import friction_store
-
-    rows = pd.DataFrame([{"joint": j, "velocity_rad_s": v, "torque_Nm": 0.01 * v, "spread_Nm": 1e-4, "kept": True}
-                         for j in (1, 2, 3, 4) for v in (-1.0, -0.1, 0.1, 1.0)])
-    other = friction_store.save_table(d / "friction", rows, {"device": {"name": "munin"}}, tag="other").id
+    other = stored_friction_table(d / "friction", "other")
     r = run_cli(*base, "--resume", "--id", vid, "--friction-table", other)
     assert r.exit_code == 2 and r.stderr.startswith(f"munin: error: --friction-table: validation {vid} runs with friction_table ''"), r.stderr
     for extra in (("--friction-table", "none"), ()):  # the same value, or none given

@@ -20,6 +20,8 @@ from munin_cli.control.observer import ESTIMATORS, FILTER_MODES, LAWS, ObserverD
 from munin_cli.errors import InputError
 
 ACTIVE_FILE = "ACTIVE"
+#: the thesis' design by name, with no observer file (compare-designs, explore-limits, limits files)
+THESIS_DEFAULT = "thesis-default"
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
 

@@ -167,16 +167,6 @@ REATTACH_PROMPT = ("The validations need the closed chain: put the second link o
                    "as before the friction identification. Done?")
 
 
-def _campaign_runs(context, state) -> bool:
-    """Did any run of this campaign start (a run folder tagged with its id)?"""
-    tag = str(state.get("campaign_id", "")).split("-", 2)[-1]
-    runs = Path(context.data_dir) / "runs"
-    try:
-        return bool(tag) and runs.is_dir() and any(d.name.endswith(tag) or f"-{tag}" in d.name for d in runs.iterdir())
-    except OSError:
-        return True
-
-
 def run_campaign(
     context,
     spec,
@@ -326,8 +316,9 @@ def run_campaign(
     except BaseException as exc:
         if prog is not None:
             prog.close()
+        # (a question is asked before its step's runs: a campaign with no step done has made none)
         if found is None and isinstance(exc, Declined) and not any(
-                v.get("status") == "done" or v.get("outputs") for v in state.get("steps", {}).values()) and not _campaign_runs(context, state):
+                v.get("status") == "done" or v.get("outputs") for v in state.get("steps", {}).values()):
             import shutil
 
             shutil.rmtree(cdir, ignore_errors=True)  # refused before anything ran: no campaign to resume or discard

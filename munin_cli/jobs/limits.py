@@ -13,6 +13,7 @@ from typing import Any, Sequence
 import numpy as np
 import pandas as pd
 
+from munin_cli.control.observer_store import THESIS_DEFAULT
 from munin_cli.errors import InputError, SafetyStop
 
 
@@ -50,11 +51,11 @@ def explore_limits(context, spec, *, md_kg: Sequence[float], axis: str = "x", de
     stores = Stores(Path(context.data_dir))
     if design:
         observer_store.check_name(design)
-        if not (Path(context.observers_dir) / f"{design}.toml").is_file():
-            if design != "thesis-default":  # (the store's own error names the file only; the caller gave a design's name)
-                raise InputError(f"design: no observer {design!r} in {context.observers_dir} (munin place-observer makes "
-                                 "one; thesis-default: the thesis' design)")
-            obs = ""  # the thesis' design by its name, as compare-designs takes it
+        if not (Path(context.observers_dir) / f"{design}.toml").is_file() and design != THESIS_DEFAULT:
+            # (the store's own error names the file only; the caller gave a design's name)
+            raise InputError(f"design: no observer {design!r} in {context.observers_dir} (munin place-observer makes "
+                             f"one; {THESIS_DEFAULT}: the thesis' design)")
+        obs = _store_name(context, design)
     des, des_source = stores.observer(obs, float(params.sample_time))
     fric = active_friction_table(context.data_dir)
     t0 = time.perf_counter()
@@ -131,7 +132,7 @@ def explore_limits(context, spec, *, md_kg: Sequence[float], axis: str = "x", de
     rid, rdir = new_report_dir(context.reports_dir, "zwidth", axis)
     lim = limits_store.save(Path(context.data_dir) / "limits", {
         "axis": axis, "device": {"name": params.name, "file": str(params.source), "sha256": params.sha256},
-        "profile": profile, "observer": obs or "thesis-default", "safety": zw.SAFETY, "report": str(rdir),
+        "profile": profile, "observer": obs or THESIS_DEFAULT, "safety": zw.SAFETY, "report": str(rdir),
         "md_kg": md_kg, "phi_deg": [float(math.degrees(a)) for a in angles],
         "r_allowed": [[zw.SAFETY * float(bnd[(bnd.md_kg == md) & (bnd.ray == k)].r_sim_stable.iloc[0]) for k in range(rays)] for md in md_kg],
         "kp_ref": zw.KP_REF[i], "kd_ref": zw.KD_REF[i],
@@ -143,6 +144,14 @@ def explore_limits(context, spec, *, md_kg: Sequence[float], axis: str = "x", de
     return {"report": str(rdir), "report_id": rid, "limits": str(lim), "points": pts, "boundary": bnd, "box": box, **info,
             "runs_per_s": len(pts) / t_sim if t_sim > 0 else math.nan}
 
+
+
+def _store_name(context, name: str) -> str:
+    """The observer store's name of a design name: ``""`` (the thesis' design) for
+    :data:`THESIS_DEFAULT` unless an observer file has that name."""
+    if name == THESIS_DEFAULT and not (Path(context.observers_dir) / f"{name}.toml").is_file():
+        return ""
+    return name
 
 
 def _same_design(a: dict, b: dict) -> bool:
@@ -170,13 +179,13 @@ def map_design_mismatch(zmap, observer: str, data_dir, sample_time_s: float) -> 
     recorded = zmap.get("observer")
     if recorded is None:
         return None
-    name = observer or "thesis-default"
+    name = observer or THESIS_DEFAULT
     if recorded == name:
         return None
     stores = Stores(Path(data_dir))
     mine, _ = stores.observer(observer, float(sample_time_s))
     try:
-        theirs, _ = stores.observer("" if recorded == "thesis-default" else recorded, float(sample_time_s))
+        theirs, _ = stores.observer("" if recorded == THESIS_DEFAULT else recorded, float(sample_time_s))
     except InputError:
         theirs = None
     if theirs is not None and _same_design(theirs.to_dict(), mine.to_dict()):
@@ -214,9 +223,7 @@ def step_hardware(context, spec, *, md_kg, axis: str, design: str | None = None,
     i = ("theta", "x", "y").index(axis)
     mds = [float(m) for m in zmap["md_kg"]]
     params = spec.params
-    obs = design if design is not None else active_observer(context.data_dir)
-    if obs == "thesis-default" and not (Path(context.observers_dir) / "thesis-default.toml").is_file():
-        obs = ""  # the thesis' design by its name
+    obs = _store_name(context, design if design is not None else active_observer(context.data_dir))
     mismatch = map_design_mismatch(zmap, obs, context.data_dir, float(params.sample_time))
     if mismatch:  # its radii are another design's: stepping them would judge gains this design was never mapped for
         raise InputError(f"design: {mismatch}: the map's radii do not hold for it (map this design on the simulator first)")
