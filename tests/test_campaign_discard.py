@@ -122,6 +122,34 @@ def test_discard_when_the_stores_before_are_gone_leaves_none_active(lab):
     assert lab["active"]() == (None, None)
 
 
+def test_discarding_an_earlier_campaign_first_does_not_bring_its_stores_back(lab):
+    """Campaign A replaced the stores active before it, campaign B replaced A's. Discarding A
+    (B's stay active), then B, makes the stores from before A active again, not A's: B's
+    record of what to restore is moved past the discarded A."""
+    from munin_cli.protocols import campaign as pc
+
+    table0, obs0 = _before(lab)
+    a = lab["campaign"](["friction", "observer"], "a")
+    b = lab["campaign"](["friction", "observer"], "b")
+    _, st_b = pc.find_campaign(lab["data"], b["campaign_id"])
+    assert st_b["steps"]["friction"]["outputs"]["active_before"] == a["stores"]["friction_table"]
+    assert st_b["steps"]["observer"]["outputs"]["active_before"] == a["stores"]["observer"]
+    pinned = dict(st_b.get("stores", {}))
+    code, text, err = lab["cli"]("campaign", "discard", a["campaign_id"])
+    assert code == 0, err
+    assert lab["active"]() == (b["stores"]["friction_table"], b["stores"]["observer"])
+    _, st_b = pc.find_campaign(lab["data"], b["campaign_id"])
+    assert st_b["steps"]["friction"]["outputs"]["active_before"] == table0
+    assert st_b["steps"]["observer"]["outputs"]["active_before"] == obs0
+    assert dict(st_b.get("stores", {})) == pinned  # the stores its steps use are untouched
+    code, text, err = lab["cli"]("campaign", "discard", b["campaign_id"])
+    assert code == 0, err
+    lines = text.strip().splitlines()
+    assert lines[1] == f"friction table: {table0} is active again, as before the campaign (its {b['stores']['friction_table']} was active)"
+    assert lines[2] == f"observer: {obs0} is active again, as before the campaign (its {b['stores']['observer']} was active)"
+    assert lab["active"]() == (table0, obs0)
+
+
 def test_discard_keeps_a_store_made_active_after_the_campaign(lab):
     table0, obs0 = _before(lab)
     out = lab["campaign"](["observer"], "o")

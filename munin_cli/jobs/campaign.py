@@ -427,8 +427,53 @@ def discard_campaign(context, ref: str) -> dict[str, Any]:
     _, st = found
     cid = str(st.get("campaign_id", ""))
     stores = {key: _give_up_store(context, st, key, step, output, words) for key, step, output, words in _STORES}
+    _splice_out(context, st)
     pc.discard(context.data_dir, cid)  # after the stores: a failure above leaves the state that says what to restore
     return {"campaign_id": cid, "stores": stores}
+
+
+def _recorded_before(st, key: str, step: str) -> tuple[str, str | None]:
+    """What a campaign made active in ``step`` ("" none) and what it recorded as active before
+    (None: not recorded), as :func:`_give_up_store` reads them."""
+    rec = st.get("steps", {}).get(step, {})
+    outputs = rec.get("outputs", {}) if rec.get("status") == "done" else {}
+    made = str(outputs.get(dict((k, o) for k, _, o, _ in _STORES)[key], "") or "")
+    if "active_before" in outputs:
+        return made, str(outputs["active_before"])
+    if key in st.get("stores", {}):
+        return made, str(st["stores"][key])
+    return made, None
+
+
+def _splice_out(context, st) -> None:
+    """Take a discarded campaign out of the chain of "active before" records: a later campaign
+    that made its own store active while this one's was active recorded this one's as the one
+    to restore; it now records what this one had replaced, so that discarding it does not make
+    a discarded campaign's table or observer active again (the later campaign's step record
+    gets ``active_before``; its pinned ``stores`` are what its steps use and stay). Left as it
+    is where this campaign's own "before" is not known."""
+    from munin_cli.protocols import campaign as pc
+
+    cid = str(st.get("campaign_id", ""))
+    swaps = {}
+    for key, step, _, _ in _STORES:
+        made, before = _recorded_before(st, key, step)
+        if made and before is not None and before != made:
+            swaps[key] = (step, made, before)
+    if not swaps:
+        return
+    for other in pc.list_campaigns(context.data_dir):
+        oid = str(other.get("campaign_id", ""))
+        if oid == cid:
+            continue
+        changed = False
+        for key, (step, made, before) in swaps.items():
+            o_made, o_before = _recorded_before(other, key, step)
+            if o_made and o_made != made and o_before == made:
+                other["steps"][step].setdefault("outputs", {})["active_before"] = before
+                changed = True
+        if changed:
+            pc.write_state(pc.campaigns_dir(context.data_dir) / oid, other)
 
 
 def _give_up_store(context, st, key: str, step: str, output: str, words: str) -> dict[str, Any]:
