@@ -98,7 +98,6 @@ class Stores:
     def observer(self, name: str, sample_time_s: float):
         """``(design, source)`` of an observer name (``""``: the thesis' default design)."""
         from munin_cli.control import observer_store
-        from munin_cli.control.observer import design_observer
 
         key = (name, float(sample_time_s))
         if key not in self._observers:
@@ -106,7 +105,7 @@ class Stores:
                 d = Path(self.data_dir) / "observers"
                 self._observers[key] = (observer_store.load_named(d, name), str(d / f"{name}.toml"))
             else:
-                self._observers[key] = (design_observer(sample_time_s, name="thesis-default"), "thesis defaults (no observer file)")
+                self._observers[key] = observer_store.thesis_default(sample_time_s)
         return self._observers[key]
 
     def for_plan(self, plan: RunPlan):
@@ -379,12 +378,10 @@ def _session(plan: RunPlan, params, observer, friction, *, runs_dir, data_dir, c
         )
         sup = Supervisor(params, limits, decoupled=plan.device.decoupled or not plan.device.homed, sample_time_s=device.sample_time_s)
         lead = plan.controller.lead_in_s if isinstance(plan.controller, AdmittancePlan) and plan.device.is_hardware else 0.0
-        tick = None
-        if progress is not None:
-            def tick(k, n, _i=index, _c=controller):
-                progress(_i, k, n, _c)
+        def tick(k, n, _i=index, _c=controller):
+            progress(_i, k, n, _c)
         res = run_session(device, session_ctl, duration_s=plan.duration_s + lead, writer=writer, supervisor=sup,
-                          actions=actions, pacer=extras["pacer"], progress=tick, progress_every=progress_every)
+                          actions=actions, pacer=extras["pacer"], progress=tick if progress is not None else None, progress_every=progress_every)
     except BaseException as exc:
         if writer is not None and not writer.closed:
             code = 130 if isinstance(exc, KeyboardInterrupt) else getattr(exc, "exit_code", 1)

@@ -21,7 +21,6 @@ from __future__ import annotations
 import datetime as _dt
 import io
 import os
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping

@@ -22,9 +22,7 @@ from munin_cli.control.observer import design_observer
 from munin_cli.control.predict import coupled_spring_mode
 from munin_cli.device.sim_device import open_sim_device
 from munin_cli.model.dynamics import MuninModel
-from munin_cli.model.friction import FrictionTable
 from munin_cli.sim.environment import Environment, Spring, StepWrench
-from munin_cli.sim.profiles import load_profile
 
 THESIS_MD = (6.39e-5, 0.2, 0.2)  # eq 6-7
 THESIS_KD = (0.0023, 11.3, 11.3)  # eq 6-6

@@ -3,7 +3,6 @@ simulator's true wrench (H1 over whole multisine periods) agrees with the predic
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np

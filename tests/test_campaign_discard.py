@@ -7,7 +7,6 @@ from __future__ import annotations
 import contextlib
 import io
 import json
-import tomllib
 from pathlib import Path
 
 import pytest

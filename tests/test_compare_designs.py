@@ -8,7 +8,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import pytest
 
 from munin_cli.control import observer_store
 from munin_cli.control.designs import make_design

@@ -16,7 +16,7 @@ import pytest
 from conftest import REPO_ROOT
 
 from munin_cli import logs
-from munin_cli.plan import RunPlan, from_dict, plan_of
+from munin_cli.plan import from_dict, plan_of
 
 PACKAGE = REPO_ROOT / "munin_cli"
 

@@ -7,7 +7,6 @@ file."""
 from __future__ import annotations
 
 import json
-import math
 import shutil
 from pathlib import Path
 

@@ -37,7 +37,6 @@ def _build(rv, protocol: str, run_dirs, dest: Path, info: dict, *, created: bool
     import shutil
 
     from munin_cli.errors import MuninError
-    from munin_cli.protocols.common import load_runs
 
     try:
         built = rv.build(protocol, run_dirs, dest, info=info)

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import math
 import re
-import tomllib
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -22,7 +21,22 @@ from munin_cli.errors import InputError
 ACTIVE_FILE = "ACTIVE"
 #: the thesis' design by name, with no observer file (compare-designs, explore-limits, limits files)
 THESIS_DEFAULT = "thesis-default"
+#: where the thesis' design comes from when no observer file is used (run.toml, reports)
+THESIS_DEFAULT_SOURCE = "thesis defaults (no observer file)"
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+
+
+def thesis_default(sample_time_s: float) -> tuple[ObserverDesign, str]:
+    """The thesis' design (no observer file) and where it came from."""
+    return design_observer(sample_time_s, name=THESIS_DEFAULT), THESIS_DEFAULT_SOURCE
+
+
+def store_name(observers_dir: str | Path, name: str) -> str:
+    """The store's name of a design name given by a user: ``""`` (the thesis' design, no
+    file) for :data:`THESIS_DEFAULT` unless an observer file has that name."""
+    if name == THESIS_DEFAULT and not (Path(observers_dir) / f"{name}.toml").is_file():
+        return ""
+    return name
 
 
 def check_name(name: str) -> str:
@@ -253,6 +267,6 @@ def load_active(observers_dir: Path, sample_time_s: float, *, default_if_missing
     if name is None:
         if not default_if_missing:
             raise InputError(f"{observers_dir}: no active observer; run `munin place-observer`")
-        return design_observer(sample_time_s, name="thesis-default"), "thesis defaults (no observer file)"
+        return thesis_default(sample_time_s)
     path = observers_dir / f"{name}.toml"
     return load(path), str(path)

@@ -26,7 +26,6 @@ numbers) are stateful and live in :class:`SequenceFilter`.
 
 from __future__ import annotations
 
-import hashlib
 import hmac
 import math
 import struct

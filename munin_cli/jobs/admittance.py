@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import math
 import sys
-import time
 from typing import Any
 
 from munin_cli.errors import InputError

@@ -7,6 +7,7 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
+from munin_cli.control.observer_store import THESIS_DEFAULT, store_name
 from munin_cli.errors import InputError
 
 UDP_REFUSAL = ("bandwidth: the protocol needs the true wrench, which only the simulator has "
@@ -48,7 +49,7 @@ def run_bandwidth(params, data_dir: Path, reports_dir: Path, *, profile: str = "
                              group=logs.make_run_id(bw.NAME, tag, logs.utc_now()), executor=executor)
     res = bw.analyze(runs, cfg, params=params)
     rid, out = new_report_dir(reports_dir, bw.NAME, tag)
-    built = rb.write(res, out, {"observer": observer or "thesis-default", "profile": profile, "seed": seed, "friction_table": friction_id,
+    built = rb.write(res, out, {"observer": observer or THESIS_DEFAULT, "profile": profile, "seed": seed, "friction_table": friction_id,
                                 "protocol_file": str(pf)})
     return {"protocol": bw.NAME, "report": str(out), "report_id": rid, "runs": [r.run_id for r in results],
             "results": res.tables["bandwidth"].to_dict(orient="records"), "tables": res.tables, "files": built["files"],
@@ -98,7 +99,6 @@ def compare_designs(params, data_dir: Path, reports_dir: Path, designs: Sequence
     figure: rendered frequency error per Md, added damping, bandwidth, rest noise, step-test
     cross-coupling and overshoot, spring-test static error, tick cost. ``progress(i, n, design,
     protocol)`` is called before each protocol of each design."""
-    import numpy as np
     import pandas as pd
 
     from munin_cli import logs
@@ -115,12 +115,12 @@ def compare_designs(params, data_dir: Path, reports_dir: Path, designs: Sequence
     mods = {"mass": mass, "bandwidth": bw, "step": step, "spring": spring}
     rows, mass_rows = [], []
     for i_design, name in enumerate(designs):
-        obs = "" if name in ("", "thesis-default") else name
+        obs = store_name(Path(data_dir) / "observers", name)
         design, _ = stores.observer(obs, float(params.sample_time))
-        row: dict = {"design": name or "thesis-default", "estimator": design.estimator, "law": design.law}
+        row: dict = {"design": name or THESIS_DEFAULT, "estimator": design.estimator, "law": design.law}
         for key, mod in mods.items():
             if progress is not None:
-                progress(i_design, len(designs), name or "thesis-default", key)
+                progress(i_design, len(designs), name or THESIS_DEFAULT, key)
             pf = Path(files[key]) if files[key] is not None else default_protocol_file(mod.NAME)
             cfg = mod.load_config(pf)
             _, runs = _execute(mod, cfg, pf, params, data_dir, profile=profile, seed=seed, observer=obs, friction_id=friction_id,

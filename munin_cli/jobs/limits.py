@@ -13,7 +13,7 @@ from typing import Any, Sequence
 import numpy as np
 import pandas as pd
 
-from munin_cli.control.observer_store import THESIS_DEFAULT
+from munin_cli.control.observer_store import THESIS_DEFAULT, store_name
 from munin_cli.errors import InputError, SafetyStop
 
 
@@ -55,7 +55,7 @@ def explore_limits(context, spec, *, md_kg: Sequence[float], axis: str = "x", de
             # (the store's own error names the file only; the caller gave a design's name)
             raise InputError(f"design: no observer {design!r} in {context.observers_dir} (munin place-observer makes "
                              f"one; {THESIS_DEFAULT}: the thesis' design)")
-        obs = _store_name(context, design)
+        obs = store_name(context.observers_dir, design)
     des, des_source = stores.observer(obs, float(params.sample_time))
     fric = active_friction_table(context.data_dir)
     t0 = time.perf_counter()
@@ -146,14 +146,6 @@ def explore_limits(context, spec, *, md_kg: Sequence[float], axis: str = "x", de
 
 
 
-def _store_name(context, name: str) -> str:
-    """The observer store's name of a design name: ``""`` (the thesis' design) for
-    :data:`THESIS_DEFAULT` unless an observer file has that name."""
-    if name == THESIS_DEFAULT and not (Path(context.observers_dir) / f"{name}.toml").is_file():
-        return ""
-    return name
-
-
 def _same_design(a: dict, b: dict) -> bool:
     """Two designs' ``to_dict()`` equal but for the name (floats within 1e-9 relative)."""
     def same(x, y) -> bool:
@@ -223,7 +215,7 @@ def step_hardware(context, spec, *, md_kg, axis: str, design: str | None = None,
     i = ("theta", "x", "y").index(axis)
     mds = [float(m) for m in zmap["md_kg"]]
     params = spec.params
-    obs = _store_name(context, design if design is not None else active_observer(context.data_dir))
+    obs = store_name(context.observers_dir, design if design is not None else active_observer(context.data_dir))
     mismatch = map_design_mismatch(zmap, obs, context.data_dir, float(params.sample_time))
     if mismatch:  # its radii are another design's: stepping them would judge gains this design was never mapped for
         raise InputError(f"design: {mismatch}: the map's radii do not hold for it (map this design on the simulator first)")

@@ -414,8 +414,10 @@ def _run_and_report(protocol, mod, plans, kept, params, data_dir, reports_dir, p
     run_dirs = [by_index[i] for i in range(len(plans))]
     wall_run = time.perf_counter() - t0
     rid, out = new_report_dir(reports_dir, protocol, tag)
+    from munin_cli.control import observer_store
+
     info = {"validation": group, "profile": profile, "seed": seed, "repeats": repeats, "protocol_file": str(pf), "friction_table": friction_id,
-            "observer": observer or "thesis-default", "device": params.name}
+            "observer": observer or observer_store.THESIS_DEFAULT, "device": params.name}
     info.update(report_info or {})
     with prog.part(share, 1.0 - share) if prog is not None else _nothing():
         with including_unfinished(include_unfinished):

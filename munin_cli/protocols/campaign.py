@@ -12,10 +12,9 @@ campaign report read those outputs.
 
 from __future__ import annotations
 
-import datetime as _dt
 import time
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
@@ -101,7 +100,7 @@ def parse(data: Mapping, source: str = "<memory>", text: str = "", base_dir: Pat
         steps.append(CampaignStep(i, kind, settings))
     for k in STEP_KINDS:
         if k in data and k not in kinds:
-            raise r.fail(k, f"a step listed in 'steps' (its settings are given but the step is not run)")
+            raise r.fail(k, "a step listed in 'steps' (its settings are given but the step is not run)")
     return CampaignConfig(source=source, text=text, profile=profile, seed=seed, steps=tuple(steps), baseline=baseline, tag=tag,
                           repeats=repeats)
 

@@ -19,7 +19,6 @@ A scenario sets the start pose, default gains and the environment:
 from __future__ import annotations
 
 import math
-import tomllib
 from pathlib import Path
 
 from munin_cli.errors import InputError

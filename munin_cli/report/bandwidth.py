@@ -6,7 +6,6 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Mapping
 
-import pandas as pd
 
 
 def bode_figure(result, path: Path) -> Path:

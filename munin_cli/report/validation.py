@@ -232,7 +232,6 @@ def step_grid_figure(runs, scale: float, axes_present: Sequence[str]):
                 a_ph.plot(ser["ideal_p"], ser["ideal_v"], "b:", lw=1.3, label="ideal path")
                 a_ph.set_xlim(*xl)
                 a_ph.set_ylim(*yl)
-                kp, kd = s.controller.kp[i], s.controller.kd[i]
             a_t.set_title(f"{axis} step, zeta {zeta:g}: position")
             a_t.set_xlabel("t [s]")
             a_t.set_ylabel(f"p_{axis} [{u}]")

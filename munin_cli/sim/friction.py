@@ -236,7 +236,6 @@ def solve_coupled(us, G, lo, hi, rows, b, hint=None):
     tol_g = [_TOL_G_REL * max(-lo[i], hi[i]) + 1e-15 for i in range(4)]
     free = [lo[i] == 0.0 and hi[i] == 0.0 for i in range(4)]
     fr = [i for i in range(4) if not free[i]]
-    n_fr = len(fr)
 
     def locked_of(s):
         return s.count(STUCK) >= 3
