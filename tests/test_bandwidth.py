@@ -112,3 +112,41 @@ def test_validate_bandwidth_takes_the_friction_table_option(run_cli, tmp_path, s
     r = run_cli(*base, "--friction-table", "none")
     assert r.exit_code == 0, r.stderr
     assert json.loads(r.stdout.strip().splitlines()[-1])["friction_table"] == "" and "no active friction table" not in r.stderr
+
+
+def test_validate_bandwidth_shows_progress(run_cli, tmp_path, short_file, monkeypatch):
+    """Its runs take about 10 s with the default file, and it said nothing on stderr meanwhile
+    (every command that takes more than about 2 s reports, README)."""
+    from munin_cli import progress
+
+    monkeypatch.setattr(progress, "DELAY_S", 0.0)  # the short file's run is over sooner than the 2 s of the default one
+    monkeypatch.setattr(progress, "EVERY_S", 0.1)
+    r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "validate", "--protocol", "bandwidth", "--profile", "ideal",
+                "--protocol-file", short_file, "--friction-table", "none", "--workers", "1", "--json")
+    assert r.exit_code == 0, r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if ln.startswith("munin: validate bandwidth:")]
+    assert any("running:" in ln and "/1 runs" in ln and "elapsed" in ln for ln in lines), r.stderr
+    assert any("building the report" in ln for ln in lines), r.stderr
+    assert lines[-1].startswith("munin: validate bandwidth: done in"), r.stderr
+
+
+@pytest.mark.parametrize("args", [("--repeats", "3"), ("--resume",), ("--resume", "--id", "x"), ("--include-unfinished",)])
+def test_validate_bandwidth_refuses_the_options_it_has_no_use_for(run_cli, tmp_path, args):
+    """--repeats, --resume and --id were accepted and ignored: the protocol ran once per axis,
+    and --resume started a new validation."""
+    r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "validate", "--protocol", "bandwidth", *args)
+    assert r.exit_code == 2, (r.stdout, r.stderr)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"munin: error: {args[0]}: goes with --protocol step, spring or mass"), r.stderr
+    assert not (tmp_path / "d" / "runs").exists()
+
+
+@pytest.mark.parametrize("line", ["repeats = 3", "[compare]\nbandwidth_hz = 1.0"])
+def test_a_bandwidth_file_refuses_keys_it_would_ignore(tmp_path, line):
+    """The file's ``repeats`` and ``[compare]`` were read and never used."""
+    from munin_cli.errors import InputError
+
+    p = tmp_path / "bw.toml"
+    p.write_text((REPO / "protocols" / "bandwidth.toml").read_text() + "\n" + line + "\n")
+    with pytest.raises(InputError, match=f"{p}: key '{line.split()[0].strip('[]')}': expected one of .*unknown key"):
+        bw.load_config(p)

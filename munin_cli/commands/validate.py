@@ -82,8 +82,15 @@ def register(app: typer.Typer) -> None:
         spec = resolve_device(device, device_file, c)
         from munin_cli.engine import make_executor
 
-        if protocol == "bandwidth" and include_unfinished:
-            raise InputError("--include-unfinished: goes with --protocol step, spring or mass (bandwidth runs are not kept unfinished)")
+        if protocol == "bandwidth":  # options the bandwidth protocol has no use for: refused, not ignored
+            why = {"--include-unfinished": "bandwidth runs are not kept unfinished",
+                   "--repeats": "the bandwidth protocol runs once per axis of its file's `axes`",
+                   "--resume": "a bandwidth validation keeps no state to resume: run it again",
+                   "--id": "a bandwidth validation keeps no state to resume: run it again"}
+            for opt, given in (("--include-unfinished", include_unfinished), ("--repeats", repeats is not None),
+                               ("--resume", resume), ("--id", resume_id is not None)):
+                if given:
+                    raise InputError(f"{opt}: goes with --protocol step, spring or mass ({why[opt]})")
         fric = None
         if friction_table is not None:
             from munin_cli import friction_store

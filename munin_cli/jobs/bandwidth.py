@@ -13,13 +13,18 @@ UDP_REFUSAL = ("bandwidth: the protocol needs the true wrench, which only the si
                "(no force sensor on the hardware); run it with --device sim")
 
 
-def _execute(mod, cfg, pf, params, data_dir, *, profile, seed, observer, friction_id, group, executor=None):
+def _execute(mod, cfg, pf, params, data_dir, *, profile, seed, observer, friction_id, group, executor=None, progress=None):
+    """Bind and run ``mod``'s plans on the simulator; ``progress``: a
+    :class:`munin_cli.progress.Progress` fed the runs done (None: nothing shown)."""
     from munin_cli.engine import execute, raise_for
+    from munin_cli.progress import ticks
     from munin_cli.protocols.common import bind, load_runs
 
     plans = bind(mod.plan(cfg), params, backend="sim", profile=profile, seed=seed, observer=observer, friction_table=friction_id,
                  protocol_file=pf, group=group, repeats=1, safety=getattr(cfg, "safety", None) or None)
-    results = execute(plans, data_dir, executor=executor)
+    if progress is not None:
+        progress.phase("running", total=len(plans), unit="runs")
+    results = execute(plans, data_dir, executor=executor, progress=ticks(progress, [p.duration_s for p in plans]))
     for r in results:
         raise_for(r, f"{mod.NAME} segment {r.plan.name}")
     return results, load_runs([r.run_dir for r in results])
@@ -32,6 +37,8 @@ def run_bandwidth(params, data_dir: Path, reports_dir: Path, *, profile: str = "
     ``runs``, ``results`` (rows of the table), ``tables``."""
     from munin_cli import logs
     from munin_cli.engine import active_friction_table, active_observer
+    from munin_cli.jobs import costs
+    from munin_cli.progress import Progress
     from munin_cli.protocols import bandwidth as bw
     from munin_cli.protocols.common import default_protocol_file
     from munin_cli.report import bandwidth as rb
@@ -44,12 +51,22 @@ def run_bandwidth(params, data_dir: Path, reports_dir: Path, *, profile: str = "
     observer = active_observer(data_dir) if observer is None else observer
     friction_id = active_friction_table(data_dir) if friction_table is None else friction_table
     t0 = time.perf_counter()
-    results, runs = _execute(bw, cfg, pf, params, data_dir, profile=profile, seed=seed, observer=observer, friction_id=friction_id,
-                             group=logs.make_run_id(bw.NAME, tag, logs.utc_now()), executor=executor)
-    res = bw.analyze(runs, cfg, params=params)
-    rid, out = new_report_dir(reports_dir, bw.NAME, tag)
-    built = rb.write(res, out, {"observer": observer or "thesis-default", "profile": profile, "seed": seed, "friction_table": friction_id,
-                                "protocol_file": str(pf)})
+    n_axes = len(cfg.axes)  # the runs' share of the job; the rest: reading, analysing, the figure
+    share = costs.run_share(costs.runs_s(n_axes * cfg.duration_s, hardware=False, workers=costs.workers_of(executor),
+                                         per_s=costs.BANDWIDTH_SIM_S_PER_S),
+                            costs.validation_s(n_axes, n_axes * cfg.duration_s, hardware=False)[1])
+    with Progress(f"validate {bw.NAME}") as prog:  # (it said nothing for the 10 s this takes with the default file)
+        with prog.part(0.0, share):
+            results, runs = _execute(bw, cfg, pf, params, data_dir, profile=profile, seed=seed, observer=observer,
+                                     friction_id=friction_id, group=logs.make_run_id(bw.NAME, tag, logs.utc_now()),
+                                     executor=executor, progress=prog)
+        with prog.part(share, 1.0 - share):
+            prog.phase("building the report: analysing")
+            res = bw.analyze(runs, cfg, params=params)
+            prog.phase("building the report: writing it", fraction=0.5)
+            rid, out = new_report_dir(reports_dir, bw.NAME, tag)
+            built = rb.write(res, out, {"observer": observer or "thesis-default", "profile": profile, "seed": seed,
+                                        "friction_table": friction_id, "protocol_file": str(pf)})
     return {"protocol": bw.NAME, "report": str(out), "report_id": rid, "runs": [r.run_id for r in results],
             "results": res.tables["bandwidth"].to_dict(orient="records"), "tables": res.tables, "files": built["files"],
             "friction_table": friction_id, "observer": observer, "wall_s": time.perf_counter() - t0}

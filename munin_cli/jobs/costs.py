@@ -18,6 +18,9 @@ from __future__ import annotations
 
 #: simulating one second of a validation run, per worker (about 50x real time)
 SIM_S_PER_S = 0.02
+#: simulating one second of a bandwidth run (the multisine wrench), per worker: about ten times a
+#: validation run's (2026-12-24: the default file's two 43 s runs in 9-10 s on 2 workers)
+BANDWIDTH_SIM_S_PER_S = 0.2
 #: simulating one second of a friction run (decoupled joints, in the client process)
 FRICTION_SIM_S_PER_S = 0.015
 #: a validation report: fixed part, per run (its rows and traces), per second of log read and analysed

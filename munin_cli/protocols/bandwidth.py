@@ -26,9 +26,9 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
 import pandas as pd
@@ -38,8 +38,9 @@ from munin_cli.plan import RunPlan, ScriptedWrench
 from munin_cli.protocols.common import AXES, ProtocolResult, Reader, W_HAT_COLUMNS, W_TRUE_COLUMNS, read_protocol_file, segment
 
 NAME = "bandwidth"
-_KEYS = ("name", "axes", "f0_Hz", "f1_Hz", "period_s", "n_lines", "periods", "rms", "rest_s", "md", "kd", "kp", "min_coherence",
-         "repeats", "compare")
+#: (no ``repeats`` and no ``[compare]``: one run per axis, and no campaign compares bandwidths; a file
+#: that sets them is refused rather than having them ignored)
+_KEYS = ("name", "axes", "f0_Hz", "f1_Hz", "period_s", "n_lines", "periods", "rms", "rest_s", "md", "kd", "kp", "min_coherence")
 CHECK_HZ = (1.0, 5.0, 10.0)
 JSON_FIELDS = ("axis", "bandwidth_hz", "predicted_bandwidth_hz", "gain_err_1hz_db", "phase_err_1hz_deg", "gain_err_5hz_db",
                "phase_err_5hz_deg", "gain_err_10hz_db", "phase_err_10hz_deg", "max_gain_err_db", "max_phase_err_deg",
@@ -62,8 +63,6 @@ class BandwidthConfig:
     kd: tuple[float, float, float]
     kp: tuple[float, float, float]
     min_coherence: float
-    repeats: int = 1
-    compare: Mapping[str, Any] = field(default_factory=dict)
 
     @property
     def duration_s(self) -> float:
@@ -87,7 +86,6 @@ def parse(data: Mapping, source: str = "<memory>", text: str = "") -> BandwidthC
         kd=r.vector(data, "kd", 3, default=(0.0023, 10.0, 10.0), nonneg=True),  # type: ignore[arg-type]
         kp=r.vector(data, "kp", 3, default=(0.085, 100.0, 100.0), nonneg=True),  # type: ignore[arg-type]
         min_coherence=r.number(data, "min_coherence", default=0.9, nonneg=True),
-        repeats=r.integer(data, "repeats", default=1, lo=1, hi=1000),
     )
     if not cfg.f1_Hz > cfg.f0_Hz:
         raise r.fail("f1_Hz", f"a frequency above f0_Hz = {cfg.f0_Hz:g}", cfg.f1_Hz)
