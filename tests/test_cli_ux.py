@@ -646,3 +646,19 @@ def test_run_admittance_says_when_compensation_has_no_table(run_cli, tmp_path):
     r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "run-admittance", "--scenario", "push-x",
                 "--duration", "0.2", "--no-report", "--no-friction-compensation")
     assert r.exit_code == 0 and "no active friction table" not in r.stderr, r.stderr
+
+
+def test_a_hardware_validation_summary_counts_device_time_not_simulated_time(capsys):
+    """On a udp:// device the last line said '9.8 s simulated in 16.1 s' (run-admittance says
+    'on the device')."""
+    import pandas as pd
+
+    from munin_cli.commands.validate import _print_human
+
+    cols = ["axis", "group", "kpd", "zeta", "variant", "overshoot_pct", "settling_s", "steady_error", "cross_coupling_peak",
+            "saturated_pct", "rms_from_ideal"]
+    out = {"protocol": "step", "tables": {"steps": pd.DataFrame(columns=cols)}, "runs": ["a", "b"], "simulated_s": 9.8,
+           "wall_s": 16.1, "report": "R", "friction_table": "t"}
+    for hardware, words in ((True, "9.8 s on the device in 16.1 s"), (False, "9.8 s simulated in 16.1 s")):
+        _print_human(out, hardware=hardware)
+        assert capsys.readouterr().out.splitlines()[-1] == f"2 runs, {words}; report in R"

@@ -12,7 +12,7 @@ from munin_cli.commands.common import check_tag, existing_file, cancel_on_interr
 from munin_cli.errors import InputError
 from munin_cli.jobs.validation import PROTOCOL_NAMES, run_validation
 
-def _print_human(out: dict, *, no_compensation_asked: bool = False) -> None:
+def _print_human(out: dict, *, no_compensation_asked: bool = False, hardware: bool = False) -> None:
     from munin_cli.report.common import markdown_table
     from munin_cli.report.validation import TABLE_6_1_CONVENTION, TABLE_6_2_CONVENTION
 
@@ -40,7 +40,8 @@ def _print_human(out: dict, *, no_compensation_asked: bool = False) -> None:
         from munin_cli.errors import warn
 
         warn("no active friction table: the runs had no friction compensation (munin identify-friction makes one)")
-    print(f"{len(out['runs'])} runs, {out['simulated_s']:.1f} s simulated in {out['wall_s']:.1f} s; report in {out['report']}")
+    print(f"{len(out['runs'])} runs, {out['simulated_s']:.1f} s {'on the device' if hardware else 'simulated'} in {out['wall_s']:.1f} s; "
+          f"report in {out['report']}")
 
 
 def register(app: typer.Typer) -> None:
@@ -130,4 +131,4 @@ def register(app: typer.Typer) -> None:
             print_json({k: out[k] for k in ("protocol", "validation", "report", "report_id", "runs", "results", "friction_table", "repeats",
                                             "simulated_s", "wall_s", "left_out", "unfinished")})
         else:
-            _print_human(out, no_compensation_asked=fric == "" or out.get("no_compensation_asked", False))
+            _print_human(out, no_compensation_asked=fric == "" or out.get("no_compensation_asked", False), hardware=spec.is_hardware)
