@@ -178,19 +178,25 @@ def test_the_host_drops_forged_and_replayed_states(params):
         emu.stop()
 
 
-def test_version_1_still_works_with_a_warning(params, capsys):
+def test_version_1_still_works_with_a_warning_once_per_address(params, capsys, monkeypatch):
+    """Said once per address and process: a validation said it before every run, `munin home`
+    twice."""
+    from munin_cli.device import udp_client
+
+    monkeypatch.setattr(udp_client, "_WARNED_V1", set())  # (an earlier test's emulator may have had this port)
     emu = DeviceEmulator(params, seed=5, watchdog_s=0.2).start()
     try:
-        dev = UdpDevice(params, *emu.address, timeout_s=0.2, require_homing=False, realtime=False)
-        assert dev.wire_version == 1
-        _session(dev, 20)
-        dev.close()
+        for _ in range(2):  # two runs on the same device
+            dev = UdpDevice(params, *emu.address, timeout_s=0.2, require_homing=False, realtime=False)
+            assert dev.wire_version == 1
+            _session(dev, 20)
+            dev.close()
         c = emu.report()["counters"]
         assert emu.report()["wire_version"] == 1 and c["dropped"] == c["wrong_session"]  # only the repeated releases
     finally:
         emu.stop()
     err = capsys.readouterr().err
-    assert "munin: warning: " in err and "wire protocol version 1: the link is not authenticated" in err
+    assert "munin: warning: " in err and err.count("wire protocol version 1: the link is not authenticated") == 1, err
 
 
 def test_a_version_mismatch_is_no_link(params):

@@ -58,6 +58,10 @@ from munin_cli.errors import InputError
 
 perf = time.perf_counter
 _ZERO4 = (0.0, 0.0, 0.0, 0.0)
+#: the addresses already warned about in this process for speaking wire protocol version 1: the
+#: warning is said once per address, not once per run (a validation said it before every run,
+#: `munin home` twice)
+_WARNED_V1: set[str] = set()
 _SENT_RING = 4096  # send times kept: 4 s of commands at 1 kHz
 _last_epoch = 0
 
@@ -133,9 +137,10 @@ class UdpDevice(HapticDevice):
             raise InputError(f"key: expected {wire.KEY_BYTES} bytes, got {len(key)}", field="key")
         self.key = key
         self.wire_version = wire.VERSION if key is None else wire.VERSION_AUTH
-        if key is None:
+        if key is None and f"{host}:{port}" not in _WARNED_V1:
             from munin_cli.errors import warn
 
+            _WARNED_V1.add(f"{host}:{port}")
             where = f" (put the device's key in {wire.key_path(data_dir, params.name)})" if data_dir is not None else ""
             warn(f"udp://{host}:{port}: wire protocol version 1: the link is not authenticated, anyone who can reach the "
                  f"device can command it; use version 2 with a key file{where} (docs/wire-protocol.md)")
