@@ -247,4 +247,6 @@ def test_bad_protocol_is_exit_2(run_cli, tmp_path):
     (tmp_path / "killed-report").mkdir()  # a report folder whose build was killed: no report.toml
     r = run_cli("--data-dir", tmp_path, "report", tmp_path / "killed-report")
     assert r.exit_code == 2 and r.stderr.count("\n") == 1, r.stderr
-    assert r.stderr.startswith("munin: error: RUN_OR_REPORT: ") and "neither a report folder (no report.toml" in r.stderr, r.stderr
+    assert r.stderr.startswith("munin: error: RUN_OR_REPORT: ") and "neither a report folder that munin report rebuilds (no report.toml" in r.stderr, r.stderr
+    # a finished report of a kind it does not rebuild: said so (it said only "a build that did not finish")
+    assert "bandwidth, admittance, friction or observer report is written again by its command" in r.stderr, r.stderr

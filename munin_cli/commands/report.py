@@ -134,10 +134,12 @@ def _regenerate(p: Path, target: str, runs_dir: Path, reports_dir: Path, out: Pa
     try:
         run_dir = _resolve_run_dir(target, runs_dir)
     except InputError as exc:
-        if _is_dir(p):  # e.g. a report folder whose build was killed before its report.toml
-            raise InputError(f"RUN_OR_REPORT: {str(p)!r} is neither a report folder (no {REPORT_FILE}: a build that did not "
-                             f"finish leaves none; build the report again from one of its runs, `munin report RUN_ID`) nor a "
-                             f"run folder") from None
+        if _is_dir(p):  # a report folder whose build was killed before its report.toml, or a report of another kind
+            raise InputError(f"RUN_OR_REPORT: {str(p)!r} is neither a report folder that munin report rebuilds (no {REPORT_FILE}: "
+                             f"a build that did not finish leaves none, build the report again from one of its runs, `munin "
+                             f"report RUN_ID`; {', '.join(rv.PROTOCOLS)} validation and campaign reports are rebuilt, a "
+                             f"bandwidth, admittance, friction or observer report is written again by its command) nor a run "
+                             f"folder") from None
         raise InputError(f"RUN_OR_REPORT: {str(exc).removeprefix('RUN: ')}") from None
     meta = read_meta(run_dir)
     protocol = meta.get("protocol", "")
