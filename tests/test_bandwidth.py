@@ -61,7 +61,7 @@ def short_file(tmp_path_factory):
 def test_measured_response_agrees_with_the_prediction_up_to_10_hz(munin_device, tmp_path, short_file, key, capsys):
     """Ideal profile (the linear loop's assumptions: no friction, no quantization, exact model):
     within 1 dB and 5 degrees up to 10 Hz (in fact within hundredths). On ``realistic`` see
-    README (issue 14 results)."""
+    docs/control.md and test_the_documented_agreement_on_realistic_is_what_the_protocol_measures."""
     from conftest import run_protocol_plans
 
     d = make_design(munin_device, name=key, **DESIGNS[key])
@@ -150,3 +150,25 @@ def test_a_bandwidth_file_refuses_keys_it_would_ignore(tmp_path, line):
     p.write_text((REPO / "protocols" / "bandwidth.toml").read_text() + "\n" + line + "\n")
     with pytest.raises(InputError, match=f"{p}: key '{line.split()[0].strip('[]')}': expected one of .*unknown key"):
         bw.load_config(p)
+
+
+def test_the_documented_agreement_on_realistic_is_what_the_protocol_measures(run_cli, tmp_path):
+    """docs/control.md's numbers for the thesis design on ``realistic`` are today's: they said
+    4.7 deg where the default protocol measured 4.86 deg."""
+    import json
+    import re
+
+    text = " ".join((REPO / "docs" / "control.md").read_text(encoding="utf-8").split())
+    m = re.search(r"on `realistic` the thesis design is within ([0-9.]+) dB and ([0-9.]+) deg \(bandwidth ([0-9.]+)-([0-9.]+) Hz "
+                  r"measured vs ([0-9.]+) Hz predicted", text)
+    assert m, "docs/control.md: the bandwidth agreement on realistic is not where this test reads it"
+    db, deg, bw_lo, bw_hi, bw_pred = map(float, m.groups())
+    base = ("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r")
+    assert run_cli(*base, "identify-friction", "--json").exit_code == 0
+    r = run_cli(*base, "validate", "--protocol", "bandwidth", "--json")
+    assert r.exit_code == 0, r.stderr
+    rows = json.loads(r.stdout.strip().splitlines()[-1])["results"]
+    assert round(max(x["max_gain_err_db"] for x in rows), 2) == db, rows
+    assert round(max(x["max_phase_err_deg"] for x in rows), 1) == deg, rows
+    assert sorted(round(x["bandwidth_hz"], 1) for x in rows) == [bw_lo, bw_hi], rows
+    assert {round(x["predicted_bandwidth_hz"], 1) for x in rows} == {bw_pred}, rows
