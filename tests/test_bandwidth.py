@@ -60,7 +60,7 @@ def short_file(tmp_path_factory):
 def test_measured_response_agrees_with_the_prediction_up_to_10_hz(munin_device, tmp_path, short_file, key, capsys):
     """Ideal profile (the linear loop's assumptions: no friction, no quantization, exact model):
     within 1 dB and 5 degrees up to 10 Hz (in fact within hundredths). On ``realistic`` see
-    README (issue 14 results)."""
+    docs/control.md and test_the_documented_agreement_on_realistic_is_what_the_protocol_measures."""
     from conftest import run_protocol_plans
 
     d = make_design(munin_device, name=key, **DESIGNS[key])
@@ -111,3 +111,63 @@ def test_validate_bandwidth_takes_the_friction_table_option(run_cli, tmp_path, s
     r = run_cli(*base, "--friction-table", "none")
     assert r.exit_code == 0, r.stderr
     assert json.loads(r.stdout.strip().splitlines()[-1])["friction_table"] == "" and "no active friction table" not in r.stderr
+
+
+def test_validate_bandwidth_shows_progress(run_cli, tmp_path, short_file, monkeypatch):
+    """Its runs take about 10 s with the default file, and it said nothing on stderr meanwhile
+    (every command that takes more than about 2 s reports, README)."""
+    from munin_cli import progress
+
+    monkeypatch.setattr(progress, "DELAY_S", 0.0)  # the short file's run is over sooner than the 2 s of the default one
+    monkeypatch.setattr(progress, "EVERY_S", 0.1)
+    r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "validate", "--protocol", "bandwidth", "--profile", "ideal",
+                "--protocol-file", short_file, "--friction-table", "none", "--workers", "1", "--json")
+    assert r.exit_code == 0, r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if ln.startswith("munin: validate bandwidth:")]
+    assert any("running:" in ln and "/1 runs" in ln and "elapsed" in ln for ln in lines), r.stderr
+    assert any("building the report" in ln for ln in lines), r.stderr
+    assert lines[-1].startswith("munin: validate bandwidth: done in"), r.stderr
+
+
+@pytest.mark.parametrize("args", [("--repeats", "3"), ("--resume",), ("--resume", "--id", "x"), ("--include-unfinished",)])
+def test_validate_bandwidth_refuses_the_options_it_has_no_use_for(run_cli, tmp_path, args):
+    """--repeats, --resume and --id were accepted and ignored: the protocol ran once per axis,
+    and --resume started a new validation."""
+    r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "validate", "--protocol", "bandwidth", *args)
+    assert r.exit_code == 2, (r.stdout, r.stderr)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"munin: error: {args[0]}: goes with --protocol step, spring or mass"), r.stderr
+    assert not (tmp_path / "d" / "runs").exists()
+
+
+@pytest.mark.parametrize("line", ["repeats = 3", "[compare]\nbandwidth_hz = 1.0"])
+def test_a_bandwidth_file_refuses_keys_it_would_ignore(tmp_path, line):
+    """The file's ``repeats`` and ``[compare]`` were read and never used."""
+    from munin_cli.errors import InputError
+
+    p = tmp_path / "bw.toml"
+    p.write_text((REPO / "protocols" / "bandwidth.toml").read_text() + "\n" + line + "\n")
+    with pytest.raises(InputError, match=f"{p}: key '{line.split()[0].strip('[]')}': expected one of .*unknown key"):
+        bw.load_config(p)
+
+
+def test_the_documented_agreement_on_realistic_is_what_the_protocol_measures(run_cli, tmp_path):
+    """docs/control.md's numbers for the thesis design on ``realistic`` are today's: they said
+    4.7 deg where the default protocol measured 4.86 deg."""
+    import json
+    import re
+
+    text = " ".join((REPO / "docs" / "control.md").read_text(encoding="utf-8").split())
+    m = re.search(r"on `realistic` the thesis design is within ([0-9.]+) dB and ([0-9.]+) deg \(bandwidth ([0-9.]+)-([0-9.]+) Hz "
+                  r"measured vs ([0-9.]+) Hz predicted", text)
+    assert m, "docs/control.md: the bandwidth agreement on realistic is not where this test reads it"
+    db, deg, bw_lo, bw_hi, bw_pred = map(float, m.groups())
+    base = ("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r")
+    assert run_cli(*base, "identify-friction", "--json").exit_code == 0
+    r = run_cli(*base, "validate", "--protocol", "bandwidth", "--json")
+    assert r.exit_code == 0, r.stderr
+    rows = json.loads(r.stdout.strip().splitlines()[-1])["results"]
+    assert round(max(x["max_gain_err_db"] for x in rows), 2) == db, rows
+    assert round(max(x["max_phase_err_deg"] for x in rows), 1) == deg, rows
+    assert sorted(round(x["bandwidth_hz"], 1) for x in rows) == [bw_lo, bw_hi], rows
+    assert {round(x["predicted_bandwidth_hz"], 1) for x in rows} == {bw_pred}, rows
