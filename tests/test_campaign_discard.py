@@ -149,6 +149,21 @@ def test_discarding_an_earlier_campaign_first_does_not_bring_its_stores_back(lab
     assert lab["active"]() == (table0, obs0)
 
 
+def test_report_of_a_discarded_campaign_says_it_cannot_be_rebuilt(lab):
+    out = lab["campaign"](["observer"], "o")
+    report = Path(out["report"])
+    assert (report / "report.md").is_file()
+    code, text, err = lab["cli"]("campaign", "discard", out["campaign_id"])
+    assert code == 0, err
+    code, text, err = lab["cli"]("report", report)
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("munin: error: ")
+    assert f"campaign {out['campaign_id']}'s state is not in" in lines[0] and "munin campaign discard" in lines[0]
+    assert "cannot be rebuilt" in lines[0]
+    assert (report / "report.md").is_file()  # left as it is
+
+
 def test_discard_keeps_a_store_made_active_after_the_campaign(lab):
     table0, obs0 = _before(lab)
     out = lab["campaign"](["observer"], "o")

@@ -32,7 +32,7 @@ DeviceOption = Annotated[
 ]
 DeviceFileOption = Annotated[
     Optional[Path],
-    typer.Option("--device-file", help="Device file to use with a udp:// device (default: the Munin's)."),
+    typer.Option("--device-file", help="Device file: the device's model, limits and safety settings (default: the Munin's, data/devices/munin.toml)."),
 ]
 JsonOption = Annotated[bool, typer.Option("--json", help="End with one JSON object on the last line.")]
 

@@ -143,7 +143,7 @@ def _regenerate(p: Path, target: str, runs_dir: Path, reports_dir: Path, out: Pa
     meta = read_meta(run_dir)
     protocol = meta.get("protocol", "")
     if protocol not in rv.PROTOCOLS:
-        raise InputError(f"RUN_OR_REPORT: run {meta.get('run_id')} is a {protocol!r} run; reports exist for {', '.join(rv.PROTOCOLS)} runs")
+        raise InputError(f"RUN_OR_REPORT: run {meta.get('run_id')} is a run of kind {protocol!r}; reports exist for {', '.join(rv.PROTOCOLS)} runs")
     plan = meta.get("plan", {})
     labels = plan.get("labels", {}) if isinstance(plan, dict) else {}
     group = str(labels.get("validation", "")) if isinstance(labels, dict) else ""

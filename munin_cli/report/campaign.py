@@ -324,15 +324,20 @@ def _left_out_lines(ours: list, base: list, bid: str) -> list[str]:
 
 def rebuild(report_dir: Path, dest: Path, *, runs_dir: Path) -> dict:
     """``munin report`` on a campaign report folder."""
+    from munin_cli.errors import InputError
     from munin_cli.protocols import campaign as pc
     from munin_cli.report.common import read_report_toml
 
     info = read_report_toml(report_dir)
     data_dir = Path(info.get("data_dir") or Path(runs_dir).parent)
-    cdir = pc.campaigns_dir(data_dir) / info["campaign_id"]
-    state = pc.read_state(cdir)
-    baseline = None
-    if info.get("baseline_id"):
-        baseline = pc.read_state(pc.campaigns_dir(data_dir) / info["baseline_id"])
+    def state_of(cid: str, what: str) -> dict:
+        cdir = pc.campaigns_dir(data_dir) / cid
+        if not (cdir / pc.STATE_FILE).exists():
+            raise InputError(f"{report_dir}: {what} {cid}'s state is not in {pc.campaigns_dir(data_dir)} (discarded with "
+                             "`munin campaign discard`, or another data dir): this report cannot be rebuilt; it stays as it is")
+        return pc.read_state(cdir)
+
+    state = state_of(str(info["campaign_id"]), "campaign")
+    baseline = state_of(str(info["baseline_id"]), "its baseline campaign") if info.get("baseline_id") else None
     b = build(state, baseline, dest, data_dir=data_dir)
     return {"report": str(dest), "protocol": "campaign", "runs": [], "tables": list(b["tables"])}
