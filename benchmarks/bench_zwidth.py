@@ -5,7 +5,11 @@ single-threaded workers); the two maps' verdicts must be identical. Also prints,
 agreement of the simulated verdicts with the predicted boundary and the thesis' box against
 the simulated map (the figures of docs/zwidth.md).
 
-    nice -n 10 .venv/bin/python benchmarks/bench_zwidth.py [--workers 2] [--rays 24] [--steps 6] [--no-dask]
+    nice -n 10 .venv/bin/python benchmarks/bench_zwidth.py [--workers 2] [--rays 24] [--steps 6] [--seed 0] [--no-dask]
+        [--design kalman-virtual]
+
+``--design kalman-virtual``: the map of the kalman + virtual design (``place-observer
+--estimator kalman --law virtual`` defaults, made in the temporary data dir).
 """
 
 from __future__ import annotations
@@ -60,7 +64,8 @@ def loopback_cluster(tmp: Path, n_workers: int):
                 p.kill()
 
 
-def run_map(tmp: Path, name: str, rays: int, steps: int, workers: int | None = None, scheduler: str | None = None) -> dict:
+def run_map(tmp: Path, name: str, rays: int, steps: int, workers: int | None = None, scheduler: str | None = None, seed: int = 0,
+            design: str | None = None) -> dict:
     from munin_cli.commands.common import resolve_device
     from munin_cli.context import Context
     from munin_cli.engine import make_executor
@@ -68,9 +73,14 @@ def run_map(tmp: Path, name: str, rays: int, steps: int, workers: int | None = N
 
     ctx = Context(tmp / name / "d", tmp / name / "r")
     spec = resolve_device("sim", None, ctx)
+    if design == "kalman-virtual":
+        subprocess.run([sys.executable, "-m", "munin_cli", "--data-dir", str(tmp / name / "d"), "place-observer", "--estimator", "kalman",
+                        "--law", "virtual", "--name", "kv"], check=True, cwd=str(REPO), stdout=subprocess.DEVNULL)
+        design = "kv"
     t0 = time.perf_counter()
     with make_executor(workers, scheduler) as ex:
-        out = explore_limits(ctx, spec, md_kg=MDS, axis="x", rays=rays, steps=steps, executor=ex)
+        out = explore_limits(ctx, spec, md_kg=MDS, axis="x", rays=rays, steps=steps, executor=ex, seed=seed,
+                             design=design)
     out["wall_s"] = time.perf_counter() - t0
     where = f"{workers} local workers" if scheduler is None else f"Dask cluster on loopback ({workers} worker processes)"
     print(f"[{where}] Z-width map x: 3 Md x {rays} rays x {steps} steps = {out['runs']} runs: wall {out['wall_s']:.1f} s "
@@ -84,6 +94,10 @@ def agreement(out: dict) -> None:
     from munin_cli.protocols import zwidth as zw
 
     pts, bnd, box = out["points"], out["boundary"], out["box"]
+    j = pts[pts.judged]
+    print(f"total: {len(j)} of {len(pts)} points judged, {int((j.predicted_stable & ~j.stable).sum())} predicted stable but "
+          f"unstable in simulation, {int((~j.predicted_stable & j.stable).sum())} predicted unstable but stable; runs not completed "
+          f"{int((pts.end_reason != 'completed').sum()) if 'end_reason' in pts else -1}")
     print(f"agreement with the prediction (a point is judged when its radius is outside +-15 % of the predicted one):")
     for md in MDS:
         p = pts[pts.md_kg == md]
@@ -113,16 +127,19 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--rays", type=int, default=24)
     ap.add_argument("--steps", type=int, default=6)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--design", default=None, choices=[None, "kalman-virtual"])
     ap.add_argument("--no-dask", action="store_true")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        local = run_map(tmp, "local", args.rays, args.steps, workers=args.workers)
+        local = run_map(tmp, "local", args.rays, args.steps, workers=args.workers, seed=args.seed, design=args.design)
         agreement(local)
         if args.no_dask:
             return
         with loopback_cluster(tmp, args.workers) as address:
-            remote = run_map(tmp, "dask", args.rays, args.steps, workers=args.workers, scheduler=address)
+            remote = run_map(tmp, "dask", args.rays, args.steps, workers=args.workers, scheduler=address, seed=args.seed,
+                              design=args.design)
         a = local["points"].drop(columns=["wall_s"], errors="ignore").reset_index(drop=True)
         b = remote["points"].drop(columns=["wall_s"], errors="ignore").reset_index(drop=True)
         same_verdicts = list(a.stable) == list(b.stable)
