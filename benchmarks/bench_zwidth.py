@@ -111,13 +111,17 @@ def agreement(out: dict) -> None:
               f"{pred_u_stable} predicted unstable but stable; runs not completed {stopped}")
         kd_pure = b.iloc[-1]
         kp_pure = b.iloc[0]
+        def mark(row):  # an end of the bracket no run reached: the initial bracket's
+            return ("" if row.stable_end_simulated else " (stable end not simulated)") + (
+                "" if row.unstable_end_simulated else " (unstable end not simulated)")
+
         print(f"    damping only (90 deg): predicted Md^-1 KDd {kd_pure.r_predicted * zw.KD_REF[1]:.0f} 1/s, simulated bracket "
-              f"{kd_pure.r_sim_stable * zw.KD_REF[1]:.0f}-{kd_pure.r_sim_unstable * zw.KD_REF[1]:.0f} 1/s (box 250)")
+              f"{kd_pure.r_sim_stable * zw.KD_REF[1]:.0f}-{kd_pure.r_sim_unstable * zw.KD_REF[1]:.0f} 1/s (box 250){mark(kd_pure)}")
         print(f"    stiffness only (0 deg): predicted r {kp_pure.r_predicted:.3f}, simulated bracket r {kp_pure.r_sim_stable:.3f}-"
               f"{kp_pure.r_sim_unstable:.3f} (Md^-1 KPd {kp_pure.r_sim_stable * zw.KP_REF[1]:.0f}-"
-              f"{kp_pure.r_sim_unstable * zw.KP_REF[1]:.0f} 1/s^2; box 15790)")
+              f"{kp_pure.r_sim_unstable * zw.KP_REF[1]:.0f} 1/s^2; box 15790){mark(kp_pure)}")
         inside = int(bx.box_within_sim.sum())
-        worst = (b.r_sim_stable.to_numpy() * [max(math.cos(a), math.sin(a)) for a in b.phi_deg.map(math.radians)])
+        worst = (b.r_sim_stable.where(b.stable_end_simulated, 0.0).to_numpy() * [max(math.cos(a), math.sin(a)) for a in b.phi_deg.map(math.radians)])
         print(f"    thesis box inside the simulated stable region on {inside} of {len(bx)} rays; simulated stable radius / box "
               f"radius per ray min {worst.min():.2f}, median {sorted(worst)[len(worst) // 2]:.2f}, max {worst.max():.2f}")
 

@@ -17,7 +17,12 @@ and the agreement counts each criterion gives. ``--resimulate`` runs the judged 
 what the simulated verdicts depend on.
 
     .venv/bin/python benchmarks/zwidth_nonlinear_checks.py REPORT/points.csv [--design NAME --data-dir D]
-        [--resimulate --seeds 0,1,2,3 [--buzz-off] [--hold-start] [--push-n 0.5] [--workers 2]]
+        [--resimulate --seeds 0,1,2,3 [--buzz-off] [--centre-ref] [--push-n N] [--workers 2]]
+
+The resimulated points use the map's protocol (``zwidth.point_plan``: the spring referenced to
+the first measured pose, the push ``zwidth.push_force``); ``--centre-ref`` references it to the
+centre instead and ``--push-n`` sets another push (the protocol before both: ``--centre-ref
+--push-n 0.5``).
 """
 
 from __future__ import annotations
@@ -94,7 +99,7 @@ def encoder_margin(A) -> float:
     return hi
 
 
-def friction_ratio(A, B, m, Ts, fc) -> float:
+def friction_ratio(A, B, m, Ts, fc, push: float = zw.PUSH_N) -> float:
     """The unstable mode's amplitude after the push over ``A*`` (0 when linearly stable; inf
     when no damper stabilises the loop)."""
     if not unstable(A):
@@ -116,7 +121,7 @@ def friction_ratio(A, B, m, Ts, fc) -> float:
     k = int(np.argmax(np.abs(z) * (np.abs(z - 1.0) > 1e-7)))
     s = np.zeros(A.shape[0])
     for _ in range(int(round(zw.PUSH_S / Ts))):
-        s = A @ s + B * zw.PUSH_N
+        s = A @ s + B * push
     amp = (2.0 if abs(z[k].imag) > 1e-12 else 1.0) * abs(np.linalg.solve(V, s)[k] * V[0, k])
     return amp / a_star
 
@@ -146,10 +151,10 @@ def criteria(points: pd.DataFrame, design, params, axis: int = 1) -> pd.DataFram
             k_up = min(k_up, encoder_margin(A))
             cond |= (not unstable(A)) and any(unstable(measurement_scaled(A, k)) for k in K_LOW)
             B = design_loop(design, axis, m=m, md=r.md_kg, kp=r.kpd, kd=r.kdd).B[:, 0]
-            fr = max(fr, friction_ratio(A, B, m, Ts, fc))
+            fr = max(fr, friction_ratio(A, B, m, Ts, fc, float(getattr(r, "push", zw.PUSH_N))))
         rows.append({"linear_stable_here": lin, "k_up": k_up, "unstable_for_k_below_1": cond, "push_over_a_star": fr})
     print(f"Coulomb friction in the axis at the centre: {fc:.3f} N (static {fc * float(np.mean(prof.stribeck_ratio)):.3f} N); "
-          f"the verdict's push {zw.PUSH_N} N for {zw.PUSH_S * 1e3:.0f} ms")
+          f"the verdict's push {float(points.push.iloc[0]) if 'push' in points else zw.PUSH_N:.3g} N for {zw.PUSH_S * 1e3:.0f} ms")
     return pd.concat([points.reset_index(drop=True), pd.DataFrame(rows)], axis=1)
 
 
@@ -174,11 +179,10 @@ def report(q: pd.DataFrame) -> None:
               f"{int((b1 & ~b0).sum())}")
 
 
-def resimulate(points, params, observer: str, data_dir: Path, seeds, buzz_off: bool, hold_start: bool, push_n: float, workers: int):
+def resimulate(points, params, observer: str, data_dir: Path, seeds, buzz_off: bool, centre_ref: bool, push_n, workers: int):
     from munin_cli.engine import Stores, make_executor, run_and_summarize
     from munin_cli.plan import AdmittancePlan, DevicePlan, RunPlan, device_plan_fields
 
-    zw.PUSH_N = push_n
     j = points[points.judged]
     st = Stores(data_dir)
     jobs, meta = [], []
@@ -186,9 +190,9 @@ def resimulate(points, params, observer: str, data_dir: Path, seeds, buzz_off: b
         base = RunPlan(protocol="zwidth", name="z", device=DevicePlan(**device_plan_fields(params), profile="realistic", seed=s),
                        controller=AdmittancePlan(md=(1.0, 1.0, 1.0)), duration_s=1.0, observer=observer)
         for r in j.itertuples():
-            plan = zw.point_plan(base, 1, r.md_kg, r.kpd, r.kdd, ray=r.ray, step=r.step, r=r.r, phi_rad=r.phi_rad)
-            if hold_start:  # the spring's reference at the first measured pose, not at the centre
-                plan = plan.replace(controller=dataclasses.replace(plan.controller, p_ref=()))
+            plan = zw.point_plan(base, 1, r.md_kg, r.kpd, r.kdd, ray=r.ray, step=r.step, r=r.r, phi_rad=r.phi_rad, push=push_n)
+            if centre_ref:  # the spring's reference at the centre, not at the first measured pose (the earlier protocol)
+                plan = plan.replace(controller=dataclasses.replace(plan.controller, p_ref=(0.0, 0.0, 0.0)))
             prm, obs, fr = st.for_plan(plan)
             if buzz_off:
                 prm = copy.deepcopy(prm)
@@ -198,7 +202,8 @@ def resimulate(points, params, observer: str, data_dir: Path, seeds, buzz_off: b
     with make_executor(workers) as ex:
         res = [f.result() for f in [ex.submit(run_and_summarize, *jb, zw.verdict) for jb in jobs]]
     d = pd.concat([pd.DataFrame(meta), pd.DataFrame(res)[["end_reason", "stable", "n_samples"]]], axis=1)
-    what = f"push {push_n} N" + (", buzz check off" if buzz_off else "") + (", reference at the start pose" if hold_start else "")
+    what = (f"push {plan.labels['push']:.3g} N" + (", buzz check off" if buzz_off else "")
+            + (", reference at the centre" if centre_ref else ", reference at the start pose"))
     for s in seeds:
         e = d[d.seed == s]
         a = e.predicted_stable & ~e.stable
@@ -215,8 +220,8 @@ def main() -> None:
     ap.add_argument("--resimulate", action="store_true")
     ap.add_argument("--seeds", default="0,1,2,3")
     ap.add_argument("--buzz-off", action="store_true")
-    ap.add_argument("--hold-start", action="store_true")
-    ap.add_argument("--push-n", type=float, default=zw.PUSH_N)
+    ap.add_argument("--centre-ref", action="store_true")
+    ap.add_argument("--push-n", type=float, default=None, help="the push [N] (default: the protocol's, zwidth.push_force)")
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
     from munin_cli.engine import Stores
@@ -227,7 +232,7 @@ def main() -> None:
     design, _ = Stores(args.data_dir).observer(args.design, float(params.sample_time))
     if args.resimulate:
         resimulate(points, params, args.design, args.data_dir, [int(s) for s in args.seeds.split(",")], args.buzz_off,
-                   args.hold_start, args.push_n, args.workers)
+                   args.centre_ref, args.push_n, args.workers)
         return
     report(criteria(points, design, params))
 

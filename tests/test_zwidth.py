@@ -146,9 +146,17 @@ def test_stepping_the_stable_range_on_the_emulator(munin_device, tmp_path):
     assert list(pts.fraction) == sorted(pts.fraction)  # from the inside outwards
     assert pts.stable.iloc[0] and pts.end_reason.iloc[0] == "completed"  # 0.25 x 24 = 6 (1500 1/s): inside
     assert (pts.end_reason == "oscillation").any() and pts.end_reason.iloc[-1] == "oscillation"  # stopped, and no further
+    from munin_cli.logs import read_run
+
     for rid in pts.run_id:
         meta = read_meta(tmp_path / "runs" / rid)
         assert meta["plan"]["controller"]["current_limit_A"] == 2.0 and meta["plan"]["device"]["backend"] == "udp"
+        # the spring is referenced to where the handle is when the point starts (the first
+        # measured pose; the dither is 0 at the start), as in the simulated verdict: no step
+        assert list(meta["plan"]["controller"]["p_ref"]) == []
+        s = read_run(tmp_path / "runs" / rid)[1]
+        for c in ("theta_rad", "x_m", "y_m"):
+            assert abs(s[f"p_ref_{c}"].iloc[0] - s[f"p_hat_{c}"].iloc[0]) < 1e-9, (rid, c)
 
 
 def test_hardware_stepping_refuses_a_device_not_homed_before_any_run(tmp_path, munin_device):
@@ -355,3 +363,63 @@ def test_explore_limits_hardware_options_on_the_simulator(run_cli, tmp_path):
     r = run_cli(*base, "--hold-s", "1", "--yes")
     assert r.exit_code == 0, r.stderr
     assert "munin: warning: --hold-s, --yes: go with --device udp://HOST:PORT" in r.stderr, r.stderr
+
+
+def test_predicted_radius_of_a_ray_stable_only_near_the_origin(munin_device, masses):
+    """Ray 1 of 24 (3.9 deg) at Md = 6 kg: the loop is stable below r = 0.060 and unstable at
+    the linear scan's first point (r = 0.25); the prediction returned 0 there ("unstable from
+    the origin"). It is now the first unstable radius, and the dense 4 deg ray, stable at
+    every linear scan point but unstable between 0.085 and the first one, is no longer inf."""
+    from munin_cli.control.observer import design_observer
+
+    d = design_observer(munin_device.sample_time)
+
+    def ok(md, phi, r):
+        return zw.predicted_stable(d, 1, md, *zw.gains(1, md, phi, r), masses)
+
+    for phi, expect in ((zw.ray_angles(24)[1], 0.060), (zw.ray_angles(46)[2], 0.0854)):
+        r = zw.predicted_radius(d, 1, 6.0, phi, masses, n_scan=80)
+        assert r == pytest.approx(expect, rel=2e-3), (phi, r)
+        assert ok(6.0, phi, 0.5 * r) and ok(6.0, phi, r * (1 - 1e-4)) and not ok(6.0, phi, r * (1 + 1e-4))
+    assert zw.predicted_radius(d, 1, 6.0, 0.0, masses, n_scan=80) == 0.0  # the undamped spring: unstable at R_MIN
+    assert not ok(6.0, 0.0, zw.R_MIN)
+
+
+def test_first_unstable_scans_from_r_min():
+    scan = zw.scan_radii(80)
+    assert scan[0] == zw.R_MIN and np.all(np.diff(scan) > 0) and scan[-1] == zw.R_MAX and len(scan) == 80 + 8
+    assert zw.first_unstable(lambda r: r < 0.06, n_scan=80) == pytest.approx(0.06, rel=1e-5)
+    assert zw.first_unstable(lambda r: not (0.085 < r < 0.2), n_scan=80) == pytest.approx(0.085, rel=1e-5)  # a pocket
+    assert zw.first_unstable(lambda r: r < 7.3, n_scan=80) == pytest.approx(7.3, rel=1e-5)
+    assert zw.first_unstable(lambda r: False, n_scan=80) == 0.0
+    assert zw.first_unstable(lambda r: True, n_scan=80) == math.inf
+
+
+def test_bracket_ends_are_simulated_or_marked():
+    st = zw.RayState(1, 6.0, 0, 0.0, 0.0, *zw.initial_bracket(0.0))
+    assert (st.lo, st.hi, st.lo_simulated, st.hi_simulated, st.r_stable) == (0.0, 0.25, False, False, 0.0)
+    for r in (0.125, 0.1875, 0.21875):  # all stable: the upper end stays the initial bracket's, never run
+        st.update(r, True)
+    assert (st.lo, st.lo_simulated, st.hi, st.hi_simulated, st.r_stable) == (0.21875, True, 0.25, False, 0.21875)
+    st = zw.RayState(1, 1.0, 5, 0.5, 4.0, *zw.initial_bracket(4.0))
+    st.update(5.0, False)
+    st.update(3.5, False)  # all unstable: the lower end (2.0) was never run, and is no stable radius
+    assert (st.lo, st.lo_simulated, st.r_stable, st.hi, st.hi_simulated) == (2.0, False, 0.0, 3.5, True)
+
+
+def test_verdict_push_from_friction_and_spring_at_the_start_pose(munin_device):
+    from munin_cli.plan import AdmittancePlan, DevicePlan, RunPlan, device_plan_fields
+
+    fb = zw.breakaway_force(munin_device, "realistic", 1)
+    assert fb == pytest.approx(0.4886, abs=1e-3)  # docs/zwidth.md: 0.49 N in x (Coulomb 0.33 N)
+    assert zw.push_force(munin_device, "realistic", 1) == pytest.approx(zw.PUSH_BREAKAWAY * fb)
+    assert zw.push_force(munin_device, "ideal", 1) == zw.PUSH_N  # no friction: the floor
+    base = RunPlan(protocol="zwidth", name="z", device=DevicePlan(**device_plan_fields(munin_device), profile="realistic", seed=0),
+                   controller=AdmittancePlan(md=(1.0, 1.0, 1.0)), duration_s=1.0)
+    plan = zw.point_plan(base, 1, 1.0, 2000.0, 50.0, ray=3, step=0, r=1.0, phi_rad=0.5)
+    assert plan.controller.p_ref == ()  # the first measured pose, not the centre
+    # a triangle: two ramps, up to the peak at the middle of PUSH_S and back to 0 at the release
+    up, down = plan.device.environment.wrenches
+    assert (up.kind, down.kind) == ("ramp", "ramp") and up.t_end_s == down.t_start_s == pytest.approx(zw.T_PUSH + 0.5 * zw.PUSH_S)
+    assert up.t_start_s == zw.T_PUSH and down.t_end_s == pytest.approx(zw.T_PUSH + zw.PUSH_S)
+    assert up.wrench[1] == pytest.approx(zw.PUSH_BREAKAWAY * fb) == -down.wrench[1] and plan.labels["push"] == pytest.approx(up.wrench[1])

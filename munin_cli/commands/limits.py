@@ -86,6 +86,7 @@ def register(app: typer.Typer) -> None:
         for md_kg in mds:
             sel = b[b.md_kg == md_kg]
             print(f"Md {md_kg:g} kg: simulated stable radius (x the thesis box) per ray: "
-                  + ", ".join(f"{p:.0f} deg {r:.2f}" for p, r in zip(sel.phi_deg, sel.r_sim_stable)))
+                  + ", ".join(f"{p:.0f} deg {r:.2f}" if ok else f"{p:.0f} deg none"  # (no stable run on that ray)
+                             for p, r, ok in zip(sel.phi_deg, sel.r_sim_stable, sel.stable_end_simulated)))
         print(f"{out['runs']} runs ({out['runs_per_s']:.1f} runs/s); {out['disagreements']} of {out['judged']} judged points disagree "
               f"with the prediction; report {out['report']}; limits {out['limits']}")

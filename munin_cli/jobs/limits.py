@@ -68,6 +68,7 @@ def explore_limits(context, spec, *, md_kg: Sequence[float], axis: str = "x", de
     t_pred = time.perf_counter() - t0
     base = RunPlan(protocol="zwidth", name="zwidth", device=DevicePlan(**device_plan_fields(params), profile=profile, seed=int(seed)),
                    controller=AdmittancePlan(md=(1.0, 1.0, 1.0)), duration_s=1.0, observer=obs, friction_table=fric)
+    push = zw.push_force(params, profile, i)  # the verdict's push, from the profile's friction
     states = []
     for md in md_kg:
         for k, phi in enumerate(angles):
@@ -80,7 +81,7 @@ def explore_limits(context, spec, *, md_kg: Sequence[float], axis: str = "x", de
         for st in states:
             r = 0.5 * (st.lo + st.hi)
             kp, kd = zw.gains(i, st.md, st.phi_rad, r)
-            plans.append(zw.point_plan(base, i, st.md, kp, kd, ray=st.ray, step=step, r=r, phi_rad=st.phi_rad))
+            plans.append(zw.point_plan(base, i, st.md, kp, kd, ray=st.ray, step=step, r=r, phi_rad=st.phi_rad, push=push))
         if keep_runs:
             res = execute(plans, context.data_dir, executor=executor, stop_on_failure=False, stores=stores)
             from munin_cli.logs import read_run
@@ -96,10 +97,7 @@ def explore_limits(context, spec, *, md_kg: Sequence[float], axis: str = "x", de
             r = o["r"]
             o["r_pred"] = st.r_pred
             points.append(o)
-            if o["stable"]:
-                st.lo = r
-            else:
-                st.hi = r
+            st.update(r, bool(o["stable"]))
     t_sim = time.perf_counter() - t0 - t_pred
     pts = pd.DataFrame(points)
     # agreement: a point more than MARGIN away from the predicted boundary must get the
@@ -113,10 +111,13 @@ def explore_limits(context, spec, *, md_kg: Sequence[float], axis: str = "x", de
     pts["agrees"] = ~judged | (pred_stable == pts.stable)
     bnd = pd.DataFrame([{
         "axis": axis, "md_kg": st.md, "ray": st.ray, "phi_deg": math.degrees(st.phi_rad), "r_predicted": st.r_pred,
-        "r_sim_stable": st.lo, "r_sim_unstable": st.hi,
+        # the bisection's bracket; an end that no run of the ray reached is the initial bracket's,
+        # marked not simulated (the limits file and the box use simulated stable radii only)
+        "r_sim_stable": st.lo, "r_sim_unstable": st.hi, "stable_end_simulated": st.lo_simulated,
+        "unstable_end_simulated": st.hi_simulated,
         # (round off the 6e-17 of cos(pi/2): the damping-only ray has no stiffness, not 6e-12 1/s^2)
-        "kpd_over_md_sim": round(st.lo * math.cos(st.phi_rad) * zw.KP_REF[i], 9),
-        "kdd_over_md_sim": round(st.lo * math.sin(st.phi_rad) * zw.KD_REF[i], 9),
+        "kpd_over_md_sim": round(st.r_stable * math.cos(st.phi_rad) * zw.KP_REF[i], 9),
+        "kdd_over_md_sim": round(st.r_stable * math.sin(st.phi_rad) * zw.KD_REF[i], 9),
     } for st in states])
     n_disagree = int((~pts.agrees).sum())
     # the thesis' box (r <= 1 along every ray, corners at r = sqrt 2) against the simulated map
@@ -124,21 +125,22 @@ def explore_limits(context, spec, *, md_kg: Sequence[float], axis: str = "x", de
     for st in states:
         c, s = math.cos(st.phi_rad), math.sin(st.phi_rad)
         r_box = 1.0 / max(c, s)
-        box.append({"md_kg": st.md, "ray": st.ray, "r_box": r_box, "box_within_sim": r_box <= st.lo})
+        box.append({"md_kg": st.md, "ray": st.ray, "r_box": r_box, "box_within_sim": r_box <= st.r_stable})
     box = pd.DataFrame(box)
     from munin_cli.report.common import new_report_dir
     from munin_cli.report.limits import write_report
 
     rid, rdir = new_report_dir(context.reports_dir, "zwidth", axis)
+    st_of = {(st.md, st.ray): st for st in states}
     lim = limits_store.save(Path(context.data_dir) / "limits", {
         "axis": axis, "device": {"name": params.name, "file": str(params.source), "sha256": params.sha256},
         "profile": profile, "observer": obs or THESIS_DEFAULT, "safety": zw.SAFETY, "report": str(rdir),
         "md_kg": md_kg, "phi_deg": [float(math.degrees(a)) for a in angles],
-        "r_allowed": [[zw.SAFETY * float(bnd[(bnd.md_kg == md) & (bnd.ray == k)].r_sim_stable.iloc[0]) for k in range(rays)] for md in md_kg],
+        "r_allowed": [[zw.SAFETY * st_of[(md, k)].r_stable for k in range(rays)] for md in md_kg],
         "kp_ref": zw.KP_REF[i], "kd_ref": zw.KD_REF[i],
     }, activate=activate)
     info = {"axis": axis, "md_kg": md_kg, "observer": des_source, "profile": profile, "rays": rays, "steps": steps,
-            "runs": len(pts), "wall_predicted_s": t_pred, "wall_simulated_s": t_sim, "limits_file": str(lim), "disagreements": n_disagree,
+            "runs": len(pts), "push": push, "breakaway": zw.breakaway_force(params, profile, i), "wall_predicted_s": t_pred, "wall_simulated_s": t_sim, "limits_file": str(lim), "disagreements": n_disagree,
             "judged": int(pts.judged.sum())}
     write_report(rdir, info, pts, bnd, box, pred_dense, dense, i)
     return {"report": str(rdir), "report_id": rid, "limits": str(lim), "points": pts, "boundary": bnd, "box": box, **info,

@@ -12,23 +12,28 @@ filter, the law (eq 5-4 or the virtual model), ZOH, the controller's one-sample 
 (the model's ``M(p)_ii`` from the lightest to the heaviest pose): stable when every closed-loop
 eigenvalue but the free mass's drift (a pole at ``z = 1`` when ``KPd = 0``, which renders a free
 mass and grows nothing) lies inside the unit circle (``|z| < 1``: every envelope decays), at
-every pose. Along a ray: scanned from ``R_MAX / n_scan`` outwards, the first radius where
-that fails, refined by bisection (0 when the ray is unstable already at the first step: masses
-below the handle's own need damping first). The limits file keeps ``SAFETY`` (80 %) of the
+every pose. Along a ray: scanned from ``R_MIN`` outwards (geometrically up to
+``R_MAX / n_scan``, then linearly), the first radius where that fails, refined by bisection (0
+when the ray is unstable already at ``R_MIN``: the undamped spring, whose estimate lag feeds
+energy in from the origin on). The limits file keeps ``SAFETY`` (80 %) of the
 simulated boundary.
 
 **Simulated** (:func:`point_plan`, :func:`verdict`): a closed-loop run on the simulator's
 truth (``realistic``: friction with stiction, quantization, saturation, current noise) with the
-gains on the axis under test (the other axes held with the fig 6-1 gains): at rest at the
-centre, a short push of the simulated operator (``PUSH_N`` for ``PUSH_S``) along the axis, then
-released for ``WATCH_S``. The verdict reads the true handle velocity on that axis after the
-release: rms over an early window ``W1`` = [0.1, 0.45] s and a late one ``W2`` = [0.55, 1.0] s
-after the release; growth ``g = rms(W2) / rms(W1)``, decay rate ``ln(1/g) / 0.5 s``.
+gains on the axis under test (the other axes held with the fig 6-1 gains), every spring
+referenced to the first measured pose (where the handle is when the run starts, as on the
+hardware, so no spring starts with a step), at rest for ``T_PUSH``, a push of the simulated
+operator along the axis (a triangle of ``PUSH_S``, its peak :func:`push_force`:
+``PUSH_BREAKAWAY`` x the axis' breakaway force from the profile's friction), then released for
+``WATCH_S``. The verdict reads the true handle velocity on that axis after the release: rms
+over an early window ``W1`` = [0.1, 0.45] s and a late one ``W2`` = [0.55, 1.0] s after the
+release; growth ``g = rms(W2) / rms(W1)``, decay rate ``ln(1/g) / 0.5 s``.
 **stable** when the run completed and either the late motion is below the floor
 (``V_FLOOR`` = 2 mm/s: below a limit cycle's buzz, e.g. 400 Hz at 5 um is 13 mm/s) or it decays
 (``g < G_STABLE`` = 0.8); otherwise **unstable** (a run the supervisor stopped, a growing
 oscillation, or a sustained one: a limit cycle held up by saturation or friction). Along each
-ray the simulated boundary is bisected in ``[R_LO r_pred, R_HI r_pred]``.
+ray the simulated boundary is bisected in ``[R_LO r_pred, R_HI r_pred]`` (:class:`RayState`:
+an end of the bracket that no run reached is marked as not simulated).
 """
 
 from __future__ import annotations
@@ -44,7 +49,9 @@ KP_REF = (6667.725, 15790.0, 15790.0)  # Md^-1 KPd of the thesis' box [1/s^2] (e
 KD_REF = (156.5, 250.0, 250.0)  # Md^-1 KDd of the thesis' box [1/s] (eqs 6-1, 6-2)
 SAFETY = 0.8  # share of the simulated boundary the limits file allows
 R_MAX = 20.0  # rays are searched up to 20 x the thesis box
-PUSH_N, PUSH_S, WATCH_S = 0.5, 0.01, 1.0
+PUSH_BREAKAWAY = 4.0  # the push: this multiple of the axis' breakaway force (push_force)
+PUSH_N = 0.5  # ... and at least this [N; theta: 1e-3 N m per N] (a profile without friction)
+PUSH_S, WATCH_S = 0.02, 1.0  # the push: a triangle of PUSH_S (peak at its middle); then released
 T_PUSH = 0.05
 V_FLOOR = 2e-3
 G_STABLE = 0.8
@@ -119,22 +126,45 @@ def predicted_stable(design, axis: int, md: float, kp: float, kd: float, masses:
     return all(spectral_radius(design, axis, md, kp, kd, m) < 1.0 - 1e-12 for m in masses)
 
 
+R_MIN = 1e-3  # the smallest radius the prediction looks at (Md^-1 KPd 16 1/s^2, Md^-1 KDd 0.25 1/s)
+
+
 def predicted_radius(design, axis: int, md: float, phi_rad: float, masses: Sequence[float], *, n_scan: int = 40,
                      n_bisect: int = 20) -> float:
-    """The predicted boundary along a ray (``inf`` when stable up to ``R_MAX``, 0 when unstable
-    from the origin on); the loops from :func:`loop_parts` (one eigenvalue problem per point)."""
+    """The predicted boundary along a ray: the first radius where the loop is unstable at some
+    mass (``inf`` when stable up to ``R_MAX``, 0 when unstable already at ``R_MIN``); the loops
+    from :func:`loop_parts` (one eigenvalue problem per point).
+
+    The scan runs from ``R_MIN`` outwards, geometrically (factor 2) up to the first point of
+    the linear scan (``R_MAX / n_scan``) and linearly from there: a ray whose loop is stable
+    only close to the origin (on ray 1 at Md = 6 kg below ``r`` = 0.060, unstable at 0.25) gets
+    that radius, not 0. The first scan point that is unstable and the stable one before it are
+    then bisected ``n_bisect`` times."""
     parts = [loop_parts(design, axis, md, float(m)) for m in masses]
 
     def ok(r):
         kp, kd = gains(axis, md, phi_rad, r)
         return all(_radius_of(A0 + kp * A_kp + kd * A_kd) < 1.0 - 1e-12 for A0, A_kp, A_kd in parts)
 
-    rs = np.linspace(0.0, R_MAX, n_scan + 1)[1:]
-    if not ok(rs[0]):
-        return 0.0
-    prev = rs[0]
-    for r in rs[1:]:
+    return first_unstable(ok, n_scan=n_scan, n_bisect=n_bisect)
+
+
+def scan_radii(n_scan: int) -> np.ndarray:
+    """The scan of :func:`predicted_radius`: ``R_MIN`` doubled up to below ``R_MAX / n_scan``,
+    then ``R_MAX / n_scan`` to ``R_MAX`` in equal steps."""
+    lin = np.linspace(0.0, R_MAX, n_scan + 1)[1:]
+    geo = R_MIN * 2.0 ** np.arange(0, max(0, math.ceil(math.log2(lin[0] / R_MIN))))
+    return np.concatenate([geo[geo < lin[0] * (1 - 1e-12)], lin])
+
+
+def first_unstable(ok, *, n_scan: int = 40, n_bisect: int = 20) -> float:
+    """The first radius of :func:`scan_radii` where ``ok(r)`` is false, bisected against the
+    scan point before it (0 when false at ``R_MIN``, ``inf`` when true up to ``R_MAX``)."""
+    prev = 0.0
+    for r in scan_radii(n_scan):
         if not ok(r):
+            if prev == 0.0:
+                return 0.0
             lo, hi = prev, r
             for _ in range(n_bisect):
                 mid = 0.5 * (lo + hi)
@@ -145,22 +175,72 @@ def predicted_radius(design, axis: int, md: float, phi_rad: float, masses: Seque
 
 
 # ----------------------------------------------------------------------------- simulation
-def point_plan(base, axis: int, md: float, kp: float, kd: float, *, ray: int, step: int, r: float, phi_rad: float):
+def breakaway_force(params, profile: str, axis: int) -> float:
+    """The axis' breakaway force at the centre [N; theta: N m]: each joint's static level
+    (``stribeck_ratio`` x the mean of its Coulomb levels, the profile's nominal values) times
+    how fast the joint turns per unit of handle motion along the axis (``|J^-1|``, the
+    column of the axis): the force that, moving the handle along the axis, does the work the
+    joints' static friction takes (x on ``realistic``: 0.49 N; its Coulomb level 0.33 N)."""
+    from munin_cli.model.kinematics import inverse_jacobian
+    from munin_cli.sim.profiles import load_profile
+
+    prof = load_profile(params, profile)
+    col = np.abs(np.asarray(inverse_jacobian(params.geometry, [0.0, 0.0, 0.0]), dtype=float)[:, axis])
+    fc = 0.5 * (np.asarray(prof.coulomb_pos_Nm, dtype=float) + np.asarray(prof.coulomb_neg_Nm, dtype=float))
+    return float(col @ (np.asarray(prof.stribeck_ratio, dtype=float) * fc))
+
+
+def push_force(params, profile: str, axis: int) -> float:
+    """The verdict's push: ``PUSH_BREAKAWAY`` x :func:`breakaway_force` (the push must break
+    the handle loose and then move it with a net force well above the kinetic friction: at 4 x
+    in x, 1.95 N, of which 1.62 N is above the Coulomb level, 5 x that level), at least
+    ``PUSH_N`` (a profile without friction)."""
+    floor = PUSH_N if axis else PUSH_N * 1e-3  # theta: a moment [N m]
+    return max(PUSH_BREAKAWAY * breakaway_force(params, profile, axis), floor)
+
+
+_PUSH_CACHE: dict = {}
+
+
+def _push_of(device, axis: int) -> float:
+    key = (device.device_file, device.device_sha256, device.profile, axis)
+    if key not in _PUSH_CACHE:
+        from munin_cli.model.params import DEFAULT_DEVICE_PATH, load_device
+
+        _PUSH_CACHE[key] = push_force(load_device(device.device_file or DEFAULT_DEVICE_PATH), device.profile, axis)
+    return _PUSH_CACHE[key]
+
+
+def point_plan(base, axis: int, md: float, kp: float, kd: float, *, ray: int, step: int, r: float, phi_rad: float,
+               push: float | None = None):
     """The simulation plan of one point (see the module docstring); ``base``: a bound plan
-    whose device (file, profile, seed) and stores are used."""
+    whose device (file, profile, seed) and stores are used; ``push`` [N; theta: N m]: the
+    push's force (None: :func:`push_force` of the base's device file and profile). The spring
+    (and the hold of the other axes) is referenced to the first measured pose (``p_ref = ()``),
+    where the handle is when the run starts, as on the hardware."""
     from munin_cli.plan import AdmittancePlan, EnvironmentPlan, ScriptedWrench
 
+    if push is None:
+        push = _push_of(base.device, axis)
     w = [0.0, 0.0, 0.0]
-    w[axis] = PUSH_N if axis else PUSH_N * 1e-3  # theta: a moment [N m]
+    w[axis] = float(push)
     md3, kp3, kd3 = list(HOLD_MD), list(HOLD_KP), list(HOLD_KD)
     md3[axis], kp3[axis], kd3[axis] = md, kp, kd
-    env = EnvironmentPlan(wrenches=(ScriptedWrench("step", tuple(w), T_PUSH, T_PUSH + PUSH_S),))
-    ctl = AdmittancePlan(md=tuple(md3), kd=tuple(kd3), kp=tuple(kp3), p_ref=(0.0, 0.0, 0.0))
+    # a triangle (0 to the peak in PUSH_S / 2 and back, two ramps), not a step: a step's jump
+    # excites every frequency up to Nyquist at once (the loops' real pole near z = -0.4..-0.7
+    # rings, and the detector's buzz and half-period checks stop the run in the push); the
+    # triangle's spectrum falls as 1/f^2 and is 0 at multiples of 2 / PUSH_S (100 Hz)
+    neg = [-v for v in w]
+    t_mid = T_PUSH + 0.5 * PUSH_S
+    env = EnvironmentPlan(wrenches=(ScriptedWrench("ramp", tuple(w), T_PUSH, t_mid),
+                                    ScriptedWrench("ramp", tuple(neg), t_mid, T_PUSH + PUSH_S)))
+    ctl = AdmittancePlan(md=tuple(md3), kd=tuple(kd3), kp=tuple(kp3), p_ref=())
     return base.replace(
         protocol="zwidth", name=f"{AXES[axis]}-md{md:g}-ray{ray}-s{step}", tag="", controller=ctl,
         device=base.device.__class__(**{**base.device.__dict__, "environment": env}),
         duration_s=T_PUSH + PUSH_S + WATCH_S,
-        labels={"axis": AXES[axis], "md_kg": md, "ray": ray, "step": step, "r": r, "phi_rad": phi_rad, "kpd": kp, "kdd": kd},
+        labels={"axis": AXES[axis], "md_kg": md, "ray": ray, "step": step, "r": r, "phi_rad": phi_rad, "kpd": kp, "kdd": kd,
+                "push": float(push)},
     )
 
 
@@ -192,6 +272,10 @@ def verdict(plan, samples) -> dict[str, Any]:
 
 @dataclass
 class RayState:
+    """One ray's bisection: the bracket ``[lo, hi]`` starts as :func:`initial_bracket` (not
+    simulated: ``lo_simulated``, ``hi_simulated`` False) and each end becomes a simulated
+    radius when a run there is stable (``lo``) or unstable (``hi``)."""
+
     axis: int
     md: float
     ray: int
@@ -199,9 +283,24 @@ class RayState:
     r_pred: float
     lo: float
     hi: float
+    lo_simulated: bool = False
+    hi_simulated: bool = False
+
+    def update(self, r: float, stable: bool) -> None:
+        if stable:
+            self.lo, self.lo_simulated = r, True
+        else:
+            self.hi, self.hi_simulated = r, True
+
+    @property
+    def r_stable(self) -> float:
+        """The largest simulated stable radius (0 when no run of the ray was stable: the
+        initial bracket's lower end was never simulated and says nothing)."""
+        return self.lo if self.lo_simulated else 0.0
 
 
 def initial_bracket(r_pred: float) -> tuple[float, float]:
+    """Where the bisection of a ray starts (neither end simulated)."""
     if r_pred == 0.0:
         return 0.0, 0.25
     if not math.isfinite(r_pred):

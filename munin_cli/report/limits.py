@@ -59,8 +59,9 @@ def write_report(out: Path, info: dict, pts, bnd, box, pred_dense, dense_angles,
     L.append("Criteria (`munin_cli/protocols/zwidth.py`): predicted stable when every closed-loop eigenvalue of the discrete "
              "one-axis loop (observer, force-estimate filter, eq 5-4, ZOH, the controller's one-sample structure) lies inside the "
              "unit circle at the lightest and the heaviest pose of the workspace (the free mass's drift pole excepted); "
-             f"simulated stable when the run completed and the true handle velocity after a {zw.PUSH_N:g} N, {zw.PUSH_S * 1e3:g} ms "
-             f"push decays (rms 0.55-1.0 s after release below {zw.G_STABLE:g} x rms 0.1-0.45 s) or stays below "
+             "simulated (the spring referenced to the pose the handle holds at the start) stable when the run completed and the "
+             f"true handle velocity after a {info['push']:.3g} {'N m' if axis == 0 else 'N'}, {zw.PUSH_S * 1e3:g} ms push "
+             f"({zw.PUSH_BREAKAWAY:g} x the axis' breakaway force {info['breakaway']:.3g}, or at least {zw.PUSH_N:g}) decays (rms 0.55-1.0 s after release below {zw.G_STABLE:g} x rms 0.1-0.45 s) or stays below "
              f"{zw.V_FLOOR * 1e3:g} mm/s; otherwise unstable (growing, sustained limit cycle, or stopped by the supervisor).")
     L.append("")
     L.append(f"Agreement: of {n_judged} simulated points more than 15 % away from the predicted boundary, "
