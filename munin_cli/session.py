@@ -682,6 +682,7 @@ def start_run(
     else:  # memory: the caller stores the run later (logs.write_run_folder)
         run_id, run_dir = "", None
     params = device.params
+    simulated = bool(getattr(device, "lockstep", False))
     meta: dict[str, Any] = {
         "run_id": run_id,
         "protocol": protocol,
@@ -691,13 +692,13 @@ def start_run(
         "command_line": list(command_line) if command_line is not None else list(sys.argv),
         "package_version": logs.package_version(),
         "git_revision": logs.git_revision(),
-        "seed": seed,
+        "seed": seed if simulated else None,  # the simulator's: absent on hardware
         "sample_time_s": float(device.sample_time_s),
         "device": {
             "name": params.name,
             "file": str(params.source),
             "sha256": params.sha256,
-            "backend": "sim" if getattr(device, "lockstep", False) else "hardware",
+            "backend": "sim" if simulated else "hardware",
         },
         "friction_table": friction_table or "",
     }
@@ -706,7 +707,7 @@ def start_run(
     if observer_gains:
         meta["observer_gains"] = dict(observer_gains)
     desc = getattr(device, "description", None)
-    if desc:
+    if desc and simulated:  # [sim]: the simulator's profile, seed, start; hardware writes [hardware] at the end
         meta["sim"] = dict(desc)
     if plan:
         meta["plan"] = dict(plan)

@@ -691,6 +691,30 @@ def test_any_session_on_the_udp_device_records_its_timing_in_run_toml(params, tm
     assert hw["link"]["states_accepted"] >= 300 and "sched_fifo" in hw["realtime"] and "memory_locked" in hw["realtime"]
 
 
+def test_a_hardware_run_toml_has_no_simulator_section_or_seed(params, tmp_path):
+    """docs/logs.md: `seed` is the simulator's (absent on hardware) and `[sim]` is simulator
+    only; the link's address and boot id are under `[hardware]`. The engine passes every plan's
+    seed (0 for a udp plan) to start_run, which wrote it, and the UDP device's address, boot id
+    and homed flag under `[sim]`."""
+    from munin_cli.device.factory import session_extras
+    from munin_cli.session import ConstantCurrents, run_session, start_run
+
+    emu = _emulator(params, seed=23)
+    dev = UdpDevice(params, *emu.address, offsets_rad=emu.expected_offsets_rad, timeout_s=RELAXED_S)
+    try:
+        extras = session_extras(dev)
+        ctl = extras["wrap"](ConstantCurrents([0.0, 0.0, 0.0, 0.0]))
+        writer = start_run(tmp_path / "runs", "test", dev, ctl, seed=0)
+        run_session(dev, ctl, duration_s=0.05, writer=writer, pacer=extras["pacer"])
+    finally:
+        dev.close()
+        emu.stop()
+    meta = tomllib.loads((writer.run_dir / "run.toml").read_text())
+    assert meta["device"]["backend"] == "hardware"
+    assert "sim" not in meta and "seed" not in meta
+    assert meta["hardware"]["address"] == f"{emu.address[0]}:{emu.address[1]}" and meta["hardware"]["boot_id"] == emu.boot_id
+
+
 def test_reply_timeout_comes_from_the_device_file_and_is_validated(params, tmp_path):
     from munin_cli.device.factory import reply_timeout_s
 

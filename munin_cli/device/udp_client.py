@@ -194,7 +194,6 @@ class UdpDevice(HapticDevice):
             self._homed = False
             if self.data_dir is not None:
                 self._load_offsets()
-        self.description = {"backend": "udp", "address": f"{host}:{port}", "boot_id": self.boot_id, "homed": self._homed}
 
     # ----------------------------------------------------------------- link
     def _send(self, flags: int, currents=_ZERO4) -> None:
