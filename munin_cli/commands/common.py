@@ -34,7 +34,7 @@ DeviceFileOption = Annotated[
     Optional[Path],
     typer.Option("--device-file", help="Device file: the device's model, limits and safety settings (default: the Munin's, data/devices/munin.toml)."),
 ]
-JsonOption = Annotated[bool, typer.Option("--json", help="End with one JSON object on the last line.")]
+JsonOption = Annotated[bool, typer.Option("--json", help="Print one JSON object on stdout instead of the text (progress and warnings stay on stderr).")]
 
 from munin_cli.jobs.checks import DEFAULT_PROFILE  # noqa: E402  (one default for every command)
 
