@@ -197,7 +197,9 @@ def tidy_temp_files(run_dir: str | Path, meta: Mapping | None = None) -> tuple[l
             msgs.append(f"{f}: temporary file left by a write cut short; cannot remove it ({exc.strerror or exc}); ignored")
             kept.append(f)
             continue
-        msgs.append(f"{f}: removed a temporary file left by a write cut short ({why}); the samples it held are in the run's journal")
+        journaled = any((run_dir / SAMPLES_DIR).glob(f"{JOURNAL_PREFIX}*")) if (run_dir / SAMPLES_DIR).is_dir() else False
+        msgs.append(f"{f}: removed a temporary file left by a write cut short ({why})"
+                    + ("; the samples it held are in the run's journal" if journaled else ""))
     return msgs, kept
 
 

@@ -303,6 +303,27 @@ def test_a_temporary_part_left_by_a_killed_writer_is_ignored_and_removed(tmp_pat
     w.close("completed")
 
 
+def test_the_removal_says_the_samples_are_in_the_journal_only_when_one_is_there(tmp_path, capsys):
+    """A killed run whose part write was cut short: its rows are in the journal, and the
+    message says so. A finished run (every part on disk, no journal) with a stray temporary
+    file of its run.toml: removed, and no claim about a journal that is not there."""
+    w = _writer(tmp_path, part_rows=10, journal_rows=5)
+    for k in range(15):
+        w.append((k * 1e-3, k, False, 0.0))
+    w.wait_written()
+    f = _plant_temp(w.run_dir, "part-000001.parquet", _dead_pid())
+    r = logs.load_run(w.run_dir, warn_problems=False)
+    assert not f.exists() and len(r.leftovers) == 1 and "the samples it held are in the run's journal" in r.leftovers[0]
+    w.close("completed")
+    assert not list((w.run_dir / logs.SAMPLES_DIR).glob(f"{logs.JOURNAL_PREFIX}*"))
+    g = w.run_dir / f".run.toml.{os.getpid()}-0123abcd.tmp"
+    g.write_bytes(b"cut short")
+    r = logs.load_run(w.run_dir, warn_problems=False)
+    assert not g.exists() and len(r.leftovers) == 1 and str(g) in r.leftovers[0] and "the run has ended" in r.leftovers[0]
+    assert "journal" not in r.leftovers[0]
+    assert r.samples["counts1"].tolist() == list(range(15))
+
+
 def test_a_temporary_file_of_a_live_writer_is_kept(tmp_path):
     """A temporary file whose writer process is alive (it may be writing it now), or one
     written on another host, is ignored by the readers but never removed."""
