@@ -309,17 +309,23 @@ def check_plan(plan, params=None) -> None:
         refs += [tuple(r[1]) for r in c.references]
         for p in refs:
             _vec3("p_ref", p, PROTOCOL["p_ref"], "a reference pose")  # type: ignore[arg-type]
-            if params is not None and not params.workspace.contains(p):
-                ws = params.workspace
-                raise InputError(
-                    f"p_ref: expected a pose inside the workspace of {params.source} (theta {list(ws.theta)} rad, "
-                    f"x {list(ws.x)} m, y {list(ws.y)} m), got {[float(v) for v in p]}", field="p_ref")
+            if params is not None:
+                check_in_workspace(params, p, "p_ref", "a reference pose")
     if params is not None:
         fs = 0.5 / float(params.sample_time)
         for name in ("dither_hz", "velocity_filter_hz"):
             v = getattr(c, name, None)
             if isinstance(v, (int, float)) and not isinstance(v, bool) and v >= fs:
                 raise InputError(f"{name}: expected a frequency below the Nyquist frequency {fs:g} Hz, got {v!r}", field=name)
+
+
+def check_in_workspace(params, pose, field: str, what: str = "a pose") -> None:
+    """``pose`` (theta, x, y) inside ``params``' workspace, else the one InputError every
+    caller gives (``field`` names what the user set: a CLI option or a file's key)."""
+    ws = params.workspace
+    if not ws.contains(pose):
+        raise InputError(f"{field}: expected {what} inside the workspace of {params.source} (theta {list(ws.theta)} rad, "
+                         f"x {list(ws.x)} m, y {list(ws.y)} m), got {[float(v) for v in pose]}", field=field)
 
 
 def check_number(field: str, v: Any, r: Range) -> float:

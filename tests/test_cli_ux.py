@@ -662,3 +662,21 @@ def test_a_hardware_validation_summary_counts_device_time_not_simulated_time(cap
     for hardware, words in ((True, "9.8 s on the device in 16.1 s"), (False, "9.8 s simulated in 16.1 s")):
         _print_human(out, hardware=hardware)
         assert capsys.readouterr().out.splitlines()[-1] == f"2 runs, {words}; report in R"
+
+
+def test_a_pose_outside_the_workspace_is_one_message_whoever_gives_it(run_cli, tmp_path):
+    """--pose (simulate), --ref (run-admittance) and a scenario's start_pose: one form,
+    naming what was given, the device file, the workspace and the value (it was three)."""
+    sc = tmp_path / "far.toml"
+    sc.write_text("duration_s = 0.1\nstart_pose = [0.0, 0.5, 0.0]\n[gains]\nmd = [1, 1, 1]\n")
+    cases = [
+        (("simulate", "--pose", "0,0.5,0", "--currents", "0,0,0,0", "--duration", "0.01"), "--pose: expected a pose"),
+        (("run-admittance", "--md", "1,1,1", "--ref", "0,0.5,0", "--duration", "0.1"), "--ref: expected a reference pose"),
+        (("run-admittance", "--scenario", str(sc)), f"{sc}: key 'start_pose': expected a start pose"),
+    ]
+    for args, head in cases:
+        r = run_cli(*args)
+        assert r.exit_code == 2, (args, r.stderr)
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith(f"munin: error: {head} inside the workspace of "), lines
+        assert lines[0].endswith("(theta [-0.8, 0.8] rad, x [-0.06, 0.06] m, y [-0.06, 0.06] m), got [0.0, 0.5, 0.0]"), lines[0]

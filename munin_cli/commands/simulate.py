@@ -13,6 +13,7 @@ from munin_cli.commands.common import check_tag, DEFAULT_PROFILE, ProfileOption,
 from munin_cli.engine import execute
 from munin_cli.errors import InputError, SafetyStop
 from munin_cli.jobs.interrupts import Interrupted
+from munin_cli.limits import check_in_workspace
 from munin_cli.plan import ConstantPlan, DevicePlan, RunPlan, device_plan_fields
 from munin_cli.sim.profiles import check_profile
 
@@ -24,12 +25,7 @@ def simulate_plan(params, *, profile: str, pose, pdot, currents, duration_s: flo
         raise InputError(f"--duration: expected a duration > 0 in s, got {duration_s!r}")
     if duration_s < params.sample_time:
         raise InputError(f"--duration: expected at least one sample time ({params.sample_time} s), got {duration_s!r}")
-    ws = params.workspace
-    if not ws.contains(pose):
-        raise InputError(
-            f"--pose: expected a pose inside the workspace theta {list(ws.theta)} rad, x {list(ws.x)} m, "
-            f"y {list(ws.y)} m of {params.source}, got {list(map(float, pose))}"
-        )
+    check_in_workspace(params, pose, "--pose")
     if seed < 0:
         raise InputError(f"--seed: expected an integer >= 0, got {seed}")
     return RunPlan(

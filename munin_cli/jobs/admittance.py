@@ -9,6 +9,7 @@ from typing import Any
 
 from munin_cli.errors import InputError
 from munin_cli.jobs.checks import DEFAULT_PROFILE, warn_friction_table
+from munin_cli.limits import check_in_workspace
 from munin_cli.sim.profiles import check_profile
 
 
@@ -71,8 +72,8 @@ def admittance_plan(
         raise InputError(f"md: expected desired masses > 0, got {[float(m) for m in md]}")
     if not spec.is_hardware:
         check_profile(params, profile)
-        if not params.workspace.contains(base.device.start_pose):
-            raise InputError(f"start pose {list(base.device.start_pose)} outside the workspace of {params.source}")
+        check_in_workspace(params, base.device.start_pose, f"{scenario}: key 'start_pose'" if scenario else "start_pose",
+                           "a start pose")
     if seed < 0:
         raise InputError(f"seed: expected an integer >= 0, got {seed}")
     if observer_name:
