@@ -1081,3 +1081,71 @@ def test_the_emulator_report_says_whether_the_motors_were_enabled_when_it_stoppe
     rep = json.loads(p.stdout.strip().splitlines()[-1])
     assert rep["enabled_at_stop"] is False and rep["applied_A_at_stop"] == [0.0] * 4
     assert "with the motors disabled;" in p.stderr, p.stderr
+
+
+def test_the_links_go_back_on_only_with_the_motors_off_and_the_encoders_count_on(params):
+    """DeviceEmulator.reattach_links(p0=...): the operator's act after friction identification.
+    Refused while the motors are enabled; with them off, the decoupled simulator is replaced by
+    an assembled one at rest at p0 between two ticks, the encoder origin of the power cycle
+    stays: the counts, read with the offsets a homing found before, give the joint angles of p0
+    (the homing still holds). remove_links() is the reverse (the joints stay where they are)."""
+    from munin_cli.errors import MuninError
+    from munin_cli.model.kinematics import fk, ik
+
+    p0 = (0.05, 0.01, -0.015)
+    emu = _emulator(params, decoupled=True, seed=33)
+    offsets, origin = emu.expected_offsets_rad.copy(), emu.encoder_offset_counts.copy()
+    dev = UdpDevice(params, *emu.address, offsets_rad=offsets, realtime=False, timeout_s=RELAXED_S, ramp_s=0.0)
+
+    def state_after(t_dev_s: float):
+        s = dev.read()
+        while s.t_s < t_dev_s + 0.01:  # (states that waited in the socket are older)
+            s = dev.read()
+        return s
+
+    try:
+        assert emu.decoupled and emu.report()["decoupled"] is True
+        dev.enable()
+        for _ in range(300):  # the free joints swing away from where they started
+            dev.read()
+            dev.command([0.1, -0.1, 0.1, -0.1])
+        assert emu.enabled
+        with pytest.raises(MuninError, match="while the motors are enabled"):
+            emu.reattach_links(p0=p0)
+        assert emu.decoupled and emu.link_changes == []
+        dev.disable()
+        assert wait_until(lambda: not emu.enabled), emulator_info(emu)
+        before = dev.read().q_rad
+        emu.reattach_links(p0=p0)
+        assert not emu.decoupled and not emu.sim.decoupled and len(emu.link_changes) == 1
+        t_on, what = emu.link_changes[0]
+        assert what == "on"
+        s = state_after(t_on)
+        q_p0 = ik(params.geometry, p0)
+        assert np.max(np.abs(before - q_p0)) > 0.05  # the joints were moved to where the links fit
+        # the handle at rest at p0 (as a hand places it: the profile's few mm / mrad), the joints
+        # where the mechanism as built holds it; the counts say so within a count, read with
+        # the offsets of the homing taken before
+        plant = emu.sim.plant
+        assert np.allclose(plant.p_true, p0, atol=0.005) and np.all(plant.qdot_true == 0.0)
+        assert np.max(np.abs(s.q_rad - plant.q_true)) <= 1.0 / emu.counts_per_rad, (s.q_rad, plant.q_true)
+        assert np.max(np.abs(s.q_rad - q_p0)) < 0.01
+        assert np.allclose(fk(params.geometry, s.q_rad), p0, atol=0.005)
+        assert np.array_equal(emu.encoder_offset_counts, origin) and np.array_equal(emu.expected_offsets_rad, offsets)
+        assert s.status.enabled is False and np.all(s.currents_A == 0.0)
+        with pytest.raises(MuninError, match="already on"):
+            emu.reattach_links(p0=p0)
+        # and off again: the joints stay where they are
+        emu.remove_links()
+        assert emu.decoupled and [w for _, w in emu.link_changes] == ["on", "off"]
+        q_on = plant.q_true
+        s = state_after(emu.link_changes[-1][0])
+        assert np.max(np.abs(emu.sim.plant.q_true - q_on)) < 1e-9
+        assert np.max(np.abs(s.q_rad - q_on)) <= 1.0 / emu.counts_per_rad, (s.q_rad, q_on)
+    finally:
+        dev.close()
+        emu.stop()
+    assert emu.error is None and emu.report()["link_changes"][0]["links"] == "on"
+    # not running (stopped): changed at once, nothing else touches the simulator
+    emu.reattach_links()
+    assert not emu.decoupled

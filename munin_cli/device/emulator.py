@@ -25,7 +25,10 @@ link goes down: nothing is sent or received from then on), ``glitch_at_s`` (one 
 carries encoder 1 off by ``glitch_counts``), ``estop_at_s`` (the e-stop is pressed),
 ``command_gap`` (``(t_s, duration_s)``: host commands are lost for that window). With
 ``decoupled=True`` the simulator has its second links and handle removed (four independent
-joints, as for friction identification), starting at the joint angles of ``p0``. Fault
+joints, as for friction identification), starting at the joint angles of ``p0``;
+:meth:`DeviceEmulator.reattach_links` is the operator putting them back on afterwards (the
+handle at rest at a given pose; motors disabled only; the encoders count on with the same
+origin, so a homing taken before still holds), :meth:`DeviceEmulator.remove_links` the reverse. Fault
 times count from the moment the motors were first enabled (so a client that starts late, or
 takes a while to set up, still meets them during its session). All random draws come from
 one ``numpy`` generator seeded by ``seed``.
@@ -191,34 +194,14 @@ class DeviceEmulator:
         #: offsets a correct homing finds: q = counts / counts_per_rad + offset
         self.expected_offsets_rad = -self.encoder_offset_counts / self.counts_per_rad
         self.boot_id = int(self._rng.integers(1, 2**32 - 1))
+        #: whether the served mechanism has its second links and handle removed (``decoupled``,
+        #: changed by :meth:`reattach_links` / :meth:`remove_links`)
+        self.decoupled = bool(decoupled) if sim is None else bool(getattr(sim, "decoupled", False))
+        self._own_sim = sim is None  # built here: the links can be put on and taken off
         if sim is None:
-            from munin_cli.device.homing import load_homing_config
-            from munin_cli.device.sim_device import open_sim_device
-
-            cfg = load_homing_config(params)
-            extra: dict[str, Any] = {}
-            if decoupled:
-                # second links and handle removed (friction identification): the joints start
-                # where the assembled mechanism would hold them at p0
-                from munin_cli.model.kinematics import ik
-
-                extra = {"decoupled": True, "q0": ik(params.geometry, p0)}
-            sim = open_sim_device(
-                params,
-                profile,
-                p0=p0,
-                seed=self.seed,
-                limit_switch_angles_rad=cfg.switch_angle_rad,
-                limit_switch_sides=cfg.side,
-                **extra,
-            )
+            sim = self._new_sim(self.decoupled, p0=p0)
         self.sim = sim
-        # the simulator's encoder grid phase (a run's variation; 0.5 = rounding) moves the
-        # count edges by (phase - 0.5) counts: a correct homing finds that too
-        var = getattr(getattr(sim, "plant", None), "variation", None)
-        phase = getattr(var, "encoder_phase_counts", None)
-        if phase is not None and getattr(getattr(sim.plant, "profile", None), "encoder_quantization", False):
-            self.expected_offsets_rad = self.expected_offsets_rad + (0.5 - np.asarray(phase, dtype=float)) / self.counts_per_rad
+        self.expected_offsets_rad = self.expected_offsets_rad + self._phase_offsets_rad(sim)
         self.counters = wire.WireCounters()
         self.cmd_seq = wire.SequenceFilter()
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -280,6 +263,11 @@ class DeviceEmulator:
         #: loop stopped (None / () while it runs; the stop itself disables them, zero current)
         self.enabled_at_stop: bool | None = None
         self.applied_A_at_stop: tuple[float, ...] = ()
+        #: a change of the simulator asked for by reattach_links / remove_links, made by the loop
+        self._swap_lock = threading.Lock()
+        self._swap_request: tuple | None = None
+        #: every change of the links: (device time [s], "on" or "off")
+        self.link_changes: list[tuple[float, str]] = []
 
     # ----------------------------------------------------------------- control
     def start(self, timeout_s: float = 30.0) -> "DeviceEmulator":
@@ -340,6 +328,106 @@ class DeviceEmulator:
         """Press the e-stop now (latched until the emulator stops)."""
         self.estop = True
 
+    # ----------------------------------------------------------------- links
+    def _new_sim(self, decoupled: bool, *, p0=(0.0, 0.0, 0.0), q0=None):
+        """The simulator this emulator serves: the profile, seed (the same run variation: the
+        same friction, the same encoder grid) and limit switches of the device file; with
+        ``decoupled`` the second links and handle removed, the joints at ``q0`` (default: where
+        the assembled mechanism holds them at ``p0``), else assembled at rest at ``p0``."""
+        from munin_cli.device.homing import load_homing_config
+        from munin_cli.device.sim_device import open_sim_device
+
+        cfg = load_homing_config(self.params)
+        extra: dict[str, Any] = {}
+        if decoupled:
+            from munin_cli.model.kinematics import ik
+
+            extra = {"decoupled": True, "q0": ik(self.params.geometry, p0) if q0 is None else np.asarray(q0, dtype=float)}
+        return open_sim_device(self.params, self.profile, p0=p0, seed=self.seed, limit_switch_angles_rad=cfg.switch_angle_rad,
+                               limit_switch_sides=cfg.side, **extra)
+
+    def _phase_offsets_rad(self, sim) -> np.ndarray:
+        """The simulator's encoder grid phase (a run's variation; 0.5 = rounding) moves the
+        count edges by (phase - 0.5) counts: a correct homing finds that too [rad]."""
+        var = getattr(getattr(sim, "plant", None), "variation", None)
+        phase = getattr(var, "encoder_phase_counts", None)
+        if phase is not None and getattr(getattr(sim.plant, "profile", None), "encoder_quantization", False):
+            return (0.5 - np.asarray(phase, dtype=float)) / self.counts_per_rad
+        return np.zeros(4)
+
+    def reattach_links(self, p0=(0.0, 0.0, 0.0), timeout_s: float = 5.0) -> None:
+        """The operator's act after friction identification: the second links and the handle
+        go back on, the handle at rest at ``p0`` (theta, x, y). Only with the motors disabled
+        (:class:`munin_cli.errors.MuninError` otherwise, also when the host enabled them before
+        the loop made the change). The decoupled simulator is replaced by an assembled one
+        between two ticks, in the loop's thread; the encoder origin of this power cycle stays
+        (as on a device that stayed on), so the counts follow the joints to ``ik(p0)`` and a
+        homing taken before still holds."""
+        self._replace_sim(False, p0=p0, timeout_s=timeout_s)
+
+    def remove_links(self, timeout_s: float = 5.0) -> None:
+        """The reverse of :meth:`reattach_links`: the second links and handle come off, the
+        joints stay where they are (motors disabled only, the same encoder origin)."""
+        self._replace_sim(True, timeout_s=timeout_s)
+
+    def _replace_sim(self, decoupled: bool, *, p0=(0.0, 0.0, 0.0), timeout_s: float = 5.0) -> None:
+        what = "take the links off" if decoupled else "put the links back on"
+        if not self._own_sim:
+            raise MuninError(f"device emulator: cannot {what}: it serves a simulator it was given (sim=...), not its own")
+        if decoupled == self.decoupled:
+            raise MuninError(f"device emulator: cannot {what}: they are already {'off' if decoupled else 'on'}")
+        if self.enabled:
+            raise MuninError(f"device emulator: cannot {what} while the motors are enabled (disable them first)")
+        q0 = None
+        if decoupled:  # the joints stay where they are: the new plant adds its run's start offset to q0
+            plant = self.sim.plant
+            q0 = np.array(plant.q_true, dtype=float)
+            q0 -= np.asarray(getattr(getattr(plant, "variation", None), "start_joint_offset_rad", (0.0,) * 4), dtype=float)
+        new = self._new_sim(decoupled, p0=p0, q0=q0)
+        if not np.allclose(self._phase_offsets_rad(new), self._phase_offsets_rad(self.sim)):  # pragma: no cover
+            raise MuninError("device emulator: the new simulator's encoder grid differs (not the same seed)")
+        thread = self._thread
+        if thread is None or not thread.is_alive() or not self._serving.is_set():
+            self._swap_sim(new, decoupled)  # no loop running: nothing else touches the simulator
+        else:
+            done = threading.Event()
+            box: dict[str, Any] = {}
+            with self._swap_lock:
+                self._swap_request = (new, decoupled, done, box)
+            if not done.wait(timeout_s):
+                with self._swap_lock:  # (the loop makes a change holding the lock: done, or still asked for)
+                    if not done.is_set():
+                        self._swap_request = None
+                        raise MuninError(f"device emulator: cannot {what}: its loop did not take the change within {timeout_s:g} s")
+            if box.get("error"):
+                raise MuninError(f"device emulator: cannot {what}: {box['error']}")
+        if self.error is not None:  # pragma: no cover
+            raise self.error
+
+    def _take_swap(self) -> None:
+        """In the loop's thread, between two ticks: make a requested change of the simulator
+        (refused if the host enabled the motors since it was asked for)."""
+        with self._swap_lock:
+            req, self._swap_request = self._swap_request, None
+            if req is None:
+                return
+            new, decoupled, done, box = req
+            if self.enabled:
+                box["error"] = "the motors were enabled meanwhile (disable them first)"
+            else:
+                self._swap_sim(new, decoupled)
+            done.set()
+
+    def _swap_sim(self, new, decoupled: bool) -> None:
+        old = self.sim
+        try:
+            old.disable()
+        except Exception:  # pragma: no cover
+            pass
+        self.sim = new
+        self.decoupled = bool(decoupled)
+        self.link_changes.append((self.ticks * float(self.params.sample_time), "off" if decoupled else "on"))
+
     # ----------------------------------------------------------------- loop
     def run(self) -> None:
         """The device loop in the calling thread, until :meth:`stop` or ``duration_s``."""
@@ -364,6 +452,8 @@ class DeviceEmulator:
                         self.stopped_reason = "duration"
                         break
                     sched.wait()
+                    if self._swap_request is not None:
+                        self._take_swap()
                     if self.wait_for_host and self.enabled and not self._host_gone:
                         self._hold_for_host()
                     self.timer.start()
@@ -638,6 +728,8 @@ class DeviceEmulator:
                 for t, g, w, n in self.watchdog_events[:100]
             ],
             "releases": self.releases,
+            "decoupled": self.decoupled,
+            "link_changes": [{"t_s": float(t), "links": w} for t, w in self.link_changes],
             "enabled_at_stop": self.enabled_at_stop,
             "applied_A_at_stop": list(self.applied_A_at_stop),
             "wire_version": wire.VERSION if self.key is None else wire.VERSION_AUTH,
