@@ -29,7 +29,7 @@ def hw_campaign(tmp_path, monkeypatch):
     spec = resolve_device("udp://127.0.0.1:9", None, context)
     events: list = []
 
-    def run(answers: dict, **kw):
+    def run(answers: dict, campaign_file: Path = REPO / "protocols" / "campaign.toml", **kw):
         def confirm(text):
             events.append(("ask", text))
             return answers.get(text, True)
@@ -44,7 +44,7 @@ def hw_campaign(tmp_path, monkeypatch):
             return fn
 
         events.clear()
-        jc.run_campaign(context, spec, REPO / "protocols" / "campaign.toml", functions={k: step(k) for k in ORDER},
+        jc.run_campaign(context, spec, campaign_file, functions={k: step(k) for k in ORDER},
                         show_progress=False, confirm=confirm, **kw)
         return list(events), context
 
@@ -58,6 +58,22 @@ def test_the_links_go_back_on_before_the_first_validation(hw_campaign):
     events, _ = hw_campaign({})
     assert events == [("ask", HARDWARE_PROMPT), ("run", "friction"), ("run", "observer"), ("ask", REATTACH_PROMPT),
                       ("run", "step"), ("run", "spring"), ("run", "mass")]
+
+
+def test_the_links_on_question_follows_the_friction_step_wherever_it_is(hw_campaign, tmp_path):
+    """A campaign whose steps put a validation before the friction step: that one runs on the
+    assembled device as it is (no links-on question: they were never off), and the validation
+    after the friction step is asked for first. (The question was asked once, before the first
+    validation whatever the order: the wrong question before the step validation, none before
+    the mass validation, which then ran with the links off.)"""
+    from munin_cli.jobs.campaign import REATTACH_PROMPT
+    from munin_cli.jobs.friction import HARDWARE_PROMPT
+
+    cfile = tmp_path / "order.toml"
+    cfile.write_text('steps = ["step", "friction", "observer", "mass", "spring"]\nbaseline = "none"\n')
+    events, _ = hw_campaign({}, campaign_file=cfile)
+    assert events == [("run", "step"), ("ask", HARDWARE_PROMPT), ("run", "friction"), ("run", "observer"), ("ask", REATTACH_PROMPT),
+                      ("run", "mass"), ("run", "spring")]
 
 
 def test_a_campaign_refused_at_its_first_question_leaves_nothing(hw_campaign, tmp_path):
@@ -81,6 +97,9 @@ def test_refused_at_the_links_on_question_the_campaign_stays_resumable(hw_campai
     assert len(states) == 1  # friction and observer done: kept, to resume
     st = tomllib.loads(states[0].read_text())
     assert st["steps"]["friction"]["status"] == "done" and st["steps"]["observer"]["status"] == "done"
+    # resumed (the friction step done: where the links are is not known): asked again first
+    events, _ = hw_campaign({}, resume=True)
+    assert events == [("ask", REATTACH_PROMPT), ("run", "step"), ("run", "spring"), ("run", "mass")]
 
 
 def test_without_a_terminal_and_without_yes_a_hardware_campaign_is_refused_first(run_cli, tmp_path):

@@ -162,7 +162,7 @@ def step_functions(context, spec, cfg, *, progress=None, command_line=None, exec
             "mass": validation("mass")}
 
 
-#: asked before the first validation step of a hardware campaign whose friction step had the links off
+#: asked before the first validation step after the friction step (links off) of a hardware campaign
 REATTACH_PROMPT = ("The validations need the closed chain: put the second link of every leg and the end effector back on, "
                    "as before the friction identification. Done?")
 
@@ -192,8 +192,9 @@ def run_campaign(
 
     On hardware ``confirm(question) -> bool`` asks the operator (``yes``: the motor-enable
     questions of the validations are not asked): the friction step asks that the second links
-    are off, and before the first validation step of a campaign with a friction step it asks
-    that they are back on (:data:`REATTACH_PROMPT`). A new campaign refused at its first
+    are off, and the first validation step after it asks that they are back on
+    (:data:`REATTACH_PROMPT`; a resumed campaign whose friction step is done asks before its
+    first validation that runs). A new campaign refused at its first
     question leaves no campaign behind (nothing ran)."""
     from dataclasses import replace
 
@@ -266,7 +267,10 @@ def run_campaign(
                 return ask_plain(text)
     fns = functions or step_functions(context, spec, cfg, progress=prog, command_line=command_line, executor=executor, yes=yes,
                                       confirm=confirm)
-    reattach = {"asked": not (spec.is_hardware and any(s.kind == "friction" for s in cfg.steps))}
+    # on hardware the friction step has the second links off: the first validation after it asks
+    # that they are back on. A resumed campaign whose friction step is done does not know where
+    # the links are: asked before its first validation that runs
+    links = {"off": spec.is_hardware and state.get("steps", {}).get("friction", {}).get("status") == "done"}
     starts, acc = {}, 0.0
     for st_ in cfg.steps:
         starts[st_.kind] = acc / total_w
@@ -275,11 +279,13 @@ def run_campaign(
 
     def in_part(kind, fn):
         def run_step(step, state_):
-            if kind in ("step", "spring", "mass") and not reattach["asked"]:  # the friction step had the links off
-                reattach["asked"] = True
+            if kind in ("step", "spring", "mass") and links["off"]:  # the friction step had the links off
                 if not confirm(REATTACH_PROMPT):
                     raise Declined("campaign on hardware: not confirmed that the second links are back on; the validations "
                                    "need the closed chain")
+                links["off"] = False
+            elif kind == "friction" and spec.is_hardware:
+                links["off"] = True  # (its own question: that they are off)
             if prog is None:
                 return fn(step, state_)
             prog.prefix = f"[{step.index + 1}/{n}] {kind}: "
