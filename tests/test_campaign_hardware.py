@@ -1,7 +1,9 @@
 """A campaign on hardware asks the operator at its steps (links off for friction, back on
 before the validations, motors on) and leaves nothing behind when refused before anything ran.
 It could not run at all: the friction step was given no way to ask, so every hardware campaign
-ended at once in 'not confirmed that the second links are removed' and left a failed campaign."""
+ended at once in 'not confirmed that the second links are removed' and left a failed campaign.
+The last test runs a whole campaign against the device emulator, which the operator's answer
+to the links-on question turns from decoupled into assembled (DeviceEmulator.reattach_links)."""
 
 from __future__ import annotations
 
@@ -133,3 +135,141 @@ def test_a_question_pauses_the_live_progress_bar():
         assert p._rich.live.is_started
     finally:
         p.close()
+
+
+def _short_hardware_campaign(tmp: Path) -> Path:
+    """A campaign file of every step with short protocol files (the emulator runs in real time):
+    friction 2 runs of 2 speeds, a step in x (one variant, 0.6 s), a spring in x (one offset),
+    masses of 1 kg (2 s); one repeat, no baseline. Each substitution is checked to apply."""
+    import json
+    import re
+
+    from conftest import short_mass_protocol
+
+    def sub(text: str, pattern: str, repl: str, what: str) -> str:
+        text, n = re.subn(pattern, repl, text, count=1, flags=re.M)
+        assert n == 1, f"{what}: no line matching {pattern!r} to shorten"
+        return text
+
+    fr = (REPO / "protocols" / "friction.toml").read_text()
+    fr = sub(fr, r"^runs = 3 ", "runs = 2 ", "friction.toml")
+    fr = sub(fr, r"^speeds_rad_s = \[[^\]]*\]", "speeds_rad_s = [0.13, 1.0]", "friction.toml")
+    st = (REPO / "protocols" / "step.toml").read_text()
+    st = sub(st, r"^axes = \[[^\]]*\]", 'axes = ["x"]', "step.toml")
+    st = sub(st, r"^duration_s = [0-9.]+ ", "duration_s = 0.6 ", "step.toml")
+    st = sub(st, r"^kpd_scales = \[[^\]]*\]", "kpd_scales = []", "step.toml")
+    st = sub(st, r"^variants = \[[^\]]*\]", 'variants = ["full"]', "step.toml")
+    sp = (REPO / "protocols" / "spring.toml").read_text()
+    sp = sub(sp, r"^axes = \[[^\]]*\]", 'axes = ["x"]', "spring.toml")
+    sp = sub(sp, r"^anchor_offsets_m\.x = \[[^\]]*\]", "anchor_offsets_m.x = [0.0, -0.03, 0.0]", "spring.toml")
+    files = {"friction": tmp / "friction_hw.toml", "step": tmp / "step_hw.toml", "spring": tmp / "spring_hw.toml"}
+    for (name, path), text in zip(files.items(), (fr, st, sp)):
+        path.write_text(text, encoding="utf-8")
+    files["mass"] = short_mass_protocol(tmp, md_kg=(1.0,), duration_s=2.0, name="mass_hw.toml")
+    text = (REPO / "protocols" / "campaign.toml").read_text()
+    text = sub(text, r"^baseline = .*$", 'baseline = "none"\nrepeats = 1', "campaign.toml")
+    for name, path in files.items():
+        assert f'"protocols/{name}.toml"' in text, name
+        text = text.replace(f'"protocols/{name}.toml"', json.dumps(str(path)))
+    c = tmp / "campaign_hw.toml"
+    c.write_text(text, encoding="utf-8")
+    return c
+
+
+def test_a_hardware_campaign_end_to_end_against_the_emulator(tmp_path):
+    """The whole campaign on the hardware path: an emulator started with the second links and
+    handle removed, homed as a lab homes (before taking the links off, same power cycle: the
+    record of the emulator's offsets, as in tests/test_udp_emulator.py); friction identified
+    on it, the observer placed; at the links-on question the operator puts them back on
+    (DeviceEmulator.reattach_links, the handle at the centre) and the step, spring and mass
+    validations run on the assembled device with the same homing. Every step is done, the
+    friction table comes from the decoupled runs, the validation runs are udp runs of the
+    assembled mechanism after the links went on, the motors are off at the end."""
+    import time
+    import tomllib
+
+    from test_udp_emulator import RELAXED_S, _home_record, emulator_info, relaxed_device_file
+
+    from munin_cli import friction_store
+    from munin_cli.commands.common import resolve_device
+    from munin_cli.context import Context
+    from munin_cli.device.emulator import DeviceEmulator
+    from munin_cli.jobs.campaign import REATTACH_PROMPT, run_campaign
+    from munin_cli.jobs.friction import HARDWARE_PROMPT
+    from munin_cli.logs import read_meta
+
+    cfile = _short_hardware_campaign(tmp_path)
+    context = Context(data_dir=tmp_path / "data", reports_dir=tmp_path / "reports")
+    relaxed_device_file(context.data_dir)  # not a test of the 20 ms reply timeout (see there)
+    # not a test of the watchdog either; the emulator waits for a stalled host (its default): the
+    # campaign's host loop shares this interpreter with the emulator's thread (the confirm
+    # callback reaches the emulator), and its reports and fits stall it now and then (measured
+    # here: 35-39 s wall, 54-58 s with another process keeping one of the 2 cores busy)
+    emu = DeviceEmulator(resolve_device("sim", None, context).params, seed=41, watchdog_s=RELAXED_S, decoupled=True).start()
+    asked: list[tuple[str, int, bool]] = []  # (question, runs so far, links off at that moment)
+
+    def runs_so_far() -> int:
+        return len(list(context.runs_dir.iterdir())) if context.runs_dir.exists() else 0
+
+    def confirm(text: str) -> bool:
+        asked.append((text, runs_so_far(), emu.decoupled))
+        if text == REATTACH_PROMPT:
+            emu.reattach_links(p0=(0.0, 0.0, 0.0))
+        return True
+
+    t0 = time.perf_counter()
+    try:
+        _home_record(context.data_dir, emu)
+        spec = resolve_device(emu.url, None, context)
+        out = run_campaign(context, spec, cfile, show_progress=False, confirm=confirm, yes=True)
+    finally:
+        emu.stop()
+    wall = time.perf_counter() - t0
+    info = emulator_info(emu)
+    print(f"\nhardware campaign against the emulator: {wall:.1f} s wall; steps "
+          f"{ {k: round(v['wall_s'] or 0.0, 1) for k, v in out['steps'].items()} }{info}")
+    assert emu.error is None, info
+    # the operator was asked twice: links off before the first friction run, on before the first validation run
+    n_friction = 2
+    assert [(q, n) for q, n, _ in asked] == [(HARDWARE_PROMPT, 0), (REATTACH_PROMPT, n_friction)], asked
+    assert [off for _, _, off in asked] == [True, True] and not emu.decoupled
+    (t_on, what), = emu.link_changes
+    assert what == "on"
+    # every step done, the campaign complete with its report
+    assert out["complete"] and list(out["steps"]) == list(ORDER), out["steps"]
+    assert all(v["status"] == "done" for v in out["steps"].values()), out["steps"]
+    state = tomllib.loads(Path(out["state"]).read_text())
+    assert state["backend"] == "udp" and all(state["steps"][k]["status"] == "done" for k in ORDER)
+    assert state.get("report") and Path(state["report"]).is_dir()
+    # the friction table: identified from the decoupled runs before the links went on
+    steps = state["steps"]
+    table_id = steps["friction"]["outputs"]["table_id"]
+    assert friction_store.active_id(context.friction_dir) == table_id
+    fr_runs = steps["friction"]["outputs"]["run_dirs"]
+    assert len(fr_runs) == n_friction
+    for d in fr_runs:
+        meta = read_meta(d)
+        assert meta["plan"]["device"]["backend"] == "udp" and meta["plan"]["device"]["decoupled"] is True, meta["plan"]["device"]
+        assert meta["end_reason"] == "completed" and meta["hardware"]["timing"]["ticks"] > 0
+        assert meta["t_end_s"] <= t_on + 1e-9  # (device time: the emulator's clock)
+    # the validations: udp runs of the assembled mechanism, after the links went on, with the
+    # campaign's own friction table and observer, and the homing taken before (no new homing)
+    for kind in ("step", "spring", "mass"):
+        o = steps[kind]["outputs"]
+        assert o["friction_table"] == table_id and o["observer"] == steps["observer"]["outputs"]["observer"], (kind, o)
+        assert o["run_dirs"], kind
+        for d in o["run_dirs"]:
+            meta = read_meta(d)
+            dev = meta["plan"]["device"]
+            assert dev["backend"] == "udp" and not dev.get("decoupled", False), (kind, dev)
+            assert meta["end_reason"] == "completed", (kind, meta["end_reason"], meta.get("end_detail"))
+            assert meta["hardware"]["boot_id"] == emu.boot_id and meta["hardware"]["homed_utc"] == "2026-01-01T00:00:00Z"
+            assert meta["t_end_s"] - meta["n_ticks"] * meta["sample_time_s"] >= t_on - 1e-9, (kind, meta["t_end_s"], t_on)
+    # the step happened on the closed chain: from -2.5 cm to about +2.5 cm without running away
+    import pandas as pd
+
+    st = pd.read_csv(Path(steps["step"]["outputs"]["report"]) / "steps.csv")
+    assert 0 < st.overshoot_pct.iloc[0] < 60 and abs(st.steady_error.iloc[0]) < 0.005, st.iloc[0].to_dict()
+    # the motors were left off: the last tick before the emulator stopped had them disabled
+    rep = emu.report()
+    assert rep["enabled_at_stop"] is False and rep["applied_A_at_stop"] == [0.0] * 4, info
