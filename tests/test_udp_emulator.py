@@ -1173,3 +1173,46 @@ def test_the_links_go_back_on_only_with_the_motors_off_and_the_encoders_count_on
     # not running (stopped): changed at once, nothing else touches the simulator
     emu.reattach_links()
     assert not emu.decoupled
+
+
+def test_emulate_device_puts_the_links_on_and_off_at_a_signal():
+    """`munin emulate-device --decoupled`: SIGUSR1 puts the second links and the handle back on
+    (the operator's act between identify-friction and the validations), SIGUSR2 takes them off;
+    each change is said on stderr, a change to the state it is in is refused in one line, and
+    the --json report records them."""
+    import signal
+    import time
+
+    if not hasattr(signal, "SIGUSR1"):
+        pytest.skip("no SIGUSR1 on this platform")
+    p = subprocess.Popen([sys.executable, "-m", "munin_cli", "emulate-device", "--bind", "127.0.0.1:0", "--decoupled", "--duration", "4",
+                          "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+    try:
+        lines = []
+        while True:
+            ln = p.stderr.readline()
+            assert ln, "".join(lines)
+            lines.append(ln)
+            if ln.startswith("emulate-device: serving"):
+                break
+        assert "second links and handle removed" in ln and "SIGUSR1 puts the links on" in ln, ln
+        for sig, said in ((signal.SIGUSR1, "emulate-device: links on:"), (signal.SIGUSR1, "they are already on"),
+                          (signal.SIGUSR2, "emulate-device: links off:")):
+            p.send_signal(sig)
+            t0 = time.monotonic()
+            while True:
+                ln = p.stderr.readline()
+                assert ln and time.monotonic() - t0 < 10, "".join(lines)
+                lines.append(ln)
+                if said in ln:
+                    break
+        out, err = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.communicate()
+    assert p.returncode == 0, "".join(lines) + err
+    rep = json.loads(out.strip().splitlines()[-1])
+    assert [c["links"] for c in rep["link_changes"]] == ["on", "off"] and rep["decoupled"] is True, rep["link_changes"]
+    refused = [ln for ln in lines if "already on" in ln]
+    assert refused == ["emulate-device: device emulator: cannot put the links back on: they are already on\n"], refused

@@ -97,7 +97,20 @@ def emulate(
     if announce:
         sys.stdout.write(json.dumps(started) + "\n")
         sys.stdout.flush()
-    _say(f"emulate-device: serving the simulated {params.name} ({profile}) on {emu.url}; Ctrl-C to stop")
+
+    def _term(signum, frame):
+        emu._stop.set()
+
+    main_thread = threading.current_thread() is threading.main_thread()
+    old_term = signal.signal(signal.SIGTERM, _term) if main_thread else None
+    old_usr = {}
+    if main_thread and hasattr(signal, "SIGUSR1"):  # the operator's act on the links (docs/hardware.md)
+        emu.on_link_change = lambda text: _say(f"emulate-device: {text}")
+        old_usr = {signal.SIGUSR1: signal.signal(signal.SIGUSR1, lambda *_: emu.signal_links(True)),
+                   signal.SIGUSR2: signal.signal(signal.SIGUSR2, lambda *_: emu.signal_links(False))}
+    _say(f"emulate-device: serving the simulated {params.name} ({profile}{', second links and handle removed' if decoupled else ''}) "
+         f"on {emu.url}; Ctrl-C to stop" + ("; SIGUSR1 puts the links on, SIGUSR2 takes them off (motors disabled)"
+                                            if hasattr(signal, "SIGUSR1") else ""))
     if watchdog_s < 0.02:
         from munin_cli.device.realtime import system_facts
 
@@ -107,11 +120,6 @@ def emulate(
                 "emulator stall of a few ms trips it (the run stops safely, motors off): for long runs such as `munin home` "
                 "give --watchdog-ms 50 or more"
             )
-
-    def _term(signum, frame):
-        emu._stop.set()
-
-    old_term = signal.signal(signal.SIGTERM, _term) if threading.current_thread() is threading.main_thread() else None
     try:
         emu.run()
     except KeyboardInterrupt:
@@ -120,6 +128,8 @@ def emulate(
         emu._shutdown()
         if old_term is not None:
             signal.signal(signal.SIGTERM, old_term)
+        for sig, old in old_usr.items():
+            signal.signal(sig, old)
     rep = emu.report()
     rep["stopped"] = emu.stopped_reason or "signal"
     rep["realtime"] = emu.realtime_report.as_dict() if emu.realtime_report is not None else {}
@@ -148,7 +158,7 @@ def register(app: typer.Typer) -> None:
         watchdog_ms: Annotated[float, typer.Option("--watchdog-ms", help="Command watchdog timeout (ms).")] = 5.0,
         allow_remote: Annotated[bool, typer.Option("--allow-remote", help="Allow a non-loopback --bind address.")] = False,
         decoupled: Annotated[
-            bool, typer.Option("--decoupled", help="Second links and handle removed (for identify-friction).")
+            bool, typer.Option("--decoupled", help="Second links and handle removed (for identify-friction); SIGUSR1 to the running emulator puts them back on (the handle at the centre), SIGUSR2 takes them off.")
         ] = False,
         wait_for_host: Annotated[
             bool,

@@ -266,6 +266,9 @@ class DeviceEmulator:
         #: a change of the simulator asked for by reattach_links / remove_links, made by the loop
         self._swap_lock = threading.Lock()
         self._swap_request: tuple | None = None
+        #: a change asked for by signal_links (applied by the loop), and who is told of it
+        self._link_signal: tuple | None = None
+        self.on_link_change: Any = None
         #: every change of the links: (device time [s], "on" or "off")
         self.link_changes: list[tuple[float, str]] = []
 
@@ -376,16 +379,7 @@ class DeviceEmulator:
             raise MuninError(f"device emulator: cannot {what}: it serves a simulator it was given (sim=...), not its own")
         if decoupled == self.decoupled:
             raise MuninError(f"device emulator: cannot {what}: they are already {'off' if decoupled else 'on'}")
-        if self.enabled:
-            raise MuninError(f"device emulator: cannot {what} while the motors are enabled (disable them first)")
-        q0 = None
-        if decoupled:  # the joints stay where they are: the new plant adds its run's start offset to q0
-            plant = self.sim.plant
-            q0 = np.array(plant.q_true, dtype=float)
-            q0 -= np.asarray(getattr(getattr(plant, "variation", None), "start_joint_offset_rad", (0.0,) * 4), dtype=float)
-        new = self._new_sim(decoupled, p0=p0, q0=q0)
-        if not np.allclose(self._phase_offsets_rad(new), self._phase_offsets_rad(self.sim)):  # pragma: no cover
-            raise MuninError("device emulator: the new simulator's encoder grid differs (not the same seed)")
+        new = self._prepare_sim(decoupled, p0=p0, what=what)
         thread = self._thread
         if thread is None or not thread.is_alive() or not self._serving.is_set():
             self._swap_sim(new, decoupled)  # no loop running: nothing else touches the simulator
@@ -403,6 +397,48 @@ class DeviceEmulator:
                 raise MuninError(f"device emulator: cannot {what}: {box['error']}")
         if self.error is not None:  # pragma: no cover
             raise self.error
+
+    def _prepare_sim(self, decoupled: bool, *, p0, what: str):
+        """The simulator that replaces this one (checks the motors are disabled)."""
+        if self.enabled:
+            raise MuninError(f"device emulator: cannot {what} while the motors are enabled (disable them first)")
+        q0 = None
+        if decoupled:  # the joints stay where they are: the new plant adds its run's start offset to q0
+            plant = self.sim.plant
+            q0 = np.array(plant.q_true, dtype=float)
+            q0 -= np.asarray(getattr(getattr(plant, "variation", None), "start_joint_offset_rad", (0.0,) * 4), dtype=float)
+        new = self._new_sim(decoupled, p0=p0, q0=q0)
+        if not np.allclose(self._phase_offsets_rad(new), self._phase_offsets_rad(self.sim)):  # pragma: no cover
+            raise MuninError("device emulator: the new simulator's encoder grid differs (not the same seed)")
+        return new
+
+    def signal_links(self, on: bool, p0=(0.0, 0.0, 0.0)) -> None:
+        """Ask for the links on (:meth:`reattach_links`) or off (:meth:`remove_links`) without
+        waiting: safe in a signal handler (one assignment); the loop makes the change between
+        two ticks and says what it did through :attr:`on_link_change` (``munin emulate-device``:
+        SIGUSR1 and SIGUSR2)."""
+        self._link_signal = (bool(on), tuple(float(v) for v in p0))
+
+    def _take_link_signal(self) -> None:
+        """In the loop's thread, between two ticks: the change :meth:`signal_links` asked for."""
+        req, self._link_signal = self._link_signal, None
+        if req is None:
+            return
+        on, p0 = req
+        what = "put the links back on" if on else "take the links off"
+        try:
+            if not self._own_sim:
+                raise MuninError(f"device emulator: cannot {what}: it serves a simulator it was given (sim=...), not its own")
+            if self.decoupled != on:
+                raise MuninError(f"device emulator: cannot {what}: they are already {'on' if on else 'off'}")
+            self._swap_sim(self._prepare_sim(not on, p0=p0, what=what), not on)
+            text = ("links on: the second links and the handle are back, the handle at rest at "
+                    f"({', '.join(f'{v:g}' for v in p0)}); the encoders count on (a homing taken before holds)" if on else
+                    "links off: the second links and the handle are removed, the joints where they were")
+        except MuninError as exc:
+            text = str(exc)
+        if self.on_link_change is not None:
+            self.on_link_change(text)
 
     def _take_swap(self) -> None:
         """In the loop's thread, between two ticks: make a requested change of the simulator
@@ -454,6 +490,8 @@ class DeviceEmulator:
                     sched.wait()
                     if self._swap_request is not None:
                         self._take_swap()
+                    if self._link_signal is not None:
+                        self._take_link_signal()
                     if self.wait_for_host and self.enabled and not self._host_gone:
                         self._hold_for_host()
                     self.timer.start()
