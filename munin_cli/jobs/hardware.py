@@ -125,7 +125,10 @@ def homing_runs(params, device_plan, data_dir: Path, fields: dict, *, confirm=No
     from munin_cli.model.kinematics import AssemblyError, fk, ik
     from munin_cli.plan import HomingPlan, RunPlan
 
+    import time
+
     say = say or (lambda m: None)
+    t0 = time.perf_counter()
     ws = params.workspace
     park = tuple(0.5 * (lo + hi) for lo, hi in (ws.theta, ws.x, ws.y)) if park_pose is None else tuple(float(v) for v in park_pose)
     stores = Stores(Path(data_dir))
@@ -156,7 +159,8 @@ def homing_runs(params, device_plan, data_dir: Path, fields: dict, *, confirm=No
     def tick(_i, _k, _n, ctl):
         if getattr(ctl, "leg", -1) != state["leg"] and ctl.leg < 4:
             state["leg"] = ctl.leg
-            say(f"leg {ctl.leg + 1}: to its switch and back")
+            say(f"leg {ctl.leg + 1} of 4: to its switch and back ({time.perf_counter() - t0:.1f} s elapsed; each leg at most "
+                f"{fields['leg_timeout_s']:g} s)")
 
     r2 = execute(legs, data_dir, command_line=command_line, stores=stores, progress=tick, progress_every=50)
     _raise_for(r2, "homing (legs)")
