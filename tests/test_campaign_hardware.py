@@ -273,3 +273,31 @@ def test_a_hardware_campaign_end_to_end_against_the_emulator(tmp_path):
     # the motors were left off: the last tick before the emulator stopped had them disabled
     rep = emu.report()
     assert rep["enabled_at_stop"] is False and rep["applied_A_at_stop"] == [0.0] * 4, info
+
+
+def test_yes_is_refused_for_a_hardware_campaign_that_needs_the_links_put_back_on(run_cli, tmp_path):
+    """--yes answers every question in advance; the links going back on between friction and
+    the validations is the operator's act, which no answer given in advance does: refused in
+    one line before anything (no campaign folder, no run). A campaign without a friction step,
+    or with validations only before it, is not refused for that reason."""
+    data = tmp_path / "data"
+    code = run_cli("--data-dir", data, "--reports-dir", tmp_path / "r", "campaign", "--device", "udp://127.0.0.1:9", "--yes")
+    assert code.exit_code == 2, code.stderr
+    lines = code.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("munin: error: --yes: this hardware campaign identifies friction"), lines
+    assert "two campaigns" in lines[0]
+    assert not (data / "campaigns").exists() or not any((data / "campaigns").iterdir())
+    assert not (data / "runs").exists() or not any((data / "runs").iterdir())
+    from munin_cli.commands.common import resolve_device
+    from munin_cli.context import Context
+    from munin_cli.jobs.campaign import run_campaign
+
+    context = Context(data_dir=data, reports_dir=tmp_path / "r")
+    spec = resolve_device("udp://127.0.0.1:9", None, context)
+    for steps in (["observer", "step"], ["step", "friction"]):
+        f = tmp_path / f"c_{'_'.join(steps)}.toml"
+        f.write_text(f'steps = {steps!r}\nbaseline = "none"\n'.replace("'", '"'))
+        ran = []
+        fns = {k: (lambda k: lambda _s, _st: ran.append(k) or {})(k) for k in ("friction", "observer", "step", "spring", "mass")}
+        run_campaign(context, spec, f, show_progress=False, functions=fns, yes=True, confirm=lambda _t: True, links_answered=True)
+        assert ran == steps

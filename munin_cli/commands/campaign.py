@@ -69,7 +69,7 @@ def register(app: typer.Typer) -> None:
         scheduler: SchedulerOption = None,
         device: DeviceOption = "sim",
         device_file: DeviceFileOption = None,
-        yes: Annotated[bool, typer.Option("--yes", help="Hardware: do not ask (links off for friction, back on for the validations, motors on).")] = False,
+        yes: Annotated[bool, typer.Option("--yes", help="Hardware: do not ask (links off for friction, on for the validations, motors on); refused for a campaign that identifies friction and then validates (the links must go back on in between).")] = False,
         json_out: JsonOption = False,
     ) -> None:
         """Run (or --resume) a campaign and write its report against the baseline campaign (the default:
@@ -96,7 +96,8 @@ def register(app: typer.Typer) -> None:
         with make_executor(workers, scheduler) as ex, cancel_on_interrupt(ex):
             out = run_campaign(c, spec, campaign_file, resume=(resume_id or True) if resume else False, profile=profile, repeats=repeats,
                                max_steps=max_steps, show_progress=True, command_line=["munin", *sys.argv[1:]],
-                               executor=ex if not spec.is_hardware else None, yes=yes, confirm=ask)
+                               executor=ex if not spec.is_hardware else None, yes=yes, confirm=ask,
+                               links_answered=yes)
         if json_out:
             print_json(out)
             return

@@ -182,6 +182,7 @@ def run_campaign(
     executor=None,
     yes: bool = False,
     confirm: Callable[[str], bool] | None = None,
+    links_answered: bool = False,
 ) -> dict[str, Any]:
     """Run (or resume) a campaign and write its report; returns the campaign id, its folder,
     the report, per-step wall times and the changes against the baseline.
@@ -195,7 +196,10 @@ def run_campaign(
     are off, and the first validation step after it asks that they are back on
     (:data:`REATTACH_PROMPT`; a resumed campaign whose friction step is done asks before its
     first validation that runs). A new campaign refused at its first
-    question leaves no campaign behind (nothing ran)."""
+    question leaves no campaign behind (nothing ran). ``links_answered``: ``confirm`` answers
+    the links questions without an operator (the CLI's ``--yes``); refused, before anything, for
+    a hardware campaign that will identify friction (links off) and then validate (links back
+    on): no answer given in advance puts the links back on."""
     from dataclasses import replace
 
     from munin_cli.engine import active_friction_table, active_observer
@@ -243,6 +247,13 @@ def run_campaign(
     from munin_cli.jobs.costs import workers_of
 
     weights = check_steps(cfg, spec.params, hardware=spec.is_hardware, workers=workers_of(executor))
+    if spec.is_hardware and links_answered:
+        kinds = [s.kind for s in cfg.steps]
+        friction_done = found is not None and state.get("steps", {}).get("friction", {}).get("status") == "done"
+        if "friction" in kinds and not friction_done and any(k in ("step", "spring", "mass") for k in kinds[kinds.index("friction") + 1:]):
+            raise InputError("yes: this hardware campaign identifies friction with the second links off and then validates with "
+                             "them back on: the operator has to put them on in between, which no answer given in advance does; "
+                             "run it on a terminal to be asked, or as two campaigns (the friction step, then the others)")
     if found is None:
         stores = {"observer": active_observer(context.data_dir), "friction_table": active_friction_table(context.data_dir)}
         cdir, state = pc.new_campaign(context.data_dir, cfg, stores=stores, backend=spec.backend)
