@@ -152,7 +152,7 @@ def test_discarding_an_earlier_campaign_first_does_not_bring_its_stores_back(lab
 def test_report_of_a_discarded_campaign_says_it_cannot_be_rebuilt(lab):
     out = lab["campaign"](["observer"], "o")
     report = Path(out["report"])
-    assert (report / "report.md").is_file()
+    assert (report / "report.md").is_file() and report.name == out["campaign_id"]  # one id for the campaign and its report
     code, text, err = lab["cli"]("campaign", "discard", out["campaign_id"])
     assert code == 0, err
     code, text, err = lab["cli"]("report", report)

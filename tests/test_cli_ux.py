@@ -236,6 +236,7 @@ def test_ctrl_c_in_validate_says_what_is_saved_and_resume_runs_only_the_rest(run
     assert res.exit_code == 0, res.stderr
     out = _json(res)
     assert out["validation"] == vid and len(out["runs"]) == 4
+    assert Path(out["report"]).name == out["report_id"] == vid  # one id: the report folder is named after the validation
     new = {p.name for p in (d / "runs").iterdir()} - before
     assert len(new) == 4 - kept  # only the missing runs ran
     assert len(set(out["runs"]) & before) == kept

@@ -405,7 +405,7 @@ def _report(context, cfg, state, cdir) -> dict:
     from munin_cli.report.common import new_report_dir
 
     baseline = pc.find_baseline(context.data_dir, cfg.baseline, state)
-    _, rdir = new_report_dir(context.reports_dir, "campaign", state["campaign_id"].split("-", 2)[-1])
+    _, rdir = new_report_dir(context.reports_dir, "campaign", name=state["campaign_id"])  # the campaign's id
     b = build(state, baseline, rdir, data_dir=context.data_dir)
     state["report"] = str(rdir)
     pc.write_state(cdir, state)

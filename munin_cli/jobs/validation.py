@@ -413,7 +413,7 @@ def _run_and_report(protocol, mod, plans, kept, params, data_dir, reports_dir, p
     by_index.update({int(r.plan.labels["validation_index"]): r.run_dir for r in results})
     run_dirs = [by_index[i] for i in range(len(plans))]
     wall_run = time.perf_counter() - t0
-    rid, out = new_report_dir(reports_dir, protocol, tag)
+    rid, out = new_report_dir(reports_dir, protocol, tag, name=group)  # the validation's id
     from munin_cli.control import observer_store
 
     info = {"validation": group, "profile": profile, "seed": seed, "repeats": repeats, "protocol_file": str(pf), "friction_table": friction_id,

@@ -60,12 +60,12 @@ def matplotlib_agg():
     return plt
 
 
-def new_report_dir(reports_dir: str | Path, protocol: str, tag: str | None = None) -> tuple[str, Path]:
-    """Create ``reports_dir/<UTC>-<protocol>-<tag>`` (a ``-2``... suffix on a clash)."""
+def new_report_dir(reports_dir: str | Path, protocol: str, tag: str | None = None, *, name: str | None = None) -> tuple[str, Path]:
+    """Create ``reports_dir/<UTC>-<protocol>-<tag>``, or ``reports_dir/<name>`` (the id of the
+    validation or campaign it reports: one id for both), with a ``-2``... suffix on a clash."""
     from munin_cli import logs
 
-    when = logs.utc_now()
-    rid = logs.make_run_id(protocol, tag, when)
+    rid = name or logs.make_run_id(protocol, tag, logs.utc_now())
     reports_dir = Path(reports_dir)
     reports_dir.mkdir(parents=True, exist_ok=True)
     base, n = rid, 1
