@@ -5,11 +5,15 @@ single-threaded workers); the two maps' verdicts must be identical. Also prints,
 agreement of the simulated verdicts with the predicted boundary and the thesis' box against
 the simulated map (the figures of docs/zwidth.md).
 
-    nice -n 10 .venv/bin/python benchmarks/bench_zwidth.py [--workers 2] [--rays 24] [--steps 6] [--seed 0] [--no-dask]
-        [--design kalman-virtual]
+    nice -n 10 .venv/bin/python benchmarks/bench_zwidth.py [--workers 2] [--rays 24] [--steps 6] [--seed 0] [--seeds 1]
+        [--no-dask] [--design kalman-virtual]
 
 ``--design kalman-virtual``: the map of the kalman + virtual design (``place-observer
 --estimator kalman --law virtual`` defaults, made in the temporary data dir).
+``--seeds N`` (N > 1): every point simulated with N seeds (``explore-limits --seeds``); the
+map with one seed (the same ``--seed``) is made too, on the same local workers, and the two
+compared: agreement, the simulated stable radius per ray (N seeds over one), wall time and
+runs per second.
 """
 
 from __future__ import annotations
@@ -65,7 +69,7 @@ def loopback_cluster(tmp: Path, n_workers: int):
 
 
 def run_map(tmp: Path, name: str, rays: int, steps: int, workers: int | None = None, scheduler: str | None = None, seed: int = 0,
-            design: str | None = None) -> dict:
+            design: str | None = None, seeds: int = 1) -> dict:
     from munin_cli.commands.common import resolve_device
     from munin_cli.context import Context
     from munin_cli.engine import make_executor
@@ -80,10 +84,10 @@ def run_map(tmp: Path, name: str, rays: int, steps: int, workers: int | None = N
     t0 = time.perf_counter()
     with make_executor(workers, scheduler) as ex:
         out = explore_limits(ctx, spec, md_kg=MDS, axis="x", rays=rays, steps=steps, executor=ex, seed=seed,
-                             design=design)
+                             design=design, seeds=seeds)
     out["wall_s"] = time.perf_counter() - t0
     where = f"{workers} local workers" if scheduler is None else f"Dask cluster on loopback ({workers} worker processes)"
-    print(f"[{where}] Z-width map x: 3 Md x {rays} rays x {steps} steps = {out['runs']} runs: wall {out['wall_s']:.1f} s "
+    print(f"[{where}] Z-width map x: 3 Md x {rays} rays x {steps} steps x {seeds} seed(s) = {out['runs']} runs: wall {out['wall_s']:.1f} s "
           f"(prediction {out['wall_predicted_s']:.1f} s, simulation {out['wall_simulated_s']:.1f} s), "
           f"{out['runs'] / out['wall_s']:.2f} runs/s overall, {out['runs_per_s']:.2f} runs/s simulating", flush=True)
     return out
@@ -126,24 +130,51 @@ def agreement(out: dict) -> None:
               f"radius per ray min {worst.min():.2f}, median {sorted(worst)[len(worst) // 2]:.2f}, max {worst.max():.2f}")
 
 
+def compare_seeds(many: dict, one: dict) -> None:
+    """The map with N seeds per point against the one with one seed: per Md the simulated
+    stable radius per ray (N seeds over one; rays where both have one), the points whose runs
+    disagree among themselves."""
+    pts = many["points"]
+    mixed = pts[(pts.n_unstable > 0) & (pts.n_unstable < pts.n_runs)]
+    print(f"{many['seeds']} seeds against 1: {len(pts)} points, {int((pts.n_unstable == 0).sum())} with every run stable, "
+          f"{int((pts.n_unstable == pts.n_runs).sum())} with every run unstable, {len(mixed)} mixed; unstable points' worst run "
+          f"ended {pts[~pts.stable].end_reason.value_counts().to_dict()}")
+    for md in MDS:
+        a = many["boundary"][many["boundary"].md_kg == md].sort_values("ray")
+        b = one["boundary"][one["boundary"].md_kg == md].sort_values("ray")
+        ra = a.r_sim_stable.where(a.stable_end_simulated, 0.0).to_numpy()
+        rb = b.r_sim_stable.where(b.stable_end_simulated, 0.0).to_numpy()
+        both = (ra > 0) & (rb > 0)
+        q = sorted(ra[both] / rb[both])
+        print(f"  Md {md:g} kg: simulated stable radius, {many['seeds']} seeds over 1, per ray: median {q[len(q) // 2]:.3f} "
+              f"(min {q[0]:.3f}, max {q[-1]:.3f}; {len(q)} rays with a stable run in both); smaller on {int((ra < rb).sum())}, "
+              f"equal on {int((ra == rb).sum())}, larger on {int((ra > rb).sum())} rays")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--rays", type=int, default=24)
     ap.add_argument("--steps", type=int, default=6)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seeds", type=int, default=1)
     ap.add_argument("--design", default=None, choices=[None, "kalman-virtual"])
     ap.add_argument("--no-dask", action="store_true")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        local = run_map(tmp, "local", args.rays, args.steps, workers=args.workers, seed=args.seed, design=args.design)
+        local = run_map(tmp, "local", args.rays, args.steps, workers=args.workers, seed=args.seed, design=args.design,
+                        seeds=args.seeds)
         agreement(local)
+        if args.seeds > 1:
+            one = run_map(tmp, "one-seed", args.rays, args.steps, workers=args.workers, seed=args.seed, design=args.design)
+            agreement(one)
+            compare_seeds(local, one)
         if args.no_dask:
             return
         with loopback_cluster(tmp, args.workers) as address:
             remote = run_map(tmp, "dask", args.rays, args.steps, workers=args.workers, scheduler=address, seed=args.seed,
-                              design=args.design)
+                              design=args.design, seeds=args.seeds)
         a = local["points"].drop(columns=["wall_s"], errors="ignore").reset_index(drop=True)
         b = remote["points"].drop(columns=["wall_s"], errors="ignore").reset_index(drop=True)
         same_verdicts = list(a.stable) == list(b.stable)

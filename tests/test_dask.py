@@ -94,12 +94,16 @@ def test_a_campaign_on_a_dask_cluster_equals_the_local_pool(cluster, run_cli, tm
 
 
 def test_a_zwidth_map_on_the_cluster_equals_the_local_pool(cluster, run_cli, tmp_path):
+    """With two seeds per point (both runs of a point in the step's one batch): the same runs,
+    verdicts and bisection on the cluster as on the local pool."""
     outs = []
     for d, ex in (("local", ("--workers", "2")), ("dask", ("--scheduler", cluster))):
         r = run_cli("--data-dir", tmp_path / d, "--reports-dir", tmp_path / d / "reports", "explore-limits", "--md", "0.2,6",
-                    "--rays", "5", "--steps", "3", *ex, "--json")
+                    "--rays", "5", "--steps", "3", "--seeds", "2", *ex, "--json")
         assert r.exit_code == 0, r.stderr
         outs.append(json.loads(r.stdout.strip().splitlines()[-1]))
     a, b = (pd.read_csv(Path(o["report"]) / "points.csv").drop(columns=["wall_s"]) for o in outs)  # wall time differs
-    assert len(a) == 2 * 5 * 3
+    assert len(a) == 2 * 5 * 3 and (a.n_runs == 2).all() and outs[0]["runs"] == outs[1]["runs"] == 2 * 5 * 3 * 2
     pd.testing.assert_frame_equal(a, b, check_exact=True)
+    for name in ("boundary.csv", "thesis_box.csv"):
+        pd.testing.assert_frame_equal(*(pd.read_csv(Path(o["report"]) / name) for o in outs), check_exact=True)

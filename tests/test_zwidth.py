@@ -325,6 +325,8 @@ def test_a_damaged_limits_file_is_one_line_naming_the_file_and_key(run_cli, tmp_
     (("--steps", "0"), "munin: error: --steps: expected 1..20 bisection steps per ray, got 0"),
     (("--rays", "1"), "munin: error: --rays: expected 2..360 rays, got 1"),
     (("--seed", "-1"), "munin: error: --seed: expected an integer >= 0, got -1"),
+    (("--seeds", "0"), "munin: error: --seeds: expected an integer 1..50 (simulated runs per point), got 0"),
+    (("--seeds", "51"), "munin: error: --seeds: expected an integer 1..50 (simulated runs per point), got 51"),
     (("--md", "1,1"), "munin: error: --md: expected distinct desired masses, got [1.0, 1.0]"),
 ])
 def test_explore_limits_names_the_option_that_is_wrong(run_cli, tmp_path, args, expected):
@@ -423,3 +425,91 @@ def test_verdict_push_from_friction_and_spring_at_the_start_pose(munin_device):
     assert (up.kind, down.kind) == ("ramp", "ramp") and up.t_end_s == down.t_start_s == pytest.approx(zw.T_PUSH + 0.5 * zw.PUSH_S)
     assert up.t_start_s == zw.T_PUSH and down.t_end_s == pytest.approx(zw.T_PUSH + zw.PUSH_S)
     assert up.wrench[1] == pytest.approx(zw.PUSH_BREAKAWAY * fb) == -down.wrench[1] and plan.labels["push"] == pytest.approx(up.wrench[1])
+
+
+def _run(o: dict, stable: bool, growth: float, end: str = "completed") -> dict:
+    return {**o, "end_reason": end, "wall_s": 0.5, "stable": stable, "growth": growth, "v_late_rms": 1e-3}
+
+
+def test_a_point_is_stable_only_if_every_seed_is():
+    """zw.aggregate: one unstable run of three makes the point unstable, its row that run's;
+    all stable: the row of the largest growth; one seed: that run's verdict unchanged."""
+    o = {"r": 2.0, "ray": 1}
+    runs = [_run(o, True, 0.3), _run(o, False, math.inf, "oscillation"), _run(o, False, 1.5)]
+    a = zw.aggregate(runs, [0, 11, 22])
+    assert a["stable"] is False and a["n_runs"] == 3 and a["n_unstable"] == 2 and a["seed"] == 11
+    assert a["end_reason"] == "oscillation" and a["growth"] == math.inf and a["wall_s"] == 1.5
+    assert a["run_seeds"] == "0;11;22" and a["run_stable"] == "True;False;False"
+    assert a["run_end_reasons"] == "completed;oscillation;completed" and a["run_growths"] == "0.3;inf;1.5"
+    a = zw.aggregate([_run(o, True, 0.3), _run(o, True, math.nan), _run(o, True, 0.7)], [0, 11, 22])
+    assert a["stable"] is True and a["n_unstable"] == 0 and a["seed"] == 22 and a["growth"] == 0.7
+    one = _run(o, False, 1.2)
+    a = zw.aggregate([one], [5])
+    assert {k: a[k] for k in one} == one and list(a)[:len(one)] == list(one) and (a["n_runs"], a["n_unstable"], a["seed"]) == (1, 1, 5)
+    with pytest.raises(ValueError):
+        zw.aggregate(runs, [0, 1])
+
+
+def test_a_map_with_one_seed_is_the_map_of_one_run_per_point_and_with_three_seeds_every_run_must_be_stable(munin_device, tmp_path):
+    """--seeds 1 (the default): every point is the verdict of today's plan with the map's seed,
+    and the bisection follows those verdicts. --seeds 3: every point has three runs with the
+    seeds repeated validations use (the first the map's), each the verdict of its own plan, and
+    a point is stable only if all three are; on this map a point whose seed-0 run is stable is
+    unstable with three seeds, and the limits file follows the aggregated verdicts."""
+    from munin_cli import limits_store
+    from munin_cli.commands.common import resolve_device
+    from munin_cli.context import Context
+    from munin_cli.engine import summarize_plans
+    from munin_cli.jobs.limits import explore_limits
+    from munin_cli.plan import AdmittancePlan, DevicePlan, RunPlan, device_plan_fields
+    from munin_cli.protocols.common import run_seed
+
+    kw = dict(md_kg=[0.2], axis="x", rays=3, steps=2, seed=0)
+    maps = {}
+    for n in (1, 3):
+        ctx = Context(tmp_path / f"s{n}" / "d", tmp_path / f"s{n}" / "r")
+        maps[n] = (explore_limits(ctx, resolve_device("sim", None, ctx), seeds=n, **kw), ctx)
+    base = RunPlan(protocol="zwidth", name="zwidth", device=DevicePlan(**device_plan_fields(munin_device), profile="realistic", seed=0),
+                   controller=AdmittancePlan(md=(1.0, 1.0, 1.0)), duration_s=1.0, observer="")
+    one, three = maps[1][0]["points"], maps[3][0]["points"]
+    assert len(one) == len(three) == 3 * 2 and maps[1][0]["runs"] == 6 and maps[3][0]["runs"] == 18
+
+    def plan(row, k=None):
+        b = base if k is None else base.with_device(seed=run_seed(0, k))
+        return zw.point_plan(b, 1, row.md_kg, row.kpd, row.kdd, ray=int(row.ray), step=int(row.step), r=row.r, phi_rad=row.phi_rad,
+                             push=maps[1][0]["push"], repeat=k)
+
+    # one seed: the points are today's single runs, exactly
+    ref = summarize_plans([plan(row) for row in one.itertuples()], tmp_path, zw.verdict)
+    import pandas as pd
+
+    cols = [k for k in ref[0] if k != "wall_s"]
+    pd.testing.assert_frame_equal(one[cols], pd.DataFrame(ref)[cols], check_exact=True)
+    assert (one.n_runs == 1).all() and (one.n_unstable == (~one.stable).astype(int)).all() and (one.seed == 0).all()
+    assert (one.run_seeds == "0").all()
+    # ... and the bisection follows them (step 1 halves the bracket the step-0 verdict left)
+    for p0, p1 in zip(one[one.step == 0].itertuples(), one[one.step == 1].itertuples()):
+        st = zw.RayState(1, 0.2, p0.ray, p0.phi_rad, p0.r_pred, *zw.initial_bracket(p0.r_pred))
+        st.update(p0.r, bool(p0.stable))
+        assert p1.r == 0.5 * (st.lo + st.hi)
+    # three seeds: distinct seeds, the first the map's; stable only if every run is
+    seeds = [run_seed(0, k) for k in range(3)]
+    assert len(set(seeds)) == 3 and seeds[0] == 0
+    assert (three.n_runs == 3).all() and (three.run_seeds == ";".join(map(str, seeds))).all()
+    runs_stable = three.run_stable.str.split(";").map(lambda v: [s == "True" for s in v])
+    assert (three.stable == runs_stable.map(all)).all() and (three.n_unstable == runs_stable.map(lambda v: v.count(False))).all()
+    # step 0 has the same points with either: its first run is the one-seed map's run
+    assert list(three[three.step == 0].r) == list(one[one.step == 0].r)
+    assert list(runs_stable[three.step == 0].map(lambda v: v[0])) == list(one[one.step == 0].stable)
+    mixed = three[(three.n_unstable > 0) & (three.n_unstable < 3)]
+    assert len(mixed) > 0 and not mixed.stable.any()
+    assert any(v[0] for v in runs_stable[mixed.index]), "a point stable with seed 0 alone, unstable with three seeds"
+    row = mixed.iloc[0]  # each run is the verdict of its own seed's plan
+    got = summarize_plans([plan(row, k) for k in range(3)], tmp_path, zw.verdict)
+    assert ";".join(str(o["stable"]) for o in got) == row.run_stable and ";".join(o["end_reason"] for o in got) == row.run_end_reasons
+    lim = limits_store.load_active(maps[3][1].data_dir / "limits")
+    b = maps[3][0]["boundary"]
+    assert lim["r_allowed"] == [[zw.SAFETY * (r if ok else 0.0) for r, ok in zip(b.r_sim_stable, b.stable_end_simulated)]]
+    for ray, sel in three.groupby("ray"):
+        best = max([r for r, s in zip(sel.r, sel.stable) if s], default=0.0)
+        assert lim["r_allowed"][0][ray] == pytest.approx(zw.SAFETY * best, rel=0, abs=0)

@@ -15,7 +15,7 @@ from munin_cli.errors import InputError
 def register(app: typer.Typer) -> None:
     @app.command("explore-limits")
     @with_options(md_kg="--md", axis="--axis", profile="--profile", rays="--rays", design="--design", device="--device",
-                  workers="--workers", scheduler="--scheduler", name="--design", yes="--yes", steps="--steps", seed="--seed")
+                  workers="--workers", scheduler="--scheduler", name="--design", yes="--yes", steps="--steps", seed="--seed", seeds="--seeds")
     def explore_cmd(
         ctx: typer.Context,
         md: Annotated[str, typer.Option("--md", help="Desired masses [kg], comma-separated.")] = "0.2,1,6",
@@ -25,6 +25,9 @@ def register(app: typer.Typer) -> None:
         rays: Annotated[int, typer.Option("--rays", help="Rays from the origin of the (KPd, KDd) plane.")] = 24,
         steps: Annotated[int, typer.Option("--steps", help="Simulated bisection steps per ray.")] = 6,
         seed: Annotated[int, typer.Option("--seed", help="Seed of the simulator's randomness.")] = 0,
+        seeds: Annotated[int, typer.Option("--seeds", help="Simulate every point with this many seeds (1..50; derived from "
+                                           "--seed as repeated validations derive theirs, the first is --seed itself); a point is "
+                                           "stable only if every run is. 1: one run per point.")] = 1,
         keep_runs: Annotated[bool, typer.Option("--keep-runs", help="Log every simulated run (default: summaries only).")] = False,
         no_activate: Annotated[bool, typer.Option("--no-activate", help="Write the limits file without making it the active one.")] = False,
         yes: Annotated[bool, typer.Option("--yes", help="Hardware: enable the motors without asking.")] = False,
@@ -57,6 +60,11 @@ def register(app: typer.Typer) -> None:
 
             warn(f"{', '.join(given)}: {'go' if len(given) > 1 else 'goes'} with --device udp://HOST:PORT (stepping the map on the "
                  "hardware); ignored on the simulator")
+        if seeds != 1 and spec.is_hardware:  # (the stepping runs each point once, on the device)
+            from munin_cli.errors import warn
+
+            warn("--seeds: goes with the simulator (every simulated point run with that many seeds); ignored when stepping the "
+                 "map on the hardware")
         from munin_cli.progress import Progress
 
         # the project's progress (a bar on a terminal, plain lines otherwise or with --quiet);
@@ -73,7 +81,7 @@ def register(app: typer.Typer) -> None:
 
             with make_executor(workers, scheduler) as ex:
                 out = explore_limits(c, spec, md_kg=mds, axis=axis, design=design, profile=profile, rays=rays, steps=steps, seed=seed,
-                                     executor=ex if not spec.is_hardware else None, keep_runs=keep_runs, activate=not no_activate,
+                                     seeds=seeds,                                     executor=ex if not spec.is_hardware else None, keep_runs=keep_runs, activate=not no_activate,
                                      progress=feed, hardware={"yes": yes, "hold_s": hold_s, "current_limit_A": current_limit,
                                                               "command_line": ["munin", *sys.argv[1:]]})
         if json_out:
@@ -88,5 +96,6 @@ def register(app: typer.Typer) -> None:
             print(f"Md {md_kg:g} kg: simulated stable radius (x the thesis box) per ray: "
                   + ", ".join(f"{p:.0f} deg {r:.2f}" if ok else f"{p:.0f} deg none"  # (no stable run on that ray)
                              for p, r, ok in zip(sel.phi_deg, sel.r_sim_stable, sel.stable_end_simulated)))
-        print(f"{out['runs']} runs ({out['runs_per_s']:.1f} runs/s); {out['disagreements']} of {out['judged']} judged points disagree "
+        print(f"{out['runs']} runs ({out['n_points']} points x {out['seeds']} seed{'s' if out['seeds'] > 1 else ''}, "
+              f"{out['runs_per_s']:.1f} runs/s); {out['disagreements']} of {out['judged']} judged points disagree "
               f"with the prediction; report {out['report']}; limits {out['limits']}")

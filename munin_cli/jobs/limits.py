@@ -18,15 +18,19 @@ from munin_cli.errors import InputError, SafetyStop
 
 
 def explore_limits(context, spec, *, md_kg: Sequence[float], axis: str = "x", design: str | None = None, profile: str = "realistic",
-                   rays: int = 24, steps: int = 6, seed: int = 0, executor=None, keep_runs: bool = False, activate: bool = True,
-                   progress=None, hardware: dict | None = None) -> dict[str, Any]:
+                   rays: int = 24, steps: int = 6, seed: int = 0, seeds: int = 1, executor=None, keep_runs: bool = False,
+                   activate: bool = True, progress=None, hardware: dict | None = None) -> dict[str, Any]:
     """Predict the boundary along ``rays`` rays per Md, bisect it ``steps`` times by simulation,
-    write the report and the limits file; returns the tables, the agreement counts and paths."""
+    write the report and the limits file; returns the tables, the agreement counts and paths.
+    ``seeds``: every point is simulated with this many seeds (:func:`munin_cli.protocols.common.run_seed`
+    of ``seed``; the first is ``seed`` itself), all of a bisection step's runs in one batch on
+    the executor, and is stable only if every run is (:func:`munin_cli.protocols.zwidth.aggregate`)."""
     from munin_cli import limits_store
     from munin_cli.control import observer_store
     from munin_cli.engine import Stores, active_friction_table, active_observer, execute, summarize_plans
     from munin_cli.plan import AdmittancePlan, DevicePlan, RunPlan, device_plan_fields
     from munin_cli.protocols import zwidth as zw
+    from munin_cli.protocols.common import run_seed
     from munin_cli.sim.profiles import check_profile
 
     if axis not in ("x", "y"):
@@ -43,6 +47,8 @@ def explore_limits(context, spec, *, md_kg: Sequence[float], axis: str = "x", de
         raise InputError(f"steps: expected 1..20 bisection steps per ray, got {steps}")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:  # (before the prediction, not after it)
         raise InputError(f"seed: expected an integer >= 0, got {seed!r}")
+    if isinstance(seeds, bool) or not isinstance(seeds, int) or not 1 <= seeds <= 50:
+        raise InputError(f"seeds: expected an integer 1..50 (simulated runs per point), got {seeds!r}")
     i = ("theta", "x", "y").index(axis)
     if spec.is_hardware:
         return step_hardware(context, spec, md_kg=md_kg, axis=axis, design=design, progress=progress, **(hardware or {}))
@@ -69,19 +75,22 @@ def explore_limits(context, spec, *, md_kg: Sequence[float], axis: str = "x", de
     base = RunPlan(protocol="zwidth", name="zwidth", device=DevicePlan(**device_plan_fields(params), profile=profile, seed=int(seed)),
                    controller=AdmittancePlan(md=(1.0, 1.0, 1.0)), duration_s=1.0, observer=obs, friction_table=fric)
     push = zw.push_force(params, profile, i)  # the verdict's push, from the profile's friction
+    seed_list = [run_seed(seed, k) for k in range(seeds)]  # (the first: seed itself)
+    bases = [base.with_device(seed=s) for s in seed_list]
     states = []
     for md in md_kg:
         for k, phi in enumerate(angles):
             lo, hi = zw.initial_bracket(pred[(md, k)])
             states.append(zw.RayState(i, md, k, float(phi), pred[(md, k)], lo, hi))
     points: list[dict] = []
-    total = steps * len(states)
+    total = steps * len(states) * seeds
     for step in range(steps):
-        plans = []
+        plans = []  # the step's points, each with its seeds in a row: one batch on the executor
         for st in states:
             r = 0.5 * (st.lo + st.hi)
             kp, kd = zw.gains(i, st.md, st.phi_rad, r)
-            plans.append(zw.point_plan(base, i, st.md, kp, kd, ray=st.ray, step=step, r=r, phi_rad=st.phi_rad, push=push))
+            plans.extend(zw.point_plan(b, i, st.md, kp, kd, ray=st.ray, step=step, r=r, phi_rad=st.phi_rad, push=push,
+                                       repeat=k if seeds > 1 else None) for k, b in enumerate(bases))
         if keep_runs:
             res = execute(plans, context.data_dir, executor=executor, stop_on_failure=False, stores=stores)
             from munin_cli.logs import read_run
@@ -90,14 +99,14 @@ def explore_limits(context, spec, *, md_kg: Sequence[float], axis: str = "x", de
         else:
             def prog(done, n, _s=step):
                 if progress is not None:
-                    progress(_s * len(states) + done, total)
+                    progress(_s * len(plans) + done, total)
 
             out = summarize_plans(plans, context.data_dir, zw.verdict, executor=executor, stores=stores, progress=prog)
-        for st, o in zip(states, out):
-            r = o["r"]
+        for j, st in enumerate(states):
+            o = zw.aggregate(out[j * seeds:(j + 1) * seeds], seed_list)
             o["r_pred"] = st.r_pred
             points.append(o)
-            st.update(r, bool(o["stable"]))
+            st.update(o["r"], bool(o["stable"]))
     t_sim = time.perf_counter() - t0 - t_pred
     pts = pd.DataFrame(points)
     # agreement: a point more than MARGIN away from the predicted boundary must get the
@@ -140,11 +149,11 @@ def explore_limits(context, spec, *, md_kg: Sequence[float], axis: str = "x", de
         "kp_ref": zw.KP_REF[i], "kd_ref": zw.KD_REF[i],
     }, activate=activate)
     info = {"axis": axis, "md_kg": md_kg, "observer": des_source, "profile": profile, "rays": rays, "steps": steps,
-            "runs": len(pts), "push": push, "breakaway": zw.breakaway_force(params, profile, i), "wall_predicted_s": t_pred, "wall_simulated_s": t_sim, "limits_file": str(lim), "disagreements": n_disagree,
+            "seed": int(seed), "seeds": seeds, "n_points": len(pts), "runs": len(pts) * seeds, "push": push, "breakaway": zw.breakaway_force(params, profile, i), "wall_predicted_s": t_pred, "wall_simulated_s": t_sim, "limits_file": str(lim), "disagreements": n_disagree,
             "judged": int(pts.judged.sum())}
     write_report(rdir, info, pts, bnd, box, pred_dense, dense, i)
     return {"report": str(rdir), "report_id": rid, "limits": str(lim), "points": pts, "boundary": bnd, "box": box, **info,
-            "runs_per_s": len(pts) / t_sim if t_sim > 0 else math.nan}
+            "runs_per_s": len(pts) * seeds / t_sim if t_sim > 0 else math.nan}
 
 
 

@@ -33,7 +33,9 @@ release; growth ``g = rms(W2) / rms(W1)``, decay rate ``ln(1/g) / 0.5 s``.
 (``g < G_STABLE`` = 0.8); otherwise **unstable** (a run the supervisor stopped, a growing
 oscillation, or a sustained one: a limit cycle held up by saturation or friction). Along each
 ray the simulated boundary is bisected in ``[R_LO r_pred, R_HI r_pred]`` (:class:`RayState`:
-an end of the bracket that no run reached is marked as not simulated).
+an end of the bracket that no run reached is marked as not simulated). A point may be simulated
+with several seeds (``explore-limits --seeds N``): stable only if every run is
+(:func:`aggregate`).
 """
 
 from __future__ import annotations
@@ -212,12 +214,14 @@ def _push_of(device, axis: int) -> float:
 
 
 def point_plan(base, axis: int, md: float, kp: float, kd: float, *, ray: int, step: int, r: float, phi_rad: float,
-               push: float | None = None):
+               push: float | None = None, repeat: int | None = None):
     """The simulation plan of one point (see the module docstring); ``base``: a bound plan
     whose device (file, profile, seed) and stores are used; ``push`` [N; theta: N m]: the
     push's force (None: :func:`push_force` of the base's device file and profile). The spring
     (and the hold of the other axes) is referenced to the first measured pose (``p_ref = ()``),
-    where the handle is when the run starts, as on the hardware."""
+    where the handle is when the run starts, as on the hardware. ``repeat``: the index of this
+    run among the point's seeds (name ``-r<k>``, label ``repeat``; None: the point's only run,
+    as before there were several)."""
     from munin_cli.plan import AdmittancePlan, EnvironmentPlan, ScriptedWrench
 
     if push is None:
@@ -235,12 +239,15 @@ def point_plan(base, axis: int, md: float, kp: float, kd: float, *, ray: int, st
     env = EnvironmentPlan(wrenches=(ScriptedWrench("ramp", tuple(w), T_PUSH, t_mid),
                                     ScriptedWrench("ramp", tuple(neg), t_mid, T_PUSH + PUSH_S)))
     ctl = AdmittancePlan(md=tuple(md3), kd=tuple(kd3), kp=tuple(kp3), p_ref=())
+    labels = {"axis": AXES[axis], "md_kg": md, "ray": ray, "step": step, "r": r, "phi_rad": phi_rad, "kpd": kp, "kdd": kd,
+              "push": float(push)}
+    name = f"{AXES[axis]}-md{md:g}-ray{ray}-s{step}"
+    if repeat is not None:
+        name, labels = f"{name}-r{repeat}", {**labels, "repeat": int(repeat)}
     return base.replace(
-        protocol="zwidth", name=f"{AXES[axis]}-md{md:g}-ray{ray}-s{step}", tag="", controller=ctl,
+        protocol="zwidth", name=name, tag="", controller=ctl,
         device=base.device.__class__(**{**base.device.__dict__, "environment": env}),
-        duration_s=T_PUSH + PUSH_S + WATCH_S,
-        labels={"axis": AXES[axis], "md_kg": md, "ray": ray, "step": step, "r": r, "phi_rad": phi_rad, "kpd": kp, "kdd": kd,
-                "push": float(push)},
+        duration_s=T_PUSH + PUSH_S + WATCH_S, labels=labels,
     )
 
 
@@ -268,6 +275,41 @@ def verdict(plan, samples) -> dict[str, Any]:
     stable = completed and (a2 <= floor or g < G_STABLE)
     return {**out, "stable": bool(stable), "growth": g, "decay_1_s": math.log(1.0 / g) / 0.5 if 0 < g < math.inf else math.nan,
             "v_late_rms": a2}
+
+
+def aggregate(runs: Sequence[dict], seeds: Sequence[int]) -> dict[str, Any]:
+    """One point's verdict from its runs (one per seed, in the order of ``seeds``; each a
+    :func:`verdict` with the run's outcome: ``end_reason``, ...): **stable only if every run is
+    stable** (near the boundary whether the oscillation detector stops a run depends on the
+    run's draw, not on the gains, docs/zwidth.md: a gain that the device as supervised stops in
+    some runs is not renderable). The row is the worst run's (the first unstable one in seed
+    order, else the one of the largest growth; ``seed`` says which), its ``wall_s`` the sum
+    over the runs; ``n_runs``, ``n_unstable`` and, per run in seed order, ``run_seeds``,
+    ``run_stable``, ``run_end_reasons``, ``run_growths`` (``;``-separated; ``run_ids`` when the
+    runs were logged). With one seed the row is that run's verdict."""
+    runs, seeds = list(runs), [int(s) for s in seeds]
+    if not runs or len(runs) != len(seeds):
+        raise ValueError(f"aggregate: expected one run per seed, got {len(runs)} runs and {len(seeds)} seeds")
+    unstable = [k for k, o in enumerate(runs) if not o["stable"]]
+
+    def growth(k):
+        g = float(runs[k]["growth"])
+        return -math.inf if math.isnan(g) else g
+
+    w = unstable[0] if unstable else max(range(len(runs)), key=lambda k: (growth(k), -k))
+    out = {**runs[w], "stable": not unstable}
+    if "wall_s" in out:
+        out["wall_s"] = sum(float(o["wall_s"]) for o in runs)
+    out.update({
+        "n_runs": len(runs), "n_unstable": len(unstable), "seed": seeds[w],
+        "run_seeds": ";".join(str(s) for s in seeds),
+        "run_stable": ";".join(str(bool(o["stable"])) for o in runs),
+        "run_end_reasons": ";".join(str(o.get("end_reason", "")) for o in runs),
+        "run_growths": ";".join(f"{float(o['growth']):.4g}" for o in runs),
+    })
+    if "run_id" in out:
+        out["run_ids"] = ";".join(str(o["run_id"]) for o in runs)
+    return out
 
 
 @dataclass

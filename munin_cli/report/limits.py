@@ -51,8 +51,8 @@ def write_report(out: Path, info: dict, pts, bnd, box, pred_dense, dense_angles,
     n_judged = int(pts.judged.sum())
     L = [f"# Z-width map, axis {info['axis']}", ""]
     L.append(f"Observer/design: {info['observer']}; simulator profile {info['profile']}; {info['rays']} rays x {info['steps']} "
-             f"bisection steps per Md; {info['runs']} simulated runs in {info['wall_simulated_s']:.1f} s; prediction "
-             f"{info['wall_predicted_s']:.1f} s.")
+             f"bisection steps per Md; {info['n_points']} points x {info['seeds']} seed(s) = {info['runs']} simulated runs in "
+             f"{info['wall_simulated_s']:.1f} s; prediction {info['wall_predicted_s']:.1f} s.")
     L.append("")
     L.append("![Z-width](zwidth.png)")
     L.append("")
@@ -62,7 +62,14 @@ def write_report(out: Path, info: dict, pts, bnd, box, pred_dense, dense_angles,
              "simulated (the spring referenced to the pose the handle holds at the start) stable when the run completed and the "
              f"true handle velocity after a {info['push']:.3g} {'N m' if axis == 0 else 'N'}, {zw.PUSH_S * 1e3:g} ms push "
              f"({zw.PUSH_BREAKAWAY:g} x the axis' breakaway force {info['breakaway']:.3g}, or at least {zw.PUSH_N:g}) decays (rms 0.55-1.0 s after release below {zw.G_STABLE:g} x rms 0.1-0.45 s) or stays below "
-             f"{zw.V_FLOOR * 1e3:g} mm/s; otherwise unstable (growing, sustained limit cycle, or stopped by the supervisor).")
+             f"{zw.V_FLOOR * 1e3:g} mm/s; otherwise unstable (growing, sustained limit cycle, or stopped by the supervisor). "
+             + (f"Every point was simulated with {info['seeds']} seeds (`--seeds`; derived from seed {info['seed']} as repeated "
+                "validations derive theirs, the first is the seed itself) and is stable only if all its runs are: near the boundary "
+                "whether the oscillation detector stops a run depends on the run's draw (encoder phase, start offset, current "
+                "noise); `points.csv` has per point `n_runs`, `n_unstable` and each run's seed, verdict, end reason and growth, its "
+                "`growth` and `end_reason` the worst run's (`seed`)."
+                if info['seeds'] > 1 else
+                f"Every point was simulated once, with seed {info['seed']} (`--seeds N`: with N seeds, stable only if every run is)."))
     L.append("")
     L.append(f"Agreement: of {n_judged} simulated points more than 15 % away from the predicted boundary, "
              f"{info['disagreements']} disagree with the prediction.")
