@@ -24,6 +24,7 @@ import json
 import math
 import os
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -146,7 +147,7 @@ def compare_seeds(many: dict, one: dict) -> None:
         rb = b.r_sim_stable.where(b.stable_end_simulated, 0.0).to_numpy()
         both = (ra > 0) & (rb > 0)
         q = sorted(ra[both] / rb[both])
-        print(f"  Md {md:g} kg: simulated stable radius, {many['seeds']} seeds over 1, per ray: median {q[len(q) // 2]:.3f} "
+        print(f"  Md {md:g} kg: simulated stable radius, {many['seeds']} seeds over 1, per ray: median {statistics.median(q):.3f} "
               f"(min {q[0]:.3f}, max {q[-1]:.3f}; {len(q)} rays with a stable run in both); smaller on {int((ra < rb).sum())}, "
               f"equal on {int((ra == rb).sum())}, larger on {int((ra > rb).sum())} rays")
 
