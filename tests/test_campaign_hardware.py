@@ -301,3 +301,57 @@ def test_yes_is_refused_for_a_hardware_campaign_that_needs_the_links_put_back_on
         fns = {k: (lambda k: lambda _s, _st: ran.append(k) or {})(k) for k in ("friction", "observer", "step", "spring", "mass")}
         run_campaign(context, spec, f, show_progress=False, functions=fns, yes=True, confirm=lambda _t: True, links_answered=True)
         assert ran == steps
+
+
+def test_a_hardware_campaign_is_resumed_on_hardware_only(hw_campaign, tmp_path):
+    """A campaign that began on hardware, resumed without --device: refused (exit 2) before a
+    step runs. Its remaining steps ran on the simulator, the campaign still recorded as udp (a
+    step validation of simulated runs in a hardware campaign, said nowhere); and the other way."""
+    import tomllib
+
+    from munin_cli.commands.common import resolve_device
+    from munin_cli.context import Context
+    from munin_cli.errors import InputError
+    from munin_cli.jobs import campaign as jc
+
+    cfile = tmp_path / "obs_step.toml"
+    cfile.write_text('steps = ["observer", "step"]\nbaseline = "none"\n')
+    events, context = hw_campaign({}, campaign_file=cfile, max_steps=1)
+    assert events == [("run", "observer")]
+    (state,) = (tmp_path / "data" / "campaigns").glob("*/state.toml")
+    assert tomllib.loads(state.read_text())["backend"] == "udp"
+    ran: list = []
+    sim = resolve_device("sim", None, context)
+    with pytest.raises(InputError, match=r"^device: campaign \S+ ran on hardware \(udp://\), not the simulator; resume it with "
+                                         r"--device udp://HOST:PORT$"):
+        jc.run_campaign(context, sim, resume=True, show_progress=False,
+                        functions={k: (lambda *_a, k=k: ran.append(k) or {}) for k in ORDER})
+    assert ran == []
+    # resumed on hardware: goes on
+    events, _ = hw_campaign({}, campaign_file=cfile, resume=True)
+    assert events == [("run", "step")]
+    # a simulator campaign is not resumed on hardware either
+    sim_ctx = Context(data_dir=tmp_path / "simdata", reports_dir=tmp_path / "simreports")
+    jc.run_campaign(sim_ctx, sim, cfile, max_steps=1, show_progress=False, functions={k: (lambda *_a: {}) for k in ORDER})
+    with pytest.raises(InputError, match=r"ran on the simulator, not hardware \(udp://\)"):
+        jc.run_campaign(sim_ctx, resolve_device("udp://127.0.0.1:9", None, sim_ctx), resume=True, show_progress=False,
+                        confirm=lambda _t: True, functions={k: (lambda *_a: {}) for k in ORDER})
+
+
+def test_an_interrupted_hardware_campaign_says_to_resume_it_with_its_device(tmp_path):
+    """Ctrl-C in a hardware campaign: the command it gives to go on names the device (without
+    it the resume is refused, see above)."""
+    from munin_cli.commands.common import resolve_device
+    from munin_cli.context import Context
+    from munin_cli.jobs.interrupts import Interrupted
+    from munin_cli.jobs import campaign as jc
+
+    def interrupted(*_a):
+        raise KeyboardInterrupt
+
+    cfile = tmp_path / "obs_step.toml"
+    cfile.write_text('steps = ["observer", "step"]\nbaseline = "none"\n')
+    context = Context(data_dir=tmp_path / "data", reports_dir=tmp_path / "reports")
+    with pytest.raises(Interrupted, match=r"go on with `munin campaign --resume --id \S+ --device udp://127\.0\.0\.1:9` "):
+        jc.run_campaign(context, resolve_device("udp://127.0.0.1:9", None, context), cfile, show_progress=False,
+                        confirm=lambda _t: True, functions={k: interrupted for k in ORDER})

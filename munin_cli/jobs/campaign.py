@@ -162,6 +162,8 @@ def step_functions(context, spec, cfg, *, progress=None, command_line=None, exec
             "mass": validation("mass")}
 
 
+_BACKEND_TEXT = {"udp": "hardware (udp://)", "sim": "the simulator"}
+
 #: asked before the first validation step after the friction step (links off) of a hardware campaign
 REATTACH_PROMPT = ("The validations need the closed chain: put the second link of every leg and the end effector back on, "
                    "as before the friction identification. Done?")
@@ -232,6 +234,11 @@ def run_campaign(
             raise InputError(f"profile: campaign {state['campaign_id']} ran with profile {cfg.profile!r}, not {profile!r}")
         if repeats is not None and repeats != cfg.repeats:
             raise InputError(f"repeats: campaign {state['campaign_id']} runs {cfg.repeats} repeats, not {repeats}")
+        ran_on = state.get("backend", "sim")
+        if ran_on != spec.backend:  # its remaining steps would run on the other one, the campaign still saying where it began
+            raise InputError(f"device: campaign {state['campaign_id']} ran on {_BACKEND_TEXT.get(ran_on, ran_on)}, not "
+                             f"{_BACKEND_TEXT.get(spec.backend, spec.backend)}; resume it with "
+                             f"{'--device udp://HOST:PORT' if ran_on == 'udp' else '--device sim (or a device file PATH)'}")
     else:
         cfg = pc.load_config(campaign_file if campaign_file is not None else default_protocol_file("campaign"))
         if profile is not None:
@@ -329,7 +336,7 @@ def run_campaign(
     except KeyboardInterrupt as exc:
         if prog is not None:
             prog.close()
-        raise Interrupted(_interrupted_text(cdir, state, exc)) from None
+        raise Interrupted(_interrupted_text(cdir, state, exc, f" --device udp://{spec.host}:{spec.port}" if spec.is_hardware else "")) from None
     except BaseException as exc:
         if prog is not None:
             prog.close()
@@ -384,8 +391,9 @@ def _step_line(step, n: int, event: str, rec) -> str:
     return f"munin: campaign [{step.index + 1}/{n}] {step.kind}: done in {fmt_duration(rec['wall_s'])}"
 
 
-def _interrupted_text(cdir, state, exc) -> str:
-    """Which steps a campaign finished, which one was interrupted (with what it saved), how to go on."""
+def _interrupted_text(cdir, state, exc, device_arg: str = "") -> str:
+    """Which steps a campaign finished, which one was interrupted (with what it saved), how to go on
+    (``device_arg``: the ``--device`` a hardware campaign is resumed with)."""
     from munin_cli.protocols import campaign as pc
 
     steps = state.get("steps", {})
@@ -396,7 +404,7 @@ def _interrupted_text(cdir, state, exc) -> str:
     if inner:
         what += f" ({inner})"
     return (f"campaign {state['campaign_id']}: steps done: {', '.join(done) or 'none'}; {what}; state in {cdir / pc.STATE_FILE}; "
-            f"go on with `munin campaign --resume --id {state['campaign_id']}` (the done steps are skipped)")
+            f"go on with `munin campaign --resume --id {state['campaign_id']}{device_arg}` (the done steps are skipped)")
 
 
 def _report(context, cfg, state, cdir) -> dict:
