@@ -10,6 +10,8 @@ import json
 import os
 from pathlib import Path
 
+import pytest
+
 from munin_cli.jobs import validation as jv
 
 STATE = {"validation": "20261215T030000Z-mass-ab12", "protocol": "mass", "status": "running", "n_runs": 4}
@@ -153,3 +155,40 @@ def test_a_resume_takes_the_friction_table_it_started_with_and_refuses_another(t
         r = run_cli(*base, "--resume", "--id", vid, *extra, "--workers", "1")
         assert r.exit_code == 0, r.stderr
         assert "no active friction table" not in r.stderr, r.stderr  # none was asked for at the start
+
+
+def test_a_resume_after_an_interrupted_report_build_writes_the_report_in_the_validations_folder(tmp_path, monkeypatch):
+    """Ctrl-C while the report was built (all runs complete) leaves <reports>/<validation id>/
+    with some tables and no report.toml; the resumed validation builds its report there. It
+    wrote <id>-2 and left the unfinished folder of the validation's own name beside it, which
+    `munin report` then refused as no report."""
+    import tomllib
+
+    from conftest import short_mass_protocol
+    from munin_cli.jobs.interrupts import Interrupted
+    from munin_cli.model.params import load_device
+    from munin_cli.report import validation as rv
+
+    pf = short_mass_protocol(tmp_path, md_kg=(1.0,), duration_s=1.0)
+    params = load_device(Path(__file__).resolve().parents[1] / "data" / "devices" / "munin.toml")
+    d, r = tmp_path / "d", tmp_path / "r"
+    real_build = rv.build
+
+    def cut_build(protocol, run_dirs, out_dir, **kw):
+        (Path(out_dir) / "masses.csv").write_text("half a report\n")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(rv, "build", cut_build)
+    with pytest.raises(Interrupted, match="the report was not finished"):
+        jv.run_validation("mass", params, d, r, protocol_file=pf, progress=False)
+    (vid,) = [p.stem for p in jv.validations_dir(d).glob("*.toml")]
+    assert [p.name for p in r.iterdir()] == [vid] and not (r / vid / "report.toml").exists()
+    monkeypatch.setattr(rv, "build", real_build)
+    out = jv.run_validation("mass", params, d, r, resume=vid, progress=False)
+    assert out["report"] == str(r / vid) and out["report_id"] == vid
+    assert [p.name for p in r.iterdir()] == [vid]
+    assert tomllib.loads((r / vid / "report.toml").read_text())["validation"] == vid
+    # a complete report of that name is never written over: another build goes to <id>-2
+    from munin_cli.report.common import new_report_dir
+
+    assert new_report_dir(r, "mass", name=vid) == (f"{vid}-2", r / f"{vid}-2")

@@ -62,7 +62,10 @@ def matplotlib_agg():
 
 def new_report_dir(reports_dir: str | Path, protocol: str, tag: str | None = None, *, name: str | None = None) -> tuple[str, Path]:
     """Create ``reports_dir/<UTC>-<protocol>-<tag>``, or ``reports_dir/<name>`` (the id of the
-    validation or campaign it reports: one id for both), with a ``-2``... suffix on a clash."""
+    validation or campaign it reports: one id for both), with a ``-2``... suffix on a clash.
+    With ``name``, a folder of that name without its :data:`REPORT_FILE` (written last) is the
+    same validation's or campaign's report whose build was interrupted: it is built again there
+    (a resumed validation wrote ``<name>-2`` and left the unfinished ``<name>`` beside it)."""
     from munin_cli import logs
 
     rid = name or logs.make_run_id(protocol, tag, logs.utc_now())
@@ -75,6 +78,8 @@ def new_report_dir(reports_dir: str | Path, protocol: str, tag: str | None = Non
             d.mkdir()
             return rid, d
         except FileExistsError:
+            if name and d.is_dir() and not (d / REPORT_FILE).exists():
+                return rid, d
             n += 1
             rid = f"{base}-{n}"
 
