@@ -140,6 +140,20 @@ def test_validate_bandwidth_refuses_the_options_it_has_no_use_for(run_cli, tmp_p
     assert not (tmp_path / "d" / "runs").exists()
 
 
+@pytest.mark.parametrize("args, said", [(("--seed", "-1"), "--seed: expected an integer >= 0, got -1"),
+                                        (("--profile", "bogus"), "--profile: expected one of "),
+                                        (("--protocol-file", str(REPO / "protocols" / "step.toml")), "key 'name': expected 'bandwidth'")])
+def test_a_bad_bandwidth_input_is_one_line_without_the_friction_table_warning(run_cli, tmp_path, args, said):
+    """Without an active friction table, a bad --seed, --profile or protocol file came after a
+    `munin: warning: no active friction table` line (warned before the inputs were checked),
+    and --seed had another message than the other validations' (`[0, 2**63 - 1]`)."""
+    r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "validate", "--protocol", "bandwidth", *args)
+    assert r.exit_code == 2, (r.stdout, r.stderr)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("munin: error: ") and said in lines[0], r.stderr
+    assert not (tmp_path / "d" / "runs").exists()
+
+
 @pytest.mark.parametrize("line", ["repeats = 3", "[compare]\nbandwidth_hz = 1.0"])
 def test_a_bandwidth_file_refuses_keys_it_would_ignore(tmp_path, line):
     """The file's ``repeats`` and ``[compare]`` were read and never used."""

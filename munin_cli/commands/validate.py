@@ -98,14 +98,8 @@ def register(app: typer.Typer) -> None:
 
             fric = "" if friction_table.strip().lower() == "none" else friction_store.load(c.friction_dir, friction_table).id
         if protocol == "bandwidth":  # the force estimate's frequency response against the simulator's truth (issue 14)
-            from munin_cli.engine import active_friction_table
             from munin_cli.jobs.bandwidth import run_bandwidth
 
-            if fric is None and not spec.is_hardware and not active_friction_table(c.data_dir):  # before: a run may stop
-                from munin_cli.errors import warn
-
-                warn("no active friction table: the runs have no friction compensation (munin identify-friction makes one; "
-                     "--friction-table none says it is meant)")
             with make_executor(workers, scheduler) as ex:
                 out = run_bandwidth(spec.params, c.data_dir, c.reports_dir, profile=profile, protocol_file=protocol_file, seed=seed,
                                     backend=spec.backend, tag=tag, friction_table=fric, executor=ex if not spec.is_hardware else None)

@@ -47,10 +47,20 @@ def run_bandwidth(params, data_dir: Path, reports_dir: Path, *, profile: str = "
 
     if backend != "sim":
         raise InputError(UDP_REFUSAL)
+    from munin_cli.sim.profiles import check_profile
+
+    check_profile(params, profile)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise InputError(f"seed: expected an integer >= 0, got {seed!r}")
     pf = Path(protocol_file) if protocol_file is not None else default_protocol_file(bw.NAME)
     cfg = bw.load_config(pf)
     observer = active_observer(data_dir) if observer is None else observer
     friction_id = active_friction_table(data_dir) if friction_table is None else friction_table
+    if not friction_id and friction_table is None:  # after the inputs are checked (an error is then one line), before a run may stop
+        from munin_cli.errors import warn
+
+        warn("no active friction table: the runs have no friction compensation (munin identify-friction makes one; "
+             "--friction-table none says it is meant)")
     t0 = time.perf_counter()
     n_axes = len(cfg.axes)  # the runs' share of the job; the rest: reading, analysing, the figure
     share = costs.run_share(costs.runs_s(n_axes * cfg.duration_s, hardware=False, workers=costs.workers_of(executor),
