@@ -681,3 +681,14 @@ def test_a_pose_outside_the_workspace_is_one_message_whoever_gives_it(run_cli, t
         lines = r.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith(f"munin: error: {head} inside the workspace of "), lines
         assert lines[0].endswith("(theta [-0.8, 0.8] rad, x [-0.06, 0.06] m, y [-0.06, 0.06] m), got [0.0, 0.5, 0.0]"), lines[0]
+
+
+def test_munin_home_without_a_terminal_and_without_yes_is_one_line_before_anything(run_cli, tmp_path):
+    """It said 'locating the handle', connected (the wire version warning), and only then
+    refused: three lines for a refusal that needs no device, which identify-friction and a
+    hardware campaign give first and alone."""
+    r = run_cli("--data-dir", tmp_path / "d", "home", "--device", "udp://127.0.0.1:9")
+    assert r.exit_code == 2, (r.stdout, r.stderr)
+    assert r.stderr.count("\n") == 1 and r.stderr.startswith(
+        "munin: error: --yes: about to home (motors on, at most 0.35 A per motor) on udp://127.0.0.1:9 and there is no terminal"), r.stderr
+    assert r.stdout == "" and not (tmp_path / "d" / "runs").exists()

@@ -181,6 +181,12 @@ def home_device(spec, data_dir: Path, *, yes: bool, progress: Callable[[str], No
     cfg, fields = homing_plans_base(spec)
     dev = DevicePlan(**device_plan_fields(params, backend="udp", address=_address(spec)), profile="", homed=False)
     what = f"home (motors on, at most {cfg.current_limit_A:g} A per motor)"
+    from types import SimpleNamespace
+
+    from munin_cli.device.factory import refuse_unconfirmable
+
+    # before 'locating the handle' and the connection (the refusal was the third line, after both)
+    refuse_unconfirmable(SimpleNamespace(url=f"udp://{_address(spec)}"), yes, what=what)
     try:
         res = homing_runs(params, dev, data_dir, fields, confirm=lambda d: confirm_enable(d, yes, what=what), say=progress,
                           command_line=command_line, park_pose=park_pose)
