@@ -1215,4 +1215,5 @@ def test_emulate_device_puts_the_links_on_and_off_at_a_signal():
     rep = json.loads(out.strip().splitlines()[-1])
     assert [c["links"] for c in rep["link_changes"]] == ["on", "off"] and rep["decoupled"] is True, rep["link_changes"]
     refused = [ln for ln in lines if "already on" in ln]
-    assert refused == ["emulate-device: device emulator: cannot put the links back on: they are already on\n"], refused
+    # one line that starts as a change's (docs/hardware.md), not 'emulate-device: device emulator: cannot ...'
+    assert refused == ["emulate-device: links not put back on: they are already on\n"], refused

@@ -426,11 +426,14 @@ class DeviceEmulator:
             return
         on, p0 = req
         what = "put the links back on" if on else "take the links off"
+        refused = f"links not {'put back on' if on else 'taken off'}: "  # (the line starts `emulate-device: links`, as a change's)
         try:
             if not self._own_sim:
-                raise MuninError(f"device emulator: cannot {what}: it serves a simulator it was given (sim=...), not its own")
+                raise MuninError(refused + "it serves a simulator it was given (sim=...), not its own")
             if self.decoupled != on:
-                raise MuninError(f"device emulator: cannot {what}: they are already {'on' if on else 'off'}")
+                raise MuninError(refused + f"they are already {'on' if on else 'off'}")
+            if self.enabled:
+                raise MuninError(refused + "the motors are enabled (disable them first)")
             self._swap_sim(self._prepare_sim(not on, p0=p0, what=what), not on)
             text = ("links on: the second links and the handle are back, the handle at rest at "
                     f"({', '.join(f'{v:g}' for v in p0)}); the encoders count on (a homing taken before holds)" if on else
