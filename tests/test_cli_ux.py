@@ -692,3 +692,29 @@ def test_munin_home_without_a_terminal_and_without_yes_is_one_line_before_anythi
     assert r.stderr.count("\n") == 1 and r.stderr.startswith(
         "munin: error: --yes: about to home (motors on, at most 0.35 A per motor) on udp://127.0.0.1:9 and there is no terminal"), r.stderr
     assert r.stdout == "" and not (tmp_path / "d" / "runs").exists()
+
+
+def test_munin_report_from_a_run_names_the_report_after_its_validation(run_cli, tmp_path):
+    """`munin report RUN` wrote <UTC>-<protocol>-regen, a third id beside the validation's and
+    its report's (one id since the report folder is named after the validation), and left the
+    unfinished <validation id> folder that its error message sends the user here to rebuild."""
+    import shutil
+
+    from conftest import short_mass_protocol
+
+    pf = short_mass_protocol(tmp_path, md_kg=(1.0,), duration_s=1.0)
+    d, r = tmp_path / "d", tmp_path / "r"
+    res = run_cli("--data-dir", d, "--reports-dir", r, "validate", "--protocol", "mass", "--protocol-file", pf, "--workers", "1", "--json")
+    assert res.exit_code == 0, res.stderr
+    out = _json(res)
+    vid = out["validation"]
+    res = run_cli("--data-dir", d, "--reports-dir", r, "report", out["runs"][0], "--json")
+    assert res.exit_code == 0, res.stderr
+    assert Path(_json(res)["report"]) == r / f"{vid}-2"  # beside the finished report, never over it
+    # a report whose build was cut (no report.toml): rebuilt in the validation's folder
+    shutil.rmtree(r / f"{vid}-2")
+    (r / vid / "report.toml").unlink()
+    res = run_cli("--data-dir", d, "--reports-dir", r, "report", out["runs"][0], "--json")
+    assert res.exit_code == 0, res.stderr
+    assert Path(_json(res)["report"]) == r / vid and (r / vid / "report.toml").is_file()
+    assert sorted(p.name for p in r.iterdir()) == [vid]

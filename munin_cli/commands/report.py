@@ -156,7 +156,8 @@ def _regenerate(p: Path, target: str, runs_dir: Path, reports_dir: Path, out: Pa
         check_writable_dir(dest, "report folder")
     else:
         check_writable_dir(reports_dir, "reports folder")
-        _, dest = new_report_dir(reports_dir, protocol, "regen")
+        # named after the validation, as its report (<id>-2 beside a finished one; an unfinished one is built again)
+        _, dest = new_report_dir(reports_dir, protocol, "regen", name=group or None)
         created = True
     built = _build(rv, protocol, run_dirs, dest, {"validation": group, "regenerated_from": str(target)}, created=created)
     return {"report": str(dest), "protocol": protocol, "runs": built["runs"], "tables": list(built["tables"]),
