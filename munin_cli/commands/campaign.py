@@ -75,7 +75,8 @@ def register(app: typer.Typer) -> None:
         """Run (or --resume) a campaign and write its report against the baseline campaign (the default:
         `munin campaign [FILE]` is `munin campaign run [FILE]`). On hardware the operator is asked
         to take the second links off for the friction step and to put them back on before the
-        validations, and before the motors are enabled (--yes: no questions)."""
+        validations, and before the motors are enabled (--yes: no questions; refused for a campaign
+        whose friction step is followed by a validation)."""
         from munin_cli.engine import make_executor
 
         from munin_cli.errors import InputError
