@@ -88,13 +88,17 @@ def test_a_campaign_refused_at_its_first_question_leaves_nothing(hw_campaign, tm
 
 
 def test_refused_at_the_links_on_question_the_campaign_stays_resumable(hw_campaign, tmp_path):
+    import re
     import tomllib
 
     from munin_cli.errors import Declined
     from munin_cli.jobs.campaign import REATTACH_PROMPT
 
-    with pytest.raises(Declined, match="back on"):
+    with pytest.raises(Declined, match="back on") as refused:
         hw_campaign({REATTACH_PROMPT: False})
+    # the line says the campaign is kept and how to go on (it said only why it stopped)
+    assert re.search(r"; campaign \S+ is kept \(steps done: friction, observer\): go on with `munin campaign --resume --id \S+ "
+                     r"--device udp://127\.0\.0\.1:9`$", str(refused.value)), str(refused.value)
     states = list((tmp_path / "data" / "campaigns").glob("*/state.toml"))
     assert len(states) == 1  # friction and observer done: kept, to resume
     st = tomllib.loads(states[0].read_text())

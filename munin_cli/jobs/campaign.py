@@ -329,6 +329,7 @@ def run_campaign(
 
     t0 = time.perf_counter()
     stopped = ""
+    device_arg = f" --device udp://{spec.host}:{spec.port}" if spec.is_hardware else ""  # in the command to go on with
     try:
         state = pc.run(cdir, state, cfg.steps, fns, max_steps=max_steps, on_step=on_step)
     except pc.StopCampaign as exc:
@@ -336,17 +337,21 @@ def run_campaign(
     except KeyboardInterrupt as exc:
         if prog is not None:
             prog.close()
-        raise Interrupted(_interrupted_text(cdir, state, exc, f" --device udp://{spec.host}:{spec.port}" if spec.is_hardware else "")) from None
+        raise Interrupted(_interrupted_text(cdir, state, exc, device_arg)) from None
     except BaseException as exc:
         if prog is not None:
             prog.close()
+        if not isinstance(exc, Declined):
+            raise
         # (a question is asked before its step's runs: a campaign with no step done has made none)
-        if found is None and isinstance(exc, Declined) and not any(
-                v.get("status") == "done" or v.get("outputs") for v in state.get("steps", {}).values()):
+        if found is None and not any(v.get("status") == "done" or v.get("outputs") for v in state.get("steps", {}).values()):
             import shutil
 
             shutil.rmtree(cdir, ignore_errors=True)  # refused before anything ran: no campaign to resume or discard
-        raise
+            raise
+        done = [k for k in state.get("order", []) if state.get("steps", {}).get(k, {}).get("status") == "done"]
+        raise Declined(f"{exc}; campaign {state['campaign_id']} is kept (steps done: {', '.join(done) or 'none'}): go on with "
+                       f"`munin campaign --resume --id {state['campaign_id']}{device_arg}`") from None
     out: dict[str, Any] = {
         "campaign_id": state["campaign_id"],
         "campaign_dir": str(cdir),
