@@ -307,7 +307,7 @@ def test_yes_is_refused_for_a_hardware_campaign_that_needs_the_links_put_back_on
         assert ran == steps
 
 
-def test_a_hardware_campaign_is_resumed_on_hardware_only(hw_campaign, tmp_path):
+def test_a_hardware_campaign_is_resumed_on_hardware_only(hw_campaign, tmp_path, run_cli):
     """A campaign that began on hardware, resumed without --device: refused (exit 2) before a
     step runs. Its remaining steps ran on the simulator, the campaign still recorded as udp (a
     step validation of simulated runs in a hardware campaign, said nowhere); and the other way."""
@@ -324,6 +324,8 @@ def test_a_hardware_campaign_is_resumed_on_hardware_only(hw_campaign, tmp_path):
     assert events == [("run", "observer")]
     (state,) = (tmp_path / "data" / "campaigns").glob("*/state.toml")
     assert tomllib.loads(state.read_text())["backend"] == "udp"
+    shown = run_cli("--data-dir", tmp_path / "data", "campaign", "show", state.parent.name)
+    assert shown.exit_code == 0 and "; ran on hardware (udp://); " in shown.stdout, shown.stdout  # which --device to resume with
     ran: list = []
     sim = resolve_device("sim", None, context)
     with pytest.raises(InputError, match=r"^device: campaign \S+ ran on hardware \(udp://\), not the simulator; resume it with "

@@ -152,7 +152,11 @@ def register(app: typer.Typer) -> None:
             print_json({"campaign_dir": str(cdir), **{k: v for k, v in st.items() if k != "file_contents"}, "stores": store_ids(st)})
             return
         print(_fmt_state(st))
-        print(f"  folder {cdir}; file {st.get('file')}; seed {st.get('seed')}; baseline setting {st.get('baseline')}")
+        from munin_cli.jobs.campaign import backend_text
+
+        # where it ran: a resume is refused on the other device
+        print(f"  folder {cdir}; file {st.get('file')}; ran on {backend_text(st.get('backend', 'sim'))}; seed {st.get('seed')}; "
+              f"baseline setting {st.get('baseline')}")
         ids = store_ids(st)
         print(f"  stores: observer {ids['observer'] or 'thesis defaults'}, friction table {ids['friction_table'] or 'none'}")
         for k, v in st.get("steps", {}).items():

@@ -162,7 +162,9 @@ def step_functions(context, spec, cfg, *, progress=None, command_line=None, exec
             "mass": validation("mass")}
 
 
-_BACKEND_TEXT = {"udp": "hardware (udp://)", "sim": "the simulator"}
+def backend_text(backend: str) -> str:
+    """Where a campaign ran, in words (its state's ``backend``)."""
+    return {"udp": "hardware (udp://)", "sim": "the simulator"}.get(backend, backend)
 
 #: asked before the first validation step after the friction step (links off) of a hardware campaign
 REATTACH_PROMPT = ("The validations need the closed chain: put the second link of every leg and the end effector back on, "
@@ -236,8 +238,8 @@ def run_campaign(
             raise InputError(f"repeats: campaign {state['campaign_id']} runs {cfg.repeats} repeats, not {repeats}")
         ran_on = state.get("backend", "sim")
         if ran_on != spec.backend:  # its remaining steps would run on the other one, the campaign still saying where it began
-            raise InputError(f"device: campaign {state['campaign_id']} ran on {_BACKEND_TEXT.get(ran_on, ran_on)}, not "
-                             f"{_BACKEND_TEXT.get(spec.backend, spec.backend)}; resume it with "
+            raise InputError(f"device: campaign {state['campaign_id']} ran on {backend_text(ran_on)}, not "
+                             f"{backend_text(spec.backend)}; resume it with "
                              f"{'--device udp://HOST:PORT' if ran_on == 'udp' else '--device sim (or a device file PATH)'}")
     else:
         cfg = pc.load_config(campaign_file if campaign_file is not None else default_protocol_file("campaign"))
