@@ -646,6 +646,8 @@ def test_a_diverged_simulation_becomes_a_latched_device_fault(params):
     from munin_cli.errors import MuninError
 
     emu = _emulator(params, seed=21)
+    said: list[str] = []
+    emu.on_fault = said.append  # (`munin emulate-device` says it on stderr: the host reads only 'device fault latched')
     dev = UdpDevice(params, *emu.address, offsets_rad=emu.expected_offsets_rad, realtime=False, timeout_s=RELAXED_S)
     try:
         dev.enable()
@@ -662,6 +664,7 @@ def test_a_diverged_simulation_becomes_a_latched_device_fault(params):
             dev.command([0.0] * 4)
         assert s.status.fault and not s.status.enabled and np.all(s.currents_A == 0.0)
         assert emu.error is None and emu._thread.is_alive() and emu.fault_code == wire.FAULT_SIMULATION
+        assert said == ["simulation diverged (test)"]  # once, with its cause
         emu.sim.command = orig
         with pytest.raises(Exception, match="fault"):
             dev.enable()

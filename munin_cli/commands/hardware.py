@@ -101,6 +101,9 @@ def emulate(
     def _term(signum, frame):
         emu._stop.set()
 
+    # the cause of a latched simulation fault, which the host reads only as 'device fault latched'
+    emu.on_fault = lambda text: _say(f"emulate-device: device fault latched: {text}; it stays latched (the simulated mechanism "
+                                     "is broken): restart the emulator")
     main_thread = threading.current_thread() is threading.main_thread()
     old_term = signal.signal(signal.SIGTERM, _term) if main_thread else None
     old_usr = {}

@@ -269,6 +269,8 @@ class DeviceEmulator:
         #: a change asked for by signal_links (applied by the loop), and who is told of it
         self._link_signal: tuple | None = None
         self.on_link_change: Any = None
+        #: told (in the loop's thread, once) why the simulation became a latched device fault
+        self.on_fault: Any = None
         #: every change of the links: (device time [s], "on" or "off")
         self.link_changes: list[tuple[float, str]] = []
 
@@ -564,10 +566,13 @@ class DeviceEmulator:
         try:
             self.sim.command(self.applied_A)
         except MuninError as exc:  # the simulated mechanism broke (singular pose): a device fault
+            first = self.fault_code != wire.FAULT_SIMULATION
             self.fault_code = wire.FAULT_SIMULATION
             self.fault_detail = str(exc)
             self.enabled = False
             self.applied_A = np.zeros(4)
+            if first and self.on_fault is not None:  # (the host sees only 'device fault latched')
+                self.on_fault(self.fault_detail)
         self.ticks += 1
         i = self.n_trace
         if i < self.trace_t.size:
