@@ -88,13 +88,17 @@ def test_a_campaign_refused_at_its_first_question_leaves_nothing(hw_campaign, tm
 
 
 def test_refused_at_the_links_on_question_the_campaign_stays_resumable(hw_campaign, tmp_path):
+    import re
     import tomllib
 
     from munin_cli.errors import Declined
     from munin_cli.jobs.campaign import REATTACH_PROMPT
 
-    with pytest.raises(Declined, match="back on"):
+    with pytest.raises(Declined, match="back on") as refused:
         hw_campaign({REATTACH_PROMPT: False})
+    # the line says the campaign is kept and how to go on (it said only why it stopped)
+    assert re.search(r"; campaign \S+ is kept \(steps done: friction, observer\): go on with `munin campaign --resume --id \S+ "
+                     r"--device udp://127\.0\.0\.1:9`$", str(refused.value)), str(refused.value)
     states = list((tmp_path / "data" / "campaigns").glob("*/state.toml"))
     assert len(states) == 1  # friction and observer done: kept, to resume
     st = tomllib.loads(states[0].read_text())
@@ -301,3 +305,59 @@ def test_yes_is_refused_for_a_hardware_campaign_that_needs_the_links_put_back_on
         fns = {k: (lambda k: lambda _s, _st: ran.append(k) or {})(k) for k in ("friction", "observer", "step", "spring", "mass")}
         run_campaign(context, spec, f, show_progress=False, functions=fns, yes=True, confirm=lambda _t: True, links_answered=True)
         assert ran == steps
+
+
+def test_a_hardware_campaign_is_resumed_on_hardware_only(hw_campaign, tmp_path, run_cli):
+    """A campaign that began on hardware, resumed without --device: refused (exit 2) before a
+    step runs. Its remaining steps ran on the simulator, the campaign still recorded as udp (a
+    step validation of simulated runs in a hardware campaign, said nowhere); and the other way."""
+    import tomllib
+
+    from munin_cli.commands.common import resolve_device
+    from munin_cli.context import Context
+    from munin_cli.errors import InputError
+    from munin_cli.jobs import campaign as jc
+
+    cfile = tmp_path / "obs_step.toml"
+    cfile.write_text('steps = ["observer", "step"]\nbaseline = "none"\n')
+    events, context = hw_campaign({}, campaign_file=cfile, max_steps=1)
+    assert events == [("run", "observer")]
+    (state,) = (tmp_path / "data" / "campaigns").glob("*/state.toml")
+    assert tomllib.loads(state.read_text())["backend"] == "udp"
+    shown = run_cli("--data-dir", tmp_path / "data", "campaign", "show", state.parent.name)
+    assert shown.exit_code == 0 and "; ran on hardware (udp://); " in shown.stdout, shown.stdout  # which --device to resume with
+    ran: list = []
+    sim = resolve_device("sim", None, context)
+    with pytest.raises(InputError, match=r"^device: campaign \S+ ran on hardware \(udp://\), not the simulator; resume it with "
+                                         r"--device udp://HOST:PORT$"):
+        jc.run_campaign(context, sim, resume=True, show_progress=False,
+                        functions={k: (lambda *_a, k=k: ran.append(k) or {}) for k in ORDER})
+    assert ran == []
+    # resumed on hardware: goes on
+    events, _ = hw_campaign({}, campaign_file=cfile, resume=True)
+    assert events == [("run", "step")]
+    # a simulator campaign is not resumed on hardware either
+    sim_ctx = Context(data_dir=tmp_path / "simdata", reports_dir=tmp_path / "simreports")
+    jc.run_campaign(sim_ctx, sim, cfile, max_steps=1, show_progress=False, functions={k: (lambda *_a: {}) for k in ORDER})
+    with pytest.raises(InputError, match=r"ran on the simulator, not hardware \(udp://\)"):
+        jc.run_campaign(sim_ctx, resolve_device("udp://127.0.0.1:9", None, sim_ctx), resume=True, show_progress=False,
+                        confirm=lambda _t: True, functions={k: (lambda *_a: {}) for k in ORDER})
+
+
+def test_an_interrupted_hardware_campaign_says_to_resume_it_with_its_device(tmp_path):
+    """Ctrl-C in a hardware campaign: the command it gives to go on names the device (without
+    it the resume is refused, see above)."""
+    from munin_cli.commands.common import resolve_device
+    from munin_cli.context import Context
+    from munin_cli.jobs.interrupts import Interrupted
+    from munin_cli.jobs import campaign as jc
+
+    def interrupted(*_a):
+        raise KeyboardInterrupt
+
+    cfile = tmp_path / "obs_step.toml"
+    cfile.write_text('steps = ["observer", "step"]\nbaseline = "none"\n')
+    context = Context(data_dir=tmp_path / "data", reports_dir=tmp_path / "reports")
+    with pytest.raises(Interrupted, match=r"go on with `munin campaign --resume --id \S+ --device udp://127\.0\.0\.1:9` "):
+        jc.run_campaign(context, resolve_device("udp://127.0.0.1:9", None, context), cfile, show_progress=False,
+                        confirm=lambda _t: True, functions={k: interrupted for k in ORDER})

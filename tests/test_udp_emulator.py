@@ -646,6 +646,8 @@ def test_a_diverged_simulation_becomes_a_latched_device_fault(params):
     from munin_cli.errors import MuninError
 
     emu = _emulator(params, seed=21)
+    said: list[str] = []
+    emu.on_fault = said.append  # (`munin emulate-device` says it on stderr: the host reads only 'device fault latched')
     dev = UdpDevice(params, *emu.address, offsets_rad=emu.expected_offsets_rad, realtime=False, timeout_s=RELAXED_S)
     try:
         dev.enable()
@@ -662,6 +664,7 @@ def test_a_diverged_simulation_becomes_a_latched_device_fault(params):
             dev.command([0.0] * 4)
         assert s.status.fault and not s.status.enabled and np.all(s.currents_A == 0.0)
         assert emu.error is None and emu._thread.is_alive() and emu.fault_code == wire.FAULT_SIMULATION
+        assert said == ["simulation diverged (test)"]  # once, with its cause
         emu.sim.command = orig
         with pytest.raises(Exception, match="fault"):
             dev.enable()
@@ -1215,4 +1218,5 @@ def test_emulate_device_puts_the_links_on_and_off_at_a_signal():
     rep = json.loads(out.strip().splitlines()[-1])
     assert [c["links"] for c in rep["link_changes"]] == ["on", "off"] and rep["decoupled"] is True, rep["link_changes"]
     refused = [ln for ln in lines if "already on" in ln]
-    assert refused == ["emulate-device: device emulator: cannot put the links back on: they are already on\n"], refused
+    # one line that starts as a change's (docs/hardware.md), not 'emulate-device: device emulator: cannot ...'
+    assert refused == ["emulate-device: links not put back on: they are already on\n"], refused

@@ -75,7 +75,8 @@ def register(app: typer.Typer) -> None:
         """Run (or --resume) a campaign and write its report against the baseline campaign (the default:
         `munin campaign [FILE]` is `munin campaign run [FILE]`). On hardware the operator is asked
         to take the second links off for the friction step and to put them back on before the
-        validations, and before the motors are enabled (--yes: no questions)."""
+        validations, and before the motors are enabled (--yes: no questions; refused for a campaign
+        whose friction step is followed by a validation)."""
         from munin_cli.engine import make_executor
 
         from munin_cli.errors import InputError
@@ -151,7 +152,11 @@ def register(app: typer.Typer) -> None:
             print_json({"campaign_dir": str(cdir), **{k: v for k, v in st.items() if k != "file_contents"}, "stores": store_ids(st)})
             return
         print(_fmt_state(st))
-        print(f"  folder {cdir}; file {st.get('file')}; seed {st.get('seed')}; baseline setting {st.get('baseline')}")
+        from munin_cli.jobs.campaign import backend_text
+
+        # where it ran: a resume is refused on the other device
+        print(f"  folder {cdir}; file {st.get('file')}; ran on {backend_text(st.get('backend', 'sim'))}; seed {st.get('seed')}; "
+              f"baseline setting {st.get('baseline')}")
         ids = store_ids(st)
         print(f"  stores: observer {ids['observer'] or 'thesis defaults'}, friction table {ids['friction_table'] or 'none'}")
         for k, v in st.get("steps", {}).items():

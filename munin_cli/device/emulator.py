@@ -269,6 +269,8 @@ class DeviceEmulator:
         #: a change asked for by signal_links (applied by the loop), and who is told of it
         self._link_signal: tuple | None = None
         self.on_link_change: Any = None
+        #: told (in the loop's thread, once) why the simulation became a latched device fault
+        self.on_fault: Any = None
         #: every change of the links: (device time [s], "on" or "off")
         self.link_changes: list[tuple[float, str]] = []
 
@@ -426,11 +428,14 @@ class DeviceEmulator:
             return
         on, p0 = req
         what = "put the links back on" if on else "take the links off"
+        refused = f"links not {'put back on' if on else 'taken off'}: "  # (the line starts `emulate-device: links`, as a change's)
         try:
             if not self._own_sim:
-                raise MuninError(f"device emulator: cannot {what}: it serves a simulator it was given (sim=...), not its own")
+                raise MuninError(refused + "it serves a simulator it was given (sim=...), not its own")
             if self.decoupled != on:
-                raise MuninError(f"device emulator: cannot {what}: they are already {'on' if on else 'off'}")
+                raise MuninError(refused + f"they are already {'on' if on else 'off'}")
+            if self.enabled:
+                raise MuninError(refused + "the motors are enabled (disable them first)")
             self._swap_sim(self._prepare_sim(not on, p0=p0, what=what), not on)
             text = ("links on: the second links and the handle are back, the handle at rest at "
                     f"({', '.join(f'{v:g}' for v in p0)}); the encoders count on (a homing taken before holds)" if on else
@@ -561,10 +566,13 @@ class DeviceEmulator:
         try:
             self.sim.command(self.applied_A)
         except MuninError as exc:  # the simulated mechanism broke (singular pose): a device fault
+            first = self.fault_code != wire.FAULT_SIMULATION
             self.fault_code = wire.FAULT_SIMULATION
             self.fault_detail = str(exc)
             self.enabled = False
             self.applied_A = np.zeros(4)
+            if first and self.on_fault is not None:  # (the host sees only 'device fault latched')
+                self.on_fault(self.fault_detail)
         self.ticks += 1
         i = self.n_trace
         if i < self.trace_t.size:

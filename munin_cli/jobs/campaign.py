@@ -162,6 +162,10 @@ def step_functions(context, spec, cfg, *, progress=None, command_line=None, exec
             "mass": validation("mass")}
 
 
+def backend_text(backend: str) -> str:
+    """Where a campaign ran, in words (its state's ``backend``)."""
+    return {"udp": "hardware (udp://)", "sim": "the simulator"}.get(backend, backend)
+
 #: asked before the first validation step after the friction step (links off) of a hardware campaign
 REATTACH_PROMPT = ("The validations need the closed chain: put the second link of every leg and the end effector back on, "
                    "as before the friction identification. Done?")
@@ -232,6 +236,11 @@ def run_campaign(
             raise InputError(f"profile: campaign {state['campaign_id']} ran with profile {cfg.profile!r}, not {profile!r}")
         if repeats is not None and repeats != cfg.repeats:
             raise InputError(f"repeats: campaign {state['campaign_id']} runs {cfg.repeats} repeats, not {repeats}")
+        ran_on = state.get("backend", "sim")
+        if ran_on != spec.backend:  # its remaining steps would run on the other one, the campaign still saying where it began
+            raise InputError(f"device: campaign {state['campaign_id']} ran on {backend_text(ran_on)}, not "
+                             f"{backend_text(spec.backend)}; resume it with "
+                             f"{'--device udp://HOST:PORT' if ran_on == 'udp' else '--device sim (or a device file PATH)'}")
     else:
         cfg = pc.load_config(campaign_file if campaign_file is not None else default_protocol_file("campaign"))
         if profile is not None:
@@ -322,6 +331,7 @@ def run_campaign(
 
     t0 = time.perf_counter()
     stopped = ""
+    device_arg = f" --device udp://{spec.host}:{spec.port}" if spec.is_hardware else ""  # in the command to go on with
     try:
         state = pc.run(cdir, state, cfg.steps, fns, max_steps=max_steps, on_step=on_step)
     except pc.StopCampaign as exc:
@@ -329,17 +339,21 @@ def run_campaign(
     except KeyboardInterrupt as exc:
         if prog is not None:
             prog.close()
-        raise Interrupted(_interrupted_text(cdir, state, exc)) from None
+        raise Interrupted(_interrupted_text(cdir, state, exc, device_arg)) from None
     except BaseException as exc:
         if prog is not None:
             prog.close()
+        if not isinstance(exc, Declined):
+            raise
         # (a question is asked before its step's runs: a campaign with no step done has made none)
-        if found is None and isinstance(exc, Declined) and not any(
-                v.get("status") == "done" or v.get("outputs") for v in state.get("steps", {}).values()):
+        if found is None and not any(v.get("status") == "done" or v.get("outputs") for v in state.get("steps", {}).values()):
             import shutil
 
             shutil.rmtree(cdir, ignore_errors=True)  # refused before anything ran: no campaign to resume or discard
-        raise
+            raise
+        done = [k for k in state.get("order", []) if state.get("steps", {}).get(k, {}).get("status") == "done"]
+        raise Declined(f"{exc}; campaign {state['campaign_id']} is kept (steps done: {', '.join(done) or 'none'}): go on with "
+                       f"`munin campaign --resume --id {state['campaign_id']}{device_arg}`") from None
     out: dict[str, Any] = {
         "campaign_id": state["campaign_id"],
         "campaign_dir": str(cdir),
@@ -384,8 +398,9 @@ def _step_line(step, n: int, event: str, rec) -> str:
     return f"munin: campaign [{step.index + 1}/{n}] {step.kind}: done in {fmt_duration(rec['wall_s'])}"
 
 
-def _interrupted_text(cdir, state, exc) -> str:
-    """Which steps a campaign finished, which one was interrupted (with what it saved), how to go on."""
+def _interrupted_text(cdir, state, exc, device_arg: str = "") -> str:
+    """Which steps a campaign finished, which one was interrupted (with what it saved), how to go on
+    (``device_arg``: the ``--device`` a hardware campaign is resumed with)."""
     from munin_cli.protocols import campaign as pc
 
     steps = state.get("steps", {})
@@ -396,7 +411,7 @@ def _interrupted_text(cdir, state, exc) -> str:
     if inner:
         what += f" ({inner})"
     return (f"campaign {state['campaign_id']}: steps done: {', '.join(done) or 'none'}; {what}; state in {cdir / pc.STATE_FILE}; "
-            f"go on with `munin campaign --resume --id {state['campaign_id']}` (the done steps are skipped)")
+            f"go on with `munin campaign --resume --id {state['campaign_id']}{device_arg}` (the done steps are skipped)")
 
 
 def _report(context, cfg, state, cdir) -> dict:
