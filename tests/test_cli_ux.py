@@ -718,3 +718,20 @@ def test_munin_report_from_a_run_names_the_report_after_its_validation(run_cli, 
     assert res.exit_code == 0, res.stderr
     assert Path(_json(res)["report"]) == r / vid and (r / vid / "report.toml").is_file()
     assert sorted(p.name for p in r.iterdir()) == [vid]
+
+
+def test_simulator_only_options_given_with_a_hardware_device_are_named_in_a_warning(run_cli, tmp_path):
+    """validate and campaign on a udp:// device: --profile, --seed, --workers, --scheduler
+    drive the simulator only; given, they are named in one warning (they were accepted and
+    ignored in silence); left at their defaults, nothing is said. (No device answers at the
+    address: the command then stops on the link, after the warning.)"""
+    base = ("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r")
+    r = run_cli(*base, "validate", "--protocol", "spring", "--device", "udp://127.0.0.1:9", "--yes", "--profile", "ideal",
+                "--workers", "2", "--seed", "3")
+    warns = [ln for ln in r.stderr.splitlines() if ln.startswith("munin: warning: --")]
+    assert warns == ["munin: warning: --profile, --seed, --workers: go with the simulator; ignored on udp://127.0.0.1:9 "
+                     "(hardware runs are made here, one at a time, on the device itself)"], r.stderr
+    r = run_cli(*base, "validate", "--protocol", "spring", "--device", "udp://127.0.0.1:9", "--yes")
+    assert not [ln for ln in r.stderr.splitlines() if "go with the simulator" in ln or "goes with the simulator" in ln], r.stderr
+    r = run_cli(*base, "campaign", "--device", "udp://127.0.0.1:9", "--yes", "--workers", "2")
+    assert "munin: warning: --workers: goes with the simulator; ignored on udp://127.0.0.1:9" in r.stderr, r.stderr

@@ -21,6 +21,7 @@ from munin_cli.commands.common import (
     ctx_obj,
     print_json,
     resolve_device,
+    warn_simulator_only,
     with_options,
 )
 from munin_cli.jobs.campaign import run_campaign
@@ -85,6 +86,7 @@ def register(app: typer.Typer) -> None:
             raise InputError("--id: goes with --resume (the campaign to continue)")
         c = ctx_obj(ctx)
         spec = resolve_device(device, device_file, c)
+        warn_simulator_only(ctx, spec, {"profile": "--profile", "workers": "--workers", "scheduler": "--scheduler"})
 
         def ask(text: str) -> bool:  # the operator's questions of a hardware campaign
             if yes:

@@ -249,3 +249,27 @@ def cancel_on_interrupt(executor):
         if isinstance(executor, Executor):  # not a dask Client: its shutdown() stops the cluster
             executor.shutdown(wait=False, cancel_futures=True)
         raise
+
+
+def given_options(ctx, params: dict) -> list[str]:
+    """The options of ``params`` (``{parameter name: option}``) the user typed (on the command
+    line or through the environment), not left at their defaults."""
+    out = []
+    for param, opt in params.items():
+        src = ctx.get_parameter_source(param)  # (click's enum; typer vendors click, so compared by name)
+        if getattr(src, "name", "") in ("COMMANDLINE", "ENVIRONMENT"):
+            out.append(opt)
+    return out
+
+
+def warn_simulator_only(ctx, spec, params: dict) -> None:
+    """On a hardware device, one warning naming the simulator-only options of ``params`` the
+    user gave (the truth profile, the seed, the process pool: nothing on the device uses them)."""
+    if not spec.is_hardware:
+        return
+    given = given_options(ctx, params)
+    if given:
+        from munin_cli.errors import warn
+
+        warn(f"{', '.join(given)}: {'go' if len(given) > 1 else 'goes'} with the simulator; ignored on udp://{spec.host}:{spec.port} "
+             "(hardware runs are made here, one at a time, on the device itself)")

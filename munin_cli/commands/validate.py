@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from munin_cli.commands.common import check_tag, existing_file, cancel_on_interrupt, DEFAULT_PROFILE, ProfileOption, DeviceFileOption, DeviceOption, JsonOption, SchedulerOption, WorkersOption, ctx_obj, print_json, resolve_device, with_options, RUN_OPTIONS
+from munin_cli.commands.common import warn_simulator_only, check_tag, existing_file, cancel_on_interrupt, DEFAULT_PROFILE, ProfileOption, DeviceFileOption, DeviceOption, JsonOption, SchedulerOption, WorkersOption, ctx_obj, print_json, resolve_device, with_options, RUN_OPTIONS
 from munin_cli.errors import InputError
 from munin_cli.jobs.validation import PROTOCOL_NAMES, run_validation
 
@@ -81,6 +81,7 @@ def register(app: typer.Typer) -> None:
             raise InputError(f"--protocol: expected one of {', '.join(PROTOCOL_NAMES + ('bandwidth',))}, got {protocol!r}")
         existing_file(protocol_file, "--protocol-file", f"{protocol} protocol file (TOML)")
         spec = resolve_device(device, device_file, c)
+        warn_simulator_only(ctx, spec, {"profile": "--profile", "seed": "--seed", "workers": "--workers", "scheduler": "--scheduler"})
         from munin_cli.engine import make_executor
 
         if protocol == "bandwidth":  # options the bandwidth protocol has no use for: refused, not ignored
