@@ -319,6 +319,16 @@ def check_plan(plan, params=None) -> None:
                 raise InputError(f"{name}: expected a frequency below the Nyquist frequency {fs:g} Hz, got {v!r}", field=name)
 
 
+def check_seed(seed: Any, field: str = "seed") -> int:
+    """A seed of the simulator's randomness: an integer >= 0 (a bool is not one), else the one
+    InputError every caller gives (``field``: a CLI option or a file's key)."""
+    import numbers
+
+    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
+        raise InputError(f"{field}: expected an integer >= 0, got {seed!r}", field=field)
+    return int(seed)
+
+
 def check_in_workspace(params, pose, field: str, what: str = "a pose") -> None:
     """``pose`` (theta, x, y) inside ``params``' workspace, else the one InputError every
     caller gives (``field`` names what the user set: a CLI option or a file's key)."""

@@ -16,6 +16,7 @@ from munin_cli.jobs.hardware import home_device, hold_session
 
 from munin_cli.commands.common import DEFAULT_PROFILE, ProfileOption, RUN_OPTIONS, DeviceFileOption, JsonOption, ctx_obj, print_json, resolve_device, with_options
 from munin_cli.errors import InputError
+from munin_cli.limits import check_seed
 
 from munin_cli.sim.profiles import check_profile  # noqa: E402
 
@@ -60,8 +61,7 @@ def emulate(
     from munin_cli.device.emulator import DeviceEmulator, parse_bind
 
     check_profile(params, profile, "--profile")
-    if seed < 0:
-        raise InputError(f"--seed: expected an integer >= 0, got {seed}")
+    check_seed(seed, "--seed")
     if duration_s is not None and not duration_s > 0:
         raise InputError(f"--duration: expected a duration > 0 in s, got {duration_s!r}")
     host, port = parse_bind(bind)

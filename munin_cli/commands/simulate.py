@@ -13,7 +13,7 @@ from munin_cli.commands.common import check_tag, DEFAULT_PROFILE, ProfileOption,
 from munin_cli.engine import execute
 from munin_cli.errors import InputError, SafetyStop
 from munin_cli.jobs.interrupts import Interrupted
-from munin_cli.limits import check_in_workspace
+from munin_cli.limits import check_in_workspace, check_seed
 from munin_cli.plan import ConstantPlan, DevicePlan, RunPlan, device_plan_fields
 from munin_cli.sim.profiles import check_profile
 
@@ -26,8 +26,7 @@ def simulate_plan(params, *, profile: str, pose, pdot, currents, duration_s: flo
     if duration_s < params.sample_time:
         raise InputError(f"--duration: expected at least one sample time ({params.sample_time} s), got {duration_s!r}")
     check_in_workspace(params, pose, "--pose")
-    if seed < 0:
-        raise InputError(f"--seed: expected an integer >= 0, got {seed}")
+    check_seed(seed, "--seed")
     return RunPlan(
         protocol="simulate",
         name="simulate",

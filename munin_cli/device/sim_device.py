@@ -45,6 +45,7 @@ from munin_cli.device.base import (
     status_of,
 )
 from munin_cli.errors import InputError, MuninError
+from munin_cli.limits import check_seed
 from munin_cli.model.params import Device as DeviceParams
 from munin_cli.sim.environment import _EPOCH as _env_epoch
 
@@ -410,8 +411,8 @@ def open_sim_device(
     from munin_cli.sim.profiles import load_profile
 
     prof = load_profile(params, profile)
-    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0):
-        raise InputError(f"seed: expected an integer >= 0, got {seed!r}")
+    if seed is not None:
+        check_seed(seed)
     kwargs: dict[str, Any] = dict(
         substep_s=substep_s,
         environment=environment,

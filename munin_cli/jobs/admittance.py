@@ -9,7 +9,7 @@ from typing import Any
 
 from munin_cli.errors import InputError
 from munin_cli.jobs.checks import DEFAULT_PROFILE, warn_friction_table
-from munin_cli.limits import check_in_workspace
+from munin_cli.limits import check_in_workspace, check_seed
 from munin_cli.sim.profiles import check_profile
 
 
@@ -74,8 +74,7 @@ def admittance_plan(
         check_profile(params, profile)
         check_in_workspace(params, base.device.start_pose, f"{scenario}: key 'start_pose'" if scenario else "start_pose",
                            "a start pose")
-    if seed < 0:
-        raise InputError(f"seed: expected an integer >= 0, got {seed}")
+    check_seed(seed)
     if observer_name:
         observer_store.load_named(context.observers_dir, observer_name)  # refuse a bad name now
         obs = observer_name

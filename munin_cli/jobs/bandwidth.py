@@ -9,6 +9,7 @@ from typing import Any, Sequence
 
 from munin_cli.control.observer_store import THESIS_DEFAULT, store_name
 from munin_cli.errors import InputError
+from munin_cli.limits import check_seed
 
 UDP_REFUSAL = ("bandwidth: the protocol needs the true wrench, which only the simulator has "
                "(no force sensor on the hardware); run it with --device sim")
@@ -50,8 +51,7 @@ def run_bandwidth(params, data_dir: Path, reports_dir: Path, *, profile: str = "
     from munin_cli.sim.profiles import check_profile
 
     check_profile(params, profile)
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise InputError(f"seed: expected an integer >= 0, got {seed!r}")
+    check_seed(seed)
     pf = Path(protocol_file) if protocol_file is not None else default_protocol_file(bw.NAME)
     cfg = bw.load_config(pf)
     observer = active_observer(data_dir) if observer is None else observer

@@ -17,6 +17,7 @@ from typing import Any, Callable
 
 from munin_cli.context import Context
 from munin_cli.errors import Declined, InputError
+from munin_cli.limits import check_seed
 from munin_cli.jobs.checks import DEFAULT_PROFILE
 from munin_cli.jobs.interrupts import Interrupted
 from munin_cli.protocols.common import default_protocol_file
@@ -99,8 +100,7 @@ def identify_friction(
 
     if not spec.is_hardware:
         check_profile(spec.params, profile)
-    if seed < 0:
-        raise InputError(f"seed: expected an integer >= 0, got {seed}")
+    check_seed(seed)
     friction_store._check_tag(tag)
     protocol = pf.load_protocol(protocol_path, spec.params)
     fplan = pf.plan(protocol, seed=seed)

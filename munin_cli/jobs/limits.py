@@ -15,6 +15,7 @@ import pandas as pd
 
 from munin_cli.control.observer_store import THESIS_DEFAULT, store_name
 from munin_cli.errors import InputError, SafetyStop
+from munin_cli.limits import check_seed
 
 
 def explore_limits(context, spec, *, md_kg: Sequence[float], axis: str = "x", design: str | None = None, profile: str = "realistic",
@@ -45,8 +46,7 @@ def explore_limits(context, spec, *, md_kg: Sequence[float], axis: str = "x", de
         raise InputError(f"rays: expected 2..360 rays, got {rays}")
     if not 1 <= steps <= 20:
         raise InputError(f"steps: expected 1..20 bisection steps per ray, got {steps}")
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:  # (before the prediction, not after it)
-        raise InputError(f"seed: expected an integer >= 0, got {seed!r}")
+    check_seed(seed)  # (before the prediction, not after it)
     if isinstance(seeds, bool) or not isinstance(seeds, int) or not 1 <= seeds <= 50:
         raise InputError(f"seeds: expected an integer 1..50 (simulated runs per point), got {seeds!r}")
     i = ("theta", "x", "y").index(axis)

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from munin_cli.errors import InputError
+from munin_cli.limits import check_seed
 from munin_cli.jobs.checks import DEFAULT_PROFILE, warn_friction_table
 from munin_cli.jobs.interrupts import Interrupted
 
@@ -198,8 +199,7 @@ def run_validation(
         protocol_file, observer, friction_table = Path(state["protocol_file"]), state["observer"], state["friction_table"]
     if backend == "sim":
         check_profile(params, profile)
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise InputError(f"seed: expected an integer >= 0, got {seed!r}")
+    check_seed(seed)
     mod = rv.PROTOCOLS[protocol]
     # one spelling of the file in the state and in every plan (a relative default such as
     # protocols/step.toml in the plans against the absolute path in the state made a resume
