@@ -9,7 +9,7 @@ import typer
 from munin_cli.control.designs import DEFAULT_ESTIMATOR, DEFAULT_LAW
 from munin_cli.jobs.observer import place_observer
 
-from munin_cli.commands.common import DeviceFileOption, JsonOption, ctx_obj, print_json, resolve_device, with_options
+from munin_cli.commands.common import given_options, DeviceFileOption, JsonOption, ctx_obj, print_json, resolve_device, with_options
 
 
 def _print_human(r: dict) -> None:
@@ -121,9 +121,9 @@ def _check_options_used(ctx: typer.Context, estimator: str, law: str) -> None:
     from munin_cli.errors import InputError
 
     chosen = {"estimator": estimator, "law": law}
+    given = set(given_options(ctx, {param: opt for param, (opt, _, _) in _USED_BY.items()}))
     for param, (opt, what, users) in _USED_BY.items():
-        src = ctx.get_parameter_source(param)  # (click's enum; typer vendors click, so compared by name)
-        if chosen[what] not in users and getattr(src, "name", "") in ("COMMANDLINE", "ENVIRONMENT"):
+        if chosen[what] not in users and opt in given:
             raise InputError(f"{opt}: not used by --{what} {chosen[what]} (only by --{what} {' or '.join(users)}); "
                              f"leave it out or choose that --{what}")
 
