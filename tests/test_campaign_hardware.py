@@ -305,6 +305,16 @@ def test_yes_is_refused_for_a_hardware_campaign_that_needs_the_links_put_back_on
         fns = {k: (lambda k: lambda _s, _st: ran.append(k) or {})(k) for k in ("friction", "observer", "step", "spring", "mass")}
         run_campaign(context, spec, f, show_progress=False, functions=fns, yes=True, confirm=lambda _t: True, links_answered=True)
         assert ran == steps
+    # --max-steps 1 on the default campaign runs the friction step only: no links to put back on now
+    ran = []
+    fns = {k: (lambda k: lambda _s, _st: ran.append(k) or {})(k) for k in ("friction", "observer", "step", "spring", "mass")}
+    out = run_campaign(context, spec, None, show_progress=False, functions=fns, yes=True, confirm=lambda _t: True,
+                       links_answered=True, max_steps=1)
+    assert ran == ["friction"] and not out["complete"]
+    # ... and its resume, past the friction step, is not refused for it either (the links were put on in between)
+    run_campaign(context, spec, None, resume=out["campaign_id"], show_progress=False, functions=fns, yes=True,
+                 confirm=lambda _t: True, links_answered=True)
+    assert ran == ["friction", "observer", "step", "spring", "mass"]
 
 
 def test_a_hardware_campaign_is_resumed_on_hardware_only(hw_campaign, tmp_path, run_cli):

@@ -257,9 +257,10 @@ def run_campaign(
 
     weights = check_steps(cfg, spec.params, hardware=spec.is_hardware, workers=workers_of(executor))
     if spec.is_hardware and links_answered:
-        kinds = [s.kind for s in cfg.steps]
-        friction_done = found is not None and state.get("steps", {}).get("friction", {}).get("status") == "done"
-        if "friction" in kinds and not friction_done and any(k in ("step", "spring", "mass") for k in kinds[kinds.index("friction") + 1:]):
+        done_ = {k for k, v in (state.get("steps", {}) if found is not None else {}).items() if v.get("status") == "done"}
+        kinds = [s.kind for s in cfg.steps if s.kind not in done_]  # the steps this command runs (``max_steps`` of them)
+        kinds = kinds[:max_steps] if max_steps is not None else kinds
+        if "friction" in kinds and any(k in ("step", "spring", "mass") for k in kinds[kinds.index("friction") + 1:]):
             raise InputError("yes: this hardware campaign identifies friction with the second links off and then validates with "
                              "them back on: the operator has to put them on in between, which no answer given in advance does; "
                              "run it on a terminal to be asked, or as two campaigns (the friction step, then the others)")
