@@ -137,6 +137,20 @@ def _hold(data_dir: Path, url: str, duration_s: float, *extra: str, reply_timeou
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
 
 
+def _hold_session(params, data_dir: Path, duration_s: float, *extra: str, timeout: float = 60, **emulator_kw):
+    """An emulator (:func:`_emulator` with ``emulator_kw``), a homing record for it, one `munin
+    hold` of ``duration_s`` against it (``extra``: its options) until it ends, the emulator
+    stopped; returns ``(process, stdout, stderr, emulator)``."""
+    emu = _emulator(params, **emulator_kw)
+    try:
+        _home_record(data_dir, emu)
+        p = _hold(data_dir, emu.url, duration_s, *extra)
+        out, err = p.communicate(timeout=timeout)
+    finally:
+        emu.stop()
+    return p, out, err, emu
+
+
 def _run_meta(data_dir: Path) -> dict:
     runs = sorted((data_dir / "runs").iterdir())
     assert len(runs) == 1
@@ -144,13 +158,7 @@ def _run_meta(data_dir: Path) -> dict:
 
 
 def test_admittance_session_5s_against_the_emulator(params, tmp_path):
-    emu = _emulator(params)
-    try:
-        _home_record(tmp_path, emu)
-        p = _hold(tmp_path, emu.url, 5.0, "--yes", "--json")
-        out, err = p.communicate(timeout=40)
-    finally:
-        emu.stop()
+    p, out, err, emu = _hold_session(params, tmp_path, 5.0, "--yes", "--json", timeout=40)
     assert p.returncode == 0, err + emulator_info(emu)
     res = json.loads(out.strip().splitlines()[-1])
     assert res["end_reason"] == "completed" and res["n_samples"] == 5000
@@ -198,13 +206,7 @@ def test_admittance_session_5s_against_the_emulator(params, tmp_path):
 
 
 def test_packet_loss_is_survived_and_counted(params, tmp_path):
-    emu = _emulator(params, faults=Faults(loss=0.05), seed=12)
-    try:
-        _home_record(tmp_path, emu)
-        p = _hold(tmp_path, emu.url, 2.0, "--yes", "--json")
-        out, err = p.communicate(timeout=30)
-    finally:
-        emu.stop()
+    p, out, err, emu = _hold_session(params, tmp_path, 2.0, "--yes", "--json", timeout=30, faults=Faults(loss=0.05), seed=12)
     assert p.returncode == 0, err + emulator_info(emu)
     res = json.loads(out.strip().splitlines()[-1])
     link = res["link"]
@@ -356,13 +358,7 @@ def test_disconnect_stops_the_client_within_20ms(params, tmp_path):
 
 
 def test_estop_disables_at_once_and_ends_the_run(params, tmp_path):
-    emu = _emulator(params, faults=Faults(estop_at_s=1.0), seed=14)  # 1 s into the session
-    try:
-        _home_record(tmp_path, emu)
-        p = _hold(tmp_path, emu.url, 20.0, "--yes")
-        out, err = p.communicate(timeout=60)
-    finally:
-        emu.stop()
+    p, out, err, emu = _hold_session(params, tmp_path, 20.0, "--yes", faults=Faults(estop_at_s=1.0), seed=14)  # 1 s into the session
     assert p.returncode == 1, err + emulator_info(emu)
     n = emu.n_trace
     t, en, imax = emu.trace_t[:n], emu.trace_enabled[:n], emu.trace_imax[:n]
@@ -537,13 +533,7 @@ def test_duplicates_and_delay_are_counted_and_survived(params, tmp_path):
     # cores: the client's period jitter reached 0.8 s) did not meet it, and is run again
     for attempt in range(3):
         d = tmp_path / f"attempt{attempt}"
-        emu = _emulator(params, faults=Faults(duplicate=0.1, delay_s=0.002), seed=17)
-        try:
-            _home_record(d, emu)
-            p = _hold(d, emu.url, 1.5, "--yes", "--json")
-            out, err = p.communicate(timeout=60)
-        finally:
-            emu.stop()
+        p, out, err, emu = _hold_session(params, d, 1.5, "--yes", "--json", faults=Faults(duplicate=0.1, delay_s=0.002), seed=17)
         if p.returncode == 1 and "no reply from udp://" in err and "for 1000 ms" in err:
             print(f"\nattempt {attempt + 1}: this machine stalled the host for over 1 s: {err.strip().splitlines()[-1][:160]}")
             continue
@@ -880,13 +870,7 @@ def test_hold_stopped_by_an_estop_ends_in_the_error_format_without_a_nan_verdict
     """hold on a device whose e-stop is pressed as the motors come on: exit 1, the last line in
     the CLI's error format, and no fitness verdict computed from too few ticks to time (it
     printed 'nan/nan/nan us' and a verdict NO with real-time advice)."""
-    emu = _emulator(params, faults=Faults(estop_at_s=0.0), seed=26)
-    try:
-        _home_record(tmp_path, emu)
-        p = _hold(tmp_path, emu.url, 5.0, "--yes")
-        out, err = p.communicate(timeout=60)
-    finally:
-        emu.stop()
+    p, out, err, emu = _hold_session(params, tmp_path, 5.0, "--yes", faults=Faults(estop_at_s=0.0), seed=26)
     assert p.returncode == 1, err + emulator_info(emu)
     last = err.strip().splitlines()[-1]
     assert last.startswith("munin: error: hold: device_fault after 0 samples") and "e-stop pressed" in last, err
@@ -1020,13 +1004,7 @@ def test_a_stop_by_the_estop_says_what_to_do_next(params, tmp_path):
     """A session the e-stop stopped (end reason estop) says what the operator does next (find
     out why, check the device, release the e-stop, run again; home first after a power cycle),
     in the last line and in run.toml's end detail (it said only 'e-stop pressed')."""
-    emu = _emulator(params, faults=Faults(estop_at_s=0.3), seed=28)
-    try:
-        _home_record(tmp_path, emu)
-        p = _hold(tmp_path, emu.url, 20.0, "--yes")
-        out, err = p.communicate(timeout=60)
-    finally:
-        emu.stop()
+    p, out, err, emu = _hold_session(params, tmp_path, 20.0, "--yes", faults=Faults(estop_at_s=0.3), seed=28)
     assert p.returncode == 1, err + emulator_info(emu)
     last = err.strip().splitlines()[-1]
     assert last.startswith("munin: error: hold: estop after ") and "e-stop pressed: " in last, last

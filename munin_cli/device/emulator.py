@@ -194,12 +194,9 @@ class DeviceEmulator:
         #: offsets a correct homing finds: q = counts / counts_per_rad + offset
         self.expected_offsets_rad = -self.encoder_offset_counts / self.counts_per_rad
         self.boot_id = int(self._rng.integers(1, 2**32 - 1))
-        #: whether the served mechanism has its second links and handle removed (``decoupled``,
-        #: changed by :meth:`reattach_links` / :meth:`remove_links`)
-        self.decoupled = bool(decoupled) if sim is None else bool(getattr(sim, "decoupled", False))
         self._own_sim = sim is None  # built here: the links can be put on and taken off
         if sim is None:
-            sim = self._new_sim(self.decoupled, p0=p0)
+            sim = self._new_sim(bool(decoupled), p0=p0)
         self.sim = sim
         self.expected_offsets_rad = self.expected_offsets_rad + self._phase_offsets_rad(sim)
         self.counters = wire.WireCounters()
@@ -273,6 +270,13 @@ class DeviceEmulator:
         self.on_fault: Any = None
         #: every change of the links: (device time [s], "on" or "off")
         self.link_changes: list[tuple[float, str]] = []
+
+    @property
+    def decoupled(self) -> bool:
+        """Whether the served mechanism has its second links and handle removed (the
+        simulator's own flag: ``decoupled=True``, changed by :meth:`reattach_links` /
+        :meth:`remove_links`)."""
+        return bool(getattr(self.sim, "decoupled", False))
 
     # ----------------------------------------------------------------- control
     def start(self, timeout_s: float = 30.0) -> "DeviceEmulator":
@@ -384,12 +388,12 @@ class DeviceEmulator:
         new = self._prepare_sim(decoupled, p0=p0, what=what)
         thread = self._thread
         if thread is None or not thread.is_alive() or not self._serving.is_set():
-            self._swap_sim(new, decoupled)  # no loop running: nothing else touches the simulator
+            self._swap_sim(new)  # no loop running: nothing else touches the simulator
         else:
             done = threading.Event()
             box: dict[str, Any] = {}
             with self._swap_lock:
-                self._swap_request = (new, decoupled, done, box)
+                self._swap_request = (new, done, box)
             if not done.wait(timeout_s):
                 with self._swap_lock:  # (the loop makes a change holding the lock: done, or still asked for)
                     if not done.is_set():
@@ -436,7 +440,7 @@ class DeviceEmulator:
                 raise MuninError(refused + f"they are already {'on' if on else 'off'}")
             if self.enabled:
                 raise MuninError(refused + "the motors are enabled (disable them first)")
-            self._swap_sim(self._prepare_sim(not on, p0=p0, what=what), not on)
+            self._swap_sim(self._prepare_sim(not on, p0=p0, what=what))
             text = ("links on: the second links and the handle are back, the handle at rest at "
                     f"({', '.join(f'{v:g}' for v in p0)}); the encoders count on (a homing taken before holds)" if on else
                     "links off: the second links and the handle are removed, the joints where they were")
@@ -452,22 +456,21 @@ class DeviceEmulator:
             req, self._swap_request = self._swap_request, None
             if req is None:
                 return
-            new, decoupled, done, box = req
+            new, done, box = req
             if self.enabled:
                 box["error"] = "the motors were enabled meanwhile (disable them first)"
             else:
-                self._swap_sim(new, decoupled)
+                self._swap_sim(new)
             done.set()
 
-    def _swap_sim(self, new, decoupled: bool) -> None:
+    def _swap_sim(self, new) -> None:
         old = self.sim
         try:
             old.disable()
         except Exception:  # pragma: no cover
             pass
         self.sim = new
-        self.decoupled = bool(decoupled)
-        self.link_changes.append((self.ticks * float(self.params.sample_time), "off" if decoupled else "on"))
+        self.link_changes.append((self.ticks * float(self.params.sample_time), "off" if self.decoupled else "on"))
 
     # ----------------------------------------------------------------- loop
     def run(self) -> None:
