@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -91,6 +92,8 @@ def test_explorer_map_limits_file_and_guard(run_cli, tmp_path, monkeypatch):
 
     lim = limits_store.load_active(d / "limits")
     assert lim["axis"] == "x" and lim["md_kg"] == [0.2, 1.0] and len(lim["r_allowed"][0]) == 4
+    # --json: the map's id and its file, one key each (as the hardware stepping's output)
+    assert out["limits"] == lim["limits_id"] and out["limits_file"] == str(d / "limits" / f"{lim['limits_id']}.toml")
     from munin_cli.control.limits import THESIS_LIMITS, ControlLimits, violations
 
     box = ControlLimits(**THESIS_LIMITS)
@@ -139,6 +142,7 @@ def test_stepping_the_stable_range_on_the_emulator(munin_device, tmp_path):
         emu.stop()
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout.strip().splitlines()[-1])
+    assert Path(out["limits_file"]).is_file() and Path(out["limits_file"]).stem == out["limits"]
     import pandas as pd
 
     pts = pd.read_csv(f"{out['report']}/hardware_points.csv")

@@ -98,4 +98,4 @@ def register(app: typer.Typer) -> None:
                              for p, r, ok in zip(sel.phi_deg, sel.r_sim_stable, sel.stable_end_simulated)))
         print(f"{out['runs']} runs ({out['n_points']} points x {out['seeds']} seed{'s' if out['seeds'] > 1 else ''}, "
               f"{out['runs_per_s']:.1f} runs/s); {out['disagreements']} of {out['judged']} judged points disagree "
-              f"with the prediction; report {out['report']}; limits {out['limits']}")
+              f"with the prediction; report {out['report']}; limits {out['limits_file']}")

@@ -152,7 +152,7 @@ def explore_limits(context, spec, *, md_kg: Sequence[float], axis: str = "x", de
             "seed": int(seed), "seeds": seeds, "n_points": len(pts), "runs": len(pts) * seeds, "push": push, "breakaway": zw.breakaway_force(params, profile, i), "wall_predicted_s": t_pred, "wall_simulated_s": t_sim, "limits_file": str(lim), "disagreements": n_disagree,
             "judged": int(pts.judged.sum())}
     write_report(rdir, info, pts, bnd, box, pred_dense, dense, i)
-    return {"report": str(rdir), "report_id": rid, "limits": str(lim), "points": pts, "boundary": bnd, "box": box, **info,
+    return {"report": str(rdir), "report_id": rid, "limits": lim.stem, "points": pts, "boundary": bnd, "box": box, **info,
             "runs_per_s": len(pts) * seeds / t_sim if t_sim > 0 else math.nan}
 
 
@@ -297,5 +297,6 @@ def step_hardware(context, spec, *, md_kg, axis: str, design: str | None = None,
         raise SafetyStop(f"explore-limits on hardware stopped: {aborted}; the points stepped before it are in {rdir}")
     unstable = int((pts.stable == False).sum()) if len(pts) else 0  # noqa: E712 (None: not judged)
     return {"report": str(rdir), "report_id": rid, "points": pts, "runs": len(pts), "unstable": unstable,
-            "limits": zmap.get("limits_id", ""), "axis": axis, "md_kg": list(md_kg), "runs_per_s": math.nan, "disagreements": 0,
+            "limits": zmap.get("limits_id", ""), "limits_file": str(Path(context.data_dir) / "limits" / f"{zmap.get('limits_id', '')}.toml"),
+            "axis": axis, "md_kg": list(md_kg), "runs_per_s": math.nan, "disagreements": 0,
             "judged": 0, "boundary": pd.DataFrame(), "box": pd.DataFrame()}
