@@ -51,6 +51,11 @@ def mode() -> str:
     return _MODE["mode"]
 
 
+def count(n: int, noun: str, plural: str | None = None) -> str:
+    """``1 run``, ``3 runs`` (``plural``: when it is not ``noun + "s"``)."""
+    return f"{n} {noun if n == 1 else (plural or noun + 's')}"
+
+
 def fmt_duration(s: float) -> str:
     """``7.3 s``, ``2 min 05 s``, ``1 h 02 min``."""
     if not s == s or s < 0:  # nan

@@ -735,3 +735,20 @@ def test_simulator_only_options_given_with_a_hardware_device_are_named_in_a_warn
     assert not [ln for ln in r.stderr.splitlines() if "go with the simulator" in ln or "goes with the simulator" in ln], r.stderr
     r = run_cli(*base, "campaign", "--device", "udp://127.0.0.1:9", "--yes", "--workers", "2")
     assert "munin: warning: --workers: goes with the simulator; ignored on udp://127.0.0.1:9" in r.stderr, r.stderr
+
+
+def test_counts_in_summary_lines_agree_with_their_number(capsys):
+    """'1 runs' and '1 steps' were printed when a validation had one run or a campaign ran
+    one step; the summary lines count through progress.count."""
+    import pandas as pd
+
+    from munin_cli.commands.validate import _print_human
+    from munin_cli.progress import count
+
+    assert (count(1, "run"), count(0, "run"), count(2, "step"), count(1, "seed")) == ("1 run", "0 runs", "2 steps", "1 seed")
+    cols = ["axis", "group", "kpd", "zeta", "variant", "overshoot_pct", "settling_s", "steady_error", "cross_coupling_peak",
+            "saturated_pct", "rms_from_ideal"]
+    out = {"protocol": "step", "tables": {"steps": pd.DataFrame(columns=cols)}, "runs": ["a"], "simulated_s": 1.5,
+           "wall_s": 2.0, "report": "R", "friction_table": "t"}
+    _print_human(out, hardware=False)
+    assert capsys.readouterr().out.splitlines()[-1] == "1 run, 1.5 s simulated in 2.0 s; report in R"

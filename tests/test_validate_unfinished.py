@@ -100,7 +100,7 @@ def test_the_validation_report_lists_the_runs_left_out_with_the_reason(validatio
     left = md.split("## Runs left out\n", 1)[1]
     assert f"`{killed.name}` (unfinished): unfinished (killed, or still running)" in left
     assert f"`{damaged.name}` (damaged): damaged (" in left and ("empty sample part" in left or "unreadable sample part" in left)
-    assert "2 run(s) left out of the results" in md.split("## Instability and saturation")[1].split("##")[0]
+    assert "2 runs left out of the results" in md.split("## Instability and saturation")[1].split("##")[0]
     assert {e["run_id"] for e in built["left_out"]} == {killed.name, damaged.name}
     info = tomllib.loads((tmp_path / "rep" / "report.toml").read_text())
     assert {e["run_id"]: e["state"] for e in info["left_out_runs"]} == {killed.name: "unfinished", damaged.name: "damaged"}

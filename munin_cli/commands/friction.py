@@ -16,6 +16,7 @@ from typing import Annotated, Optional
 
 import typer
 
+from munin_cli.progress import count
 from munin_cli.commands.common import existing_file, DEFAULT_PROFILE, ProfileOption, DeviceFileOption, DeviceOption, JsonOption, ctx_obj, print_json, resolve_device, with_options, RUN_OPTIONS
 
 
@@ -94,7 +95,7 @@ def register(app: typer.Typer) -> None:
                 f"max spread {spread * 1e3:.3f} mN m"
             )
         typer.echo(f"report: {out['report']}")
-        typer.echo(f"{len(out['runs'])} runs, {out['simulated_s']:.1f} s of motion in {out['wall_s']:.1f} s")
+        typer.echo(f"{count(len(out['runs']), 'run')}, {out['simulated_s']:.1f} s of motion in {out['wall_s']:.1f} s")
 
     fr = typer.Typer(help="Friction tables: list, compare, activate.", no_args_is_help=True)
     app.add_typer(fr, name="friction")

@@ -10,6 +10,7 @@ import typer
 from munin_cli.commands.common import DeviceFileOption, DeviceOption, JsonOption, SchedulerOption, WorkersOption, ctx_obj, parse_vector
 from munin_cli.commands.common import print_json, resolve_device, with_options
 from munin_cli.errors import InputError
+from munin_cli.progress import count
 
 
 def register(app: typer.Typer) -> None:
@@ -88,7 +89,7 @@ def register(app: typer.Typer) -> None:
             print_json({k: v for k, v in out.items() if k not in ("points", "boundary", "box")})
             return
         if spec.is_hardware:
-            print(f"{out['runs']} points stepped on {device}, {out['unstable']} did not complete; report {out['report']}")
+            print(f"{count(out['runs'], 'point')} stepped on {device}, {out['unstable']} did not complete; report {out['report']}")
             return
         b = out["boundary"]
         for md_kg in mds:
@@ -96,6 +97,6 @@ def register(app: typer.Typer) -> None:
             print(f"Md {md_kg:g} kg: simulated stable radius (x the thesis box) per ray: "
                   + ", ".join(f"{p:.0f} deg {r:.2f}" if ok else f"{p:.0f} deg none"  # (no stable run on that ray)
                              for p, r, ok in zip(sel.phi_deg, sel.r_sim_stable, sel.stable_end_simulated)))
-        print(f"{out['runs']} runs ({out['n_points']} points x {out['seeds']} seed{'s' if out['seeds'] > 1 else ''}, "
+        print(f"{count(out['runs'], 'run')} ({count(out['n_points'], 'point')} x {count(out['seeds'], 'seed')}, "
               f"{out['runs_per_s']:.1f} runs/s); {out['disagreements']} of {out['judged']} judged points disagree "
               f"with the prediction; report {out['report']}; limits {out['limits_file']}")

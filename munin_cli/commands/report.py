@@ -9,6 +9,7 @@ import typer
 
 from munin_cli.commands.common import JsonOption, ctx_obj, options, print_json
 from munin_cli.errors import InputError
+from munin_cli.progress import count
 
 
 def _is_file(p: Path) -> bool:
@@ -185,4 +186,4 @@ def register(app: typer.Typer) -> None:
             if r.get("protocol") == "campaign":
                 print(f"campaign report: {r['report']}")
             else:
-                print(f"{r['protocol']} report from {len(r['runs'])} runs: {r['report']}")
+                print(f"{r['protocol']} report from {count(len(r['runs']), 'run')}: {r['report']}")

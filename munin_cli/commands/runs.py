@@ -6,6 +6,7 @@ from typing import Annotated, Optional
 
 import typer
 
+from munin_cli.progress import count
 from munin_cli.commands.common import JsonOption, ctx_obj, parse_udp_url, print_json, with_options
 from munin_cli.errors import InputError
 
@@ -92,7 +93,7 @@ def register(app: typer.Typer) -> None:
             return
         meta, s = out["meta"], out["summary"]
         typer.echo(f"run {meta.get('run_id', '?')}  ({out['run_dir']})")
-        typer.echo(f"  state: {out['state']}" + (f" ({len(out['problems'])} problem(s), warned above)" if out["problems"] else "")
+        typer.echo(f"  state: {out['state']}" + (f" ({count(len(out['problems']), 'problem')}, warned above)" if out["problems"] else "")
                    + (f"; {out['journal_rows']} samples read from the journal of a killed run" if out["journal_rows"] else ""))
         for key in ("protocol", "start_utc", "end_utc", "end_reason", "end_detail", "exit_code", "n_samples", "seed", "sample_time_s", "package_version", "git_revision", "friction_table"):
             if key in meta and meta[key] != "":

@@ -10,6 +10,7 @@ import typer
 
 from munin_cli.commands.common import warn_simulator_only, check_tag, existing_file, cancel_on_interrupt, DEFAULT_PROFILE, ProfileOption, DeviceFileOption, DeviceOption, JsonOption, SchedulerOption, WorkersOption, ctx_obj, print_json, resolve_device, with_options, RUN_OPTIONS
 from munin_cli.errors import InputError
+from munin_cli.progress import count
 from munin_cli.jobs.validation import PROTOCOL_NAMES, run_validation
 
 def _print_human(out: dict, *, no_compensation_asked: bool = False, hardware: bool = False) -> None:
@@ -40,7 +41,7 @@ def _print_human(out: dict, *, no_compensation_asked: bool = False, hardware: bo
         from munin_cli.errors import warn
 
         warn("no active friction table: the runs had no friction compensation (munin identify-friction makes one)")
-    print(f"{len(out['runs'])} runs, {out['simulated_s']:.1f} s {'on the device' if hardware else 'simulated'} in {out['wall_s']:.1f} s; "
+    print(f"{count(len(out['runs']), 'run')}, {out['simulated_s']:.1f} s {'on the device' if hardware else 'simulated'} in {out['wall_s']:.1f} s; "
           f"report in {out['report']}")
 
 
@@ -109,7 +110,7 @@ def register(app: typer.Typer) -> None:
             else:
                 for r in out["results"]:
                     print("  " + ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in r.items()))
-                print(f"{len(out['runs'])} runs in {out['wall_s']:.1f} s; report in {out['report']}")
+                print(f"{count(len(out['runs']), 'run')} in {out['wall_s']:.1f} s; report in {out['report']}")
             return
 
         if resume_id and not resume:

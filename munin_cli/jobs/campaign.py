@@ -267,7 +267,7 @@ def run_campaign(
     if found is None:
         stores = {"observer": active_observer(context.data_dir), "friction_table": active_friction_table(context.data_dir)}
         cdir, state = pc.new_campaign(context.data_dir, cfg, stores=stores, backend=spec.backend)
-    from munin_cli.progress import Progress, fmt_duration
+    from munin_cli.progress import Progress, count, fmt_duration
 
     try:  # (for the progress only: a baseline that is not found is the report's error, said there)
         report_w = report_cost(pc.find_baseline(context.data_dir, cfg.baseline, state))
@@ -387,7 +387,7 @@ def run_campaign(
         raise
     out["wall_s"] = time.perf_counter() - t0
     if prog is not None:
-        prog.close(f"{n} steps and the report in {fmt_duration(prog.elapsed())}")
+        prog.close(f"{count(n, 'step')} and the report in {fmt_duration(prog.elapsed())}")
     return out
 
 

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
+from munin_cli.progress import count
 from munin_cli.errors import InputError
 from munin_cli.protocols.common import Reader, read_protocol_file
 
@@ -313,7 +314,7 @@ def run(
         if max_steps is not None and ran >= max_steps:
             state["stopped_utc"] = logs.utc_text(logs.utc_now())
             write_state(cdir, state)
-            raise StopCampaign(f"stopped after {ran} step(s) (--max-steps); rerun with --resume")
+            raise StopCampaign(f"stopped after {count(ran, 'step')} (--max-steps); rerun with --resume")
         if on_step:
             on_step(step, "start", rec)
         rec.update({"status": "running", "started_utc": logs.utc_text(logs.utc_now())})

@@ -26,6 +26,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import pandas as pd
 
+from munin_cli.progress import count
 from munin_cli.errors import InputError
 from munin_cli.plan import AdmittancePlan, AnchorMove, DevicePlan, EnvironmentPlan, RunPlan, Spring, plan_of
 
@@ -416,7 +417,7 @@ def group_runs(runs_dir: str | Path, group: str) -> list[Path]:
     indices = [i for i, _ in out]
     if out and indices != list(range(indices[0], indices[0] + len(indices))):
         warn(f"validation {group}: runs missing from the sequence (indices {indices}); "
-             f"{unreadable} run folder(s) under {runs_dir} have no readable run.toml")
+             f"{count(unreadable, 'run folder')} under {runs_dir} {'has' if unreadable == 1 else 'have'} no readable run.toml")
     return [p for _, p in out]
 
 

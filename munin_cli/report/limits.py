@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from munin_cli.progress import count
 from munin_cli.report.common import MARKDOWN_FILE, markdown_table, matplotlib_agg, save_figure, write_csv, write_report_toml, write_text
 
 _COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple")
@@ -51,7 +52,7 @@ def write_report(out: Path, info: dict, pts, bnd, box, pred_dense, dense_angles,
     n_judged = int(pts.judged.sum())
     L = [f"# Z-width map, axis {info['axis']}", ""]
     L.append(f"Observer/design: {info['observer']}; simulator profile {info['profile']}; {info['rays']} rays x {info['steps']} "
-             f"bisection steps per Md; {info['n_points']} points x {info['seeds']} seed(s) = {info['runs']} simulated runs in "
+             f"bisection steps per Md; {count(info['n_points'], 'point')} x {count(info['seeds'], 'seed')} = {count(info['runs'], 'simulated run')} in "
              f"{info['wall_simulated_s']:.1f} s; prediction {info['wall_predicted_s']:.1f} s.")
     L.append("")
     L.append("![Z-width](zwidth.png)")

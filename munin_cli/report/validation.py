@@ -17,6 +17,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import pandas as pd
 
+from munin_cli.progress import count
 from munin_cli.errors import InputError
 from munin_cli.protocols import mass as mass_p
 from munin_cli.protocols import spring as spring_p
@@ -559,7 +560,7 @@ def stability_lines(protocol: str, runs, result: ProtocolResult, cfg=None) -> li
             L.append(f"- **Run {meta.get('run_id')} ({spec.name}) ended `{er}`**: {meta.get('end_detail', '') or 'see its run.toml'}.")
     left = getattr(runs, "left_out", [])
     if left:
-        L.append(f"- **{len(left)} run(s) left out of the results** (did not complete, or damaged logs): "
+        L.append(f"- **{count(len(left), 'run')} left out of the results** (did not complete, or damaged logs): "
                  + ", ".join(f"{e['run_id']} ({e['state']})" for e in left) + "; see *Runs left out* (`--include-unfinished` keeps them).")
     return L or ["- None: no growing oscillation, every response settled, no motor saturated."]
 
@@ -612,7 +613,7 @@ def markdown(protocol: str, runs, result: ProtocolResult, cfg, figures: Mapping[
     L.append("")
     L += stability_lines(protocol, runs, result, cfg)
     L.append("")
-    L.append(f"Repeats: {n_rep} run(s) per condition (simulator seeds from the validation's seed). Each value below is the "
+    L.append(f"Repeats: {count(n_rep, 'run')} per condition (simulator seeds from the validation's seed). Each value below is the "
              "mean over the repeats; the CSV tables also have, per quantity, the standard deviation (`_std`), `_n` and the "
              "95 % confidence interval of the mean (`_ci95_lo`, `_ci95_hi`, Student's t), and the per-run rows (`*_runs.csv`).")
     L.append("")
