@@ -429,6 +429,28 @@ def run_in_memory(plan: RunPlan, params, observer, friction, command_line=None) 
             "stats": _stats(controller, writer)}
 
 
+def as_finished(futures):
+    """``(index, future)`` of ``futures`` as each finishes, in the order they finish (not the
+    order given): a process pool's through ``concurrent.futures.wait``, a Dask client's by
+    polling ``done()``. What batch progress counts, so that a long first run does not hold
+    the count of the runs done after it."""
+    import concurrent.futures as cf
+    import time
+
+    pending = dict(enumerate(futures))
+    while pending:
+        if all(isinstance(f, cf.Future) for f in pending.values()):
+            done = cf.wait(list(pending.values()), return_when=cf.FIRST_COMPLETED)[0]
+            ready = sorted(i for i, f in pending.items() if f in done)
+        else:
+            ready = [i for i, f in pending.items() if f.done()]
+            if not ready:
+                time.sleep(0.02)
+                continue
+        for i in ready:
+            yield i, pending.pop(i)
+
+
 def _execute_parallel(batch, stores: Stores, executor, *, command_line, progress, stop_on_failure) -> list[RunResult]:
     from munin_cli import logs
 
@@ -438,18 +460,23 @@ def _execute_parallel(batch, stores: Stores, executor, *, command_line, progress
         futures.append(executor.submit(run_in_memory, plan, params, observer, friction, list(command_line or [])))
     results: list[RunResult] = []
     failed = False
-    for index, (plan, fut) in enumerate(zip(batch, futures)):
-        out = fut.result()
-        if failed:
-            continue  # a later plan of a stopped batch: computed, not logged
-        run_id, run_dir = logs.write_run_folder(stores.runs_dir, plan.protocol, _tag(plan), out["meta"], out["parts"],
-                                                protocol_file=plan.protocol_file or None)
-        results.append(RunResult(plan, run_id, run_dir, out["end_reason"], out["exit_code"], out["detail"], out["n_samples"],
-                                 out["t_end_s"], out["wall_s"], out["stats"]))
-        if progress is not None:
-            progress(index, 1, 1, None)
-        if stop_on_failure and out["exit_code"] != 0:
-            failed = True
+    finished: dict[int, Any] = {}
+    nxt = 0
+    for i, fut in as_finished(futures):
+        finished[i] = fut
+        if progress is not None:  # counted as it finishes, written below in the batch's order
+            progress(i, 1, 1, None)
+        while nxt in finished:
+            plan, out = batch[nxt], finished.pop(nxt).result()  # (a worker's exception: raised in the batch's order)
+            nxt += 1
+            if failed:
+                continue  # a later plan of a stopped batch: computed, not logged
+            run_id, run_dir = logs.write_run_folder(stores.runs_dir, plan.protocol, _tag(plan), out["meta"], out["parts"],
+                                                    protocol_file=plan.protocol_file or None)
+            results.append(RunResult(plan, run_id, run_dir, out["end_reason"], out["exit_code"], out["detail"], out["n_samples"],
+                                     out["t_end_s"], out["wall_s"], out["stats"]))
+            if stop_on_failure and out["exit_code"] != 0:
+                failed = True
     return results
 
 
@@ -484,11 +511,11 @@ def summarize_plans(plans: Sequence[RunPlan], data_dir: str | Path, summarize, *
                 progress(i + 1, len(args))
         return out
     futures = [executor.submit(run_and_summarize, *a, summarize) for a in args]
-    for i, f in enumerate(futures):
-        out.append(f.result())
+    for n, (_, f) in enumerate(as_finished(futures), start=1):
+        f.result()  # (a worker's exception: raised as soon as its run ends)
         if progress is not None:
-            progress(i + 1, len(futures))
-    return out
+            progress(n, len(futures))
+    return [f.result() for f in futures]
 
 
 def make_executor(workers: int | None = None, scheduler: str | None = None):

@@ -271,6 +271,59 @@ def test_a_process_pool_gives_the_same_samples_as_inline_execution(tmp_path):
         assert mb["run_id"] == Path(b.run_dir).name and mb["end_reason"] == "completed"
 
 
+def test_a_batch_counts_runs_as_they_finish_and_writes_them_in_its_order(tmp_path):
+    """A long first run held the count of the runs done after it (the progress waited on the
+    futures in the batch's order); now each run is counted as it finishes, and the folders
+    are still written in the batch's order."""
+    import concurrent.futures as cf
+    import threading
+
+    from munin_cli.engine import as_finished, execute, make_executor
+    from munin_cli.model.params import load_device
+    from munin_cli.protocols import mass
+    from munin_cli.protocols.common import bind
+
+    # as_finished: the order futures finish in, for concurrent futures and for objects with
+    # done() and result() only (a Dask client's futures)
+    futs = [cf.Future() for _ in range(3)]
+    order = []
+
+    def finish():
+        for i in (2, 0, 1):
+            futs[i].set_result(i)
+            threading.Event().wait(0.05)
+
+    th = threading.Thread(target=finish)
+    th.start()
+    order = [i for i, _ in as_finished(futs)]
+    th.join()
+    assert order == [2, 0, 1]
+
+    class Polled:
+        def __init__(self, at):
+            self.at = at
+            self.t0 = __import__("time").monotonic()
+
+        def done(self):
+            return __import__("time").monotonic() - self.t0 >= self.at
+
+        def result(self):
+            return self.at
+
+    assert [i for i, _ in as_finished([Polled(0.2), Polled(0.0), Polled(0.1)])] == [1, 2, 0]
+
+    params = load_device(REPO_ROOT / "data" / "devices" / "munin.toml")
+    plans = mass.plan(mass.load_config(REPO_ROOT / "protocols" / "mass.toml"))[:3]
+    plans = [plans[0].replace(duration_s=6.0), plans[1].replace(duration_s=0.3), plans[2].replace(duration_s=0.3)]
+    bound = bind(plans, params, profile="realistic", seed=5, group="g", protocol_file=REPO_ROOT / "protocols" / "mass.toml")
+    seen = []
+    with make_executor(workers=2) as ex:
+        res = execute(bound, tmp_path / "d", executor=ex, progress=lambda i, k, n, _c: seen.append(i))
+    assert seen[0] != 0 and sorted(seen) == [0, 1, 2]  # the 6 s run ends last, the short ones are counted first
+    assert [r.plan for r in res] == bound and all(r.ok for r in res)
+    assert [logs.read_meta(r.run_dir)["n_samples"] for r in res] == [6000, 300, 300]
+
+
 def test_a_device_files_own_profiles_are_accepted_everywhere(run_cli, tmp_path):
     # the truth profiles come from the device file given, not from the Munin's file: a lab's
     # own [profiles.<name>] runs, and an unknown name lists that file's profiles
