@@ -548,12 +548,49 @@ def make_executor(workers: int | None = None, scheduler: str | None = None):
     return ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn"))
 
 
-def rerun(run_dir: str | Path, data_dir: str | Path, **kwargs) -> RunResult:
-    """Execute the plan recorded in a run's ``run.toml`` again."""
-    from munin_cli.logs import read_meta
+#: the table of ``run.toml`` each value :func:`munin_cli.limits.check_plan` (and the simulator's
+#: profile check) names by its field is in
+_PLAN_TABLES = {"duration_s": "plan", "seed": "plan.device", "start_pose": "plan.device", "profile": "plan.device",
+                "md": "plan.controller", "kd": "plan.controller", "kp": "plan.controller", "p_ref": "plan.controller",
+                "dither_hz": "plan.controller", "velocity_filter_hz": "plan.controller"}
+#: the labels that make a run a member of a validation (its id, and the run's place in it)
+MEMBERSHIP_LABELS = ("validation", "validation_index")
+
+
+def rerun_plan(run_dir: str | Path, stores: Stores) -> RunPlan:
+    """The plan a rerun of the run in ``run_dir`` executes (``munin runs rerun``): its
+    ``run.toml``'s ``[plan]`` read back and checked as a plan made from the command line or a
+    protocol file is (:func:`munin_cli.plan.plan_of`: types, choices and ranges; then, with
+    the plan's device file, :func:`munin_cli.limits.check_plan`: the start pose and references
+    inside the workspace, the seed, the duration; and the simulator's profile): a wrong value is
+    one InputError naming the file, the table and the key. The new run is not a member of the
+    validation the old one belonged to: the labels ``validation`` and ``validation_index``
+    are dropped (a report of that validation holds its own runs, one per index; the rerun's
+    ``command_line`` says what it reran). ``stores``: those of the batch that executes it."""
+    from munin_cli.limits import check_plan
+    from munin_cli.logs import RUN_FILE, read_meta
     from munin_cli.plan import plan_of
 
-    return execute(plan_of(read_meta(run_dir)), data_dir, **kwargs)
+    source = str(Path(run_dir) / RUN_FILE)
+    plan = plan_of(read_meta(run_dir), source)
+    if not plan.device.device_file:
+        raise InputError(f"{source}: [plan.device] key 'device_file': expected the path of a device file, got ''")
+    if not Path(plan.device.device_file).is_file():
+        raise InputError(f"{source}: [plan.device] key 'device_file': expected a device file, got {plan.device.device_file!r} "
+                         "(no such file)")
+    params = stores.device(plan)  # (the batch's stores: the engine neither loads it again nor warns twice)
+    try:
+        if not plan.device.is_hardware:
+            from munin_cli.sim.profiles import check_profile
+
+            check_profile(params, plan.device.profile)
+        check_plan(plan, params)
+    except InputError as exc:
+        table = _PLAN_TABLES.get(exc.field or "")
+        if table is None:
+            raise
+        raise InputError(f"{source}: [{table}] key '{exc.field}': {str(exc).removeprefix(exc.field + ': ')}") from None
+    return plan.replace(labels={k: v for k, v in plan.labels.items() if k not in MEMBERSHIP_LABELS})
 
 
 def stopped_text(end_reason: str, detail: str, run_dir) -> str:

@@ -285,8 +285,9 @@ def _vec3(field: str, values: Sequence[float], ranges: tuple[Range, Range, Range
 
 def check_plan(plan, params=None) -> None:
     """A plan's values within their physical ranges (the engine checks every plan of a batch
-    before the first run): duration, seed, the admittance gains and references (inside the
-    device's workspace when ``params`` is given). Errors name the value's field."""
+    before the first run): duration, seed, the admittance gains and references, and with the
+    device's ``params`` the start pose and the references inside its workspace. Errors name
+    the value's field."""
     d = float(plan.duration_s)
     if not (math.isfinite(d) and 0 < d <= MAX_DURATION_S):
         raise InputError(f"duration_s: expected a duration in (0, {MAX_DURATION_S:g}] s (docs/limits.md), got {plan.duration_s!r}",
@@ -298,6 +299,8 @@ def check_plan(plan, params=None) -> None:
     if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED):
         raise InputError(f"seed: expected an integer in [0, 2**63 - 1], got {seed!r}", field="seed")
     c = plan.controller
+    if params is not None and _starts_at_its_pose(plan):
+        check_in_workspace(params, plan.device.start_pose, "start_pose", "a start pose")
     if getattr(c, "kind", "") == "admittance":
         if c.md:
             _vec3("md", c.md, PROTOCOL["md"], "a desired mass/inertia")  # type: ignore[arg-type]
@@ -317,6 +320,16 @@ def check_plan(plan, params=None) -> None:
             v = getattr(c, name, None)
             if isinstance(v, (int, float)) and not isinstance(v, bool) and v >= fs:
                 raise InputError(f"{name}: expected a frequency below the Nyquist frequency {fs:g} Hz, got {v!r}", field=name)
+
+
+def _starts_at_its_pose(plan) -> bool:
+    """Whether the handle starts at the plan's ``start_pose`` (the simulator's initial pose)
+    or is moved there first (a hardware lead-in); not in decoupled mode (joint angles) nor
+    before homing (no pose)."""
+    d = plan.device
+    if d.decoupled or not d.homed:
+        return False
+    return not d.is_hardware or float(getattr(plan.controller, "lead_in_s", 0.0) or 0.0) > 0
 
 
 def check_seed(seed: Any, field: str = "seed") -> int:
@@ -358,7 +371,7 @@ def as_table(ranges: Mapping[str, Any]) -> list[tuple[str, str]]:
 
 # ----------------------------------------------------------------------------- docs/limits.md
 _DOC_INTRO = "# Physical ranges\n\nEvery value munin reads has a physical range: device files, protocol and scenario files,\nobserver files, and the values of command-line options (which reach the engine as a run's\nplan). A value outside its range is bad input: exit 2, one line naming the file and key (or\nthe option) and the range, before anything runs; a protocol is checked completely when it is\nread, before its first run. The ranges are wide on purpose: they keep out typos and values no\ndevice of this kind has, not unusual settings (a `current_limit = 1e308` would remove the\nsoftware current limit; a `sample_time = 1e-300` would never end a run; a `speed_window =\n1e11` would exhaust the memory). The table is `munin_cli/limits.py`; tests/test_bounds.py\nchecks that this page lists every key there.\n\nNon-finite numbers (`nan`, `inf`) are refused everywhere. Files that are not UTF-8 text\n(binary files, other encodings, a folder) are exit 2 naming the file.\n"
-_DOC_TAIL = "## Observer files\n\n| key | range |\n| --- | --- |\n| `sample_time_s` | as the device file's `sample_time` |\n| `natural_frequency_hz`, `filter_hz` | (0, Nyquist] Hz: below half the sampling frequency (500 Hz at 1 kHz) |\n| `damping_ratio` | [0, 10]; `filter_zeta` (0, 10] |\n| `L_pdot`, `L_pddot` | (0, 1e9] 1/s and (0, 1e12] 1/s^2 |\n| `filter_b`, `filter_a` | [-1e6, 1e6] (`filter_a[0] = 1`) |\n| `[estimator_params]`, `[law_params]` | finite, |v| <= 1e12 |\n\n## Runs (command-line options, plans)\n\nEvery plan of a batch is checked by the engine before the first run of the batch\n(`munin_cli.limits.check_plan`), whichever command made it:\n\n| value | option | range |\n| --- | --- | --- |\n| `duration_s` | `--duration` | (0, 86400] s, at least one sample time |\n| `seed` | `--seed` | an integer in [0, 2**63 - 1] |\n| `md`, `kd`, `kp` | `--md`, `--kd`, `--kp` | as `md`, `kd`, `kp` above (per axis theta, x, y) |\n| `p_ref` (and every reference of a schedule) | `--ref` | inside the device file's workspace |\n| `dither_hz`, `velocity_filter_hz` | | below the Nyquist frequency of the device's sample time |\n\n"
+_DOC_TAIL = "## Observer files\n\n| key | range |\n| --- | --- |\n| `sample_time_s` | as the device file's `sample_time` |\n| `natural_frequency_hz`, `filter_hz` | (0, Nyquist] Hz: below half the sampling frequency (500 Hz at 1 kHz) |\n| `damping_ratio` | [0, 10]; `filter_zeta` (0, 10] |\n| `L_pdot`, `L_pddot` | (0, 1e9] 1/s and (0, 1e12] 1/s^2 |\n| `filter_b`, `filter_a` | [-1e6, 1e6] (`filter_a[0] = 1`) |\n| `[estimator_params]`, `[law_params]` | finite, |v| <= 1e12 |\n\n## Runs (command-line options, plans)\n\nEvery plan of a batch is checked by the engine before the first run of the batch\n(`munin_cli.limits.check_plan`), whichever command made it:\n\n| value | option | range |\n| --- | --- | --- |\n| `duration_s` | `--duration` | (0, 86400] s, at least one sample time |\n| `seed` | `--seed` | an integer in [0, 2**63 - 1] |\n| `md`, `kd`, `kp` | `--md`, `--kd`, `--kp` | as `md`, `kd`, `kp` above (per axis theta, x, y) |\n| `p_ref` (and every reference of a schedule) | `--ref` | inside the device file's workspace |\n| `start_pose` (simulator; hardware: the lead-in's end) | `--pose` | inside the device file's workspace |\n| `dither_hz`, `velocity_filter_hz` | | below the Nyquist frequency of the device's sample time |\n\nA plan read back from a run's `run.toml` (`munin runs rerun`, the reports) has each key checked\nagainst the range of the protocol key of the same name above (`start_pose`, `kd`,\n`stiffness_N_m`, `wrench`, ...; `[plan.safety]` as the device file's `[safety]`), and a rerun\nchecks it as above with its device file: an error names the run.toml, the table and the key.\n\n"
 _DOC_NOTES = {
     "device": "`leg*` is each of `leg1` .. `leg4`; `inertia.*` each body (`leg1_link1` .. `leg4_link2`, `ee`). A body's "
               "`com` must also lie within its link (0 .. link length). The workspace's corners and centre must assemble.",

@@ -169,7 +169,7 @@ class JointPDPlan:
     positions_rad: tuple[tuple[float, ...], ...]
     kp: tuple[float, ...]
     kd: tuple[float, ...]
-    torque_per_amp: tuple[float, ...]
+    torque_per_amp: float
     current_limit_A: float
     velocity_filter_hz: float
     lead_in_s: float = 0.0
@@ -293,48 +293,267 @@ def _tuples(v: Any) -> Any:
     return v
 
 
-def _build(cls, data: Mapping[str, Any], where: str):
-    from munin_cli.errors import InputError
+# Reading a plan back (``run.toml``'s ``[plan]``) is reading a file a person may have edited or
+# a disk may have damaged: every key is checked as a protocol file's are, against the type of
+# its dataclass field, its choices and its physical range (munin_cli/limits.py, docs/limits.md),
+# and a wrong one is one InputError naming the file, the table and the key.
+WRENCH_KINDS = ("step", "ramp", "chirp", "multisine")
+HOMING_PHASES = ("locate", "legs")
 
+#: fields with a fixed set of values
+_CHOICES: dict[tuple[type, str], tuple[str, ...]] = {
+    (DevicePlan, "backend"): BACKENDS,
+    (AdmittancePlan, "coriolis"): CORIOLIS_MODES,
+    (ScriptedWrench, "kind"): WRENCH_KINDS,
+    (HomingPlan, "phase"): HOMING_PHASES,
+}
+#: variable-length fields whose length is one of these (``()``: not given)
+_LENGTHS: dict[tuple[type, str], tuple[int, ...]] = {
+    (AdmittancePlan, "md"): (0, 3),
+    (AdmittancePlan, "p_ref"): (0, 3),
+    (DevicePlan, "q0_rad"): (0, 4),
+}
+#: protocol keys (munin_cli/limits.PROTOCOL) whose range a plan field of the same name does not
+#: take as it is: a plan's duration has its own (limits.check_plan), a wrench's number of lines is
+#: 0 unless it is a multisine (:func:`_check_together`)
+_NOT_PROTOCOL_KEYS = {"duration_s", "n_lines"}
+
+
+class _Mismatch(Exception):
+    """A value that is not of its field's type."""
+
+
+def _conform(hint, v: Any, allow_inf: bool = False) -> Any:
+    """``v`` as a value of the type ``hint`` (tuples for lists; ints of a float field as
+    floats), else :class:`_Mismatch`. Numbers are finite (``allow_inf``: +inf too, a field
+    whose default is inf)."""
+    import collections.abc
+    from typing import get_args, get_origin
+
+    if hint is Any:
+        return _tuples(v)
+    if hint is bool:
+        if isinstance(v, bool):
+            return v
+        raise _Mismatch
+    if hint is int:
+        if isinstance(v, int) and not isinstance(v, bool):
+            return v
+        raise _Mismatch
+    if hint is float:
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            f = float(v)
+            if math.isfinite(f) or (allow_inf and f == math.inf):
+                return f
+        raise _Mismatch
+    if hint is str:
+        if isinstance(v, str):
+            return v
+        raise _Mismatch
+    origin, args = get_origin(hint), get_args(hint)
+    if origin is tuple:
+        if not isinstance(v, (list, tuple)):
+            raise _Mismatch
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_conform(args[0], e) for e in v)
+        if len(v) != len(args):
+            raise _Mismatch
+        return tuple(_conform(a, e) for a, e in zip(args, v))
+    if origin in (collections.abc.Mapping, dict):
+        if not isinstance(v, Mapping):
+            raise _Mismatch
+        return {str(k): _conform(args[1], x) for k, x in v.items()}
+    raise AssertionError(f"plan field type {hint!r}")
+
+
+def _describe(hint, plural: bool = False) -> str:
+    """What a value of type ``hint`` is, in words (``a list of 3 finite numbers``)."""
+    from typing import get_args, get_origin
+
+    words = {bool: ("true or false", "true or false"), int: ("an integer", "integers"), float: ("a finite number", "finite numbers"),
+             str: ("a string", "strings"), Any: ("a value", "values")}
+    if hint in words:
+        return words[hint][plural]
+    origin, args = get_origin(hint), get_args(hint)
+    if origin is tuple:
+        if len(args) == 2 and args[1] is Ellipsis:
+            inner = _describe(args[0], True)
+        elif len(set(args)) == 1:
+            inner = f"{len(args)} {_describe(args[0], True)}"
+        else:
+            inner = "[" + ", ".join(_describe(a) for a in args) + "]"
+        return f"{'lists' if plural else 'a list'} of {inner}"
+    if origin is not None:  # a mapping
+        return f"{'tables' if plural else 'a table'} of {_describe(args[1], True)}"
+    return "values" if plural else "a value"
+
+
+def _got(v: Any) -> str:
+    text = repr(v)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+class _Where:
+    """Where a value was read: the file (``source``) and the TOML table (``[plan.device]``, or
+    ``[[plan.device.environment.springs]] #1`` for an element of an array of tables)."""
+
+    def __init__(self, source: str, path: str, header: str | None = None):
+        self.source, self.path = source, path
+        self.header = header or f"[{path}]"
+
+    def fail(self, key: str, expected: str, got: Any = dataclasses.MISSING):
+        from munin_cli.errors import InputError
+
+        head = f"{self.source}: " if self.source else ""
+        tail = "" if got is dataclasses.MISSING else f", got {_got(got)}"
+        return InputError(f"{head}{self.header} key '{key}': expected {expected}{tail}")
+
+    def table(self, key: str) -> "_Where":
+        return _Where(self.source, f"{self.path}.{key}")
+
+    def element(self, key: str, index: int) -> "_Where":
+        return _Where(self.source, f"{self.path}.{key}", f"[[{self.path}.{key}]] #{index + 1}")
+
+
+def _ranges(where: _Where, key: str, value: Any) -> None:
+    """The physical range of a protocol key of the same name (munin_cli/limits.py), for a
+    number or each element of a vector (theta, x, y for three)."""
+    from munin_cli.limits import check_protocol_value
+
+    if isinstance(value, float) and value == math.inf:  # (an open end: t_end_s)
+        return
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        check_protocol_value(where.fail, key, value)
+    elif isinstance(value, tuple) and all(isinstance(e, (int, float)) and not isinstance(e, bool) for e in value):
+        for i, e in enumerate(value):
+            check_protocol_value(where.fail, key, e, i, len(value))
+
+
+def _hints(cls) -> dict[str, Any]:
+    import typing
+
+    hints = _HINTS.get(cls)
+    if hints is None:
+        hints = _HINTS[cls] = typing.get_type_hints(cls)
+    return hints
+
+
+_HINTS: dict[type, dict[str, Any]] = {}
+
+
+def _build(cls, data: Any, where: _Where):
     names = {f.name: f for f in dataclasses.fields(cls)}
+    if not isinstance(data, Mapping):
+        raise _not_table(where, data)
     unknown = sorted(set(data) - set(names) - {"kind"})
     if unknown:
-        raise InputError(f"{where}: unknown key(s) {', '.join(unknown)}")
-    kw = {}
-    for name, value in data.items():
-        if name not in names:  # the controller's "kind" tag
-            continue
-        kw[name] = _field(cls, name, value, f"{where}.{name}")
+        raise where.fail(unknown[0], f"one of {', '.join(names)} (unknown key)")
+    for name, f in names.items():
+        if name not in data and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            raise where.fail(name, f"{_describe(_hints(cls)[name])} (missing)")
+    kw = {name: _field(cls, name, value, where, names[name]) for name, value in data.items() if name in names}
+    for name, f in names.items():  # (the defaults too: the checks of _check_together see every field)
+        if name not in kw:
+            kw[name] = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+    _check_together(cls, kw, where)
+    return cls(**kw)
+
+
+def _not_table(where: _Where, data: Any):
+    from munin_cli.errors import InputError
+
+    head = f"{where.source}: " if where.source else ""
+    return InputError(f"{head}{where.header}: expected a table, got {_got(data)}")
+
+
+def _field(cls, name: str, value: Any, where: _Where, f: dataclasses.Field):
+    nested = _NESTED.get((cls, name))
+    if nested is not None:
+        kind, sub = nested
+        if kind == "one":
+            return _build(sub, value, where.table(name))
+        if kind == "many":
+            if not isinstance(value, list) or any(not isinstance(v, Mapping) for v in value):
+                raise where.fail(name, f"an array of tables [[{where.path}.{name}]]", value)
+            return tuple(_build(sub, v, where.element(name, i)) for i, v in enumerate(value))
+        if kind == "controller":
+            sub_where = where.table(name)
+            if not isinstance(value, Mapping):
+                raise _not_table(sub_where, value)
+            k = value.get("kind")
+            if k not in CONTROLLERS:
+                raise sub_where.fail("kind", f"one of {', '.join(CONTROLLERS)}", k)
+            return _build(CONTROLLERS[k], value, sub_where)
+        raise AssertionError(kind)
+    hint = _hints(cls)[name]
+    if cls is RunPlan and name == "safety":  # (each value by its own rule: _check_together)
+        hint = Mapping[str, Any]
     try:
-        return cls(**kw)
-    except TypeError as exc:
-        raise InputError(f"{where}: {exc}") from None
+        v = _conform(hint, value, allow_inf=f.default == math.inf)
+    except _Mismatch:
+        raise where.fail(name, _describe(hint) + (" (or inf)" if f.default == math.inf else ""), value) from None
+    choices = _CHOICES.get((cls, name))
+    if choices is not None and v not in choices:
+        raise where.fail(name, f"one of {', '.join(choices)}", v)
+    lengths = _LENGTHS.get((cls, name))
+    if lengths is not None and len(v) not in lengths:
+        raise where.fail(name, " or ".join(f"{n} numbers" if n else "an empty list" for n in lengths), value)
+    if name not in _NOT_PROTOCOL_KEYS:
+        _ranges(where, name, v)
+    return v
+
+
+def _check_together(cls, kw: dict[str, Any], where: _Where) -> None:
+    """What one field alone does not say: the elements of the nested lists (the reference
+    schedule, a hand's path) in their ranges, a spring-anchor move naming a spring there is,
+    a multisine's number of lines, the safety overrides."""
+    if cls is RunPlan:
+        from munin_cli.session import _SAFETY_KEYS, safety_value
+
+        sw = where.table("safety")
+        for k in kw["safety"]:
+            if k not in _SAFETY_KEYS:
+                raise sw.fail(k, f"one of {', '.join(sorted(_SAFETY_KEYS))} (unknown key)")
+        kw["safety"] = {k: safety_value(k, v, sw.fail) for k, v in kw["safety"].items()}
+    if cls is AdmittancePlan:
+        for t, p, pdot in kw["references"]:
+            _ranges(where, "t_s", t)
+            _ranges(where, "p_ref", p)
+            _ranges(where, "pdot_ref", pdot)
+        for k in ("current_limit_A", "lead_in_s"):
+            if kw[k] < 0:
+                raise where.fail(k, "a number >= 0", kw[k])
+    elif cls is Hand:
+        for row in kw["path"]:
+            _ranges(where, "t_s", row[0])
+            _ranges(where, "pose", tuple(row[1:]))
+    elif cls is ScriptedWrench and kw["kind"] == "multisine":
+        _ranges(where, "n_lines", kw["n_lines"])
+    elif cls is EnvironmentPlan:
+        n = len(kw["springs"])
+        for i, m in enumerate(kw["anchor_moves"]):
+            if not 0 <= m.spring < n:
+                raise where.element("anchor_moves", i).fail("spring", f"the index of one of the {n} springs (0..{n - 1})" if n else
+                                                            "the index of a spring (there are none)", m.spring)
+    elif cls is JointPDPlan:
+        from munin_cli.control.joint_pd import N_JOINTS, JointReference
+
+        try:
+            JointReference(kw["times_s"], kw["positions_rad"])
+        except ValueError as exc:
+            raise where.fail("times_s", f"the knots of a reference per joint, with positions_rad ({exc})") from None
+        for k in ("kp", "kd"):
+            if len(kw[k]) != N_JOINTS:
+                raise where.fail(k, f"{N_JOINTS} gains, one per actuated joint", list(kw[k]))
+        for k, positive in (("kp", True), ("kd", False)):
+            if any(v <= 0 if positive else v < 0 for v in kw[k]):
+                raise where.fail(k, "gains > 0" if positive else "gains >= 0", list(kw[k]))
+        for k in ("torque_per_amp", "current_limit_A", "velocity_filter_hz", "max_lag_rad", "max_lag_s"):
+            if not kw[k] > 0:
+                raise where.fail(k, "a number > 0", kw[k])
 
 
 _NESTED: dict[tuple[type, str], Any] = {}
-
-
-def _field(cls, name: str, value: Any, where: str):
-    nested = _NESTED.get((cls, name))
-    if nested is None:
-        if name in ("labels", "arguments", "safety"):
-            return _tuples(dict(value))
-        return _tuples(value)
-    kind, sub = nested
-    if kind == "one":
-        return _build(sub, value, where)
-    if kind == "many":
-        return tuple(_build(sub, v, f"{where}[{i}]") for i, v in enumerate(value))
-    if kind == "controller":
-        from munin_cli.errors import InputError
-
-        k = value.get("kind") if isinstance(value, Mapping) else None
-        if k not in CONTROLLERS:
-            raise InputError(f"{where}.kind: expected one of {', '.join(CONTROLLERS)}, got {k!r}")
-        return _build(CONTROLLERS[k], value, where)
-    raise AssertionError(kind)
-
-
 _NESTED.update(
     {
         (RunPlan, "device"): ("one", DevicePlan),
@@ -348,23 +567,29 @@ _NESTED.update(
 )
 
 
-def from_dict(data: Mapping[str, Any], where: str = "plan") -> RunPlan:
-    """The :class:`RunPlan` of :func:`to_dict` (e.g. ``run.toml``'s ``[plan]``)."""
-    from munin_cli.errors import InputError
-
+def from_dict(data: Any, source: str = "") -> RunPlan:
+    """The :class:`RunPlan` of :func:`to_dict` (e.g. ``run.toml``'s ``[plan]``), every key
+    checked: a wrong, missing or unknown one is one :class:`munin_cli.errors.InputError`
+    naming ``source`` (the file), the table and the key, e.g. ``<run>/run.toml: [plan.device]
+    key 'backend': expected one of sim, udp, got 'xyz'``. (What needs the device file, the
+    workspace and the profiles, is checked by :func:`munin_cli.limits.check_plan` and the
+    simulator.)"""
+    where = _Where(source, "plan")
     if not isinstance(data, Mapping):
-        raise InputError(f"{where}: expected a table, got {type(data).__name__}")
+        raise _not_table(where, data)
     version = data.get("version", PLAN_VERSION)
-    if version != PLAN_VERSION:
-        raise InputError(f"{where}.version: expected {PLAN_VERSION}, got {version!r}")
+    if version != PLAN_VERSION or isinstance(version, bool):
+        raise where.fail("version", str(PLAN_VERSION), version)
     body = {k: v for k, v in data.items() if k != "version"}
     return _build(RunPlan, body, where)
 
 
-def plan_of(meta: Mapping[str, Any]) -> RunPlan:
-    """The plan a run was made from (its ``run.toml``'s ``[plan]``)."""
+def plan_of(meta: Mapping[str, Any], source: str = "") -> RunPlan:
+    """The plan a run was made from (its ``run.toml``'s ``[plan]``, read by :func:`from_dict`;
+    ``source``: the run.toml's path, named by the errors)."""
     from munin_cli.errors import InputError
 
+    source = source or f"run {meta.get('run_id', '?')}: run.toml"
     if "plan" not in meta:
-        raise InputError(f"run {meta.get('run_id', '?')}: run.toml has no [plan] (made before plans were recorded)")
-    return from_dict(meta["plan"], f"run {meta.get('run_id', '?')}: [plan]")
+        raise InputError(f"{source}: no [plan] table (a run made before plans were recorded)")
+    return from_dict(meta["plan"], source)

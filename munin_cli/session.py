@@ -203,34 +203,43 @@ class SafetyLimits:
         """Defaults, then the device file's ``[safety]`` section, then ``overrides``."""
         tbl: Mapping = params.extra.get("safety", {}) if params is not None else {}
         src = getattr(params, "source", "<device>")
+        fail = lambda k, e, g: InputError(f"{src}: key 'safety.{k}': expected {e}, got {g!r}")  # noqa: E731
         values: dict[str, Any] = {}
         for k, v in tbl.items():
             if k not in _SAFETY_KEYS:
                 raise InputError(f"{src}: key 'safety.{k}': expected one of {', '.join(sorted(_SAFETY_KEYS))} (unknown key)")
             values[k] = v
         values.update({k: v for k, v in overrides.items() if v is not None})
-        for k, v in values.items():
-            _, what = _SAFETY_KEYS[k]
-            if k == "speed_window":
-                if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                    raise InputError(f"{src}: key 'safety.{k}': expected {what}, got {v!r}")
-            else:
-                if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                    raise InputError(f"{src}: key 'safety.{k}': expected {what}, got {v!r}")
-                if (
-                    (k.startswith("workspace") and v < 0)
-                    or (k.startswith("max") and v <= 0)
-                    or (k == "reply_timeout_s" and not 0 < v <= 1.0)
-                    or (k.startswith("oscillation") and not 0 < v < 1e6)
-                ):
-                    raise InputError(f"{src}: key 'safety.{k}': expected {what}, got {v!r}")
-                values[k] = float(v)
-            from munin_cli.limits import SAFETY  # the physical ranges (docs/limits.md)
+        return cls(**{k: safety_value(k, v, fail) for k, v in values.items()})
 
-            rng = SAFETY.get(k)
-            if rng is not None and not rng.ok(float(v)):
-                raise InputError(f"{src}: key 'safety.{k}': expected {rng.text()} (physical range, docs/limits.md), got {v!r}")
-        return cls(**values)
+
+def safety_value(key: str, v: Any, fail) -> Any:
+    """A ``[safety]`` value (``key`` one of :data:`_SAFETY_KEYS`: the device file's section, a
+    plan's overrides) of its type and within its range, as stored (a float, or the integer
+    ``speed_window``); else ``fail(key, expected, got)``, the caller's InputError naming its
+    file and key."""
+    from munin_cli.limits import SAFETY  # the physical ranges (docs/limits.md)
+
+    _, what = _SAFETY_KEYS[key]
+    given = v
+    if key == "speed_window":
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise fail(key, what, v)
+    else:
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise fail(key, what, v)
+        if (
+            (key.startswith("workspace") and v < 0)
+            or (key.startswith("max") and v <= 0)
+            or (key == "reply_timeout_s" and not 0 < v <= 1.0)
+            or (key.startswith("oscillation") and not 0 < v < 1e6)
+        ):
+            raise fail(key, what, v)
+        v = float(v)
+    rng = SAFETY.get(key)
+    if rng is not None and not rng.ok(float(v)):
+        raise fail(key, f"{rng.text()} (physical range, docs/limits.md)", given)
+    return v
 
 
 class Supervisor:

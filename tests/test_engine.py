@@ -74,12 +74,12 @@ def test_a_plan_with_an_unknown_key_or_kind_is_an_input_error():
 
     d = load_scenario("push-x").to_dict()
     d["controller"]["kind"] = "magic"
-    with pytest.raises(InputError, match="controller.kind: expected one of admittance, joint_pd, constant"):
+    with pytest.raises(InputError, match=r"^\[plan.controller\] key 'kind': expected one of admittance, joint_pd, constant"):
         from_dict(d)
     d = load_scenario("push-x").to_dict()
     d["device"]["colour"] = "red"
-    with pytest.raises(InputError, match=r"plan.device: unknown key\(s\) colour"):
-        from_dict(d)
+    with pytest.raises(InputError, match=r"^x/run.toml: \[plan.device\] key 'colour': expected one of backend, .* \(unknown key\)$"):
+        from_dict(d, "x/run.toml")
 
 
 def _samples(run_dir) -> pd.DataFrame:

@@ -142,6 +142,48 @@ def test_observer_loader(tmp_path, observer_text, data):
     _ok_or_input_error(observer_store.load, _write(tmp_path, "o.toml", raw))
 
 
+@pytest.fixture(scope="module")
+def plan_texts(munin_device):
+    """run.toml texts with the plans of a spring validation run (springs, anchor moves), a
+    scenario's (a guiding hand, scripted wrenches) and a friction session's (joint PD)."""
+    from munin_cli import logs
+    from munin_cli.plan import device_plan_fields
+    from munin_cli.protocols import friction, spring
+    from munin_cli.protocols.common import bind
+    from munin_cli.protocols.scenario import load_scenario
+
+    plans = bind(spring.plan(spring.load_config(REPO / "protocols" / "spring.toml"))[:1], munin_device, group="g")
+    for name in ("guide-path", "push-x"):
+        sc = load_scenario(name)
+        plans.append(sc.replace(device=bind([sc], munin_device)[0].device).with_controller(md=(0.01, 1.0, 1.0)))
+    fp = friction.plan(friction.load_protocol(REPO / "protocols" / "friction.toml", munin_device))
+    plans.append(friction.run_plans(fp, device_plan_fields(munin_device))[0])
+    return [logs.dumps_toml({"run_id": "fuzz", "protocol": p.protocol, "end_reason": "completed", "plan": p.to_dict()}) for p in plans]
+
+
+@FUZZ
+@given(data=st.data())
+def test_plan_reader_of_a_rerun_and_a_report(tmp_path, plan_texts, data):
+    """What `munin runs rerun` and a report read of a run.toml's [plan]: a plan or bad input,
+    never a traceback; a plan it accepts builds its controller and device."""
+    from munin_cli import engine
+    from munin_cli.protocols.common import load_runs
+
+    run = tmp_path / "run"
+    run.mkdir(exist_ok=True)
+    raw = data.draw(mutated(data.draw(st.sampled_from(plan_texts))))
+    _write(run, "run.toml", raw)
+    load_runs([run])  # (left out with a warning, or read)
+    stores = engine.Stores(tmp_path)
+    plan = _ok_or_input_error(engine.rerun_plan, run, stores)
+    if plan is not None and not plan.device.is_hardware:
+        params, observer, fric = stores.for_plan(plan)
+        _ok_or_input_error(engine.build_controller, plan, params, observer, fric)
+        dev = _ok_or_input_error(engine.open_device, plan, params, tmp_path)
+        if dev is not None:
+            dev[0].close()
+
+
 def _num_text():
     return st.one_of(numbers, st.text(max_size=12))
 

@@ -33,7 +33,7 @@ def show_run(run: str, runs_dir) -> dict:
             "problems": list(r.problems), "journal_rows": r.journal_rows}
 
 
-def rerun_plan(plan, device: str | None, run_id: str):
+def at_device(plan, device: str | None, run_id: str):
     """The plan a rerun executes: the recorded one, or a hardware plan with the device address
     of ``device`` (``udp://HOST:PORT``: the device got another address, the emulator serves
     on another port). A rerun never moves a plan between the simulator and hardware."""
@@ -125,7 +125,7 @@ def register(app: typer.Typer) -> None:
             typer.echo(f"  max |i| [A]: {_fmt(s['max_abs_current_A'])}")
 
     @runs_app.command("rerun")
-    @with_options(yes="--yes")
+    @with_options(yes="--yes", force="--force")
     def rerun_cmd(
         ctx: typer.Context,
         run: Annotated[str, typer.Argument(help="Run id (or a unique prefix of it) or run folder.")],
@@ -133,30 +133,41 @@ def register(app: typer.Typer) -> None:
         device: Annotated[Optional[str], typer.Option("--device", help=(
             "Hardware runs: the device's address now, udp://HOST:PORT (default: the address the run recorded). A simulator "
             "run reruns on the simulator; a hardware run on hardware."))] = None,
+        force: Annotated[bool, typer.Option("--force", help=(
+            "Hardware: rerun even with admittance gains outside the stable range (the active Z-width map, or the device "
+            "file's [control_limits] box), as run-admittance --force; without it such a plan is refused (exit 2). On the "
+            "simulator such gains are a warning."))] = False,
         json_out: JsonOption = False,
     ) -> None:
-        """Execute the plan a run recorded (run.toml [plan]) again, as a new run. On the
-        simulator with the same seed the new samples are bit-identical to the old ones; a
-        hardware plan (at its recorded address, or at --device udp://HOST:PORT) checks the
-        homing and asks for confirmation like any hardware run."""
+        """Execute the plan a run recorded (run.toml [plan]) again, as a new run. The plan is
+        checked as one made from the command line (a wrong value in run.toml is one line
+        naming the file and key, exit 2) and its admittance gains go through the gain guard
+        of run-admittance (refused on hardware outside the stable range unless --force). The
+        new run is not a member of the validation the old one belonged to. On the simulator
+        with the same seed the new samples are bit-identical to the old ones; a hardware plan
+        (at its recorded address, or at --device udp://HOST:PORT) checks the homing and asks
+        for confirmation like any hardware run."""
         import sys
 
         from munin_cli import logs
-        from munin_cli.engine import execute, raise_for
+        from munin_cli.engine import Stores, execute, raise_for, rerun_plan
+        from munin_cli.jobs.admittance import guard_gains
         from munin_cli.jobs.hardware import hardware_confirm
-        from munin_cli.plan import plan_of
 
         context = ctx_obj(ctx)
         run_dir = logs._resolve_run_dir(run, context.runs_dir)
-        meta = logs.read_meta(run_dir)
-        plan = rerun_plan(plan_of(meta), device, str(meta.get("run_id", run)))
+        run_id = run_dir.resolve().name
+        stores = Stores(context.data_dir)
+        plan = at_device(rerun_plan(run_dir, stores), device, run_id)
+        if getattr(plan.controller, "kind", "") == "admittance" and plan.controller.md:
+            plan, _, _ = guard_gains(plan, stores.device(plan), context.data_dir, force=force)
         # hardware: the homing check (none for a homing run's own plan), then the question
-        res = execute(plan, context.data_dir, command_line=["munin", *sys.argv[1:]],
-                      confirm=hardware_confirm(yes, what=f"rerun {meta.get('run_id')} (motors enabled)"),
+        res = execute(plan, context.data_dir, command_line=["munin", *sys.argv[1:]], stores=stores,
+                      confirm=hardware_confirm(yes, what=f"rerun {run_id} (motors enabled)"),
                       prompt=lambda text: print(f"munin: operator: {text}", file=sys.stderr, flush=True))
-        out = {**res.summary(), "rerun_of": str(meta.get("run_id", ""))}
+        out = {**res.summary(), "rerun_of": run_id}
         if json_out:
             print_json(out)
         else:
             typer.echo(f"run {out['run_id']} (rerun of {out['rerun_of']}): {out['end_reason']}, {out['n_samples']} samples, log in {out['run_dir']}")
-        raise_for(res, f"rerun of {meta.get('run_id')}")
+        raise_for(res, f"rerun of {run_id}")

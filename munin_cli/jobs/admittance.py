@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import sys
+from pathlib import Path
 from typing import Any
 
 from munin_cli.errors import InputError
@@ -97,34 +98,51 @@ def admittance_plan(
                         friction_table=fric)
 
 
+def guard_gains(plan, params, data_dir, *, force: bool, warn_stream=None):
+    """The gain guard of an admittance plan (``run-admittance``, ``runs rerun``): its gains
+    against the stable range, the active Z-width map (``<data-dir>/limits``) on its axis when
+    the map was made with the plan's observer design, the box of the device file
+    (``[control_limits]``) otherwise; refused on hardware unless ``force`` (InputError of field
+    ``force``), a warning on the simulator or when forced. Returns ``(plan, map_notes,
+    warnings)``: the plan labelled with its ``gain_warnings`` (when there are any or it had the
+    label) and ``forced``, the note that the map was not used, the warnings (each also printed
+    as one ``munin: warning:`` line)."""
+    from munin_cli import limits_store
+    from munin_cli.control.limits import enforce, limits_of_device
+    from munin_cli.jobs.limits import map_design_mismatch
+
+    c = plan.controller
+    zmap = limits_store.load_active(Path(data_dir) / "limits")
+    map_notes = []
+    if zmap is not None:  # a map holds for the design it was made with: another design's gains go by the box
+        mismatch = map_design_mismatch(zmap, plan.observer, data_dir, float(params.sample_time))
+        if mismatch:
+            zmap = None
+            map_notes = [f"{mismatch}: the map is not used, the gains are checked against the box of {params.source} "
+                         "([control_limits]); a map of this design: munin explore-limits with this observer"]
+            print(f"munin: warning: {map_notes[0]}", file=warn_stream or sys.stderr)
+    warnings = enforce(limits_of_device(params), c.md, c.kd, c.kp, hardware=plan.device.is_hardware, force=force, zmap=zmap)
+    for w in warnings:
+        print(f"munin: warning: gains outside the stable range: {w}", file=warn_stream or sys.stderr)
+    labels = {k: v for k, v in plan.labels.items() if k not in ("gain_warnings", "forced")}
+    if warnings or "gain_warnings" in plan.labels:  # (a rerun of a plan the guard has nothing to say about: the plan as recorded)
+        labels["gain_warnings"] = tuple(warnings)
+    if force and warnings:
+        labels["forced"] = True
+    return plan.replace(labels=labels), map_notes, warnings
+
+
 def run_admittance(spec, context, *, force: bool = False, yes: bool = False, report: bool = True, command_line=None,
                    progress=False, warn_stream=None, **plan_options) -> dict[str, Any]:
     """Plan, check the gains against the device's stable ranges (refused on hardware unless
     ``force``, a warning on the simulator), execute, and (optionally) write the report.
     ``progress``: True for progress on stderr (s simulated of total, the force estimate)."""
-    from munin_cli.control.limits import enforce, limits_of_device
     from munin_cli.engine import execute
     from munin_cli.jobs.hardware import hardware_confirm
 
     plan = admittance_plan(spec, context, **plan_options)
     c = plan.controller
-    from munin_cli import limits_store
-
-    from munin_cli.jobs.limits import map_design_mismatch
-
-    zmap = limits_store.load_active(context.data_dir / "limits")
-    map_notes = []
-    if zmap is not None:  # a map holds for the design it was made with: another design's gains go by the box
-        mismatch = map_design_mismatch(zmap, plan.observer, context.data_dir, float(spec.params.sample_time))
-        if mismatch:
-            zmap = None
-            map_notes = [f"{mismatch}: the map is not used, the gains are checked against the box of {spec.params.source} "
-                         "([control_limits]); a map of this design: munin explore-limits with this observer"]
-            print(f"munin: warning: {map_notes[0]}", file=warn_stream or sys.stderr)
-    warnings = enforce(limits_of_device(spec.params), c.md, c.kd, c.kp, hardware=spec.is_hardware, force=force, zmap=zmap)
-    for w in warnings:
-        print(f"munin: warning: gains outside the stable range: {w}", file=warn_stream or sys.stderr)
-    plan = plan.replace(labels={**plan.labels, "gain_warnings": tuple(warnings), **({"forced": True} if force and warnings else {})})
+    plan, map_notes, warnings = guard_gains(plan, spec.params, context.data_dir, force=force, warn_stream=warn_stream)
     friction_warnings = []
     no_table = None
     if c.friction_compensation and not plan.friction_table:  # as validate says it, after the run: nothing to compensate with

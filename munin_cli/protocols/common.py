@@ -351,19 +351,50 @@ def run_verdict(r) -> str:
     return ""
 
 
-def load_runs(run_dirs: Sequence[str | Path], *, include_unfinished: bool | None = None) -> LoadedRuns:
+def _unfit_log(d: Path, protocol: str | None):
+    """``(run data, plan, None)`` of a run folder whose ``run.toml`` can be analysed, else
+    ``(None or run data, None, (state, why))``: no run.toml, one that cannot be read (not UTF-8,
+    not TOML), of another protocol than ``protocol``, without a ``[plan]`` or with a damaged
+    one (its error names the file and key)."""
+    from munin_cli.logs import RUN_FILE, load_run
+
+    f = Path(d) / RUN_FILE
+    if not f.is_file():
+        return None, None, ("damaged", f"{f}: missing")
+    try:
+        r = load_run(d)
+    except InputError as exc:
+        return None, None, ("damaged", str(exc))
+    got = r.meta.get("protocol")
+    if protocol is not None and got != protocol:
+        return r, None, ("other protocol", f"a run of protocol {got!r}, not {protocol!r}")
+    try:
+        return r, plan_of(r.meta, str(r.run_dir / RUN_FILE)), None
+    except InputError as exc:
+        return r, None, ("damaged", str(exc))
+
+
+def load_runs(run_dirs: Sequence[str | Path], *, include_unfinished: bool | None = None, protocol: str | None = None) -> LoadedRuns:
     """``(meta, samples, plan)`` of each run folder; on hardware the lead-in is cut off and
     times start at the plan's t = 0. Unreadable parts are skipped with one warning naming the
     file. Runs that did not complete (killed, stopped early) or are damaged are left out with a
     warning (listed in ``left_out``) unless ``include_unfinished`` (default: the
-    :func:`including_unfinished` block's setting), which keeps them, warned about."""
+    :func:`including_unfinished` block's setting), which keeps them, warned about. A run
+    whose ``run.toml`` is missing, cannot be read, has no ``[plan]`` or a damaged one, or is of
+    another protocol than ``protocol`` (when given) cannot be analysed at all: it is left out
+    with one warning in any case."""
     from munin_cli.errors import warn
-    from munin_cli.logs import load_run
 
     keep_all = _INCLUDE_UNFINISHED.get() if include_unfinished is None else bool(include_unfinished)
     out = LoadedRuns()
     for d in run_dirs:
-        r = load_run(d)
+        r, plan, unfit = _unfit_log(Path(d), protocol)
+        if unfit is not None:
+            rid = str(r.meta.get("run_id", Path(d).name)) if r is not None else Path(d).name
+            warn(f"run {rid}: {unfit[1]}: left out of the results")
+            out.left_out.append(left_out_entry(rid, r.run_dir if r is not None else d, unfit[0],
+                                               r.meta.get("end_reason", "") if r is not None else "", unfit[1]))
+            continue
         meta, df = r.meta, r.samples
         why = run_verdict(r)
         if why:
@@ -377,7 +408,6 @@ def load_runs(run_dirs: Sequence[str | Path], *, include_unfinished: bool | None
                 continue
             warn(f"run {rid}: {why}: included as asked (--include-unfinished)")
             out.unfinished.append(entry)
-        plan = plan_of(meta)
         c = plan.controller
         t0 = float(getattr(c, "lead_in_s", 0.0)) if plan.device.is_hardware else 0.0
         if len(df) and "t_s" in df:
@@ -392,14 +422,18 @@ def load_runs(run_dirs: Sequence[str | Path], *, include_unfinished: bool | None
 
 
 def group_runs(runs_dir: str | Path, group: str) -> list[Path]:
-    """The run folders under ``runs_dir`` whose ``[plan.labels] validation`` is ``group``, in
-    order; run folders whose run.toml cannot be read are skipped with one warning each."""
+    """The run folders under ``runs_dir`` whose ``[plan.labels] validation`` is ``group``, one
+    per ``validation_index``, in order; run folders whose run.toml cannot be read are skipped
+    with one warning each. An index with several runs (a validation resumed after a run that
+    did not complete, a copied run folder) has the run the validation itself used: the first
+    that completed, else the newest; a duplicate that completed too is warned about. One
+    warning names the indices missing from the sequence."""
     from munin_cli.errors import warn
     from munin_cli.logs import list_runs, read_meta
 
-    out = []
+    by_index: dict[int, list[tuple[bool, Path]]] = {}
     unreadable = 0
-    for r in list_runs(runs_dir):
+    for r in list_runs(runs_dir):  # (in the order of their ids: of their start)
         try:
             meta = read_meta(r["path"])
         except InputError as exc:
@@ -412,13 +446,23 @@ def group_runs(runs_dir: str | Path, group: str) -> list[Path]:
             continue
         idx = lab.get("validation_index", 0)
         if group and lab.get("validation") == group:
-            out.append((int(idx) if isinstance(idx, int) and not isinstance(idx, bool) else 0, Path(r["path"])))
-    out.sort(key=lambda e: e[0])
-    indices = [i for i, _ in out]
-    if out and indices != list(range(indices[0], indices[0] + len(indices))):
-        warn(f"validation {group}: runs missing from the sequence (indices {indices}); "
-             f"{count(unreadable, 'run folder')} under {runs_dir} {'has' if unreadable == 1 else 'have'} no readable run.toml")
-    return [p for _, p in out]
+            i = int(idx) if isinstance(idx, int) and not isinstance(idx, bool) else 0
+            by_index.setdefault(i, []).append((meta.get("end_reason") == "completed", Path(r["path"])))
+    out = []
+    for i in sorted(by_index):
+        runs = by_index[i]
+        chosen = next((p for done, p in runs if done), runs[-1][1])
+        out.append(chosen)
+        others = [p.name for _, p in runs if p != chosen]
+        if any(done for done, p in runs if p != chosen):  # (a run a resume ran again is no news)
+            warn(f"validation {group}: duplicate index {i}: {count(len(runs), 'run')} ({chosen.name}, {', '.join(others)}); "
+                 f"the first that completed, {chosen.name}, is read")
+    missing = [i for i in range(max(by_index) + 1) if i not in by_index] if by_index else []
+    if missing:
+        unread = (f"; {count(unreadable, 'run folder')} under {runs_dir} {'has' if unreadable == 1 else 'have'} no readable "
+                  "run.toml (warned above)") if unreadable else ""
+        warn(f"validation {group}: {count(len(missing), 'run')} missing from the sequence (indices {missing}){unread}")
+    return out
 
 
 def reference_csv(name: str):

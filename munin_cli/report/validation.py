@@ -809,13 +809,9 @@ def _build(protocol, run_dirs, out_dir, *, info, keep_figures, prog, executor=No
         for _ in range(2):
             executor.submit(warm_plots)
     memo_key = analysis_key(protocol, run_dirs)
-    runs = load_runs(run_dirs)
+    runs = load_runs(run_dirs, protocol=protocol)
     if not runs and runs.left_out:
-        raise InputError(f"{protocol}: no run left to analyse: all {len(runs.left_out)} did not complete or are damaged "
-                         "(warned above)")
-    for meta, _, _ in runs:
-        if meta.get("protocol") != protocol:
-            raise InputError(f"run {meta.get('run_id')}: protocol {meta.get('protocol')!r}, expected {protocol!r}")
+        raise InputError(f"{protocol}: no run left to analyse: all {len(runs.left_out)} were left out (warned above)")
     cfg = config_from_runs(protocol, runs)
     _phase(prog, "building the report: analysing", at=0.3)
     result = PROTOCOLS[protocol].analyze(runs, cfg)
