@@ -445,7 +445,7 @@ def _build(cls, data: Any, where: _Where):
     names = {f.name: f for f in dataclasses.fields(cls)}
     if not isinstance(data, Mapping):
         raise _not_table(where, data)
-    unknown = sorted(set(data) - set(names) - {"kind"})
+    unknown = sorted(set(data) - set(names) - ({"kind"} if cls in CONTROLLERS.values() else set()))  # (a controller's tag)
     if unknown:
         raise where.fail(unknown[0], f"one of {', '.join(names)} (unknown key)")
     for name, f in names.items():
@@ -553,18 +553,16 @@ def _check_together(cls, kw: dict[str, Any], where: _Where) -> None:
                 raise where.fail(k, "a number > 0", kw[k])
 
 
-_NESTED: dict[tuple[type, str], Any] = {}
-_NESTED.update(
-    {
-        (RunPlan, "device"): ("one", DevicePlan),
-        (RunPlan, "controller"): ("controller", None),
-        (DevicePlan, "environment"): ("one", EnvironmentPlan),
-        (EnvironmentPlan, "springs"): ("many", Spring),
-        (EnvironmentPlan, "wrenches"): ("many", ScriptedWrench),
-        (EnvironmentPlan, "hands"): ("many", Hand),
-        (EnvironmentPlan, "anchor_moves"): ("many", AnchorMove),
-    }
-)
+#: the fields that are tables (``one``), arrays of tables (``many``) or the controller
+_NESTED: dict[tuple[type, str], Any] = {
+    (RunPlan, "device"): ("one", DevicePlan),
+    (RunPlan, "controller"): ("controller", None),
+    (DevicePlan, "environment"): ("one", EnvironmentPlan),
+    (EnvironmentPlan, "springs"): ("many", Spring),
+    (EnvironmentPlan, "wrenches"): ("many", ScriptedWrench),
+    (EnvironmentPlan, "hands"): ("many", Hand),
+    (EnvironmentPlan, "anchor_moves"): ("many", AnchorMove),
+}
 
 
 def from_dict(data: Any, source: str = "") -> RunPlan:
