@@ -12,7 +12,7 @@ import tomllib
 from pathlib import Path
 
 import pytest
-from conftest import short_mass_protocol
+from conftest import REPO_ROOT as REPO, short_mass_protocol
 
 from munin_cli import logs
 
@@ -171,3 +171,45 @@ def test_the_campaign_report_lists_the_runs_left_out(validation, tmp_path):
     info = tomllib.loads((tmp_path / "rep" / "report.toml").read_text())
     assert {e["run_id"]: e["state"] for e in info["left_out_runs"]} == {killed.name: "unfinished", gone.name: "missing"}
     assert "mass_compare" in built["tables"] and len(built["tables"]["mass_compare"])  # the other runs are compared
+
+
+@pytest.mark.parametrize("protocol", ["step", "spring", "mass"])
+def test_a_report_whose_every_run_is_too_short_is_one_line_and_leaves_no_folder(protocol, run_cli, tmp_path, munin_device):
+    """With --include-unfinished a run that ended early (a device fault after 16 samples) is
+    read, then left out of the protocol's table as too short; when that was every run, the
+    analysis selected columns of an empty table: a traceback (AttributeError, exit 1) and an
+    empty report folder. Now one line naming the protocol, exit 2, no folder."""
+    import re
+
+    import pyarrow.parquet as pq
+
+    from munin_cli.jobs.validation import run_validation
+
+    text = (REPO / "protocols" / f"{protocol}.toml").read_text()
+    subs = {"step": [(r"^axes = \[[^\]]*\]", 'axes = ["x"]'), (r"^kpd_scales = \[[^\]]*\]", "kpd_scales = []"),
+                     (r"^variants = \[[^\]]*\]", 'variants = ["full"]')],
+            "spring": [(r"^axes = \[[^\]]*\]", 'axes = ["x"]')],
+            "mass": [(r"^md_kg = \[[^\]]*\]", "md_kg = [1.0]"), (r"^duration_s = [0-9.]+ ", "duration_s = 2 ")]}[protocol]
+    for pat, rep in subs:
+        text, n = re.subn(pat, rep, text, count=1, flags=re.M)
+        assert n == 1, pat
+    pf = tmp_path / f"{protocol}.toml"
+    pf.write_text(text)
+    d = tmp_path / "d"
+    run_validation(protocol, munin_device, d, tmp_path / "r", profile="ideal", protocol_file=pf, progress=False)
+    runs = sorted((d / "runs").iterdir())
+    for r in runs:  # each run cut after 16 samples by a device fault
+        parts = logs.part_files(r)
+        table = pq.read_table(parts[0]).slice(0, 16)
+        for f in parts:
+            f.unlink()
+        pq.write_table(table, parts[0])
+        meta = logs.read_meta(r)
+        meta.update(end_reason="device_fault", n_samples=16, n_parts=1, exit_code=1)
+        logs.write_run_toml(r, meta)
+    before = sorted((tmp_path / "r").iterdir())
+    res = run_cli("--data-dir", d, "--reports-dir", tmp_path / "r", "report", runs[0].name, "--include-unfinished")
+    assert res.exit_code == 2, res.stderr
+    errors = [ln for ln in res.stderr.splitlines() if ln.startswith("munin: error:")]
+    assert len(errors) == 1 and f"{protocol}: no run left to analyse" in errors[0] and "Traceback" not in res.stderr, res.stderr
+    assert sorted((tmp_path / "r").iterdir()) == before

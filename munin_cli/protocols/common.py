@@ -308,6 +308,15 @@ def saturated_mask(df: pd.DataFrame) -> np.ndarray:
 _INCLUDE_UNFINISHED: contextvars.ContextVar[bool] = contextvars.ContextVar("munin_include_unfinished", default=False)
 
 
+def no_run_left(protocol: str, n_runs: int, table: str) -> InputError:
+    """The error of an analysis whose every run was left out of its table ``table`` (each
+    warned about with the reason): with --include-unfinished a run that ended early is read,
+    and then found too short. One line, exit 2 (it was a traceback: the empty table has no
+    columns to select by)."""
+    return InputError(f"{protocol}: no run left to analyse: {'the run was' if n_runs == 1 else f'all {n_runs} runs were'} "
+                      f"left out of the {table} table (warned above)")
+
+
 @contextlib.contextmanager
 def including_unfinished(on: bool = True):
     """Within this block :func:`load_runs` keeps unfinished and damaged runs (with a warning)."""

@@ -36,7 +36,7 @@ import numpy as np
 import pandas as pd
 
 from munin_cli.errors import warn
-from munin_cli.protocols.common import AXES, POSE_COLUMNS, ProtocolResult, Reader, read_protocol_file, repeats_and_compare, segment
+from munin_cli.protocols.common import AXES, POSE_COLUMNS, ProtocolResult, Reader, no_run_left, read_protocol_file, repeats_and_compare, segment
 from munin_cli.plan import RunPlan
 from munin_cli.protocols.stats import MinDifference, summarize
 from munin_cli.protocols.coverage import tick_indices, window_coverage
@@ -312,6 +312,8 @@ def analyze(runs: Sequence[tuple[dict, pd.DataFrame, RunPlan]], cfg: MassConfig 
             "repeat": int(lab.get("repeat", 0)),
             "run_id": meta.get("run_id", ""),
         })
+    if not rows:
+        raise no_run_left(NAME, len(runs), "mass")
     per_run = pd.DataFrame(rows)
     table = summarize(per_run, KEYS, QUANTITIES)
     # the thesis' layout: one row per Md, x and y side by side

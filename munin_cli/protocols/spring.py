@@ -31,6 +31,7 @@ import pandas as pd
 from munin_cli.errors import InputError, warn
 from munin_cli.protocols.common import (
     AXES,
+    no_run_left,
     POSE_COLUMNS,
     W_HAT_COLUMNS,
     W_TRUE_COLUMNS,
@@ -217,6 +218,8 @@ def analyze(runs: Sequence[tuple[dict, pd.DataFrame, RunPlan]], cfg: SpringConfi
                 "repeat": int(spec.labels.get("repeat", 0)),
                 "run_id": meta.get("run_id", ""),
             })
+    if not rows:
+        raise no_run_left(NAME, len(runs), "static-force")
     per_run = pd.DataFrame(rows)
     table = summarize(per_run, KEYS, QUANTITIES)
     return ProtocolResult(NAME, {"static_force": table, "static_force_runs": per_run,

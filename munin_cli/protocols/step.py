@@ -42,6 +42,7 @@ from munin_cli.protocols.stats import MinDifference, summarize
 from munin_cli.protocols.coverage import tick_indices, window_coverage
 from munin_cli.protocols.common import (
     AXES,
+    no_run_left,
     PDOT_HAT_COLUMNS,
     POSE_COLUMNS,
     REF_COLUMNS,
@@ -327,6 +328,8 @@ def analyze(runs: Sequence[tuple[dict, pd.DataFrame, RunPlan]], cfg: StepConfig)
         row["run_id"] = meta.get("run_id", "")
         row["friction_compensation_active"] = bool(spec.controller.friction_compensation and meta.get("friction_table"))
         rows.append(row)
+    if not rows:
+        raise no_run_left(NAME, len(runs), "step")
     per_run = pd.DataFrame(rows)
     steps = summarize(per_run, KEYS, QUANTITIES)
     if len(per_run):
