@@ -543,9 +543,51 @@ def make_executor(workers: int | None = None, scheduler: str | None = None):
     if n == 1:
         return contextlib.nullcontext(None)
     import multiprocessing
+
+    return local_pool_class()(max_workers=n, mp_context=multiprocessing.get_context("spawn"))
+
+
+_LOCAL_POOL: list = []
+
+
+def local_pool_class():
+    """The class of :func:`make_executor`'s local pools (made on first use: a command without
+    a pool does not import concurrent.futures' process pool)."""
+    if _LOCAL_POOL:
+        return _LOCAL_POOL[0]
     from concurrent.futures import ProcessPoolExecutor
 
-    return ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn"))
+    class LocalPool(ProcessPoolExecutor):
+        """The local process pool of :func:`make_executor`: Ctrl-C is the parent's alone.
+
+        A terminal sends Ctrl-C to the whole process group, worker processes included: a
+        worker still importing printed a traceback, and the pool finished every queued run
+        before the command could stop. So entering the pool starts its workers with SIGINT
+        ignored (they inherit that, and Python then installs no KeyboardInterrupt handler),
+        and leaving it by Ctrl-C cancels the runs still queued (the running ones end with
+        their run; nothing of theirs is written)."""
+
+        def __enter__(self):
+            import signal
+            import threading
+
+            if threading.current_thread() is threading.main_thread():
+                old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+                try:  # one trivial task per worker starts them all now
+                    for _ in range(self._max_workers):
+                        self.submit(int)
+                finally:
+                    signal.signal(signal.SIGINT, old)
+            return self
+
+        def __exit__(self, exc_type, exc, tb):
+            if exc_type is not None and issubclass(exc_type, KeyboardInterrupt):
+                self.shutdown(wait=False, cancel_futures=True)
+                return False
+            return super().__exit__(exc_type, exc, tb)
+
+    _LOCAL_POOL.append(LocalPool)
+    return LocalPool
 
 
 def rerun(run_dir: str | Path, data_dir: str | Path, **kwargs) -> RunResult:

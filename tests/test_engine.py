@@ -348,3 +348,63 @@ def test_a_device_files_own_profiles_are_accepted_everywhere(run_cli, tmp_path):
         r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", *cmd, "--device", str(dev), "--profile", "wet")
         assert r.exit_code == 2, (cmd, r.stderr)
         assert r.stderr.strip().splitlines()[-1].endswith("expected one of ideal, realistic, cable-replaced, dry, got 'wet'"), (cmd, r.stderr)
+
+
+def _sigint_disposition():
+    import signal
+
+    return signal.getsignal(signal.SIGINT) == signal.SIG_IGN
+
+
+def test_a_local_pools_workers_leave_ctrl_c_to_the_parent():
+    """Every local pool (make_executor: validate, campaign, explore-limits, compare-designs):
+    its workers start with SIGINT ignored, so a terminal's Ctrl-C (sent to the whole process
+    group) does not print a worker's traceback from its imports; leaving the pool by Ctrl-C
+    cancels the queued runs. (explore-limits and compare-designs had neither: the guard was
+    written around the pool by two commands only.)"""
+    import time
+
+    from munin_cli.engine import make_executor
+
+    with make_executor(workers=2) as ex:
+        assert ex.submit(_sigint_disposition).result() is True
+    queued = []
+    with pytest.raises(KeyboardInterrupt):
+        with make_executor(workers=2) as ex:
+            queued = [ex.submit(time.sleep, 0.2) for _ in range(20)]
+            raise KeyboardInterrupt
+    t0 = time.time()  # (the pool's manager thread cancels them after the shutdown)
+    while time.time() - t0 < 10 and not all(f.done() for f in queued):
+        time.sleep(0.05)
+    assert sum(f.cancelled() for f in queued) >= 15
+
+
+def test_ctrl_c_while_explore_limits_starts_its_pool_is_one_line(tmp_path):
+    """Ctrl-C to the process group just after the workers were spawned (still importing):
+    one 'munin: interrupted' line, exit 130, no worker traceback."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    cmd = [sys.executable, "-m", "munin_cli", "--data-dir", str(tmp_path / "d"), "--reports-dir", str(tmp_path / "r"),
+           "explore-limits", "--md", "1,2", "--rays", "8", "--steps", "3", "--no-activate", "--workers", "2"]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True, cwd=REPO_ROOT,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        t0 = time.time()
+        while time.time() - t0 < 60 and p.poll() is None:
+            kids = Path(f"/proc/{p.pid}/task/{p.pid}/children").read_text().split()
+            if len(kids) >= 2:  # (the resource tracker and the first worker at least)
+                break
+            time.sleep(0.01)
+        assert p.poll() is None, "finished before it could be interrupted"
+        time.sleep(0.05)
+        os.killpg(p.pid, signal.SIGINT)
+        _, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+    assert p.returncode == 130, err
+    assert "Traceback" not in err and err.strip().splitlines()[-1].startswith("munin: interrupted"), err
