@@ -250,3 +250,38 @@ def test_bad_protocol_is_exit_2(run_cli, tmp_path):
     assert r.stderr.startswith("munin: error: RUN_OR_REPORT: ") and "neither a report folder that munin report rebuilds (no report.toml" in r.stderr, r.stderr
     # a finished report of a kind it does not rebuild: said so (it said only "a build that did not finish")
     assert "bandwidth, admittance, friction or observer report is written again by its command" in r.stderr, r.stderr
+
+
+def test_an_interrupted_rebuild_in_place_leaves_the_report_as_it_was(built, tmp_path, monkeypatch):
+    """Ctrl-C while `munin report FOLDER` rebuilt a report in place left the new tables beside
+    the old report.md, report.toml and figures. Now the rebuild is made beside the folder and
+    moved in at its end: interrupted after the new tables and figures are written, every file
+    of the folder is as before, nothing is left beside it, and the line says so. A rebuild
+    that finishes replaces the files (and leaves nothing beside the folder either)."""
+    import shutil
+
+    from munin_cli.commands.report import regenerate
+    from munin_cli.jobs.interrupts import Interrupted
+    from munin_cli.report import validation as rv
+
+    d, out = built
+    rep = tmp_path / "rep"
+    shutil.copytree(out["spring"]["report"], rep)
+    (rep / "steps_note.txt").write_text("a file of the lab's own\n")
+    before = {f.name: f.read_bytes() for f in rep.iterdir()}
+    real = rv.build
+
+    def build_then_ctrl_c(protocol, run_dirs, out_dir, **kw):
+        real(protocol, run_dirs, out_dir, **kw)  # every table and figure written, then Ctrl-C
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(rv, "build", build_then_ctrl_c)
+    with pytest.raises(Interrupted, match="is unchanged"):
+        regenerate(str(rep), d / "runs", d / "reports")
+    assert {f.name: f.read_bytes() for f in rep.iterdir()} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["rep"]
+    monkeypatch.setattr(rv, "build", real)
+    (rep / "static_force.csv").write_text("stale\n")
+    regenerate(str(rep), d / "runs", d / "reports")
+    assert (rep / "static_force.csv").read_bytes() == before["static_force.csv"]  # rebuilt
+    assert (rep / "steps_note.txt").exists() and sorted(p.name for p in tmp_path.iterdir()) == ["rep"]

@@ -34,31 +34,58 @@ def _check_out(out: Path | None) -> None:
 def _build(rv, protocol: str, run_dirs, dest: Path, info: dict, *, created: bool) -> dict:
     """``rv.build`` with the runs that did not complete or are damaged left out (warned about,
     listed in report.toml ``left_out``) unless --include-unfinished; a failure of the analysis
-    removes a report folder made for it and is one line (exit 2), never a traceback."""
+    removes a report folder made for it and is one line (exit 2), never a traceback.
+
+    A report folder that exists (``created`` False: rebuilt in place, or --out an existing
+    folder) is built in a hidden folder beside it and its files moved in at the end, report.toml
+    last: a Ctrl-C or a failure before leaves the old report as it was (it left new tables
+    beside the old report.md, report.toml and figures, nothing saying so)."""
+    import os
     import shutil
 
     from munin_cli.errors import MuninError
+    from munin_cli.jobs.interrupts import Interrupted
+    from munin_cli.report.common import REPORT_FILE, read_report_toml, write_report_toml
+
+    work = dest if created else dest.parent / f".{dest.name}.building-{os.getpid()}"
+    if not created:
+        shutil.rmtree(work, ignore_errors=True)
+
+    def drop():
+        shutil.rmtree(work, ignore_errors=True)
 
     try:
-        built = rv.build(protocol, run_dirs, dest, info=info)
+        built = rv.build(protocol, run_dirs, work, info=info)
+        kept = set(built.get("runs", []))
+        left = [str(d) for d in run_dirs if Path(d).name not in kept]
+        if left:
+            rinfo = read_report_toml(work)
+            rinfo["left_out"] = left
+            write_report_toml(work, rinfo)
+            built["left_out"] = left
     except MuninError:
-        if created:
-            shutil.rmtree(dest, ignore_errors=True)
+        drop()
         raise
     except (ArithmeticError, LookupError, ValueError, TypeError) as exc:
-        if created:
-            shutil.rmtree(dest, ignore_errors=True)
+        drop()
         raise InputError(f"RUN_OR_REPORT: the {protocol} runs cannot be analysed ({type(exc).__name__}: {exc}); "
                          "a cut-short or damaged run is the usual cause (leave out --include-unfinished)") from None
-    kept = set(built.get("runs", []))
-    left = [str(d) for d in run_dirs if Path(d).name not in kept]
-    if left:
-        from munin_cli.report.common import read_report_toml, write_report_toml
+    except KeyboardInterrupt:
+        drop()
+        raise Interrupted(f"report: no report written (the folder {dest} was removed)" if created
+                          else f"report: the report in {dest} is unchanged") from None
+    if not created:
+        from munin_cli.logs import fsync_dir
 
-        rinfo = read_report_toml(dest)
-        rinfo["left_out"] = left
-        write_report_toml(dest, rinfo)
-        built["left_out"] = left
+        dest.mkdir(parents=True, exist_ok=True)
+        names = sorted(os.listdir(work), key=lambda n: n == REPORT_FILE)  # report.toml last: it says the report is whole
+        for name in names:
+            if (work / name).is_dir() and (dest / name).is_dir():
+                shutil.rmtree(dest / name)
+            os.replace(work / name, dest / name)
+        fsync_dir(dest)
+        drop()
+    built["dir"] = dest
     return built
 
 
