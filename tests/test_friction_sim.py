@@ -25,6 +25,8 @@ from munin_cli.sim.profiles import load_profile
 
 from test_friction_protocol import SHORT
 
+REPO = Path(__file__).resolve().parents[1]
+
 
 @pytest.fixture(scope="module")
 def ident(tmp_path_factory):
@@ -242,3 +244,48 @@ def test_a_subset_of_joints_is_identified_and_the_rest_get_zero_friction(tmp_pat
                 "--profile", "realistic", "--duration", "0.3", "--no-report", "--json")
     assert r.exit_code == 0, r.stderr
     assert json.loads(r.stdout.strip().splitlines()[-1])["friction_table"] == out["table_id"]
+
+
+def test_ctrl_c_while_the_report_is_written_keeps_the_active_table_and_says_how_to_finish(tmp_path, monkeypatch, run_cli):
+    """identify-friction stored the table, made it active and then wrote its report: a Ctrl-C
+    in the report left an active table with an empty report folder, and the line told the
+    operator to look at `friction list` (where the table looked like any other). Now the
+    report is written before the table is made active: interrupted there, the active table is
+    unchanged, no half report is left, the line names the stored table and `munin friction
+    report ID` writes its report."""
+    from munin_cli import friction_store
+    from munin_cli.commands.common import DeviceSpec
+    from munin_cli.context import Context
+    from munin_cli.jobs.friction import identify_friction
+    from munin_cli.jobs.interrupts import Interrupted
+    from munin_cli.model.params import load_device
+    from munin_cli.report import friction as rf
+
+    text = (REPO / "protocols" / "friction.toml").read_text()
+    text = text.replace("runs = 3 ", "runs = 2 ").replace(
+        "speeds_rad_s = [0.02, 0.04, 0.09, 0.12, 0.16, 0.21, 0.27, 0.35, 0.45, 0.6, 0.8, 1.05, 1.4, 1.8]",
+        "speeds_rad_s = [0.09, 0.27, 0.8, 1.4]")
+    pf = tmp_path / "friction_short.toml"
+    pf.write_text(text)
+    ctx = Context(data_dir=tmp_path / "d", reports_dir=tmp_path / "r")
+    real = rf.write_table_report
+
+    def ctrl_c_in_the_report(st, reports_dir):
+        out = rf.table_report_dir(st, reports_dir)
+        out.mkdir(parents=True)
+        (out / "table.csv").write_text("half\n")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(rf, "write_table_report", ctrl_c_in_the_report)
+    params = load_device(REPO / "data" / "devices" / "munin.toml")
+    with pytest.raises(Interrupted) as exc:
+        identify_friction(ctx, DeviceSpec(backend="sim", params=params), pf, profile="realistic", progress=False)
+    tables = [p.name for p in ctx.friction_dir.iterdir() if p.is_dir()]
+    assert len(tables) == 1 and f"table {tables[0]} stored, not made active" in str(exc.value)
+    assert f"`munin friction report {tables[0]}`" in str(exc.value)
+    assert friction_store.active_id(ctx.friction_dir) in (None, "")  # as before the identification
+    assert not (tmp_path / "r" / "friction" / tables[0]).exists()
+    monkeypatch.setattr(rf, "write_table_report", real)
+    r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "friction", "report", tables[0])
+    assert r.exit_code == 0, r.stderr
+    assert (tmp_path / "r" / "friction" / tables[0] / "friction.md").is_file() and "report" in r.stdout

@@ -97,7 +97,7 @@ def register(app: typer.Typer) -> None:
         typer.echo(f"report: {out['report']}")
         typer.echo(f"{count(len(out['runs']), 'run')}, {out['simulated_s']:.1f} s of motion in {out['wall_s']:.1f} s")
 
-    fr = typer.Typer(help="Friction tables: list, compare, activate.", no_args_is_help=True)
+    fr = typer.Typer(help="Friction tables: list, compare, report, activate.", no_args_is_help=True)
     app.add_typer(fr, name="friction")
 
     @fr.command("list")
@@ -164,6 +164,22 @@ def register(app: typer.Typer) -> None:
                 f"{c['n_flagged']}/{c['n_velocities']} velocities flagged"
             )
         typer.echo(f"report: {out['report']}")
+
+    @fr.command("report")
+    def report_cmd(
+        ctx: typer.Context,
+        table: Annotated[str, typer.Argument(help="Table id, unique id prefix or folder.")],
+    ) -> None:
+        """Write the report of a stored friction table again (figures per joint, table.csv,
+        friction.md under <reports-dir>/friction/<table-id>/), e.g. after identify-friction
+        was interrupted while writing it."""
+        from munin_cli import friction_store
+        from munin_cli.report.friction import write_table_report
+
+        context = ctx_obj(ctx)
+        st = friction_store.load(context.friction_dir, table)
+        rep = write_table_report(st, context.reports_dir)
+        typer.echo(f"friction table {st.id}: report {rep['markdown']}")
 
     @fr.command("activate")
     def activate_cmd(

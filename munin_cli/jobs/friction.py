@@ -154,6 +154,8 @@ def identify_friction(
         try:
             out = _store_and_report(context, spec, protocol, protocol_path, fplan, logs_in, run_dirs, run_ids, profile=profile, seed=seed,
                                     tag=tag, activate=activate, write_report=write_report, wall0=wall0)
+        except Interrupted:
+            raise
         except KeyboardInterrupt:
             raise Interrupted(f"identify-friction: all {len(plans)} runs complete under {context.runs_dir}, interrupted while the "
                               "table or its report was written; run `munin friction list` to see whether the table was stored, "
@@ -200,6 +202,20 @@ def _store_and_report(context, spec, protocol, protocol_path, fplan, logs_in, ru
         **result.meta(),
     }
     stored = friction_store.save_table(context.friction_dir, result.table, meta, points=result.points, tag=tag)
+    report = None
+    if write_report:  # before the table is made active: a Ctrl-C here leaves the active table as it was
+        from munin_cli.report.friction import table_report_dir, write_table_report
+
+        try:
+            report = write_table_report(stored, context.reports_dir)
+        except KeyboardInterrupt:
+            import shutil
+
+            shutil.rmtree(table_report_dir(stored, context.reports_dir), ignore_errors=True)
+            raise Interrupted(f"identify-friction: all {len(run_dirs)} runs complete under {context.runs_dir} and the table "
+                              f"{stored.id} stored{', not made active' if activate else ''}; interrupted while its report was "
+                              f"written (none kept): `munin friction report {stored.id}` writes it"
+                              + (f", `munin friction activate {stored.id}` makes the table active" if activate else "")) from None
     before = None  # the table this one replaces as the active one ("" none; None not known: an unreadable marker)
     if activate:
         try:
@@ -207,11 +223,6 @@ def _store_and_report(context, spec, protocol, protocol_path, fplan, logs_in, ru
         except InputError:
             before = None
         stored = friction_store.activate(context.friction_dir, stored.path)
-    report = None
-    if write_report:
-        from munin_cli.report.friction import write_table_report
-
-        report = write_table_report(stored, context.reports_dir)
     return {
         "table": str(stored.path),
         "table_id": stored.id,

@@ -174,9 +174,14 @@ def table_markdown(st: StoredTable) -> str:
     return "\n".join(lines)
 
 
+def table_report_dir(st: StoredTable, reports_dir: str | Path) -> Path:
+    """Where the report of table ``st`` goes: ``<reports_dir>/friction/<table-id>/``."""
+    return Path(reports_dir) / "friction" / st.id
+
+
 def write_table_report(st: StoredTable, reports_dir: str | Path) -> dict[str, Any]:
-    """Write the report of one table under ``<reports_dir>/friction/<table-id>/``."""
-    out = Path(reports_dir) / "friction" / st.id
+    """Write the report of one table under :func:`table_report_dir`."""
+    out = table_report_dir(st, reports_dir)
     out.mkdir(parents=True, exist_ok=True)
     pngs = []
     from munin_cli.report.common import save_figure
