@@ -120,8 +120,10 @@ def test_homing_sequence_on_the_lockstep_simulator(params, profile, p0, tmp_path
     assert np.allclose(df[["p_true_x_m", "p_true_y_m"]].to_numpy()[-1], 0.0, atol=2e-3)
 
 
-def test_homing_locates_a_handle_that_was_not_parked(params, tmp_path):
-    p0 = (0.3, 0.05, -0.05)
+# (0.27, -0.037, -0.036) and (0.35, -0.047, -0.046): where an interrupted homing left the
+# handle on the emulator; the search from the parking pose alone ended in a local minimum there
+@pytest.mark.parametrize("p0", [(0.3, 0.05, -0.05), (0.27, -0.037, -0.036), (0.35, -0.047, -0.046)])
+def test_homing_locates_a_handle_that_was_not_parked(params, tmp_path, p0):
     _, res = _sim_homing(params, tmp_path, "realistic", p0)
     from munin_cli import logs
 

@@ -275,12 +275,24 @@ def signed_bar_residual_m(params: DeviceParams, q_rad) -> float:
     return math.hypot(DB[0] - DA[0], DB[1] - DA[1]) - 2.0 * g.ee_half_length
 
 
+#: a located start pose is accepted when the handle-length mismatch of the motion is below this
+#: rms [m] (and the pose lies in the workspace)
+LOCATE_RMS_M = 2e-4
+
+
 def locate_start_pose(params: DeviceParams, dq_rad: np.ndarray, guess) -> tuple[np.ndarray, float]:
     """The pose ``p_s`` the mechanism started from, given the relative joint motions
     ``dq_rad`` (n, 4) (encoder differences from the start, exact up to quantization) of a
     motion through varied configurations: every configuration ``ik(p_s) + dq_k`` must
-    assemble, so ``p_s`` minimises the squared handle-length mismatches (least squares,
-    starting at ``guess``). Returns ``(p_s, rms mismatch [m])``."""
+    assemble, so ``p_s`` minimises the squared handle-length mismatches (least squares).
+    Returns ``(p_s, rms mismatch [m])``.
+
+    Started at ``guess`` (the parking pose), then, while the mismatch is above
+    :data:`LOCATE_RMS_M`, from the points of a 3 x 3 x 3 grid of the workspace box (at 0 and
+    +-60 % of each half range, nearest the guess first): from a handle resting at (0.27 rad,
+    -37 mm, -36 mm), where an interrupted homing left it, the search from the parking pose
+    alone ended in a local minimum (0.30 mm rms at (0.157 rad, 5.6 mm, -6.8 mm)) and homing
+    refused. The first start that fits is kept, else the best fit."""
     from scipy.optimize import least_squares
 
     from munin_cli.model.kinematics import AssemblyError, ik
@@ -301,8 +313,20 @@ def locate_start_pose(params: DeviceParams, dq_rad: np.ndarray, guess) -> tuple[
                 out[k] = 0.05
         return out
 
-    r = least_squares(residuals, np.asarray(guess, dtype=float), x_scale=scale, xtol=1e-10, ftol=1e-12, max_nfev=200)
-    return r.x, float(np.sqrt(np.mean(r.fun**2)))
+    guess = np.asarray(guess, dtype=float)
+    c = np.array([0.5 * (lo + hi) for lo, hi in (ws.theta, ws.x, ws.y)])
+    h = 0.6 * np.array([0.5 * (hi - lo) for lo, hi in (ws.theta, ws.x, ws.y)])
+    grid = [c + h * np.array([a, b, d]) for a in (-1, 0, 1) for b in (-1, 0, 1) for d in (-1, 0, 1)]
+    grid.sort(key=lambda p: float(np.sum(((p - guess) / scale) ** 2)))
+    best = None
+    for start in [guess, *grid]:
+        r = least_squares(residuals, start, x_scale=scale, xtol=1e-10, ftol=1e-12, max_nfev=200)
+        rms = float(np.sqrt(np.mean(r.fun**2)))
+        if best is None or rms < best[1]:
+            best = (r.x, rms)
+        if rms < LOCATE_RMS_M and ws.contains(r.x):
+            return r.x, rms
+    return best
 
 
 def _loop(u: float) -> np.ndarray:

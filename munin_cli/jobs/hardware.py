@@ -120,7 +120,7 @@ def homing_runs(params, device_plan, data_dir: Path, fields: dict, *, confirm=No
     the start pose is solved with the motors off). ``device_plan``: a :class:`DevicePlan` with
     ``homed = False`` (hardware, or the simulator with its limit switches). Returns the legs'
     result (offsets, counts at the switches, residual), the located start pose, both runs."""
-    from munin_cli.device.homing import locate_start_pose
+    from munin_cli.device.homing import LOCATE_RMS_M, locate_start_pose
     from munin_cli.engine import Stores, execute
     from munin_cli.model.kinematics import AssemblyError, fk, ik
     from munin_cli.plan import HomingPlan, RunPlan
@@ -141,7 +141,7 @@ def homing_runs(params, device_plan, data_dir: Path, fields: dict, *, confirm=No
     counts0 = np.asarray(loc["counts0"], dtype=float)
     rpc = 1.0 / counts_per_rad(params)
     p_s, rms = locate_start_pose(params, np.asarray(loc["samples"]), np.asarray(park))  # the motors are off
-    if not (rms < 2e-4 and ws.contains(p_s)):
+    if not (rms < LOCATE_RMS_M and ws.contains(p_s)):
         raise SafetyStop(
             f"homing: could not locate the handle from its motion (handle-length mismatch {rms * 1e3:.2f} mm rms, start pose "
             f"estimate {np.round(p_s, 4).tolist()}); park it at {list(park)} and run `munin home` again (log {r1.run_dir})")
