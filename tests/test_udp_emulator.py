@@ -732,6 +732,11 @@ def test_fitness_verdict_on_known_figures():
     # a real-time host: fit, nothing to say; exactly at the thresholds is still fit
     ok = fitness_verdict({"ticks": 10000, "jitter_p99_s": 40e-6, "jitter_max_s": 300e-6, "missed_deadlines": 0}, good_rt, good_sys)
     assert ok.fit and ok.failed == [] and ok.warnings == [] and ok.advice == []
+    # a session the device's watchdog stopped is never fit, and the verdict line says why
+    wd = fitness_verdict({"ticks": 10000, "jitter_p99_s": 40e-6, "jitter_max_s": 300e-6, "missed_deadlines": 0}, good_rt, good_sys,
+                         watchdog_stop=True)
+    assert not wd.fit and len(wd.failed) == 1 and "watchdog stopped the session" in wd.failed[0]
+    assert "fit for hardware sessions: NO" in wd.lines()[0] and "watchdog stopped the session" in wd.lines()[0]
     edge = fitness_verdict({"ticks": 10000, "jitter_p99_s": 250e-6, "jitter_max_s": 2e-3, "missed_deadlines": 100}, good_rt, good_sys)
     assert edge.fit and edge.warnings == [] and edge.figures["missed_fraction"] == pytest.approx(0.01)
     # one more late tick than 1 %: unfit and warned
@@ -840,6 +845,7 @@ def test_watchdog_stop_of_a_session_says_what_to_check(params, tmp_path):
         emu.stop()
     assert p.returncode == 1, err + emulator_info(emu)
     assert "hold: watchdog after" in err and "device watchdog expired" in err
+    assert "fit for hardware sessions: NO" in err and "watchdog stopped the session" in err, err  # never 'fit' after it
     # what to check: the real-time setup, the watchdog setting and the emulator's option
     assert "real-time setup" in err and "--watchdog-ms" in err and "`munin hold`" in err, err
     meta, _ = _run_meta(tmp_path)
@@ -878,6 +884,29 @@ def test_hold_stopped_by_an_estop_ends_in_the_error_format_without_a_nan_verdict
     assert "nan" not in err.lower() and "fit for hardware sessions" not in err and "no tick ran" in err, err
     meta, _ = _run_meta(tmp_path)
     assert meta["end_reason"] == "device_fault"
+
+
+def test_a_host_stall_that_trips_the_watchdog_counts_in_the_timing(params):
+    """The tick whose state shows the watchdog a host stall tripped is timed: the session stops
+    on it without commanding it, and its period (the stall) was missing from the timing, so
+    `munin hold` judged a machine fit after a 300 ms stall that the watchdog stopped."""
+    emu = _emulator(params, seed=27, watchdog_s=0.005, wait_for_host=False)
+    dev = UdpDevice(params, *emu.address, require_homing=False, realtime=False, timeout_s=1.0)
+    try:
+        dev.read()
+        dev.command([0.0] * 4)
+        dev.enable()
+        for _ in range(20):
+            dev.read()
+            dev.command([0.0] * 4)
+        time.sleep(0.1)  # the host stalls 100 ms: the 5 ms watchdog trips
+        sample = dev.read()
+        assert sample.status.watchdog, emulator_info(emu)
+        t = dev.run_metadata()["timing"]
+        assert t["ticks"] == 21 and t["jitter_max_s"] > 0.09 and t["missed_deadlines"] >= 1, t
+    finally:
+        dev.close()
+        emu.stop()
 
 
 def test_reply_timeout_message_tells_a_host_stall_from_a_silent_device(params):

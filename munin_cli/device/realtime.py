@@ -529,6 +529,10 @@ FIT_THRESHOLDS = {"jitter_p99_s": 250e-6, "jitter_max_s": 2e-3, "missed_fraction
 MISSED_WARN_FRACTION = 0.01
 
 
+#: the failure of a session the device's watchdog stopped (:func:`fitness_verdict`)
+WATCHDOG_FAILED = "the device's watchdog stopped the session (no command from this host reached it in time)"
+
+
 @dataclass(frozen=True)
 class Verdict:
     """:func:`fitness_verdict`'s answer."""
@@ -561,7 +565,8 @@ def fitness_lines(v: dict, prefix: str = "") -> list[str]:
     head = (
         f"{prefix}fit for hardware sessions: {'yes' if v['fit'] else 'NO'} (jitter p99 {v['jitter_p99_s'] * 1e6:.0f} us "
         f"[limit {th['jitter_p99_s'] * 1e6:.0f}], max {v['jitter_max_s'] * 1e6:.0f} us [limit {th['jitter_max_s'] * 1e6:.0f}], "
-        f"missed deadlines {v['missed_fraction'] * 100:.2f} % [limit {th['missed_fraction'] * 100:.0f} %] over {int(v['ticks'])} ticks)"
+        f"missed deadlines {v['missed_fraction'] * 100:.2f} % [limit {th['missed_fraction'] * 100:.0f} %] over {int(v['ticks'])} ticks"
+        + ("; " + WATCHDOG_FAILED if WATCHDOG_FAILED in v.get("failed", ()) else "") + ")"
     )
     out = [head]
     out += [f"{prefix}warning: {w}" for w in v.get("warnings", [])]
@@ -613,13 +618,16 @@ def system_facts() -> dict:
     return facts
 
 
-def fitness_verdict(timing: dict, realtime: dict | None = None, facts: dict | None = None, *, load_excluded: float = 1.0) -> Verdict:
+def fitness_verdict(timing: dict, realtime: dict | None = None, facts: dict | None = None, *, load_excluded: float = 1.0,
+                    watchdog_stop: bool = False) -> Verdict:
     """Is this machine fit for hardware sessions? ``timing``: a :func:`timing_summary` of the
     host loop (``ticks``, ``jitter_p99_s``, ``jitter_max_s``, ``missed_deadlines``);
     ``realtime``: :meth:`RealtimeReport.as_dict` of that loop; ``facts``: :func:`system_facts`.
     Pure: fit iff every figure is within :data:`FIT_THRESHOLDS`; a warning when more than
     :data:`MISSED_WARN_FRACTION` of the ticks missed their deadline; advice for what the report
-    and the facts show is missing (``load_excluded``: the load the session itself adds)."""
+    and the facts show is missing (``load_excluded``: the load the session itself adds).
+    ``watchdog_stop``: the device's watchdog ended the session (no command in time): never fit,
+    whatever the figures (that stall is what the verdict is there to catch)."""
     realtime = realtime or {}
     facts = facts or {}
     ticks = int(timing.get("ticks", 0) or 0)
@@ -637,6 +645,8 @@ def fitness_verdict(timing: dict, realtime: dict | None = None, facts: dict | No
         name, scale, unit = names[key]
         if not v <= lim:  # NaN (no ticks) fails too
             failed.append(f"{name} {v * scale:.{2 if unit == '%' else 0}f} {unit} > {lim * scale:.0f} {unit}")
+    if watchdog_stop:
+        failed.append(WATCHDOG_FAILED)
     warnings = []
     if ticks == 0:
         warnings.append("no ticks were timed (the session did not run): no verdict possible")

@@ -377,7 +377,11 @@ class UdpDevice(HapticDevice):
             silent = perf() - self._t_state
             waiting = self._count_waiting()
             if waiting:
-                # the device did send: this host did not run its loop in time
+                # the device did send: this host did not run its loop in time (the stalled
+                # tick counts in the timing, as the one that saw the watchdog below)
+                if self._enabled:
+                    self.timer.start()
+                    self._last_timing = self.timer.end()
                 self.end_detail = (
                     f"no state from {self.url} handled for {self.timeout_s * 1e3:.0f} ms: run stopped {silent * 1e3:.1f} ms after "
                     f"the last state (seq {last}) although {waiting} newer states were waiting: this host stalled, not the device; "
@@ -400,6 +404,9 @@ class UdpDevice(HapticDevice):
             self._enabled = False  # the device disabled itself; the status says why
             if st.watchdog and not (st.estop or st.fault):
                 self.end_detail = f"device watchdog expired: {watchdog_advice(self.url)}"
+            # the session stops on this state without commanding it: end its tick here, so
+            # that the stall before it (the watchdog's cause, as a rule) is in the timing
+            self._last_timing = self.timer.end()
         return self._sample(st)
 
     def _check_echo(self, st: wire.State) -> None:

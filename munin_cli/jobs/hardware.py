@@ -96,7 +96,8 @@ def hold_session(spec, context, *, duration_s: float, yes: bool, tag: str | None
     if hw.get("timing"):
         from munin_cli.device.realtime import fitness_verdict, system_facts
 
-        hw["fitness"] = fitness_verdict(hw["timing"], hw.get("realtime"), system_facts()).as_dict()
+        hw["fitness"] = fitness_verdict(hw["timing"], hw.get("realtime"), system_facts(),
+                                        watchdog_stop=res.end_reason == "watchdog").as_dict()
         meta = logs.read_meta(res.run_dir)
         meta.setdefault("hardware", {})["fitness"] = hw["fitness"]
         logs.write_run_toml(res.run_dir, meta)
