@@ -737,6 +737,22 @@ def test_simulator_only_options_given_with_a_hardware_device_are_named_in_a_warn
     assert "munin: warning: --workers: goes with the simulator; ignored on udp://127.0.0.1:9" in r.stderr, r.stderr
 
 
+def test_scheduler_given_with_a_hardware_device_is_ignored_as_its_warning_says(run_cli, tmp_path):
+    """--scheduler on a hardware validation, campaign or explore-limits: warned "ignored", then
+    the command connected to the Dask scheduler anyway and failed on it after 10 s (exit 2).
+    Now no executor is made on hardware: the command goes on to the device (none answers at
+    the address here: it stops on the link, exit 1)."""
+    base = ("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r")
+    sched = ("--scheduler", "tcp://127.0.0.1:9")
+    for args in (("validate", "--protocol", "step", "--device", "udp://127.0.0.1:9", "--yes", *sched),
+                 ("campaign", "--device", "udp://127.0.0.1:9", "--yes", "--max-steps", "1", *sched),
+                 ("explore-limits", "--device", "udp://127.0.0.1:9", "--yes", *sched)):
+        r = run_cli(*base, *args)
+        assert "munin: warning: --scheduler: goes with the simulator; ignored on udp://127.0.0.1:9" in r.stderr, (args, r.stderr)
+        assert "Dask" not in r.stderr and "error: --scheduler" not in r.stderr, (args, r.stderr)
+        assert r.exit_code != 0 and r.stderr.strip().splitlines()[-1].startswith("munin: error:"), (args, r.stderr)
+
+
 def test_counts_in_summary_lines_agree_with_their_number(capsys):
     """'1 runs' and '1 steps' were printed when a validation had one run or a campaign ran
     one step; the summary lines count through progress.count."""

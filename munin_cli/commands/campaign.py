@@ -78,8 +78,7 @@ def register(app: typer.Typer) -> None:
         to take the second links off for the friction step and to put them back on before the
         validations, and before the motors are enabled (--yes: no questions; refused for a campaign
         whose friction step is followed by a validation)."""
-        from munin_cli.engine import make_executor
-
+        from munin_cli.commands.common import executor_for
         from munin_cli.errors import InputError
 
         if resume_id is not None and not resume:  # else a whole new campaign ran, the id unused
@@ -96,7 +95,7 @@ def register(app: typer.Typer) -> None:
         if spec.is_hardware and not yes and not sys.stdin.isatty():  # before anything: a campaign of questions, none to ask
             raise InputError("--yes: a campaign on hardware asks the operator (links off, links on, motors on) and there is no "
                              "terminal to ask on; set it to proceed without the questions")
-        with make_executor(workers, scheduler) as ex, cancel_on_interrupt(ex):
+        with executor_for(spec, workers, scheduler) as ex, cancel_on_interrupt(ex):
             out = run_campaign(c, spec, campaign_file, resume=(resume_id or True) if resume else False, profile=profile, repeats=repeats,
                                max_steps=max_steps, show_progress=True, command_line=["munin", *sys.argv[1:]],
                                executor=ex if not spec.is_hardware else None, yes=yes, confirm=ask,

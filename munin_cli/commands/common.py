@@ -262,6 +262,19 @@ def given_options(ctx, params: dict) -> list[str]:
     return out
 
 
+def executor_for(spec, workers: int | None, scheduler: str | None):
+    """:func:`munin_cli.engine.make_executor` for the simulator's runs; on a hardware device no
+    executor at all (its runs are made here, one at a time: --workers and --scheduler are
+    ignored, as :func:`warn_simulator_only` says, and no Dask scheduler is connected to)."""
+    import contextlib
+
+    from munin_cli.engine import make_executor
+
+    if spec.is_hardware:
+        return contextlib.nullcontext(None)
+    return make_executor(workers, scheduler)
+
+
 def warn_simulator_only(ctx, spec, params: dict) -> None:
     """On a hardware device, one warning naming the simulator-only options of ``params`` the
     user gave (the truth profile, the seed, the process pool: nothing on the device uses them)."""

@@ -43,7 +43,7 @@ def register(app: typer.Typer) -> None:
         """Map the stable range of the admittance gains (the Z-width): the predicted boundary in
         the (KPd, KDd) plane per Md, bisected along rays by parallel simulation; writes a
         report and a limits file that the gain guard of run-admittance uses."""
-        from munin_cli.engine import make_executor
+        from munin_cli.commands.common import executor_for, warn_simulator_only
         from munin_cli.jobs.limits import explore_limits
 
         c = ctx_obj(ctx)
@@ -61,6 +61,7 @@ def register(app: typer.Typer) -> None:
 
             warn(f"{', '.join(given)}: {'go' if len(given) > 1 else 'goes'} with --device udp://HOST:PORT (stepping the map on the "
                  "hardware); ignored on the simulator")
+        warn_simulator_only(ctx, spec, {"workers": "--workers", "scheduler": "--scheduler"})
         if seeds != 1 and spec.is_hardware:  # (the stepping runs each point once, on the device)
             from munin_cli.errors import warn
 
@@ -80,7 +81,7 @@ def register(app: typer.Typer) -> None:
                                unit="points" if spec.is_hardware else "runs")
                 prog.update(done, fraction=done / total if total else None)
 
-            with make_executor(workers, scheduler) as ex:
+            with executor_for(spec, workers, scheduler) as ex:
                 out = explore_limits(c, spec, md_kg=mds, axis=axis, design=design, profile=profile, rays=rays, steps=steps, seed=seed,
                                      seeds=seeds,                                     executor=ex if not spec.is_hardware else None, keep_runs=keep_runs, activate=not no_activate,
                                      progress=feed, hardware={"yes": yes, "hold_s": hold_s, "current_limit_A": current_limit,

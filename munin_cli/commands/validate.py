@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from munin_cli.commands.common import warn_simulator_only, check_tag, existing_file, cancel_on_interrupt, DEFAULT_PROFILE, ProfileOption, DeviceFileOption, DeviceOption, JsonOption, SchedulerOption, WorkersOption, ctx_obj, print_json, resolve_device, with_options, RUN_OPTIONS
+from munin_cli.commands.common import executor_for, warn_simulator_only, check_tag, existing_file, cancel_on_interrupt, DEFAULT_PROFILE, ProfileOption, DeviceFileOption, DeviceOption, JsonOption, SchedulerOption, WorkersOption, ctx_obj, print_json, resolve_device, with_options, RUN_OPTIONS
 from munin_cli.errors import InputError
 from munin_cli.progress import count
 from munin_cli.jobs.validation import PROTOCOL_NAMES, run_validation
@@ -83,8 +83,6 @@ def register(app: typer.Typer) -> None:
         existing_file(protocol_file, "--protocol-file", f"{protocol} protocol file (TOML)")
         spec = resolve_device(device, device_file, c)
         warn_simulator_only(ctx, spec, {"profile": "--profile", "seed": "--seed", "workers": "--workers", "scheduler": "--scheduler"})
-        from munin_cli.engine import make_executor
-
         if protocol == "bandwidth":  # options the bandwidth protocol has no use for: refused, not ignored
             why = {"--include-unfinished": "bandwidth runs are not kept unfinished",
                    "--repeats": "the bandwidth protocol runs once per axis of its file's `axes`",
@@ -102,7 +100,7 @@ def register(app: typer.Typer) -> None:
         if protocol == "bandwidth":  # the force estimate's frequency response against the simulator's truth (issue 14)
             from munin_cli.jobs.bandwidth import run_bandwidth
 
-            with make_executor(workers, scheduler) as ex:
+            with executor_for(spec, workers, scheduler) as ex:
                 out = run_bandwidth(spec.params, c.data_dir, c.reports_dir, profile=profile, protocol_file=protocol_file, seed=seed,
                                     backend=spec.backend, tag=tag, friction_table=fric, executor=ex if not spec.is_hardware else None)
             if json_out:
@@ -115,7 +113,7 @@ def register(app: typer.Typer) -> None:
 
         if resume_id and not resume:
             raise InputError("--id: goes with --resume (the validation to continue)")
-        with make_executor(workers, scheduler) as ex:
+        with executor_for(spec, workers, scheduler) as ex:
             with cancel_on_interrupt(ex):
                 out = run_validation(
                     protocol, spec.params, c.data_dir, c.reports_dir, profile=profile, protocol_file=protocol_file, seed=seed,
