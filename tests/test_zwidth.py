@@ -130,7 +130,10 @@ def test_stepping_the_stable_range_on_the_emulator(munin_device, tmp_path):
     ldir = tmp_path / "limits"
     # a map of one mass and one ray (pure damping, 90 deg): allowed radius 24 (Md^-1 KDd 6000 1/s,
     # beyond the ~1900 1/s boundary) so that its last points must stop
-    limits_store.save(ldir, {"axis": "x", "md_kg": [1.0], "phi_deg": [90.0], "r_allowed": [[24.0]], "kp_ref": 15790.0, "kd_ref": 250.0})
+    # beside it a ray with no simulated stable radius (0): its points were all the zero-gain point,
+    # stepped 4 times and marked stable; it is not stepped now, one row says so, not judged
+    limits_store.save(ldir, {"axis": "x", "md_kg": [1.0], "phi_deg": [0.0, 90.0], "r_allowed": [[0.0, 24.0]], "kp_ref": 15790.0,
+                             "kd_ref": 250.0})
     relaxed_device_file(tmp_path)
     emu = _emulator(munin_device, seed=31, profile="realistic")  # its current noise excites an unstable loop
     try:
@@ -147,6 +150,12 @@ def test_stepping_the_stable_range_on_the_emulator(munin_device, tmp_path):
 
     pts = pd.read_csv(f"{out['report']}/hardware_points.csv")
     print("\n", pts[["fraction", "r", "kdd", "end_reason"]].to_string())
+    zero = pts[pts.ray == 0]
+    assert len(zero) == 1 and zero.end_reason.iloc[0] == "not_stepped" and zero.stable.isna().all(), pts
+    assert zero.run_id.isna().all() and out["not_stepped"] == ["Md 1 kg ray 0 deg"]
+    assert "Not stepped, no simulated stable radius" in Path(out["report"], "report.md").read_text()
+    pts = pts[pts.ray == 1]
+    assert out["runs"] == len(pts) == len(list((tmp_path / "runs").iterdir()))  # no run of the zero ray
     assert list(pts.fraction) == sorted(pts.fraction)  # from the inside outwards
     assert pts.stable.iloc[0] and pts.end_reason.iloc[0] == "completed"  # 0.25 x 24 = 6 (1500 1/s): inside
     assert (pts.end_reason == "oscillation").any() and pts.end_reason.iloc[-1] == "oscillation"  # stopped, and no further
@@ -363,7 +372,9 @@ def test_explore_limits_hardware_options_on_the_simulator(run_cli, tmp_path):
     refused wherever it is given."""
     base = ("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "explore-limits", "--md", "1", "--rays", "2", "--steps", "1")
     for args, start in ((("--hold-s", "-1"), "munin: error: --hold-s: expected seconds per point"),
-                        (("--current-limit", "0"), "munin: error: --current-limit: expected a current > 0 A")):
+                        (("--current-limit", "0"), "munin: error: --current-limit: expected a current in (0, 2.5] A"),
+                        # above the device file's actuation.current_limit: the stepping's "reduced" limit was any value
+                        (("--current-limit", "10"), "munin: error: --current-limit: expected a current in (0, 2.5] A")):
         r = run_cli(*base, *args)
         assert r.exit_code == 2 and r.stderr.startswith(start), r.stderr
     r = run_cli(*base, "--hold-s", "1", "--yes")

@@ -16,7 +16,8 @@ from munin_cli.progress import count
 def register(app: typer.Typer) -> None:
     @app.command("explore-limits")
     @with_options(md_kg="--md", axis="--axis", profile="--profile", rays="--rays", design="--design", device="--device",
-                  workers="--workers", scheduler="--scheduler", name="--design", yes="--yes", steps="--steps", seed="--seed", seeds="--seeds")
+                  workers="--workers", scheduler="--scheduler", name="--design", yes="--yes", steps="--steps", seed="--seed", seeds="--seeds",
+                  current_limit_A="--current-limit")
     def explore_cmd(
         ctx: typer.Context,
         md: Annotated[str, typer.Option("--md", help="Desired masses [kg], comma-separated.")] = "0.2,1,6",
@@ -44,7 +45,7 @@ def register(app: typer.Typer) -> None:
         the (KPd, KDd) plane per Md, bisected along rays by parallel simulation; writes a
         report and a limits file that the gain guard of run-admittance uses."""
         from munin_cli.commands.common import executor_for, warn_simulator_only
-        from munin_cli.jobs.limits import explore_limits
+        from munin_cli.jobs.limits import check_current_limit, explore_limits
 
         c = ctx_obj(ctx)
         spec = resolve_device(device, device_file, c)
@@ -53,8 +54,7 @@ def register(app: typer.Typer) -> None:
 
         if not (math.isfinite(hold_s) and 0 < hold_s <= 600):
             raise InputError(f"--hold-s: expected seconds per point in (0, 600], got {hold_s!r}")
-        if not (math.isfinite(current_limit) and current_limit > 0):
-            raise InputError(f"--current-limit: expected a current > 0 A, got {current_limit!r}")
+        check_current_limit(current_limit, spec.params)  # (on the simulator too: a value no stepping could use)
         given = [o for o, v, d in (("--hold-s", hold_s, 3.0), ("--current-limit", current_limit, 1.0), ("--yes", yes, False)) if v != d]
         if given and not spec.is_hardware:  # (they were ignored in silence)
             from munin_cli.errors import warn
@@ -90,7 +90,9 @@ def register(app: typer.Typer) -> None:
             print_json({k: v for k, v in out.items() if k not in ("points", "boundary", "box")})
             return
         if spec.is_hardware:
-            print(f"{count(out['runs'], 'point')} stepped on {device}, {out['unstable']} did not complete; report {out['report']}")
+            skipped = out.get("not_stepped") or []
+            print(f"{count(out['runs'], 'point')} stepped on {device}, {out['unstable']} did not complete"
+                  + (f"; not stepped, no simulated stable radius: {', '.join(skipped)}" if skipped else "") + f"; report {out['report']}")
             return
         b = out["boundary"]
         for md_kg in mds:

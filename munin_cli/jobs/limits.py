@@ -204,6 +204,18 @@ DITHER_M, DITHER_HZ = 20e-6, 5.0  # a small reference dither on the axis: excite
 #: of bounds); any other stop (an e-stop, a link or device fault, the watchdog) says nothing
 #: about them and ends the stepping, the point not judged
 GAIN_STOPS = ("oscillation", "overspeed", "workspace", "nan")
+#: the end reason of a hardware_points row of a ray with no simulated stable radius (no run made)
+NOT_STEPPED = "not_stepped"
+
+
+def check_current_limit(current_limit_A, params) -> None:
+    """The current limit of the hardware stepping: > 0 and at most the device file's
+    ``actuation.current_limit`` (the stepping runs at a reduced limit, never above it)."""
+    lim_A = float(params.actuation.current_limit)
+    if isinstance(current_limit_A, bool) or not (isinstance(current_limit_A, (int, float)) and math.isfinite(current_limit_A)
+                                                 and 0 < current_limit_A <= lim_A):
+        raise InputError(f"current_limit_A: expected a current in (0, {lim_A:g}] A (the stepping runs at a reduced current limit, "
+                         f"at most the device file's actuation.current_limit {lim_A:g} A), got {current_limit_A!r}")
 
 
 def step_hardware(context, spec, *, md_kg, axis: str, design: str | None = None, yes: bool = False, hold_s: float = 3.0,
@@ -211,14 +223,17 @@ def step_hardware(context, spec, *, md_kg, axis: str, design: str | None = None,
     """Step the stable range on the hardware: along each ray of the active (simulated) map, the
     points at ``fractions`` of its allowed radius, from the inside outwards, each a short
     session (``hold_s``; a 20 um, 5 Hz reference dither along the axis excites the loop, and the
-    operator may give the handle a light push when told) at a reduced current limit, ended by the oscillation detector at the first sign of growth;
-    a ray stops at its first point that did not complete. Asks once before enabling."""
+    operator may give the handle a light push when told) at a reduced current limit (at most the
+    device file's ``actuation.current_limit``), ended by the oscillation detector at the first sign of growth;
+    a ray stops at its first point that did not complete; a ray whose allowed radius is 0 (no
+    stable run in simulation) is not stepped (one row, not judged). Asks once before enabling."""
     from munin_cli import limits_store
     from munin_cli.engine import Stores, active_observer, execute
     from munin_cli.jobs.hardware import hardware_confirm
     from munin_cli.plan import AdmittancePlan, DevicePlan, RunPlan, device_plan_fields
     from munin_cli.protocols import zwidth as zw
 
+    check_current_limit(current_limit_A, spec.params)
     zmap = limits_store.load_active(Path(context.data_dir) / "limits")
     if zmap is None or zmap.get("axis") != axis:
         raise InputError(f"device: stepping the stable range on hardware needs an active simulated map of axis {axis} "
@@ -248,15 +263,25 @@ def step_hardware(context, spec, *, md_kg, axis: str, design: str | None = None,
     dither[i] = DITHER_M if i else DITHER_M / 0.05
     aborted = None
     for md in md_kg:
-        if aborted:
-            break
         if md not in mds:
             raise InputError(f"md_kg: {md:g} kg is not a mass of the active map ({', '.join(f'{m:g}' for m in mds)} kg)")
+    # a ray with no simulated stable radius (0): every fraction of it is the zero-gain point, which
+    # the simulation did not find stable; it is not run on the device, and not judged
+    n_points = sum(len(fractions) for md in md_kg for r_a in zmap["r_allowed"][mds.index(md)] if float(r_a) > 0)
+    not_stepped = []
+    for md in md_kg:
+        if aborted:
+            break
         k_md = mds.index(md)
         for ray, phi_deg in enumerate(zmap["phi_deg"]):
             if aborted:
                 break
             phi = math.radians(float(phi_deg))
+            if not float(zmap["r_allowed"][k_md][ray]) > 0:
+                not_stepped.append(f"Md {md:g} kg ray {float(phi_deg):.0f} deg")
+                rows.append({"md_kg": md, "ray": ray, "phi_deg": float(phi_deg), "fraction": math.nan, "r": 0.0, "kpd": math.nan,
+                             "kdd": math.nan, "end_reason": NOT_STEPPED, "stable": None, "run_id": ""})
+                continue
             for f in fractions:
                 r = f * float(zmap["r_allowed"][k_md][ray])
                 kp, kd = zw.gains(i, md, phi, r)
@@ -273,7 +298,7 @@ def step_hardware(context, spec, *, md_kg, axis: str, design: str | None = None,
                 rows.append({"md_kg": md, "ray": ray, "phi_deg": float(phi_deg), "fraction": f, "r": r, "kpd": kp, "kdd": kd,
                              "end_reason": res.end_reason, "stable": res.ok if judged else None, "run_id": res.run_id})
                 if progress is not None:
-                    progress(len(rows), len(md_kg) * len(zmap["phi_deg"]) * len(fractions))
+                    progress(len(rows) - len(not_stepped), n_points)
                 if res.exit_code == 130:
                     raise KeyboardInterrupt
                 if not judged:  # the device stopped for a reason of its own: nothing more is stepped
@@ -292,11 +317,14 @@ def step_hardware(context, spec, *, md_kg, axis: str, design: str | None = None,
         "point that did not complete (the oscillation detector or the supervisor ended it).", "",
         *([f"**Stepping stopped: {aborted}.** That point is not judged (stable empty): the stop says nothing about its gains; "
            "the points after it were not stepped.", ""] if aborted else []),
+        *([f"Not stepped, no simulated stable radius (the map allows no gains there): {', '.join(not_stepped)}.", ""]
+          if not_stepped else []),
         markdown_table(pts), ""]))
     if aborted:
         raise SafetyStop(f"explore-limits on hardware stopped: {aborted}; the points stepped before it are in {rdir}")
     unstable = int((pts.stable == False).sum()) if len(pts) else 0  # noqa: E712 (None: not judged)
-    return {"report": str(rdir), "report_id": rid, "points": pts, "runs": len(pts), "unstable": unstable,
+    return {"report": str(rdir), "report_id": rid, "points": pts, "runs": len(pts) - len(not_stepped), "unstable": unstable,
+            "not_stepped": not_stepped,
             "limits": zmap.get("limits_id", ""), "limits_file": str(Path(context.data_dir) / "limits" / f"{zmap.get('limits_id', '')}.toml"),
             "axis": axis, "md_kg": list(md_kg), "runs_per_s": math.nan, "disagreements": 0,
             "judged": 0, "boundary": pd.DataFrame(), "box": pd.DataFrame()}
