@@ -753,6 +753,43 @@ def test_scheduler_given_with_a_hardware_device_is_ignored_as_its_warning_says(r
         assert r.exit_code != 0 and r.stderr.strip().splitlines()[-1].startswith("munin: error:"), (args, r.stderr)
 
 
+def test_the_way_to_go_on_after_an_interrupted_hardware_job_names_the_device(tmp_path, monkeypatch):
+    """Ctrl-C in a hardware validation or friction identification: the command to go on with
+    lacked --device udp://HOST:PORT (the validation's resume was then refused, the friction
+    command would have identified the simulator's friction); the resume refusal said 'ran on
+    udp, not sim' without the address. A resume given --friction-table none said "not ''"."""
+    from munin_cli.commands.common import resolve_device
+    from munin_cli.context import Context
+    from munin_cli.jobs import friction as jf
+    from munin_cli.jobs import validation as jv
+    from munin_cli.errors import InputError
+    from munin_cli.jobs.interrupts import Interrupted
+
+    c = Context(data_dir=tmp_path / "d", reports_dir=tmp_path / "r")
+    spec = resolve_device("udp://127.0.0.1:9", None, c)
+
+    def cut(*_a, **_k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(jv, "_run_and_report", cut)
+    with pytest.raises(Interrupted) as exc:
+        jv.run_validation("step", spec.params, c.data_dir, c.reports_dir, backend="udp", device_spec=spec, yes=True, progress=False)
+    vid = jv.find_resumable(c.data_dir, "step")["validation"]
+    assert f"go on with `munin validate --protocol step --resume --id {vid} --device udp://127.0.0.1:9`" in str(exc.value)
+    with pytest.raises(InputError, match=f"^device: validation {vid} ran on udp://127.0.0.1:9, not the simulator$"):
+        jv.run_validation("step", spec.params, c.data_dir, c.reports_dir, resume=vid, progress=False)
+    jv._write_state(c.data_dir, {**jv.find_resumable(c.data_dir, "step"), "friction_table": "20261224T000000Z-fr"})
+    with pytest.raises(InputError, match="runs with friction_table '20261224T000000Z-fr', not 'none' "):
+        jv.run_validation("step", spec.params, c.data_dir, c.reports_dir, resume=vid, friction_table="", backend="udp",
+                          device_spec=spec, progress=False)
+    import munin_cli.engine
+
+    monkeypatch.setattr(munin_cli.engine, "execute", cut)
+    with pytest.raises(Interrupted) as exc:
+        jf.identify_friction(c, spec, REPO_ROOT / "protocols" / "friction.toml", confirm=lambda _q: True, progress=False)
+    assert "run `munin identify-friction --device udp://127.0.0.1:9` again for a table" in str(exc.value), str(exc.value)
+
+
 def test_counts_in_summary_lines_agree_with_their_number(capsys):
     """'1 runs' and '1 steps' were printed when a validation had one run or a campaign ran
     one step; the summary lines count through progress.count."""

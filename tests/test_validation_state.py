@@ -149,7 +149,7 @@ def test_a_resume_takes_the_friction_table_it_started_with_and_refuses_another(t
 
     other = stored_friction_table(d / "friction", "other")
     r = run_cli(*base, "--resume", "--id", vid, "--friction-table", other)
-    assert r.exit_code == 2 and r.stderr.startswith(f"munin: error: --friction-table: validation {vid} runs with friction_table ''"), r.stderr
+    assert r.exit_code == 2 and r.stderr.startswith(f"munin: error: --friction-table: validation {vid} runs with friction_table 'none'"), r.stderr
     for extra in (("--friction-table", "none"), ()):  # the same value, or none given
         jv._write_state(d, {**state, "status": "interrupted"})
         r = run_cli(*base, "--resume", "--id", vid, *extra, "--workers", "1")

@@ -19,7 +19,7 @@ from munin_cli.context import Context
 from munin_cli.errors import Declined, InputError
 from munin_cli.limits import check_seed
 from munin_cli.jobs.checks import DEFAULT_PROFILE
-from munin_cli.jobs.interrupts import Interrupted
+from munin_cli.jobs.interrupts import Interrupted, device_arg
 from munin_cli.protocols.common import default_protocol_file
 from munin_cli.sim.profiles import check_profile
 
@@ -137,7 +137,7 @@ def identify_friction(
                     run_dirs.append(str(res.run_dir))
                     run_ids.append(res.run_id)
                     if res.exit_code == 130:
-                        raise Interrupted(_interrupted_text(len(run_dirs) - 1, len(plans), session, res, context))
+                        raise Interrupted(_interrupted_text(len(run_dirs) - 1, len(plans), session, res, context, spec))
                     raise_for(res, f"friction run {session.tag}")
                     completed += 1
                     fprog.finish_session(res.n_samples)
@@ -148,7 +148,7 @@ def identify_friction(
             raise
         except KeyboardInterrupt:  # between two runs, or while a finished one was read
             cur = None if session is None or completed >= session.run else session
-            raise Interrupted(_interrupted_text(completed, len(plans), cur, None, context)) from None
+            raise Interrupted(_interrupted_text(completed, len(plans), cur, None, context, spec)) from None
         if prog is not None:
             prog.phase("table and report", fraction=run_share)  # (not 0: the runs' share is done)
         try:
@@ -157,7 +157,7 @@ def identify_friction(
         except KeyboardInterrupt:
             raise Interrupted(f"identify-friction: all {len(plans)} runs complete under {context.runs_dir}, interrupted while the "
                               "table or its report was written; run `munin friction list` to see whether the table was stored, "
-                              "else `munin identify-friction` again") from None
+                              f"else `munin identify-friction{device_arg(spec)}` again") from None
     except BaseException:
         if own:
             prog.close()
@@ -167,7 +167,7 @@ def identify_friction(
     return out
 
 
-def _interrupted_text(n_done: int, n_total: int, session, res, context) -> str:
+def _interrupted_text(n_done: int, n_total: int, session, res, context, spec=None) -> str:
     """What an interrupted identification saved and how to go on."""
     if res is not None:
         cut = f"run {session.run} interrupted after {res.n_samples} of {session.n_samples} samples (log {res.run_dir})"
@@ -176,7 +176,7 @@ def _interrupted_text(n_done: int, n_total: int, session, res, context) -> str:
     else:
         cut = f"interrupted after run {n_done}" if n_done else "interrupted before the first run"
     return (f"identify-friction: {n_done} of {n_total} runs complete under {context.runs_dir}, {cut}; no friction table "
-            f"was stored (the active one is unchanged); run `munin identify-friction` again for a table")
+            f"was stored (the active one is unchanged); run `munin identify-friction{device_arg(spec)}` again for a table")
 
 
 def _store_and_report(context, spec, protocol, protocol_path, fplan, logs_in, run_dirs, run_ids, *, profile, seed, tag, activate,

@@ -18,3 +18,12 @@ class Interrupted(KeyboardInterrupt):
 
     def __str__(self) -> str:
         return self.message
+
+
+def device_arg(spec) -> str:
+    """`` --device udp://HOST:PORT`` for the command an interrupted hardware job tells the user
+    to go on with ("" on the simulator, the commands' default device): without it the command
+    runs on the simulator, or is refused."""
+    if spec is None or not getattr(spec, "is_hardware", False):
+        return ""
+    return f" --device udp://{spec.host}:{spec.port}"

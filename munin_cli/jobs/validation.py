@@ -21,7 +21,7 @@ from typing import Any
 from munin_cli.errors import InputError
 from munin_cli.limits import check_seed
 from munin_cli.jobs.checks import DEFAULT_PROFILE, warn_friction_table
-from munin_cli.jobs.interrupts import Interrupted
+from munin_cli.jobs.interrupts import Interrupted, device_arg
 
 PROTOCOL_NAMES = ("step", "spring", "mass")
 
@@ -192,7 +192,10 @@ def run_validation(
                  "friction_table": (friction_table, None)}
         for key, (val, default) in given.items():
             if val is not None and val != default and val != state.get(key):
-                raise InputError(f"{key}: validation {state['validation']} runs with {key} {state.get(key)!r}, not {val!r} "
+                def shown(v, _k=key):  # (no friction table: '' in the state, typed 'none')
+                    return "'none'" if _k == "friction_table" and v == "" else repr(v)
+
+                raise InputError(f"{key}: validation {state['validation']} runs with {key} {shown(state.get(key))}, not {shown(val)} "
                                  "(a resumed validation keeps its settings)")
         profile, seed, repeats = state["profile"], int(state["seed"]), int(state["repeats"])
         tag = state.get("tag") or None
@@ -223,7 +226,11 @@ def run_validation(
                  repeats=repeats)
     kept = _complete_runs(data_dir, group, plans, include_unfinished=include_unfinished) if state else {}
     if state and state.get("backend", "sim") != backend:
-        raise InputError(f"device: validation {group} ran on {state.get('backend')}, not {backend}")
+        def where(b, addr):
+            return "the simulator" if b == "sim" else f"udp://{addr}" if addr else "hardware (udp://)"
+
+        raise InputError(f"device: validation {group} ran on {where(state.get('backend', 'sim'), state.get('address', ''))}, not "
+                         f"{where(backend, address)}")
     if plans and friction_id:
         warn_friction_table(data_dir, friction_id, plans[0].device, device_name=params.name,
                             alternatives="activate another table (munin friction activate ID), or validate without friction "
@@ -233,7 +240,7 @@ def run_validation(
     if state is None:
         state = {"validation": group, "protocol": protocol, "status": "running", "protocol_file": str(pf.resolve()),
                  "profile": profile, "seed": seed, "repeats": repeats, "tag": tag or "", "observer": observer,
-                 "friction_table": friction_id, "no_compensation_asked": friction_table == "", "backend": backend, "device_file": str(Path(params.source).resolve()), "n_runs": len(plans),
+                 "friction_table": friction_id, "no_compensation_asked": friction_table == "", "backend": backend, "address": address, "device_file": str(Path(params.source).resolve()), "n_runs": len(plans),
                  "started_utc": logs.utc_text(logs.utc_now())}
     state.update(status="running", n_runs=len(plans))
     state.pop("error", None)
@@ -260,7 +267,8 @@ def run_validation(
         what = (f"{len(done)} of {len(plans)} runs complete under {Path(data_dir) / 'runs'}, {missing} missing; no report written"
                 if missing else f"all {len(plans)} runs complete, the report was not finished")
         raise Interrupted(f"validate {protocol} {group}: {what}; go on with `munin validate --protocol {protocol} --resume "
-                          f"--id {group}` (runs only the missing runs, then writes the report)",
+                          f"--id {group}{device_arg(device_spec if backend != 'sim' else None)}` (runs only the missing runs, then "
+                          "writes the report)",
                           saved=f"validation {group}: {what}") from None
     except BaseException as exc:
         if own:
