@@ -694,6 +694,34 @@ def test_munin_home_without_a_terminal_and_without_yes_is_one_line_before_anythi
     assert r.stdout == "" and not (tmp_path / "d" / "runs").exists()
 
 
+def test_hold_and_home_print_their_summary_on_stdout(run_cli, tmp_path, monkeypatch):
+    """`munin hold` and `munin home` printed their human summary on stderr, stdout empty
+    (results go to stdout, README "CLI conventions"); with --json stdout is the one object and
+    the summary stays on stderr. (The jobs are stand-ins: no device here.)"""
+    from munin_cli.commands import hardware as ch
+
+    hold_out = {"exit_code": 0, "end_reason": "completed", "n_samples": 1000, "detail": "", "run_dir": "RUN", "address": "h:1",
+                "timing": {"ticks": 1000, "jitter_p50_s": 1e-6, "jitter_p99_s": 2e-6, "jitter_max_s": 3e-6, "compute_p50_s": 1e-5,
+                           "compute_p99_s": 2e-5, "compute_max_s": 3e-5, "missed_deadlines": 0},
+                "link": {"lost": 0, "late": 0, "stale": 0},
+                "fitness": {"fit": True, "jitter_p99_s": 2e-6, "jitter_max_s": 3e-6, "missed_fraction": 0.0, "ticks": 1000}}
+    home_out = {"offsets_rad": [0.1, 0.2, 0.3, 0.4], "bar_residual_m": 1e-6, "duration_s": 30.0, "path": "HOMING"}
+    monkeypatch.setattr(ch, "hold_session", lambda *a, **k: dict(hold_out))
+    monkeypatch.setattr(ch, "home_device", lambda *a, **k: dict(home_out))
+    base = ("--data-dir", tmp_path / "d")
+    r = run_cli(*base, "hold", "--device", "udp://127.0.0.1:9", "--yes")
+    assert r.exit_code == 0 and r.stderr == "", r.stderr
+    lines = r.stdout.splitlines()
+    assert lines[0].startswith("hold: 1000 ticks") and lines[1].startswith("hold: fit for hardware sessions: yes"), r.stdout
+    assert lines[-1] == "hold: completed after 1000 samples; log RUN", r.stdout
+    r = run_cli(*base, "home", "--device", "udp://127.0.0.1:9", "--yes")
+    assert r.exit_code == 0 and r.stderr == "", r.stderr
+    assert r.stdout.startswith("home: offsets [+0.10000, +0.20000, +0.30000, +0.40000] rad") and r.stdout.count("\n") == 1, r.stdout
+    for cmd in ("hold", "home"):
+        r = run_cli(*base, cmd, "--device", "udp://127.0.0.1:9", "--yes", "--json")
+        assert r.exit_code == 0 and isinstance(json.loads(r.stdout), dict) and f"{cmd}: " in r.stderr, (r.stdout, r.stderr)
+
+
 def test_munin_report_from_a_run_names_the_report_after_its_validation(run_cli, tmp_path):
     """`munin report RUN` wrote <UTC>-<protocol>-regen, a third id beside the validation's and
     its report's (one id since the report folder is named after the validation), and left the

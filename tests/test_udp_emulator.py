@@ -845,7 +845,9 @@ def test_watchdog_stop_of_a_session_says_what_to_check(params, tmp_path):
         emu.stop()
     assert p.returncode == 1, err + emulator_info(emu)
     assert "hold: watchdog after" in err and "device watchdog expired" in err
-    assert "fit for hardware sessions: NO" in err and "watchdog stopped the session" in err, err  # never 'fit' after it
+    # the summary on stdout (it was on stderr), the stop on stderr; never 'fit' after a watchdog stop
+    assert "fit for hardware sessions: NO" in out and "watchdog stopped the session" in out, out
+    assert out.startswith("hold: ") and "fit for hardware sessions" not in err, (out, err)
     # what to check: the real-time setup, the watchdog setting and the emulator's option
     assert "real-time setup" in err and "--watchdog-ms" in err and "`munin hold`" in err, err
     meta, _ = _run_meta(tmp_path)
@@ -881,7 +883,7 @@ def test_hold_stopped_by_an_estop_ends_in_the_error_format_without_a_nan_verdict
     last = err.strip().splitlines()[-1]
     assert last.startswith("munin: error: hold: device_fault after 0 samples") and "e-stop pressed" in last, err
     assert "release the e-stop, then run again" in last, last  # the next step, as after a stop by the e-stop
-    assert "nan" not in err.lower() and "fit for hardware sessions" not in err and "no tick ran" in err, err
+    assert "nan" not in (out + err).lower() and "fit for hardware sessions" not in out + err and "no tick ran" in out, (out, err)
     meta, _ = _run_meta(tmp_path)
     assert meta["end_reason"] == "device_fault"
 

@@ -37,6 +37,12 @@ def _say(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
+def _result(line: str, json_out: bool) -> None:
+    """A line of a command's human summary: on stdout (results go there); with --json, where
+    stdout holds the one JSON object only, on stderr beside the progress."""
+    print(line, file=sys.stderr if json_out else sys.stdout, flush=True)
+
+
 def emulate(
     params,
     *,
@@ -249,7 +255,7 @@ def register(app: typer.Typer) -> None:
         lines = hold_report_lines(out)
         stopped = out["exit_code"] not in (0, 130)
         for line in lines[:-1] if stopped else lines:
-            _say(line)
+            _result(line, json_out)
         if json_out:
             print_json(out)
         if stopped:  # the end of the run in the CLI's one error format
@@ -281,9 +287,9 @@ def register(app: typer.Typer) -> None:
         if not spec.is_hardware:
             raise InputError(f"--device: homing needs a hardware device udp://HOST:PORT, got {device!r}")
         out = home_device(spec, context.data_dir, yes=yes, progress=_say)
-        _say(
+        _result(
             f"home: offsets [{', '.join(f'{v:+.5f}' for v in out['offsets_rad'])}] rad, handle length residual "
-            f"{out['bar_residual_m'] * 1e3:.3f} mm, {out['duration_s']:.1f} s; saved {out['path']}"
+            f"{out['bar_residual_m'] * 1e3:.3f} mm, {out['duration_s']:.1f} s; saved {out['path']}", json_out
         )
         if json_out:
             print_json(out)
