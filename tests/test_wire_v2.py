@@ -199,12 +199,33 @@ def test_version_1_still_works_with_a_warning_once_per_address(params, capsys, m
     assert "munin: warning: " in err and err.count("wire protocol version 1: the link is not authenticated") == 1, err
 
 
-def test_a_version_mismatch_is_no_link(params):
+def test_a_version_mismatch_is_no_link(params, tmp_path):
+    """The device drops in silence what it cannot take (another wire version or key, a second
+    host while one is bound): the host's "no reply (is it on and reachable?)" named none of
+    these; it names them all now, with this host's version and where its key file is looked for."""
     emu = DeviceEmulator(params, seed=6, watchdog_s=0.2, key=KEY).start()
     try:
-        with pytest.raises(DeviceTimeout, match="no reply"):
-            UdpDevice(params, *emu.address, timeout_s=0.2, connect_timeout_s=0.3, require_homing=False, realtime=False)
+        with pytest.raises(DeviceTimeout, match="no reply") as exc:
+            UdpDevice(params, *emu.address, timeout_s=0.2, connect_timeout_s=0.3, require_homing=False, realtime=False,
+                      data_dir=tmp_path)
         assert emu.report()["counters"]["bad_version"] > 0
+        text = str(exc.value)
+        assert "bound to another host" in text and "another wire version or key" in text, text
+        assert f"(wire version 1, no key (none at {tmp_path / 'keys' / 'munin.key'}))" in text, text
+        # another key: the device drops the commands as bad_auth, as silent
+        (tmp_path / "other.key").write_text(OTHER.hex() + "\n")
+        (tmp_path / "other.key").chmod(0o600)
+        with pytest.raises(DeviceTimeout, match="no reply") as exc:
+            UdpDevice(params, *emu.address, timeout_s=0.2, connect_timeout_s=0.3, require_homing=False, realtime=False,
+                      key_file=tmp_path / "other.key")
+        assert f"(wire version 2, key from {tmp_path / 'other.key'})" in str(exc.value), str(exc.value)
+        # a second host while a session is bound: silent too
+        first = UdpDevice(params, *emu.address, key=KEY, timeout_s=0.2, connect_timeout_s=1.0, require_homing=False, realtime=False)
+        try:
+            with pytest.raises(DeviceTimeout, match="bound to another host"):
+                UdpDevice(params, *emu.address, key=KEY, timeout_s=0.2, connect_timeout_s=0.3, require_homing=False, realtime=False)
+        finally:
+            first.close()
     finally:
         emu.stop()
 

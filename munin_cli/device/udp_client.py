@@ -131,6 +131,10 @@ class UdpDevice(HapticDevice):
         super().__init__(params)
         if key is None and key_file is None and data_dir is not None and wire.key_path(data_dir, params.name).exists():
             key_file = wire.key_path(data_dir, params.name)
+        #: where this host's key came from (for the connection's error): a path, "given", or
+        #: the path looked for in vain (version 1)
+        self._key_source = (str(key_file) if key_file is not None else "given" if key is not None else
+                            str(wire.key_path(data_dir, params.name)) if data_dir is not None else "")
         if key is None and key_file is not None:
             key = wire.load_key(key_file)
         if key is not None and len(key) != wire.KEY_BYTES:
@@ -294,7 +298,24 @@ class UdpDevice(HapticDevice):
                 return
         self._sock.close()
         self._closed = True
-        raise DeviceTimeout(f"{self.url}: no reply from the device within {self.connect_timeout_s:.1f} s (is it on and reachable?)")
+        raise DeviceTimeout(self._no_reply_text())
+
+    def _no_reply_text(self) -> str:
+        """Why a connection may get no reply: the protocol is silent to a host the device drops
+        (docs/wire-protocol.md: bound to another host, other wire version, other key), so all of
+        these are named, with this host's version and key file; states that did come back but
+        were dropped here are counted."""
+        if self.key is None:
+            mine = "wire version 1, no key" + (f" (none at {self._key_source})" if self._key_source else "")
+        else:
+            mine = "wire version 2, key " + ("given by the caller" if self._key_source == "given" else f"from {self._key_source}")
+        c = self.counters.as_dict()
+        dropped = {k: c[k] for k in wire.DROP_REASONS if c.get(k)}
+        back = (f"; {c['received']} datagrams came back and were dropped here ("
+                + ", ".join(f"{k} {n}" for k, n in dropped.items()) + ")") if c["received"] and dropped else ""
+        return (f"{self.url}: no reply from the device within {self.connect_timeout_s:.1f} s: it is off or unreachable, or bound to "
+                f"another host (one host at a time: another session may be driving it), or it speaks another wire version or "
+                f"key than this host ({mine}){back}; docs/wire-protocol.md")
 
     # ----------------------------------------------------------------- homing
     def _load_offsets(self) -> None:
