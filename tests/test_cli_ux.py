@@ -722,6 +722,45 @@ def test_hold_and_home_print_their_summary_on_stdout(run_cli, tmp_path, monkeypa
         assert r.exit_code == 0 and isinstance(json.loads(r.stdout), dict) and f"{cmd}: " in r.stderr, (r.stdout, r.stderr)
 
 
+def test_hold_home_and_emulate_device_small_messages(run_cli, tmp_path):
+    """hold --help offered 'or sim' (refused); hold --duration 1e9 said 'expected a duration > 0'
+    (its own check, below the engine's (0, 86400] one); Ctrl-C at the motors question was a bare
+    'munin: interrupted'; home said 'locating the handle' before the question (and before a
+    connection that failed); emulate-device --key-file with a missing file did not name the option."""
+    import io
+    from types import SimpleNamespace
+
+    from munin_cli.commands.common import resolve_device
+    from munin_cli.context import Context
+    from munin_cli.device.factory import confirm_enable
+    from munin_cli.device.udp_client import DeviceTimeout
+    from munin_cli.jobs.hardware import home_device
+    from munin_cli.jobs.interrupts import Interrupted
+
+    r = run_cli("hold", "--help")
+    assert r.exit_code == 0 and "udp://HOST:PORT" in r.stdout and "or sim" not in r.stdout, r.stdout
+    for d in ("1e9", "500000", "86401"):
+        r = run_cli("--data-dir", tmp_path / "d", "hold", "--device", "udp://127.0.0.1:9", "--duration", d, "--yes")
+        assert r.exit_code == 2 and r.stderr.startswith("munin: error: --duration: expected a duration in (0, 86400] s"), r.stderr
+
+    class CtrlC(io.StringIO):
+        def isatty(self):
+            return True
+
+        def readline(self, *a):
+            raise KeyboardInterrupt
+
+    with pytest.raises(Interrupted, match=r"^motors not enabled on udp://h:1: interrupted at the question; nothing was run or logged$"):
+        confirm_enable(SimpleNamespace(url="udp://h:1", lockstep=False), False, stream=CtrlC())
+    said = []
+    c = Context(data_dir=tmp_path / "d", reports_dir=tmp_path / "r")
+    with pytest.raises(DeviceTimeout):
+        home_device(resolve_device("udp://127.0.0.1:9", None, c), c.data_dir, yes=True, progress=said.append)
+    assert said == [], said
+    r = run_cli("--data-dir", tmp_path / "d", "emulate-device", "--key-file", tmp_path / "none.key")
+    assert r.exit_code == 2 and r.stderr == f"munin: error: --key-file: {tmp_path / 'none.key'}: key file not found\n", r.stderr
+
+
 def test_munin_report_from_a_run_names_the_report_after_its_validation(run_cli, tmp_path):
     """`munin report RUN` wrote <UTC>-<protocol>-regen, a third id beside the validation's and
     its report's (one id since the report folder is named after the validation), and left the

@@ -30,7 +30,12 @@ def _emulator_key(key_file, context, params) -> bytes | None:
     if key_file is None and not path.exists():
         _say(f"emulate-device: wire protocol version 1 (no key file {path}): datagrams are not authenticated")
         return None
-    return wire.load_key(path)
+    try:
+        return wire.load_key(path)
+    except InputError as exc:
+        if key_file is None:
+            raise
+        raise InputError(f"--key-file: {exc}") from None  # (the file the user named, by its option)
 
 
 def _say(msg: str) -> None:
@@ -237,7 +242,7 @@ def register(app: typer.Typer) -> None:
     @with_options(**RUN_OPTIONS)
     def hold(
         ctx: typer.Context,
-        device: Annotated[str, typer.Option("--device", help="The hardware device, udp://HOST:PORT (or sim).")] = "udp://127.0.0.1:47000",
+        device: Annotated[str, typer.Option("--device", help="The hardware device, udp://HOST:PORT.")] = "udp://127.0.0.1:47000",
         duration: Annotated[float, typer.Option("--duration", help="Session length (s).")] = 10.0,
         device_file: DeviceFileOption = None,
         yes: Annotated[bool, typer.Option("--yes", help="Do not ask before enabling the motors.")] = False,

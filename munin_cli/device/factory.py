@@ -56,7 +56,13 @@ def confirm_enable(device, yes: bool, *, what: str = "enable the motors", stream
     refuse_unconfirmable(device, yes, what=what, stream=stdin)
     sys.stderr.write(f"About to {what} on {url}. Keep clear of the handle; e-stop within reach. Proceed? [y/N] ")
     sys.stderr.flush()
-    answer = stdin.readline().strip().lower()
+    try:
+        answer = stdin.readline().strip().lower()
+    except KeyboardInterrupt:  # Ctrl-C at the question: the one interrupt line says what holds (it was a bare 'interrupted')
+        from munin_cli.jobs.interrupts import Interrupted
+
+        sys.stderr.write("\n")
+        raise Interrupted(f"motors not enabled on {url}: interrupted at the question; nothing was run or logged") from None
     if answer not in ("y", "yes"):
         raise Declined(f"motors not enabled on {url}: not confirmed; nothing was run or logged")
 

@@ -70,8 +70,8 @@ def hold_plan(spec, context, *, duration_s: float, tag: str | None = None):
     from munin_cli.engine import active_observer
     from munin_cli.plan import AdmittancePlan, DevicePlan, RunPlan, device_plan_fields
 
-    if not (isinstance(duration_s, (int, float)) and 0 < duration_s < 1e6):
-        raise InputError(f"duration_s: expected a duration > 0 in s, got {duration_s!r}")
+    if isinstance(duration_s, bool) or not isinstance(duration_s, (int, float)):  # (its range: the engine's check_plan)
+        raise InputError(f"duration_s: expected a duration in s, got {duration_s!r}")
     return RunPlan(
         protocol="hold", name="hold", tag=tag or "", duration_s=float(duration_s),
         device=DevicePlan(**device_plan_fields(spec.params, backend="udp", address=_address(spec)), profile=""),
@@ -135,8 +135,16 @@ def homing_runs(params, device_plan, data_dir: Path, fields: dict, *, confirm=No
     stores = Stores(Path(data_dir))
     locate = RunPlan(protocol="home", name="locate", tag="locate", device=device_plan, duration_s=5.0,
                      controller=HomingPlan(phase="locate", park_pose=park, **fields))
-    say("locating the handle (small loop around the parking pose)")
-    r1 = execute(locate, data_dir, command_line=command_line, stores=stores, confirm=confirm)
+    locating = "locating the handle (small loop around the parking pose)"
+    if device_plan.is_hardware:  # said once the motors may come on, not before the question (nor after a no)
+        def confirm_locate(d, _confirm=confirm):
+            if _confirm is not None:
+                _confirm(d)
+            say(locating)
+    else:  # (the engine asks nothing on the simulator)
+        say(locating)
+        confirm_locate = confirm
+    r1 = execute(locate, data_dir, command_line=command_line, stores=stores, confirm=confirm_locate)
     _raise_for(r1, "homing (locate)")
     loc = r1.stats["result"]
     counts0 = np.asarray(loc["counts0"], dtype=float)
