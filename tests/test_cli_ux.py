@@ -694,6 +694,73 @@ def test_munin_home_without_a_terminal_and_without_yes_is_one_line_before_anythi
     assert r.stdout == "" and not (tmp_path / "d" / "runs").exists()
 
 
+def test_hold_and_home_print_their_summary_on_stdout(run_cli, tmp_path, monkeypatch):
+    """`munin hold` and `munin home` printed their human summary on stderr, stdout empty
+    (results go to stdout, README "CLI conventions"); with --json stdout is the one object and
+    the summary stays on stderr. (The jobs are stand-ins: no device here.)"""
+    from munin_cli.commands import hardware as ch
+
+    hold_out = {"exit_code": 0, "end_reason": "completed", "n_samples": 1000, "detail": "", "run_dir": "RUN", "address": "h:1",
+                "timing": {"ticks": 1000, "jitter_p50_s": 1e-6, "jitter_p99_s": 2e-6, "jitter_max_s": 3e-6, "compute_p50_s": 1e-5,
+                           "compute_p99_s": 2e-5, "compute_max_s": 3e-5, "missed_deadlines": 0},
+                "link": {"lost": 0, "late": 0, "stale": 0},
+                "fitness": {"fit": True, "jitter_p99_s": 2e-6, "jitter_max_s": 3e-6, "missed_fraction": 0.0, "ticks": 1000}}
+    home_out = {"offsets_rad": [0.1, 0.2, 0.3, 0.4], "bar_residual_m": 1e-6, "duration_s": 30.0, "path": "HOMING"}
+    monkeypatch.setattr(ch, "hold_session", lambda *a, **k: dict(hold_out))
+    monkeypatch.setattr(ch, "home_device", lambda *a, **k: dict(home_out))
+    base = ("--data-dir", tmp_path / "d")
+    r = run_cli(*base, "hold", "--device", "udp://127.0.0.1:9", "--yes")
+    assert r.exit_code == 0 and r.stderr == "", r.stderr
+    lines = r.stdout.splitlines()
+    assert lines[0].startswith("hold: 1000 ticks") and lines[1].startswith("hold: fit for hardware sessions: yes"), r.stdout
+    assert lines[-1] == "hold: completed after 1000 samples; log RUN", r.stdout
+    r = run_cli(*base, "home", "--device", "udp://127.0.0.1:9", "--yes")
+    assert r.exit_code == 0 and r.stderr == "", r.stderr
+    assert r.stdout.startswith("home: offsets [+0.10000, +0.20000, +0.30000, +0.40000] rad") and r.stdout.count("\n") == 1, r.stdout
+    for cmd in ("hold", "home"):
+        r = run_cli(*base, cmd, "--device", "udp://127.0.0.1:9", "--yes", "--json")
+        assert r.exit_code == 0 and isinstance(json.loads(r.stdout), dict) and f"{cmd}: " in r.stderr, (r.stdout, r.stderr)
+
+
+def test_hold_home_and_emulate_device_small_messages(run_cli, tmp_path):
+    """hold --help offered 'or sim' (refused); hold --duration 1e9 said 'expected a duration > 0'
+    (its own check, below the engine's (0, 86400] one); Ctrl-C at the motors question was a bare
+    'munin: interrupted'; home said 'locating the handle' before the question (and before a
+    connection that failed); emulate-device --key-file with a missing file did not name the option."""
+    import io
+    from types import SimpleNamespace
+
+    from munin_cli.commands.common import resolve_device
+    from munin_cli.context import Context
+    from munin_cli.device.factory import confirm_enable
+    from munin_cli.device.udp_client import DeviceTimeout
+    from munin_cli.jobs.hardware import home_device
+    from munin_cli.jobs.interrupts import Interrupted
+
+    r = run_cli("hold", "--help")
+    assert r.exit_code == 0 and "udp://HOST:PORT" in r.stdout and "or sim" not in r.stdout, r.stdout
+    for d in ("1e9", "500000", "86401"):
+        r = run_cli("--data-dir", tmp_path / "d", "hold", "--device", "udp://127.0.0.1:9", "--duration", d, "--yes")
+        assert r.exit_code == 2 and r.stderr.startswith("munin: error: --duration: expected a duration in (0, 86400] s"), r.stderr
+
+    class CtrlC(io.StringIO):
+        def isatty(self):
+            return True
+
+        def readline(self, *a):
+            raise KeyboardInterrupt
+
+    with pytest.raises(Interrupted, match=r"^motors not enabled on udp://h:1: interrupted at the question; nothing was run or logged$"):
+        confirm_enable(SimpleNamespace(url="udp://h:1", lockstep=False), False, stream=CtrlC())
+    said = []
+    c = Context(data_dir=tmp_path / "d", reports_dir=tmp_path / "r")
+    with pytest.raises(DeviceTimeout):
+        home_device(resolve_device("udp://127.0.0.1:9", None, c), c.data_dir, yes=True, progress=said.append)
+    assert said == [], said
+    r = run_cli("--data-dir", tmp_path / "d", "emulate-device", "--key-file", tmp_path / "none.key")
+    assert r.exit_code == 2 and r.stderr == f"munin: error: --key-file: {tmp_path / 'none.key'}: key file not found\n", r.stderr
+
+
 def test_munin_report_from_a_run_names_the_report_after_its_validation(run_cli, tmp_path):
     """`munin report RUN` wrote <UTC>-<protocol>-regen, a third id beside the validation's and
     its report's (one id since the report folder is named after the validation), and left the
@@ -735,6 +802,59 @@ def test_simulator_only_options_given_with_a_hardware_device_are_named_in_a_warn
     assert not [ln for ln in r.stderr.splitlines() if "go with the simulator" in ln or "goes with the simulator" in ln], r.stderr
     r = run_cli(*base, "campaign", "--device", "udp://127.0.0.1:9", "--yes", "--workers", "2")
     assert "munin: warning: --workers: goes with the simulator; ignored on udp://127.0.0.1:9" in r.stderr, r.stderr
+
+
+def test_scheduler_given_with_a_hardware_device_is_ignored_as_its_warning_says(run_cli, tmp_path):
+    """--scheduler on a hardware validation, campaign or explore-limits: warned "ignored", then
+    the command connected to the Dask scheduler anyway and failed on it after 10 s (exit 2).
+    Now no executor is made on hardware: the command goes on to the device (none answers at
+    the address here: it stops on the link, exit 1)."""
+    base = ("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r")
+    sched = ("--scheduler", "tcp://127.0.0.1:9")
+    for args in (("validate", "--protocol", "step", "--device", "udp://127.0.0.1:9", "--yes", *sched),
+                 ("campaign", "--device", "udp://127.0.0.1:9", "--yes", "--max-steps", "1", *sched),
+                 ("explore-limits", "--device", "udp://127.0.0.1:9", "--yes", *sched)):
+        r = run_cli(*base, *args)
+        assert "munin: warning: --scheduler: goes with the simulator; ignored on udp://127.0.0.1:9" in r.stderr, (args, r.stderr)
+        assert "Dask" not in r.stderr and "error: --scheduler" not in r.stderr, (args, r.stderr)
+        assert r.exit_code != 0 and r.stderr.strip().splitlines()[-1].startswith("munin: error:"), (args, r.stderr)
+
+
+def test_the_way_to_go_on_after_an_interrupted_hardware_job_names_the_device(tmp_path, monkeypatch):
+    """Ctrl-C in a hardware validation or friction identification: the command to go on with
+    lacked --device udp://HOST:PORT (the validation's resume was then refused, the friction
+    command would have identified the simulator's friction); the resume refusal said 'ran on
+    udp, not sim' without the address. A resume given --friction-table none said "not ''"."""
+    from munin_cli.commands.common import resolve_device
+    from munin_cli.context import Context
+    from munin_cli.jobs import friction as jf
+    from munin_cli.jobs import validation as jv
+    from munin_cli.errors import InputError
+    from munin_cli.jobs.interrupts import Interrupted
+
+    c = Context(data_dir=tmp_path / "d", reports_dir=tmp_path / "r")
+    spec = resolve_device("udp://127.0.0.1:9", None, c)
+
+    def cut(*_a, **_k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(jv, "_run_and_report", cut)
+    with pytest.raises(Interrupted) as exc:
+        jv.run_validation("step", spec.params, c.data_dir, c.reports_dir, backend="udp", device_spec=spec, yes=True, progress=False)
+    vid = jv.find_resumable(c.data_dir, "step")["validation"]
+    assert f"go on with `munin validate --protocol step --resume --id {vid} --device udp://127.0.0.1:9`" in str(exc.value)
+    with pytest.raises(InputError, match=f"^device: validation {vid} ran on udp://127.0.0.1:9, not the simulator$"):
+        jv.run_validation("step", spec.params, c.data_dir, c.reports_dir, resume=vid, progress=False)
+    jv._write_state(c.data_dir, {**jv.find_resumable(c.data_dir, "step"), "friction_table": "20261224T000000Z-fr"})
+    with pytest.raises(InputError, match="runs with friction_table '20261224T000000Z-fr', not 'none' "):
+        jv.run_validation("step", spec.params, c.data_dir, c.reports_dir, resume=vid, friction_table="", backend="udp",
+                          device_spec=spec, progress=False)
+    import munin_cli.engine
+
+    monkeypatch.setattr(munin_cli.engine, "execute", cut)
+    with pytest.raises(Interrupted) as exc:
+        jf.identify_friction(c, spec, REPO_ROOT / "protocols" / "friction.toml", confirm=lambda _q: True, progress=False)
+    assert "run `munin identify-friction --device udp://127.0.0.1:9` again for a table" in str(exc.value), str(exc.value)
 
 
 def test_counts_in_summary_lines_agree_with_their_number(capsys):

@@ -131,6 +131,10 @@ class UdpDevice(HapticDevice):
         super().__init__(params)
         if key is None and key_file is None and data_dir is not None and wire.key_path(data_dir, params.name).exists():
             key_file = wire.key_path(data_dir, params.name)
+        #: where this host's key came from (for the connection's error): a path, "given", or
+        #: the path looked for in vain (version 1)
+        self._key_source = (str(key_file) if key_file is not None else "given" if key is not None else
+                            str(wire.key_path(data_dir, params.name)) if data_dir is not None else "")
         if key is None and key_file is not None:
             key = wire.load_key(key_file)
         if key is not None and len(key) != wire.KEY_BYTES:
@@ -294,7 +298,24 @@ class UdpDevice(HapticDevice):
                 return
         self._sock.close()
         self._closed = True
-        raise DeviceTimeout(f"{self.url}: no reply from the device within {self.connect_timeout_s:.1f} s (is it on and reachable?)")
+        raise DeviceTimeout(self._no_reply_text())
+
+    def _no_reply_text(self) -> str:
+        """Why a connection may get no reply: the protocol is silent to a host the device drops
+        (docs/wire-protocol.md: bound to another host, other wire version, other key), so all of
+        these are named, with this host's version and key file; states that did come back but
+        were dropped here are counted."""
+        if self.key is None:
+            mine = "wire version 1, no key" + (f" (none at {self._key_source})" if self._key_source else "")
+        else:
+            mine = "wire version 2, key " + ("given by the caller" if self._key_source == "given" else f"from {self._key_source}")
+        c = self.counters.as_dict()
+        dropped = {k: c[k] for k in wire.DROP_REASONS if c.get(k)}
+        back = (f"; {c['received']} datagrams came back and were dropped here ("
+                + ", ".join(f"{k} {n}" for k, n in dropped.items()) + ")") if c["received"] and dropped else ""
+        return (f"{self.url}: no reply from the device within {self.connect_timeout_s:.1f} s: it is off or unreachable, or bound to "
+                f"another host (one host at a time: another session may be driving it), or it speaks another wire version or "
+                f"key than this host ({mine}){back}; docs/wire-protocol.md")
 
     # ----------------------------------------------------------------- homing
     def _load_offsets(self) -> None:
@@ -377,7 +398,11 @@ class UdpDevice(HapticDevice):
             silent = perf() - self._t_state
             waiting = self._count_waiting()
             if waiting:
-                # the device did send: this host did not run its loop in time
+                # the device did send: this host did not run its loop in time (the stalled
+                # tick counts in the timing, as the one that saw the watchdog below)
+                if self._enabled:
+                    self.timer.start()
+                    self._last_timing = self.timer.end()
                 self.end_detail = (
                     f"no state from {self.url} handled for {self.timeout_s * 1e3:.0f} ms: run stopped {silent * 1e3:.1f} ms after "
                     f"the last state (seq {last}) although {waiting} newer states were waiting: this host stalled, not the device; "
@@ -400,6 +425,9 @@ class UdpDevice(HapticDevice):
             self._enabled = False  # the device disabled itself; the status says why
             if st.watchdog and not (st.estop or st.fault):
                 self.end_detail = f"device watchdog expired: {watchdog_advice(self.url)}"
+            # the session stops on this state without commanding it: end its tick here, so
+            # that the stall before it (the watchdog's cause, as a rule) is in the timing
+            self._last_timing = self.timer.end()
         return self._sample(st)
 
     def _check_echo(self, st: wire.State) -> None:
