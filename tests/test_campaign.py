@@ -314,3 +314,79 @@ def test_the_summary_of_a_campaign_without_baseline_gives_no_verdict(tmp_path, r
     out.update(baseline="b", untested={"mass_compare": 0})
     r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "campaign", "--workers", "1")
     assert "baseline b; mass_compare: 0 of 6 rows changed;" in r.stdout
+
+
+@pytest.mark.parametrize("text, expected", [
+    # it was "--profile: expected ..." (no --profile given; the file and key not named)
+    ('profile = "bogus"\nsteps = ["observer"]\n', "{f}: key 'profile': expected one of ideal, realistic, cable-replaced, got 'bogus'"),
+    # it was "FILE: protocols/nosuch.toml: file not found" (neither the campaign file nor its key)
+    ('steps = ["step"]\n[step]\nprotocol_file = "protocols/nosuch.toml"\n',
+     "{f}: key 'step.protocol_file': protocols/nosuch.toml: file not found"),
+    ('steps = ["friction"]\n[friction]\nprotocol_file = "protocols/nosuch.toml"\n',
+     "{f}: key 'friction.protocol_file': protocols/nosuch.toml: file not found"),
+    # an unknown baseline id: every step ran, then the report failed and the campaign was marked complete
+    ('baseline = "nosuch"\nsteps = ["observer"]\n', "{f}: key 'baseline': expected 'previous', 'none' or the id of a campaign under "),
+])
+def test_campaign_file_errors_name_the_file_and_key_before_the_first_step(tmp_path, run_cli, text, expected):
+    f = tmp_path / "c.toml"
+    f.write_text(text)
+    r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "campaign", f, "--repeats", "1", "--max-steps", "1")
+    assert r.exit_code == 2, r.stderr
+    assert r.stderr.strip().splitlines()[-1].startswith("munin: error: " + expected.format(f=f)), r.stderr
+    assert "campaign [1/1]" not in r.stderr  # no step ran
+    assert not (tmp_path / "d" / "campaigns").exists() and not (tmp_path / "d" / "observers").exists()
+
+
+def test_a_campaign_whose_report_fails_is_not_complete_and_resume_builds_it(tmp_path, monkeypatch):
+    """The report failed after every step: the campaign was listed 'complete' and `--resume`
+    found nothing to resume (the steps' results never reached a report)."""
+    from munin_cli.commands.common import resolve_device
+    from munin_cli.context import Context
+    from munin_cli.errors import InputError
+    from munin_cli.jobs import campaign as jc
+    from munin_cli.protocols import campaign as pc
+    from munin_cli.report import campaign as rc
+
+    f = tmp_path / "c.toml"
+    f.write_text('steps = ["observer", "mass"]\nbaseline = "none"\nrepeats = 1\n')
+    context = Context(data_dir=tmp_path / "d", reports_dir=tmp_path / "r")
+    spec = resolve_device("sim", None, context)
+    ran = []
+    fns = {k: (lambda k: lambda _s, _st: ran.append(k) or {})(k) for k in pc.STEP_KINDS}
+
+    def broken(*_a, **_k):
+        raise InputError("report: cannot be built")
+
+    monkeypatch.setattr(rc, "build", broken)
+    with pytest.raises(InputError) as e:
+        jc.run_campaign(context, spec, f, show_progress=False, functions=fns)
+    assert ran == ["observer", "mass"]
+    (state,) = pc.list_campaigns(context.data_dir)
+    cid = state["campaign_id"]
+    assert f"`munin campaign --resume --id {cid}`" in str(e.value)
+    assert pc.steps_done(state) and not pc.is_complete(state)
+    assert pc.find_resumable(context.data_dir)[1]["campaign_id"] == cid
+    finished = state["finished_utc"]
+    monkeypatch.setattr(rc, "build", lambda *_a, **_k: {"baseline": "", "changed": {}})
+    out = jc.run_campaign(context, spec, None, resume=True, show_progress=False, functions=fns)
+    assert ran == ["observer", "mass"] and out["campaign_id"] == cid and out["complete"]
+    (state,) = pc.list_campaigns(context.data_dir)
+    assert pc.is_complete(state) and state["finished_utc"] == finished  # when its steps finished, not when the report was built
+
+
+def test_a_stopped_campaign_says_so_once_with_the_command_to_go_on_and_show_has_no_nan(tmp_path, run_cli):
+    # the stop line was on stdout and again on stderr, saying only 'rerun with --resume';
+    # `campaign show` gave a step not run 'nan s'
+    f = tmp_path / "c.toml"
+    f.write_text('steps = ["observer", "mass"]\nbaseline = "none"\n')
+    base = ("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "campaign")
+    r = run_cli(*base, f, "--repeats", "1", "--max-steps", "1")
+    assert r.exit_code == 0, r.stderr
+    line = r.stdout.strip().splitlines()[-1]
+    cid = line.split()[1].rstrip(":")
+    assert line == f"campaign {cid}: stopped after 1 step (--max-steps); go on with `munin campaign --resume --id {cid}`", r.stdout
+    assert "stopped after" not in r.stderr, r.stderr
+    r = run_cli(*base, "show", cid)
+    assert r.exit_code == 0, r.stderr
+    (mass,) = [ln for ln in r.stdout.splitlines() if ln.strip().startswith("mass ")]
+    assert "nan" not in r.stdout and mass.split() == ["mass", "pending", "-"], r.stdout

@@ -278,7 +278,7 @@ def test_ctrl_c_in_a_campaign_marks_the_step_interrupted_and_resume_keeps_its_ru
                                         tmp_path, 4)
     assert rc == 130, err
     last = err.strip().splitlines()[-1]
-    assert last.startswith("munin: interrupted: campaign ") and "steps done: observer" in last and "the mass step was interrupted" in last
+    assert last.startswith("munin: interrupted: campaign ") and "steps done: observer" in last and "step 'mass' was interrupted" in last
     cid = last.split("--resume --id ")[1].split("`")[0]
     state = tomllib.loads((d / "campaigns" / cid / "state.toml").read_text())
     assert state["steps"]["observer"]["status"] == "done"
@@ -752,3 +752,31 @@ def test_counts_in_summary_lines_agree_with_their_number(capsys):
            "wall_s": 2.0, "report": "R", "friction_table": "t"}
     _print_human(out, hardware=False)
     assert capsys.readouterr().out.splitlines()[-1] == "1 run, 1.5 s simulated in 2.0 s; report in R"
+
+
+def test_a_hardware_campaign_refused_before_its_first_run_leaves_no_state(run_cli, tmp_path, emulator):
+    """A campaign on a device that is not homed was refused ('nothing was run or logged') and
+    left an unfinished campaign (its step 'failed', NotHomed) for `campaign list` and
+    `--resume`; as a validation refused so, it leaves none. A resumed one keeps its state as it was."""
+    import tomllib
+
+    d, url = tmp_path / "d", emulator.url
+    cfile = tmp_path / "c.toml"
+    cfile.write_text(f'steps = ["step"]\nbaseline = "none"\nrepeats = 1\n[step]\nprotocol_file = "{_short_step_protocol(tmp_path)}"\n')
+    base = ("--data-dir", d, "--reports-dir", tmp_path / "r", "campaign")
+    r = run_cli(*base, cfile, "--device", url, "--yes", "--max-steps", "1")
+    assert r.exit_code == 1, r.stderr
+    assert r.stderr.strip().splitlines()[-1].startswith(f"munin: error: {url} is not homed: "), r.stderr
+    assert not (d / "campaigns").exists() or not any((d / "campaigns").iterdir())
+    r = run_cli(*base, "--resume", "--device", url, "--yes")
+    assert r.exit_code == 2 and "no unfinished campaign" in r.stderr, r.stderr
+
+    from munin_cli.protocols import campaign as pc
+
+    cdir, state = pc.new_campaign(d, pc.load_config(cfile), backend="udp")
+    state["steps"]["step"] = {"status": "interrupted", "error": "", "wall_s": 1.0}
+    pc.write_state(cdir, state)
+    text = (cdir / pc.STATE_FILE).read_text()
+    r = run_cli(*base, "--resume", "--id", state["campaign_id"], "--device", url, "--yes")
+    assert r.exit_code == 1 and "is not homed" in r.stderr, r.stderr
+    assert (cdir / pc.STATE_FILE).read_text() == text and tomllib.loads(text)["steps"]["step"]["status"] == "interrupted"

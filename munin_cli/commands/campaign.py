@@ -164,7 +164,9 @@ def register(app: typer.Typer) -> None:
         for k, v in st.get("steps", {}).items():
             o = v.get("outputs", {})
             what = o.get("report") or o.get("table_id") or o.get("observer") or v.get("error", "")
-            print(f"  {k:10s} {v.get('status', '?'):11s} {v.get('wall_s', float('nan')):7.1f} s  {what}")
+            w = v.get("wall_s")
+            took = f"{w:7.1f} s" if isinstance(w, (int, float)) else f"{'-':>7s}  "  # (a step not run: no time)
+            print(f"  {k:10s} {v.get('status', '?'):11s} {took}  {what}")
         if st.get("report"):
             print(f"  report {st['report']}")
 

@@ -16,24 +16,31 @@ def check_steps(cfg, params, *, hardware: bool = False, workers: int = 1) -> dic
     """Load every step's protocol file against the device before anything is created (a
     campaign rejected for bad input leaves nothing behind); returns each step's expected wall
     seconds (:mod:`munin_cli.jobs.costs`: runs and report; the shares of the batch progress)."""
+    w: dict[str, float] = {}
+    for s in cfg.steps:
+        pfile = s.settings.get("protocol_file")
+        if pfile and not Path(pfile).exists():  # named by the campaign file's key (its other errors name the protocol file)
+            raise InputError(f"{cfg.source}: key '{s.kind}.protocol_file': {pfile}: file not found")
+        w[s.kind] = _step_cost(cfg, s, params, hardware=hardware, workers=workers)
+    return w
+
+
+def _step_cost(cfg, s, params, *, hardware: bool, workers: int) -> float:
+    """One step's protocol file loaded (checked) and its expected wall seconds."""
     from munin_cli.jobs import costs
     from munin_cli.protocols import friction as pf
     from munin_cli.protocols.common import default_protocol_file
     from munin_cli.report.validation import PROTOCOLS
 
-    w: dict[str, float] = {}
-    for s in cfg.steps:
-        if s.kind == "friction":
-            proto = pf.load_protocol(s.settings.get("protocol_file") or default_protocol_file("friction"), params)
-            w[s.kind] = sum(costs.friction_s(pf.plan(proto).duration_s, hardware=hardware))
-        elif s.kind == "observer":
-            w[s.kind] = costs.OBSERVER_S
-        else:
-            mod = PROTOCOLS[s.kind]
-            plans = mod.plan(mod.load_config(s.settings.get("protocol_file") or default_protocol_file(s.kind)))
-            w[s.kind] = sum(costs.validation_s(len(plans) * cfg.repeats, sum(x.duration_s for x in plans) * cfg.repeats,
-                                               hardware=hardware, workers=workers))
-    return w
+    if s.kind == "friction":
+        proto = pf.load_protocol(s.settings.get("protocol_file") or default_protocol_file("friction"), params)
+        return sum(costs.friction_s(pf.plan(proto).duration_s, hardware=hardware))
+    if s.kind == "observer":
+        return costs.OBSERVER_S
+    mod = PROTOCOLS[s.kind]
+    plans = mod.plan(mod.load_config(s.settings.get("protocol_file") or default_protocol_file(s.kind)))
+    return sum(costs.validation_s(len(plans) * cfg.repeats, sum(x.duration_s for x in plans) * cfg.repeats,
+                                  hardware=hardware, workers=workers))
 
 
 def report_cost(baseline) -> float:
@@ -227,7 +234,7 @@ def run_campaign(
                 raise InputError(f"{cdir / pc.STATE_FILE}: key '{key}': expected {'a string' if kind is str else 'a ' + kind.__name__}, "
                                  f"got {repr(state[key])[:80] if key in state else 'nothing'} (a damaged campaign state; start a new campaign "
                                  "instead of resuming this one)")
-        if pc.is_complete(state) and state.get("report"):
+        if pc.is_complete(state):
             raise InputError(f"resume: campaign {state['campaign_id']} is complete (report {state['report']})")
         cfg = pc.parse_text(state["file_contents"], state["file"])
         cfg = replace(cfg, profile=state.get("profile", cfg.profile), seed=int(state.get("seed", cfg.seed)),
@@ -251,11 +258,12 @@ def run_campaign(
             cfg = replace(cfg, repeats=repeats)
     from munin_cli.sim.profiles import check_profile
 
-    if not spec.is_hardware:
-        check_profile(spec.params, cfg.profile)
+    if not spec.is_hardware:  # the option's value, else the file's (a resumed campaign's: its own, checked against the option)
+        check_profile(spec.params, cfg.profile, "profile" if profile is not None else f"{cfg.source}: key 'profile'")
     from munin_cli.jobs.costs import workers_of
 
     weights = check_steps(cfg, spec.params, hardware=spec.is_hardware, workers=workers_of(executor))
+    pc.check_baseline(context.data_dir, cfg, state["campaign_id"] if found is not None else "")
     if spec.is_hardware and links_answered:
         done_ = {k for k, v in (state.get("steps", {}) if found is not None else {}).items() if v.get("status") == "done"}
         kinds = [s.kind for s in cfg.steps if s.kind not in done_]  # the steps this command runs (``max_steps`` of them)
@@ -269,10 +277,7 @@ def run_campaign(
         cdir, state = pc.new_campaign(context.data_dir, cfg, stores=stores, backend=spec.backend)
     from munin_cli.progress import Progress, count, fmt_duration
 
-    try:  # (for the progress only: a baseline that is not found is the report's error, said there)
-        report_w = report_cost(pc.find_baseline(context.data_dir, cfg.baseline, state))
-    except InputError:
-        report_w = report_cost(None)
+    report_w = report_cost(pc.find_baseline(context.data_dir, cfg.baseline, state))  # (found: checked above)
     total_w = (sum(weights.values()) + report_w) or 1.0
     n = len(cfg.steps)
     done_before = sum(weights.get(k, 0.0) for k in state.get("order", [])
@@ -333,28 +338,36 @@ def run_campaign(
     t0 = time.perf_counter()
     stopped = ""
     device_arg = f" --device udp://{spec.host}:{spec.port}" if spec.is_hardware else ""  # in the command to go on with
+    go_on = _go_on_command(state, device_arg)
+    import copy
+
+    from munin_cli.jobs.validation import _run_names
+
+    before, runs_before = copy.deepcopy(state), _run_names(context.data_dir)  # (to tell a refusal before anything ran)
     try:
         state = pc.run(cdir, state, cfg.steps, fns, max_steps=max_steps, on_step=on_step)
     except pc.StopCampaign as exc:
-        stopped = str(exc)
+        stopped = f"{exc}; go on with `{go_on}`"
     except KeyboardInterrupt as exc:
         if prog is not None:
             prog.close()
-        raise Interrupted(_interrupted_text(cdir, state, exc, device_arg)) from None
+        raise Interrupted(_interrupted_text(cdir, state, exc, go_on)) from None
     except BaseException as exc:
         if prog is not None:
             prog.close()
+        # refused before anything ran (not homed, the operator said no at the first question, ...): no step
+        # done now and no run folder made (by anyone: one made meanwhile keeps the campaign, to be safe)
+        if _done_steps(state) == _done_steps(before) and not (_run_names(context.data_dir) - runs_before):
+            if found is None:
+                import shutil
+
+                shutil.rmtree(cdir, ignore_errors=True)  # a new campaign: none to resume or discard, as validate leaves none
+                raise
+            pc.write_state(cdir, before)  # a resumed one: its state as it was, not the refused step 'failed'
         if not isinstance(exc, Declined):
             raise
-        # (a question is asked before its step's runs: a campaign with no step done has made none)
-        if found is None and not any(v.get("status") == "done" or v.get("outputs") for v in state.get("steps", {}).values()):
-            import shutil
-
-            shutil.rmtree(cdir, ignore_errors=True)  # refused before anything ran: no campaign to resume or discard
-            raise
-        done = [k for k in state.get("order", []) if state.get("steps", {}).get(k, {}).get("status") == "done"]
-        raise Declined(f"{exc}; campaign {state['campaign_id']} is kept (steps done: {', '.join(done) or 'none'}): go on with "
-                       f"`munin campaign --resume --id {state['campaign_id']}{device_arg}`") from None
+        raise Declined(f"{exc}; campaign {state['campaign_id']} is kept (steps done: {', '.join(_done_steps(state)) or 'none'}): go on with "
+                       f"`{go_on}`") from None
     out: dict[str, Any] = {
         "campaign_id": state["campaign_id"],
         "campaign_dir": str(cdir),
@@ -366,8 +379,8 @@ def run_campaign(
         "complete": pc.is_complete(state),
     }
     if stopped:
-        if prog is not None:
-            prog.close(stopped)
+        if prog is not None:  # (the line saying so is the command's result, on stdout: not said twice)
+            prog.close()
         out["stopped"] = stopped
         return out
     try:
@@ -376,19 +389,27 @@ def run_campaign(
             prog.phase("building the campaign report", fraction=(total_w - report_w) / total_w)
             prog.update(fraction=(total_w - report_w) / total_w)
         out.update(_report(context, cfg, state, cdir))
+        out["complete"] = pc.is_complete(state)
     except KeyboardInterrupt:
         if prog is not None:
             prog.close()
         raise Interrupted(f"campaign {state['campaign_id']}: every step is done (state {cdir / pc.STATE_FILE}), the report was "
-                          f"not finished: rebuild it with `munin campaign --resume --id {state['campaign_id']}`") from None
-    except BaseException:
+                          f"not finished: rebuild it with `{go_on}`") from None
+    except BaseException as exc:
         if prog is not None:
             prog.close()
+        if isinstance(exc, InputError):  # the campaign stays unfinished (not complete without its report): resumable
+            raise InputError(f"{exc}; campaign {state['campaign_id']}: every step is done, the report was not written: build it "
+                             f"with `{go_on}`") from None
         raise
     out["wall_s"] = time.perf_counter() - t0
     if prog is not None:
         prog.close(f"{count(n, 'step')} and the report in {fmt_duration(prog.elapsed())}")
     return out
+
+
+def _done_steps(state) -> list[str]:
+    return [k for k in state.get("order", []) if state.get("steps", {}).get(k, {}).get("status") == "done"]
 
 
 def _step_line(step, n: int, event: str, rec) -> str:
@@ -399,20 +420,26 @@ def _step_line(step, n: int, event: str, rec) -> str:
     return f"munin: campaign [{step.index + 1}/{n}] {step.kind}: done in {fmt_duration(rec['wall_s'])}"
 
 
-def _interrupted_text(cdir, state, exc, device_arg: str = "") -> str:
-    """Which steps a campaign finished, which one was interrupted (with what it saved), how to go on
-    (``device_arg``: the ``--device`` a hardware campaign is resumed with)."""
+def _go_on_command(state, device_arg: str = "") -> str:
+    """The command that goes on with a campaign (``device_arg``: the ``--device`` a hardware
+    campaign is resumed with)."""
+    return f"munin campaign --resume --id {state['campaign_id']}{device_arg}"
+
+
+def _interrupted_text(cdir, state, exc, go_on: str) -> str:
+    """Which steps a campaign finished, which one was interrupted (with what it saved), how to go
+    on (``go_on``: :func:`_go_on_command`)."""
     from munin_cli.protocols import campaign as pc
 
     steps = state.get("steps", {})
     done = [k for k in state.get("order", []) if steps.get(k, {}).get("status") == "done"]
     cut = [k for k in state.get("order", []) if steps.get(k, {}).get("status") == "interrupted"]
     inner = str(getattr(exc, "saved", "") or exc).strip()
-    what = f"the {cut[0]} step was interrupted" if cut else "interrupted between steps"
+    what = f"step {cut[0]!r} was interrupted" if cut else "interrupted between steps"
     if inner:
         what += f" ({inner})"
     return (f"campaign {state['campaign_id']}: steps done: {', '.join(done) or 'none'}; {what}; state in {cdir / pc.STATE_FILE}; "
-            f"go on with `munin campaign --resume --id {state['campaign_id']}{device_arg}` (the done steps are skipped)")
+            f"go on with `{go_on}` (the done steps are skipped)")
 
 
 def _report(context, cfg, state, cdir) -> dict:

@@ -180,10 +180,17 @@ def list_campaigns(data_dir: str | Path, *, warn_unreadable: bool = False) -> li
     return out
 
 
-def is_complete(state: Mapping) -> bool:
+def steps_done(state: Mapping) -> bool:
+    """Every step of the campaign is done (its report may still be missing)."""
     steps = state.get("steps", {})
     order = state.get("order", [])
     return bool(order) and all(steps.get(k, {}).get("status") == "done" for k in order)
+
+
+def is_complete(state: Mapping) -> bool:
+    """Every step done and the campaign report written: a campaign whose report failed is not
+    complete (``--resume`` builds it, skipping the done steps)."""
+    return steps_done(state) and bool(state.get("report"))
 
 
 def new_campaign(data_dir: str | Path, cfg: CampaignConfig, *, stores: Mapping[str, str] | None = None,
@@ -264,9 +271,25 @@ def find_baseline(data_dir: str | Path, cfg_baseline: str, state: Mapping) -> di
         done = [c for c in camps if is_complete(c) and str(c.get("finished_utc", "")) and str(c.get("finished_utc", "")) <= started]
         done.sort(key=lambda c: str(c.get("finished_utc", "")))
         return done[-1] if done else None
-    found = find_campaign(data_dir, cfg_baseline)
+    return _baseline_by_id(data_dir, cfg_baseline, str(state.get("file", "") or "campaign file"), current_id)
+
+
+def check_baseline(data_dir: str | Path, cfg: CampaignConfig, current_id: str = "") -> None:
+    """A baseline given by id names one campaign under ``data_dir`` (InputError naming the
+    campaign file and key ``baseline`` otherwise): checked with the rest of the file, before
+    the first step, not when the report is built at the end."""
+    if cfg.baseline not in ("previous", "none"):
+        _baseline_by_id(data_dir, cfg.baseline, cfg.source, current_id)
+
+
+def _baseline_by_id(data_dir: str | Path, ref: str, source: str, current_id: str) -> dict:
+    try:
+        found = find_campaign(data_dir, ref)
+    except InputError as exc:  # ambiguous prefix, unreadable state
+        raise InputError(f"{source}: key 'baseline': {exc}") from None
     if found is None or found[1].get("campaign_id") == current_id:
-        raise InputError(f"baseline: no campaign {cfg_baseline!r} in {campaigns_dir(data_dir)}")
+        raise InputError(f"{source}: key 'baseline': expected 'previous', 'none' or the id of a campaign under "
+                         f"{campaigns_dir(data_dir)}, got {ref!r} (no such campaign)")
     return found[1]
 
 
@@ -314,7 +337,7 @@ def run(
         if max_steps is not None and ran >= max_steps:
             state["stopped_utc"] = logs.utc_text(logs.utc_now())
             write_state(cdir, state)
-            raise StopCampaign(f"stopped after {count(ran, 'step')} (--max-steps); rerun with --resume")
+            raise StopCampaign(f"stopped after {count(ran, 'step')} (--max-steps)")
         if on_step:
             on_step(step, "start", rec)
         rec.update({"status": "running", "started_utc": logs.utc_text(logs.utc_now())})
@@ -338,6 +361,7 @@ def run(
         ran += 1
         if on_step:
             on_step(step, "done", rec)
-    state["finished_utc"] = logs.utc_text(logs.utc_now())
-    write_state(cdir, state)
+    if ran or not state.get("finished_utc"):  # (a resume that only builds the report keeps when the steps finished)
+        state["finished_utc"] = logs.utc_text(logs.utc_now())
+        write_state(cdir, state)
     return state
