@@ -83,3 +83,41 @@ def test_the_printed_table_says_none_for_no_bandwidth_point():
     text = table_text(t)
     assert "inf" not in text and "none" in text.splitlines()[2] and "26.1" in text, text
     assert text.splitlines()[-1].startswith("bandwidth_x_hz none: "), text
+
+
+def test_every_protocol_file_and_design_is_checked_before_the_first_run(run_cli, tmp_path):
+    """A step file of another protocol was found after the mass and bandwidth runs of the first
+    design (7 s in), and a missing second design after the first design's four protocols."""
+    d = tmp_path / "d"
+    base = ("--data-dir", d, "--reports-dir", tmp_path / "r", "compare-designs")
+    r = run_cli(*base, "thesis-default", "--step-file", REPO / "protocols" / "mass.toml")
+    assert r.exit_code == 2, r.stderr
+    assert r.stderr.strip().splitlines()[-1] == (f"munin: error: {REPO / 'protocols' / 'mass.toml'}: key 'name': expected 'step' "
+                                                 "for this protocol, got 'mass'"), r.stderr
+    assert not (d / "runs").exists()
+    r = run_cli(*base, "thesis-default", "nope")
+    assert r.exit_code == 2 and "nope" in r.stderr, r.stderr
+    assert not (d / "runs").exists()
+
+
+def test_thesis_default_is_always_the_thesis_design(run_cli, tmp_path, munin_device):
+    """place-observer --name thesis-default wrote a file that then replaced 'the thesis' design'
+    in compare-designs and explore-limits without a word. The name is refused; a file of that
+    name made before is not used for it, with a warning."""
+    d = tmp_path / "d"
+    r = run_cli("--data-dir", d, "--reports-dir", tmp_path / "r", "place-observer", "--no-activate", "--name", "thesis-default")
+    assert r.exit_code == 2, r.stderr
+    assert r.stderr.strip() == ("munin: error: --name: expected another name than 'thesis-default', reserved for the thesis' "
+                                "design (no observer file)"), r.stderr
+    assert not (d / "observers" / "thesis-default.toml").exists()
+    observer_store.save(d / "observers", make_design(munin_device, estimator="kalman", law="virtual", name="kv"), activate=False)
+    (d / "observers" / "kv.toml").rename(d / "observers" / "thesis-default.toml")  # a file of that name, made before
+    assert observer_store.store_name(d / "observers", "kv") == "kv"
+    import contextlib
+    import io
+
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        assert observer_store.store_name(d / "observers", "thesis-default") == ""
+    assert err.getvalue().startswith(f"munin: warning: {d / 'observers' / 'thesis-default.toml'}: not used: thesis-default is the "
+                                     "thesis' design"), err.getvalue()

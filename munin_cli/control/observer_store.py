@@ -33,15 +33,32 @@ def thesis_default(sample_time_s: float) -> tuple[ObserverDesign, str]:
 
 def store_name(observers_dir: str | Path, name: str) -> str:
     """The store's name of a design name given by a user: ``""`` (the thesis' design, no
-    file) for :data:`THESIS_DEFAULT` unless an observer file has that name."""
-    if name == THESIS_DEFAULT and not (Path(observers_dir) / f"{name}.toml").is_file():
-        return ""
-    return name
+    file) for :data:`THESIS_DEFAULT`, always. The name is reserved (:func:`check_new_name`);
+    an observer file of that name, made before it was, is not used in its place: a warning
+    says so and how to use the file."""
+    if name != THESIS_DEFAULT:
+        return name
+    f = Path(observers_dir) / f"{name}.toml"
+    if f.is_file():
+        from munin_cli.errors import warn
+
+        warn(f"{f}: not used: {THESIS_DEFAULT} is the thesis' design (the name is reserved); to use this observer file, "
+             f"rename it (e.g. to {Path(observers_dir) / 'thesis-default-file.toml'}) and give that name")
+    return ""
 
 
 def check_name(name: str) -> str:
     if not _NAME_RE.match(name) or name.endswith(".toml"):
         raise InputError(f"name: expected letters, digits, '_', '-', '.' (at most 64, no '.toml') instead of {name!r}")
+    return name
+
+
+def check_new_name(name: str) -> str:
+    """:func:`check_name` of the name of an observer file to be written: never
+    :data:`THESIS_DEFAULT` (the thesis' design, which no file replaces)."""
+    check_name(name)
+    if name == THESIS_DEFAULT:
+        raise InputError(f"name: expected another name than {THESIS_DEFAULT!r}, reserved for the thesis' design (no observer file)")
     return name
 
 
@@ -96,7 +113,7 @@ def to_toml(design: ObserverDesign, *, device_name: str = "", device_sha256: str
 def save(observers_dir: Path, design: ObserverDesign, *, activate: bool = True, device=None, replace: bool = False) -> Path:
     """Write ``<observers_dir>/<name>.toml`` (and mark it active). Returns the path. An
     observer of that name is never overwritten unless ``replace`` (runs name observers by name)."""
-    name = check_name(design.name or default_name())
+    name = check_new_name(design.name or default_name())
     observers_dir.mkdir(parents=True, exist_ok=True)
     path = observers_dir / f"{name}.toml"
     if path.exists() and not replace:

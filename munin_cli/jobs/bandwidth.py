@@ -140,16 +140,27 @@ def compare_designs(params, data_dir: Path, reports_dir: Path, designs: Sequence
     stores = Stores(Path(data_dir))
     files = {"mass": mass_file, "bandwidth": bandwidth_file, "step": step_file, "spring": spring_file}
     mods = {"mass": mass, "bandwidth": bw, "step": step, "spring": spring}
-    rows, mass_rows = [], []
-    for i_design, name in enumerate(designs):
+    from munin_cli.sim.profiles import check_profile
+
+    check_profile(params, profile)
+    check_seed(seed)
+    # every input before the first run (docs/limits.md): the protocol files (a bad step file was
+    # found after the mass and bandwidth runs of the first design) and the designs' observer files
+    protocols = {}
+    for key, mod in mods.items():
+        pf = Path(files[key]) if files[key] is not None else default_protocol_file(mod.NAME)
+        protocols[key] = (pf, mod.load_config(pf))
+    chosen = []
+    for name in designs:
         obs = store_name(Path(data_dir) / "observers", name)
-        design, _ = stores.observer(obs, float(params.sample_time))
+        chosen.append((name, obs, stores.observer(obs, float(params.sample_time))[0]))
+    rows, mass_rows = [], []
+    for i_design, (name, obs, design) in enumerate(chosen):
         row: dict = {"design": name or THESIS_DEFAULT, "estimator": design.estimator, "law": design.law}
         for key, mod in mods.items():
             if progress is not None:
                 progress(i_design, len(designs), name or THESIS_DEFAULT, key)
-            pf = Path(files[key]) if files[key] is not None else default_protocol_file(mod.NAME)
-            cfg = mod.load_config(pf)
+            pf, cfg = protocols[key]
             _, runs = _execute(mod, cfg, pf, params, data_dir, profile=profile, seed=seed, observer=obs, friction_id=friction_id,
                                group=logs.make_run_id(f"compare-{key}", tag, logs.utc_now()), executor=executor)
             res = mod.analyze(runs, cfg, params=params) if key in ("mass", "bandwidth") else mod.analyze(runs, cfg)

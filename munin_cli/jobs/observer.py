@@ -92,7 +92,7 @@ def place_observer(
     from munin_cli.control import designs, observer_store
 
     if name:
-        name = observer_store.check_name(name)
+        name = observer_store.check_new_name(name)
     else:  # a new name, never an existing observer's
         base = name = observer_store.default_name()
         n = 1
