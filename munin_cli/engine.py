@@ -129,10 +129,11 @@ class Stores:
 
 
 def active_observer(data_dir: Path) -> str:
-    """The name of the active observer (``""`` when there is none: the thesis' defaults)."""
+    """The name of the active observer (``""`` when there is none: the thesis' defaults). An
+    ``ACTIVE`` marker naming a missing observer file is an error saying so."""
     from munin_cli.control import observer_store
 
-    return observer_store.active_name(Path(data_dir) / "observers") or ""
+    return observer_store.active_existing(Path(data_dir) / "observers") or ""
 
 
 def active_friction_table(data_dir: Path) -> str:

@@ -165,6 +165,22 @@ def test_observer_store_round_trip_and_active(tmp_path):
     assert "thesis" in src
 
 
+def test_an_active_marker_naming_a_missing_observer_says_it_is_the_active_one(run_cli, tmp_path):
+    # it said only 'DATA/observers/nosuch.toml: observer file not found' (which observer, why it was read, what to do)
+    odir = tmp_path / "d" / "observers"
+    odir.mkdir(parents=True)
+    (odir / "ACTIVE").write_text("nosuch\n")
+    r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "run-admittance", "--scenario", "push-x",
+                "--duration", "0.2", "--no-report")
+    assert r.exit_code == 2, r.stderr
+    assert r.stderr.strip() == (f"munin: error: {odir / 'ACTIVE'}: names the active observer 'nosuch', which has no file "
+                                f"{odir / 'nosuch.toml'}; place one with `munin place-observer` (it becomes the active one), or "
+                                f"write the name of another observer of {odir} in {odir / 'ACTIVE'}"), r.stderr
+    with pytest.raises(InputError, match="names the active observer 'nosuch'"):
+        observer_store.load_active(odir, 0.001)
+    assert not (tmp_path / "d" / "runs").exists()
+
+
 def test_place_observer_command(run_cli, tmp_path):
     import json
 

@@ -169,6 +169,18 @@ def active_name(observers_dir: Path) -> str | None:
     return name or None
 
 
+def active_existing(observers_dir: Path) -> str | None:
+    """:func:`active_name`, whose file must be there: a marker naming a missing observer is an
+    InputError saying it is the active one and how to fix it (never a silent "thesis defaults")."""
+    name = active_name(observers_dir)
+    if name is not None and not (Path(observers_dir) / f"{name}.toml").is_file():
+        marker = Path(observers_dir) / ACTIVE_FILE
+        raise InputError(f"{marker}: names the active observer {name!r}, which has no file {Path(observers_dir) / (name + '.toml')}; "
+                         f"place one with `munin place-observer` (it becomes the active one), or write the name of another "
+                         f"observer of {observers_dir} in {marker}")
+    return name
+
+
 def list_names(observers_dir: Path) -> list[str]:
     if not observers_dir.is_dir():
         return []
@@ -280,7 +292,7 @@ def load_named(observers_dir: Path, name: str) -> ObserverDesign:
 
 def load_active(observers_dir: Path, sample_time_s: float, *, default_if_missing: bool = True) -> tuple[ObserverDesign, str]:
     """The active observer and where it came from (its file, or "thesis defaults")."""
-    name = active_name(observers_dir)
+    name = active_existing(observers_dir)
     if name is None:
         if not default_if_missing:
             raise InputError(f"{observers_dir}: no active observer; run `munin place-observer`")
