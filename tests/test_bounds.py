@@ -153,6 +153,21 @@ def test_scenario_values_out_of_range(tmp_path):
         load_scenario(str(p))
 
 
+@pytest.mark.parametrize("wrench, expected", [
+    # the simulator's own check said 'step wrench: expected t_off_s > t_on_s, got 0.5, 0.2' (no file, no wrench)
+    ('type = "step"\nwrench = [0.0, 1.0, 0.0]\nt_on_s = 0.5\nt_off_s = 0.2', "key 't_off_s': expected a time > t_on_s (0.5 s), got 0.2"),
+    ('type = "ramp"\nwrench = [0.0, 1.0, 0.0]\nt_start_s = 1.0\nt_end_s = 1.0', "key 't_end_s': expected a time > t_start_s (1 s), got 1.0"),
+    ('type = "chirp"\namplitude = [0.0, 1.0, 0.0]\nf0_Hz = 1.0\nf1_Hz = 2.0\nduration_s = 0.0',
+     "key 'duration_s': expected a duration > 0 s, got 0.0"),
+])
+def test_scenario_wrench_times_name_the_file_and_the_wrench(run_cli, tmp_path, wrench, expected):
+    p = tmp_path / "s6.toml"
+    p.write_text(f"duration_s = 1.0\n[gains]\nmd = [1e-4, 1.0, 1.0]\n[[wrench]]\n{wrench}\n")
+    r = run_cli("--data-dir", tmp_path / "d", "run-admittance", "--scenario", p, "--duration", "0.3", "--no-report")
+    assert r.exit_code == 2, r.stderr
+    assert r.stderr.strip() == f"munin: error: {p} [[wrench]] #1: {expected}", r.stderr
+
+
 def test_observer_frequency_beyond_nyquist(tmp_path):
     from munin_cli.control import observer_store
     from munin_cli.control.observer import design_observer

@@ -94,6 +94,12 @@ def _only(tbl, allowed, where):
             raise InputError(f"{where}: key '{k}': expected one of {', '.join(allowed)} (unknown key)")
 
 
+def _later(t: float, key: str, t_before: float, key_before: str, where: str) -> None:
+    """A wrench's end time after its start (the simulator's check said neither file nor wrench)."""
+    if not t > t_before:
+        raise InputError(f"{where}: key '{key}': expected a time > {key_before} ({t_before:g} s), got {t!r}")
+
+
 def load_scenario(name_or_path: str) -> RunPlan:
     """A scenario by name (``protocols/scenarios/<name>.toml``) or path, validated, as the
     plan of an admittance run on the simulator (see the module docstring). Without
@@ -126,14 +132,21 @@ def load_scenario(name_or_path: str) -> RunPlan:
         kind = w.get("type")
         if kind == "step":
             _only(w, ("type", "wrench", "t_on_s", "t_off_s"), where)
-            wrenches.append(ScriptedWrench("step", _vec(w, "wrench", 3, where), _num(w, "t_on_s", where, 0.0), _num(w, "t_off_s", where, math.inf)))
+            t_on, t_off = _num(w, "t_on_s", where, 0.0), _num(w, "t_off_s", where, math.inf)
+            _later(t_off, "t_off_s", t_on, "t_on_s", where)
+            wrenches.append(ScriptedWrench("step", _vec(w, "wrench", 3, where), t_on, t_off))
         elif kind == "ramp":
             _only(w, ("type", "wrench", "t_start_s", "t_end_s"), where)
-            wrenches.append(ScriptedWrench("ramp", _vec(w, "wrench", 3, where), _num(w, "t_start_s", where), _num(w, "t_end_s", where)))
+            t_start, t_end = _num(w, "t_start_s", where), _num(w, "t_end_s", where)
+            _later(t_end, "t_end_s", t_start, "t_start_s", where)
+            wrenches.append(ScriptedWrench("ramp", _vec(w, "wrench", 3, where), t_start, t_end))
         elif kind == "chirp":
             _only(w, ("type", "amplitude", "f0_Hz", "f1_Hz", "duration_s", "t_start_s"), where)
             t0 = _num(w, "t_start_s", where, 0.0)
-            wrenches.append(ScriptedWrench("chirp", _vec(w, "amplitude", 3, where), t0, t0 + _num(w, "duration_s", where),
+            length = _num(w, "duration_s", where)
+            if not length > 0:
+                raise InputError(f"{where}: key 'duration_s': expected a duration > 0 s, got {length!r}")
+            wrenches.append(ScriptedWrench("chirp", _vec(w, "amplitude", 3, where), t0, t0 + length,
                                            _num(w, "f0_Hz", where, nonneg=True), _num(w, "f1_Hz", where, nonneg=True)))
         else:
             raise InputError(f"{where}: key 'type': expected one of step, ramp, chirp, got {kind!r}")
