@@ -181,6 +181,18 @@ def test_an_active_marker_naming_a_missing_observer_says_it_is_the_active_one(ru
     assert not (tmp_path / "d" / "runs").exists()
 
 
+def test_place_observer_without_filter_b_says_so(run_cli, tmp_path):
+    # --filter-mode none was undocumented and printed 'filter B (0 Hz, zeta 0, ZOH): (0 z + 0) / (z^2 +0 z +0)   applied to
+    # the none term', with the predicted rows labelled derivative and whole (the same numbers twice)
+    r = run_cli("place-observer", "--help")
+    assert "'none' (no filter B" in " ".join(r.stdout.replace("│", " ").split()), r.stdout
+    r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "place-observer", "--filter-mode", "none", "--no-activate")
+    assert r.exit_code == 0, r.stderr
+    assert "no filter B (filter mode none): the force estimate is unfiltered" in r.stdout and "ZOH" not in r.stdout, r.stdout
+    rows = [ln.split() for ln in r.stdout.splitlines() if ln.startswith("  ") and ln.split()[:1] and ln.split()[1:2] in (["x"], ["y"])]
+    assert len(rows) == 6 and {row[0] for row in rows} == {"none"}, r.stdout
+
+
 def test_place_observer_command(run_cli, tmp_path):
     import json
 

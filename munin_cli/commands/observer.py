@@ -33,10 +33,13 @@ def _print_human(r: dict) -> None:
             row[i] = l2[i]
             print("  " + "  ".join(f"{v:12.4f}" for v in row) + ("   L_pddot [1/s^2]" if i == 0 else ""))
         b, a = r["filter_b"], r["filter_a"]
-        print(
-            f"filter B ({r['filter_hz']:g} Hz, zeta {r['filter_zeta']:g}, ZOH): "
-            f"({b[1]:.6g} z + {b[2]:.6g}) / (z^2 {a[1]:+.6g} z {a[2]:+.6g})   applied to the {r['filter_mode']} term"
-        )
+        if r["filter_mode"] == "none":
+            print("no filter B (filter mode none): the force estimate is unfiltered")
+        else:
+            print(
+                f"filter B ({r['filter_hz']:g} Hz, zeta {r['filter_zeta']:g}, ZOH): "
+                f"({b[1]:.6g} z + {b[2]:.6g}) / (z^2 {a[1]:+.6g} z {a[2]:+.6g})   applied to the {r['filter_mode']} term"
+            )
     else:
         ep = r["estimator_params"]
         keys = {"momentum": (("momentum_K1", "K1 [1/s]"), ("momentum_K2", "K2 [1/s]")),
@@ -140,7 +143,7 @@ def register(app: typer.Typer) -> None:
         filter_hz: Annotated[float, typer.Option("--filter-hz", help="Force-estimate filter B natural frequency [Hz].")] = 10.0,
         filter_zeta: Annotated[float, typer.Option("--filter-zeta", help="Filter B damping ratio.")] = 0.8,
         filter_mode: Annotated[
-            str, typer.Option("--filter-mode", help="What filter B filters: 'derivative' (the thesis' text) or 'whole' estimate.")
+            str, typer.Option("--filter-mode", help="What filter B filters: 'derivative' (the thesis' text), the 'whole' estimate, or 'none' (no filter B: the estimate unfiltered).")
         ] = "derivative",
         estimator: Annotated[str, typer.Option("--estimator", help="Force estimator: thesis (eq 5-2), momentum (generalized momentum) or kalman (docs/control.md).")] = DEFAULT_ESTIMATOR,
         law: Annotated[str, typer.Option("--law", help="Admittance law: thesis (eq 5-4) or virtual (virtual model with an inner loop).")] = DEFAULT_LAW,

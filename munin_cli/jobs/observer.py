@@ -23,8 +23,10 @@ def predictions(design, params, *, md_values=(0.2, 1.0, 6.0), k_spring: float = 
     pose = (0.0, 0.0, 0.0)
     masses = axis_masses(MuninModel(params), pose)
     out: dict = {"pose": list(pose), "m_model": list(masses)}
-    if design.is_thesis:  # as before: both filter variants of the thesis observer
-        out["mass_test"] = mass_test_table(design, masses, md_values=md_values, k_spring=k_spring)
+    # both filter variants of the thesis observer; without filter B (mode none) the two are one
+    modes = ("none",) if design.filter_mode == "none" else ("derivative", "whole")
+    if design.is_thesis:
+        out["mass_test"] = mass_test_table(design, masses, md_values=md_values, k_spring=k_spring, filter_modes=modes)
     rows = design_mass_test(design, masses, md_values=md_values, k_spring=k_spring)
     for r in rows:
         r["stable"] = bool(r["decay_rate_1_s"] > 0.0)
@@ -48,7 +50,7 @@ def predictions(design, params, *, md_values=(0.2, 1.0, 6.0), k_spring: float = 
     rendered = []
     for md in md_values:
         if design.is_thesis:
-            for mode in ("derivative", "whole"):
+            for mode in modes:
                 r = rendered_dynamics(design, 1, m=masses[1], md=md, w_rad_s=w_grid, filter_mode=mode)
                 rendered.append({"filter_mode": mode, "axis": "x", "md_kg": md, **r.to_dict()})
         else:
