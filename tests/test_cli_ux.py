@@ -900,3 +900,19 @@ def test_a_hardware_campaign_refused_before_its_first_run_leaves_no_state(run_cl
     r = run_cli(*base, "--resume", "--id", state["campaign_id"], "--device", url, "--yes")
     assert r.exit_code == 1 and "is not homed" in r.stderr, r.stderr
     assert (cdir / pc.STATE_FILE).read_text() == text and tomllib.loads(text)["steps"]["step"]["status"] == "interrupted"
+
+
+def test_a_resumed_validation_says_how_many_runs_it_ran_and_kept(capsys):
+    """After `validate --resume` ran 7 of 36 runs, stdout said '36 runs, 54.0 s simulated in
+    6.1 s' (all the validation's runs and seconds, in the time of 7) while the progress said
+    '7 runs (29 kept from before)'."""
+    import pandas as pd
+
+    from munin_cli.commands.validate import _print_human
+
+    cols = ["axis", "group", "kpd", "zeta", "variant", "overshoot_pct", "settling_s", "steady_error", "cross_coupling_peak",
+            "saturated_pct", "rms_from_ideal"]
+    out = {"protocol": "step", "tables": {"steps": pd.DataFrame(columns=cols)}, "runs": [f"r{k}" for k in range(36)],
+           "simulated_s": 54.0, "n_kept": 29, "run_now_s": 10.5, "wall_s": 6.1, "report": "R", "friction_table": "t"}
+    _print_human(out, hardware=False)
+    assert capsys.readouterr().out.splitlines()[-1] == "36 runs (7 run now, 29 kept from before), 10.5 s simulated in 6.1 s; report in R"

@@ -407,4 +407,5 @@ def test_ctrl_c_while_explore_limits_starts_its_pool_is_one_line(tmp_path):
         if p.poll() is None:
             os.killpg(p.pid, signal.SIGKILL)
     assert p.returncode == 130, err
-    assert "Traceback" not in err and err.strip().splitlines()[-1].startswith("munin: interrupted"), err
+    assert "Traceback" not in err and err.strip().splitlines()[-1].startswith("munin: interrupted: explore-limits: stopped before "
+                                                                              "the map was written; no report and no limits file"), err

@@ -17,7 +17,6 @@ from munin_cli.commands.common import (
     JsonOption,
     SchedulerOption,
     WorkersOption,
-    cancel_on_interrupt,
     ctx_obj,
     print_json,
     resolve_device,
@@ -95,7 +94,7 @@ def register(app: typer.Typer) -> None:
         if spec.is_hardware and not yes and not sys.stdin.isatty():  # before anything: a campaign of questions, none to ask
             raise InputError("--yes: a campaign on hardware asks the operator (links off, links on, motors on) and there is no "
                              "terminal to ask on; set it to proceed without the questions")
-        with executor_for(spec, workers, scheduler) as ex, cancel_on_interrupt(ex):
+        with executor_for(spec, workers, scheduler) as ex:  # (a local pool leaves Ctrl-C to this process: engine.make_executor)
             out = run_campaign(c, spec, campaign_file, resume=(resume_id or True) if resume else False, profile=profile, repeats=repeats,
                                max_steps=max_steps, show_progress=True, command_line=["munin", *sys.argv[1:]],
                                executor=ex if not spec.is_hardware else None, yes=yes, confirm=ask,

@@ -219,38 +219,6 @@ def print_json(obj: Any) -> None:
 
 
 @contextmanager
-def cancel_on_interrupt(executor):
-    """Around a parallel batch on ``executor``: Ctrl-C is the parent's alone, and it cancels
-    the runs still queued.
-
-    A terminal sends Ctrl-C to the whole process group, worker processes included: a worker
-    still importing would print a traceback, and a pool would finish every queued run before
-    the command could stop. So a local pool's workers are started here with SIGINT ignored
-    (they inherit that, and Python then installs no KeyboardInterrupt handler), and on Ctrl-C
-    the queued runs are cancelled."""
-    from concurrent.futures import ProcessPoolExecutor
-
-    if isinstance(executor, ProcessPoolExecutor):
-        import signal
-        import threading
-
-        if threading.current_thread() is threading.main_thread():
-            old = signal.signal(signal.SIGINT, signal.SIG_IGN)
-            try:  # one trivial task per worker starts them all now
-                for _ in range(getattr(executor, "_max_workers", 1)):
-                    executor.submit(int)
-            finally:
-                signal.signal(signal.SIGINT, old)
-    try:
-        yield
-    except KeyboardInterrupt:
-        from concurrent.futures import Executor
-
-        if isinstance(executor, Executor):  # not a dask Client: its shutdown() stops the cluster
-            executor.shutdown(wait=False, cancel_futures=True)
-        raise
-
-
 def given_options(ctx, params: dict) -> list[str]:
     """The options of ``params`` (``{parameter name: option}``) the user typed (on the command
     line or through the environment), not left at their defaults."""

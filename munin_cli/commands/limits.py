@@ -81,11 +81,24 @@ def register(app: typer.Typer) -> None:
                                unit="points" if spec.is_hardware else "runs")
                 prog.update(done, fraction=done / total if total else None)
 
-            with executor_for(spec, workers, scheduler) as ex:
-                out = explore_limits(c, spec, md_kg=mds, axis=axis, design=design, profile=profile, rays=rays, steps=steps, seed=seed,
-                                     seeds=seeds,                                     executor=ex if not spec.is_hardware else None, keep_runs=keep_runs, activate=not no_activate,
-                                     progress=feed, hardware={"yes": yes, "hold_s": hold_s, "current_limit_A": current_limit,
-                                                              "command_line": ["munin", *sys.argv[1:]]})
+            from munin_cli.jobs.interrupts import Interrupted
+
+            try:
+                with executor_for(spec, workers, scheduler) as ex:
+                    out = explore_limits(c, spec, md_kg=mds, axis=axis, design=design, profile=profile, rays=rays, steps=steps,
+                                         seed=seed, seeds=seeds, executor=ex if not spec.is_hardware else None, keep_runs=keep_runs,
+                                         activate=not no_activate, progress=feed,
+                                         hardware={"yes": yes, "hold_s": hold_s, "current_limit_A": current_limit,
+                                                   "command_line": ["munin", *sys.argv[1:]]})
+            except Interrupted:
+                raise
+            except KeyboardInterrupt:
+                if spec.is_hardware:
+                    raise
+                # (the map is written at the end: its simulated points are summaries in memory until then)
+                kept = f"; the runs simulated so far are kept under {c.runs_dir} (--keep-runs)" if keep_runs else ""
+                raise Interrupted("explore-limits: stopped before the map was written; no report and no limits file were written "
+                                  f"(the active limits are unchanged){kept}: run the command again") from None
         if json_out:
             print_json({k: v for k, v in out.items() if k not in ("points", "boundary", "box")})
             return

@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from munin_cli.commands.common import executor_for, warn_simulator_only, check_tag, existing_file, cancel_on_interrupt, DEFAULT_PROFILE, ProfileOption, DeviceFileOption, DeviceOption, JsonOption, SchedulerOption, WorkersOption, ctx_obj, print_json, resolve_device, with_options, RUN_OPTIONS
+from munin_cli.commands.common import executor_for, warn_simulator_only, check_tag, existing_file, DEFAULT_PROFILE, ProfileOption, DeviceFileOption, DeviceOption, JsonOption, SchedulerOption, WorkersOption, ctx_obj, print_json, resolve_device, with_options, RUN_OPTIONS
 from munin_cli.errors import InputError
 from munin_cli.progress import count
 from munin_cli.jobs.validation import PROTOCOL_NAMES, run_validation
@@ -41,8 +41,10 @@ def _print_human(out: dict, *, no_compensation_asked: bool = False, hardware: bo
         from munin_cli.errors import warn
 
         warn("no active friction table: the runs had no friction compensation (munin identify-friction makes one)")
-    print(f"{count(len(out['runs']), 'run')}, {out['simulated_s']:.1f} s {'on the device' if hardware else 'simulated'} in {out['wall_s']:.1f} s; "
-          f"report in {out['report']}")
+    n, kept = len(out["runs"]), int(out.get("n_kept", 0))
+    runs = f"{count(n, 'run')} ({n - kept} run now, {kept} kept from before)" if kept else count(n, "run")
+    secs = out.get("run_now_s", out["simulated_s"]) if kept else out["simulated_s"]
+    print(f"{runs}, {secs:.1f} s {'on the device' if hardware else 'simulated'} in {out['wall_s']:.1f} s; report in {out['report']}")
 
 
 def register(app: typer.Typer) -> None:
@@ -113,14 +115,13 @@ def register(app: typer.Typer) -> None:
 
         if resume_id and not resume:
             raise InputError("--id: goes with --resume (the validation to continue)")
-        with executor_for(spec, workers, scheduler) as ex:
-            with cancel_on_interrupt(ex):
-                out = run_validation(
-                    protocol, spec.params, c.data_dir, c.reports_dir, profile=profile, protocol_file=protocol_file, seed=seed,
-                    backend=spec.backend, tag=tag, command_line=["munin", *sys.argv[1:]],
-                    device_spec=spec, yes=yes, repeats=repeats, executor=ex if not spec.is_hardware else None,
-                    resume=(resume_id or True) if resume else False, include_unfinished=include_unfinished, friction_table=fric,
-                )
+        with executor_for(spec, workers, scheduler) as ex:  # (a local pool leaves Ctrl-C to this process: engine.make_executor)
+            out = run_validation(
+                protocol, spec.params, c.data_dir, c.reports_dir, profile=profile, protocol_file=protocol_file, seed=seed,
+                backend=spec.backend, tag=tag, command_line=["munin", *sys.argv[1:]],
+                device_spec=spec, yes=yes, repeats=repeats, executor=ex if not spec.is_hardware else None,
+                resume=(resume_id or True) if resume else False, include_unfinished=include_unfinished, friction_table=fric,
+            )
         if json_out:
             print_json({k: out[k] for k in ("protocol", "validation", "report", "report_id", "runs", "results", "friction_table", "repeats",
                                             "simulated_s", "wall_s", "left_out", "unfinished")})

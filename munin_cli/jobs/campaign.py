@@ -337,7 +337,9 @@ def run_campaign(
 
     t0 = time.perf_counter()
     stopped = ""
-    device_arg = f" --device udp://{spec.host}:{spec.port}" if spec.is_hardware else ""  # in the command to go on with
+    from munin_cli.jobs.interrupts import device_arg as _device_arg
+
+    device_arg = _device_arg(spec)  # in the command to go on with
     go_on = _go_on_command(state, device_arg)
     import copy
 

@@ -248,7 +248,7 @@ def run_validation(
     if on_start is not None:
         on_start(group)
     total = sum(p.duration_s for p in plans)
-    from munin_cli.progress import Progress, fmt_duration
+    from munin_cli.progress import Progress, count, fmt_duration
 
     own = progress is True
     prog = Progress(f"validate {protocol}") if own else (progress or None)
@@ -285,7 +285,7 @@ def run_validation(
     out["validation"] = group
     out["no_compensation_asked"] = bool(state.get("no_compensation_asked", False))  # (a resumed one: as first asked)
     if own:
-        prog.close(f"{len(plans) - len(kept)} runs{f' ({len(kept)} kept from before)' if kept else ''} and the report in "
+        prog.close(f"{count(len(plans) - len(kept), 'run')}{f' ({len(kept)} kept from before)' if kept else ''} and the report in "
                    f"{fmt_duration(prog.elapsed())}")
     return out
 
@@ -449,6 +449,8 @@ def _run_and_report(protocol, mod, plans, kept, params, data_dir, reports_dir, p
         "observer": observer,
         "repeats": repeats,
         "simulated_s": total,
+        "n_kept": len(kept),  # runs a resume kept from before (not run again)
+        "run_now_s": sum(p.duration_s for p in todo),  # the runs' seconds this command ran
         "wall_s": time.perf_counter() - t0,
         "wall_run_s": wall_run,
     }
