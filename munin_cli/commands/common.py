@@ -218,7 +218,6 @@ def print_json(obj: Any) -> None:
     sys.stdout.flush()
 
 
-@contextmanager
 def given_options(ctx, params: dict) -> list[str]:
     """The options of ``params`` (``{parameter name: option}``) the user typed (on the command
     line or through the environment), not left at their defaults."""
