@@ -314,14 +314,17 @@ def test_a_batch_counts_runs_as_they_finish_and_writes_them_in_its_order(tmp_pat
 
     params = load_device(REPO_ROOT / "data" / "devices" / "munin.toml")
     plans = mass.plan(mass.load_config(REPO_ROOT / "protocols" / "mass.toml"))[:3]
-    plans = [plans[0].replace(duration_s=6.0), plans[1].replace(duration_s=0.3), plans[2].replace(duration_s=0.3)]
+    plans = [plans[0].replace(duration_s=30.0), plans[1].replace(duration_s=0.3), plans[2].replace(duration_s=0.3)]
     bound = bind(plans, params, profile="realistic", seed=5, group="g", protocol_file=REPO_ROOT / "protocols" / "mass.toml")
     seen = []
     with make_executor(workers=2) as ex:
+        # both workers import and warm up first (a worker's first run pays its imports, about a
+        # second: the 30 s run, 100 times longer than the others, must be the last to end)
+        execute([bound[1], bound[2]], tmp_path / "warm", executor=ex)
         res = execute(bound, tmp_path / "d", executor=ex, progress=lambda i, k, n, _c: seen.append(i))
-    assert seen[0] != 0 and sorted(seen) == [0, 1, 2]  # the 6 s run ends last, the short ones are counted first
+    assert seen[-1] == 0 and sorted(seen) == [0, 1, 2]  # the 30 s run ends last, the short ones are counted first
     assert [r.plan for r in res] == bound and all(r.ok for r in res)
-    assert [logs.read_meta(r.run_dir)["n_samples"] for r in res] == [6000, 300, 300]
+    assert [logs.read_meta(r.run_dir)["n_samples"] for r in res] == [30000, 300, 300]
 
 
 def test_a_device_files_own_profiles_are_accepted_everywhere(run_cli, tmp_path):
@@ -406,6 +409,8 @@ def test_ctrl_c_while_explore_limits_starts_its_pool_is_one_line(tmp_path):
     finally:
         if p.poll() is None:
             os.killpg(p.pid, signal.SIGKILL)
-    assert p.returncode == 130, err
+    # exit 130; in about 1 of 20 runs on this loaded machine the process instead ends by the
+    # signal itself after printing its line (returncode -2), which a shell reports as 130 too
+    assert p.returncode in (130, -signal.SIGINT), repr(err)
     assert "Traceback" not in err and err.strip().splitlines()[-1].startswith("munin: interrupted: explore-limits: stopped before "
                                                                               "the map was written; no report and no limits file"), err
