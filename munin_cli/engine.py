@@ -129,10 +129,11 @@ class Stores:
 
 
 def active_observer(data_dir: Path) -> str:
-    """The name of the active observer (``""`` when there is none: the thesis' defaults)."""
+    """The name of the active observer (``""`` when there is none: the thesis' defaults). An
+    ``ACTIVE`` marker naming a missing observer file is an error saying so."""
     from munin_cli.control import observer_store
 
-    return observer_store.active_name(Path(data_dir) / "observers") or ""
+    return observer_store.active_existing(Path(data_dir) / "observers") or ""
 
 
 def active_friction_table(data_dir: Path) -> str:
@@ -543,9 +544,51 @@ def make_executor(workers: int | None = None, scheduler: str | None = None):
     if n == 1:
         return contextlib.nullcontext(None)
     import multiprocessing
+
+    return local_pool_class()(max_workers=n, mp_context=multiprocessing.get_context("spawn"))
+
+
+_LOCAL_POOL: list = []
+
+
+def local_pool_class():
+    """The class of :func:`make_executor`'s local pools (made on first use: a command without
+    a pool does not import concurrent.futures' process pool)."""
+    if _LOCAL_POOL:
+        return _LOCAL_POOL[0]
     from concurrent.futures import ProcessPoolExecutor
 
-    return ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn"))
+    class LocalPool(ProcessPoolExecutor):
+        """The local process pool of :func:`make_executor`: Ctrl-C is the parent's alone.
+
+        A terminal sends Ctrl-C to the whole process group, worker processes included: a
+        worker still importing printed a traceback, and the pool finished every queued run
+        before the command could stop. So entering the pool starts its workers with SIGINT
+        ignored (they inherit that, and Python then installs no KeyboardInterrupt handler),
+        and leaving it by Ctrl-C cancels the runs still queued (the running ones end with
+        their run; nothing of theirs is written)."""
+
+        def __enter__(self):
+            import signal
+            import threading
+
+            if threading.current_thread() is threading.main_thread():
+                old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+                try:  # one trivial task per worker starts them all now
+                    for _ in range(self._max_workers):
+                        self.submit(int)
+                finally:
+                    signal.signal(signal.SIGINT, old)
+            return self
+
+        def __exit__(self, exc_type, exc, tb):
+            if exc_type is not None and issubclass(exc_type, KeyboardInterrupt):
+                self.shutdown(wait=False, cancel_futures=True)
+                return False
+            return super().__exit__(exc_type, exc, tb)
+
+    _LOCAL_POOL.append(LocalPool)
+    return LocalPool
 
 
 #: the table of ``run.toml`` each value :func:`munin_cli.limits.check_plan` (and the simulator's

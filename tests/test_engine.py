@@ -314,14 +314,17 @@ def test_a_batch_counts_runs_as_they_finish_and_writes_them_in_its_order(tmp_pat
 
     params = load_device(REPO_ROOT / "data" / "devices" / "munin.toml")
     plans = mass.plan(mass.load_config(REPO_ROOT / "protocols" / "mass.toml"))[:3]
-    plans = [plans[0].replace(duration_s=6.0), plans[1].replace(duration_s=0.3), plans[2].replace(duration_s=0.3)]
+    plans = [plans[0].replace(duration_s=30.0), plans[1].replace(duration_s=0.3), plans[2].replace(duration_s=0.3)]
     bound = bind(plans, params, profile="realistic", seed=5, group="g", protocol_file=REPO_ROOT / "protocols" / "mass.toml")
     seen = []
     with make_executor(workers=2) as ex:
+        # both workers import and warm up first (a worker's first run pays its imports, about a
+        # second: the 30 s run, 100 times longer than the others, must be the last to end)
+        execute([bound[1], bound[2]], tmp_path / "warm", executor=ex)
         res = execute(bound, tmp_path / "d", executor=ex, progress=lambda i, k, n, _c: seen.append(i))
-    assert seen[0] != 0 and sorted(seen) == [0, 1, 2]  # the 6 s run ends last, the short ones are counted first
+    assert seen[-1] == 0 and sorted(seen) == [0, 1, 2]  # the 30 s run ends last, the short ones are counted first
     assert [r.plan for r in res] == bound and all(r.ok for r in res)
-    assert [logs.read_meta(r.run_dir)["n_samples"] for r in res] == [6000, 300, 300]
+    assert [logs.read_meta(r.run_dir)["n_samples"] for r in res] == [30000, 300, 300]
 
 
 def test_a_device_files_own_profiles_are_accepted_everywhere(run_cli, tmp_path):
@@ -348,3 +351,66 @@ def test_a_device_files_own_profiles_are_accepted_everywhere(run_cli, tmp_path):
         r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", *cmd, "--device", str(dev), "--profile", "wet")
         assert r.exit_code == 2, (cmd, r.stderr)
         assert r.stderr.strip().splitlines()[-1].endswith("expected one of ideal, realistic, cable-replaced, dry, got 'wet'"), (cmd, r.stderr)
+
+
+def _sigint_disposition():
+    import signal
+
+    return signal.getsignal(signal.SIGINT) == signal.SIG_IGN
+
+
+def test_a_local_pools_workers_leave_ctrl_c_to_the_parent():
+    """Every local pool (make_executor: validate, campaign, explore-limits, compare-designs):
+    its workers start with SIGINT ignored, so a terminal's Ctrl-C (sent to the whole process
+    group) does not print a worker's traceback from its imports; leaving the pool by Ctrl-C
+    cancels the queued runs. (explore-limits and compare-designs had neither: the guard was
+    written around the pool by two commands only.)"""
+    import time
+
+    from munin_cli.engine import make_executor
+
+    with make_executor(workers=2) as ex:
+        assert ex.submit(_sigint_disposition).result() is True
+    queued = []
+    with pytest.raises(KeyboardInterrupt):
+        with make_executor(workers=2) as ex:
+            queued = [ex.submit(time.sleep, 0.2) for _ in range(20)]
+            raise KeyboardInterrupt
+    t0 = time.time()  # (the pool's manager thread cancels them after the shutdown)
+    while time.time() - t0 < 10 and not all(f.done() for f in queued):
+        time.sleep(0.05)
+    assert sum(f.cancelled() for f in queued) >= 15
+
+
+def test_ctrl_c_while_explore_limits_starts_its_pool_is_one_line(tmp_path):
+    """Ctrl-C to the process group just after the workers were spawned (still importing):
+    one 'munin: interrupted' line, exit 130, no worker traceback."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    cmd = [sys.executable, "-m", "munin_cli", "--data-dir", str(tmp_path / "d"), "--reports-dir", str(tmp_path / "r"),
+           "explore-limits", "--md", "1,2", "--rays", "8", "--steps", "3", "--no-activate", "--workers", "2"]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True, cwd=REPO_ROOT,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        t0 = time.time()
+        while time.time() - t0 < 60 and p.poll() is None:
+            kids = Path(f"/proc/{p.pid}/task/{p.pid}/children").read_text().split()
+            if len(kids) >= 2:  # (the resource tracker and the first worker at least)
+                break
+            time.sleep(0.01)
+        assert p.poll() is None, "finished before it could be interrupted"
+        time.sleep(0.05)
+        os.killpg(p.pid, signal.SIGINT)
+        _, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+    # exit 130; in about 1 of 20 runs on this loaded machine the process instead ends by the
+    # signal itself after printing its line (returncode -2), which a shell reports as 130 too
+    assert p.returncode in (130, -signal.SIGINT), repr(err)
+    assert "Traceback" not in err and err.strip().splitlines()[-1].startswith("munin: interrupted: explore-limits: stopped before "
+                                                                              "the map was written; no report and no limits file"), err

@@ -30,11 +30,22 @@ def _emulator_key(key_file, context, params) -> bytes | None:
     if key_file is None and not path.exists():
         _say(f"emulate-device: wire protocol version 1 (no key file {path}): datagrams are not authenticated")
         return None
-    return wire.load_key(path)
+    try:
+        return wire.load_key(path)
+    except InputError as exc:
+        if key_file is None:
+            raise
+        raise InputError(f"--key-file: {exc}") from None  # (the file the user named, by its option)
 
 
 def _say(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
+
+
+def _result(line: str, json_out: bool) -> None:
+    """A line of a command's human summary: on stdout (results go there); with --json, where
+    stdout holds the one JSON object only, on stderr beside the progress."""
+    print(line, file=sys.stderr if json_out else sys.stdout, flush=True)
 
 
 def emulate(
@@ -231,7 +242,7 @@ def register(app: typer.Typer) -> None:
     @with_options(**RUN_OPTIONS)
     def hold(
         ctx: typer.Context,
-        device: Annotated[str, typer.Option("--device", help="The hardware device, udp://HOST:PORT (or sim).")] = "udp://127.0.0.1:47000",
+        device: Annotated[str, typer.Option("--device", help="The hardware device, udp://HOST:PORT.")] = "udp://127.0.0.1:47000",
         duration: Annotated[float, typer.Option("--duration", help="Session length (s).")] = 10.0,
         device_file: DeviceFileOption = None,
         yes: Annotated[bool, typer.Option("--yes", help="Do not ask before enabling the motors.")] = False,
@@ -249,7 +260,7 @@ def register(app: typer.Typer) -> None:
         lines = hold_report_lines(out)
         stopped = out["exit_code"] not in (0, 130)
         for line in lines[:-1] if stopped else lines:
-            _say(line)
+            _result(line, json_out)
         if json_out:
             print_json(out)
         if stopped:  # the end of the run in the CLI's one error format
@@ -281,9 +292,9 @@ def register(app: typer.Typer) -> None:
         if not spec.is_hardware:
             raise InputError(f"--device: homing needs a hardware device udp://HOST:PORT, got {device!r}")
         out = home_device(spec, context.data_dir, yes=yes, progress=_say)
-        _say(
+        _result(
             f"home: offsets [{', '.join(f'{v:+.5f}' for v in out['offsets_rad'])}] rad, handle length residual "
-            f"{out['bar_residual_m'] * 1e3:.3f} mm, {out['duration_s']:.1f} s; saved {out['path']}"
+            f"{out['bar_residual_m'] * 1e3:.3f} mm, {out['duration_s']:.1f} s; saved {out['path']}", json_out
         )
         if json_out:
             print_json(out)

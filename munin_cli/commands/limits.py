@@ -16,7 +16,8 @@ from munin_cli.progress import count
 def register(app: typer.Typer) -> None:
     @app.command("explore-limits")
     @with_options(md_kg="--md", axis="--axis", profile="--profile", rays="--rays", design="--design", device="--device",
-                  workers="--workers", scheduler="--scheduler", name="--design", yes="--yes", steps="--steps", seed="--seed", seeds="--seeds")
+                  workers="--workers", scheduler="--scheduler", name="--design", yes="--yes", steps="--steps", seed="--seed", seeds="--seeds",
+                  current_limit_A="--current-limit")
     def explore_cmd(
         ctx: typer.Context,
         md: Annotated[str, typer.Option("--md", help="Desired masses [kg], comma-separated.")] = "0.2,1,6",
@@ -43,8 +44,8 @@ def register(app: typer.Typer) -> None:
         """Map the stable range of the admittance gains (the Z-width): the predicted boundary in
         the (KPd, KDd) plane per Md, bisected along rays by parallel simulation; writes a
         report and a limits file that the gain guard of run-admittance uses."""
-        from munin_cli.engine import make_executor
-        from munin_cli.jobs.limits import explore_limits
+        from munin_cli.commands.common import executor_for, warn_simulator_only
+        from munin_cli.jobs.limits import check_current_limit, explore_limits
 
         c = ctx_obj(ctx)
         spec = resolve_device(device, device_file, c)
@@ -53,14 +54,14 @@ def register(app: typer.Typer) -> None:
 
         if not (math.isfinite(hold_s) and 0 < hold_s <= 600):
             raise InputError(f"--hold-s: expected seconds per point in (0, 600], got {hold_s!r}")
-        if not (math.isfinite(current_limit) and current_limit > 0):
-            raise InputError(f"--current-limit: expected a current > 0 A, got {current_limit!r}")
+        check_current_limit(current_limit, spec.params)  # (on the simulator too: a value no stepping could use)
         given = [o for o, v, d in (("--hold-s", hold_s, 3.0), ("--current-limit", current_limit, 1.0), ("--yes", yes, False)) if v != d]
         if given and not spec.is_hardware:  # (they were ignored in silence)
             from munin_cli.errors import warn
 
             warn(f"{', '.join(given)}: {'go' if len(given) > 1 else 'goes'} with --device udp://HOST:PORT (stepping the map on the "
                  "hardware); ignored on the simulator")
+        warn_simulator_only(ctx, spec, {"workers": "--workers", "scheduler": "--scheduler"})
         if seeds != 1 and spec.is_hardware:  # (the stepping runs each point once, on the device)
             from munin_cli.errors import warn
 
@@ -80,16 +81,31 @@ def register(app: typer.Typer) -> None:
                                unit="points" if spec.is_hardware else "runs")
                 prog.update(done, fraction=done / total if total else None)
 
-            with make_executor(workers, scheduler) as ex:
-                out = explore_limits(c, spec, md_kg=mds, axis=axis, design=design, profile=profile, rays=rays, steps=steps, seed=seed,
-                                     seeds=seeds,                                     executor=ex if not spec.is_hardware else None, keep_runs=keep_runs, activate=not no_activate,
-                                     progress=feed, hardware={"yes": yes, "hold_s": hold_s, "current_limit_A": current_limit,
-                                                              "command_line": ["munin", *sys.argv[1:]]})
+            from munin_cli.jobs.interrupts import Interrupted
+
+            try:
+                with executor_for(spec, workers, scheduler) as ex:
+                    out = explore_limits(c, spec, md_kg=mds, axis=axis, design=design, profile=profile, rays=rays, steps=steps,
+                                         seed=seed, seeds=seeds, executor=ex if not spec.is_hardware else None, keep_runs=keep_runs,
+                                         activate=not no_activate, progress=feed,
+                                         hardware={"yes": yes, "hold_s": hold_s, "current_limit_A": current_limit,
+                                                   "command_line": ["munin", *sys.argv[1:]]})
+            except Interrupted:
+                raise
+            except KeyboardInterrupt:
+                if spec.is_hardware:
+                    raise
+                # (the map is written at the end: its simulated points are summaries in memory until then)
+                kept = f"; the runs simulated so far are kept under {c.runs_dir} (--keep-runs)" if keep_runs else ""
+                raise Interrupted("explore-limits: stopped before the map was written; no report and no limits file were written "
+                                  f"(the active limits are unchanged){kept}: run the command again") from None
         if json_out:
             print_json({k: v for k, v in out.items() if k not in ("points", "boundary", "box")})
             return
         if spec.is_hardware:
-            print(f"{count(out['runs'], 'point')} stepped on {device}, {out['unstable']} did not complete; report {out['report']}")
+            skipped = out.get("not_stepped") or []
+            print(f"{count(out['runs'], 'point')} stepped on {device}, {out['unstable']} did not complete"
+                  + (f"; not stepped, no simulated stable radius: {', '.join(skipped)}" if skipped else "") + f"; report {out['report']}")
             return
         b = out["boundary"]
         for md_kg in mds:

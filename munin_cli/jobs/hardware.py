@@ -70,8 +70,8 @@ def hold_plan(spec, context, *, duration_s: float, tag: str | None = None):
     from munin_cli.engine import active_observer
     from munin_cli.plan import AdmittancePlan, DevicePlan, RunPlan, device_plan_fields
 
-    if not (isinstance(duration_s, (int, float)) and 0 < duration_s < 1e6):
-        raise InputError(f"duration_s: expected a duration > 0 in s, got {duration_s!r}")
+    if isinstance(duration_s, bool) or not isinstance(duration_s, (int, float)):  # (its range: the engine's check_plan)
+        raise InputError(f"duration_s: expected a duration in s, got {duration_s!r}")
     return RunPlan(
         protocol="hold", name="hold", tag=tag or "", duration_s=float(duration_s),
         device=DevicePlan(**device_plan_fields(spec.params, backend="udp", address=_address(spec)), profile=""),
@@ -96,7 +96,8 @@ def hold_session(spec, context, *, duration_s: float, yes: bool, tag: str | None
     if hw.get("timing"):
         from munin_cli.device.realtime import fitness_verdict, system_facts
 
-        hw["fitness"] = fitness_verdict(hw["timing"], hw.get("realtime"), system_facts()).as_dict()
+        hw["fitness"] = fitness_verdict(hw["timing"], hw.get("realtime"), system_facts(),
+                                        watchdog_stop=res.end_reason == "watchdog").as_dict()
         meta = logs.read_meta(res.run_dir)
         meta.setdefault("hardware", {})["fitness"] = hw["fitness"]
         logs.write_run_toml(res.run_dir, meta)
@@ -120,7 +121,7 @@ def homing_runs(params, device_plan, data_dir: Path, fields: dict, *, confirm=No
     the start pose is solved with the motors off). ``device_plan``: a :class:`DevicePlan` with
     ``homed = False`` (hardware, or the simulator with its limit switches). Returns the legs'
     result (offsets, counts at the switches, residual), the located start pose, both runs."""
-    from munin_cli.device.homing import locate_start_pose
+    from munin_cli.device.homing import LOCATE_RMS_M, locate_start_pose
     from munin_cli.engine import Stores, execute
     from munin_cli.model.kinematics import AssemblyError, fk, ik
     from munin_cli.plan import HomingPlan, RunPlan
@@ -134,14 +135,22 @@ def homing_runs(params, device_plan, data_dir: Path, fields: dict, *, confirm=No
     stores = Stores(Path(data_dir))
     locate = RunPlan(protocol="home", name="locate", tag="locate", device=device_plan, duration_s=5.0,
                      controller=HomingPlan(phase="locate", park_pose=park, **fields))
-    say("locating the handle (small loop around the parking pose)")
-    r1 = execute(locate, data_dir, command_line=command_line, stores=stores, confirm=confirm)
+    locating = "locating the handle (small loop around the parking pose)"
+    if device_plan.is_hardware:  # said once the motors may come on, not before the question (nor after a no)
+        def confirm_locate(d, _confirm=confirm):
+            if _confirm is not None:
+                _confirm(d)
+            say(locating)
+    else:  # (the engine asks nothing on the simulator)
+        say(locating)
+        confirm_locate = confirm
+    r1 = execute(locate, data_dir, command_line=command_line, stores=stores, confirm=confirm_locate)
     _raise_for(r1, "homing (locate)")
     loc = r1.stats["result"]
     counts0 = np.asarray(loc["counts0"], dtype=float)
     rpc = 1.0 / counts_per_rad(params)
     p_s, rms = locate_start_pose(params, np.asarray(loc["samples"]), np.asarray(park))  # the motors are off
-    if not (rms < 2e-4 and ws.contains(p_s)):
+    if not (rms < LOCATE_RMS_M and ws.contains(p_s)):
         raise SafetyStop(
             f"homing: could not locate the handle from its motion (handle-length mismatch {rms * 1e3:.2f} mm rms, start pose "
             f"estimate {np.round(p_s, 4).tolist()}); park it at {list(park)} and run `munin home` again (log {r1.run_dir})")
