@@ -213,3 +213,8 @@ def test_a_report_whose_every_run_is_too_short_is_one_line_and_leaves_no_folder(
     errors = [ln for ln in res.stderr.splitlines() if ln.startswith("munin: error:")]
     assert len(errors) == 1 and f"{protocol}: no run left to analyse" in errors[0] and "Traceback" not in res.stderr, res.stderr
     assert sorted((tmp_path / "r").iterdir()) == before
+    # from the validation's report folder into a new --out folder: the same line, and no empty folder left
+    res = run_cli("--data-dir", d, "--reports-dir", tmp_path / "r", "report", before[0], "--out", tmp_path / "new",
+                  "--include-unfinished")
+    assert res.exit_code == 2 and f"{protocol}: no run left to analyse" in res.stderr, res.stderr
+    assert not (tmp_path / "new").exists() and sorted((tmp_path / "r").iterdir()) == before

@@ -153,9 +153,10 @@ def _regenerate(p: Path, target: str, runs_dir: Path, reports_dir: Path, out: Pa
                 raise InputError(f"{p / REPORT_FILE}: run {rid} of the report: no run folder at {d or rid!r} nor in {runs_dir} "
                                  "(moved or deleted; give the data folder that holds it with --data-dir)") from None
         keep = {k: v for k, v in info.items() if k not in ("kind", "protocol", "report_id", "runs", "run_dirs", "main_table", "tables", "figures", "left_out")}
+        created = out is not None and not dest.exists()  # (a new --out folder: removed when the build fails)
         if out is not None:
             check_writable_dir(dest, "report folder")
-        built = _build(rv, str(info.get("protocol", "")), run_dirs, dest, keep, created=False)
+        built = _build(rv, str(info.get("protocol", "")), run_dirs, dest, keep, created=created)
         return {"report": str(dest), "protocol": info["protocol"], "runs": built["runs"], "tables": list(built["tables"]),
                 "left_out": built.get("left_out", [])}
     try:

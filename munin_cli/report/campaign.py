@@ -55,7 +55,7 @@ def _analyze_step_output(kind: str, outputs: Mapping, runs_dir: Path | None, lef
         result, lo, _unfinished = hit
         left_out.extend(lo)
         return result
-    runs = load_runs(dirs)
+    runs = load_runs(dirs, protocol=kind)  # (a run of another protocol, or whose run.toml is damaged: left out)
     left_out.extend(runs.left_out)
     if not runs:
         return None
