@@ -916,3 +916,13 @@ def test_a_resumed_validation_says_how_many_runs_it_ran_and_kept(capsys):
            "simulated_s": 54.0, "n_kept": 29, "run_now_s": 10.5, "wall_s": 6.1, "report": "R", "friction_table": "t"}
     _print_human(out, hardware=False)
     assert capsys.readouterr().out.splitlines()[-1] == "36 runs (7 run now, 29 kept from before), 10.5 s simulated in 6.1 s; report in R"
+
+
+def test_a_gain_out_of_its_physical_range_is_one_error_without_a_stable_range_warning(run_cli, tmp_path):
+    """KPd = 1e7 N/m in x: a 'gains outside the stable range' warning came first, then the
+    error refusing the value; the range check now comes before the stable-range guard."""
+    r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "run-admittance", "--scenario", "push-x",
+                "--duration", "0.5", "--no-report", "--md", "6e-5,0.2,0.2", "--kd", "0.002,11,11", "--kp", "0.08,1e7,640")
+    assert r.exit_code == 2
+    lines = [ln for ln in r.stderr.splitlines() if ln.startswith("munin:")]
+    assert len(lines) == 1 and lines[0].startswith("munin: error: --kp: expected a desired stiffness"), r.stderr

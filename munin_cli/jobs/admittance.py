@@ -140,8 +140,11 @@ def run_admittance(spec, context, *, force: bool = False, yes: bool = False, rep
     from munin_cli.engine import execute
     from munin_cli.jobs.hardware import hardware_confirm
 
+    from munin_cli.limits import check_plan
+
     plan = admittance_plan(spec, context, **plan_options)
     c = plan.controller
+    check_plan(plan, spec.params)  # a value out of its physical range first: one error, not a stable-range warning before it
     plan, map_notes, warnings = guard_gains(plan, spec.params, context.data_dir, force=force, warn_stream=warn_stream)
     friction_warnings = []
     no_table = None
