@@ -285,3 +285,19 @@ def test_an_interrupted_rebuild_in_place_leaves_the_report_as_it_was(built, tmp_
     regenerate(str(rep), d / "runs", d / "reports")
     assert (rep / "static_force.csv").read_bytes() == before["static_force.csv"]  # rebuilt
     assert (rep / "steps_note.txt").exists() and sorted(p.name for p in tmp_path.iterdir()) == ["rep"]
+
+
+def test_a_hardware_validation_report_names_the_device_not_a_profile_and_seed():
+    """A step validation on the hardware said 'Device munin (hardware, profile hardware), seed
+    None' and 'simulator seeds from the validation's seed'."""
+    from types import SimpleNamespace
+
+    from munin_cli.report.validation import _md_intro
+
+    cfg = SimpleNamespace(source="protocols/step.toml")
+    hw = {"device": {"name": "munin", "backend": "udp"}, "plan": {"device": {"backend": "udp", "address": "127.0.0.1:9", "profile": "", "seed": 0}},
+          "observer_gains": {"name": "thesis-default"}, "friction_table": "t"}
+    sim = {"device": {"name": "munin", "backend": "sim"}, "plan": {"device": {"backend": "sim", "profile": "realistic"}}, "seed": 3,
+           "observer_gains": {"name": "thesis-default"}, "friction_table": "t"}
+    assert _md_intro("step", hw, None, cfg)[0].startswith("Device `munin` (hardware, 127.0.0.1:9), observer `thesis-default`")
+    assert _md_intro("step", sim, None, cfg)[0].startswith("Device `munin` (sim, profile `realistic`), seed 3, observer")

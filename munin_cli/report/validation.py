@@ -584,11 +584,22 @@ def runs_left_out_lines(left_out: Sequence[Mapping], unfinished: Sequence[Mappin
     return L
 
 
+def _on_hardware(meta: Mapping) -> bool:
+    """A run made on a hardware device (its plan's backend, else run.toml's ``[device]``)."""
+    backend = meta.get("plan", {}).get("device", {}).get("backend") or meta.get("device", {}).get("backend", "sim")
+    return backend not in ("sim", "")
+
+
 def _md_intro(protocol: str, meta0: Mapping, result: ProtocolResult, cfg) -> list[str]:
     lines = []
-    prof = meta0.get("plan", {}).get("device", {}).get("profile", "?") or "hardware"
+    pdev = meta0.get("plan", {}).get("device", {})
     dev = meta0.get("device", {})
-    lines.append(f"Device `{dev.get('name', '?')}` ({dev.get('backend', '?')}, profile `{prof}`), seed {meta0.get('seed')}, "
+    if _on_hardware(meta0):  # (no truth profile and no seed on the device)
+        addr = pdev.get("address", "")
+        head = f"Device `{dev.get('name', '?')}` (hardware{', ' + addr if addr else ''}), "
+    else:
+        head = f"Device `{dev.get('name', '?')}` ({dev.get('backend', '?')}, profile `{pdev.get('profile', '?')}`), seed {meta0.get('seed')}, "
+    lines.append(head +
                  f"observer `{meta0.get('observer_gains', {}).get('name', '?')}` ({meta0.get('observer_gains', {}).get('source', '')}; "
                  f"estimator `{meta0.get('observer_gains', {}).get('estimator', 'thesis')}`, law `{meta0.get('observer_gains', {}).get('law', 'thesis')}`), "
                  f"friction table `{meta0.get('friction_table') or 'none'}`.")
@@ -613,7 +624,8 @@ def markdown(protocol: str, runs, result: ProtocolResult, cfg, figures: Mapping[
     L.append("")
     L += stability_lines(protocol, runs, result, cfg)
     L.append("")
-    L.append(f"Repeats: {count(n_rep, 'run')} per condition (simulator seeds from the validation's seed). Each value below is the "
+    seeds = "on the device" if _on_hardware(meta0) else "simulator seeds from the validation's seed"
+    L.append(f"Repeats: {count(n_rep, 'run')} per condition ({seeds}). Each value below is the "
              "mean over the repeats; the CSV tables also have, per quantity, the standard deviation (`_std`), `_n` and the "
              "95 % confidence interval of the mean (`_ci95_lo`, `_ci95_hi`, Student's t), and the per-run rows (`*_runs.csv`).")
     L.append("")
