@@ -80,6 +80,22 @@ def short_mass_protocol(tmp: Path, md_kg=(0.5, 1.0), duration_s: float = 2.0, na
     return p
 
 
+def short_friction_protocol(tmp: Path, speeds_rad_s=None, runs: int = 2, name: str = "friction_short.toml") -> Path:
+    """protocols/friction.toml with fewer runs (and other speeds, unless ``speeds_rad_s`` is
+    None), written to ``tmp / name``: the tests' short friction protocol (each change checked
+    to apply, as in :func:`short_mass_protocol`)."""
+    text = (REPO_ROOT / "protocols" / "friction.toml").read_text(encoding="utf-8")
+    text, n = re.subn(r"^runs = [0-9]+ ", f"runs = {runs} ", text, count=1, flags=re.M)
+    k = 1
+    if speeds_rad_s is not None:
+        text, k = re.subn(r"^speeds_rad_s = \[[^\]]*\]", f"speeds_rad_s = [{', '.join(f'{v:g}' for v in speeds_rad_s)}]",
+                          text, count=1, flags=re.M)
+    assert n == 1 and k == 1, "protocols/friction.toml: no 'runs = ...' or 'speeds_rad_s = [...]' line to shorten"
+    p = Path(tmp) / name
+    p.write_text(text, encoding="utf-8")
+    return p
+
+
 def stored_friction_table(friction_dir: Path, tag: str = "test", *, activate: bool = False) -> str:
     """A small friction table (4 joints, 4 velocities, 10 mN m s/rad) stored in
     ``friction_dir`` (made active if ``activate``); returns its id."""

@@ -261,12 +261,9 @@ def test_ctrl_c_while_the_report_is_written_keeps_the_active_table_and_says_how_
     from munin_cli.model.params import load_device
     from munin_cli.report import friction as rf
 
-    text = (REPO / "protocols" / "friction.toml").read_text()
-    text = text.replace("runs = 3 ", "runs = 2 ").replace(
-        "speeds_rad_s = [0.02, 0.04, 0.09, 0.12, 0.16, 0.21, 0.27, 0.35, 0.45, 0.6, 0.8, 1.05, 1.4, 1.8]",
-        "speeds_rad_s = [0.09, 0.27, 0.8, 1.4]")
-    pf = tmp_path / "friction_short.toml"
-    pf.write_text(text)
+    from conftest import short_friction_protocol
+
+    pf = short_friction_protocol(tmp_path, speeds_rad_s=(0.09, 0.27, 0.8, 1.4))
     ctx = Context(data_dir=tmp_path / "d", reports_dir=tmp_path / "r")
     real = rf.write_table_report
 

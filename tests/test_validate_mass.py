@@ -15,17 +15,16 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def identified_friction(data_dir: Path, params, profile: str = "realistic") -> str:
-    """Identify the friction table with a shortened friction protocol (2 runs, 8 speeds)."""
+    """Identify the friction table with a shortened friction protocol: 2 runs, the protocol's
+    speeds (the replacement of the speeds by 8 of them had stopped matching the file long ago;
+    the tests' figures are those of all its speeds)."""
     from munin_cli.commands.common import DeviceSpec
     from munin_cli.jobs.friction import identify_friction
     from munin_cli.context import Context
 
-    text = (REPO / "protocols" / "friction.toml").read_text()
-    text = text.replace("runs = 3 ", "runs = 2 ").replace(
-        "speeds_rad_s = [0.02, 0.04, 0.09, 0.12, 0.16, 0.21, 0.27, 0.35, 0.45, 0.6, 0.8, 1.05, 1.4, 1.8]",
-        "speeds_rad_s = [0.02, 0.04, 0.09, 0.16, 0.27, 0.45, 0.8, 1.4]")
-    pf = data_dir / "friction_short.toml"
-    pf.write_text(text)
+    from conftest import short_friction_protocol
+
+    pf = short_friction_protocol(data_dir)
     ctx = Context(data_dir=data_dir, reports_dir=data_dir / "reports")
     r = identify_friction(ctx, DeviceSpec(backend="sim", params=params), pf, profile=profile, progress=False, write_report=False)
     return r["table_id"]
