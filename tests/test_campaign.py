@@ -390,3 +390,14 @@ def test_a_stopped_campaign_says_so_once_with_the_command_to_go_on_and_show_has_
     assert r.exit_code == 0, r.stderr
     (mass,) = [ln for ln in r.stdout.splitlines() if ln.strip().startswith("mass ")]
     assert "nan" not in r.stdout and mass.split() == ["mass", "pending", "-"], r.stdout
+
+
+def test_campaign_list_of_a_hardware_campaign_names_no_profile_or_seed():
+    """A campaign on the hardware was listed with 'profile realistic' and shown with 'seed 0'
+    (the file's simulator settings, which nothing on the device uses)."""
+    from munin_cli.commands.campaign import _fmt_state
+
+    hw = {"campaign_id": "c1", "backend": "udp", "profile": "realistic", "seed": 0, "repeats": 1, "steps": {}}
+    sim = {**hw, "campaign_id": "c2", "backend": "sim"}
+    assert "  hardware  " in _fmt_state(hw) and "profile" not in _fmt_state(hw)
+    assert "  profile realistic  " in _fmt_state(sim)

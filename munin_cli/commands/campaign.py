@@ -43,7 +43,8 @@ def _fmt_state(st: dict) -> str:
     from munin_cli.protocols import campaign as pc
 
     steps = " ".join(f"{k}:{v.get('status', '?')}" for k, v in st.get("steps", {}).items())
-    return (f"{st.get('campaign_id', '?')}  {'complete' if pc.is_complete(st) else 'unfinished'}  profile {st.get('profile', '?')}  "
+    where = "hardware" if st.get("backend", "sim") != "sim" else f"profile {st.get('profile', '?')}"  # (no profile on the device)
+    return (f"{st.get('campaign_id', '?')}  {'complete' if pc.is_complete(st) else 'unfinished'}  {where}  "
             f"repeats {st.get('repeats', 1)}  started {st.get('started_utc', '')}  {steps}")
 
 
@@ -155,7 +156,8 @@ def register(app: typer.Typer) -> None:
         from munin_cli.jobs.campaign import backend_text
 
         # where it ran: a resume is refused on the other device
-        print(f"  folder {cdir}; file {st.get('file')}; ran on {backend_text(st.get('backend', 'sim'))}; seed {st.get('seed')}; "
+        seed = f"; seed {st.get('seed')}" if st.get("backend", "sim") == "sim" else ""  # (no seed on the device)
+        print(f"  folder {cdir}; file {st.get('file')}; ran on {backend_text(st.get('backend', 'sim'))}{seed}; "
               f"baseline setting {st.get('baseline')}")
         ids = store_ids(st)
         print(f"  stores: observer {ids['observer'] or 'thesis defaults'}, friction table {ids['friction_table'] or 'none'}")
