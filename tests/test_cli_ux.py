@@ -647,6 +647,14 @@ def test_run_admittance_says_when_compensation_has_no_table(run_cli, tmp_path):
     r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "run-admittance", "--scenario", "push-x",
                 "--duration", "0.2", "--no-report", "--no-friction-compensation")
     assert r.exit_code == 0 and "no active friction table" not in r.stderr, r.stderr
+    # and its report says what ran: no compensation, though it was asked for
+    r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "run-admittance", "--scenario", "push-x",
+                "--duration", "0.2", "--json")
+    assert r.exit_code == 0, r.stderr
+    import json
+
+    md = (Path(json.loads(r.stdout.strip().splitlines()[-1])["report"]) / "report.md").read_text()
+    assert "friction compensation False (asked for, but no friction table was active)" in md, md
 
 
 def test_a_hardware_validation_summary_counts_device_time_not_simulated_time(capsys):

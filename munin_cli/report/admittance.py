@@ -164,7 +164,7 @@ def write_report(run_dir, reports_dir) -> Path:
         ax.grid(True, lw=0.3)
     axes[0].legend()
     axes[-1].set_xlabel("t [s]")
-    axes[0].set_title("external wrench: estimate vs truth")
+    axes[0].set_title("external wrench: estimate vs truth" if has_truth else "external wrench: estimate (no truth on the hardware)")
     fig.tight_layout()
     save_figure(fig, out / "wrench.png", dpi=110)
     del df, t
@@ -195,7 +195,10 @@ def write_report(run_dir, reports_dir) -> Path:
         f"- device: {dev.get('backend', '')}" + (f", profile {dev.get('profile')}, seed {dev.get('seed')}" if dev.get("backend") == "sim" else "")
         + f"; Md {ctl.get('md')}, KDd {ctl.get('kd')}, KPd {ctl.get('kp')}",
         f"- force estimate {ctl.get('force_estimate')}, mass compensation {ctl.get('mass_compensation')}, "
-        f"friction compensation {ctl.get('friction_compensation')}, Coriolis {ctl.get('coriolis')}",
+        # (asked for but without a table, nothing was compensated: as the run warned)
+        f"friction compensation {bool(ctl.get('friction_compensation')) and bool(meta.get('friction_table'))}"
+        + (" (asked for, but no friction table was active)" if ctl.get("friction_compensation") and not meta.get("friction_table") else "")
+        + f", Coriolis {ctl.get('coriolis')}",
         f"- observer: {meta.get('observer_gains', {}).get('source', '')}; friction table: {meta.get('friction_table', '') or '(none)'}",
         "",
         *[f"- {line}" for line in s.get("lines", [])],

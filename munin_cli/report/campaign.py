@@ -237,7 +237,9 @@ def build(state: Mapping, baseline: Mapping | None, out_dir: Path, *, data_dir: 
     untested = {name: int((~df["tested"].astype(bool)).sum()) for name, df in tables.items() if "tested" in df}
     bid = baseline.get("campaign_id", "") if baseline else ""
     L = [f"# Campaign {state.get('campaign_id')}", ""]
-    L.append(f"File `{state.get('file')}`, profile `{state.get('profile')}`, seed {state.get('seed')}. "
+    where = ("on the hardware" if state.get("backend", "sim") != "sim"
+             else f"profile `{state.get('profile')}`, seed {state.get('seed')}")  # (no profile or seed on the device)
+    L.append(f"File `{state.get('file')}`, {where}. "
              f"Baseline: `{bid or 'none'}` (setting: {state.get('baseline')}).")
     L.append("")
     L.append("## Steps")
