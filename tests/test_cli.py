@@ -232,3 +232,15 @@ def test_readme_main_command_runs_a_registered_command():
     # the words before the first option name a registered command
     path = tuple(a for a in args[: next((i for i, a in enumerate(args) if a.startswith("-")), len(args))])
     assert path in {p for p, _ in ALL_COMMANDS}, path
+
+
+def test_model_show_takes_the_device_file_its_help_names(run_cli, tmp_path):
+    """`model show --help` said a udp:// device's file comes from --device-file, which the
+    command did not have (exit 2, 'No such option'); model show and plot take it now."""
+    src = (REPO_ROOT / "data" / "devices" / "munin.toml").read_text()
+    lab = tmp_path / "lab.toml"
+    lab.write_text(src.replace('name = "munin"', 'name = "lab-munin"', 1))
+    r = run_cli("model", "show", "--pose", "0,0,0", "--device-file", lab)
+    assert r.exit_code == 0 and r.stdout.startswith(f"device: lab-munin ({lab})"), r.stdout + r.stderr
+    r = run_cli("model", "show", "--pose", "0,0,0", "--device-file", tmp_path / "nope.toml")
+    assert r.exit_code == 2 and "--device-file" in r.stderr

@@ -9,7 +9,7 @@ from typing import Annotated, Optional
 import numpy as np
 import typer
 
-from munin_cli.commands.common import DeviceOption, JsonOption, ctx_obj, parse_vector, print_json, resolve_device
+from munin_cli.commands.common import DeviceFileOption, DeviceOption, JsonOption, ctx_obj, parse_vector, print_json, resolve_device
 from munin_cli.errors import InputError
 from munin_cli.model import kinematics
 from munin_cli.model.dynamics import MuninModel
@@ -131,6 +131,7 @@ def register(app: typer.Typer) -> None:
             typer.Option("--pdot", help=f"Handle velocity {PDOT_NAMES}; adds both Coriolis terms.", show_default=False),
         ] = None,
         device: DeviceOption = "sim",
+        device_file: DeviceFileOption = None,
         json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of text.")] = False,
     ) -> None:
         """Print the model at one pose: actuated and all joint angles, inverse and forward
@@ -139,7 +140,7 @@ def register(app: typer.Typer) -> None:
         shown with a warning."""
         p = parse_vector(pose, 3, "--pose", names=POSE_NAMES)
         v = None if pdot is None else parse_vector(pdot, 3, "--pdot", names=PDOT_NAMES)
-        params = resolve_device(device, context=ctx_obj(ctx)).params
+        params = resolve_device(device, device_file, context=ctx_obj(ctx)).params
         out = model_at_pose(params, p, v)
         if not out["in_workspace"]:
             ws = params.workspace
@@ -156,6 +157,7 @@ def register(app: typer.Typer) -> None:
     def plot(
         ctx: typer.Context,
         device: DeviceOption = "sim",
+        device_file: DeviceFileOption = None,
         points: Annotated[
             int, typer.Option("--points", help="Grid points per axis over x and y (2..200).")
         ] = 25,
@@ -169,7 +171,7 @@ def register(app: typer.Typer) -> None:
         if not 2 <= points <= 200:
             raise InputError(f"--points: expected an integer 2..200, got {points}")
         context = ctx_obj(ctx)
-        params = resolve_device(device, context=context).params
+        params = resolve_device(device, device_file, context=context).params
         out_dir = context.reports_dir / "model"
         from munin_cli.model.dynamics import MuninModel as _Model
         from munin_cli.progress import Progress
