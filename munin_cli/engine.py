@@ -25,6 +25,7 @@ here are domain errors (values, limits, files); the CLI turns them into its one-
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -548,14 +549,10 @@ def make_executor(workers: int | None = None, scheduler: str | None = None):
     return local_pool_class()(max_workers=n, mp_context=multiprocessing.get_context("spawn"))
 
 
-_LOCAL_POOL: list = []
-
-
+@functools.cache
 def local_pool_class():
     """The class of :func:`make_executor`'s local pools (made on first use: a command without
     a pool does not import concurrent.futures' process pool)."""
-    if _LOCAL_POOL:
-        return _LOCAL_POOL[0]
     from concurrent.futures import ProcessPoolExecutor
 
     class LocalPool(ProcessPoolExecutor):
@@ -587,7 +584,6 @@ def local_pool_class():
                 return False
             return super().__exit__(exc_type, exc, tb)
 
-    _LOCAL_POOL.append(LocalPool)
     return LocalPool
 
 

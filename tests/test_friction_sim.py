@@ -286,3 +286,21 @@ def test_ctrl_c_while_the_report_is_written_keeps_the_active_table_and_says_how_
     r = run_cli("--data-dir", tmp_path / "d", "--reports-dir", tmp_path / "r", "friction", "report", tables[0])
     assert r.exit_code == 0, r.stderr
     assert (tmp_path / "r" / "friction" / tables[0] / "friction.md").is_file() and "report" in r.stdout
+
+
+def test_the_report_of_a_table_made_active_says_so(tmp_path):
+    """The report is written before the table is made active (so that a Ctrl-C in it leaves
+    the active table as it was); it still says what the identification made the table."""
+    from conftest import short_friction_protocol
+
+    from munin_cli.commands.common import DeviceSpec
+    from munin_cli.model.params import load_device
+
+    pf = short_friction_protocol(tmp_path, speeds_rad_s=(0.09, 0.27, 0.8, 1.4))
+    ctx = Context(data_dir=tmp_path / "d", reports_dir=tmp_path / "r")
+    params = load_device(REPO / "data" / "devices" / "munin.toml")
+    for activate, word in ((True, "yes"), (False, "no")):
+        out = identify_friction(ctx, DeviceSpec(backend="sim", params=params), pf, profile="realistic", progress=False,
+                                activate=activate, tag=f"a{int(activate)}")
+        assert f"active: {word}" in Path(out["report"]).read_text()
+        assert (friction_store.active_id(ctx.friction_dir) == out["table_id"]) is activate  # (the first stays active)

@@ -207,7 +207,10 @@ def _store_and_report(context, spec, protocol, protocol_path, fplan, logs_in, ru
         from munin_cli.report.friction import table_report_dir, write_table_report
 
         try:
-            report = write_table_report(stored, context.reports_dir)
+            import dataclasses
+
+            # (written before the activation below: it says what this identification makes the table)
+            report = write_table_report(dataclasses.replace(stored, active=bool(activate)), context.reports_dir)
         except KeyboardInterrupt:
             import shutil
 
